@@ -1,0 +1,153 @@
+"""A synthetic projective stereo rig on the hand: exact ground truth for the core.
+
+Two pinhole cameras are mounted ahead of the hand frame S, so the hand's
+origin lies off both principal planes (``c4 != 0``). Targets are fixed in the
+base frame. The rig knows every camera matrix, so it gives the exact 36
+parameters of any target at any hand pose (:meth:`SyntheticRig.true_parameters`),
+against which the learner is tested. No rclpy, no pybullet: pure numpy.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from visuomotor_ros.core import geometry, visuomotor
+from visuomotor_ros.core.kinematics import forward_kinematics, WAM_READY
+
+
+def camera_mount(x, z, toe_in, tilt):
+    """Return ``^S E_C`` of a camera at (x, 0, z) in the hand frame, looking along +z.
+
+    ``toe_in`` rotates the camera about its y axis towards the rig's centre
+    line, ``tilt`` about its x axis (radians).
+    """
+    R = (geometry.rotation_from_rotvec([0.0, -np.sign(x) * toe_in, 0.0])
+         @ geometry.rotation_from_rotvec([tilt, 0.0, 0.0]))
+    return geometry.transform_from(R, [x, 0.0, z])
+
+
+@dataclass
+class SyntheticRig:
+    """Stereo cameras on the hand and targets in the base frame.
+
+    Attributes
+    ----------
+    width, height : int
+        Image size (pixels).
+    focal : float
+        Focal length (pixels).
+    baseline : float
+        Distance between the camera centres (m).
+    ahead : float
+        How far ahead of the hand frame's origin the cameras sit (m).
+    toe_in, tilt : float
+        Mounting angles (rad).
+    noise : float
+        Standard deviation of the Gaussian pixel noise of :meth:`observe`.
+    """
+
+    width: int = 640
+    height: int = 480
+    focal: float = 500.0
+    baseline: float = 0.10
+    ahead: float = 0.10
+    toe_in: float = np.radians(3.0)
+    tilt: float = np.radians(2.0)
+    noise: float = 0.0
+
+    def __post_init__(self):
+        """Build the intrinsics and the two mountings."""
+        self.K = np.array([[self.focal, 0.0, (self.width - 1) / 2.0],
+                           [0.0, self.focal, (self.height - 1) / 2.0],
+                           [0.0, 0.0, 1.0]])
+        self.mounts = [camera_mount(-self.baseline / 2, self.ahead, self.toe_in, self.tilt),
+                       camera_mount(self.baseline / 2, self.ahead, self.toe_in, self.tilt)]
+
+    def camera_matrices(self):
+        """Return the two 3x4 matrices ``K ^C E_S`` (left, right), shape (2, 3, 4)."""
+        return np.stack([self.K @ geometry.invert_transform(m)[:3] for m in self.mounts])
+
+    def project(self, E_BS, P_B):
+        """Return the noise-free stereo points of base-frame points at hand pose ``E_BS``.
+
+        Parameters
+        ----------
+        E_BS : array, shape (4, 4)
+            Hand pose ``^B E_S``.
+        P_B : array, shape (n, 3)
+
+        Returns
+        -------
+        s : array, shape (n, 4)
+            ``(Lx, Ly, Rx, Ry)`` per point.
+        depth : array, shape (n, 2)
+            Depth of each point in each camera (m).
+        """
+        P_B = np.atleast_2d(np.asarray(P_B, dtype=np.float64))
+        P_S = (geometry.invert_transform(E_BS) @ np.c_[P_B, np.ones(len(P_B))].T)
+        out = np.empty((len(P_B), 4))
+        depth = np.empty((len(P_B), 2))
+        for k, M in enumerate(self.camera_matrices()):
+            p = M @ P_S
+            out[:, 2 * k:2 * k + 2] = (p[:2] / p[2]).T
+            depth[:, k] = p[2]
+        return out, depth
+
+    def visible(self, s, depth, margin=8.0):
+        """Return a mask (n,) of points in front of both cameras and inside both images."""
+        inside = ((s[:, 0::2] >= margin) & (s[:, 0::2] <= self.width - 1 - margin)
+                  & (s[:, 1::2] >= margin) & (s[:, 1::2] <= self.height - 1 - margin))
+        return np.all(inside, axis=1) & np.all(depth > 0.05, axis=1)
+
+    def observe(self, E_BS, P_B, rng=None):
+        """Return ``{target_id: (Lx, Ly, Rx, Ry)}`` of the visible targets, with pixel noise."""
+        s, depth = self.project(E_BS, P_B)
+        if self.noise > 0.0:
+            if rng is None:
+                raise ValueError('a noisy rig needs an rng')
+            s = s + rng.normal(scale=self.noise, size=s.shape)
+        mask = self.visible(s, depth)
+        return {int(i): s[i] for i in np.flatnonzero(mask)}
+
+    def true_parameters(self, E_BS, P_B):
+        """Return the exact parameters (2, 36) of base point ``P_B`` (3,) at hand pose ``E_BS``."""
+        P_S = (geometry.invert_transform(E_BS) @ np.append(P_B, 1.0))[:3]
+        return np.stack([visuomotor.parameters_from_camera(M, P_S)
+                         for M in self.camera_matrices()])
+
+
+def home_pose():
+    """Return the default home pose of the hand: the WAM's ready pose."""
+    return forward_kinematics(WAM_READY)
+
+
+def scene_targets(rng, E_home, rig, n=4, depth_range=(0.45, 0.7)):
+    """Return ``n`` base-frame targets (n, 3) visible in both cameras at ``E_home``.
+
+    Targets are drawn in the middle part of both images at depths in
+    ``depth_range`` in front of the rig (seeded by ``rng``).
+    """
+    targets = []
+    centre = rig.mounts[0][:3, 3] / 2.0 + rig.mounts[1][:3, 3] / 2.0
+    while len(targets) < n:
+        z = rng.uniform(*depth_range)
+        P_S = centre + np.array([rng.uniform(-0.25, 0.25) * z, rng.uniform(-0.2, 0.2) * z, z])
+        P_B = (E_home @ np.append(P_S, 1.0))[:3]
+        s, depth = rig.project(E_home, P_B[None])
+        if rig.visible(s, depth, margin=60.0)[0]:
+            targets.append(P_B)
+    return np.array(targets)
+
+
+def explore_poses(rng, E_home, count, max_angle=0.3, max_translation=0.10, home_every=2):
+    """Yield ``count`` hand poses exploring around ``E_home``, returning to it regularly.
+
+    Every ``home_every``-th pose is ``E_home`` itself; the others are
+    ``E_home @ D`` for random motions D within ``max_angle`` and
+    ``max_translation`` (in the hand frame).
+    """
+    for k in range(count):
+        if home_every and k % home_every == 0:
+            yield E_home.copy()
+        else:
+            yield E_home @ geometry.random_transform(rng, max_angle, max_translation)
