@@ -1,0 +1,309 @@
+"""The Euclidean transform that takes stereo points to their goals: Sec. VI of the paper.
+
+Given the parameters ``theta`` of n >= 3 targets in their current states and
+their current and goal stereo points, find the hand motion
+``H = ^{S2}E_{S1}`` (S1 = current, S2 = goal) whose predicted image points
+(Eq. 12 solved for x2, :func:`visuomotor.predict`) match the goals.
+
+Eq. 12 is linear in ``phi(H) = (r1, r2, r3, t)`` given x1, x2 and theta. For
+each camera and coordinate, with ``theta_x`` the 12-block of that coordinate
+(``[X a, Y a, Z a, a] / c4`` for x) and ``theta_c`` the third block::
+
+    (theta_x - x2 theta_c) . phi(H) = x2 - x1 + theta_x . phi(I) - x1 theta_c . phi(I)
+
+which is four rows per stereo point. With exact parameters the row is
+``kron(P~, a - x2 c) / c4`` (``P~ = (X, Y, Z, 1)``), so the 12 unknowns are
+determined only by >= 4 non-coplanar targets: 3 targets (or coplanar ones)
+leave the linear system of rank 9, although the 6 degrees of freedom of the
+rigid motion are still fixed by them. The raw linear solution is not a
+rotation: it is projected on SO(3) and then refined on SE(3) by
+Levenberg-Marquardt on the predicted image error, which is what a servo
+needs to be small. When the linear system is rank deficient, or its start
+does not reach a small residual, the refinement is also started from the
+identity and the better result kept.
+"""
+
+import numpy as np
+
+from visuomotor_ros.core.geometry import (
+    check_finite, project_to_so3, skew, transform_from, transform_from_twist)
+from visuomotor_ros.core.visuomotor import _predict, motion_features, PHI_IDENTITY
+
+LOSSES = ('linear', 'huber', 'cauchy')
+_X, _Y, _C = slice(0, 12), slice(12, 24), slice(24, 36)
+#: Relative singular value under which a (column-scaled) system is rank deficient.
+RANK_TOLERANCE = 1e-9
+
+
+def check_solver_inputs(thetas, current, goal, weights=None):
+    """Return validated ``thetas`` (n, 2, 36), ``current``, ``goal`` (n, 4) and ``weights`` (n,).
+
+    Raises ``ValueError`` on wrong or mismatched shapes, fewer than 3 targets,
+    NaN/Inf, or negative weights. ``weights=None`` gives ones.
+    """
+    thetas = check_finite('thetas', thetas, (None, 2, 36))
+    current = check_finite('current', current, (None, 4))
+    goal = check_finite('goal', goal, (None, 4))
+    n = len(thetas)
+    if len(current) != n or len(goal) != n:
+        raise ValueError('thetas, current and goal must describe the same targets: got %d, %d '
+                         'and %d rows' % (n, len(current), len(goal)))
+    if n < 3:
+        raise ValueError('solve_transform needs at least 3 targets (4 equations each for 6 '
+                         'unknowns), got %d' % n)
+    if weights is None:
+        weights = np.ones(n)
+    weights = check_finite('weights', weights, (n,))
+    if np.any(weights < 0.0):
+        raise ValueError('weights must be non-negative')
+    return thetas, current, goal, weights
+
+
+def linear_system(thetas, current, goal):
+    """Return Eq. 12 rearranged as ``A @ phi(H) = b``: 4 rows per stereo point.
+
+    Parameters
+    ----------
+    thetas : array, shape (n, 2, 36)
+        Parameters of each target's current state (camera 0 = left, 1 = right).
+    current, goal : array, shape (n, 4)
+        Stereo points ``(Lx, Ly, Rx, Ry)`` before and after the motion.
+
+    Returns
+    -------
+    A : array, shape (4 n, 12)
+        Rows ``theta_k - x2 theta_c`` (k = x or y block), ordered target, camera,
+        coordinate, so that row ``4 i + 2 c + k`` belongs to ``current[i, 2 c + k]``.
+    b : array, shape (4 n,)
+        ``x2 - x1 + theta_k . phi(I) - x1 theta_c . phi(I)``.
+    """
+    n = len(thetas)
+    x1 = current.reshape(n, 2, 2)
+    x2 = goal.reshape(n, 2, 2)
+    blocks = np.stack([thetas[..., _X], thetas[..., _Y]], axis=2)      # (n, 2, 2, 12)
+    theta_c = thetas[..., None, _C]                                    # (n, 2, 1, 12)
+    A = blocks - x2[..., None] * theta_c
+    b = (x2 - x1 + blocks @ PHI_IDENTITY - x1 * (theta_c @ PHI_IDENTITY))
+    return A.reshape(4 * n, 12), b.reshape(4 * n)
+
+
+def linear_solution(thetas, current, goal, weights):
+    """Return the rigid motion nearest to the linear least-squares solution, or None.
+
+    Solves the column-scaled, weighted system of :func:`linear_system` for
+    ``phi(H)``, then projects the rotation block on SO(3). Returns ``None``
+    when the system is rank deficient (fewer than 4 non-coplanar targets).
+    """
+    A, b = linear_system(thetas, current, goal)
+    row_weights = np.sqrt(np.repeat(weights, 4))
+    A = A * row_weights[:, None]
+    b = b * row_weights
+    scale = np.linalg.norm(A, axis=0)
+    if np.any(scale == 0.0):
+        return None
+    U, s, Vt = np.linalg.svd(A / scale, full_matrices=False)
+    if s[-1] <= RANK_TOLERANCE * s[0]:
+        return None
+    phi = (Vt.T @ ((U.T @ b) / s)) / scale
+    H34 = phi.reshape(4, 3).T
+    return transform_from(project_to_so3(H34[:, :3]), H34[:, 3])
+
+
+def _features_jacobian(H):
+    """Return d phi(exp(xi) H) / d xi at xi = 0, shape (12, 6), for ``xi = (v, w)``.
+
+    The left perturbation rotates every column: ``d r_i = w x r_i`` and
+    ``d t = v + w x t``.
+    """
+    D = np.zeros((12, 6))
+    for i in range(3):
+        D[3 * i:3 * i + 3, 3:] = -skew(H[:3, i])
+    D[9:, :3] = np.eye(3)
+    D[9:, 3:] = -skew(H[:3, 3])
+    return D
+
+
+def _residual(thetas, current, goal, H):
+    """Return predicted minus goal (4 n,) and the Eq. 12 denominators (n, 2), no validation."""
+    phi = motion_features(H)
+    predicted, denominator = _predict(thetas, phi, current.reshape(-1, 2, 2))
+    return (predicted - goal.reshape(-1, 2, 2)).reshape(-1), predicted, denominator
+
+
+def _jacobian(thetas, predicted, denominator, H):
+    """Return d(predicted) / d xi, shape (4 n, 6), for the left perturbation ``exp(xi) H``.
+
+    ``d x2 / d phi = (theta_x - x2 theta_c) / (1 + w2)`` (Eq. 12 solved for x2),
+    chained with :func:`_features_jacobian`.
+    """
+    blocks = np.stack([thetas[..., _X], thetas[..., _Y]], axis=2)      # (n, 2, 2, 12)
+    d_phi = (blocks - predicted[..., None] * thetas[..., None, _C]) / denominator[..., None, None]
+    return d_phi.reshape(-1, 12) @ _features_jacobian(H)
+
+
+def _target_norms(r):
+    """Return the norm of each target's four residuals (n,) from ``r`` (4 n,)."""
+    return np.linalg.norm(r.reshape(-1, 4), axis=1)
+
+
+def _loss_weights(r, loss, scale):
+    """Return IRLS weights (4 n,) of residuals ``r``: ``rho'(m) / (2 m)`` per target norm m."""
+    if loss == 'linear':
+        return np.ones_like(r)
+    m = _target_norms(r)
+    if loss == 'huber':
+        w = np.where(m <= scale, 1.0, scale / np.maximum(m, 1e-300))
+    else:
+        w = 1.0 / (1.0 + (m / scale) ** 2)
+    return np.repeat(w, 4)
+
+
+def _cost(r, loss, scale):
+    """Return the cost ``sum rho(m_i)`` over the targets' residual norms (``|r|^2`` if linear).
+
+    Huber: ``rho(m) = m^2`` up to ``scale``, ``2 scale m - scale^2`` beyond;
+    Cauchy: ``rho(m) = scale^2 log(1 + m^2 / scale^2)``.
+    """
+    if loss == 'linear':
+        return float(r @ r)
+    m = _target_norms(r)
+    if loss == 'huber':
+        return float(np.sum(np.where(m <= scale, m ** 2, 2.0 * scale * m - scale ** 2)))
+    return float(np.sum(scale ** 2 * np.log1p((m / scale) ** 2)))
+
+
+def check_rank(J, what):
+    """Raise ``ValueError`` if the column-scaled ``J`` (m, 6) does not fix all 6 DOF."""
+    scale = np.linalg.norm(J, axis=0)
+    if np.any(scale == 0.0):
+        rank = int(np.count_nonzero(scale))
+    else:
+        s = np.linalg.svd(J / scale, compute_uv=False)
+        rank = int(np.count_nonzero(s > RANK_TOLERANCE * s[0]))
+    if rank < 6:
+        raise ValueError('degenerate configuration: %s constrain only %d of the 6 degrees of '
+                         'freedom of the motion (targets identical or collinear, zero or '
+                         'zero-weighted parameters)' % (what, rank))
+
+
+def _refine(thetas, current, goal, row_weights, H, loss, scale, max_iterations, tolerance):
+    """Levenberg-Marquardt (IRLS for 'huber') on SE(3) from ``H``; return ``(H, cost)``."""
+    r, predicted, denominator = _residual(thetas, current, goal, H)
+    cost = _cost(r * row_weights, loss, scale)
+    damping = 1e-6
+    for _ in range(max_iterations):
+        J = _jacobian(thetas, predicted, denominator, H) * row_weights[:, None]
+        rw = r * row_weights
+        irls = _loss_weights(rw, loss, scale)
+        normal = (J * irls[:, None]).T @ J
+        gradient = (J * irls[:, None]).T @ rw
+        diagonal = np.diag(np.diag(normal))
+        while True:
+            step = -np.linalg.solve(normal + damping * diagonal, gradient)
+            H_new = transform_from_twist(step) @ H
+            H_new[:3, :3] = project_to_so3(H_new[:3, :3])
+            r_new, predicted_new, denominator_new = _residual(thetas, current, goal, H_new)
+            in_front = np.all(denominator_new * denominator > 0.0)
+            cost_new = _cost(r_new * row_weights, loss, scale) if in_front else np.inf
+            if cost_new <= cost:
+                break
+            damping *= 10.0
+            if damping > 1e12:
+                return H, cost
+        damping = max(damping / 10.0, 1e-12)
+        H, r, predicted, denominator, cost = H_new, r_new, predicted_new, denominator_new, cost_new
+        if np.linalg.norm(step[:3]) < tolerance and np.linalg.norm(step[3:]) < tolerance:
+            break
+    return H, cost
+
+
+def solve_transform(thetas, current, goal, weights=None, loss='linear', scale=1.0,
+                    max_iterations=50, tolerance=1e-12, restart_px=0.5):
+    """Return the hand motion that moves the targets' stereo points to their goals (Sec. VI).
+
+    Parameters
+    ----------
+    thetas : array, shape (n, 2, 36)
+        Pixel-unit parameters (Eqs. 11-12) of each target's current state;
+        ``thetas[i, 0]`` for the left camera, ``thetas[i, 1]`` for the right.
+    current, goal : array, shape (n, 4)
+        Current and goal stereo points ``(Lx, Ly, Rx, Ry)`` (pixels), n >= 3.
+    weights : array, shape (n,), optional
+        Non-negative weight of each target's four squared errors (default ones).
+    loss : {'linear', 'huber', 'cauchy'}
+        'linear' is plain least squares. The robust losses act on each
+        target's error norm ``m_i`` (its four coordinates together, since a
+        mis-tracked target corrupts its whole stereo point), by iteratively
+        reweighted least squares: 'huber' (convex, bounded influence:
+        ``rho = m^2`` up to ``scale``, linear beyond) and 'cauchy'
+        (redescending, ``rho = scale^2 log(1 + m^2 / scale^2)``, run from the
+        start and from the Huber solution), which all but ignores a gross
+        outlier.
+    scale : float
+        Robust threshold (pixels) on a target's error norm: a few times the
+        tracking noise (the norm of 4 coordinates with noise sigma is ~2 sigma).
+    max_iterations : int
+        Iterations of each Levenberg-Marquardt run.
+    tolerance : float
+        The refinement stops when both the translation (m) and rotation (rad)
+        parts of the step are below it.
+    restart_px : float
+        If the run from the linear solution ends with an RMS error above this
+        (pixels), a second run starts from the identity; the lower cost wins.
+
+    Returns
+    -------
+    H : array, shape (4, 4)
+        The motion ``^{S2}E_{S1}`` (rotation orthonormal with det +1) such that
+        ``predict(thetas[i, c], H, current[i, 2c:2c+2]) ~ goal[i, 2c:2c+2]``.
+    residual_px : float
+        RMS of predicted minus goal over all 4 n coordinates (unweighted).
+
+    Raises
+    ------
+    ValueError
+        On wrong shapes, NaN/Inf, fewer than 3 targets, negative weights, an
+        unknown loss, a non-positive scale, parameters whose current state is
+        degenerate (Eq. 12 denominator zero), or a degenerate configuration
+        (the image errors do not fix all 6 degrees of freedom: targets
+        identical or collinear, zero parameters).
+    """
+    thetas, current, goal, weights = check_solver_inputs(thetas, current, goal, weights)
+    if loss not in LOSSES:
+        raise ValueError('loss must be one of %s, got %r' % (', '.join(LOSSES), loss))
+    if not np.isfinite(scale) or scale <= 0.0:
+        raise ValueError('scale must be a positive number of pixels, got %r' % (scale,))
+    if np.any(np.abs(1.0 + thetas[..., _C] @ PHI_IDENTITY) < 1e-12):
+        raise ValueError('degenerate parameters: Eq. 12 denominator 1 + c.P / c4 is zero '
+                         'in the current state (point in the camera plane)')
+    row_weights = np.sqrt(np.repeat(weights, 4))
+    identity = np.eye(4)
+    r, predicted, denominator = _residual(thetas, current, goal, identity)
+    check_rank(_jacobian(thetas, predicted, denominator, identity) * row_weights[:, None],
+               'the image errors')
+
+    def rms(H):
+        return float(np.sqrt(np.mean(_residual(thetas, current, goal, H)[0] ** 2)))
+
+    def refine(H, which):
+        return _refine(thetas, current, goal, row_weights, H, which, scale,
+                       max_iterations, tolerance)
+
+    def solve_from(H):
+        if loss != 'cauchy':
+            return refine(H, loss)
+        # The redescending loss is not convex: try it from the start and from
+        # the (convex) Huber solution, keep the lower cost.
+        return min(refine(H, loss), refine(refine(H, 'huber')[0], loss), key=lambda x: x[1])
+
+    best = None
+    start = linear_solution(thetas, current, goal, weights)
+    if start is not None:
+        denominator_start = _residual(thetas, current, goal, start)[2]
+        if np.all(denominator_start * denominator > 0.0):
+            best = solve_from(start)
+    if best is None or rms(best[0]) > restart_px:
+        other = solve_from(identity)
+        if best is None or other[1] < best[1]:
+            best = other
+    return best[0], rms(best[0])
