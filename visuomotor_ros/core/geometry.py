@@ -103,29 +103,37 @@ def rotation_from_rotvec(w):
 
 
 def rotvec_from_rotation(R):
-    """Return the rotation vector (3,) of rotation ``R`` (3, 3); angle in [0, pi]."""
+    """Return the rotation vector (3,) of rotation ``R`` (3, 3); angle in [0, pi].
+
+    The angle is ``atan2(sin, cos)`` of the antisymmetric part and the trace,
+    accurate near 0 and pi alike (``arccos`` of the trace alone loses half the
+    digits near both).
+    """
     R = np.asarray(R, dtype=np.float64)
-    cos_angle = np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0)
-    angle = np.arccos(cos_angle)
     axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    cos_angle = (np.trace(R) - 1.0) / 2.0
+    angle = np.arctan2(np.linalg.norm(axis) / 2.0, cos_angle)
     if angle < 1e-6:
         return 0.5 * axis
-    if np.pi - angle < 1e-4:
-        # Near pi the antisymmetric part vanishes: read the axis off R + I.
-        B = (R + np.eye(3)) / 2.0
+    if cos_angle < -0.5:
+        # Near pi the antisymmetric part vanishes: read the axis off the
+        # symmetric part, (R + R^T) / 2 - cos I = (1 - cos) n n^T, exactly.
+        B = (R + R.T) / 2.0 - cos_angle * np.eye(3)
         column = np.argmax(np.diag(B))
-        v = B[:, column] / np.sqrt(max(B[column, column], 1e-300))
+        v = B[:, column] / np.linalg.norm(B[:, column])
         if axis @ v < 0.0:
             v = -v
-        return angle * v / np.linalg.norm(v)
+        return angle * v
     return angle / (2.0 * np.sin(angle)) * axis
 
 
 def rotation_angle(R):
-    """Return the angle (rad) of rotation(s) ``R``, shape (..., 3, 3)."""
+    """Return the angle (rad) of rotation(s) ``R``, shape (..., 3, 3), accurate near 0 and pi."""
     R = np.asarray(R, dtype=np.float64)
     trace = np.trace(R, axis1=-2, axis2=-1)
-    return np.arccos(np.clip((trace - 1.0) / 2.0, -1.0, 1.0))
+    antisymmetric = np.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0],
+                              R[..., 1, 0] - R[..., 0, 1]], axis=-1)
+    return np.arctan2(np.linalg.norm(antisymmetric, axis=-1) / 2.0, (trace - 1.0) / 2.0)
 
 
 def transform_from_twist(xi):
