@@ -22,7 +22,7 @@ def check_finite(name, value, shape=None):
     if shape is not None:
         if array.ndim != len(shape) or any(
                 want is not None and have != want for have, want in zip(array.shape, shape)):
-            wanted = '(' + ', '.join('n' if s is None else str(s) for s in shape) + ')'
+            wanted = str(tuple('n' if s is None else s for s in shape)).replace("'", '')
             raise ValueError('%s must have shape %s, got %s' % (name, wanted, array.shape))
     if not np.all(np.isfinite(array)):
         raise ValueError('%s contains NaN or Inf' % name)
