@@ -1,0 +1,948 @@
+"""A pybullet world: the 7-DOF WAM, an eye-in-hand stereo rig, a table with targets.
+
+The stand-in for the paper's robot (Sec. VIII): a Barrett WAM holding two
+webcams. Nothing here imports rclpy; :mod:`visuomotor_ros.nodes.bridge` wraps
+a :class:`WamWorld` in a ROS 2 node.
+
+Frames and conventions
+----------------------
+* B, the base frame: the robot's mounting plane (the table top), x forward, z up.
+* S, the hand frame: DH frame 7 of the WAM, the flange (``wam_hand`` in the URDF),
+  ``^B E_S = core.kinematics.forward_kinematics(q)``.
+* G, the rig frame: ``^S E_G = Tz(standoff) Rz(-pi/2) . grasp`` where
+  ``grasp = T(offset) Ry(pan) Rx(tilt)`` (identity until :meth:`WamWorld.set_grasp`).
+  Its axes are the optical axes of a camera centred on the rig: z along the
+  tool axis, x to the image's right, y to the image's bottom (upright images in
+  the ready pose).
+* L and R, the camera (optical) frames: x right, y down, z forward (ROS's
+  ``*_optical`` convention). ``^G E_L = T(-b/2, 0, 0) Ry(+toe_in) Rx(-tilt)``,
+  ``^G E_R = T(+b/2, 0, 0) Ry(-toe_in) Rx(-tilt)``: toe-in turns both cameras
+  towards each other, positive tilt pitches both down.
+* Pixels: the pinhole model ``(u, v, 1) ~ K . (X, Y, Z)`` in the optical frame,
+  with the centre of pixel (column u, row v) at integer coordinates (u, v); the
+  image's top-left pixel is (0, 0) and the principal point defaults to
+  ``((W - 1) / 2, (H - 1) / 2)``. The OpenGL projection handed to TinyRenderer
+  is built from K so that rendered images obey this (checked by the tests).
+
+Ground truth for tests and experiments (never for the learner): per camera K,
+``^S E_C`` and the 3x4 matrix ``M = K . ^C E_S`` (pixel ~ ``M @ [P_S; 1]``),
+the targets' positions in B and the hand pose ``^B E_S``.
+"""
+
+from dataclasses import dataclass, field, replace
+import os
+import tempfile
+
+import numpy as np
+import pybullet
+from pybullet_utils import bullet_client
+import yaml
+
+from visuomotor_ros.core.geometry import (check_finite, check_transform, invert_transform,
+                                          quaternion_from_rotation, rotation_angle,
+                                          rotvec_from_rotation, transform_from)
+from visuomotor_ros.core.kinematics import (link_transforms, WAM_DH, WAM_READY,
+                                            within_limits)
+from visuomotor_ros.paths import share_file
+
+SIDES = ('left', 'right')
+#: Joint-space time scaling: quintic s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5, peak ds/dtau.
+PEAK_SPEED = 1.875
+#: Goals are executed to this accuracy (m, rad) or reported unreachable.
+IK_POSITION_TOLERANCE = 1e-6
+IK_ANGLE_TOLERANCE = 1e-6
+#: Optical frame -> OpenGL camera frame (y up, looking along -z).
+_GL_FROM_OPTICAL = np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def rotation_x(angle):
+    """Return the rotation about x by ``angle`` (rad), shape (3, 3)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rotation_y(angle):
+    """Return the rotation about y by ``angle`` (rad), shape (3, 3)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def rotation_z(angle):
+    """Return the rotation about z by ``angle`` (rad), shape (3, 3)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def check_side(side):
+    """Return ``side`` if it names a camera ('left' or 'right'), else raise ``ValueError``."""
+    if side not in SIDES:
+        raise ValueError("camera side must be 'left' or 'right', got %r" % (side,))
+    return side
+
+
+def check_positive(name, value):
+    """Return ``value`` as a float after checking it is finite and > 0."""
+    value = float(check_finite(name, value, ()))
+    if value <= 0.0:
+        raise ValueError('%s must be > 0, got %g' % (name, value))
+    return value
+
+
+# -- cameras ---------------------------------------------------------------------------------
+
+def intrinsics_matrix(focal_length, width, height, principal_point=None):
+    """Return the pinhole matrix K (3, 3) with square pixels.
+
+    Parameters
+    ----------
+    focal_length : float or (fx, fy)
+        Focal length(s) in pixels.
+    width, height : int
+        Image size (pixels).
+    principal_point : (cx, cy), optional
+        Defaults to the image centre ``((width - 1) / 2, (height - 1) / 2)``
+        (pixel centres at integer coordinates).
+    """
+    f = np.broadcast_to(np.asarray(focal_length, dtype=np.float64), (2,))
+    if principal_point is None:
+        principal_point = ((width - 1) / 2.0, (height - 1) / 2.0)
+    return np.array([[f[0], 0.0, principal_point[0]],
+                     [0.0, f[1], principal_point[1]],
+                     [0.0, 0.0, 1.0]])
+
+
+def check_intrinsics(K, width, height):
+    """Return K (3, 3) as float64 after checking it is a pinhole matrix without skew."""
+    K = check_finite('K', K, (3, 3))
+    if K[0, 0] <= 0.0 or K[1, 1] <= 0.0 or abs(K[0, 1]) > 0.0 or np.any(K[2] != (0, 0, 1)) \
+            or K[1, 0] != 0.0:
+        raise ValueError('K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0')
+    if not (0.0 <= K[0, 2] <= width - 1 and 0.0 <= K[1, 2] <= height - 1):
+        raise ValueError('the principal point (%g, %g) lies outside the %dx%d image'
+                         % (K[0, 2], K[1, 2], width, height))
+    return K
+
+
+def opengl_projection(K, width, height, near, far):
+    """Return the OpenGL projection matrix (4, 4) that renders through the pinhole K.
+
+    TinyRenderer samples pixel (column u, row v from the top) at the OpenGL
+    window coordinates ``(u, height - 1 - v)`` (measured on renders: not the
+    usual ``(u + 0.5, height - v - 0.5)``). With pixel centres at integer
+    coordinates this fixes ``x_ndc = 2 u / width - 1`` and
+    ``y_ndc = 1 - 2 (v + 1) / height``, hence the matrix. Pass it to pybullet as
+    ``P.T.ravel()`` (column-major).
+    """
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    return np.array([
+        [2.0 * fx / width, 0.0, 1.0 - 2.0 * cx / width, 0.0],
+        [0.0, 2.0 * fy / height, 2.0 * (cy + 1.0) / height - 1.0, 0.0],
+        [0.0, 0.0, -(far + near) / (far - near), -2.0 * far * near / (far - near)],
+        [0.0, 0.0, -1.0, 0.0]])
+
+
+def opengl_view(base_from_camera):
+    """Return the OpenGL view matrix (4, 4) of an optical frame ``^B E_C``."""
+    return _GL_FROM_OPTICAL @ invert_transform(base_from_camera)
+
+
+def project_points(M, points):
+    """Return the pixels (N, 2) of points (N, 3) through the 3x4 camera matrix ``M``."""
+    points = check_finite('points', points, (None, 3))
+    x = points @ M[:, :3].T + M[:, 3]
+    return x[:, :2] / x[:, 2:3]
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    """Both cameras' sensor: pinhole, square pixels, principal point at the centre.
+
+    Attributes
+    ----------
+    width, height : int
+        Resolution (pixels).
+    focal_length : float
+        Focal length (pixels); 500 px at 640 wide is a ~65 deg horizontal field of view.
+    near, far : float
+        Clipping distances of the renderer (m).
+    noise_std : float
+        Standard deviation of additive Gaussian pixel noise (grey levels, 0: none).
+    """
+
+    width: int = 640
+    height: int = 480
+    focal_length: float = 500.0
+    near: float = 0.02
+    far: float = 6.0
+    noise_std: float = 0.0
+
+    def __post_init__(self):
+        """Check the ranges."""
+        for name in ('width', 'height'):
+            value = getattr(self, name)
+            if int(value) != value or not 16 <= value <= 4096:
+                raise ValueError('%s must be an integer in [16, 4096], got %r' % (name, value))
+        check_positive('focal_length', self.focal_length)
+        check_positive('near', self.near)
+        if not self.far > self.near:
+            raise ValueError('far (%g) must exceed near (%g)' % (self.far, self.near))
+        if not np.isfinite(self.noise_std) or self.noise_std < 0.0:
+            raise ValueError('noise_std must be >= 0, got %r' % (self.noise_std,))
+
+    def intrinsics(self):
+        """Return the default K (3, 3) of this sensor."""
+        return intrinsics_matrix(self.focal_length, self.width, self.height)
+
+
+@dataclass(frozen=True)
+class RigSpec:
+    """How the stereo rig is mounted on the flange (unknown to the learner).
+
+    Attributes
+    ----------
+    baseline : float
+        Distance between the two optical centres (m).
+    standoff : float
+        Distance of the rig (the cameras' optical centres) ahead of the flange
+        along the tool axis (m): the hand frame's origin lies ``standoff``
+        behind both cameras, so its depth c4 is clearly nonzero.
+    toe_in : float
+        Rotation of each camera towards the other (rad).
+    tilt : float
+        Downward pitch of both cameras (rad).
+    """
+
+    baseline: float = 0.10
+    standoff: float = 0.10
+    toe_in: float = float(np.radians(3.0))
+    tilt: float = float(np.radians(2.0))
+
+    def __post_init__(self):
+        """Check the ranges."""
+        if not 0.01 <= self.baseline <= 0.5:
+            raise ValueError('baseline must be in [0.01, 0.5] m, got %r' % (self.baseline,))
+        if not 0.02 <= self.standoff <= 0.5:
+            raise ValueError('standoff must be in [0.02, 0.5] m, got %r' % (self.standoff,))
+        for name in ('toe_in', 'tilt'):
+            if not abs(getattr(self, name)) <= np.radians(20.0):
+                raise ValueError('%s must be within +-20 deg, got %r rad'
+                                 % (name, getattr(self, name)))
+
+    def rig_from_camera(self, side):
+        """Return ``^G E_C`` (4, 4) of the left or right camera."""
+        sign = -1.0 if check_side(side) == 'left' else 1.0
+        R = rotation_y(-sign * self.toe_in) @ rotation_x(-self.tilt)
+        return transform_from(R, (sign * self.baseline / 2.0, 0.0, 0.0))
+
+    def hand_from_rig(self):
+        """Return the nominal rig mounting ``^S E_G`` (4, 4), before any grasp change."""
+        return transform_from(rotation_z(-np.pi / 2.0), (0.0, 0.0, self.standoff))
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """A change of the grasp on the rig (Fig. 5 of the paper), in the rig frame G.
+
+    ``^S E_G = ^S E_G0 . T(offset) . Ry(pan) . Rx(tilt)``: pan turns the rig about
+    its vertical (image y) axis, tilt about its horizontal (image x) axis.
+    """
+
+    pan: float = 0.0
+    tilt: float = 0.0
+    offset: tuple = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        """Check the values (finite, offset of 3, within +-30 deg and 0.1 m)."""
+        offset = check_finite('grasp offset', self.offset, (3,))
+        object.__setattr__(self, 'offset', tuple(float(v) for v in offset))
+        for name in ('pan', 'tilt'):
+            value = float(check_finite('grasp ' + name, getattr(self, name), ()))
+            if abs(value) > np.radians(30.0):
+                raise ValueError('grasp %s must be within +-30 deg, got %g rad' % (name, value))
+            object.__setattr__(self, name, value)
+        if np.linalg.norm(offset) > 0.1:
+            raise ValueError('grasp offset must be within 0.1 m, got %s' % (offset,))
+
+    def transform(self):
+        """Return ``T(offset) Ry(pan) Rx(tilt)`` (4, 4)."""
+        return transform_from(rotation_y(self.pan) @ rotation_x(self.tilt), self.offset)
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Everything that defines a world; the same config gives the same world.
+
+    Attributes
+    ----------
+    camera : CameraSpec
+        Both cameras' sensor.
+    rig : RigSpec
+        The rig's mounting on the flange.
+    start : tuple of float, length 7
+        Initial joint positions (rad); the ready pose by default.
+    velocity_limits : tuple of float, length 7
+        Per-joint speed limits of the joint-space motions (rad/s).
+    seed : int
+        Seeds the pixel noise and the IK restarts.
+    scene : str or None
+        Scene YAML; ``sim/scene.yaml`` of the package by default.
+    urdf : str or None
+        Arm URDF; ``sim/wam.urdf`` of the package by default.
+    """
+
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    rig: RigSpec = field(default_factory=RigSpec)
+    start: tuple = WAM_READY
+    velocity_limits: tuple = (1.0, 1.0, 1.2, 1.2, 1.5, 1.5, 1.5)
+    seed: int = 0
+    scene: str = None
+    urdf: str = None
+
+    def __post_init__(self):
+        """Check the start configuration, the speed limits and the seed."""
+        start = check_finite('start configuration', self.start, (WAM_DH.dof,))
+        if not within_limits(start):
+            raise ValueError('start configuration %s violates the joint limits'
+                             % np.round(start, 4).tolist())
+        object.__setattr__(self, 'start', tuple(float(v) for v in start))
+        limits = check_finite('velocity limits', np.broadcast_to(
+            np.asarray(self.velocity_limits, dtype=float), (WAM_DH.dof,)), (WAM_DH.dof,))
+        if np.any(limits <= 0.0) or np.any(limits > 5.0):
+            raise ValueError('velocity limits must be in (0, 5] rad/s')
+        object.__setattr__(self, 'velocity_limits', tuple(float(v) for v in limits))
+        if int(self.seed) != self.seed or self.seed < 0:
+            raise ValueError('seed must be a non-negative integer, got %r' % (self.seed,))
+
+
+# -- inverse kinematics ----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class IKResult:
+    """The outcome of :func:`solve_ik`.
+
+    Attributes
+    ----------
+    q : array, shape (n,)
+        The best joint positions found (within the limits).
+    success : bool
+        True if ``q`` reaches the goal within the tolerances.
+    position_error, angle_error : float
+        Residual of ``q`` (m, rad).
+    reason : str
+        Why it failed ('' on success).
+    """
+
+    q: np.ndarray
+    success: bool
+    position_error: float
+    angle_error: float
+    reason: str = ''
+
+
+def frames_with_base(q, dh=WAM_DH):
+    """Return DH frames 0..n (n + 1, 4, 4): frame 0 is the first joint's frame in B."""
+    frames = np.empty((dh.dof + 1, 4, 4))
+    frames[0] = np.eye(4)
+    frames[0, 2, 3] = dh.base_height
+    frames[1:] = link_transforms(q, dh)
+    return frames
+
+
+def geometric_jacobian(frames):
+    """Return the hand's geometric Jacobian (6, n) ``[v; w]`` in B from DH frames 0..n."""
+    z = frames[:-1, :3, 2]
+    p = frames[:-1, :3, 3]
+    return np.vstack([np.cross(z, frames[-1, :3, 3] - p).T, z.T])
+
+
+def pose_error(goal, E):
+    """Return the position and rotation-vector errors (6,) taking pose ``E`` to ``goal``."""
+    rotation = rotvec_from_rotation(goal[:3, :3] @ E[:3, :3].T)
+    return np.concatenate([goal[:3, 3] - E[:3, 3], rotation])
+
+
+def _refine(goal, q, dh, lower, upper, iterations):
+    """Damped least squares from ``q``, clamped to the joint limits; return (q, error (6,))."""
+    for _ in range(iterations):
+        frames = frames_with_base(q, dh)
+        error = pose_error(goal, frames[-1])
+        if (np.linalg.norm(error[:3]) < IK_POSITION_TOLERANCE * 1e-2
+                and np.linalg.norm(error[3:]) < IK_ANGLE_TOLERANCE * 1e-2):
+            break
+        J = geometric_jacobian(frames)
+        damping = 1e-2 * min(1.0, np.linalg.norm(error)) + 1e-6
+        dq = J.T @ np.linalg.solve(J @ J.T + damping ** 2 * np.eye(6), error)
+        # Joints at a limit that would be pushed outward are frozen for this step.
+        blocked = ((q <= lower) & (dq < 0.0)) | ((q >= upper) & (dq > 0.0))
+        if np.any(blocked):
+            J[:, blocked] = 0.0
+            dq = J.T @ np.linalg.solve(J @ J.T + damping ** 2 * np.eye(6), error)
+        largest = np.abs(dq).max()
+        if largest > 0.3:
+            dq *= 0.3 / largest
+        q = np.clip(q + dq, lower, upper)
+    return q, pose_error(goal, frames_with_base(q, dh)[-1])
+
+
+def solve_ik(goal, q_start, dh=WAM_DH, seed=0, restarts=24, iterations=120, accept=None):
+    """Return joint positions within the limits reaching the hand pose ``goal``.
+
+    Damped least squares on the DH kinematics, started from ``q_start``, then
+    from the ready pose, then from ``restarts`` seeded random configurations;
+    the first start that converges wins (so the arm prefers nearby solutions).
+
+    Parameters
+    ----------
+    goal : array, shape (4, 4)
+        ``^B E_S`` to reach.
+    q_start : array, shape (n,)
+        The current joint positions.
+    dh : DHTable
+        The arm.
+    seed : int
+        Seeds the random restarts (the same call gives the same answer).
+    restarts, iterations : int
+        Random restarts and DLS iterations per start.
+    accept : callable, optional
+        ``accept(q) -> str``: '' if a converged solution is acceptable, else a
+        reason (e.g. a collision); rejected solutions do not stop the search.
+
+    Returns
+    -------
+    IKResult
+    """
+    goal = check_transform(goal, 'goal pose')
+    lower, upper = np.asarray(dh.lower), np.asarray(dh.upper)
+    rng = np.random.default_rng(seed)
+    starts = [np.clip(np.asarray(q_start, dtype=float), lower, upper),
+              np.clip(np.asarray(WAM_READY[:dh.dof] if dh.dof == 7 else q_start, dtype=float),
+                      lower, upper)]
+    starts += list(rng.uniform(lower, upper, size=(restarts, dh.dof)))
+    best, rejection = None, ''
+    for q0 in starts:
+        q, error = _refine(goal, q0, dh, lower, upper, iterations)
+        p_err, a_err = float(np.linalg.norm(error[:3])), float(np.linalg.norm(error[3:]))
+        if p_err < IK_POSITION_TOLERANCE and a_err < IK_ANGLE_TOLERANCE:
+            reason = accept(q) if accept is not None else ''
+            if not reason:
+                return IKResult(q, True, p_err, a_err)
+            rejection = reason
+        if best is None or p_err + 0.1 * a_err < best[1] + 0.1 * best[2]:
+            best = (q, p_err, a_err)
+    if rejection:
+        return IKResult(best[0], False, best[1], best[2], rejection)
+    return IKResult(best[0], False, best[1], best[2],
+                    'no solution within the joint limits (best residual %.1f mm, %.2f deg)'
+                    % (best[1] * 1e3, np.degrees(best[2])))
+
+
+# -- motion ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class MotionStatus:
+    """The state of the arm's motion towards the last goal.
+
+    Attributes
+    ----------
+    state : str
+        'idle' (no goal yet), 'moving', 'reached' or 'unreachable'.
+    goal_id : object
+        The caller's token of the goal (e.g. its stamp), echoed back.
+    reason : str
+        Why the goal is unreachable ('' otherwise).
+    position_error, angle_error : float
+        Final error of a reached goal (m, rad); NaN otherwise.
+    duration : float
+        Duration of the planned joint motion (s of simulated time).
+    """
+
+    state: str = 'idle'
+    goal_id: object = None
+    reason: str = ''
+    position_error: float = float('nan')
+    angle_error: float = float('nan')
+    duration: float = 0.0
+
+
+@dataclass(frozen=True)
+class _Trajectory:
+    """A joint-space motion with quintic time scaling, starting at ``start_ns``."""
+
+    q0: np.ndarray
+    q1: np.ndarray
+    start_ns: int
+    duration_ns: int
+    goal: np.ndarray
+    goal_id: object
+
+    def at(self, time_ns):
+        """Return the positions (n,), velocities (n,) and whether the motion is over."""
+        tau = min(1.0, max(0.0, (time_ns - self.start_ns) / self.duration_ns))
+        s = tau ** 3 * (10.0 - 15.0 * tau + 6.0 * tau ** 2)
+        ds = 30.0 * tau ** 2 * (1.0 - tau) ** 2 / (self.duration_ns * 1e-9)
+        delta = self.q1 - self.q0
+        if tau >= 1.0:
+            return self.q1.copy(), np.zeros_like(delta), True
+        return self.q0 + s * delta, ds * delta, False
+
+
+# -- the world -------------------------------------------------------------------------------
+
+def load_scene(path=None):
+    """Return the scene description (dict) from YAML, ``sim/scene.yaml`` by default."""
+    with open(path or share_file('sim', 'scene.yaml')) as stream:
+        scene = yaml.safe_load(stream)
+    names = [t['name'] for t in scene['targets']]
+    if len(set(names)) != len(names):
+        raise ValueError('target names must be unique, got %s' % names)
+    for target in scene['targets']:
+        check_finite('target %s position' % target['name'], target['position'], (3,))
+        check_finite('target %s colour' % target['name'], target['rgb'], (3,))
+        check_positive('target %s radius' % target['name'], target['radius'])
+    return scene
+
+
+def grey_texture(pixels, texel_size, checker, grey, seed):
+    """Return a desaturated RGB texture (pixels, pixels, 3) uint8: checker times smooth noise."""
+    rng = np.random.default_rng(seed)
+    coarse = rng.uniform(0.0, 1.0, size=(pixels // 16 + 2, pixels // 16 + 2))
+    # Bilinear up-sampling of the coarse noise: smooth blobs, then fine grain on top.
+    u = np.arange(pixels) / 16.0
+    i = u.astype(int)
+    w = u - i
+    rows = coarse[i] * (1.0 - w)[:, None] + coarse[i + 1] * w[:, None]
+    smooth = rows[:, i] * (1.0 - w) + rows[:, i + 1] * w
+    cells = (np.arange(pixels) * texel_size // checker).astype(int)
+    board = ((cells[:, None] + cells[None, :]) % 2).astype(float)
+    value = 0.35 * board + 0.45 * smooth + 0.2 * rng.uniform(size=(pixels, pixels))
+    level = grey[0] + (grey[1] - grey[0]) * value
+    return np.repeat(np.round(level).astype(np.uint8)[:, :, None], 3, axis=2)
+
+
+def tga_bytes(image):
+    """Return an RGB image (H, W, 3) uint8 as an uncompressed TGA file (bytes)."""
+    height, width = image.shape[:2]
+    # Image type 2 (true colour), 24 bits per pixel, descriptor 0x20: row 0 at the top.
+    header = bytes([0, 0, 2, 0, 0, 0, 0, 0, 0, 0, 0, 0, width & 255, width >> 8,
+                    height & 255, height >> 8, 24, 0x20])
+    return header + np.ascontiguousarray(image[..., ::-1]).tobytes()
+
+
+class WamWorld:
+    """The simulated WAM with its eye-in-hand stereo rig, in its own pybullet client.
+
+    Time is simulated and advances only through :meth:`step`; the arm moves only
+    along joint-space trajectories executed over that time (it never jumps).
+    Several worlds can live in one process.
+
+    Parameters
+    ----------
+    config : WorldConfig
+        The world; ``WorldConfig()`` gives the default rig, cameras and scene.
+    """
+
+    def __init__(self, config=None):
+        self.config = config if config is not None else WorldConfig()
+        self._dh = WAM_DH
+        self._client = bullet_client.BulletClient(connection_mode=pybullet.DIRECT)
+        self._time_ns = 0
+        self._q = np.array(self.config.start)
+        self._qd = np.zeros(self._dh.dof)
+        self._dirty = True
+        self._trajectory = None
+        self._status = MotionStatus()
+        self._grasp = Grasp()
+        self._noise_rng = np.random.default_rng(self.config.seed)
+        self._noise_std = self.config.camera.noise_std
+        camera = self.config.camera
+        self._K = {side: camera.intrinsics() for side in SIDES}
+        self._projection = {side: self._projection_for(side) for side in SIDES}
+        self._scene = load_scene(self.config.scene)
+        self._table_height = float(self._scene['table']['top_height'])
+        self._build()
+
+    # -- construction ------------------------------------------------------------------------
+    def _build(self):
+        """Load the arm, the rig and the scene into the client."""
+        c = self._client
+        self._robot = c.loadURDF(self.config.urdf or share_file('sim', 'wam.urdf'),
+                                 useFixedBase=True, flags=pybullet.URDF_USE_INERTIA_FROM_FILE)
+        self._joint_indices = []
+        for j in range(c.getNumJoints(self._robot)):
+            info = c.getJointInfo(self._robot, j)
+            if info[2] == pybullet.JOINT_REVOLUTE:
+                self._joint_indices.append(j)
+            if info[12].decode() == 'wam_hand':
+                self._hand_index = j
+        if len(self._joint_indices) != self._dh.dof:
+            raise ValueError('the URDF has %d revolute joints, expected %d'
+                             % (len(self._joint_indices), self._dh.dof))
+        self._build_rig()
+        self._build_table()
+        self._target_names = []
+        positions = []
+        for target in self._scene['targets']:
+            self._target_names.append(target['name'])
+            positions.append(target['position'])
+            self._add_target(target)
+        self._targets = np.array(positions, dtype=float)
+        self._target_radii = np.array([t['radius'] for t in self._scene['targets']])
+        lighting = self._scene.get('lighting', {})
+        self._light = dict(lightDirection=lighting.get('direction', (0.4, 0.3, 1.0)),
+                           lightAmbientCoeff=lighting.get('ambient', 0.65),
+                           lightDiffuseCoeff=lighting.get('diffuse', 0.4),
+                           lightSpecularCoeff=lighting.get('specular', 0.0))
+
+    def _build_rig(self):
+        """Create the rig's visual body: a bar and two camera housings, behind the optics."""
+        rig = self.config.rig
+        half = rig.baseline / 2.0
+        c = self._client
+        shape = c.createVisualShapeArray(
+            shapeTypes=[pybullet.GEOM_BOX] * 3,
+            halfExtents=[[half + 0.02, 0.012, 0.01], [0.018, 0.015, 0.012],
+                         [0.018, 0.015, 0.012]],
+            visualFramePositions=[[0.0, 0.0, -0.05], [-half, 0.0, -0.02], [half, 0.0, -0.02]],
+            rgbaColors=[[0.2, 0.2, 0.22, 1.0]] * 3)
+        self._rig_body = c.createMultiBody(baseMass=0.0, baseVisualShapeIndex=shape)
+
+    def _build_table(self):
+        """Create the table top: a textured grid of quads at the mounting plane.
+
+        A grid rather than one quad: TinyRenderer scans each triangle's screen
+        bounding box, so a few large triangles cost far more than many small ones.
+        """
+        table = self._scene['table']
+        cx, cy = table['centre']
+        sx, sy = np.asarray(table['size']) / 2.0
+        n = int(table.get('grid', 8))
+        X, Y = np.meshgrid(np.linspace(cx - sx, cx + sx, n + 1),
+                           np.linspace(cy - sy, cy + sy, n + 1), indexing='ij')
+        vertices = np.stack([X.ravel(), Y.ravel(), np.full(X.size, self._table_height)], axis=1)
+        uvs = np.stack([(X.ravel() - cx + sx) / (2.0 * sx), (Y.ravel() - cy + sy) / (2.0 * sy)],
+                       axis=1)
+        corner = (np.arange(n)[:, None] * (n + 1) + np.arange(n)[None, :]).ravel()
+        # Counter-clockwise seen from above: TinyRenderer culls back faces.
+        indices = np.stack([corner, corner + n + 2, corner + 1,
+                            corner, corner + n + 1, corner + n + 2], axis=1)
+        c = self._client
+        shape = c.createVisualShape(pybullet.GEOM_MESH, vertices=vertices.tolist(),
+                                    indices=indices.ravel().tolist(), uvs=uvs.tolist(),
+                                    normals=[[0.0, 0.0, 1.0]] * len(vertices),
+                                    rgbaColor=[1.0, 1.0, 1.0, 1.0])
+        self._table_body = c.createMultiBody(baseMass=0.0, baseVisualShapeIndex=shape)
+        spec = table.get('texture', {})
+        pixels = int(spec.get('pixels', 512))
+        image = grey_texture(pixels, 2.0 * max(sx, sy) / pixels, spec.get('checker', 0.1),
+                             spec.get('grey', (80, 180)), spec.get('seed', 7))
+        with tempfile.TemporaryDirectory() as folder:
+            path = os.path.join(folder, 'table.tga')
+            with open(path, 'wb') as stream:
+                stream.write(tga_bytes(image))
+            texture = c.loadTexture(path)
+        c.changeVisualShape(self._table_body, -1, textureUniqueId=texture)
+
+    def _add_target(self, target):
+        """Create a coloured sphere, on a grey block when it has a pedestal."""
+        c = self._client
+        position = np.asarray(target['position'], dtype=float)
+        radius = float(target['radius'])
+        shape = c.createVisualShape(pybullet.GEOM_SPHERE, radius=radius,
+                                    rgbaColor=list(target['rgb']) + [1.0])
+        c.createMultiBody(baseMass=0.0, baseVisualShapeIndex=shape,
+                          basePosition=position.tolist())
+        height = float(target.get('pedestal', 0.0))
+        if height > 0.0:
+            block = c.createVisualShape(pybullet.GEOM_BOX,
+                                        halfExtents=[0.02, 0.02, height / 2.0],
+                                        rgbaColor=[0.55, 0.55, 0.55, 1.0])
+            c.createMultiBody(baseMass=0.0, baseVisualShapeIndex=block,
+                              basePosition=[position[0], position[1],
+                                            self._table_height + height / 2.0])
+
+    def _projection_for(self, side):
+        """Return pybullet's column-major projection list of one camera."""
+        camera = self.config.camera
+        P = opengl_projection(self._K[side], camera.width, camera.height, camera.near, camera.far)
+        return P.T.ravel().tolist()
+
+    def close(self):
+        """Disconnect the pybullet client (idempotent)."""
+        if self._client is not None:
+            self._client.disconnect()
+            self._client = None
+
+    def __enter__(self):
+        """Return the world, for ``with WamWorld() as world:``."""
+        return self
+
+    def __exit__(self, *exc_info):
+        """Close the world."""
+        self.close()
+
+    # -- state -------------------------------------------------------------------------------
+    @property
+    def time_ns(self):
+        """Simulated time in nanoseconds since the world started (int)."""
+        return self._time_ns
+
+    @property
+    def time(self):
+        """Simulated time in seconds (float)."""
+        return self._time_ns * 1e-9
+
+    @property
+    def joint_names(self):
+        """Joint names (tuple of 7 str), as in ``sensor_msgs/JointState``."""
+        return self._dh.names
+
+    @property
+    def joint_positions(self):
+        """Current joint positions (7,) (rad); a copy."""
+        return self._q.copy()
+
+    @property
+    def joint_velocities(self):
+        """Current joint velocities (7,) (rad/s); a copy."""
+        return self._qd.copy()
+
+    @property
+    def status(self):
+        """The :class:`MotionStatus` of the last goal."""
+        return self._status
+
+    @property
+    def moving(self):
+        """True while a motion is being executed."""
+        return self._trajectory is not None
+
+    @property
+    def grasp(self):
+        """The current :class:`Grasp`."""
+        return self._grasp
+
+    @property
+    def noise_std(self):
+        """Standard deviation of the pixel noise (grey levels)."""
+        return self._noise_std
+
+    @property
+    def image_size(self):
+        """(width, height) of both cameras' images."""
+        return self.config.camera.width, self.config.camera.height
+
+    # -- ground truth ------------------------------------------------------------------------
+    def hand_pose(self):
+        """Return the hand pose ``^B E_S`` (4, 4) from the DH forward kinematics."""
+        return link_transforms(self._q, self._dh)[-1]
+
+    def intrinsics(self, side):
+        """Return camera ``side``'s K (3, 3); a copy."""
+        return self._K[check_side(side)].copy()
+
+    def hand_from_rig(self):
+        """Return the rig mounting ``^S E_G`` (4, 4), grasp change included."""
+        return self.config.rig.hand_from_rig() @ self._grasp.transform()
+
+    def hand_from_camera(self, side):
+        """Return ``^S E_C`` (4, 4) of camera ``side`` (optical frame)."""
+        return self.hand_from_rig() @ self.config.rig.rig_from_camera(side)
+
+    def base_from_camera(self, side):
+        """Return ``^B E_C`` (4, 4) of camera ``side`` in the current configuration."""
+        return self.hand_pose() @ self.hand_from_camera(side)
+
+    def camera_matrix(self, side):
+        """Return ``M = K . ^C E_S`` (3, 4): pixel ~ ``M @ [P_S; 1]`` for a point in S.
+
+        ``M[2, 3]`` is c4, the depth of the hand frame's origin in the camera.
+        """
+        return self._K[check_side(side)] @ invert_transform(self.hand_from_camera(side))[:3]
+
+    @property
+    def target_names(self):
+        """Names of the targets (tuple of str), in the order of :meth:`target_positions`."""
+        return tuple(self._target_names)
+
+    def target_positions(self):
+        """Return the targets' centres in the base frame B, shape (N, 3); a copy."""
+        return self._targets.copy()
+
+    def target_radii(self):
+        """Return the targets' radii (N,) (m)."""
+        return self._target_radii.copy()
+
+    def target_positions_in_hand(self):
+        """Return the targets' centres in the hand frame S, shape (N, 3)."""
+        E = invert_transform(self.hand_pose())
+        return self._targets @ E[:3, :3].T + E[:3, 3]
+
+    def target_pixels(self, side):
+        """Return the ground-truth pixels (N, 2) of the targets' centres in camera ``side``."""
+        return project_points(self.camera_matrix(side), self.target_positions_in_hand())
+
+    def target_depths(self, side):
+        """Return the targets' depths (N,) in camera ``side`` (m)."""
+        E = invert_transform(self.base_from_camera(side))
+        return self._targets @ E[2, :3] + E[2, 3]
+
+    def pybullet_link_frames(self):
+        """Return pybullet's frames of the 7 moving links and the hand (8, 4, 4), in B.
+
+        Link i's frame is DH frame i-1 rotated by q_i (see ``sim/generate_wam_urdf.py``);
+        the last is DH frame 7, the hand. For checking the URDF against the DH table.
+        """
+        self._sync()
+        frames = []
+        for index in self._joint_indices + [self._hand_index]:
+            state = self._client.getLinkState(self._robot, index, computeForwardKinematics=True)
+            R = np.array(self._client.getMatrixFromQuaternion(state[5])).reshape(3, 3)
+            frames.append(transform_from(R, state[4]))
+        return np.array(frames)
+
+    # -- runtime changes ---------------------------------------------------------------------
+    def set_grasp(self, pan=0.0, tilt=0.0, offset=(0.0, 0.0, 0.0)):
+        """Change the grasp on the rig: pan/tilt it (rad) and shift it (m, rig frame).
+
+        Absolute, not cumulative: ``set_grasp()`` restores the nominal mounting.
+        """
+        self._grasp = Grasp(pan, tilt, offset)
+        self._dirty = True
+
+    def set_focal_length(self, side, focal_length):
+        """Change camera ``side``'s focal length (pixels, fx = fy); the principal point stays."""
+        focal_length = check_positive('focal length', focal_length)
+        K = self._K[check_side(side)].copy()
+        K[0, 0] = K[1, 1] = focal_length
+        self._K[side] = K
+        self._projection[side] = self._projection_for(side)
+
+    def set_noise(self, std):
+        """Set the standard deviation of the Gaussian pixel noise (grey levels, >= 0)."""
+        std = float(check_finite('noise std', std, ()))
+        if std < 0.0:
+            raise ValueError('noise std must be >= 0, got %g' % std)
+        self._noise_std = std
+
+    # -- motion ------------------------------------------------------------------------------
+    def check_clearance(self, q):
+        """Return '' if configuration ``q`` keeps the arm and the rig above the table, else why.
+
+        Checks the joint origins from the elbow on, the flange and both cameras
+        against the table top plus a 3 cm margin (a coarse collision check).
+        """
+        frames = link_transforms(q, self._dh)
+        points = [frames[i, :3, 3] for i in range(2, self._dh.dof)]
+        for side in SIDES:
+            points.append((frames[-1] @ self.hand_from_camera(side))[:3, 3])
+        lowest = min(p[2] for p in points)
+        if lowest < self._table_height + 0.03:
+            return ('the arm or the rig would hit the table (a point %.3f m above its top)'
+                    % (lowest - self._table_height))
+        return ''
+
+    def move_to(self, goal, goal_id=None):
+        """Plan and start a motion of the hand to ``goal`` = ``^B E_S`` (4, 4).
+
+        Solves the IK within the joint limits, then moves in joint space with the
+        quintic time scaling, as fast as the per-joint velocity limits allow.
+        An unreachable goal leaves the current motion (or rest) untouched.
+
+        Returns
+        -------
+        MotionStatus
+            'moving', or 'unreachable' with the reason.
+
+        Raises
+        ------
+        ValueError
+            If ``goal`` is not a rigid transform (NaN, non-orthonormal, ...).
+        """
+        goal = check_transform(goal, 'goal pose')
+        reason = self._reach_reason(goal)
+        result = None
+        if not reason:
+            result = solve_ik(goal, self._q, self._dh, seed=self.config.seed,
+                              accept=self.check_clearance)
+            reason = result.reason
+        if reason:
+            self._status = MotionStatus('unreachable', goal_id, reason)
+            return self._status
+        delta = np.abs(result.q - self._q)
+        duration = max(1e-3, PEAK_SPEED * float(np.max(delta / self.config.velocity_limits)))
+        self._trajectory = _Trajectory(self._q.copy(), result.q, self._time_ns,
+                                       int(round(duration * 1e9)), goal, goal_id)
+        self._status = MotionStatus('moving', goal_id, duration=duration)
+        return self._status
+
+    def _reach_reason(self, goal):
+        """Return why ``goal`` is out of the arm's reach ('' if it may be reachable)."""
+        dh = self._dh
+        wrist = goal[:3, 3] - dh.d[-1] * goal[:3, 2]
+        shoulder = np.array([0.0, 0.0, dh.base_height])
+        reach = np.hypot(dh.d[2], dh.a[2]) + np.hypot(dh.d[4], dh.a[3])
+        distance = float(np.linalg.norm(wrist - shoulder))
+        if distance > reach:
+            return ('out of reach: the wrist centre would be %.3f m from the shoulder, '
+                    'the arm reaches %.3f m' % (distance, reach))
+        return ''
+
+    def step(self, dt):
+        """Advance simulated time by ``dt`` seconds (> 0), moving the arm along its motion."""
+        dt_ns = int(round(check_positive('time step', dt) * 1e9))
+        self._time_ns += max(1, dt_ns)
+        if self._trajectory is None:
+            return
+        q, qd, done = self._trajectory.at(self._time_ns)
+        self._q, self._qd, self._dirty = q, qd, True
+        if done:
+            goal, goal_id = self._trajectory.goal, self._trajectory.goal_id
+            E = self.hand_pose()
+            self._status = MotionStatus(
+                'reached', goal_id, '', float(np.linalg.norm(goal[:3, 3] - E[:3, 3])),
+                float(rotation_angle(goal[:3, :3] @ E[:3, :3].T)),
+                self._trajectory.duration_ns * 1e-9)
+            self._trajectory = None
+
+    def stop(self):
+        """Abandon the current motion: the arm stays where it is (velocities drop to 0)."""
+        self._trajectory = None
+        self._qd = np.zeros(self._dh.dof)
+
+    # -- rendering ---------------------------------------------------------------------------
+    def _sync(self):
+        """Push the joint positions and the rig pose to pybullet if they changed."""
+        if not self._dirty:
+            return
+        c = self._client
+        for index, value in zip(self._joint_indices, self._q):
+            c.resetJointState(self._robot, index, float(value))
+        E = self.hand_pose() @ self.hand_from_rig()
+        c.resetBasePositionAndOrientation(self._rig_body, E[:3, 3].tolist(),
+                                          quaternion_from_rotation(E[:3, :3]).tolist())
+        self._dirty = False
+
+    def render(self, side):
+        """Render camera ``side``: an RGB image (H, W, 3) uint8 (row 0 at the top)."""
+        check_side(side)
+        self._sync()
+        camera = self.config.camera
+        view = opengl_view(self.base_from_camera(side)).T.ravel().tolist()
+        _, _, rgba, _, _ = self._client.getCameraImage(
+            camera.width, camera.height, view, self._projection[side], shadow=0,
+            renderer=pybullet.ER_TINY_RENDERER, flags=pybullet.ER_NO_SEGMENTATION_MASK,
+            **self._light)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(camera.height, camera.width, 4)[..., :3]
+        if self._noise_std > 0.0:
+            noisy = rgb + self._noise_rng.normal(0.0, self._noise_std, rgb.shape)
+            return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+        return np.ascontiguousarray(rgb)
+
+    def render_stereo(self):
+        """Return the left and right images (each (H, W, 3) uint8) of the same instant."""
+        return self.render('left'), self.render('right')
+
+
+def default_world(**changes):
+    """Return a world of the default config with some fields replaced by ``changes``."""
+    return WamWorld(replace(WorldConfig(), **changes))
