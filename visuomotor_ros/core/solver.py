@@ -187,7 +187,7 @@ def check_rank(J, what):
 
 
 def _refine(thetas, current, goal, row_weights, H, loss, scale, max_iterations, tolerance):
-    """Levenberg-Marquardt (IRLS for 'huber') on SE(3) from ``H``; return ``(H, cost)``."""
+    """Levenberg-Marquardt (IRLS if robust) on SE(3) from ``H``; return ``(H, cost)``."""
     r, predicted, denominator = _residual(thetas, current, goal, H)
     cost = _cost(r * row_weights, loss, scale)
     damping = 1e-6
