@@ -1,0 +1,257 @@
+"""Conversions between ROS 2 messages and numpy arrays (we have no cv_bridge).
+
+Organised by message type; each conversion is named ``target_from_source``
+and validates what it reads, raising ``ValueError`` with an actionable message.
+
+* ``builtin_interfaces/Time``: :func:`stamp_from_nanoseconds`, :func:`nanoseconds_from_stamp`
+* ``sensor_msgs/Image``: :func:`image_from_array`, :func:`array_from_image`
+* ``sensor_msgs/CameraInfo``: :func:`camera_info_from_intrinsics`,
+  :func:`intrinsics_from_camera_info`
+* ``geometry_msgs/Pose(Stamped)``: :func:`pose_from_transform`, :func:`transform_from_pose`,
+  :func:`pose_stamped_from_transform`, :func:`transform_from_pose_stamped`
+* ``sensor_msgs/JointState``: :func:`joint_state_from_positions`,
+  :func:`positions_from_joint_state`
+"""
+
+from builtin_interfaces.msg import Time
+from geometry_msgs.msg import Pose, PoseStamped
+import numpy as np
+from sensor_msgs.msg import CameraInfo, Image, JointState
+
+from visuomotor_ros.core.geometry import (check_finite, check_transform,
+                                          quaternion_from_rotation, rotation_from_quaternion,
+                                          transform_from)
+
+#: Encodings this module converts, with their channel count (all 8 bits per channel).
+ENCODINGS = {'rgb8': 3, 'bgr8': 3, 'mono8': 1}
+#: How far a quaternion's norm may be from 1 before a pose is refused.
+QUATERNION_TOLERANCE = 1e-3
+
+
+# -- builtin_interfaces/Time -----------------------------------------------------------------
+
+def stamp_from_nanoseconds(nanoseconds):
+    """Return a ``builtin_interfaces/Time`` for a time in integer nanoseconds (>= 0)."""
+    nanoseconds = int(nanoseconds)
+    if nanoseconds < 0:
+        raise ValueError('a stamp cannot be negative, got %d ns' % nanoseconds)
+    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
+def nanoseconds_from_stamp(stamp):
+    """Return the integer nanoseconds of a ``builtin_interfaces/Time``."""
+    return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
+# -- sensor_msgs/Image -----------------------------------------------------------------------
+
+def check_encoding(encoding):
+    """Return ``encoding`` if this module converts it, else raise ``ValueError``."""
+    if encoding not in ENCODINGS:
+        raise ValueError('unsupported image encoding %r; supported: %s'
+                         % (encoding, ', '.join(sorted(ENCODINGS))))
+    return encoding
+
+
+def image_from_array(array, encoding='rgb8', stamp=None, frame_id=''):
+    """Return a ``sensor_msgs/Image`` holding ``array``.
+
+    Parameters
+    ----------
+    array : array of uint8, shape (H, W, 3) for rgb8/bgr8 or (H, W) for mono8
+        The pixels, row 0 at the top.
+    encoding : str
+        'rgb8' (default), 'bgr8' or 'mono8'.
+    stamp : builtin_interfaces/Time, optional
+        The header stamp.
+    frame_id : str
+        The header frame (the camera's optical frame).
+    """
+    channels = ENCODINGS[check_encoding(encoding)]
+    array = np.asarray(array)
+    if array.dtype != np.uint8:
+        raise ValueError('image array must be uint8, got %s' % array.dtype)
+    if channels == 1 and array.ndim == 3 and array.shape[2] == 1:
+        array = array[:, :, 0]
+    expected = (2,) if channels == 1 else (3,)
+    if array.ndim not in expected or (channels > 1 and array.shape[2] != channels):
+        raise ValueError('a %s image must have shape %s, got %s'
+                         % (encoding, '(H, W)' if channels == 1 else '(H, W, %d)' % channels,
+                            array.shape))
+    message = Image()
+    if stamp is not None:
+        message.header.stamp = stamp
+    message.header.frame_id = frame_id
+    message.height, message.width = int(array.shape[0]), int(array.shape[1])
+    message.encoding = encoding
+    message.is_bigendian = 0
+    message.step = message.width * channels
+    message.data = np.ascontiguousarray(array).tobytes()
+    return message
+
+
+def array_from_image(message, encoding='rgb8'):
+    """Return the pixels of a ``sensor_msgs/Image`` as a uint8 array (a copy).
+
+    The message must carry ``encoding``; rows may be padded (``step`` larger
+    than ``width * channels``). Returns shape (H, W, 3) for rgb8/bgr8, (H, W)
+    for mono8.
+
+    Raises
+    ------
+    ValueError
+        If the encoding differs, or step, width, height and the data size disagree.
+    """
+    check_encoding(encoding)
+    if message.encoding != encoding:
+        raise ValueError('expected a %s image, got encoding %r' % (encoding, message.encoding))
+    channels = ENCODINGS[encoding]
+    height, width, step = int(message.height), int(message.width), int(message.step)
+    if height == 0 or width == 0:
+        raise ValueError('image is empty (%d x %d)' % (width, height))
+    if step < width * channels:
+        raise ValueError('image step %d is smaller than width * channels = %d'
+                         % (step, width * channels))
+    data = np.frombuffer(message.data, dtype=np.uint8)
+    if data.size != step * height:
+        raise ValueError('image data has %d bytes, step * height = %d'
+                         % (data.size, step * height))
+    rows = data.reshape(height, step)[:, :width * channels]
+    shape = (height, width) if channels == 1 else (height, width, channels)
+    return rows.reshape(shape).copy()
+
+
+# -- sensor_msgs/CameraInfo ------------------------------------------------------------------
+
+def camera_info_from_intrinsics(K, width, height, stamp=None, frame_id=''):
+    """Return a ``sensor_msgs/CameraInfo`` of a distortion-free pinhole camera.
+
+    Parameters
+    ----------
+    K : array, shape (3, 3)
+        ``[[fx, 0, cx], [0, fy, cy], [0, 0, 1]]``, pixel centres at integer coordinates.
+    width, height : int
+        Image size (pixels).
+    stamp : builtin_interfaces/Time, optional
+    frame_id : str
+        The camera's optical frame.
+    """
+    K = check_finite('K', K, (3, 3))
+    if K[0, 0] <= 0.0 or K[1, 1] <= 0.0 or np.any(K[2] != (0.0, 0.0, 1.0)):
+        raise ValueError('K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0')
+    message = CameraInfo()
+    if stamp is not None:
+        message.header.stamp = stamp
+    message.header.frame_id = frame_id
+    message.width, message.height = int(width), int(height)
+    message.distortion_model = 'plumb_bob'
+    message.d = [0.0] * 5
+    message.k = K.ravel().tolist()
+    message.r = np.eye(3).ravel().tolist()
+    message.p = np.hstack([K, np.zeros((3, 1))]).ravel().tolist()
+    return message
+
+
+def intrinsics_from_camera_info(message):
+    """Return K (3, 3) of a ``sensor_msgs/CameraInfo``, refusing an uncalibrated one (K = 0)."""
+    K = check_finite('CameraInfo.k', np.asarray(message.k, dtype=float), (9,)).reshape(3, 3)
+    if K[0, 0] <= 0.0 or K[1, 1] <= 0.0:
+        raise ValueError('CameraInfo holds no calibration (fx or fy <= 0)')
+    return K
+
+
+# -- geometry_msgs/Pose and PoseStamped ------------------------------------------------------
+
+def pose_from_transform(E):
+    """Return a ``geometry_msgs/Pose`` of the rigid transform ``E`` (4, 4)."""
+    E = check_transform(E, 'pose')
+    pose = Pose()
+    pose.position.x, pose.position.y, pose.position.z = (float(v) for v in E[:3, 3])
+    q = quaternion_from_rotation(E[:3, :3])
+    pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = (
+        float(v) for v in q)
+    return pose
+
+
+def transform_from_pose(pose, tolerance=QUATERNION_TOLERANCE):
+    """Return the 4x4 transform of a ``geometry_msgs/Pose``.
+
+    Raises
+    ------
+    ValueError
+        For NaN/Inf, or a quaternion whose norm is further than ``tolerance``
+        from 1 (e.g. the all-zero quaternion of an unset pose).
+    """
+    p, o = pose.position, pose.orientation
+    t = check_finite('pose position', (p.x, p.y, p.z), (3,))
+    q = check_finite('pose orientation', (o.x, o.y, o.z, o.w), (4,))
+    return transform_from(rotation_from_quaternion(q, tolerance), t)
+
+
+def pose_stamped_from_transform(E, stamp=None, frame_id=''):
+    """Return a ``geometry_msgs/PoseStamped`` of ``E`` (4, 4) in frame ``frame_id``."""
+    message = PoseStamped()
+    if stamp is not None:
+        message.header.stamp = stamp
+    message.header.frame_id = frame_id
+    message.pose = pose_from_transform(E)
+    return message
+
+
+def transform_from_pose_stamped(message, frame_id=None, tolerance=QUATERNION_TOLERANCE):
+    """Return the 4x4 transform of a ``geometry_msgs/PoseStamped``.
+
+    If ``frame_id`` is given, the message must be expressed in it (no tf here):
+    a pose in another frame raises ``ValueError``.
+    """
+    if frame_id is not None and message.header.frame_id != frame_id:
+        raise ValueError('pose is in frame %r, expected %r'
+                         % (message.header.frame_id, frame_id))
+    return transform_from_pose(message.pose, tolerance)
+
+
+# -- sensor_msgs/JointState ------------------------------------------------------------------
+
+def joint_state_from_positions(names, positions, velocities=None, stamp=None):
+    """Return a ``sensor_msgs/JointState``.
+
+    Parameters
+    ----------
+    names : sequence of str, length n
+    positions : array, shape (n,)
+        Joint positions (rad).
+    velocities : array, shape (n,), optional
+        Joint velocities (rad/s); left empty when not given.
+    stamp : builtin_interfaces/Time, optional
+    """
+    names = [str(name) for name in names]
+    positions = check_finite('joint positions', positions, (len(names),))
+    message = JointState()
+    if stamp is not None:
+        message.header.stamp = stamp
+    message.name = names
+    message.position = positions.tolist()
+    if velocities is not None:
+        message.velocity = check_finite('joint velocities', velocities, (len(names),)).tolist()
+    return message
+
+
+def positions_from_joint_state(message, names):
+    """Return the positions (n,) of joints ``names`` from a ``sensor_msgs/JointState``.
+
+    The message may list the joints in any order and hold others too.
+
+    Raises
+    ------
+    ValueError
+        If a joint is missing, name and position lengths differ, or a position is NaN/Inf.
+    """
+    if len(message.position) != len(message.name):
+        raise ValueError('JointState has %d names but %d positions'
+                         % (len(message.name), len(message.position)))
+    index = {name: i for i, name in enumerate(message.name)}
+    missing = [name for name in names if name not in index]
+    if missing:
+        raise ValueError('JointState lacks joints %s' % ', '.join(missing))
+    return check_finite('joint positions', [message.position[index[name]] for name in names],
+                        (len(names),))

@@ -1,0 +1,1 @@
+"""Thin rclpy nodes: each wraps a core or simulation object (see the README for topics)."""

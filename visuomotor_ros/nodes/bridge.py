@@ -1,0 +1,335 @@
+"""The bridge node: the pybullet WAM world as a robot on a ROS 2 graph.
+
+Drives simulated time: every tick advances the world by exactly one camera
+period, then publishes ``/clock``, the joint states, the hand pose and both
+cameras' images and CameraInfo, all with that one stamp. A steady wall timer
+paces the ticks to ``real_time_factor``; on a slow host simulated time slows
+down instead of frames being dropped (0 = as fast as possible). Goals
+(``geometry_msgs/PoseStamped`` of the hand in the base frame) are executed by
+IK and a joint-space motion; the motion's status goes out as a
+``diagnostic_msgs/DiagnosticStatus`` (layout in :func:`status_message`).
+
+Every parameter, topic and frame is documented in the README section
+"Simulation and the bridge node".
+"""
+
+from dataclasses import dataclass, field, fields, replace
+import sys
+
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+import numpy as np
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+import rclpy
+from rclpy.clock import Clock, ClockType
+from rclpy.exceptions import InvalidParameterValueException
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
+from rosgraph_msgs.msg import Clock as ClockMessage
+from sensor_msgs.msg import CameraInfo, Image, JointState
+
+from visuomotor_ros.conversions import (camera_info_from_intrinsics, image_from_array,
+                                        joint_state_from_positions,
+                                        pose_stamped_from_transform, stamp_from_nanoseconds,
+                                        transform_from_pose_stamped)
+from visuomotor_ros.core.kinematics import WAM_READY
+from visuomotor_ros.simulation import (CameraSpec, Grasp, RigSpec, SIDES, WamWorld,
+                                       WorldConfig)
+
+LIVE = 'live'
+STATUS_NAME = 'wam_sim/motion'
+
+
+def spec(default, description, low=None, high=None, live=False):
+    """Return a dataclass field carrying a parameter's descriptor data."""
+    return field(default=default, metadata={'description': description, 'range': (low, high),
+                                            'live': live})
+
+
+@dataclass(frozen=True)
+class BridgeParams:
+    """The bridge's parameters, their defaults, ranges and descriptions (one spec)."""
+
+    camera_rate: float = spec(30.0, 'camera frame rate (Hz of simulated time); each frame '
+                              'advances simulated time by 1 / camera_rate', 1.0, 120.0)
+    real_time_factor: float = spec(1.0, 'simulated seconds per wall-clock second the bridge '
+                                   'aims for; 0 = as fast as possible', 0.0, 20.0, live=True)
+    width: int = spec(640, 'image width (pixels)', 16, 4096)
+    height: int = spec(480, 'image height (pixels)', 16, 4096)
+    left_focal_length: float = spec(500.0, 'left camera focal length fx = fy (pixels)',
+                                    20.0, 5000.0, live=True)
+    right_focal_length: float = spec(500.0, 'right camera focal length fx = fy (pixels)',
+                                     20.0, 5000.0, live=True)
+    noise_std: float = spec(0.0, 'std of Gaussian pixel noise (grey levels)', 0.0, 64.0,
+                            live=True)
+    seed: int = spec(0, 'seed of the pixel noise and of the IK restarts', 0, 2 ** 31 - 1)
+    start_configuration: tuple = spec(
+        tuple(float(v) for v in WAM_READY),
+        'initial joint positions J1..J7 (rad), within the joint limits; the ready pose')
+    velocity_limit: float = spec(1.0, 'joint speed limit of the motions (rad/s, all joints)',
+                                 0.05, 5.0)
+    baseline: float = spec(0.10, 'distance between the optical centres (m)', 0.01, 0.5)
+    standoff: float = spec(0.10, 'rig distance ahead of the flange along the tool axis (m)',
+                           0.02, 0.5)
+    toe_in: float = spec(float(np.radians(3.0)), 'toe-in of each camera (rad)', -0.35, 0.35)
+    tilt: float = spec(float(np.radians(2.0)), 'downward pitch of both cameras (rad)',
+                       -0.35, 0.35)
+    grasp_pan: float = spec(0.0, 'grasp change: pan of the rig about its vertical axis (rad)',
+                            -0.5235987755982988, 0.5235987755982988, live=True)
+    grasp_tilt: float = spec(0.0, 'grasp change: tilt of the rig about its horizontal axis '
+                             '(rad)', -0.5235987755982988, 0.5235987755982988, live=True)
+    grasp_offset: tuple = spec((0.0, 0.0, 0.0), 'grasp change: shift of the rig (m, rig '
+                               'frame: x right, y down, z forward), norm <= 0.1', live=True)
+    base_frame: str = spec('base_link', 'frame of the base (mounting plane); goals must use it')
+    hand_frame: str = spec('hand', 'frame of the hand (flange, DH frame 7)')
+    left_frame: str = spec('left_camera_optical', 'optical frame of the left camera')
+    right_frame: str = spec('right_camera_optical', 'optical frame of the right camera')
+    left_image_topic: str = spec('stereo/left/image_raw', 'left image topic (rgb8)')
+    left_info_topic: str = spec('stereo/left/camera_info', 'left CameraInfo topic')
+    right_image_topic: str = spec('stereo/right/image_raw', 'right image topic (rgb8)')
+    right_info_topic: str = spec('stereo/right/camera_info', 'right CameraInfo topic')
+    joint_states_topic: str = spec('joint_states', 'JointState topic')
+    ee_pose_topic: str = spec('ee_pose', 'ground-truth hand pose topic (PoseStamped)')
+    goal_topic: str = spec('goal_pose', 'Cartesian goal topic (PoseStamped, base frame)')
+    status_topic: str = spec('motion_status', 'motion status topic (DiagnosticStatus)')
+
+
+def descriptor(item):
+    """Return the ``ParameterDescriptor`` of a :class:`BridgeParams` field."""
+    meta = item.metadata
+    result = ParameterDescriptor(name=item.name, description=meta['description'],
+                                 read_only=not meta['live'])
+    low, high = meta['range']
+    if low is not None and isinstance(item.default, float):
+        result.floating_point_range = [FloatingPointRange(from_value=float(low),
+                                                          to_value=float(high))]
+    elif low is not None and isinstance(item.default, int):
+        result.integer_range = [IntegerRange(from_value=int(low), to_value=int(high), step=1)]
+    if item.name == 'start_configuration':
+        result.additional_constraints = '7 values within the WAM joint limits'
+    if item.name == 'grasp_offset':
+        result.additional_constraints = '3 values, norm <= 0.1 m'
+    return result
+
+
+def declare_params(node):
+    """Declare every :class:`BridgeParams` parameter on ``node``; return their values.
+
+    Raises
+    ------
+    rclpy.exceptions.InvalidParameterValueException
+        If an override is outside its range.
+    ValueError
+        If a structural value is invalid (e.g. a start configuration outside the limits).
+    """
+    values = {}
+    for item in fields(BridgeParams):
+        default = list(item.default) if isinstance(item.default, tuple) else item.default
+        parameter = node.declare_parameter(item.name, default, descriptor(item))
+        value = parameter.value
+        values[item.name] = tuple(value) if isinstance(item.default, tuple) else value
+    return BridgeParams(**values)
+
+
+def world_config_from_params(params):
+    """Return the :class:`WorldConfig` the bridge builds from ``params`` (also for tests)."""
+    camera = CameraSpec(width=params.width, height=params.height,
+                        focal_length=params.left_focal_length, noise_std=params.noise_std)
+    rig = RigSpec(baseline=params.baseline, standoff=params.standoff, toe_in=params.toe_in,
+                  tilt=params.tilt)
+    return WorldConfig(camera=camera, rig=rig, start=tuple(params.start_configuration),
+                       velocity_limits=(params.velocity_limit,) * 7, seed=params.seed)
+
+
+def world_from_params(params):
+    """Return the :class:`WamWorld` the bridge runs for ``params``, live settings applied."""
+    world = WamWorld(world_config_from_params(params))
+    world.set_focal_length('right', params.right_focal_length)
+    world.set_grasp(params.grasp_pan, params.grasp_tilt, params.grasp_offset)
+    return world
+
+
+def format_stamp(stamp):
+    """Return a stamp as ``'sec.nanosec'`` with 9 decimals (the goal key of the status)."""
+    return '%d.%09d' % (stamp.sec, stamp.nanosec)
+
+
+def status_message(state, goal_stamp, reason='', position_error=float('nan'),
+                   angle_error=float('nan'), duration=0.0):
+    """Return the ``DiagnosticStatus`` of a goal.
+
+    Layout: ``name`` 'wam_sim/motion'; ``message`` the state ('idle', 'moving',
+    'reached', 'unreachable' or 'rejected'); ``level`` OK, except ERROR for
+    'unreachable' and 'rejected'; ``hardware_id`` 'wam_sim'; ``values``: 'state',
+    'goal_stamp' (the goal header's stamp as 'sec.nanosec', '' for 'idle'),
+    'reason', 'position_error' (m), 'angle_error' (rad), 'duration' (s of
+    simulated time of the planned motion).
+    """
+    failed = state in ('unreachable', 'rejected')
+    values = {'state': state, 'goal_stamp': goal_stamp or '', 'reason': reason,
+              'position_error': '%.9g' % position_error, 'angle_error': '%.9g' % angle_error,
+              'duration': '%.6f' % duration}
+    return DiagnosticStatus(level=DiagnosticStatus.ERROR if failed else DiagnosticStatus.OK,
+                            name=STATUS_NAME, message=state, hardware_id='wam_sim',
+                            values=[KeyValue(key=k, value=v) for k, v in values.items()])
+
+
+class BridgeNode(Node):
+    """Publishes the simulated WAM's clock, images and joint states; executes goals."""
+
+    def __init__(self, **kwargs):
+        super().__init__('bridge', **kwargs)
+        self.params = declare_params(self)
+        self.world = world_from_params(self.params)
+        self.period = 1.0 / self.params.camera_rate
+        self._last_status = None
+        p = self.params
+        reliable = QoSProfile(depth=10)
+        self.clock_pub = self.create_publisher(ClockMessage, '/clock', QoSProfile(depth=1))
+        self.image_pubs = {
+            'left': self.create_publisher(Image, p.left_image_topic, QoSProfile(depth=2)),
+            'right': self.create_publisher(Image, p.right_image_topic, QoSProfile(depth=2))}
+        self.info_pubs = {
+            'left': self.create_publisher(CameraInfo, p.left_info_topic, reliable),
+            'right': self.create_publisher(CameraInfo, p.right_info_topic, reliable)}
+        self.joint_pub = self.create_publisher(JointState, p.joint_states_topic, reliable)
+        self.pose_pub = self.create_publisher(PoseStamped, p.ee_pose_topic, reliable)
+        self.status_pub = self.create_publisher(
+            DiagnosticStatus, p.status_topic,
+            QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
+                       durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.create_subscription(PoseStamped, p.goal_topic, self._on_goal, reliable)
+        # A steady clock: the bridge makes simulated time, it must not wait for it.
+        self.timer = self.create_timer(self._wall_period(p.real_time_factor), self._on_tick,
+                                       clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self._publish_status(status_message('idle', ''))
+        self.get_logger().info(
+            'simulating the WAM at %g Hz, %dx%d, real-time factor %g'
+            % (p.camera_rate, p.width, p.height, p.real_time_factor))
+
+    def _wall_period(self, real_time_factor):
+        """Return the wall-clock period of the tick timer (0: as fast as possible)."""
+        return 0.0 if real_time_factor == 0.0 else self.period / real_time_factor
+
+    # -- callbacks ---------------------------------------------------------------------------
+    def _on_tick(self):
+        """Advance one camera period, then publish everything with the new stamp."""
+        self.world.step(self.period)
+        stamp = stamp_from_nanoseconds(self.world.time_ns)
+        self.clock_pub.publish(ClockMessage(clock=stamp))
+        self.publish_frame(stamp)
+        self._publish_world_status()
+
+    def _on_goal(self, message):
+        """Validate a goal pose and hand it to the world; report the outcome."""
+        goal_stamp = format_stamp(message.header.stamp)
+        try:
+            goal = transform_from_pose_stamped(message, frame_id=self.params.base_frame)
+        except ValueError as error:
+            self.get_logger().warning('goal %s rejected, the arm holds still: %s'
+                                      % (goal_stamp, error), throttle_duration_sec=1.0)
+            self._publish_status(status_message('rejected', goal_stamp, str(error)))
+            return
+        status = self.world.move_to(goal, goal_id=goal_stamp)
+        if status.state == 'unreachable':
+            self.get_logger().warning('goal %s unreachable, the arm stays put: %s'
+                                      % (goal_stamp, status.reason), throttle_duration_sec=1.0)
+        self._publish_world_status()
+
+    def _validate_parameters(self, parameters):
+        """Refuse live changes the world would reject (ranges are checked by rclpy)."""
+        proposed = {p.name: p.value for p in parameters}
+        grasp = {name: proposed.get('grasp_' + name,
+                                    getattr(self.params, 'grasp_' + name))
+                 for name in ('pan', 'tilt', 'offset')}
+        try:
+            Grasp(grasp['pan'], grasp['tilt'], tuple(grasp['offset']))
+        except (ValueError, TypeError) as error:
+            return SetParametersResult(successful=False, reason=str(error))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, parameters):
+        """Apply accepted live changes to the world and the timer."""
+        changes = {p.name: (tuple(p.value) if p.name == 'grasp_offset' else p.value)
+                   for p in parameters if p.name in self._live_names()}
+        if not changes:
+            return
+        self.params = replace(self.params, **changes)
+        p = self.params
+        self.world.set_grasp(p.grasp_pan, p.grasp_tilt, p.grasp_offset)
+        self.world.set_focal_length('left', p.left_focal_length)
+        self.world.set_focal_length('right', p.right_focal_length)
+        self.world.set_noise(p.noise_std)
+        self.timer.timer_period_ns = int(self._wall_period(p.real_time_factor) * 1e9)
+        self.get_logger().info('parameters changed: %s' % changes)
+
+    @staticmethod
+    def _live_names():
+        """Return the names of the parameters that may change at run time."""
+        return {item.name for item in fields(BridgeParams) if item.metadata['live']}
+
+    # -- publishing --------------------------------------------------------------------------
+    def publish_frame(self, stamp):
+        """Publish the joint states, the hand pose and both cameras, all stamped ``stamp``."""
+        p, world = self.params, self.world
+        joints = joint_state_from_positions(world.joint_names, world.joint_positions,
+                                            world.joint_velocities, stamp)
+        self.joint_pub.publish(joints)
+        self.pose_pub.publish(pose_stamped_from_transform(world.hand_pose(), stamp,
+                                                          p.base_frame))
+        frames = {'left': p.left_frame, 'right': p.right_frame}
+        width, height = world.image_size
+        for side in SIDES:
+            image = world.render(side)
+            self.image_pubs[side].publish(image_from_array(image, 'rgb8', stamp, frames[side]))
+            self.info_pubs[side].publish(camera_info_from_intrinsics(
+                world.intrinsics(side), width, height, stamp, frames[side]))
+
+    def _publish_world_status(self):
+        """Publish the world's motion status if it changed."""
+        s = self.world.status
+        if s.state == 'idle':
+            return
+        self._publish_status(status_message(s.state, s.goal_id, s.reason, s.position_error,
+                                            s.angle_error, s.duration))
+
+    def _publish_status(self, message):
+        """Publish ``message`` unless it repeats the last one."""
+        key = (message.message, tuple((v.key, v.value) for v in message.values))
+        if key != self._last_status:
+            self._last_status = key
+            self.status_pub.publish(message)
+
+    def destroy_node(self):
+        """Close the world, then destroy the node."""
+        self.world.close()
+        return super().destroy_node()
+
+
+def main(args=None):
+    """Run the bridge until SIGINT (the jazzy idiom)."""
+    rclpy.init(args=args)
+    node, code = None, 0
+    try:
+        node = BridgeNode()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (InvalidParameterValueException, ValueError) as error:
+        # A refused parameter at start-up: say why and exit non-zero, no traceback.
+        sys.stderr.write('bridge: refused to start: %s\n' % error)
+        code = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    if code:
+        sys.exit(code)
+
+
+if __name__ == '__main__':
+    main()
