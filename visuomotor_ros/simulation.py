@@ -51,6 +51,8 @@ PEAK_SPEED = 1.875
 #: Goals are executed to this accuracy (m, rad) or reported unreachable.
 IK_POSITION_TOLERANCE = 1e-6
 IK_ANGLE_TOLERANCE = 1e-6
+#: TinyRenderer's depth buffer holds (just below) 1 where nothing was drawn.
+CLEAR_DEPTH = 0.9999995
 #: Optical frame -> OpenGL camera frame (y up, looking along -z).
 _GL_FROM_OPTICAL = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -288,6 +290,13 @@ class WorldConfig:
         Scene YAML; ``sim/scene.yaml`` of the package by default.
     urdf : str or None
         Arm URDF; ``sim/wam.urdf`` of the package by default.
+    table_renderer : str
+        'raycast' (default): the table top, a textured plane covering most of
+        each image, is ray-cast in numpy and composited under TinyRenderer's
+        render of everything else (through its depth buffer); 4x faster, as
+        TinyRenderer's cost is per covered pixel. 'tinyrenderer': TinyRenderer
+        draws the table too. Both give the same image up to texel rounding
+        (checked by the tests).
     """
 
     camera: CameraSpec = field(default_factory=CameraSpec)
@@ -297,9 +306,13 @@ class WorldConfig:
     seed: int = 0
     scene: str = None
     urdf: str = None
+    table_renderer: str = 'raycast'
 
     def __post_init__(self):
-        """Check the start configuration, the speed limits and the seed."""
+        """Check the start configuration, the speed limits, the seed and the renderer."""
+        if self.table_renderer not in ('raycast', 'tinyrenderer'):
+            raise ValueError("table_renderer must be 'raycast' or 'tinyrenderer', got %r"
+                             % (self.table_renderer,))
         start = check_finite('start configuration', self.start, (WAM_DH.dof,))
         if not within_limits(start):
             raise ValueError('start configuration %s violates the joint limits'
@@ -592,6 +605,13 @@ class WamWorld:
                            lightAmbientCoeff=lighting.get('ambient', 0.65),
                            lightDiffuseCoeff=lighting.get('diffuse', 0.4),
                            lightSpecularCoeff=lighting.get('specular', 0.0))
+        # TinyRenderer's Lambert shading of the (horizontal) table: ambient + diffuse n.l.
+        light = np.asarray(self._light['lightDirection'], dtype=float)
+        shade = (self._light['lightAmbientCoeff']
+                 + self._light['lightDiffuseCoeff'] * max(0.0, light[2] / np.linalg.norm(light)))
+        self._shaded_texture = np.clip(np.rint(self._table_texture * shade), 0,
+                                       255).astype(np.uint8)
+        self._rays = {side: self._rays_for(side) for side in SIDES}
 
     def _build_rig(self):
         """Create the rig's visual body: a bar and two camera housings, behind the optics."""
@@ -635,6 +655,12 @@ class WamWorld:
         pixels = int(spec.get('pixels', 512))
         image = grey_texture(pixels, 2.0 * max(sx, sy) / pixels, spec.get('checker', 0.1),
                              spec.get('grey', (80, 180)), spec.get('seed', 7))
+        # For the ray cast: the table's corner, size, and its texture as TinyRenderer
+        # maps it (u along x -> columns, v along y -> rows from the bottom), pre-shaded.
+        self._table_box = np.array([cx - sx, cy - sy, 2.0 * sx, 2.0 * sy])
+        self._table_texture = image[:, :, 0]
+        if self.config.table_renderer == 'raycast':
+            c.changeVisualShape(self._table_body, -1, rgbaColor=[1.0, 1.0, 1.0, 0.0])
         with tempfile.TemporaryDirectory() as folder:
             path = os.path.join(folder, 'table.tga')
             with open(path, 'wb') as stream:
@@ -659,6 +685,13 @@ class WamWorld:
             c.createMultiBody(baseMass=0.0, baseVisualShapeIndex=block,
                               basePosition=[position[0], position[1],
                                             self._table_height + height / 2.0])
+
+    def _rays_for(self, side):
+        """Return the normalised image coordinates (x (W,), y (H,)) of camera ``side``."""
+        K = self._K[side]
+        width, height = self.config.camera.width, self.config.camera.height
+        return (((np.arange(width) - K[0, 2]) / K[0, 0]).astype(np.float32),
+                ((np.arange(height) - K[1, 2]) / K[1, 1]).astype(np.float32))
 
     def _projection_for(self, side):
         """Return pybullet's column-major projection list of one camera."""
@@ -816,6 +849,8 @@ class WamWorld:
         K[0, 0] = K[1, 1] = focal_length
         self._K[side] = K
         self._projection[side] = self._projection_for(side)
+        if hasattr(self, '_rays'):
+            self._rays[side] = self._rays_for(side)
 
     def set_noise(self, std):
         """Set the standard deviation of the Gaussian pixel noise (grey levels, >= 0)."""
@@ -928,15 +963,41 @@ class WamWorld:
         self._sync()
         camera = self.config.camera
         view = opengl_view(self.base_from_camera(side)).T.ravel().tolist()
-        _, _, rgba, _, _ = self._client.getCameraImage(
+        _, _, rgba, depth, _ = self._client.getCameraImage(
             camera.width, camera.height, view, self._projection[side], shadow=0,
             renderer=pybullet.ER_TINY_RENDERER, flags=pybullet.ER_NO_SEGMENTATION_MASK,
             **self._light)
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(camera.height, camera.width, 4)[..., :3]
+        if self.config.table_renderer == 'raycast':
+            rgb = np.array(rgb)
+            grey, hit = self._cast_table(side)
+            hit &= np.asarray(depth).reshape(hit.shape) >= CLEAR_DEPTH
+            rgb[hit] = grey[hit][:, None]
         if self._noise_std > 0.0:
             noisy = rgb + self._noise_rng.normal(0.0, self._noise_std, rgb.shape)
             return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
         return np.ascontiguousarray(rgb)
+
+    def _cast_table(self, side):
+        """Ray-cast the table top: its shaded grey (H, W) uint8 and where rays hit it (H, W).
+
+        Nearest-texel sampling, as TinyRenderer does; float32 for speed.
+        """
+        E = self.base_from_camera(side).astype(np.float32)
+        R, o = E[:3, :3], E[:3, 3]
+        x, y = self._rays[side]
+        # Ray direction in B of pixel (u, v): R @ (x_u, y_v, 1), one row of R at a time.
+        dz = R[2, 0] * x[None, :] + (R[2, 1] * y[:, None] + R[2, 2])
+        with np.errstate(divide='ignore', invalid='ignore'):
+            t = (np.float32(self._table_height) - o[2]) / dz
+        x0, y0, sx, sy = self._table_box.astype(np.float32)
+        u = ((R[0, 0] * x[None, :] + (R[0, 1] * y[:, None] + R[0, 2])) * t + (o[0] - x0)) / sx
+        v = ((R[1, 0] * x[None, :] + (R[1, 1] * y[:, None] + R[1, 2])) * t + (o[1] - y0)) / sy
+        hit = (t > 0.0) & (u >= 0.0) & (u < 1.0) & (v >= 0.0) & (v < 1.0)
+        size = self._shaded_texture.shape[0]
+        column = np.clip((u * size).astype(np.int32), 0, size - 1)
+        row = np.clip(((1.0 - v) * size).astype(np.int32), 0, size - 1)
+        return self._shaded_texture[row, column], hit
 
     def render_stereo(self):
         """Return the left and right images (each (H, W, 3) uint8) of the same instant."""
