@@ -1,0 +1,336 @@
+"""Graph tests: the bridge runs as a real process (the console script ``ros2 run`` starts).
+
+DDS stays on loopback in a test domain (conftest). Every run uses a start
+configuration and goal stamps derived from the test's process id, so messages
+from another run cannot pass. Waits have timeouts; nothing asserts wall-clock time.
+"""
+
+import contextlib
+from dataclasses import replace
+import os
+import signal
+import subprocess
+import time
+
+from conftest import node_executable
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
+import numpy as np
+import pytest
+from rcl_interfaces.srv import SetParameters
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import CameraInfo, Image, JointState
+from test_simulation import blob_centroids
+
+from visuomotor_ros.conversions import (array_from_image, intrinsics_from_camera_info,
+                                        nanoseconds_from_stamp, pose_stamped_from_transform,
+                                        positions_from_joint_state, stamp_from_nanoseconds,
+                                        transform_from_pose_stamped)
+from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
+from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
+from visuomotor_ros.nodes.bridge import BridgeParams, world_from_params
+from visuomotor_ros.simulation import project_points, SIDES
+
+#: A per-run offset of J1 (rad): the run's unique payload, small enough to keep targets in view.
+UNIQUE_J1 = 0.0002 * (1 + os.getpid() % 240)
+START = (UNIQUE_J1,) + tuple(WAM_READY[1:])
+GOAL_SECONDS = 1000 + 10 * (os.getpid() % 10000)
+TIMEOUT = 60.0
+
+
+def ros_arguments(params):
+    """Return ``--ros-args -p name:=value`` for a dict of parameters."""
+    args = ['--ros-args']
+    for name, value in params.items():
+        if isinstance(value, (tuple, list)):
+            value = '[' + ','.join(repr(float(v)) for v in value) + ']'
+        args += ['-p', '%s:=%s' % (name, value)]
+    return args
+
+
+@contextlib.contextmanager
+def running_bridge(env, tmp_path, **params):
+    """Start the bridge process; on exit, SIGINT it and check it exits cleanly."""
+    log = open(tmp_path / 'bridge.log', 'w+')
+    process = subprocess.Popen([node_executable('bridge')] + ros_arguments(params), env=env,
+                               stdout=log, stderr=subprocess.STDOUT)
+    try:
+        yield process
+        assert process.poll() is None, 'the bridge died:\n' + _read(log)
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGINT)
+        try:
+            code = process.wait(timeout=30.0)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+            code = 'killed after SIGINT timed out'
+        output = _read(log)
+        log.close()
+    assert code == 0, 'bridge exit code %s:\n%s' % (code, output)
+
+
+def _read(log):
+    log.flush()
+    log.seek(0)
+    return log.read()
+
+
+class Graph:
+    """A test node recording everything the bridge publishes."""
+
+    def __init__(self, topics=('left', 'right')):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node('bridge_test', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.images = {side: {} for side in SIDES}
+        self.infos = {side: {} for side in SIDES}
+        self.joints, self.poses, self.clock, self.statuses = {}, {}, [], []
+        reliable = QoSProfile(depth=20)
+        for side in topics:
+            self.node.create_subscription(Image, 'stereo/%s/image_raw' % side,
+                                          self._keep(self.images[side]), reliable)
+            self.node.create_subscription(CameraInfo, 'stereo/%s/camera_info' % side,
+                                          self._keep(self.infos[side]), reliable)
+        self.node.create_subscription(JointState, 'joint_states', self._keep(self.joints),
+                                      reliable)
+        self.node.create_subscription(PoseStamped, 'ee_pose', self._keep(self.poses), reliable)
+        self.node.create_subscription(Clock, '/clock', lambda m: self.clock.append(
+            nanoseconds_from_stamp(m.clock)), reliable)
+        self.node.create_subscription(
+            DiagnosticStatus, 'motion_status', self.statuses.append,
+            QoSProfile(depth=50, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self.goal_pub = self.node.create_publisher(PoseStamped, 'goal_pose', 10)
+
+    @staticmethod
+    def _keep(store, limit=400):
+        def callback(message):
+            store[nanoseconds_from_stamp(message.header.stamp)] = message
+            if len(store) > limit:
+                del store[min(store)]
+        return callback
+
+    def spin_until(self, predicate, timeout=TIMEOUT):
+        """Spin until ``predicate()`` holds; return whether it did."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate():
+                return True
+            self.executor.spin_once(timeout_sec=0.05)
+        return predicate()
+
+    def now(self):
+        """Return the latest simulated time received on /clock (ns), 0 before any."""
+        return max(self.clock, default=0)
+
+    def wait_sim_time(self, seconds):
+        """Spin until /clock advanced by ``seconds`` of simulated time."""
+        target = self.now() + int(seconds * 1e9)
+        assert self.spin_until(lambda: self.now() >= target), 'simulated time stalled'
+
+    def stereo_stamps(self, after=-1):
+        """Return sorted stamps after ``after`` with both images, joint states and ee_pose."""
+        stamps = set(self.images['left']) & set(self.images['right']) & set(self.joints)
+        return sorted(s for s in stamps & set(self.poses) if s > after)
+
+    def status_of(self, goal_stamp, states):
+        """Return the latest status for ``goal_stamp`` whose state is in ``states``, or None."""
+        for status in reversed(self.statuses):
+            values = {kv.key: kv.value for kv in status.values}
+            if values.get('goal_stamp') == goal_stamp and status.message in states:
+                return status, values
+        return None
+
+    def set_parameters(self, **params):
+        """Set bridge parameters through its service; return the results."""
+        client = self.node.create_client(SetParameters, '/bridge/set_parameters')
+        assert client.wait_for_service(timeout_sec=TIMEOUT)
+        request = SetParameters.Request()
+        for name, value in params.items():
+            kind = Parameter.Type.DOUBLE_ARRAY if isinstance(value, list) else (
+                Parameter.Type.DOUBLE)
+            request.parameters.append(Parameter(name, kind, value).to_parameter_msg())
+        future = client.call_async(request)
+        assert self.spin_until(future.done)
+        self.node.destroy_client(client)
+        return future.result().results
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+
+@pytest.fixture
+def graph():
+    g = Graph()
+    yield g
+    g.close()
+
+
+def params_of(**overrides):
+    """Return the BridgeParams the bridge ends up with for these overrides."""
+    values = {k: tuple(v) if isinstance(v, list) else v for k, v in overrides.items()}
+    return replace(BridgeParams(), **values)
+
+
+def centroid_errors(image, world, q, side):
+    """Return rendered centroids minus the ground truth through ``world``'s matrix at ``q``."""
+    E = invert_transform(forward_kinematics(q))
+    truth = project_points(world.camera_matrix(side),
+                           world.target_positions() @ E[:3, :3].T + E[:3, 3])
+    centroids, counts = blob_centroids(image, [t['rgb'] for t in world._scene['targets']])
+    assert np.all(counts > 20), counts
+    return centroids - truth, truth
+
+
+def test_streams_stereo_images_on_sim_time_with_true_centroids(ros_env, tmp_path, graph):
+    overrides = dict(camera_rate=20.0, real_time_factor=0.0, seed=3, start_configuration=START)
+    period = 50_000_000
+    with running_bridge(ros_env, tmp_path, **overrides):
+        assert graph.spin_until(lambda: len(graph.stereo_stamps()) >= 12)
+        stamps = graph.stereo_stamps()
+        joint_stamps = sorted(graph.joints)
+        # Simulated time advances by exactly one camera period per frame (a loaded
+        # host may make the test lose a message, never the bridge skip a frame).
+        assert all(s % period == 0 for s in stamps + joint_stamps + graph.clock)
+        assert np.mean(np.diff(joint_stamps) == period) > 0.9
+        assert np.mean(np.diff(sorted(set(graph.clock))) == period) > 0.9
+        assert np.mean(np.diff(stamps) == period) > 0.5
+        world = world_from_params(params_of(**overrides))
+        checked = 0
+        for stamp in stamps[-3:]:
+            q = positions_from_joint_state(graph.joints[stamp], WAM_DH.names)
+            np.testing.assert_allclose(q, START, atol=1e-12)  # this run's unique start
+            np.testing.assert_allclose(
+                transform_from_pose_stamped(graph.poses[stamp], 'base_link'),
+                forward_kinematics(START), atol=1e-9)
+            for side in SIDES:
+                image, info = graph.images[side][stamp], graph.infos[side][stamp]
+                assert image.encoding == 'rgb8' and (image.width, image.height) == (640, 480)
+                assert image.header.frame_id == info.header.frame_id == (
+                    '%s_camera_optical' % side)
+                np.testing.assert_allclose(intrinsics_from_camera_info(info),
+                                           world.intrinsics(side))
+                errors, _ = centroid_errors(array_from_image(image), world, q, side)
+                print('%s centroid errors (px): max %.3f' % (side, np.abs(errors).max()))
+                assert np.abs(errors).max() < 0.5
+                checked += 1
+        assert checked == 6
+        world.close()
+
+
+def test_executes_goals_and_refuses_bad_ones(ros_env, tmp_path):
+    graph = Graph(topics=())
+    overrides = dict(real_time_factor=0.0, width=160, height=120, left_focal_length=125.0,
+                     right_focal_length=125.0, start_configuration=START)
+    try:
+        with running_bridge(ros_env, tmp_path, **overrides):
+            assert graph.spin_until(lambda: graph.joints and graph.poses
+                                    and graph.goal_pub.get_subscription_count() > 0)
+            start = forward_kinematics(START)
+            counter = iter(range(100))
+
+            def send(E=None, frame='base_link', edit=None):
+                stamp = stamp_from_nanoseconds(
+                    (GOAL_SECONDS + next(counter)) * 1_000_000_000 + 123)
+                message = pose_stamped_from_transform(start if E is None else E, stamp, frame)
+                if edit:
+                    edit(message.pose)
+                graph.goal_pub.publish(message)
+                return '%d.%09d' % (stamp.sec, stamp.nanosec)
+
+            def expect(goal_stamp, states):
+                assert graph.spin_until(lambda: graph.status_of(goal_stamp, states)), (
+                    [(s.message, [(v.key, v.value) for v in s.values])
+                     for s in graph.statuses])
+                return graph.status_of(goal_stamp, states)
+
+            def latest_q():
+                return positions_from_joint_state(graph.joints[max(graph.joints)],
+                                                  WAM_DH.names)
+
+            bad = {'NaN': lambda p: setattr(p.position, 'x', float('nan')),
+                   'not unit': lambda p: setattr(p.orientation, 'w', 3.0)}
+            for reason, edit in bad.items():
+                status, values = expect(send(edit=edit), {'rejected'})
+                assert reason in values['reason'] and status.level == DiagnosticStatus.ERROR
+            _, values = expect(send(frame='world'), {'rejected'})
+            assert "'world'" in values['reason']
+            far = start.copy()
+            far[0, 3] += 1.5
+            _, values = expect(send(far), {'unreachable'})
+            assert 'out of reach' in values['reason']
+            graph.wait_sim_time(0.5)
+            np.testing.assert_array_equal(latest_q(), START)  # the arm held still
+
+            goal = start @ random_transform(np.random.default_rng(8), 0.2, 0.05)
+            moving_since = graph.now()
+            goal_stamp = send(goal)
+            _, values = expect(goal_stamp, {'reached'})
+            assert float(values['duration']) > 0.0
+            graph.wait_sim_time(0.1)
+            reached = transform_from_pose_stamped(graph.poses[max(graph.poses)], 'base_link')
+            position_error = np.linalg.norm(reached[:3, 3] - goal[:3, 3])
+            angle_error = np.degrees(rotation_angle(reached[:3, :3].T @ goal[:3, :3]))
+            print('goal error: %.2e m, %.2e deg' % (position_error, angle_error))
+            assert position_error < 1e-3 and angle_error < 0.1
+            np.testing.assert_allclose(forward_kinematics(latest_q()), reached, atol=1e-9)
+            # The motion was continuous over simulated time: no jump between frames.
+            path = np.array([positions_from_joint_state(graph.joints[s], WAM_DH.names)
+                             for s in sorted(graph.joints) if s >= moving_since])
+            assert len(path) > 5
+            assert np.abs(np.diff(path, axis=0)).max() <= 1.0 / 30.0 + 1e-9
+    finally:
+        graph.close()
+
+
+def test_grasp_change_moves_targets_as_predicted(ros_env, tmp_path, graph):
+    overrides = dict(real_time_factor=0.0, start_configuration=START, noise_std=0.0)
+    grasp = dict(grasp_pan=0.05, grasp_tilt=-0.04, grasp_offset=[0.01, 0.0, 0.005])
+    with running_bridge(ros_env, tmp_path, **overrides):
+        assert graph.spin_until(lambda: len(graph.stereo_stamps()) >= 1)
+        before = graph.stereo_stamps()[-1]
+        refused = graph.set_parameters(grasp_pan=1.0)
+        assert not refused[0].successful
+        refused = graph.set_parameters(grasp_offset=[0.2, 0.0, 0.0])
+        assert not refused[0].successful and '0.1 m' in refused[0].reason
+        refused = graph.set_parameters(camera_rate=10.0)
+        assert not refused[0].successful and 'read-only' in refused[0].reason
+        results = graph.set_parameters(right_focal_length=540.0, **grasp)
+        assert all(r.successful for r in results), [r.reason for r in results]
+        changed_at = graph.now()
+        assert graph.spin_until(lambda: len(graph.stereo_stamps(changed_at)) >= 2)
+        stamp = graph.stereo_stamps(changed_at)[-1]
+        world = world_from_params(params_of(right_focal_length=540.0, **overrides, **grasp))
+        q = positions_from_joint_state(graph.joints[stamp], WAM_DH.names)
+        np.testing.assert_allclose(q, START, atol=1e-12)
+        assert intrinsics_from_camera_info(graph.infos['right'][stamp])[0, 0] == 540.0
+        for side in SIDES:
+            errors, truth = centroid_errors(array_from_image(graph.images[side][stamp]),
+                                            world, q, side)
+            old, _ = blob_centroids(array_from_image(graph.images[side][before]),
+                                    [t['rgb'] for t in world._scene['targets']])
+            print('%s after the grasp change: moved %.1f px, error %.3f px'
+                  % (side, np.linalg.norm(truth - old, axis=1).min(), np.abs(errors).max()))
+            assert np.linalg.norm(truth - old, axis=1).min() > 5.0
+            assert np.abs(errors).max() < 0.5
+        world.close()
+
+
+@pytest.mark.parametrize('params, message', [
+    (dict(start_configuration=(3.0,) + tuple(WAM_READY[1:])), 'joint limits'),
+    (dict(camera_rate=500.0), 'camera_rate'),
+])
+def test_refuses_to_start_with_bad_parameters(ros_env, tmp_path, params, message):
+    result = subprocess.run([node_executable('bridge')] + ros_arguments(params), env=ros_env,
+                            capture_output=True, text=True, timeout=TIMEOUT)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert message in result.stderr
