@@ -136,9 +136,11 @@ class Graph:
         assert self.spin_until(lambda: self.now() >= target), 'simulated time stalled'
 
     def stereo_stamps(self, after=-1):
-        """Return sorted stamps after ``after`` with both images, joint states and ee_pose."""
-        stamps = set(self.images['left']) & set(self.images['right']) & set(self.joints)
-        return sorted(s for s in stamps & set(self.poses) if s > after)
+        """Return sorted stamps after ``after`` with images, infos, joint states and ee_pose."""
+        stamps = set(self.joints) & set(self.poses)
+        for store in list(self.images.values()) + list(self.infos.values()):
+            stamps &= set(store)
+        return sorted(s for s in stamps if s > after)
 
     def status_of(self, goal_stamp, states):
         """Return the latest status for ``goal_stamp`` whose state is in ``states``, or None."""
