@@ -981,23 +981,34 @@ class WamWorld:
     def _cast_table(self, side):
         """Ray-cast the table top: its shaded grey (H, W) uint8 and where rays hit it (H, W).
 
-        Nearest-texel sampling, as TinyRenderer does; float32 for speed.
+        The plane maps to the image by a homography: a pixel's texel column and
+        row are ratios of two functions linear in its ray ``(x, y, 1)``. Nearest
+        texel, as TinyRenderer samples; float32 for speed.
         """
-        E = self.base_from_camera(side).astype(np.float32)
+        E = self.base_from_camera(side)
         R, o = E[:3, :3], E[:3, 3]
         x, y = self._rays[side]
-        # Ray direction in B of pixel (u, v): R @ (x_u, y_v, 1), one row of R at a time.
-        dz = R[2, 0] * x[None, :] + (R[2, 1] * y[:, None] + R[2, 2])
-        with np.errstate(divide='ignore', invalid='ignore'):
-            t = (np.float32(self._table_height) - o[2]) / dz
-        x0, y0, sx, sy = self._table_box.astype(np.float32)
-        u = ((R[0, 0] * x[None, :] + (R[0, 1] * y[:, None] + R[0, 2])) * t + (o[0] - x0)) / sx
-        v = ((R[1, 0] * x[None, :] + (R[1, 1] * y[:, None] + R[1, 2])) * t + (o[1] - y0)) / sy
-        hit = (t > 0.0) & (u >= 0.0) & (u < 1.0) & (v >= 0.0) & (v < 1.0)
+        x0, y0, sx, sy = self._table_box
         size = self._shaded_texture.shape[0]
-        column = np.clip((u * size).astype(np.int32), 0, size - 1)
-        row = np.clip(((1.0 - v) * size).astype(np.int32), 0, size - 1)
-        return self._shaded_texture[row, column], hit
+        height = self._table_height - o[2]
+        # Along the ray d = R (x, y, 1): table point X = o + (height / d_z) d, so
+        # column * d_z = size / sx ((o_x - x0) d_z + height d_x), likewise the row
+        # (counted from the texture's top, v = 1).
+        column_row = ((size / sx) * ((o[0] - x0) * R[2] + height * R[0]),
+                      (size / sy) * ((sy - o[1] + y0) * R[2] - height * R[1]))
+
+        def linear(c):
+            c = c.astype(np.float32)
+            return (c[0] * x)[None, :] + (c[1] * y + c[2])[:, None]
+
+        dz = linear(R[2])
+        with np.errstate(divide='ignore', invalid='ignore'):
+            column, row = (linear(c) / dz for c in column_row)
+        hit = ((dz * np.float32(height) > 0.0) & (column >= 0.0) & (column < size)
+               & (row >= 0.0) & (row < size))
+        index = np.clip(row.astype(np.int32), 0, size - 1) * size
+        index += np.clip(column.astype(np.int32), 0, size - 1)
+        return np.take(self._shaded_texture.ravel(), index), hit
 
     def render_stereo(self):
         """Return the left and right images (each (H, W, 3) uint8) of the same instant."""
