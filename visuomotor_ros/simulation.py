@@ -972,7 +972,7 @@ class WamWorld:
             rgb = np.array(rgb)
             grey, hit = self._cast_table(side)
             hit &= np.asarray(depth).reshape(hit.shape) >= CLEAR_DEPTH
-            rgb[hit] = grey[hit][:, None]
+            np.copyto(rgb, grey[..., None], where=hit[..., None])
         if self._noise_std > 0.0:
             noisy = rgb + self._noise_rng.normal(0.0, self._noise_std, rgb.shape)
             return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
