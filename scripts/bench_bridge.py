@@ -19,17 +19,21 @@ import shutil
 import signal
 import subprocess
 import sys
+from itertools import cycle
 import time
 
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
 import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
-from rclpy.qos import QoSProfile
+from rclpy.qos import DurabilityPolicy, QoSProfile
 from rosgraph_msgs.msg import Clock
 
 from visuomotor_ros.conversions import (camera_info_from_intrinsics, image_from_array,
                                         joint_state_from_positions, pose_stamped_from_transform,
                                         stamp_from_nanoseconds)
+from visuomotor_ros.core.kinematics import forward_kinematics, WAM_READY
 from visuomotor_ros.simulation import CameraSpec, SIDES, WamWorld, WorldConfig
 
 RESOLUTIONS = ((640, 480, 500.0), (320, 240, 250.0))
@@ -41,7 +45,8 @@ def bench_in_process(width, height, focal_length, seconds):
     cores = sorted(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {cores[0]})
     try:
-        return frames_per_second(WorldConfig(camera=camera), seconds)
+        config = WorldConfig(camera=camera, velocity_limits=(VELOCITY_LIMIT,) * 7)
+        return frames_per_second(config, seconds)
     finally:
         os.sched_setaffinity(0, set(cores))
 
@@ -50,11 +55,12 @@ def frames_per_second(config, seconds):
     """Step and render ``config``'s world for ``seconds``; return stereo frames per second."""
     width, height = config.camera.width, config.camera.height
     with WamWorld(config) as world:
-        shift = np.eye(4)
-        shift[2, 3] = 0.05
-        world.move_to(world.hand_pose() @ shift)  # render a moving arm
+        # Keep the arm moving back and forth: no frame can reuse the previous render.
+        goals = cycle(back_and_forth(world.hand_pose()))
         frames, start = 0, time.perf_counter()
         while time.perf_counter() - start < seconds:
+            if not world.moving:
+                world.move_to(next(goals))
             world.step(1.0 / 30.0)
             stamp = stamp_from_nanoseconds(world.time_ns)
             joint_state_from_positions(world.joint_names, world.joint_positions,
@@ -65,6 +71,18 @@ def frames_per_second(config, seconds):
                 camera_info_from_intrinsics(world.intrinsics(side), width, height, stamp, side)
             frames += 1
         return frames / (time.perf_counter() - start)
+
+
+#: Slow joints: each motion lasts many frames, so the one or two frames at rest
+#: between a 'reached' and the next goal (which reuse the last render) hardly count.
+VELOCITY_LIMIT = 0.2
+
+
+def back_and_forth(home):
+    """Return two hand poses 5 cm apart along the tool axis, starting from ``home``."""
+    shift = np.eye(4)
+    shift[2, 3] = 0.05
+    return home @ shift, home
 
 
 def bridge_executable():
@@ -87,7 +105,8 @@ def bench_process(width, height, focal_length, seconds):
         [bridge_executable(), '--ros-args', '-p', 'real_time_factor:=0.0',
          '-p', 'width:=%d' % width, '-p', 'height:=%d' % height,
          '-p', 'left_focal_length:=%r' % focal_length,
-         '-p', 'right_focal_length:=%r' % focal_length],
+         '-p', 'right_focal_length:=%r' % focal_length,
+         '-p', 'velocity_limit:=%r' % VELOCITY_LIMIT],
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     if len(cores) > 1:
         os.sched_setaffinity(process.pid, {cores[0]})
@@ -98,17 +117,38 @@ def bench_process(width, height, focal_length, seconds):
     stamps = []
     node.create_subscription(Clock, '/clock', lambda m: stamps.append(time.monotonic()),
                              QoSProfile(depth=100))
+    # Keep the arm moving (a resting arm's frames reuse the last render): send the
+    # other goal whenever one is reached.
+    goal_pub = node.create_publisher(PoseStamped, 'goal_pose', 10)
+    goals = cycle(back_and_forth(forward_kinematics(WAM_READY)))
+
+    reached = []
+
+    def send_goal():
+        goal_pub.publish(pose_stamped_from_transform(next(goals), frame_id='base_link'))
+
+    def on_status(status):
+        if status.message == 'reached':
+            reached.append(status)
+            send_goal()
+
+    node.create_subscription(DiagnosticStatus, 'motion_status', on_status, QoSProfile(
+        depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL))
     executor = SingleThreadedExecutor(context=context)
     executor.add_node(node)
     try:
         deadline = time.monotonic() + 60.0
-        while len(stamps) < 10 and time.monotonic() < deadline:
+        while (len(stamps) < 10 or goal_pub.get_subscription_count() == 0) \
+                and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.1)
+        send_goal()
         start_count, start = len(stamps), time.monotonic()
         while time.monotonic() - start < seconds:
             executor.spin_once(timeout_sec=0.1)
-        if len(stamps) <= start_count:
-            raise SystemExit('no /clock from the bridge')
+        if len(stamps) <= start_count or len(reached) < 2:
+            raise SystemExit('the bridge did not run or move (%d frames, %d goals reached)'
+                             % (len(stamps) - start_count, len(reached)))
+        print('  (%d goals reached during the measurement)' % len(reached))
         return (len(stamps) - start_count) / (stamps[-1] - stamps[start_count - 1])
     finally:
         process.send_signal(signal.SIGINT)

@@ -567,6 +567,7 @@ class WamWorld:
         self._grasp = Grasp()
         self._noise_rng = np.random.default_rng(self.config.seed)
         self._noise_std = self.config.camera.noise_std
+        self._render_cache = {}
         camera = self.config.camera
         self._K = {side: camera.intrinsics() for side in SIDES}
         self._projection = {side: self._projection_for(side) for side in SIDES}
@@ -958,9 +959,26 @@ class WamWorld:
         self._dirty = False
 
     def render(self, side):
-        """Render camera ``side``: an RGB image (H, W, 3) uint8 (row 0 at the top)."""
+        """Render camera ``side``: an RGB image (H, W, 3) uint8 (row 0 at the top).
+
+        While nothing moves (arm at rest, same grasp and focal length) the
+        noise-free render is reused; the pixel noise is drawn afresh every call.
+        """
         check_side(side)
         self._sync()
+        key = (self._q.tobytes(), self._grasp, self._K[side].tobytes())
+        cached = self._render_cache.get(side)
+        if cached is None or cached[0] != key:
+            cached = (key, self._render_clean(side))
+            self._render_cache[side] = cached
+        rgb = cached[1]
+        if self._noise_std > 0.0:
+            noisy = rgb + self._noise_rng.normal(0.0, self._noise_std, rgb.shape)
+            return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+        return rgb.copy()
+
+    def _render_clean(self, side):
+        """Render camera ``side`` without noise, (H, W, 3) uint8."""
         camera = self.config.camera
         view = opengl_view(self.base_from_camera(side)).T.ravel().tolist()
         _, _, rgba, depth, _ = self._client.getCameraImage(
@@ -973,9 +991,6 @@ class WamWorld:
             grey, hit = self._cast_table(side)
             hit &= np.asarray(depth).reshape(hit.shape) >= CLEAR_DEPTH
             np.copyto(rgb, grey[..., None], where=hit[..., None])
-        if self._noise_std > 0.0:
-            noisy = rgb + self._noise_rng.normal(0.0, self._noise_std, rgb.shape)
-            return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
         return np.ascontiguousarray(rgb)
 
     def _cast_table(self, side):
