@@ -6,7 +6,7 @@ from another run cannot pass. Waits have timeouts; nothing asserts wall-clock ti
 """
 
 import contextlib
-from dataclasses import replace
+from dataclasses import fields, replace
 import os
 import signal
 import subprocess
@@ -32,7 +32,8 @@ from visuomotor_ros.conversions import (array_from_image, intrinsics_from_camera
                                         transform_from_pose_stamped)
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
-from visuomotor_ros.nodes.bridge import BridgeParams, world_from_params
+from visuomotor_ros.nodes.bridge import (BridgeParams, descriptor, format_stamp,
+                                         RateLimitedWarnings, status_message, world_from_params)
 from visuomotor_ros.simulation import project_points, SIDES
 
 #: A per-run offset of J1 (rad): the run's unique payload, small enough to keep targets in view.
@@ -96,7 +97,7 @@ class Graph:
         reliable = QoSProfile(depth=20)
         for side in topics:
             self.node.create_subscription(Image, 'stereo/%s/image_raw' % side,
-                                          self._keep(self.images[side]), reliable)
+                                          self._keep(self.images[side], 60), reliable)
             self.node.create_subscription(CameraInfo, 'stereo/%s/camera_info' % side,
                                           self._keep(self.infos[side]), reliable)
         self.node.create_subscription(JointState, 'joint_states', self._keep(self.joints),
@@ -194,7 +195,8 @@ def centroid_errors(image, world, q, side):
 
 
 def test_streams_stereo_images_on_sim_time_with_true_centroids(ros_env, tmp_path, graph):
-    overrides = dict(camera_rate=20.0, real_time_factor=0.0, seed=3, start_configuration=START)
+    # Paced at half real time: light enough that the test keeps up with every message.
+    overrides = dict(camera_rate=20.0, real_time_factor=0.5, seed=3, start_configuration=START)
     period = 50_000_000
     with running_bridge(ros_env, tmp_path, **overrides):
         assert graph.spin_until(lambda: len(graph.stereo_stamps()) >= 12)
@@ -205,7 +207,7 @@ def test_streams_stereo_images_on_sim_time_with_true_centroids(ros_env, tmp_path
         assert all(s % period == 0 for s in stamps + joint_stamps + graph.clock)
         assert np.mean(np.diff(joint_stamps) == period) > 0.9
         assert np.mean(np.diff(sorted(set(graph.clock))) == period) > 0.9
-        assert np.mean(np.diff(stamps) == period) > 0.5
+        assert np.mean(np.diff(stamps) == period) > 0.8
         world = world_from_params(params_of(**overrides))
         checked = 0
         for stamp in stamps[-3:]:
@@ -300,6 +302,7 @@ def test_grasp_change_moves_targets_as_predicted(ros_env, tmp_path, graph):
     with running_bridge(ros_env, tmp_path, **overrides):
         assert graph.spin_until(lambda: len(graph.stereo_stamps()) >= 1)
         before = graph.stereo_stamps()[-1]
+        old_images = {side: array_from_image(graph.images[side][before]) for side in SIDES}
         refused = graph.set_parameters(grasp_pan=1.0)
         assert not refused[0].successful
         refused = graph.set_parameters(grasp_offset=[0.2, 0.0, 0.0])
@@ -308,9 +311,14 @@ def test_grasp_change_moves_targets_as_predicted(ros_env, tmp_path, graph):
         assert not refused[0].successful and 'read-only' in refused[0].reason
         results = graph.set_parameters(right_focal_length=540.0, **grasp)
         assert all(r.successful for r in results), [r.reason for r in results]
-        changed_at = graph.now()
-        assert graph.spin_until(lambda: len(graph.stereo_stamps(changed_at)) >= 2)
-        stamp = graph.stereo_stamps(changed_at)[-1]
+        # Messages in flight predate the change: the first frame with the new focal
+        # length is the first with the new grasp (both applied in one callback).
+
+        def changed_stamps():
+            return [s for s in graph.stereo_stamps(before)
+                    if graph.infos['right'][s].k[0] == 540.0]
+        assert graph.spin_until(lambda: len(changed_stamps()) >= 1)
+        stamp = changed_stamps()[0]
         world = world_from_params(params_of(right_focal_length=540.0, **overrides, **grasp))
         q = positions_from_joint_state(graph.joints[stamp], WAM_DH.names)
         np.testing.assert_allclose(q, START, atol=1e-12)
@@ -318,8 +326,7 @@ def test_grasp_change_moves_targets_as_predicted(ros_env, tmp_path, graph):
         for side in SIDES:
             errors, truth = centroid_errors(array_from_image(graph.images[side][stamp]),
                                             world, q, side)
-            old, _ = blob_centroids(array_from_image(graph.images[side][before]),
-                                    [t['rgb'] for t in world._scene['targets']])
+            old, _ = blob_centroids(old_images[side], [t['rgb'] for t in world._scene['targets']])
             print('%s after the grasp change: moved %.1f px, error %.3f px'
                   % (side, np.linalg.norm(truth - old, axis=1).min(), np.abs(errors).max()))
             assert np.linalg.norm(truth - old, axis=1).min() > 5.0
@@ -336,3 +343,52 @@ def test_refuses_to_start_with_bad_parameters(ros_env, tmp_path, params, message
                             capture_output=True, text=True, timeout=TIMEOUT)
     assert result.returncode == 2, result.stdout + result.stderr
     assert message in result.stderr
+
+
+# -- in-process unit tests of the node's helpers -----------------------------------------------
+
+class FakeLogger:
+    def __init__(self):
+        self.lines = []
+
+    def warning(self, text):
+        self.lines.append(text)
+
+
+def test_warnings_are_rate_limited_per_kind():
+    logger = FakeLogger()
+    warnings = RateLimitedWarnings(logger, period=1.0)
+    assert warnings.warn('goal 1.5 rejected: NaN', now=0.0)
+    assert not warnings.warn('goal 2.5 rejected: NaN', now=0.5)
+    assert warnings.warn("goal 3.5 rejected: frame 'world'", now=0.6)
+    assert warnings.warn('goal 4.5 rejected: NaN', now=1.2)
+    assert logger.lines[-1] == 'goal 4.5 rejected: NaN (1 similar suppressed)'
+    assert len(logger.lines) == 3
+
+
+def test_status_message_layout():
+    status = status_message('unreachable', '12.000000034', 'out of reach', duration=0.5)
+    values = {kv.key: kv.value for kv in status.values}
+    assert status.level == DiagnosticStatus.ERROR and status.message == 'unreachable'
+    assert status.name == 'wam_sim/motion' and status.hardware_id == 'wam_sim'
+    assert values == {'state': 'unreachable', 'goal_stamp': '12.000000034',
+                      'reason': 'out of reach', 'position_error': 'nan',
+                      'angle_error': 'nan', 'duration': '0.500000'}
+    assert status_message('reached', '1.000000000', position_error=1e-9).level == (
+        DiagnosticStatus.OK)
+    assert format_stamp(stamp_from_nanoseconds(12_000_000_034)) == '12.000000034'
+
+
+def test_every_parameter_has_a_descriptor_with_its_range():
+    for item in fields(BridgeParams):
+        d = descriptor(item)
+        assert d.description and d.read_only == (not item.metadata['live'])
+        low, high = item.metadata['range']
+        if isinstance(item.default, float) and low is not None:
+            assert d.floating_point_range[0].from_value <= item.default <= (
+                d.floating_point_range[0].to_value)
+        elif isinstance(item.default, int) and low is not None:
+            assert d.integer_range[0].from_value <= item.default <= d.integer_range[0].to_value
+    world = world_from_params(BridgeParams())
+    np.testing.assert_array_equal(world.joint_positions, WAM_READY)
+    world.close()

@@ -14,7 +14,9 @@ Every parameter, topic and frame is documented in the README section
 """
 
 from dataclasses import dataclass, field, fields, replace
+import re
 import sys
+import time
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
@@ -176,6 +178,31 @@ def status_message(state, goal_stamp, reason='', position_error=float('nan'),
                             values=[KeyValue(key=k, value=v) for k, v in values.items()])
 
 
+class RateLimitedWarnings:
+    """Log each kind of warning at most once per ``period`` seconds, counting the rest.
+
+    The kind is the message with its numbers removed, so a stream of NaN goals
+    is one line per period while a wrong frame still gets its own line.
+    """
+
+    def __init__(self, logger, period=1.0):
+        self.logger, self.period = logger, period
+        self._last, self._suppressed = {}, {}
+
+    def warn(self, text, now=None):
+        """Log ``text`` unless its kind was logged less than ``period`` ago; return if logged."""
+        now = time.monotonic() if now is None else now
+        kind = re.sub(r'[-+.\d]+', '#', text)
+        if now - self._last.get(kind, -np.inf) < self.period:
+            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+            return False
+        suppressed = self._suppressed.pop(kind, 0)
+        self._last[kind] = now
+        self.logger.warning(text + (' (%d similar suppressed)' % suppressed if suppressed
+                                    else ''))
+        return True
+
+
 class BridgeNode(Node):
     """Publishes the simulated WAM's clock, images and joint states; executes goals."""
 
@@ -185,9 +212,10 @@ class BridgeNode(Node):
         self.world = world_from_params(self.params)
         self.period = 1.0 / self.params.camera_rate
         self._last_status = None
+        self.warnings = RateLimitedWarnings(self.get_logger())
         p = self.params
         reliable = QoSProfile(depth=10)
-        self.clock_pub = self.create_publisher(ClockMessage, '/clock', QoSProfile(depth=1))
+        self.clock_pub = self.create_publisher(ClockMessage, '/clock', reliable)
         self.image_pubs = {
             'left': self.create_publisher(Image, p.left_image_topic, QoSProfile(depth=2)),
             'right': self.create_publisher(Image, p.right_image_topic, QoSProfile(depth=2))}
@@ -230,14 +258,13 @@ class BridgeNode(Node):
         try:
             goal = transform_from_pose_stamped(message, frame_id=self.params.base_frame)
         except ValueError as error:
-            self.get_logger().warning('goal %s rejected, the arm holds still: %s'
-                                      % (goal_stamp, error), throttle_duration_sec=1.0)
+            self.warnings.warn('goal %s rejected, the arm holds still: %s' % (goal_stamp, error))
             self._publish_status(status_message('rejected', goal_stamp, str(error)))
             return
         status = self.world.move_to(goal, goal_id=goal_stamp)
         if status.state == 'unreachable':
-            self.get_logger().warning('goal %s unreachable, the arm stays put: %s'
-                                      % (goal_stamp, status.reason), throttle_duration_sec=1.0)
+            self.warnings.warn('goal %s unreachable, the arm stays put: %s'
+                               % (goal_stamp, status.reason))
         self._publish_world_status()
 
     def _validate_parameters(self, parameters):
