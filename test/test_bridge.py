@@ -32,7 +32,7 @@ from visuomotor_ros.conversions import (array_from_image, intrinsics_from_camera
                                         transform_from_pose_stamped)
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
-from visuomotor_ros.nodes.bridge import (BridgeParams, descriptor, format_stamp,
+from visuomotor_ros.nodes.bridge import (BridgeNode, BridgeParams, descriptor, format_stamp,
                                          RateLimitedWarnings, status_message, world_from_params)
 from visuomotor_ros.simulation import project_points, SIDES
 
@@ -392,3 +392,50 @@ def test_every_parameter_has_a_descriptor_with_its_range():
     world = world_from_params(BridgeParams())
     np.testing.assert_array_equal(world.joint_positions, WAM_READY)
     world.close()
+
+
+def test_node_in_process_ticks_validates_goals_and_parameters():
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    overrides = [Parameter('width', value=64), Parameter('height', value=48),
+                 Parameter('left_focal_length', value=50.0),
+                 Parameter('right_focal_length', value=50.0)]
+    node = BridgeNode(context=context, parameter_overrides=overrides)
+    listener = rclpy.create_node('listener', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    try:
+        node.timer.cancel()  # ticks are driven by hand below
+        statuses = []
+        listener.create_subscription(
+            DiagnosticStatus, 'motion_status', statuses.append,
+            QoSProfile(depth=10, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        executor.add_node(node)
+        executor.add_node(listener)
+        for _ in range(3):
+            node._on_tick()
+        assert node.world.time_ns == 3 * 33_333_333
+        message = pose_stamped_from_transform(node.world.hand_pose(),
+                                              stamp_from_nanoseconds(7), 'base_link')
+        message.pose.orientation.w = float('nan')
+        node._on_goal(message)
+        deadline = time.monotonic() + TIMEOUT
+        while not any(s.message == 'rejected' for s in statuses) and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        rejected = [s for s in statuses if s.message == 'rejected'][0]
+        assert {kv.key: kv.value for kv in rejected.values}['goal_stamp'] == '0.000000007'
+        node._on_tick()
+        np.testing.assert_array_equal(node.world.joint_positions, WAM_READY)
+        refused = node.set_parameters([Parameter('grasp_offset', value=[0.3, 0.0, 0.0]),
+                                       Parameter('camera_rate', value=10.0),
+                                       Parameter('noise_std', value=-1.0)])
+        assert not any(r.successful for r in refused)
+        accepted = node.set_parameters([Parameter('grasp_pan', value=0.05),
+                                        Parameter('real_time_factor', value=2.0)])
+        assert all(r.successful for r in accepted)
+        assert node.world.grasp.pan == 0.05 and node.params.grasp_pan == 0.05
+        assert node.timer.timer_period_ns == pytest.approx(1e9 / 60.0, abs=1)
+    finally:
+        executor.shutdown()
+        listener.destroy_node()
+        node.destroy_node()
+        rclpy.shutdown(context=context)

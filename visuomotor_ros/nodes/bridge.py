@@ -25,7 +25,7 @@ from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescr
                                 SetParametersResult)
 import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import InvalidParameterValueException
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -85,7 +85,8 @@ class BridgeParams:
     grasp_offset: tuple = spec((0.0, 0.0, 0.0), 'grasp change: shift of the rig (m, rig '
                                'frame: x right, y down, z forward), norm <= 0.1', live=True)
     base_frame: str = spec('base_link', 'frame of the base (mounting plane); goals must use it')
-    hand_frame: str = spec('hand', 'frame of the hand (flange, DH frame 7)')
+    hand_frame: str = spec('hand', 'name of the hand frame (flange, DH frame 7) that ee_pose and '
+                           'goal_pose place; no tf is published')
     left_frame: str = spec('left_camera_optical', 'optical frame of the left camera')
     right_frame: str = spec('right_camera_optical', 'optical frame of the right camera')
     left_image_topic: str = spec('stereo/left/image_raw', 'left image topic (rgb8)')
@@ -121,8 +122,8 @@ def declare_params(node):
 
     Raises
     ------
-    rclpy.exceptions.InvalidParameterValueException
-        If an override is outside its range.
+    rclpy.exceptions.ParameterException
+        If an override is outside its range or of the wrong type.
     ValueError
         If a structural value is invalid (e.g. a start configuration outside the limits).
     """
@@ -346,7 +347,7 @@ def main(args=None):
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
-    except (InvalidParameterValueException, ValueError) as error:
+    except (ParameterException, ValueError) as error:
         # A refused parameter at start-up: say why and exit non-zero, no traceback.
         sys.stderr.write('bridge: refused to start: %s\n' % error)
         code = 2
