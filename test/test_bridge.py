@@ -288,10 +288,13 @@ def test_executes_goals_and_refuses_bad_ones(ros_env, tmp_path):
             assert position_error < 1e-3 and angle_error < 0.1
             np.testing.assert_allclose(forward_kinematics(latest_q()), reached, atol=1e-9)
             # The motion was continuous over simulated time: no jump between frames.
+            # (Per simulated second: the test may miss a message, the bridge skips none.)
+            stamps = np.array([s for s in sorted(graph.joints) if s >= moving_since])
             path = np.array([positions_from_joint_state(graph.joints[s], WAM_DH.names)
-                             for s in sorted(graph.joints) if s >= moving_since])
+                             for s in stamps])
             assert len(path) > 5
-            assert np.abs(np.diff(path, axis=0)).max() <= 1.0 / 30.0 + 1e-9
+            speeds = np.abs(np.diff(path, axis=0)) / (np.diff(stamps)[:, None] * 1e-9)
+            assert speeds.max() <= 1.0 + 1e-6  # velocity_limit
     finally:
         graph.close()
 
