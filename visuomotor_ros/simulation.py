@@ -29,7 +29,7 @@ Ground truth for tests and experiments (never for the learner): per camera K,
 the targets' positions in B and the hand pose ``^B E_S``.
 """
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 import os
 import tempfile
 
@@ -111,18 +111,6 @@ def intrinsics_matrix(focal_length, width, height, principal_point=None):
     return np.array([[f[0], 0.0, principal_point[0]],
                      [0.0, f[1], principal_point[1]],
                      [0.0, 0.0, 1.0]])
-
-
-def check_intrinsics(K, width, height):
-    """Return K (3, 3) as float64 after checking it is a pinhole matrix without skew."""
-    K = check_finite('K', K, (3, 3))
-    if K[0, 0] <= 0.0 or K[1, 1] <= 0.0 or abs(K[0, 1]) > 0.0 or np.any(K[2] != (0, 0, 1)) \
-            or K[1, 0] != 0.0:
-        raise ValueError('K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0')
-    if not (0.0 <= K[0, 2] <= width - 1 and 0.0 <= K[1, 2] <= height - 1):
-        raise ValueError('the principal point (%g, %g) lies outside the %dx%d image'
-                         % (K[0, 2], K[1, 2], width, height))
-    return K
 
 
 def opengl_projection(K, width, height, near, far):
@@ -427,9 +415,8 @@ def solve_ik(goal, q_start, dh=WAM_DH, seed=0, restarts=24, iterations=120, acce
     goal = check_transform(goal, 'goal pose')
     lower, upper = np.asarray(dh.lower), np.asarray(dh.upper)
     rng = np.random.default_rng(seed)
-    starts = [np.clip(np.asarray(q_start, dtype=float), lower, upper),
-              np.clip(np.asarray(WAM_READY[:dh.dof] if dh.dof == 7 else q_start, dtype=float),
-                      lower, upper)]
+    ready = WAM_READY if dh.dof == len(WAM_READY) else q_start
+    starts = [np.clip(np.asarray(q, dtype=float), lower, upper) for q in (q_start, ready)]
     starts += list(rng.uniform(lower, upper, size=(restarts, dh.dof)))
     best, rejection = None, ''
     for q0 in starts:
@@ -1028,8 +1015,3 @@ class WamWorld:
     def render_stereo(self):
         """Return the left and right images (each (H, W, 3) uint8) of the same instant."""
         return self.render('left'), self.render('right')
-
-
-def default_world(**changes):
-    """Return a world of the default config with some fields replaced by ``changes``."""
-    return WamWorld(replace(WorldConfig(), **changes))
