@@ -1,5 +1,6 @@
 """In-process tests of the pybullet world: URDF vs DH, projection, motion, runtime changes."""
 
+from dataclasses import replace
 import importlib.util
 import os
 
@@ -214,12 +215,34 @@ def test_centroids_match_over_poses_focal_lengths_and_resolutions():
     assert len(errors) > 30 and np.abs(errors).max() < 0.5
 
 
-def test_raycast_table_matches_tinyrenderer():
-    with WamWorld(WorldConfig(table_renderer='tinyrenderer')) as reference, WamWorld() as fast:
+@pytest.mark.parametrize('q', [WAM_READY,
+                               # Poses whose cameras face the arm's links' bounding boxes.
+                               (0.284, 0.228, -0.992, 2.433, 0.863, 0.961, -0.561),
+                               (0.161, 0.838, -0.791, 2.428, -1.722, -1.174, -0.461)])
+def test_raycast_table_and_object_window_match_tinyrenderer(q):
+    camera = CameraSpec(width=320, height=240, focal_length=250.0)
+    config = WorldConfig(start=tuple(q), camera=camera)
+    with WamWorld(replace(config, table_renderer='tinyrenderer')) as reference, \
+            WamWorld(config) as fast:
         for side in SIDES:
             difference = np.abs(reference.render(side).astype(int) - fast.render(side))
-            assert difference.mean() < 1.5
+            assert difference.mean() < 1.0
             assert np.mean(difference > 30) < 1e-3
+
+
+def test_render_is_reused_only_while_nothing_moves():
+    camera = CameraSpec(width=160, height=120, focal_length=125.0)
+    with WamWorld(WorldConfig(camera=camera)) as w:
+        before = w.render('left')
+        w.render('left')[...] = 0  # a copy: the cache is untouched
+        np.testing.assert_array_equal(w.render('left'), before)
+        w.set_grasp(pan=0.05)
+        assert np.any(w.render('left') != before)
+        w.set_grasp()
+        np.testing.assert_array_equal(w.render('left'), before)
+        w.move_to(w.hand_pose() @ transform_from(np.eye(3), (0.0, 0.02, 0.0)))
+        w.step(0.2)
+        assert np.any(w.render('left') != before)
 
 
 def test_noise_is_seeded_and_of_the_requested_size():

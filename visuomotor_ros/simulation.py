@@ -53,6 +53,13 @@ IK_POSITION_TOLERANCE = 1e-6
 IK_ANGLE_TOLERANCE = 1e-6
 #: TinyRenderer's depth buffer holds (just below) 1 where nothing was drawn.
 CLEAR_DEPTH = 0.9999995
+#: TinyRenderer's clear colour: what a ray missing the table shows.
+BACKGROUND = (255, 255, 255)
+#: Index arrays picking the 8 corners (8, 3) out of an axis-aligned box [min, max] (2, 3).
+_BOX_CORNERS = np.array([[i >> 2 & 1, i >> 1 & 1, i & 1] for i in range(8)])
+_AXES = np.arange(3)
+#: The 12 edges of a box, as pairs of indices into its 8 corners.
+_BOX_EDGES = np.array([(i, i | bit) for i in range(8) for bit in (1, 2, 4) if not i & bit])
 #: Optical frame -> OpenGL camera frame (y up, looking along -z).
 _GL_FROM_OPTICAL = np.diag([1.0, -1.0, -1.0, 1.0])
 
@@ -557,7 +564,6 @@ class WamWorld:
         self._render_cache = {}
         camera = self.config.camera
         self._K = {side: camera.intrinsics() for side in SIDES}
-        self._projection = {side: self._projection_for(side) for side in SIDES}
         self._scene = load_scene(self.config.scene)
         self._table_height = float(self._scene['table']['top_height'])
         self._build()
@@ -581,6 +587,7 @@ class WamWorld:
         self._build_rig()
         self._build_table()
         self._target_names = []
+        self._static_boxes = np.empty((0, 2, 3))
         positions = []
         for target in self._scene['targets']:
             self._target_names.append(target['name'])
@@ -663,6 +670,8 @@ class WamWorld:
         radius = float(target['radius'])
         shape = c.createVisualShape(pybullet.GEOM_SPHERE, radius=radius,
                                     rgbaColor=list(target['rgb']) + [1.0])
+        box = [[position - radius, position + radius]]
+        self._static_boxes = np.concatenate([self._static_boxes, box])
         c.createMultiBody(baseMass=0.0, baseVisualShapeIndex=shape,
                           basePosition=position.tolist())
         height = float(target.get('pedestal', 0.0))
@@ -670,9 +679,12 @@ class WamWorld:
             block = c.createVisualShape(pybullet.GEOM_BOX,
                                         halfExtents=[0.02, 0.02, height / 2.0],
                                         rgbaColor=[0.55, 0.55, 0.55, 1.0])
+            centre = np.array([position[0], position[1], self._table_height + height / 2.0])
             c.createMultiBody(baseMass=0.0, baseVisualShapeIndex=block,
-                              basePosition=[position[0], position[1],
-                                            self._table_height + height / 2.0])
+                              basePosition=centre.tolist())
+            half = np.array([0.02, 0.02, height / 2.0])
+            self._static_boxes = np.concatenate([self._static_boxes,
+                                                 [[centre - half, centre + half]]])
 
     def _rays_for(self, side):
         """Return the normalised image coordinates (x (W,), y (H,)) of camera ``side``."""
@@ -680,12 +692,6 @@ class WamWorld:
         width, height = self.config.camera.width, self.config.camera.height
         return (((np.arange(width) - K[0, 2]) / K[0, 0]).astype(np.float32),
                 ((np.arange(height) - K[1, 2]) / K[1, 1]).astype(np.float32))
-
-    def _projection_for(self, side):
-        """Return pybullet's column-major projection list of one camera."""
-        camera = self.config.camera
-        P = opengl_projection(self._K[side], camera.width, camera.height, camera.near, camera.far)
-        return P.T.ravel().tolist()
 
     def close(self):
         """Disconnect the pybullet client (idempotent)."""
@@ -836,9 +842,7 @@ class WamWorld:
         K = self._K[check_side(side)].copy()
         K[0, 0] = K[1, 1] = focal_length
         self._K[side] = K
-        self._projection[side] = self._projection_for(side)
-        if hasattr(self, '_rays'):
-            self._rays[side] = self._rays_for(side)
+        self._rays[side] = self._rays_for(side)
 
     def set_noise(self, std):
         """Set the standard deviation of the Gaussian pixel noise (grey levels, >= 0)."""
@@ -965,20 +969,88 @@ class WamWorld:
         return rgb.copy()
 
     def _render_clean(self, side):
-        """Render camera ``side`` without noise, (H, W, 3) uint8."""
+        """Render camera ``side`` without noise, (H, W, 3) uint8.
+
+        With the ray-cast table, TinyRenderer draws only the window of the image
+        that the other bodies can cover (its cost is per pixel of the viewport).
+        """
+        width, height = self.image_size
+        if self.config.table_renderer == 'tinyrenderer':
+            return np.ascontiguousarray(self._tiny_render(side, (0, 0, width, height))[0])
+        grey, hit = self._cast_table(side)
+        rgb = np.empty((height, width, 3), dtype=np.uint8)
+        rgb[...] = grey[..., None]
+        if not hit.all():
+            rgb[~hit] = BACKGROUND
+        window = self._object_window(side)
+        if window is not None:
+            u0, v0, u1, v1 = window
+            drawn, depth = self._tiny_render(side, window)
+            np.copyto(rgb[v0:v1, u0:u1], drawn, where=(depth < CLEAR_DEPTH)[..., None])
+        return rgb
+
+    def _tiny_render(self, side, window):
+        """Render the pixel window ``(u0, v0, u1, v1)`` (end exclusive) with TinyRenderer.
+
+        Returns its RGB (h, w, 3) uint8 and depth buffer (h, w): the same pixels
+        as a full render, through K shifted by the window's corner.
+        """
+        u0, v0, u1, v1 = window
         camera = self.config.camera
-        view = opengl_view(self.base_from_camera(side)).T.ravel().tolist()
+        K = self._K[side].copy()
+        K[0, 2] -= u0
+        K[1, 2] -= v0
+        width, height = u1 - u0, v1 - v0
+        projection = opengl_projection(K, width, height, camera.near, camera.far)
+        view = opengl_view(self.base_from_camera(side))
         _, _, rgba, depth, _ = self._client.getCameraImage(
-            camera.width, camera.height, view, self._projection[side], shadow=0,
+            width, height, view.T.ravel().tolist(), projection.T.ravel().tolist(), shadow=0,
             renderer=pybullet.ER_TINY_RENDERER, flags=pybullet.ER_NO_SEGMENTATION_MASK,
             **self._light)
-        rgb = np.asarray(rgba, dtype=np.uint8).reshape(camera.height, camera.width, 4)[..., :3]
-        if self.config.table_renderer == 'raycast':
-            rgb = np.array(rgb)
-            grey, hit = self._cast_table(side)
-            hit &= np.asarray(depth).reshape(hit.shape) >= CLEAR_DEPTH
-            np.copyto(rgb, grey[..., None], where=hit[..., None])
-        return np.ascontiguousarray(rgb)
+        rgb = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[..., :3]
+        return rgb, np.asarray(depth).reshape(height, width)
+
+    def _object_window(self, side):
+        """Return the pixel window covering every body but the table, or None if none shows.
+
+        From the bodies' axis-aligned boxes (targets, blocks, the arm's links):
+        boxes wholly outside one plane of the view frustum are dropped; the rest,
+        clipped by the near plane, project inside the bounding box of their
+        corners in front of it and of their edges' crossings of it. The rig is
+        never visible (it lies behind the optical centres).
+        """
+        width, height = self.image_size
+        near = self.config.camera.near
+        K = self._K[side]
+        boxes = [self._static_boxes]
+        boxes += [np.array(self._client.getAABB(self._robot, link))[None]
+                  for link in range(-1, self._client.getNumJoints(self._robot))]
+        E = invert_transform(self.base_from_camera(side))
+        points = np.concatenate(boxes)[:, _BOX_CORNERS, _AXES] @ E[:3, :3].T + E[:3, 3]
+        x, y, z = points[..., 0], points[..., 1], points[..., 2]
+        outside = [z <= near,  # behind the near plane, then left, right, top, bottom
+                   K[0, 0] * x + (K[0, 2] + 0.5) * z < 0.0,
+                   K[0, 0] * x + (K[0, 2] + 0.5 - width) * z > 0.0,
+                   K[1, 1] * y + (K[1, 2] + 0.5) * z < 0.0,
+                   K[1, 1] * y + (K[1, 2] + 0.5 - height) * z > 0.0]
+        shown = ~np.any([side_out.all(axis=1) for side_out in outside], axis=0)
+        points, z = points[shown], z[shown]
+        if len(points) == 0:
+            return None
+        a, b = _BOX_EDGES.T
+        crossing = (z[:, a] > near) != (z[:, b] > near)
+        with np.errstate(divide='ignore', invalid='ignore'):
+            t = ((near - z[:, a]) / (z[:, b] - z[:, a]))[..., None]
+        clipped = points[:, a] + t * (points[:, b] - points[:, a])
+        visible = np.concatenate([points[z > near], clipped[crossing]])
+        pixels = visible[:, :2] / visible[:, 2:] * (K[0, 0], K[1, 1]) + (K[0, 2], K[1, 2])
+        u0 = max(0, int(np.floor(pixels[:, 0].min())) - 2)
+        v0 = max(0, int(np.floor(pixels[:, 1].min())) - 2)
+        u1 = min(width, int(np.ceil(pixels[:, 0].max())) + 3)
+        v1 = min(height, int(np.ceil(pixels[:, 1].max())) + 3)
+        if u1 <= u0 or v1 <= v0:
+            return None
+        return u0, v0, u1, v1
 
     def _cast_table(self, side):
         """Ray-cast the table top: its shaded grey (H, W) uint8 and where rays hit it (H, W).
