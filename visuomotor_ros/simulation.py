@@ -287,11 +287,11 @@ class WorldConfig:
         Arm URDF; ``sim/wam.urdf`` of the package by default.
     table_renderer : str
         'raycast' (default): the table top, a textured plane covering most of
-        each image, is ray-cast in numpy and composited under TinyRenderer's
-        render of everything else (through its depth buffer); 4x faster, as
-        TinyRenderer's cost is per covered pixel. 'tinyrenderer': TinyRenderer
-        draws the table too. Both give the same image up to texel rounding
-        (checked by the tests).
+        each image, is ray-cast in numpy and TinyRenderer draws only the window
+        the other bodies can cover, composited through its depth buffer (its
+        cost is per viewport pixel: ~5x faster). 'tinyrenderer': TinyRenderer
+        draws the whole image, table included. Both give the same image up to
+        texel rounding (checked by the tests).
     """
 
     camera: CameraSpec = field(default_factory=CameraSpec)
