@@ -339,24 +339,27 @@ class BridgeNode(Node):
 
 
 def main(args=None):
-    """Run the bridge until SIGINT (the jazzy idiom)."""
+    """Run the bridge until SIGINT (the jazzy idiom); exit code 2 if a parameter is refused."""
     rclpy.init(args=args)
-    node, code = None, 0
     try:
         node = BridgeNode()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
     except (ParameterException, ValueError) as error:
         # A refused parameter at start-up: say why and exit non-zero, no traceback.
         sys.stderr.write('bridge: refused to start: %s\n' % error)
-        code = 2
-    finally:
-        if node is not None:
-            node.destroy_node()
         rclpy.try_shutdown()
-    if code:
-        sys.exit(code)
+        sys.exit(2)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        # SIGINT shuts the context down from another thread: a publish in flight
+        # then fails. Only an error while the context is still up is a real one.
+        if node.context.ok():
+            raise
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
 
 
 if __name__ == '__main__':
