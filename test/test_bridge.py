@@ -189,7 +189,7 @@ def centroid_errors(image, world, q, side):
     E = invert_transform(forward_kinematics(q))
     truth = project_points(world.camera_matrix(side),
                            world.target_positions() @ E[:3, :3].T + E[:3, 3])
-    centroids, counts = blob_centroids(image, [t['rgb'] for t in world._scene['targets']])
+    centroids, counts = blob_centroids(image, world.target_colours())
     assert np.all(counts > 20), counts
     return centroids - truth, truth
 
@@ -329,7 +329,7 @@ def test_grasp_change_moves_targets_as_predicted(ros_env, tmp_path, graph):
         for side in SIDES:
             errors, truth = centroid_errors(array_from_image(graph.images[side][stamp]),
                                             world, q, side)
-            old, _ = blob_centroids(old_images[side], [t['rgb'] for t in world._scene['targets']])
+            old, _ = blob_centroids(old_images[side], world.target_colours())
             print('%s after the grasp change: moved %.1f px, error %.3f px'
                   % (side, np.linalg.norm(truth - old, axis=1).min(), np.abs(errors).max()))
             assert np.linalg.norm(truth - old, axis=1).min() > 5.0

@@ -43,14 +43,9 @@ def blob_centroids(image, colours, min_saturation=60):
     return centroids, counts
 
 
-def target_colours(world):
-    """Return the targets' colours (N, 3) of ``world``'s scene."""
-    return [t['rgb'] for t in world._scene['targets']]
-
-
 def centroid_errors(world, side, margin=20):
     """Return rendered centroid minus ground-truth pixel (M, 2) for targets well inside."""
-    centroids, counts = blob_centroids(world.render(side), target_colours(world))
+    centroids, counts = blob_centroids(world.render(side), world.target_colours())
     truth = world.target_pixels(side)
     width, height = world.image_size
     inside = ((truth[:, 0] > margin) & (truth[:, 0] < width - 1 - margin)
@@ -174,7 +169,7 @@ def test_ground_truth_matrices_are_consistent(world):
 def test_scene_has_five_distinct_targets_in_front_of_both_cameras(world):
     assert len(world.target_names) >= 5 and len(set(world.target_names)) == len(
         world.target_names)
-    colours = np.array(target_colours(world))
+    colours = np.array(world.target_colours())
     chroma = colours / colours.sum(axis=1, keepdims=True)
     distances = np.linalg.norm(chroma[:, None] - chroma[None], axis=2)
     assert distances[np.triu_indices(len(colours), 1)].min() > 0.2

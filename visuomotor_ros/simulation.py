@@ -795,6 +795,10 @@ class WamWorld:
         """Return the targets' centres in the base frame B, shape (N, 3); a copy."""
         return self._targets.copy()
 
+    def target_colours(self):
+        """Return the targets' RGB colours (N, 3) in [0, 1], as in the scene file."""
+        return np.array([t['rgb'] for t in self._scene['targets']], dtype=float)
+
     def target_radii(self):
         """Return the targets' radii (N,) (m)."""
         return self._target_radii.copy()
