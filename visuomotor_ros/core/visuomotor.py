@@ -207,3 +207,93 @@ def normalisation_matrix(centre, scale):
     T[_X, _C] = -cx / scale * np.eye(12)
     T[_Y, _C] = -cy / scale * np.eye(12)
     return T
+
+
+def ratio_regressor(phi, p1, p2):
+    """Rows of Eq. 12 divided by ``1 + w1``: the depth-ratio form, for the bootstrap.
+
+    With ``kappa = 1 + w1`` and ``psi = theta / kappa``, Eq. 12 becomes::
+
+        x2 - x1 = psi_x . (phi(H) - phi(I)) - x2 psi_c . (phi(H) - phi(I))
+
+    whose implicit denominator ``1 + psi_c . (phi(H) - phi(I))`` is the ratio
+    of the point's depths after and before the motion: 1 at ``H = I`` and
+    near 1 for moderate motions. Eq. 12 in its own form weighs every
+    residual by ``(1 + w2)^2``, which lets least squares shrink the
+    denominator towards zero on noisy data; this form does not.
+
+    Parameters
+    ----------
+    phi : array, shape (..., 12)
+    p1, p2 : array, shape (..., 2)
+
+    Returns
+    -------
+    A : array, shape (..., 2, 36)
+        Rows in ``psi``, so that ``A @ psi == p2 - p1``.
+    """
+    shape = np.broadcast_shapes(phi.shape[:-1], p1.shape[:-1], p2.shape[:-1])
+    A = np.zeros(shape + (2, N_PARAMETERS))
+    dphi = phi - PHI_IDENTITY
+    A[..., 0, _X] = dphi
+    A[..., 1, _Y] = dphi
+    for k in range(2):
+        A[..., k, _C] = -p2[..., k, None] * dphi
+    return A
+
+
+def theta_from_ratio_parameters(psi):
+    """Return theta (..., 36) of depth-ratio parameters ``psi`` (..., 36): ``theta = kappa psi``.
+
+    ``kappa = 1 + theta_c . phi(I)`` satisfies ``kappa = 1 / (1 - psi_c . phi(I))``.
+    Raises ``ValueError`` when ``psi_c . phi(I) = 1`` (no finite theta).
+    """
+    psi = np.asarray(psi, dtype=np.float64)
+    gap = 1.0 - psi[..., _C] @ PHI_IDENTITY
+    if np.any(np.abs(gap) < 1e-12):
+        raise ValueError('depth-ratio parameters with psi_c . phi(I) = 1 have no finite theta')
+    return psi / gap[..., None]
+
+
+def ratio_parameters_from_theta(theta):
+    """Return the depth-ratio parameters ``psi = theta / (1 + theta_c . phi(I))`` (..., 36).
+
+    Raises ``ValueError`` when ``1 + theta_c . phi(I) = 0`` (the point lies in
+    the principal plane of the camera at the state).
+    """
+    theta = np.asarray(theta, dtype=np.float64)
+    kappa = 1.0 + theta[..., _C] @ PHI_IDENTITY
+    if np.any(np.abs(kappa) < 1e-12):
+        raise ValueError('theta with 1 + theta_c . phi(I) = 0 has no depth-ratio form')
+    return theta / kappa[..., None]
+
+
+def ratio_prediction_jacobian(psi, phi, p1):
+    """Predict in the depth-ratio form and differentiate with respect to ``psi``.
+
+    ``x2 = (x1 + psi_x . dphi) / D`` with ``D = 1 + psi_c . dphi`` and
+    ``dphi = phi(H) - phi(I)``: the same prediction as :func:`predict` for
+    ``psi = ratio_parameters_from_theta(theta)``. The derivative is the row
+    of :func:`ratio_regressor` built from the predicted point, divided by D.
+
+    Parameters
+    ----------
+    psi : array, shape (..., 36)
+    phi : array, shape (..., 12)
+    p1 : array, shape (..., 2)
+
+    Returns
+    -------
+    p2 : array, shape (..., 2)
+    J : array, shape (..., 2, 36)
+    D : array, shape (...,)
+        The depth ratio after/before the motion; positive while the point
+        stays in front of the camera.
+    """
+    dphi = phi - PHI_IDENTITY
+    D = 1.0 + np.einsum('...i,...i->...', psi[..., _C], dphi)
+    u = np.stack([np.einsum('...i,...i->...', psi[..., _X], dphi),
+                  np.einsum('...i,...i->...', psi[..., _Y], dphi)], axis=-1)
+    p2 = (p1 + u) / D[..., None]
+    J = ratio_regressor(phi, p1, p2) / D[..., None, None]
+    return p2, J, D

@@ -1,0 +1,764 @@
+"""The online learner of the visuomotor function: Sec. V (tile coding) and Sec. VII (queue).
+
+:class:`VisuomotorLearner` holds, for each camera, one estimator of the 36
+parameters per visited tile of the 4-D stereo state. Every frame it receives
+the tracked stereo points ``{target_id: (Lx, Ly, Rx, Ry)}`` and the hand pose
+``^B E_S`` from forward kinematics. It pairs the new frame with the frames in
+its queue of visited states (Sec. VII, Fig. 3) in both directions: the pair
+(i, j) updates the tiles of state ``s_i`` with the motion
+``H = ^{Sj}E_{Si} = (^B E_Sj)^-1 ^B E_Si`` and the image change ``s_j - s_i``.
+
+Estimators (see ``rls``):
+
+- ``mode='paper'``: the paper's algebraic RLS on the rows of Eq. 12, built
+  from the measured new point (Eqs. 14-16).
+- ``mode='extended'`` (default): RLS on the prediction error. Its rows are
+  the derivative of the predicted new point with respect to theta (Eq. 12's
+  rows built from the *predicted* point, divided by Eq. 12's denominator),
+  its innovations ``measured - predicted``. This removes the bias of the
+  paper's fit, whose regressor contains the noisy measurement.
+
+A tile is bootstrapped (Sec. IV) from the samples it collects: when their
+Eq. 15 matrix is well conditioned (reciprocal condition number of the
+column-scaled rows above ``bootstrap_rcond``), the batch solution is
+computed once; the extended mode then refines it by Gauss-Newton steps on the
+prediction error before switching to rank-1 updates.
+
+Inside the estimators image coordinates are normalised,
+``u = (x - centre) / scale`` with the image centre and half the larger image
+side, which improves the conditioning of Eq. 15 by orders of magnitude;
+:meth:`VisuomotorLearner.parameters` returns pixel-unit parameters.
+"""
+
+from dataclasses import asdict, dataclass, field
+import json
+import os
+import tempfile
+
+import numpy as np
+
+from visuomotor_ros.core import rls, tiles, visuomotor
+from visuomotor_ros.core.geometry import (check_finite, check_transform, invert_transform,
+                                          rotation_angle, transform_from,
+                                          rotation_from_rotvec)
+
+MODES = ('extended', 'paper')
+AVERAGES = ('precision', 'mean')
+FORMAT_VERSION = 1
+_SAMPLE = 16  # phi (12), p1 (2), p2 (2)
+_CHECK_EVERY = 16  # samples between two conditioning checks of a tile
+
+
+@dataclass(frozen=True)
+class LearnerConfig:
+    """Configuration of :class:`VisuomotorLearner`; every field is validated.
+
+    Attributes
+    ----------
+    tile_widths : tuple of 4 float
+        Tile width per stereo coordinate (pixels), Eq. 17.
+    tilings : int
+        Number of tilings N per camera.
+    capacity : int
+        Most tiles held; the least recently used tile is evicted beyond it.
+    queue_length : int
+        Visited states kept for pairing (Sec. VII).
+    budget : int
+        Rank-1 updates spent per frame, at most.
+    min_pixel_change : float
+        Pairs whose image change in a camera is below this (px) are skipped,
+        and a frame that moved no target by this much is not queued.
+    forgetting : float
+        Exponential forgetting factor per rank-1 update, in (0, 1].
+    mode : str
+        ``'extended'`` (prediction-error RLS) or ``'paper'`` (Eq. 12 RLS).
+    image_size : tuple of 2 int
+        Image width and height (px), for the normalisation only.
+    normalise : bool
+        Normalise image coordinates inside the estimators.
+    bootstrap_min_samples : int
+        Samples a tile needs before its conditioning is checked.
+    bootstrap_max_samples : int
+        Samples a tile keeps while bootstrapping (the oldest are replaced).
+    bootstrap_rcond : float
+        Reciprocal condition number the bootstrap's column-scaled rows need.
+    refine_iterations : int
+        Gauss-Newton steps on the prediction error after the bootstrap
+        (extended mode).
+    excitation_length : float
+        Length (m) that weighs translation against rotation (rad) in the
+        pose distance used to prefer far-apart pairs.
+    max_block : int
+        Samples (2 rows each) one slot takes per vectorised update.
+    average : str
+        Eq. 18 over a state's tiles: ``'mean'`` (the paper's) or
+        ``'precision'`` (weighted by the inverse innovation variance of each
+        tile, so that tiles fed by other nearby states count less).
+    """
+
+    tile_widths: tuple = (32.0, 32.0, 32.0, 32.0)
+    tilings: int = 32
+    capacity: int = 4096
+    queue_length: int = 48
+    budget: int = 20000
+    min_pixel_change: float = 2.0
+    forgetting: float = 1.0
+    mode: str = 'extended'
+    image_size: tuple = (640, 480)
+    normalise: bool = True
+    bootstrap_min_samples: int = 48
+    bootstrap_max_samples: int = 128
+    bootstrap_rcond: float = 2e-3
+    refine_iterations: int = 5
+    excitation_length: float = 0.1
+    max_block: int = 8
+    average: str = 'precision'
+
+    def __post_init__(self):
+        """Validate every field; raise ``ValueError`` naming the bad one."""
+        object.__setattr__(self, 'tile_widths', tuple(float(w) for w in self.tile_widths))
+        object.__setattr__(self, 'image_size', tuple(int(v) for v in self.image_size))
+        if len(self.tile_widths) != 4 or min(self.tile_widths) <= 0.0:
+            raise ValueError('tile_widths must be 4 positive widths (px)')
+        if len(self.image_size) != 2 or min(self.image_size) <= 0:
+            raise ValueError('image_size must be (width, height) > 0')
+        checks = [
+            ('tilings', 1 <= self.tilings <= tiles.MAX_TILINGS),
+            ('capacity', self.capacity >= 1),
+            ('queue_length', self.queue_length >= 2),
+            ('budget', self.budget >= 0),
+            ('min_pixel_change', self.min_pixel_change >= 0.0),
+            ('forgetting', 0.0 < self.forgetting <= 1.0),
+            ('mode', self.mode in MODES),
+            ('bootstrap_min_samples', self.bootstrap_min_samples >= 18),
+            ('bootstrap_max_samples', self.bootstrap_max_samples >= self.bootstrap_min_samples),
+            ('bootstrap_rcond', 0.0 < self.bootstrap_rcond < 1.0),
+            ('refine_iterations', self.refine_iterations >= 0),
+            ('excitation_length', self.excitation_length > 0.0),
+            ('max_block', self.max_block >= 1),
+            ('average', self.average in AVERAGES),
+        ]
+        for name, ok in checks:
+            if not ok:
+                raise ValueError('invalid learner setting %s = %r' % (name, getattr(self, name)))
+        if self.capacity < self.tilings:
+            raise ValueError('capacity (%d) must hold at least one state (%d tilings)'
+                             % (self.capacity, self.tilings))
+
+
+@dataclass
+class Confidence:
+    """How much the learned parameters of one state can be trusted.
+
+    Attributes
+    ----------
+    tiles : array of int, shape (2,)
+        Bootstrapped tiles of the state, per camera (out of N).
+    coverage : array, shape (2,)
+        ``tiles / N``.
+    sigma_px : array, shape (2,)
+        Predicted standard deviation (px) of the image prediction for a set of
+        reference motions (0.1 rad and 3 cm along each axis), from the tiles'
+        mean Sigma and their innovation variance; inf without tiles.
+    updates : array, shape (2,)
+        Mean rank-1 updates per bootstrapped tile.
+    value : float
+        ``min over cameras of coverage / (1 + sigma_px^2)``, in [0, 1].
+    """
+
+    tiles: np.ndarray
+    coverage: np.ndarray
+    sigma_px: np.ndarray
+    updates: np.ndarray
+    value: float
+
+
+@dataclass
+class _Frame:
+    pose: np.ndarray
+    ids: np.ndarray
+    states: np.ndarray
+
+
+@dataclass
+class LearnerStats:
+    """Counters of the learner's work."""
+
+    frames: int = 0
+    frames_queued: int = 0
+    rank1_updates: int = 0
+    bootstrap_samples: int = 0
+    bootstrapped_tiles: int = 0
+    skipped_pairs: int = 0
+    last_updates: int = 0
+    extra: dict = field(default_factory=dict)
+
+
+def check_features(features):
+    """Return sorted ids (n,) and stereo points (n, 4) of ``{target_id: (Lx, Ly, Rx, Ry)}``.
+
+    Raises ``ValueError`` for a non-mapping, non-integer ids, wrong shapes or NaN/Inf.
+    """
+    if not hasattr(features, 'items'):
+        raise ValueError('features must be a mapping {target_id: (Lx, Ly, Rx, Ry)}')
+    ids, states = [], []
+    for key, value in features.items():
+        if isinstance(key, bool) or int(key) != key:
+            raise ValueError('target ids must be integers, got %r' % (key,))
+        ids.append(int(key))
+        states.append(check_finite('features[%r]' % (key,), value, (4,)))
+    if not ids:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 4))
+    order = np.argsort(ids)
+    return np.asarray(ids, dtype=np.int64)[order], np.asarray(states)[order]
+
+
+def _reference_motions():
+    """Six rotations of 0.1 rad and six translations of 3 cm about/along the axes."""
+    motions = []
+    for axis in np.eye(3):
+        for sign in (1.0, -1.0):
+            motions.append(transform_from(rotation_from_rotvec(0.1 * sign * axis), np.zeros(3)))
+            motions.append(transform_from(np.eye(3), 0.03 * sign * axis))
+    return visuomotor.motion_features(np.stack(motions))
+
+
+class VisuomotorLearner:
+    """Learns the visuomotor function of a stereo rig online (Secs. IV, V, VII).
+
+    Parameters
+    ----------
+    config : LearnerConfig, optional
+    **settings
+        Fields of :class:`LearnerConfig`, as a shortcut.
+    """
+
+    def __init__(self, config=None, **settings):
+        if config is None:
+            config = LearnerConfig(**settings)
+        elif settings:
+            raise ValueError('pass either a LearnerConfig or settings, not both')
+        self.config = config
+        self.coder = tiles.TileCoder(config.tile_widths, config.tilings)
+        self.store = tiles.TileStore(config.capacity)
+        self.banks = [rls.RLSBank(config.capacity, forgetting=config.forgetting)
+                      for _ in range(2)]
+        width, height = config.image_size
+        if config.normalise:
+            self._centre = np.array([(width - 1) / 2.0, (height - 1) / 2.0])
+            self._scale = max(width, height) / 2.0
+        else:
+            self._centre, self._scale = np.zeros(2), 1.0
+        self._to_pixels = np.linalg.inv(
+            visuomotor.normalisation_matrix(self._centre, self._scale))
+        self._boot = [{}, {}]
+        self.queue = []
+        self.stats = LearnerStats()
+        self._tick = 0
+        self._references = _reference_motions()
+
+    # ----------------------------------------------------------------- learning
+    def observe(self, features, pose):
+        """Learn from one frame; return the number of rank-1 updates made.
+
+        Parameters
+        ----------
+        features : mapping
+            ``{target_id: (Lx, Ly, Rx, Ry)}``, pixels.
+        pose : array, shape (4, 4)
+            Hand pose ``^B E_S`` from forward kinematics.
+
+        Raises
+        ------
+        ValueError
+            On bad features or a non-rigid pose; the learner is then unchanged.
+        """
+        ids, states = check_features(features)
+        pose = check_transform(pose, 'pose')
+        if len(ids):
+            self.coder.coordinates(states)
+        self.stats.frames += 1
+        self._tick += 1
+        frame = _Frame(pose, ids, states)
+        if not len(ids) or not self._moved(frame):
+            self.stats.last_updates = 0
+            return 0
+        samples, cost_skipped = self._pair_samples(frame)
+        self.stats.skipped_pairs += cost_skipped
+        count = self._learn(samples) if samples is not None else 0
+        self._enqueue(frame)
+        self.stats.rank1_updates += count
+        self.stats.last_updates = count
+        return count
+
+    def _moved(self, frame):
+        """Return True unless the last queued frame shows the same state (< min change)."""
+        if not self.queue:
+            return True
+        last = self.queue[-1]
+        if not np.array_equal(last.ids, frame.ids):
+            return True
+        change = np.abs(last.states - frame.states).max()
+        return bool(change >= self.config.min_pixel_change)
+
+    def _enqueue(self, frame):
+        """Queue the frame, replacing a queued frame of the same state, FIFO beyond the length."""
+        limit = self.config.min_pixel_change
+        kept = []
+        for old in self.queue:
+            same = (np.array_equal(old.ids, frame.ids)
+                    and np.abs(old.states - frame.states).max() < limit)
+            if not same:
+                kept.append(old)
+        kept.append(frame)
+        self.queue = kept[-self.config.queue_length:]
+        self.stats.frames_queued += 1
+
+    def _pair_samples(self, frame):
+        """Build the samples of this frame's pairs, most excited first, within the budget."""
+        cfg = self.config
+        partners = []
+        for old in self.queue:
+            D = invert_transform(old.pose) @ frame.pose
+            score = rotation_angle(D[:3, :3]) + np.linalg.norm(D[:3, 3]) / cfg.excitation_length
+            partners.append((score, old))
+        partners.sort(key=lambda item: -item[0])
+        cost_per_sample = 2 * cfg.tilings
+        budget = cfg.budget
+        rows = []
+        skipped = 0
+        for _, old in partners:
+            common, i_new, i_old = np.intersect1d(frame.ids, old.ids, return_indices=True)
+            if not len(common):
+                continue
+            H_forward = invert_transform(old.pose) @ frame.pose   # ^{S_old} E_{S_new}
+            phi_f = visuomotor.motion_features(H_forward)
+            phi_b = visuomotor.motion_features(invert_transform(H_forward))
+            s_new, s_old = frame.states[i_new], old.states[i_old]
+            for c in range(2):
+                cam = slice(2 * c, 2 * c + 2)
+                moved = np.linalg.norm(s_new[:, cam] - s_old[:, cam], axis=1) >= \
+                    cfg.min_pixel_change
+                skipped += int((~moved).sum())
+                for t in np.flatnonzero(moved):
+                    if budget < 2 * cost_per_sample:
+                        break
+                    rows.append((c, s_new[t], phi_f, s_new[t, cam], s_old[t, cam]))
+                    rows.append((c, s_old[t], phi_b, s_old[t, cam], s_new[t, cam]))
+                    budget -= 2 * cost_per_sample
+        if not rows:
+            return None, skipped
+        cams = np.array([r[0] for r in rows], dtype=np.int64)
+        state = np.array([r[1] for r in rows])
+        data = np.empty((len(rows), _SAMPLE))
+        data[:, :12] = [r[2] for r in rows]
+        data[:, 12:14] = (np.array([r[3] for r in rows]) - self._centre) / self._scale
+        data[:, 14:16] = (np.array([r[4] for r in rows]) - self._centre) / self._scale
+        return (cams, state, data), skipped
+
+    def _learn(self, samples):
+        """Distribute samples to their tiles: bootstrap buffers or rank-1 updates."""
+        cams, state, data = samples
+        N = self.config.tilings
+        slots, created = self.store.acquire(self.coder.keys(state), self._tick)
+        for c in range(2):
+            self.banks[c].clear(created)
+            for slot in created.tolist():
+                self._boot[c].pop(slot, None)
+        job_slot = slots.ravel()
+        job_sample = np.repeat(np.arange(len(cams)), N)
+        job_cam = cams[job_sample]
+        count = 0
+        for c in range(2):
+            mine = job_cam == c
+            active = self.banks[c].active[job_slot]
+            self._collect(c, job_slot[mine & ~active], job_sample[mine & ~active], data)
+            count += self._update(c, job_slot[mine & active], job_sample[mine & active], data)
+        return count
+
+    def _collect(self, c, slots, sample_index, data):
+        """Append samples to the bootstrap buffers of camera ``c``; bootstrap ready tiles."""
+        if not len(slots):
+            return
+        cfg = self.config
+        order = np.argsort(slots, kind='stable')
+        slots, sample_index = slots[order], sample_index[order]
+        unique, starts = np.unique(slots, return_index=True)
+        ends = np.append(starts[1:], len(slots))
+        self.stats.bootstrap_samples += len(slots)
+        ready = []
+        for slot, a, b in zip(unique.tolist(), starts.tolist(), ends.tolist()):
+            entry = self._boot[c].get(slot)
+            if entry is None:
+                entry = self._boot[c][slot] = [np.empty((cfg.bootstrap_max_samples, _SAMPLE)),
+                                               0, 0]
+            rows = sample_index[a:b]
+            at = (entry[1] + np.arange(len(rows))) % cfg.bootstrap_max_samples
+            entry[0][at] = data[rows]
+            entry[1] += len(rows)
+            if (min(entry[1], cfg.bootstrap_max_samples) >= cfg.bootstrap_min_samples
+                    and entry[1] - entry[2] >= _CHECK_EVERY):
+                entry[2] = entry[1]
+                ready.append(slot)
+        if ready:
+            self._bootstrap(c, ready)
+
+    def _bootstrap(self, c, ready):
+        """Bootstrap the tiles ``ready`` whose samples are well conditioned, in batches."""
+        cfg = self.config
+        by_size = {}
+        for slot in ready:
+            n = min(self._boot[c][slot][1], cfg.bootstrap_max_samples)
+            by_size.setdefault(n - n % _CHECK_EVERY, []).append(slot)
+        for n, group in by_size.items():
+            buf = np.stack([self._boot[c][slot][0][:n] for slot in group])
+            # Tiles of one state first collect the same samples: solve each set once.
+            digest = [hash(b.tobytes()) for b in buf]
+            _, first, inverse = np.unique(digest, return_index=True, return_inverse=True)
+            theta, sigma, noise, ok = (value[inverse] for value in bootstrap_parameters(
+                buf[first, :, :12], buf[first, :, 12:14], buf[first, :, 14:16], cfg.mode,
+                cfg.bootstrap_rcond, cfg.refine_iterations))
+            if not np.any(ok):
+                continue
+            slots = np.asarray(group, dtype=np.int64)[ok]
+            self.banks[c].start(slots, theta[ok], sigma[ok], noise=noise[ok])
+            for slot in slots.tolist():
+                del self._boot[c][slot]
+            self.stats.bootstrapped_tiles += int(ok.sum())
+
+    def _update(self, c, slots, sample_index, data):
+        """Rank-1 updates of camera ``c``'s bootstrapped tiles, in vectorised blocks."""
+        if not len(slots):
+            return 0
+        cfg = self.config
+        bank = self.banks[c]
+        order = np.argsort(slots, kind='stable')
+        slots, sample_index = slots[order], sample_index[order]
+        unique, starts, counts = np.unique(slots, return_index=True, return_counts=True)
+        rank = np.arange(len(slots)) - np.repeat(starts, counts)
+        group = np.repeat(np.arange(len(unique)), counts)
+        padded = np.vstack([data, np.r_[visuomotor.PHI_IDENTITY, np.zeros(4)]])
+        pad = len(data)
+        done = 0
+        for round_start in range(0, int(counts.max()), cfg.max_block):
+            in_round = (rank >= round_start) & (rank < round_start + cfg.max_block)
+            g = group[in_round]
+            width = np.minimum(counts - round_start, cfg.max_block)
+            for low, high in ((1, 1), (2, 2), (3, 4), (5, cfg.max_block)):
+                chosen = np.flatnonzero((width >= low) & (width <= high))
+                if not len(chosen):
+                    continue
+                k = int(width[chosen].max())
+                table = np.full((len(unique), k), pad, dtype=np.int64)
+                sel = np.isin(g, chosen)
+                table[g[sel], rank[in_round][sel] - round_start] = sample_index[in_round][sel]
+                done += self._apply(bank, unique[chosen], padded[table[chosen]])
+        return done
+
+    def _apply(self, bank, slots, block):
+        """Build the rows of one block (b, k, 16) of samples and update the bank."""
+        phi, p1, p2 = block[..., :12], block[..., 12:14], block[..., 14:16]
+        theta = bank.theta[slots][:, None, :]
+        if self.config.mode == 'extended':
+            predicted, J, ratio = visuomotor.ratio_prediction_jacobian(theta, phi, p1)
+            live = ratio > 0.0
+            innovation = np.where(live[..., None], p2 - predicted, 0.0)
+            J = np.where(live[..., None, None], J, 0.0)
+        else:
+            J = visuomotor._regressor(phi, p1, p2)
+            innovation = (p2 - p1) - np.einsum('bkrp,bkp->bkr', J, np.broadcast_to(
+                theta, J.shape[:2] + (visuomotor.N_PARAMETERS,)))
+        b, k = block.shape[:2]
+        return bank.update(slots, J.reshape(b, 2 * k, -1), innovation.reshape(b, 2 * k))
+
+    # ------------------------------------------------------------------- query
+    def _tile_slots(self, state):
+        state = check_finite('state', state, (4,))
+        slots = self.store.find(self.coder.keys(state[None])[0])
+        return state, slots
+
+    def parameters(self, state):
+        """Return the pixel-unit parameters of stereo state ``state`` (4,): Eq. 18, shape (2, 36).
+
+        The mean over the state's bootstrapped tiles; a camera without any is NaN.
+        """
+        theta, _ = self._estimate(state)
+        return theta
+
+    def _estimate(self, state):
+        state, slots = self._tile_slots(state)
+        theta = np.full((2, visuomotor.N_PARAMETERS), np.nan)
+        active = np.zeros((2, len(slots)), dtype=bool)
+        for c in range(2):
+            active[c] = (slots >= 0) & self.banks[c].active[np.maximum(slots, 0)]
+            bank, index = self.banks[c], np.maximum(slots, 0)
+            weights = None
+            if self.config.average == 'precision':
+                weights = 1.0 / np.maximum(bank.noise[index], 1e-12)
+            mean, count = tiles.tile_average(bank.theta[index], active[c], weights)
+            if count:
+                theta[c] = self._to_pixels @ self._theta_from_native(mean)
+        return theta, (state, slots, active)
+
+    def _theta_from_native(self, params):
+        """Return theta (normalised units) of the estimators' own parameters."""
+        if self.config.mode == 'extended':
+            return visuomotor.theta_from_ratio_parameters(params)
+        return params
+
+    def confidence(self, state):
+        """Return the :class:`Confidence` of the parameters of ``state`` (4,)."""
+        theta, (state, slots, active) = self._estimate(state)
+        N = self.config.tilings
+        n_tiles = active.sum(axis=1)
+        sigma_px = np.full(2, np.inf)
+        updates = np.zeros(2)
+        for c in range(2):
+            if not n_tiles[c]:
+                continue
+            used = slots[active[c]]
+            bank = self.banks[c]
+            mean_sigma = bank.sigma[used].mean(axis=0)
+            noise = bank.noise[used].mean()
+            theta_n = bank.theta[used].mean(axis=0)
+            p1 = (state[2 * c:2 * c + 2] - self._centre) / self._scale
+            if self.config.mode == 'extended':
+                _, J, _ = visuomotor.ratio_prediction_jacobian(theta_n, self._references, p1)
+            else:
+                _, J, _ = visuomotor.prediction_jacobian(theta_n, self._references, p1)
+            variance = np.einsum('mrp,pq,mrq->mr', J, mean_sigma, J).mean()
+            sigma_px[c] = self._scale * np.sqrt(max(noise * variance, 0.0))
+            updates[c] = bank.updates[used].mean()
+        coverage = n_tiles / N
+        value = float(np.min(coverage / (1.0 + sigma_px ** 2)))
+        return Confidence(n_tiles, coverage, sigma_px, updates, value)
+
+    def predict(self, state, H):
+        """Return the stereo point (4,) of state ``state`` (4,) after hand motion ``H`` (4, 4).
+
+        Raises ``ValueError`` when a camera has no bootstrapped tile for the state.
+        """
+        theta = self.parameters(state)
+        if np.isnan(theta).any():
+            raise ValueError('no bootstrapped tile for this state in at least one camera')
+        state = np.asarray(state, dtype=np.float64)
+        return np.concatenate([visuomotor.predict(theta[c], H, state[2 * c:2 * c + 2])
+                               for c in range(2)])
+
+    # -------------------------------------------------------------- lifecycle
+    def reset(self):
+        """Forget everything learned (tiles, estimators, queue)."""
+        self.__init__(self.config)
+
+    def clear_queue(self):
+        """Forget the queue of visited states (e.g. after a time jump), keeping the model."""
+        self.queue = []
+
+    def reset_covariance(self, variance=1.0):
+        """Covariance reset of every bootstrapped tile (to adapt after a change)."""
+        held = np.flatnonzero(self.store.keys >= 0)
+        for bank in self.banks:
+            bank.reset_covariance(held, variance)
+
+    def tile_counts(self):
+        """Return (tiles held, bootstrapped tiles per camera (2,))."""
+        held = np.flatnonzero(self.store.keys >= 0)
+        return len(held), np.array([int(b.active[held].sum()) for b in self.banks])
+
+    def save(self, path):
+        """Write the learner to ``path`` (.npz) atomically: temporary file, then rename."""
+        held = np.flatnonzero(self.store.keys >= 0)
+        arrays = {
+            'format_version': np.array(FORMAT_VERSION),
+            'config': np.array(json.dumps(asdict(self.config), sort_keys=True)),
+            'tick': np.array(self._tick),
+            'held': held,
+            'keys': self.store.keys[held],
+            'last_used': self.store.last_used[held],
+        }
+        for c, bank in enumerate(self.banks):
+            for name, value in bank.state(held).items():
+                arrays['cam%d_%s' % (c, name)] = value
+            boot = sorted(self._boot[c].items())
+            arrays['cam%d_boot_slots' % c] = np.array([s for s, _ in boot], dtype=np.int64)
+            arrays['cam%d_boot_counts' % c] = np.array([e[1] for _, e in boot], dtype=np.int64)
+            arrays['cam%d_boot_data' % c] = (
+                np.stack([e[0] for _, e in boot]) if boot
+                else np.zeros((0, self.config.bootstrap_max_samples, _SAMPLE)))
+        arrays['queue_poses'] = np.array([f.pose for f in self.queue]).reshape(-1, 4, 4)
+        arrays['queue_sizes'] = np.array([len(f.ids) for f in self.queue], dtype=np.int64)
+        arrays['queue_ids'] = (np.concatenate([f.ids for f in self.queue])
+                               if self.queue else np.zeros(0, dtype=np.int64))
+        arrays['queue_states'] = (np.concatenate([f.states for f in self.queue])
+                                  if self.queue else np.zeros((0, 4)))
+        folder = os.path.dirname(os.path.abspath(path))
+        handle, tmp = tempfile.mkstemp(prefix='.visuomotor-', suffix='.npz.tmp', dir=folder)
+        try:
+            with os.fdopen(handle, 'wb') as stream:
+                np.savez(stream, **arrays)
+                stream.flush()
+                os.fsync(stream.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+
+    def load(self, path):
+        """Replace this learner's state with the one saved at ``path``.
+
+        Raises
+        ------
+        ValueError
+            If the file is truncated or corrupted, of another format version,
+            holds Python objects (pickles are never loaded), or was saved with
+            another configuration. The learner is unchanged then.
+        """
+        try:
+            with np.load(path, allow_pickle=False) as archive:
+                arrays = {name: archive[name] for name in archive.files}
+        except FileNotFoundError:
+            raise
+        except Exception as error:  # zipfile, format and pickle errors all mean a bad file
+            raise ValueError('cannot read learner file %s: %s' % (path, error)) from None
+        try:
+            version = int(arrays['format_version'])
+            saved = json.loads(str(arrays['config']))
+        except (KeyError, ValueError, TypeError) as error:
+            raise ValueError('%s is not a visuomotor learner file (%s)' % (path, error)) from None
+        if version != FORMAT_VERSION:
+            raise ValueError('learner file %s has format version %d, expected %d'
+                             % (path, version, FORMAT_VERSION))
+        mine = json.loads(json.dumps(asdict(self.config), sort_keys=True))
+        if saved != mine:
+            diff = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
+            raise ValueError('learner file %s was saved with another configuration (differs in: '
+                             '%s)' % (path, ', '.join(diff)))
+        fresh = VisuomotorLearner(self.config)
+        try:
+            fresh._restore(arrays)
+        except (KeyError, ValueError, IndexError) as error:
+            raise ValueError('learner file %s is inconsistent: %s' % (path, error)) from None
+        self.__dict__.update(fresh.__dict__)
+
+    def _restore(self, arrays):
+        held = arrays['held'].astype(np.int64)
+        keys = np.full(self.config.capacity, -1, dtype=np.int64)
+        last_used = np.zeros(self.config.capacity, dtype=np.int64)
+        keys[held] = arrays['keys']
+        last_used[held] = arrays['last_used']
+        self.store.restore(keys, last_used)
+        for c, bank in enumerate(self.banks):
+            bank.restore(held, *(arrays['cam%d_%s' % (c, name)]
+                                 for name in ('theta', 'sigma', 'active', 'updates', 'noise')))
+            for slot, count, buf in zip(arrays['cam%d_boot_slots' % c].tolist(),
+                                        arrays['cam%d_boot_counts' % c].tolist(),
+                                        arrays['cam%d_boot_data' % c]):
+                self._boot[c][slot] = [buf.copy(), count, count]
+        self._tick = int(arrays['tick'])
+        offset = 0
+        for pose, size in zip(arrays['queue_poses'], arrays['queue_sizes'].tolist()):
+            self.queue.append(_Frame(pose, arrays['queue_ids'][offset:offset + size],
+                                     arrays['queue_states'][offset:offset + size]))
+            offset += size
+
+
+def bootstrap_parameters(phi, p1, p2, mode, rcond, iterations):
+    """Return tiles' first estimates from their samples (vectorised over tiles).
+
+    ``mode='paper'``: the batch least squares of Eq. 12 (Eq. 15 with
+    ``Sigma_0^-1 = 0``). ``mode='extended'``: the batch least squares of the
+    depth-ratio form of Eq. 12 (``visuomotor.ratio_regressor``, free of the
+    bias towards a vanishing denominator), refined by Gauss-Newton on the
+    prediction error. A tile is not ready while the column-scaled rows of
+    the depth-ratio form (in both modes: they measure the excitation) have a
+    reciprocal condition number below ``rcond``, or (extended) while the fit
+    lets a sample's point cross behind the camera.
+
+    Parameters
+    ----------
+    phi : array, shape (b, m, 12)
+    p1, p2 : array, shape (b, m, 2)
+        Normalised image points before and after, m samples for each of b tiles.
+    mode : str
+    rcond : float
+    iterations : int
+
+    Returns
+    -------
+    params : array, shape (b, 36)
+        ``theta`` (paper) or ``psi`` (extended), the estimator's coordinates.
+    sigma : array, shape (b, 36, 36)
+        Inverse cross-product matrix of the rows at ``params``.
+    noise : array, shape (b,)
+        Mean squared residual.
+    ok : array of bool, shape (b,)
+        Tiles that are ready; the other rows of the results are meaningless.
+    """
+    b, m = phi.shape[:2]
+    y = (p2 - p1).reshape(b, 2 * m)
+    A = visuomotor.ratio_regressor(phi, p1, p2).reshape(b, 2 * m, visuomotor.N_PARAMETERS)
+    psi, _, ok = rls.batch_solution(A, y, rcond)
+    if mode == 'paper':
+        A = visuomotor._regressor(phi, p1, p2).reshape(b, 2 * m, visuomotor.N_PARAMETERS)
+        theta, sigma, solved = rls.batch_solution(A, y, 1e-12)
+        residual = y - np.einsum('bmp,bp->bm', A, np.nan_to_num(theta))
+        return theta, sigma, np.mean(residual ** 2, axis=1), ok & solved
+    psi = np.where(ok[:, None], psi, 0.0)
+    psi, sigma, noise, solved = refine_prediction_error(psi, phi, p1, p2, iterations)
+    _, _, ratio = visuomotor.ratio_prediction_jacobian(psi[:, None, :], phi, p1)
+    return psi, sigma, noise, ok & solved & (ratio.min(axis=1) > 0.1)
+
+
+def refine_prediction_error(theta, phi, p1, p2, iterations):
+    """Refine depth-ratio parameters by Gauss-Newton on the prediction error (vectorised).
+
+    Parameters
+    ----------
+    theta : array, shape (b, 36)
+        Starting depth-ratio parameters ``psi`` (e.g. the batch solutions).
+    phi : array, shape (b, m, 12)
+        Motion features of the samples.
+    p1, p2 : array, shape (b, m, 2)
+        Image points before and after.
+    iterations : int
+        Gauss-Newton steps; a step that does not lower a tile's error is refused.
+
+    Returns
+    -------
+    theta : array, shape (b, 36)
+    sigma : array, shape (b, 36, 36)
+        ``(J^T J)^-1`` at ``theta``.
+    noise : array, shape (b,)
+        Mean squared prediction error at ``theta``.
+    ok : array of bool, shape (b,)
+        False where J is rank deficient.
+    """
+    b, m = phi.shape[:2]
+
+    def evaluate(t):
+        predicted, J, _ = visuomotor.ratio_prediction_jacobian(t[:, None, :], phi, p1)
+        r = (p2 - predicted).reshape(b, 2 * m)
+        return r, J.reshape(b, 2 * m, visuomotor.N_PARAMETERS)
+
+    residual, J = evaluate(theta)
+    cost = np.einsum('bm,bm->b', residual, residual)
+    for _ in range(iterations):
+        JT = np.swapaxes(J, 1, 2)
+        normal = np.matmul(JT, J)
+        normal += 1e-12 * np.trace(normal, axis1=1, axis2=2)[:, None, None] * np.eye(
+            visuomotor.N_PARAMETERS)
+        step = np.linalg.solve(normal, np.matmul(JT, residual[..., None]))[..., 0]
+        solvable = np.all(np.isfinite(step), axis=1)
+        candidate = theta + np.nan_to_num(step)
+        r, Jc = evaluate(candidate)
+        new_cost = np.einsum('bm,bm->b', r, r)
+        better = solvable & np.isfinite(new_cost) & (new_cost < cost)
+        if not np.any(better):
+            break
+        theta = np.where(better[:, None], candidate, theta)
+        residual = np.where(better[:, None], r, residual)
+        J = np.where(better[:, None, None], Jc, J)
+        cost = np.where(better, new_cost, cost)
+    _, sigma, ok = rls.batch_solution(J, residual, 1e-10)
+    return theta, sigma, cost / (2 * m), ok

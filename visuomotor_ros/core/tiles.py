@@ -1,0 +1,207 @@
+"""Tile coding of the 4-D stereo state (Eqs. 17-18) and the sparse store of visited tiles.
+
+A state ``s = (Lx, Ly, Rx, Ry)`` (pixels) lies in one tile of each of N
+tilings (Eq. 17). Tiling n is shifted by ``offset[n, d] = ((n * k_d) mod N) / N
+* width_d`` with ``k = (1, 3, 5, 7)``: the first odd numbers, which spread
+the tilings' corners over the tile instead of along its diagonal. A tile is
+named by one int64 key: the tiling number and the four integer tile
+coordinates, 12 bits each.
+
+:class:`TileStore` keeps only visited tiles, each in a slot of fixed-size
+arrays owned by the estimators. It holds at most ``capacity`` tiles; when a
+new tile is needed and the store is full, the least recently used tile (the
+one whose last read or update is oldest) is evicted, never one that the
+current request uses. Eq. 18 (the parameters of a state are the mean of its
+tiles' parameters) is :func:`tile_average`.
+"""
+
+import numpy as np
+
+from visuomotor_ros.core.geometry import check_finite
+
+DISPLACEMENT = np.array([1, 3, 5, 7])
+_BITS = 12
+_BIAS = 1 << (_BITS - 1)
+_MASK = (1 << _BITS) - 1
+MAX_TILINGS = 1 << 14
+
+
+class TileCoder:
+    """N offset tilings of the 4-D stereo state (Eq. 17).
+
+    Parameters
+    ----------
+    widths : sequence of 4 float
+        Tile width per dimension (pixels), ``(Lx, Ly, Rx, Ry)``.
+    tilings : int
+        Number of tilings N.
+    """
+
+    def __init__(self, widths=(32.0, 32.0, 32.0, 32.0), tilings=32):
+        widths = check_finite('tile widths', widths, (4,))
+        if np.any(widths <= 0.0):
+            raise ValueError('tile widths must be positive, got %s' % widths.tolist())
+        if not 1 <= int(tilings) <= MAX_TILINGS or int(tilings) != tilings:
+            raise ValueError('tilings must be an integer in [1, %d], got %r'
+                             % (MAX_TILINGS, tilings))
+        self.widths = widths
+        self.tilings = int(tilings)
+        n = np.arange(self.tilings)[:, None]
+        self.offsets = ((n * DISPLACEMENT[None, :]) % self.tilings) / self.tilings * widths
+        self._limit = (_BIAS - 1) * widths
+
+    def coordinates(self, states):
+        """Return the integer tile coordinates of states (m, 4), shape (m, N, 4)."""
+        states = check_finite('states', states, (None, 4))
+        if np.any(np.abs(states) >= self._limit):
+            raise ValueError('stereo state outside the tile coder range (|s| < %s px)'
+                             % self._limit.tolist())
+        return np.floor((states[:, None, :] + self.offsets[None]) / self.widths).astype(np.int64)
+
+    def keys(self, states):
+        """Return the key of every tile of every state, shape (m, N), int64 (Eq. 17)."""
+        c = self.coordinates(states) + _BIAS
+        key = np.arange(self.tilings, dtype=np.int64)[None, :] << (4 * _BITS)
+        for d in range(4):
+            key = key | (c[..., d] << ((3 - d) * _BITS))
+        return key
+
+    @staticmethod
+    def decode(keys):
+        """Return ``(tiling, coordinates)`` of keys: shapes (...,) and (..., 4)."""
+        keys = np.asarray(keys, dtype=np.int64)
+        coordinates = np.stack([((keys >> ((3 - d) * _BITS)) & _MASK) - _BIAS
+                                for d in range(4)], axis=-1)
+        return keys >> (4 * _BITS), coordinates
+
+    def config(self):
+        """Return the coder's configuration as plain values."""
+        return {'widths': self.widths.tolist(), 'tilings': self.tilings}
+
+
+class TileStore:
+    """The sparse set of visited tiles: key -> slot, with LRU eviction at ``capacity``.
+
+    Parameters
+    ----------
+    capacity : int
+        Most tiles held at once.
+    """
+
+    def __init__(self, capacity):
+        if int(capacity) != capacity or capacity < 1:
+            raise ValueError('tile store capacity must be a positive integer, got %r'
+                             % (capacity,))
+        self.capacity = int(capacity)
+        self._slot_of = {}
+        self.keys = np.full(self.capacity, -1, dtype=np.int64)
+        self.last_used = np.zeros(self.capacity, dtype=np.int64)
+        self._free = list(range(self.capacity - 1, -1, -1))
+        self.evictions = 0
+
+    def __len__(self):
+        """Return the number of tiles held."""
+        return len(self._slot_of)
+
+    def find(self, keys):
+        """Return the slots of ``keys`` (any shape), -1 where the tile is not held."""
+        keys = np.asarray(keys, dtype=np.int64)
+        get = self._slot_of.get
+        return np.fromiter((get(k, -1) for k in keys.ravel().tolist()), dtype=np.int64,
+                           count=keys.size).reshape(keys.shape)
+
+    def acquire(self, keys, tick):
+        """Return the slots of ``keys``, creating missing tiles; mark them used at ``tick``.
+
+        Returns
+        -------
+        slots : array of int64, the shape of ``keys``
+        created : array of int64
+            Slots that are new (their estimators must be cleared by the caller).
+        """
+        keys = np.asarray(keys, dtype=np.int64)
+        unique = np.unique(keys)
+        if len(unique) > self.capacity:
+            raise ValueError('one request needs %d tiles but the store holds at most %d'
+                             % (len(unique), self.capacity))
+        slots = self.find(unique)
+        missing = unique[slots < 0]
+        created = np.empty(len(missing), dtype=np.int64)
+        if len(missing):
+            shortfall = len(missing) - len(self._free)
+            if shortfall > 0:
+                self._evict(shortfall, protected=slots[slots >= 0])
+            for i, key in enumerate(missing.tolist()):
+                slot = self._free.pop()
+                self._slot_of[key] = slot
+                self.keys[slot] = key
+                created[i] = slot
+            slots[slots < 0] = created
+        self.last_used[slots] = tick
+        return slots[np.searchsorted(unique, keys)], created
+
+    def _evict(self, count, protected):
+        """Free the ``count`` least recently used slots that are not ``protected``."""
+        age = self.last_used.astype(np.float64)
+        age[self.keys < 0] = np.inf
+        age[protected] = np.inf
+        victims = np.argpartition(age, count - 1)[:count]
+        for slot in victims.tolist():
+            del self._slot_of[int(self.keys[slot])]
+            self.keys[slot] = -1
+            self._free.append(slot)
+        self.evictions += count
+
+    def clear(self):
+        """Forget every tile."""
+        self.__init__(self.capacity)
+
+    def state(self):
+        """Return the store as arrays (for checkpoints)."""
+        return {'keys': self.keys.copy(), 'last_used': self.last_used.copy()}
+
+    def restore(self, keys, last_used):
+        """Rebuild the store from :meth:`state` arrays of the same capacity."""
+        keys = np.asarray(keys, dtype=np.int64)
+        if keys.shape != (self.capacity,):
+            raise ValueError('tile store of capacity %d cannot restore %s keys'
+                             % (self.capacity, keys.shape))
+        self.keys = keys.copy()
+        self.last_used = np.asarray(last_used, dtype=np.int64).copy()
+        held = np.flatnonzero(keys >= 0)
+        self._slot_of = {int(keys[s]): int(s) for s in held}
+        if len(self._slot_of) != len(held):
+            raise ValueError('tile store state holds duplicate keys')
+        self._free = [int(s) for s in np.flatnonzero(keys < 0)[::-1]]
+
+
+def tile_average(values, active, weights=None):
+    """Eq. 18: the mean of the tiles' parameters, over the tiles that are ``active``.
+
+    Parameters
+    ----------
+    values : array, shape (..., N, p)
+        Parameters of each of a state's N tiles.
+    active : array of bool, shape (..., N)
+        Tiles that hold an estimate (bootstrapped).
+    weights : array, shape (..., N), optional
+        Positive weights of the tiles (e.g. the inverse of their innovation
+        variance); the paper's plain mean when omitted.
+
+    Returns
+    -------
+    mean : array, shape (..., p)
+        NaN where no tile is active.
+    count : array of int, shape (...,)
+        How many tiles the mean is over.
+    """
+    active = np.asarray(active, dtype=bool)
+    count = active.sum(axis=-1)
+    w = active.astype(np.float64)
+    if weights is not None:
+        w = w * np.asarray(weights, dtype=np.float64)
+    total = np.einsum('...np,...n->...p', values, w)
+    norm = w.sum(axis=-1)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        mean = total / norm[..., None]
+    return np.where(count[..., None] > 0, mean, np.nan), count
