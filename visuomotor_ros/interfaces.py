@@ -1,0 +1,131 @@
+"""The layouts of the package's own topics, on standard messages (no custom interfaces).
+
+Every table-like topic is a ``sensor_msgs/PointCloud2`` with ``height = 1``,
+one "point" per target and named FLOAT64 fields (the target id as UINT32), so
+that it carries a stamp and a frame and any ROS tool can read it:
+
+``STEREO_FEATURES`` (topic ``features``; the tracker's output)
+    ``id, lx, ly, rx, ry``: target id and its image coordinates in the left
+    and right images (px, origin at the centre of the top-left pixel, x right,
+    y down). Stamp: the stamp of the images they were measured in.
+
+``PREDICTED_FEATURES`` (topic ``features/predicted``; the learner)
+    ``id, lx, ly, rx, ry`` predicted for this frame from the previous frame's
+    state and the hand's motion since, and ``mlx, mly, mrx, mry`` measured.
+
+``PARAMETERS`` (topic ``visuomotor/parameters``; the learner)
+    ``id, lx, ly, rx, ry`` (the state), ``confidence`` (0..1),
+    ``tiles_l, tiles_r`` (bootstrapped tiles), ``sigma_l, sigma_r`` (predicted
+    std of a prediction, px) and ``theta_l_0 .. theta_l_35``,
+    ``theta_r_0 .. theta_r_35``: the pixel-unit parameters of Eqs. 11-12 for
+    the state, in the paper's order. NaN where a camera has no estimate.
+"""
+
+import numpy as np
+from sensor_msgs.msg import PointCloud2, PointField
+
+from visuomotor_ros.core.geometry import check_finite
+
+STEREO_FEATURES = ('id', 'lx', 'ly', 'rx', 'ry')
+PREDICTED_FEATURES = STEREO_FEATURES + ('mlx', 'mly', 'mrx', 'mry')
+PARAMETERS = (STEREO_FEATURES + ('confidence', 'tiles_l', 'tiles_r', 'sigma_l', 'sigma_r')
+              + tuple('theta_l_%d' % i for i in range(36))
+              + tuple('theta_r_%d' % i for i in range(36)))
+
+
+def _dtype(fields):
+    return np.dtype([(name, '<u4' if name == 'id' else '<f8') for name in fields])
+
+
+def table_message(fields, ids, values, stamp=None, frame_id=''):
+    """Return a PointCloud2 table: one point per id, ``values`` (n, len(fields) - 1) in order.
+
+    Raises ``ValueError`` for wrong shapes, negative or duplicate ids.
+    """
+    ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+    values = np.asarray(values, dtype=np.float64).reshape(len(ids), len(fields) - 1)
+    if np.any(ids < 0) or len(np.unique(ids)) != len(ids):
+        raise ValueError('target ids must be distinct and non-negative')
+    dtype = _dtype(fields)
+    table = np.zeros(len(ids), dtype=dtype)
+    table['id'] = ids
+    for k, name in enumerate(fields[1:]):
+        table[name] = values[:, k]
+    message = PointCloud2()
+    if stamp is not None:
+        message.header.stamp = stamp
+    message.header.frame_id = frame_id
+    message.height = 1
+    message.width = len(ids)
+    message.fields = [PointField(name=name, offset=dtype.fields[name][1],
+                                 datatype=PointField.UINT32 if name == 'id'
+                                 else PointField.FLOAT64, count=1)
+                      for name in fields]
+    message.is_bigendian = False
+    message.point_step = dtype.itemsize
+    message.row_step = dtype.itemsize * len(ids)
+    message.data = table.tobytes()
+    message.is_dense = bool(np.all(np.isfinite(values)))
+    return message
+
+
+def table_from_message(message, fields):
+    """Return ``(ids (n,), values (n, len(fields) - 1))`` of a PointCloud2 table.
+
+    Raises ``ValueError`` for a malformed layout: missing fields or wrong
+    types, offsets or sizes that do not match the data, or height != 1.
+    """
+    by_name = {f.name: f for f in message.fields}
+    missing = [name for name in fields if name not in by_name]
+    if missing:
+        raise ValueError('table lacks fields: %s' % ', '.join(missing))
+    if message.height not in (0, 1) or message.is_bigendian:
+        raise ValueError('table must have height 1 and little-endian data')
+    n = message.width
+    step = message.point_step
+    if len(message.data) != n * step or (n and step <= 0):
+        raise ValueError('table data is %d bytes, expected width %d x point_step %d'
+                         % (len(message.data), n, step))
+    data = np.frombuffer(bytes(message.data), dtype=np.uint8).reshape(n, step) if n else None
+    ids = np.zeros(n, dtype=np.int64)
+    values = np.zeros((n, len(fields) - 1))
+    for k, name in enumerate(fields):
+        field = by_name[name]
+        want = PointField.UINT32 if name == 'id' else PointField.FLOAT64
+        size = 4 if name == 'id' else 8
+        if field.datatype != want or field.count != 1 or field.offset + size > step:
+            raise ValueError('table field %s has the wrong type, count or offset' % name)
+        if not n:
+            continue
+        raw = np.ascontiguousarray(data[:, field.offset:field.offset + size])
+        column = raw.view('<u4' if name == 'id' else '<f8')[:, 0]
+        if name == 'id':
+            ids = column.astype(np.int64)
+        else:
+            values[:, k - 1] = column
+    return ids, values
+
+
+def features_message(features, stamp=None, frame_id=''):
+    """Return the STEREO_FEATURES table of ``{target_id: (Lx, Ly, Rx, Ry)}``."""
+    ids = sorted(features)
+    values = np.array([features[i] for i in ids], dtype=np.float64).reshape(len(ids), 4)
+    return table_message(STEREO_FEATURES, ids, values, stamp, frame_id)
+
+
+def features_from_message(message, width=None, height=None):
+    """Return ``{target_id: array (4,)}`` of a STEREO_FEATURES table.
+
+    Raises ``ValueError`` for a malformed table, duplicate ids, NaN/Inf, or
+    (when the image size is given) coordinates outside the images.
+    """
+    ids, values = table_from_message(message, STEREO_FEATURES)
+    if len(np.unique(ids)) != len(ids):
+        raise ValueError('features hold duplicate target ids')
+    check_finite('features', values)
+    if width is not None and height is not None and len(values):
+        x, y = values[:, 0::2], values[:, 1::2]
+        if np.any(x < -0.5) or np.any(x > width - 0.5) or np.any(y < -0.5) \
+                or np.any(y > height - 0.5):
+            raise ValueError('feature coordinates outside the %dx%d images' % (width, height))
+    return {int(i): v for i, v in zip(ids, values)}
