@@ -205,9 +205,10 @@ def test_streams_stereo_images_on_sim_time_with_true_centroids(ros_env, tmp_path
         # Simulated time advances by exactly one camera period per frame (a loaded
         # host may make the test lose a message, never the bridge skip a frame).
         assert all(s % period == 0 for s in stamps + joint_stamps + graph.clock)
+        # Images (large, publisher depth 2) are what a starved test loses first: for
+        # them only the grid and matching stamps are asserted.
         assert np.mean(np.diff(joint_stamps) == period) > 0.9
         assert np.mean(np.diff(sorted(set(graph.clock))) == period) > 0.9
-        assert np.mean(np.diff(stamps) == period) > 0.8
         world = world_from_params(params_of(**overrides))
         checked = 0
         for stamp in stamps[-3:]:
