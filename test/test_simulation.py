@@ -431,3 +431,18 @@ def test_texture_helpers():
     np.testing.assert_array_equal(texture, grey_texture(64, 0.01, 0.1, (80, 180), seed=1))
     data = tga_bytes(texture)
     assert len(data) == 18 + texture.size and data[2] == 2 and data[16] == 24
+
+
+def test_solve_ik_reports_joint_limits_when_no_solution_fits():
+    tight = replace(WAM_DH, lower=tuple(v - 0.05 for v in WAM_READY),
+                    upper=tuple(v + 0.05 for v in WAM_READY))
+    goal = forward_kinematics(WAM_READY) @ transform_from(np.eye(3), (0.0, 0.0, 0.2))
+    result = solve_ik(goal, WAM_READY, dh=tight, restarts=2)
+    assert not result.success and 'no solution within the joint limits' in result.reason
+    assert np.all(result.q >= tight.lower) and np.all(result.q <= tight.upper)
+
+
+def test_a_camera_facing_nothing_sees_the_background():
+    camera = CameraSpec(width=80, height=60, focal_length=60.0)
+    with WamWorld(WorldConfig(start=(0.0,) * 7, camera=camera)) as w:  # straight up
+        assert np.all(w.render('left') == 255)
