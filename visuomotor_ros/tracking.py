@@ -442,7 +442,8 @@ class TemplateTracker:
         position = np.array([x0 + column + half, y0 + row + half], dtype=float)
         position += quadratic_peak(scores, row, column)
         position = refine_ssd(image, template, position, self.settings.refine_iterations)
-        inside = half <= position[0] <= width - 1 - half and half <= position[1] <= height - 1 - half
+        inside = (half <= position[0] <= width - 1 - half
+                  and half <= position[1] <= height - 1 - half)
         return (position, float(score)) if inside else (None, -1.0)
 
     def update(self, image):

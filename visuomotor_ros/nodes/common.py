@@ -1,0 +1,286 @@
+"""Helpers shared by the package's nodes: parameter specs, rate-limited logs, ``main``.
+
+A node's parameters are one frozen dataclass whose fields are made by
+:func:`param`; :func:`declare_params` declares them all with their
+``ParameterDescriptor`` and returns an instance holding the values::
+
+    @dataclass(frozen=True)
+    class MyParams:
+        rate: float = param(30.0, 'loop rate (Hz)', 1.0, 100.0)
+        mode: str = param('fast', 'how to run', choices=('fast', 'slow'))
+        gain: float = param(0.5, 'controller gain', 0.0, 1.0, read_only=False)
+
+    class MyNode(Node):
+        def __init__(self, **kwargs):
+            super().__init__('my_node', **kwargs)
+            self.params = declare_params(self, MyParams)
+            add_validation(self, MyParams)  # refuses bad runtime values with a message
+            self.add_post_set_parameters_callback(
+                lambda changed: setattr(self, 'params', updated(self.params, changed)))
+
+    def main(args=None):
+        run(MyNode, args)
+
+Helpers take a ``node`` argument rather than subclassing ``Node``.
+"""
+
+from dataclasses import dataclass, field, fields, replace
+import os
+import sys
+import time
+
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
+import rclpy
+from rclpy.exceptions import ParameterException
+from rclpy.executors import ExternalShutdownException
+from rclpy.parameter import Parameter
+
+#: Element types of array parameters, for declaring an empty default.
+_ARRAY_TYPES = {float: Parameter.Type.DOUBLE_ARRAY, int: Parameter.Type.INTEGER_ARRAY,
+                str: Parameter.Type.STRING_ARRAY, bool: Parameter.Type.BOOL_ARRAY}
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """What a parameter's descriptor says, besides its name and default.
+
+    Attributes
+    ----------
+    description : str
+    low, high : float or int, optional
+        Inclusive range of a scalar number (rclpy enforces it).
+    read_only : bool
+        Structural settings are read-only (set at start-up only).
+    constraints : str
+        Free text for ``additional_constraints``.
+    choices : tuple of str, optional
+        Allowed values of a string parameter (checked by this module).
+    check : callable, optional
+        ``check(value) -> str``: '' if ``value`` is acceptable, else why not.
+    element : type
+        Element type of an array parameter (needed when its default is empty).
+    """
+
+    description: str
+    low: object = None
+    high: object = None
+    read_only: bool = True
+    constraints: str = ''
+    choices: tuple = None
+    check: object = None
+    element: type = float
+
+
+def param(default, description, low=None, high=None, read_only=True, constraints='',
+          choices=None, check=None, element=float):
+    """Return a dataclass field declaring a parameter (see :class:`ParamSpec`).
+
+    Array parameters take a tuple default (the dataclass holds tuples).
+    """
+    spec = ParamSpec(description, low, high, read_only, constraints,
+                     tuple(choices) if choices is not None else None, check, element)
+    return field(default=default, metadata={'param': spec})
+
+
+def param_spec(item):
+    """Return the :class:`ParamSpec` of a dataclass field made by :func:`param`."""
+    return item.metadata['param']
+
+
+def descriptor(item):
+    """Return the ``ParameterDescriptor`` of a dataclass field made by :func:`param`."""
+    spec = param_spec(item)
+    result = ParameterDescriptor(name=item.name, description=spec.description,
+                                 read_only=spec.read_only)
+    if spec.low is not None and isinstance(item.default, float):
+        result.floating_point_range = [FloatingPointRange(from_value=float(spec.low),
+                                                          to_value=float(spec.high))]
+    elif spec.low is not None and isinstance(item.default, int) \
+            and not isinstance(item.default, bool):
+        result.integer_range = [IntegerRange(from_value=int(spec.low), to_value=int(spec.high),
+                                             step=1)]
+    constraints = [spec.constraints] if spec.constraints else []
+    if spec.choices is not None:
+        constraints.append('one of: ' + ', '.join(spec.choices))
+    result.additional_constraints = '; '.join(constraints)
+    return result
+
+
+def check_value(item, value):
+    """Return '' if ``value`` suits the parameter of field ``item``, else a message.
+
+    Checks the type, the range, the choices and the spec's own ``check``
+    (rclpy checks type and range too; this gives the same answer with the
+    parameter's name in it, also for values it never sees, e.g. in tests).
+    """
+    spec, name, default = param_spec(item), item.name, item.default
+    if isinstance(default, tuple):
+        if not isinstance(value, (list, tuple)):
+            return '%s must be a list, got %r' % (name, value)
+    elif isinstance(default, bool) or isinstance(default, str):
+        if not isinstance(value, type(default)):
+            return '%s must be a %s, got %r' % (name, type(default).__name__, value)
+    elif isinstance(default, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+                isinstance(default, int) and not isinstance(value, int)):
+            return '%s must be a%s, got %r' % (
+                name, 'n integer' if isinstance(default, int) else ' number', value)
+        if spec.low is not None and not spec.low <= value <= spec.high:
+            return '%s must be in [%s, %s], got %r' % (name, spec.low, spec.high, value)
+    if spec.choices is not None and value not in spec.choices:
+        return '%s must be one of %s, got %r' % (name, ', '.join(spec.choices), value)
+    if spec.check is not None:
+        reason = spec.check(tuple(value) if isinstance(default, tuple) else value)
+        if reason:
+            return '%s: %s' % (name, reason)
+    return ''
+
+
+def declare_params(node, spec_class):
+    """Declare every parameter of ``spec_class`` on ``node``; return an instance of the values.
+
+    Each is declared once, with its descriptor; overrides (command line,
+    YAML, ``parameter_overrides``) are checked by rclpy (type, range) and by
+    :func:`check_value` (choices, the spec's check).
+
+    Raises
+    ------
+    rclpy.exceptions.ParameterException
+        If rclpy refuses an override (out of range, wrong type).
+    ValueError
+        If a value fails :func:`check_value`.
+    """
+    values = {}
+    for item in fields(spec_class):
+        default = item.default
+        if isinstance(default, tuple):
+            initial = list(default) if default else _ARRAY_TYPES[param_spec(item).element]
+        else:
+            initial = default
+        value = node.declare_parameter(item.name, initial, descriptor(item)).value
+        if isinstance(default, tuple):
+            value = tuple(value) if value is not None else ()
+        reason = check_value(item, value)
+        if reason:
+            raise ValueError(reason)
+        values[item.name] = value
+    return spec_class(**values)
+
+
+def validate_parameters(spec_class, parameters):
+    """Return the ``SetParametersResult`` of a proposed change (an on-set callback's answer).
+
+    Refuses (with the reason) any value :func:`check_value` rejects; names
+    outside ``spec_class`` (e.g. ``use_sim_time``) are left to rclpy.
+    """
+    by_name = {item.name: item for item in fields(spec_class)}
+    for parameter in parameters:
+        item = by_name.get(parameter.name)
+        if item is None:
+            continue
+        reason = check_value(item, parameter.value)
+        if reason:
+            return SetParametersResult(successful=False, reason=reason)
+    return SetParametersResult(successful=True)
+
+
+def add_validation(node, spec_class):
+    """Register :func:`validate_parameters` of ``spec_class`` as an on-set callback."""
+    node.add_on_set_parameters_callback(
+        lambda parameters: validate_parameters(spec_class, parameters))
+
+
+def updated(values, parameters):
+    """Return the params dataclass ``values`` with accepted ``parameters`` applied."""
+    names = {item.name: item for item in fields(values)}
+    changes = {p.name: tuple(p.value) if isinstance(names[p.name].default, tuple) else p.value
+               for p in parameters if p.name in names}
+    return replace(values, **changes) if changes else values
+
+
+class RateLimitedLogger:
+    """Log each kind of warning at most once per ``period`` seconds; count all of them.
+
+    ``counts[kind]`` is the number of events of each kind (logged or not): the
+    counter of rejected inputs a node keeps.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        Whose logger to use.
+    period : float
+        Seconds between two lines of the same kind (steady time, not the ROS clock:
+        rate limiting concerns the reader of the log).
+    """
+
+    def __init__(self, node, period=1.0):
+        self.logger, self.period = node.get_logger(), float(period)
+        self.counts, self._last, self._suppressed = {}, {}, {}
+
+    def warn(self, kind, text, now=None):
+        """Count an event of ``kind``; log ``text`` unless ``kind`` was logged < period ago.
+
+        Returns whether a line was logged; the line says how many of the kind
+        were suppressed since the last one and how many occurred in all.
+        """
+        now = time.monotonic() if now is None else now
+        self.counts[kind] = self.counts.get(kind, 0) + 1
+        if now - self._last.get(kind, -float('inf')) < self.period:
+            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
+            return False
+        suppressed = self._suppressed.pop(kind, 0)
+        self._last[kind] = now
+        extra = ' (%d similar suppressed; %d %s in all)' % (
+            suppressed, self.counts[kind], kind) if suppressed else ''
+        self.logger.warning(text + extra)
+        return True
+
+
+def ensure_localhost_discovery():
+    """Keep DDS discovery on this machine unless the environment says otherwise.
+
+    Sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` if it is unset (call
+    before ``rclpy.init``); returns the value in effect.
+    """
+    return os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+
+
+def run(node_factory, args=None, localhost=True):
+    """Run the node ``node_factory()`` until SIGINT: the jazzy ``main()`` idiom.
+
+    A node refusing its parameters at start-up (``ParameterException`` or
+    ``ValueError`` from its constructor) prints why and exits with code 2.
+    SIGINT and an external shutdown end the spin quietly (exit code 0); an
+    error raised while the context is already shutting down (a publish
+    interrupted by SIGINT) is not reported.
+
+    Parameters
+    ----------
+    node_factory : callable
+        Returns the node (e.g. the Node subclass).
+    args : list of str, optional
+        Command-line arguments for ``rclpy.init``.
+    localhost : bool
+        Call :func:`ensure_localhost_discovery` first.
+    """
+    if localhost:
+        ensure_localhost_discovery()
+    rclpy.init(args=args)
+    try:
+        node = node_factory()
+    except (ParameterException, ValueError) as error:
+        name = getattr(node_factory, '__name__', 'node')
+        sys.stderr.write('%s: refused to start: %s\n' % (name, error))
+        rclpy.try_shutdown()
+        sys.exit(2)
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except Exception:
+        if node.context.ok():
+            raise
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
