@@ -203,7 +203,8 @@ def check_features(features):
         raise ValueError('features must be a mapping {target_id: (Lx, Ly, Rx, Ry)}')
     ids, states = [], []
     for key, value in features.items():
-        if isinstance(key, bool) or int(key) != key:
+        if isinstance(key, (bool, str, bytes)) or not isinstance(key, (int, np.integer)) \
+                and not (isinstance(key, float) and key.is_integer()):
             raise ValueError('target ids must be integers, got %r' % (key,))
         ids.append(int(key))
         states.append(check_finite('features[%r]' % (key,), value, (4,)))

@@ -1,0 +1,245 @@
+"""The online learner against the exact parameters of a synthetic stereo rig."""
+
+import os
+
+import numpy as np
+import pytest
+
+from visuomotor_ros import synthetic
+from visuomotor_ros.core import geometry
+from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
+
+
+def far_motions(rng, rig, E_home, targets, count, home_state, min_distance=70.0):
+    """Random hand poses whose states stay visible and clear of the home state's tiles."""
+    poses = []
+    while len(poses) < count:
+        E = E_home @ geometry.random_transform(rng, 0.3, 0.10)
+        s, depth = rig.project(E, targets)
+        if rig.visible(s, depth).all() and np.abs(s - home_state).max(axis=1).min() > min_distance:
+            poses.append(E)
+    return poses
+
+
+def held_out(rng, rig, E_home, targets, count=60):
+    tests = []
+    while len(tests) < count:
+        E = E_home @ geometry.random_transform(rng, 0.3, 0.10)
+        s, depth = rig.project(E, targets)
+        if rig.visible(s, depth).all():
+            tests.append((geometry.invert_transform(E) @ E_home, s))
+    return tests
+
+
+def prediction_error(learner, home_state, tests):
+    """Mean absolute prediction error (4,) of held-out motions from the home states.
+
+    Also returns the fraction of predictions the parameters cannot make (the
+    point would cross behind the camera under them).
+    """
+    errors, failed = [], 0
+    for H, s in tests:
+        for i in range(len(home_state)):
+            try:
+                errors.append(np.abs(learner.predict(home_state[i], H) - s[i]))
+            except ValueError:
+                failed += 1
+    return np.mean(errors, axis=0), failed / (len(tests) * len(home_state))
+
+
+@pytest.mark.parametrize('mode', ['extended', 'paper'])
+def test_noise_free_state_is_learned_exactly(mode):
+    rng = np.random.default_rng(10)
+    rig = synthetic.SyntheticRig()
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=1)
+    home_state, _ = rig.project(E_home, targets)
+    learner = VisuomotorLearner(mode=mode, queue_length=64)
+    for E in far_motions(rng, rig, E_home, targets, 80, home_state):
+        learner.observe(rig.observe(E_home, targets), E_home)
+        learner.observe(rig.observe(E, targets), E)
+    confidence = learner.confidence(home_state[0])
+    assert confidence.tiles.tolist() == [32, 32], 'every tile of the home state bootstrapped'
+    error, failed = prediction_error(learner, home_state, held_out(rng, rig, E_home, targets))
+    assert failed == 0 and error.max() < 1e-6, error
+    truth = rig.true_parameters(E_home, targets[0])
+    assert np.abs(learner.parameters(home_state[0]) - truth).max() < 1e-6 * np.abs(truth).max()
+
+
+def explore(learner, rig, rng, E_home, targets, frames):
+    updates = 0
+    for E in synthetic.explore_poses(rng, E_home, frames):
+        updates += learner.observe(rig.observe(E, targets, rng), E)
+    return updates
+
+
+def test_noisy_exploration_predicts_below_a_third_of_a_pixel(capsys):
+    """Sec. VIII conditions: 0.25 px noise, 0.3 rad / 10 cm motions around home, 4 targets."""
+    results = {}
+    for mode in ('extended', 'paper'):
+        rng = np.random.default_rng(11)
+        rig = synthetic.SyntheticRig(noise=0.25)
+        E_home = synthetic.home_pose()
+        targets = synthetic.scene_targets(rng, E_home, rig, n=4)
+        home_state, _ = rig.project(E_home, targets)
+        learner = VisuomotorLearner(mode=mode, capacity=16384)
+        updates = explore(learner, rig, rng, E_home, targets, 400)
+        error = prediction_error(learner, home_state,
+                                 held_out(np.random.default_rng(12), rig, E_home, targets))
+        results[mode] = (updates, error)
+    with capsys.disabled():
+        for mode, (updates, error) in results.items():
+            print('\n%s RLS: %d rank-1 updates, held-out MAE (Lx, Ly, Rx, Ry) = %s px, '
+                  '%.1f %% of predictions impossible' % (mode, updates, np.round(error[0], 3),
+                                                         100 * error[1]))
+    extended, paper = results['extended'][1], results['paper'][1]
+    assert extended[1] == 0.0 and extended[0].max() < 0.3
+    assert paper[1] > 0.0 or paper[0].min() > extended[0].max()
+
+
+def snapshot(learner):
+    held = np.flatnonzero(learner.store.keys >= 0)
+    return (learner.store.keys.copy(), [b.theta[held].copy() for b in learner.banks],
+            [b.sigma[held].copy() for b in learner.banks], len(learner.queue),
+            learner.stats.rank1_updates, learner._tick)
+
+
+def same(a, b):
+    return (np.array_equal(a[0], b[0]) and all(np.array_equal(x, y) for x, y in zip(a[1], b[1]))
+            and all(np.array_equal(x, y) for x, y in zip(a[2], b[2])) and a[3:] == b[3:])
+
+
+@pytest.fixture(scope='module')
+def trained():
+    rng = np.random.default_rng(13)
+    rig = synthetic.SyntheticRig(noise=0.25)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=2)
+    learner = VisuomotorLearner(capacity=4096, queue_length=24)
+    explore(learner, rig, rng, E_home, targets, 120)
+    home_state, _ = rig.project(E_home, targets)
+    return learner, rig, rng, E_home, targets, home_state
+
+
+@pytest.mark.parametrize('features, pose, message', [
+    ({0: (1.0, 2.0, np.nan, 4.0)}, np.eye(4), 'NaN'),
+    ({0: (1.0, 2.0, 3.0)}, np.eye(4), 'shape'),
+    ({'a': (1.0, 2.0, 3.0, 4.0)}, np.eye(4), 'integers'),
+    ({0.5: (1.0, 2.0, 3.0, 4.0)}, np.eye(4), 'integers'),
+    ([(1.0, 2.0, 3.0, 4.0)], np.eye(4), 'mapping'),
+    ({0: (1.0, 2.0, 3.0, 4.0)}, np.diag([2.0, 1.0, 1.0, 1.0]), 'rigid'),
+    ({0: (1.0, 2.0, 3.0, 4.0)}, np.full((4, 4), np.inf), 'NaN'),
+    ({0: (1.0, 2.0, 3.0, 4.0)}, np.eye(3), 'shape'),
+    ({0: (1e12, 2.0, 3.0, 4.0)}, np.eye(4), 'range'),
+])
+def test_bad_input_is_refused_and_leaves_the_learner_unchanged(trained, features, pose, message):
+    learner = trained[0]
+    before = snapshot(learner)
+    with pytest.raises(ValueError, match=message):
+        learner.observe(features, pose)
+    assert same(before, snapshot(learner))
+
+
+def test_budget_queue_and_pixel_threshold(trained):
+    learner, rig, rng, E_home, targets, _ = trained
+    frame = rig.observe(E_home, targets, rng)
+    learner.observe(frame, E_home)
+    queued = len(learner.queue)
+    assert learner.observe(frame, E_home) == 0, 'an unchanged frame teaches nothing'
+    assert len(learner.queue) == queued
+    assert len(learner.queue) <= learner.config.queue_length
+    small = VisuomotorLearner(LearnerConfig(budget=640, queue_length=24))
+    counts = [small.observe(rig.observe(E, targets, rng), E)
+              for E in synthetic.explore_poses(rng, E_home, 120)]
+    assert max(counts) <= 640
+    assert len(small.store) <= small.config.capacity
+
+
+def test_capacity_bounds_memory_by_evicting_old_tiles():
+    rng = np.random.default_rng(14)
+    rig = synthetic.SyntheticRig(noise=0.25)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=2)
+    learner = VisuomotorLearner(capacity=512, queue_length=8, tilings=8)
+    explore(learner, rig, rng, E_home, targets, 150)
+    assert len(learner.store) <= 512 and learner.store.evictions > 0
+    home_state, _ = rig.project(E_home, targets)
+    assert learner.confidence(home_state[0]).tiles.min() > 0, 'hot tiles survive eviction'
+
+
+def test_confidence_grows_with_learning(trained):
+    learner, _, _, _, _, home_state = trained
+    fresh = VisuomotorLearner(LearnerConfig(queue_length=24))
+    empty = fresh.confidence(home_state[0])
+    assert empty.value == 0.0 and np.isinf(empty.sigma_px).all() and empty.tiles.sum() == 0
+    with pytest.raises(ValueError, match='no bootstrapped tile'):
+        fresh.predict(home_state[0], np.eye(4))
+    learned = learner.confidence(home_state[0])
+    assert learned.value > 0.5 and np.all(learned.sigma_px < 0.5) and learned.tiles.min() == 32
+
+
+def test_save_load_round_trip(trained, tmp_path):
+    learner, rig, rng, E_home, targets, home_state = trained
+    path = str(tmp_path / 'model.npz')
+    learner.save(path)
+    assert os.listdir(tmp_path) == ['model.npz'], 'no temporary file is left behind'
+    copy = VisuomotorLearner(learner.config)
+    copy.load(path)
+    assert np.array_equal(copy.parameters(home_state[0]), learner.parameters(home_state[0]))
+    assert len(copy.queue) == len(learner.queue)
+    E = E_home @ geometry.random_transform(rng, 0.2, 0.05)
+    frame = rig.observe(E, targets, rng)
+    assert copy.observe(frame, E) == learner.observe(frame, E)
+    assert np.array_equal(copy.parameters(home_state[1]), learner.parameters(home_state[1]))
+
+
+def test_load_refuses_bad_files_and_keeps_the_model(trained, tmp_path):
+    learner = trained[0]
+    path = str(tmp_path / 'model.npz')
+    learner.save(path)
+    before = snapshot(learner)
+    truncated = tmp_path / 'truncated.npz'
+    truncated.write_bytes(open(path, 'rb').read()[:5000])
+    with pytest.raises(ValueError, match='cannot read'):
+        learner.load(str(truncated))
+    garbage = tmp_path / 'garbage.npz'
+    garbage.write_bytes(np.random.default_rng(0).bytes(4096))
+    with pytest.raises(ValueError, match='cannot read'):
+        learner.load(str(garbage))
+    pickled = tmp_path / 'pickle.npz'
+    evil = np.array([{'evil': 1}], dtype=object)
+    np.savez(str(pickled), format_version=np.array(1), config=evil)
+    with pytest.raises(ValueError, match='cannot read|not a visuomotor'):
+        learner.load(str(pickled))
+    other = VisuomotorLearner(LearnerConfig(tilings=16, queue_length=24))
+    with pytest.raises(ValueError, match='another configuration.*tilings'):
+        other.load(path)
+    assert same(before, snapshot(learner))
+
+
+def test_failed_save_keeps_the_previous_file(trained, tmp_path, monkeypatch):
+    learner = trained[0]
+    path = tmp_path / 'model.npz'
+    learner.save(str(path))
+    good = path.read_bytes()
+
+    def broken(stream, **arrays):
+        stream.write(b'partial')
+        raise OSError('disk full')
+
+    monkeypatch.setattr(np, 'savez', broken)
+    with pytest.raises(OSError, match='disk full'):
+        learner.save(str(path))
+    assert path.read_bytes() == good
+    assert os.listdir(tmp_path) == ['model.npz']
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match='mode'):
+        LearnerConfig(mode='magic')
+    with pytest.raises(ValueError, match='tile_widths'):
+        LearnerConfig(tile_widths=(32, 32, 32))
+    with pytest.raises(ValueError, match='capacity'):
+        LearnerConfig(capacity=8, tilings=32)
+    with pytest.raises(ValueError, match='forgetting'):
+        LearnerConfig(forgetting=0.0)
