@@ -287,8 +287,8 @@ class TemplateSettings:
 
     template_size: int = 31
     search_radius: int = 24
-    lost_threshold: float = 0.75
-    recover_threshold: float = 0.9
+    lost_threshold: float = 0.7
+    recover_threshold: float = 0.85
     refine_iterations: int = 5
 
     def __post_init__(self):
@@ -455,6 +455,7 @@ class TemplateTracker:
             offset = self.offsets[target_id]
             if target_id in self.lost:
                 position, score = self._match(image, template, None, None)
+                self.scores[target_id] = score
                 if position is None or score < s.recover_threshold:
                     continue
                 self.lost.discard(target_id)

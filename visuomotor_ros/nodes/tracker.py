@@ -84,9 +84,9 @@ class TrackerParams:
                                check=_check_odd)
     search_radius: int = param(24, 'ssd: search window half-size around the predicted '
                                'position (pixels)', 1, 1000, read_only=False)
-    lost_threshold: float = param(0.75, 'ssd: a match with a lower normalised correlation '
+    lost_threshold: float = param(0.7, 'ssd: a match with a lower normalised correlation '
                                   'loses the target', -1.0, 1.0, read_only=False)
-    recover_threshold: float = param(0.9, 'ssd: a lost target is found again where the whole '
+    recover_threshold: float = param(0.85, 'ssd: a lost target is found again where the whole '
                                      'image matches at least this well', -1.0, 1.0,
                                      read_only=False)
     refine_iterations: int = param(5, 'ssd: Lucas-Kanade steps refining each match', 0, 20,
