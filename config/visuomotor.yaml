@@ -1,0 +1,65 @@
+# Parameters of the visuomotor graph (bridge, tracker, learner, servo).
+# `/**:` applies to every node (in any namespace); `/**/<node>:` to one node.
+# Values outside a parameter's range are refused (the node exits with code 2).
+/**:
+  ros__parameters:
+    use_sim_time: true
+
+/**/bridge:
+  ros__parameters:
+    camera_rate: 15.0
+    real_time_factor: 0.5
+    width: 640
+    height: 480
+
+/**/learner:
+  ros__parameters:
+    # Tile coding (Eqs. 17-18): width per coordinate Lx, Ly, Rx, Ry (px), tilings.
+    tile_widths: [96.0, 96.0, 96.0, 96.0]
+    tilings: 16
+    capacity: 8192
+    queue_length: 48        # visited states kept for pairing (Sec. VII)
+    budget: 8000            # rank-1 updates per frame, at most
+    min_pixel_change: 2.0   # px
+    forgetting: 1.0
+    mode: extended
+    image_width: 640
+    image_height: 480
+    pose_source: joint_states   # or: pose (a PoseStamped topic, pose_topic)
+    # The hand's forward kinematics: standard DH, Barrett WAM 7-DOF.
+    joint_names: [wam_joint_1, wam_joint_2, wam_joint_3, wam_joint_4, wam_joint_5,
+                  wam_joint_6, wam_joint_7]
+    dh_a: [0.0, 0.0, 0.045, -0.045, 0.0, 0.0, 0.0]
+    dh_alpha: [-1.5707963267948966, 1.5707963267948966, -1.5707963267948966,
+               1.5707963267948966, -1.5707963267948966, 1.5707963267948966, 0.0]
+    dh_d: [0.0, 0.0, 0.55, 0.0, 0.30, 0.0, 0.06]
+    dh_offset: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    joint_lower: [-2.6, -2.0, -2.8, -0.9, -4.76, -1.6, -3.0]
+    joint_upper: [2.6, 2.0, 2.8, 3.1, 1.24, 1.6, 3.0]
+    base_height: 0.346
+    checkpoint_path: ''     # e.g. /tmp/visuomotor_learner.npz
+    checkpoint_period: 60.0
+
+/**/servo:
+  ros__parameters:
+    mode: idle              # idle | explore | servo (live)
+    tolerance: 1.0          # px, mean absolute image error
+    confidence_threshold: 0.02
+    feature_timeout: 0.5    # s of simulated time
+    max_translation: 0.05   # m per step
+    max_rotation: 0.15      # rad per step
+    explore_max_rotation: 0.3
+    explore_max_translation: 0.10
+    explore_dwell: 0.3
+    explore_seed: 0
+    pose_source: joint_states
+    joint_names: [wam_joint_1, wam_joint_2, wam_joint_3, wam_joint_4, wam_joint_5,
+                  wam_joint_6, wam_joint_7]
+    dh_a: [0.0, 0.0, 0.045, -0.045, 0.0, 0.0, 0.0]
+    dh_alpha: [-1.5707963267948966, 1.5707963267948966, -1.5707963267948966,
+               1.5707963267948966, -1.5707963267948966, 1.5707963267948966, 0.0]
+    dh_d: [0.0, 0.0, 0.55, 0.0, 0.30, 0.0, 0.06]
+    dh_offset: [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]
+    joint_lower: [-2.6, -2.0, -2.8, -0.9, -4.76, -1.6, -3.0]
+    joint_upper: [2.6, 2.0, 2.8, 3.1, 1.24, 1.6, 3.0]
+    base_height: 0.346

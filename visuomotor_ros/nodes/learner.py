@@ -1,0 +1,447 @@
+"""The learner node: stereo features + the hand's forward kinematics -> the visuomotor function.
+
+Every stereo-features message is paired by stamp with a hand pose (forward
+kinematics of ``sensor_msgs/JointState`` with the DH table given as
+parameters, or a ``geometry_msgs/PoseStamped`` topic) and fed to
+:class:`visuomotor_ros.core.learner.VisuomotorLearner`. Learning costs tens of
+milliseconds per frame, so frames are never queued: only the newest features
+waiting for their pose are kept, older ones are dropped (and counted).
+
+For every processed frame it publishes, with the features' stamp:
+
+- ``features/predicted`` (PREDICTED_FEATURES): this frame's features as
+  predicted from the previous processed frame's states and the FK motion
+  between the two frames, next to the measured ones (live prediction error);
+- ``visuomotor/parameters`` (PARAMETERS): the parameters of every target's
+  current state with their confidence, for the servo;
+
+and periodically ``/diagnostics``. Topics, parameters and services are
+documented in the README section "The node graph".
+"""
+
+from collections import deque
+from dataclasses import dataclass
+import os
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PoseStamped
+import numpy as np
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+from sensor_msgs.msg import JointState, PointCloud2
+from std_srvs.srv import Trigger
+
+from visuomotor_ros.conversions import (nanoseconds_from_stamp, positions_from_joint_state,
+                                        stamp_from_nanoseconds, transform_from_pose_stamped)
+from visuomotor_ros.core.geometry import invert_transform
+from visuomotor_ros.core.kinematics import DHTable, forward_kinematics, WAM_DH
+from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
+from visuomotor_ros.interfaces import (features_from_message, PARAMETERS, PREDICTED_FEATURES,
+                                       table_message)
+from visuomotor_ros.nodes.common import (add_validation, declare_params, param, RateLimitedLogger,
+                                         run, updated)
+
+POSE_SOURCES = ('joint_states', 'pose')
+
+
+def _positive_widths(widths):
+    if len(widths) != 4 or min(widths) <= 0.0:
+        return 'give 4 positive tile widths (px), one per coordinate Lx, Ly, Rx, Ry'
+    return ''
+
+
+def _finite(values):
+    return '' if all(np.isfinite(v) for v in values) else 'values must be finite'
+
+
+@dataclass(frozen=True)
+class KinematicsParams:
+    """Where the hand pose comes from: FK of joint states (a DH table) or a pose topic."""
+
+    pose_source: str = param('joint_states', "'joint_states': forward kinematics of the DH "
+                             "table below; 'pose': a PoseStamped of the hand in base_frame",
+                             choices=POSE_SOURCES)
+    joint_states_topic: str = param('joint_states', 'JointState topic (pose_source '
+                                    'joint_states)')
+    pose_topic: str = param('ee_pose', 'hand pose topic (PoseStamped, pose_source pose)')
+    base_frame: str = param('base_link', 'frame of hand poses (pose_source pose)')
+    joint_names: tuple = param(WAM_DH.names, 'joint names of the DH rows, in order',
+                               element=str)
+    dh_a: tuple = param(WAM_DH.a, 'standard DH a per joint (m)', check=_finite)
+    dh_alpha: tuple = param(WAM_DH.alpha, 'standard DH alpha per joint (rad)', check=_finite)
+    dh_d: tuple = param(WAM_DH.d, 'standard DH d per joint (m)', check=_finite)
+    dh_offset: tuple = param(WAM_DH.offset, 'standard DH theta offset per joint (rad)',
+                             check=_finite)
+    joint_lower: tuple = param(WAM_DH.lower, 'lower joint limits (rad)', check=_finite)
+    joint_upper: tuple = param(WAM_DH.upper, 'upper joint limits (rad)', check=_finite)
+    base_height: float = param(WAM_DH.base_height, 'height of the first joint frame above '
+                               'the base frame (m)', -10.0, 10.0)
+    pose_buffer: int = param(120, 'hand poses kept for pairing by stamp', 2, 10000)
+    pair_tolerance: float = param(0.005, 'largest stamp difference (s) between features and '
+                                  'the hand pose they are paired with', 0.0, 1.0)
+
+
+def dh_table_from_params(params):
+    """Return the :class:`DHTable` of a :class:`KinematicsParams` (ValueError if inconsistent)."""
+    return DHTable(a=tuple(params.dh_a), alpha=tuple(params.dh_alpha), d=tuple(params.dh_d),
+                   offset=tuple(params.dh_offset), lower=tuple(params.joint_lower),
+                   upper=tuple(params.joint_upper), base_height=params.base_height,
+                   names=tuple(params.joint_names))
+
+
+class PoseBuffer:
+    """Hand poses by stamp (ns), from joint states (FK) or pose messages, for pairing.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+        Subscribes on it; ``on_pose(stamp_ns)`` is called after each pose is stored.
+    params : KinematicsParams
+    log : RateLimitedLogger
+        Counts (and logs) rejected pose messages as 'rejected poses'.
+    on_pose : callable, optional
+    """
+
+    def __init__(self, node, params, log, on_pose=None):
+        self.params, self.log, self.on_pose = params, log, on_pose
+        self.dh = dh_table_from_params(params)
+        self.poses = {}
+        if params.pose_source == 'joint_states':
+            node.create_subscription(JointState, params.joint_states_topic, self._on_joints,
+                                     QoSProfile(depth=50))
+        else:
+            node.create_subscription(PoseStamped, params.pose_topic, self._on_pose,
+                                     QoSProfile(depth=50))
+
+    def _on_joints(self, message):
+        try:
+            pose = forward_kinematics(positions_from_joint_state(message, self.dh.names),
+                                      self.dh)
+        except ValueError as error:
+            self.log.warn('rejected poses', 'joint states rejected: %s' % error)
+            return
+        self._store(nanoseconds_from_stamp(message.header.stamp), pose)
+
+    def _on_pose(self, message):
+        try:
+            pose = transform_from_pose_stamped(message, self.params.base_frame)
+        except ValueError as error:
+            self.log.warn('rejected poses', 'hand pose rejected: %s' % error)
+            return
+        self._store(nanoseconds_from_stamp(message.header.stamp), pose)
+
+    def _store(self, stamp, pose):
+        if self.poses and stamp < min(self.poses):
+            self.poses.clear()  # time went back (simulation restarted)
+        self.poses[stamp] = pose
+        while len(self.poses) > self.params.pose_buffer:
+            del self.poses[min(self.poses)]
+        if self.on_pose is not None:
+            self.on_pose(stamp)
+
+    def newest(self):
+        """Return the newest (stamp ns, pose (4, 4)), or None."""
+        if not self.poses:
+            return None
+        stamp = max(self.poses)
+        return stamp, self.poses[stamp]
+
+    def lookup(self, stamp):
+        """Return ``(pose, status)``: the pose nearest ``stamp`` within the tolerance.
+
+        ``status`` is 'ok', 'wait' (no pose that recent yet: it may still come)
+        or 'missing' (poses around ``stamp`` exist, none close enough).
+        """
+        tolerance = int(self.params.pair_tolerance * 1e9)
+        if not self.poses:
+            return None, 'wait'
+        nearest = min(self.poses, key=lambda s: abs(s - stamp))
+        if abs(nearest - stamp) <= tolerance:
+            return self.poses[nearest], 'ok'
+        if max(self.poses) < stamp + tolerance:
+            return None, 'wait'
+        return None, 'missing'
+
+
+@dataclass(frozen=True)
+class LearnerParams(KinematicsParams):
+    """The learner node's parameters: the learner's settings, topics, checkpoints."""
+
+    tile_widths: tuple = param((96.0, 96.0, 96.0, 96.0), 'tile width per stereo coordinate '
+                               '(px; Eq. 17)', check=_positive_widths)
+    tilings: int = param(16, 'number of tilings per camera (Eq. 18)', 1, 64)
+    capacity: int = param(8192, 'most tiles held (least recently used evicted)', 64, 1000000)
+    queue_length: int = param(48, 'visited states kept for pairing (Sec. VII)', 2, 1000)
+    budget: int = param(8000, 'rank-1 updates per frame, at most', 0, 10000000)
+    min_pixel_change: float = param(2.0, 'pairs moving a target less than this (px) are '
+                                    'skipped', 0.0, 100.0)
+    forgetting: float = param(1.0, 'exponential forgetting factor per rank-1 update', 0.5, 1.0)
+    mode: str = param('extended', "'extended': RLS on the prediction error; 'paper': "
+                      "the paper's RLS on Eq. 12", choices=('extended', 'paper'))
+    image_width: int = param(640, 'image width (px), for normalisation and checks', 16, 8192)
+    image_height: int = param(480, 'image height (px)', 16, 8192)
+    features_topic: str = param('features', 'input: STEREO_FEATURES PointCloud2')
+    parameters_topic: str = param('visuomotor/parameters', 'output: PARAMETERS PointCloud2')
+    predicted_topic: str = param('features/predicted', 'output: PREDICTED_FEATURES PointCloud2')
+    checkpoint_path: str = param('', "learner file (.npz) loaded at start and saved "
+                                 "periodically, on ~/save and on shutdown; '' for none")
+    checkpoint_period: float = param(60.0, 'seconds (node clock) between checkpoints; 0 for '
+                                     'none', 0.0, 86400.0, read_only=False)
+    diagnostics_period: float = param(1.0, 'seconds (node clock) between diagnostics', 0.05,
+                                      60.0)
+    error_window: int = param(200, 'predicted points over which the live prediction error is '
+                              'averaged', 1, 100000)
+
+
+def learner_config(params):
+    """Return the :class:`LearnerConfig` of ``params`` (ValueError if inconsistent)."""
+    return LearnerConfig(tile_widths=tuple(params.tile_widths), tilings=params.tilings,
+                         capacity=params.capacity, queue_length=params.queue_length,
+                         budget=params.budget, min_pixel_change=params.min_pixel_change,
+                         forgetting=params.forgetting, mode=params.mode,
+                         image_size=(params.image_width, params.image_height))
+
+
+def predicted_rows(learner, previous, features, motion):
+    """Return ids and PREDICTED_FEATURES rows (n, 8) of ``features`` predicted from ``previous``.
+
+    Parameters
+    ----------
+    learner : VisuomotorLearner
+    previous, features : mapping
+        ``{target_id: (Lx, Ly, Rx, Ry)}`` of the previous and this frame.
+    motion : array, shape (4, 4)
+        ``H = ^{S_k}E_{S_k-1}``, the hand's motion between the frames.
+
+    Targets missing in either frame, or without tiles in their previous state, are left out.
+    """
+    ids, rows = [], []
+    for i in sorted(set(previous) & set(features)):
+        try:
+            predicted = learner.predict(previous[i], motion)
+        except ValueError:
+            continue
+        ids.append(i)
+        rows.append(np.concatenate([predicted, features[i]]))
+    return ids, np.array(rows).reshape(len(ids), 8)
+
+
+def parameter_rows(learner, features):
+    """Return ids and PARAMETERS rows (n, 81) for the states ``features``."""
+    ids = sorted(features)
+    rows = []
+    for i in ids:
+        state = np.asarray(features[i], dtype=float)
+        confidence = learner.confidence(state)
+        theta = learner.parameters(state)
+        rows.append(np.concatenate([state, [confidence.value], confidence.tiles,
+                                    confidence.sigma_px, theta[0], theta[1]]))
+    return ids, np.array(rows).reshape(len(ids), len(PARAMETERS) - 1)
+
+
+class LearnerNode(Node):
+    """Pairs stereo features with hand poses, learns, publishes parameters and predictions."""
+
+    def __init__(self, **kwargs):
+        super().__init__('learner', **kwargs)
+        self.params = declare_params(self, LearnerParams)
+        p = self.params
+        self.learner = VisuomotorLearner(learner_config(p))
+        self.log = RateLimitedLogger(self)
+        self.errors = deque(maxlen=p.error_window)
+        self.pending = None
+        self.previous = None
+        self.counts = {'frames': 0, 'dropped': 0}
+        self._last_diag = None
+        self._saved_updates = None
+        self._load_checkpoint()
+        add_validation(self, LearnerParams)
+        self.add_post_set_parameters_callback(self._apply_parameters)
+        self.parameters_pub = self.create_publisher(PointCloud2, p.parameters_topic, 10)
+        self.predicted_pub = self.create_publisher(PointCloud2, p.predicted_topic, 10)
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.poses = PoseBuffer(self, p, self.log, self._on_pose)
+        # Depth 1: while a frame is learned from, only the newest features wait.
+        self.create_subscription(PointCloud2, p.features_topic, self._on_features,
+                                 QoSProfile(depth=1))
+        self.create_service(Trigger, '~/save', self._on_save)
+        self.create_service(Trigger, '~/reset', self._on_reset)
+        self.create_timer(p.diagnostics_period, self._publish_diagnostics)
+        self.checkpoint_timer = None
+        self._set_checkpoint_timer()
+        self.get_logger().info('learning with %d tilings of widths %s px, budget %d, poses '
+                               'from %s' % (p.tilings, list(p.tile_widths), p.budget,
+                                            p.pose_source))
+
+    # -- callbacks ---------------------------------------------------------------------------
+    def _on_features(self, message):
+        """Check the features, then learn from them once their hand pose is known."""
+        stamp = nanoseconds_from_stamp(message.header.stamp)
+        try:
+            features = features_from_message(message, self.params.image_width,
+                                             self.params.image_height)
+        except ValueError as error:
+            self.log.warn('rejected features', 'features at %d ns rejected: %s'
+                          % (stamp, error))
+            return
+        if self.pending is not None:
+            self.counts['dropped'] += 1
+        self.pending = (stamp, features, message.header)
+        self._try_pending()
+
+    def _on_pose(self, stamp):
+        if self.pending is not None:
+            self._try_pending()
+
+    def _on_save(self, request, response):
+        response.success, response.message = self.save_checkpoint()
+        return response
+
+    def _on_reset(self, request, response):
+        self.learner.reset()
+        self.errors.clear()
+        self.previous, self.pending = None, None
+        response.success, response.message = True, 'learner reset'
+        self.get_logger().info('learner reset: every tile and the queue forgotten')
+        return response
+
+    def _apply_parameters(self, parameters):
+        self.params = updated(self.params, parameters)
+        if any(q.name == 'checkpoint_period' for q in parameters):
+            self._set_checkpoint_timer()
+
+    # -- learning ----------------------------------------------------------------------------
+    def _try_pending(self):
+        stamp, features, header = self.pending
+        pose, status = self.poses.lookup(stamp)
+        if status == 'wait':
+            return
+        self.pending = None
+        if status == 'missing':
+            self.log.warn('unpaired features', 'features at %d ns dropped: no hand pose within '
+                          '%g s' % (stamp, self.params.pair_tolerance))
+            return
+        self.process(stamp, features, pose, header)
+
+    def process(self, stamp, features, pose, header):
+        """Predict this frame from the previous one, learn from it, publish the results."""
+        if self.previous is not None and stamp <= self.previous[0]:
+            self.learner.clear_queue()  # time went back: the queue's poses are void
+            self.previous = None
+        ros_stamp = stamp_from_nanoseconds(stamp)
+        if self.previous is not None:
+            motion = invert_transform(pose) @ self.previous[2]
+            ids, rows = predicted_rows(self.learner, self.previous[1], features, motion)
+            if ids:
+                self.errors.extend(np.abs(rows[:, :4] - rows[:, 4:]))
+            self.predicted_pub.publish(table_message(PREDICTED_FEATURES, ids, rows, ros_stamp,
+                                                     header.frame_id))
+        try:
+            self.learner.observe(features, pose)
+        except ValueError as error:
+            self.log.warn('rejected features', 'frame at %d ns refused by the learner: %s'
+                          % (stamp, error))
+            return
+        self.counts['frames'] += 1
+        self.previous = (stamp, features, pose)
+        ids, rows = parameter_rows(self.learner, features)
+        self.parameters_pub.publish(table_message(PARAMETERS, ids, rows, ros_stamp,
+                                                  header.frame_id))
+
+    # -- checkpoints -------------------------------------------------------------------------
+    def _load_checkpoint(self):
+        path = self.params.checkpoint_path
+        if not path or not os.path.exists(path):
+            return
+        try:
+            self.learner.load(path)
+        except (ValueError, OSError) as error:
+            self.get_logger().error('checkpoint not loaded, starting fresh: %s' % error)
+            return
+        held, boot = self.learner.tile_counts()
+        self.get_logger().info('checkpoint %s loaded: %d tiles, %s bootstrapped'
+                               % (path, held, boot.tolist()))
+
+    def save_checkpoint(self):
+        """Save the learner to ``checkpoint_path``; return (success, message)."""
+        path = self.params.checkpoint_path
+        if not path:
+            return False, 'no checkpoint_path set'
+        try:
+            self.learner.save(path)
+        except OSError as error:
+            self.log.warn('failed checkpoints', 'cannot save %s: %s' % (path, error))
+            return False, 'cannot save %s: %s' % (path, error)
+        self._saved_updates = self.learner.stats.rank1_updates
+        return True, 'saved %s' % path
+
+    def _set_checkpoint_timer(self):
+        if self.checkpoint_timer is not None:
+            self.destroy_timer(self.checkpoint_timer)
+            self.checkpoint_timer = None
+        if self.params.checkpoint_path and self.params.checkpoint_period > 0.0:
+            self.checkpoint_timer = self.create_timer(self.params.checkpoint_period,
+                                                      self._periodic_checkpoint)
+
+    def _periodic_checkpoint(self):
+        if self.learner.stats.rank1_updates != self._saved_updates:
+            self.save_checkpoint()
+
+    def destroy_node(self):
+        """Checkpoint (if a path is set and anything was learned), then destroy the node."""
+        if self.params.checkpoint_path and self.learner.stats.frames:
+            self.save_checkpoint()
+        return super().destroy_node()
+
+    # -- diagnostics -------------------------------------------------------------------------
+    def diagnostics(self):
+        """Return the learner's ``DiagnosticStatus``."""
+        stats = self.learner.stats
+        now = self.get_clock().now().nanoseconds
+        rate = 0.0
+        if self._last_diag is not None and now > self._last_diag[0]:
+            rate = (stats.rank1_updates - self._last_diag[1]) / ((now - self._last_diag[0]) / 1e9)
+        self._last_diag = (now, stats.rank1_updates)
+        held, boot = self.learner.tile_counts()
+        errors = np.array(self.errors).reshape(-1, 4)
+        mean = errors.mean(axis=0) if len(errors) else np.full(4, np.nan)
+        counts = self.log.counts
+        values = {
+            'updates_per_second': '%.1f' % rate,
+            'rank1_updates': stats.rank1_updates,
+            'frames_learned': self.counts['frames'],
+            'frames_dropped': self.counts['dropped'],
+            'tiles_held': held,
+            'tiles_bootstrapped_left': int(boot[0]),
+            'tiles_bootstrapped_right': int(boot[1]),
+            'queue_length': len(self.learner.queue),
+            'prediction_error_px': '%.4f' % float(np.mean(mean)),
+            'prediction_error_lx_ly_rx_ry_px': ' '.join('%.4f' % v for v in mean),
+            'prediction_samples': len(errors),
+            'rejected_features': counts.get('rejected features', 0),
+            'rejected_poses': counts.get('rejected poses', 0),
+            'unpaired_features': counts.get('unpaired features', 0),
+            'tilings': self.learner.config.tilings,
+            'tile_widths': ' '.join('%g' % w for w in self.learner.config.tile_widths),
+            'budget': self.learner.config.budget,
+        }
+        level = DiagnosticStatus.OK if boot.min() > 0 else DiagnosticStatus.WARN
+        return DiagnosticStatus(
+            level=level, name='%s: visuomotor learner' % self.get_fully_qualified_name(),
+            message='learning' if boot.min() > 0 else 'no bootstrapped tile yet',
+            hardware_id='visuomotor', values=[KeyValue(key=k, value=str(v))
+                                              for k, v in values.items()])
+
+    def _publish_diagnostics(self):
+        array = DiagnosticArray(status=[self.diagnostics()])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diagnostics_pub.publish(array)
+
+
+def main(args=None):
+    """Run the learner until SIGINT; exit code 2 if a parameter is refused at start-up."""
+    run(LearnerNode, args)
+
+
+if __name__ == '__main__':
+    main()

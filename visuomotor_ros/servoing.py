@@ -1,0 +1,232 @@
+"""The servo node's logic without rclpy: exploration motions, step limits, hold reasons.
+
+Poses are 4x4 rigid transforms ``^B E_S`` (hand in base), motions are in the
+hand frame (``E_goal = E_S @ D``). The servo's control step follows Sec. VI:
+:func:`visuomotor_ros.core.solver.solve_transform` gives ``H = ^{S2}E_{S1}``
+(S1 current, S2 goal), the hand's goal is ``^B E_S1 @ inv(H)``, limited by
+:func:`limit_motion` to a maximum translation and rotation per step.
+"""
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from visuomotor_ros.core.geometry import (check_transform, invert_transform, random_transform,
+                                          rotation_angle, rotation_from_rotvec,
+                                          rotvec_from_rotation, transform_from)
+from visuomotor_ros.core.solver import solve_transform
+
+#: Why the servo sends nothing (the ``hold`` value of its status); '' when it moves.
+HOLD_REASONS = {
+    'idle': 'mode is idle',
+    'no_goal': 'no goal features: call ~/capture_goal or publish goal_features',
+    'no_features': 'no stereo features received yet',
+    'stale_features': 'the newest features are older than the feature timeout',
+    'no_parameters': 'no learned parameters for the current features yet',
+    'too_few_targets': 'fewer targets than needed are seen in both the goal and the image',
+    'low_confidence': 'the model is not confident enough for the current states',
+    'degenerate': 'the solve is degenerate',
+    'converged': 'the image error is below the tolerance',
+    'moving': 'waiting for the motion to complete',
+    'settling': 'waiting for features taken after the motion',
+    'no_pose': 'no hand pose received yet',
+}
+
+
+def limit_motion(D, max_translation, max_rotation):
+    """Return the motion ``D`` (4, 4) scaled down to the step limits, and the scale used.
+
+    The rotation vector and the translation are scaled by one factor
+    ``s = min(1, max_translation / |t|, max_rotation / angle)``, so the step
+    keeps the direction of the full motion.
+
+    Parameters
+    ----------
+    D : array, shape (4, 4)
+        Motion of the hand in its own frame (``E_goal = E @ D``).
+    max_translation : float
+        Metres, > 0.
+    max_rotation : float
+        Radians, > 0.
+    """
+    D = check_transform(D, 'motion')
+    if max_translation <= 0.0 or max_rotation <= 0.0:
+        raise ValueError('step limits must be positive, got %r m, %r rad'
+                         % (max_translation, max_rotation))
+    rotvec = rotvec_from_rotation(D[:3, :3])
+    t = D[:3, 3]
+    scale = 1.0
+    distance, angle = np.linalg.norm(t), np.linalg.norm(rotvec)
+    if distance > max_translation:
+        scale = min(scale, max_translation / distance)
+    if angle > max_rotation:
+        scale = min(scale, max_rotation / angle)
+    if scale == 1.0:
+        return D, 1.0
+    return transform_from(rotation_from_rotvec(scale * rotvec), scale * t), scale
+
+
+def image_error(current, goal):
+    """Return the mean absolute image error (px) over the targets both hold, and their ids.
+
+    Parameters
+    ----------
+    current, goal : mapping
+        ``{target_id: (Lx, Ly, Rx, Ry)}``.
+
+    Returns
+    -------
+    error : float
+        Mean of ``|current - goal|`` over all coordinates; NaN without common targets.
+    ids : list of int
+        Sorted common target ids.
+    """
+    ids = sorted(set(current) & set(goal))
+    if not ids:
+        return float('nan'), ids
+    diff = np.array([np.asarray(current[i], float) - np.asarray(goal[i], float) for i in ids])
+    return float(np.abs(diff).mean()), ids
+
+
+@dataclass(frozen=True)
+class ServoStep:
+    """The outcome of one control step.
+
+    Attributes
+    ----------
+    hold : str
+        Key of :data:`HOLD_REASONS`, '' if ``goal_pose`` is to be sent.
+    detail : str
+        Human-readable detail of the hold (e.g. the solver's message).
+    error : float
+        Mean absolute image error (px) over the common targets.
+    goal_pose : array, shape (4, 4) or None
+        The hand's Cartesian goal ``^B E_S @ D`` (step-limited).
+    residual : float
+        RMS residual of the solve (px).
+    scale : float
+        Step scale applied by :func:`limit_motion`.
+    targets : int
+        Targets used by the solve.
+    """
+
+    hold: str
+    detail: str = ''
+    error: float = float('nan')
+    goal_pose: object = None
+    residual: float = float('nan')
+    scale: float = 1.0
+    targets: int = 0
+
+
+def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_translation,
+               max_rotation, min_targets=3, loss='huber', scale=1.0):
+    """Decide one servo step from the learner's parameters of the current states (Sec. VI).
+
+    Parameters
+    ----------
+    pose : array, shape (4, 4)
+        The hand pose ``^B E_S1`` at the time of the parameters' features.
+    parameters : mapping
+        ``{target_id: (state (4,), confidence float, theta (2, 36))}``: the
+        PARAMETERS table of the current frame.
+    goal : mapping
+        ``{target_id: (Lx, Ly, Rx, Ry)}`` goal features.
+    tolerance : float
+        Image error (px) below which the servo holds as converged.
+    confidence_threshold : float
+        Targets whose confidence is below it are not used.
+    max_translation, max_rotation : float
+        Step limits (m, rad).
+    min_targets : int
+        Targets needed (>= 3).
+    loss, scale
+        Passed to :func:`solve_transform`.
+
+    Returns
+    -------
+    ServoStep
+    """
+    current = {i: entry[0] for i, entry in parameters.items()}
+    error, ids = image_error(current, goal)
+    if len(ids) < min_targets:
+        return ServoStep('too_few_targets', '%d common targets, %d needed'
+                         % (len(ids), min_targets), error)
+    if error < tolerance:
+        return ServoStep('converged', '%.3f px < %.3f px' % (error, tolerance), error)
+    used = [i for i in ids if parameters[i][1] >= confidence_threshold
+            and np.all(np.isfinite(parameters[i][2]))]
+    if len(used) < min_targets:
+        worst = min(parameters[i][1] for i in ids)
+        return ServoStep('low_confidence', '%d of %d targets reach confidence %.3g (lowest '
+                         '%.3g)' % (len(used), len(ids), confidence_threshold, worst), error)
+    thetas = np.stack([parameters[i][2] for i in used])
+    states = np.stack([current[i] for i in used])
+    goals = np.stack([np.asarray(goal[i], float) for i in used])
+    try:
+        H, residual = solve_transform(thetas, states, goals, loss=loss, scale=scale)
+    except ValueError as exc:
+        return ServoStep('degenerate', str(exc), error)
+    D, step_scale = limit_motion(invert_transform(H), max_translation, max_rotation)
+    return ServoStep('', '', error, check_transform(pose, 'pose') @ D, residual, step_scale,
+                     len(used))
+
+
+class Explorer:
+    """Excitation motions around a home pose (Sec. VII: the learner needs rich data).
+
+    Goals alternate between the home pose and ``home @ D`` with a seeded random
+    motion D within ``max_rotation`` and ``max_translation`` (hand frame), as
+    the learner benefits from revisiting the home state. A motion after which
+    a target left the image is *rejected* (:meth:`report`): the motion size
+    shrinks, and grows back after motions that kept every target in view.
+
+    Parameters
+    ----------
+    home : array, shape (4, 4)
+    max_rotation : float
+        Radians.
+    max_translation : float
+        Metres.
+    seed : int
+    home_every : int
+        Every ``home_every``-th goal is the home pose (0: never).
+    """
+
+    def __init__(self, home, max_rotation, max_translation, seed=0, home_every=2):
+        self.home = check_transform(home, 'home pose')
+        self.max_rotation, self.max_translation = float(max_rotation), float(max_translation)
+        self.home_every = int(home_every)
+        self.rng = np.random.default_rng(seed)
+        self.size = 1.0
+        self.count = 0
+        self.rejected = 0
+        self.last_was_home = True
+
+    def next_goal(self):
+        """Return the next goal pose (4, 4)."""
+        k = self.count
+        self.count += 1
+        if self.home_every and k % self.home_every == 0:
+            self.last_was_home = True
+            return self.home.copy()
+        self.last_was_home = False
+        D = random_transform(self.rng, self.size * self.max_rotation,
+                             self.size * self.max_translation)
+        return self.home @ D
+
+    def report(self, all_in_view):
+        """Record whether the last motion kept every target in view; adapt the motion size."""
+        if self.last_was_home:
+            return
+        if all_in_view:
+            self.size = min(1.0, self.size * 1.05)
+        else:
+            self.rejected += 1
+            self.size = max(0.25, self.size * 0.8)
+
+
+def motion_size(D):
+    """Return (translation m, rotation rad) of a motion (4, 4)."""
+    D = check_transform(D, 'motion')
+    return float(np.linalg.norm(D[:3, 3])), rotation_angle(D[:3, :3])
