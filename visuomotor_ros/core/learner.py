@@ -90,6 +90,8 @@ class LearnerConfig:
         pose distance used to prefer far-apart pairs.
     max_block : int
         Samples (2 rows each) one slot takes per vectorised update.
+    max_delay : int
+        Frames a bootstrapped tile's samples may wait to fill a block.
     average : str
         Eq. 18 over a state's tiles: ``'mean'`` (the paper's) or
         ``'precision'`` (weighted by the inverse innovation variance of each
@@ -112,6 +114,7 @@ class LearnerConfig:
     refine_iterations: int = 5
     excitation_length: float = 0.1
     max_block: int = 8
+    max_delay: int = 4
     average: str = 'precision'
 
     def __post_init__(self):
@@ -136,6 +139,7 @@ class LearnerConfig:
             ('refine_iterations', self.refine_iterations >= 0),
             ('excitation_length', self.excitation_length > 0.0),
             ('max_block', self.max_block >= 1),
+            ('max_delay', self.max_delay >= 0),
             ('average', self.average in AVERAGES),
         ]
         for name, ok in checks:
@@ -253,6 +257,8 @@ class VisuomotorLearner:
         self._to_pixels = np.linalg.inv(
             visuomotor.normalisation_matrix(self._centre, self._scale))
         self._boot = [{}, {}]
+        empty = (np.zeros(0, dtype=np.int64), np.zeros((0, _SAMPLE)), np.zeros(0, dtype=np.int64))
+        self._pending = [empty, empty]
         self.queue = []
         self.stats = LearnerStats()
         self._tick = 0
@@ -374,7 +380,48 @@ class VisuomotorLearner:
             mine = job_cam == c
             active = self.banks[c].active[job_slot]
             self._collect(c, job_slot[mine & ~active], job_sample[mine & ~active], data)
-            count += self._update(c, job_slot[mine & active], job_sample[mine & active], data)
+            self._defer(c, job_slot[mine & active], data[job_sample[mine & active]], created)
+            count += self._flush(c)
+        return count
+
+    def _defer(self, c, slots, rows, created):
+        """Add samples to camera ``c``'s pending updates; drop those of re-used slots."""
+        old_slots, old_rows, old_ticks = self._pending[c]
+        keep = ~np.isin(old_slots, created)
+        self._pending[c] = (np.concatenate([old_slots[keep], slots]),
+                            np.concatenate([old_rows[keep], rows]),
+                            np.concatenate([old_ticks[keep],
+                                            np.full(len(slots), self._tick, dtype=np.int64)]))
+
+    def _flush(self, c, everything=False):
+        """Apply the pending samples of tiles that have a full block or waited long enough.
+
+        A tile touched by one sample per frame would otherwise be read and
+        written whole (36 x 36 doubles) for two rows: deferring its samples
+        until ``max_block`` of them are pending, or for at most ``max_delay``
+        frames, moves the update from memory-bound to compute-bound.
+        """
+        slots, rows, ticks = self._pending[c]
+        if not len(slots):
+            return 0
+        cfg = self.config
+        if everything:
+            due = np.ones(len(slots), dtype=bool)
+        else:
+            unique, inverse, counts = np.unique(slots, return_inverse=True, return_counts=True)
+            oldest = np.full(len(unique), np.iinfo(np.int64).max)
+            np.minimum.at(oldest, inverse, ticks)
+            ready = (counts >= cfg.max_block) | (oldest <= self._tick - cfg.max_delay)
+            due = ready[inverse]
+        if not due.any():
+            return 0
+        self._pending[c] = (slots[~due], rows[~due], ticks[~due])
+        return self._update(c, slots[due], np.arange(int(due.sum())), rows[due])
+
+    def flush(self):
+        """Apply every pending rank-1 update now; return how many were applied."""
+        count = sum(self._flush(c, everything=True) for c in range(2))
+        self.stats.rank1_updates += count
         return count
 
     def _collect(self, c, slots, sample_index, data):
@@ -567,7 +614,11 @@ class VisuomotorLearner:
         return len(held), np.array([int(b.active[held].sum()) for b in self.banks])
 
     def save(self, path):
-        """Write the learner to ``path`` (.npz) atomically: temporary file, then rename."""
+        """Write the learner to ``path`` (.npz) atomically: temporary file, then rename.
+
+        Pending updates are applied first (:meth:`flush`), so nothing learned is left out.
+        """
+        self.flush()
         held = np.flatnonzero(self.store.keys >= 0)
         arrays = {
             'format_version': np.array(FORMAT_VERSION),

@@ -17,6 +17,7 @@ An update call takes, for each of b distinct slots, a block of k rows ``A``
 With k = 1 this is the paper's rank-1 update (the inversion collapses to a
 scalar); a block of k rows is, in exact arithmetic, the same as k rank-1
 updates in a row (matrix inversion lemma), and is counted as k rank-1 updates.
+One linear solve with G gives both the gain and the downdate.
 Rows of zeros with zero innovation are no-ops, so blocks can be padded.
 
 ``lambda`` is an exponential forgetting factor per row (1: none). Forgetting
@@ -93,23 +94,24 @@ class RLSBank:
             The number of non-padding rows applied (rank-1 updates).
         """
         slots = np.asarray(slots, dtype=np.int64)
+        rows = np.ascontiguousarray(rows, dtype=np.float64)
         k = rows.shape[1]
         live = np.any(rows != 0.0, axis=2)
         count = int(live.sum())
         sigma = self.sigma[slots]
-        SA = np.matmul(sigma, np.swapaxes(rows, 1, 2))
+        SA = np.matmul(sigma, np.ascontiguousarray(np.swapaxes(rows, 1, 2)))
         lam = np.ones(len(slots))
         if self.forgetting < 1.0:
             under = np.trace(sigma, axis1=1, axis2=2) < self.max_trace
             lam = np.where(under, self.forgetting ** live.sum(axis=1), 1.0)
         G = np.matmul(rows, SA)
         G += lam[:, None, None] * np.eye(k)
-        if k == 1:
-            gain = SA / G
-        else:
-            gain = np.swapaxes(np.linalg.solve(G, np.swapaxes(SA, 1, 2)), 1, 2)
-        self.theta[slots] += np.einsum('bpk,bk->bp', gain, innovations)
-        sigma -= np.matmul(gain, np.swapaxes(SA, 1, 2))
+        # [X | x] = G^-1 [A Sigma | e]: the gain times e is Sigma A^T x (Eq. 14) and the
+        # downdate of Eq. 16 is Sigma A^T X.
+        rhs = np.concatenate([np.swapaxes(SA, 1, 2), innovations[:, :, None]], axis=2)
+        solved = np.linalg.solve(G, rhs)
+        self.theta[slots] += np.matmul(SA, solved[:, :, self.dim:])[:, :, 0]
+        sigma -= np.matmul(SA, np.ascontiguousarray(solved[:, :, :self.dim]))
         sigma = (sigma + np.swapaxes(sigma, 1, 2)) * (0.5 / lam[:, None, None])
         bad = np.diagonal(sigma, axis1=1, axis2=2).min(axis=1) <= 0.0
         if np.any(bad):

@@ -1,0 +1,134 @@
+#!/usr/bin/env python3
+"""Benchmark the core's hot path: the cost of one rank-1 update, on one core.
+
+Prints a table and writes ``results/bench_core.json``. Figures:
+
+- kernel: ``RLSBank.update`` on blocks shaped as the learner makes them
+  (128 tiles x 16 rows, and plain rank-1 calls of 256 tiles x 1 row), on a
+  bank of the learner's default size;
+- hot path: ``VisuomotorLearner.observe`` in steady state on the synthetic rig
+  (32 tilings x 2 cameras, 36 parameters, 4 targets), all its work (pairing,
+  tile lookup, bootstrap of new tiles, rank-1 updates) divided by the rank-1
+  updates it made;
+- the ratio to the paper's 10 us per update, and the updates one core
+  sustains per 30 Hz frame.
+
+Usage: ``python scripts/bench_core.py [--frames N] [--warmup N]``.
+"""
+
+import os
+
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')  # one core, before numpy loads
+os.environ.setdefault('OMP_NUM_THREADS', '1')
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from visuomotor_ros import synthetic  # noqa: E402
+from visuomotor_ros.core import rls  # noqa: E402
+from visuomotor_ros.core.learner import VisuomotorLearner  # noqa: E402
+
+PAPER_US = 10.0
+FRAME_S = 1.0 / 30.0
+
+
+def bench_kernel(capacity, tiles, rows, repeats, rng):
+    """Return microseconds per rank-1 row of RLSBank.update for blocks (tiles, rows)."""
+    bank = rls.RLSBank(capacity)
+    slots = np.arange(capacity)
+    bank.start(slots, np.zeros((capacity, 36)), np.broadcast_to(np.eye(36), (capacity, 36, 36)))
+    A = rng.normal(size=(tiles, rows, 36)) * 0.1
+    e = rng.normal(size=(tiles, rows)) * 1e-3
+    chosen = [rng.choice(capacity, tiles, replace=False) for _ in range(repeats)]
+    start = time.perf_counter()
+    count = 0
+    for picked in chosen:
+        count += bank.update(picked, A, e)
+    return (time.perf_counter() - start) / count * 1e6
+
+
+def bench_learner(frames, warmup, seed):
+    """Return steady-state figures of observe() on the synthetic rig."""
+    rng = np.random.default_rng(seed)
+    rig = synthetic.SyntheticRig(noise=0.25)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=4)
+    learner = VisuomotorLearner(capacity=16384)
+    poses = list(synthetic.explore_poses(rng, E_home, warmup + frames))
+    observations = [rig.observe(E, targets, rng) for E in poses]
+    for k in range(warmup):
+        learner.observe(observations[k], poses[k])
+        if (k + 1) % 100 == 0:
+            print('  warm-up %d/%d frames' % (k + 1, warmup), flush=True)
+    updates = 0
+    times = []
+    for k in range(warmup, warmup + frames):
+        start = time.perf_counter()
+        updates += learner.observe(observations[k], poses[k])
+        times.append(time.perf_counter() - start)
+    total = float(np.sum(times))
+    memory = sum(a.nbytes for bank in learner.banks
+                 for a in (bank.theta, bank.sigma, bank.active, bank.updates, bank.noise))
+    return {
+        'frames': frames,
+        'rank1_updates': int(updates),
+        'updates_per_frame': updates / frames,
+        'seconds_per_frame_mean': total / frames,
+        'seconds_per_frame_p90': float(np.percentile(times, 90)),
+        'us_per_update': total / max(updates, 1) * 1e6,
+        'tiles_held': len(learner.store),
+        'tile_store_bytes': int(memory),
+    }
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--frames', type=int, default=60)
+    parser.add_argument('--warmup', type=int, default=300)
+    parser.add_argument('--seed', type=int, default=7)
+    parser.add_argument('--output', default=os.path.join('results', 'bench_core.json'))
+    args = parser.parse_args()
+    rng = np.random.default_rng(args.seed)
+    print('kernel: RLSBank.update on a 16384-tile bank ...', flush=True)
+    block = bench_kernel(16384, 128, 16, 40, rng)
+    single = bench_kernel(16384, 256, 1, 200, rng)
+    print('hot path: VisuomotorLearner.observe, steady state ...', flush=True)
+    hot = bench_learner(args.frames, args.warmup, args.seed)
+    result = {
+        'kernel_block_us_per_update': block,
+        'kernel_rank1_us_per_update': single,
+        'hot_path': hot,
+        'paper_us_per_update': PAPER_US,
+        'speed_up_vs_paper_hot_path': PAPER_US / hot['us_per_update'],
+        'speed_up_vs_paper_kernel': PAPER_US / block,
+        'updates_per_30hz_frame_hot_path': FRAME_S / (hot['us_per_update'] * 1e-6),
+        'updates_per_30hz_frame_kernel': FRAME_S / (block * 1e-6),
+        'threads': os.environ.get('OPENBLAS_NUM_THREADS'),
+    }
+    rows = [
+        ('rank-1 update, kernel, blocks of 16 rows', '%.2f us' % block,
+         '%.1fx' % (PAPER_US / block)),
+        ('rank-1 update, kernel, single rows', '%.2f us' % single, '%.1fx' % (PAPER_US / single)),
+        ('rank-1 update, whole observe() hot path', '%.2f us' % hot['us_per_update'],
+         '%.1fx' % result['speed_up_vs_paper_hot_path']),
+        ('updates per 30 Hz frame (hot path)', '%.0f' % result['updates_per_30hz_frame_hot_path'],
+         '%.1fx' % (result['updates_per_30hz_frame_hot_path'] / 3000.0)),
+        ('observe() per frame, mean / p90', '%.1f / %.1f ms' % (
+            1e3 * hot['seconds_per_frame_mean'], 1e3 * hot['seconds_per_frame_p90']), ''),
+        ('tile store', '%d tiles, %.0f MB' % (hot['tiles_held'], hot['tile_store_bytes'] / 1e6),
+         ''),
+    ]
+    print('\n%-44s %-20s %s' % ('figure', 'measured', 'vs paper (10 us, 3000/frame)'))
+    for name, value, ratio in rows:
+        print('%-44s %-20s %s' % (name, value, ratio))
+    os.makedirs(os.path.dirname(args.output) or '.', exist_ok=True)
+    with open(args.output, 'w') as stream:
+        json.dump(result, stream, indent=2)
+    print('\nwrote %s' % args.output)
+
+
+if __name__ == '__main__':
+    main()
