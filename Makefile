@@ -8,7 +8,7 @@ PYTEST_ARGS ?=
 
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: all venv demo test bench lint clean
+.PHONY: all venv demo demo-core test bench lint clean
 
 all: test
 
@@ -21,6 +21,9 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 venv: $(STAMP)
 
 demo: $(STAMP)
+	$(PY) -m visuomotor_ros.demo
+
+demo-core: $(STAMP)
 	$(PY) -m visuomotor_ros.demo
 
 test: $(STAMP)
