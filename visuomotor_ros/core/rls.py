@@ -30,6 +30,9 @@ positive definite over long runs.
 
 import numpy as np
 
+#: Slots per vectorised step: a block of this many 36 x 36 covariances stays in cache.
+CHUNK = 96
+
 
 class RLSBank:
     """A bank of ``capacity`` recursive least-squares estimators of ``dim`` parameters.
@@ -93,6 +96,10 @@ class RLSBank:
         int
             The number of non-padding rows applied (rank-1 updates).
         """
+        if len(slots) > CHUNK:
+            return sum(self.update(slots[i:i + CHUNK], rows[i:i + CHUNK],
+                                   innovations[i:i + CHUNK])
+                       for i in range(0, len(slots), CHUNK))
         slots = np.asarray(slots, dtype=np.int64)
         rows = np.ascontiguousarray(rows, dtype=np.float64)
         k = rows.shape[1]
