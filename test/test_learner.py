@@ -22,29 +22,10 @@ def far_motions(rng, rig, E_home, targets, count, home_state, min_distance=70.0)
 
 
 def held_out(rng, rig, E_home, targets, count=60):
-    tests = []
-    while len(tests) < count:
-        E = E_home @ geometry.random_transform(rng, 0.3, 0.10)
-        s, depth = rig.project(E, targets)
-        if rig.visible(s, depth).all():
-            tests.append((geometry.invert_transform(E) @ E_home, s))
-    return tests
+    return synthetic.held_out_motions(rng, rig, E_home, targets, count)
 
 
-def prediction_error(learner, home_state, tests):
-    """Mean absolute prediction error (4,) of held-out motions from the home states.
-
-    Also returns the fraction of predictions the parameters cannot make (the
-    point would cross behind the camera under them).
-    """
-    errors, failed = [], 0
-    for H, s in tests:
-        for i in range(len(home_state)):
-            try:
-                errors.append(np.abs(learner.predict(home_state[i], H) - s[i]))
-            except ValueError:
-                failed += 1
-    return np.mean(errors, axis=0), failed / (len(tests) * len(home_state))
+prediction_error = synthetic.prediction_error
 
 
 @pytest.mark.parametrize('mode', ['extended', 'paper'])

@@ -23,29 +23,6 @@ from visuomotor_ros.core import geometry, solver
 from visuomotor_ros.core.learner import VisuomotorLearner
 
 
-def held_out(rng, rig, E_home, targets, count):
-    """Return ``count`` visible test motions ``(H, stereo points after)``."""
-    tests = []
-    while len(tests) < count:
-        E = E_home @ geometry.random_transform(rng, 0.3, 0.10)
-        s, depth = rig.project(E, targets)
-        if rig.visible(s, depth).all():
-            tests.append((geometry.invert_transform(E) @ E_home, s))
-    return tests
-
-
-def evaluate(learner, home, tests):
-    """Return the mean absolute prediction error (4,) from the home states, NaN if untrained."""
-    errors = []
-    for H, s in tests:
-        for i in range(len(home)):
-            try:
-                errors.append(np.abs(learner.predict(home[i], H) - s[i]))
-            except ValueError:
-                return np.full(4, np.nan)
-    return np.mean(errors, axis=0)
-
-
 def servo(learner, rig, E_home, targets, rng, iterations=10, tolerance=1.0):
     """Servo from a displaced pose back to the home view by repeated Sec. VI solves.
 
@@ -118,14 +95,15 @@ def main(argv=None):
     E_home = synthetic.home_pose()
     targets = synthetic.scene_targets(rng, E_home, rig, n=4)
     home, _ = rig.project(E_home, targets)
-    tests = held_out(np.random.default_rng(args.seed + 1), rig, E_home, targets, 50)
+    tests = synthetic.held_out_motions(np.random.default_rng(args.seed + 1), rig, E_home,
+                                       targets, 50)
     learner = VisuomotorLearner(capacity=16384)
     curve, updates, start = [], 0, time.time()
     print('frames  rank-1 updates  tiles  prediction MAE Lx/Ly/Rx/Ry (px)')
     for k, E in enumerate(synthetic.explore_poses(rng, E_home, args.frames)):
         updates += learner.observe(rig.observe(E, targets, rng), E)
         if (k + 1) % args.every == 0 or k + 1 == args.frames:
-            error = evaluate(learner, home, tests)
+            error, _ = synthetic.prediction_error(learner, home, tests)
             curve.append({'frames': k + 1, 'rank1_updates': int(updates),
                           'tiles': len(learner.store),
                           'prediction_mae_px': [float(e) for e in error]})

@@ -151,3 +151,36 @@ def explore_poses(rng, E_home, count, max_angle=0.3, max_translation=0.10, home_
             yield E_home.copy()
         else:
             yield E_home @ geometry.random_transform(rng, max_angle, max_translation)
+
+
+def held_out_motions(rng, rig, E_home, P_B, count, max_angle=0.3, max_translation=0.10):
+    """Return ``count`` test motions from ``E_home`` after which every target is visible.
+
+    Each item is ``(H, s)``: the motion ``^{S2}E_{S1}`` (S1 = home) and the
+    noise-free stereo points (n, 4) after it.
+    """
+    tests = []
+    while len(tests) < count:
+        E = E_home @ geometry.random_transform(rng, max_angle, max_translation)
+        s, depth = rig.project(E, P_B)
+        if rig.visible(s, depth).all():
+            tests.append((geometry.invert_transform(E) @ E_home, s))
+    return tests
+
+
+def prediction_error(learner, home_states, tests):
+    """Return the learner's mean absolute prediction error (4,) from ``home_states`` (n, 4).
+
+    Also returns the fraction of predictions it could not make (no learned
+    tile, or the point would cross behind the camera under the parameters);
+    the mean is over the others, NaN if there are none.
+    """
+    errors, failed = [], 0
+    for H, s in tests:
+        for i in range(len(home_states)):
+            try:
+                errors.append(np.abs(learner.predict(home_states[i], H) - s[i]))
+            except ValueError:
+                failed += 1
+    mean = np.mean(errors, axis=0) if errors else np.full(4, np.nan)
+    return mean, failed / max(len(tests) * len(home_states), 1)

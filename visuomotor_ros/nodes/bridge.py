@@ -15,7 +15,6 @@ Every parameter, topic and frame is documented in the README section
 
 from dataclasses import dataclass, field, fields, replace
 import re
-import sys
 import time
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
@@ -23,10 +22,7 @@ from geometry_msgs.msg import PoseStamped
 import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
-import rclpy
 from rclpy.clock import Clock, ClockType
-from rclpy.exceptions import ParameterException
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rosgraph_msgs.msg import Clock as ClockMessage
@@ -37,6 +33,7 @@ from visuomotor_ros.conversions import (camera_info_from_intrinsics, image_from_
                                         pose_stamped_from_transform, stamp_from_nanoseconds,
                                         transform_from_pose_stamped)
 from visuomotor_ros.core.kinematics import WAM_READY
+from visuomotor_ros.nodes.common import run
 from visuomotor_ros.simulation import (CameraSpec, Grasp, RigSpec, SIDES, WamWorld,
                                        WorldConfig)
 
@@ -340,26 +337,7 @@ class BridgeNode(Node):
 
 def main(args=None):
     """Run the bridge until SIGINT (the jazzy idiom); exit code 2 if a parameter is refused."""
-    rclpy.init(args=args)
-    try:
-        node = BridgeNode()
-    except (ParameterException, ValueError) as error:
-        # A refused parameter at start-up: say why and exit non-zero, no traceback.
-        sys.stderr.write('bridge: refused to start: %s\n' % error)
-        rclpy.try_shutdown()
-        sys.exit(2)
-    try:
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
-        pass
-    except Exception:
-        # SIGINT shuts the context down from another thread: a publish in flight
-        # then fails. Only an error while the context is still up is a real one.
-        if node.context.ok():
-            raise
-    finally:
-        node.destroy_node()
-        rclpy.try_shutdown()
+    run(BridgeNode, args)
 
 
 if __name__ == '__main__':
