@@ -15,11 +15,11 @@
 /**/learner:
   ros__parameters:
     # Tile coding (Eqs. 17-18): width per coordinate Lx, Ly, Rx, Ry (px), tilings.
-    tile_widths: [96.0, 96.0, 96.0, 96.0]
-    tilings: 16
+    tile_widths: [128.0, 128.0, 128.0, 128.0]
+    tilings: 8
     capacity: 8192
     queue_length: 48        # visited states kept for pairing (Sec. VII)
-    budget: 8000            # rank-1 updates per frame, at most
+    budget: 4000            # rank-1 updates per frame, at most
     min_pixel_change: 2.0   # px
     forgetting: 1.0
     mode: extended

@@ -140,14 +140,14 @@ class PoseBuffer:
             self.on_pose(stamp)
 
     def newest(self):
-        """Return the newest (stamp ns, pose (4, 4)), or None."""
+        """Return the newest stamp (ns) and pose (4, 4) as a pair, or None."""
         if not self.poses:
             return None
         stamp = max(self.poses)
         return stamp, self.poses[stamp]
 
     def lookup(self, stamp):
-        """Return ``(pose, status)``: the pose nearest ``stamp`` within the tolerance.
+        """Return the pose nearest ``stamp`` within the tolerance, and a status.
 
         ``status`` is 'ok', 'wait' (no pose that recent yet: it may still come)
         or 'missing' (poses around ``stamp`` exist, none close enough).
@@ -167,12 +167,12 @@ class PoseBuffer:
 class LearnerParams(KinematicsParams):
     """The learner node's parameters: the learner's settings, topics, checkpoints."""
 
-    tile_widths: tuple = param((96.0, 96.0, 96.0, 96.0), 'tile width per stereo coordinate '
+    tile_widths: tuple = param((128.0, 128.0, 128.0, 128.0), 'tile width per stereo coordinate '
                                '(px; Eq. 17)', check=_positive_widths)
-    tilings: int = param(16, 'number of tilings per camera (Eq. 18)', 1, 64)
+    tilings: int = param(8, 'number of tilings per camera (Eq. 18)', 1, 64)
     capacity: int = param(8192, 'most tiles held (least recently used evicted)', 64, 1000000)
     queue_length: int = param(48, 'visited states kept for pairing (Sec. VII)', 2, 1000)
-    budget: int = param(8000, 'rank-1 updates per frame, at most', 0, 10000000)
+    budget: int = param(4000, 'rank-1 updates per frame, at most', 0, 10000000)
     min_pixel_change: float = param(2.0, 'pairs moving a target less than this (px) are '
                                     'skipped', 0.0, 100.0)
     forgetting: float = param(1.0, 'exponential forgetting factor per rank-1 update', 0.5, 1.0)
@@ -183,7 +183,7 @@ class LearnerParams(KinematicsParams):
     features_topic: str = param('features', 'input: STEREO_FEATURES PointCloud2')
     parameters_topic: str = param('visuomotor/parameters', 'output: PARAMETERS PointCloud2')
     predicted_topic: str = param('features/predicted', 'output: PREDICTED_FEATURES PointCloud2')
-    checkpoint_path: str = param('', "learner file (.npz) loaded at start and saved "
+    checkpoint_path: str = param('', 'learner file (.npz) loaded at start and saved '
                                  "periodically, on ~/save and on shutdown; '' for none")
     checkpoint_period: float = param(60.0, 'seconds (node clock) between checkpoints; 0 for '
                                      'none', 0.0, 86400.0, read_only=False)

@@ -213,6 +213,8 @@ class ServoNode(Node):
         self.params = updated(self.params, parameters)
         if self.params.mode != old_mode:
             self.explorer = None
+            if self.motion is not None:  # its goal may be replaced: do not wait for it
+                self._motion_ended()
             self.iteration = 0
             self.get_logger().info('mode %s -> %s' % (old_mode, self.params.mode))
 
@@ -314,9 +316,8 @@ class ServoNode(Node):
     def status(self):
         """Return the servo's ``DiagnosticStatus``."""
         last, hold = self.last, self.last['hold']
-        state = 'converged' if hold == 'converged' else (
-            'moving' if hold in ('moving', 'settling') else ('idle' if hold == 'idle'
-                                                              else 'holding'))
+        state = {'converged': 'converged', 'moving': 'moving', 'settling': 'moving',
+                 'idle': 'idle'}.get(hold, 'holding')
         values = {
             'mode': self.params.mode, 'state': state, 'hold': hold, 'reason': last['detail'],
             'image_error_px': '%.4f' % last['error'], 'iteration': self.iteration,
@@ -327,9 +328,8 @@ class ServoNode(Node):
             'explore_rejected': self.explorer.rejected if self.explorer else 0,
         }
         level = DiagnosticStatus.OK if state != 'holding' else DiagnosticStatus.WARN
-        return DiagnosticStatus(level=level, name='%s: visual servo'
-                                % self.get_fully_qualified_name(), message=state,
-                                hardware_id='visuomotor',
+        name = '%s: visual servo' % self.get_fully_qualified_name()
+        return DiagnosticStatus(level=level, name=name, message=state, hardware_id='visuomotor',
                                 values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
 
     def _publish_status(self):

@@ -1,0 +1,486 @@
+"""The full-graph demo: bridge, tracker, learner and servo as processes on the simulated WAM.
+
+Run ``python -m visuomotor_ros.graph_demo`` (``make demo``). Headless: the
+four console scripts start as separate processes (DDS on loopback), the servo
+explores for a span of simulated time while the learner learns, the goal view
+is captured at home, the arm is sent to a seeded displaced pose (~5-10 cm,
+~10 degrees) with the servo idle, then the servo brings it back. Progress goes
+to stdout every few seconds; the summary to ``results/demo.json`` with plots
+``results/demo_prediction_error.png``, ``results/demo_servo_error.png`` and
+``results/demo_stereo_goal.png``.
+
+:class:`Graph` (the processes) and :class:`Observer` (an rclpy node watching
+and driving them) are reused by ``test/test_graph.py``.
+"""
+
+import argparse
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
+import numpy as np
+from rcl_interfaces.srv import SetParameters
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from rclpy.qos import DurabilityPolicy, QoSProfile, qos_profile_sensor_data
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import Image, PointCloud2
+from std_srvs.srv import Trigger
+
+from visuomotor_ros.conversions import (array_from_image, nanoseconds_from_stamp,
+                                        pose_stamped_from_transform, stamp_from_nanoseconds,
+                                        transform_from_pose_stamped)
+from visuomotor_ros.core.geometry import (invert_transform, rotation_angle,
+                                          rotation_from_rotvec, transform_from)
+from visuomotor_ros.interfaces import features_from_message, PREDICTED_FEATURES, \
+    table_from_message
+from visuomotor_ros.paths import share_file
+
+NODES = ('bridge', 'tracker', 'learner', 'servo')
+
+
+def node_command(name):
+    """Return the command starting console script ``name`` (as ``ros2 run`` would find it)."""
+    for folder in (os.path.join(sys.prefix, 'lib', 'visuomotor_ros'),
+                   os.path.join(sys.prefix, 'bin')):
+        path = os.path.join(folder, name)
+        if os.access(path, os.X_OK):
+            return [path]
+    path = shutil.which(name)
+    if path is not None:
+        return [path]
+    return [sys.executable, '-m', 'visuomotor_ros.nodes.' + name]
+
+
+def ros_arguments(params):
+    """Return ``-p name:=value`` arguments for a dict of parameters."""
+    args = []
+    for name, value in params.items():
+        if isinstance(value, (tuple, list)):
+            value = '[' + ','.join(repr(v) for v in value) + ']'
+        elif isinstance(value, bool):
+            value = 'true' if value else 'false'
+        args += ['-p', '%s:=%s' % (name, value)]
+    return args
+
+
+def discovery_env(env=None):
+    """Return an environment keeping DDS on this machine (unless already set)."""
+    env = dict(os.environ if env is None else env)
+    env.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    env['PYTHONUNBUFFERED'] = '1'
+    return env
+
+
+class Graph:
+    """The node processes, each started with the parameter file and its overrides.
+
+    Parameters
+    ----------
+    log_dir : str
+        Where each node's output goes (``<name>.log``).
+    params_file : str, optional
+        Default: the installed ``config/visuomotor.yaml``.
+    env : dict, optional
+    """
+
+    def __init__(self, log_dir, params_file=None, env=None):
+        self.log_dir = log_dir
+        self.params_file = params_file or share_file('config', 'visuomotor.yaml')
+        self.env = discovery_env(env)
+        self.processes, self.logs = {}, {}
+
+    def start(self, name, **overrides):
+        """Start node ``name`` with ``use_sim_time`` and ``overrides``; return the process."""
+        log = open(os.path.join(self.log_dir, name + '.log'), 'w+')
+        command = node_command(name) + ['--ros-args', '--params-file', self.params_file]
+        command += ros_arguments(overrides)
+        self.processes[name] = subprocess.Popen(command, env=self.env, stdout=log,
+                                                stderr=subprocess.STDOUT)
+        self.logs[name] = log
+        return self.processes[name]
+
+    def output(self, name):
+        """Return what node ``name`` has printed so far."""
+        log = self.logs[name]
+        log.flush()
+        with open(log.name) as stream:
+            return stream.read()
+
+    def stop(self, name, timeout=30.0):
+        """SIGINT node ``name``; return its exit code (None if it had to be killed)."""
+        process = self.processes[name]
+        if process.poll() is None:
+            process.send_signal(signal.SIGINT)
+        try:
+            code = process.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+            code = None
+        self.logs[name].close()
+        return code
+
+    def stop_all(self):
+        """Stop every node still known (servo first, bridge last); return exit codes by name."""
+        codes = {}
+        order = [n for n in reversed(NODES) if n in self.processes] + [
+            n for n in self.processes if n not in NODES]
+        for name in order:
+            if not self.logs[name].closed:
+                codes[name] = self.stop(name)
+        return codes
+
+
+def values_of(status):
+    """Return the key/values of a ``DiagnosticStatus`` as a dict."""
+    return {kv.key: kv.value for kv in status.values}
+
+
+class Observer:
+    """An rclpy node that watches the graph and drives it (goals, modes, the goal capture)."""
+
+    def __init__(self, name='graph_observer'):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node(name, context=self.context,
+                                      parameter_overrides=[Parameter('use_sim_time',
+                                                                     value=True)])
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.clock_ns = 0
+        self.learner, self.servo, self.motions = [], [], []
+        self.predictions, self.goals_sent = [], []
+        self.ee_pose = None
+        self.features = None
+        self.images = {}
+        reliable = QoSProfile(depth=20)
+        node = self.node
+        node.create_subscription(Clock, '/clock', self._on_clock, reliable)
+        node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
+                                 reliable)
+        node.create_subscription(DiagnosticStatus, 'servo/status', self._on_servo, reliable)
+        node.create_subscription(
+            DiagnosticStatus, 'motion_status', self.motions.append,
+            QoSProfile(depth=50, durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        node.create_subscription(PoseStamped, 'ee_pose', self._on_pose, reliable)
+        node.create_subscription(PoseStamped, 'goal_pose', self._on_goal, reliable)
+        node.create_subscription(PointCloud2, 'features', self._on_features, reliable)
+        node.create_subscription(PointCloud2, 'features/predicted', self._on_predicted,
+                                 reliable)
+        for side in ('left', 'right'):
+            node.create_subscription(Image, 'stereo/%s/image_raw' % side,
+                                     lambda m, side=side: self.images.__setitem__(side, m),
+                                     qos_profile_sensor_data)
+        self.goal_pub = node.create_publisher(PoseStamped, 'goal_pose', 10)
+
+    # -- recording ---------------------------------------------------------------------------
+    def _on_clock(self, message):
+        self.clock_ns = nanoseconds_from_stamp(message.clock)
+
+    def _on_diagnostics(self, message):
+        for status in message.status:
+            if 'visuomotor learner' in status.name:
+                self.learner.append((self.clock_ns, values_of(status)))
+
+    def _on_servo(self, message):
+        values = values_of(message)
+        if not self.servo or self.servo[-1][1] != values:
+            self.servo.append((self.clock_ns, values))
+
+    def _on_pose(self, message):
+        self.ee_pose = (nanoseconds_from_stamp(message.header.stamp),
+                        transform_from_pose_stamped(message))
+
+    def _on_goal(self, message):
+        self.goals_sent.append((nanoseconds_from_stamp(message.header.stamp), self.clock_ns))
+
+    def _on_features(self, message):
+        self.features = (nanoseconds_from_stamp(message.header.stamp),
+                         features_from_message(message))
+
+    def _on_predicted(self, message):
+        ids, rows = table_from_message(message, PREDICTED_FEATURES)
+        if len(ids):
+            self.predictions.append((nanoseconds_from_stamp(message.header.stamp),
+                                     float(np.abs(rows[:, :4] - rows[:, 4:]).mean())))
+
+    # -- waiting -----------------------------------------------------------------------------
+    def spin_until(self, predicate, timeout, progress=None):
+        """Spin until ``predicate()`` holds or ``timeout`` wall seconds pass; return it."""
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate():
+                return True
+            self.executor.spin_once(timeout_sec=0.05)
+            if progress is not None:
+                progress()
+        return bool(predicate())
+
+    def wait_sim(self, seconds, timeout, progress=None):
+        """Spin until simulated time advanced by ``seconds``; return whether it did."""
+        target = self.clock_ns + int(seconds * 1e9)
+        return self.spin_until(lambda: self.clock_ns >= target, timeout, progress)
+
+    def servo_values(self):
+        """Return the servo's latest status values (empty before any)."""
+        return self.servo[-1][1] if self.servo else {}
+
+    def learner_values(self):
+        """Return the learner's latest diagnostics values (empty before any)."""
+        return self.learner[-1][1] if self.learner else {}
+
+    # -- driving -----------------------------------------------------------------------------
+    def call(self, service_type, name, request, timeout=30.0):
+        """Call a service; return its response (None on timeout)."""
+        client = self.node.create_client(service_type, name)
+        try:
+            if not client.wait_for_service(timeout_sec=timeout):
+                return None
+            future = client.call_async(request)
+            self.spin_until(future.done, timeout)
+            return future.result()
+        finally:
+            self.node.destroy_client(client)
+
+    def set_parameters(self, node_name, timeout=30.0, **params):
+        """Set parameters of ``node_name`` through its service; return the results."""
+        request = SetParameters.Request()
+        request.parameters = [Parameter(k, value=v).to_parameter_msg()
+                              for k, v in params.items()]
+        response = self.call(SetParameters, '/%s/set_parameters' % node_name, request, timeout)
+        return None if response is None else response.results
+
+    def capture_goal(self, timeout=30.0):
+        """Call ``/servo/capture_goal``; return the Trigger response."""
+        return self.call(Trigger, '/servo/capture_goal', Trigger.Request(), timeout)
+
+    def move_arm(self, pose, timeout):
+        """Send ``pose`` to the bridge; wait until it is reached; return the final state."""
+        stamp_ns = max(self.clock_ns, 1) + 7
+        key = '%d.%09d' % divmod(stamp_ns, 1_000_000_000)
+        self.goal_pub.publish(pose_stamped_from_transform(
+            pose, stamp_from_nanoseconds(stamp_ns), 'base_link'))
+        done = []
+
+        def finished():
+            for status in self.motions:
+                values = values_of(status)
+                if values.get('goal_stamp') == key and status.message in (
+                        'reached', 'unreachable', 'rejected'):
+                    done.append(status.message)
+                    return True
+            return False
+        self.spin_until(finished, timeout)
+        return done[0] if done else 'timeout'
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+
+def displaced_pose(home, seed, translation=0.06, angle=np.radians(10.0)):
+    """Return ``home @ D`` with a seeded D of exactly ``translation`` m and ``angle`` rad."""
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=3)
+    direction = rng.normal(size=3)
+    R = rotation_from_rotvec(angle * axis / np.linalg.norm(axis))
+    return home @ transform_from(R, translation * direction / np.linalg.norm(direction))
+
+
+def pose_error(a, b):
+    """Return (translation m, rotation rad) between two poses (4, 4)."""
+    D = invert_transform(a) @ b
+    return float(np.linalg.norm(D[:3, 3])), rotation_angle(D[:3, :3])
+
+
+def start_graph(graph, observer, timeout=120.0, bridge=None, learner=None, servo=None):
+    """Start the four nodes; return once the learner publishes diagnostics and features flow."""
+    graph.start('bridge', **(bridge or {}))
+    graph.start('tracker')
+    graph.start('learner', **(learner or {}))
+    graph.start('servo', **(servo or {}))
+    ok = observer.spin_until(lambda: observer.learner and observer.features is not None
+                             and observer.ee_pose is not None and observer.servo, timeout)
+    if not ok:
+        raise RuntimeError('the graph did not come up; logs in %s' % graph.log_dir)
+
+
+def explore(observer, seconds, timeout, progress=None):
+    """Put the servo in explore mode for ``seconds`` of simulated time, then idle."""
+    results = observer.set_parameters('servo', mode='explore')
+    if not results or not results[0].successful:
+        raise RuntimeError('servo refused explore mode: %s' % results)
+    if not observer.wait_sim(seconds, timeout, progress):
+        raise RuntimeError('simulated time stalled while exploring')
+    observer.set_parameters('servo', mode='idle')
+
+
+def servo_to_goal(observer, max_iterations, timeout, progress=None):
+    """Switch the servo to servo mode; wait until it converges or gives up; return a record.
+
+    Returns the per-iteration image errors, the final status values and whether it converged.
+    """
+    start = len(observer.servo)
+    observer.set_parameters('servo', mode='servo')
+
+    def done():
+        values = observer.servo_values()
+        return len(observer.servo) > start and values.get('mode') == 'servo' and (
+            values.get('state') == 'converged'
+            or int(values.get('iteration', 0)) > max_iterations)
+    converged = observer.spin_until(done, timeout, progress)
+    errors = {}
+    for _, values in observer.servo[start:]:
+        if values.get('mode') == 'servo' and values.get('image_error_px') != 'nan':
+            errors.setdefault(int(values['iteration']), float(values['image_error_px']))
+    final = observer.servo_values()
+    observer.set_parameters('servo', mode='idle')
+    return {'errors': [errors[k] for k in sorted(errors)], 'final': final,
+            'converged': converged and final.get('state') == 'converged'}
+
+
+def _progress_printer(observer, period):
+    last = [0.0]
+
+    def progress():
+        now = time.monotonic()
+        if now - last[0] < period:
+            return
+        last[0] = now
+        values, servo = observer.learner_values(), observer.servo_values()
+        print('  t_sim %6.1f s | rank-1 updates %8s | tiles L/R %s/%s | live prediction '
+              'error %s px | servo %s %s' % (
+                  observer.clock_ns / 1e9, values.get('rank1_updates', '-'),
+                  values.get('tiles_bootstrapped_left', '-'),
+                  values.get('tiles_bootstrapped_right', '-'),
+                  values.get('prediction_error_px', '-'), servo.get('mode', '-'),
+                  servo.get('hold', '')), flush=True)
+    return progress
+
+
+def _plots(results_dir, observer, record, goal_images):
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    t = np.array([p[0] for p in observer.predictions]) / 1e9
+    e = np.array([p[1] for p in observer.predictions])
+    figure, axis = plt.subplots(figsize=(7, 3.5))
+    if len(e):
+        axis.plot(t, e, '.', ms=2, alpha=0.4, label='per frame')
+        window = min(50, len(e))
+        axis.plot(t[window - 1:], np.convolve(e, np.ones(window) / window, 'valid'),
+                  label='running mean (%d frames)' % window)
+    axis.set(xlabel='simulated time (s)', ylabel='mean |predicted - measured| (px)',
+             yscale='log', title='Live prediction error of the learner')
+    axis.legend()
+    figure.tight_layout()
+    figure.savefig(os.path.join(results_dir, 'demo_prediction_error.png'), dpi=110)
+    plt.close(figure)
+    figure, axis = plt.subplots(figsize=(5, 3.5))
+    errors = record['errors']
+    axis.semilogy(range(len(errors)), errors, 'o-')
+    axis.axhline(record['tolerance'], color='grey', ls='--', label='tolerance')
+    axis.set(xlabel='servo iteration', ylabel='mean |s - s*| (px)', title='Servo image error')
+    axis.legend()
+    figure.tight_layout()
+    figure.savefig(os.path.join(results_dir, 'demo_servo_error.png'), dpi=110)
+    plt.close(figure)
+    if goal_images:
+        figure, axes = plt.subplots(1, 2, figsize=(10, 4))
+        for axis, side in zip(axes, ('left', 'right')):
+            axis.imshow(goal_images[side])
+            axis.set_title('%s camera at the goal' % side)
+            axis.axis('off')
+        figure.tight_layout()
+        figure.savefig(os.path.join(results_dir, 'demo_stereo_goal.png'), dpi=100)
+        plt.close(figure)
+
+
+def run_demo(explore_seconds=40.0, seed=3, results_dir='results', tolerance=0.05,
+             max_iterations=10, timeout=600.0):
+    """Run the whole demo; return the summary dict (also written to ``results/demo.json``)."""
+    os.makedirs(results_dir, exist_ok=True)
+    log_dir = tempfile.mkdtemp(prefix='visuomotor-demo-')
+    started = time.monotonic()
+    graph = Graph(log_dir)
+    observer = Observer()
+    progress = _progress_printer(observer, 5.0)
+    summary = {}
+    try:
+        print('starting bridge, tracker, learner, servo (logs in %s)' % log_dir, flush=True)
+        start_graph(graph, observer, servo={'tolerance': tolerance})
+        home = observer.ee_pose[1]
+        print('exploring for %g s of simulated time' % explore_seconds, flush=True)
+        explore(observer, explore_seconds, timeout, progress)
+        learned = dict(observer.learner_values())
+        assert observer.move_arm(home, 60.0) == 'reached', 'the arm did not return home'
+        observer.wait_sim(0.5, 30.0)
+        capture = observer.capture_goal()
+        print('goal captured at home: %s' % capture.message, flush=True)
+        goal_images = {side: array_from_image(m) for side, m in observer.images.items()}
+        displaced = displaced_pose(home, seed)
+        state = observer.move_arm(displaced, 60.0)
+        offset = pose_error(home, displaced)
+        print('arm displaced by %.1f mm, %.1f deg: %s' % (
+            1000 * offset[0], np.degrees(offset[1]), state), flush=True)
+        observer.wait_sim(0.5, 30.0)
+        record = servo_to_goal(observer, max_iterations, timeout, progress)
+        record['tolerance'] = tolerance
+        observer.wait_sim(0.3, 30.0)
+        final = pose_error(home, observer.ee_pose[1])
+        summary = {
+            'explore_seconds_sim': explore_seconds,
+            'rank1_updates': int(learned.get('rank1_updates', 0)),
+            'tiles_bootstrapped': [int(learned.get('tiles_bootstrapped_left', 0)),
+                                   int(learned.get('tiles_bootstrapped_right', 0))],
+            'live_prediction_error_px': float(learned.get('prediction_error_px', 'nan')),
+            'live_prediction_error_lx_ly_rx_ry_px': [
+                float(v) for v in learned.get('prediction_error_lx_ly_rx_ry_px', '').split()],
+            'displacement_mm_deg': [1000 * offset[0], float(np.degrees(offset[1]))],
+            'servo_converged': record['converged'],
+            'servo_iterations': int(record['final'].get('iteration', 0)),
+            'servo_image_errors_px': record['errors'],
+            'final_image_error_px': float(record['final'].get('image_error_px', 'nan')),
+            'final_pose_error_mm_deg': [1000 * final[0], float(np.degrees(final[1]))],
+            'servo_tolerance_px': tolerance,
+            'wall_seconds': time.monotonic() - started,
+        }
+        _plots(results_dir, observer, record, goal_images)
+    finally:
+        observer.close()
+        codes = graph.stop_all()
+        summary['exit_codes'] = codes
+    with open(os.path.join(results_dir, 'demo.json'), 'w') as stream:
+        json.dump(summary, stream, indent=2)
+    return summary
+
+
+def main(argv=None):
+    """Run the demo and print its summary."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--explore-seconds', type=float, default=40.0,
+                        help='simulated seconds of exploration')
+    parser.add_argument('--seed', type=int, default=3, help='seed of the displaced pose')
+    parser.add_argument('--results', default='results', help='output folder')
+    parser.add_argument('--tolerance', type=float, default=0.05,
+                        help='servo tolerance (px); the node default is 1 px')
+    args = parser.parse_args(argv)
+    summary = run_demo(args.explore_seconds, args.seed, args.results, args.tolerance)
+    print('\nsummary')
+    for key, value in summary.items():
+        print('  %s: %s' % (key, value))
+    print('written %s/demo.json and demo_*.png' % args.results)
+
+
+if __name__ == '__main__':
+    main()
