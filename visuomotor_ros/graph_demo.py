@@ -60,16 +60,16 @@ def node_command(name):
     return [sys.executable, '-m', 'visuomotor_ros.nodes.' + name]
 
 
-def ros_arguments(params):
-    """Return ``-p name:=value`` arguments for a dict of parameters."""
-    args = []
+def overrides_yaml(node_name, params):
+    """Return a parameter file's text setting ``params`` of ``node_name`` (in any namespace).
+
+    Passed after the main file, its values win: a ``-p`` override is global
+    (``/**``) and loses against the main file's node-specific ``/**/<node>`` entries.
+    """
+    lines = ['/**/%s:' % node_name, '  ros__parameters:']
     for name, value in params.items():
-        if isinstance(value, (tuple, list)):
-            value = '[' + ','.join(repr(v) for v in value) + ']'
-        elif isinstance(value, bool):
-            value = 'true' if value else 'false'
-        args += ['-p', '%s:=%s' % (name, value)]
-    return args
+        lines.append('    %s: %s' % (name, json.dumps(value)))
+    return '\n'.join(lines) + '\n'
 
 
 def discovery_env(env=None):
@@ -102,7 +102,11 @@ class Graph:
         """Start node ``name`` with ``use_sim_time`` and ``overrides``; return the process."""
         log = open(os.path.join(self.log_dir, name + '.log'), 'w+')
         command = node_command(name) + ['--ros-args', '--params-file', self.params_file]
-        command += ros_arguments(overrides)
+        if overrides:
+            path = os.path.join(self.log_dir, name + '_overrides.yaml')
+            with open(path, 'w') as stream:
+                stream.write(overrides_yaml(name, overrides))
+            command += ['--params-file', path]
         self.processes[name] = subprocess.Popen(command, env=self.env, stdout=log,
                                                 stderr=subprocess.STDOUT)
         self.logs[name] = log
@@ -406,7 +410,7 @@ def _plots(results_dir, observer, record, goal_images):
         plt.close(figure)
 
 
-def run_demo(explore_seconds=40.0, seed=3, results_dir='results', tolerance=0.05,
+def run_demo(explore_seconds=45.0, seed=3, results_dir='results', tolerance=0.05,
              max_iterations=10, timeout=600.0):
     """Run the whole demo; return the summary dict (also written to ``results/demo.json``)."""
     os.makedirs(results_dir, exist_ok=True)
@@ -468,7 +472,7 @@ def run_demo(explore_seconds=40.0, seed=3, results_dir='results', tolerance=0.05
 def main(argv=None):
     """Run the demo and print its summary."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--explore-seconds', type=float, default=40.0,
+    parser.add_argument('--explore-seconds', type=float, default=45.0,
                         help='simulated seconds of exploration')
     parser.add_argument('--seed', type=int, default=3, help='seed of the displaced pose')
     parser.add_argument('--results', default='results', help='output folder')

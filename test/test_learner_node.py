@@ -1,0 +1,192 @@
+"""The learner node in-process: pairing by stamp, outputs, refusals, checkpoints, a process.
+
+Frames come from the synthetic rig (exact projections) with the hand pose as
+WAM joint states, driven through an executor; waits have timeouts.
+"""
+
+import subprocess
+import time
+
+from conftest import node_executable
+from diagnostic_msgs.msg import DiagnosticArray
+import numpy as np
+import pytest
+import rclpy
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import PointCloud2
+from std_srvs.srv import Trigger
+
+from visuomotor_ros import synthetic
+from visuomotor_ros.conversions import joint_state_from_positions, stamp_from_nanoseconds
+from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
+from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
+from visuomotor_ros.interfaces import (features_message, PARAMETERS, PREDICTED_FEATURES,
+                                       table_from_message)
+from visuomotor_ros.nodes.learner import LearnerNode
+
+SMALL = dict(tilings=4, capacity=512, budget=2000, queue_length=16)
+
+
+class Harness:
+    """A learner node and a driver node publishing features and joint states."""
+
+    def __init__(self, **overrides):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = LearnerNode(context=self.context, parameter_overrides=[
+            Parameter(k, value=v) for k, v in dict(SMALL, **overrides).items()])
+        self.driver = rclpy.create_node('driver', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        for node in (self.node, self.driver):
+            self.executor.add_node(node)
+        self.out = {'parameters': [], 'predicted': [], 'diagnostics': []}
+        for key, topic, kind in (('parameters', 'visuomotor/parameters', PointCloud2),
+                                 ('predicted', 'features/predicted', PointCloud2),
+                                 ('diagnostics', '/diagnostics', DiagnosticArray)):
+            self.driver.create_subscription(kind, topic, self.out[key].append, 50)
+        self.features_pub = self.driver.create_publisher(PointCloud2, 'features', 10)
+        self.joints_pub = self.driver.create_publisher(
+            type(joint_state_from_positions(['a'], [0.0])), 'joint_states', 10)
+
+    def spin(self, predicate, timeout=10.0):
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline and not predicate():
+            self.executor.spin_once(timeout_sec=0.02)
+        return predicate()
+
+    def call(self, name):
+        client = self.driver.create_client(Trigger, name)
+        assert client.wait_for_service(timeout_sec=10.0)
+        future = client.call_async(Trigger.Request())
+        assert self.spin(future.done)
+        return future.result()
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.driver.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+
+def frames(count, seed=31):
+    """Yield (stamp ns, joints q, features) of the synthetic rig around the ready pose."""
+    rng = np.random.default_rng(seed)
+    rig = synthetic.SyntheticRig()
+    home = np.array(WAM_READY)
+    targets = synthetic.scene_targets(rng, forward_kinematics(home), rig, n=4)
+    for k in range(count):
+        q = home + (0.0 if k % 2 == 0 else rng.uniform(-0.12, 0.12, 7))
+        yield 1_000_000_000 + k * 50_000_000, q, rig.observe(forward_kinematics(q), targets)
+
+
+def test_pairs_by_stamp_and_publishes_parameters_and_predictions():
+    h = Harness()
+    try:
+        for stamp_ns, q, features in frames(120):
+            stamp = stamp_from_nanoseconds(stamp_ns)
+            h.features_pub.publish(features_message(features, stamp))  # before its pose
+            h.joints_pub.publish(joint_state_from_positions(WAM_DH.names, q, stamp=stamp))
+            assert h.spin(lambda: h.out['parameters'] and table_from_message(
+                h.out['parameters'][-1], PARAMETERS)[0].size and
+                h.out['parameters'][-1].header.stamp == stamp)
+        ids, values = table_from_message(h.out['parameters'][-1], PARAMETERS)
+        assert ids.tolist() == [0, 1, 2, 3]
+        assert h.node.learner.stats.frames == 120
+        ids, rows = table_from_message(h.out['predicted'][-1], PREDICTED_FEATURES)
+        assert len(ids) == 4, 'predicted next to measured once tiles exist'
+        assert np.abs(rows[:, :4] - rows[:, 4:]).mean() < 0.5
+        assert np.all(values[:, 4] > 0.0), 'confidence of bootstrapped states'
+        status = h.node.diagnostics()
+        values = {kv.key: kv.value for kv in status.values}
+        assert values['tilings'] == '4' and int(values['rank1_updates']) > 0
+        assert float(values['prediction_error_px']) < 0.5
+    finally:
+        h.close()
+
+
+def test_refuses_bad_input_and_counts_it():
+    h = Harness()
+    try:
+        stamp = stamp_from_nanoseconds(5_000_000_000)
+        h.features_pub.publish(features_message({0: (1e6, 0.0, 0.0, 0.0)}, stamp))
+        bad = joint_state_from_positions(['x'], [0.0], stamp=stamp)
+        h.joints_pub.publish(bad)
+        assert h.spin(lambda: h.node.log.counts.get('rejected features') and
+                      h.node.log.counts.get('rejected poses'))
+        values = {kv.key: kv.value for kv in h.node.diagnostics().values}
+        assert values['rejected_features'] == '1' and values['rejected_poses'] == '1'
+        assert h.node.learner.stats.frames == 0
+    finally:
+        h.close()
+
+
+def test_checkpoints_save_reset_and_refuse_another_configuration(tmp_path):
+    path = str(tmp_path / 'learner.npz')
+    other = VisuomotorLearner(LearnerConfig(tilings=2, capacity=512))
+    other.save(path)
+    h = Harness(checkpoint_path=path)
+    try:
+        assert h.node.learner.config.tilings == 4, 'a file of another configuration is refused'
+        for stamp_ns, q, features in frames(20):
+            h.node.process(stamp_ns, features, forward_kinematics(q),
+                           features_message(features).header)
+        assert h.call('/learner/save').success
+        restored = VisuomotorLearner(h.node.learner.config)
+        restored.load(path)
+        assert restored.stats.rank1_updates == 0 or restored.tile_counts()[0] > 0
+        assert restored.tile_counts()[0] == h.node.learner.tile_counts()[0]
+        assert h.call('/learner/reset').success
+        assert h.node.learner.tile_counts()[0] == 0
+    finally:
+        h.close()
+    reloaded = Harness(checkpoint_path=path)
+    try:
+        assert reloaded.node.learner.tile_counts()[0] == restored.tile_counts()[0]
+    finally:
+        reloaded.close()
+
+
+def test_process_honours_a_parameter_file_and_refuses_out_of_range(ros_env, tmp_path):
+    params = tmp_path / 'params.yaml'
+    params.write_text('/**/learner:\n  ros__parameters:\n    tilings: 6\n'
+                      '    diagnostics_period: 0.1\n')
+    process = subprocess.Popen([node_executable('learner'), '--ros-args', '--params-file',
+                                str(params)], env=ros_env, stdout=subprocess.PIPE,
+                               stderr=subprocess.STDOUT, text=True)
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = rclpy.create_node('watcher', context=context)
+    seen = []
+    node.create_subscription(DiagnosticArray, '/diagnostics', seen.append, 10)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    try:
+        deadline = time.monotonic() + 30.0
+        while time.monotonic() < deadline and not seen:
+            executor.spin_once(timeout_sec=0.05)
+        assert seen, 'no diagnostics from the learner process'
+        values = {kv.key: kv.value for kv in seen[-1].status[0].values}
+        assert values['tilings'] == '6'
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+        process.terminate()
+        process.wait(timeout=30.0)
+    refused = subprocess.run([node_executable('learner'), '--ros-args', '-p', 'tilings:=1000'],
+                             env=ros_env, capture_output=True, text=True, timeout=60.0)
+    assert refused.returncode == 2
+    assert 'tilings' in refused.stdout + refused.stderr
+
+
+@pytest.mark.parametrize('override', [{'tile_widths': [1.0, 2.0]}, {'pose_source': 'tf'}])
+def test_bad_structural_values_are_refused(override):
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        with pytest.raises(ValueError):
+            LearnerNode(context=context, parameter_overrides=[
+                Parameter(k, value=v) for k, v in override.items()])
+    finally:
+        rclpy.shutdown(context=context)
