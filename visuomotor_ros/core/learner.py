@@ -79,7 +79,8 @@ class LearnerConfig:
     bootstrap_min_samples : int
         Samples a tile needs before its conditioning is checked.
     bootstrap_max_samples : int
-        Samples a tile keeps while bootstrapping (the oldest are replaced).
+        Samples a tile keeps while bootstrapping (a uniform reservoir of all
+        its samples once full).
     bootstrap_rcond : float
         Reciprocal condition number the bootstrap's column-scaled rows need.
     refine_iterations : int
@@ -92,6 +93,15 @@ class LearnerConfig:
         Samples (2 rows each) one slot takes per vectorised update.
     max_delay : int
         Frames a bootstrapped tile's samples may wait to fill a block.
+    min_excitation : float
+        Pairs whose motion scores below this (rotation angle in rad plus
+        translation / ``excitation_length``) are skipped: small motions hardly
+        excite the 36 parameters and swamp a tile's bootstrap.
+    queue_spacing : float
+        A frame enters the queue only if every queued state differs from it by
+        at least this much (px, largest coordinate change).
+    seed : int
+        Seeds the reservoir sampling of the bootstrap buffers.
     average : str
         Eq. 18 over a state's tiles: ``'mean'`` (the paper's) or
         ``'precision'`` (weighted by the inverse innovation variance of each
@@ -116,6 +126,9 @@ class LearnerConfig:
     max_block: int = 8
     max_delay: int = 4
     average: str = 'precision'
+    queue_spacing: float = 12.0
+    min_excitation: float = 0.15
+    seed: int = 0
 
     def __post_init__(self):
         """Validate every field; raise ``ValueError`` naming the bad one."""
@@ -141,6 +154,8 @@ class LearnerConfig:
             ('max_block', self.max_block >= 1),
             ('max_delay', self.max_delay >= 0),
             ('average', self.average in AVERAGES),
+            ('queue_spacing', self.queue_spacing >= self.min_pixel_change),
+            ('min_excitation', self.min_excitation >= 0.0),
         ]
         for name, ok in checks:
             if not ok:
@@ -257,6 +272,7 @@ class VisuomotorLearner:
         self._to_pixels = np.linalg.inv(
             visuomotor.normalisation_matrix(self._centre, self._scale))
         self._boot = [{}, {}]
+        self._rng = np.random.default_rng(config.seed)
         empty = (np.zeros(0, dtype=np.int64), np.zeros((0, _SAMPLE)), np.zeros(0, dtype=np.int64))
         self._pending = [empty, empty]
         self.queue = []
@@ -309,17 +325,27 @@ class VisuomotorLearner:
         return bool(change >= self.config.min_pixel_change)
 
     def _enqueue(self, frame):
-        """Queue the frame, replacing a queued frame of the same state, FIFO beyond the length."""
-        limit = self.config.min_pixel_change
+        """Queue the frame unless a queued state is near it (Sec. VII's list, kept diverse).
+
+        A queued frame of the same state (within ``min_pixel_change``) is
+        replaced by the new one; otherwise the frame is queued only if every
+        queued state differs from it by at least ``queue_spacing`` px, so that
+        the consecutive frames of one motion do not fill the queue. The oldest
+        frame leaves a full queue.
+        """
+        cfg = self.config
         kept = []
+        nearest = np.inf
         for old in self.queue:
-            same = (np.array_equal(old.ids, frame.ids)
-                    and np.abs(old.states - frame.states).max() < limit)
-            if not same:
+            distance = (np.abs(old.states - frame.states).max()
+                        if np.array_equal(old.ids, frame.ids) else np.inf)
+            if distance >= cfg.min_pixel_change:
                 kept.append(old)
-        kept.append(frame)
-        self.queue = kept[-self.config.queue_length:]
-        self.stats.frames_queued += 1
+                nearest = min(nearest, distance)
+        if len(kept) < len(self.queue) or nearest >= cfg.queue_spacing:
+            kept.append(frame)
+            self.stats.frames_queued += 1
+        self.queue = kept[-cfg.queue_length:]
 
     def _pair_samples(self, frame):
         """Build the samples of this frame's pairs, most excited first, within the budget."""
@@ -334,7 +360,10 @@ class VisuomotorLearner:
         budget = cfg.budget
         rows = []
         skipped = 0
-        for _, old in partners:
+        for score, old in partners:
+            if score < cfg.min_excitation:
+                skipped += len(old.ids)
+                continue
             common, i_new, i_old = np.intersect1d(frame.ids, old.ids, return_indices=True)
             if not len(common):
                 continue
@@ -440,10 +469,16 @@ class VisuomotorLearner:
             if entry is None:
                 entry = self._boot[c][slot] = [np.empty((cfg.bootstrap_max_samples, _SAMPLE)),
                                                0, 0]
-            rows = sample_index[a:b]
-            at = (entry[1] + np.arange(len(rows))) % cfg.bootstrap_max_samples
-            entry[0][at] = data[rows]
-            entry[1] += len(rows)
+            # Reservoir sampling: the buffer stays a uniform sample of all the tile's
+            # samples, so its excitation does not collapse onto the latest motion.
+            for k in sample_index[a:b].tolist():
+                if entry[1] < cfg.bootstrap_max_samples:
+                    entry[0][entry[1]] = data[k]
+                else:
+                    j = int(self._rng.integers(0, entry[1] + 1))
+                    if j < cfg.bootstrap_max_samples:
+                        entry[0][j] = data[k]
+                entry[1] += 1
             if (min(entry[1], cfg.bootstrap_max_samples) >= cfg.bootstrap_min_samples
                     and entry[1] - entry[2] >= _CHECK_EVERY):
                 entry[2] = entry[1]
@@ -553,6 +588,23 @@ class VisuomotorLearner:
         if self.config.mode == 'extended':
             return visuomotor.theta_from_ratio_parameters(params)
         return params
+
+    def tile_parameters(self, state, tiling=0):
+        """Return one tile's pixel-unit parameters (2, 36) and rank-1 updates (2,).
+
+        The tile of tiling ``tiling`` that holds ``state`` (4,); NaN and 0 for a
+        camera whose tile is not held or not bootstrapped (for experiments that
+        follow a single tile, like the paper's Fig. 4).
+        """
+        state, slots = self._tile_slots(state)
+        slot = int(slots[tiling])
+        theta = np.full((2, visuomotor.N_PARAMETERS), np.nan)
+        updates = np.zeros(2, dtype=np.int64)
+        for c, bank in enumerate(self.banks):
+            if slot >= 0 and bank.active[slot]:
+                theta[c] = self._to_pixels @ self._theta_from_native(bank.theta[slot])
+                updates[c] = bank.updates[slot]
+        return theta, updates
 
     def confidence(self, state):
         """Return the :class:`Confidence` of the parameters of ``state`` (4,)."""

@@ -1,0 +1,1 @@
+"""The paper's experiments (Sec. VIII), each one command writing PNG and JSON to results/."""

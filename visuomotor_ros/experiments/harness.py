@@ -1,0 +1,198 @@
+"""In-process experiment harness: the simulated WAM, the tracker and the learner, no ROS.
+
+The experiments of Sec. VIII need thousands of frames; running them through
+DDS would measure the transport, not the method. This harness drives the same
+pieces the nodes use (``simulation.WamWorld``, ``tracking.ColourDetector``,
+``core.learner.VisuomotorLearner``) in one process, on simulated time: the
+learner sees only tracked features and the forward kinematics of the joint
+positions, exactly as the learner node does.
+"""
+
+from dataclasses import dataclass
+import json
+import os
+import time
+
+import numpy as np
+
+from visuomotor_ros.core import geometry, visuomotor
+from visuomotor_ros.core.kinematics import forward_kinematics
+from visuomotor_ros.simulation import CameraSpec, WamWorld, WorldConfig
+from visuomotor_ros.tracking import ColourDetector
+
+
+@dataclass
+class Frame:
+    """One camera frame: simulated time, tracked features, the FK hand pose."""
+
+    time: float
+    features: dict
+    pose: np.ndarray
+
+
+class SimulatedRobot:
+    """The simulated WAM with its stereo rig, seen through the colour tracker.
+
+    Parameters
+    ----------
+    seed : int
+        Seeds the world (pixel noise) and the exploration.
+    noise_std : float
+        Gaussian pixel noise of the rendered images (grey levels).
+    rate : float
+        Camera rate (Hz): simulated time between frames.
+    width, height : int
+        Image size.
+    """
+
+    def __init__(self, seed=0, noise_std=0.0, rate=30.0, width=640, height=480):
+        self.world = WamWorld(WorldConfig(camera=CameraSpec(width=width, height=height,
+                                                            noise_std=noise_std), seed=seed))
+        self.detector = ColourDetector()
+        self.rng = np.random.default_rng(seed)
+        self.period = 1.0 / rate
+        self.home = self.world.hand_pose()
+
+    def close(self):
+        """Release the simulation."""
+        self.world.close()
+
+    def frame(self):
+        """Render, track and return the current :class:`Frame`."""
+        left, right = self.world.render_stereo()
+        return Frame(self.world.time, self.detector.track(left, right),
+                     forward_kinematics(self.world.joint_positions))
+
+    def move(self, goal, max_time=6.0):
+        """Move the hand to ``goal`` (^B E_S); yield a :class:`Frame` every camera period.
+
+        Returns silently (no frames) when the goal is unreachable.
+        """
+        status = self.world.move_to(goal)
+        if status.state == 'unreachable':
+            return
+        elapsed = 0.0
+        while self.world.moving and elapsed < max_time:
+            self.world.step(self.period)
+            elapsed += self.period
+            yield self.frame()
+
+    def explore(self, motions, max_angle=0.3, max_translation=0.10, home_every=2,
+                visible=None):
+        """Yield frames of ``motions`` random motions around home, returning home regularly.
+
+        A motion is drawn again when its goal would take a target of ``visible``
+        (ids; default all) out of view, judged from the ground truth.
+        """
+        ids = sorted(visible) if visible is not None else None
+        for k in range(motions):
+            if home_every and k % home_every == 0:
+                goal = self.home
+            else:
+                goal = self.random_goal(max_angle, max_translation, ids)
+            yield from self.move(goal)
+
+    def random_goal(self, max_angle, max_translation, ids=None, margin=20.0):
+        """Draw a goal around home whose targets (``ids``) stay inside both images."""
+        for _ in range(100):
+            goal = self.home @ geometry.random_transform(self.rng, max_angle, max_translation)
+            if self.visible_at(goal, ids, margin):
+                return goal
+        return self.home
+
+    def visible_at(self, pose, ids=None, margin=20.0):
+        """Return True if the targets (``ids``) project inside both images at hand ``pose``."""
+        P = self.world.target_positions()
+        P_S = (geometry.invert_transform(pose) @ np.c_[P, np.ones(len(P))].T)
+        width, height = self.world.image_size
+        for side in ('left', 'right'):
+            p = self.world.camera_matrix(side) @ P_S
+            if np.any(p[2] <= 0.0):
+                return False
+            u, v = p[0] / p[2], p[1] / p[2]
+            chosen = slice(None) if ids is None else ids
+            if (np.any(u[chosen] < margin) or np.any(u[chosen] > width - 1 - margin)
+                    or np.any(v[chosen] < margin) or np.any(v[chosen] > height - 1 - margin)):
+                return False
+        return True
+
+    def true_parameters(self, target, pose=None):
+        """Return the exact pixel-unit parameters (2, 36) of a target at a hand pose."""
+        pose = self.world.hand_pose() if pose is None else pose
+        P_B = np.append(self.world.target_positions()[target], 1.0)
+        P_S = (geometry.invert_transform(pose) @ P_B)[:3]
+        return np.stack([visuomotor.parameters_from_camera(self.world.camera_matrix(side), P_S)
+                         for side in ('left', 'right')])
+
+    def true_state(self, target, pose=None):
+        """Return the noise-free stereo point (4,) of a target at a hand pose."""
+        pose = self.world.hand_pose() if pose is None else pose
+        P_S = geometry.invert_transform(pose) @ np.append(self.world.target_positions()[target], 1)
+        out = []
+        for side in ('left', 'right'):
+            p = self.world.camera_matrix(side) @ P_S
+            out.extend(p[:2] / p[2])
+        return np.array(out)
+
+    def pose_for_state(self, target, state, start=None, iterations=50):
+        """Return a hand pose near ``start`` that puts ``target`` at ``state`` (ground truth).
+
+        Gauss-Newton on the 6 DOF of a hand motion, minimal-norm steps (4
+        equations): used to bring a target back to its initial state after a
+        grasp change, as the paper's experiment 2 does.
+        """
+        E = (self.world.hand_pose() if start is None else start).copy()
+        for _ in range(iterations):
+            r = state - self.true_state(target, E)
+            if np.abs(r).max() < 1e-6:
+                break
+            J = np.empty((4, 6))
+            for k in range(6):
+                xi = np.zeros(6)
+                xi[k] = 1e-6
+                J[:, k] = (self.true_state(target, E @ geometry.transform_from_twist(xi))
+                           - self.true_state(target, E)) / 1e-6
+            step = np.linalg.lstsq(J, r, rcond=None)[0]
+            E = E @ geometry.transform_from_twist(step)
+        return E
+
+
+class Progress:
+    """Prints a progress line at most every ``period`` seconds of wall time."""
+
+    def __init__(self, name, total, period=5.0):
+        self.name, self.total, self.period = name, total, period
+        self.start = self.last = time.time()
+
+    def __call__(self, done, text=''):
+        """Report ``done`` out of ``total`` (always on the last one)."""
+        now = time.time()
+        if now - self.last >= self.period or done >= self.total:
+            self.last = now
+            print('[%s] %d/%d %s (%.0f s)'
+                  % (self.name, done, self.total, text, now - self.start), flush=True)
+
+
+def write_report(folder, name, report):
+    """Write ``report`` as ``folder/name.json``; return the path."""
+    os.makedirs(folder, exist_ok=True)
+    path = os.path.join(folder, name + '.json')
+    with open(path, 'w') as stream:
+        json.dump(report, stream, indent=2, default=_plain)
+    return path
+
+
+def _plain(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    raise TypeError('cannot write %r to JSON' % (value,))
+
+
+def pyplot():
+    """Return matplotlib.pyplot with the headless Agg backend."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    return plt
