@@ -21,7 +21,7 @@ $(STAMP): requirements.txt setup.py setup.cfg package.xml
 venv: $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m visuomotor_ros.demo
+	$(PY) -m visuomotor_ros.graph_demo
 
 demo-core: $(STAMP)
 	$(PY) -m visuomotor_ros.demo
