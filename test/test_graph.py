@@ -1,6 +1,6 @@
 """Graph tests: bridge, tracker, learner and servo run as the real console-script processes.
 
-One graph is shared by the module (it explores once, ~45 s of simulated time);
+One graph is shared by the module (it explores once, 60 s of simulated time);
 the checks then run in order: the live prediction error, live parameter
 refusals, servoing from a displaced pose back to the taught view, and the
 servo falling silent when the tracker dies mid-servo. DDS stays on loopback
@@ -17,7 +17,7 @@ import pytest
 from visuomotor_ros.graph_demo import (displaced_pose, explore, Graph, Observer, pose_error,
                                        servo_to_goal, start_graph)
 
-EXPLORE_SECONDS = 45.0
+EXPLORE_SECONDS = 60.0
 TOLERANCE = 0.05
 TIMEOUT = 300.0
 

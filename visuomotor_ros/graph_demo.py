@@ -213,7 +213,7 @@ class Observer:
 
     def _on_predicted(self, message):
         ids, rows = table_from_message(message, PREDICTED_FEATURES)
-        if len(ids):
+        if len(ids) and np.abs(rows[:, :4] - rows[:, 4:]).max() > 1e-6:  # skip a still arm
             self.predictions.append((nanoseconds_from_stamp(message.header.stamp),
                                      float(np.abs(rows[:, :4] - rows[:, 4:]).mean())))
 
@@ -410,7 +410,7 @@ def _plots(results_dir, observer, record, goal_images):
         plt.close(figure)
 
 
-def run_demo(explore_seconds=45.0, seed=3, results_dir='results', tolerance=0.05,
+def run_demo(explore_seconds=60.0, seed=3, results_dir='results', tolerance=0.05,
              max_iterations=10, timeout=600.0):
     """Run the whole demo; return the summary dict (also written to ``results/demo.json``)."""
     os.makedirs(results_dir, exist_ok=True)
@@ -472,7 +472,7 @@ def run_demo(explore_seconds=45.0, seed=3, results_dir='results', tolerance=0.05
 def main(argv=None):
     """Run the demo and print its summary."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--explore-seconds', type=float, default=45.0,
+    parser.add_argument('--explore-seconds', type=float, default=60.0,
                         help='simulated seconds of exploration')
     parser.add_argument('--seed', type=int, default=3, help='seed of the displaced pose')
     parser.add_argument('--results', default='results', help='output folder')

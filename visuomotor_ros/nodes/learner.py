@@ -189,7 +189,8 @@ class LearnerParams(KinematicsParams):
                                      'none', 0.0, 86400.0, read_only=False)
     diagnostics_period: float = param(1.0, 'seconds (node clock) between diagnostics', 0.05,
                                       60.0)
-    error_window: int = param(200, 'predicted points over which the live prediction error is '
+    error_window: int = param(200, 'predicted points (of targets that moved by at least '
+                              'min_pixel_change) over which the live prediction error is '
                               'averaged', 1, 100000)
 
 
@@ -333,7 +334,11 @@ class LearnerNode(Node):
             motion = invert_transform(pose) @ self.previous[2]
             ids, rows = predicted_rows(self.learner, self.previous[1], features, motion)
             if ids:
-                self.errors.extend(np.abs(rows[:, :4] - rows[:, 4:]))
+                # Only targets that moved count: a still arm is predicted trivially.
+                before = np.array([self.previous[1][i] for i in ids])
+                moved = np.abs(rows[:, 4:] - before).max(axis=1) >= max(
+                    self.params.min_pixel_change, 0.5)
+                self.errors.extend(np.abs(rows[moved, :4] - rows[moved, 4:]))
             self.predicted_pub.publish(table_message(PREDICTED_FEATURES, ids, rows, ros_stamp,
                                                      header.frame_id))
         try:
