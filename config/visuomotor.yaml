@@ -12,6 +12,12 @@
     width: 640
     height: 480
 
+/**/tracker:
+  ros__parameters:
+    # Reliable: on loopback, best-effort 640x480 images lose fragments under load,
+    # and every lost image is a lost frame for the learner.
+    qos_reliability: reliable
+
 /**/learner:
   ros__parameters:
     # Tile coding (Eqs. 17-18): width per coordinate Lx, Ly, Rx, Ry (px), tilings.
