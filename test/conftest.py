@@ -1,7 +1,10 @@
 """Shared test set-up: DDS on loopback with a test-only domain, and node executables."""
 
+import contextlib
 import os
 import shutil
+import signal
+import subprocess
 import sys
 
 import pytest
@@ -35,3 +38,37 @@ def ros_env():
     env = dict(os.environ)
     env['PYTHONUNBUFFERED'] = '1'
     return env
+
+
+def read_log(log):
+    """Return everything written so far to an open log file."""
+    log.flush()
+    log.seek(0)
+    return log.read()
+
+
+@contextlib.contextmanager
+def running_node(executable, args, env, log_path, name=None):
+    """Run a node's console script as a process; on exit SIGINT it and assert exit code 0.
+
+    Also asserts the process is still alive when the block ends (it did not die).
+    """
+    name = name or executable
+    log = open(log_path, 'w+')
+    process = subprocess.Popen([node_executable(executable)] + list(args), env=env, stdout=log,
+                               stderr=subprocess.STDOUT)
+    try:
+        yield process
+        assert process.poll() is None, '%s died:\n%s' % (name, read_log(log))
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGINT)
+        try:
+            code = process.wait(timeout=30.0)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+            code = 'killed after SIGINT timed out'
+        output = read_log(log)
+        log.close()
+    assert code == 0, '%s exit code %s:\n%s' % (name, code, output)

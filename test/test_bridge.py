@@ -5,14 +5,12 @@ configuration and goal stamps derived from the test's process id, so messages
 from another run cannot pass. Waits have timeouts; nothing asserts wall-clock time.
 """
 
-import contextlib
 from dataclasses import fields, replace
 import os
-import signal
 import subprocess
 import time
 
-from conftest import node_executable
+from conftest import node_executable, running_node
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
 import numpy as np
@@ -53,33 +51,9 @@ def ros_arguments(params):
     return args
 
 
-@contextlib.contextmanager
 def running_bridge(env, tmp_path, **params):
     """Start the bridge process; on exit, SIGINT it and check it exits cleanly."""
-    log = open(tmp_path / 'bridge.log', 'w+')
-    process = subprocess.Popen([node_executable('bridge')] + ros_arguments(params), env=env,
-                               stdout=log, stderr=subprocess.STDOUT)
-    try:
-        yield process
-        assert process.poll() is None, 'the bridge died:\n' + _read(log)
-    finally:
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-        try:
-            code = process.wait(timeout=30.0)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-            code = 'killed after SIGINT timed out'
-        output = _read(log)
-        log.close()
-    assert code == 0, 'bridge exit code %s:\n%s' % (code, output)
-
-
-def _read(log):
-    log.flush()
-    log.seek(0)
-    return log.read()
+    return running_node('bridge', ros_arguments(params), env, tmp_path / 'bridge.log')
 
 
 class Graph:

@@ -5,12 +5,10 @@ loopback in the test's domain, see conftest) and checks the features against
 the ground truth of the same seeded world built in-process.
 """
 
-import contextlib
-import signal
 import subprocess
 import time
 
-from conftest import node_executable
+from conftest import node_executable, running_node
 import numpy as np
 import pytest
 import rclpy
@@ -240,34 +238,10 @@ def test_refuses_to_start_with_a_bad_method(ros_env):
 
 # -- graph test: the bridge and two trackers as processes ------------------------------------
 
-@contextlib.contextmanager
 def running_tracker(env, tmp_path, name, args):
     """Start a tracker process; on exit, SIGINT it and check it exits with code 0."""
-    log = open(tmp_path / ('%s.log' % name), 'w+')
-    process = subprocess.Popen([node_executable('tracker'), '--ros-args', '-r',
-                                '__node:=%s' % name] + args, env=env, stdout=log,
-                               stderr=subprocess.STDOUT)
-    try:
-        yield process
-        assert process.poll() is None, '%s died:\n%s' % (name, _read(log))
-    finally:
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-        try:
-            code = process.wait(timeout=30.0)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-            code = 'killed after SIGINT timed out'
-        output = _read(log)
-        log.close()
-    assert code == 0, '%s exit code %s:\n%s' % (name, code, output)
-
-
-def _read(log):
-    log.flush()
-    log.seek(0)
-    return log.read()
+    return running_node('tracker', ['--ros-args', '-r', '__node:=%s' % name] + args, env,
+                        tmp_path / ('%s.log' % name), name)
 
 
 def test_graph_bridge_and_trackers_publish_true_features_at_image_stamps(ros_env, tmp_path):
