@@ -403,6 +403,19 @@ def test_node_in_process_ticks_validates_goals_and_parameters():
         assert {kv.key: kv.value for kv in rejected.values}['goal_stamp'] == '0.000000007'
         node._on_tick()
         np.testing.assert_array_equal(node.world.joint_positions, WAM_READY)
+        # A goal replaced while the arm moves towards it is reported as preempted.
+        for nanoseconds, dz in ((11, 0.05), (13, 0.03)):
+            goal = node.world.hand_pose()
+            goal[2, 3] += dz
+            node._on_goal(pose_stamped_from_transform(goal, stamp_from_nanoseconds(nanoseconds),
+                                                      'base_link'))
+        deadline = time.monotonic() + TIMEOUT
+        while not any(s.message == 'preempted' for s in statuses) and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        preempted = [s for s in statuses if s.message == 'preempted'][0]
+        values = {kv.key: kv.value for kv in preempted.values}
+        assert values['goal_stamp'] == '0.000000011' and '0.000000013' in values['reason']
+        node.world.stop()
         refused = node.set_parameters([Parameter('grasp_offset', value=[0.3, 0.0, 0.0]),
                                        Parameter('camera_rate', value=10.0),
                                        Parameter('noise_std', value=-1.0)])

@@ -259,10 +259,15 @@ class BridgeNode(Node):
             self.warnings.warn('goal %s rejected, the arm holds still: %s' % (goal_stamp, error))
             self._publish_status(status_message('rejected', goal_stamp, str(error)))
             return
+        previous = self.world.status if self.world.moving else None
         status = self.world.move_to(goal, goal_id=goal_stamp)
         if status.state == 'unreachable':
             self.warnings.warn('goal %s unreachable, the arm stays put: %s'
                                % (goal_stamp, status.reason))
+        elif previous is not None and previous.goal_id != goal_stamp:
+            # The old goal ends here: say so, so that a client waiting for it does not hang.
+            self._publish_status(status_message('preempted', previous.goal_id,
+                                                'replaced by goal %s' % goal_stamp))
         self._publish_world_status()
 
     def _validate_parameters(self, parameters):
