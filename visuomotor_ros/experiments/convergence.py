@@ -25,6 +25,7 @@ Writes ``results/convergence.{json,png}`` or ``results/adaptation.{json,png}``.
 """
 
 import argparse
+import os
 
 import numpy as np
 
@@ -141,12 +142,14 @@ def plot(record, truths, change_at, path, title):
     plt.close(figure)
 
 
-def run(updates=2500, adapt=False, after=1000, seed=0, results='results', tests=40):
+def run(updates=2500, adapt=False, after=1000, seed=0, results='results', tests=40,
+        tile_width=32.0, tilings=32):
     """Run experiment 1 (and 2 with ``adapt``); return the report."""
     robot = SimulatedRobot(seed=seed)
     try:
         learner = VisuomotorLearner(LearnerConfig(image_size=robot.world.image_size,
-                                                  capacity=16384))
+                                                  capacity=16384, tilings=tilings,
+                                                  tile_widths=(tile_width,) * 4))
         first = robot.frame()
         target = min(first.features)
         state = np.asarray(first.features[target], dtype=float)
@@ -155,6 +158,7 @@ def run(updates=2500, adapt=False, after=1000, seed=0, results='results', tests=
         record = []
         follow(robot, learner, target, state, before_tests, updates, 'convergence', record)
         report = {'target': int(target), 'state': state, 'seed': seed,
+                  'config': {'tile_width': tile_width, 'tilings': tilings},
                   'paper_settle_updates': PAPER_SETTLE,
                   'before': summarise(record),
                   'true_parameters_before': robot.true_parameters(target, robot.home)}
@@ -179,6 +183,7 @@ def run(updates=2500, adapt=False, after=1000, seed=0, results='results', tests=
         report['records'] = [{'updates': r['updates'], 'time': r['time'],
                               'error_px': r['error_px']} for r in record]
         name = 'adaptation' if adapt else 'convergence'
+        os.makedirs(results, exist_ok=True)
         plot(record, truths, change_at, '%s/%s.png' % (results, name),
              'Tile of the initial state (Fig. %s)' % ('6' if adapt else '4'))
         write_report(results, name, report)
@@ -194,8 +199,11 @@ def main(argv=None):
     parser.add_argument('--after', type=int, default=1000)
     parser.add_argument('--seed', type=int, default=0)
     parser.add_argument('--results', default='results')
+    parser.add_argument('--tile-width', type=float, default=32.0)
+    parser.add_argument('--tilings', type=int, default=32)
     args = parser.parse_args(argv)
-    report = run(args.updates, args.adapt, args.after, args.seed, args.results)
+    report = run(args.updates, args.adapt, args.after, args.seed, args.results,
+                 tile_width=args.tile_width, tilings=args.tilings)
     before = report['before']
     print('convergence: tile prediction error settles after %s updates (parameters: %s), '
           'final %.3f px; paper: ~%d' % (before['settle_prediction_updates'],
