@@ -12,17 +12,21 @@ Estimators (see ``rls``):
 
 - ``mode='paper'``: the paper's algebraic RLS on the rows of Eq. 12, built
   from the measured new point (Eqs. 14-16).
-- ``mode='extended'`` (default): RLS on the prediction error. Its rows are
-  the derivative of the predicted new point with respect to theta (Eq. 12's
-  rows built from the *predicted* point, divided by Eq. 12's denominator),
-  its innovations ``measured - predicted``. This removes the bias of the
-  paper's fit, whose regressor contains the noisy measurement.
+- ``mode='extended'`` (default): RLS on the prediction error, in the
+  depth-ratio coordinates ``psi = theta / (1 + w1)`` of
+  ``visuomotor.ratio_regressor``. Its rows are the derivative of the
+  predicted new point with respect to psi (the depth-ratio form of Eq. 12's
+  rows built from the *predicted* point, divided by its denominator), its
+  innovations ``measured - predicted``. This removes the bias of the paper's
+  fit, whose regressor contains the noisy measurement, and the drift of
+  theta's weakly identified scale through a vanishing denominator.
 
 A tile is bootstrapped (Sec. IV) from the samples it collects: when their
 Eq. 15 matrix is well conditioned (reciprocal condition number of the
 column-scaled rows above ``bootstrap_rcond``), the batch solution is
 computed once; the extended mode then refines it by Gauss-Newton steps on the
-prediction error before switching to rank-1 updates.
+prediction error before switching to rank-1 updates. :meth:`parameters`
+always returns the paper's theta, in pixel units.
 
 Inside the estimators image coordinates are normalised,
 ``u = (x - centre) / scale`` with the image centre and half the larger image
@@ -30,7 +34,7 @@ side, which improves the conditioning of Eq. 15 by orders of magnitude;
 :meth:`VisuomotorLearner.parameters` returns pixel-unit parameters.
 """
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 import json
 import os
 import tempfile
@@ -210,7 +214,6 @@ class LearnerStats:
     bootstrapped_tiles: int = 0
     skipped_pairs: int = 0
     last_updates: int = 0
-    extra: dict = field(default_factory=dict)
 
 
 def check_features(features):
@@ -814,13 +817,13 @@ def bootstrap_parameters(phi, p1, p2, mode, rcond, iterations):
     return psi, sigma, noise, ok & solved & (ratio.min(axis=1) > 0.1)
 
 
-def refine_prediction_error(theta, phi, p1, p2, iterations):
+def refine_prediction_error(psi, phi, p1, p2, iterations):
     """Refine depth-ratio parameters by Gauss-Newton on the prediction error (vectorised).
 
     Parameters
     ----------
-    theta : array, shape (b, 36)
-        Starting depth-ratio parameters ``psi`` (e.g. the batch solutions).
+    psi : array, shape (b, 36)
+        Starting depth-ratio parameters (e.g. the batch solutions).
     phi : array, shape (b, m, 12)
         Motion features of the samples.
     p1, p2 : array, shape (b, m, 2)
@@ -830,11 +833,11 @@ def refine_prediction_error(theta, phi, p1, p2, iterations):
 
     Returns
     -------
-    theta : array, shape (b, 36)
+    psi : array, shape (b, 36)
     sigma : array, shape (b, 36, 36)
-        ``(J^T J)^-1`` at ``theta``.
+        ``(J^T J)^-1`` at ``psi``.
     noise : array, shape (b,)
-        Mean squared prediction error at ``theta``.
+        Mean squared prediction error at ``psi``.
     ok : array of bool, shape (b,)
         False where J is rank deficient.
     """
@@ -845,7 +848,7 @@ def refine_prediction_error(theta, phi, p1, p2, iterations):
         r = (p2 - predicted).reshape(b, 2 * m)
         return r, J.reshape(b, 2 * m, visuomotor.N_PARAMETERS)
 
-    residual, J = evaluate(theta)
+    residual, J = evaluate(psi)
     cost = np.einsum('bm,bm->b', residual, residual)
     for _ in range(iterations):
         JT = np.swapaxes(J, 1, 2)
@@ -854,15 +857,15 @@ def refine_prediction_error(theta, phi, p1, p2, iterations):
             visuomotor.N_PARAMETERS)
         step = np.linalg.solve(normal, np.matmul(JT, residual[..., None]))[..., 0]
         solvable = np.all(np.isfinite(step), axis=1)
-        candidate = theta + np.nan_to_num(step)
+        candidate = psi + np.nan_to_num(step)
         r, Jc = evaluate(candidate)
         new_cost = np.einsum('bm,bm->b', r, r)
         better = solvable & np.isfinite(new_cost) & (new_cost < cost)
         if not np.any(better):
             break
-        theta = np.where(better[:, None], candidate, theta)
+        psi = np.where(better[:, None], candidate, psi)
         residual = np.where(better[:, None], r, residual)
         J = np.where(better[:, None, None], Jc, J)
         cost = np.where(better, new_cost, cost)
     _, sigma, ok = rls.batch_solution(J, residual, 1e-10)
-    return theta, sigma, cost / (2 * m), ok
+    return psi, sigma, cost / (2 * m), ok
