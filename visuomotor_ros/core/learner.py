@@ -355,22 +355,22 @@ class VisuomotorLearner:
         cfg = self.config
         partners = []
         for old in self.queue:
-            D = invert_transform(old.pose) @ frame.pose
-            score = rotation_angle(D[:3, :3]) + np.linalg.norm(D[:3, 3]) / cfg.excitation_length
-            partners.append((score, old))
+            H_forward = invert_transform(old.pose) @ frame.pose   # ^{S_old} E_{S_new}
+            score = (rotation_angle(H_forward[:3, :3])
+                     + np.linalg.norm(H_forward[:3, 3]) / cfg.excitation_length)
+            partners.append((score, old, H_forward))
         partners.sort(key=lambda item: -item[0])
         cost_per_sample = 2 * cfg.tilings
         budget = cfg.budget
         rows = []
         skipped = 0
-        for score, old in partners:
+        for score, old, H_forward in partners:
             if score < cfg.min_excitation:
                 skipped += len(old.ids)
                 continue
             common, i_new, i_old = np.intersect1d(frame.ids, old.ids, return_indices=True)
             if not len(common):
                 continue
-            H_forward = invert_transform(old.pose) @ frame.pose   # ^{S_old} E_{S_new}
             phi_f = visuomotor.motion_features(H_forward)
             phi_b = visuomotor.motion_features(invert_transform(H_forward))
             s_new, s_old = frame.states[i_new], old.states[i_old]

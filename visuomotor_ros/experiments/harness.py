@@ -100,10 +100,14 @@ class SimulatedRobot:
                 return goal
         return self.home
 
+    def targets_in_hand(self, pose):
+        """Return the targets' homogeneous hand-frame coordinates (4, N) at hand ``pose``."""
+        P = self.world.target_positions()
+        return geometry.invert_transform(pose) @ np.c_[P, np.ones(len(P))].T
+
     def visible_at(self, pose, ids=None, margin=20.0):
         """Return True if the targets (``ids``) project inside both images at hand ``pose``."""
-        P = self.world.target_positions()
-        P_S = (geometry.invert_transform(pose) @ np.c_[P, np.ones(len(P))].T)
+        P_S = self.targets_in_hand(pose)
         width, height = self.world.image_size
         for side in ('left', 'right'):
             p = self.world.camera_matrix(side) @ P_S
@@ -119,15 +123,14 @@ class SimulatedRobot:
     def true_parameters(self, target, pose=None):
         """Return the exact pixel-unit parameters (2, 36) of a target at a hand pose."""
         pose = self.world.hand_pose() if pose is None else pose
-        P_B = np.append(self.world.target_positions()[target], 1.0)
-        P_S = (geometry.invert_transform(pose) @ P_B)[:3]
+        P_S = self.targets_in_hand(pose)[:3, target]
         return np.stack([visuomotor.parameters_from_camera(self.world.camera_matrix(side), P_S)
                          for side in ('left', 'right')])
 
     def true_state(self, target, pose=None):
         """Return the noise-free stereo point (4,) of a target at a hand pose."""
         pose = self.world.hand_pose() if pose is None else pose
-        P_S = geometry.invert_transform(pose) @ np.append(self.world.target_positions()[target], 1)
+        P_S = self.targets_in_hand(pose)[:, target]
         out = []
         for side in ('left', 'right'):
             p = self.world.camera_matrix(side) @ P_S
