@@ -1,0 +1,560 @@
+"""Servo benchmark: the learned visuomotor servo against calibrated IBVS and Broyden servoing.
+
+One process, the simulated WAM on simulated time (``harness.SimulatedRobot``),
+the colour tracker's features, five of the scene's six targets (ids 0-4).
+
+Default: two training seeds (0, 1) with 50 start poses each, 100 starts in all.
+
+1. **Training** (once per seed): the learner explores around the taught
+   (ready) pose with seeded random motions of up to ``--explore-rotation``
+   and ``--explore-translation`` (more than the start poses' 15 deg / 10 cm),
+   seeing tracked features and forward kinematics only, no calibration. It is
+   then frozen: no learning during the servo runs, so a seed's starts all use
+   the same model and do not depend on their order.
+2. **Three methods from the same seeded start poses** (uniform in a ball of
+   ``--start-translation`` and up to ``--start-rotation`` from the taught
+   pose, all five targets in view), same goal view (the tracked features at
+   the taught pose), same step limits (``servoing.limit_motion``: 5 cm,
+   0.15 rad, as the servo node), same cap of ``--iterations`` commands, same
+   success criterion (mean absolute image error over the five targets below
+   ``--tolerance`` px, every target tracked):
+
+   - *ours*: ``servoing.servo_step`` with the learner's parameters of the
+     current states (the servo node's settings: Huber loss, 2 px scale,
+     confidence >= 0.02);
+   - *IBVS*: ``baselines.ibvs_step`` with the ground-truth K, hand-eye
+     transforms and each target's true depth at the current pose, the
+     current interaction matrix, gain ``--gain``;
+   - *Broyden*: ``baselines.BroydenEstimator``; its Jacobian starts from 12
+     probe motions at the taught pose (+-1 cm along and +-0.02 rad about each
+     hand axis, least squares on the tracked feature changes), measured once
+     per seed; every start begins from that estimate and updates it after each
+     of its motions, gain ``--gain``.
+
+   An *iteration* is the same for all three: one commanded hand motion,
+   executed to the end, followed by one tracked stereo frame; the image error
+   is checked on that frame before the next command. A start that is already
+   within the tolerance takes 0 iterations.
+3. **Robust servoing** (same starts): one of the five targets (seeded) is
+   mis-tracked on every current frame, either a *wrong id* (its features are
+   those of the sixth target) or a *jump* (its stereo point is 20 px off in
+   both images, seeded direction); our servo with plain least squares
+   ('linear'), Huber and Cauchy. These stop on a robust criterion (the median
+   over targets of each target's mean absolute error below the tolerance) and
+   succeed when the four correctly tracked targets' mean error is below the
+   tolerance.
+4. **Closed loop vs the paper's single step** (same starts): one solve and one
+   unlimited motion (Sec. VI/VIII: the paper is limited to a single control
+   iteration), against the closed loop of 2.
+
+Usage::
+
+    python -m visuomotor_ros.experiments.servo_benchmark [--starts 50] [--seeds 0 1]
+    python -m visuomotor_ros.experiments.servo_benchmark --quick   # a few starts, short training
+
+Writes ``results/servo_benchmark.{json,png}`` (``--results``, ``--name``).
+"""
+
+import argparse
+from dataclasses import asdict, dataclass, replace
+import os
+
+import numpy as np
+
+from visuomotor_ros import baselines
+from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
+from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
+from visuomotor_ros.experiments.harness import Progress, pyplot, SimulatedRobot, write_report
+from visuomotor_ros.servoing import image_error, limit_motion, servo_step
+
+TARGETS = (0, 1, 2, 3, 4)
+#: The sixth target: what a tracker with a wrong id reports.
+DECOY = 5
+METHODS = ('ours', 'ibvs', 'broyden')
+ROBUST_LOSSES = ('linear', 'huber', 'cauchy')
+CORRUPTIONS = ('wrong_id', 'jump')
+#: Goals of issue 5 for our servo.
+GOAL_SUCCESS = 0.98
+GOAL_MEDIAN_ITERATIONS = 3
+#: What the paper reports for its servo (Sec. VIII, IX): a single control iteration.
+PAPER_ITERATIONS = 1
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything that defines a benchmark run (written to the report)."""
+
+    starts: int = 50
+    seeds: tuple = (0, 1)
+    explore_motions: int = 300
+    explore_rotation: float = 0.3
+    explore_translation: float = 0.12
+    camera_rate: float = 5.0
+    start_translation: float = 0.10
+    start_rotation: float = float(np.radians(15.0))
+    iterations: int = 10
+    tolerance: float = 1.0
+    max_translation: float = 0.05
+    max_rotation: float = 0.15
+    gain: float = 1.0
+    loss: str = 'huber'
+    robust_scale: float = 2.0
+    confidence_threshold: float = 0.02
+    jump_px: float = 20.0
+    probe_translation: float = 0.01
+    probe_rotation: float = 0.02
+    broyden_length: float = 0.1
+    tile_width: float = 128.0
+    tilings: int = 8
+    budget: int = 4000
+    ablations: bool = True
+
+
+QUICK = Settings(starts=4, seeds=(0,), explore_motions=120, camera_rate=4.0, budget=2000)
+
+
+# -- the robot -------------------------------------------------------------------------------
+
+def go_to(robot, pose):
+    """Move the hand to ``pose`` (no frames on the way); return the tracked frame or None.
+
+    None when the pose is unreachable (the arm stays where it was).
+    """
+    status = robot.world.move_to(pose)
+    if status.state == 'unreachable':
+        return None
+    while robot.world.moving:
+        robot.world.step(robot.period)
+    return robot.frame()
+
+
+def states_of(features, ids=TARGETS):
+    """Return the stereo points (n, 4) of ``ids``, NaN for a target not tracked."""
+    return np.array([features.get(i, (np.nan,) * 4) for i in ids], dtype=float)
+
+
+def pose_error(pose, goal):
+    """Return (translation mm, rotation deg) between two hand poses."""
+    return (1e3 * float(np.linalg.norm(pose[:3, 3] - goal[:3, 3])),
+            float(np.degrees(rotation_angle(goal[:3, :3].T @ pose[:3, :3]))))
+
+
+def draw_starts(robot, count, rng, settings):
+    """Return ``count`` seeded, reachable start poses around home, every target in view."""
+    starts = []
+    while len(starts) < count:
+        pose = robot.home @ random_transform(rng, settings.start_rotation,
+                                             settings.start_translation)
+        if robot.visible_at(pose, list(TARGETS), margin=20.0) and go_to(robot, pose):
+            starts.append(pose)
+    return starts
+
+
+def train(robot, settings, seed):
+    """Explore around home and return the trained learner (tracked features and FK only)."""
+    learner = VisuomotorLearner(LearnerConfig(
+        image_size=robot.world.image_size, tile_widths=(settings.tile_width,) * 4,
+        tilings=settings.tilings, capacity=8192, budget=settings.budget, seed=seed))
+    progress = Progress('train seed %d' % seed, settings.explore_motions)
+    done = 0
+    for k in range(settings.explore_motions):
+        goal = robot.home if k % 2 == 0 else robot.random_goal(
+            settings.explore_rotation, settings.explore_translation, list(TARGETS))
+        for frame in robot.move(goal):
+            learner.observe(frame.features, frame.pose)
+        done += 1
+        progress(done, 'motions, %d rank-1 updates, %s tiles bootstrapped'
+                 % (learner.stats.rank1_updates, learner.tile_counts()[1].tolist()))
+    learner.flush()
+    return learner
+
+
+def probe_jacobian(robot, settings):
+    """Return the Broyden start: J (20, 6) from +-probe motions at home (tracked features)."""
+    home = go_to(robot, robot.home)
+    twists, changes = [], []
+    for axis in range(6):
+        for sign in (1.0, -1.0):
+            xi = np.zeros(6)
+            xi[axis] = sign * (settings.probe_translation if axis < 3
+                               else settings.probe_rotation)
+            frame = go_to(robot, robot.home @ baselines.exp_twist(xi))
+            executed = invert_transform(home.pose) @ frame.pose
+            twists.append(baselines.log_motion(executed))
+            changes.append((states_of(frame.features) - states_of(home.features)).ravel())
+    go_to(robot, robot.home)
+    return baselines.jacobian_from_probes(np.array(twists), np.array(changes))
+
+
+# -- the methods: one command from a frame -----------------------------------------------------
+
+class Ours:
+    """The learned servo (Sec. VI): ``servo_step`` on the frozen learner's parameters."""
+
+    def __init__(self, learner, settings, loss=None, limits=True):
+        self.learner, self.settings = learner, settings
+        self.loss = settings.loss if loss is None else loss
+        self.limits = limits
+
+    def reset(self, frame):
+        """Start a run (nothing to reset: the model is frozen)."""
+
+    def command(self, frame, goal):
+        """Return (goal pose or None, hold reason)."""
+        s = self.settings
+        table = {}
+        for i in goal:
+            if i in frame.features:
+                state = np.asarray(frame.features[i], float)
+                table[i] = (state, self.learner.confidence(state).value,
+                            self.learner.parameters(state))
+        step = servo_step(frame.pose, table, goal, tolerance=0.0,
+                          confidence_threshold=s.confidence_threshold,
+                          max_translation=s.max_translation if self.limits else 1e3,
+                          max_rotation=s.max_rotation if self.limits else 1e3,
+                          loss=self.loss, scale=s.robust_scale)
+        return step.goal_pose, step.hold
+
+
+class IBVS:
+    """Calibrated IBVS: true intrinsics, hand-eye and depths, the current interaction matrix."""
+
+    def __init__(self, robot, settings):
+        self.robot, self.settings = robot, settings
+
+    def reset(self, frame):
+        """Start a run."""
+
+    def command(self, frame, goal):
+        """Return (goal pose or None, hold reason)."""
+        world = self.robot.world
+        ids = [i for i in goal if i in frame.features]
+        if len(ids) < 3:
+            return None, 'too_few_targets'
+        depths = np.stack([world.target_depths(side)[ids] for side in ('left', 'right')], 1)
+        D = baselines.ibvs_step(states_of(frame.features, ids), states_of(goal, ids), depths,
+                                [world.intrinsics(side) for side in ('left', 'right')],
+                                [world.hand_from_camera(side) for side in ('left', 'right')],
+                                self.settings.gain)
+        D, _ = limit_motion(D, self.settings.max_translation, self.settings.max_rotation)
+        return frame.pose @ D, ''
+
+
+class Broyden:
+    """Uncalibrated servo on an image Jacobian estimated online by Broyden updates."""
+
+    def __init__(self, jacobian, settings):
+        self.start, self.settings = jacobian, settings
+        self.estimator, self.previous = None, None
+
+    def reset(self, frame):
+        """Start a run from the probed Jacobian."""
+        self.estimator = baselines.BroydenEstimator(self.start, self.settings.broyden_length)
+        self.previous = frame
+
+    def command(self, frame, goal):
+        """Update J with the last motion, then return (goal pose or None, hold reason)."""
+        if self.previous is not frame:
+            executed = invert_transform(self.previous.pose) @ frame.pose
+            change = (states_of(frame.features) - states_of(self.previous.features)).ravel()
+            self.estimator.update(baselines.log_motion(executed), change)
+            self.previous = frame
+        current = states_of(frame.features)
+        if np.sum(np.isfinite(current[:, 0])) < 3:
+            return None, 'too_few_targets'
+        try:
+            D = self.estimator.step(current, states_of(goal), self.settings.gain)
+        except ValueError:
+            return None, 'degenerate'
+        D, _ = limit_motion(D, self.settings.max_translation, self.settings.max_rotation)
+        return frame.pose @ D, ''
+
+
+# -- mis-tracking ------------------------------------------------------------------------------
+
+def corruptor(kind, target, direction, jump_px):
+    """Return a function mis-tracking ``target`` in a features dict (None: no corruption)."""
+    if kind is None:
+        return None
+    offset = jump_px * np.r_[direction, direction]
+
+    def corrupt(features):
+        out = dict(features)
+        if kind == 'wrong_id':
+            if DECOY in features:
+                out[target] = features[DECOY]
+            else:
+                out.pop(target, None)
+        elif target in features:
+            out[target] = np.asarray(features[target], float) + offset
+        return out
+    return corrupt
+
+
+def target_errors(features, goal):
+    """Return each common target's mean absolute error (px), as a dict."""
+    return {i: float(np.abs(np.asarray(features[i], float) - goal[i]).mean())
+            for i in goal if i in features}
+
+
+def servo(robot, method, start, goal, home, settings, corrupt=None, outlier=None, cap=None):
+    """Servo from ``start`` towards the goal view; return the run's record.
+
+    Without ``corrupt`` the run stops when the mean image error over the
+    targets is below the tolerance (all tracked); with it, when the median of
+    the targets' errors is, and success is judged on the correctly tracked
+    targets (all but ``outlier``). ``cap`` overrides the iteration cap.
+    """
+    cap = settings.iterations if cap is None else cap
+    frame = go_to(robot, start)
+    errors, reason = [], ''
+    method.reset(frame)
+    for iteration in range(cap + 1):
+        seen = corrupt(frame.features) if corrupt else frame.features
+        per_target = target_errors(seen, goal)
+        if corrupt:
+            stop = float(np.median(list(per_target.values()))) if per_target else np.inf
+            inliers = {i: e for i, e in target_errors(frame.features, goal).items()
+                       if i != outlier}
+            error = (float(np.mean(list(inliers.values())))
+                     if len(inliers) == len(goal) - 1 else np.inf)
+        else:
+            error = image_error(seen, goal)[0] if len(per_target) == len(goal) else np.inf
+            stop = error
+        errors.append(error)
+        if stop < settings.tolerance:
+            break
+        if iteration == cap:
+            reason = 'cap'
+            break
+        pose, hold = method.command(robot_frame(frame, seen), goal)
+        if pose is None:
+            reason = hold
+            break
+        next_frame = go_to(robot, pose)
+        if next_frame is None:
+            reason = 'unreachable'
+            break
+        frame = next_frame
+    success = bool(errors[-1] < settings.tolerance)
+    translation, rotation = pose_error(frame.pose, home)
+    return {'success': success, 'iterations': len(errors) - 1, 'errors_px': errors,
+            'final_error_px': errors[-1], 'translation_mm': translation,
+            'rotation_deg': rotation, 'stopped': 'converged' if success else reason or 'stop'}
+
+
+def robot_frame(frame, features):
+    """Return ``frame`` with ``features`` in place of the tracked ones (same object if equal)."""
+    if features is frame.features:
+        return frame
+    return type(frame)(frame.time, features, frame.pose)
+
+
+# -- summaries -------------------------------------------------------------------------------
+
+def summarise(runs):
+    """Return success rate, iteration and pose-error statistics of a list of runs."""
+    success = np.array([r['success'] for r in runs])
+    iterations = np.array([r['iterations'] for r in runs], dtype=float)
+    good = [r for r in runs if r['success']]
+    out = {'runs': len(runs), 'success_rate': float(success.mean()) if runs else np.nan,
+           'iterations_median': float(np.median(iterations[success])) if good else None,
+           'iterations_p90': float(np.percentile(iterations[success], 90)) if good else None,
+           'stopped': {k: int(sum(r['stopped'] == k for r in runs))
+                       for k in sorted({r['stopped'] for r in runs})}}
+    for key in ('translation_mm', 'rotation_deg', 'final_error_px'):
+        values = np.array([r[key] for r in good]) if good else np.array([np.nan])
+        out[key + '_median'] = float(np.median(values))
+        out[key + '_p90'] = float(np.percentile(values, 90))
+    return out
+
+
+def run_seed(settings, seed, progress_name='servo'):
+    """Train on seed ``seed`` and run every experiment on its starts; return the raw runs."""
+    robot = SimulatedRobot(seed=seed, rate=settings.camera_rate)
+    try:
+        learner = train(robot, settings, seed)
+        home_frame = go_to(robot, robot.home)
+        goal = {i: np.asarray(home_frame.features[i], float) for i in TARGETS}
+        jacobian = probe_jacobian(robot, settings)
+        rng = np.random.default_rng([seed, 1])
+        starts = draw_starts(robot, settings.starts, rng, settings)
+        methods = {'ours': Ours(learner, settings), 'ibvs': IBVS(robot, settings),
+                   'broyden': Broyden(jacobian, settings)}
+        runs = {name: [] for name in METHODS}
+        runs['single_step'] = []
+        if settings.ablations:
+            for kind in CORRUPTIONS:
+                for loss in ROBUST_LOSSES:
+                    runs['%s_%s' % (kind, loss)] = []
+        progress = Progress('%s seed %d' % (progress_name, seed), len(starts))
+        for k, start in enumerate(starts):
+            for name in METHODS:
+                runs[name].append(servo(robot, methods[name], start, goal, robot.home,
+                                        settings))
+            runs['single_step'].append(servo(robot, Ours(learner, settings, limits=False),
+                                             start, goal, robot.home, settings, cap=1))
+            if settings.ablations:
+                target = int(rng.choice(TARGETS))
+                angle = rng.uniform(0.0, 2.0 * np.pi)
+                direction = np.array([np.cos(angle), np.sin(angle)])
+                for kind in CORRUPTIONS:
+                    corrupt = corruptor(kind, target, direction, settings.jump_px)
+                    for loss in ROBUST_LOSSES:
+                        runs['%s_%s' % (kind, loss)].append(
+                            servo(robot, Ours(learner, settings, loss=loss), start, goal,
+                                  robot.home, settings, corrupt=corrupt, outlier=target))
+            progress(k + 1, ' '.join('%s %d/%d' % (name, sum(r['success'] for r in runs[name]),
+                                                   k + 1) for name in METHODS))
+        return runs, {'tiles_bootstrapped': learner.tile_counts()[1].tolist(),
+                      'rank1_updates': learner.stats.rank1_updates,
+                      'explore_sim_time_s': robot.world.time,
+                      'goal_view': goal}
+    finally:
+        robot.close()
+
+
+def run(settings=Settings(), results='results', name='servo_benchmark'):
+    """Run the benchmark over ``settings.seeds``; write JSON + PNG; return the report."""
+    all_runs, training, per_seed = {}, {}, {}
+    for seed in settings.seeds:
+        runs, training[str(seed)] = run_seed(settings, seed)
+        per_seed[str(seed)] = {key: summarise(value) for key, value in runs.items()}
+        for key, value in runs.items():
+            all_runs.setdefault(key, []).extend(value)
+    report = {
+        'settings': asdict(settings),
+        'iteration': 'one commanded hand motion executed to the end, then one tracked stereo '
+                     'frame on which the image error is checked (same for every method)',
+        'goals': {'success_rate': GOAL_SUCCESS, 'iterations_median': GOAL_MEDIAN_ITERATIONS},
+        'paper': {'iterations': PAPER_ITERATIONS, 'note': 'Sec. VIII/IX: a single control '
+                  'iteration; no success rate or error is reported for the servo'},
+        'training': training,
+        'summary': {key: summarise(value) for key, value in all_runs.items()},
+        'summary_per_seed': per_seed,
+        'runs': {key: [{k: v for k, v in r.items()} for r in value]
+                 for key, value in all_runs.items()},
+    }
+    ours = report['summary']['ours']
+    report['goals_met'] = {
+        'success_rate': ours['success_rate'] >= GOAL_SUCCESS,
+        'iterations_median': (ours['iterations_median'] is not None
+                              and ours['iterations_median'] <= GOAL_MEDIAN_ITERATIONS)}
+    os.makedirs(results, exist_ok=True)
+    plot(report, os.path.join(results, name + '.png'))
+    write_report(results, name, report)
+    return report
+
+
+def plot(report, path):
+    """Draw the figure: error per iteration, iterations, robust ablation, single step."""
+    plt = pyplot()
+    summary, runs = report['summary'], report['runs']
+    figure, axes = plt.subplots(2, 2, figsize=(12, 9))
+    labels = {'ours': 'ours (learned)', 'ibvs': 'IBVS (calibrated)',
+              'broyden': 'Broyden (uncalibrated)'}
+    axis = axes[0, 0]
+    cap = report['settings']['iterations']
+    for name in METHODS:
+        table = np.full((len(runs[name]), cap + 1), np.nan)
+        for k, r in enumerate(runs[name]):
+            e = np.minimum(np.asarray(r['errors_px'], float), 1e4)
+            table[k, :len(e)] = e
+            table[k, len(e):] = e[-1] if r['success'] else np.nan
+        median = np.nanmedian(table, axis=0)
+        axis.semilogy(np.arange(cap + 1), median, marker='o', label=labels[name])
+        axis.fill_between(np.arange(cap + 1), np.nanpercentile(table, 10, axis=0),
+                          np.nanpercentile(table, 90, axis=0), alpha=0.15)
+    axis.axhline(report['settings']['tolerance'], color='k', linestyle=':', linewidth=1)
+    axis.set_xlabel('iteration (commanded motions)')
+    axis.set_ylabel('mean image error (px): median, 10-90 %')
+    axis.legend()
+    axis.set_title('Servo from %d starts' % summary['ours']['runs'])
+    axis = axes[0, 1]
+    bins = np.arange(-0.5, cap + 1.5)
+    for k, name in enumerate(METHODS):
+        counts = [r['iterations'] for r in runs[name] if r['success']]
+        axis.hist(np.asarray(counts) + 0.25 * (k - 1), bins=bins + 0.25 * (k - 1), width=0.25,
+                  label='%s: %.0f %% success' % (labels[name],
+                                                 100 * summary[name]['success_rate']))
+    axis.set_xlabel('iterations to < %.1f px (successful runs)'
+                    % report['settings']['tolerance'])
+    axis.set_ylabel('starts')
+    axis.legend()
+    axis = axes[1, 0]
+    names = [k for k in summary if k.startswith(CORRUPTIONS)]
+    if names:
+        rates = [100 * summary[k]['success_rate'] for k in names]
+        axis.bar(range(len(names)), rates,
+                 color=['C3' if 'linear' in k else 'C2' for k in names])
+        axis.set_xticks(range(len(names)))
+        axis.set_xticklabels([k.replace('_', '\n', 1).replace('_', ' ') for k in names])
+        axis.set_ylabel('success (%)')
+        axis.set_ylim(0, 105)
+    axis.set_title('One of 5 targets mis-tracked: least squares vs robust')
+    axis = axes[1, 1]
+    single = np.array([r['final_error_px'] for r in runs['single_step']], float)
+    closed = np.array([r['final_error_px'] for r in runs['ours']], float)
+    first = np.array([r['errors_px'][1] if len(r['errors_px']) > 1 else r['errors_px'][0]
+                      for r in runs['ours']], float)
+    for values, label in ((single, 'single step, no limit (paper)'),
+                          (first, 'closed loop, after 1 step (limited)'),
+                          (closed, 'closed loop, final')):
+        values = np.sort(np.minimum(values, 1e4))
+        axis.semilogx(values, np.arange(1, len(values) + 1) / len(values), label=label)
+    axis.axvline(report['settings']['tolerance'], color='k', linestyle=':', linewidth=1)
+    axis.set_xlabel('mean image error (px)')
+    axis.set_ylabel('fraction of starts')
+    axis.legend()
+    axis.set_title("Closed loop vs the paper's single step")
+    for axis in axes.ravel():
+        axis.grid(True, alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(path, dpi=90)
+    plt.close(figure)
+
+
+def table(report):
+    """Return the summary as markdown table lines."""
+    lines = ['| method | success % | iterations median / p90 | final translation / rotation '
+             'error (median) |', '|---|---|---|---|']
+    for key, s in report['summary'].items():
+        median = '-' if s['iterations_median'] is None else '%g' % s['iterations_median']
+        p90 = '-' if s['iterations_p90'] is None else '%g' % s['iterations_p90']
+        lines.append('| %s | %.0f | %s / %s | %.2f mm / %.3f deg |'
+                     % (key, 100 * s['success_rate'], median, p90, s['translation_mm_median'],
+                        s['rotation_deg_median']))
+    return lines
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--starts', type=int, help='start poses per seed (default 50)')
+    parser.add_argument('--seeds', type=int, nargs='+', help='training seeds (default 0 1)')
+    parser.add_argument('--explore', type=int, help='exploration motions per seed')
+    parser.add_argument('--quick', action='store_true',
+                        help='a few starts after a short training (for tests, smoke runs)')
+    parser.add_argument('--no-ablations', action='store_true')
+    parser.add_argument('--gain', type=float)
+    parser.add_argument('--results', default='results')
+    parser.add_argument('--name', default='servo_benchmark')
+    args = parser.parse_args(argv)
+    settings = QUICK if args.quick else Settings()
+    changes = {'starts': args.starts, 'explore_motions': args.explore, 'gain': args.gain,
+               'seeds': tuple(args.seeds) if args.seeds else None}
+    settings = replace(settings, **{k: v for k, v in changes.items() if v is not None})
+    if args.no_ablations:
+        settings = replace(settings, ablations=False)
+    report = run(settings, args.results, args.name)
+    print('\n'.join(table(report)))
+    ours = report['summary']['ours']
+    print('goal: >= %.0f %% success (ours %.0f %%: %s), median <= %d iterations (ours %s: %s); '
+          'paper: a single step' % (100 * GOAL_SUCCESS, 100 * ours['success_rate'],
+                                    'met' if report['goals_met']['success_rate'] else 'NOT met',
+                                    GOAL_MEDIAN_ITERATIONS, ours['iterations_median'],
+                                    'met' if report['goals_met']['iterations_median']
+                                    else 'NOT met'))
+
+
+if __name__ == '__main__':
+    main()
