@@ -1,0 +1,517 @@
+#!/usr/bin/env python3
+"""Soak run: the real node graph explores for N simulated frames; memory, rates, warnings.
+
+Starts bridge, tracker, learner and servo as the console-script processes
+(``config/visuomotor.yaml`` plus a parameter file of overrides per node that
+this script writes: small images, a faster bridge, a tile store small enough
+that the least-recently-used eviction works all along), puts the servo in
+explore mode and lets the graph run until the bridge has produced
+``--frames`` stereo frames (default 100 000). Every ``--sample-period`` wall
+seconds it records each node's resident memory (``VmRSS``/``VmHWM`` of
+``/proc/<pid>/status``), the learner's diagnostics (rank-1 updates, frames,
+tiles held, ...), the frame rates and the servo's exploration counters. Tile
+evictions are measured from the learner's periodic checkpoints (keys held in
+one checkpoint and gone in the next were evicted; a lower bound) and from a
+``tiles_evicted`` diagnostic when the learner publishes one. At the end every
+node gets SIGINT and its exit code is reported; every WARN/ERROR line (and
+traceback) of the nodes' logs is collected.
+
+Writes ``<results>/soak.json`` (settings, peak memory per node, memory slope
+over the second half, updates per second over time, rate statistics, tiles
+and evictions, warnings, exit codes) and ``<results>/soak.png`` (memory per
+node, throughput and tiles over the frames). Usage::
+
+    nice -n 10 .venv/bin/python scripts/soak.py              # 100 000 frames
+    .venv/bin/python scripts/soak.py --frames 3000 --capacity 192
+
+DDS stays on loopback; the domain is ``ROS_DOMAIN_ID`` or 23 (outside the
+test suite's 50-99). Exit status: 0 if the run completed with every node
+exiting 0 and no ERROR line, else 1.
+"""
+
+import argparse
+import json
+import os
+import re
+import sys
+import tempfile
+import time
+
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+import numpy as np
+
+NODES = ('bridge', 'tracker', 'learner', 'servo')
+LOG_LINE = re.compile(r'\[(WARN|ERROR|FATAL)\]')
+BUFFER_KEY = re.compile(r'pending|buffer|queue|dropped|backlog')
+LEARNER_COUNTERS = ('rank1_updates', 'frames_learned', 'frames_dropped', 'tiles_held',
+                    'tiles_bootstrapped_left', 'tiles_bootstrapped_right', 'queue_length',
+                    'rejected_features', 'rejected_poses', 'unpaired_features')
+
+
+def memory_of(pid):
+    """Return (VmRSS, VmHWM) of process ``pid`` in MB, or None if it is gone."""
+    values = {}
+    try:
+        with open('/proc/%d/status' % pid) as stream:
+            for line in stream:
+                key, _, rest = line.partition(':')
+                if key in ('VmRSS', 'VmHWM'):
+                    values[key] = int(rest.split()[0]) / 1024.0
+    except OSError:
+        return None
+    if len(values) < 2:
+        return None
+    return values['VmRSS'], values['VmHWM']
+
+
+def numeric(values):
+    """Return the entries of a diagnostics dict that parse as numbers, as floats."""
+    out = {}
+    for key, value in values.items():
+        try:
+            out[key] = float(value)
+        except (TypeError, ValueError):
+            continue
+    return out
+
+
+def log_problems(text):
+    """Return the WARN/ERROR/FATAL lines and traceback headers of a node's output."""
+    lines = []
+    for line in text.splitlines():
+        if LOG_LINE.search(line) or line.startswith('Traceback'):
+            lines.append(line.strip())
+    return lines
+
+
+def problem_kind(line):
+    """Return a log line with its time stamp and numbers blanked, to count kinds."""
+    line = re.sub(r'^\[(\w+)\] \[[\d.]+\] ', r'[\1] ', line)
+    return re.sub(r'\d+(\.\d+)?', '#', line)[:160]
+
+
+def linear_slope(x, y):
+    """Return the least-squares slope dy/dx (NaN with fewer than 3 points or no spread)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if len(x) < 3 or np.ptp(x) == 0.0:
+        return float('nan')
+    return float(np.polyfit(x, y, 1)[0])
+
+
+class Monitor:
+    """An rclpy node counting /clock, features and reading the diagnostics of the graph."""
+
+    def __init__(self):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.qos import QoSProfile
+        from rosgraph_msgs.msg import Clock
+        from sensor_msgs.msg import PointCloud2
+
+        self.rclpy = rclpy
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        self.node = rclpy.create_node('soak_monitor', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.clock_ns, self.clocks, self.features = 0, 0, 0
+        self.learner, self.servo, self.other = {}, {}, {}
+        qos = QoSProfile(depth=20)
+        self.node.create_subscription(Clock, '/clock', self._on_clock, qos)
+        self.node.create_subscription(PointCloud2, 'features', self._on_features, qos)
+        self.node.create_subscription(DiagnosticArray, '/diagnostics', self._on_diagnostics,
+                                      qos)
+        self.node.create_subscription(DiagnosticStatus, 'servo/status', self._on_servo, qos)
+
+    def _on_clock(self, message):
+        self.clocks += 1
+        self.clock_ns = message.clock.sec * 1_000_000_000 + message.clock.nanosec
+
+    def _on_features(self, message):
+        self.features += 1
+
+    def _on_diagnostics(self, message):
+        for status in message.status:
+            values = {kv.key: kv.value for kv in status.values}
+            if 'visuomotor learner' in status.name:
+                self.learner = values
+            else:
+                self.other[status.name] = values
+
+    def _on_servo(self, message):
+        self.servo = {kv.key: kv.value for kv in message.values}
+
+    def spin_for(self, seconds):
+        """Process callbacks for ``seconds`` wall seconds."""
+        deadline = time.monotonic() + seconds
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0.0:
+                return
+            self.executor.spin_once(timeout_sec=min(left, 0.05))
+
+    def set_parameter(self, node_name, name, value, timeout=30.0):
+        """Set one parameter of ``node_name``; return whether it was accepted."""
+        from rcl_interfaces.srv import SetParameters
+        from rclpy.parameter import Parameter
+        client = self.node.create_client(SetParameters, '/%s/set_parameters' % node_name)
+        try:
+            if not client.wait_for_service(timeout_sec=timeout):
+                return False
+            request = SetParameters.Request()
+            request.parameters = [Parameter(name, value=value).to_parameter_msg()]
+            future = client.call_async(request)
+            deadline = time.monotonic() + timeout
+            while not future.done() and time.monotonic() < deadline:
+                self.executor.spin_once(timeout_sec=0.05)
+            return bool(future.done() and future.result().results[0].successful)
+        finally:
+            self.node.destroy_client(client)
+
+    def close(self):
+        self.executor.shutdown()
+        self.node.destroy_node()
+        self.rclpy.shutdown(context=self.context)
+
+
+class EvictionCounter:
+    """Counts tiles that vanished between successive learner checkpoints (evictions).
+
+    Nothing but eviction removes a tile while the learner runs (no reset is
+    called), so a key held in one checkpoint and absent from the next was
+    evicted at least once: the sum over successive checkpoints is a lower bound.
+    """
+
+    def __init__(self, path):
+        self.path = path
+        self.mtime = None
+        self.keys = None
+        self.evicted = 0
+        self.snapshots = 0
+        self.unique = set()
+
+    def poll(self):
+        """Read the checkpoint if it changed; return whether it did."""
+        try:
+            mtime = os.stat(self.path).st_mtime_ns
+        except OSError:
+            return False
+        if mtime == self.mtime:
+            return False
+        try:
+            with np.load(self.path, allow_pickle=False) as data:
+                keys = set(data['keys'].tolist())
+        except (OSError, ValueError, KeyError):
+            return False  # replaced while reading: the next poll reads it
+        self.mtime = mtime
+        if self.keys is not None:
+            self.evicted += len(self.keys - keys)
+        self.keys = keys
+        self.unique |= keys
+        self.snapshots += 1
+        return True
+
+
+def overrides(args, checkpoint):
+    """Return the per-node parameter overrides of the soak (the settings it reports)."""
+    return {
+        'bridge': {'width': args.width, 'height': args.height,
+                   'left_focal_length': args.focal_length,
+                   'right_focal_length': args.focal_length,
+                   'camera_rate': args.camera_rate, 'real_time_factor': args.real_time_factor},
+        'tracker': {},
+        'learner': {'image_width': args.width, 'image_height': args.height,
+                    'tile_widths': [args.tile_width] * 4, 'capacity': args.capacity,
+                    'budget': args.budget, 'checkpoint_path': checkpoint,
+                    'checkpoint_period': args.checkpoint_period},
+        'servo': {'mode': 'explore', 'explore_seed': args.seed},
+    }
+
+
+def summarise(args, settings, samples, evictions, problems, codes, completed, wall, log_dir):
+    """Return the soak's summary dict from the samples (see the module docstring)."""
+    frames = np.array([s['frames'] for s in samples], float)
+    wall_t = np.array([s['wall'] for s in samples], float)
+    run_frames = int(frames[-1]) if len(frames) else 0
+    second = frames >= run_frames / 2.0
+    memory = {}
+    for name in NODES:
+        rss = np.array([s['rss'].get(name, np.nan) for s in samples], float)
+        hwm = np.array([s['hwm'].get(name, np.nan) for s in samples], float)
+        ok = second & np.isfinite(rss)
+        memory[name] = {
+            'peak_rss_mb': float(np.nanmax(hwm)) if np.isfinite(hwm).any() else None,
+            'first_rss_mb': float(rss[np.isfinite(rss)][0]) if np.isfinite(rss).any() else None,
+            'final_rss_mb': float(rss[np.isfinite(rss)][-1]) if np.isfinite(rss).any()
+            else None,
+            'second_half_slope_mb_per_10k_frames': 1e4 * linear_slope(frames[ok], rss[ok]),
+            'second_half_slope_mb_per_hour': 3600.0 * linear_slope(wall_t[ok], rss[ok]),
+            'second_half_growth_mb': float(rss[ok][-1] - rss[ok][0]) if ok.sum() >= 2
+            else None,
+        }
+    updates = np.array([s['learner'].get('rank1_updates', np.nan) for s in samples], float)
+    learned = np.array([s['learner'].get('frames_learned', np.nan) for s in samples], float)
+    dt = np.diff(wall_t)
+    timeline = []
+    for i in range(1, len(samples)):
+        if dt[i - 1] <= 0.0:
+            continue
+        timeline.append({
+            'wall_s': round(wall_t[i], 2), 'frames': int(frames[i]),
+            'updates_per_s': round(float((updates[i] - updates[i - 1]) / dt[i - 1]), 1),
+            'bridge_frames_per_s': round(float((frames[i] - frames[i - 1]) / dt[i - 1]), 2),
+            'learner_frames_per_s': round(float((learned[i] - learned[i - 1]) / dt[i - 1]), 2),
+            'rss_mb': {n: round(v, 1) for n, v in samples[i]['rss'].items()},
+            'tiles_held': samples[i]['learner'].get('tiles_held'),
+        })
+
+    def stats(key, part=None):
+        values = np.array([t[key] for t in timeline if part is None or part(t)], float)
+        values = values[np.isfinite(values)]
+        if not len(values):
+            return None
+        return {'mean': float(values.mean()), 'median': float(np.median(values)),
+                'p10': float(np.percentile(values, 10)),
+                'p90': float(np.percentile(values, 90)),
+                'cv': float(values.std() / values.mean()) if values.mean() else None}
+    half = run_frames / 2.0
+    rates = {key: {'whole': stats(key), 'first_half': stats(key, lambda t: t['frames'] < half),
+                   'second_half': stats(key, lambda t: t['frames'] >= half)}
+             for key in ('updates_per_s', 'bridge_frames_per_s', 'learner_frames_per_s')}
+    last = samples[-1]['learner'] if samples else {}
+    tiles = np.array([s['learner'].get('tiles_held', np.nan) for s in samples], float)
+    diag_evicted = last.get('tiles_evicted')
+    buffers = {}
+    for sample in samples:
+        for source, values in [('learner', sample['learner'])] + sorted(
+                sample['other'].items()):
+            for key, value in values.items():
+                if BUFFER_KEY.search(key):
+                    name = '%s/%s' % (source, key)
+                    buffers[name] = max(buffers.get(name, value), value)
+    kinds = {}
+    for name, lines in problems.items():
+        for line in lines:
+            kind = '%s: %s' % (name, problem_kind(line))
+            kinds[kind] = kinds.get(kind, 0) + 1
+    warnings = []
+    first_half, second_half = rates['updates_per_s']['first_half'], \
+        rates['updates_per_s']['second_half']
+    if first_half and second_half and second_half['median'] < 0.5 * first_half['median']:
+        warnings.append('learner updates/s fell by more than half in the second half')
+    for name, m in memory.items():
+        if m['second_half_growth_mb'] is not None and m['second_half_growth_mb'] > 50.0:
+            warnings.append('%s grew %.1f MB in the second half' % (
+                name, m['second_half_growth_mb']))
+    if np.nanmax(tiles, initial=0) > args.capacity:
+        warnings.append('tiles held exceeded the capacity')
+    return {
+        'command': ' '.join(['scripts/soak.py'] + sys.argv[1:]),
+        'frames_requested': args.frames, 'frames_run': run_frames, 'completed': completed,
+        'wall_seconds': wall, 'simulated_seconds': run_frames / args.camera_rate,
+        'settings': settings,
+        'memory': memory,
+        'rates': rates,
+        'learner_final': {k: last.get(k) for k in LEARNER_COUNTERS + ('tiles_evicted',)
+                          if k in last},
+        'tiles': {'capacity': args.capacity, 'max_held': float(np.nanmax(tiles, initial=0)),
+                  'evicted_from_checkpoints_lower_bound': evictions.evicted,
+                  'checkpoints_read': evictions.snapshots,
+                  'distinct_tiles_seen_in_checkpoints': len(evictions.unique),
+                  'evicted_from_diagnostics': diag_evicted},
+        'buffer_maxima': buffers,
+        'servo_final': samples[-1]['servo'] if samples else {},
+        'exit_codes': codes,
+        'log_problems': {name: len(lines) for name, lines in problems.items()},
+        'log_problem_kinds': kinds,
+        'log_problem_examples': {name: lines[:5] for name, lines in problems.items() if lines},
+        'warnings': warnings,
+        'timeline': timeline,
+        'log_dir': log_dir,
+    }
+
+
+def plot(path, summary, samples):
+    """Write the memory / throughput / tiles figure."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    frames = np.array([s['frames'] for s in samples], float) / 1000.0
+    figure, axes = plt.subplots(4, 1, figsize=(8, 11), sharex=True)
+    for name in NODES:
+        axes[0].plot(frames, [s['rss'].get(name, np.nan) for s in samples], label=name)
+    axes[0].set(ylabel='resident memory (MB)', title='Soak: %d frames, %.0f min wall' % (
+        summary['frames_run'], summary['wall_seconds'] / 60.0))
+    axes[0].legend(loc='center right', fontsize=8)
+    timeline = summary['timeline']
+    t_frames = np.array([t['frames'] for t in timeline], float) / 1000.0
+    axes[1].plot(t_frames, [t['updates_per_s'] for t in timeline], color='C2')
+    axes[1].set(ylabel='rank-1 updates / wall s')
+    axes[2].plot(t_frames, [t['bridge_frames_per_s'] for t in timeline],
+                 label='bridge frames')
+    axes[2].plot(t_frames, [t['learner_frames_per_s'] for t in timeline],
+                 label='frames learned')
+    axes[2].set(ylabel='frames / wall s')
+    axes[2].legend(loc='center right', fontsize=8)
+    axes[3].plot(frames, [s['learner'].get('tiles_held', np.nan) for s in samples],
+                 label='tiles held')
+    axes[3].axhline(summary['tiles']['capacity'], color='grey', ls='--', label='capacity')
+    boot = [s['learner'].get('tiles_bootstrapped_left', np.nan)
+            + s['learner'].get('tiles_bootstrapped_right', np.nan) for s in samples]
+    axes[3].plot(frames, boot, label='bootstrapped (L + R)')
+    axes[3].plot(frames, [s['evicted'] for s in samples],
+                 label='evicted (checkpoints, lower bound)')
+    axes[3].set(xlabel='bridge frames (thousands)', ylabel='tiles', yscale='symlog')
+    axes[3].legend(loc='center right', fontsize=8)
+    figure.tight_layout()
+    figure.savefig(path, dpi=80)
+    plt.close(figure)
+
+
+def run_soak(args):
+    """Run the soak described by ``args``; return (summary, exit status)."""
+    from visuomotor_ros.graph_demo import Graph
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    os.environ.setdefault('ROS_DOMAIN_ID', '23')
+    os.makedirs(args.results, exist_ok=True)
+    log_dir = args.log_dir or tempfile.mkdtemp(prefix='visuomotor-soak-')
+    os.makedirs(log_dir, exist_ok=True)
+    checkpoint = os.path.join(log_dir, 'learner.npz')
+    if os.path.exists(checkpoint):
+        os.unlink(checkpoint)  # a soak starts from an empty learner
+    params = overrides(args, checkpoint)
+    settings = {'nodes': params, 'params_file': 'config/visuomotor.yaml',
+                'sample_period_s': args.sample_period,
+                'nominal_frames_per_wall_s': args.camera_rate * args.real_time_factor,
+                'ros_domain_id': os.environ['ROS_DOMAIN_ID'],
+                'nice': os.nice(0), 'cpus': os.cpu_count()}
+    graph = Graph(log_dir)
+    evictions = EvictionCounter(checkpoint)
+    samples, codes, completed = [], {}, False
+    started = time.monotonic()
+    print('soak: %d frames; logs in %s' % (args.frames, log_dir), flush=True)
+    monitor = Monitor()
+    try:
+        for name in NODES:
+            graph.start(name, **params[name])
+        deadline = time.monotonic() + 120.0
+        while not (monitor.learner and monitor.servo and monitor.features):
+            if time.monotonic() > deadline:
+                raise RuntimeError('the graph did not come up; logs in %s' % log_dir)
+            dead = [n for n, p in graph.processes.items() if p.poll() is not None]
+            if dead:
+                raise RuntimeError('%s exited at start-up; logs in %s' % (dead, log_dir))
+            monitor.spin_for(0.2)
+        print('graph up after %.1f s; exploring' % (time.monotonic() - started), flush=True)
+        period_ns = 1e9 / args.camera_rate
+        last_print, stalled_since, last_frames = 0.0, None, -1
+        max_wall = args.max_minutes * 60.0 if args.max_minutes else None
+        while True:
+            monitor.spin_for(args.sample_period)
+            now = time.monotonic() - started
+            frames = int(round(monitor.clock_ns / period_ns))
+            evictions.poll()
+            rss, hwm = {}, {}
+            for name, process in graph.processes.items():
+                memory = memory_of(process.pid)
+                if memory is not None:
+                    rss[name], hwm[name] = memory
+            samples.append({'wall': now, 'frames': frames, 'rss': rss, 'hwm': hwm,
+                            'learner': numeric(monitor.learner), 'servo': dict(monitor.servo),
+                            'features': monitor.features, 'evicted': evictions.evicted,
+                            'other': {k: numeric(v) for k, v in monitor.other.items()}})
+            dead = [n for n, p in graph.processes.items() if p.poll() is not None]
+            if dead:
+                print('soak: %s died; stopping' % dead, flush=True)
+                break
+            if frames >= args.frames:
+                completed = True
+                break
+            if max_wall is not None and now > max_wall:
+                print('soak: --max-minutes reached at %d frames; stopping' % frames,
+                      flush=True)
+                break
+            if frames != last_frames:
+                stalled_since, last_frames = now, frames
+            elif now - stalled_since > 60.0:
+                print('soak: no frame for 60 s; stopping', flush=True)
+                break
+            if now - last_print >= args.progress_period:
+                last_print = now
+                values = monitor.learner
+                print('  %7.0f s | frames %7d/%d | updates %s | tiles %s/%d | evicted >= %d | '
+                      'RSS MB %s | explore motions %s' % (
+                          now, frames, args.frames, values.get('rank1_updates', '-'),
+                          values.get('tiles_held', '-'), args.capacity, evictions.evicted,
+                          ' '.join('%s %.0f' % (n[:2], rss.get(n, float('nan')))
+                                   for n in NODES),
+                          monitor.servo.get('explore_motions', '-')), flush=True)
+    finally:
+        monitor.close()
+        codes = graph.stop_all()
+    wall = time.monotonic() - started
+    evictions.poll()  # the checkpoint written on shutdown
+    if samples:
+        samples[-1]['evicted'] = evictions.evicted
+    problems = {}
+    for name in graph.processes:
+        with open(os.path.join(log_dir, name + '.log')) as stream:
+            problems[name] = log_problems(stream.read())
+    summary = summarise(args, settings, samples, evictions, problems, codes, completed, wall,
+                        log_dir)
+    with open(os.path.join(args.results, 'soak.json'), 'w') as stream:
+        json.dump(summary, stream, indent=1)
+    if samples:
+        plot(os.path.join(args.results, 'soak.png'), summary, samples)
+    errors = sum(1 for lines in problems.values() for line in lines
+                 if '[WARN]' not in line)
+    ok = completed and all(code == 0 for code in codes.values()) and errors == 0
+    return summary, 0 if ok else 1
+
+
+def main(argv=None):
+    """Parse the options, run the soak, print the summary's headline figures."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--frames', type=int, default=100000, help='bridge frames to run')
+    parser.add_argument('--results', default='results', help='output folder')
+    parser.add_argument('--log-dir', default=None, help='node logs (default: a temp folder)')
+    parser.add_argument('--width', type=int, default=320)
+    parser.add_argument('--height', type=int, default=240)
+    parser.add_argument('--focal-length', type=float, default=250.0, help='px, both cameras')
+    parser.add_argument('--camera-rate', type=float, default=30.0, help='simulated Hz')
+    parser.add_argument('--real-time-factor', type=float, default=1.0,
+                        help='simulated over wall time (0: as fast as possible)')
+    parser.add_argument('--tile-width', type=float, default=64.0, help='px, all 4 coordinates')
+    parser.add_argument('--capacity', type=int, default=512, help='tiles the learner holds')
+    parser.add_argument('--budget', type=int, default=4000, help='rank-1 updates per frame')
+    parser.add_argument('--checkpoint-period', type=float, default=20.0,
+                        help='simulated s between the checkpoints that show evictions')
+    parser.add_argument('--seed', type=int, default=0, help='seed of the exploration')
+    parser.add_argument('--sample-period', type=float, default=5.0, help='wall s')
+    parser.add_argument('--progress-period', type=float, default=30.0, help='wall s')
+    parser.add_argument('--max-minutes', type=float, default=None,
+                        help='stop (incomplete) after this many wall minutes')
+    args = parser.parse_args(argv)
+    summary, status = run_soak(args)
+    print('\nsoak: %d of %d frames in %.0f s wall (%s)' % (
+        summary['frames_run'], summary['frames_requested'], summary['wall_seconds'],
+        'completed' if summary['completed'] else 'INCOMPLETE'))
+    for name, m in summary['memory'].items():
+        print('  %-8s peak RSS %6.1f MB, second-half slope %+.2f MB / 10k frames'
+              % (name, m['peak_rss_mb'] or float('nan'),
+                 m['second_half_slope_mb_per_10k_frames']))
+    updates = summary['rates']['updates_per_s']['whole']
+    if updates:
+        print('  learner rank-1 updates/s: median %.0f (p10 %.0f, p90 %.0f)'
+              % (updates['median'], updates['p10'], updates['p90']))
+    print('  tiles: max held %d of %d, evicted >= %d' % (
+        summary['tiles']['max_held'], summary['tiles']['capacity'],
+        summary['tiles']['evicted_from_checkpoints_lower_bound']))
+    print('  exit codes %s; log problems %s; warnings %s' % (
+        summary['exit_codes'], summary['log_problems'], summary['warnings']))
+    print('written %s/soak.json and soak.png' % args.results)
+    return status
+
+
+if __name__ == '__main__':
+    sys.exit(main())

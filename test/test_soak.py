@@ -1,0 +1,57 @@
+"""A short soak: the real node graph explores for 2 000 frames with a tiny tile store.
+
+Runs ``scripts/soak.py`` (the command that makes ``results/soak.json``) as a
+process: bridge, tracker, learner and servo as their console scripts, the
+bridge as fast as it can (320x240), the learner's tile store capped at 256
+tiles so that its least-recently-used eviction works during the run. The
+checks read the soak's JSON: tiles never above the cap, tiles evicted, no
+ERROR line in any node's log, every node exiting 0 after SIGINT, and each
+node's resident memory growing by less than a generous bound over the second
+half. Nothing here asserts a rate or a duration.
+"""
+
+import json
+import os
+import subprocess
+import sys
+
+from conftest import node_executable
+
+SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'scripts', 'soak.py')
+FRAMES = 2000
+CAPACITY = 256
+GROWTH_MB = 40.0  # per node over the second half; a leak of a frame's data would exceed it
+
+
+def test_short_soak_keeps_memory_bounded_and_evicts_tiles(tmp_path, ros_env):
+    assert node_executable('learner')
+    command = [sys.executable, SCRIPT, '--frames', str(FRAMES), '--capacity', str(CAPACITY),
+               '--real-time-factor', '0', '--checkpoint-period', '5', '--sample-period', '1',
+               '--progress-period', '10', '--results', str(tmp_path),
+               '--log-dir', str(tmp_path / 'logs')]
+    run = subprocess.run(command, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                         text=True, timeout=600)
+    print(run.stdout[-3000:])
+    with open(tmp_path / 'soak.json') as stream:
+        soak = json.load(stream)
+    assert soak['completed'] and soak['frames_run'] >= FRAMES, run.stdout[-3000:]
+    assert soak['exit_codes'] == {name: 0 for name in ('bridge', 'tracker', 'learner',
+                                                       'servo')}
+    errors = [line for lines in soak['log_problem_examples'].values() for line in lines
+              if '[WARN]' not in line]
+    assert not errors, errors
+    assert all('[WARN]' in kind.split(': ', 1)[1] for kind in soak['log_problem_kinds']), \
+        soak['log_problem_kinds']
+    tiles = soak['tiles']
+    assert tiles['max_held'] == CAPACITY  # the store filled up ...
+    assert all(t['tiles_held'] is None or t['tiles_held'] <= CAPACITY
+               for t in soak['timeline'])  # ... and never went beyond its cap
+    evicted = tiles['evicted_from_diagnostics']
+    if evicted is None:
+        evicted = tiles['evicted_from_checkpoints_lower_bound']
+    assert evicted > 0, tiles
+    assert soak['learner_final']['frames_learned'] > 0
+    for name, memory in soak['memory'].items():
+        assert memory['second_half_growth_mb'] is not None, name
+        assert memory['second_half_growth_mb'] < GROWTH_MB, (name, memory)
+    assert run.returncode == 0, run.stdout[-3000:]
