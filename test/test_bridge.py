@@ -31,7 +31,7 @@ from visuomotor_ros.conversions import (array_from_image, intrinsics_from_camera
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.nodes.bridge import (BridgeNode, BridgeParams, descriptor, format_stamp,
-                                         RateLimitedWarnings, status_message, world_from_params)
+                                         status_message, world_from_params)
 from visuomotor_ros.simulation import project_points, SIDES
 
 #: A per-run offset of J1 (rad): the run's unique payload, small enough to keep targets in view.
@@ -208,8 +208,10 @@ def test_streams_stereo_images_on_sim_time_with_true_centroids(ros_env, tmp_path
 
 def test_executes_goals_and_refuses_bad_ones(ros_env, tmp_path):
     graph = Graph(topics=())
+    # Goal stamps are this run's (GOAL_SECONDS), not the bridge's clock: no age check here
+    # (test_bad_input_servo_bridge checks it on a bridge in-process).
     overrides = dict(real_time_factor=0.0, width=160, height=120, left_focal_length=125.0,
-                     right_focal_length=125.0, start_configuration=START)
+                     right_focal_length=125.0, start_configuration=START, max_goal_age=0.0)
     try:
         with running_bridge(ros_env, tmp_path, **overrides):
             assert graph.spin_until(lambda: graph.joints and graph.poses
@@ -243,8 +245,12 @@ def test_executes_goals_and_refuses_bad_ones(ros_env, tmp_path):
                 assert reason in values['reason'] and status.level == DiagnosticStatus.ERROR
             _, values = expect(send(frame='world'), {'rejected'})
             assert "'world'" in values['reason']
+            outside = start.copy()
+            outside[0, 3] += 1.5
+            _, values = expect(send(outside), {'rejected'})
+            assert 'outside the workspace box' in values['reason']
             far = start.copy()
-            far[0, 3] += 1.5
+            far[:3, 3] = (0.95, 0.0, 0.95)  # in the workspace box, not in the arm's reach
             _, values = expect(send(far), {'unreachable'})
             assert 'out of reach' in values['reason']
             graph.wait_sim_time(0.5)
@@ -324,25 +330,6 @@ def test_refuses_to_start_with_bad_parameters(ros_env, tmp_path, params, message
 
 
 # -- in-process unit tests of the node's helpers -----------------------------------------------
-
-class FakeLogger:
-    def __init__(self):
-        self.lines = []
-
-    def warning(self, text):
-        self.lines.append(text)
-
-
-def test_warnings_are_rate_limited_per_kind():
-    logger = FakeLogger()
-    warnings = RateLimitedWarnings(logger, period=1.0)
-    assert warnings.warn('goal 1.5 rejected: NaN', now=0.0)
-    assert not warnings.warn('goal 2.5 rejected: NaN', now=0.5)
-    assert warnings.warn("goal 3.5 rejected: frame 'world'", now=0.6)
-    assert warnings.warn('goal 4.5 rejected: NaN', now=1.2)
-    assert logger.lines[-1] == 'goal 4.5 rejected: NaN (1 similar suppressed)'
-    assert len(logger.lines) == 3
-
 
 def test_status_message_layout():
     status = status_message('unreachable', '12.000000034', 'out of reach', duration=0.5)

@@ -7,19 +7,22 @@ too few targets, stale features) and the step limits are checked directly.
 
 import time
 
-from diagnostic_msgs.msg import DiagnosticStatus
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
+from rosgraph_msgs.msg import Clock
+from sensor_msgs.msg import JointState, PointCloud2
 
 from visuomotor_ros import synthetic
-from visuomotor_ros.conversions import joint_state_from_positions, stamp_from_nanoseconds
+from visuomotor_ros.conversions import (joint_state_from_positions, nanoseconds_from_stamp,
+                                        stamp_from_nanoseconds)
 from visuomotor_ros.core.geometry import (invert_transform, random_transform, rotation_angle,
                                           rotation_from_rotvec, transform_from)
-from visuomotor_ros.core.kinematics import WAM_DH, WAM_READY
+from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.interfaces import features_message, PARAMETERS, table_message
 from visuomotor_ros.nodes.servo import parameters_from_message, ServoNode, ServoParams
 from visuomotor_ros.nodes.common import check_value
@@ -109,66 +112,181 @@ def test_parameter_spec_refuses_out_of_range_values():
     assert check_value(by_name['home_pose'], (1.0, 2.0))
 
 
-class Harness:
-    """A servo node in-process, with a driver node publishing its inputs."""
+FRAME = 'left_camera_optical'
+#: Simulated time (ns) the node-level tests start at.
+T0 = 100_000_000_000
 
-    def __init__(self, **overrides):
+
+def parameters_table_message(params, stamp, frame=FRAME):
+    """Return the PARAMETERS message of ``{id: (state, confidence, theta (2, 36))}``."""
+    ids = sorted(params)
+    rows = [np.concatenate([params[i][0], [params[i][1], 8, 8, 0.1, 0.1],
+                            params[i][2][0], params[i][2][1]]) for i in ids]
+    return table_message(PARAMETERS, ids, np.array(rows).reshape(len(ids), len(PARAMETERS) - 1),
+                         stamp, frame)
+
+
+def motion_status(state, goal_stamp, reason=''):
+    """Return a bridge-like motion status of ``goal_stamp`` ('sec.nanosec')."""
+    return DiagnosticStatus(message=state, values=[
+        KeyValue(key='state', value=state), KeyValue(key='goal_stamp', value=goal_stamp),
+        KeyValue(key='reason', value=reason)])
+
+
+class Harness:
+    """A servo node in-process on simulated time (a driver publishes /clock and the inputs).
+
+    ``scene`` is the fixture's (rng, rig, home, targets): :meth:`frame` builds the
+    joint states, features and parameters of the arm at ``q`` from the synthetic
+    rig's exact parameters; callbacks are called directly with those messages
+    (:meth:`feed`) or the messages go over DDS (:meth:`publish`).
+    """
+
+    def __init__(self, scene=None, nodes=(), **overrides):
         self.context = rclpy.Context()
         rclpy.init(context=self.context)
+        overrides.setdefault('use_sim_time', True)
         self.node = ServoNode(context=self.context, parameter_overrides=[
             Parameter(k, value=v) for k, v in overrides.items()])
         self.driver = rclpy.create_node('driver', context=self.context)
         self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.executor.add_node(self.driver)
+        self.extra = [factory(self.context) for factory in nodes]
+        for node in [self.node, self.driver] + self.extra:
+            self.executor.add_node(node)
+        self.scene = scene
         self.goals, self.statuses = [], []
         self.driver.create_subscription(PoseStamped, 'goal_pose', self.goals.append, 10)
         self.driver.create_subscription(DiagnosticStatus, 'servo/status', self.statuses.append,
                                         10)
         self.pubs = {name: self.driver.create_publisher(kind, topic, 10) for name, kind, topic in (
-            ('features', type(features_message({})), 'features'),
-            ('parameters', type(features_message({})), 'visuomotor/parameters'),
-            ('joints', type(joint_state_from_positions(['a'], [0.0])), 'joint_states'))}
+            ('features', PointCloud2, 'features'),
+            ('parameters', PointCloud2, 'visuomotor/parameters'),
+            ('goal_features', PointCloud2, 'goal_features'),
+            ('joints', JointState, 'joint_states'),
+            ('clock', Clock, '/clock'))}
+        self.time_ns = None
 
     def spin(self, predicate, timeout=10.0):
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline and not predicate():
-            self.executor.spin_once(timeout_sec=0.02)
+            self.executor.spin_once(timeout_sec=0.01)
         return predicate()
+
+    def drain(self, rounds=20):
+        """Process what is pending (without waiting for more)."""
+        for _ in range(rounds):
+            self.executor.spin_once(timeout_sec=0.0)
+
+    def set_time(self, nanoseconds):
+        """Publish /clock = ``nanoseconds``; spin until the servo's clock shows it."""
+        self.time_ns = int(nanoseconds)
+        self.pubs['clock'].publish(Clock(clock=stamp_from_nanoseconds(self.time_ns)))
+        assert self.spin(lambda: self.node.get_clock().now().nanoseconds == self.time_ns)
+
+    def advance(self, seconds, step=0.05):
+        """Let simulated time run ``seconds`` in steps of ``step`` (the ticks fire on the way)."""
+        end = self.time_ns + int(round(seconds * 1e9))
+        while self.time_ns < end:
+            self.set_time(min(end, self.time_ns + int(step * 1e9)))
+            self.drain(3)
+
+    def goal_view(self, pose=None):
+        """Make the synthetic targets' view from ``pose`` (default home) the goal; return it."""
+        _, rig, home, targets = self.scene
+        states, _ = rig.project(home if pose is None else pose, targets)
+        goal = {i: s for i, s in enumerate(states)}
+        self.node.set_goal(goal)
+        return goal
+
+    def frame(self, q, stamp_ns=None, confidence=0.9, ids=None):
+        """Return (joint states, features, parameters) messages of the arm at ``q``."""
+        _, rig, _, targets = self.scene
+        stamp = stamp_from_nanoseconds(self.time_ns if stamp_ns is None else stamp_ns)
+        pose = forward_kinematics(q)
+        params = table(rig, pose, targets, confidence)
+        if ids is not None:
+            params = {i: params[i] for i in ids}
+        return (joint_state_from_positions(WAM_DH.names, q, stamp=stamp),
+                features_message({i: params[i][0] for i in params}, stamp, FRAME),
+                parameters_table_message(params, stamp))
+
+    def feed(self, q, **kwargs):
+        """Call the servo's callbacks with a frame at ``q`` (joints, features, parameters)."""
+        joints, features, parameters = self.frame(q, **kwargs)
+        self.node.poses._on_joints(joints)
+        self.node._on_features(features)
+        self.node._on_parameters(parameters)
+
+    def publish(self, q, **kwargs):
+        """Publish a frame at ``q`` over DDS."""
+        for name, message in zip(('joints', 'features', 'parameters'), self.frame(q, **kwargs)):
+            self.pubs[name].publish(message)
+
+    def values(self):
+        """Return the servo's status values now."""
+        return {kv.key: kv.value for kv in self.node.status().values}
+
+    def count(self, key):
+        return int(self.values()[key])
+
+    def goal_stamps(self):
+        return [nanoseconds_from_stamp(g.header.stamp) for g in self.goals]
 
     def close(self):
         self.executor.shutdown()
-        self.node.destroy_node()
-        self.driver.destroy_node()
+        for node in [self.node, self.driver] + self.extra:
+            node.destroy_node()
         rclpy.shutdown(context=self.context)
 
 
+#: A configuration a little away from the ready pose (the synthetic goal view is at home).
+Q_AWAY = tuple(np.array(WAM_READY) + 0.02)
+
+
 def test_node_servos_on_fresh_inputs_and_holds_on_stale_ones(scene):
-    rng, rig, home, targets = scene
-    h = Harness(mode='servo', feature_timeout=0.5)
+    h = Harness(scene, mode='servo', feature_timeout=0.5)
     try:
-        goal_states, _ = rig.project(home, targets)
-        h.node.set_goal({i: s for i, s in enumerate(goal_states)})
-        q = np.array(WAM_READY) + 0.02
-        from visuomotor_ros.core.kinematics import forward_kinematics
-        pose = forward_kinematics(q)
-        params = table(rig, pose, targets)
-        ids = sorted(params)
-        rows = [np.concatenate([params[i][0], [params[i][1], 8, 8, 0.1, 0.1],
-                                params[i][2][0], params[i][2][1]]) for i in ids]
-        now = h.node.get_clock().now().nanoseconds
-        stamp = stamp_from_nanoseconds(now)
-        message = table_message(PARAMETERS, ids, rows, stamp)
-        assert set(parameters_from_message(message)) == set(ids)
-        h.pubs['joints'].publish(joint_state_from_positions(WAM_DH.names, q, stamp=stamp))
-        h.pubs['features'].publish(features_message({i: params[i][0] for i in ids}, stamp))
-        h.pubs['parameters'].publish(message)
+        h.set_time(T0)
+        h.goal_view()
+        joints, features, parameters = h.frame(Q_AWAY)
+        assert set(parameters_from_message(parameters)) == set(range(5))
+        h.publish(Q_AWAY)
         assert h.spin(lambda: h.goals), 'a goal was sent'
         assert h.goals[0].header.frame_id == 'base_link'
         # The motion is never reported done: after the timeout the inputs are stale.
         h.node.set_parameters([Parameter('motion_timeout', value=0.1)])
+        h.advance(0.6)
         assert h.spin(lambda: h.statuses and {kv.key: kv.value for kv in h.statuses[-1].values}
                       .get('hold') == 'stale_features')
         assert len(h.goals) == 1, 'no command on stale features'
+        assert h.count('motion_timeouts') == 1
+    finally:
+        h.close()
+
+
+def test_servo_decides_when_parameters_arrive_not_on_the_tick(scene):
+    # The tick timer is cancelled: the goal can only come from the parameters' callback.
+    h = Harness(scene, mode='servo', control_period=1.0)
+    try:
+        h.node.tick_timer.cancel()
+        h.set_time(T0)
+        h.goal_view()
+        joints, features, parameters = h.frame(Q_AWAY)
+        h.pubs['joints'].publish(joints)
+        h.pubs['features'].publish(features)
+        assert h.spin(lambda: h.node.features is not None and h.node.poses.newest())
+        started = time.perf_counter()
+        h.pubs['parameters'].publish(parameters)
+        assert h.spin(lambda: h.goals), 'no goal without a tick'
+        latency = time.perf_counter() - started
+        print('\nparameters published -> goal received in-process: %.2f ms (incl. DDS both ways)'
+              % (1e3 * latency))
+        started = time.perf_counter()
+        for _ in range(20):
+            h.node.motion = None
+            h.node._servo(h.time_ns)
+        print('servo decision (servo_step + publish): %.2f ms' % (
+            1e3 * (time.perf_counter() - started) / 20))
+        assert h.node.iteration == 21
     finally:
         h.close()

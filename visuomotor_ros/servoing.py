@@ -30,7 +30,44 @@ HOLD_REASONS = {
     'moving': 'waiting for the motion to complete',
     'settling': 'waiting for features taken after the motion',
     'no_pose': 'no hand pose received yet',
+    'backoff': 'the robot refused the last goals: waiting before the next one',
+    'workspace': 'the goal lies outside the workspace box and no step towards it is left',
 }
+
+#: Default workspace box of the hand frame's origin in the base frame (m), for the WAM
+#: scene: the ready pose puts the flange at (0.60, 0, 0.51); the box keeps it in front of
+#: the arm, above the table (z = 0 is the table top) and within reach.
+WORKSPACE_MIN = (0.25, -0.6, 0.15)
+WORKSPACE_MAX = (1.0, 0.6, 1.0)
+
+
+class CountsParameterRefusals:
+    """Mix-in for an ``rclpy`` node: refused parameter changes are logged and counted.
+
+    Every change (``set_parameters``, ``set_parameters_atomically`` — the
+    parameter services' path) goes through these; a refusal, whether by rclpy
+    (type, range, read-only) or by the node's own checks, calls
+    ``self.log.warn('rejected parameter changes', ...)`` (a
+    :class:`visuomotor_ros.nodes.common.RateLimitedLogger`). Needs no rclpy import.
+    """
+
+    def set_parameters(self, parameter_list):
+        """Set parameters one by one (see ``Node.set_parameters``); count the refusals."""
+        results = super().set_parameters(parameter_list)
+        for parameter, result in zip(parameter_list, results):
+            self._count_refusal([parameter], result)
+        return results
+
+    def set_parameters_atomically(self, parameter_list):
+        """Set parameters at once (see ``Node.set_parameters_atomically``); count a refusal."""
+        result = super().set_parameters_atomically(parameter_list)
+        self._count_refusal(parameter_list, result)
+        return result
+
+    def _count_refusal(self, parameters, result):
+        if not result.successful:
+            self.log.warn('rejected parameter changes', 'parameter change %s refused: %s' % (
+                ', '.join(q.name for q in parameters), result.reason))
 
 
 def limit_motion(D, max_translation, max_rotation):
@@ -64,6 +101,68 @@ def limit_motion(D, max_translation, max_rotation):
     if scale == 1.0:
         return D, 1.0
     return transform_from(rotation_from_rotvec(scale * rotvec), scale * t), scale
+
+
+def check_box(low, high):
+    """Return '' if ``low``, ``high`` are 3 finite values each with ``low < high``, else why."""
+    low, high = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
+    if low.shape != (3,) or high.shape != (3,):
+        return 'a box corner needs 3 values (x, y, z), got %d and %d' % (low.size, high.size)
+    if not (np.all(np.isfinite(low)) and np.all(np.isfinite(high))):
+        return 'box corners must be finite'
+    if np.any(low >= high):
+        return 'the lower corner %s must be below the upper %s on every axis' % (
+            low.tolist(), high.tolist())
+    return ''
+
+
+def in_box(position, low, high):
+    """Return whether ``position`` (3,) lies in the box ``[low, high]`` (inclusive)."""
+    position = np.asarray(position, dtype=float)
+    return bool(np.all(position >= np.asarray(low)) and np.all(position <= np.asarray(high)))
+
+
+def clamp_to_workspace(pose, goal, low, high, max_translation, max_rotation):
+    """Return the goal with its position clamped into the workspace box, and whether it was.
+
+    The goal's position (the hand frame's origin in the base frame) is projected
+    on the box ``[low, high]``, its orientation kept; the motion from ``pose`` to
+    the clamped goal is then limited again by :func:`limit_motion`. The box is
+    convex: from a pose inside it every step stays inside; from a pose outside it
+    the step heads into it.
+
+    Parameters
+    ----------
+    pose, goal : array, shape (4, 4)
+        The current hand pose and the goal, both ``^B E_S``.
+    low, high : array, shape (3,)
+        Box corners (m, base frame).
+    max_translation, max_rotation : float
+        Step limits (m, rad), as for :func:`limit_motion`.
+
+    Returns
+    -------
+    goal : array, shape (4, 4)
+    clamped : bool
+    """
+    pose, goal = check_transform(pose, 'pose'), check_transform(goal, 'goal')
+    position = np.clip(goal[:3, 3], low, high)
+    if np.array_equal(position, goal[:3, 3]):
+        return goal, False
+    clamped = goal.copy()
+    clamped[:3, 3] = position
+    D, _ = limit_motion(invert_transform(pose) @ clamped, max_translation, max_rotation)
+    return pose @ D, True
+
+
+def backoff_delay(failures, base, cap):
+    """Return the wait (s) before the next goal after ``failures`` refused goals in a row.
+
+    ``base * 2 ** (failures - 1)``, at most ``cap``; 0 without failures.
+    """
+    if failures <= 0 or base <= 0.0:
+        return 0.0
+    return float(min(cap, base * 2.0 ** min(failures - 1, 60)))
 
 
 def image_error(current, goal):

@@ -9,15 +9,22 @@ down instead of frames being dropped (0 = as fast as possible). Goals
 IK and a joint-space motion; the motion's status goes out as a
 ``diagnostic_msgs/DiagnosticStatus`` (layout in :func:`status_message`).
 
+Goals are checked before the IK runs: NaN/Inf, a quaternion off unit norm, a
+frame other than ``base_frame``, a stamp more than ``max_goal_age`` away from
+simulated time (stale, or from the future: a client still on the clock of a
+previous run), a stamp not newer than the last accepted goal's (out of order),
+or a hand position outside the workspace box are ``rejected`` with the reason;
+an IK failure (out of reach, joint limits, table) is ``unreachable``. Each kind
+is logged at most once per second and counted; the counters go out on
+``/diagnostics`` once per simulated second.
+
 Every parameter, topic and frame is documented in the README section
 "Simulation and the bridge node".
 """
 
 from dataclasses import dataclass, field, fields, replace
-import re
-import time
 
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 import numpy as np
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
@@ -29,16 +36,23 @@ from rosgraph_msgs.msg import Clock as ClockMessage
 from sensor_msgs.msg import CameraInfo, Image, JointState
 
 from visuomotor_ros.conversions import (camera_info_from_intrinsics, image_from_array,
-                                        joint_state_from_positions,
+                                        joint_state_from_positions, nanoseconds_from_stamp,
                                         pose_stamped_from_transform, stamp_from_nanoseconds,
                                         transform_from_pose_stamped)
 from visuomotor_ros.core.kinematics import WAM_READY
-from visuomotor_ros.nodes.common import run
+from visuomotor_ros.nodes.common import RateLimitedLogger, run
+from visuomotor_ros.servoing import (check_box, CountsParameterRefusals, in_box, WORKSPACE_MAX,
+                                     WORKSPACE_MIN)
 from visuomotor_ros.simulation import (CameraSpec, Grasp, RigSpec, SIDES, WamWorld,
                                        WorldConfig)
 
 LIVE = 'live'
 STATUS_NAME = 'wam_sim/motion'
+#: Counted events (kinds of the rate-limited log), published on /diagnostics as
+#: ``<kind with underscores>``: every goal received, then each reason to refuse one.
+COUNTERS = ('goals received', 'rejected goals', 'wrong frame', 'stale goals', 'future goals',
+            'out of order goals', 'outside workspace', 'unreachable goals',
+            'rejected parameter changes')
 
 
 def spec(default, description, low=None, high=None, live=False):
@@ -94,6 +108,14 @@ class BridgeParams:
     ee_pose_topic: str = spec('ee_pose', 'ground-truth hand pose topic (PoseStamped)')
     goal_topic: str = spec('goal_pose', 'Cartesian goal topic (PoseStamped, base frame)')
     status_topic: str = spec('motion_status', 'motion status topic (DiagnosticStatus)')
+    workspace_min: tuple = spec(WORKSPACE_MIN, 'lower corner (x, y, z in base_frame, m) of the '
+                                "box the hand frame's origin must stay in: a goal outside is "
+                                "refused ('rejected', with the reason)", live=True)
+    workspace_max: tuple = spec(WORKSPACE_MAX, 'upper corner (x, y, z in base_frame, m) of the '
+                                'workspace box', live=True)
+    max_goal_age: float = spec(1.0, 'goals stamped more than this (s) before or after the '
+                               "simulated time are refused ('rejected': stale, or from another "
+                               'run of the clock); 0 accepts any stamp', 0.0, 3600.0, live=True)
 
 
 def descriptor(item):
@@ -111,6 +133,8 @@ def descriptor(item):
         result.additional_constraints = '7 values within the WAM joint limits'
     if item.name == 'grasp_offset':
         result.additional_constraints = '3 values, norm <= 0.1 m'
+    if item.name.startswith('workspace_'):
+        result.additional_constraints = '3 finite values; workspace_min < workspace_max'
     return result
 
 
@@ -176,41 +200,21 @@ def status_message(state, goal_stamp, reason='', position_error=float('nan'),
                             values=[KeyValue(key=k, value=v) for k, v in values.items()])
 
 
-class RateLimitedWarnings:
-    """Log each kind of warning at most once per ``period`` seconds, counting the rest.
-
-    The kind is the message with its numbers removed, so a stream of NaN goals
-    is one line per period while a wrong frame still gets its own line.
-    """
-
-    def __init__(self, logger, period=1.0):
-        self.logger, self.period = logger, period
-        self._last, self._suppressed = {}, {}
-
-    def warn(self, text, now=None):
-        """Log ``text`` unless its kind was logged less than ``period`` ago; return if logged."""
-        now = time.monotonic() if now is None else now
-        kind = re.sub(r'[-+.\d]+', '#', text)
-        if now - self._last.get(kind, -np.inf) < self.period:
-            self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
-            return False
-        suppressed = self._suppressed.pop(kind, 0)
-        self._last[kind] = now
-        self.logger.warning(text + (' (%d similar suppressed)' % suppressed if suppressed
-                                    else ''))
-        return True
-
-
-class BridgeNode(Node):
+class BridgeNode(CountsParameterRefusals, Node):
     """Publishes the simulated WAM's clock, images and joint states; executes goals."""
 
     def __init__(self, **kwargs):
         super().__init__('bridge', **kwargs)
+        self.log = RateLimitedLogger(self)
         self.params = declare_params(self)
+        reason = check_box(self.params.workspace_min, self.params.workspace_max)
+        if reason:
+            raise ValueError('workspace: ' + reason)
         self.world = world_from_params(self.params)
         self.period = 1.0 / self.params.camera_rate
         self._last_status = None
-        self.warnings = RateLimitedWarnings(self.get_logger())
+        self._last_goal_ns = -1
+        self._ticks = 0
         p = self.params
         reliable = QoSProfile(depth=10)
         self.clock_pub = self.create_publisher(ClockMessage, '/clock', reliable)
@@ -226,6 +230,7 @@ class BridgeNode(Node):
             DiagnosticStatus, p.status_topic,
             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL))
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', reliable)
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.create_subscription(PoseStamped, p.goal_topic, self._on_goal, reliable)
@@ -249,21 +254,55 @@ class BridgeNode(Node):
         self.clock_pub.publish(ClockMessage(clock=stamp))
         self.publish_frame(stamp)
         self._publish_world_status()
+        self._ticks += 1
+        if self._ticks % max(1, int(round(self.params.camera_rate))) == 0:
+            self._publish_diagnostics(stamp)
+
+    def _refusal(self, message):
+        """Return (counter kind, reason) if goal ``message`` must be refused, else None."""
+        p = self.params
+        if message.header.frame_id != p.base_frame:
+            return 'wrong frame', 'pose is in frame %r, expected %r' % (
+                message.header.frame_id, p.base_frame)
+        stamp, now = nanoseconds_from_stamp(message.header.stamp), self.world.time_ns
+        if p.max_goal_age > 0.0 and now - stamp > p.max_goal_age * 1e9:
+            return 'stale goals', 'stale: stamped %.3f s before the simulated time ' \
+                '(max_goal_age %g s)' % ((now - stamp) / 1e9, p.max_goal_age)
+        if p.max_goal_age > 0.0 and stamp - now > p.max_goal_age * 1e9:
+            return 'future goals', 'stamped %.3f s after the simulated time (max_goal_age %g s; ' \
+                'a client on the clock of an earlier run?)' % ((stamp - now) / 1e9,
+                                                               p.max_goal_age)
+        if stamp <= self._last_goal_ns:
+            return 'out of order goals', 'out of order: not newer than the last accepted goal ' \
+                '%s' % format_stamp(stamp_from_nanoseconds(self._last_goal_ns))
+        return None
 
     def _on_goal(self, message):
         """Validate a goal pose and hand it to the world; report the outcome."""
         goal_stamp = format_stamp(message.header.stamp)
+        self.log.counts['goals received'] = self.log.counts.get('goals received', 0) + 1
+        p = self.params
+        refusal = self._refusal(message)
         try:
-            goal = transform_from_pose_stamped(message, frame_id=self.params.base_frame)
+            goal = transform_from_pose_stamped(message)
         except ValueError as error:
-            self.warnings.warn('goal %s rejected, the arm holds still: %s' % (goal_stamp, error))
-            self._publish_status(status_message('rejected', goal_stamp, str(error)))
+            refusal = refusal or ('rejected goals', str(error))
+        if refusal is None and not in_box(goal[:3, 3], p.workspace_min, p.workspace_max):
+            refusal = ('outside workspace', 'hand position %s outside the workspace box %s..%s'
+                       % (np.round(goal[:3, 3], 4).tolist(), list(p.workspace_min),
+                          list(p.workspace_max)))
+        if refusal is not None:
+            kind, reason = refusal
+            self.log.warn(kind, 'goal %s rejected (%s), the arm holds still: %s'
+                          % (goal_stamp, kind, reason))
+            self._publish_status(status_message('rejected', goal_stamp, reason))
             return
+        self._last_goal_ns = nanoseconds_from_stamp(message.header.stamp)
         previous = self.world.status if self.world.moving else None
         status = self.world.move_to(goal, goal_id=goal_stamp)
         if status.state == 'unreachable':
-            self.warnings.warn('goal %s unreachable, the arm stays put: %s'
-                               % (goal_stamp, status.reason))
+            self.log.warn('unreachable goals', 'goal %s unreachable, the arm stays put: %s'
+                          % (goal_stamp, status.reason))
         elif previous is not None and previous.goal_id != goal_stamp:
             # The old goal ends here: say so, so that a client waiting for it does not hang.
             self._publish_status(status_message('preempted', previous.goal_id,
@@ -280,11 +319,16 @@ class BridgeNode(Node):
             Grasp(grasp['pan'], grasp['tilt'], tuple(grasp['offset']))
         except (ValueError, TypeError) as error:
             return SetParametersResult(successful=False, reason=str(error))
+        reason = check_box(proposed.get('workspace_min', self.params.workspace_min),
+                           proposed.get('workspace_max', self.params.workspace_max))
+        if reason:
+            return SetParametersResult(successful=False, reason='workspace: ' + reason)
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, parameters):
         """Apply accepted live changes to the world and the timer."""
-        changes = {p.name: (tuple(p.value) if p.name == 'grasp_offset' else p.value)
+        changes = {p.name: (tuple(p.value) if isinstance(getattr(self.params, p.name), tuple)
+                            else p.value)
                    for p in parameters if p.name in self._live_names()}
         if not changes:
             return
@@ -303,6 +347,28 @@ class BridgeNode(Node):
         return {item.name for item in fields(BridgeParams) if item.metadata['live']}
 
     # -- publishing --------------------------------------------------------------------------
+    def counters(self):
+        """Return the counted events ``{key: count}`` (see :data:`COUNTERS`)."""
+        return {kind.replace(' ', '_'): self.log.counts.get(kind, 0) for kind in COUNTERS}
+
+    def diagnostics(self):
+        """Return the bridge's ``DiagnosticStatus``: the counters and the simulated time."""
+        values = dict(self.counters(), sim_time='%.3f' % self.world.time,
+                      motion=self.world.status.state)
+        refused = sum(v for k, v in values.items() if k not in (
+            'goals_received', 'sim_time', 'motion'))
+        return DiagnosticStatus(
+            level=DiagnosticStatus.OK if not refused else DiagnosticStatus.WARN,
+            name='%s: wam_sim bridge' % self.get_fully_qualified_name(),
+            message='%d goals received, %d inputs refused' % (values['goals_received'], refused),
+            hardware_id='wam_sim', values=[KeyValue(key=k, value=str(v))
+                                           for k, v in values.items()])
+
+    def _publish_diagnostics(self, stamp):
+        array = DiagnosticArray(status=[self.diagnostics()])
+        array.header.stamp = stamp
+        self.diagnostics_pub.publish(array)
+
     def publish_frame(self, stamp):
         """Publish the joint states, the hand pose and both cameras, all stamped ``stamp``."""
         p, world = self.params, self.world

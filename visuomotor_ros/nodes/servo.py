@@ -14,6 +14,16 @@ log) when features are missing or older than ``feature_timeout`` (node clock,
 i.e. simulated time), when the confidence of the current states is below
 ``confidence_threshold``, or when the solve is degenerate. Topics, parameters
 and services are documented in the README section "The node graph".
+
+Bad input never stops the node: a malformed table, NaN/Inf, coordinates outside
+the images, duplicate ids, a wrong frame, a stale, future or out-of-order stamp
+is dropped with a rate-limited warning and counted (the counters are values of
+``servo/status``). The node clock going back (the simulation restarted) forgets
+the features, parameters, poses and the motion in flight, keeping the goal view
+and the exploration's home. Goals the robot refuses (unreachable, rejected,
+timed out) back off exponentially. Goals leave the node only within the
+per-step limits and, in servo mode, clamped into the workspace box (exploration
+goals outside it are refused and the next one drawn).
 """
 
 from dataclasses import dataclass
@@ -21,6 +31,7 @@ from dataclasses import dataclass
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 import numpy as np
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
@@ -28,16 +39,27 @@ from std_srvs.srv import Trigger
 
 from visuomotor_ros.conversions import (nanoseconds_from_stamp, pose_stamped_from_transform,
                                         stamp_from_nanoseconds, transform_from_pose)
-from visuomotor_ros.interfaces import features_from_message, PARAMETERS, table_from_message
-from visuomotor_ros.nodes.common import (add_validation, declare_params, param, RateLimitedLogger,
-                                         run, updated)
-from visuomotor_ros.nodes.learner import KinematicsParams, PoseBuffer
-from visuomotor_ros.servoing import Explorer, HOLD_REASONS, servo_step
+from visuomotor_ros.core.geometry import rotation_angle
 from visuomotor_ros.core.solver import LOSSES
+from visuomotor_ros.interfaces import features_from_message, PARAMETERS, table_from_message
+from visuomotor_ros.nodes.common import (declare_params, param, RateLimitedLogger, run, updated,
+                                         validate_parameters)
+from visuomotor_ros.nodes.learner import KinematicsParams, PoseBuffer
+from visuomotor_ros.servoing import (backoff_delay, check_box, clamp_to_workspace,
+                                     CountsParameterRefusals, Explorer, HOLD_REASONS, in_box,
+                                     servo_step, WORKSPACE_MAX, WORKSPACE_MIN)
 
 MODES = ('idle', 'explore', 'servo')
 #: Holds that are part of normal operation (not logged as warnings).
 QUIET_HOLDS = ('idle', 'moving', 'settling', 'converged')
+#: Counted events (kinds of the rate-limited log); ``servo/status`` holds each as
+#: ``<kind with underscores>`` (e.g. ``rejected_features``), 0 until it happens.
+COUNTERS = ('rejected features', 'rejected parameters', 'rejected goal features',
+            'rejected poses', 'wrong frame', 'stale messages', 'future stamps', 'out of order',
+            'empty features', 'time jumps', 'rejected parameter changes', 'failed motions',
+            'motion timeouts', 'workspace clamped', 'workspace refused', 'low_confidence')
+#: Exploration goals drawn per control tick at most when they fall outside the workspace.
+EXPLORE_DRAWS = 10
 
 
 def _pose_values(values):
@@ -51,9 +73,41 @@ def format_stamp(stamp):
     return '%d.%09d' % (stamp.sec, stamp.nanosec)
 
 
-def parameters_from_message(message):
-    """Return ``{target_id: (state (4,), confidence, theta (2, 36))}`` of a PARAMETERS table."""
+def _corner(values):
+    if len(values) != 3 or not all(np.isfinite(v) for v in values):
+        return 'give x, y, z (3 finite values, m)'
+    return ''
+
+
+def check_in_image(states, width, height, what):
+    """Raise ``ValueError`` if stereo states (n, 4) fall outside ``width`` x ``height`` images."""
+    x, y = states[:, 0::2], states[:, 1::2]
+    if np.any(x < -0.5) or np.any(x > width - 0.5) or np.any(y < -0.5) \
+            or np.any(y > height - 0.5):
+        raise ValueError('%s coordinates outside the %dx%d images' % (what, width, height))
+
+
+def parameters_from_message(message, width=None, height=None):
+    """Return ``{target_id: (state (4,), confidence, theta (2, 36))}`` of a PARAMETERS table.
+
+    Raises ``ValueError`` for a malformed table, duplicate ids, a state with
+    NaN/Inf (or, with an image size, outside the images), a confidence that
+    is not a number in [0, 1], or an infinite parameter (NaN marks a camera
+    without an estimate and is allowed: such a target is not used).
+    """
     ids, values = table_from_message(message, PARAMETERS)
+    if len(np.unique(ids)) != len(ids):
+        raise ValueError('parameters hold duplicate target ids')
+    states, confidence = values[:, :4], values[:, 4]
+    if not np.all(np.isfinite(states)):
+        raise ValueError('parameter states contain NaN or Inf')
+    if width is not None and len(states):
+        check_in_image(states, width, height, 'parameter state')
+    if not np.all((confidence >= 0.0) & (confidence <= 1.0)):
+        raise ValueError('confidence must be a number in [0, 1], got %s'
+                         % confidence[~((confidence >= 0.0) & (confidence <= 1.0))][:3])
+    if np.any(np.isinf(values[:, 9:])):
+        raise ValueError('parameters contain Inf')
     table = {}
     for i, row in zip(ids.tolist(), values):
         theta = np.stack([row[9:45], row[45:81]])
@@ -76,24 +130,46 @@ class ServoParams(KinematicsParams):
     motion_status_topic: str = param('motion_status', "input: the robot's DiagnosticStatus "
                                      '(state reached / unreachable / rejected, goal_stamp)')
     status_topic: str = param('servo/status', 'output: DiagnosticStatus of the servo')
+    features_frame: str = param('left_camera_optical', 'frame id the features, parameters and '
+                                'goal features must carry (the left image frame); other '
+                                "frames are refused; '' accepts any")
+    image_width: int = param(640, 'image width (px): features, parameter states and goal '
+                             'features outside the images are refused', 16, 8192)
+    image_height: int = param(480, 'image height (px)', 16, 8192)
     tolerance: float = param(1.0, 'image error (mean absolute, px) under which the servo '
                              'stops', 0.001, 100.0, read_only=False)
-    confidence_threshold: float = param(0.02, 'targets whose confidence (0..1) is below are '
-                                        'not used; fewer than min_targets: hold', 0.0, 1.0,
-                                        read_only=False)
+    confidence_threshold: float = param(0.02, "targets whose confidence (the learner's "
+                                        'Confidence.value: min over cameras of coverage / '
+                                        '(1 + sigma_px^2), 0..1) is below are not used; fewer '
+                                        'than min_targets: hold low_confidence, no command',
+                                        0.0, 1.0, read_only=False)
     min_targets: int = param(3, 'targets needed by the solve', 3, 1000, read_only=False)
-    feature_timeout: float = param(0.5, 'features older than this (s, node clock) stop the '
-                                   'servo', 0.01, 60.0, read_only=False)
-    max_translation: float = param(0.05, 'largest translation per servo step (m)', 0.001, 1.0,
-                                   read_only=False)
-    max_rotation: float = param(0.15, 'largest rotation per servo step (rad)', 0.001, 3.14,
+    feature_timeout: float = param(0.5, 'features or parameters older than this (s, node '
+                                   'clock) stop the servo; those stamped this much ahead of '
+                                   'the clock are refused', 0.01, 60.0, read_only=False)
+    max_translation: float = param(0.05, 'largest translation per servo step (m); a longer '
+                                   'step is scaled down (clamped), keeping its direction',
+                                   0.001, 1.0, read_only=False)
+    max_rotation: float = param(0.15, 'largest rotation per servo step (rad); a larger step '
+                                'is scaled down (clamped), keeping its direction', 0.001, 3.14,
                                 read_only=False)
+    workspace_min: tuple = param(WORKSPACE_MIN, 'lower corner (x, y, z in base_frame, m) of '
+                                 "the box the hand frame's origin must stay in: servo goals "
+                                 'are clamped into it, exploration goals outside it refused',
+                                 check=_corner, read_only=False)
+    workspace_max: tuple = param(WORKSPACE_MAX, 'upper corner (x, y, z in base_frame, m) of '
+                                 'the workspace box', check=_corner, read_only=False)
     loss: str = param('huber', 'loss of solve_transform on each target error', choices=LOSSES,
                       read_only=False)
     robust_scale: float = param(2.0, 'robust loss threshold (px)', 0.01, 1000.0,
                                 read_only=False)
     motion_timeout: float = param(5.0, 'a motion not reported done after this (s) is given '
                                   'up', 0.1, 600.0, read_only=False)
+    retry_backoff: float = param(0.5, 'after n goals refused in a row (unreachable, rejected, '
+                                 'timed out) wait retry_backoff * 2^(n-1) s before the next '
+                                 '(0: no wait)', 0.0, 60.0, read_only=False)
+    retry_backoff_max: float = param(8.0, 'longest wait (s) between refused goals', 0.0,
+                                     600.0, read_only=False)
     settle_time: float = param(0.0, 'after a motion, use only features stamped this much (s) '
                                'later', 0.0, 10.0, read_only=False)
     explore_max_rotation: float = param(0.3, 'largest rotation of an exploration motion '
@@ -112,26 +188,51 @@ class ServoParams(KinematicsParams):
                                   1.0)
 
 
-class ServoNode(Node):
+def validate_servo_parameters(current, parameters):
+    """Return the ``SetParametersResult`` of a proposed change of :class:`ServoParams`.
+
+    Each value as :func:`validate_parameters` checks it, and the workspace box
+    (lower corner below the upper one) as it would be after the change.
+    """
+    result = validate_parameters(ServoParams, parameters)
+    if not result.successful:
+        return result
+    proposed = {q.name: q.value for q in parameters}
+    reason = check_box(proposed.get('workspace_min', current.workspace_min),
+                       proposed.get('workspace_max', current.workspace_max))
+    if reason:
+        return SetParametersResult(successful=False, reason='workspace: ' + reason)
+    return result
+
+
+class ServoNode(CountsParameterRefusals, Node):
     """Explores for the learner or servos the features to a taught goal view."""
 
     def __init__(self, **kwargs):
         super().__init__('servo', **kwargs)
+        self.log = RateLimitedLogger(self)
         self.params = declare_params(self, ServoParams)
         p = self.params
-        self.log = RateLimitedLogger(self)
+        reason = check_box(p.workspace_min, p.workspace_max)
+        if reason:
+            raise ValueError('workspace: ' + reason)
         self.features = None        # (stamp ns, {id: (4,)})
         self.parameters = None      # (stamp ns, {id: (state, confidence, theta)})
         self.goal = None
         self.motion = None          # (goal stamp key, sent at ns, kind)
         self.motion_done = None     # node time (ns) when the last motion ended
         self.last_goal_ns = -1
+        self.clock_ns = None        # the node clock at the last callback (time jumps)
+        self.latest = {}            # newest accepted stamp per input (out-of-order stamps)
+        self.failures = 0           # goals refused in a row (backoff)
         self.explorer = None
         self.explore_view = None
         self.iteration = 0
         self.last = {'hold': 'idle', 'detail': '', 'error': float('nan'),
-                     'residual': float('nan'), 'scale': 1.0, 'targets': 0, 'outcome': ''}
-        add_validation(self, ServoParams)
+                     'residual': float('nan'), 'scale': 1.0, 'targets': 0, 'outcome': '',
+                     'outcome_reason': ''}
+        self.add_on_set_parameters_callback(
+            lambda parameters: validate_servo_parameters(self.params, parameters))
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.goal_pub = self.create_publisher(PoseStamped, p.goal_topic, 10)
         self.status_pub = self.create_publisher(DiagnosticStatus, p.status_topic, 10)
@@ -147,39 +248,122 @@ class ServoNode(Node):
             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self.create_service(Trigger, '~/capture_goal', self._on_capture_goal)
-        self.create_timer(p.control_period, self._on_tick)
+        self.tick_timer = self.create_timer(p.control_period, self._on_tick)
         self.get_logger().info('servo ready, mode %s' % p.mode)
+
+    # -- parameters ---------------------------------------------------------------------------
+    def _apply_parameters(self, parameters):
+        old_mode = self.params.mode
+        self.params = updated(self.params, parameters)
+        if self.params.mode != old_mode:
+            self.explorer = None
+            if self.motion is not None:  # its goal may be replaced: do not wait for it
+                self._motion_ended()
+            self.iteration = 0
+            self.failures = 0
+            self.get_logger().info('mode %s -> %s' % (old_mode, self.params.mode))
+
+    # -- time --------------------------------------------------------------------------------
+    def _now(self):
+        """Return the node clock (ns); forget the old timeline if it went back."""
+        now = self.get_clock().now().nanoseconds
+        if self.clock_ns is not None and now < self.clock_ns:
+            self._time_jump(now)
+        self.clock_ns = now
+        return now
+
+    def _time_jump(self, now):
+        self.log.warn('time jumps', 'the clock went back %.3f s (the simulation restarted?): '
+                      'features, parameters, hand poses and the motion in flight are '
+                      'forgotten' % ((self.clock_ns - now) / 1e9))
+        self.features = self.parameters = None
+        self.motion = self.motion_done = None
+        self.last_goal_ns = -1
+        self.latest.clear()
+        self.failures = 0
+        for stamp in [s for s in self.poses.poses if s > now]:
+            del self.poses.poses[stamp]  # poses of the old timeline
+
+    def _admit(self, kind, message):
+        """Return the stamp (ns) of ``message`` if its frame and stamp are acceptable, else None.
+
+        ``kind`` names the input ('features', 'parameters') for the out-of-order check.
+        """
+        now = self._now()
+        p = self.params
+        stamp = nanoseconds_from_stamp(message.header.stamp)
+        frame = message.header.frame_id
+        if p.features_frame and frame != p.features_frame:
+            self.log.warn('wrong frame', '%s in frame %r refused, expected %r'
+                          % (kind, frame, p.features_frame))
+            return None
+        timeout = int(p.feature_timeout * 1e9)
+        if stamp > now + timeout:
+            self.log.warn('future stamps', '%s stamped %.3f s ahead of the clock refused'
+                          % (kind, (stamp - now) / 1e9))
+            return None
+        if now - stamp > timeout:
+            self.log.warn('stale messages', '%s %.3f s old refused (feature_timeout %g s)'
+                          % (kind, (now - stamp) / 1e9, p.feature_timeout))
+            return None
+        if stamp < self.latest.get(kind, -1):
+            self.log.warn('out of order', '%s stamped %.3f s before the previous ones refused'
+                          % (kind, (self.latest[kind] - stamp) / 1e9))
+            return None
+        self.latest[kind] = stamp
+        return stamp
 
     # -- inputs ------------------------------------------------------------------------------
     def _on_features(self, message):
+        p = self.params
         try:
-            features = features_from_message(message)
+            features = features_from_message(message, p.image_width, p.image_height)
         except ValueError as error:
             self.log.warn('rejected features', 'features rejected: %s' % error)
             return
-        self.features = (nanoseconds_from_stamp(message.header.stamp), features)
+        stamp = self._admit('features', message)
+        if stamp is None:
+            return
+        if not features:
+            self.log.warn('empty features', 'features without any target')
+        self.features = (stamp, features)
 
     def _on_parameters(self, message):
+        p = self.params
         try:
-            table = parameters_from_message(message)
+            table = parameters_from_message(message, p.image_width, p.image_height)
         except ValueError as error:
             self.log.warn('rejected parameters', 'parameters rejected: %s' % error)
             return
-        self.parameters = (nanoseconds_from_stamp(message.header.stamp), table)
+        stamp = self._admit('parameters', message)
+        if stamp is None:
+            return
+        self.parameters = (stamp, table)
+        # Event-driven: decide at once (the tick stays for timeouts, holds and status).
+        if p.mode == 'servo' and self.motion is None:
+            self._servo(self.clock_ns)
 
     def _on_goal_features(self, message):
+        p = self.params
         try:
-            goal = features_from_message(message)
+            goal = features_from_message(message, p.image_width, p.image_height)
+            if p.features_frame and message.header.frame_id != p.features_frame:
+                self.log.warn('wrong frame', 'goal features in frame %r refused, expected %r'
+                              % (message.header.frame_id, p.features_frame))
+                return
+            if not goal:
+                raise ValueError('no target in the goal view')
         except ValueError as error:
-            self.log.warn('rejected goals', 'goal features rejected: %s' % error)
+            self.log.warn('rejected goal features', 'goal features rejected: %s' % error)
             return
         self.set_goal(goal)
 
     def _on_capture_goal(self, request, response):
-        now = self.get_clock().now().nanoseconds
-        if self.features is None or now - self.features[0] > self.params.feature_timeout * 1e9:
+        now = self._now()
+        if self.features is None or not self.features[1] or not self._fresh(
+                self.features[0], now):
             response.success = False
-            response.message = 'no features newer than %g s to capture' % (
+            response.message = 'no features with targets newer than %g s to capture' % (
                 self.params.feature_timeout)
             return response
         self.set_goal(self.features[1])
@@ -195,28 +379,23 @@ class ServoNode(Node):
         self.get_logger().info('goal view: %d targets' % len(self.goal))
 
     def _on_motion_status(self, message):
+        self._now()
         if self.motion is None:
             return
         values = {kv.key: kv.value for kv in message.values}
         if values.get('goal_stamp') != self.motion[0]:
             return
         state = values.get('state', message.message)
-        if state in ('reached', 'unreachable', 'rejected'):
-            if state != 'reached':
-                self.log.warn('failed motions', '%s goal %s: %s' % (
-                    self.motion[2], self.motion[0], values.get('reason', '')))
-            self.last['outcome'] = state
+        if state in ('reached', 'unreachable', 'rejected', 'preempted'):
+            reason = values.get('reason', '')
+            if state in ('unreachable', 'rejected'):
+                self.failures += 1
+                self.log.warn('failed motions', '%s goal %s %s: %s' % (
+                    self.motion[2], self.motion[0], state, reason))
+            elif state == 'reached':
+                self.failures = 0
+            self.last['outcome'], self.last['outcome_reason'] = state, reason
             self._motion_ended()
-
-    def _apply_parameters(self, parameters):
-        old_mode = self.params.mode
-        self.params = updated(self.params, parameters)
-        if self.params.mode != old_mode:
-            self.explorer = None
-            if self.motion is not None:  # its goal may be replaced: do not wait for it
-                self._motion_ended()
-            self.iteration = 0
-            self.get_logger().info('mode %s -> %s' % (old_mode, self.params.mode))
 
     # -- control -----------------------------------------------------------------------------
     def _motion_ended(self):
@@ -224,7 +403,7 @@ class ServoNode(Node):
         self.motion_done = self.get_clock().now().nanoseconds
 
     def _on_tick(self):
-        now = self.get_clock().now().nanoseconds
+        now = self._now()
         mode = self.params.mode
         if mode == 'idle':
             self._hold('idle')
@@ -232,7 +411,8 @@ class ServoNode(Node):
             if now - self.motion[1] > self.params.motion_timeout * 1e9:
                 self.log.warn('motion timeouts', '%s goal %s not done after %g s; going on'
                               % (self.motion[2], self.motion[0], self.params.motion_timeout))
-                self.last['outcome'] = 'timeout'
+                self.last['outcome'], self.last['outcome_reason'] = 'timeout', ''
+                self.failures += 1
                 self._motion_ended()
             else:
                 self._hold('moving')
@@ -244,6 +424,19 @@ class ServoNode(Node):
 
     def _fresh(self, stamp, now):
         return now - stamp <= self.params.feature_timeout * 1e9
+
+    def _backing_off(self, now):
+        """Hold 'backoff' (and return True) while the wait after refused goals lasts."""
+        p = self.params
+        delay = backoff_delay(self.failures, p.retry_backoff, p.retry_backoff_max)
+        if not delay or self.motion_done is None:
+            return False
+        left = delay - (now - self.motion_done) / 1e9
+        if left <= 0.0:
+            return False
+        self._hold('backoff', '%d goals refused in a row (last %s: %s); next in %.2f s' % (
+            self.failures, self.last['outcome'], self.last['outcome_reason'], left))
+        return True
 
     def _explore(self, now):
         p = self.params
@@ -261,15 +454,27 @@ class ServoNode(Node):
         elif self.motion_done is not None:
             if now - self.motion_done < p.explore_dwell * 1e9:
                 return self._hold('settling')
+            if self._backing_off(now):
+                return
             if self.features is None or not self._fresh(self.features[0], now):
                 return self._hold('stale_features' if self.features else 'no_features')
             seen = set(self.features[1])
-            if self.explorer.last_was_home:
+            if self.last['outcome'] in ('unreachable', 'rejected'):
+                pass  # the arm did not move: nothing to learn about the motion's size
+            elif self.explorer.last_was_home:
                 self.explore_view = seen
             elif self.explore_view is not None:
                 self.explorer.report(self.explore_view <= seen)
-        self._send(self.explorer.next_goal(), 'exploration', now)
-        self._hold('moving')
+        for _ in range(EXPLORE_DRAWS):
+            goal = self.explorer.next_goal()
+            if in_box(goal[:3, 3], p.workspace_min, p.workspace_max):
+                self._send(goal, 'exploration', now)
+                return self._hold('moving')
+            self.log.warn('workspace refused', 'exploration goal at %s outside the workspace '
+                          'box %s..%s refused' % (np.round(goal[:3, 3], 3).tolist(),
+                                                  list(p.workspace_min), list(p.workspace_max)))
+        self._hold('workspace', 'the last %d exploration goals lay outside the workspace box'
+                   % EXPLORE_DRAWS)
 
     def _servo(self, now):
         p = self.params
@@ -286,6 +491,8 @@ class ServoNode(Node):
         stamp, table = self.parameters
         if stamp <= after:
             return self._hold('settling')
+        if self._backing_off(now):
+            return
         pose, status = self.poses.lookup(stamp)
         if pose is None:
             return self._hold('no_pose', 'no hand pose at %d ns (%s)' % (stamp, status))
@@ -296,8 +503,16 @@ class ServoNode(Node):
                          targets=step.targets)
         if step.hold:
             return self._hold(step.hold, step.detail)
+        goal, clamped = clamp_to_workspace(pose, step.goal_pose, p.workspace_min,
+                                           p.workspace_max, p.max_translation, p.max_rotation)
+        if clamped:
+            D = np.linalg.solve(pose, goal)
+            if np.linalg.norm(D[:3, 3]) < 1e-4 and rotation_angle(D[:3, :3]) < 1e-4:
+                return self._hold('workspace', 'the step leads out of the workspace box '
+                                  '%s..%s' % (list(p.workspace_min), list(p.workspace_max)))
+            self.log.warn('workspace clamped', 'servo goal clamped into the workspace box')
         self.iteration += 1
-        self._send(step.goal_pose, 'servo', now)
+        self._send(goal, 'servo', now)
         self._hold('moving')
 
     def _send(self, pose, kind, now):
@@ -313,6 +528,11 @@ class ServoNode(Node):
             self.log.warn(reason, 'servo holds (%s mode): %s' % (
                 self.params.mode, self.last['detail']))
 
+    def counters(self):
+        """Return the counted events: ``{status key: count}`` (see :data:`COUNTERS`)."""
+        counts = self.log.counts
+        return {kind.replace(' ', '_'): counts.get(kind, 0) for kind in COUNTERS}
+
     def status(self):
         """Return the servo's ``DiagnosticStatus``."""
         last, hold = self.last, self.last['hold']
@@ -323,10 +543,12 @@ class ServoNode(Node):
             'image_error_px': '%.4f' % last['error'], 'iteration': self.iteration,
             'residual_px': '%.4f' % last['residual'], 'step_scale': '%.3f' % last['scale'],
             'targets': last['targets'], 'goal_targets': len(self.goal or ()),
-            'last_motion': last['outcome'],
+            'last_motion': last['outcome'], 'last_motion_reason': last['outcome_reason'],
+            'refused_in_a_row': self.failures,
             'explore_motions': self.explorer.count if self.explorer else 0,
             'explore_rejected': self.explorer.rejected if self.explorer else 0,
         }
+        values.update(self.counters())
         level = DiagnosticStatus.OK if state != 'holding' else DiagnosticStatus.WARN
         name = '%s: visual servo' % self.get_fully_qualified_name()
         return DiagnosticStatus(level=level, name=name, message=state, hardware_id='visuomotor',
