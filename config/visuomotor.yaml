@@ -11,6 +11,11 @@
     real_time_factor: 0.5
     width: 640
     height: 480
+    # Safety: goals whose hand position leaves this box (m, base_link) are rejected,
+    # as are goals stamped more than max_goal_age (s) away from the simulated time.
+    workspace_min: [0.25, -0.6, 0.15]
+    workspace_max: [1.0, 0.6, 1.0]
+    max_goal_age: 1.0
 
 /**/tracker:
   ros__parameters:
@@ -54,6 +59,15 @@
     feature_timeout: 0.5    # s of simulated time
     max_translation: 0.05   # m per step
     max_rotation: 0.15      # rad per step
+    # Safety: servo goals are clamped into this box (m, base_link), exploration goals
+    # outside it refused; refused goals back off (retry_backoff * 2^(n-1) s, at most _max).
+    workspace_min: [0.25, -0.6, 0.15]
+    workspace_max: [1.0, 0.6, 1.0]
+    retry_backoff: 0.5
+    retry_backoff_max: 8.0
+    features_frame: left_camera_optical   # '' accepts features in any frame
+    image_width: 640
+    image_height: 480
     explore_max_rotation: 0.3
     explore_max_translation: 0.10
     explore_dwell: 0.3
