@@ -22,17 +22,23 @@ and evictions, warnings, exit codes) and ``<results>/soak.png`` (memory per
 node, throughput and tiles over the frames). Usage::
 
     nice -n 10 .venv/bin/python scripts/soak.py              # 100 000 frames
-    .venv/bin/python scripts/soak.py --frames 3000 --capacity 192
+    .venv/bin/python scripts/soak.py --frames 3000 --capacity 256
 
 DDS stays on loopback; the domain is ``ROS_DOMAIN_ID`` or 23 (outside the
-test suite's 50-99). Exit status: 0 if the run completed with every node
-exiting 0 and no ERROR line, else 1.
+test suite's 50-99). SIGINT/SIGTERM (or ``--max-minutes``) end the run early
+and the report is still written, marked incomplete. Exit status: 0 if the run
+completed with every node exiting 0 and no ERROR line, else 1.
+
+The capacity must exceed the tiles one frame's samples need at once (up to
+~170 at 320x240 with 64 px tiles and 8 tilings): below that the learner
+refuses such frames (a WARN line, ``rejected_features``).
 """
 
 import argparse
 import json
 import os
 import re
+import signal
 import sys
 import tempfile
 import time
@@ -368,8 +374,62 @@ def plot(path, summary, samples):
     plt.close(figure)
 
 
+def _sample_until_done(args, graph, monitor, evictions, samples, started):
+    """Sample memory and diagnostics until the frames are done; return whether they are."""
+    period_ns = 1e9 / args.camera_rate
+    last_print, stalled_since, last_frames = 0.0, None, -1
+    max_wall = args.max_minutes * 60.0 if args.max_minutes else None
+    while True:
+        monitor.spin_for(args.sample_period)
+        now = time.monotonic() - started
+        frames = int(round(monitor.clock_ns / period_ns))
+        evictions.poll()
+        rss, hwm = {}, {}
+        for name, process in graph.processes.items():
+            memory = memory_of(process.pid)
+            if memory is not None:
+                rss[name], hwm[name] = memory
+        samples.append({'wall': now, 'frames': frames, 'rss': rss, 'hwm': hwm,
+                        'learner': numeric(monitor.learner), 'servo': dict(monitor.servo),
+                        'features': monitor.features, 'evicted': evictions.evicted,
+                        'other': {k: numeric(v) for k, v in monitor.other.items()}})
+        dead = [n for n, p in graph.processes.items() if p.poll() is not None]
+        if dead:
+            print('soak: %s died; stopping' % dead, flush=True)
+            return False
+        if frames >= args.frames:
+            return True
+        if max_wall is not None and now > max_wall:
+            print('soak: --max-minutes reached at %d frames; stopping' % frames,
+                  flush=True)
+            return False
+        if frames != last_frames:
+            stalled_since, last_frames = now, frames
+        elif now - stalled_since > 60.0:
+            print('soak: no frame for 60 s; stopping', flush=True)
+            return False
+        if now - last_print >= args.progress_period:
+            last_print = now
+            values = monitor.learner
+            print('  %7.0f s | frames %7d/%d | updates %s | tiles %s/%d | evicted >= %d | '
+                  'RSS MB %s | explore motions %s' % (
+                      now, frames, args.frames, values.get('rank1_updates', '-'),
+                      values.get('tiles_held', '-'), args.capacity, evictions.evicted,
+                      ' '.join('%s %.0f' % (n[:2], rss.get(n, float('nan')))
+                               for n in NODES),
+                      monitor.servo.get('explore_motions', '-')), flush=True)
+
+
+def _interrupt(signum, frame):
+    raise KeyboardInterrupt
+
+
 def run_soak(args):
-    """Run the soak described by ``args``; return (summary, exit status)."""
+    """Run the soak described by ``args``; return (summary, exit status).
+
+    SIGINT or SIGTERM end the run early; the report is still written (incomplete).
+    """
+    signal.signal(signal.SIGTERM, _interrupt)
     from visuomotor_ros.graph_demo import Graph
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     os.environ.setdefault('ROS_DOMAIN_ID', '23')
@@ -403,49 +463,10 @@ def run_soak(args):
                 raise RuntimeError('%s exited at start-up; logs in %s' % (dead, log_dir))
             monitor.spin_for(0.2)
         print('graph up after %.1f s; exploring' % (time.monotonic() - started), flush=True)
-        period_ns = 1e9 / args.camera_rate
-        last_print, stalled_since, last_frames = 0.0, None, -1
-        max_wall = args.max_minutes * 60.0 if args.max_minutes else None
-        while True:
-            monitor.spin_for(args.sample_period)
-            now = time.monotonic() - started
-            frames = int(round(monitor.clock_ns / period_ns))
-            evictions.poll()
-            rss, hwm = {}, {}
-            for name, process in graph.processes.items():
-                memory = memory_of(process.pid)
-                if memory is not None:
-                    rss[name], hwm[name] = memory
-            samples.append({'wall': now, 'frames': frames, 'rss': rss, 'hwm': hwm,
-                            'learner': numeric(monitor.learner), 'servo': dict(monitor.servo),
-                            'features': monitor.features, 'evicted': evictions.evicted,
-                            'other': {k: numeric(v) for k, v in monitor.other.items()}})
-            dead = [n for n, p in graph.processes.items() if p.poll() is not None]
-            if dead:
-                print('soak: %s died; stopping' % dead, flush=True)
-                break
-            if frames >= args.frames:
-                completed = True
-                break
-            if max_wall is not None and now > max_wall:
-                print('soak: --max-minutes reached at %d frames; stopping' % frames,
-                      flush=True)
-                break
-            if frames != last_frames:
-                stalled_since, last_frames = now, frames
-            elif now - stalled_since > 60.0:
-                print('soak: no frame for 60 s; stopping', flush=True)
-                break
-            if now - last_print >= args.progress_period:
-                last_print = now
-                values = monitor.learner
-                print('  %7.0f s | frames %7d/%d | updates %s | tiles %s/%d | evicted >= %d | '
-                      'RSS MB %s | explore motions %s' % (
-                          now, frames, args.frames, values.get('rank1_updates', '-'),
-                          values.get('tiles_held', '-'), args.capacity, evictions.evicted,
-                          ' '.join('%s %.0f' % (n[:2], rss.get(n, float('nan')))
-                                   for n in NODES),
-                          monitor.servo.get('explore_motions', '-')), flush=True)
+        try:
+            completed = _sample_until_done(args, graph, monitor, evictions, samples, started)
+        except KeyboardInterrupt:
+            print('soak: interrupted; stopping and writing the report', flush=True)
     finally:
         monitor.close()
         codes = graph.stop_all()
