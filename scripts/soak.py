@@ -337,6 +337,17 @@ def summarise(args, settings, samples, evictions, problems, codes, completed, wa
     }
 
 
+def write_json(path, summary):
+    """Write the summary, indented, with one line per timeline entry (keeps the file small)."""
+    head = dict(summary, timeline=[])
+    text = json.dumps(head, indent=1)
+    entries = ',\n  '.join(json.dumps(entry, separators=(',', ':'))
+                           for entry in summary['timeline'])
+    text = text.replace('"timeline": []', '"timeline": [\n  %s\n ]' % entries, 1)
+    with open(path, 'w') as stream:
+        stream.write(text + '\n')
+
+
 def plot(path, summary, samples):
     """Write the memory / throughput / tiles figure."""
     import matplotlib
@@ -480,8 +491,7 @@ def run_soak(args):
             problems[name] = log_problems(stream.read())
     summary = summarise(args, settings, samples, evictions, problems, codes, completed, wall,
                         log_dir)
-    with open(os.path.join(args.results, 'soak.json'), 'w') as stream:
-        json.dump(summary, stream, indent=1)
+    write_json(os.path.join(args.results, 'soak.json'), summary)
     if samples:
         plot(os.path.join(args.results, 'soak.png'), summary, samples)
     errors = sum(1 for lines in problems.values() for line in lines
