@@ -303,24 +303,6 @@ def test_servo_refuses_bad_parameter_changes_at_runtime(servo, case, parameters,
     acts(servo)
 
 
-@pytest.mark.parametrize('overrides, error', [
-    ({'tolerance': 0.0}, ParameterException),
-    ({'min_targets': 'three'}, ParameterException),
-    ({'mode': 'dance'}, ValueError),
-    ({'workspace_min': [1.0, 0.0, 0.0], 'workspace_max': [0.5, 1.0, 1.0]}, ValueError),
-    ({'image_width': 4}, ParameterException),
-])
-def test_servo_refuses_bad_parameters_at_start(overrides, error):
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    try:
-        with pytest.raises(error):
-            ServoNode(context=context, parameter_overrides=[
-                Parameter(k, value=v) for k, v in overrides.items()])
-    finally:
-        rclpy.shutdown(context=context)
-
-
 # -- the bridge --------------------------------------------------------------------------------
 
 class BridgeHarness:
@@ -457,18 +439,26 @@ def test_bridge_refuses_bad_parameter_changes(bridge, case, parameters):
     bridge.acts()
 
 
-@pytest.mark.parametrize('overrides, error', [
-    ({'camera_rate': 0.0}, ParameterException),
-    ({'width': 'wide'}, ParameterException),
-    ({'workspace_min': [1.0, 0.0, 0.0], 'workspace_max': [0.5, 1.0, 1.0]}, ValueError),
-    ({'start_configuration': [3.0, 0.6, 0.0, 1.9, 0.0, 0.0, 0.0]}, ValueError),
+@pytest.mark.parametrize('node, overrides, error', [
+    (ServoNode, {'tolerance': 0.0}, ParameterException),
+    (ServoNode, {'min_targets': 'three'}, ParameterException),
+    (ServoNode, {'mode': 'dance'}, ValueError),
+    (ServoNode, {'workspace_min': [1.0, 0.0, 0.0], 'workspace_max': [0.5, 1.0, 1.0]},
+     ValueError),
+    (ServoNode, {'image_width': 4}, ParameterException),
+    (BridgeNode, {'camera_rate': 0.0}, ParameterException),
+    (BridgeNode, {'width': 'wide'}, ParameterException),
+    (BridgeNode, {'workspace_min': [1.0, 0.0, 0.0], 'workspace_max': [0.5, 1.0, 1.0]},
+     ValueError),
+    (BridgeNode, {'start_configuration': [3.0, 0.6, 0.0, 1.9, 0.0, 0.0, 0.0]}, ValueError),
 ])
-def test_bridge_refuses_bad_parameters_at_start(overrides, error):
+def test_nodes_refuse_bad_parameters_at_start(node, overrides, error):
+    """In-process: the constructor raises, so ``run`` exits with code 2 and the reason."""
     context = rclpy.Context()
     rclpy.init(context=context)
     try:
         with pytest.raises(error):
-            BridgeNode(context=context, parameter_overrides=[
+            node(context=context, parameter_overrides=[
                 Parameter(k, value=v) for k, v in overrides.items()])
     finally:
         rclpy.shutdown(context=context)
