@@ -113,10 +113,11 @@ def test_refuses_bad_input_and_counts_it():
         h.features_pub.publish(features_message({0: (1e6, 0.0, 0.0, 0.0)}, stamp))
         bad = joint_state_from_positions(['x'], [0.0], stamp=stamp)
         h.joints_pub.publish(bad)
-        assert h.spin(lambda: h.node.log.counts.get('rejected features') and
-                      h.node.log.counts.get('rejected poses'))
+        assert h.spin(lambda: h.node.log.counts.get('features_outside_image') and
+                      h.node.log.counts.get('poses_joint_names'))
         values = {kv.key: kv.value for kv in h.node.diagnostics().values}
         assert values['rejected_features'] == '1' and values['rejected_poses'] == '1'
+        assert values['features_outside_image'] == '1' and values['poses_joint_names'] == '1'
         assert h.node.learner.stats.frames == 0
     finally:
         h.close()

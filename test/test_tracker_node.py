@@ -95,7 +95,7 @@ def test_pairs_by_stamp_and_publishes_true_features(rendered):
         h.feed('left', l1)
         h.feed('left', l2)
         h.feed('right', r2)  # pairs 2000; the left image of 1000 lost its chance
-        h.feed('right', r1)  # arrives late: buffered, never paired
+        h.feed('right', r1)  # arrives late: older than the last pair, refused
         assert h.spin_until(lambda: 2_000 in h.features)
         message = h.features[2_000]
         assert message.header.frame_id == 'left_camera_optical'
@@ -104,7 +104,8 @@ def test_pairs_by_stamp_and_publishes_true_features(rendered):
         errors = np.array([features[i] - truth[i] for i in range(6)])
         print('in-process tracker vs ground truth: max %.3f px' % np.abs(errors).max())
         assert np.abs(errors).max() < TOLERANCE
-        assert h.node.log.counts == {'unpaired images': 1} and h.node.pairs == 1
+        assert h.node.log.counts == {'images_unpaired': 1, 'images_out_of_order': 1}
+        assert h.node.pairs == 1
     finally:
         h.close()
 
@@ -128,19 +129,20 @@ def test_bad_images_are_refused_counted_and_the_node_stays_up(rendered):
         bad.append(message)
         for message in bad:
             h.feed('left', message)
-        assert h.node.log.counts == {'bad images': 4}
+        assert h.node.log.counts == {'images_encoding': 1, 'images_step': 1,
+                                     'images_empty': 1, 'images_data_size': 1}
         # A pair of different sizes, then a mono image (detect needs colour).
         l1, r1 = stereo(left, right[:240, :320].copy(), 20)
         h.feed('left', l1)
         h.feed('right', r1)
-        assert h.node.log.counts['size mismatches'] == 1
+        assert h.node.log.counts['images_size_mismatch'] == 1
         mono = image_from_array(left[..., 0].copy(), 'mono8', stamp_from_nanoseconds(21))
         h.feed('left', mono)
-        assert h.node.log.counts['bad images'] == 5
+        assert h.node.log.counts['images_encoding'] == 2
         # Unpaired images beyond the buffer are dropped and counted.
         for k in range(h.node.params.pair_buffer + 2):
             h.feed('left', stereo(left, right, 100 + k)[0])
-        assert h.node.log.counts['unpaired images'] == 2
+        assert h.node.log.counts['images_buffer_full'] == 2
         # Still up: the next good pair goes through.
         l2, r2 = stereo(left, right, 5_000)
         h.feed('right', r2)

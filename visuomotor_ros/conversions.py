@@ -11,6 +11,9 @@ and validates what it reads, raising ``ValueError`` with an actionable message.
   :func:`pose_stamped_from_transform`, :func:`transform_from_pose_stamped`
 * ``sensor_msgs/JointState``: :func:`joint_state_from_positions`,
   :func:`positions_from_joint_state`
+
+Refusals of incoming messages raise :class:`InvalidMessage` (a ``ValueError``)
+whose ``kind`` names the problem, so that a node can count each kind.
 """
 
 from builtin_interfaces.msg import Time
@@ -26,6 +29,32 @@ from visuomotor_ros.core.geometry import (check_finite, check_transform,
 ENCODINGS = {'rgb8': 3, 'bgr8': 3, 'mono8': 1}
 #: How far a quaternion's norm may be from 1 before a pose is refused.
 QUATERNION_TOLERANCE = 1e-3
+
+
+class InvalidMessage(ValueError):
+    """A message refused by a conversion; ``kind`` names the problem for a node's counters.
+
+    Kinds: 'encoding', 'empty', 'step', 'data_size' (images); 'joint_count',
+    'joint_names', 'joint_limits' (joint states); 'quaternion', 'frame_id'
+    (poses); 'non_finite' (any); 'layout', 'duplicate_ids', 'outside_image'
+    (feature tables, see :mod:`visuomotor_ros.interfaces`).
+    """
+
+    def __init__(self, kind, text):
+        super().__init__(text)
+        self.kind = kind
+
+
+def finite_values(kind_name, value, shape=None):
+    """Return :func:`check_finite` of ``value``, raising :class:`InvalidMessage` 'non_finite'.
+
+    A wrong shape is a 'layout' problem; NaN/Inf (or non-numeric values) 'non_finite'.
+    """
+    try:
+        return check_finite(kind_name, value, shape)
+    except ValueError as error:
+        kind = 'layout' if 'shape' in str(error) else 'non_finite'
+        raise InvalidMessage(kind, str(error)) from None
 
 
 # -- builtin_interfaces/Time -----------------------------------------------------------------
@@ -104,18 +133,20 @@ def array_from_image(message, encoding='rgb8'):
     """
     check_encoding(encoding)
     if message.encoding != encoding:
-        raise ValueError('expected a %s image, got encoding %r' % (encoding, message.encoding))
+        raise InvalidMessage('encoding', 'expected a %s image, got encoding %r'
+                             % (encoding, message.encoding))
     channels = ENCODINGS[encoding]
     height, width, step = int(message.height), int(message.width), int(message.step)
-    if height == 0 or width == 0:
-        raise ValueError('image is empty (%d x %d)' % (width, height))
-    if step < width * channels:
-        raise ValueError('image step %d is smaller than width * channels = %d'
-                         % (step, width * channels))
     data = np.frombuffer(message.data, dtype=np.uint8)
+    if height == 0 or width == 0 or data.size == 0:
+        raise InvalidMessage('empty', 'image is empty (%d x %d, %d bytes)'
+                             % (width, height, data.size))
+    if step < width * channels:
+        raise InvalidMessage('step', 'image step %d is smaller than width * channels = %d'
+                             % (step, width * channels))
     if data.size != step * height:
-        raise ValueError('image data has %d bytes, step * height = %d'
-                         % (data.size, step * height))
+        raise InvalidMessage('data_size', 'image data has %d bytes, step * height = %d'
+                             % (data.size, step * height))
     rows = data.reshape(height, step)[:, :width * channels]
     shape = (height, width) if channels == 1 else (height, width, channels)
     return rows.reshape(shape).copy()
@@ -178,14 +209,18 @@ def transform_from_pose(pose, tolerance=QUATERNION_TOLERANCE):
 
     Raises
     ------
-    ValueError
-        For NaN/Inf, or a quaternion whose norm is further than ``tolerance``
-        from 1 (e.g. the all-zero quaternion of an unset pose).
+    InvalidMessage
+        'non_finite' for NaN/Inf, 'quaternion' for a quaternion whose norm is
+        further than ``tolerance`` from 1 (e.g. the all-zero quaternion of an unset pose).
     """
     p, o = pose.position, pose.orientation
-    t = check_finite('pose position', (p.x, p.y, p.z), (3,))
-    q = check_finite('pose orientation', (o.x, o.y, o.z, o.w), (4,))
-    return transform_from(rotation_from_quaternion(q, tolerance), t)
+    t = finite_values('pose position', (p.x, p.y, p.z), (3,))
+    q = finite_values('pose orientation', (o.x, o.y, o.z, o.w), (4,))
+    try:
+        R = rotation_from_quaternion(q, tolerance)
+    except ValueError as error:
+        raise InvalidMessage('quaternion', str(error)) from None
+    return transform_from(R, t)
 
 
 def pose_stamped_from_transform(E, stamp=None, frame_id=''):
@@ -205,8 +240,8 @@ def transform_from_pose_stamped(message, frame_id=None, tolerance=QUATERNION_TOL
     a pose in another frame raises ``ValueError``.
     """
     if frame_id is not None and message.header.frame_id != frame_id:
-        raise ValueError('pose is in frame %r, expected %r'
-                         % (message.header.frame_id, frame_id))
+        raise InvalidMessage('frame_id', 'pose is in frame %r, expected %r'
+                             % (message.header.frame_id, frame_id))
     return transform_from_pose(message.pose, tolerance)
 
 
@@ -236,22 +271,34 @@ def joint_state_from_positions(names, positions, velocities=None, stamp=None):
     return message
 
 
-def positions_from_joint_state(message, names):
+def positions_from_joint_state(message, names, lower=None, upper=None, margin=0.0):
     """Return the positions (n,) of joints ``names`` from a ``sensor_msgs/JointState``.
 
-    The message may list the joints in any order and hold others too.
+    The message may list the joints in any order and hold others too. With
+    ``lower`` and ``upper`` (n,) the positions must lie within them (+ ``margin``).
 
     Raises
     ------
-    ValueError
-        If a joint is missing, name and position lengths differ, or a position is NaN/Inf.
+    InvalidMessage
+        'joint_count' if name and position lengths differ, 'joint_names' if a
+        joint is missing or named twice, 'non_finite' for NaN/Inf,
+        'joint_limits' for a position outside the limits.
     """
     if len(message.position) != len(message.name):
-        raise ValueError('JointState has %d names but %d positions'
-                         % (len(message.name), len(message.position)))
+        raise InvalidMessage('joint_count', 'JointState has %d names but %d positions'
+                             % (len(message.name), len(message.position)))
     index = {name: i for i, name in enumerate(message.name)}
+    if len(index) != len(message.name):
+        raise InvalidMessage('joint_names', 'JointState names a joint twice')
     missing = [name for name in names if name not in index]
     if missing:
-        raise ValueError('JointState lacks joints %s' % ', '.join(missing))
-    return check_finite('joint positions', [message.position[index[name]] for name in names],
-                        (len(names),))
+        raise InvalidMessage('joint_names', 'JointState lacks joints %s' % ', '.join(missing))
+    q = finite_values('joint positions', [message.position[index[name]] for name in names],
+                      (len(names),))
+    if lower is not None and upper is not None:
+        outside = [name for name, v, lo, hi in zip(names, q, lower, upper)
+                   if not lo - margin <= v <= hi + margin]
+        if outside:
+            raise InvalidMessage('joint_limits', 'joints %s outside the limits of the DH table'
+                                 % ', '.join(outside))
+    return q

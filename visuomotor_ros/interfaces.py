@@ -24,7 +24,7 @@ that it carries a stamp and a frame and any ROS tool can read it:
 import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
-from visuomotor_ros.core.geometry import check_finite
+from visuomotor_ros.conversions import finite_values, InvalidMessage
 
 STEREO_FEATURES = ('id', 'lx', 'ly', 'rx', 'ry')
 PREDICTED_FEATURES = STEREO_FEATURES + ('mlx', 'mly', 'mrx', 'mry')
@@ -72,20 +72,23 @@ def table_message(fields, ids, values, stamp=None, frame_id=''):
 def table_from_message(message, fields):
     """Return ``(ids (n,), values (n, len(fields) - 1))`` of a PointCloud2 table.
 
-    Raises ``ValueError`` for a malformed layout: missing fields or wrong
+    Raises :class:`~visuomotor_ros.conversions.InvalidMessage` 'layout' (a
+    ``ValueError``) for a malformed layout: missing or repeated fields, wrong
     types, offsets or sizes that do not match the data, or height != 1.
     """
     by_name = {f.name: f for f in message.fields}
+    if len(by_name) != len(message.fields):
+        raise InvalidMessage('layout', 'table names a field twice')
     missing = [name for name in fields if name not in by_name]
     if missing:
-        raise ValueError('table lacks fields: %s' % ', '.join(missing))
-    if message.height not in (0, 1) or message.is_bigendian:
-        raise ValueError('table must have height 1 and little-endian data')
+        raise InvalidMessage('layout', 'table lacks fields: %s' % ', '.join(missing))
     n = message.width
+    if not (message.height == 1 or message.height == 0 and n == 0) or message.is_bigendian:
+        raise InvalidMessage('layout', 'table must have height 1 and little-endian data')
     step = message.point_step
     if len(message.data) != n * step or (n and step <= 0):
-        raise ValueError('table data is %d bytes, expected width %d x point_step %d'
-                         % (len(message.data), n, step))
+        raise InvalidMessage('layout', 'table data is %d bytes, expected width %d x point_step '
+                             '%d' % (len(message.data), n, step))
     data = np.frombuffer(bytes(message.data), dtype=np.uint8).reshape(n, step) if n else None
     ids = np.zeros(n, dtype=np.int64)
     values = np.zeros((n, len(fields) - 1))
@@ -94,7 +97,8 @@ def table_from_message(message, fields):
         want = PointField.UINT32 if name == 'id' else PointField.FLOAT64
         size = 4 if name == 'id' else 8
         if field.datatype != want or field.count != 1 or field.offset + size > step:
-            raise ValueError('table field %s has the wrong type, count or offset' % name)
+            raise InvalidMessage('layout', 'table field %s has the wrong type, count or offset'
+                                 % name)
         if not n:
             continue
         raw = np.ascontiguousarray(data[:, field.offset:field.offset + size])
@@ -116,16 +120,19 @@ def features_message(features, stamp=None, frame_id=''):
 def features_from_message(message, width=None, height=None):
     """Return ``{target_id: array (4,)}`` of a STEREO_FEATURES table.
 
-    Raises ``ValueError`` for a malformed table, duplicate ids, NaN/Inf, or
-    (when the image size is given) coordinates outside the images.
+    Raises :class:`~visuomotor_ros.conversions.InvalidMessage` (a
+    ``ValueError``): 'layout' for a malformed table, 'duplicate_ids',
+    'non_finite' for NaN/Inf, 'outside_image' (when the image size is given)
+    for coordinates outside the images.
     """
     ids, values = table_from_message(message, STEREO_FEATURES)
     if len(np.unique(ids)) != len(ids):
-        raise ValueError('features hold duplicate target ids')
-    check_finite('features', values)
+        raise InvalidMessage('duplicate_ids', 'features hold duplicate target ids')
+    finite_values('features', values)
     if width is not None and height is not None and len(values):
         x, y = values[:, 0::2], values[:, 1::2]
         if np.any(x < -0.5) or np.any(x > width - 0.5) or np.any(y < -0.5) \
                 or np.any(y > height - 0.5):
-            raise ValueError('feature coordinates outside the %dx%d images' % (width, height))
+            raise InvalidMessage('outside_image', 'feature coordinates outside the %dx%d images'
+                                 % (width, height))
     return {int(i): v for i, v in zip(ids, values)}

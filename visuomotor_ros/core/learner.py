@@ -672,6 +672,9 @@ class VisuomotorLearner:
         """Write the learner to ``path`` (.npz) atomically: temporary file, then rename.
 
         Pending updates are applied first (:meth:`flush`), so nothing learned is left out.
+        The temporary file ``.<name>.<random>.tmp`` sits next to ``path``; the data and
+        the folder are synced, so a write killed at any moment leaves the previous file
+        intact (and at most that temporary file behind).
         """
         self.flush()
         held = np.flatnonzero(self.store.keys >= 0)
@@ -679,6 +682,7 @@ class VisuomotorLearner:
             'format_version': np.array(FORMAT_VERSION),
             'config': np.array(json.dumps(asdict(self.config), sort_keys=True)),
             'tick': np.array(self._tick),
+            'stats': np.array(json.dumps(asdict(self.stats), sort_keys=True)),
             'held': held,
             'keys': self.store.keys[held],
             'last_used': self.store.last_used[held],
@@ -699,7 +703,8 @@ class VisuomotorLearner:
         arrays['queue_states'] = (np.concatenate([f.states for f in self.queue])
                                   if self.queue else np.zeros((0, 4)))
         folder = os.path.dirname(os.path.abspath(path))
-        handle, tmp = tempfile.mkstemp(prefix='.visuomotor-', suffix='.npz.tmp', dir=folder)
+        handle, tmp = tempfile.mkstemp(prefix='.%s.' % os.path.basename(path), suffix='.tmp',
+                                       dir=folder)
         try:
             with os.fdopen(handle, 'wb') as stream:
                 np.savez(stream, **arrays)
@@ -710,6 +715,16 @@ class VisuomotorLearner:
             if os.path.exists(tmp):
                 os.unlink(tmp)
             raise
+        try:
+            directory = os.open(folder, os.O_RDONLY)
+        except OSError:
+            return  # e.g. a platform without directory handles: the rename is done
+        try:
+            os.fsync(directory)
+        except OSError:
+            pass
+        finally:
+            os.close(directory)
 
     def load(self, path):
         """Replace this learner's state with the one saved at ``path``.
@@ -717,16 +732,25 @@ class VisuomotorLearner:
         Raises
         ------
         ValueError
-            If the file is truncated or corrupted, of another format version,
-            holds Python objects (pickles are never loaded), or was saved with
-            another configuration. The learner is unchanged then.
+            If the file is not a learner file (e.g. a pickle: pickles are never
+            loaded, nor any Python object), is truncated or corrupted (the
+            archive's checksums, or arrays of the wrong type, shape, range or
+            with NaN/Inf), of another format version, or was saved with another
+            configuration. The learner is unchanged then.
         """
+        import zipfile  # here: the module's imports belong to the rest of the file
         try:
+            with zipfile.ZipFile(path) as archive:
+                # np.load reads no further than an array's data, so a member's
+                # checksum might never be checked: check every member first.
+                broken = archive.testzip()
+            if broken is not None:
+                raise ValueError('checksum of %s does not match (corrupted)' % broken)
             with np.load(path, allow_pickle=False) as archive:
                 arrays = {name: archive[name] for name in archive.files}
         except FileNotFoundError:
             raise
-        except Exception as error:  # zipfile, format and pickle errors all mean a bad file
+        except Exception as error:  # zipfile, format, checksum and pickle errors: a bad file
             raise ValueError('cannot read learner file %s: %s' % (path, error)) from None
         try:
             version = int(arrays['format_version'])
@@ -737,14 +761,73 @@ class VisuomotorLearner:
             raise ValueError('learner file %s has format version %d, expected %d'
                              % (path, version, FORMAT_VERSION))
         mine = json.loads(json.dumps(asdict(self.config), sort_keys=True))
+        if not isinstance(saved, dict):
+            raise ValueError('learner file %s holds no configuration' % path)
         if saved != mine:
             diff = sorted(k for k in set(saved) | set(mine) if saved.get(k) != mine.get(k))
             raise ValueError('learner file %s was saved with another configuration (differs in: '
                              '%s)' % (path, ', '.join(diff)))
+
+        def array(name, kinds, shape, finite=True):
+            """Return array ``name``, checking dtype kind, ``shape`` (None: free), finiteness."""
+            if name not in arrays:
+                raise ValueError('missing array %s' % name)
+            value = arrays[name]
+            if value.dtype.kind not in kinds or value.ndim != len(shape) or any(
+                    want is not None and have != want for have, want in zip(value.shape, shape)):
+                raise ValueError('array %s is %s %s, expected kind %s, shape %s'
+                                 % (name, value.dtype, value.shape, kinds, shape))
+            if finite and value.dtype.kind == 'f' and not np.all(np.isfinite(value)):
+                raise ValueError('array %s contains NaN or Inf' % name)
+            return value
+
+        c = self.config
+        try:
+            array('tick', 'iu', ())
+            held = array('held', 'iu', (None,))
+            n = len(held)
+            if np.any(held < 0) or np.any(held >= c.capacity) or len(np.unique(held)) != n:
+                raise ValueError('tile slots out of range or repeated')
+            if np.any(array('keys', 'iu', (n,)) < 0):
+                raise ValueError('negative tile keys')
+            array('last_used', 'iu', (n,))
+            for cam in range(2):
+                active = array('cam%d_active' % cam, 'b', (n,))
+                array('cam%d_updates' % cam, 'iu', (n,))
+                for name, shape in (('theta', (n, 36)), ('sigma', (n, 36, 36)), ('noise', (n,))):
+                    # Estimators not bootstrapped yet may hold NaN; the others must be finite.
+                    value = array('cam%d_%s' % (cam, name), 'f', shape, finite=False)
+                    if not np.all(np.isfinite(value[active])):
+                        raise ValueError('array cam%d_%s contains NaN or Inf' % (cam, name))
+                slots = array('cam%d_boot_slots' % cam, 'iu', (None,))
+                if np.any(slots < 0) or np.any(slots >= c.capacity) \
+                        or len(np.unique(slots)) != len(slots):
+                    raise ValueError('bootstrap slots out of range or repeated')
+                counts = array('cam%d_boot_counts' % cam, 'iu', (len(slots),))
+                data = array('cam%d_boot_data' % cam, 'f', (len(slots), c.bootstrap_max_samples,
+                                                            _SAMPLE), finite=False)
+                # Rows beyond a tile's sample count are unused (uninitialised) memory.
+                if np.any(counts < 0) or not all(np.all(np.isfinite(d[:k])) for d, k in zip(
+                        data, np.minimum(counts, c.bootstrap_max_samples))):
+                    raise ValueError('bootstrap samples negative in number or not finite')
+            poses = array('queue_poses', 'f', (None, 4, 4))
+            sizes = array('queue_sizes', 'iu', (len(poses),))
+            if len(poses) > c.queue_length:
+                raise ValueError('queue of %d states, queue_length is %d'
+                                 % (len(poses), c.queue_length))
+            for pose in poses:
+                check_transform(pose, 'queued pose')
+            array('queue_ids', 'iu', (int(sizes.sum()),))
+            array('queue_states', 'f', (int(sizes.sum()), 4))
+        except ValueError as error:
+            raise ValueError('learner file %s is corrupted: %s' % (path, error)) from None
         fresh = VisuomotorLearner(self.config)
         try:
             fresh._restore(arrays)
-        except (KeyError, ValueError, IndexError) as error:
+            if 'stats' in arrays:  # the counters (files of older versions lack them)
+                stats = json.loads(str(arrays['stats']))
+                fresh.stats = LearnerStats(**{k: int(stats[k]) for k in asdict(fresh.stats)})
+        except (KeyError, ValueError, IndexError, TypeError) as error:
             raise ValueError('learner file %s is inconsistent: %s' % (path, error)) from None
         self.__dict__.update(fresh.__dict__)
 

@@ -32,6 +32,8 @@ import time
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
                                 SetParametersResult)
 import rclpy
+from rclpy.clock import JumpThreshold
+from rclpy.duration import Duration
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
@@ -185,10 +187,60 @@ def validate_parameters(spec_class, parameters):
     return SetParametersResult(successful=True)
 
 
-def add_validation(node, spec_class):
-    """Register :func:`validate_parameters` of ``spec_class`` as an on-set callback."""
-    node.add_on_set_parameters_callback(
-        lambda parameters: validate_parameters(spec_class, parameters))
+def add_validation(node, spec_class, log=None, consistency=None):
+    """Register :func:`validate_parameters` of ``spec_class`` as an on-set callback.
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+    spec_class : dataclass type
+        The node's parameters (fields made by :func:`param`).
+    log : RateLimitedLogger, optional
+        Every refused change (wrong type, out of range, read-only, a failed
+        check, an inconsistent combination) is logged and counted as
+        'parameters_refused', also those rclpy refuses before the on-set
+        callback runs (seen by a pre-set callback).
+    consistency : callable, optional
+        ``consistency(proposed_values) -> str``: '' if the values (the params
+        dataclass with the change applied) fit together, else why not.
+    """
+    by_name = {item.name: item for item in fields(spec_class)}
+
+    def refused(reason):
+        if log is not None:
+            log.warn('parameters_refused', 'parameter change refused: %s' % reason)
+        return SetParametersResult(successful=False, reason=reason)
+
+    def pre_set(parameters):
+        # rclpy checks types, ranges and read-only before the on-set callbacks: count those.
+        for parameter in parameters:
+            item = by_name.get(parameter.name)
+            if item is None or not node.has_parameter(parameter.name):
+                continue
+            current, spec = node.get_parameter(parameter.name), param_spec(item)
+            if node.describe_parameter(parameter.name).read_only:
+                refused('%s is read-only' % parameter.name)
+            elif parameter.type_ != current.type_:
+                refused('%s must be of type %s, got %s %r' % (
+                    parameter.name, current.type_.name, parameter.type_.name, parameter.value))
+            elif spec.low is not None and not spec.low <= parameter.value <= spec.high:
+                refused(check_value(item, parameter.value))
+        return parameters
+
+    def on_set(parameters):
+        result = validate_parameters(spec_class, parameters)
+        if not result.successful:
+            return refused(result.reason)
+        if consistency is not None and hasattr(node, 'params'):
+            proposed = updated(node.params, [q for q in parameters if q.name in by_name])
+            reason = consistency(proposed)
+            if reason:
+                return refused(reason)
+        return result
+
+    if log is not None:
+        node.add_pre_set_parameters_callback(pre_set)
+    node.add_on_set_parameters_callback(on_set)
 
 
 def updated(values, parameters):
@@ -203,7 +255,8 @@ class RateLimitedLogger:
     """Log each kind of warning at most once per ``period`` seconds; count all of them.
 
     ``counts[kind]`` is the number of events of each kind (logged or not): the
-    counter of rejected inputs a node keeps.
+    counter of rejected inputs a node keeps. ``logged[kind]`` counts the lines
+    written and ``lines[kind]`` holds the last one.
 
     Parameters
     ----------
@@ -212,11 +265,14 @@ class RateLimitedLogger:
     period : float
         Seconds between two lines of the same kind (steady time, not the ROS clock:
         rate limiting concerns the reader of the log).
+    clock : callable, optional
+        Returns the steady time in seconds (default ``time.monotonic``).
     """
 
-    def __init__(self, node, period=1.0):
-        self.logger, self.period = node.get_logger(), float(period)
+    def __init__(self, node, period=1.0, clock=time.monotonic):
+        self.logger, self.period, self.clock = node.get_logger(), float(period), clock
         self.counts, self._last, self._suppressed = {}, {}, {}
+        self.logged, self.lines = {}, {}
 
     def warn(self, kind, text, now=None):
         """Count an event of ``kind``; log ``text`` unless ``kind`` was logged < period ago.
@@ -224,7 +280,7 @@ class RateLimitedLogger:
         Returns whether a line was logged; the line says how many of the kind
         were suppressed since the last one and how many occurred in all.
         """
-        now = time.monotonic() if now is None else now
+        now = self.clock() if now is None else now
         self.counts[kind] = self.counts.get(kind, 0) + 1
         if now - self._last.get(kind, -float('inf')) < self.period:
             self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
@@ -234,7 +290,75 @@ class RateLimitedLogger:
         extra = ' (%d similar suppressed; %d %s in all)' % (
             suppressed, self.counts[kind], kind) if suppressed else ''
         self.logger.warning(text + extra)
+        self.logged[kind] = self.logged.get(kind, 0) + 1
+        self.lines[kind] = text + extra
         return True
+
+    def total(self, prefix):
+        """Return the number of events of every kind starting with ``prefix``."""
+        return sum(n for kind, n in self.counts.items() if kind.startswith(prefix))
+
+
+class TimeGuard:
+    """Notices time jumping backwards: in message stamps and in the node's clock.
+
+    A simulation restarted (the bridge's ``/clock`` starting again from 0)
+    makes every buffer keyed by stamps void. The guard calls ``on_jump(reason)``
+    when the node's ROS clock jumps back by more than ``threshold`` (rclpy's
+    jump callback, with ``use_sim_time``), or when a message stamp lies more
+    than ``threshold`` before the newest stamp seen (also without sim time).
+
+    Parameters
+    ----------
+    node : rclpy.node.Node
+    threshold : float
+        Seconds; smaller steps back are out-of-order messages, not jumps.
+    on_jump : callable
+        ``on_jump(reason)``; ``reason`` is 'clock' or 'stamps'.
+    """
+
+    def __init__(self, node, threshold, on_jump):
+        self.node, self.on_jump = node, on_jump
+        self.threshold = int(round(threshold * 1e9))
+        self.newest = None
+        self.jumps = 0
+        self._handle = node.get_clock().create_jump_callback(
+            JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-self.threshold),
+                          on_clock_change=False), post_callback=self._on_clock_jump)
+
+    def _on_clock_jump(self, jump):
+        if jump.delta.nanoseconds < 0:
+            self._jump('clock')
+
+    def _jump(self, reason):
+        self.jumps += 1
+        self.newest = None
+        self.on_jump(reason)
+
+    def check(self, stamp):
+        """Return 'ok', 'jump' (a jump back, ``on_jump`` called) or 'future' for a stamp (ns).
+
+        'future': with the simulated clock running, the stamp lies more than
+        ``threshold`` ahead of it (e.g. a message sent before a simulation
+        reset, arriving after it); the caller refuses it.
+        """
+        clock = self.node.get_clock()
+        if clock.ros_time_is_active:
+            now = clock.now().nanoseconds
+            if now > 0 and stamp > now + self.threshold:
+                return 'future'
+        if self.newest is not None and stamp < self.newest - self.threshold:
+            self._jump('stamps')
+            self.newest = stamp
+            return 'jump'
+        self.newest = stamp if self.newest is None else max(self.newest, stamp)
+        return 'ok'
+
+    def destroy(self):
+        """Unregister the clock's jump callback."""
+        if self._handle is not None:
+            self._handle.unregister()
+            self._handle = None
 
 
 def ensure_localhost_discovery():

@@ -17,10 +17,18 @@ For every processed frame it publishes, with the features' stamp:
 
 and periodically ``/diagnostics``. Topics, parameters and services are
 documented in the README section "The node graph".
+
+Bad input never changes the model: malformed, non-finite, out-of-image,
+duplicate, empty, out-of-order or future-stamped features and bad poses are
+refused with a rate-limited warning and counted per kind (``/diagnostics``).
+Time jumping back (the simulation restarted: ``/clock`` or the stamps go back
+by more than ``time_jump_threshold``) clears the pose buffer, the waiting
+frame and the queue of visited states, and keeps every tile.
 """
 
 from collections import deque
 from dataclasses import dataclass
+import glob
 import os
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -31,17 +39,25 @@ from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState, PointCloud2
 from std_srvs.srv import Trigger
 
-from visuomotor_ros.conversions import (nanoseconds_from_stamp, positions_from_joint_state,
-                                        stamp_from_nanoseconds, transform_from_pose_stamped)
+from visuomotor_ros.conversions import (InvalidMessage, nanoseconds_from_stamp,
+                                        positions_from_joint_state, stamp_from_nanoseconds,
+                                        transform_from_pose_stamped)
 from visuomotor_ros.core.geometry import invert_transform
 from visuomotor_ros.core.kinematics import DHTable, forward_kinematics, WAM_DH
 from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
 from visuomotor_ros.interfaces import (features_from_message, PARAMETERS, PREDICTED_FEATURES,
                                        table_message)
 from visuomotor_ros.nodes.common import (add_validation, declare_params, param, RateLimitedLogger,
-                                         run, updated)
+                                         run, TimeGuard, updated)
 
 POSE_SOURCES = ('joint_states', 'pose')
+#: Kinds of refused features, each a counter ``features_<kind>`` in the diagnostics
+#: (``rejected_features`` is their sum).
+FEATURE_REJECTIONS = ('layout', 'non_finite', 'outside_image', 'duplicate_ids', 'empty',
+                      'too_many', 'out_of_order', 'future_stamp', 'refused')
+#: Kinds of refused hand poses, counters ``poses_<kind>`` (``rejected_poses`` is their sum).
+POSE_REJECTIONS = ('joint_count', 'joint_names', 'joint_limits', 'non_finite', 'quaternion',
+                   'frame_id', 'layout', 'future_stamp')
 
 
 def _positive_widths(widths):
@@ -79,6 +95,8 @@ class KinematicsParams:
     pose_buffer: int = param(120, 'hand poses kept for pairing by stamp', 2, 10000)
     pair_tolerance: float = param(0.005, 'largest stamp difference (s) between features and '
                                   'the hand pose they are paired with', 0.0, 1.0)
+    joint_limit_margin: float = param(0.05, 'joint states further than this (rad) outside '
+                                      "the DH table's limits are refused", 0.0, 10.0)
 
 
 def dh_table_from_params(params):
@@ -92,20 +110,31 @@ def dh_table_from_params(params):
 class PoseBuffer:
     """Hand poses by stamp (ns), from joint states (FK) or pose messages, for pairing.
 
+    At most ``params.pose_buffer`` poses are kept (the oldest evicted, counted
+    in ``evicted``).
+
     Parameters
     ----------
     node : rclpy.node.Node
         Subscribes on it; ``on_pose(stamp_ns)`` is called after each pose is stored.
     params : KinematicsParams
     log : RateLimitedLogger
-        Counts (and logs) rejected pose messages as 'rejected poses'.
+        Counts (and logs) rejected pose messages: as 'rejected poses', or with
+        ``detailed`` per kind as ``poses_<kind>`` (see :data:`POSE_REJECTIONS`).
     on_pose : callable, optional
+    guard : TimeGuard, optional
+        Checks each stamp (a jump back is the guard's owner's business, a
+        stamp ahead of the clock is refused). Without it, a stamp older than
+        every stored pose clears the buffer (time went back).
+    detailed : bool
     """
 
-    def __init__(self, node, params, log, on_pose=None):
+    def __init__(self, node, params, log, on_pose=None, guard=None, detailed=False):
         self.params, self.log, self.on_pose = params, log, on_pose
+        self.guard, self.detailed = guard, detailed
         self.dh = dh_table_from_params(params)
         self.poses = {}
+        self.evicted = 0
         if params.pose_source == 'joint_states':
             node.create_subscription(JointState, params.joint_states_topic, self._on_joints,
                                      QoSProfile(depth=50))
@@ -113,29 +142,39 @@ class PoseBuffer:
             node.create_subscription(PoseStamped, params.pose_topic, self._on_pose,
                                      QoSProfile(depth=50))
 
+    def _refuse(self, kind, text):
+        self.log.warn('poses_' + kind if self.detailed else 'rejected poses', text)
+
     def _on_joints(self, message):
         try:
-            pose = forward_kinematics(positions_from_joint_state(message, self.dh.names),
-                                      self.dh)
-        except ValueError as error:
-            self.log.warn('rejected poses', 'joint states rejected: %s' % error)
+            q = positions_from_joint_state(message, self.dh.names, self.dh.lower,
+                                           self.dh.upper, self.params.joint_limit_margin)
+            pose = forward_kinematics(q, self.dh)
+        except InvalidMessage as error:
+            self._refuse(error.kind, 'joint states rejected: %s' % error)
             return
         self._store(nanoseconds_from_stamp(message.header.stamp), pose)
 
     def _on_pose(self, message):
         try:
             pose = transform_from_pose_stamped(message, self.params.base_frame)
-        except ValueError as error:
-            self.log.warn('rejected poses', 'hand pose rejected: %s' % error)
+        except InvalidMessage as error:
+            self._refuse(error.kind, 'hand pose rejected: %s' % error)
             return
         self._store(nanoseconds_from_stamp(message.header.stamp), pose)
 
     def _store(self, stamp, pose):
-        if self.poses and stamp < min(self.poses):
+        if self.guard is not None:
+            if self.guard.check(stamp) == 'future':
+                self._refuse('future_stamp', 'hand pose at %d ns rejected: stamp ahead of the '
+                             'clock (sent before a time jump?)' % stamp)
+                return
+        elif self.poses and stamp < min(self.poses):
             self.poses.clear()  # time went back (simulation restarted)
         self.poses[stamp] = pose
         while len(self.poses) > self.params.pose_buffer:
             del self.poses[min(self.poses)]
+            self.evicted += 1
         if self.on_pose is not None:
             self.on_pose(stamp)
 
@@ -192,6 +231,11 @@ class LearnerParams(KinematicsParams):
     error_window: int = param(200, 'predicted points (of targets that moved by at least '
                               'min_pixel_change) over which the live prediction error is '
                               'averaged', 1, 100000)
+    max_targets: int = param(64, 'features messages with more targets are refused', 1, 10000)
+    time_jump_threshold: float = param(1.0, 'a stamp this many seconds before the newest one, '
+                                       'or the node clock going back this far, is a time jump '
+                                       '(simulation restarted): buffers and the queue are '
+                                       'cleared, the model kept', 0.001, 3600.0)
 
 
 def learner_config(params):
@@ -252,16 +296,17 @@ class LearnerNode(Node):
         self.errors = deque(maxlen=p.error_window)
         self.pending = None
         self.previous = None
-        self.counts = {'frames': 0, 'dropped': 0}
+        self.counts = {'frames': 0, 'dropped': 0, 'checkpoints': 0, 'checkpoint_refused': 0}
         self._last_diag = None
         self._saved_updates = None
         self._load_checkpoint()
-        add_validation(self, LearnerParams)
+        add_validation(self, LearnerParams, self.log)
         self.add_post_set_parameters_callback(self._apply_parameters)
+        self.time = TimeGuard(self, p.time_jump_threshold, self._on_time_jump)
         self.parameters_pub = self.create_publisher(PointCloud2, p.parameters_topic, 10)
         self.predicted_pub = self.create_publisher(PointCloud2, p.predicted_topic, 10)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
-        self.poses = PoseBuffer(self, p, self.log, self._on_pose)
+        self.poses = PoseBuffer(self, p, self.log, self._on_pose, self.time, detailed=True)
         # Depth 1: while a frame is learned from, only the newest features wait.
         self.create_subscription(PointCloud2, p.features_topic, self._on_features,
                                  QoSProfile(depth=1))
@@ -281,14 +326,39 @@ class LearnerNode(Node):
         try:
             features = features_from_message(message, self.params.image_width,
                                              self.params.image_height)
-        except ValueError as error:
-            self.log.warn('rejected features', 'features at %d ns rejected: %s'
-                          % (stamp, error))
+        except InvalidMessage as error:
+            self._refuse(error.kind, stamp, error)
+            return
+        if not features:
+            self._refuse('empty', stamp, 'no targets, nothing to learn')
+            return
+        if len(features) > self.params.max_targets:
+            self._refuse('too_many', stamp, '%d targets, max_targets is %d'
+                         % (len(features), self.params.max_targets))
+            return
+        if self.time.check(stamp) == 'future':
+            self._refuse('future_stamp', stamp, 'stamp ahead of the clock (sent before a time '
+                         'jump?)')
+            return
+        newest = max([stamp - 1] + [f[0] for f in (self.previous, self.pending) if f])
+        if stamp <= newest:
+            self._refuse('out_of_order', stamp, 'not newer than the last frame (%d ns)' % newest)
             return
         if self.pending is not None:
             self.counts['dropped'] += 1
         self.pending = (stamp, features, message.header)
         self._try_pending()
+
+    def _refuse(self, kind, stamp, why):
+        self.log.warn('features_' + kind, 'features at %d ns rejected: %s' % (stamp, why))
+
+    def _on_time_jump(self, reason):
+        """Time went back (simulation restarted): forget poses, the waiting frame, the queue."""
+        self.poses.poses.clear()
+        self.pending, self.previous = None, None
+        self.learner.clear_queue()
+        self.log.warn('time_jumps', 'time jumped back (%s): pose buffer, waiting features and '
+                      'the queue of visited states cleared, the model kept' % reason)
 
     def _on_pose(self, stamp):
         if self.pending is not None:
@@ -319,7 +389,7 @@ class LearnerNode(Node):
             return
         self.pending = None
         if status == 'missing':
-            self.log.warn('unpaired features', 'features at %d ns dropped: no hand pose within '
+            self.log.warn('features_unpaired', 'features at %d ns dropped: no hand pose within '
                           '%g s' % (stamp, self.params.pair_tolerance))
             return
         self.process(stamp, features, pose, header)
@@ -344,8 +414,7 @@ class LearnerNode(Node):
         try:
             self.learner.observe(features, pose)
         except ValueError as error:
-            self.log.warn('rejected features', 'frame at %d ns refused by the learner: %s'
-                          % (stamp, error))
+            self._refuse('refused', stamp, 'refused by the learner: %s' % error)
             return
         self.counts['frames'] += 1
         self.previous = (stamp, features, pose)
@@ -355,13 +424,31 @@ class LearnerNode(Node):
 
     # -- checkpoints -------------------------------------------------------------------------
     def _load_checkpoint(self):
+        """Load ``checkpoint_path`` if it exists; a refused file is kept as ``<path>.refused``.
+
+        Temporary files left by a write that was killed are removed first.
+        """
         path = self.params.checkpoint_path
-        if not path or not os.path.exists(path):
+        if not path:
+            return
+        for leftover in glob.glob(os.path.join(os.path.dirname(os.path.abspath(path)),
+                                               '.%s.*.tmp' % glob.escape(os.path.basename(path)))):
+            os.unlink(leftover)
+            self.get_logger().warning('removed %s, left by a checkpoint write that was '
+                                      'interrupted' % leftover)
+        if not os.path.exists(path):
             return
         try:
             self.learner.load(path)
         except (ValueError, OSError) as error:
-            self.get_logger().error('checkpoint not loaded, starting fresh: %s' % error)
+            self.counts['checkpoint_refused'] += 1
+            aside = path + '.refused'
+            try:
+                os.replace(path, aside)
+            except OSError:
+                aside = None
+            self.get_logger().error('checkpoint not loaded, starting fresh: %s%s' % (
+                error, ' (kept as %s)' % aside if aside else ''))
             return
         held, boot = self.learner.tile_counts()
         self.get_logger().info('checkpoint %s loaded: %d tiles, %s bootstrapped'
@@ -375,8 +462,9 @@ class LearnerNode(Node):
         try:
             self.learner.save(path)
         except OSError as error:
-            self.log.warn('failed checkpoints', 'cannot save %s: %s' % (path, error))
+            self.log.warn('checkpoint_failures', 'cannot save %s: %s' % (path, error))
             return False, 'cannot save %s: %s' % (path, error)
+        self.counts['checkpoints'] += 1
         self._saved_updates = self.learner.stats.rank1_updates
         return True, 'saved %s' % path
 
@@ -396,6 +484,7 @@ class LearnerNode(Node):
         """Checkpoint (if a path is set and anything was learned), then destroy the node."""
         if self.params.checkpoint_path and self.learner.stats.frames:
             self.save_checkpoint()
+        self.time.destroy()
         return super().destroy_node()
 
     # -- diagnostics -------------------------------------------------------------------------
@@ -411,21 +500,35 @@ class LearnerNode(Node):
         errors = np.array(self.errors).reshape(-1, 4)
         mean = errors.mean(axis=0) if len(errors) else np.full(4, np.nan)
         counts = self.log.counts
+        rejected_features = {'features_' + k: counts.get('features_' + k, 0)
+                             for k in FEATURE_REJECTIONS}
+        rejected_poses = {'poses_' + k: counts.get('poses_' + k, 0) for k in POSE_REJECTIONS}
         values = {
             'updates_per_second': '%.1f' % rate,
             'rank1_updates': stats.rank1_updates,
             'frames_learned': self.counts['frames'],
             'frames_dropped': self.counts['dropped'],
+            'pending_features': int(self.pending is not None),
+            'pose_buffer_length': len(self.poses.poses),
+            'pose_buffer_capacity': self.params.pose_buffer,
+            'poses_evicted': self.poses.evicted,
             'tiles_held': held,
             'tiles_bootstrapped_left': int(boot[0]),
             'tiles_bootstrapped_right': int(boot[1]),
             'queue_length': len(self.learner.queue),
+            'queue_capacity': self.learner.config.queue_length,
             'prediction_error_px': '%.4f' % float(np.mean(mean)),
             'prediction_error_lx_ly_rx_ry_px': ' '.join('%.4f' % v for v in mean),
             'prediction_samples': len(errors),
-            'rejected_features': counts.get('rejected features', 0),
-            'rejected_poses': counts.get('rejected poses', 0),
-            'unpaired_features': counts.get('unpaired features', 0),
+            'rejected_features': sum(rejected_features.values()),
+            'rejected_poses': sum(rejected_poses.values()),
+            'unpaired_features': counts.get('features_unpaired', 0),
+            **rejected_features, **rejected_poses,
+            'time_jumps': self.time.jumps,
+            'parameters_refused': counts.get('parameters_refused', 0),
+            'checkpoints_saved': self.counts['checkpoints'],
+            'checkpoint_failures': counts.get('checkpoint_failures', 0),
+            'checkpoint_refused': self.counts['checkpoint_refused'],
             'tilings': self.learner.config.tilings,
             'tile_widths': ' '.join('%g' % w for w in self.learner.config.tile_widths),
             'budget': self.learner.config.budget,

@@ -5,28 +5,35 @@ no message_filters); each pair goes through :mod:`visuomotor_ros.tracking`
 (``method`` 'detect': the scene's coloured targets; 'ssd': template trackers
 initialised on user-chosen points) and the targets found in both images go
 out as one ``interfaces.STEREO_FEATURES`` table with the images' stamp.
-Malformed images are refused with a rate-limited warning and counted.
+Malformed images are refused with a rate-limited warning and counted per kind
+(``/diagnostics``); stamps jumping back (a simulation restarted) clear the
+buffers.
 
 Topics and parameters are documented in the README section "Tracker node".
 """
 
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
 
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rcl_interfaces.msg import SetParametersResult
 from sensor_msgs.msg import Image, PointCloud2
 
-from visuomotor_ros.conversions import (array_from_image, nanoseconds_from_stamp,
-                                        stamp_from_nanoseconds)
+from visuomotor_ros.conversions import (array_from_image, InvalidMessage,
+                                        nanoseconds_from_stamp, stamp_from_nanoseconds)
 from visuomotor_ros.interfaces import features_from_message, features_message
-from visuomotor_ros.nodes.common import (declare_params, param, RateLimitedLogger, run,
-                                         updated, validate_parameters)
+from visuomotor_ros.nodes.common import (add_validation, declare_params, param,
+                                         RateLimitedLogger, run, TimeGuard, updated)
 from visuomotor_ros.tracking import (ColourDetector, DetectorSettings, SCENE_HUES,
                                      StereoTemplateTracker, TemplateSettings)
 
 SIDES = ('left', 'right')
+#: Kinds of refused images, each a counter ``images_<kind>`` in the diagnostics.
+IMAGE_REJECTIONS = ('encoding', 'step', 'data_size', 'empty', 'size_mismatch', 'out_of_order',
+                    'future_stamp')
+#: Kinds of images dropped from the pairing buffers (``frames_dropped`` is their sum).
+IMAGE_DROPS = ('unpaired', 'buffer_full')
 
 
 def _check_hues(hues):
@@ -95,6 +102,12 @@ class TrackerParams:
                                   '1, ...), taken in the first image pair; empty: wait for '
                                   'the init topic', constraints='a multiple of 4 values',
                                   check=_check_points)
+    diagnostics_period: float = param(1.0, 'seconds (node clock) between diagnostics', 0.05,
+                                      60.0)
+    time_jump_threshold: float = param(1.0, 'an image stamp this many seconds before the newest '
+                                       'one, or the node clock going back this far, is a time '
+                                       'jump (simulation restarted): the buffers are cleared',
+                                       0.001, 3600.0)
 
 
 def detector_settings(params):
@@ -108,6 +121,16 @@ def template_settings(params):
     """Return the :class:`TemplateSettings` of ``params`` (ValueError if inconsistent)."""
     return TemplateSettings(params.template_size, params.search_radius, params.lost_threshold,
                             params.recover_threshold, params.refine_iterations)
+
+
+def settings_reason(params):
+    """Return '' if the detector's and templates' settings of ``params`` fit together."""
+    try:
+        detector_settings(params)
+        template_settings(params)
+    except ValueError as error:
+        return str(error)
+    return ''
 
 
 def image_qos(params):
@@ -133,10 +156,14 @@ class TrackerNode(Node):
         self.log = RateLimitedLogger(self)
         self.buffers = {side: {} for side in SIDES}
         self.pairs = 0
-        self.add_on_set_parameters_callback(self._validate_parameters)
+        self.last_pair = None  # stamp (ns) of the newest processed pair
+        self.time = TimeGuard(self, p.time_jump_threshold, self._on_time_jump)
+        add_validation(self, TrackerParams, self.log, settings_reason)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.features_pub = self.create_publisher(PointCloud2, p.features_topic,
                                                   QoSProfile(depth=10))
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.create_timer(p.diagnostics_period, self._publish_diagnostics)
         topics = {'left': p.left_image_topic, 'right': p.right_image_topic}
         for side in SIDES:
             self.create_subscription(Image, topics[side],
@@ -154,8 +181,17 @@ class TrackerNode(Node):
         stamp = nanoseconds_from_stamp(message.header.stamp)
         try:
             image = self._decode(message)
-        except ValueError as error:
-            self.log.warn('bad images', '%s image at %d ns rejected: %s' % (side, stamp, error))
+        except InvalidMessage as error:
+            self.log.warn('images_' + error.kind, '%s image at %d ns rejected: %s'
+                          % (side, stamp, error))
+            return
+        if self.time.check(stamp) == 'future':
+            self.log.warn('images_future_stamp', '%s image at %d ns rejected: stamp ahead of '
+                          'the clock (sent before a time jump?)' % (side, stamp))
+            return
+        if self.last_pair is not None and stamp <= self.last_pair:
+            self.log.warn('images_out_of_order', '%s image at %d ns rejected: not newer than '
+                          'the last pair (%d ns)' % (side, stamp, self.last_pair))
             return
         other = 'right' if side == 'left' else 'left'
         partner = self.buffers[other].pop(stamp, None)
@@ -171,26 +207,19 @@ class TrackerNode(Node):
         """Take the points of a STEREO_FEATURES message as the next targets to track."""
         try:
             features = features_from_message(message)
-        except ValueError as error:
-            self.log.warn('bad init', 'init features rejected: %s' % error)
+        except InvalidMessage as error:
+            self.log.warn('init_' + error.kind, 'init features rejected: %s' % error)
             return
         self._pending_init = features
         self.get_logger().info('ssd: %d targets to initialise on the next image pair'
                                % len(features))
 
-    def _validate_parameters(self, parameters):
-        """Refuse values out of range or inconsistent together (e.g. min_area > max_area)."""
-        result = validate_parameters(TrackerParams, parameters)
-        if not result.successful:
-            return result
-        names = {item.name for item in fields(TrackerParams)}
-        proposed = updated(self.params, [q for q in parameters if q.name in names])
-        try:
-            detector_settings(proposed)
-            template_settings(proposed)
-        except ValueError as error:
-            return SetParametersResult(successful=False, reason=str(error))
-        return SetParametersResult(successful=True)
+    def _on_time_jump(self, reason):
+        """Time went back (simulation restarted): forget buffered images and the last pair."""
+        for side in SIDES:
+            self.buffers[side].clear()
+        self.last_pair = None
+        self.log.warn('time_jumps', 'time jumped back (%s): image buffers cleared' % reason)
 
     def _apply_parameters(self, parameters):
         """Apply accepted runtime changes to the detector and the template trackers."""
@@ -203,8 +232,8 @@ class TrackerNode(Node):
     def _decode(self, message):
         """Return the RGB pixels (H, W, 3) of an image message, or raise ValueError."""
         if message.encoding not in self.encodings:
-            raise ValueError('unsupported encoding %r (%s takes %s)'
-                             % (message.encoding, self.params.method, ', '.join(self.encodings)))
+            raise InvalidMessage('encoding', 'unsupported encoding %r (%s takes %s)' % (
+                message.encoding, self.params.method, ', '.join(self.encodings)))
         image = array_from_image(message, message.encoding)
         if message.encoding == 'bgr8':
             return np.ascontiguousarray(image[..., ::-1])
@@ -218,26 +247,25 @@ class TrackerNode(Node):
         while len(buffer) > self.params.pair_buffer:
             oldest = min(buffer)
             del buffer[oldest]
-            self._unpaired(side, oldest)
+            self.log.warn('images_buffer_full', '%s image at %d ns dropped: %d images wait for '
+                          'their partner already' % (side, oldest, self.params.pair_buffer))
 
     def _drop_older(self, stamp):
         """Drop buffered images older than ``stamp``: their partner will not come."""
         for side in SIDES:
+            other = 'right' if side == 'left' else 'left'
             for old in [s for s in self.buffers[side] if s < stamp]:
                 del self.buffers[side][old]
-                self._unpaired(side, old)
-
-    def _unpaired(self, side, stamp):
-        other = 'right' if side == 'left' else 'left'
-        self.log.warn('unpaired images', '%s image at %d ns dropped: no %s image with the same '
-                      'stamp' % (side, stamp, other))
+                self.log.warn('images_unpaired', '%s image at %d ns dropped: no %s image with '
+                              'the same stamp' % (side, old, other))
 
     def _process(self, stamp, left, right_image):
         """Track the targets in a stamped pair and publish the stereo features."""
         left_image, frame_id = left
+        self.last_pair = stamp
         if left_image.shape != right_image.shape:
-            self.log.warn('size mismatches', 'image pair at %d ns rejected: left %s, right %s'
-                          % (stamp, left_image.shape[1::-1], right_image.shape[1::-1]))
+            self.log.warn('images_size_mismatch', 'image pair at %d ns rejected: left %s, right '
+                          '%s' % (stamp, left_image.shape[1::-1], right_image.shape[1::-1]))
             return
         if self.params.method == 'detect':
             features = self.detector.track(left_image, right_image)
@@ -257,10 +285,41 @@ class TrackerNode(Node):
                 self.ssd.initialise(left, right, points)
                 self.get_logger().info('ssd: tracking %d targets' % len(points))
             except ValueError as error:
-                self.log.warn('bad init', 'ssd initialisation refused: %s' % error)
+                self.log.warn('init_refused', 'ssd initialisation refused: %s' % error)
         if not self.ssd.initialised:
             return None
         return self.ssd.track(left, right)
+
+    # -- diagnostics -------------------------------------------------------------------------
+    def diagnostics(self):
+        """Return the tracker's ``DiagnosticStatus``: counters and buffer sizes."""
+        counts = self.log.counts
+        values = {'pairs_processed': self.pairs,
+                  'pending_left': len(self.buffers['left']),
+                  'pending_right': len(self.buffers['right']),
+                  'pair_buffer': self.params.pair_buffer,
+                  'frames_dropped': sum(counts.get('images_' + k, 0) for k in IMAGE_DROPS),
+                  'rejected_images': sum(counts.get('images_' + k, 0)
+                                         for k in IMAGE_REJECTIONS)}
+        for kind in IMAGE_REJECTIONS + IMAGE_DROPS:
+            values['images_' + kind] = counts.get('images_' + kind, 0)
+        values['rejected_init'] = self.log.total('init_')
+        values['time_jumps'] = self.time.jumps
+        values['parameters_refused'] = counts.get('parameters_refused', 0)
+        return DiagnosticStatus(
+            level=DiagnosticStatus.OK, name='%s: stereo tracker' % self.get_fully_qualified_name(),
+            message='%s, %d pairs' % (self.params.method, self.pairs), hardware_id='visuomotor',
+            values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
+
+    def _publish_diagnostics(self):
+        array = DiagnosticArray(status=[self.diagnostics()])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self.diagnostics_pub.publish(array)
+
+    def destroy_node(self):
+        """Unregister the clock's jump callback, then destroy the node."""
+        self.time.destroy()
+        return super().destroy_node()
 
 
 def main(args=None):
