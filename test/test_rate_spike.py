@@ -38,6 +38,7 @@ SPIKE_FRAMES = 1500        # 10 s at 150 Hz
 POSE_BUFFER = 120
 QUEUE_LENGTH = 48
 GROWTH_MB = 30.0
+FRAME = 'left_camera_optical'  # the tracker's (the left image's) frame
 
 
 def rss_mb(pid):
@@ -105,7 +106,7 @@ def test_learner_and_servo_stay_bounded_under_ten_times_the_feature_rate(tmp_pat
             frames = [(q, f) for _, q, f in synthetic_frames(SPIKE_FRAMES)]
             goal = frames[0][1]
             assert driver.spin(lambda: (driver.goal_pub.publish(features_message(
-                goal, stamp_from_nanoseconds(time.time_ns()))) or driver.servo[-1][1].get(
+                goal, stamp_from_nanoseconds(time.time_ns()), FRAME)) or driver.servo[-1][1].get(
                 'goal_targets') == str(len(goal))), 30.0), 'the servo took no goal'
             memory = []
             started = time.monotonic()
@@ -113,7 +114,7 @@ def test_learner_and_servo_stay_bounded_under_ten_times_the_feature_rate(tmp_pat
                 driver.phase = 'first' if k < SPIKE_FRAMES // 2 else 'second'
                 stamp = stamp_from_nanoseconds(time.time_ns())
                 driver.joints_pub.publish(joint_state_from_positions(names, q, stamp=stamp))
-                driver.features_pub.publish(features_message(features, stamp))
+                driver.features_pub.publish(features_message(features, stamp, FRAME))
                 if k % 50 == 0:
                     memory.append((driver.phase, rss_mb(learner.pid), rss_mb(servo.pid)))
                 due = started + (k + 1) / SPIKE_HZ
