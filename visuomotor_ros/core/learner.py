@@ -826,8 +826,9 @@ class VisuomotorLearner:
             fresh._restore(arrays)
             if 'stats' in arrays:  # the counters (files of older versions lack them)
                 stats = json.loads(str(arrays['stats']))
-                fresh.stats = LearnerStats(**{k: int(stats[k]) for k in asdict(fresh.stats)})
-        except (KeyError, ValueError, IndexError, TypeError) as error:
+                fresh.stats = LearnerStats(**{k: int(stats.get(k, 0))
+                                              for k in asdict(fresh.stats)})
+        except (KeyError, ValueError, IndexError, TypeError, AttributeError) as error:
             raise ValueError('learner file %s is inconsistent: %s' % (path, error)) from None
         self.__dict__.update(fresh.__dict__)
 
