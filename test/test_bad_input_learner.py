@@ -11,16 +11,13 @@ back) clear the pose buffer, the waiting frame and the queue, keep every
 tile, and learning goes on.
 """
 
-import time
-
 from builtin_interfaces.msg import Time
 import numpy as np
 import pytest
-import rclpy
-from rclpy.exceptions import ParameterException
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
+from test_bad_input_tracker import assert_refuses_to_start
+import test_learner_node
 from test_model_files import assert_same_model, model_state
 
 from visuomotor_ros import synthetic
@@ -34,21 +31,14 @@ SMALL = dict(tilings=4, capacity=512, budget=1000, queue_length=16, diagnostics_
 SECOND = 1_000_000_000
 
 
-class Harness:
+class Harness(test_learner_node.Harness):
     """A learner node fed by hand with synthetic frames; ``now`` is its log's steady clock."""
 
     def __init__(self, **overrides):
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context)
-        self.node = LearnerNode(context=self.context, parameter_overrides=[
-            Parameter(k, value=v) for k, v in dict(SMALL, **overrides).items()])
+        super().__init__(**dict(SMALL, **overrides))
         self.now = 0.0
         self.node.log.clock = lambda: self.now
-        self.driver = rclpy.create_node('driver', context=self.context)
         self.clock_pub = self.driver.create_publisher(Clock, '/clock', 10)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.executor.add_node(self.driver)
         rng = np.random.default_rng(8)
         self.rng, self.rig, self.home = rng, synthetic.SyntheticRig(), np.array(WAM_READY)
         self.targets = synthetic.scene_targets(rng, forward_kinematics(self.home), self.rig, n=4)
@@ -80,18 +70,6 @@ class Harness:
         self.node._on_features(features_message(features, stamp_from_nanoseconds(stamp)))
         assert self.node.counts['frames'] == frames + 1, 'a good frame is learned from'
         return stamp
-
-    def spin(self, predicate, timeout=10.0):
-        deadline = time.monotonic() + timeout
-        while not predicate() and time.monotonic() < deadline:
-            self.executor.spin_once(timeout_sec=0.02)
-        return predicate()
-
-    def close(self):
-        self.executor.shutdown()
-        self.driver.destroy_node()
-        self.node.destroy_node()
-        rclpy.shutdown(context=self.context)
 
 
 def learned(learner):
@@ -371,13 +349,7 @@ def test_bad_parameter_changes_are_refused_and_counted(learner, name, value, wor
                                          ('dh_a', [float('nan')] * 7), ('joint_names', ['a']),
                                          ('joint_limit_margin', -0.1)])
 def test_bad_parameters_at_start_are_refused(name, value):
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    try:
-        with pytest.raises((ParameterException, ValueError)):
-            LearnerNode(context=context, parameter_overrides=[Parameter(name, value=value)])
-    finally:
-        rclpy.shutdown(context=context)
+    assert_refuses_to_start(LearnerNode, name, value)
 
 
 def test_clock_jumping_back_clears_buffers_and_refuses_messages_from_before():

@@ -245,11 +245,20 @@ def test_bad_parameter_changes_are_refused_and_counted(tracker, name, value, wor
                                          ('method', 'kalman'), ('template_size', 20),
                                          ('target_hues', [float('nan')])])
 def test_bad_parameters_at_start_are_refused(name, value):
+    assert_refuses_to_start(TrackerNode, name, value)
+
+
+def assert_refuses_to_start(node_class, name, value):
+    """Assert ``node_class`` refuses parameter ``name`` = ``value`` in its constructor.
+
+    (As a process it then exits with code 2: ``common.run``, tested in the node tests.)
+    """
     context = rclpy.Context()
     rclpy.init(context=context)
     try:
-        with pytest.raises((ParameterException, ValueError)):
-            TrackerNode(context=context, parameter_overrides=[Parameter(name, value=value)])
+        with pytest.raises((ParameterException, ValueError)) as error:
+            node_class(context=context, parameter_overrides=[Parameter(name, value=value)])
+        assert name in str(error.value) or 'type' in str(error.value)
     finally:
         rclpy.shutdown(context=context)
 

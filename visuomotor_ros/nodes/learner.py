@@ -101,10 +101,14 @@ class KinematicsParams:
 
 def dh_table_from_params(params):
     """Return the :class:`DHTable` of a :class:`KinematicsParams` (ValueError if inconsistent)."""
-    return DHTable(a=tuple(params.dh_a), alpha=tuple(params.dh_alpha), d=tuple(params.dh_d),
-                   offset=tuple(params.dh_offset), lower=tuple(params.joint_lower),
-                   upper=tuple(params.joint_upper), base_height=params.base_height,
-                   names=tuple(params.joint_names))
+    try:
+        return DHTable(a=tuple(params.dh_a), alpha=tuple(params.dh_alpha), d=tuple(params.dh_d),
+                       offset=tuple(params.dh_offset), lower=tuple(params.joint_lower),
+                       upper=tuple(params.joint_upper), base_height=params.base_height,
+                       names=tuple(params.joint_names))
+    except ValueError as error:
+        raise ValueError('joint_names, dh_a, dh_alpha, dh_d, dh_offset, joint_lower, '
+                         'joint_upper disagree: %s' % error) from None
 
 
 class PoseBuffer:
