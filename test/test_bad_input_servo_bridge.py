@@ -17,10 +17,9 @@ from rclpy.exceptions import ParameterException
 from rclpy.parameter import Parameter
 import rclpy
 from sensor_msgs.msg import JointState, PointCloud2, PointField
-from test_servo_node import (FRAME, Harness, motion_status, parameters_table_message, Q_AWAY,
-                             T0, table)
+from test_servo_node import (FRAME, Harness, make_scene, motion_status,
+                             parameters_table_message, Q_AWAY, T0, table)
 
-from visuomotor_ros import synthetic
 from visuomotor_ros.conversions import pose_stamped_from_transform, stamp_from_nanoseconds
 from visuomotor_ros.core.kinematics import forward_kinematics
 from visuomotor_ros.interfaces import features_message, STEREO_FEATURES, table_message
@@ -32,10 +31,7 @@ NAN, INF = float('nan'), float('inf')
 
 @pytest.fixture(scope='module')
 def scene():
-    rng = np.random.default_rng(21)
-    rig = synthetic.SyntheticRig()
-    home = synthetic.home_pose()
-    return rng, rig, home, synthetic.scene_targets(rng, home, rig, n=5)
+    return make_scene()
 
 
 @pytest.fixture(scope='module')

@@ -15,15 +15,13 @@ import os
 from conftest import node_executable
 from diagnostic_msgs.msg import DiagnosticStatus
 from geometry_msgs.msg import PoseStamped
-import numpy as np
 import pytest
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile
-from test_servo_node import Harness, motion_status, Q_AWAY, T0
+from test_servo_node import Harness, make_scene, motion_status, Q_AWAY, T0
 
-from visuomotor_ros import synthetic
 from visuomotor_ros.conversions import (nanoseconds_from_stamp,
                                         stamp_from_nanoseconds)
 from visuomotor_ros.graph_demo import Graph, Observer, start_graph, values_of
@@ -36,10 +34,7 @@ RATE = 15.0
 
 @pytest.fixture
 def scene():
-    rng = np.random.default_rng(21)
-    rig = synthetic.SyntheticRig()
-    home = synthetic.home_pose()
-    return rng, rig, home, synthetic.scene_targets(rng, home, rig, n=5)
+    return make_scene()
 
 
 def run_frames(h, seconds, ids=None, publish=True):

@@ -17,10 +17,9 @@ import numpy as np
 import pytest
 from rclpy.parameter import Parameter
 from test_bad_input_servo_bridge import BridgeHarness
-from test_servo_node import FRAME, Harness, motion_status, parameters_table_message, Q_AWAY, \
-    T0, table
+from test_servo_node import (FRAME, Harness, make_scene, motion_status,
+                             parameters_table_message, Q_AWAY, T0, table)
 
-from visuomotor_ros import synthetic
 from visuomotor_ros.conversions import (pose_stamped_from_transform, stamp_from_nanoseconds,
                                         transform_from_pose_stamped)
 from visuomotor_ros.core.geometry import (invert_transform, random_transform, rotation_angle,
@@ -36,10 +35,7 @@ from visuomotor_ros.simulation import CameraSpec, solve_ik, WamWorld, WorldConfi
 
 @pytest.fixture
 def scene():
-    rng = np.random.default_rng(21)
-    rig = synthetic.SyntheticRig()
-    home = synthetic.home_pose()
-    return rng, rig, home, synthetic.scene_targets(rng, home, rig, n=5)
+    return make_scene()
 
 
 def feed_pose(h, pose, confidence=0.9):

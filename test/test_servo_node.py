@@ -29,13 +29,17 @@ from visuomotor_ros.nodes.common import check_value
 from visuomotor_ros.servoing import Explorer, image_error, limit_motion, servo_step
 
 
-@pytest.fixture
-def scene():
-    rng = np.random.default_rng(21)
+def make_scene(seed=21):
+    """Return (rng, rig, home pose, 5 targets) of the synthetic rig, seeded."""
+    rng = np.random.default_rng(seed)
     rig = synthetic.SyntheticRig()
     home = synthetic.home_pose()
-    targets = synthetic.scene_targets(rng, home, rig, n=5)
-    return rng, rig, home, targets
+    return rng, rig, home, synthetic.scene_targets(rng, home, rig, n=5)
+
+
+@pytest.fixture
+def scene():
+    return make_scene()
 
 
 def table(rig, pose, targets, confidence=0.9):
