@@ -78,10 +78,10 @@ LEARNED = ('ours', 'paper')
 REFERENCES = ('oracle', 'truth')
 
 
-def learner_configs(image_size):
+def learner_configs(image_size, tile_width=128.0, tilings=8):
     """Return the learners compared, by name: our defaults and the paper's estimator."""
-    common = dict(image_size=image_size, tile_widths=(128.0,) * 4, tilings=8, capacity=8192,
-                  budget=4000, bootstrap_rcond=5e-4)
+    common = dict(image_size=image_size, tile_widths=(float(tile_width),) * 4, tilings=tilings,
+                  capacity=8192, budget=4000, bootstrap_rcond=5e-4)
     return {'ours': LearnerConfig(mode='extended', average='precision', **common),
             'paper': LearnerConfig(mode='paper', average='mean', **common)}
 
@@ -140,7 +140,8 @@ def motions(robot, count):
             yield k, frame
 
 
-def run_seed(seed, n_motions, rate=10.0, noise_std=0.0, progress=True):
+def run_seed(seed, n_motions, rate=10.0, noise_std=0.0, progress=True, tile_width=128.0,
+             tilings=8):
     """Run the protocol on one seed; return the per-frame records of every estimator."""
     robot = SimulatedRobot(seed=seed, noise_std=noise_std, rate=rate)
     try:
@@ -152,7 +153,8 @@ def run_seed(seed, n_motions, rate=10.0, noise_std=0.0, progress=True):
         initial = np.array([first.features[t] for t in TARGETS], dtype=float)
         exact, initial_true = exact_parameters(robot, E1)
         learners = {name: VisuomotorLearner(config)
-                    for name, config in learner_configs(robot.world.image_size).items()}
+                    for name, config in learner_configs(robot.world.image_size, tile_width,
+                                                        tilings).items()}
         records = []
         last = None
         report = Progress('accuracy seed %d' % seed, n_motions) if progress else None
@@ -180,7 +182,8 @@ def run_seed(seed, n_motions, rate=10.0, noise_std=0.0, progress=True):
             if report is not None and k != last:
                 last = k
                 report(k + 1, 'frame %d, %s' % (len(records), _status(record)))
-        return {'seed': seed, 'initial_states': initial, 'initial_true': initial_true,
+        return {'seed': seed, 'tile_width': tile_width, 'tilings': tilings,
+                'initial_states': initial, 'initial_true': initial_true,
                 'records': records,
                 'rank1_updates': {n: int(lr.stats.rank1_updates) for n, lr in learners.items()}}
     finally:
@@ -362,9 +365,10 @@ def compact(run, name='ours'):
 
 
 def run(seeds=(0, 1, 2), n_motions=300, rate=10.0, noise_std=0.0, results='results',
-        progress=True):
+        progress=True, tile_width=128.0, tilings=8):
     """Run both experiments on every seed; write the JSON and PNG files; return both reports."""
-    runs = [run_seed(seed, n_motions, rate, noise_std, progress) for seed in seeds]
+    runs = [run_seed(seed, n_motions, rate, noise_std, progress, tile_width, tilings)
+            for seed in seeds]
     return finish(runs, n_motions, rate, noise_std, results)
 
 
@@ -375,7 +379,8 @@ def finish(runs, n_motions, rate, noise_std, results):
     setup = {'seeds': list(seeds), 'motions': n_motions, 'rate_hz': rate,
              'noise_std_grey_levels': noise_std, 'targets': list(TARGETS),
              'learners': {name: vars(config) for name, config in
-                          learner_configs((640, 480)).items()},
+                          learner_configs((640, 480), runs[0].get('tile_width', 128.0),
+                                          runs[0].get('tilings', 8)).items()},
              'tracking_error_per_seed': [tracking_summary(r['records']) for r in runs],
              'rank1_updates_per_seed': [r['rank1_updates'] for r in runs]}
     keys_euclid = ('translation_mae_mm', 'translation_error_norm_median_mm',
@@ -425,11 +430,19 @@ def main(argv=None):
     parser.add_argument('--noise-std', type=float, default=0.0,
                         help='pixel noise of the rendered images (grey levels)')
     parser.add_argument('--results', default='results')
+    parser.add_argument('--tile-width', type=float, default=128.0, help='px, all 4 coordinates')
+    parser.add_argument('--tilings', type=int, default=8)
     parser.add_argument('--quick', action='store_true',
                         help='one seed, 40 motions: a smoke run (tests)')
     args = parser.parse_args(argv)
     seeds, count = (args.seeds[:1], 40) if args.quick else (args.seeds, args.motions)
-    euclidean, image = run(seeds, count, args.rate, args.noise_std, args.results)
+    euclidean, image = run(seeds, count, args.rate, args.noise_std, args.results,
+                           tile_width=args.tile_width, tilings=args.tilings)
+    print_summary(euclidean, image, seeds)
+
+
+def print_summary(euclidean, image, seeds):
+    """Print Table I and the Fig. 7 figures, paper beside ours."""
     print('Table I (mean |D - D_e| px, Lx Ly Rx Ry; median [min, max] over seeds %s)' % seeds)
     print('  paper (one target): %s' % ', '.join('%.4f' % v for v in PAPER_TABLE_I))
     for name, entry in image['summary'].items():
@@ -448,6 +461,11 @@ def main(argv=None):
         print('Fig. 7 %-6s |t^-t| %s mm, |w| %s deg, |t^-t|/|t| %s' % (
             name, _fmt(e['translation_mae_mm']), _fmt(e['orientation_mae_deg']),
             _fmt(e['translation_error_over_motion_median'])))
+    for seed, tracking in zip(seeds, image['tracking_error_per_seed']):
+        print('tracking error seed %d (noise_std %g grey levels): MAE %s px, max %s px' % (
+            seed, image['noise_std_grey_levels'],
+            ', '.join('%.3f' % v for v in tracking['mae_px']),
+            ', '.join('%.3f' % v for v in tracking['max_px'])))
     print('goal (Table I <= %.2f px on every coordinate, 4 targets): all frames %s, settled %s'
           % (GOAL_PX, image['goal_met_all'], image['goal_met_settled']))
 
