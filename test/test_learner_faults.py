@@ -1,4 +1,4 @@
-"""Faults: checkpoint writes killed mid-way, the learner process killed and restarted.
+"""Faults: checkpoint writes killed mid-way; learner and tracker processes killed, restarted.
 
 - A writer process (this file run as a script) learns and saves a large
   learner over and over, logging a digest of every state before saving it;
@@ -8,6 +8,7 @@
 - The learner node, killed with SIGKILL and restarted with the same
   ``checkpoint_path``, resumes from its last periodic checkpoint (tiles and
   counters as in the file) and goes on learning.
+- The tracker, killed and restarted, tracks the next images (it keeps no state).
 """
 
 import hashlib
@@ -22,14 +23,15 @@ from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import rclpy
 from rclpy.executors import SingleThreadedExecutor
-from sensor_msgs.msg import JointState, PointCloud2
+from sensor_msgs.msg import Image, JointState, PointCloud2
+from test_bad_input_tracker import pair
 from test_model_files import model_state
 
 from visuomotor_ros import synthetic
 from visuomotor_ros.conversions import joint_state_from_positions, stamp_from_nanoseconds
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
-from visuomotor_ros.interfaces import features_message
+from visuomotor_ros.interfaces import features_from_message, features_message
 
 WRITER_CONFIG = LearnerConfig(tilings=8, capacity=2048, budget=500, queue_length=16)
 
@@ -200,3 +202,42 @@ def test_the_learner_killed_and_restarted_resumes_from_its_checkpoint(ros_env, t
 
 if __name__ == '__main__':
     writer(sys.argv[1], sys.argv[2])
+
+
+def test_the_tracker_killed_and_restarted_tracks_again(ros_env, tmp_path):
+    driver = Driver()
+    seen = {}
+    driver.node.create_subscription(PointCloud2, 'features', lambda m: seen.__setitem__(
+        m.header.stamp.sec * 1_000_000_000 + m.header.stamp.nanosec, m), 10)
+    publishers = [driver.node.create_publisher(Image, 'stereo/%s/image_raw' % side, 5)
+                  for side in ('left', 'right')]
+    log = open(str(tmp_path / 'tracker.log'), 'w+')
+
+    def tracked(process):
+        """Publish image pairs until three more features messages came (or a timeout)."""
+        count, deadline = len(seen), time.monotonic() + 60.0
+        while len(seen) < count + 3 and time.monotonic() < deadline:
+            assert process.poll() is None, 'the tracker died'
+            driver.stamp += 50_000_000
+            for publisher, message in zip(publishers, pair(driver.stamp)):
+                publisher.publish(message)
+            driver.spin(lambda: False, timeout=0.05)
+        return len(seen) >= count + 3
+
+    process = None
+    try:
+        for attempt in range(2):
+            process = subprocess.Popen([node_executable('tracker')], env=ros_env, stdout=log,
+                                       stderr=subprocess.STDOUT)
+            assert tracked(process), 'no features from the tracker (attempt %d)' % attempt
+            features = features_from_message(seen[max(seen)])
+            assert sorted(features) == list(range(6))
+            if attempt == 0:
+                process.send_signal(signal.SIGKILL)
+                process.wait()
+    finally:
+        if process is not None and process.poll() is None:
+            process.send_signal(signal.SIGINT)
+            process.wait(timeout=30.0)
+        driver.close()
+        log.close()
