@@ -6,25 +6,25 @@ the colour tracker's features, five of the scene's six targets (ids 0-4).
 Default: two training seeds (0, 1) with 50 start poses each, 100 starts in all.
 
 1. **Training** (once per seed): the learner explores around the taught
-   (ready) pose with seeded random motions of up to ``--explore-rotation``
-   and ``--explore-translation`` (more than the start poses' 15 deg / 10 cm),
+   (ready) pose with seeded random motions of up to 0.3 rad and 12 cm
+   (``Settings``; more than the start poses' 15 deg / 10 cm), camera at 5 Hz,
    seeing tracked features and forward kinematics only, no calibration. It is
    then frozen: no learning during the servo runs, so a seed's starts all use
    the same model and do not depend on their order.
 2. **Three methods from the same seeded start poses** (uniform in a ball of
-   ``--start-translation`` and up to ``--start-rotation`` from the taught
+   10 cm and rotated up to 15 deg about a random axis from the taught
    pose, all five targets in view), same goal view (the tracked features at
    the taught pose), same step limits (``servoing.limit_motion``: 5 cm,
-   0.15 rad, as the servo node), same cap of ``--iterations`` commands, same
+   0.15 rad, as the servo node), same cap of 10 commands, same
    success criterion (mean absolute image error over the five targets below
-   ``--tolerance`` px, every target tracked):
+   1 px, every target tracked):
 
    - *ours*: ``servoing.servo_step`` with the learner's parameters of the
      current states (the servo node's settings: Huber loss, 2 px scale,
      confidence >= 0.02);
    - *IBVS*: ``baselines.ibvs_step`` with the ground-truth K, hand-eye
      transforms and each target's true depth at the current pose, the
-     current interaction matrix, gain ``--gain``;
+     current interaction matrix, gain ``--gain`` (default 1: a full Gauss-Newton step);
    - *Broyden*: ``baselines.BroydenEstimator``; its Jacobian starts from 12
      probe motions at the taught pose (+-1 cm along and +-0.02 rad about each
      hand axis, least squares on the tracked feature changes), measured once
@@ -276,7 +276,7 @@ def corruptor(kind, target, direction, jump_px):
     """Return a function mis-tracking ``target`` in a features dict (None: no corruption)."""
     if kind is None:
         return None
-    offset = jump_px * np.r_[direction, direction]
+    offset = None if direction is None else jump_px * np.r_[direction, direction]
 
     def corrupt(features):
         out = dict(features)
