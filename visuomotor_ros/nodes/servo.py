@@ -222,6 +222,7 @@ class ServoNode(CountsParameterRefusals, Node):
         self.motion = None          # (goal stamp key, sent at ns, kind)
         self.motion_done = None     # node time (ns) when the last motion ended
         self.last_goal_ns = -1
+        self.sent_goal = None       # the last goal pose sent (4, 4)
         self.clock_ns = None        # the node clock at the last callback (time jumps)
         self.latest = {}            # newest accepted stamp per input (out-of-order stamps)
         self.failures = 0           # goals refused in a row (backoff)
@@ -521,6 +522,7 @@ class ServoNode(CountsParameterRefusals, Node):
         stamp = stamp_from_nanoseconds(stamp_ns)
         self.goal_pub.publish(pose_stamped_from_transform(pose, stamp, self.params.base_frame))
         self.motion = (format_stamp(stamp), now, kind)
+        self.sent_goal = pose
 
     def _hold(self, reason, detail=''):
         self.last['hold'], self.last['detail'] = reason, detail or HOLD_REASONS[reason]
