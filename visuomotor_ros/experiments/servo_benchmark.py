@@ -52,11 +52,14 @@ Usage::
     python -m visuomotor_ros.experiments.servo_benchmark [--starts 50] [--seeds 0 1]
     python -m visuomotor_ros.experiments.servo_benchmark --quick   # a few starts, short training
 
-Writes ``results/servo_benchmark.{json,png}`` (``--results``, ``--name``).
+Writes ``results/servo_benchmark.{json,png}`` (``--results``, ``--name``) and the raw
+runs ``results/servo_benchmark_runs.json`` (every run's error per iteration; large, not
+committed), from which ``--replot results/servo_benchmark_runs.json`` redraws both.
 """
 
 import argparse
 from dataclasses import asdict, dataclass, replace
+import json
 import os
 
 import numpy as np
@@ -363,10 +366,16 @@ def summarise(runs):
            'stopped': {k: int(sum(r['stopped'] == k for r in runs))
                        for k in sorted({r['stopped'] for r in runs})}}
     for key in ('translation_mm', 'rotation_deg', 'final_error_px'):
-        values = np.array([r[key] for r in good]) if good else np.array([np.nan])
-        out[key + '_median'] = float(np.median(values))
-        out[key + '_p90'] = float(np.percentile(values, 90))
+        values = np.array([r[key] for r in good])
+        out[key + '_median'] = float(np.median(values)) if good else None
+        out[key + '_p90'] = float(np.percentile(values, 90)) if good else None
     return out
+
+
+def _number(value, digits):
+    """Return ``value`` rounded, None if it is not finite (JSON has no NaN or Infinity)."""
+    value = float(value)
+    return round(value, digits) if np.isfinite(value) else None
 
 
 def run_seed(settings, seed, progress_name='servo'):
@@ -415,41 +424,75 @@ def run_seed(settings, seed, progress_name='servo'):
 
 
 def run(settings=Settings(), results='results', name='servo_benchmark'):
-    """Run the benchmark over ``settings.seeds``; write JSON + PNG; return the report."""
-    all_runs, training, per_seed = {}, {}, {}
+    """Run the benchmark over ``settings.seeds``; write raw runs, JSON and PNG; return the report.
+
+    The raw runs (every run's error per iteration) go to ``<name>_runs.json``
+    (large, not committed); :func:`build_report` makes the report from them.
+    """
+    all_runs, training = {}, {}
     for seed in settings.seeds:
         runs, training[str(seed)] = run_seed(settings, seed)
-        per_seed[str(seed)] = {key: summarise(value) for key, value in runs.items()}
         for key, value in runs.items():
-            all_runs.setdefault(key, []).extend(value)
+            all_runs.setdefault(key, []).extend(dict(r, seed=seed) for r in value)
+    raw = {'settings': asdict(settings), 'training': training, 'runs': all_runs}
+    write_report(results, name + '_runs', raw)
+    return publish(raw, results, name)
+
+
+def publish(raw, results, name):
+    """Write ``<name>.json`` and ``<name>.png`` from the raw runs; return the report."""
+    report = build_report(raw)
+    os.makedirs(results, exist_ok=True)
+    plot(report, raw['runs'], os.path.join(results, name + '.png'))
+    write_report(results, name, report)
+    return report
+
+
+def per_start(runs):
+    """Return a run kind's per-start figures as compact, rounded lists."""
+    return {'seed': [r['seed'] for r in runs], 'success': [r['success'] for r in runs],
+            'iterations': [r['iterations'] for r in runs],
+            'stopped': [r['stopped'] for r in runs],
+            'start_error_px': [_number(r['errors_px'][0], 3) for r in runs],
+            'final_error_px': [_number(r['final_error_px'], 3) for r in runs],
+            'translation_mm': [_number(r['translation_mm'], 2) for r in runs],
+            'rotation_deg': [_number(r['rotation_deg'], 3) for r in runs]}
+
+
+def build_report(raw):
+    """Return the report (summaries per kind, all seeds and per seed) of the raw runs."""
+    settings = raw['settings']
+    seeds = list(settings['seeds'])
+    runs = {}
+    for key, value in raw['runs'].items():
+        # Runs without a seed come from seeds in order, ``starts`` each.
+        runs[key] = [dict(r, seed=r.get('seed', seeds[k // settings['starts']]))
+                     for k, r in enumerate(value)]
     report = {
-        'settings': asdict(settings),
+        'settings': settings,
         'iteration': 'one commanded hand motion executed to the end, then one tracked stereo '
                      'frame on which the image error is checked (same for every method)',
         'goals': {'success_rate': GOAL_SUCCESS, 'iterations_median': GOAL_MEDIAN_ITERATIONS},
         'paper': {'iterations': PAPER_ITERATIONS, 'note': 'Sec. VIII/IX: a single control '
                   'iteration; no success rate or error is reported for the servo'},
-        'training': training,
-        'summary': {key: summarise(value) for key, value in all_runs.items()},
-        'summary_per_seed': per_seed,
-        'runs': {key: [{k: v for k, v in r.items()} for r in value]
-                 for key, value in all_runs.items()},
+        'training': raw['training'],
+        'summary': {key: summarise(value) for key, value in runs.items()},
+        'summary_per_seed': {str(seed): {key: summarise([r for r in value if r['seed'] == seed])
+                                         for key, value in runs.items()} for seed in seeds},
+        'per_start': {key: per_start(value) for key, value in runs.items()},
     }
     ours = report['summary']['ours']
     report['goals_met'] = {
         'success_rate': ours['success_rate'] >= GOAL_SUCCESS,
         'iterations_median': (ours['iterations_median'] is not None
                               and ours['iterations_median'] <= GOAL_MEDIAN_ITERATIONS)}
-    os.makedirs(results, exist_ok=True)
-    plot(report, os.path.join(results, name + '.png'))
-    write_report(results, name, report)
     return report
 
 
-def plot(report, path):
+def plot(report, runs, path):
     """Draw the figure: error per iteration, iterations, robust ablation, single step."""
     plt = pyplot()
-    summary, runs = report['summary'], report['runs']
+    summary = report['summary']
     figure, axes = plt.subplots(2, 2, figsize=(12, 9))
     labels = {'ours': 'ours (learned)', 'ibvs': 'IBVS (calibrated)',
               'broyden': 'Broyden (uncalibrated)'}
@@ -517,13 +560,15 @@ def plot(report, path):
 def table(report):
     """Return the summary as markdown table lines."""
     lines = ['| method | success % | iterations median / p90 | final translation / rotation '
-             'error (median) |', '|---|---|---|---|']
+             'error (median, successful runs) |', '|---|---|---|---|']
+
+    def text(value, form):
+        return '-' if value is None else form % value
     for key, s in report['summary'].items():
-        median = '-' if s['iterations_median'] is None else '%g' % s['iterations_median']
-        p90 = '-' if s['iterations_p90'] is None else '%g' % s['iterations_p90']
-        lines.append('| %s | %.0f | %s / %s | %.2f mm / %.3f deg |'
-                     % (key, 100 * s['success_rate'], median, p90, s['translation_mm_median'],
-                        s['rotation_deg_median']))
+        lines.append('| %s | %.0f | %s / %s | %s mm / %s deg |'
+                     % (key, 100 * s['success_rate'], text(s['iterations_median'], '%g'),
+                        text(s['iterations_p90'], '%g'), text(s['translation_mm_median'], '%.2f'),
+                        text(s['rotation_deg_median'], '%.3f')))
     return lines
 
 
@@ -538,7 +583,14 @@ def main(argv=None):
     parser.add_argument('--gain', type=float)
     parser.add_argument('--results', default='results')
     parser.add_argument('--name', default='servo_benchmark')
+    parser.add_argument('--replot', metavar='RUNS_JSON',
+                        help='no runs: rebuild the report and figure from a raw runs file')
     args = parser.parse_args(argv)
+    if args.replot:
+        with open(args.replot) as stream:
+            report = publish(json.load(stream), args.results, args.name)
+        print('\n'.join(table(report)))
+        return
     settings = QUICK if args.quick else Settings()
     changes = {'starts': args.starts, 'explore_motions': args.explore, 'gain': args.gain,
                'seeds': tuple(args.seeds) if args.seeds else None}
