@@ -8,6 +8,7 @@ from sensor_msgs.msg import Image, JointState
 
 from visuomotor_ros.conversions import (array_from_image, camera_info_from_intrinsics,
                                         image_from_array, intrinsics_from_camera_info,
+                                        InvalidMessage,
                                         joint_state_from_positions, nanoseconds_from_stamp,
                                         pose_from_transform, pose_stamped_from_transform,
                                         positions_from_joint_state, stamp_from_nanoseconds,
@@ -185,3 +186,40 @@ def test_bad_joint_states_are_refused():
     message = JointState(name=['a'], position=[float('inf')])
     with pytest.raises(ValueError, match='NaN'):
         positions_from_joint_state(message, ['a'])
+
+
+# -- kinds of refusals -------------------------------------------------------------------------
+
+def _kind(call):
+    with pytest.raises(InvalidMessage) as error:
+        call()
+    return error.value.kind
+
+
+def test_every_refusal_names_its_kind():
+    image = image_from_array(np.zeros((4, 5, 3), dtype=np.uint8))
+    assert _kind(lambda: array_from_image(image, 'bgr8')) == 'encoding'
+    short = image_from_array(np.zeros((4, 5, 3), dtype=np.uint8))
+    short.step = 14
+    assert _kind(lambda: array_from_image(short)) == 'step'
+    short.step, short.data = 15, bytes(59)
+    assert _kind(lambda: array_from_image(short)) == 'data_size'
+    short.data = b''
+    assert _kind(lambda: array_from_image(short)) == 'empty'
+    pose = pose_stamped_from_transform(np.eye(4), frame_id='base_link')
+    assert _kind(lambda: transform_from_pose_stamped(pose, 'world')) == 'frame_id'
+    pose.pose.orientation.w = 0.0
+    assert _kind(lambda: transform_from_pose(pose.pose)) == 'quaternion'
+    pose.pose.position.x = float('nan')
+    assert _kind(lambda: transform_from_pose(pose.pose)) == 'non_finite'
+    names = ['a', 'b']
+    joints = joint_state_from_positions(names, [0.0, 2.0])
+    assert _kind(lambda: positions_from_joint_state(joints, ['a', 'c'])) == 'joint_names'
+    assert _kind(lambda: positions_from_joint_state(joints, names, [-1.0, -1.0], [1.0, 1.0],
+                                                    0.5)) == 'joint_limits'
+    assert positions_from_joint_state(joints, names, [-1.0, -1.0], [1.0, 1.0], 1.0)[1] == 2.0
+    joints.name = ['a', 'a']
+    assert _kind(lambda: positions_from_joint_state(joints, names)) == 'joint_names'
+    joints.position = [0.0]
+    assert _kind(lambda: positions_from_joint_state(joints, names)) == 'joint_count'
+    assert issubclass(InvalidMessage, ValueError)
