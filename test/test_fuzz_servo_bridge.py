@@ -315,6 +315,20 @@ def test_servo_motion_statuses_never_break_it(servos, state, own, extra):
     assert isinstance(servo.status(), DiagnosticStatus)
 
 
+def change_parameter(node, name, value):
+    """Set one parameter; assert it is applied or refused with a reason and counted once."""
+    before, old = counts(node)['rejected_parameter_changes'], node.params
+    result = node.set_parameters([Parameter(name, value=value)])[0]
+    refused = counts(node)['rejected_parameter_changes'] - before
+    assert refused == (not result.successful)
+    if result.successful:
+        expected = tuple(value) if isinstance(value, list) else value
+        assert getattr(node.params, name) == expected
+    else:
+        assert node.params == old and result.reason
+    return result.successful
+
+
 LIVE_SERVO = ['mode', 'tolerance', 'confidence_threshold', 'min_targets', 'feature_timeout',
               'max_translation', 'max_rotation', 'workspace_min', 'workspace_max', 'loss',
               'robust_scale', 'motion_timeout', 'retry_backoff', 'settle_time',
@@ -328,15 +342,7 @@ values = st.one_of(floats, st.integers(-10, 10 ** 4), st.text(max_size=6), st.bo
 @given(name=st.sampled_from(LIVE_SERVO), value=values)
 def test_servo_parameter_changes_are_applied_or_counted(servos, name, value):
     servo = servos[0]
-    before, old = counts(servo)['rejected_parameter_changes'], servo.params
-    result = servo.set_parameters([Parameter(name, value=value)])[0]
-    refused = counts(servo)['rejected_parameter_changes'] - before
-    assert refused == (not result.successful)
-    if result.successful:
-        expected = tuple(value) if isinstance(value, list) else value
-        assert getattr(servo.params, name) == expected
-    else:
-        assert servo.params == old and result.reason
+    change_parameter(servo, name, value)
     tick(servo)
     if servo.params.mode != 'servo':
         servo.set_parameters([Parameter('mode', value='servo')])
@@ -393,16 +399,9 @@ LIVE_BRIDGE = ['real_time_factor', 'left_focal_length', 'noise_std', 'grasp_pan'
 @fuzz('bridge_parameters')
 @given(name=st.sampled_from(LIVE_BRIDGE), value=values)
 def test_bridge_parameter_changes_are_applied_or_counted(bridge, name, value):
-    before, old = counts(bridge)['rejected_parameter_changes'], bridge.params
-    result = bridge.set_parameters([Parameter(name, value=value)])[0]
-    refused = counts(bridge)['rejected_parameter_changes'] - before
-    assert refused == (not result.successful)
-    if result.successful:
-        expected = tuple(value) if isinstance(value, list) else value
-        assert getattr(bridge.params, name) == expected
+    old = bridge.params
+    if change_parameter(bridge, name, value):
         # Put the world back to a usable state for the goals that follow.
         bridge.set_parameters([Parameter(name, value=getattr(old, name) if not isinstance(
             getattr(old, name), tuple) else list(getattr(old, name)))])
-    else:
-        assert bridge.params == old and result.reason
     bridge._on_tick()
