@@ -530,6 +530,8 @@ def plot(report, runs, path):
         rates = [100 * summary[k]['success_rate'] for k in names]
         axis.bar(range(len(names)), rates,
                  color=['C3' if 'linear' in k else 'C2' for k in names])
+        for k, rate in enumerate(rates):
+            axis.text(k, rate + 1.0, '%.0f %%' % rate, ha='center')
         axis.set_xticks(range(len(names)))
         axis.set_xticklabels([k.replace('_', '\n', 1).replace('_', ' ') for k in names])
         axis.set_ylabel('success (%)')
