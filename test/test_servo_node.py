@@ -269,28 +269,43 @@ def test_node_servos_on_fresh_inputs_and_holds_on_stale_ones(scene):
 
 
 def test_servo_decides_when_parameters_arrive_not_on_the_tick(scene):
-    # The tick timer is cancelled: the goal can only come from the parameters' callback.
+    # The tick timer is cancelled: a goal can only come from the parameters' callback.
     h = Harness(scene, mode='servo', control_period=1.0)
     try:
         h.node.tick_timer.cancel()
         h.set_time(T0)
         h.goal_view()
-        joints, features, parameters = h.frame(Q_AWAY)
-        h.pubs['joints'].publish(joints)
-        h.pubs['features'].publish(features)
-        assert h.spin(lambda: h.node.features is not None and h.node.poses.newest())
-        started = time.perf_counter()
-        h.pubs['parameters'].publish(parameters)
-        assert h.spin(lambda: h.goals), 'no goal without a tick'
-        latency = time.perf_counter() - started
-        print('\nparameters published -> goal received in-process: %.2f ms (incl. DDS both ways)'
-              % (1e3 * latency))
-        started = time.perf_counter()
-        for _ in range(20):
-            h.node.motion = None
-            h.node._servo(h.time_ns)
-        print('servo decision (servo_step + publish): %.2f ms' % (
-            1e3 * (time.perf_counter() - started) / 20))
-        assert h.node.iteration == 21
+        latencies, decisions = [], []
+        for k in range(30):
+            h.set_time(T0 + (k + 1) * 50_000_000)
+            joints, features, parameters = h.frame(Q_AWAY)
+            h.pubs['joints'].publish(joints)
+            h.pubs['features'].publish(features)
+            assert h.spin(lambda: h.node.features is not None
+                          and h.node.features[0] == h.time_ns and h.node.poses.lookup(
+                              h.time_ns)[1] == 'ok')
+            sent = len(h.goals)
+            started = time.perf_counter()
+            h.pubs['parameters'].publish(parameters)
+            while len(h.goals) == sent and time.perf_counter() - started < 10.0:
+                h.executor.spin_once(timeout_sec=0.0005)
+            latencies.append(time.perf_counter() - started)
+            assert len(h.goals) == sent + 1, 'no goal without a tick'
+            h.node._on_motion_status(motion_status('reached', h.node.motion[0]))
+            # The callback alone (parse, check, servo_step, publish), on the next frame.
+            h.set_time(h.time_ns + 1_000_000)
+            joints, features, parameters = h.frame(Q_AWAY)
+            h.node.poses._on_joints(joints)
+            h.node._on_features(features)
+            started = time.perf_counter()
+            h.node._on_parameters(parameters)
+            decisions.append(time.perf_counter() - started)
+            h.node._on_motion_status(motion_status('reached', h.node.motion[0]))
+        print('\nparameters published -> goal received (in-process, DDS both ways): median '
+              '%.2f ms, 90th percentile %.2f ms; the callback alone (parse, check, '
+              'servo_step, publish): median %.2f ms, 90th percentile %.2f ms'
+              % tuple(1e3 * f(v) for v in (latencies, decisions)
+                      for f in (np.median, lambda x: np.percentile(x, 90))))
+        assert h.node.iteration == 60
     finally:
         h.close()
