@@ -40,11 +40,15 @@ def generate_launch_description():
                               description='parameter file of all nodes'),
         DeclareLaunchArgument('use_sim_time', default_value='false',
                               description='true when the robot publishes /clock'),
+        DeclareLaunchArgument('features_frame', default_value='',
+                              description="frame id of the left images (the features' "
+                              "frame) the servo accepts; '' accepts any"),
     ] + [DeclareLaunchArgument(name, default_value=default, description='topic of ' + name)
          for name, (default, _) in TOPICS.items()]
+    own = {'servo': {'features_frame': LaunchConfiguration('features_frame')}}
     nodes = [
         Node(package='visuomotor_ros', executable=name, name=name, output='screen',
-             parameters=[params_file, {'use_sim_time': use_sim_time}],
+             parameters=[params_file, dict({'use_sim_time': use_sim_time}, **own.get(name, {}))],
              remappings=remappings)
         for name in ('tracker', 'learner', 'servo')
     ]
