@@ -323,6 +323,20 @@ def test_stamps_jumping_back_clear_buffers_and_queue_and_keep_the_model(learner)
     assert int(learner.values()['queue_length']) > 0
 
 
+def test_features_lagging_seconds_behind_the_poses_are_no_time_jump(learner):
+    learner.good_frame()
+    before = learner.values()
+    stamp, q, features = learner.frame()
+    learner.feed_pose(stamp, q)
+    for k in range(1, 61):  # the tracker lags: poses already 3 s ahead of these features
+        learner.feed_pose(stamp + k * 50_000_000, q)
+    learner.node._on_features(features_message(features, stamp_from_nanoseconds(stamp)))
+    after = learner.values()
+    assert after['time_jumps'] == before['time_jumps']
+    assert int(after['frames_learned']) == int(before['frames_learned']) + 1
+    learner.stamp += 61 * 50_000_000
+
+
 @pytest.mark.parametrize('name, value, words', [
     ('checkpoint_period', -1.0, ('checkpoint_period',)),
     ('checkpoint_period', 'often', ('type',)),

@@ -214,7 +214,7 @@ def test_ssd_tracker_init(trackers, message, targets, good):
 
 def pair_image(node):
     """Return a left scene image stamped after every image the tracker has seen."""
-    newest = max([node.last_pair or 0, node.time.newest or 0]) + 1_000_000
+    newest = max([node.last_pair or 0] + list(node.time.newest.values())) + 1_000_000
     message = Image()
     message.header.stamp = stamp_from_nanoseconds(newest)
     message.encoding, message.height, message.width = 'rgb8', LEFT.shape[0], LEFT.shape[1]

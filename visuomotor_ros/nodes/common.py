@@ -306,7 +306,9 @@ class TimeGuard:
     makes every buffer keyed by stamps void. The guard calls ``on_jump(reason)``
     when the node's ROS clock jumps back by more than ``threshold`` (rclpy's
     jump callback, with ``use_sim_time``), or when a message stamp lies more
-    than ``threshold`` before the newest stamp seen (also without sim time).
+    than ``threshold`` before the newest stamp seen on the same stream (also
+    without sim time). Streams are compared with themselves only: one input
+    lagging behind another (features behind joint states) is no jump.
 
     Parameters
     ----------
@@ -320,7 +322,7 @@ class TimeGuard:
     def __init__(self, node, threshold, on_jump):
         self.node, self.on_jump = node, on_jump
         self.threshold = int(round(threshold * 1e9))
-        self.newest = None
+        self.newest = {}  # stream -> newest stamp (ns)
         self.jumps = 0
         self._handle = node.get_clock().create_jump_callback(
             JumpThreshold(min_forward=None, min_backward=Duration(nanoseconds=-self.threshold),
@@ -332,11 +334,13 @@ class TimeGuard:
 
     def _jump(self, reason):
         self.jumps += 1
-        self.newest = None
+        self.newest.clear()
         self.on_jump(reason)
 
-    def check(self, stamp):
+    def check(self, stamp, stream=''):
         """Return 'ok', 'jump' (a jump back, ``on_jump`` called) or 'future' for a stamp (ns).
+
+        ``stream`` names the input (e.g. 'features', 'poses') the stamp belongs to.
 
         'future': with the simulated clock running, the stamp lies more than
         ``threshold`` ahead of it (e.g. a message sent before a simulation
@@ -347,11 +351,12 @@ class TimeGuard:
             now = clock.now().nanoseconds
             if now > 0 and stamp > now + self.threshold:
                 return 'future'
-        if self.newest is not None and stamp < self.newest - self.threshold:
+        newest = self.newest.get(stream)
+        if newest is not None and stamp < newest - self.threshold:
             self._jump('stamps')
-            self.newest = stamp
+            self.newest[stream] = stamp
             return 'jump'
-        self.newest = stamp if self.newest is None else max(self.newest, stamp)
+        self.newest[stream] = stamp if newest is None else max(newest, stamp)
         return 'ok'
 
     def destroy(self):

@@ -169,7 +169,7 @@ class PoseBuffer:
 
     def _store(self, stamp, pose):
         if self.guard is not None:
-            if self.guard.check(stamp) == 'future':
+            if self.guard.check(stamp, 'poses') == 'future':
                 self._refuse('future_stamp', 'hand pose at %d ns rejected: stamp ahead of the '
                              'clock (sent before a time jump?)' % stamp)
                 return
@@ -340,7 +340,7 @@ class LearnerNode(Node):
             self._refuse('too_many', stamp, '%d targets, max_targets is %d'
                          % (len(features), self.params.max_targets))
             return
-        if self.time.check(stamp) == 'future':
+        if self.time.check(stamp, 'features') == 'future':
             self._refuse('future_stamp', stamp, 'stamp ahead of the clock (sent before a time '
                          'jump?)')
             return
