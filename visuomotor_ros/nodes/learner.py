@@ -437,7 +437,11 @@ class LearnerNode(Node):
             return
         for leftover in glob.glob(os.path.join(os.path.dirname(os.path.abspath(path)),
                                                '.%s.*.tmp' % glob.escape(os.path.basename(path)))):
-            os.unlink(leftover)
+            try:
+                os.unlink(leftover)
+            except OSError as error:
+                self.get_logger().warning('cannot remove %s: %s' % (leftover, error))
+                continue
             self.get_logger().warning('removed %s, left by a checkpoint write that was '
                                       'interrupted' % leftover)
         if not os.path.exists(path):
