@@ -76,6 +76,7 @@ PAPER_TABLE_I = (0.3579, 0.3745, 0.7356, 0.5094)
 GOAL_PX = 0.25
 LEARNED = ('ours', 'paper')
 REFERENCES = ('oracle', 'truth')
+WINDOW = 50  # frames of the running medians in the Fig. 7 plot
 
 
 def learner_configs(image_size, tile_width=128.0, tilings=8):
@@ -280,6 +281,14 @@ def _series(records, name, key):
             np.array([r[name][key] for r in frames]))
 
 
+def rolling_median(values, window=None):
+    """Return the median of each value and the ``window - 1`` before it (fewer at the start)."""
+    window = WINDOW if window is None else window
+    values = np.asarray(values, dtype=float)
+    return np.array([np.median(values[max(0, k - window + 1):k + 1])
+                     for k in range(len(values))])
+
+
 def plot_euclidean(run, path):
     """Fig. 7: |t^ - t| and 1/2 sum r^ x r over frames (one seed), with the paper's estimator."""
     plt = pyplot()
@@ -294,13 +303,15 @@ def plot_euclidean(run, path):
     axes[1].set_ylabel('1/2 sum r^ x r (deg)')
     moved = [r for r in run['records'] if 'motion' in r]
     axes[2].semilogy([r['frame'] for r in moved],
-                     [1e3 * max(r['motion']['translation'], 1e-6) for r in moved],
-                     color='0.7', linewidth=0.8, label='|t| of the motion (mm)')
+                     rolling_median([1e3 * r['motion']['translation'] for r in moved]),
+                     color='0.6', linewidth=1, label='|t| of the motion')
     for name, style in (('ours', '-'), ('paper', '--'), ('oracle', ':')):
         f, t = _series(run['records'], name, 'translation')
         if len(f):
-            axes[2].semilogy(f, 1e3 * np.maximum(np.linalg.norm(t, axis=1), 1e-6), style,
-                             linewidth=0.8, label='|t^ - t| %s (mm)' % name)
+            axes[2].semilogy(f, rolling_median(1e3 * np.linalg.norm(t, axis=1)), style,
+                             linewidth=1, label='|t^ - t| %s' % name)
+    axes[2].set_ylabel('median over %d frames (mm)' % WINDOW)
+    axes[2].set_ylim(0.1, 300.0)
     axes[2].set_xlabel('frame')
     axes[0].set_title('Euclidean error, visuomotor function vs forward kinematics '
                       '(Fig. 7; seed %d, ours)' % run['seed'])
