@@ -15,7 +15,7 @@
     # as are goals stamped more than max_goal_age (s) away from the simulated time.
     workspace_min: [0.25, -0.6, 0.15]
     workspace_max: [1.0, 0.6, 1.0]
-    max_goal_age: 1.0
+    max_goal_age: 5.0
 
 /**/tracker:
   ros__parameters:

@@ -350,8 +350,8 @@ class BridgeHarness:
 
 @pytest.fixture(scope='module')
 def bridge():
-    b = BridgeHarness()
-    b.tick(30)
+    b = BridgeHarness(max_goal_age=1.0)
+    b.tick(45)
     yield b
     b.close()
 
@@ -382,7 +382,7 @@ BRIDGE_CASES = {
     'wrong frame': (lambda b: b.goal(frame='hand'), 'wrong_frame', "'hand'"),
     'empty frame': (lambda b: b.goal(frame=''), 'wrong_frame', 'expected'),
     'stale stamp': (lambda b: b.goal(stamp_ns=0), 'stale_goals', 'stale'),
-    'stamp from the future': (lambda b: b.goal(stamp_ns=b.node.world.time_ns + 5 * 10 ** 9),
+    'stamp from the future': (lambda b: b.goal(stamp_ns=b.node.world.time_ns + 10 ** 10),
                               'future_goals', 'after the simulated time'),
     'out of order stamp': (lambda b: b.goal(stamp_ns=b.node._last_goal_ns),
                            'out_of_order_goals', 'out of order'),

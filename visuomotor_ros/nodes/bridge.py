@@ -113,7 +113,7 @@ class BridgeParams:
                                 "refused ('rejected', with the reason)", live=True)
     workspace_max: tuple = spec(WORKSPACE_MAX, 'upper corner (x, y, z in base_frame, m) of the '
                                 'workspace box', live=True)
-    max_goal_age: float = spec(1.0, 'goals stamped more than this (s) before or after the '
+    max_goal_age: float = spec(5.0, 'goals stamped more than this (s) before or after the '
                                "simulated time are refused ('rejected': stale, or from another "
                                'run of the clock); 0 accepts any stamp', 0.0, 3600.0, live=True)
 
