@@ -13,7 +13,8 @@ For every processed frame it publishes, with the features' stamp:
   predicted from the previous processed frame's states and the FK motion
   between the two frames, next to the measured ones (live prediction error);
 - ``visuomotor/parameters`` (PARAMETERS): the parameters of every target's
-  current state with their confidence, for the servo;
+  current state with their confidence, for the servo, published first (from
+  the model before this frame is learned);
 
 and periodically ``/diagnostics``. Topics, parameters and services are
 documented in the README section "The node graph".
@@ -399,11 +400,20 @@ class LearnerNode(Node):
         self.process(stamp, features, pose, header)
 
     def process(self, stamp, features, pose, header):
-        """Predict this frame from the previous one, learn from it, publish the results."""
+        """Publish this frame's parameters, predict it from the previous one, then learn from it.
+
+        The parameters come from the model as it stands before this frame is
+        learned, so the servo gets them without waiting for the learning (tens
+        of milliseconds): the latency from features to a servo goal is one
+        tile lookup, not one learning step.
+        """
         if self.previous is not None and stamp <= self.previous[0]:
             self.learner.clear_queue()  # time went back: the queue's poses are void
             self.previous = None
         ros_stamp = stamp_from_nanoseconds(stamp)
+        ids, rows = parameter_rows(self.learner, features)
+        self.parameters_pub.publish(table_message(PARAMETERS, ids, rows, ros_stamp,
+                                                  header.frame_id))
         if self.previous is not None:
             motion = invert_transform(pose) @ self.previous[2]
             ids, rows = predicted_rows(self.learner, self.previous[1], features, motion)
@@ -422,9 +432,6 @@ class LearnerNode(Node):
             return
         self.counts['frames'] += 1
         self.previous = (stamp, features, pose)
-        ids, rows = parameter_rows(self.learner, features)
-        self.parameters_pub.publish(table_message(PARAMETERS, ids, rows, ros_stamp,
-                                                  header.frame_id))
 
     # -- checkpoints -------------------------------------------------------------------------
     def _load_checkpoint(self):
