@@ -360,18 +360,17 @@ def plot_image(run, summary, path):
     plt.close(figure)
 
 
-def compact(run, name='ours'):
-    """Return the per-frame series of one run for the JSON (rounded, one estimator)."""
+def compact(run, name='ours', points=500):
+    """Return about ``points`` frames of one run's series for the JSON (rounded, one estimator)."""
+    frames = [r for r in run['records'] if r.get(name) is not None]
     out = []
-    for r in run['records']:
-        m = r.get(name)
-        if m is None:
-            continue
+    for r in frames[::max(1, len(frames) // points)]:
+        m = r[name]
         out.append({'frame': r['frame'],
-                    'translation_mm': np.round(1e3 * m['translation'], 4),
-                    'orientation_deg': np.round(np.degrees(m['orientation']), 4),
-                    'image_target0_px': np.round(m['image'][0], 4),
-                    'motion_mm': round(1e3 * r['motion']['translation'], 3)})
+                    'translation_mm': np.round(1e3 * m['translation'], 3),
+                    'orientation_deg': np.round(np.degrees(m['orientation']), 3),
+                    'image_target0_px': np.round(m['image'][0], 3),
+                    'motion_mm': round(1e3 * r['motion']['translation'], 2)})
     return out
 
 
@@ -414,7 +413,7 @@ def finish(runs, n_motions, rate, noise_std, results):
 
     euclidean = dict(setup, experiment='Fig. 7: Euclidean error', summary=part(keys_euclid),
                      paper='Fig. 7 (plots only, no numbers in the text)',
-                     series_seed0=compact(runs[0]))
+                     series_seed0_every_few_frames=compact(runs[0]))
     image = dict(setup, experiment='Fig. 8 / Table I: image-space error',
                  summary=part(keys_image), paper_table_I_px=PAPER_TABLE_I, goal_px=GOAL_PX,
                  goal_met_all=goal_check(summary, 'all'),
