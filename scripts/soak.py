@@ -24,6 +24,13 @@ node, throughput and tiles over the frames). Usage::
     nice -n 10 .venv/bin/python scripts/soak.py              # 100 000 frames
     .venv/bin/python scripts/soak.py --frames 3000 --capacity 256
 
+Defaults: 320x240 images (f = 250 px), bridge at 30 simulated Hz as fast as
+it can (``real_time_factor`` 0: about 60 frames per wall second on the
+shared 2-core machine, 100 000 frames in ~30 min), learner tiles 64 px
+(the YAML's 128 px at 640x480), 8 tilings, budget 4000, capacity 320 tiles
+(full after ~3 000 frames, evicting from then on), a checkpoint every 20 s of
+simulated time.
+
 DDS stays on loopback; the domain is ``ROS_DOMAIN_ID`` or 23 (outside the
 test suite's 50-99). SIGINT/SIGTERM (or ``--max-minutes``) end the run early
 and the report is still written, marked incomplete. Exit status: 0 if the run
@@ -510,10 +517,10 @@ def main(argv=None):
     parser.add_argument('--height', type=int, default=240)
     parser.add_argument('--focal-length', type=float, default=250.0, help='px, both cameras')
     parser.add_argument('--camera-rate', type=float, default=30.0, help='simulated Hz')
-    parser.add_argument('--real-time-factor', type=float, default=1.0,
+    parser.add_argument('--real-time-factor', type=float, default=0.0,
                         help='simulated over wall time (0: as fast as possible)')
     parser.add_argument('--tile-width', type=float, default=64.0, help='px, all 4 coordinates')
-    parser.add_argument('--capacity', type=int, default=512, help='tiles the learner holds')
+    parser.add_argument('--capacity', type=int, default=320, help='tiles the learner holds')
     parser.add_argument('--budget', type=int, default=4000, help='rank-1 updates per frame')
     parser.add_argument('--checkpoint-period', type=float, default=20.0,
                         help='simulated s between the checkpoints that show evictions')
