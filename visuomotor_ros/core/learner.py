@@ -34,7 +34,7 @@ side, which improves the conditioning of Eq. 15 by orders of magnitude;
 :meth:`VisuomotorLearner.parameters` returns pixel-unit parameters.
 """
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 import json
 import os
 import tempfile
@@ -48,6 +48,7 @@ from visuomotor_ros.core.geometry import (check_finite, check_transform, invert_
 
 MODES = ('extended', 'paper')
 AVERAGES = ('precision', 'mean')
+PAIRINGS = ('all', 'novel')
 FORMAT_VERSION = 1
 _SAMPLE = 16  # phi (12), p1 (2), p2 (2)
 _CHECK_EVERY = 16  # samples between two conditioning checks of a tile
@@ -110,6 +111,30 @@ class LearnerConfig:
         Eq. 18 over a state's tiles: ``'mean'`` (the paper's) or
         ``'precision'`` (weighted by the inverse innovation variance of each
         tile, so that tiles fed by other nearby states count less).
+    pairing : str
+        ``'all'``: every frame that moved is paired with the whole queue.
+        ``'novel'`` (excitation-aware): only a frame that enters the queue is
+        paired, and never twice with the same partner: a frame that replaces a
+        queued copy of its state inherits that copy's partners. Along the
+        arm's trajectories (a home pose revisited, consecutive frames a few
+        pixels apart) ``'all'`` feeds a tile the same motions over and over;
+        those rows add updates but hardly any excitation.
+    change_threshold : float
+        Change detection (0: off). A tile whose fast mean squared innovation
+        exceeds this many times its slow one has its Sigma multiplied by
+        ``change_gain`` (``rls.RLSBank``); when at least half of the tiles
+        updated in a frame alarm, the queue is cleared too, since its states
+        were seen before the change and pairs with them would mix two
+        visuomotor functions.
+    change_gain : float
+        Covariance factor on a change alarm (>= 1).
+    change_cooldown : int
+        Rank-1 updates of a tile after its bootstrap or an alarm before it may alarm.
+    max_trace : float
+        Forgetting is suspended for a tile whose ``trace(Sigma)`` (normalised
+        units) exceeds this (``rls.RLSBank``): a guard against covariance
+        wind-up. Poorly excited tiles can start above 1e4, which turns
+        forgetting off for them; ``inf`` removes the guard.
     """
 
     tile_widths: tuple = (32.0, 32.0, 32.0, 32.0)
@@ -133,6 +158,11 @@ class LearnerConfig:
     queue_spacing: float = 12.0
     min_excitation: float = 0.15
     seed: int = 0
+    pairing: str = 'all'
+    change_threshold: float = 0.0
+    change_gain: float = 1e4
+    change_cooldown: int = 64
+    max_trace: float = 1e4
 
     def __post_init__(self):
         """Validate every field; raise ``ValueError`` naming the bad one."""
@@ -160,6 +190,11 @@ class LearnerConfig:
             ('average', self.average in AVERAGES),
             ('queue_spacing', self.queue_spacing >= self.min_pixel_change),
             ('min_excitation', self.min_excitation >= 0.0),
+            ('pairing', self.pairing in PAIRINGS),
+            ('change_threshold', self.change_threshold == 0.0 or self.change_threshold > 1.0),
+            ('change_gain', self.change_gain >= 1.0),
+            ('change_cooldown', self.change_cooldown >= 0),
+            ('max_trace', self.max_trace > 0.0),
         ]
         for name, ok in checks:
             if not ok:
@@ -201,6 +236,8 @@ class _Frame:
     pose: np.ndarray
     ids: np.ndarray
     states: np.ndarray
+    serial: int = -1
+    paired: set = field(default_factory=set)
 
 
 @dataclass
@@ -214,6 +251,8 @@ class LearnerStats:
     bootstrapped_tiles: int = 0
     skipped_pairs: int = 0
     last_updates: int = 0
+    change_alarms: int = 0
+    queue_clears: int = 0
 
 
 def check_features(features):
@@ -264,7 +303,11 @@ class VisuomotorLearner:
         self.config = config
         self.coder = tiles.TileCoder(config.tile_widths, config.tilings)
         self.store = tiles.TileStore(config.capacity)
-        self.banks = [rls.RLSBank(config.capacity, forgetting=config.forgetting)
+        self.banks = [rls.RLSBank(config.capacity, forgetting=config.forgetting,
+                                  max_trace=config.max_trace,
+                                  change_threshold=config.change_threshold,
+                                  change_gain=config.change_gain,
+                                  change_cooldown=config.change_cooldown)
                       for _ in range(2)]
         width, height = config.image_size
         if config.normalise:
@@ -281,6 +324,7 @@ class VisuomotorLearner:
         self.queue = []
         self.stats = LearnerStats()
         self._tick = 0
+        self._updated_tiles = 0
         self._references = _reference_motions()
 
     # ----------------------------------------------------------------- learning
@@ -305,14 +349,27 @@ class VisuomotorLearner:
             self.coder.coordinates(states)
         self.stats.frames += 1
         self._tick += 1
-        frame = _Frame(pose, ids, states)
+        frame = _Frame(pose, ids, states, serial=self._tick)
         if not len(ids) or not self._moved(frame):
             self.stats.last_updates = 0
             return 0
-        samples, cost_skipped = self._pair_samples(frame)
-        self.stats.skipped_pairs += cost_skipped
-        count = self._learn(samples) if samples is not None else 0
-        self._enqueue(frame)
+        kept, admitted = self._queue_plan(frame)
+        count = 0
+        if admitted or self.config.pairing == 'all':
+            alarms = sum(bank.alarms for bank in self.banks)
+            self._updated_tiles = 0
+            samples, cost_skipped = self._pair_samples(frame)
+            self.stats.skipped_pairs += cost_skipped
+            count = self._learn(samples) if samples is not None else 0
+            alarms = sum(bank.alarms for bank in self.banks) - alarms
+            self.stats.change_alarms += alarms
+            if alarms and 2 * alarms >= self._updated_tiles:
+                kept = []
+                self.stats.queue_clears += 1
+        if admitted:
+            kept.append(frame)
+            self.stats.frames_queued += 1
+        self.queue = kept[-self.config.queue_length:]
         self.stats.rank1_updates += count
         self.stats.last_updates = count
         return count
@@ -327,14 +384,17 @@ class VisuomotorLearner:
         change = np.abs(last.states - frame.states).max()
         return bool(change >= self.config.min_pixel_change)
 
-    def _enqueue(self, frame):
-        """Queue the frame unless a queued state is near it (Sec. VII's list, kept diverse).
+    def _queue_plan(self, frame):
+        """Decide whether the frame enters the queue (Sec. VII's list, kept diverse).
 
         A queued frame of the same state (within ``min_pixel_change``) is
-        replaced by the new one; otherwise the frame is queued only if every
-        queued state differs from it by at least ``queue_spacing`` px, so that
-        the consecutive frames of one motion do not fill the queue. The oldest
+        replaced by the new one (which inherits the partners it was paired
+        with); otherwise the frame is queued only if every queued state
+        differs from it by at least ``queue_spacing`` px, so that the
+        consecutive frames of one motion do not fill the queue. The oldest
         frame leaves a full queue.
+
+        Returns the queued frames that stay and whether ``frame`` is admitted.
         """
         cfg = self.config
         kept = []
@@ -345,16 +405,18 @@ class VisuomotorLearner:
             if distance >= cfg.min_pixel_change:
                 kept.append(old)
                 nearest = min(nearest, distance)
-        if len(kept) < len(self.queue) or nearest >= cfg.queue_spacing:
-            kept.append(frame)
-            self.stats.frames_queued += 1
-        self.queue = kept[-cfg.queue_length:]
+            else:
+                frame.paired |= old.paired
+        return kept, bool(len(kept) < len(self.queue) or nearest >= cfg.queue_spacing)
 
     def _pair_samples(self, frame):
         """Build the samples of this frame's pairs, most excited first, within the budget."""
         cfg = self.config
         partners = []
+        novel = cfg.pairing == 'novel'
         for old in self.queue:
+            if novel and old.serial in frame.paired:
+                continue
             H_forward = invert_transform(old.pose) @ frame.pose   # ^{S_old} E_{S_new}
             score = (rotation_angle(H_forward[:3, :3])
                      + np.linalg.norm(H_forward[:3, 3]) / cfg.excitation_length)
@@ -368,9 +430,14 @@ class VisuomotorLearner:
             if score < cfg.min_excitation:
                 skipped += len(old.ids)
                 continue
+            if budget < 2 * cost_per_sample:
+                break
             common, i_new, i_old = np.intersect1d(frame.ids, old.ids, return_indices=True)
             if not len(common):
                 continue
+            if novel:
+                frame.paired.add(old.serial)
+                old.paired.add(frame.serial)
             phi_f = visuomotor.motion_features(H_forward)
             phi_b = visuomotor.motion_features(invert_transform(H_forward))
             s_new, s_old = frame.states[i_new], old.states[i_old]
@@ -507,7 +574,8 @@ class VisuomotorLearner:
             if not np.any(ok):
                 continue
             slots = np.asarray(group, dtype=np.int64)[ok]
-            self.banks[c].start(slots, theta[ok], sigma[ok], noise=noise[ok])
+            seen = np.array([2 * self._boot[c][slot][1] for slot in slots.tolist()])
+            self.banks[c].start(slots, theta[ok], sigma[ok], noise=noise[ok], rows=seen)
             for slot in slots.tolist():
                 del self._boot[c][slot]
             self.stats.bootstrapped_tiles += int(ok.sum())
@@ -521,6 +589,7 @@ class VisuomotorLearner:
         order = np.argsort(slots, kind='stable')
         slots, sample_index = slots[order], sample_index[order]
         unique, starts, counts = np.unique(slots, return_index=True, return_counts=True)
+        self._updated_tiles += len(unique)
         rank = np.arange(len(slots)) - np.repeat(starts, counts)
         group = np.repeat(np.arange(len(unique)), counts)
         padded = np.vstack([data, np.r_[visuomotor.PHI_IDENTITY, np.zeros(4)]])
@@ -608,6 +677,27 @@ class VisuomotorLearner:
                 theta[c] = self._to_pixels @ self._theta_from_native(bank.theta[slot])
                 updates[c] = bank.updates[slot]
         return theta, updates
+
+    def tile_rows(self, state, tiling=0):
+        """Return the rows (rank-1 updates) one tile has consumed, per camera (2,).
+
+        Counts the rows of every sample the tile received while bootstrapping
+        (its batch solution stands for them, including those the reservoir
+        dropped) plus its rank-1 updates since; the tile of tiling ``tiling``
+        that holds ``state`` (4,), 0 where not held. This is the x axis of the
+        paper's Fig. 4. Samples still deferred (see :meth:`flush`) are not counted.
+        """
+        state, slots = self._tile_slots(state)
+        slot = int(slots[tiling])
+        rows = np.zeros(2, dtype=np.int64)
+        for c, bank in enumerate(self.banks):
+            if slot < 0:
+                continue
+            if bank.active[slot]:
+                rows[c] = bank.bootstrap_rows[slot] + bank.updates[slot]
+            elif slot in self._boot[c]:
+                rows[c] = 2 * self._boot[c][slot][1]
+        return rows
 
     def confidence(self, state):
         """Return the :class:`Confidence` of the parameters of ``state`` (4,)."""
@@ -895,10 +985,19 @@ def bootstrap_parameters(phi, p1, p2, mode, rcond, iterations):
         theta, sigma, solved = rls.batch_solution(A, y, 1e-12)
         residual = y - np.einsum('bmp,bp->bm', A, np.nan_to_num(theta))
         return theta, sigma, np.mean(residual ** 2, axis=1), ok & solved
-    psi = np.where(ok[:, None], psi, 0.0)
-    psi, sigma, noise, solved = refine_prediction_error(psi, phi, p1, p2, iterations)
-    _, _, ratio = visuomotor.ratio_prediction_jacobian(psi[:, None, :], phi, p1)
-    return psi, sigma, noise, ok & solved & (ratio.min(axis=1) > 0.1)
+    params = np.zeros((b, visuomotor.N_PARAMETERS))
+    sigma = np.full((b, visuomotor.N_PARAMETERS, visuomotor.N_PARAMETERS), np.nan)
+    noise = np.full(b, np.nan)
+    if np.any(ok):
+        # Only the well-conditioned tiles are refined: most checks fail, and the
+        # Gauss-Newton steps are the expensive part.
+        psi, sg, ns, solved = refine_prediction_error(psi[ok], phi[ok], p1[ok], p2[ok],
+                                                      iterations)
+        _, _, ratio = visuomotor.ratio_prediction_jacobian(psi[:, None, :], phi[ok], p1[ok])
+        params[ok], sigma[ok], noise[ok] = psi, sg, ns
+        ok = ok.copy()
+        ok[ok] = solved & (ratio.min(axis=1) > 0.1)
+    return params, sigma, noise, ok
 
 
 def refine_prediction_error(psi, phi, p1, p2, iterations):

@@ -26,12 +26,26 @@ stops covariance wind-up in directions that receive no excitation.
 ``Sigma`` is kept symmetric after every update, and a slot whose diagonal
 turns non-positive is repaired by clipping its eigenvalues, so Sigma stays
 positive definite over long runs.
+
+Change detection (optional, ``change_threshold > 0``): every slot keeps a
+fast average of its squared innovations (weight ``FAST`` per update call)
+beside the slow one (``noise``, weight 0.02). When the fast one exceeds
+``change_threshold`` times the slow one, the slot's data no longer fit its
+estimate (e.g. the camera moved on the hand): Sigma is multiplied by
+``change_gain`` (a covariance reset that keeps the parameters as the prior;
+1e4: a tile's past rows then weigh as 1/10 000 of as many new rows),
+the slow average restarts at the fast one, and the slot cannot alarm again
+for ``change_cooldown`` rank-1 updates. A constant forgetting factor adapts
+too, but at the price of a noisier estimate all the time; the alarm only
+costs when something changed.
 """
 
 import numpy as np
 
 #: Slots per vectorised step: a block of this many 36 x 36 covariances stays in cache.
 CHUNK = 96
+#: Weight of one update call in the fast innovation average of the change detection.
+FAST = 0.3
 
 
 class RLSBank:
@@ -47,11 +61,27 @@ class RLSBank:
         Forgetting factor lambda in (0, 1] per rank-1 row.
     max_trace : float
         Forgetting is suspended for slots with ``trace(Sigma) > max_trace``.
+    change_threshold : float
+        Ratio of the fast to the slow mean squared innovation that signals a
+        change (0: no change detection).
+    change_gain : float
+        Factor applied to Sigma on a change alarm.
+    change_cooldown : int
+        Rank-1 updates after the bootstrap or an alarm before a slot may alarm.
     """
 
-    def __init__(self, capacity, dim=36, forgetting=1.0, max_trace=1e4):
+    def __init__(self, capacity, dim=36, forgetting=1.0, max_trace=1e4, change_threshold=0.0,
+                 change_gain=1e4, change_cooldown=64):
         if not 0.0 < forgetting <= 1.0:
             raise ValueError('forgetting factor must be in (0, 1], got %r' % (forgetting,))
+        if not (change_threshold == 0.0 or change_threshold > 1.0) or change_gain < 1.0 \
+                or change_cooldown < 0:
+            raise ValueError('change detection needs threshold 0 (off) or > 1, gain >= 1 and '
+                             'cooldown >= 0, got %r, %r, %r'
+                             % (change_threshold, change_gain, change_cooldown))
+        self.change_threshold = float(change_threshold)
+        self.change_gain = float(change_gain)
+        self.change_cooldown = int(change_cooldown)
         self.capacity = int(capacity)
         self.dim = int(dim)
         self.forgetting = float(forgetting)
@@ -61,7 +91,11 @@ class RLSBank:
         self.active = np.zeros(self.capacity, dtype=bool)
         self.updates = np.zeros(self.capacity, dtype=np.int64)
         self.noise = np.zeros(self.capacity)
+        self.fast = np.zeros(self.capacity)
+        self.quiet = np.zeros(self.capacity, dtype=np.int64)
+        self.bootstrap_rows = np.zeros(self.capacity, dtype=np.int64)
         self.repairs = 0
+        self.alarms = 0
 
     def clear(self, slots):
         """Empty ``slots``: no estimate, not bootstrapped."""
@@ -70,14 +104,23 @@ class RLSBank:
         self.active[slots] = False
         self.updates[slots] = 0
         self.noise[slots] = 0.0
+        self.fast[slots] = 0.0
+        self.quiet[slots] = 0
+        self.bootstrap_rows[slots] = 0
 
-    def start(self, slots, theta, sigma, noise=None):
-        """Bootstrap ``slots`` (b,) with parameters (b, p) and covariance ``Sigma_1`` (b, p, p)."""
+    def start(self, slots, theta, sigma, noise=None, rows=0):
+        """Bootstrap ``slots`` (b,) with parameters (b, p) and covariance ``Sigma_1`` (b, p, p).
+
+        ``rows`` (scalar or (b,)): how many rows the bootstrap consumed, for the record.
+        """
         self.theta[slots] = theta
         self.sigma[slots] = 0.5 * (sigma + np.swapaxes(sigma, -1, -2))
         self.active[slots] = True
         self.updates[slots] = 0
         self.noise[slots] = 0.0 if noise is None else noise
+        self.fast[slots] = self.noise[slots]
+        self.quiet[slots] = 0
+        self.bootstrap_rows[slots] = rows
 
     def update(self, slots, rows, innovations):
         """Apply one block of rank-1 updates (Eqs. 14 and 16) to each of ``slots``.
@@ -131,7 +174,25 @@ class RLSBank:
         self.noise[slots] = np.where(started & (self.noise[slots] == 0.0), mean_square,
                                      0.98 * self.noise[slots] + 0.02 * mean_square)
         self.updates[slots] += live.sum(axis=1)
+        if self.change_threshold > 0.0:
+            self._detect(slots, np.where(live.any(axis=1), mean_square, self.fast[slots]),
+                         live.sum(axis=1))
         return count
+
+    def _detect(self, slots, mean_square, rows):
+        """Change detection: alarm on slots whose fast innovation average left the slow one."""
+        fast = np.where(self.fast[slots] > 0.0,
+                        (1.0 - FAST) * self.fast[slots] + FAST * mean_square, mean_square)
+        self.fast[slots] = fast
+        self.quiet[slots] += rows
+        alarm = ((self.quiet[slots] >= self.change_cooldown)
+                 & (fast > self.change_threshold * self.noise[slots]))
+        hit = slots[alarm]
+        if len(hit):
+            self.sigma[hit] *= self.change_gain
+            self.noise[hit] = fast[alarm]
+            self.quiet[hit] = 0
+            self.alarms += len(hit)
 
     def reset_covariance(self, slots, variance):
         """Covariance reset: ``Sigma = variance I`` for ``slots``, keeping their parameters."""
@@ -156,6 +217,9 @@ class RLSBank:
         self.active[slots] = active
         self.updates[slots] = updates
         self.noise[slots] = noise
+        self.fast[slots] = noise
+        self.quiet[slots] = 0
+        self.bootstrap_rows[slots] = 0
 
 
 def _repair(sigma):

@@ -1,0 +1,167 @@
+"""Experiments 1 and 2 (Fig. 4, Fig. 6) in short, and the core options they ablate.
+
+- change detection in the RLS bank: fires on a step change of a synthetic
+  linear problem, never on stationary noise, and re-converges faster;
+- the excitation-aware pairing: no pair twice, far fewer rows per tile;
+- adaptation on the synthetic rig: after a change of the camera mounting,
+  with the target brought back to its state, change detection brings the
+  prediction error back down, without it the error stays high;
+- experiment 1 on the simulated WAM (seed 0, projected features): the
+  excitation-aware pairing bootstraps the tile of s1 with far fewer updates,
+  and its parameters approach the true ones.
+"""
+
+import numpy as np
+import pytest
+
+from visuomotor_ros import synthetic
+from visuomotor_ros.core import rls
+from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
+from visuomotor_ros.experiments import adaptation, convergence
+
+GAIN = 1e4
+
+
+def linear_stream(rng, theta, blocks, k=2, noise=0.1):
+    for _ in range(blocks):
+        A = rng.normal(size=(k, len(theta)))
+        yield A, A @ theta + noise * rng.normal(size=k)
+
+
+def started_bank(rng, theta, threshold, rows=200, noise=0.1):
+    bank = rls.RLSBank(1, dim=len(theta), change_threshold=threshold, change_cooldown=32)
+    A = rng.normal(size=(rows, len(theta)))
+    b = A @ theta + noise * rng.normal(size=rows)
+    estimate, sigma, ok = rls.batch_solution(A, b, 1e-8)
+    assert ok
+    bank.start([0], estimate[None], sigma[None], noise=np.array([noise ** 2]))
+    return bank
+
+
+def feed(bank, stream):
+    for A, b in stream:
+        bank.update(np.array([0]), A[None], (b - A @ bank.theta[0])[None])
+
+
+@pytest.mark.parametrize('seed', [0, 1])
+def test_change_detection_fires_on_a_step_and_not_on_stationary_noise(seed):
+    rng = np.random.default_rng(seed)
+    theta = rng.normal(size=36)
+    bank = started_bank(rng, theta, threshold=10.0)
+    feed(bank, linear_stream(rng, theta, 800))
+    assert bank.alarms == 0, 'no alarm on 1 600 stationary rows'
+    changed = theta + rng.normal(scale=0.5, size=36)
+    feed(bank, linear_stream(rng, changed, 10))
+    assert bank.alarms >= 1, 'the step change is detected within 20 rows'
+    off = started_bank(np.random.default_rng(seed), theta, threshold=0.0)
+    feed(off, linear_stream(np.random.default_rng(seed + 10), theta, 800))
+    feed(off, linear_stream(rng, changed, 10))
+    stream = list(linear_stream(rng, changed, 100))
+    feed(bank, stream)
+    feed(off, stream)
+    error_on = np.linalg.norm(bank.theta[0] - changed)
+    error_off = np.linalg.norm(off.theta[0] - changed)
+    step = np.linalg.norm(changed - theta)
+    assert error_on < 0.15 * step and error_off > 3 * error_on, (error_on, error_off, step)
+
+
+def test_change_detection_settings_are_validated():
+    for bad in ({'change_threshold': 0.5}, {'change_gain': 0.5}, {'change_cooldown': -1},
+                {'pairing': 'some'}, {'max_trace': 0.0}):
+        with pytest.raises(ValueError):
+            LearnerConfig(**bad)
+    with pytest.raises(ValueError):
+        rls.RLSBank(1, change_threshold=1.0)
+
+
+def synthetic_run(rng, rig, E_home, targets, poses, learner):
+    for E in synthetic.explore_poses(rng, E_home, poses):
+        learner.observe(rig.observe(E, targets, rng), E)
+
+
+def test_novel_pairing_never_repeats_a_pair_and_still_learns():
+    rig = synthetic.SyntheticRig(noise=0.25)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(np.random.default_rng(3), E_home, rig, n=1)
+    home_state = rig.project(E_home, targets)[0][0]
+    learners = {p: VisuomotorLearner(LearnerConfig(pairing=p, tilings=2))
+                for p in ('all', 'novel')}
+    for pairing, learner in learners.items():
+        synthetic_run(np.random.default_rng(4), rig, E_home, targets, 120, learner)
+    rows = {p: int(learner.tile_rows(home_state).min()) for p, learner in learners.items()}
+    assert rows['novel'] * 5 < rows['all'], rows
+    assert all(f.serial not in f.paired for f in learners['novel'].queue)
+    tests = synthetic.held_out_motions(np.random.default_rng(5), rig, E_home, targets, 30)
+    error, failed = synthetic.prediction_error(learners['novel'], home_state[None], tests)
+    assert failed == 0 and error.max() < 0.5, error
+
+
+def test_tile_rows_count_the_bootstrap_samples():
+    rig = synthetic.SyntheticRig(noise=0.25)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(np.random.default_rng(6), E_home, rig, n=1)
+    home_state = rig.project(E_home, targets)[0][0]
+    learner = VisuomotorLearner(LearnerConfig(tilings=1, pairing='novel'))
+    rng = np.random.default_rng(7)
+    previous = 0
+    for E in synthetic.explore_poses(rng, E_home, 160):
+        learner.observe(rig.observe(E, targets, rng), E)
+        rows = int(learner.tile_rows(home_state).min())
+        assert rows >= previous, 'the count never goes back'
+        previous = rows
+    _, updates = learner.tile_parameters(home_state)
+    slot = int(learner.store.find(learner.coder.keys(home_state[None]))[0, 0])
+    boot = learner.banks[0].bootstrap_rows[slot]
+    assert boot >= 2 * learner.config.bootstrap_min_samples
+    assert learner.tile_rows(home_state)[0] == boot + updates[0]
+
+
+def adapted_error(detect):
+    """Learn, change the mounting, bring the target back to its state, learn again."""
+    rng = np.random.default_rng(11)
+    before = synthetic.SyntheticRig(noise=0.25)
+    after = synthetic.SyntheticRig(noise=0.25, toe_in=before.toe_in + np.radians(3.0),
+                                   tilt=before.tilt + np.radians(3.0), ahead=before.ahead + 0.01)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, before, n=1)
+    home_state = before.project(E_home, targets)[0][0]
+    options = {'change_threshold': 10.0, 'change_gain': GAIN} if detect else {}
+    learner = VisuomotorLearner(LearnerConfig(tilings=4, pairing='novel', **options))
+    synthetic_run(rng, before, E_home, targets, 240, learner)
+    tests = synthetic.held_out_motions(rng, before, E_home, targets, 30)
+    error_before = synthetic.prediction_error(learner, home_state[None], tests)[0].mean()
+    new_home = adaptation.pose_for_state(lambda E: after.project(E, targets)[0][0], home_state,
+                                         E_home)
+    assert np.abs(after.project(new_home, targets)[0][0] - home_state).max() < 1e-3
+    synthetic_run(rng, after, new_home, targets, 80, learner)
+    tests = synthetic.held_out_motions(rng, after, new_home, targets, 30)
+    error, failed = synthetic.prediction_error(learner, home_state[None], tests)
+    return error_before, error.mean(), learner.stats
+
+
+def test_change_detection_re_adapts_after_a_change_of_mounting():
+    before_on, on, stats = adapted_error(True)
+    before_off, off, _ = adapted_error(False)
+    assert before_on < 1.5 and before_off < 1.5, (before_on, before_off)
+    assert stats.change_alarms >= 1 and stats.queue_clears >= 1
+    assert on < 2.0 and off > 5 * on, (on, off)
+
+
+def test_experiment_one_pairing_bootstraps_with_fewer_updates():
+    """Seed 0 on the simulated WAM, until the improved variant's tile of s1 bootstraps."""
+    source, state, _, tests, followers = convergence.start_run(
+        0, 'projected', {'baseline': {}, 'improved': {'pairing': 'novel'}}, 32.0, 1, 20)
+    baseline, improved = followers
+    try:
+        for features, pose in source.explore(source.robot.home):
+            for f in followers:
+                f.observe(features, pose, source.frames, 0.0, tests)
+            if np.isfinite(improved.records[-1]['error_px']) or source.frames > 1500:
+                break
+        truth = source.robot.true_parameters(source.target, source.robot.home)
+    finally:
+        source.close()
+    assert np.isfinite(improved.records[-1]['error_px']), 'the improved tile bootstrapped'
+    assert baseline.updates() > 10 * improved.updates(), (baseline.updates(), improved.updates())
+    assert improved.records[-1]['error_px'] < 2.0
+    assert max(convergence.relative_to_truth(improved.records[-1]['theta'], truth)) < 0.3
