@@ -291,10 +291,10 @@ SERVO_PARAMETER_CASES = [
                          ids=[c[0] for c in SERVO_PARAMETER_CASES])
 def test_servo_refuses_bad_parameter_changes_at_runtime(servo, case, parameters, name):
     old = getattr(servo.node.params, name)
-    before = servo.count('rejected_parameter_changes')
+    before = servo.count('parameters_refused')
     result = servo.node.set_parameters_atomically(parameters)
     assert not result.successful and result.reason
-    assert servo.count('rejected_parameter_changes') == before + 1
+    assert servo.count('parameters_refused') == before + 1
     assert getattr(servo.node.params, name) == old
     acts(servo)
 
@@ -427,10 +427,10 @@ BRIDGE_PARAMETER_CASES = [
                          ids=[c[0] for c in BRIDGE_PARAMETER_CASES])
 def test_bridge_refuses_bad_parameter_changes(bridge, case, parameters):
     old = bridge.node.params
-    before = bridge.count('rejected_parameter_changes')
+    before = bridge.count('parameters_refused')
     results = bridge.node.set_parameters(parameters)
     assert not results[0].successful and results[0].reason
-    assert bridge.count('rejected_parameter_changes') == before + 1
+    assert bridge.count('parameters_refused') == before + 1
     assert bridge.node.params == old
     bridge.acts()
 

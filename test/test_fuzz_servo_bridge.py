@@ -317,9 +317,9 @@ def test_servo_motion_statuses_never_break_it(servos, state, own, extra):
 
 def change_parameter(node, name, value):
     """Set one parameter; assert it is applied or refused with a reason and counted once."""
-    before, old = counts(node)['rejected_parameter_changes'], node.params
+    before, old = counts(node)['parameters_refused'], node.params
     result = node.set_parameters([Parameter(name, value=value)])[0]
-    refused = counts(node)['rejected_parameter_changes'] - before
+    refused = counts(node)['parameters_refused'] - before
     assert refused == (not result.successful)
     if result.successful:
         expected = tuple(value) if isinstance(value, list) else value

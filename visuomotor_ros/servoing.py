@@ -41,35 +41,6 @@ WORKSPACE_MIN = (0.25, -0.6, 0.15)
 WORKSPACE_MAX = (1.0, 0.6, 1.0)
 
 
-class CountsParameterRefusals:
-    """Mix-in for an ``rclpy`` node: refused parameter changes are logged and counted.
-
-    Every change (``set_parameters``, ``set_parameters_atomically`` — the
-    parameter services' path) goes through these; a refusal, whether by rclpy
-    (type, range, read-only) or by the node's own checks, calls
-    ``self.log.warn('rejected parameter changes', ...)`` (a
-    :class:`visuomotor_ros.nodes.common.RateLimitedLogger`). Needs no rclpy import.
-    """
-
-    def set_parameters(self, parameter_list):
-        """Set parameters one by one (see ``Node.set_parameters``); count the refusals."""
-        results = super().set_parameters(parameter_list)
-        for parameter, result in zip(parameter_list, results):
-            self._count_refusal([parameter], result)
-        return results
-
-    def set_parameters_atomically(self, parameter_list):
-        """Set parameters at once (see ``Node.set_parameters_atomically``); count a refusal."""
-        result = super().set_parameters_atomically(parameter_list)
-        self._count_refusal(parameter_list, result)
-        return result
-
-    def _count_refusal(self, parameters, result):
-        if not result.successful:
-            self.log.warn('rejected parameter changes', 'parameter change %s refused: %s' % (
-                ', '.join(q.name for q in parameters), result.reason))
-
-
 def limit_motion(D, max_translation, max_rotation):
     """Return the motion ``D`` (4, 4) scaled down to the step limits, and the scale used.
 

@@ -40,9 +40,8 @@ from visuomotor_ros.conversions import (camera_info_from_intrinsics, image_from_
                                         pose_stamped_from_transform, stamp_from_nanoseconds,
                                         transform_from_pose_stamped)
 from visuomotor_ros.core.kinematics import WAM_READY
-from visuomotor_ros.nodes.common import RateLimitedLogger, run
-from visuomotor_ros.servoing import (check_box, CountsParameterRefusals, in_box, WORKSPACE_MAX,
-                                     WORKSPACE_MIN)
+from visuomotor_ros.nodes.common import CountsParameterRefusals, RateLimitedLogger, run
+from visuomotor_ros.servoing import check_box, in_box, WORKSPACE_MAX, WORKSPACE_MIN
 from visuomotor_ros.simulation import (CameraSpec, Grasp, RigSpec, SIDES, WamWorld,
                                        WorldConfig)
 
@@ -52,7 +51,7 @@ STATUS_NAME = 'wam_sim/motion'
 #: ``<kind with underscores>``: every goal received, then each reason to refuse one.
 COUNTERS = ('goals received', 'rejected goals', 'wrong frame', 'stale goals', 'future goals',
             'out of order goals', 'outside workspace', 'unreachable goals',
-            'rejected parameter changes')
+            'parameters_refused')
 
 
 def spec(default, description, low=None, high=None, live=False):

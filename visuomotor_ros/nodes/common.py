@@ -366,6 +366,36 @@ class TimeGuard:
             self._handle = None
 
 
+class CountsParameterRefusals:
+    """Mix-in for an ``rclpy`` node: refused parameter changes are logged and counted.
+
+    Every change (``set_parameters``, ``set_parameters_atomically`` — the
+    parameter services' path) goes through these; a refusal, whether by rclpy
+    (type, range, read-only) or by the node's own checks, calls
+    ``self.log.warn('parameters_refused', ...)`` (a
+    :class:`RateLimitedLogger`), the kind :func:`add_validation` counts too: a node
+    uses one or the other. Needs no rclpy import.
+    """
+
+    def set_parameters(self, parameter_list):
+        """Set parameters one by one (see ``Node.set_parameters``); count the refusals."""
+        results = super().set_parameters(parameter_list)
+        for parameter, result in zip(parameter_list, results):
+            self._count_refusal([parameter], result)
+        return results
+
+    def set_parameters_atomically(self, parameter_list):
+        """Set parameters at once (see ``Node.set_parameters_atomically``); count a refusal."""
+        result = super().set_parameters_atomically(parameter_list)
+        self._count_refusal(parameter_list, result)
+        return result
+
+    def _count_refusal(self, parameters, result):
+        if not result.successful:
+            self.log.warn('parameters_refused', 'parameter change %s refused: %s' % (
+                ', '.join(q.name for q in parameters), result.reason))
+
+
 def ensure_localhost_discovery():
     """Keep DDS discovery on this machine unless the environment says otherwise.
 

@@ -42,12 +42,12 @@ from visuomotor_ros.conversions import (nanoseconds_from_stamp, pose_stamped_fro
 from visuomotor_ros.core.geometry import rotation_angle
 from visuomotor_ros.core.solver import LOSSES
 from visuomotor_ros.interfaces import features_from_message, PARAMETERS, table_from_message
-from visuomotor_ros.nodes.common import (declare_params, param, RateLimitedLogger, run, updated,
-                                         validate_parameters)
+from visuomotor_ros.nodes.common import (CountsParameterRefusals, declare_params, param,
+                                         RateLimitedLogger, run, updated, validate_parameters)
 from visuomotor_ros.nodes.learner import KinematicsParams, PoseBuffer
-from visuomotor_ros.servoing import (backoff_delay, check_box, clamp_to_workspace,
-                                     CountsParameterRefusals, Explorer, HOLD_REASONS, in_box,
-                                     servo_step, WORKSPACE_MAX, WORKSPACE_MIN)
+from visuomotor_ros.servoing import (backoff_delay, check_box, clamp_to_workspace, Explorer,
+                                     HOLD_REASONS, in_box, servo_step, WORKSPACE_MAX,
+                                     WORKSPACE_MIN)
 
 MODES = ('idle', 'explore', 'servo')
 #: Holds that are part of normal operation (not logged as warnings).
@@ -56,7 +56,7 @@ QUIET_HOLDS = ('idle', 'moving', 'settling', 'converged')
 #: ``<kind with underscores>`` (e.g. ``rejected_features``), 0 until it happens.
 COUNTERS = ('rejected features', 'rejected parameters', 'rejected goal features',
             'rejected poses', 'wrong frame', 'stale messages', 'future stamps', 'out of order',
-            'empty features', 'time jumps', 'rejected parameter changes', 'failed motions',
+            'empty features', 'time jumps', 'parameters_refused', 'failed motions',
             'motion timeouts', 'workspace clamped', 'workspace refused', 'low_confidence')
 #: Exploration goals drawn per control tick at most when they fall outside the workspace.
 EXPLORE_DRAWS = 10
