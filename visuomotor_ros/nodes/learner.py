@@ -183,6 +183,11 @@ class PoseBuffer:
         if self.on_pose is not None:
             self.on_pose(stamp)
 
+    def forget_after(self, stamp):
+        """Drop the poses stamped after ``stamp`` (ns), of a timeline the clock went back from."""
+        for later in [s for s in self.poses if s > stamp]:
+            del self.poses[later]
+
     def newest(self):
         """Return the newest stamp (ns) and pose (4, 4) as a pair, or None."""
         if not self.poses:

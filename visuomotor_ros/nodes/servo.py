@@ -282,8 +282,7 @@ class ServoNode(CountsParameterRefusals, Node):
         self.last_goal_ns = -1
         self.latest.clear()
         self.failures = 0
-        for stamp in [s for s in self.poses.poses if s > now]:
-            del self.poses.poses[stamp]  # poses of the old timeline
+        self.poses.forget_after(now)  # poses of the old timeline
 
     def _admit(self, kind, message):
         """Return the stamp (ns) of ``message`` if its frame and stamp are acceptable, else None.
