@@ -30,7 +30,7 @@ wrong also "settles" on its wrong value.
 
 Usage::
 
-    python -m visuomotor_ros.experiments.adaptation [--updates 1500] [--after 1000]
+    python -m visuomotor_ros.experiments.adaptation [--updates 2500] [--after 1000]
     python -m visuomotor_ros.experiments.adaptation --quick
 
 Writes ``results/adaptation.{json,png}``.
@@ -132,7 +132,7 @@ def run_seed(seed, updates, after, variants, features='projected', tile_width=32
         source.close()
 
 
-def run(updates=1500, after=1000, seeds=(0, 1, 2), features='projected', tile_width=32.0,
+def run(updates=2500, after=1000, seeds=(0, 1, 2), features='projected', tile_width=32.0,
         tilings=1, results='results', max_frames=20000, variants=None):
     """Run experiment 2 for every seed; write results/adaptation.{json,png}; return the report."""
     variants = VARIANTS if variants is None else variants
@@ -157,9 +157,8 @@ def run(updates=1500, after=1000, seeds=(0, 1, 2), features='projected', tile_wi
                    'updates_before': updates, 'updates_after': after, 'seeds': list(seeds),
                    'variants': variants},
         'summary': summary, 'per_seed': per_seed,
-        'records': {str(seed): {f.name: [{'updates': r['updates'], 'frame': r['frame'],
-                                          'error_px': r['error_px']} for r in f.records]
-                                for f in followers} for seed, followers, _, _ in runs},
+        'records': {str(seed): {f.name: cv.thinned(f.records) for f in followers}
+                    for seed, followers, _, _ in runs},
     }
     os.makedirs(results, exist_ok=True)
     plot(runs, os.path.join(results, 'adaptation.png'))
@@ -209,7 +208,7 @@ def plot(runs, path):
 def main(argv=None):
     """Command line entry point."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    cv.add_common_arguments(parser, 1500)
+    cv.add_common_arguments(parser, 2500)
     parser.add_argument('--after', type=int, default=1000,
                         help='tile updates after the grasp change (default %(default)s)')
     args = parser.parse_args(argv)

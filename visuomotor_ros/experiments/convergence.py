@@ -286,6 +286,13 @@ def run_seed(seed, updates, variants, features='tracked', tile_width=32.0, tilin
         source.close()
 
 
+def thinned(records, most=250):
+    """Return at most ``most`` (updates, frame, error) records, evenly spread (for the JSON)."""
+    keep = np.unique(np.linspace(0, len(records) - 1, min(most, len(records))).astype(int))
+    return [{'updates': records[i]['updates'], 'frame': records[i]['frame'],
+             'error_px': records[i]['error_px']} for i in keep.tolist()]
+
+
 def relative_to_truth(theta, truth):
     """Per camera ``|theta - truth| / |truth|`` (NaN-safe list)."""
     theta, truth = identified(theta), identified(truth)
@@ -366,9 +373,8 @@ def run(updates=1500, seeds=(0, 1, 2), features='projected', tile_width=32.0, ti
                    'updates': updates, 'seeds': list(seeds),
                    'variants': {v: VARIANTS[v] for v in variants}},
         'summary': summary, 'per_seed': per_seed,
-        'records': {str(seed): {f.name: [{'updates': r['updates'], 'frame': r['frame'],
-                                          'error_px': r['error_px']} for r in f.records]
-                                for f in followers} for seed, followers, _ in runs},
+        'records': {str(seed): {f.name: thinned(f.records) for f in followers}
+                    for seed, followers, _ in runs},
     }
     os.makedirs(results, exist_ok=True)
     plt = pyplot()
