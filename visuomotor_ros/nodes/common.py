@@ -26,6 +26,7 @@ Helpers take a ``node`` argument rather than subclassing ``Node``.
 
 from dataclasses import dataclass, field, fields, replace
 import os
+import signal
 import sys
 import time
 
@@ -411,8 +412,13 @@ def run(node_factory, args=None, localhost=True):
     A node refusing its parameters at start-up (``ParameterException`` or
     ``ValueError`` from its constructor) prints why and exits with code 2.
     SIGINT and an external shutdown end the spin quietly (exit code 0); an
-    error raised while the context is already shutting down (a publish
-    interrupted by SIGINT) is not reported.
+    error raised once SIGINT has arrived or while the context is shutting
+    down (a publish or a message take interrupted by SIGINT) is not
+    reported. SIGINT never raises ``KeyboardInterrupt`` here: Python's
+    handler only notes it (installed before ``rclpy.init``, whose own handler
+    shuts the context down and then calls it), so no ``KeyboardInterrupt``
+    can surface in the middle of an rclpy call as an unrelated
+    ``RuntimeError``.
 
     Parameters
     ----------
@@ -425,6 +431,8 @@ def run(node_factory, args=None, localhost=True):
     """
     if localhost:
         ensure_localhost_discovery()
+    interrupted = []
+    signal.signal(signal.SIGINT, lambda number, frame: interrupted.append(number))
     rclpy.init(args=args)
     try:
         node = node_factory()
@@ -438,7 +446,7 @@ def run(node_factory, args=None, localhost=True):
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
-        if node.context.ok():
+        if node.context.ok() and not interrupted:
             raise
     finally:
         node.destroy_node()

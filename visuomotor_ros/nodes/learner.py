@@ -219,7 +219,8 @@ class LearnerParams(KinematicsParams):
     tile_widths: tuple = param((128.0, 128.0, 128.0, 128.0), 'tile width per stereo coordinate '
                                '(px; Eq. 17)', check=_positive_widths)
     tilings: int = param(8, 'number of tilings per camera (Eq. 18)', 1, 64)
-    capacity: int = param(8192, 'most tiles held (least recently used evicted)', 64, 1000000)
+    capacity: int = param(8192, 'most tiles held (least recently used evicted); a frame '
+                          'needs about targets x tilings x 2 tiles at once', 256, 1000000)
     queue_length: int = param(48, 'visited states kept for pairing (Sec. VII)', 2, 1000)
     budget: int = param(4000, 'rank-1 updates per frame, at most', 0, 10000000)
     min_pixel_change: float = param(2.0, 'pairs moving a target less than this (px) are '
@@ -533,6 +534,8 @@ class LearnerNode(Node):
             'pose_buffer_capacity': self.params.pose_buffer,
             'poses_evicted': self.poses.evicted,
             'tiles_held': held,
+            'tiles_capacity': self.learner.config.capacity,
+            'tiles_evicted': self.learner.store.evictions,
             'tiles_bootstrapped_left': int(boot[0]),
             'tiles_bootstrapped_right': int(boot[1]),
             'queue_length': len(self.learner.queue),

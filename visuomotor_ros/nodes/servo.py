@@ -548,6 +548,9 @@ class ServoNode(CountsParameterRefusals, Node):
             'refused_in_a_row': self.failures,
             'explore_motions': self.explorer.count if self.explorer else 0,
             'explore_rejected': self.explorer.rejected if self.explorer else 0,
+            'pose_buffer_length': len(self.poses.poses),
+            'pose_buffer_capacity': self.params.pose_buffer,
+            'poses_evicted': self.poses.evicted,
         }
         values.update(self.counters())
         level = DiagnosticStatus.OK if state != 'holding' else DiagnosticStatus.WARN
