@@ -46,6 +46,13 @@ tilings, budget 4 000 rank-1 updates per frame) and a bootstrap reciprocal
 condition number of 5e-4 (the core's 2e-3 is never reached by the tiles of
 target 3, near the top of the images, in 500 frames).
 
+The camera runs at 10 Hz of simulated time (the paper's is 30 Hz): at 30 Hz
+the extra frames lie along the same motions (the learner queues states only
+12 px apart) and triple the cost per motion. Motions: ``SimulatedRobot``'s
+seeded random goals, up to 0.3 rad and 10 cm, that keep the four targets
+20 px inside both images. ``--tile-width`` / ``--tilings`` change both
+learners' tiles.
+
 Statistics: every figure is computed per seed; the report gives the median
 over seeds and the spread (min, max). The "settled" window is the second
 half of the frames with an estimate (the paper's Fig. 8 drops after ~500
