@@ -8,7 +8,7 @@ PYTEST_ARGS ?=
 
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: all venv demo demo-core test bench lint clean
+.PHONY: all venv demo demo-core test bench experiments soak lint clean
 
 all: test
 
@@ -31,6 +31,17 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) scripts/bench_core.py
+	$(PY) scripts/bench_latency.py
+
+# Every experiment of the README's results table (Sec. VIII and beyond), into results/.
+experiments: $(STAMP)
+	$(PY) -m visuomotor_ros.experiments.convergence
+	$(PY) -m visuomotor_ros.experiments.adaptation
+	$(PY) -m visuomotor_ros.experiments.accuracy
+	$(PY) -m visuomotor_ros.experiments.servo_benchmark
+
+soak: $(STAMP)
+	$(PY) scripts/soak.py
 
 lint: $(STAMP)
 	$(PY) -m flake8
