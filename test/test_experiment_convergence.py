@@ -150,7 +150,8 @@ def test_change_detection_re_adapts_after_a_change_of_mounting():
 def test_experiment_one_pairing_bootstraps_with_fewer_updates():
     """Seed 0 on the simulated WAM, until the improved variant's tile of s1 bootstraps."""
     source, state, _, tests, followers = convergence.start_run(
-        0, 'projected', {'baseline': {}, 'improved': {'pairing': 'novel'}}, 32.0, 1, 20)
+        0, 'projected', {v: convergence.VARIANTS[v] for v in ('baseline', 'improved')}, 32.0, 1,
+        20)
     baseline, improved = followers
     try:
         for features, pose in source.explore(source.robot.home):

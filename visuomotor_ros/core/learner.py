@@ -160,7 +160,7 @@ class LearnerConfig:
     seed: int = 0
     pairing: str = 'all'
     change_threshold: float = 0.0
-    change_gain: float = 1e4
+    change_gain: float = 100.0
     change_cooldown: int = 64
     max_trace: float = 1e4
 

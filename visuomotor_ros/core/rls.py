@@ -33,7 +33,7 @@ beside the slow one (``noise``, weight 0.02). When the fast one exceeds
 ``change_threshold`` times the slow one, the slot's data no longer fit its
 estimate (e.g. the camera moved on the hand): Sigma is multiplied by
 ``change_gain`` (a covariance reset that keeps the parameters as the prior;
-1e4: a tile's past rows then weigh as 1/10 000 of as many new rows),
+with 100 a tile's past rows weigh as 1/100 of as many new rows),
 the slow average restarts at the fast one, and the slot cannot alarm again
 for ``change_cooldown`` rank-1 updates. A constant forgetting factor adapts
 too, but at the price of a noisier estimate all the time; the alarm only
@@ -71,7 +71,7 @@ class RLSBank:
     """
 
     def __init__(self, capacity, dim=36, forgetting=1.0, max_trace=1e4, change_threshold=0.0,
-                 change_gain=1e4, change_cooldown=64):
+                 change_gain=100.0, change_cooldown=64):
         if not 0.0 < forgetting <= 1.0:
             raise ValueError('forgetting factor must be in (0, 1], got %r' % (forgetting,))
         if not (change_threshold == 0.0 or change_threshold > 1.0) or change_gain < 1.0 \

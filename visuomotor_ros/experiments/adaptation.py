@@ -18,9 +18,9 @@ without which the tile is not even bootstrapped after 2 500 updates, see
   (no wind-up guard: with the core's ``max_trace`` = 1e4 these tiles'
   covariances are above it from the bootstrap on and forgetting never acts);
 - ``detection``: change detection (fast vs slow innovation average, ratio
-  10) with a covariance reset (Sigma x 1e4) and, when most updated tiles
+  10) with a covariance reset (Sigma x 100) and, when most updated tiles
   alarm at once, a cleared queue (``LearnerConfig.change_threshold``);
-  ``detection x100``: the same with Sigma x 100 (a milder reset).
+  ``detection x1e4``: the same with Sigma x 1e4 (a harder reset).
 
 Re-convergence is the settling point of ``convergence`` on the records after
 the change, counted in updates from the change, with one difference: the
@@ -52,10 +52,10 @@ NOVEL = {'pairing': 'novel'}
 VARIANTS = {
     'no adaptation': dict(NOVEL),
     'forgetting': dict(NOVEL, forgetting=0.995, max_trace=1e300),
-    'detection x100': dict(NOVEL, change_threshold=10.0, change_gain=100.0, change_cooldown=64),
-    'detection': dict(NOVEL, change_threshold=10.0, change_gain=1e4, change_cooldown=64),
+    'detection x1e4': dict(NOVEL, change_threshold=10.0, change_gain=1e4, change_cooldown=64),
+    'detection': dict(NOVEL, change_threshold=10.0, change_gain=100.0, change_cooldown=64),
 }
-COLOURS = {'no adaptation': 'tab:blue', 'forgetting': 'tab:green', 'detection x100': 'tab:purple',
+COLOURS = {'no adaptation': 'tab:blue', 'forgetting': 'tab:green', 'detection x1e4': 'tab:purple',
            'detection': 'tab:red'}
 
 
@@ -157,7 +157,7 @@ def run(updates=2500, after=1000, seeds=(0, 1, 2), features='projected', tile_wi
                    'updates_before': updates, 'updates_after': after, 'seeds': list(seeds),
                    'variants': variants},
         'summary': summary, 'per_seed': per_seed,
-        'records': {str(seed): {f.name: cv.thinned(f.records) for f in followers}
+        'records': {str(seed): {f.name: cv.thinned(f.records, 120) for f in followers}
                     for seed, followers, _, _ in runs},
     }
     os.makedirs(results, exist_ok=True)

@@ -10,7 +10,9 @@ held-out, noise-free motions from ``s1`` (ground truth of the simulation).
 
 Several learner variants watch the same frames of the same seeded run (an
 ablation on identical data): ``baseline`` is the core's defaults,
-``improved`` adds the excitation-aware pairing (``pairing='novel'``). The
+``novel pairs`` adds the excitation-aware pairing (``pairing='novel'``: no
+pair twice, only frames that enter the queue), ``improved`` also skips pairs
+whose motion scores below 0.3 instead of 0.15 (``min_excitation``). The
 paper's 32 x 32 x 32 x 32 px tiles are used. One tiling is learned by
 default: the followed tile (tiling 0, never offset) has its own estimator,
 and with one target the update budget never binds, so the other 31 tilings
@@ -55,7 +57,8 @@ GOAL_SETTLE = 150
 SLACK, FLOOR, PARAMETER_BAND = 1.25, 0.05, 0.05
 VARIANTS = {
     'baseline': {},
-    'improved': {'pairing': 'novel'},
+    'novel pairs': {'pairing': 'novel'},
+    'improved': {'pairing': 'novel', 'min_excitation': 0.3},
 }
 
 
@@ -347,8 +350,7 @@ def plot_errors(axis, runs, colours, change=None):
     axis.grid(True, alpha=0.3)
 
 
-COLOURS = {'baseline': 'tab:blue', 'improved': 'tab:orange', 'forgetting': 'tab:green',
-           'detection': 'tab:red'}
+COLOURS = {'baseline': 'tab:blue', 'novel pairs': 'tab:purple', 'improved': 'tab:orange'}
 
 
 def run(updates=1500, seeds=(0, 1, 2), features='projected', tile_width=32.0, tilings=1,
