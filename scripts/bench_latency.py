@@ -36,6 +36,7 @@ os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ.setdefault('ROS_DOMAIN_ID', str(40 + os.getpid() % 20))
 
 GOAL_MS = 5.0
+FRAME = 'left_camera_optical'  # the servo's default features_frame
 
 
 def train_checkpoint(path, budget, seed, frames=300):
@@ -141,7 +142,7 @@ def run(samples, budget, seed, output):
         tries = 0
         while sample < samples and tries < samples * 4:
             tries += 1
-            probe.goal_features_pub.publish(features_message(goal_view))
+            probe.goal_features_pub.publish(features_message(goal_view, frame_id=FRAME))
             now = time.time_ns()
             stamp = stamp_from_nanoseconds(now)
             probe.pose_pub.publish(pose_stamped_from_transform(E, stamp, 'base_link'))
@@ -149,7 +150,7 @@ def run(samples, budget, seed, output):
             probe.event.clear()
             probe.parameters_at, probe.goal = None, None
             sent = time.perf_counter()
-            probe.features_pub.publish(features_message(features, stamp))
+            probe.features_pub.publish(features_message(features, stamp, FRAME))
             if not probe.event.wait(2.0):
                 # converged (no goal) or not ready: restart from a new start pose
                 E = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
