@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from visuomotor_ros import synthetic
-from visuomotor_ros.core import rls
+from visuomotor_ros.core import geometry, rls
 from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
 from visuomotor_ros.experiments import adaptation, convergence
 
@@ -166,3 +166,23 @@ def test_experiment_one_pairing_bootstraps_with_fewer_updates():
     assert baseline.updates() > 10 * improved.updates(), (baseline.updates(), improved.updates())
     assert improved.records[-1]['error_px'] < 2.0
     assert max(convergence.relative_to_truth(improved.records[-1]['theta'], truth)) < 0.3
+
+
+def test_novel_pairing_keeps_its_partner_sets_bounded_and_survives_a_checkpoint(tmp_path):
+    rig = synthetic.SyntheticRig(noise=0.25)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(np.random.default_rng(8), E_home, rig, n=1)
+    config = LearnerConfig(tilings=1, pairing='novel', queue_length=8)
+    learner = VisuomotorLearner(config)
+    synthetic_run(np.random.default_rng(9), rig, E_home, targets, 60, learner)
+    assert max(len(f.paired) for f in learner.queue) <= config.queue_length
+    learner.save(str(tmp_path / 'novel.npz'))
+    restored = VisuomotorLearner(config)
+    restored.load(str(tmp_path / 'novel.npz'))
+    rng = np.random.default_rng(10)
+    E = E_home @ geometry.random_transform(rng, 0.3, 0.1)
+    queued = len(restored.queue)
+    restored.observe(rig.observe(E, targets, rng), E)
+    assert restored.queue[-1].serial == restored._tick, 'the new frame was queued'
+    assert len(restored.queue[-1].paired) >= queued - 1, 'paired with every restored frame'
+    assert len({f.serial for f in restored.queue}) == len(restored.queue)

@@ -325,6 +325,7 @@ class VisuomotorLearner:
         self.stats = LearnerStats()
         self._tick = 0
         self._updated_tiles = 0
+        self._anonymous = -1
         self._references = _reference_motions()
 
     # ----------------------------------------------------------------- learning
@@ -400,6 +401,12 @@ class VisuomotorLearner:
         kept = []
         nearest = np.inf
         for old in self.queue:
+            if old.serial < 0:   # a frame restored from a checkpoint: give it its own serial
+                self._anonymous -= 1
+                old.serial = self._anonymous
+        live = {old.serial for old in self.queue}
+        for old in self.queue:
+            old.paired &= live
             distance = (np.abs(old.states - frame.states).max()
                         if np.array_equal(old.ids, frame.ids) else np.inf)
             if distance >= cfg.min_pixel_change:

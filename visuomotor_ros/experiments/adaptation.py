@@ -176,16 +176,15 @@ def plot(runs, path):
         records = f.records
         updates = np.array([r['updates'] for r in records]) - origin
         psi = cv.identified(np.array([r['theta'] for r in records]))
-        truth = cv.identified(truth_after)[0]
-        scale = np.where(np.abs(truth) > 1e-9, truth, 1.0)
-        for i in range(0, 36, 3):
-            axis.plot(updates, psi[:, 0, i] / scale[i], linewidth=0.8)
+        truth = cv.identified(truth_after)
+        for i in cv.largest(truth):
+            axis.plot(updates, psi[:, 0, i] / truth[0, i], linewidth=0.8)
         axis.axhline(1.0, color='k', linestyle=':', linewidth=0.8)
         axis.axvline(0, color='r', linestyle='--', linewidth=1)
         axis.set_ylim(0.0, 2.0)
         axis.set_ylabel('psi / true after')
-        axis.set_title('%s, seed %d: left-camera parameters / true value after the change'
-                       % (f.name, seed), fontsize=9)
+        axis.set_title('%s, seed %d: the 10 largest left-camera parameters psi / true value '
+                       'after the change' % (f.name, seed), fontsize=9)
     bottom = axes[-1]
     for seed, followers, _, marks in runs:
         for f, (index, origin) in zip(followers, marks):
@@ -201,7 +200,7 @@ def plot(runs, path):
     bottom.legend(fontsize=8)
     bottom.grid(True, alpha=0.3)
     figure.tight_layout()
-    figure.savefig(path, dpi=90)
+    figure.savefig(path, dpi=80)
     plt.close(figure)
 
 

@@ -318,14 +318,21 @@ def aggregate(per_seed, variants, keys):
             for name in variants}
 
 
+def largest(truth, count=10):
+    """Return the indices of the ``count`` left-camera psi components of largest magnitude.
+
+    Ratios to the truth are only readable for components that are not near zero.
+    """
+    return np.argsort(-np.abs(truth[0]))[:count]
+
+
 def plot_parameters(axis, follower, truth, change=None, label=''):
-    """Plot the left camera's 12 parameters psi (one of each triple) / truth vs updates."""
+    """Plot the left camera's 10 largest parameters psi / truth vs updates."""
     updates = np.array([r['updates'] for r in follower.records])
     thetas = identified(np.array([r['theta'] for r in follower.records]))
     truth = identified(truth)
-    scale = np.where(np.abs(truth[0]) > 1e-9, truth[0], 1.0)
-    for i in range(0, 36, 3):
-        axis.plot(updates, thetas[:, 0, i] / scale[i], linewidth=0.8)
+    for i in largest(truth):
+        axis.plot(updates, thetas[:, 0, i] / truth[0, i], linewidth=0.8)
     axis.axhline(1.0, color='k', linestyle=':', linewidth=0.8)
     axis.set_ylim(0.0, 2.0)
     axis.set_ylabel('psi / true value')
@@ -344,8 +351,9 @@ def plot_errors(axis, runs, colours, change=None):
     axis.axvline(PAPER_SETTLE, color='grey', linestyle=':', linewidth=1)
     if change is not None:
         axis.axvline(change, color='r', linestyle='--', linewidth=1)
+    axis.set_xscale('log')
     axis.set_ylabel('tile prediction MAE (px)')
-    axis.set_xlabel('rank-1 updates of the tile')
+    axis.set_xlabel('rank-1 updates of the tile (log)')
     axis.legend(fontsize=8)
     axis.grid(True, alpha=0.3)
 
@@ -380,12 +388,11 @@ def run(updates=1500, seeds=(0, 1, 2), features='projected', tile_width=32.0, ti
     }
     os.makedirs(results, exist_ok=True)
     plt = pyplot()
-    figure, axes = plt.subplots(len(variants) + 1, 1, figsize=(8, 3 * (len(variants) + 1)),
-                                sharex=True)
+    figure, axes = plt.subplots(len(variants) + 1, 1, figsize=(8, 2.6 * (len(variants) + 1)))
     seed, followers, truth = runs[0]
     for axis, f in zip(axes, followers):
-        plot_parameters(axis, f, truth, label='%s, seed %d: left-camera parameters '
-                        '(one of each triple) / true value' % (f.name, seed))
+        plot_parameters(axis, f, truth, label='%s, seed %d: the 10 largest left-camera '
+                        'parameters psi / true value' % (f.name, seed))
     plot_errors(axes[-1], [(s, fs) for s, fs, _ in runs], COLOURS)
     axes[-1].set_title('held-out prediction error of the tile (dotted: paper ~%d)'
                        % PAPER_SETTLE, fontsize=9)
