@@ -40,8 +40,9 @@ Beside the paper's figures we measure, on the same frames:
 
 Estimators (the ablation runs on the same frames of the same seeds):
 ``ours`` is the core's extended depth-ratio RLS with the precision-weighted
-tile average; ``paper`` is the paper's algebraic Eq. 12 RLS with the plain
-tile mean (Eq. 18). Both use the tiles of the node graph (128 px, 8
+tile average; ``mean`` is the same RLS with the paper's plain tile mean
+(Eq. 18); ``paper`` is the paper's algebraic Eq. 12 RLS with the plain
+tile mean. All use the tiles of the node graph (128 px, 8
 tilings, budget 4 000 rank-1 updates per frame) and a bootstrap reciprocal
 condition number of 5e-4 (the core's 2e-3 is never reached by the tiles of
 target 3, near the top of the images, in 500 frames).
@@ -81,16 +82,17 @@ TARGETS = (0, 1, 2, 3)
 COORDINATES = ('Lx', 'Ly', 'Rx', 'Ry')
 PAPER_TABLE_I = (0.3579, 0.3745, 0.7356, 0.5094)
 GOAL_PX = 0.25
-LEARNED = ('ours', 'paper')
+LEARNED = ('ours', 'mean', 'paper')
 REFERENCES = ('oracle', 'truth')
 WINDOW = 50  # frames of the running medians in the Fig. 7 plot
 
 
 def learner_configs(image_size, tile_width=128.0, tilings=8):
-    """Return the learners compared, by name: our defaults and the paper's estimator."""
+    """Return the learners compared, by name: ours, ours with the plain mean, the paper's."""
     common = dict(image_size=image_size, tile_widths=(float(tile_width),) * 4, tilings=tilings,
                   capacity=8192, budget=4000, bootstrap_rcond=5e-4)
     return {'ours': LearnerConfig(mode='extended', average='precision', **common),
+            'mean': LearnerConfig(mode='extended', average='mean', **common),
             'paper': LearnerConfig(mode='paper', average='mean', **common)}
 
 
