@@ -6,7 +6,8 @@ domain). The learner starts from a checkpoint trained here on the synthetic
 rig (no calibration is given to the nodes); the servo is in servo mode with a
 goal view. This script plays the robot and the tracker: it publishes the hand
 pose and the stereo features of a start pose, waits for the servo's goal,
-reports that motion 'reached', moves its synthetic hand to the goal and
+reports that motion 'reached', moves its synthetic hand to the goal and,
+``--gap`` s later (the learner has finished learning the last frame by then),
 publishes the next features — so each sample is one full pass
 features -> learner (learn + parameters) -> servo (solve) -> goal.
 
@@ -99,7 +100,7 @@ class Probe:
         self.event.set()
 
 
-def run(samples, budget, seed, output):
+def run(samples, budget, seed, output, gap=0.3):
     """Measure ``samples`` features -> goal passes; return the report."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
@@ -122,6 +123,8 @@ def run(samples, budget, seed, output):
         'servo': [executable('servo'), '--ros-args', *common, '-p', 'mode:=servo',
                   '-p', 'tolerance:=0.05', '-p', 'confidence_threshold:=0.0'],
     }
+    goal_view = dataclasses.replace(rig, noise=0.0).observe(home, targets)
+    latencies, learner_share, errors = [], [], []
     logs = {name: open(os.path.join(folder, name + '.log'), 'w') for name in commands}
     processes = {name: subprocess.Popen(command, stdout=logs[name], stderr=subprocess.STDOUT)
                  for name, command in commands.items()}
@@ -132,8 +135,6 @@ def run(samples, budget, seed, output):
     executor.add_node(node)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()
-    goal_view = dataclasses.replace(rig, noise=0.0).observe(home, targets)
-    latencies, learner_share, errors = [], [], []
     try:
         time.sleep(3.0)  # discovery
         start = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
@@ -165,7 +166,7 @@ def run(samples, budget, seed, output):
             E = transform_from_pose_stamped(message)
             probe.status_pub.publish(status_message('reached', format_stamp(
                 message.header.stamp)))
-            time.sleep(0.05)
+            time.sleep(gap)
             if errors[-1] < 0.3:
                 E = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
             if sample % 10 == 0:
@@ -184,7 +185,7 @@ def run(samples, budget, seed, output):
         raise RuntimeError('no goal received; logs in %s' % folder)
     lat = np.array(latencies)
     report = {
-        'samples': len(lat), 'budget': budget, 'seed': seed,
+        'samples': len(lat), 'budget': budget, 'seed': seed, 'gap_s': gap,
         'features_to_goal_ms': {'median': float(np.median(lat)),
                                 'p90': float(np.percentile(lat, 90)), 'max': float(lat.max())},
         'features_to_parameters_ms': {'median': float(np.median(learner_share)),
@@ -207,9 +208,12 @@ def main():
     parser.add_argument('--budget', type=int, default=4000,
                         help="learner's rank-1 updates per frame (the graph's YAML: 4000)")
     parser.add_argument('--seed', type=int, default=3)
+    parser.add_argument('--gap', type=float, default=0.3,
+                        help='seconds between a goal and the next features, so the learner has '
+                        'finished learning the previous frame (0.05 measures a busy learner)')
     parser.add_argument('--output', default=os.path.join('results', 'bench_latency.json'))
     args = parser.parse_args()
-    report = run(args.samples, args.budget, args.seed, args.output)
+    report = run(args.samples, args.budget, args.seed, args.output, args.gap)
     goal, learn = report['features_to_goal_ms'], report['features_to_parameters_ms']
     print('\n%-40s %s' % ('figure', 'measured'))
     if learn:
