@@ -17,7 +17,7 @@ import pytest
 from visuomotor_ros import synthetic
 from visuomotor_ros.core import geometry, rls
 from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
-from visuomotor_ros.experiments import adaptation, convergence
+from visuomotor_ros.experiments import convergence, harness
 
 GAIN = 1e4
 
@@ -130,8 +130,8 @@ def adapted_error(detect):
     synthetic_run(rng, before, E_home, targets, 240, learner)
     tests = synthetic.held_out_motions(rng, before, E_home, targets, 30)
     error_before = synthetic.prediction_error(learner, home_state[None], tests)[0].mean()
-    new_home = adaptation.pose_for_state(lambda E: after.project(E, targets)[0][0], home_state,
-                                         E_home)
+    new_home = harness.pose_for_state(lambda E: after.project(E, targets)[0][0], home_state,
+                                      E_home)
     assert np.abs(after.project(new_home, targets)[0][0] - home_state).max() < 1e-3
     synthetic_run(rng, after, new_home, targets, 80, learner)
     tests = synthetic.held_out_motions(rng, after, new_home, targets, 30)

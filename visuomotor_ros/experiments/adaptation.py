@@ -41,8 +41,8 @@ import os
 
 import numpy as np
 
-from visuomotor_ros.core import geometry
 from visuomotor_ros.experiments import convergence as cv
+from visuomotor_ros.experiments import harness
 from visuomotor_ros.experiments.harness import pyplot, write_report
 
 PAPER_RESETTLE = 500
@@ -59,35 +59,6 @@ COLOURS = {'no adaptation': 'tab:blue', 'forgetting': 'tab:green', 'detection x1
            'detection': 'tab:red'}
 
 
-def pose_for_state(project, state, start, iterations=200, max_step=0.02):
-    """Return a hand pose near ``start`` whose ``project(pose)`` (4,) is ``state`` (ground truth).
-
-    Gauss-Newton on a hand motion's 6 DOF with minimal-norm steps (4
-    equations, rank 3) clipped to ``max_step`` (rad / m). The harness's
-    ``SimulatedRobot.pose_for_state`` solves with ``rcond=None``, so the
-    stereo point's 4th, near-null direction (singular value ~1e-9 of the
-    largest) gives huge steps and it diverges.
-    """
-    E = start.copy()
-    for _ in range(iterations):
-        base = project(E)
-        r = state - base
-        if np.abs(r).max() < 1e-6:
-            break
-        J = np.stack([project(E @ geometry.transform_from_twist(1e-6 * axis)) - base
-                      for axis in np.eye(6)], axis=1) / 1e-6
-        # A stereo point has 3 DOF (the epipolar constraint): J has rank 3.
-        step = np.linalg.lstsq(J, r, rcond=1e-6)[0]
-        norm = np.linalg.norm(step)
-        if norm > max_step:
-            step *= max_step / norm
-        E = E @ geometry.transform_from_twist(step)
-    miss = np.abs(state - project(E)).max()
-    if miss > 1e-3:
-        raise RuntimeError('could not bring the target back to its state (%.3g px off)' % miss)
-    return E
-
-
 def run_seed(seed, updates, after, variants, features='projected', tile_width=32.0, tilings=1,
              tests=40, max_frames=20000):
     """Experiment 2 for one seed; return the per-variant report, followers, truths, change."""
@@ -101,7 +72,7 @@ def run_seed(seed, updates, after, variants, features='projected', tile_width=32
         s1 = robot.true_state(source.target, robot.home)
         home = robot.home
         robot.world.set_grasp(**GRASP_CHANGE)
-        new_home = pose_for_state(lambda E: robot.true_state(source.target, E), s1, home)
+        new_home = harness.pose_for_state(lambda E: robot.true_state(source.target, E), s1, home)
         if robot.world.move_to(new_home).state == 'unreachable':
             raise RuntimeError('the pose that brings the target back is out of reach')
         after_tests = cv.held_out(robot, source.target, new_home, tests, rng)

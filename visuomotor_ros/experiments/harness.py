@@ -114,7 +114,7 @@ class SimulatedRobot:
             if np.any(p[2] <= 0.0):
                 return False
             u, v = p[0] / p[2], p[1] / p[2]
-            chosen = slice(None) if ids is None else ids
+            chosen = slice(None) if ids is None else list(ids)
             if (np.any(u[chosen] < margin) or np.any(u[chosen] > width - 1 - margin)
                     or np.any(v[chosen] < margin) or np.any(v[chosen] > height - 1 - margin)):
                 return False
@@ -137,27 +137,42 @@ class SimulatedRobot:
             out.extend(p[:2] / p[2])
         return np.array(out)
 
-    def pose_for_state(self, target, state, start=None, iterations=50):
+    def pose_for_state(self, target, state, start=None):
         """Return a hand pose near ``start`` that puts ``target`` at ``state`` (ground truth).
 
-        Gauss-Newton on the 6 DOF of a hand motion, minimal-norm steps (4
-        equations): used to bring a target back to its initial state after a
-        grasp change, as the paper's experiment 2 does.
+        Used to bring a target back to its initial state after a grasp change,
+        as the paper's experiment 2 does (see :func:`pose_for_state`).
         """
-        E = (self.world.hand_pose() if start is None else start).copy()
-        for _ in range(iterations):
-            r = state - self.true_state(target, E)
-            if np.abs(r).max() < 1e-6:
-                break
-            J = np.empty((4, 6))
-            for k in range(6):
-                xi = np.zeros(6)
-                xi[k] = 1e-6
-                J[:, k] = (self.true_state(target, E @ geometry.transform_from_twist(xi))
-                           - self.true_state(target, E)) / 1e-6
-            step = np.linalg.lstsq(J, r, rcond=None)[0]
-            E = E @ geometry.transform_from_twist(step)
-        return E
+        start = self.world.hand_pose() if start is None else start
+        return pose_for_state(lambda E: self.true_state(target, E), state, start)
+
+
+def pose_for_state(project, state, start, iterations=200, max_step=0.02):
+    """Return a hand pose near ``start`` whose ``project(pose)`` (4,) is ``state``.
+
+    Gauss-Newton on a hand motion's 6 DOF with minimal-norm steps, clipped to
+    ``max_step`` (rad / m). A stereo point has 3 DOF (the epipolar
+    constraint), so the 4 x 6 Jacobian has rank 3: its 4th singular value
+    (~1e-9 of the largest) is cut by ``rcond``, or it would give huge steps.
+    Raises ``RuntimeError`` if the state is not reached to 1e-3 px.
+    """
+    E = start.copy()
+    for _ in range(iterations):
+        base = project(E)
+        r = state - base
+        if np.abs(r).max() < 1e-6:
+            break
+        J = np.stack([project(E @ geometry.transform_from_twist(1e-6 * axis)) - base
+                      for axis in np.eye(6)], axis=1) / 1e-6
+        step = np.linalg.lstsq(J, r, rcond=1e-6)[0]
+        norm = np.linalg.norm(step)
+        if norm > max_step:
+            step *= max_step / norm
+        E = E @ geometry.transform_from_twist(step)
+    miss = np.abs(state - project(E)).max()
+    if miss > 1e-3:
+        raise RuntimeError('could not bring the target back to its state (%.3g px off)' % miss)
+    return E
 
 
 class Progress:
