@@ -186,3 +186,40 @@ def test_novel_pairing_keeps_its_partner_sets_bounded_and_survives_a_checkpoint(
     assert restored.queue[-1].serial == restored._tick, 'the new frame was queued'
     assert len(restored.queue[-1].paired) >= queued - 1, 'paired with every restored frame'
     assert len({f.serial for f in restored.queue}) == len(restored.queue)
+
+
+def test_excited_subspace_reset_raises_only_the_well_excited_directions():
+    """``change_reset='excited'``: eigenvalues lifted to gain x the smallest, the rest kept."""
+    rng = np.random.default_rng(12)
+    theta = rng.normal(size=36)
+    scales = np.logspace(0, -2.5, 36)
+    banks = {}
+    for reset in ('scale', 'excited'):
+        bank = rls.RLSBank(1, dim=36, change_threshold=10.0, change_gain=1e4,
+                           change_cooldown=32, change_reset=reset)
+        local = np.random.default_rng(13)
+        A = local.normal(size=(400, 36)) * scales
+        estimate, sigma, _ = rls.batch_solution(A, A @ theta + 0.1 * local.normal(size=400),
+                                                1e-8)
+        bank.start([0], estimate[None], sigma[None], noise=np.array([0.01]))
+        changed = theta + local.normal(scale=0.5, size=36)
+        for block in range(60):
+            rows = local.normal(size=(2, 36)) * scales
+            b = rows @ (theta if block < 20 else changed) + 0.1 * local.normal(size=2)
+            prior = np.linalg.eigvalsh(bank.sigma[0])
+            bank.update(np.array([0]), rows[None], (b - rows @ bank.theta[0])[None])
+            if len(bank.last_alarms):
+                break
+        assert block >= 20 and bank.alarms == 1 and list(bank.last_alarms) == [0], reset
+        banks[reset] = (prior, np.linalg.eigvalsh(bank.sigma[0]))
+    prior, after = banks['excited']
+    assert after[0] >= 0.99e4 * prior[0], 'the best-excited direction is reset'
+    assert after[-1] < 2.0 * prior[-1], 'the poorest-excited direction is not inflated'
+    prior, after = banks['scale']
+    assert after[-1] > 0.5e4 * prior[-1], 'the plain reset inflates every direction'
+    with pytest.raises(ValueError):
+        rls.RLSBank(1, change_threshold=10.0, change_reset='some')
+    with pytest.raises(ValueError):
+        LearnerConfig(change_reset='some')
+    assert VisuomotorLearner(change_threshold=10.0, change_reset='excited').banks[1] \
+        .change_reset == 'excited'

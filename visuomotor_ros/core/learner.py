@@ -130,6 +130,13 @@ class LearnerConfig:
         Covariance factor on a change alarm (>= 1).
     change_cooldown : int
         Rank-1 updates of a tile after its bootstrap or an alarm before it may alarm.
+    change_reset : str
+        What an alarm does to the tile's Sigma (``rls.RLSBank``): ``'scale'``
+        (Sigma x ``change_gain``) or ``'excited'`` (a covariance reset in the
+        well-excited subspace only: Sigma's eigenvalues are raised to at least
+        ``change_gain`` times its smallest one, so the old estimate stays a
+        prior of bounded weight in every direction and the poorly excited
+        directions are not inflated further).
     max_trace : float
         Forgetting is suspended for a tile whose ``trace(Sigma)`` (normalised
         units) exceeds this (``rls.RLSBank``): a guard against covariance
@@ -163,6 +170,7 @@ class LearnerConfig:
     change_gain: float = 100.0
     change_cooldown: int = 64
     max_trace: float = 1e4
+    change_reset: str = 'scale'
 
     def __post_init__(self):
         """Validate every field; raise ``ValueError`` naming the bad one."""
@@ -194,6 +202,7 @@ class LearnerConfig:
             ('change_threshold', self.change_threshold == 0.0 or self.change_threshold > 1.0),
             ('change_gain', self.change_gain >= 1.0),
             ('change_cooldown', self.change_cooldown >= 0),
+            ('change_reset', self.change_reset in rls.CHANGE_RESETS),
             ('max_trace', self.max_trace > 0.0),
         ]
         for name, ok in checks:
@@ -307,7 +316,8 @@ class VisuomotorLearner:
                                   max_trace=config.max_trace,
                                   change_threshold=config.change_threshold,
                                   change_gain=config.change_gain,
-                                  change_cooldown=config.change_cooldown)
+                                  change_cooldown=config.change_cooldown,
+                                  change_reset=config.change_reset)
                       for _ in range(2)]
         width, height = config.image_size
         if config.normalise:

@@ -38,6 +38,16 @@ the slow average restarts at the fast one, and the slot cannot alarm again
 for ``change_cooldown`` rank-1 updates. A constant forgetting factor adapts
 too, but at the price of a noisier estimate all the time; the alarm only
 costs when something changed.
+
+``change_reset`` chooses what an alarm does to Sigma: ``'scale'`` (the
+default, above) or ``'excited'``: Sigma's eigenvalues are raised to at least
+``change_gain`` times its smallest one and the others are left alone, i.e. a
+covariance reset only in the well-excited subspace. ``'scale'`` inflates the
+poorly excited directions too, by the same factor, where they were already
+uncertain, and the next rows wind them up; ``'excited'`` bounds the weight of
+the old estimate in every direction instead (at most ``1 / (gain * w_min)``
+of information). The slots that alarmed in the last :meth:`update` call are
+in ``last_alarms`` (the learner may re-bootstrap them).
 """
 
 import numpy as np
@@ -46,6 +56,8 @@ import numpy as np
 CHUNK = 96
 #: Weight of one update call in the fast innovation average of the change detection.
 FAST = 0.3
+#: What a change alarm does to Sigma (see the module's docstring).
+CHANGE_RESETS = ('scale', 'excited')
 
 
 class RLSBank:
@@ -68,10 +80,13 @@ class RLSBank:
         Factor applied to Sigma on a change alarm.
     change_cooldown : int
         Rank-1 updates after the bootstrap or an alarm before a slot may alarm.
+    change_reset : str
+        ``'scale'`` (Sigma x gain) or ``'excited'`` (eigenvalues raised to at
+        least gain x the smallest one) on an alarm.
     """
 
     def __init__(self, capacity, dim=36, forgetting=1.0, max_trace=1e4, change_threshold=0.0,
-                 change_gain=100.0, change_cooldown=64):
+                 change_gain=100.0, change_cooldown=64, change_reset='scale'):
         if not 0.0 < forgetting <= 1.0:
             raise ValueError('forgetting factor must be in (0, 1], got %r' % (forgetting,))
         if not (change_threshold == 0.0 or change_threshold > 1.0) or change_gain < 1.0 \
@@ -79,6 +94,11 @@ class RLSBank:
             raise ValueError('change detection needs threshold 0 (off) or > 1, gain >= 1 and '
                              'cooldown >= 0, got %r, %r, %r'
                              % (change_threshold, change_gain, change_cooldown))
+        if change_reset not in CHANGE_RESETS:
+            raise ValueError('change_reset must be one of %s, got %r'
+                             % (CHANGE_RESETS, change_reset))
+        self.change_reset = change_reset
+        self.last_alarms = np.zeros(0, dtype=np.int64)
         self.change_threshold = float(change_threshold)
         self.change_gain = float(change_gain)
         self.change_cooldown = int(change_cooldown)
@@ -140,10 +160,15 @@ class RLSBank:
             The number of non-padding rows applied (rank-1 updates).
         """
         if len(slots) > CHUNK:
-            return sum(self.update(slots[i:i + CHUNK], rows[i:i + CHUNK],
-                                   innovations[i:i + CHUNK])
-                       for i in range(0, len(slots), CHUNK))
+            count, hits = 0, []
+            for i in range(0, len(slots), CHUNK):
+                count += self.update(slots[i:i + CHUNK], rows[i:i + CHUNK],
+                                     innovations[i:i + CHUNK])
+                hits.append(self.last_alarms)
+            self.last_alarms = np.concatenate(hits)
+            return count
         slots = np.asarray(slots, dtype=np.int64)
+        self.last_alarms = np.zeros(0, dtype=np.int64)
         rows = np.ascontiguousarray(rows, dtype=np.float64)
         k = rows.shape[1]
         live = np.any(rows != 0.0, axis=2)
@@ -189,7 +214,13 @@ class RLSBank:
                  & (fast > self.change_threshold * self.noise[slots]))
         hit = slots[alarm]
         if len(hit):
-            self.sigma[hit] *= self.change_gain
+            if self.change_reset == 'excited':
+                w, V = np.linalg.eigh(self.sigma[hit])
+                w = np.maximum(w, self.change_gain * w[:, :1])
+                self.sigma[hit] = np.matmul(V * w[:, None, :], np.swapaxes(V, 1, 2))
+            else:
+                self.sigma[hit] *= self.change_gain
+            self.last_alarms = hit
             self.noise[hit] = fast[alarm]
             self.quiet[hit] = 0
             self.alarms += len(hit)

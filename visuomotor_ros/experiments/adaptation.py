@@ -20,7 +20,12 @@ without which the tile is not even bootstrapped after 2 500 updates, see
 - ``detection``: change detection (fast vs slow innovation average, ratio
   10) with a covariance reset (Sigma x 100) and, when most updated tiles
   alarm at once, a cleared queue (``LearnerConfig.change_threshold``);
-  ``detection x1e4``: the same with Sigma x 1e4 (a harder reset).
+  ``detection x1e4``: the same with Sigma x 1e4 (a harder reset);
+- ``detection, excited x1e4``: the same alarm and queue clearing, but the
+  covariance reset acts only in the well-excited subspace
+  (``LearnerConfig.change_reset='excited'``: Sigma's eigenvalues raised to at
+  least 1e4 times the smallest one, the poorly excited directions left as
+  they were), the ablation of ``detection x1e4``'s uniform reset.
 
 Re-convergence is the settling point of ``convergence`` on the records after
 the change, counted in updates from the change, with one difference: the
@@ -47,6 +52,8 @@ from visuomotor_ros.experiments.harness import pyplot, write_report
 
 PAPER_RESETTLE = 500
 GOAL_RESETTLE = 150
+#: Updates from the change at which the tile's held-out error is reported.
+CHECKPOINTS = (150, 500, 1000)
 GRASP_CHANGE = {'pan': np.radians(3.0), 'tilt': np.radians(3.0), 'offset': (0.01, 0.0, 0.0)}
 NOVEL = {'pairing': 'novel'}
 VARIANTS = {
@@ -54,9 +61,11 @@ VARIANTS = {
     'forgetting': dict(NOVEL, forgetting=0.995, max_trace=1e300),
     'detection x1e4': dict(NOVEL, change_threshold=10.0, change_gain=1e4, change_cooldown=64),
     'detection': dict(NOVEL, change_threshold=10.0, change_gain=100.0, change_cooldown=64),
+    'detection, excited x1e4': dict(NOVEL, change_threshold=10.0, change_gain=1e4,
+                                    change_cooldown=64, change_reset='excited'),
 }
 COLOURS = {'no adaptation': 'tab:blue', 'forgetting': 'tab:green', 'detection x1e4': 'tab:purple',
-           'detection': 'tab:red'}
+           'detection': 'tab:red', 'detection, excited x1e4': 'tab:orange'}
 
 
 def run_seed(seed, updates, after, variants, features='projected', tile_width=32.0, tilings=1,
@@ -93,6 +102,11 @@ def run_seed(seed, updates, after, variants, features='projected', tile_width=32
             part['change_at_updates'] = origin
             errors = [r['error_px'] for r in f.records[index:]]
             part['peak_error_after_change_px'] = float(np.nanmax(errors)) if errors else None
+            since = np.array([r['updates'] for r in f.records[index:]]) - origin
+            for n in CHECKPOINTS:
+                # The first record at or past n updates from the change.
+                at = int(np.searchsorted(since, n))
+                part['error_at_%d_px' % n] = float(errors[at]) if at < len(errors) else None
             part['truth_relative_error'] = cv.relative_to_truth(f.records[-1]['theta'],
                                                                 truth_after)
             part['change_alarms'] = f.learner.stats.change_alarms
@@ -115,7 +129,8 @@ def run(updates=2500, after=1000, seeds=(0, 1, 2), features='projected', tile_wi
         runs.append((seed, followers, truths, marks))
     names = list(variants)
     summary = cv.aggregate(per_seed, names, ('settle_updates', 'settle_frame', 'final_error_px',
-                                             'peak_error_after_change_px'))
+                                             'peak_error_after_change_px')
+                           + tuple('error_at_%d_px' % n for n in CHECKPOINTS))
     best = summary[names[-1]]['settle_updates']
     out = {
         'experiment': 'Fig. 6: re-convergence of the tile of s1 after a change of grasp',
