@@ -186,7 +186,7 @@ def plot(runs, path):
     bottom.legend(fontsize=8)
     bottom.grid(True, alpha=0.3)
     figure.tight_layout()
-    figure.savefig(path, dpi=80)
+    figure.savefig(path, dpi=66)
     plt.close(figure)
 
 
