@@ -34,7 +34,7 @@ import time
 import numpy as np
 
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-os.environ.setdefault('ROS_DOMAIN_ID', str(40 + os.getpid() % 20))
+os.environ.setdefault('ROS_DOMAIN_ID', '31')  # outside the tests' 50-99
 
 GOAL_MS = 5.0
 FRAME = 'left_camera_optical'  # the servo's default features_frame
