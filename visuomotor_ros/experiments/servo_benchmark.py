@@ -583,6 +583,8 @@ def main(argv=None):
                         help='a few starts after a short training (for tests, smoke runs)')
     parser.add_argument('--no-ablations', action='store_true')
     parser.add_argument('--gain', type=float)
+    parser.add_argument('--loss', choices=('linear', 'huber', 'cauchy'),
+                        help="our servo's loss on clean starts (default huber, the node's)")
     parser.add_argument('--results', default='results')
     parser.add_argument('--name', default='servo_benchmark')
     parser.add_argument('--replot', metavar='RUNS_JSON',
@@ -595,7 +597,7 @@ def main(argv=None):
         return
     settings = QUICK if args.quick else Settings()
     changes = {'starts': args.starts, 'explore_motions': args.explore, 'gain': args.gain,
-               'seeds': tuple(args.seeds) if args.seeds else None}
+               'loss': args.loss, 'seeds': tuple(args.seeds) if args.seeds else None}
     settings = replace(settings, **{k: v for k, v in changes.items() if v is not None})
     if args.no_ablations:
         settings = replace(settings, ablations=False)
