@@ -190,7 +190,7 @@ class ServoStep:
 
 
 def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_translation,
-               max_rotation, min_targets=3, loss='huber', scale=1.0):
+               max_rotation, min_targets=3, loss='cauchy', scale=1.0):
     """Decide one servo step from the learner's parameters of the current states (Sec. VI).
 
     Parameters

@@ -20,7 +20,7 @@ Default: two training seeds (0, 1) with 50 start poses each, 100 starts in all.
    1 px, every target tracked):
 
    - *ours*: ``servoing.servo_step`` with the learner's parameters of the
-     current states (the servo node's settings: Huber loss, 2 px scale,
+     current states (the servo node's settings: Cauchy loss, 2 px scale,
      confidence >= 0.02);
    - *IBVS*: ``baselines.ibvs_step`` with the ground-truth K, hand-eye
      transforms and each target's true depth at the current pose, the
@@ -100,7 +100,7 @@ class Settings:
     max_translation: float = 0.05
     max_rotation: float = 0.15
     gain: float = 1.0
-    loss: str = 'huber'
+    loss: str = 'cauchy'
     robust_scale: float = 2.0
     confidence_threshold: float = 0.02
     jump_px: float = 20.0
@@ -584,7 +584,7 @@ def main(argv=None):
     parser.add_argument('--no-ablations', action='store_true')
     parser.add_argument('--gain', type=float)
     parser.add_argument('--loss', choices=('linear', 'huber', 'cauchy'),
-                        help="our servo's loss on clean starts (default huber, the node's)")
+                        help="our servo's loss on clean starts (default cauchy, the node's)")
     parser.add_argument('--results', default='results')
     parser.add_argument('--name', default='servo_benchmark')
     parser.add_argument('--replot', metavar='RUNS_JSON',

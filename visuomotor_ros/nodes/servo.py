@@ -159,7 +159,9 @@ class ServoParams(KinematicsParams):
                                  check=_corner, read_only=False)
     workspace_max: tuple = param(WORKSPACE_MAX, 'upper corner (x, y, z in base_frame, m) of '
                                  'the workspace box', check=_corner, read_only=False)
-    loss: str = param('huber', 'loss of solve_transform on each target error', choices=LOSSES,
+    loss: str = param('cauchy', 'loss of solve_transform on each target error (cauchy '
+                      'rejects a target mis-tracked by tens of px, huber only gross outliers: '
+                      'see the README servo benchmark)', choices=LOSSES,
                       read_only=False)
     robust_scale: float = param(2.0, 'robust loss threshold (px)', 0.01, 1000.0,
                                 read_only=False)
