@@ -72,3 +72,17 @@ def running_node(executable, args, env, log_path, name=None):
         output = read_log(log)
         log.close()
     assert code == 0, '%s exit code %s:\n%s' % (name, code, output)
+
+
+def node_of(node_class, **overrides):
+    """Build ``node_class`` in a context of its own, with parameter overrides: (context, node).
+
+    For in-process tests that call a node's callbacks directly.
+    """
+    import rclpy
+    from rclpy.parameter import Parameter
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = node_class(context=context, parameter_overrides=[
+        Parameter(k, value=v) for k, v in overrides.items()])
+    return context, node

@@ -10,12 +10,12 @@ Derandomised (hypothesis' fixed seed): runs are repeatable. The examples of
 all tests add up to :data:`TOTAL` (>= 5 000) generated inputs.
 """
 
+from conftest import node_of
 from geometry_msgs.msg import PoseStamped
 from hypothesis import given, HealthCheck, settings, strategies as st
 import numpy as np
 import pytest
 import rclpy
-from rclpy.parameter import Parameter
 from sensor_msgs.msg import Image, JointState, PointField
 from test_bad_input_tracker import CENTRES, LEFT, RIGHT
 
@@ -43,14 +43,6 @@ floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 stamps = st.one_of(st.integers(0, 2 ** 31 - 1).map(lambda s: s * 1_000_000_000),
                    st.integers(0, 2 ** 62), st.just(0))
 texts = st.text(max_size=12)
-
-
-def node_of(node_class, **overrides):
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = node_class(context=context, parameter_overrides=[
-        Parameter(k, value=v) for k, v in overrides.items()])
-    return context, node
 
 
 @pytest.fixture(scope='module')

@@ -12,6 +12,7 @@ Derandomised (hypothesis' fixed seed, no example database): repeatable. The
 examples add up to :data:`TOTAL` (>= 3 000) generated inputs.
 """
 
+from conftest import node_of
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from hypothesis import given, HealthCheck, settings, strategies as st
@@ -57,14 +58,6 @@ pixels = st.one_of(st.floats(-50.0, 700.0), floats)
 frames = st.one_of(st.just(FRAME), st.just(FRAME), st.text(max_size=8))
 offsets = st.one_of(st.integers(-300_000_000, 300_000_000), st.integers(-10 ** 11, 10 ** 11),
                     st.just(0))
-
-
-def node_of(node_class, **overrides):
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    node = node_class(context=context, parameter_overrides=[
-        Parameter(k, value=v) for k, v in overrides.items()])
-    return context, node
 
 
 @pytest.fixture(scope='module')
