@@ -74,15 +74,34 @@ def running_node(executable, args, env, log_path, name=None):
     assert code == 0, '%s exit code %s:\n%s' % (name, code, output)
 
 
+def _parameters(overrides):
+    from rclpy.parameter import Parameter
+    return [Parameter(k, value=v) for k, v in overrides.items()]
+
+
 def node_of(node_class, **overrides):
     """Build ``node_class`` in a context of its own, with parameter overrides: (context, node).
 
     For in-process tests that call a node's callbacks directly.
     """
     import rclpy
-    from rclpy.parameter import Parameter
     context = rclpy.Context()
     rclpy.init(context=context)
-    node = node_class(context=context, parameter_overrides=[
-        Parameter(k, value=v) for k, v in overrides.items()])
+    node = node_class(context=context, parameter_overrides=_parameters(overrides))
     return context, node
+
+
+def refusal_at_start(node_class, overrides, error=ValueError):
+    """Assert ``node_class`` with ``overrides`` raises ``error`` in its constructor; return it.
+
+    (As a process the node then exits with code 2: ``common.run``.)
+    """
+    import rclpy
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    try:
+        with pytest.raises(error) as caught:
+            node_class(context=context, parameter_overrides=_parameters(overrides))
+        return caught.value
+    finally:
+        rclpy.shutdown(context=context)

@@ -10,6 +10,7 @@ runs on simulated time driven by a test /clock, so stamps are exact.
 
 import math
 
+from conftest import refusal_at_start
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
@@ -450,14 +451,7 @@ def test_bridge_refuses_bad_parameter_changes(bridge, case, parameters):
 ])
 def test_nodes_refuse_bad_parameters_at_start(node, overrides, error):
     """In-process: the constructor raises, so ``run`` exits with code 2 and the reason."""
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    try:
-        with pytest.raises(error):
-            node(context=context, parameter_overrides=[
-                Parameter(k, value=v) for k, v in overrides.items()])
-    finally:
-        rclpy.shutdown(context=context)
+    refusal_at_start(node, overrides, error)
 
 
 def test_bridge_publishes_its_counters_once_per_simulated_second(bridge):

@@ -9,19 +9,16 @@ with stamps going back and with ``/clock`` going back (``use_sim_time``).
 """
 
 import colorsys
-import time
 
 from builtin_interfaces.msg import Time
+from conftest import refusal_at_start
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
-import rclpy
 from rclpy.exceptions import ParameterException
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter
-from rclpy.qos import QoSProfile
 from rosgraph_msgs.msg import Clock
-from sensor_msgs.msg import PointCloud2
+import test_tracker_node
 
 from visuomotor_ros.conversions import image_from_array, stamp_from_nanoseconds
 from visuomotor_ros.interfaces import features_from_message, features_message
@@ -56,36 +53,22 @@ def pair(stamp, left=LEFT, right=RIGHT, encoding='rgb8'):
             image_from_array(right, encoding, t, 'right_optical'))
 
 
-class Harness:
-    """A tracker node and a listener of its features and diagnostics, in one context."""
+class Harness(test_tracker_node.Harness):
+    """The node test's tracker harness, with the node's diagnostics and a /clock publisher."""
 
     def __init__(self, **overrides):
-        self.context = rclpy.Context()
-        rclpy.init(context=self.context)
-        overrides = dict(dict(diagnostics_period=0.1), **overrides)
-        self.node = TrackerNode(context=self.context, parameter_overrides=[
-            Parameter(k, value=v) for k, v in overrides.items()])
+        super().__init__(**dict(dict(diagnostics_period=0.1), **overrides))
         # The log's steady clock, set by the tests: a burst at one instant is one line.
         self.now = 0.0
         self.node.log.clock = lambda: self.now
-        self.listener = rclpy.create_node('listener', context=self.context)
-        self.executor = SingleThreadedExecutor(context=self.context)
-        self.executor.add_node(self.node)
-        self.executor.add_node(self.listener)
-        self.features, self.diagnostics = {}, []
-        self.listener.create_subscription(
-            PointCloud2, 'features', lambda m: self.features.__setitem__(
-                m.header.stamp.sec * SECOND + m.header.stamp.nanosec, m), QoSProfile(depth=50))
+        self.diagnostics = []
         self.listener.create_subscription(DiagnosticArray, '/diagnostics',
                                           self.diagnostics.append, 10)
         self.clock_pub = self.listener.create_publisher(Clock, '/clock', 10)
         self.stamp = 10 * SECOND
 
     def spin(self, predicate, timeout=10.0):
-        deadline = time.monotonic() + timeout
-        while not predicate() and time.monotonic() < deadline:
-            self.executor.spin_once(timeout_sec=0.02)
-        return predicate()
+        return self.spin_until(predicate, timeout)
 
     def values(self):
         return {kv.key: kv.value for kv in self.node.diagnostics().values}
@@ -107,12 +90,6 @@ class Harness:
         assert sorted(features) == list(range(6))
         np.testing.assert_allclose(np.array([features[i][:2] for i in range(6)]), CENTRES,
                                    atol=0.05)
-
-    def close(self):
-        self.executor.shutdown()
-        self.listener.destroy_node()
-        self.node.destroy_node()
-        rclpy.shutdown(context=self.context)
 
 
 @pytest.fixture(scope='module')
@@ -249,18 +226,9 @@ def test_bad_parameters_at_start_are_refused(name, value):
 
 
 def assert_refuses_to_start(node_class, name, value):
-    """Assert ``node_class`` refuses parameter ``name`` = ``value`` in its constructor.
-
-    (As a process it then exits with code 2: ``common.run``, tested in the node tests.)
-    """
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    try:
-        with pytest.raises((ParameterException, ValueError)) as error:
-            node_class(context=context, parameter_overrides=[Parameter(name, value=value)])
-        assert name in str(error.value) or 'type' in str(error.value)
-    finally:
-        rclpy.shutdown(context=context)
+    """Assert ``node_class`` refuses parameter ``name`` = ``value`` in its constructor."""
+    error = refusal_at_start(node_class, {name: value}, (ParameterException, ValueError))
+    assert name in str(error) or 'type' in str(error)
 
 
 def test_bad_init_features_are_refused_by_the_ssd_tracker():

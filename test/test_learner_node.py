@@ -7,7 +7,7 @@ WAM joint states, driven through an executor; waits have timeouts.
 import subprocess
 import time
 
-from conftest import node_executable
+from conftest import node_executable, refusal_at_start
 from diagnostic_msgs.msg import DiagnosticArray
 import numpy as np
 import pytest
@@ -184,11 +184,4 @@ def test_process_honours_a_parameter_file_and_refuses_out_of_range(ros_env, tmp_
 
 @pytest.mark.parametrize('override', [{'tile_widths': [1.0, 2.0]}, {'pose_source': 'tf'}])
 def test_bad_structural_values_are_refused(override):
-    context = rclpy.Context()
-    rclpy.init(context=context)
-    try:
-        with pytest.raises(ValueError):
-            LearnerNode(context=context, parameter_overrides=[
-                Parameter(k, value=v) for k, v in override.items()])
-    finally:
-        rclpy.shutdown(context=context)
+    refusal_at_start(LearnerNode, override)
