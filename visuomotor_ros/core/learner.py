@@ -231,6 +231,8 @@ class Confidence:
         Mean rank-1 updates per bootstrapped tile.
     value : float
         ``min over cameras of coverage / (1 + sigma_px^2)``, in [0, 1].
+    parameters : array, shape (2, 36)
+        The parameters whose confidence this is (as :meth:`VisuomotorLearner.parameters`).
     """
 
     tiles: np.ndarray
@@ -238,6 +240,7 @@ class Confidence:
     sigma_px: np.ndarray
     updates: np.ndarray
     value: float
+    parameters: np.ndarray
 
 
 @dataclass
@@ -741,7 +744,7 @@ class VisuomotorLearner:
             updates[c] = bank.updates[used].mean()
         coverage = n_tiles / N
         value = float(np.min(coverage / (1.0 + sigma_px ** 2)))
-        return Confidence(n_tiles, coverage, sigma_px, updates, value)
+        return Confidence(n_tiles, coverage, sigma_px, updates, value, theta)
 
     def predict(self, state, H):
         """Return the stereo point (4,) of state ``state`` (4,) after hand motion ``H`` (4, 4).

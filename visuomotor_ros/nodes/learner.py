@@ -288,10 +288,9 @@ def parameter_rows(learner, features):
     rows = []
     for i in ids:
         state = np.asarray(features[i], dtype=float)
-        confidence = learner.confidence(state)
-        theta = learner.parameters(state)
+        confidence = learner.confidence(state)  # with the parameters: one tile lookup
         rows.append(np.concatenate([state, [confidence.value], confidence.tiles,
-                                    confidence.sigma_px, theta[0], theta[1]]))
+                                    confidence.sigma_px, *confidence.parameters]))
     return ids, np.array(rows).reshape(len(ids), len(PARAMETERS) - 1)
 
 
