@@ -17,6 +17,8 @@ Prints a table and writes ``results/bench_core.json``. Figures:
   timed frame fits in a 30 Hz period (33.3 ms) is the budget sustained with
   no dropped feature frame (the learner node keeps only the newest frame
   waiting, so a slower frame drops the next one);
+- the cost of one target's ``confidence()`` with its parameters (one row of
+  the learner node's PARAMETERS message);
 - memory: the tile store (RLS banks and tile keys) after the first 100 000
   rank-1 updates of a fresh learner, as bytes actually used (tiles held x
   bytes per tile) and as the process's resident-memory growth (the banks are
@@ -105,6 +107,16 @@ def timed_frames(learner, stream):
     return updates, np.array(times)
 
 
+def confidence_ms(learner, features, repeats=50):
+    """Milliseconds per target of ``confidence()`` (with its parameters): a PARAMETERS row."""
+    states = [np.asarray(state, dtype=float) for state in features.values()]
+    start = time.perf_counter()
+    for _ in range(repeats):
+        for state in states:
+            learner.confidence(state)
+    return (time.perf_counter() - start) / (repeats * len(states)) * 1e3
+
+
 def bench_learner(frames, warmup, seed, sweep_frames):
     """Return steady-state figures of observe() on the synthetic rig, and the budget sweep."""
     stream = synthetic_stream(warmup + frames + sweep_frames, seed)
@@ -132,6 +144,7 @@ def bench_learner(frames, warmup, seed, sweep_frames):
         'us_per_update': total / max(updates, 1) * 1e6,
         'tiles_held': len(learner.store),
         'tile_store_bytes': int(store_bytes(learner)),
+        'confidence_ms_per_target': confidence_ms(learner, stream[warmup + frames - 1][0]),
     }
     sweep = []
     tail = stream[warmup + frames:]
@@ -195,6 +208,8 @@ def main():
         ('tile store', '%d tiles, %.0f MB' % (hot['tiles_held'], hot['tile_store_bytes'] / 1e6),
          ''),
     ]
+    rows.append(('confidence + parameters per target', '%.2f ms'
+                 % hot['confidence_ms_per_target'], ''))
     if memory:
         rows.append(('tile store after %d updates' % memory['after_updates'],
                      '%d tiles, %.1f MB (RSS +%.1f MB)' % (
