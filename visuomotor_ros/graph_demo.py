@@ -353,6 +353,113 @@ def servo_to_goal(observer, max_iterations, timeout, progress=None):
             'converged': converged and final.get('state') == 'converged'}
 
 
+class BagRecording:
+    """Records the graph with two :class:`visuomotor_ros.recording.Recorder` s, one bag.
+
+    One records the images, the other every other topic, each in a context
+    (a DDS participant: its own sockets and queues) and an executor thread of
+    its own. The images then cannot crowd out the small reliable topics: a
+    reliable publisher of depth 10 at 15 Hz keeps a message for 0.7 s, less
+    than a loaded host may take to repair a sample its reader dropped, and
+    the offline learner needs every joint state of the learned frames. The
+    log times are each recorder's simulated clock.
+
+    Parameters
+    ----------
+    path : str
+        The ``.mcap`` file.
+    thin_period : float
+        Seconds of image stamps between kept stereo pairs.
+    """
+
+    def __init__(self, path, thin_period=1.0):
+        import threading
+        from visuomotor_ros.recording import BagWriter, Recorder, THINNED_TYPES
+        self.writer = BagWriter(path)
+        self.parts = []
+        for name, heavy in (('bag_recorder', False), ('bag_recorder_images', True)):
+            context = rclpy.Context()
+            rclpy.init(context=context)
+            node = rclpy.create_node(name, context=context, parameter_overrides=[
+                Parameter('use_sim_time', value=True)])
+            recorder = Recorder(node, self.writer, thin_period,
+                                types=lambda t, heavy=heavy: (t in THINNED_TYPES) == heavy)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            thread = threading.Thread(target=executor.spin, daemon=True)
+            thread.start()
+            self.parts.append((context, node, recorder, executor, thread))
+        self.recorder = self.parts[0][2]
+
+    def close(self):
+        """Stop the threads, finish the bag; return ``{topic: messages}``."""
+        for context, node, recorder, executor, thread in self.parts:
+            executor.shutdown()
+            thread.join(timeout=30.0)
+            recorder.close(finish=False)
+            node.destroy_node()
+            rclpy.try_shutdown(context=context)
+        self.writer.close()
+        return dict(self.writer.counts)
+
+
+def start_recording(observer, path, thin_period=1.0):
+    """Record every topic of the graph to the bag ``path`` (a :class:`BagRecording`).
+
+    Images are thinned to one stereo pair per ``thin_period`` seconds of their
+    stamps. Start it before the graph, so that the first messages are recorded too.
+    """
+    return BagRecording(path, thin_period)
+
+
+def start_recorded_graph(graph, observer, recording, timeout=120.0, bridge=None, learner=None,
+                         servo=None, learned_topic='/visuomotor/parameters'):
+    """Start the four nodes so that the bag holds every frame the learner learns.
+
+    The tracker (the source of the frames) starts only once the recorder is
+    subscribed to the learner's parameters (one message per learned frame)
+    and matched with the learner's publisher; then as :func:`start_graph`.
+    """
+    graph.start('bridge', **(bridge or {}))
+    graph.start('learner', **(learner or {}))
+    graph.start('servo', **(servo or {}))
+    if not observer.spin_until(lambda: recording.recorder.matched(learned_topic)
+                               and recording.recorder.matched('/joint_states'), timeout):
+        raise RuntimeError('the recorder did not subscribe to %s; logs in %s'
+                           % (learned_topic, graph.log_dir))
+    graph.start('tracker')
+    ok = observer.spin_until(lambda: observer.learner and observer.features is not None
+                             and observer.ee_pose is not None and observer.servo, timeout)
+    if not ok:
+        raise RuntimeError('the graph did not come up; logs in %s' % graph.log_dir)
+
+
+def stop_recording(observer, graph, recorder, timeout=60.0,
+                   parameters_topic='/visuomotor/parameters'):
+    """Stop the tracker, let the learner finish, close the bag; return the frames it learned.
+
+    With the tracker stopped no frame is left to learn; the bag is closed once
+    the learner's diagnostics (published after the stop) count as many learned
+    frames as the bag holds of its parameters, one per learned frame, so that
+    the bag holds every frame the learner learned (see
+    :mod:`visuomotor_ros.learn_from_bag`). Returns the learner's count
+    (``frames_learned``), or -1 if its diagnostics did not come.
+    """
+    graph.stop('tracker')
+    start = len(observer.learner)
+
+    def settled():
+        if len(observer.learner) < start + 2:
+            return False
+        learned = int(observer.learner[-1][1].get('frames_learned', -1))
+        return learned == recorder.writer.counts.get(parameters_topic, 0)
+    observer.spin_until(settled, timeout)
+    frames = int(observer.learner[-1][1].get('frames_learned', -1)) if \
+        len(observer.learner) > start else -1
+    recorder.close()
+    return frames
+
+
 def _progress_printer(observer, period):
     last = [0.0]
 

@@ -11,9 +11,11 @@ positions, exactly as the learner node does.
 from dataclasses import dataclass
 import json
 import os
+import sys
 import time
 
 import numpy as np
+from tqdm import tqdm
 
 from visuomotor_ros.core import geometry, visuomotor
 from visuomotor_ros.core.kinematics import forward_kinematics
@@ -176,19 +178,56 @@ def pose_for_state(project, state, start, iterations=200, max_step=0.02):
 
 
 class Progress:
-    """Prints a progress line at most every ``period`` seconds of wall time."""
+    """A progress bar with an ETA (tqdm) for a long command: ``progress(done, text)``.
 
-    def __init__(self, name, total, period=5.0):
-        self.name, self.total, self.period = name, total, period
-        self.start = self.last = time.time()
+    On a terminal (stderr a TTY) a live tqdm bar; otherwise (logs, CI) one
+    plain line at most every ``period`` seconds and on the last item, with
+    tqdm's rate and ETA, so that a log holds lines rather than carriage returns.
+
+    Parameters
+    ----------
+    name : str
+    total : int
+    period : float
+        Seconds of wall time between lines when not on a terminal.
+    unit : str
+    stream : file, optional
+        Where it writes (default ``sys.stderr``).
+    """
+
+    def __init__(self, name, total, period=5.0, unit='it', stream=None):
+        self.name, self.total, self.period, self.unit = name, total, period, unit
+        self.stream = stream or sys.stderr
+        self.start = self.last = time.monotonic()
+        self.done = 0
+        self.bar = None
+        if self.stream.isatty():
+            self.bar = tqdm(total=total, desc=name, unit=unit, file=self.stream,
+                            dynamic_ncols=True)
 
     def __call__(self, done, text=''):
-        """Report ``done`` out of ``total`` (always on the last one)."""
-        now = time.time()
+        """Report ``done`` out of ``total`` (a line always on the last one)."""
+        if self.bar is not None:
+            self.bar.update(done - self.done)
+            if text:
+                self.bar.set_postfix_str(text, refresh=False)
+            self.done = done
+            if done >= self.total:
+                self.close()
+            return
+        self.done = done
+        now = time.monotonic()
         if now - self.last >= self.period or done >= self.total:
             self.last = now
-            print('[%s] %d/%d %s (%.0f s)'
-                  % (self.name, done, self.total, text, now - self.start), flush=True)
+            print('%s %s' % (tqdm.format_meter(done, self.total, now - self.start,
+                                               prefix=self.name, unit=self.unit, ncols=0),
+                             text), file=self.stream, flush=True)
+
+    def close(self):
+        """End the bar (on a terminal); idempotent."""
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
 def write_report(folder, name, report):
