@@ -41,6 +41,7 @@ setup(
             'tracker = visuomotor_ros.nodes.tracker:main',
             'learner = visuomotor_ros.nodes.learner:main',
             'servo = visuomotor_ros.nodes.servo:main',
+            'visualizer = visuomotor_ros.nodes.visualizer:main',
         ],
     },
 )

@@ -42,12 +42,13 @@ def fake_launch(monkeypatch, tmp_path):
     share = tmp_path / 'share' / 'visuomotor_ros'
     (share / 'config').mkdir(parents=True)
     modules = {name: types.ModuleType(name) for name in (
-        'launch', 'launch.actions', 'launch.substitutions', 'launch_ros', 'launch_ros.actions',
-        'ament_index_python', 'ament_index_python.packages')}
+        'launch', 'launch.actions', 'launch.conditions', 'launch.substitutions', 'launch_ros',
+        'launch_ros.actions', 'ament_index_python', 'ament_index_python.packages')}
     modules['launch'].LaunchDescription = lambda entities: list(entities)
     modules['launch.actions'].DeclareLaunchArgument = type('DeclareLaunchArgument',
                                                            (_Recorder,), {})
     modules['launch.substitutions'].LaunchConfiguration = _LaunchConfiguration
+    modules['launch.conditions'].IfCondition = type('IfCondition', (_Recorder,), {})
     modules['launch_ros.actions'].Node = type('Node', (_Recorder,), {})
     modules['ament_index_python.packages'].get_package_share_directory = (
         lambda package: str(share) if package == 'visuomotor_ros' else None)
@@ -75,7 +76,11 @@ def test_sim_launch_starts_the_four_nodes_on_sim_time(fake_launch):
     arguments, nodes = describe(os.path.join(LAUNCH, 'sim.launch.py'))
     assert arguments['params_file'] == str(fake_launch / 'config' / 'visuomotor.yaml')
     assert arguments['use_sim_time'] == 'true'
+    visualizer = nodes.pop()
     assert [n['executable'] for n in nodes] == list(NODES)
+    assert visualizer['executable'] == 'visualizer' and arguments['visualizer'] == 'true'
+    assert visualizer['condition'].args == (_LaunchConfiguration('visualizer'),)
+    assert visualizer['parameters'][1]['ground_truth'] is True
     for node in nodes:
         assert node['package'] == 'visuomotor_ros'
         params_file, overrides = node['parameters']

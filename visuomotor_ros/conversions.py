@@ -11,15 +11,18 @@ and validates what it reads, raising ``ValueError`` with an actionable message.
   :func:`pose_stamped_from_transform`, :func:`transform_from_pose_stamped`
 * ``sensor_msgs/JointState``: :func:`joint_state_from_positions`,
   :func:`positions_from_joint_state`
+* ``visualization_msgs/Marker``: :func:`marker_from_points`, :func:`marker_from_text`
 
 Refusals of incoming messages raise :class:`InvalidMessage` (a ``ValueError``)
 whose ``kind`` names the problem, so that a node can count each kind.
 """
 
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import Pose, PoseStamped
+from geometry_msgs.msg import Point, Pose, PoseStamped
 import numpy as np
 from sensor_msgs.msg import CameraInfo, Image, JointState
+from std_msgs.msg import ColorRGBA
+from visualization_msgs.msg import Marker
 
 from visuomotor_ros.core.geometry import (check_finite, check_transform,
                                           quaternion_from_rotation, rotation_from_quaternion,
@@ -302,3 +305,84 @@ def positions_from_joint_state(message, names, lower=None, upper=None, margin=0.
             raise InvalidMessage('joint_limits', 'joints %s outside the limits of the DH table'
                                  % ', '.join(outside))
     return q
+
+
+# -- visualization_msgs/Marker ---------------------------------------------------------------
+
+#: Marker types of :func:`marker_from_points`.
+MARKER_KINDS = {'lines': Marker.LINE_LIST, 'spheres': Marker.SPHERE_LIST,
+                'arrow': Marker.ARROW, 'points': Marker.POINTS}
+
+
+def _colour(rgba):
+    r, g, b, a = (float(v) for v in rgba)
+    return ColorRGBA(r=r, g=g, b=b, a=a)
+
+
+def marker_from_points(ns, marker_id, kind, points, colour, frame_id, stamp=None, scale=0.01,
+                       colours=None):
+    """Return a ``visualization_msgs/Marker`` drawing ``points`` (n, 3) in ``frame_id``.
+
+    Parameters
+    ----------
+    ns : str
+        Namespace (with ``marker_id``, the marker's identity).
+    marker_id : int
+    kind : str
+        'lines' (LINE_LIST: consecutive pairs are segments), 'spheres'
+        (SPHERE_LIST), 'points' (POINTS) or 'arrow' (ARROW from ``points[0]``
+        to ``points[1]``).
+    points : array, shape (n, 3)
+        Metres, in ``frame_id``.
+    colour : tuple of 4 float
+        RGBA in [0, 1].
+    frame_id : str
+    stamp : builtin_interfaces/Time, optional
+    scale : float
+        Line width, sphere diameter or arrow shaft diameter (m).
+    colours : array, shape (n, 4), optional
+        A colour per point.
+    """
+    if kind not in MARKER_KINDS:
+        raise ValueError('kind must be one of %s, got %r' % (', '.join(MARKER_KINDS), kind))
+    points = check_finite('marker points', points).reshape(-1, 3)
+    if kind == 'lines' and len(points) % 2:
+        raise ValueError('a line list needs an even number of points, got %d' % len(points))
+    if kind == 'arrow' and len(points) != 2:
+        raise ValueError('an arrow needs 2 points (tail, head), got %d' % len(points))
+    marker = Marker()
+    if stamp is not None:
+        marker.header.stamp = stamp
+    marker.header.frame_id = frame_id
+    marker.ns, marker.id, marker.type = ns, int(marker_id), MARKER_KINDS[kind]
+    marker.action = Marker.ADD
+    marker.pose.orientation.w = 1.0
+    scale = float(scale)
+    if kind == 'arrow':
+        marker.scale.x, marker.scale.y, marker.scale.z = scale, 2.0 * scale, 3.0 * scale
+    else:
+        marker.scale.x = marker.scale.y = marker.scale.z = scale
+    marker.color = _colour(colour)
+    marker.points = [Point(x=float(x), y=float(y), z=float(z)) for x, y, z in points]
+    if colours is not None:
+        colours = check_finite('marker colours', colours, (len(points), 4))
+        marker.colors = [_colour(c) for c in colours]
+    return marker
+
+
+def marker_from_text(ns, marker_id, text, position, colour, frame_id, stamp=None, height=0.02):
+    """Return a TEXT_VIEW_FACING ``visualization_msgs/Marker`` at ``position`` (3,)."""
+    position = check_finite('marker position', position, (3,))
+    marker = Marker()
+    if stamp is not None:
+        marker.header.stamp = stamp
+    marker.header.frame_id = frame_id
+    marker.ns, marker.id, marker.type = ns, int(marker_id), Marker.TEXT_VIEW_FACING
+    marker.action = Marker.ADD
+    marker.pose.position.x, marker.pose.position.y, marker.pose.position.z = (
+        float(v) for v in position)
+    marker.pose.orientation.w = 1.0
+    marker.scale.z = float(height)
+    marker.color = _colour(colour)
+    marker.text = str(text)
+    return marker

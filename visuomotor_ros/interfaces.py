@@ -13,6 +13,12 @@ that it carries a stamp and a frame and any ROS tool can read it:
     ``id, lx, ly, rx, ry`` predicted for this frame from the previous frame's
     state and the hand's motion since, and ``mlx, mly, mrx, mry`` measured.
 
+``SERVO_PREDICTION`` (topic ``servo/predicted``; the servo, only when subscribed)
+    ``id, lx, ly, rx, ry``: every goal target's features as the learner's
+    parameters predict them after the servo's commanded step (NaN for a
+    target without parameters), and ``glx, gly, grx, gry`` its goal features.
+    Stamp: the stamp of the features the step was computed from.
+
 ``PARAMETERS`` (topic ``visuomotor/parameters``; the learner)
     ``id, lx, ly, rx, ry`` (the state), ``confidence`` (0..1),
     ``tiles_l, tiles_r`` (bootstrapped tiles), ``sigma_l, sigma_r`` (predicted
@@ -28,6 +34,7 @@ from visuomotor_ros.conversions import finite_values, InvalidMessage
 
 STEREO_FEATURES = ('id', 'lx', 'ly', 'rx', 'ry')
 PREDICTED_FEATURES = STEREO_FEATURES + ('mlx', 'mly', 'mrx', 'mry')
+SERVO_PREDICTION = STEREO_FEATURES + ('glx', 'gly', 'grx', 'gry')
 PARAMETERS = (STEREO_FEATURES + ('confidence', 'tiles_l', 'tiles_r', 'sigma_l', 'sigma_r')
               + tuple('theta_l_%d' % i for i in range(36))
               + tuple('theta_r_%d' % i for i in range(36)))
@@ -136,3 +143,38 @@ def features_from_message(message, width=None, height=None):
             raise InvalidMessage('outside_image', 'feature coordinates outside the %dx%d images'
                                  % (width, height))
     return {int(i): v for i, v in zip(ids, values)}
+
+
+def predicted_after(parameters, goal, motion):
+    """Return ids and SERVO_PREDICTION rows (n, 8) of the goal targets after ``motion``.
+
+    Parameters
+    ----------
+    parameters : mapping
+        ``{target_id: (state (4,), confidence, theta (2, 36))}`` (the servo's
+        PARAMETERS table of the current frame).
+    goal : mapping
+        ``{target_id: (Lx, Ly, Rx, Ry)}``.
+    motion : array, shape (4, 4)
+        The commanded step ``D`` in the hand frame (``E_goal = E @ D``); the
+        features move by Eq. 12 with ``H = inv(D)``, the new hand frame seen
+        from the old one's successor.
+
+    A target without parameters (NaN) or whose prediction fails gets NaN.
+    """
+    from visuomotor_ros.core.geometry import invert_transform
+    from visuomotor_ros.core.visuomotor import predict
+    H = invert_transform(motion)
+    ids = sorted(goal)
+    rows = np.full((len(ids), 8), np.nan)
+    for k, i in enumerate(ids):
+        rows[k, 4:] = goal[i]
+        if i not in parameters or not np.all(np.isfinite(parameters[i][2])):
+            continue
+        state, theta = parameters[i][0], parameters[i][2]
+        try:
+            rows[k, :4] = np.concatenate([predict(theta[c], H, state[2 * c:2 * c + 2])
+                                          for c in range(2)])
+        except ValueError:
+            pass
+    return ids, rows

@@ -41,7 +41,8 @@ from visuomotor_ros.conversions import (nanoseconds_from_stamp, pose_stamped_fro
                                         stamp_from_nanoseconds, transform_from_pose)
 from visuomotor_ros.core.geometry import rotation_angle
 from visuomotor_ros.core.solver import LOSSES
-from visuomotor_ros.interfaces import features_from_message, PARAMETERS, table_from_message
+from visuomotor_ros.interfaces import (features_from_message, PARAMETERS, predicted_after,
+                                       SERVO_PREDICTION, table_from_message, table_message)
 from visuomotor_ros.nodes.common import (CountsParameterRefusals, declare_params, param,
                                          RateLimitedLogger, run, updated, validate_parameters)
 from visuomotor_ros.nodes.learner import KinematicsParams, PoseBuffer
@@ -239,6 +240,7 @@ class ServoNode(CountsParameterRefusals, Node):
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.goal_pub = self.create_publisher(PoseStamped, p.goal_topic, 10)
         self.status_pub = self.create_publisher(DiagnosticStatus, p.status_topic, 10)
+        self.predicted_pub = self.create_publisher(PointCloud2, 'servo/predicted', 10)
         self.poses = PoseBuffer(self, p, self.log)
         self.create_subscription(PointCloud2, p.features_topic, self._on_features,
                                  QoSProfile(depth=5))
@@ -515,7 +517,16 @@ class ServoNode(CountsParameterRefusals, Node):
             self.log.warn('workspace clamped', 'servo goal clamped into the workspace box')
         self.iteration += 1
         self._send(goal, 'servo', now)
+        self._publish_predicted(stamp, table, np.linalg.solve(pose, goal))
         self._hold('moving')
+
+    def _publish_predicted(self, stamp, table, motion):
+        """Publish the goal and the features predicted after ``motion``, if anyone listens."""
+        if self.predicted_pub.get_subscription_count():
+            ids, rows = predicted_after(table, self.goal, motion)
+            self.predicted_pub.publish(table_message(SERVO_PREDICTION, ids, rows,
+                                                     stamp_from_nanoseconds(stamp),
+                                                     self.params.features_frame))
 
     def _send(self, pose, kind, now):
         stamp_ns = max(now, self.last_goal_ns + 1)

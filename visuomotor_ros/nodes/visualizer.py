@@ -1,0 +1,342 @@
+"""The visualizer node: the overlay picture and the markers, only while someone watches.
+
+Publishes
+
+- ``visuomotor/overlay`` (``sensor_msgs/Image``, bgr8): the left and right
+  images side by side with every tracked target (id), the goal features, the
+  features predicted after the servo's commanded step, the error vectors and
+  a one-line status (:func:`visuomotor_ros.overlay.draw_overlay`); stamped
+  with the images' stamp, in the left camera's frame;
+- ``visuomotor/markers`` (``visualization_msgs/MarkerArray``, ``base_frame``):
+  the hand (forward kinematics of the joint states), the servo's next step
+  (an arrow to the ``goal_pose`` it sent, and that pose's axes) and, with
+  ``ground_truth`` (the simulation), the world's hand pose, cameras and
+  targets in grey (``truth/*``: the bridge's ``ee_pose``, its rig parameters,
+  read from the bridge and followed on ``/parameter_events``, and the scene
+  file). The learner's own estimate (``learner/*``) is published on the same
+  topic by the learner (:func:`visuomotor_ros.markers.publish_learner_markers`).
+
+Cost-free when nobody subscribes: a steady timer checks each publisher's
+subscription count first; without an overlay subscriber the node holds no
+image subscription at all (it subscribes when one appears, and drops them
+when the last one leaves), and the other inputs are only stored, never
+converted. Each output is published at most once per ``period``.
+"""
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import cv2
+from diagnostic_msgs.msg import DiagnosticStatus
+from geometry_msgs.msg import PoseStamped
+import numpy as np
+from rcl_interfaces.msg import ParameterEvent
+from rcl_interfaces.srv import GetParameters
+from rclpy.clock import Clock, ClockType
+from rclpy.node import Node
+from rclpy.parameter import parameter_value_to_python
+from rclpy.qos import qos_profile_sensor_data, QoSProfile
+from sensor_msgs.msg import Image, JointState, PointCloud2
+from visualization_msgs.msg import MarkerArray
+
+from visuomotor_ros.conversions import (array_from_image, image_from_array, InvalidMessage,
+                                        marker_from_points, nanoseconds_from_stamp,
+                                        positions_from_joint_state, transform_from_pose_stamped)
+from visuomotor_ros.core.geometry import invert_transform
+from visuomotor_ros.core.kinematics import forward_kinematics
+from visuomotor_ros.interfaces import features_from_message, SERVO_PREDICTION, \
+    table_from_message
+from visuomotor_ros.markers import (axes_segments, axis_colours, COLOURS, rig_markers,
+                                    step_geometry, transform_points)
+from visuomotor_ros.nodes.common import declare_params, param, RateLimitedLogger, run
+from visuomotor_ros.nodes.learner import dh_table_from_params, KinematicsParams
+from visuomotor_ros.overlay import draw_overlay, status_line
+
+SIDES = ('left', 'right')
+#: Images and features kept per input to pair them by stamp.
+KEPT = 8
+#: The bridge parameters that place the simulated cameras on the hand.
+RIG_PARAMETERS = ('baseline', 'standoff', 'toe_in', 'tilt', 'grasp_pan', 'grasp_tilt',
+                  'grasp_offset')
+
+
+@dataclass(frozen=True)
+class VisualizerParams(KinematicsParams):
+    """The visualizer's parameters (the hand pose source is the learner's, same names)."""
+
+    left_image_topic: str = param('stereo/left/image_raw', 'input: left image (rgb8, bgr8 '
+                                  'or mono8), subscribed only while the overlay is watched')
+    right_image_topic: str = param('stereo/right/image_raw', 'input: right image')
+    features_topic: str = param('features', 'input: STEREO_FEATURES PointCloud2')
+    prediction_topic: str = param('servo/predicted', "input: the servo's SERVO_PREDICTION "
+                                  '(goal features and the features predicted after its step)')
+    status_topic: str = param('servo/status', "input: the servo's DiagnosticStatus")
+    goal_topic: str = param('goal_pose', "input: the servo's goal (PoseStamped, base_frame)")
+    overlay_topic: str = param('visuomotor/overlay', 'output: the annotated stereo image '
+                               '(bgr8)')
+    markers_topic: str = param('visuomotor/markers', 'output: MarkerArray (base_frame)')
+    period: float = param(0.1, 'seconds (steady clock) between overlays and between marker '
+                          'arrays, at most', 0.01, 10.0)
+    hand_frame: str = param('hand', 'frame of the hand-frame markers (no tf is published: '
+                            'display them with a tf from base_frame to it)')
+    ground_truth: bool = param(False, "simulation: also publish the world's truth (truth/* "
+                               "markers) from the bridge's ee_pose, rig parameters and scene")
+    truth_pose_topic: str = param('ee_pose', "input (ground_truth): the bridge's hand pose")
+    bridge_node: str = param('/bridge', '(ground_truth) the bridge node whose rig parameters '
+                             'place the cameras')
+
+
+def newest_pair(left, right, features):
+    """Return the stamp to draw: the newest with both images, preferring one with features.
+
+    ``left``, ``right``, ``features`` are collections of stamps (ns). The
+    newest stamp held by both images and the features wins; without one, the
+    newest stamp of both images (drawn without features); None without a pair.
+    """
+    both = set(left) & set(right)
+    if not both:
+        return None
+    tracked = both & set(features)
+    return max(tracked) if tracked else max(both)
+
+
+def bgr_from_image(message):
+    """Return the pixels of an rgb8, bgr8 or mono8 ``sensor_msgs/Image`` as BGR (H, W, 3)."""
+    encoding = message.encoding
+    if encoding not in ('rgb8', 'bgr8', 'mono8'):
+        raise InvalidMessage('encoding', 'cannot draw on a %r image' % encoding)
+    array = array_from_image(message, encoding)
+    if encoding == 'rgb8':
+        return cv2.cvtColor(array, cv2.COLOR_RGB2BGR)
+    if encoding == 'mono8':
+        return cv2.cvtColor(array, cv2.COLOR_GRAY2BGR)
+    return array
+
+
+def truth_camera_poses(values):
+    """Return ``^S E_C`` (2, 4, 4) of the simulated cameras from the bridge's rig parameters."""
+    from visuomotor_ros.simulation import Grasp, RigSpec
+    rig = RigSpec(baseline=values['baseline'], standoff=values['standoff'],
+                  toe_in=values['toe_in'], tilt=values['tilt'])
+    grasp = Grasp(values['grasp_pan'], values['grasp_tilt'], tuple(values['grasp_offset']))
+    mount = rig.hand_from_rig() @ grasp.transform()
+    return np.stack([mount @ rig.rig_from_camera(side) for side in SIDES])
+
+
+def _keep(buffer, stamp, message):
+    buffer[stamp] = message
+    while len(buffer) > KEPT:
+        buffer.popitem(last=False)
+
+
+class VisualizerNode(Node):
+    """Draws the overlay and the markers while someone subscribes to them."""
+
+    def __init__(self, **kwargs):
+        super().__init__('visualizer', **kwargs)
+        self.params = declare_params(self, VisualizerParams)
+        p = self.params
+        self.log = RateLimitedLogger(self)
+        self.dh = dh_table_from_params(p)
+        self.images = {side: OrderedDict() for side in SIDES}
+        self.features = OrderedDict()
+        self.prediction = self.status = self.goal = self.hand = self.truth = None
+        self.rig_values, self.scene = {}, None
+        self.last_overlay = -1
+        self.counts = {'overlays': 0, 'marker_arrays': 0}
+        self.image_subscriptions = None
+        self.overlay_pub = self.create_publisher(Image, p.overlay_topic, QoSProfile(depth=2))
+        self.markers_pub = self.create_publisher(MarkerArray, p.markers_topic, 10)
+        depth = QoSProfile(depth=10)
+        self.create_subscription(PointCloud2, p.features_topic,
+                                 lambda m: _keep(self.features,
+                                                 nanoseconds_from_stamp(m.header.stamp), m),
+                                 depth)
+        self.create_subscription(PointCloud2, p.prediction_topic,
+                                 lambda m: setattr(self, 'prediction', m), depth)
+        self.create_subscription(DiagnosticStatus, p.status_topic,
+                                 lambda m: setattr(self, 'status', m), depth)
+        self.create_subscription(PoseStamped, p.goal_topic,
+                                 lambda m: setattr(self, 'goal', m), depth)
+        if p.pose_source == 'joint_states':
+            self.create_subscription(JointState, p.joint_states_topic,
+                                     lambda m: setattr(self, 'hand', m), depth)
+        else:
+            self.create_subscription(PoseStamped, p.pose_topic,
+                                     lambda m: setattr(self, 'hand', m), depth)
+        if p.ground_truth:
+            self.create_subscription(PoseStamped, p.truth_pose_topic,
+                                     lambda m: setattr(self, 'truth', m), depth)
+            self.create_subscription(ParameterEvent, '/parameter_events',
+                                     self._on_parameter_event, QoSProfile(depth=50))
+            self.bridge_client = self.create_client(GetParameters,
+                                                    p.bridge_node + '/get_parameters')
+            self.bridge_request = None
+        self.create_timer(p.period, self._on_timer, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    # -- inputs ------------------------------------------------------------------------------
+    def _on_image(self, side, message):
+        _keep(self.images[side], nanoseconds_from_stamp(message.header.stamp), message)
+
+    def _watch_images(self, wanted):
+        """Hold the image subscriptions exactly while the overlay has a subscriber."""
+        if wanted and self.image_subscriptions is None:
+            topics = {'left': self.params.left_image_topic,
+                      'right': self.params.right_image_topic}
+            self.image_subscriptions = [
+                self.create_subscription(Image, topics[side],
+                                         lambda m, side=side: self._on_image(side, m),
+                                         qos_profile_sensor_data) for side in SIDES]
+        elif not wanted and self.image_subscriptions is not None:
+            for subscription in self.image_subscriptions:
+                self.destroy_subscription(subscription)
+            self.image_subscriptions = None
+            for side in SIDES:
+                self.images[side].clear()
+
+    def _on_parameter_event(self, event):
+        if event.node != self.params.bridge_node:
+            return
+        for parameter in list(event.new_parameters) + list(event.changed_parameters):
+            if parameter.name in RIG_PARAMETERS:
+                self.rig_values[parameter.name] = parameter_value_to_python(parameter.value)
+
+    def _ask_bridge(self):
+        """Ask the bridge for its rig parameters once its service is there (ground truth)."""
+        if self.bridge_request is None and self.bridge_client.service_is_ready():
+            request = GetParameters.Request(names=list(RIG_PARAMETERS))
+            self.bridge_request = self.bridge_client.call_async(request)
+            self.bridge_request.add_done_callback(self._on_bridge_parameters)
+
+    def _on_bridge_parameters(self, future):
+        response = future.result()
+        if response is None or len(response.values) != len(RIG_PARAMETERS):
+            self.bridge_request = None  # ask again
+            return
+        for name, value in zip(RIG_PARAMETERS, response.values):
+            self.rig_values.setdefault(name, parameter_value_to_python(value))
+
+    # -- outputs -----------------------------------------------------------------------------
+    def _on_timer(self):
+        watched = self.overlay_pub.get_subscription_count() > 0
+        self._watch_images(watched)
+        if watched:
+            self.publish_overlay()
+        if self.params.ground_truth:
+            self._ask_bridge()
+        if self.markers_pub.get_subscription_count() > 0:
+            self.publish_markers()
+
+    def _status_values(self):
+        return {kv.key: kv.value for kv in self.status.values} if self.status else {}
+
+    def overlay_image(self):
+        """Return the overlay's pixels (BGR) and the left image message drawn, or None."""
+        stamp = newest_pair(self.images['left'], self.images['right'], self.features)
+        if stamp is None or stamp <= self.last_overlay:
+            return None
+        left, right = self.images['left'][stamp], self.images['right'][stamp]
+        current = goal = predicted = None
+        try:
+            pixels = [bgr_from_image(left), bgr_from_image(right)]
+            if stamp in self.features:
+                current = features_from_message(self.features[stamp])
+            if self.prediction is not None:
+                ids, rows = table_from_message(self.prediction, SERVO_PREDICTION)
+                goal = {int(i): r[4:] for i, r in zip(ids, rows)}
+                predicted = {int(i): r[:4] for i, r in zip(ids, rows)}
+        except ValueError as error:
+            self.log.warn('rejected inputs', 'overlay input rejected: %s' % error)
+            self.last_overlay = stamp
+            return None
+        values = self._status_values()
+        if values.get('mode') != 'servo':
+            predicted = None  # a prediction is about the step in flight, in servo mode only
+        canvas = draw_overlay(pixels[0], pixels[1], current, goal, predicted,
+                              status_line(values))
+        self.last_overlay = stamp
+        return canvas, left
+
+    def publish_overlay(self):
+        """Draw and publish the overlay of the newest stereo pair not drawn yet."""
+        drawn = self.overlay_image()
+        if drawn is None:
+            return
+        canvas, left = drawn
+        self.overlay_pub.publish(image_from_array(canvas, 'bgr8', left.header.stamp,
+                                                  left.header.frame_id))
+        self.counts['overlays'] += 1
+
+    def hand_pose(self):
+        """Return the hand pose ``^B E_S`` (4, 4) of the newest joint state (or pose), or None."""
+        if self.hand is None:
+            return None
+        try:
+            if isinstance(self.hand, JointState):
+                q = positions_from_joint_state(self.hand, self.dh.names, self.dh.lower,
+                                               self.dh.upper, self.params.joint_limit_margin)
+                return forward_kinematics(q, self.dh)
+            return transform_from_pose_stamped(self.hand, self.params.base_frame)
+        except InvalidMessage as error:
+            self.log.warn('rejected inputs', 'hand pose rejected: %s' % error)
+            return None
+
+    def marker_array(self):
+        """Return the servo's (and, with ground truth, the world's) markers as a MarkerArray."""
+        p = self.params
+        array = MarkerArray()
+        pose = self.hand_pose()
+        if pose is None:
+            return array
+        stamp = self.hand.header.stamp
+        colour = COLOURS['servo']
+        hand_axes = axes_segments(pose, 0.08)
+        array.markers.append(marker_from_points('servo/hand', 0, 'lines', hand_axes, colour,
+                                                p.base_frame, stamp, 0.004,
+                                                axis_colours(hand_axes)))
+        if self.goal is not None:
+            try:
+                goal = transform_from_pose_stamped(self.goal, p.base_frame)
+                arrow, goal_axes = step_geometry(pose, goal)
+                array.markers.append(marker_from_points('servo/step', 0, 'arrow', arrow, colour,
+                                                        p.base_frame, stamp, 0.004))
+                array.markers.append(marker_from_points('servo/goal', 0, 'lines', goal_axes,
+                                                        colour, p.base_frame, stamp, 0.004,
+                                                        axis_colours(goal_axes)))
+            except ValueError as error:
+                self.log.warn('rejected inputs', 'goal pose rejected: %s' % error)
+        if p.ground_truth:
+            array.markers.extend(self._truth_markers(stamp))
+        return array
+
+    def _truth_markers(self, stamp):
+        if self.truth is None or any(name not in self.rig_values for name in RIG_PARAMETERS):
+            return []
+        try:
+            pose = transform_from_pose_stamped(self.truth, self.params.base_frame)
+            cameras = truth_camera_poses(self.rig_values)
+            if self.scene is None:
+                from visuomotor_ros.simulation import load_scene
+                self.scene = np.array([t['position'] for t in load_scene()['targets']])
+            points = transform_points(invert_transform(pose), self.scene)
+        except (ValueError, OSError) as error:
+            self.log.warn('rejected inputs', 'ground truth not drawn: %s' % error)
+            return []
+        return rig_markers(cameras, list(range(len(points))), points, pose, stamp,
+                           self.params.base_frame, self.params.hand_frame, 'truth').markers
+
+    def publish_markers(self):
+        """Publish the marker array (nothing before a hand pose is known)."""
+        array = self.marker_array()
+        if array.markers:
+            self.markers_pub.publish(array)
+            self.counts['marker_arrays'] += 1
+
+
+def main(args=None):
+    """Run the visualizer until SIGINT; exit code 2 if a parameter is refused at start-up."""
+    run(VisualizerNode, args)
+
+
+if __name__ == '__main__':
+    main()
