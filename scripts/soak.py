@@ -395,47 +395,51 @@ def plot(path, summary, samples):
 def _sample_until_done(args, graph, monitor, evictions, samples, started):
     """Sample memory and diagnostics until the frames are done; return whether they are."""
     period_ns = 1e9 / args.camera_rate
-    last_print, stalled_since, last_frames = 0.0, None, -1
+    stalled_since, last_frames = None, -1
+    from visuomotor_ros.experiments.harness import Progress
+    # A bar with an ETA on a terminal; a line per progress period in a log.
+    progress = Progress('soak', args.frames, period=args.progress_period, unit='frame')
     max_wall = args.max_minutes * 60.0 if args.max_minutes else None
-    while True:
-        monitor.spin_for(args.sample_period)
-        now = time.monotonic() - started
-        frames = int(round(monitor.clock_ns / period_ns))
-        evictions.poll()
-        rss, hwm = {}, {}
-        for name, process in graph.processes.items():
-            memory = memory_of(process.pid)
-            if memory is not None:
-                rss[name], hwm[name] = memory
-        samples.append({'wall': now, 'frames': frames, 'rss': rss, 'hwm': hwm,
-                        'learner': numeric(monitor.learner), 'servo': dict(monitor.servo),
-                        'features': monitor.features, 'evicted': evictions.evicted,
-                        'other': {k: numeric(v) for k, v in monitor.other.items()}})
-        dead = [n for n, p in graph.processes.items() if p.poll() is not None]
-        if dead:
-            print('soak: %s died; stopping' % dead, flush=True)
-            return False
-        if frames >= args.frames:
-            return True
-        if max_wall is not None and now > max_wall:
-            print('soak: --max-minutes reached at %d frames; stopping' % frames,
-                  flush=True)
-            return False
-        if frames != last_frames:
-            stalled_since, last_frames = now, frames
-        elif now - stalled_since > 60.0:
-            print('soak: no frame for 60 s; stopping', flush=True)
-            return False
-        if now - last_print >= args.progress_period:
-            last_print = now
+    try:
+        while True:
+            monitor.spin_for(args.sample_period)
+            now = time.monotonic() - started
+            frames = int(round(monitor.clock_ns / period_ns))
+            evictions.poll()
+            rss, hwm = {}, {}
+            for name, process in graph.processes.items():
+                memory = memory_of(process.pid)
+                if memory is not None:
+                    rss[name], hwm[name] = memory
+            samples.append({'wall': now, 'frames': frames, 'rss': rss, 'hwm': hwm,
+                            'learner': numeric(monitor.learner), 'servo': dict(monitor.servo),
+                            'features': monitor.features, 'evicted': evictions.evicted,
+                            'other': {k: numeric(v) for k, v in monitor.other.items()}})
+            dead = [n for n, p in graph.processes.items() if p.poll() is not None]
+            if dead:
+                print('soak: %s died; stopping' % dead, flush=True)
+                return False
+            if frames >= args.frames:
+                progress(args.frames)
+                return True
+            if max_wall is not None and now > max_wall:
+                print('soak: --max-minutes reached at %d frames; stopping' % frames,
+                      flush=True)
+                return False
+            if frames != last_frames:
+                stalled_since, last_frames = now, frames
+            elif now - stalled_since > 60.0:
+                print('soak: no frame for 60 s; stopping', flush=True)
+                return False
             values = monitor.learner
-            print('  %7.0f s | frames %7d/%d | updates %s | tiles %s/%d | evicted >= %d | '
-                  'RSS MB %s | explore motions %s' % (
-                      now, frames, args.frames, values.get('rank1_updates', '-'),
-                      values.get('tiles_held', '-'), args.capacity, evictions.evicted,
-                      ' '.join('%s %.0f' % (n[:2], rss.get(n, float('nan')))
-                               for n in NODES),
-                      monitor.servo.get('explore_motions', '-')), flush=True)
+            progress(min(frames, args.frames), 'updates %s | tiles %s/%d | evicted >= %d | '
+                     'RSS MB %s | explore motions %s' % (
+                         values.get('rank1_updates', '-'), values.get('tiles_held', '-'),
+                         args.capacity, evictions.evicted,
+                         ' '.join('%s %.0f' % (n[:2], rss.get(n, float('nan'))) for n in NODES),
+                         monitor.servo.get('explore_motions', '-')))
+    finally:
+        progress.close()
 
 
 def _interrupt(signum, frame):

@@ -20,9 +20,11 @@ from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image
 
 from visuomotor_ros.conversions import image_from_array
+from visuomotor_ros.core.learner import VisuomotorLearner
 from visuomotor_ros.interfaces import features_message
-from visuomotor_ros.learn_from_bag import (frames_from_bag, learn, learner_params_from_file,
-                                           node_parameters)
+from visuomotor_ros.nodes.learner import learner_config
+from visuomotor_ros.learn_from_bag import (checkpoint_difference, frames_from_bag, learn,
+                                           learner_params_from_file, main, node_parameters)
 from visuomotor_ros.recording import (bag_topics, BagWriter, header_stamp_ns, keep_thinned,
                                       message_definition, read_bag, read_messages)
 
@@ -118,33 +120,6 @@ def test_the_learner_section_of_a_parameter_file_configures_the_offline_learner(
     assert (params.tilings, params.budget, params.tile_widths) == (4, 7, (64.0,) * 4)
 
 
-def _same_checkpoints(online, offline):
-    """Return the largest difference of the two learner files' float arrays; assert the rest.
-
-    A tile's bootstrap buffer is compared up to its sample count (the rows
-    beyond are unused memory).
-    """
-    largest = 0.0
-    with np.load(online) as a, np.load(offline) as b:
-        assert sorted(a.files) == sorted(b.files)
-        arrays = {name: (a[name], b[name]) for name in a.files}
-    for cam in range(2):
-        x, y = arrays['cam%d_boot_data' % cam]
-        counts = arrays['cam%d_boot_counts' % cam][0]
-        arrays['cam%d_boot_data' % cam] = tuple(
-            np.concatenate([d[:k] for d, k in zip(v, np.minimum(counts, v.shape[1]))])
-            if len(v) else v for v in (x, y))
-    for name, (x, y) in arrays.items():
-        assert x.shape == y.shape, name
-        if x.dtype.kind == 'f':
-            assert np.array_equal(np.isnan(x), np.isnan(y)), name
-            if x.size:
-                largest = max(largest, float(np.nanmax(np.abs(x - y), initial=0.0)))
-        else:
-            assert np.array_equal(x, y), name
-    return largest
-
-
 @pytest.fixture
 def recorded_run(tmp_path):
     """Record a short exploration; return (bag path, online checkpoint, learner frames)."""
@@ -208,17 +183,24 @@ def test_a_recorded_run_reads_back_and_learns_offline_to_the_online_model(record
     assert len(set(left) ^ set(right)) <= max(2, len(kept) // 10)
     # Thinned to one image per 0.5 s of the 15 Hz camera.
     assert topics['/joint_states'][1] > 5 * len(left)
-    params = learner_params_from_file(os.path.join(os.path.dirname(__file__), '..', 'config',
-                                                   'visuomotor.yaml'))
+    config = os.path.join(os.path.dirname(__file__), '..', 'config', 'visuomotor.yaml')
+    params = learner_params_from_file(config)
     frames, source, unpaired = frames_from_bag(bag, params)
     assert (source, unpaired, len(frames)) == ('learned', 0, learned_online)
     learner = learn(frames, params)
     offline = str(tmp_path / 'offline.npz')
     learner.save(offline)
-    largest = _same_checkpoints(online, offline)
+    largest = checkpoint_difference(online, offline)
     print('largest difference between the online and offline learner files: %.3g' % largest)
     held, boot = learner.tile_counts()
     print('%d frames, %d rank-1 updates, tiles bootstrapped %s' % (
         len(frames), learner.stats.rank1_updates, boot.tolist()))
     assert learner.stats.rank1_updates > 0 and boot.min() > 0
     assert largest <= 1e-9
+    # The command does the same and writes a file the learner node loads.
+    command = str(tmp_path / 'command.npz')
+    assert main([bag, '-o', command, '--params-file', config]) == 0
+    assert checkpoint_difference(online, command) <= 1e-9
+    node_learner = VisuomotorLearner(learner_config(params))
+    node_learner.load(command)
+    assert node_learner.stats.frames == learned_online

@@ -244,3 +244,45 @@ def test_the_visualizer_does_no_work_unwatched_and_draws_once_watched():
         executor.shutdown()
         node.destroy_node()
         rclpy.shutdown(context=context)
+
+
+def test_the_markers_show_the_hand_the_step_and_the_worlds_truth():
+    from visuomotor_ros.conversions import joint_state_from_positions, pose_stamped_from_transform
+    from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
+    from visuomotor_ros.nodes.bridge import BridgeParams
+    from visuomotor_ros.nodes.visualizer import RIG_PARAMETERS, truth_camera_poses
+    from visuomotor_ros.simulation import WamWorld, WorldConfig
+    context, node = node_of(VisualizerNode, ground_truth=True)
+    try:
+        assert node.marker_array().markers == []   # no hand pose yet: nothing to show
+        stamp = stamp_from_nanoseconds(5)
+        hand = forward_kinematics(np.asarray(WAM_READY), WAM_DH)
+        goal = hand @ geometry.transform_from(np.eye(3), [0.0, 0.0, 0.03])
+        node.hand = joint_state_from_positions(WAM_DH.names, WAM_READY, stamp=stamp)
+        node.goal = pose_stamped_from_transform(goal, stamp, 'base_link')
+        array = node.marker_array()
+        by_ns = {m.ns: m for m in array.markers}
+        assert set(by_ns) == {'servo/hand', 'servo/step', 'servo/goal'}
+        step = by_ns['servo/step']
+        np.testing.assert_allclose([[p.x, p.y, p.z] for p in step.points],
+                                   [hand[:3, 3], goal[:3, 3]], atol=1e-12)
+        # The truth, once the bridge's rig parameters and ee_pose are known.
+        defaults = BridgeParams()
+        node.rig_values = {name: getattr(defaults, name) for name in RIG_PARAMETERS}
+        node.truth = pose_stamped_from_transform(hand, stamp, 'base_link')
+        by_ns = {}
+        for marker in node.marker_array().markers:
+            by_ns.setdefault(marker.ns, []).append(marker)
+        assert len(by_ns['truth/ids']) == 6 and len(by_ns['truth/targets'][0].points) == 6
+        with WamWorld(WorldConfig()) as world:
+            cameras = np.stack([world.hand_from_camera(side) for side in ('left', 'right')])
+            targets = world.target_positions()
+        np.testing.assert_allclose(truth_camera_poses(node.rig_values), cameras, atol=1e-12)
+        np.testing.assert_allclose([[p.x, p.y, p.z] for p in by_ns['truth/targets'][0].points],
+                                   targets, atol=1e-6)
+        centre = by_ns['truth/cameras'][0].points[0]
+        np.testing.assert_allclose([centre.x, centre.y, centre.z],
+                                   (hand @ cameras[0])[:3, 3], atol=1e-6)
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)

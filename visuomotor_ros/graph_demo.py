@@ -7,7 +7,11 @@ is captured at home, the arm is sent to a seeded displaced pose (~5-10 cm,
 ~10 degrees) with the servo idle, then the servo brings it back. Progress goes
 to stdout every few seconds; the summary to ``results/demo.json`` with plots
 ``results/demo_prediction_error.png``, ``results/demo_servo_error.png`` and
-``results/demo_stereo_goal.png``.
+``results/demo_stereo_goal.png``. The visualizer runs too: ``results/demo_overlay.png`` is
+the overlay topic's picture after the servo's first step. Every topic is recorded to a bag
+(``demo.mcap`` in the log folder the demo prints, or ``--bag``; images thinned to one stereo
+pair per simulated second), and the learner learned offline from it is compared with the
+learner node's checkpoint (``bag`` in ``demo.json``).
 
 :class:`Graph` (the processes) and :class:`Observer` (an rclpy node watching
 and driving them) are reused by ``test/test_graph.py``.
@@ -460,6 +464,57 @@ def stop_recording(observer, graph, recorder, timeout=60.0,
     return frames
 
 
+class OverlaySnapshots:
+    """Keeps the overlay images (``visuomotor/overlay``) the visualizer publishes, by stamp."""
+
+    def __init__(self, node, topic='visuomotor/overlay', keep=400):
+        self.images, self.keep = [], keep
+        self.subscription = node.create_subscription(Image, topic, self._on_image,
+                                                     QoSProfile(depth=5))
+
+    def _on_image(self, message):
+        self.images.append((nanoseconds_from_stamp(message.header.stamp), message))
+        del self.images[:-self.keep]
+
+    def first_after(self, stamp_ns):
+        """Return the first overlay stamped after ``stamp_ns`` (else the newest, or None)."""
+        for stamp, message in self.images:
+            if stamp > stamp_ns:
+                return message
+        return self.images[-1][1] if self.images else None
+
+
+def write_overlay_png(path, message):
+    """Write an overlay message (bgr8) as a PNG; return the path."""
+    import cv2
+    if not cv2.imwrite(path, array_from_image(message, 'bgr8')):
+        raise OSError('cannot write %s' % path)
+    return path
+
+
+def finish_recording(observer, graph, recording, checkpoint, bag):
+    """Close the bag, stop the learner, learn offline from the bag; return the bag's record.
+
+    The offline learner (:mod:`visuomotor_ros.learn_from_bag`) replays the frames the
+    learner node learned; the record says how far its file is from the node's checkpoint.
+    """
+    from visuomotor_ros.learn_from_bag import (checkpoint_difference, frames_from_bag, learn,
+                                               learner_params_from_file)
+    from visuomotor_ros.recording import bag_topics
+    learned = stop_recording(observer, graph, recording)
+    graph.stop('learner')  # it saves its checkpoint
+    params = learner_params_from_file(graph.params_file)
+    frames, source, unpaired = frames_from_bag(bag, params)
+    offline = checkpoint + '.offline.npz'
+    learn(frames, params).save(offline)
+    topics = bag_topics(bag)
+    return {'path': os.path.abspath(bag), 'megabytes': os.path.getsize(bag) / 1e6,
+            'topics': {topic: count for topic, (_, count) in sorted(topics.items())},
+            'frames_learned_online': learned, 'frames_replayed': len(frames),
+            'frames_without_pose': unpaired,
+            'offline_vs_online_largest_difference': checkpoint_difference(checkpoint, offline)}
+
+
 def _progress_printer(observer, period):
     last = [0.0]
 
@@ -518,18 +573,28 @@ def _plots(results_dir, observer, record, goal_images):
 
 
 def run_demo(explore_seconds=60.0, seed=3, results_dir='results', tolerance=0.05,
-             max_iterations=10, timeout=600.0):
-    """Run the whole demo; return the summary dict (also written to ``results/demo.json``)."""
+             max_iterations=10, timeout=600.0, bag=None, thin_period=1.0):
+    """Run the whole demo; return the summary dict (also written to ``results/demo.json``).
+
+    Every topic goes to the bag ``bag`` (default ``<log folder>/demo.mcap``),
+    images thinned to one stereo pair per ``thin_period`` s of simulated time.
+    """
     os.makedirs(results_dir, exist_ok=True)
     log_dir = tempfile.mkdtemp(prefix='visuomotor-demo-')
+    bag = bag or os.path.join(log_dir, 'demo.mcap')
+    checkpoint = os.path.join(log_dir, 'learner.npz')
     started = time.monotonic()
     graph = Graph(log_dir)
     observer = Observer()
     progress = _progress_printer(observer, 5.0)
     summary = {}
+    recording = start_recording(observer, bag, thin_period)
     try:
-        print('starting bridge, tracker, learner, servo (logs in %s)' % log_dir, flush=True)
-        start_graph(graph, observer, servo={'tolerance': tolerance})
+        print('starting bridge, tracker, learner, servo, visualizer (logs in %s); recording '
+              'every topic to %s' % (log_dir, bag), flush=True)
+        start_recorded_graph(graph, observer, recording, servo={'tolerance': tolerance},
+                             learner={'checkpoint_path': checkpoint, 'checkpoint_period': 0.0})
+        graph.start('visualizer', ground_truth=True)
         home = observer.ee_pose[1]
         print('exploring for %g s of simulated time' % explore_seconds, flush=True)
         explore(observer, explore_seconds, timeout, progress)
@@ -545,10 +610,14 @@ def run_demo(explore_seconds=60.0, seed=3, results_dir='results', tolerance=0.05
         print('arm displaced by %.1f mm, %.1f deg: %s' % (
             1000 * offset[0], np.degrees(offset[1]), state), flush=True)
         observer.wait_sim(0.5, 30.0)
+        overlays = OverlaySnapshots(observer.node)
+        servo_from = observer.clock_ns
         record = servo_to_goal(observer, max_iterations, timeout, progress)
         record['tolerance'] = tolerance
         observer.wait_sim(0.3, 30.0)
         final = pose_error(home, observer.ee_pose[1])
+        overlay = overlays.first_after(min([g[0] for g in observer.goals_sent
+                                            if g[0] > servo_from] or [servo_from]))
         summary = {
             'explore_seconds_sim': explore_seconds,
             'rank1_updates': int(learned.get('rank1_updates', 0)),
@@ -567,7 +636,14 @@ def run_demo(explore_seconds=60.0, seed=3, results_dir='results', tolerance=0.05
             'wall_seconds': time.monotonic() - started,
         }
         _plots(results_dir, observer, record, goal_images)
+        if overlay is not None:
+            summary['overlay'] = write_overlay_png(os.path.join(results_dir, 'demo_overlay.png'),
+                                                   overlay)
+        summary['bag'] = finish_recording(observer, graph, recording, checkpoint, bag)
+        recording = None
     finally:
+        if recording is not None:
+            recording.close()
         observer.close()
         codes = graph.stop_all()
         summary['exit_codes'] = codes
@@ -585,12 +661,20 @@ def main(argv=None):
     parser.add_argument('--results', default='results', help='output folder')
     parser.add_argument('--tolerance', type=float, default=0.05,
                         help='servo tolerance (px); the node default is 1 px')
+    parser.add_argument('--bag', default=None,
+                        help='the bag to write (default: demo.mcap in the log folder)')
+    parser.add_argument('--thin-period', type=float, default=1.0,
+                        help='simulated seconds between the stereo pairs kept in the bag')
     args = parser.parse_args(argv)
-    summary = run_demo(args.explore_seconds, args.seed, args.results, args.tolerance)
+    summary = run_demo(args.explore_seconds, args.seed, args.results, args.tolerance,
+                       bag=args.bag, thin_period=args.thin_period)
     print('\nsummary')
     for key, value in summary.items():
         print('  %s: %s' % (key, value))
     print('written %s/demo.json and demo_*.png' % args.results)
+    if 'bag' in summary:
+        print('bag of %d topics: %s (open it in Foxglove, or `ros2 bag info` it)' % (
+            len(summary['bag']['topics']), summary['bag']['path']))
 
 
 if __name__ == '__main__':

@@ -186,6 +186,39 @@ def learn(frames, params, learner=None, progress=None):
     return learner
 
 
+def checkpoint_difference(path_a, path_b):
+    """Return the largest difference between two learner files' float arrays.
+
+    Every array must have the same name, shape and (integer arrays) values,
+    and NaN in the same places, else ``ValueError``; a tile's bootstrap
+    buffer is compared up to its sample count (the rows beyond are unused
+    memory).
+    """
+    with np.load(path_a) as a, np.load(path_b) as b:
+        if sorted(a.files) != sorted(b.files):
+            raise ValueError('the files hold different arrays')
+        arrays = {name: (a[name], b[name]) for name in a.files}
+    for cam in range(2):
+        name = 'cam%d_boot_data' % cam
+        counts = arrays['cam%d_boot_counts' % cam]
+        if name in arrays and np.array_equal(*counts):
+            arrays[name] = tuple(
+                np.concatenate([d[:k] for d, k in zip(v, np.minimum(counts[0], v.shape[1]))])
+                if len(v) else v for v in arrays[name])
+    largest = 0.0
+    for name, (x, y) in arrays.items():
+        if x.shape != y.shape:
+            raise ValueError('%s has shapes %s and %s' % (name, x.shape, y.shape))
+        if x.dtype.kind == 'f':
+            if not np.array_equal(np.isnan(x), np.isnan(y)):
+                raise ValueError('%s has NaN in other places' % name)
+            if x.size:
+                largest = max(largest, float(np.nanmax(np.abs(x - y), initial=0.0)))
+        elif not np.array_equal(x, y):
+            raise ValueError('%s differs' % name)
+    return largest
+
+
 def main(argv=None):
     """Learn from a bag and save the checkpoint; print what was learned."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
