@@ -85,8 +85,8 @@ def test_the_status_line_says_mode_state_error_and_iteration():
     line = status_line({'mode': 'servo', 'state': 'holding', 'hold': 'low_confidence',
                         'image_error_px': '3.2100', 'iteration': '4', 'targets': '5',
                         'goal_targets': '6'})
-    assert line == ('servo servo: holding (low_confidence) | error 3.2100 px | iteration 4 | '
-                    'targets 5/6')
+    assert line == ('servo (servo mode): holding (low_confidence) | error 3.2100 px | '
+                    'iteration 4 | targets 5/6')
 
 
 def test_the_overlay_draws_the_newest_pair_preferring_one_with_features():

@@ -28,11 +28,31 @@ def _valid(point):
     return point is not None and np.all(np.isfinite(point))
 
 
+def _text(canvas, text, origin, colour, scale=0.45):
+    """Write ``text`` with a dark outline, readable on any background."""
+    cv2.putText(canvas, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, (0, 0, 0), 3,
+                cv2.LINE_AA)
+    cv2.putText(canvas, text, origin, cv2.FONT_HERSHEY_SIMPLEX, scale, colour, 1, cv2.LINE_AA)
+
+
+def _legend(canvas, right_edge):
+    """Write the legend, each entry in its colour, ending at ``right_edge``."""
+    entries = (('tracked (id)', 'current'), ('goal', 'goal'),
+               ('predicted after the step', 'predicted'), ('error', 'error'))
+    sizes = [cv2.getTextSize(text, cv2.FONT_HERSHEY_SIMPLEX, 0.42, 1)[0][0] for text, _ in
+             entries]
+    x = right_edge - sum(sizes) - 14 * len(entries)
+    for (text, kind), size in zip(entries, sizes):
+        cv2.putText(canvas, text, (x, BAND - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.42,
+                    COLOURS[kind], 1, cv2.LINE_AA)
+        x += size + 14
+
+
 def status_line(values):
     """Return the status text from the servo's ``servo/status`` values (dict of str)."""
     if not values:
         return 'servo: no status yet'
-    text = 'servo %s: %s' % (values.get('mode', '?'), values.get('state', '?'))
+    text = 'servo (%s mode): %s' % (values.get('mode', '?'), values.get('state', '?'))
     hold = values.get('hold', '')
     if hold and hold != values.get('state'):
         text += ' (%s)' % hold
@@ -76,9 +96,10 @@ def draw_overlay(left, right, current=None, goal=None, predicted=None, status=''
             return None if value is None else np.asarray(value, float)[2 * camera:2 * camera + 2]
         for i in sorted(set(current) & set(goal)):
             a, b = at(current, i), at(goal, i)
-            if _valid(a) and _valid(b):
+            if _valid(a) and _valid(b) and np.hypot(*(b - a)) > 0.5:
+                tip = min(0.5, 8.0 / np.hypot(*(b - a)))  # an 8 px arrowhead
                 cv2.arrowedLine(canvas, _point(*a, offset), _point(*b, offset), COLOURS['error'],
-                                1, cv2.LINE_AA, _SHIFT, 0.15)
+                                1, cv2.LINE_AA, _SHIFT, tip)
         for i in sorted(goal):
             p = at(goal, i)
             if _valid(p):
@@ -95,11 +116,12 @@ def draw_overlay(left, right, current=None, goal=None, predicted=None, status=''
             if _valid(p):
                 cv2.circle(canvas, _point(*p, offset), 4 * _ONE, COLOURS['current'], -1,
                            cv2.LINE_AA, _SHIFT)
-                cv2.putText(canvas, str(i), (int(p[0] + offset) + 7, int(p[1] + BAND) - 7),
-                            cv2.FONT_HERSHEY_SIMPLEX, 0.45, COLOURS['current'], 1, cv2.LINE_AA)
+        for i in sorted(current):  # the ids last, over the lines
+            p = at(current, i)
+            if _valid(p):
+                _text(canvas, str(i), (int(p[0] + offset) - 16, int(p[1] + BAND) + 16),
+                      COLOURS['current'])
     cv2.putText(canvas, status, (6, BAND - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.5, COLOURS['text'],
                 1, cv2.LINE_AA)
-    legend = 'tracked (id)   goal   predicted after the step   error'
-    cv2.putText(canvas, legend, (2 * width - 8 - 8 * len(legend), BAND - 8),
-                cv2.FONT_HERSHEY_SIMPLEX, 0.4, COLOURS['text'], 1, cv2.LINE_AA)
+    _legend(canvas, 2 * width - 4)
     return canvas
