@@ -207,10 +207,10 @@ def test_the_visualizer_does_no_work_unwatched_and_draws_once_watched():
                   for side in ('left', 'right')}
         executor.spin_once(timeout_sec=0.1)
         node._on_timer()
-        assert node.image_subscriptions is None and node.counts['overlays'] == 0
+        assert node.held == {'overlay': None, 'markers': None} and node.counts['overlays'] == 0
         received = []
         watcher.create_subscription(Image, 'visuomotor/overlay', received.append, 5)
-        assert _spin(executor, lambda: node.image_subscriptions is not None)
+        assert _spin(executor, lambda: node.held['overlay'] is not None)
         for side in ('left', 'right'):
             node._on_image(side, image_from_array(pixels[side], 'rgb8', stamp,
                                                   '%s_camera_optical' % side))
@@ -238,7 +238,7 @@ def test_the_visualizer_does_no_work_unwatched_and_draws_once_watched():
               % ((time.perf_counter() - started) / 20 * 1e3))
         # The last watcher leaves: the image subscriptions go, the buffers are emptied.
         watcher.destroy_node()
-        assert _spin(executor, lambda: node.image_subscriptions is None)
+        assert _spin(executor, lambda: node.held['overlay'] is None)
         assert not node.images['left'] and not node.images['right']
     finally:
         executor.shutdown()

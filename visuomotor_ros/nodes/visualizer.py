@@ -17,10 +17,12 @@ Publishes
   topic by the learner (:func:`visuomotor_ros.markers.publish_learner_markers`).
 
 Cost-free when nobody subscribes: a steady timer checks each publisher's
-subscription count first; without an overlay subscriber the node holds no
-image subscription at all (it subscribes when one appears, and drops them
-when the last one leaves), and the other inputs are only stored, never
-converted. Each output is published at most once per ``period``.
+subscription count first, and the node holds the input subscriptions of an
+output (images, features, the servo's prediction and status for the overlay;
+the hand, the goal and the truth for the markers) only while that output has
+a subscriber: it subscribes when one appears and drops them, with what they
+brought, when the last one leaves. Inputs are stored as they come and only
+converted when drawn. Each output is published at most once per ``period``.
 """
 
 from collections import OrderedDict
@@ -35,7 +37,7 @@ from rcl_interfaces.srv import GetParameters
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.parameter import parameter_value_to_python
-from rclpy.qos import qos_profile_sensor_data, QoSProfile
+from rclpy.qos import QoSProfile
 from sensor_msgs.msg import Image, JointState, PointCloud2
 from visualization_msgs.msg import MarkerArray
 
@@ -144,55 +146,68 @@ class VisualizerNode(Node):
         self.rig_values, self.scene = {}, None
         self.last_overlay = -1
         self.counts = {'overlays': 0, 'marker_arrays': 0}
-        self.image_subscriptions = None
+        self.held = {'overlay': None, 'markers': None}  # the input subscriptions of each
         self.overlay_pub = self.create_publisher(Image, p.overlay_topic, QoSProfile(depth=2))
         self.markers_pub = self.create_publisher(MarkerArray, p.markers_topic, 10)
-        depth = QoSProfile(depth=10)
-        self.create_subscription(PointCloud2, p.features_topic,
-                                 lambda m: _keep(self.features,
-                                                 nanoseconds_from_stamp(m.header.stamp), m),
-                                 depth)
-        self.create_subscription(PointCloud2, p.prediction_topic,
-                                 lambda m: setattr(self, 'prediction', m), depth)
-        self.create_subscription(DiagnosticStatus, p.status_topic,
-                                 lambda m: setattr(self, 'status', m), depth)
-        self.create_subscription(PoseStamped, p.goal_topic,
-                                 lambda m: setattr(self, 'goal', m), depth)
-        if p.pose_source == 'joint_states':
-            self.create_subscription(JointState, p.joint_states_topic,
-                                     lambda m: setattr(self, 'hand', m), depth)
-        else:
-            self.create_subscription(PoseStamped, p.pose_topic,
-                                     lambda m: setattr(self, 'hand', m), depth)
         if p.ground_truth:
-            self.create_subscription(PoseStamped, p.truth_pose_topic,
-                                     lambda m: setattr(self, 'truth', m), depth)
-            self.create_subscription(ParameterEvent, '/parameter_events',
-                                     self._on_parameter_event, QoSProfile(depth=50))
             self.bridge_client = self.create_client(GetParameters,
                                                     p.bridge_node + '/get_parameters')
-            self.bridge_request = None
+        self.bridge_request = None
         self.create_timer(p.period, self._on_timer, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+    def _inputs(self, output):
+        """Return the subscriptions ``output`` ('overlay' or 'markers') needs, as created."""
+        p, depth = self.params, QoSProfile(depth=10)
+
+        def store(name):
+            return lambda message: setattr(self, name, message)
+        if output == 'overlay':
+            # Reliable, as the tracker's images in the configuration: on a loaded host
+            # best-effort 640x480 images lose fragments, and a lost image is a lost overlay.
+            return [self.create_subscription(Image, topic,
+                                             lambda m, side=side: self._on_image(side, m),
+                                             QoSProfile(depth=2))
+                    for side, topic in (('left', p.left_image_topic),
+                                        ('right', p.right_image_topic))] + [
+                self.create_subscription(PointCloud2, p.features_topic, self._on_features,
+                                         depth),
+                self.create_subscription(PointCloud2, p.prediction_topic, store('prediction'),
+                                         depth),
+                self.create_subscription(DiagnosticStatus, p.status_topic, store('status'),
+                                         depth)]
+        hand = (JointState, p.joint_states_topic) if p.pose_source == 'joint_states' else (
+            PoseStamped, p.pose_topic)
+        inputs = [self.create_subscription(hand[0], hand[1], store('hand'), depth),
+                  self.create_subscription(PoseStamped, p.goal_topic, store('goal'), depth)]
+        if p.ground_truth:
+            inputs += [self.create_subscription(PoseStamped, p.truth_pose_topic,
+                                                store('truth'), depth),
+                       self.create_subscription(ParameterEvent, '/parameter_events',
+                                                self._on_parameter_event, QoSProfile(depth=50))]
+        return inputs
+
+    def _hold_inputs(self, output, wanted):
+        """Hold the inputs of ``output`` exactly while it has a subscriber; forget them after."""
+        if wanted and self.held[output] is None:
+            self.held[output] = self._inputs(output)
+        elif not wanted and self.held[output] is not None:
+            for subscription in self.held[output]:
+                self.destroy_subscription(subscription)
+            self.held[output] = None
+            if output == 'overlay':
+                self.images = {side: OrderedDict() for side in SIDES}
+                self.features.clear()
+                self.prediction = self.status = None
+            else:
+                self.hand = self.goal = self.truth = self.bridge_request = None
+                self.rig_values = {}
 
     # -- inputs ------------------------------------------------------------------------------
     def _on_image(self, side, message):
         _keep(self.images[side], nanoseconds_from_stamp(message.header.stamp), message)
 
-    def _watch_images(self, wanted):
-        """Hold the image subscriptions exactly while the overlay has a subscriber."""
-        if wanted and self.image_subscriptions is None:
-            topics = {'left': self.params.left_image_topic,
-                      'right': self.params.right_image_topic}
-            self.image_subscriptions = [
-                self.create_subscription(Image, topics[side],
-                                         lambda m, side=side: self._on_image(side, m),
-                                         qos_profile_sensor_data) for side in SIDES]
-        elif not wanted and self.image_subscriptions is not None:
-            for subscription in self.image_subscriptions:
-                self.destroy_subscription(subscription)
-            self.image_subscriptions = None
-            for side in SIDES:
-                self.images[side].clear()
+    def _on_features(self, message):
+        _keep(self.features, nanoseconds_from_stamp(message.header.stamp), message)
 
     def _on_parameter_event(self, event):
         if event.node != self.params.bridge_node:
@@ -218,13 +233,15 @@ class VisualizerNode(Node):
 
     # -- outputs -----------------------------------------------------------------------------
     def _on_timer(self):
-        watched = self.overlay_pub.get_subscription_count() > 0
-        self._watch_images(watched)
-        if watched:
+        overlay = self.overlay_pub.get_subscription_count() > 0
+        markers = self.markers_pub.get_subscription_count() > 0
+        self._hold_inputs('overlay', overlay)
+        self._hold_inputs('markers', markers)
+        if overlay:
             self.publish_overlay()
-        if self.params.ground_truth:
-            self._ask_bridge()
-        if self.markers_pub.get_subscription_count() > 0:
+        if markers:
+            if self.params.ground_truth:
+                self._ask_bridge()
             self.publish_markers()
 
     def _status_values(self):
