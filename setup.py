@@ -42,6 +42,7 @@ setup(
             'learner = visuomotor_ros.nodes.learner:main',
             'servo = visuomotor_ros.nodes.servo:main',
             'visualizer = visuomotor_ros.nodes.visualizer:main',
+            'learn_from_bag = visuomotor_ros.learn_from_bag:main',
         ],
     },
 )

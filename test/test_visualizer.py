@@ -286,3 +286,28 @@ def test_the_markers_show_the_hand_the_step_and_the_worlds_truth():
     finally:
         node.destroy_node()
         rclpy.shutdown(context=context)
+
+
+def test_the_learner_node_publishes_its_rig_estimate_once_watched():
+    from visualization_msgs.msg import MarkerArray
+    from visuomotor_ros.nodes.learner import LearnerNode
+    context, node = node_of(LearnerNode)
+    watcher = rclpy.create_node('markers_watcher', context=context)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(watcher)
+    try:
+        features = {2: (100.0, 200.0, 90.0, 200.0)}
+        stamp = stamp_from_nanoseconds(7)
+        node._publish_rig_markers(stamp, features, np.eye(4))   # no rig model: nothing
+        node.learner.rig = _Rig()
+        received = []
+        watcher.create_subscription(MarkerArray, 'visuomotor/markers', received.append, 5)
+        assert _spin(executor, lambda: node.markers_pub.get_subscription_count() > 0)
+        node._publish_rig_markers(stamp, features, np.eye(4))
+        assert _spin(executor, lambda: received)
+        assert {m.ns for m in received[0].markers} >= {'learner/cameras', 'learner/targets'}
+    finally:
+        executor.shutdown()
+        watcher.destroy_node()
+        node.destroy_node()
+        rclpy.shutdown(context=context)

@@ -465,23 +465,30 @@ def stop_recording(observer, graph, recorder, timeout=60.0,
 
 
 class OverlaySnapshots:
-    """Keeps the overlay images (``visuomotor/overlay``) the visualizer publishes, by stamp."""
+    """Keeps the first overlay (``visuomotor/overlay``) stamped after the servo's first step.
 
-    def __init__(self, node, topic='visuomotor/overlay', keep=400):
-        self.images, self.keep = [], keep
-        self.subscription = node.create_subscription(Image, topic, self._on_image,
-                                                     QoSProfile(depth=5))
+    The step is the first ``goal_pose`` the observer saw stamped after
+    ``after_ns``; the picture then shows where the learner predicts the
+    targets to go, before the arm moved. The newest overlay is kept too.
+    """
+
+    def __init__(self, observer, after_ns, topic='visuomotor/overlay'):
+        self.observer, self.after_ns = observer, after_ns
+        self.first = self.newest = None
+        self.subscription = observer.node.create_subscription(Image, topic, self._on_image,
+                                                              QoSProfile(depth=5))
 
     def _on_image(self, message):
-        self.images.append((nanoseconds_from_stamp(message.header.stamp), message))
-        del self.images[:-self.keep]
+        self.newest = message
+        if self.first is not None:
+            return
+        steps = [stamp for stamp, _ in self.observer.goals_sent if stamp > self.after_ns]
+        if steps and nanoseconds_from_stamp(message.header.stamp) > min(steps):
+            self.first = message
 
-    def first_after(self, stamp_ns):
-        """Return the first overlay stamped after ``stamp_ns`` (else the newest, or None)."""
-        for stamp, message in self.images:
-            if stamp > stamp_ns:
-                return message
-        return self.images[-1][1] if self.images else None
+    def picture(self):
+        """Return the overlay after the first step (else the newest, or None)."""
+        return self.first if self.first is not None else self.newest
 
 
 def write_overlay_png(path, message):
@@ -495,6 +502,8 @@ def write_overlay_png(path, message):
 def finish_recording(observer, graph, recording, checkpoint, bag):
     """Close the bag, stop the learner, learn offline from the bag; return the bag's record.
 
+    The record holds the exit codes of the tracker and the learner (stopped here).
+
     The offline learner (:mod:`visuomotor_ros.learn_from_bag`) replays the frames the
     learner node learned; the record says how far its file is from the node's checkpoint.
     """
@@ -502,7 +511,8 @@ def finish_recording(observer, graph, recording, checkpoint, bag):
                                                learner_params_from_file)
     from visuomotor_ros.recording import bag_topics
     learned = stop_recording(observer, graph, recording)
-    graph.stop('learner')  # it saves its checkpoint
+    codes = {'tracker': graph.processes['tracker'].returncode,
+             'learner': graph.stop('learner')}  # the learner saves its checkpoint
     params = learner_params_from_file(graph.params_file)
     frames, source, unpaired = frames_from_bag(bag, params)
     offline = checkpoint + '.offline.npz'
@@ -512,7 +522,8 @@ def finish_recording(observer, graph, recording, checkpoint, bag):
             'topics': {topic: count for topic, (_, count) in sorted(topics.items())},
             'frames_learned_online': learned, 'frames_replayed': len(frames),
             'frames_without_pose': unpaired,
-            'offline_vs_online_largest_difference': checkpoint_difference(checkpoint, offline)}
+            'offline_vs_online_largest_difference': checkpoint_difference(checkpoint, offline),
+            'exit_codes': codes}
 
 
 def _progress_printer(observer, period):
@@ -587,7 +598,7 @@ def run_demo(explore_seconds=60.0, seed=3, results_dir='results', tolerance=0.05
     graph = Graph(log_dir)
     observer = Observer()
     progress = _progress_printer(observer, 5.0)
-    summary = {}
+    summary, stopped = {}, {}
     recording = start_recording(observer, bag, thin_period)
     try:
         print('starting bridge, tracker, learner, servo, visualizer (logs in %s); recording '
@@ -610,14 +621,12 @@ def run_demo(explore_seconds=60.0, seed=3, results_dir='results', tolerance=0.05
         print('arm displaced by %.1f mm, %.1f deg: %s' % (
             1000 * offset[0], np.degrees(offset[1]), state), flush=True)
         observer.wait_sim(0.5, 30.0)
-        overlays = OverlaySnapshots(observer.node)
-        servo_from = observer.clock_ns
+        overlays = OverlaySnapshots(observer, observer.clock_ns)
         record = servo_to_goal(observer, max_iterations, timeout, progress)
         record['tolerance'] = tolerance
         observer.wait_sim(0.3, 30.0)
         final = pose_error(home, observer.ee_pose[1])
-        overlay = overlays.first_after(min([g[0] for g in observer.goals_sent
-                                            if g[0] > servo_from] or [servo_from]))
+        overlay = overlays.picture()
         summary = {
             'explore_seconds_sim': explore_seconds,
             'rank1_updates': int(learned.get('rank1_updates', 0)),
@@ -640,13 +649,14 @@ def run_demo(explore_seconds=60.0, seed=3, results_dir='results', tolerance=0.05
             summary['overlay'] = write_overlay_png(os.path.join(results_dir, 'demo_overlay.png'),
                                                    overlay)
         summary['bag'] = finish_recording(observer, graph, recording, checkpoint, bag)
+        stopped = summary['bag'].pop('exit_codes')
         recording = None
     finally:
         if recording is not None:
             recording.close()
         observer.close()
         codes = graph.stop_all()
-        summary['exit_codes'] = codes
+        summary['exit_codes'] = dict(stopped, **codes)
     with open(os.path.join(results_dir, 'demo.json'), 'w') as stream:
         json.dump(summary, stream, indent=2)
     return summary

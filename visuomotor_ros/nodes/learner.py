@@ -39,6 +39,7 @@ from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from sensor_msgs.msg import JointState, PointCloud2
 from std_srvs.srv import Trigger
+from visualization_msgs.msg import MarkerArray
 
 from visuomotor_ros.conversions import (InvalidMessage, nanoseconds_from_stamp,
                                         positions_from_joint_state, stamp_from_nanoseconds,
@@ -48,6 +49,7 @@ from visuomotor_ros.core.kinematics import DHTable, forward_kinematics, WAM_DH
 from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
 from visuomotor_ros.interfaces import (features_from_message, PARAMETERS, PREDICTED_FEATURES,
                                        table_message)
+from visuomotor_ros.markers import publish_learner_markers
 from visuomotor_ros.nodes.common import (add_validation, declare_params, param, RateLimitedLogger,
                                          run, TimeGuard, updated)
 
@@ -316,6 +318,7 @@ class LearnerNode(Node):
         self.parameters_pub = self.create_publisher(PointCloud2, p.parameters_topic, 10)
         self.predicted_pub = self.create_publisher(PointCloud2, p.predicted_topic, 10)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self.markers_pub = self.create_publisher(MarkerArray, 'visuomotor/markers', 10)
         self.poses = PoseBuffer(self, p, self.log, self._on_pose, self.time, detailed=True)
         # Depth 1: while a frame is learned from, only the newest features wait.
         self.create_subscription(PointCloud2, p.features_topic, self._on_features,
@@ -437,6 +440,12 @@ class LearnerNode(Node):
             return
         self.counts['frames'] += 1
         self.previous = (stamp, features, pose)
+        self._publish_rig_markers(ros_stamp, features, pose)
+
+    def _publish_rig_markers(self, stamp, features, pose):
+        """Publish the rig model's cameras and targets on visuomotor/markers, if watched."""
+        publish_learner_markers(self.markers_pub, getattr(self.learner, 'rig', None), features,
+                                pose, stamp, self.params.base_frame)
 
     # -- checkpoints -------------------------------------------------------------------------
     def _load_checkpoint(self):
