@@ -357,62 +357,13 @@ def servo_to_goal(observer, max_iterations, timeout, progress=None):
             'converged': converged and final.get('state') == 'converged'}
 
 
-class BagRecording:
-    """Records the graph with two :class:`visuomotor_ros.recording.Recorder` s, one bag.
-
-    One records the images, the other every other topic, each in a context
-    (a DDS participant: its own sockets and queues) and an executor thread of
-    its own. The images then cannot crowd out the small reliable topics: a
-    reliable publisher of depth 10 at 15 Hz keeps a message for 0.7 s, less
-    than a loaded host may take to repair a sample its reader dropped, and
-    the offline learner needs every joint state of the learned frames. The
-    log times are each recorder's simulated clock.
-
-    Parameters
-    ----------
-    path : str
-        The ``.mcap`` file.
-    thin_period : float
-        Seconds of image stamps between kept stereo pairs.
-    """
-
-    def __init__(self, path, thin_period=1.0):
-        import threading
-        from visuomotor_ros.recording import BagWriter, Recorder, THINNED_TYPES
-        self.writer = BagWriter(path)
-        self.parts = []
-        for name, heavy in (('bag_recorder', False), ('bag_recorder_images', True)):
-            context = rclpy.Context()
-            rclpy.init(context=context)
-            node = rclpy.create_node(name, context=context, parameter_overrides=[
-                Parameter('use_sim_time', value=True)])
-            recorder = Recorder(node, self.writer, thin_period,
-                                types=lambda t, heavy=heavy: (t in THINNED_TYPES) == heavy)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(node)
-            thread = threading.Thread(target=executor.spin, daemon=True)
-            thread.start()
-            self.parts.append((context, node, recorder, executor, thread))
-        self.recorder = self.parts[0][2]
-
-    def close(self):
-        """Stop the threads, finish the bag; return ``{topic: messages}``."""
-        for context, node, recorder, executor, thread in self.parts:
-            executor.shutdown()
-            thread.join(timeout=30.0)
-            recorder.close(finish=False)
-            node.destroy_node()
-            rclpy.try_shutdown(context=context)
-        self.writer.close()
-        return dict(self.writer.counts)
-
-
 def start_recording(observer, path, thin_period=1.0):
     """Record every topic of the graph to the bag ``path`` (a :class:`BagRecording`).
 
     Images are thinned to one stereo pair per ``thin_period`` seconds of their
     stamps. Start it before the graph, so that the first messages are recorded too.
     """
+    from visuomotor_ros.recording import BagRecording
     return BagRecording(path, thin_period)
 
 

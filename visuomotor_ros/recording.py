@@ -12,6 +12,8 @@ decodes nothing, except the header stamp of the messages it thins.
 * :class:`BagWriter`: writes serialized messages to an MCAP file;
 * :class:`Recorder`: subscribes (raw) to every topic of the graph, as
   ``ros2 bag record --all`` does, and writes them, image topics thinned;
+* :class:`BagRecording`: two recorders (images / the rest) in contexts and
+  threads of their own, one bag: what the demo and the tests record with;
 * :func:`read_bag` / :func:`read_messages` / :func:`bag_topics`: read a bag back
   (the serialized data, or deserialized rclpy messages).
 """
@@ -340,6 +342,58 @@ class Recorder:
         self.subscriptions = {}
         if finish:
             self.writer.close()
+        return dict(self.writer.counts)
+
+
+class BagRecording:
+    """Records the graph with two :class:`Recorder` s into one bag, each on a thread of its own.
+
+    One records the images, the other every other topic, each in a context
+    (a DDS participant: its own sockets and queues) and an executor thread of
+    its own. The images then cannot crowd out the small reliable topics: a
+    reliable publisher of depth 10 at 15 Hz keeps a message for 0.7 s, less
+    than a loaded host may take to repair a sample its reader dropped, and
+    the offline learner needs every joint state of the learned frames. The
+    log times are each recorder's simulated clock.
+
+    Parameters
+    ----------
+    path : str
+        The ``.mcap`` file.
+    thin_period : float
+        Seconds of image stamps between kept stereo pairs.
+    """
+
+    def __init__(self, path, thin_period=1.0):
+        import rclpy
+        from rclpy.executors import SingleThreadedExecutor
+        from rclpy.parameter import Parameter
+        self.writer = BagWriter(path)
+        self.parts = []
+        for name, heavy in (('bag_recorder', False), ('bag_recorder_images', True)):
+            context = rclpy.Context()
+            rclpy.init(context=context)
+            node = rclpy.create_node(name, context=context, parameter_overrides=[
+                Parameter('use_sim_time', value=True)])
+            recorder = Recorder(node, self.writer, thin_period,
+                                types=lambda t, heavy=heavy: (t in THINNED_TYPES) == heavy)
+            executor = SingleThreadedExecutor(context=context)
+            executor.add_node(node)
+            thread = threading.Thread(target=executor.spin, daemon=True)
+            thread.start()
+            self.parts.append((context, node, recorder, executor, thread))
+        self.recorder = self.parts[0][2]
+
+    def close(self):
+        """Stop the threads, finish the bag; return ``{topic: messages}``."""
+        import rclpy
+        for context, node, recorder, executor, thread in self.parts:
+            executor.shutdown()
+            thread.join(timeout=30.0)
+            recorder.close(finish=False)
+            node.destroy_node()
+            rclpy.try_shutdown(context=context)
+        self.writer.close()
         return dict(self.writer.counts)
 
 
