@@ -142,10 +142,10 @@ class _Rig:
         return np.stack([np.eye(4), geometry.transform_from(np.eye(3), [0.1, 0.0, 0.0])])
 
     def triangulate(self, states):
-        points = np.column_stack([states[:, 0] / 1000.0, states[:, 1] / 1000.0,
-                                  np.full(len(states), 0.5)])
-        points[states[:, 0] < 0] = np.nan   # one it cannot place
-        return points
+        if np.any(states[:, 0] < 0):   # as the rig model: a state behind a camera fails all
+            raise ValueError('states triangulate behind a camera')
+        return np.column_stack([states[:, 0] / 1000.0, states[:, 1] / 1000.0,
+                                np.full(len(states), 0.5)])
 
 
 class _Publisher:

@@ -128,6 +128,26 @@ def rig_markers(camera_poses, ids, points, hand_pose, stamp, base_frame='base_li
     return array
 
 
+def _triangulated(rig, states):
+    """Return the rig's hand-frame points (n, 3) of ``states``; NaN for those it cannot place.
+
+    The rig model refuses a whole batch when one state triangulates behind a
+    camera: then each state is triangulated alone.
+    """
+    if not len(states):
+        return np.zeros((0, 3))
+    try:
+        return np.asarray(rig.triangulate(states), dtype=float).reshape(-1, 3)
+    except ValueError:
+        points = np.full((len(states), 3), np.nan)
+        for k, state in enumerate(states):
+            try:
+                points[k] = rig.triangulate(state[None])[0]
+            except ValueError:
+                pass
+        return points
+
+
 def publish_learner_markers(publisher, rig, features, hand_pose, stamp, base_frame='base_link',
                             hand_frame='hand'):
     """Publish the learner's rig estimate on ``publisher`` if it has subscribers and can.
@@ -142,11 +162,11 @@ def publish_learner_markers(publisher, rig, features, hand_pose, stamp, base_fra
     ids = sorted(features)
     states = np.array([features[i] for i in ids], dtype=float).reshape(-1, 4)
     try:
-        points = rig.triangulate(states) if len(ids) else np.zeros((0, 3))
-        seen = np.all(np.isfinite(points), axis=1)  # targets it cannot place are left out
-        ids, points = [i for i, ok in zip(ids, seen) if ok], points[seen]
         cameras = rig.camera_poses()
-        array = rig_markers(cameras, ids, points, hand_pose, stamp, base_frame, hand_frame)
+        points = _triangulated(rig, states)
+        seen = np.all(np.isfinite(points), axis=1)  # targets it cannot place are left out
+        array = rig_markers(cameras, [i for i, ok in zip(ids, seen) if ok], points[seen],
+                            hand_pose, stamp, base_frame, hand_frame)
     except ValueError:
         return False  # an estimate not usable yet (e.g. a degenerate rig)
     publisher.publish(array)
