@@ -204,3 +204,49 @@ def test_a_recorded_run_reads_back_and_learns_offline_to_the_online_model(record
     node_learner = VisuomotorLearner(learner_config(params))
     node_learner.load(command)
     assert node_learner.stats.frames == learned_online
+
+
+class _CallLog:
+    def __init__(self):
+        self.calls = []
+
+    def observe(self, features, pose):
+        self.calls.append(('observe', sorted(features)))
+
+    def clear_queue(self):
+        self.calls.append(('clear_queue',))
+
+
+def test_a_bag_without_the_learner_is_learned_from_its_features_and_joint_states(tmp_path):
+    from builtin_interfaces.msg import Time as Stamp
+    from visuomotor_ros.conversions import joint_state_from_positions, stamp_from_nanoseconds
+    from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
+    path = str(tmp_path / 'robot.mcap')
+    writer = BagWriter(path)
+    q = np.asarray(WAM_READY, dtype=float)
+    stamps = [10 ** 9 * k for k in (1, 2, 3, 4)]
+    for k, stamp in enumerate(stamps):
+        ros_stamp = stamp_from_nanoseconds(stamp)
+        if k != 2:   # the third frame has no joint state: it is not learned
+            writer.write('/joint_states', 'sensor_msgs/msg/JointState', serialize_message(
+                joint_state_from_positions(WAM_DH.names, q + 0.01 * k, stamp=ros_stamp)), stamp)
+        features = features_message({0: (100.0 + k, 100.0, 90.0 + k, 100.0)}, ros_stamp,
+                                    'left_camera_optical')
+        writer.write('/features', 'sensor_msgs/msg/PointCloud2', serialize_message(features),
+                     stamp + 1)
+    # A malformed table is skipped, as the node refuses it.
+    writer.write('/features', 'sensor_msgs/msg/PointCloud2',
+                 serialize_message(features_message({}, Stamp(sec=9))), 9 * 10 ** 9)
+    writer.close()
+    params = learner_params_from_file(None)
+    frames, source, unpaired = frames_from_bag(path, params)
+    assert (source, unpaired) == ('features', 1)
+    assert [f[0] for f in frames] == [stamps[0], stamps[1], stamps[3]]
+    np.testing.assert_allclose(frames[2][2], forward_kinematics(q + 0.03, WAM_DH), atol=0)
+    with pytest.raises(ValueError, match='source must be one of'):
+        frames_from_bag(path, params, 'everything')
+    # Stamps going back (the simulation restarted) clear the queue, as the node does.
+    log = _CallLog()
+    learn([frames[1], frames[0], frames[2]], params, learner=log)
+    assert log.calls == [('observe', [0]), ('clear_queue',), ('observe', [0]),
+                         ('observe', [0])]
