@@ -333,3 +333,33 @@ def test_the_servo_publishes_its_prediction_only_when_watched():
     finally:
         node.destroy_node()
         rclpy.shutdown(context=context)
+
+
+def test_the_goal_hand_pose_the_model_implies_is_where_the_goal_view_was_taken():
+    from visuomotor_ros.conversions import pose_stamped_from_transform
+    from visuomotor_ros.interfaces import PARAMETERS
+    rng = np.random.default_rng(11)
+    rig, home = SyntheticRig(), home_pose()
+    points = scene_targets(rng, home, rig, n=6)
+    goal_pose = home @ geometry.random_transform(rng, 0.1, 0.03)
+    x1, _ = rig.project(home, points)
+    x2, _ = rig.project(goal_pose, points)
+    rows = [np.concatenate([x1[i], [1.0, 8, 8, 0.1, 0.1],
+                            rig.true_parameters(home, points[i]).ravel()])
+            for i in range(len(points))]
+    stamp = stamp_from_nanoseconds(3_000_000_000)
+    context, node = node_of(VisualizerNode)
+    try:
+        assert node.goal_hand_pose() is None
+        node.parameters = table_message(PARAMETERS, range(len(points)), rows, stamp)
+        node.goal_features = table_message(SERVO_PREDICTION, range(len(points)),
+                                           np.hstack([x1, x2]), stamp)
+        node.hands[3_000_000_000] = pose_stamped_from_transform(home, stamp, 'base_link')
+        estimate = node.goal_hand_pose()
+        np.testing.assert_allclose(estimate, goal_pose, atol=1e-7)
+        node.hand = node.hands[3_000_000_000]
+        names = {m.ns for m in node.marker_array().markers}
+        assert 'servo/goal_hand' in names
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)

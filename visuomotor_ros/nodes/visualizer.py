@@ -9,7 +9,10 @@ Publishes
   with the images' stamp, in the left camera's frame;
 - ``visuomotor/markers`` (``visualization_msgs/MarkerArray``, ``base_frame``):
   the hand (forward kinematics of the joint states), the servo's next step
-  (an arrow to the ``goal_pose`` it sent, and that pose's axes) and, with
+  (an arrow to the ``goal_pose`` it sent, and that pose's axes), the goal
+  hand pose the learned model implies (the servo's solve of Sec. VI without
+  its step limits, from the learner's parameters and the servo's goal
+  features; thick axes) and, with
   ``ground_truth`` (the simulation), the world's hand pose, cameras and
   targets in grey (``truth/*``: the bridge's ``ee_pose``, its rig parameters,
   read from the bridge and followed on ``/parameter_events``, and the scene
@@ -52,7 +55,9 @@ from visuomotor_ros.markers import (axes_segments, axis_colours, COLOURS, rig_ma
                                     step_geometry, transform_points)
 from visuomotor_ros.nodes.common import declare_params, param, RateLimitedLogger, run
 from visuomotor_ros.nodes.learner import dh_table_from_params, KinematicsParams
+from visuomotor_ros.nodes.servo import parameters_from_message, ServoParams
 from visuomotor_ros.overlay import draw_overlay, status_line
+from visuomotor_ros.servoing import servo_step
 
 SIDES = ('left', 'right')
 #: Images and features kept per input to pair them by stamp.
@@ -74,6 +79,8 @@ class VisualizerParams(KinematicsParams):
                                   '(goal features and the features predicted after its step)')
     status_topic: str = param('servo/status', "input: the servo's DiagnosticStatus")
     goal_topic: str = param('goal_pose', "input: the servo's goal (PoseStamped, base_frame)")
+    parameters_topic: str = param('visuomotor/parameters', "input: the learner's PARAMETERS "
+                                  '(the goal hand pose the model implies, for the markers)')
     overlay_topic: str = param('visuomotor/overlay', 'output: the annotated stereo image '
                                '(bgr8)')
     markers_topic: str = param('visuomotor/markers', 'output: MarkerArray (base_frame)')
@@ -143,6 +150,8 @@ class VisualizerNode(Node):
         self.images = {side: OrderedDict() for side in SIDES}
         self.features = OrderedDict()
         self.prediction = self.status = self.goal = self.hand = self.truth = None
+        self.parameters = self.goal_features = None
+        self.hands = OrderedDict()  # recent hand messages by stamp
         self.rig_values, self.scene = {}, None
         self.last_overlay = -1
         self.counts = {'overlays': 0, 'marker_arrays': 0}
@@ -177,8 +186,12 @@ class VisualizerNode(Node):
                                          depth)]
         hand = (JointState, p.joint_states_topic) if p.pose_source == 'joint_states' else (
             PoseStamped, p.pose_topic)
-        inputs = [self.create_subscription(hand[0], hand[1], store('hand'), depth),
-                  self.create_subscription(PoseStamped, p.goal_topic, store('goal'), depth)]
+        inputs = [self.create_subscription(hand[0], hand[1], self._on_hand, depth),
+                  self.create_subscription(PoseStamped, p.goal_topic, store('goal'), depth),
+                  self.create_subscription(PointCloud2, p.parameters_topic,
+                                           store('parameters'), depth),
+                  self.create_subscription(PointCloud2, p.prediction_topic,
+                                           store('goal_features'), depth)]
         if p.ground_truth:
             inputs += [self.create_subscription(PoseStamped, p.truth_pose_topic,
                                                 store('truth'), depth),
@@ -200,11 +213,17 @@ class VisualizerNode(Node):
                 self.prediction = self.status = None
             else:
                 self.hand = self.goal = self.truth = self.bridge_request = None
+                self.parameters = self.goal_features = None
+                self.hands.clear()
                 self.rig_values = {}
 
     # -- inputs ------------------------------------------------------------------------------
     def _on_image(self, side, message):
         _keep(self.images[side], nanoseconds_from_stamp(message.header.stamp), message)
+
+    def _on_hand(self, message):
+        self.hand = message
+        _keep(self.hands, nanoseconds_from_stamp(message.header.stamp), message)
 
     def _on_features(self, message):
         _keep(self.features, nanoseconds_from_stamp(message.header.stamp), message)
@@ -284,16 +303,20 @@ class VisualizerNode(Node):
                                                   left.header.frame_id))
         self.counts['overlays'] += 1
 
-    def hand_pose(self):
-        """Return the hand pose ``^B E_S`` (4, 4) of the newest joint state (or pose), or None."""
-        if self.hand is None:
+    def hand_pose(self, message=None):
+        """Return the hand pose ``^B E_S`` (4, 4) of a joint state (or pose), or None.
+
+        Default: the newest one received.
+        """
+        message = message or self.hand
+        if message is None:
             return None
         try:
-            if isinstance(self.hand, JointState):
-                q = positions_from_joint_state(self.hand, self.dh.names, self.dh.lower,
+            if isinstance(message, JointState):
+                q = positions_from_joint_state(message, self.dh.names, self.dh.lower,
                                                self.dh.upper, self.params.joint_limit_margin)
                 return forward_kinematics(q, self.dh)
-            return transform_from_pose_stamped(self.hand, self.params.base_frame)
+            return transform_from_pose_stamped(message, self.params.base_frame)
         except InvalidMessage as error:
             self.log.warn('rejected inputs', 'hand pose rejected: %s' % error)
             return None
@@ -322,9 +345,43 @@ class VisualizerNode(Node):
                                                         axis_colours(goal_axes)))
             except ValueError as error:
                 self.log.warn('rejected inputs', 'goal pose rejected: %s' % error)
+        goal_hand = self.goal_hand_pose()
+        if goal_hand is not None:
+            axes = axes_segments(goal_hand, 0.08)
+            array.markers.append(marker_from_points('servo/goal_hand', 0, 'lines', axes, colour,
+                                                    p.base_frame, stamp, 0.008,
+                                                    axis_colours(axes)))
         if p.ground_truth:
             array.markers.extend(self._truth_markers(stamp))
         return array
+
+    def goal_hand_pose(self):
+        """Return the hand pose the learned model puts the goal view at, or None.
+
+        The servo's own step (:func:`visuomotor_ros.servoing.servo_step`, with
+        its default confidence threshold and loss) without step limits: the
+        hand pose at the parameters' stamp times ``inv(H)`` of Sec. VI.
+        """
+        if self.parameters is None or self.goal_features is None:
+            return None
+        defaults = ServoParams()
+        try:
+            table = parameters_from_message(self.parameters)
+            ids, rows = table_from_message(self.goal_features, SERVO_PREDICTION)
+            stamp = nanoseconds_from_stamp(self.parameters.header.stamp)
+            if not self.hands:
+                return None
+            nearest = min(self.hands, key=lambda s: abs(s - stamp))
+            pose = self.hand_pose(self.hands[nearest])
+            if pose is None:
+                return None
+            step = servo_step(pose, table, {int(i): r[4:] for i, r in zip(ids, rows)}, 0.0,
+                              defaults.confidence_threshold, 1e6, 1e6, defaults.min_targets,
+                              defaults.loss, defaults.robust_scale)
+        except ValueError as error:
+            self.log.warn('rejected inputs', 'goal hand pose not estimated: %s' % error)
+            return None
+        return step.goal_pose
 
     def _truth_markers(self, stamp):
         if self.truth is None or any(name not in self.rig_values for name in RIG_PARAMETERS):
