@@ -8,7 +8,7 @@ PYTEST_ARGS ?=
 
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: all venv demo demo-core test bench experiments soak lint clean
+.PHONY: all venv demo demo-core test bench experiments soak lint docs clean
 
 all: test
 
@@ -45,6 +45,10 @@ soak: $(STAMP)
 
 lint: $(STAMP)
 	$(PY) -m flake8
+
+# Render the generated tables of README.md and docs/ from the parameter specs and results/*.json.
+docs: $(STAMP)
+	$(PY) -m visuomotor_ros.docs
 
 clean:
 	rm -rf $(VENV) build install log results/*.tmp
