@@ -88,6 +88,12 @@ def cell_text(value):
 
 def format_default(value):
     """Return a parameter's default as the docs show it (code-formatted)."""
+    if is_dataclass(value) and not isinstance(value, type):
+        try:
+            plain = value == type(value)()
+        except TypeError:
+            plain = False
+        return '`%s()`' % type(value).__name__ if plain else '`%r`' % (value,)
     if isinstance(value, str):
         return "`''`" if value == '' else '`%s`' % value
     if isinstance(value, (tuple, list)):
