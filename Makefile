@@ -22,6 +22,7 @@ venv: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m visuomotor_ros.graph_demo
+	$(PY) -m visuomotor_ros.docs
 
 demo-core: $(STAMP)
 	$(PY) -m visuomotor_ros.demo
@@ -32,16 +33,20 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) scripts/bench_core.py
 	$(PY) scripts/bench_latency.py
+	$(PY) -m visuomotor_ros.docs
 
-# Every experiment of the README's results table (Sec. VIII and beyond), into results/.
+# Every experiment of docs/experiments.md (Sec. VIII and beyond), into results/; each target
+# that writes a committed results/*.json then re-renders the docs' tables from it (make docs).
 experiments: $(STAMP)
 	$(PY) -m visuomotor_ros.experiments.convergence
 	$(PY) -m visuomotor_ros.experiments.adaptation
 	$(PY) -m visuomotor_ros.experiments.accuracy
 	$(PY) -m visuomotor_ros.experiments.servo_benchmark
+	$(PY) -m visuomotor_ros.docs
 
 soak: $(STAMP)
 	$(PY) scripts/soak.py
+	$(PY) -m visuomotor_ros.docs
 
 lint: $(STAMP)
 	$(PY) -m flake8

@@ -41,7 +41,8 @@ headline:
       source: results/convergence.json
       cells:
         paper: {path: paper_settle_updates, format: '~{:.0f}'}
-        ours: {path: summary.improved.settle_updates.median, format: '{:.0f}', if_null: never}
+        ours: {path: summary.improved.settle_updates.median, format: '{:,.0f}', thousands: true,
+               if_null: never}
         goal: {path: goal_settle_updates, format: '≤ {:.0f}'}
         'met?': {path: goal_met}
     - label: 'Fig. 6: updates to re-settle after a grasp change (best arm)'
@@ -123,12 +124,14 @@ convergence:
     - header: rows consumed before the bootstrap, median (min–max)
       paths: ['summary.{key}.bootstrap_updates.median', 'summary.{key}.bootstrap_updates.min',
               'summary.{key}.bootstrap_updates.max']
-      format: '{:.0f}'
+      format: '{:,.0f}'
+      thousands: true
       template: '{0} ({1}–{2})'
     - header: updates until settled, median (min–max)
       paths: ['summary.{key}.settle_updates.median', 'summary.{key}.settle_updates.min',
               'summary.{key}.settle_updates.max']
-      format: '{:.0f}'
+      format: '{:,.0f}'
+      thousands: true
       if_null: never
       template: '{0} ({1}–{2})'
     - header: seeds never settled
@@ -136,7 +139,8 @@ convergence:
       format: '{:d}'
     - header: frames until settled, median
       path: 'summary.{key}.settle_frame.median'
-      format: '{:.0f}'
+      format: '{:,.0f}'
+      thousands: true
       if_null: never
     - header: final held-out error, median (min–max) px
       paths: ['summary.{key}.final_error_px.median', 'summary.{key}.final_error_px.min',
