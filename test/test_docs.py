@@ -113,17 +113,34 @@ def test_no_measured_figure_lives_in_the_readme_prose():
             pytest.fail('README.md: a measured figure outside a generated table: %s' % line)
 
 
+def heading_anchors(text):
+    """Return the anchors GitHub gives the headings of a markdown text."""
+    anchors = set()
+    for heading in re.findall(r'^#+ (.+)$', outside_code(text), re.M):
+        slug = re.sub(r'[^\w\- ]', '', heading.strip().lower().replace('`', ''))
+        anchors.add(slug.replace(' ', '-'))
+    return anchors
+
+
+def outside_code(text):
+    """Return ``text`` without its fenced code blocks."""
+    return re.sub(r'```.*?```', '', text, flags=re.S)
+
+
 def test_links_between_pages_resolve():
     for path in docs.doc_paths(ROOT):
         folder = os.path.dirname(path)
-        for target in re.findall(r'\]\(([^)#\s]+)(?:#[^)]*)?\)', read(path)):
+        for target, anchor in re.findall(r'\]\(([^)#\s]*)(?:#([^)]*))?\)', read(path)):
             if '://' in target:
                 continue
-            resolved = os.path.normpath(os.path.join(folder, target))
+            resolved = os.path.normpath(os.path.join(folder, target)) if target else path
             if resolved in PENDING_LINKS:
                 continue
             assert os.path.exists(os.path.join(ROOT, resolved)), '%s links to %s' % (
                 path, target)
+            if anchor:
+                assert anchor in heading_anchors(read(resolved)), '%s links to %s#%s' % (
+                    path, target, anchor)
 
 
 def test_cited_tests_exist():
