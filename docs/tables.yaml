@@ -19,7 +19,7 @@
 #   format: '{:.2f}'                 Python format of each number (default '{:.3g}')
 #   formats: ['{:.0f}', '{:.2f}']    one format per path of `paths`
 #   scale: 1e-6                      multiplies numbers before formatting
-#   if_null: never                      text of a JSON null (without it, null is an error)
+#   if_null: never                   text of a JSON null (without it, null is an error)
 #   at_most / at_least: 5.0 | path   the cell is the check yes/no instead of the value
 #   if_true / if_false               texts of booleans (default yes / no)
 #   text: '~500'                     a literal (never a measurement)

@@ -307,6 +307,9 @@ def test_a_missing_file_a_null_without_text_and_a_missing_spec_fail_loudly(tmp_p
     write(root, 'docs/tables.yaml', SPEC.replace('if_null: never', 'format: "{:.0f}"'))
     with pytest.raises(docs.DocsError, match='settle_updates.median is null'):
         docs.render_all(root)
+    write(root, 'docs/tables.yaml', SPEC.replace('if_null: never', 'if_nul: never'))
+    with pytest.raises(docs.DocsError, match=r"unknown spec keys \['if_nul'\]"):
+        docs.render_all(root)
     write(root, 'docs/page.md', '<!-- BEGIN GENERATED: table nothing -->\n'
           '<!-- END GENERATED: table nothing -->\n')
     with pytest.raises(docs.DocsError, match="no table spec 'nothing'"):

@@ -48,6 +48,10 @@ DOC_FILES = ('README.md', 'docs/*.md')
 #: Keys of a cell spec (see :func:`render_cell`); a row may carry them for all its cells.
 CELL_KEYS = ('text', 'path', 'paths', 'template', 'format', 'formats', 'scale', 'if_null',
              'join', 'source', 'if_true', 'if_false', 'at_most', 'at_least', 'thousands')
+#: Keys of a table spec, of a column and of a row (besides the cell-spec keys).
+TABLE_KEYS = ('source', 'command', 'row_header', 'columns', 'rows', 'note')
+COLUMN_KEYS = ('header',)
+ROW_KEYS = ('label', 'key', 'cells')
 #: The table specs, relative to the repository root.
 TABLE_SPECS = 'docs/tables.yaml'
 
@@ -379,6 +383,16 @@ def compare(value, cell, document, source, key, where):
     return True
 
 
+def check_keys(spec, allowed, where):
+    """Raise :class:`DocsError` if ``spec`` has a key outside ``allowed`` (a typo)."""
+    if not isinstance(spec, dict):
+        raise DocsError('%s: expected a mapping, got %r' % (where, spec))
+    unknown = sorted(str(k) for k in spec if k not in allowed)
+    if unknown:
+        raise DocsError('%s: unknown spec keys %s (known: %s)' % (
+            where, unknown, ', '.join(allowed)))
+
+
 def render_table(name, spec, root, cache=None):
     """Return the markdown of results table ``name`` from its spec.
 
@@ -394,6 +408,14 @@ def render_table(name, spec, root, cache=None):
     for required in ('columns', 'rows', 'command'):
         if required not in spec:
             raise DocsError('table %r: the spec has no %r' % (name, required))
+    check_keys(spec, TABLE_KEYS, 'table %r' % name)
+    for column in spec['columns']:
+        check_keys(column, COLUMN_KEYS + CELL_KEYS, 'table %r, a column' % name)
+    for row in spec['rows']:
+        where = 'table %r, row %r' % (name, row.get('key', row.get('label')))
+        check_keys(row, ROW_KEYS + CELL_KEYS, where)
+        for header, cell in row.get('cells', {}).items():
+            check_keys(cell, CELL_KEYS, '%s, column %r' % (where, header))
     headers = [str(c['header']) for c in spec['columns']]
     label = spec.get('row_header')
     lines = ['| %s |' % ' | '.join(([label] if label is not None else []) + headers),
