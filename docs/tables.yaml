@@ -21,7 +21,9 @@
 #   scale: 1e-6                      multiplies numbers before formatting
 #   if_null: never                   text of a JSON null (without it, null is an error)
 #   at_most / at_least: 5.0 | path   the cell is the check yes/no instead of the value
-#   if_true / if_false               texts of booleans (default yes / no)
+#   if_true / if_false               texts of booleans (default yes / **no**)
+#   thousands: true                  thin-space thousands separators (with '{:,.0f}')
+#   join: ' / '                      separator of list elements (default ', ')
 #   text: '~500'                     a literal (never a measurement)
 #   source: results/other.json       this cell's JSON
 #
