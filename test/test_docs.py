@@ -16,6 +16,7 @@ import re
 import shlex
 
 import pytest
+import yaml
 
 from visuomotor_ros import docs
 from visuomotor_ros.nodes.common import check_value, param
@@ -193,10 +194,12 @@ def test_the_quick_start_names_what_the_nodes_declare():
             assert words[2] == 'visuomotor_ros'
             assert os.path.exists(os.path.join(ROOT, 'launch', words[3])), words
         elif words[1:3] == ['param', 'set']:
-            node, name, value = words[3].lstrip('/'), words[4], words[5]
+            # ros2 param set reads the value as YAML: 1 is an integer, 1.0 a double
+            node, name, value = words[3].lstrip('/'), words[4], yaml.safe_load(words[5])
             module, spec_class = spec_class_of(node)
             item = {f.name: f for f in fields(spec_class)}[name]
             assert not docs.parameter_descriptor(module, item).read_only, words
+            assert type(value) is type(item.default), (words, type(item.default))
             assert check_value(item, value) == '', check_value(item, value)
         elif words[1:3] == ['service', 'call']:
             node, _, service = words[3].lstrip('/').partition('/')
