@@ -7,7 +7,7 @@ hand frame (``E_goal = E_S @ D``). The servo's control step follows Sec. VI:
 :func:`limit_motion` to a maximum translation and rotation per step.
 """
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -26,10 +26,11 @@ HOLD_REASONS = {
     'too_few_targets': 'fewer targets than needed are seen in both the goal and the image',
     'low_confidence': 'the model is not confident enough for the current states',
     'degenerate': 'the solve is degenerate',
-    'converged': 'the image error is below the tolerance',
+    'converged': 'the inlier targets are within the tolerance of their goal',
     'moving': 'waiting for the motion to complete',
     'settling': 'waiting for features taken after the motion',
-    'no_pose': 'no hand pose received yet',
+    'no_pose': 'no hand pose near the stamp of the parameters',
+    'pose_wait': 'waiting for the hand pose at the stamp of the parameters',
     'backoff': 'the robot refused the last goals: waiting before the next one',
     'workspace': 'the goal lies outside the workspace box and no step towards it is left',
 }
@@ -158,6 +159,112 @@ def image_error(current, goal):
     return float(np.abs(diff).mean()), ids
 
 
+#: A target is an outlier when its error exceeds this many times the median error over
+#: the targets (and the ``outlier_threshold``): the median is the error of the majority.
+OUTLIER_FACTOR = 3.0
+
+
+def target_errors(current, goal):
+    """Return each common target's mean absolute image error (px): ``{target_id: error}``.
+
+    Parameters
+    ----------
+    current, goal : mapping
+        ``{target_id: (Lx, Ly, Rx, Ry)}``.
+    """
+    return {i: float(np.abs(np.asarray(current[i], float) - np.asarray(goal[i], float)).mean())
+            for i in sorted(set(current) & set(goal))}
+
+
+@dataclass(frozen=True)
+class Convergence:
+    """The robust stop rule's verdict on one frame (:func:`convergence`).
+
+    Attributes
+    ----------
+    converged : bool
+        The inliers' mean error is below the tolerance.
+    error : float
+        Mean absolute error (px) over the inliers; NaN without any.
+    inliers : tuple of int
+        Targets that agree with the majority.
+    outliers : dict
+        ``{target_id: error px}`` of the targets far from the majority.
+    """
+
+    converged: bool
+    error: float
+    inliers: tuple
+    outliers: dict
+
+
+def convergence(current, goal, tolerance, outlier_threshold, min_targets=3):
+    """Decide whether the servo is at its goal, ignoring targets that disagree with the majority.
+
+    A mis-tracked target (a wrong id, a jump of tens of px) keeps the mean
+    error over all targets above any small tolerance, and a robust solve
+    (Cauchy) then keeps commanding tiny steps, least squares a step away
+    from the goal. The rule: with ``e_i`` each common target's mean absolute
+    error (px) and ``m`` their median, target i is an *outlier* when
+    ``e_i > max(outlier_threshold, OUTLIER_FACTOR * m)``; the others are the
+    *inliers*. Converged when the inliers are at least ``min_targets`` and
+    more than half the common targets, and their mean error is below
+    ``tolerance``. Far from the goal all errors are large and alike, the
+    median is large and no target is an outlier.
+
+    Parameters
+    ----------
+    current, goal : mapping
+        ``{target_id: (Lx, Ly, Rx, Ry)}`` (px).
+    tolerance : float
+        Px, > 0.
+    outlier_threshold : float
+        Px: a target within it is never an outlier (taken at least ``tolerance``).
+    min_targets : int
+
+    Returns
+    -------
+    Convergence
+    """
+    errors = target_errors(current, goal)
+    if not errors:
+        return Convergence(False, float('nan'), (), {})
+    bound = max(outlier_threshold, tolerance, OUTLIER_FACTOR * float(np.median(
+        list(errors.values()))))
+    inliers = tuple(i for i, e in errors.items() if e <= bound)
+    outliers = {i: e for i, e in errors.items() if e > bound}
+    error = float(np.mean([errors[i] for i in inliers])) if inliers else float('nan')
+    enough = len(inliers) >= min_targets and 2 * len(inliers) > len(errors)
+    return Convergence(bool(enough and error < tolerance), error, inliers, outliers)
+
+
+def moved_away(current, reference, ids, tolerance):
+    """Return whether the targets ``ids`` moved by more than ``tolerance`` from ``reference``.
+
+    The mean absolute change (px) over ``ids``; a target of ``ids`` missing
+    from ``current`` counts as moved (the converged view is lost).
+
+    Parameters
+    ----------
+    current, reference : mapping
+        ``{target_id: (Lx, Ly, Rx, Ry)}``: the features now and when the servo converged.
+    ids : iterable of int
+        The inliers at convergence.
+    tolerance : float
+        Px.
+    """
+    ids = list(ids)
+    if not ids or any(i not in current for i in ids):
+        return True
+    change = target_errors({i: current[i] for i in ids}, reference)
+    return float(np.mean(list(change.values()))) > tolerance
+
+
+def format_outliers(outliers):
+    """Return ``{id: error}`` as ``'id:error'`` pairs (``servo/status`` value); '' for none."""
+    return ' '.join('%d:%.2f' % (i, e) for i, e in sorted(outliers.items()))
+
+
 @dataclass(frozen=True)
 class ServoStep:
     """The outcome of one control step.
@@ -178,6 +285,10 @@ class ServoStep:
         Step scale applied by :func:`limit_motion`.
     targets : int
         Targets used by the solve.
+    outliers : dict
+        ``{target_id: error px}`` of the targets :func:`convergence` set aside.
+    inliers : tuple of int
+        The other common targets.
     """
 
     hold: str
@@ -187,10 +298,12 @@ class ServoStep:
     residual: float = float('nan')
     scale: float = 1.0
     targets: int = 0
+    outliers: dict = field(default_factory=dict)
+    inliers: tuple = ()
 
 
 def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_translation,
-               max_rotation, min_targets=3, loss='cauchy', scale=1.0):
+               max_rotation, min_targets=3, loss='cauchy', scale=1.0, outlier_threshold=5.0):
     """Decide one servo step from the learner's parameters of the current states (Sec. VI).
 
     Parameters
@@ -203,7 +316,9 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
     goal : mapping
         ``{target_id: (Lx, Ly, Rx, Ry)}`` goal features.
     tolerance : float
-        Image error (px) below which the servo holds as converged.
+        Image error (px) below which the servo holds as converged: the mean
+        over the inliers of :func:`convergence` (checked before the solve, so
+        that no loss, not even least squares, steps away from a reached goal).
     confidence_threshold : float
         Targets whose confidence is below it are not used.
     max_translation, max_rotation : float
@@ -212,34 +327,47 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
         Targets needed (>= 3).
     loss, scale
         Passed to :func:`solve_transform`.
+    outlier_threshold : float
+        Passed to :func:`convergence` (px).
 
     Returns
     -------
     ServoStep
     """
     current = {i: entry[0] for i, entry in parameters.items()}
-    error, ids = image_error(current, goal)
+    ids = sorted(set(current) & set(goal))
+    verdict = convergence(current, goal, tolerance, outlier_threshold, min_targets)
+    error, seen = verdict.error, dict(outliers=verdict.outliers, inliers=verdict.inliers)
     if len(ids) < min_targets:
         return ServoStep('too_few_targets', '%d common targets, %d needed'
-                         % (len(ids), min_targets), error)
-    if error < tolerance:
-        return ServoStep('converged', '%.3f px < %.3f px' % (error, tolerance), error)
+                         % (len(ids), min_targets), error, **seen)
+    if verdict.converged:
+        return ServoStep('converged', converged_detail(verdict, tolerance), error, **seen)
     used = [i for i in ids if parameters[i][1] >= confidence_threshold
             and np.all(np.isfinite(parameters[i][2]))]
     if len(used) < min_targets:
         worst = min(parameters[i][1] for i in ids)
         return ServoStep('low_confidence', '%d of %d targets reach confidence %.3g (lowest '
-                         '%.3g)' % (len(used), len(ids), confidence_threshold, worst), error)
+                         '%.3g)' % (len(used), len(ids), confidence_threshold, worst), error,
+                         **seen)
     thetas = np.stack([parameters[i][2] for i in used])
     states = np.stack([current[i] for i in used])
     goals = np.stack([np.asarray(goal[i], float) for i in used])
     try:
         H, residual = solve_transform(thetas, states, goals, loss=loss, scale=scale)
     except ValueError as exc:
-        return ServoStep('degenerate', str(exc), error)
+        return ServoStep('degenerate', str(exc), error, **seen)
     D, step_scale = limit_motion(invert_transform(H), max_translation, max_rotation)
     return ServoStep('', '', error, check_transform(pose, 'pose') @ D, residual, step_scale,
-                     len(used))
+                     len(used), **seen)
+
+
+def converged_detail(verdict, tolerance):
+    """Return the ``converged`` hold's detail: the inliers' error and the outliers set aside."""
+    text = '%.3f px < %.3f px over %d targets' % (verdict.error, tolerance, len(verdict.inliers))
+    if verdict.outliers:
+        text += '; outliers (id:px) %s' % format_outliers(verdict.outliers)
+    return text
 
 
 class Explorer:

@@ -76,7 +76,8 @@ import numpy as np
 from visuomotor_ros.core import geometry, visuomotor
 from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
 from visuomotor_ros.core.solver import solve_transform
-from visuomotor_ros.experiments.harness import Progress, pyplot, SimulatedRobot, write_report
+from visuomotor_ros.experiments.harness import (Progress, pyplot, results_folder, SimulatedRobot,
+                                                write_report)
 
 TARGETS = (0, 1, 2, 3)
 COORDINATES = ('Lx', 'Ly', 'Rx', 'Ry')
@@ -448,13 +449,15 @@ def main(argv=None):
     parser.add_argument('--rate', type=float, default=10.0, help='camera rate (Hz)')
     parser.add_argument('--noise-std', type=float, default=0.0,
                         help='pixel noise of the rendered images (grey levels)')
-    parser.add_argument('--results', default='results')
+    parser.add_argument('--results', help='output folder (default results/; --quick: a new '
+                        'temporary folder)')
     parser.add_argument('--tile-width', type=float, default=128.0, help='px, all 4 coordinates')
     parser.add_argument('--tilings', type=int, default=8)
     parser.add_argument('--quick', action='store_true',
                         help='one seed, 40 motions: a smoke run (tests)')
     args = parser.parse_args(argv)
     seeds, count = (args.seeds[:1], 40) if args.quick else (args.seeds, args.motions)
+    args.results = results_folder(args.results, args.quick, 'accuracy')
     euclidean, image = run(seeds, count, args.rate, args.noise_std, args.results,
                            tile_width=args.tile_width, tilings=args.tilings)
     print_summary(euclidean, image, seeds)

@@ -48,7 +48,7 @@ import numpy as np
 
 from visuomotor_ros.experiments import convergence as cv
 from visuomotor_ros.experiments import harness
-from visuomotor_ros.experiments.harness import pyplot, write_report
+from visuomotor_ros.experiments.harness import pyplot, results_folder, write_report
 
 PAPER_RESETTLE = 500
 GOAL_RESETTLE = 150
@@ -197,6 +197,7 @@ def main(argv=None):
     parser.add_argument('--after', type=int, default=1000,
                         help='tile updates after the grasp change (default %(default)s)')
     args = parser.parse_args(argv)
+    args.results = results_folder(args.results, args.quick, 'adaptation')
     if args.quick:
         args.updates, args.after, args.seeds = 400, 300, [0, 1]
     out = run(args.updates, args.after, args.seeds, args.features, args.tile_width,

@@ -49,7 +49,8 @@ import numpy as np
 from visuomotor_ros.core import geometry, visuomotor
 from visuomotor_ros.core.kinematics import forward_kinematics
 from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
-from visuomotor_ros.experiments.harness import Progress, pyplot, SimulatedRobot, write_report
+from visuomotor_ros.experiments.harness import (Progress, pyplot, results_folder, SimulatedRobot,
+                                                write_report)
 
 PAPER_SETTLE = 500
 GOAL_SETTLE = 150
@@ -423,7 +424,8 @@ def add_common_arguments(parser, updates):
     parser.add_argument('--tile-width', type=float, default=32.0)
     parser.add_argument('--tilings', type=int, default=1)
     parser.add_argument('--max-frames', type=int, default=20000)
-    parser.add_argument('--results', default='results')
+    parser.add_argument('--results', help='output folder (default results/; --quick: a new '
+                        'temporary folder)')
     parser.add_argument('--quick', action='store_true',
                         help='a short check: projected features, few updates, seeds 0 1')
 
@@ -433,6 +435,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_common_arguments(parser, 1500)
     args = parser.parse_args(argv)
+    args.results = results_folder(args.results, args.quick, 'convergence')
     if args.quick:
         args.features, args.updates, args.seeds = 'projected', 400, [0, 1]
     out = run(args.updates, args.seeds, args.features, args.tile_width, args.tilings,

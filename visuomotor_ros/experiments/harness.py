@@ -11,6 +11,7 @@ positions, exactly as the learner node does.
 from dataclasses import dataclass
 import json
 import os
+import tempfile
 import time
 
 import numpy as np
@@ -189,6 +190,33 @@ class Progress:
             self.last = now
             print('[%s] %d/%d %s (%.0f s)'
                   % (self.name, done, self.total, text, now - self.start), flush=True)
+
+
+#: Where full runs write their JSON and figures (committed).
+RESULTS = 'results'
+
+
+def results_folder(results, smoke, name):
+    """Return the output folder of a run: ``results`` if given, else a default.
+
+    A smoke run (``--quick``, a subset) must never replace the committed
+    full-run results: without an explicit folder it writes to a new temporary
+    folder (``<tmp>/<name>-XXXX``); a full run writes to :data:`RESULTS`.
+
+    Parameters
+    ----------
+    results : str or None
+        The ``--results`` option.
+    smoke : bool
+        Whether this is a smoke run.
+    name : str
+        Prefix of the temporary folder.
+    """
+    if results:
+        return results
+    if smoke:
+        return tempfile.mkdtemp(prefix=name + '-')
+    return RESULTS
 
 
 def write_report(folder, name, report):

@@ -32,17 +32,22 @@ Default: two training seeds (0, 1) with 50 start poses each, 100 starts in all.
      of its motions, gain ``--gain``.
 
    An *iteration* is the same for all three: one commanded hand motion,
-   executed to the end, followed by one tracked stereo frame; the image error
-   is checked on that frame before the next command. A start that is already
-   within the tolerance takes 0 iterations.
+   executed to the end, followed by one tracked stereo frame; the stop rule
+   is checked on that frame before the next command. A start that already
+   meets it takes 0 iterations. The stop rule is the servo node's own
+   (``servoing.convergence``, ``--outlier-threshold``): the inlier targets'
+   mean error below the tolerance; on clean starts a run succeeds when it
+   stops with the mean error over all five targets below the tolerance.
 3. **Robust servoing** (same starts): one of the five targets (seeded) is
    mis-tracked on every current frame, either a *wrong id* (its features are
    those of the sixth target) or a *jump* (its stereo point is 20 px off in
    both images, seeded direction); our servo with plain least squares
-   ('linear'), Huber and Cauchy. These stop on a robust criterion (the median
-   over targets of each target's mean absolute error below the tolerance) and
-   succeed when the four correctly tracked targets' mean error is below the
-   tolerance.
+   ('linear'), Huber and Cauchy. These stop on the node's rule applied to
+   what the servo sees (the corrupted features) and succeed when the run ends
+   ``converged`` with the four correctly tracked targets (their true
+   features) within the tolerance: their mean error, as the node's tolerance
+   (``each_within_tolerance`` gives the share with each of the four within
+   it). Goal: >= 95 % (``GOAL_OUTLIERS``).
 4. **Closed loop vs the paper's single step** (same starts): one solve and one
    unlimited motion (Sec. VI/VIII: the paper is limited to a single control
    iteration), against the closed loop of 2.
@@ -51,10 +56,13 @@ Usage::
 
     python -m visuomotor_ros.experiments.servo_benchmark [--starts 50] [--seeds 0 1]
     python -m visuomotor_ros.experiments.servo_benchmark --quick   # a few starts, short training
+    python -m visuomotor_ros.experiments.servo_benchmark --arms jump_cauchy wrong_id_cauchy
 
 Writes ``results/servo_benchmark.{json,png}`` (``--results``, ``--name``) and the raw
 runs ``results/servo_benchmark_runs.json`` (every run's error per iteration; large, not
 committed), from which ``--replot results/servo_benchmark_runs.json`` redraws both.
+``--quick`` and a run of some arms only (``--arms``) are smoke runs: they write to a
+new temporary folder unless ``--results`` is given (the committed results stay).
 """
 
 import argparse
@@ -67,8 +75,10 @@ import numpy as np
 from visuomotor_ros import baselines
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
 from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
-from visuomotor_ros.experiments.harness import Progress, pyplot, SimulatedRobot, write_report
-from visuomotor_ros.servoing import image_error, limit_motion, servo_step
+from visuomotor_ros.experiments.harness import (Progress, pyplot, results_folder, SimulatedRobot,
+                                                write_report)
+from visuomotor_ros.servoing import (convergence, image_error, limit_motion, OUTLIER_FACTOR,
+                                     servo_step)
 
 TARGETS = (0, 1, 2, 3, 4)
 #: The sixth target: what a tracker with a wrong id reports.
@@ -79,6 +89,9 @@ CORRUPTIONS = ('wrong_id', 'jump')
 #: Goals of issue 5 for our servo.
 GOAL_SUCCESS = 0.98
 GOAL_MEDIAN_ITERATIONS = 3
+#: Goal of issue 14: with one target mis-tracked, the robust servo (Cauchy) ends converged
+#: with the four good targets within the tolerance in this share of the starts.
+GOAL_OUTLIERS = 0.95
 #: What the paper reports for its servo (Sec. VIII, IX): a single control iteration.
 PAPER_ITERATIONS = 1
 
@@ -102,6 +115,7 @@ class Settings:
     gain: float = 1.0
     loss: str = 'cauchy'
     robust_scale: float = 2.0
+    outlier_threshold: float = 5.0
     confidence_threshold: float = 0.02
     jump_px: float = 20.0
     probe_translation: float = 0.01
@@ -111,6 +125,7 @@ class Settings:
     tilings: int = 8
     budget: int = 4000
     ablations: bool = True
+    arms: tuple = ()
 
 
 QUICK = Settings(starts=4, seeds=(0,), explore_motions=120, camera_rate=4.0, budget=2000)
@@ -203,7 +218,7 @@ class Ours:
         """Start a run (nothing to reset: the model is frozen)."""
 
     def command(self, frame, goal):
-        """Return (goal pose or None, hold reason)."""
+        """Return (goal pose or None, hold reason); the stop is decided by :func:`servo`."""
         s = self.settings
         table = {}
         for i in goal:
@@ -215,7 +230,8 @@ class Ours:
                           confidence_threshold=s.confidence_threshold,
                           max_translation=s.max_translation if self.limits else 1e3,
                           max_rotation=s.max_rotation if self.limits else 1e3,
-                          loss=self.loss, scale=s.robust_scale)
+                          loss=self.loss, scale=s.robust_scale,
+                          outlier_threshold=s.outlier_threshold)
         return step.goal_pose, step.hold
 
 
@@ -303,29 +319,35 @@ def target_errors(features, goal):
 def servo(robot, method, start, goal, home, settings, corrupt=None, outlier=None, cap=None):
     """Servo from ``start`` towards the goal view; return the run's record.
 
-    Without ``corrupt`` the run stops when the mean image error over the
-    targets is below the tolerance (all tracked); with it, when the median of
-    the targets' errors is, and success is judged on the correctly tracked
-    targets (all but ``outlier``). ``cap`` overrides the iteration cap.
+    Every run stops on the servo node's rule (:func:`servoing.convergence` on
+    the features the servo sees, corrupted or not), or at the cap. Without
+    ``corrupt`` a run succeeds when it stopped converged with every target
+    tracked and the mean error over all of them below the tolerance; with it,
+    when it stopped converged with the correctly tracked targets (all but
+    ``outlier``, true features) within the tolerance on average
+    (``worst_good_px``: the largest of their errors). ``errors_px`` is the
+    judged error per iteration (the mean over all targets, or over the good
+    ones). ``cap`` overrides the iteration cap.
     """
     cap = settings.iterations if cap is None else cap
     frame = go_to(robot, start)
-    errors, reason = [], ''
+    errors, reason, verdict = [], '', None
     method.reset(frame)
     for iteration in range(cap + 1):
         seen = corrupt(frame.features) if corrupt else frame.features
-        per_target = target_errors(seen, goal)
+        verdict = convergence(seen, goal, settings.tolerance, settings.outlier_threshold)
         if corrupt:
-            stop = float(np.median(list(per_target.values()))) if per_target else np.inf
-            inliers = {i: e for i, e in target_errors(frame.features, goal).items()
-                       if i != outlier}
-            error = (float(np.mean(list(inliers.values())))
-                     if len(inliers) == len(goal) - 1 else np.inf)
+            good = {i: e for i, e in target_errors(frame.features, goal).items()
+                    if i != outlier}
+            complete = len(good) == len(goal) - 1
+            error = float(np.mean(list(good.values()))) if complete else np.inf
+            worst = float(max(good.values())) if complete else np.inf
         else:
-            error = image_error(seen, goal)[0] if len(per_target) == len(goal) else np.inf
-            stop = error
+            complete = len(target_errors(seen, goal)) == len(goal)
+            error = image_error(seen, goal)[0] if complete else np.inf
+            worst = error
         errors.append(error)
-        if stop < settings.tolerance:
+        if verdict.converged:
             break
         if iteration == cap:
             reason = 'cap'
@@ -339,11 +361,16 @@ def servo(robot, method, start, goal, home, settings, corrupt=None, outlier=None
             reason = 'unreachable'
             break
         frame = next_frame
-    success = bool(errors[-1] < settings.tolerance)
+    converged = bool(verdict.converged)
+    success = bool(converged and errors[-1] < settings.tolerance)
     translation, rotation = pose_error(frame.pose, home)
-    return {'success': success, 'iterations': len(errors) - 1, 'errors_px': errors,
-            'final_error_px': errors[-1], 'translation_mm': translation,
-            'rotation_deg': rotation, 'stopped': 'converged' if success else reason or 'stop'}
+    return {'success': success, 'each_within_tolerance': bool(success
+                                                              and worst < settings.tolerance),
+            'iterations': len(errors) - 1, 'errors_px': errors,
+            'final_error_px': errors[-1], 'worst_good_px': worst,
+            'translation_mm': translation, 'rotation_deg': rotation,
+            'outliers_reported': sorted(verdict.outliers),
+            'stopped': 'converged' if converged else reason or 'stop'}
 
 
 def robot_frame(frame, features):
@@ -360,7 +387,9 @@ def summarise(runs):
     success = np.array([r['success'] for r in runs])
     iterations = np.array([r['iterations'] for r in runs], dtype=float)
     good = [r for r in runs if r['success']]
+    each = np.array([r.get('each_within_tolerance', r['success']) for r in runs])
     out = {'runs': len(runs), 'success_rate': float(success.mean()) if runs else np.nan,
+           'each_within_tolerance_rate': float(each.mean()) if runs else np.nan,
            'iterations_median': float(np.median(iterations[success])) if good else None,
            'iterations_p90': float(np.percentile(iterations[success], 90)) if good else None,
            'stopped': {k: int(sum(r['stopped'] == k for r in runs))
@@ -390,31 +419,37 @@ def run_seed(settings, seed, progress_name='servo'):
         starts = draw_starts(robot, settings.starts, rng, settings)
         methods = {'ours': Ours(learner, settings), 'ibvs': IBVS(robot, settings),
                    'broyden': Broyden(jacobian, settings)}
-        runs = {name: [] for name in METHODS}
-        runs['single_step'] = []
+        kinds = list(METHODS) + ['single_step']
         if settings.ablations:
-            for kind in CORRUPTIONS:
-                for loss in ROBUST_LOSSES:
-                    runs['%s_%s' % (kind, loss)] = []
+            kinds += ['%s_%s' % (kind, loss) for kind in CORRUPTIONS for loss in ROBUST_LOSSES]
+        if settings.arms:
+            kinds = [k for k in kinds if k in settings.arms]
+        runs = {name: [] for name in kinds}
         progress = Progress('%s seed %d' % (progress_name, seed), len(starts))
         for k, start in enumerate(starts):
             for name in METHODS:
-                runs[name].append(servo(robot, methods[name], start, goal, robot.home,
-                                        settings))
-            runs['single_step'].append(servo(robot, Ours(learner, settings, limits=False),
-                                             start, goal, robot.home, settings, cap=1))
+                if name in runs:
+                    runs[name].append(servo(robot, methods[name], start, goal, robot.home,
+                                            settings))
+            if 'single_step' in runs:
+                runs['single_step'].append(servo(robot, Ours(learner, settings, limits=False),
+                                                 start, goal, robot.home, settings, cap=1))
             if settings.ablations:
+                # Drawn for every start (whatever arms run), so an arm's starts do not
+                # depend on which others are run.
                 target = int(rng.choice(TARGETS))
                 angle = rng.uniform(0.0, 2.0 * np.pi)
                 direction = np.array([np.cos(angle), np.sin(angle)])
                 for kind in CORRUPTIONS:
                     corrupt = corruptor(kind, target, direction, settings.jump_px)
                     for loss in ROBUST_LOSSES:
-                        runs['%s_%s' % (kind, loss)].append(
-                            servo(robot, Ours(learner, settings, loss=loss), start, goal,
-                                  robot.home, settings, corrupt=corrupt, outlier=target))
+                        name = '%s_%s' % (kind, loss)
+                        if name in runs:
+                            runs[name].append(
+                                servo(robot, Ours(learner, settings, loss=loss), start, goal,
+                                      robot.home, settings, corrupt=corrupt, outlier=target))
             progress(k + 1, ' '.join('%s %d/%d' % (name, sum(r['success'] for r in runs[name]),
-                                                   k + 1) for name in METHODS))
+                                                   k + 1) for name in runs))
         return runs, {'tiles_bootstrapped': learner.tile_counts()[1].tolist(),
                       'rank1_updates': learner.stats.rank1_updates,
                       'explore_sim_time_s': robot.world.time,
@@ -443,7 +478,8 @@ def publish(raw, results, name):
     """Write ``<name>.json`` and ``<name>.png`` from the raw runs; return the report."""
     report = build_report(raw)
     os.makedirs(results, exist_ok=True)
-    plot(report, raw['runs'], os.path.join(results, name + '.png'))
+    if all(k in raw['runs'] for k in list(METHODS) + ['single_step']):
+        plot(report, raw['runs'], os.path.join(results, name + '.png'))
     write_report(results, name, report)
     return report
 
@@ -481,11 +517,21 @@ def build_report(raw):
                                          for key, value in runs.items()} for seed in seeds},
         'per_start': {key: per_start(value) for key, value in runs.items()},
     }
-    ours = report['summary']['ours']
-    report['goals_met'] = {
-        'success_rate': ours['success_rate'] >= GOAL_SUCCESS,
-        'iterations_median': (ours['iterations_median'] is not None
-                              and ours['iterations_median'] <= GOAL_MEDIAN_ITERATIONS)}
+    report['goals']['outliers_success_rate'] = GOAL_OUTLIERS
+    report['stop_rule'] = ('servoing.convergence, as the servo node: inlier targets (error '
+                           'within outlier_threshold or %g x the median) mean error below '
+                           'the tolerance' % OUTLIER_FACTOR)
+    met = {}
+    ours = report['summary'].get('ours')
+    if ours is not None:
+        met['success_rate'] = ours['success_rate'] >= GOAL_SUCCESS
+        met['iterations_median'] = (ours['iterations_median'] is not None
+                                    and ours['iterations_median'] <= GOAL_MEDIAN_ITERATIONS)
+    for kind in CORRUPTIONS:
+        robust = report['summary'].get('%s_cauchy' % kind)
+        if robust is not None:
+            met['%s_cauchy' % kind] = robust['success_rate'] >= GOAL_OUTLIERS
+    report['goals_met'] = met
     return report
 
 
@@ -585,31 +631,51 @@ def main(argv=None):
     parser.add_argument('--gain', type=float)
     parser.add_argument('--loss', choices=('linear', 'huber', 'cauchy'),
                         help="our servo's loss on clean starts (default cauchy, the node's)")
-    parser.add_argument('--results', default='results')
+    parser.add_argument('--outlier-threshold', type=float,
+                        help="the stop rule's outlier threshold (px, default 5, the node's)")
+    parser.add_argument('--arms', nargs='+', metavar='ARM',
+                        help='run only these arms (e.g. jump_cauchy wrong_id_cauchy; a smoke '
+                        'run: no figure, a temporary folder unless --results)')
+    parser.add_argument('--results', help='output folder (default results/; a new temporary '
+                        'folder for --quick and --arms)')
     parser.add_argument('--name', default='servo_benchmark')
     parser.add_argument('--replot', metavar='RUNS_JSON',
                         help='no runs: rebuild the report and figure from a raw runs file')
     args = parser.parse_args(argv)
+    results = results_folder(args.results, args.quick or bool(args.arms), 'servo_benchmark')
     if args.replot:
         with open(args.replot) as stream:
-            report = publish(json.load(stream), args.results, args.name)
+            report = publish(json.load(stream), results, args.name)
         print('\n'.join(table(report)))
         return
     settings = QUICK if args.quick else Settings()
     changes = {'starts': args.starts, 'explore_motions': args.explore, 'gain': args.gain,
-               'loss': args.loss, 'seeds': tuple(args.seeds) if args.seeds else None}
+               'loss': args.loss, 'seeds': tuple(args.seeds) if args.seeds else None,
+               'outlier_threshold': args.outlier_threshold,
+               'arms': tuple(args.arms) if args.arms else None}
     settings = replace(settings, **{k: v for k, v in changes.items() if v is not None})
     if args.no_ablations:
         settings = replace(settings, ablations=False)
-    report = run(settings, args.results, args.name)
+    report = run(settings, results, args.name)
     print('\n'.join(table(report)))
-    ours = report['summary']['ours']
-    print('goal: >= %.0f %% success (ours %.0f %%: %s), median <= %d iterations (ours %s: %s); '
-          'paper: a single step' % (100 * GOAL_SUCCESS, 100 * ours['success_rate'],
-                                    'met' if report['goals_met']['success_rate'] else 'NOT met',
-                                    GOAL_MEDIAN_ITERATIONS, ours['iterations_median'],
-                                    'met' if report['goals_met']['iterations_median']
-                                    else 'NOT met'))
+    print('written to %s' % results)
+    ours = report['summary'].get('ours')
+    if ours is not None:
+        print('goal: >= %.0f %% success (ours %.0f %%: %s), median <= %d iterations (ours %s: '
+              '%s); paper: a single step' % (
+                  100 * GOAL_SUCCESS, 100 * ours['success_rate'],
+                  'met' if report['goals_met']['success_rate'] else 'NOT met',
+                  GOAL_MEDIAN_ITERATIONS, ours['iterations_median'],
+                  'met' if report['goals_met']['iterations_median'] else 'NOT met'))
+    for kind in CORRUPTIONS:
+        robust = report['summary'].get('%s_cauchy' % kind)
+        if robust is not None:
+            print('goal: %s_cauchy ends converged with the good targets < %g px in >= %.0f %% '
+                  '(%.0f %% of %d starts: %s; each of the four < %g px: %.0f %%)' % (
+                      kind, settings.tolerance, 100 * GOAL_OUTLIERS,
+                      100 * robust['success_rate'], robust['runs'],
+                      'met' if report['goals_met']['%s_cauchy' % kind] else 'NOT met',
+                      settings.tolerance, 100 * robust['each_within_tolerance_rate']))
 
 
 if __name__ == '__main__':

@@ -25,7 +25,6 @@ Helpers take a ``node`` argument rather than subclassing ``Node``.
 """
 
 from dataclasses import dataclass, field, fields, replace
-import os
 import signal
 import sys
 import time
@@ -281,6 +280,13 @@ class RateLimitedLogger:
         Returns whether a line was logged; the line says how many of the kind
         were suppressed since the last one and how many occurred in all.
         """
+        return self._emit(self.logger.warning, kind, text, now)
+
+    def info(self, kind, text, now=None):
+        """As :meth:`warn` at level info: a counted event of normal operation (a wait)."""
+        return self._emit(self.logger.info, kind, text, now)
+
+    def _emit(self, write, kind, text, now):
         now = self.clock() if now is None else now
         self.counts[kind] = self.counts.get(kind, 0) + 1
         if now - self._last.get(kind, -float('inf')) < self.period:
@@ -290,7 +296,7 @@ class RateLimitedLogger:
         self._last[kind] = now
         extra = ' (%d similar suppressed; %d %s in all)' % (
             suppressed, self.counts[kind], kind) if suppressed else ''
-        self.logger.warning(text + extra)
+        write(text + extra)
         self.logged[kind] = self.logged.get(kind, 0) + 1
         self.lines[kind] = text + extra
         return True
@@ -397,16 +403,7 @@ class CountsParameterRefusals:
                 ', '.join(q.name for q in parameters), result.reason))
 
 
-def ensure_localhost_discovery():
-    """Keep DDS discovery on this machine unless the environment says otherwise.
-
-    Sets ``ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST`` if it is unset (call
-    before ``rclpy.init``); returns the value in effect.
-    """
-    return os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-
-
-def run(node_factory, args=None, localhost=True):
+def run(node_factory, args=None):
     """Run the node ``node_factory()`` until SIGINT: the jazzy ``main()`` idiom.
 
     A node refusing its parameters at start-up (``ParameterException`` or
@@ -426,11 +423,12 @@ def run(node_factory, args=None, localhost=True):
         Returns the node (e.g. the Node subclass).
     args : list of str, optional
         Command-line arguments for ``rclpy.init``.
-    localhost : bool
-        Call :func:`ensure_localhost_discovery` first.
+
+    The node leaves the environment alone: DDS discovery
+    (``ROS_AUTOMATIC_DISCOVERY_RANGE``, ``ROS_DOMAIN_ID``) is the deployment's
+    choice (the Makefile, the tests, the demo and the scripts keep it on
+    loopback; a robot whose nodes run on two machines needs the subnet).
     """
-    if localhost:
-        ensure_localhost_discovery()
     interrupted = []
     signal.signal(signal.SIGINT, lambda number, frame: interrupted.append(number))
     rclpy.init(args=args)

@@ -9,10 +9,22 @@ learner's parameters of the current states, ``solve_transform`` gives H
 ``goal_pose``; it repeats after each motion, once features taken after it
 arrived, until the image error is below ``tolerance``.
 
+Convergence is robust (:func:`visuomotor_ros.servoing.convergence`): the
+servo is at its goal when the *inlier* targets (within ``outlier_threshold``
+or three times the median error) are within ``tolerance`` on average; the
+outliers (a mis-tracked target, a wrong id) are reported on ``servo/status``
+(``outliers``: ``id:px`` pairs) and ignored. Converged is a state: it is held,
+sending nothing and needing neither parameters nor hand poses, until the
+inliers' features move away from where they converged by more than
+``tolerance`` (then the servo steps again).
+
 It holds (sends nothing, says why on ``servo/status`` and in a rate-limited
 log) when features are missing or older than ``feature_timeout`` (node clock,
 i.e. simulated time), when the confidence of the current states is below
-``confidence_threshold``, or when the solve is degenerate. Topics, parameters
+``confidence_threshold``, or when the solve is degenerate. Waits that are part
+of normal operation (no parameters yet, a confidence still too low, a hand pose
+not yet received for the parameters' stamp) are logged at level info, not as
+warnings, and counted (``servo/status`` and ``/diagnostics``). Topics, parameters
 and services are documented in the README section "The node graph".
 
 Bad input never stops the node: a malformed table, NaN/Inf, coordinates outside
@@ -28,7 +40,7 @@ goals outside it are refused and the next one drawn).
 
 from dataclasses import dataclass
 
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 import numpy as np
 from rcl_interfaces.msg import SetParametersResult
@@ -45,19 +57,23 @@ from visuomotor_ros.interfaces import features_from_message, PARAMETERS, table_f
 from visuomotor_ros.nodes.common import (CountsParameterRefusals, declare_params, param,
                                          RateLimitedLogger, run, updated, validate_parameters)
 from visuomotor_ros.nodes.learner import KinematicsParams, PoseBuffer
-from visuomotor_ros.servoing import (backoff_delay, check_box, clamp_to_workspace, Explorer,
-                                     HOLD_REASONS, in_box, servo_step, WORKSPACE_MAX,
-                                     WORKSPACE_MIN)
+from visuomotor_ros.servoing import (backoff_delay, check_box, clamp_to_workspace,
+                                     convergence, converged_detail, Explorer, format_outliers,
+                                     HOLD_REASONS, in_box, moved_away, servo_step,
+                                     WORKSPACE_MAX, WORKSPACE_MIN)
 
 MODES = ('idle', 'explore', 'servo')
 #: Holds that are part of normal operation (not logged as warnings).
 QUIET_HOLDS = ('idle', 'moving', 'settling', 'converged')
+#: Waits of normal operation: logged at level info (rate-limited) and counted.
+WAIT_HOLDS = ('no_parameters', 'low_confidence', 'pose_wait')
 #: Counted events (kinds of the rate-limited log); ``servo/status`` holds each as
 #: ``<kind with underscores>`` (e.g. ``rejected_features``), 0 until it happens.
 COUNTERS = ('rejected features', 'rejected parameters', 'rejected goal features',
             'rejected poses', 'wrong frame', 'stale messages', 'future stamps', 'out of order',
             'empty features', 'time jumps', 'parameters_refused', 'failed motions',
-            'motion timeouts', 'workspace clamped', 'workspace refused', 'low_confidence')
+            'motion timeouts', 'workspace clamped', 'workspace refused', 'low_confidence',
+            'no_parameters', 'pose_wait')
 #: Exploration goals drawn per control tick at most when they fall outside the workspace.
 EXPLORE_DRAWS = 10
 
@@ -136,8 +152,13 @@ class ServoParams(KinematicsParams):
     image_width: int = param(640, 'image width (px): features, parameter states and goal '
                              'features outside the images are refused', 16, 8192)
     image_height: int = param(480, 'image height (px)', 16, 8192)
-    tolerance: float = param(1.0, 'image error (mean absolute, px) under which the servo '
-                             'stops', 0.001, 100.0, read_only=False)
+    tolerance: float = param(1.0, 'image error (mean absolute over the inlier targets, px) '
+                             'under which the servo stops; it servos again when the features '
+                             'move away by more than this', 0.001, 100.0, read_only=False)
+    outlier_threshold: float = param(5.0, 'a target whose mean absolute error (px) exceeds '
+                                     'this and three times the median over the targets is an '
+                                     'outlier: ignored by the stop rule, reported on '
+                                     'servo/status', 0.01, 1000.0, read_only=False)
     confidence_threshold: float = param(0.02, "targets whose confidence (the learner's "
                                         'Confidence.value: min over cameras of coverage / '
                                         '(1 + sigma_px^2), 0..1) is below are not used; fewer '
@@ -188,6 +209,8 @@ class ServoParams(KinematicsParams):
                              check=_pose_values)
     control_period: float = param(0.05, 'period (s, node clock) of the control loop', 0.005,
                                   1.0)
+    diagnostics_period: float = param(1.0, 'seconds (node clock) between two copies of the '
+                                      'status on /diagnostics', 0.05, 60.0)
 
 
 def validate_servo_parameters(current, parameters):
@@ -231,14 +254,17 @@ class ServoNode(CountsParameterRefusals, Node):
         self.explorer = None
         self.explore_view = None
         self.iteration = 0
+        self.converged = None       # (features {id: (4,)}, inlier ids) while converged
+        self.last_diagnostics_ns = None
         self.last = {'hold': 'idle', 'detail': '', 'error': float('nan'),
                      'residual': float('nan'), 'scale': 1.0, 'targets': 0, 'outcome': '',
-                     'outcome_reason': ''}
+                     'outcome_reason': '', 'outliers': {}, 'inliers': 0}
         self.add_on_set_parameters_callback(
             lambda parameters: validate_servo_parameters(self.params, parameters))
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.goal_pub = self.create_publisher(PoseStamped, p.goal_topic, 10)
         self.status_pub = self.create_publisher(DiagnosticStatus, p.status_topic, 10)
+        self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.poses = PoseBuffer(self, p, self.log)
         self.create_subscription(PointCloud2, p.features_topic, self._on_features,
                                  QoSProfile(depth=5))
@@ -264,6 +290,7 @@ class ServoNode(CountsParameterRefusals, Node):
                 self._motion_ended()
             self.iteration = 0
             self.failures = 0
+            self.converged = None
             self.get_logger().info('mode %s -> %s' % (old_mode, self.params.mode))
 
     # -- time --------------------------------------------------------------------------------
@@ -378,6 +405,7 @@ class ServoNode(CountsParameterRefusals, Node):
         """Take ``{id: (Lx, Ly, Rx, Ry)}`` as the goal view; restart the iteration count."""
         self.goal = {int(i): np.asarray(v, dtype=float).copy() for i, v in goal.items()}
         self.iteration = 0
+        self.converged = None
         self.get_logger().info('goal view: %d targets' % len(self.goal))
 
     def _on_motion_status(self, message):
@@ -488,6 +516,8 @@ class ServoNode(CountsParameterRefusals, Node):
             return self._hold('stale_features', 'newest features are %.3f s old'
                               % ((now - self.features[0]) / 1e9))
         after = -1 if self.motion_done is None else self.motion_done + int(p.settle_time * 1e9)
+        if self._hold_converged(after):
+            return
         if self.parameters is None or not self._fresh(self.parameters[0], now):
             return self._hold('no_parameters')
         stamp, table = self.parameters
@@ -497,12 +527,16 @@ class ServoNode(CountsParameterRefusals, Node):
             return
         pose, status = self.poses.lookup(stamp)
         if pose is None:
-            return self._hold('no_pose', 'no hand pose at %d ns (%s)' % (stamp, status))
+            return self._hold('pose_wait' if status == 'wait' else 'no_pose',
+                              'no hand pose at %d ns (%s)' % (stamp, status))
         step = servo_step(pose, table, self.goal, p.tolerance, p.confidence_threshold,
                           p.max_translation, p.max_rotation, p.min_targets, p.loss,
-                          p.robust_scale)
+                          p.robust_scale, p.outlier_threshold)
         self.last.update(error=step.error, residual=step.residual, scale=step.scale,
-                         targets=step.targets)
+                         targets=step.targets, outliers=step.outliers,
+                         inliers=len(step.inliers))
+        if step.hold == 'converged':
+            return self._enter_converged({i: table[i][0] for i in step.inliers}, step.detail)
         if step.hold:
             return self._hold(step.hold, step.detail)
         goal, clamped = clamp_to_workspace(pose, step.goal_pose, p.workspace_min,
@@ -517,6 +551,43 @@ class ServoNode(CountsParameterRefusals, Node):
         self._send(goal, 'servo', now)
         self._hold('moving')
 
+    def _hold_converged(self, after):
+        """Hold 'converged' (and return True) while the features stay where they converged.
+
+        Entered from features taken after the last motion (``after``, ns) that
+        meet the stop rule, or from the control step's verdict; left when the
+        inliers' features move away by more than ``tolerance``.
+        """
+        p = self.params
+        stamp, features = self.features
+        if self.converged is not None:
+            reference, inliers = self.converged
+            if not moved_away(features, reference, inliers, p.tolerance):
+                self._hold('converged', self.last['detail'] if self.last['hold'] == 'converged'
+                           else '')
+                return True
+            self.get_logger().info('the features moved away from the converged view by more '
+                                   'than %g px: servoing again' % p.tolerance)
+            self.converged = None
+            return False
+        if stamp <= after:
+            return False
+        verdict = convergence(features, self.goal, p.tolerance, p.outlier_threshold,
+                              p.min_targets)
+        if not verdict.converged:
+            return False
+        self.last.update(error=verdict.error, outliers=verdict.outliers,
+                         inliers=len(verdict.inliers), targets=0)
+        self._enter_converged({i: features[i] for i in verdict.inliers},
+                              converged_detail(verdict, p.tolerance))
+        return True
+
+    def _enter_converged(self, reference, detail):
+        self.converged = ({i: np.asarray(v, float).copy() for i, v in reference.items()},
+                          tuple(reference))
+        self.get_logger().info('converged after %d steps: %s' % (self.iteration, detail))
+        self._hold('converged', detail)
+
     def _send(self, pose, kind, now):
         stamp_ns = max(now, self.last_goal_ns + 1)
         self.last_goal_ns = stamp_ns
@@ -527,9 +598,11 @@ class ServoNode(CountsParameterRefusals, Node):
 
     def _hold(self, reason, detail=''):
         self.last['hold'], self.last['detail'] = reason, detail or HOLD_REASONS[reason]
-        if reason not in QUIET_HOLDS:
-            self.log.warn(reason, 'servo holds (%s mode): %s' % (
-                self.params.mode, self.last['detail']))
+        text = 'servo holds (%s mode): %s' % (self.params.mode, self.last['detail'])
+        if reason in WAIT_HOLDS:
+            self.log.info(reason, text)
+        elif reason not in QUIET_HOLDS:
+            self.log.warn(reason, text)
 
     def counters(self):
         """Return the counted events: ``{status key: count}`` (see :data:`COUNTERS`)."""
@@ -546,6 +619,7 @@ class ServoNode(CountsParameterRefusals, Node):
             'image_error_px': '%.4f' % last['error'], 'iteration': self.iteration,
             'residual_px': '%.4f' % last['residual'], 'step_scale': '%.3f' % last['scale'],
             'targets': last['targets'], 'goal_targets': len(self.goal or ()),
+            'inliers': last['inliers'], 'outliers': format_outliers(last['outliers']),
             'last_motion': last['outcome'], 'last_motion_reason': last['outcome_reason'],
             'refused_in_a_row': self.failures,
             'explore_motions': self.explorer.count if self.explorer else 0,
@@ -561,7 +635,15 @@ class ServoNode(CountsParameterRefusals, Node):
                                 values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
 
     def _publish_status(self):
-        self.status_pub.publish(self.status())
+        status = self.status()
+        self.status_pub.publish(status)
+        now = self.clock_ns
+        if self.last_diagnostics_ns is None or now < self.last_diagnostics_ns or (
+                now - self.last_diagnostics_ns >= self.params.diagnostics_period * 1e9):
+            self.last_diagnostics_ns = now
+            array = DiagnosticArray(status=[status])
+            array.header.stamp = stamp_from_nanoseconds(now)
+            self.diagnostics_pub.publish(array)
 
 
 def _pose_message(values):
