@@ -1,30 +1,15 @@
 """The simulated graph: bridge (pybullet WAM), tracker, learner and servo on simulated time.
 
 Usage: ``ros2 launch visuomotor_ros sim.launch.py [params_file:=...] [use_sim_time:=true]``.
+
+The arguments and nodes are ``visuomotor_ros.launch_params.LAUNCH_FILES['sim.launch.py']``;
+every argument reaches its nodes: its value goes in a second parameter file,
+after ``params_file``, under each section of it that matches the node (see
+``visuomotor_ros.launch_params``).
 """
 
-import os
-
-from ament_index_python.packages import get_package_share_directory
-from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument
-from launch.substitutions import LaunchConfiguration
-from launch_ros.actions import Node
+from visuomotor_ros.launch_params import launch_description
 
 
 def generate_launch_description():
-    default_params = os.path.join(get_package_share_directory('visuomotor_ros'), 'config',
-                                  'visuomotor.yaml')
-    params_file = LaunchConfiguration('params_file')
-    use_sim_time = LaunchConfiguration('use_sim_time')
-    nodes = [
-        Node(package='visuomotor_ros', executable=name, name=name, output='screen',
-             parameters=[params_file, {'use_sim_time': use_sim_time}])
-        for name in ('bridge', 'tracker', 'learner', 'servo')
-    ]
-    return LaunchDescription([
-        DeclareLaunchArgument('params_file', default_value=default_params,
-                              description='parameter file of all nodes'),
-        DeclareLaunchArgument('use_sim_time', default_value='true',
-                              description='run on the bridge clock (/clock)'),
-    ] + nodes)
+    return launch_description('sim.launch.py')

@@ -1,20 +1,18 @@
-"""Packaging: the launch files, and a ``colcon build`` of the package installing every node.
+"""Packaging: the launch files compile, and a ``colcon build`` of the package installs every node.
 
-``launch`` and ``launch_ros`` are not installable here (no ROS install, no
-PyPI wheels), so the launch files are compiled and their
-``generate_launch_description()`` is run against tiny stand-in modules that
-record what the real ones would be given: the node set, the parameter files
-and overrides, and the remappings. The colcon build runs on a copy of the
-git-tracked files in a temporary folder and never writes into the repository.
+What the launch files give each node (arguments, parameter lists, remappings,
+with the real parameter precedence) is tested in ``test_launch_params.py``;
+the launch files themselves run under ``launch_testing`` in
+``test_launch_sim.py`` (on a ROS install). The colcon build runs on a copy of
+the git-tracked files in a temporary folder and never writes into the
+repository.
 """
 
 import os
 import py_compile
-import runpy
 import shutil
 import subprocess
 import sys
-import types
 
 import pytest
 
@@ -23,76 +21,10 @@ LAUNCH = os.path.join(ROOT, 'launch')
 NODES = ('bridge', 'tracker', 'learner', 'servo')
 
 
-class _Recorder:
-    def __init__(self, *args, **kwargs):
-        self.args, self.kwargs = args, kwargs
-
-
-class _LaunchConfiguration:
-    def __init__(self, name):
-        self.name = name
-
-    def __eq__(self, other):
-        return isinstance(other, _LaunchConfiguration) and other.name == self.name
-
-
-@pytest.fixture
-def fake_launch(monkeypatch, tmp_path):
-    """Inject stand-ins for launch, launch_ros and the ament index into sys.modules."""
-    share = tmp_path / 'share' / 'visuomotor_ros'
-    (share / 'config').mkdir(parents=True)
-    modules = {name: types.ModuleType(name) for name in (
-        'launch', 'launch.actions', 'launch.substitutions', 'launch_ros', 'launch_ros.actions',
-        'ament_index_python', 'ament_index_python.packages')}
-    modules['launch'].LaunchDescription = lambda entities: list(entities)
-    modules['launch.actions'].DeclareLaunchArgument = type('DeclareLaunchArgument',
-                                                           (_Recorder,), {})
-    modules['launch.substitutions'].LaunchConfiguration = _LaunchConfiguration
-    modules['launch_ros.actions'].Node = type('Node', (_Recorder,), {})
-    modules['ament_index_python.packages'].get_package_share_directory = (
-        lambda package: str(share) if package == 'visuomotor_ros' else None)
-    for name, module in modules.items():
-        monkeypatch.setitem(sys.modules, name, module)
-    return share
-
-
-def describe(path):
-    """Return (launch arguments {name: default}, nodes [kwargs]) of a launch file."""
-    entities = runpy.run_path(path)['generate_launch_description']()
-    arguments = {e.args[0]: e.kwargs['default_value'] for e in entities
-                 if type(e).__name__ == 'DeclareLaunchArgument'}
-    nodes = [e.kwargs for e in entities if type(e).__name__ == 'Node']
-    return arguments, nodes
-
-
 @pytest.mark.parametrize('name', ['sim.launch.py', 'visuomotor.launch.py'])
 def test_launch_files_compile(name, tmp_path):
     py_compile.compile(os.path.join(LAUNCH, name), cfile=str(tmp_path / 'out.pyc'),
                        doraise=True)
-
-
-def test_sim_launch_starts_the_four_nodes_on_sim_time(fake_launch):
-    arguments, nodes = describe(os.path.join(LAUNCH, 'sim.launch.py'))
-    assert arguments['params_file'] == str(fake_launch / 'config' / 'visuomotor.yaml')
-    assert arguments['use_sim_time'] == 'true'
-    assert [n['executable'] for n in nodes] == list(NODES)
-    for node in nodes:
-        assert node['package'] == 'visuomotor_ros'
-        params_file, overrides = node['parameters']
-        assert params_file == _LaunchConfiguration('params_file')
-        assert overrides == {'use_sim_time': _LaunchConfiguration('use_sim_time')}
-
-
-def test_robot_launch_has_no_bridge_and_remappable_topics(fake_launch):
-    arguments, nodes = describe(os.path.join(LAUNCH, 'visuomotor.launch.py'))
-    assert [n['executable'] for n in nodes] == ['tracker', 'learner', 'servo']
-    for name in ('left_image', 'right_image', 'joint_states', 'goal_pose', 'motion_status'):
-        assert name in arguments
-    for node in nodes:
-        remapped = dict(node['remappings'])
-        assert remapped['stereo/left/image_raw'] == _LaunchConfiguration('left_image')
-        assert remapped['goal_pose'] == _LaunchConfiguration('goal_pose')
-        assert node['parameters'][0] == _LaunchConfiguration('params_file')
 
 
 def git_files():

@@ -7,7 +7,7 @@ too few targets, stale features) and the step limits are checked directly.
 
 import time
 
-from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 import numpy as np
 import pytest
@@ -24,7 +24,8 @@ from visuomotor_ros.core.geometry import (invert_transform, random_transform, ro
                                           rotation_from_rotvec, transform_from)
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.interfaces import features_message, PARAMETERS, table_message
-from visuomotor_ros.nodes.servo import parameters_from_message, ServoNode, ServoParams
+from visuomotor_ros.nodes.servo import (parameters_from_message, ServoNode, ServoParams,
+                                        WAIT_HOLDS)
 from visuomotor_ros.nodes.common import check_value
 from visuomotor_ros.servoing import Explorer, image_error, limit_motion, servo_step
 
@@ -307,5 +308,110 @@ def test_servo_decides_when_parameters_arrive_not_on_the_tick(scene):
               % tuple(1e3 * f(v) for v in (latencies, decisions)
                       for f in (np.median, lambda x: np.percentile(x, 90))))
         assert h.node.iteration == 60
+    finally:
+        h.close()
+
+
+def warnings_logged(h):
+    """Return ``{kind: lines}`` the servo logged as warnings (its rate-limited log)."""
+    return {kind: n for kind, n in h.node.log.logged.items() if kind not in WAIT_HOLDS}
+
+
+def test_node_converges_with_an_outlier_holds_quietly_and_servos_again_when_moved(scene):
+    # At the goal with one target's goal 20 px off: converged, nothing sent, the outlier
+    # reported; held without parameters or poses; left when the features move away.
+    h = Harness(scene, mode='servo', control_period=0.05, feature_timeout=0.5)
+    try:
+        h.set_time(T0)
+        goal = h.goal_view()
+        goal[4] = goal[4] + np.array([20.0, 0.0, 20.0, 0.0])
+        h.node.set_goal(goal)
+        h.feed(WAM_READY)
+        values = h.values()
+        assert values['hold'] == 'converged' and values['state'] == 'converged'
+        assert values['outliers'].startswith('4:') and values['inliers'] == '4'
+        assert h.node.motion is None and not h.goals
+        # The learner stops publishing; joint states stop too; only features go on.
+        _, features, _ = h.frame(WAM_READY)
+        for k in range(30):
+            h.set_time(T0 + (k + 1) * 50_000_000)
+            _, features, _ = h.frame(WAM_READY)
+            h.node._on_features(features)
+            h.node._on_tick()
+            assert h.values()['hold'] == 'converged', h.values()
+        assert not h.goals and not warnings_logged(h), h.node.log.logged
+        # Features that move by less than the tolerance keep it converged ...
+        h.node._on_features(features_message(
+            {i: v + 0.5 for i, v in h.node.features[1].items()},
+            stamp_from_nanoseconds(h.time_ns), FRAME))
+        h.node._on_tick()
+        assert h.values()['hold'] == 'converged'
+        # ... the arm pushed away: it servos again (a goal out on fresh parameters).
+        h.set_time(h.time_ns + 50_000_000)
+        h.feed(Q_AWAY)
+        assert h.spin(lambda: h.goals), 'servoing again after the features moved away'
+        assert h.node.converged is None and h.values()['hold'] == 'moving'
+        assert not warnings_logged(h), h.node.log.logged
+    finally:
+        h.close()
+
+
+def test_least_squares_does_not_step_away_from_a_reached_goal_in_the_node(scene):
+    h = Harness(scene, mode='servo', loss='linear', control_period=1.0)
+    try:
+        h.set_time(T0)
+        goal = h.goal_view()
+        goal[2] = goal[2] + np.array([0.0, 20.0, 0.0, 20.0])
+        h.node.set_goal(goal)
+        for k in range(5):
+            h.set_time(T0 + k * 100_000_000)
+            h.feed(WAM_READY)
+            assert h.values()['hold'] == 'converged'
+        assert not h.goals and h.node.iteration == 0
+    finally:
+        h.close()
+
+
+def test_waits_of_normal_operation_are_info_and_counted_not_warnings(scene):
+    # Low confidence (an untrained model) and a pose that has not arrived yet are waits.
+    h = Harness(scene, mode='servo', control_period=1.0)
+    try:
+        h.set_time(T0)
+        h.goal_view()
+        joints, features, parameters = h.frame(Q_AWAY, confidence=0.0)
+        h.node.poses._on_joints(joints)
+        h.node._on_features(features)
+        h.node._on_parameters(parameters)
+        assert h.values()['hold'] == 'low_confidence'
+        assert h.count('low_confidence') == 1
+        # Parameters newer than every joint state: the pose may still come (a wait).
+        h.set_time(T0 + 50_000_000)
+        _, features, parameters = h.frame(Q_AWAY)
+        h.node._on_features(features)
+        h.node._on_parameters(parameters)
+        assert h.values()['hold'] == 'pose_wait' and h.count('pose_wait') == 1
+        # No parameters at all (fresh features, the learner silent): a wait too.
+        h.node.parameters = None
+        h.node._servo(h.time_ns)
+        assert h.values()['hold'] == 'no_parameters' and h.count('no_parameters') == 1
+        assert not warnings_logged(h), h.node.log.logged
+        assert h.node.status().level == DiagnosticStatus.WARN, 'holding is still reported'
+    finally:
+        h.close()
+
+
+def test_the_status_goes_out_on_diagnostics_at_its_period(scene):
+    h = Harness(scene, mode='idle', control_period=0.05, diagnostics_period=0.5)
+    arrays = []
+    h.driver.create_subscription(DiagnosticArray, '/diagnostics', arrays.append, 10)
+    try:
+        h.set_time(T0)
+        h.advance(1.2)
+        assert h.spin(lambda: len(arrays) >= 2)
+        assert len(arrays) <= 4, 'rate-limited to diagnostics_period (simulated time)'
+        status = arrays[-1].status[0]
+        assert status.name.endswith('visual servo')
+        assert {kv.key for kv in status.values} >= {'low_confidence', 'pose_wait',
+                                                    'no_parameters', 'outliers'}
     finally:
         h.close()
