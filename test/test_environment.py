@@ -1,0 +1,93 @@
+"""Nodes leave DDS discovery to the deployment: they never set the discovery variables.
+
+``ROS_AUTOMATIC_DISCOVERY_RANGE`` and ``ROS_DOMAIN_ID`` are the deployment's
+choice (a robot whose nodes run on two machines needs the subnet); the tests
+(conftest), the Makefile, the demo and the scripts keep DDS on loopback, and
+only when the variable is not set already.
+"""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+
+import pytest
+
+from conftest import read_log
+from visuomotor_ros import graph_demo
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+VARIABLES = ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')
+
+#: Runs the servo node's real ``main()`` in this process; prints the variables at exit.
+WRAPPER = '''
+import atexit, json, os, sys
+names = %r
+before = {k: os.environ.get(k) for k in names}
+atexit.register(lambda: print('ENV ' + json.dumps({'before': before, 'after': {
+    k: os.environ.get(k) for k in names}}), flush=True))
+sys.argv = ['servo', '--ros-args', '-p', 'mode:=idle']
+from visuomotor_ros.nodes.servo import main
+main()
+''' % (VARIABLES,)
+
+
+def test_no_node_module_touches_the_environment():
+    folder = os.path.join(ROOT, 'visuomotor_ros', 'nodes')
+    for name in sorted(os.listdir(folder)):
+        if name.endswith('.py'):
+            text = open(os.path.join(folder, name)).read()
+            for call in ('os.environ', 'putenv'):
+                assert call not in text, '%s touches the environment (%s)' % (name, call)
+
+
+@pytest.mark.parametrize('given', [None, 'OFF', 'LOCALHOST'])
+def test_a_node_process_keeps_the_discovery_range_it_was_given(given, ros_env, tmp_path):
+    env = dict(ros_env)
+    env.pop('ROS_AUTOMATIC_DISCOVERY_RANGE', None)
+    if given is None:
+        env['ROS_LOCALHOST_ONLY'] = '1'   # unset range: the older variable keeps DDS local
+    else:
+        env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = given
+    log = open(tmp_path / 'servo.log', 'w+')
+    process = subprocess.Popen([sys.executable, '-c', WRAPPER], env=env, stdout=log,
+                               stderr=subprocess.STDOUT)
+    try:
+        deadline = 60.0
+        while 'servo ready' not in read_log(log) and deadline > 0 and process.poll() is None:
+            try:
+                process.wait(timeout=0.1)
+            except subprocess.TimeoutExpired:
+                deadline -= 0.1
+        assert 'servo ready' in read_log(log), read_log(log)
+    finally:
+        if process.poll() is None:
+            process.send_signal(signal.SIGINT)
+        code = process.wait(timeout=30.0)
+    output = read_log(log)
+    assert code == 0, output
+    line, = [x for x in output.splitlines() if x.startswith('ENV ')]
+    seen = json.loads(line[4:])
+    assert seen['before']['ROS_AUTOMATIC_DISCOVERY_RANGE'] == given
+    assert seen['after'] == seen['before'], seen
+    assert seen['after']['ROS_DOMAIN_ID'] == env['ROS_DOMAIN_ID']
+
+
+def test_the_demo_sets_loopback_only_when_unset():
+    assert graph_demo.discovery_env({})['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'LOCALHOST'
+    given = graph_demo.discovery_env({'ROS_AUTOMATIC_DISCOVERY_RANGE': 'SUBNET'})
+    assert given['ROS_AUTOMATIC_DISCOVERY_RANGE'] == 'SUBNET'
+
+
+@pytest.mark.parametrize('script', ['bench_bridge.py', 'bench_latency.py', 'soak.py'])
+def test_the_scripts_set_loopback_and_their_domain_only_when_unset(script):
+    text = open(os.path.join(ROOT, 'scripts', script)).read()
+    for variable in VARIABLES:
+        assert "os.environ.setdefault('%s'" % variable in text, (script, variable)
+        assert "os.environ['%s'] =" % variable not in text
+
+
+def test_the_makefile_exports_loopback_only_when_unset():
+    text = open(os.path.join(ROOT, 'Makefile')).read()
+    assert 'export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST' in text
