@@ -1,11 +1,15 @@
 """Property-based fuzzing of the core's public functions: bad input is a ValueError, never a crash.
 
 Every function either returns finite results of the documented shape or raises
-``ValueError``; no other exception escapes. Seeded (hypothesis' derandomised
-profile), so runs are repeatable.
+``ValueError``; no other exception escapes. Inputs are mostly of the right
+shape with extreme or bad values, plus a share of wrong shapes and types
+(``wild``); each test counts how many of its inputs got past validation to
+its property assert and requires at least half (``fuzzing.Reach``). Seeded
+(hypothesis' derandomised profile), so runs are repeatable.
 """
 
 import numpy as np
+from fuzzing import mostly, Reach
 from hypothesis import given, HealthCheck, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
@@ -19,6 +23,30 @@ floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 wild = st.one_of(
     hnp.arrays(np.float64, hnp.array_shapes(min_dims=0, max_dims=3, max_side=5), elements=floats),
     st.lists(floats, max_size=6), st.none(), st.text(max_size=3), st.integers())
+#: Finite values over many magnitudes (pixels, metres, parameters).
+extreme = st.one_of(st.floats(-1e4, 1e4), st.floats(-1.0, 1.0),
+                    st.sampled_from([0.0, 1e-300, -1e-300, 1e6, -1e6]))
+
+
+@st.composite
+def arrays(draw, shape, low=None, high=None, bad=0.05):
+    """Arrays of ``shape``: seeded values over many magnitudes (or uniform in [low, high]).
+
+    In a share ``bad`` of them one element is NaN, Inf or an extreme value; in
+    some, one element is zero (a boundary case, not an error).
+    """
+    rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
+    if low is None:
+        values = rng.normal(size=shape) * draw(st.sampled_from([1e-3, 1.0, 1e2, 1e4]))
+    else:
+        values = rng.uniform(low, high, size=shape)
+    if values.size and draw(st.sampled_from(['none'] * 8 + ['zero', 'bad'])) != 'none':
+        index = tuple(rng.integers(0, n) for n in values.shape)
+        values[index] = 0.0
+    if values.size and rng.random() < bad:
+        index = tuple(rng.integers(0, n) for n in values.shape)
+        values[index] = draw(st.sampled_from([np.nan, np.inf, -np.inf]))
+    return values
 
 
 def rigid(rng_seed):
@@ -26,101 +54,253 @@ def rigid(rng_seed):
     return geometry.random_transform(rng, 0.3, 0.1)
 
 
-@FUZZ
-@given(H=wild, p1=wild, p2=wild)
-def test_regressor_and_predict(H, p1, p2):
-    theta = synthetic.SyntheticRig().true_parameters(synthetic.home_pose(),
-                                                     np.array([0.0, 0.0, 0.0]))[0]
-    for call in (lambda: visuomotor.regressor(H, p1, p2),
-                 lambda: visuomotor.predict(theta, H, p1)):
+@st.composite
+def motions(draw):
+    """Rigid transforms (small, large, far), or near-rigid ones that must be refused."""
+    rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
+    kind = draw(st.sampled_from(['small'] * 12 + ['large', 'far', 'not_rigid', 'nan']))
+    if kind == 'small':
+        return geometry.random_transform(rng, 0.3, 0.1)
+    if kind == 'large':
+        return geometry.random_transform(rng, np.pi, 2.0)
+    H = geometry.random_transform(rng, np.pi, 1.0)
+    if kind == 'far':
+        H[:3, 3] *= 1e3
+    elif kind == 'not_rigid':
+        H[:3, :3] *= 1.0 + draw(st.floats(1e-3, 1.0))
+    else:
+        H[draw(st.integers(0, 3)), draw(st.integers(0, 3))] = np.nan
+    return H
+
+
+def test_regressor_and_predict():
+    # The left-camera parameters of a target in view of the home pose.
+    rig, home = synthetic.SyntheticRig(), synthetic.home_pose()
+    target = synthetic.scene_targets(np.random.default_rng(0), home, rig, n=1)[0]
+    theta = rig.true_parameters(home, target)[0]
+    reach = {'regressor': Reach('regressor'), 'predict': Reach('predict')}
+    points = mostly(st.one_of(arrays((2,), 0.0, 640.0), arrays((2,), 0.0, 640.0), arrays((2,))),
+                    wild, 9)
+
+    @FUZZ
+    @given(H=mostly(motions(), wild, 9), p1=points, p2=points)
+    def run(H, p1, p2):
+        for name, call in (('regressor', lambda: visuomotor.regressor(H, p1, p2)),
+                           ('predict', lambda: visuomotor.predict(theta, H, p1))):
+            reach[name].generated()
+            try:
+                out = call()
+            except ValueError:
+                continue
+            reach[name].reached()
+            assert np.all(np.isfinite(out))
+    run()
+    for counter in reach.values():
+        counter.check()
+
+
+def test_parameters_from_camera():
+    reach = Reach('parameters_from_camera')
+
+    @FUZZ
+    @given(M=mostly(arrays((3, 4)), wild), P=mostly(arrays((3,)), wild))
+    def run(M, P):
+        reach.generated()
         try:
-            out = call()
+            theta = visuomotor.parameters_from_camera(M, P)
         except ValueError:
-            continue
-        assert np.all(np.isfinite(out))
+            return
+        reach.reached()
+        assert theta.shape == (36,) and np.all(np.isfinite(theta))
+    run()
+    reach.check()
 
 
-@FUZZ
-@given(M=wild, P=wild)
-def test_parameters_from_camera(M, P):
-    try:
-        theta = visuomotor.parameters_from_camera(M, P)
-    except ValueError:
-        return
-    assert theta.shape == (36,) and np.all(np.isfinite(theta))
+@st.composite
+def quaternions(draw):
+    """Quaternions: unit ones mostly, unnormalised or zero ones (refused), bad values."""
+    q = draw(arrays((4,), -10.0, 10.0, bad=0.05))
+    norm = np.linalg.norm(q)
+    if np.isfinite(norm) and norm > 0.0 and draw(st.sampled_from([True] * 8 + [False])):
+        q = q / norm
+    return q
 
 
-@FUZZ
-@given(E=wild, q=wild)
-def test_geometry_checks(E, q):
-    for call in (lambda: geometry.check_transform(E),
-                 lambda: geometry.rotation_from_quaternion(q)):
-        try:
-            call()
-        except ValueError:
-            pass
+def test_geometry_checks():
+    reach = Reach('check_transform / rotation_from_quaternion')
+
+    @FUZZ
+    @given(E=mostly(motions(), wild), q=mostly(quaternions(), wild))
+    def run(E, q):
+        for call in (lambda: geometry.check_transform(E),
+                     lambda: geometry.rotation_from_quaternion(q)):
+            reach.generated()
+            try:
+                out = call()
+            except ValueError:
+                continue
+            reach.reached()
+            R = out[:3, :3]
+            assert np.all(np.isfinite(out)) and np.allclose(R.T @ R, np.eye(3), atol=1e-6)
+    run()
+    reach.check()
 
 
-@FUZZ
-@given(states=wild)
-def test_tile_keys(states):
+def test_tile_keys():
     coder = tiles.TileCoder(tilings=4)
-    try:
-        keys = coder.keys(states)
-    except ValueError:
-        return
-    assert keys.shape == (len(states), 4)
+    reach = Reach('TileCoder.keys')
+
+    @FUZZ
+    @given(states=mostly(st.integers(0, 6).flatmap(lambda n: arrays((n, 4), -1e3, 2e3)), wild))
+    def run(states):
+        reach.generated()
+        try:
+            keys = coder.keys(states)
+        except ValueError:
+            return
+        reach.reached()
+        assert keys.shape == (len(states), 4)
+    run()
+    reach.check()
 
 
-@FUZZ
-@given(thetas=wild, current=wild, goal=wild)
-def test_solve_transform(thetas, current, goal):
-    try:
-        H, residual = solver.solve_transform(thetas, current, goal)
-    except ValueError:
-        return
-    geometry.check_transform(H)
-    assert np.isfinite(residual)
+@st.composite
+def solver_inputs(draw):
+    """(thetas (n, 2, 36), current (n, 4), goal (n, 4)): true or random parameters, n 3-6."""
+    n = draw(st.integers(3, 6))
+    rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
+    rig, home = synthetic.SyntheticRig(), synthetic.home_pose()
+    if draw(st.booleans()):
+        targets = synthetic.scene_targets(rng, home, rig, n=n)
+        thetas = np.stack([rig.true_parameters(home, p) for p in targets])
+        thetas = thetas * (1.0 + draw(st.sampled_from([0.0, 0.01, 0.5])) * rng.normal(
+            size=thetas.shape))
+    else:
+        thetas = rng.normal(size=(n, 2, 36)) * draw(st.sampled_from([1e-3, 1.0, 1e3]))
+    current = rng.uniform(0.0, 640.0, size=(n, 4))
+    goal = current + draw(arrays((n, 4), -100.0, 100.0, bad=0.05))
+    if draw(st.sampled_from([True] * 9 + [False])):
+        return thetas, current, goal
+    broken = draw(st.sampled_from(['thetas', 'current', 'rows']))
+    if broken == 'thetas':
+        thetas[0, 0, draw(st.integers(0, 35))] = draw(st.sampled_from([np.nan, np.inf]))
+    elif broken == 'current':
+        current = current[:, :3]
+    else:
+        goal = goal[:-1]
+    return thetas, current, goal
 
 
-@FUZZ
-@given(noise=hnp.arrays(np.float64, (4, 4), elements=st.floats(-50, 50)),
-       scale=st.sampled_from([0.0, 1.0, 1e3, 1e9]), seed=st.integers(0, 50))
-def test_solve_transform_with_garbage_parameters(noise, scale, seed):
-    rng = np.random.default_rng(seed)
-    thetas = rng.normal(size=(4, 2, 36)) * scale
-    current = rng.uniform(0, 640, size=(4, 4))
-    try:
-        H, residual = solver.solve_transform(thetas, current, current + noise)
-    except ValueError:
-        return
-    geometry.check_transform(H)
+def test_solve_transform():
+    reach = Reach('solve_transform')
+
+    @FUZZ
+    @given(inputs=mostly(solver_inputs(), st.tuples(wild, wild, wild), 9))
+    def run(inputs):
+        thetas, current, goal = inputs
+        reach.generated()
+        try:
+            H, residual = solver.solve_transform(thetas, current, goal)
+        except ValueError:
+            return
+        reach.reached()
+        geometry.check_transform(H)
+        assert np.isfinite(residual)
+    run()
+    reach.check()
 
 
-@settings(max_examples=300, deadline=None, derandomize=True)
-@given(features=st.dictionaries(st.one_of(st.integers(-3, 3), st.text(max_size=2), st.floats()),
-                                wild, max_size=3),
-       pose=st.one_of(wild, st.integers(0, 20).map(rigid)))
-def test_learner_observe(features, pose):
-    learner = VisuomotorLearner(queue_length=4, tilings=4, capacity=64)
-    try:
-        learner.observe(features, pose)
-    except ValueError:
-        return
-    assert learner.stats.frames == 1
+def test_solve_transform_with_garbage_parameters():
+    reach = Reach('solve_transform, garbage parameters')
+
+    @FUZZ
+    @given(noise=hnp.arrays(np.float64, (4, 4), elements=st.floats(-50, 50)),
+           scale=st.sampled_from([1.0, 1e3, 1e9, 0.0]), seed=st.integers(0, 50))
+    def run(noise, scale, seed):
+        reach.generated()
+        rng = np.random.default_rng(seed)
+        thetas = rng.normal(size=(4, 2, 36)) * scale
+        current = rng.uniform(0, 640, size=(4, 4))
+        try:
+            H, residual = solver.solve_transform(thetas, current, current + noise)
+        except ValueError:
+            return
+        reach.reached()
+        geometry.check_transform(H)
+    run()
+    reach.check()
 
 
-@settings(max_examples=300, deadline=None, derandomize=True)
-@given(data=st.binary(max_size=80), width=st.integers(0, 4), step=st.integers(0, 40),
-       names=st.lists(st.sampled_from(interfaces.STEREO_FEATURES + ('junk',)), max_size=6))
-def test_features_message_parsing(data, width, step, names):
-    message = interfaces.features_message({1: (1.0, 2.0, 3.0, 4.0)})
-    message.data = data
-    message.width = width
-    message.point_step = step
-    if names:
+@st.composite
+def frames(draw):
+    """Features ``{id: (4,)}``: in the images mostly, a bad id or value in some."""
+    n = draw(st.integers(0, 6))
+    features = {}
+    for i in draw(st.lists(st.integers(0, 9), min_size=n, max_size=n, unique=True)):
+        features[i] = draw(arrays((4,), 0.0, 479.0, bad=0.03))
+    mutation = draw(st.sampled_from(['none'] * 8 + ['id', 'shape']))
+    if mutation == 'id':
+        features[draw(st.one_of(st.text(max_size=2), st.floats(0.5, 0.7)))] = np.zeros(4)
+    elif mutation == 'shape':
+        features[99] = draw(wild)
+    return features
+
+
+def test_learner_observe():
+    reach = Reach('VisuomotorLearner.observe')
+
+    @settings(max_examples=300, deadline=None, derandomize=True)
+    @given(features=mostly(frames(), st.dictionaries(
+        st.one_of(st.integers(-3, 3), st.text(max_size=2), st.floats()), wild, max_size=3)),
+        pose=mostly(st.integers(0, 20).map(rigid), wild))
+    def run(features, pose):
+        reach.generated()
+        learner = VisuomotorLearner(queue_length=4, tilings=4, capacity=64)
+        try:
+            learner.observe(features, pose)
+        except ValueError:
+            return
+        reach.reached()
+        assert learner.stats.frames == 1
+    run()
+    reach.check()
+
+
+@st.composite
+def feature_messages(draw):
+    """STEREO_FEATURES messages: well formed with wild values, or with a broken layout."""
+    n = draw(st.integers(0, 5))
+    features = {i: draw(arrays((4,), -2.0, 481.0, bad=0.05)) for i in range(n)}
+    message = interfaces.features_message(features)
+    mutation = draw(st.sampled_from(['none'] * 8 + ['data', 'width', 'step', 'fields']))
+    if mutation == 'data':
+        message.data = draw(st.binary(max_size=80))
+    elif mutation == 'width':
+        message.width = draw(st.integers(0, 4))
+    elif mutation == 'step':
+        message.point_step = draw(st.integers(0, 40))
+    elif mutation == 'fields':
+        names = draw(st.lists(st.sampled_from(interfaces.STEREO_FEATURES + ('junk',)),
+                              max_size=6))
         message.fields = [f for f in message.fields if f.name in names]
-    try:
-        interfaces.features_from_message(message, 640, 480)
-    except ValueError:
-        pass
+    return message
+
+
+def test_features_message_parsing():
+    reach = Reach('features_from_message')
+
+    @settings(max_examples=300, deadline=None, derandomize=True)
+    @given(message=feature_messages())
+    def run(message):
+        reach.generated()
+        try:
+            features = interfaces.features_from_message(message, 640, 480)
+        except ValueError:
+            return
+        reach.reached()
+        for value in features.values():
+            value = np.asarray(value)
+            assert value.shape == (4,) and np.all(np.isfinite(value))
+            assert np.all(value >= -0.5) and np.all(value[0::2] <= 639.5)
+    run()
+    reach.check()
