@@ -15,6 +15,8 @@ import pytest
 
 from visuomotor_ros.experiments import servo_benchmark as bench
 from visuomotor_ros.experiments.harness import SimulatedRobot
+from visuomotor_ros.nodes.servo import ServoParams
+from visuomotor_ros.servoing import convergence
 
 SETTINGS = replace(bench.QUICK, explore_motions=150)
 STARTS = 3
@@ -66,11 +68,30 @@ def test_robust_solve_beats_least_squares_with_a_20px_outlier(trained):
         runs = {loss: bench.servo(robot, bench.Ours(learner, SETTINGS, loss=loss), start, goal,
                                   robot.home, SETTINGS, corrupt=corrupt, outlier=target)
                 for loss in ('linear', 'cauchy')}
-        # The four correctly tracked targets reach the goal view.
+        # The four correctly tracked targets reach the goal view, and the node's stop rule
+        # (servoing.convergence) says so, the mis-tracked target reported as the outlier.
         assert runs['cauchy']['success'], runs['cauchy']
+        assert runs['cauchy']['stopped'] == 'converged'
+        assert runs['cauchy']['outliers_reported'] == [target], runs['cauchy']
         # Least squares spreads the 20 px over all targets and stays off (1.6-2.8 px measured).
         assert not runs['linear']['success'], runs['linear']
         assert runs['linear']['final_error_px'] > runs['cauchy']['final_error_px'] + 0.5
+
+
+def test_every_run_stops_on_the_servo_nodes_rule(trained, monkeypatch):
+    # The benchmark's stop is servoing.convergence (the node's), with the node's threshold.
+    robot, learner, goal, starts = trained
+    calls = []
+
+    def spy(current, goal_view, tolerance, outlier_threshold, *args):
+        calls.append((tolerance, outlier_threshold))
+        return convergence(current, goal_view, tolerance, outlier_threshold, *args)
+    monkeypatch.setattr(bench, 'convergence', spy)
+    run = bench.servo(robot, bench.Ours(learner, SETTINGS), starts[0], goal, robot.home,
+                      SETTINGS)
+    assert len(calls) == run['iterations'] + 1
+    assert set(calls) == {(SETTINGS.tolerance, ServoParams.outlier_threshold)}
+    assert SETTINGS.outlier_threshold == ServoParams.outlier_threshold
 
 
 def test_corruptor_mis_tracks_one_target_only():
