@@ -105,3 +105,15 @@ def refusal_at_start(node_class, overrides, error=ValueError):
         return caught.value
     finally:
         rclpy.shutdown(context=context)
+
+
+def pytest_terminal_summary(terminalreporter):
+    """Say how many launch_testing tests were skipped, and what covers their ground here."""
+    skipped = [report for report in terminalreporter.stats.get('skipped', [])
+               if 'launch_testing' in str(report.longrepr)]
+    if skipped:
+        terminalreporter.write_line(
+            '%d launch_testing test module(s) skipped: launch_testing is not installed (run '
+            '`colcon test` on a ROS 2 Jazzy install); the process-level tests test_graph.py, '
+            'test_launch_params.py, test_soak.py and test_environment.py cover their ground '
+            'here' % len(skipped))

@@ -7,10 +7,14 @@ names, quaternions, frames, stamps jumping anywhere). No exception may
 escape a callback; afterwards the buffers stay within their caps and the
 learner's model changes only when a frame was actually learned from.
 Derandomised (hypothesis' fixed seed): runs are repeatable. The examples of
-all tests add up to :data:`TOTAL` (>= 5 000) generated inputs.
+all tests add up to :data:`TOTAL` (>= 5 000) generated inputs. Each test counts
+the inputs the node took (no refusal counted; for paired frames: learned from),
+those whose handling reached the checks of an accepted input
+(``fuzzing.Reach``); the last test requires at least half of each test's.
 """
 
 from conftest import node_of
+from fuzzing import Reach
 from geometry_msgs.msg import PoseStamped
 from hypothesis import given, HealthCheck, settings, strategies as st
 import numpy as np
@@ -31,6 +35,12 @@ EXAMPLES = {'images': 1500, 'ssd_images': 400, 'init': 400, 'features': 1400, 'j
 TOTAL = sum(EXAMPLES.values())
 assert TOTAL >= 5000
 seen = dict.fromkeys(EXAMPLES, 0)
+reach = {name: Reach(name) for name in EXAMPLES}
+
+
+def refusals(node):
+    """Return the number of refused or dropped inputs the node counted so far."""
+    return sum(node.log.counts.values())
 
 
 def fuzz(name):
@@ -133,14 +143,22 @@ def feed_image(node, side, message, partner):
 @given(message=images(), side=st.sampled_from(['left', 'right']), partner=st.booleans())
 def test_tracker_images(trackers, message, side, partner):
     seen['images'] += 1
+    reach['images'].generated()
+    before = refusals(trackers[0])
     feed_image(trackers[0], side, message, partner)
+    if refusals(trackers[0]) == before:
+        reach['images'].reached()
 
 
 @fuzz('ssd_images')
 @given(message=images(), side=st.sampled_from(['left', 'right']), partner=st.booleans())
 def test_ssd_tracker_images(trackers, message, side, partner):
     seen['ssd_images'] += 1
+    reach['ssd_images'].generated()
+    before = refusals(trackers[1])
     feed_image(trackers[1], side, message, partner)
+    if refusals(trackers[1]) == before:
+        reach['ssd_images'].reached()
 
 
 # -- feature tables --------------------------------------------------------------------------
@@ -194,7 +212,9 @@ def tables(draw, ids=st.integers(0, 2 ** 32 - 1), values=coordinates):
        good=st.booleans())
 def test_ssd_tracker_init(trackers, message, targets, good):
     seen['init'] += 1
+    reach['init'].generated()
     node = trackers[1]
+    before = refusals(node)
     if good:  # points of the discs scene: the templates are cut, then tracked
         message = features_message({i: np.r_[CENTRES[i], CENTRES[i] - [12.0, 0.0]]
                                     for i in targets})
@@ -202,6 +222,8 @@ def test_ssd_tracker_init(trackers, message, targets, good):
     if node._pending_init is not None:  # taken on the next pair
         feed_image(node, 'left', pair_image(node), True)
     check_tracker(node)
+    if refusals(node) == before:
+        reach['init'].reached()
 
 
 def pair_image(node):
@@ -234,10 +256,14 @@ def check_learner(node, frames, before):
 @given(message=tables(), which=st.integers(0, 1))
 def test_learner_features(learners, message, which):
     seen['features'] += 1
+    reach['features'].generated()
     node = learners[which]
     frames, before = node.counts['frames'], fingerprint(node.learner)
+    refused = refusals(node)
     node._on_features(message)
     check_learner(node, frames, before)
+    if refusals(node) == refused:
+        reach['features'].reached()
 
 
 # -- hand poses ------------------------------------------------------------------------------
@@ -252,13 +278,17 @@ positions = st.one_of(st.lists(st.floats(-3.5, 3.5), min_size=7, max_size=7),
 @given(joint_names=names, values=positions, stamp=stamps)
 def test_learner_joint_states(learners, joint_names, values, stamp):
     seen['joints'] += 1
+    reach['joints'].generated()
     node = learners[0]
+    refused = refusals(node)
     message = JointState()
     message.header.stamp = stamp_from_nanoseconds(stamp)
     message.name, message.position = joint_names, values
     frames, before = node.counts['frames'], fingerprint(node.learner)
     node.poses._on_joints(message)
     check_learner(node, frames, before)
+    if refusals(node) == refused:
+        reach['joints'].reached()
 
 
 @fuzz('poses')
@@ -267,7 +297,9 @@ def test_learner_joint_states(learners, joint_names, values, stamp):
        stamp=stamps)
 def test_learner_poses(learners, values, unit, frame, stamp):
     seen['poses'] += 1
+    reach['poses'].generated()
     node = learners[1]
+    refused = refusals(node)
     message = PoseStamped()
     message.header.stamp = stamp_from_nanoseconds(stamp)
     message.header.frame_id = frame
@@ -280,6 +312,8 @@ def test_learner_poses(learners, values, unit, frame, stamp):
     frames, before = node.counts['frames'], fingerprint(node.learner)
     node.poses._on_pose(message)
     check_learner(node, frames, before)
+    if refusals(node) == refused:
+        reach['poses'].reached()
 
 
 # -- paired frames: the learning path itself -------------------------------------------------
@@ -297,6 +331,7 @@ clock = {'stamp': 5 * 10 ** 18}
 def test_learner_paired_frames(learners, offsets, noise, drop, gap):
     """Frames of the synthetic rig, poses at the same stamps; noise, missing targets."""
     seen['frames'] += 1
+    reach['frames'].generated()
     node = learners[0]
     clock['stamp'] += 1_000_000 + gap
     q = np.clip(np.array(WAM_READY) + offsets, WAM_DH.lower, WAM_DH.upper)
@@ -312,6 +347,8 @@ def test_learner_paired_frames(learners, offsets, noise, drop, gap):
     node._on_features(features_message({i: np.clip(v, 0.0, 639.0) for i, v in
                                         features.items()}, stamp))
     check_learner(node, frames, before)
+    if node.counts['frames'] > frames:
+        reach['frames'].reached()
 
 
 def test_every_fuzz_test_ran_its_examples_and_reached_the_deep_paths(trackers, learners):
@@ -322,6 +359,7 @@ def test_every_fuzz_test_ran_its_examples_and_reached_the_deep_paths(trackers, l
     ran = {name: count for name, count in seen.items() if count}
     for name, count in ran.items():
         assert count >= 0.9 * EXAMPLES[name], (name, count)
+        reach[name].check()
     tracker, ssd = trackers
     learner, pose_learner = learners
     print('fuzzed node inputs: %s, %d in all; pairs tracked %d (ssd %d); frames learned %d '

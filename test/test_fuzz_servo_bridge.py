@@ -9,10 +9,14 @@ counter, one increment); and whatever the input, a goal the servo sends lies
 in its workspace box within the per-step limits of the pose it was computed
 from, and a goal the bridge executes was fresh, in its frame and in its box.
 Derandomised (hypothesis' fixed seed, no example database): repeatable. The
-examples add up to :data:`TOTAL` (>= 3 000) generated inputs.
+examples add up to :data:`TOTAL` (>= 3 000) generated inputs. Each test counts
+the inputs that were taken (applied, executed) and so reached the checks of
+what a node does with an accepted input (``fuzzing.Reach``); the last test
+requires at least half of every test's inputs to get there.
 """
 
 from conftest import node_of
+from fuzzing import Reach
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from hypothesis import given, HealthCheck, settings, strategies as st
@@ -40,6 +44,7 @@ TICK_EVERY = 8
 calls = {'n': 0}
 TOTAL = sum(EXAMPLES.values())
 assert TOTAL >= 3000
+reach = {name: Reach(name) for name in EXAMPLES}
 
 #: Counters of refused tables and stamps (the servo's status keys).
 TABLE_REFUSALS = ('wrong_frame', 'future_stamps', 'stale_messages', 'out_of_order')
@@ -182,6 +187,7 @@ def ready_for_a_step(node):
 @given(table=feature_tables(), frame=frames, offset=offsets)
 def test_servo_features_are_taken_or_counted(servos, table, frame, offset):
     servo = servos[0]
+    reach['features'].generated()
     table.header.frame_id = frame
     table.header.stamp = stamp_near(servo, offset)
     before, old = counts(servo), servo.features
@@ -191,6 +197,7 @@ def test_servo_features_are_taken_or_counted(servos, table, frame, offset):
     taken = servo.features is not old
     assert refused + taken == 1, (before, after)
     if taken:
+        reach['features'].reached()
         stamp, features = servo.features
         values = np.array(list(features.values())).reshape(-1, 4)
         assert np.all(np.isfinite(values)) and np.all(values >= -0.5)
@@ -202,6 +209,7 @@ def test_servo_features_are_taken_or_counted(servos, table, frame, offset):
 @given(data=st.data(), frame=frames, offset=offsets)
 def test_servo_parameters_are_taken_or_counted_and_goals_stay_safe(servos, data, frame, offset):
     servo, _, scene = servos
+    reach['parameters'].generated()
     message, q = data.draw(parameter_tables(scene))
     ready_for_a_step(servo)
     stamp = stamp_near(servo, offset if data.draw(st.booleans()) else 0)
@@ -217,6 +225,8 @@ def test_servo_parameters_are_taken_or_counted_and_goals_stay_safe(servos, data,
     after = counts(servo)
     refused = sum(after[k] - before[k] for k in TABLE_REFUSALS + ('rejected_parameters',))
     assert refused + (servo.parameters is not old) == 1, (before, after)
+    if servo.parameters is not old:
+        reach['parameters'].reached()
     if servo.last_goal_ns != sent:  # the parameters' callback decided a step at once
         pose, status = servo.poses.lookup(servo.parameters[0])
         assert status == 'ok'
@@ -227,12 +237,15 @@ def test_servo_parameters_are_taken_or_counted_and_goals_stay_safe(servos, data,
 @given(table=feature_tables(), frame=frames)
 def test_servo_goal_features_are_taken_or_counted(servos, table, frame):
     servo = servos[1]
+    reach['goal_features'].generated()
     table.header.frame_id = frame
     before, old = counts(servo), servo.goal
     servo._on_goal_features(table)
     after = counts(servo)
     refused = sum(after[k] - before[k] for k in ('wrong_frame', 'rejected_goal_features'))
     assert refused + (servo.goal is not old) == 1
+    if servo.goal is not old:
+        reach['goal_features'].reached()
     values = np.array(list(servo.goal.values())).reshape(-1, 4)
     assert len(values) and np.all(np.isfinite(values))
     tick(servo)
@@ -246,12 +259,15 @@ joint_names = st.one_of(st.just(list(WAM_DH.names)), st.lists(
 @given(names=joint_names, positions=st.lists(floats, max_size=9), offset=offsets)
 def test_servo_joint_states_are_taken_or_counted(servos, names, positions, offset):
     servo = servos[0]
+    reach['joints'].generated()
     message = JointState(name=names, position=positions)
     message.header.stamp = stamp_near(servo, offset)
     before, held = counts(servo)['rejected_poses'], dict(servo.poses.poses)
     servo.poses._on_joints(message)
     refused = counts(servo)['rejected_poses'] - before
     assert refused in (0, 1) and (refused == 1) == (servo.poses.poses == held)
+    if not refused:
+        reach['joints'].reached()
     assert all(np.all(np.isfinite(E)) for E in servo.poses.poses.values())
     assert len(servo.poses.poses) <= servo.params.pose_buffer
 
@@ -275,11 +291,14 @@ def pose_messages(draw):
 @given(message=pose_messages(), offset=offsets)
 def test_servo_hand_poses_are_taken_or_counted(servos, message, offset):
     servo = servos[1]
+    reach['poses'].generated()
     message.header.stamp = stamp_near(servo, offset)
     before, held = counts(servo)['rejected_poses'], dict(servo.poses.poses)
     servo.poses._on_pose(message)
     refused = counts(servo)['rejected_poses'] - before
     assert refused in (0, 1) and (refused == 1) == (servo.poses.poses == held)
+    if not refused:
+        reach['poses'].reached()
     for E in servo.poses.poses.values():
         np.testing.assert_allclose(E[:3, :3] @ E[:3, :3].T, np.eye(3), atol=1e-6)
     tick(servo)
@@ -292,6 +311,7 @@ def test_servo_hand_poses_are_taken_or_counted(servos, message, offset):
                                          max_size=3))
 def test_servo_motion_statuses_never_break_it(servos, state, own, extra):
     servo = servos[1]
+    reach['motion_status'].generated()
     if servo.motion is None:
         servo._send(np.eye(4), 'servo', now_ns(servo))
     key = servo.motion[0] if own else '1.000000000'
@@ -300,6 +320,7 @@ def test_servo_motion_statuses_never_break_it(servos, state, own, extra):
     failures = servo.failures
     servo._on_motion_status(message)
     if not any(k in ('state', 'goal_stamp') for k, _ in extra):  # else the extra keys win
+        reach['motion_status'].reached()
         ended = own and state in ('reached', 'unreachable', 'rejected', 'preempted')
         assert (servo.motion is None) == ended
         expected = {'reached': 0, 'unreachable': failures + 1, 'rejected': failures + 1}
@@ -335,7 +356,9 @@ values = st.one_of(floats, st.integers(-10, 10 ** 4), st.text(max_size=6), st.bo
 @given(name=st.sampled_from(LIVE_SERVO), value=values)
 def test_servo_parameter_changes_are_applied_or_counted(servos, name, value):
     servo = servos[0]
-    change_parameter(servo, name, value)
+    reach['servo_parameters'].generated()
+    if change_parameter(servo, name, value):
+        reach['servo_parameters'].reached()
     tick(servo)
     if servo.params.mode != 'servo':
         servo.set_parameters([Parameter('mode', value='servo')])
@@ -363,6 +386,7 @@ def bridge_goals(draw, bridge):
 @fuzz('bridge_goals')
 @given(data=st.data())
 def test_bridge_goals_are_executed_or_counted(bridge, data):
+    reach['bridge_goals'].generated()
     message = data.draw(bridge_goals(bridge))
     before, received = counts(bridge), bridge.log.counts.get('goals received', 0)
     last = bridge._last_goal_ns
@@ -373,6 +397,7 @@ def test_bridge_goals_are_executed_or_counted(bridge, data):
     accepted = bridge._last_goal_ns != last
     assert refused + (accepted and bridge.world.status.state == 'moving') == 1, (before, after)
     if accepted:
+        reach['bridge_goals'].reached()
         p = bridge.params
         assert message.header.frame_id == p.base_frame
         assert abs(bridge.world.time_ns - bridge._last_goal_ns) <= p.max_goal_age * 1e9
@@ -393,8 +418,18 @@ LIVE_BRIDGE = ['real_time_factor', 'left_focal_length', 'noise_std', 'grasp_pan'
 @given(name=st.sampled_from(LIVE_BRIDGE), value=values)
 def test_bridge_parameter_changes_are_applied_or_counted(bridge, name, value):
     old = bridge.params
+    reach['bridge_parameters'].generated()
     if change_parameter(bridge, name, value):
+        reach['bridge_parameters'].reached()
         # Put the world back to a usable state for the goals that follow.
         bridge.set_parameters([Parameter(name, value=getattr(old, name) if not isinstance(
             getattr(old, name), tuple) else list(getattr(old, name)))])
     bridge._on_tick()
+
+
+def test_every_fuzz_test_reached_its_property_with_half_of_its_inputs():
+    """Of the tests above run in this session: >= 50 % of the inputs were taken and checked."""
+    ran = [counter for counter in reach.values() if counter.inputs]
+    for counter in ran:
+        counter.check()
+    print('fuzzed servo and bridge inputs: %d in all' % sum(c.inputs for c in ran))

@@ -20,6 +20,14 @@ from visuomotor_ros.graph_demo import (displaced_pose, explore, Graph, Observer,
 EXPLORE_SECONDS = 60.0
 TOLERANCE = 0.05
 TIMEOUT = 300.0
+#: Live prediction error after the exploration (px, largest coordinate): 0.36-0.58 measured
+#: over runs; allowed up to the largest plus a margin.
+PREDICTION_MEASURED_PX, PREDICTION_MARGIN_PX = 0.58, 0.2
+#: Pose error after servoing back to the taught view at TOLERANCE: 0.73 mm, 0.064 deg
+#: measured; allowed up to that plus a margin (the depth a 0.05 px error leaves open is
+#: ~0.3 mm at 0.5 m).
+POSE_MEASURED_MM, POSE_MARGIN_MM = 0.73, 1.3
+POSE_MEASURED_DEG, POSE_MARGIN_DEG = 0.064, 0.2
 
 
 @pytest.fixture(scope='module')
@@ -48,12 +56,14 @@ def running(tmp_path_factory):
 def test_live_prediction_error_after_exploration_is_below_a_pixel(running):
     _, _, _, learned = running
     errors = [float(v) for v in learned['prediction_error_lx_ly_rx_ry_px'].split()]
+    bound = PREDICTION_MEASURED_PX + PREDICTION_MARGIN_PX
     print('\nlive prediction error (Lx, Ly, Rx, Ry): %s px over %s points, %s rank-1 updates, '
-          'tiles %s/%s' % (errors, learned['prediction_samples'], learned['rank1_updates'],
-                           learned['tiles_bootstrapped_left'],
-                           learned['tiles_bootstrapped_right']))
+          'tiles %s/%s; allowed < %.2f px = %.2f measured + %.2f margin'
+          % (errors, learned['prediction_samples'], learned['rank1_updates'],
+             learned['tiles_bootstrapped_left'], learned['tiles_bootstrapped_right'], bound,
+             PREDICTION_MEASURED_PX, PREDICTION_MARGIN_PX))
     assert int(learned['prediction_samples']) >= 100
-    assert max(errors) < 1.0
+    assert max(errors) < bound
     assert int(learned['rank1_updates']) > 0
 
 
@@ -80,12 +90,16 @@ def test_servo_returns_to_the_taught_pose_from_a_displaced_one(running):
     final = record['final']
     assert observer.wait_sim(0.3, 30.0)
     error_m, error_rad = pose_error(home, observer.ee_pose[1])
-    print('\nservo image errors per iteration: %s px; final pose error %.2f mm, %.3f deg'
-          % (np.round(record['errors'], 3).tolist(), 1000 * error_m, np.degrees(error_rad)))
+    print('\nservo image errors per iteration: %s px; final pose error %.2f mm, %.3f deg; '
+          'allowed < %.2f mm (%.2f measured + %.2f margin), < %.3f deg (%.3f + %.3f)'
+          % (np.round(record['errors'], 3).tolist(), 1000 * error_m, np.degrees(error_rad),
+             POSE_MEASURED_MM + POSE_MARGIN_MM, POSE_MEASURED_MM, POSE_MARGIN_MM,
+             POSE_MEASURED_DEG + POSE_MARGIN_DEG, POSE_MEASURED_DEG, POSE_MARGIN_DEG))
     assert record['converged'], final
     assert int(final['iteration']) <= 10
-    assert float(final['image_error_px']) < 1.0
-    assert error_m < 0.005 and np.degrees(error_rad) < 1.0
+    assert float(final['image_error_px']) < TOLERANCE, 'converged means within the tolerance'
+    assert 1000 * error_m < POSE_MEASURED_MM + POSE_MARGIN_MM
+    assert np.degrees(error_rad) < POSE_MEASURED_DEG + POSE_MARGIN_DEG
 
 
 def test_no_motion_command_after_the_feature_timeout_once_the_tracker_dies(running):

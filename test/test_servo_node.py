@@ -395,7 +395,10 @@ def test_waits_of_normal_operation_are_info_and_counted_not_warnings(scene):
         h.node._servo(h.time_ns)
         assert h.values()['hold'] == 'no_parameters' and h.count('no_parameters') == 1
         assert not warnings_logged(h), h.node.log.logged
-        assert h.node.status().level == DiagnosticStatus.WARN, 'holding is still reported'
+        status = h.node.status()
+        assert status.message == 'holding' and status.level == DiagnosticStatus.OK
+        h.node._hold('degenerate')
+        assert h.node.status().level == DiagnosticStatus.WARN
     finally:
         h.close()
 

@@ -6,8 +6,9 @@ bridge as fast as it can (320x240), the learner's tile store capped at 256
 tiles so that its least-recently-used eviction works during the run. The
 checks read the soak's JSON: tiles never above the cap, tiles evicted, no
 ERROR line in any node's log, every node exiting 0 after SIGINT, and each
-node's resident memory growing by less than a generous bound over the second
-half. Nothing here asserts a rate or a duration.
+node's resident memory growing over the second half by less than the largest
+growth measured plus a stated margin (``MEASURED_MB``, ``MARGIN_MB``). Nothing
+here asserts a rate or a duration.
 """
 
 import json
@@ -20,7 +21,12 @@ from conftest import node_executable
 SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'scripts', 'soak.py')
 FRAMES = 2000
 CAPACITY = 256
-GROWTH_MB = 40.0  # per node over the second half; a leak of a frame's data would exceed it
+#: Largest second-half growth of a node's resident memory measured in this test (MB: 1.8 in
+#: the run of issue 14, 0.11 on the branch of its fix) and the margin allowed above it (a
+#: leak of one 320x240 stereo pair per frame would add ~460 MB over the second half).
+MEASURED_MB = 1.8
+MARGIN_MB = 3.0
+GROWTH_MB = MEASURED_MB + MARGIN_MB
 
 
 def test_short_soak_keeps_memory_bounded_and_evicts_tiles(tmp_path, ros_env):
@@ -51,6 +57,10 @@ def test_short_soak_keeps_memory_bounded_and_evicts_tiles(tmp_path, ros_env):
         evicted = tiles['evicted_from_checkpoints_lower_bound']
     assert evicted > 0, tiles
     assert soak['learner_final']['frames_learned'] > 0
+    growth = {name: memory['second_half_growth_mb'] for name, memory in soak['memory'].items()}
+    print('second-half memory growth (MB): %s; allowed < %.1f MB = %.1f measured + %.1f margin'
+          % ({k: None if v is None else round(v, 2) for k, v in growth.items()}, GROWTH_MB,
+             MEASURED_MB, MARGIN_MB))
     for name, memory in soak['memory'].items():
         assert memory['second_half_growth_mb'] is not None, name
         assert memory['second_half_growth_mb'] < GROWTH_MB, (name, memory)

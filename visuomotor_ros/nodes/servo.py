@@ -22,8 +22,8 @@ It holds (sends nothing, says why on ``servo/status`` and in a rate-limited
 log) when features are missing or older than ``feature_timeout`` (node clock,
 i.e. simulated time), when the confidence of the current states is below
 ``confidence_threshold``, or when the solve is degenerate. Waits that are part
-of normal operation (no parameters yet, a confidence still too low, a hand pose
-not yet received for the parameters' stamp) are logged at level info, not as
+of normal operation (no features or parameters yet, a confidence still too low,
+a hand pose not yet received for the parameters' stamp) are logged at level info, not as
 warnings, and counted (``servo/status`` and ``/diagnostics``). Topics, parameters
 and services are documented in the README section "The node graph".
 
@@ -66,14 +66,14 @@ MODES = ('idle', 'explore', 'servo')
 #: Holds that are part of normal operation (not logged as warnings).
 QUIET_HOLDS = ('idle', 'moving', 'settling', 'converged')
 #: Waits of normal operation: logged at level info (rate-limited) and counted.
-WAIT_HOLDS = ('no_parameters', 'low_confidence', 'pose_wait')
+WAIT_HOLDS = ('no_features', 'no_parameters', 'low_confidence', 'pose_wait')
 #: Counted events (kinds of the rate-limited log); ``servo/status`` holds each as
 #: ``<kind with underscores>`` (e.g. ``rejected_features``), 0 until it happens.
 COUNTERS = ('rejected features', 'rejected parameters', 'rejected goal features',
             'rejected poses', 'wrong frame', 'stale messages', 'future stamps', 'out of order',
             'empty features', 'time jumps', 'parameters_refused', 'failed motions',
             'motion timeouts', 'workspace clamped', 'workspace refused', 'low_confidence',
-            'no_parameters', 'pose_wait')
+            'no_features', 'no_parameters', 'pose_wait')
 #: Exploration goals drawn per control tick at most when they fall outside the workspace.
 EXPLORE_DRAWS = 10
 
@@ -629,7 +629,8 @@ class ServoNode(CountsParameterRefusals, Node):
             'poses_evicted': self.poses.evicted,
         }
         values.update(self.counters())
-        level = DiagnosticStatus.OK if state != 'holding' else DiagnosticStatus.WARN
+        warn = state == 'holding' and hold not in WAIT_HOLDS
+        level = DiagnosticStatus.WARN if warn else DiagnosticStatus.OK
         name = '%s: visual servo' % self.get_fully_qualified_name()
         return DiagnosticStatus(level=level, name=name, message=state, hardware_id='visuomotor',
                                 values=[KeyValue(key=k, value=str(v)) for k, v in values.items()])
