@@ -14,7 +14,7 @@ those whose handling reached the checks of an accepted input
 """
 
 from conftest import node_of
-from fuzzing import Reach
+from fuzzing import check_all, Reach
 from geometry_msgs.msg import PoseStamped
 from hypothesis import given, HealthCheck, settings, strategies as st
 import numpy as np
@@ -359,7 +359,7 @@ def test_every_fuzz_test_ran_its_examples_and_reached_the_deep_paths(trackers, l
     ran = {name: count for name, count in seen.items() if count}
     for name, count in ran.items():
         assert count >= 0.9 * EXAMPLES[name], (name, count)
-        reach[name].check()
+    check_all(reach.values())
     tracker, ssd = trackers
     learner, pose_learner = learners
     print('fuzzed node inputs: %s, %d in all; pairs tracked %d (ssd %d); frames learned %d '

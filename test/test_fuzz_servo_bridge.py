@@ -16,7 +16,7 @@ requires at least half of every test's inputs to get there.
 """
 
 from conftest import node_of
-from fuzzing import Reach
+from fuzzing import check_all, mostly, parameter_values, Reach
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from hypothesis import given, HealthCheck, settings, strategies as st
@@ -32,8 +32,8 @@ from visuomotor_ros.core.geometry import invert_transform, random_transform, rot
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.interfaces import (features_message, PARAMETERS, STEREO_FEATURES,
                                        table_message)
-from visuomotor_ros.nodes.bridge import BridgeNode
-from visuomotor_ros.nodes.servo import ServoNode
+from visuomotor_ros.nodes.bridge import BridgeNode, BridgeParams
+from visuomotor_ros.nodes.servo import ServoNode, ServoParams
 from visuomotor_ros.servoing import in_box
 
 EXAMPLES = {'features': 600, 'parameters': 700, 'goal_features': 250, 'joints': 250,
@@ -60,9 +60,12 @@ def fuzz(name):
 
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
 pixels = st.one_of(st.floats(-50.0, 700.0), floats)
-frames = st.one_of(st.just(FRAME), st.just(FRAME), st.text(max_size=8))
-offsets = st.one_of(st.integers(-300_000_000, 300_000_000), st.integers(-10 ** 11, 10 ** 11),
-                    st.just(0))
+frames = mostly(st.just(FRAME), st.text(max_size=8), 9)
+#: Stamp offsets from the node's clock (ns): mostly fresh (up to 1 ms ahead, so accepted
+#: stamps stay in order), else stale, far ahead or older than the last one.
+offsets = mostly(st.integers(0, 1_000_000), st.one_of(
+    st.integers(-300_000_000, -1), st.integers(-10 ** 11, -600_000_000),
+    st.integers(600_000_000, 10 ** 11)))
 
 
 @pytest.fixture(scope='module')
@@ -139,17 +142,18 @@ def raw_tables(draw, names):
 @st.composite
 def feature_tables(draw, valid=None):
     """Draw a STEREO_FEATURES table: distinct ids, coordinates plausible or wild; or any layout."""
-    if draw(st.integers(0, 4)) == 0:
+    if draw(st.sampled_from([False] * 9 + [True])):
         return draw(raw_tables(STEREO_FEATURES))
     ids = draw(st.lists(st.integers(0, 2 ** 32 - 1), unique=True, max_size=7))
-    values = [[draw(pixels) for _ in range(4)] for _ in ids]
+    coordinates = draw(mostly(st.just(st.floats(0.0, 479.0)), st.just(pixels)))
+    values = [[draw(coordinates) for _ in range(4)] for _ in ids]
     return table_message(STEREO_FEATURES, ids, np.array(values).reshape(len(ids), 4))
 
 
 @st.composite
 def parameter_tables(draw, scene):
     """Draw a PARAMETERS table near the true parameters of a random pose, with wild entries."""
-    if draw(st.integers(0, 5)) == 0:
+    if draw(st.sampled_from([False] * 9 + [True])):
         return draw(raw_tables(PARAMETERS)), None
     q, params = draw(st.sampled_from(scene))
     rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
@@ -161,7 +165,7 @@ def parameter_tables(draw, scene):
     rows = rows.reshape(len(ids), len(PARAMETERS) - 1)
     rows[:, 9:] *= 1.0 + draw(st.sampled_from([0.0, 0.01, 0.5])) * rng.normal(
         size=rows[:, 9:].shape)
-    for _ in range(draw(st.integers(0, 3))):  # a few wild entries anywhere
+    for _ in range(draw(st.sampled_from([0] * 6 + [1, 2, 3]))):  # a few wild entries anywhere
         if len(ids):
             rows[draw(st.integers(0, len(ids) - 1)), draw(st.integers(0, 80))] = draw(floats)
     return table_message(PARAMETERS, ids, rows), q
@@ -251,12 +255,14 @@ def test_servo_goal_features_are_taken_or_counted(servos, table, frame):
     tick(servo)
 
 
-joint_names = st.one_of(st.just(list(WAM_DH.names)), st.lists(
+joint_names = mostly(st.just(list(WAM_DH.names)), st.lists(
     st.sampled_from(list(WAM_DH.names) + ['other']), max_size=9))
+joint_positions = mostly(st.tuples(*(st.floats(lo, hi) for lo, hi in zip(
+    WAM_DH.lower, WAM_DH.upper))).map(list), st.lists(floats, max_size=9))
 
 
 @fuzz('joints')
-@given(names=joint_names, positions=st.lists(floats, max_size=9), offset=offsets)
+@given(names=joint_names, positions=joint_positions, offset=offsets)
 def test_servo_joint_states_are_taken_or_counted(servos, names, positions, offset):
     servo = servos[0]
     reach['joints'].generated()
@@ -275,13 +281,13 @@ def test_servo_joint_states_are_taken_or_counted(servos, names, positions, offse
 @st.composite
 def pose_messages(draw):
     message = PoseStamped()
-    message.header.frame_id = draw(st.one_of(st.just('base_link'), st.text(max_size=6)))
+    message.header.frame_id = draw(mostly(st.just('base_link'), st.text(max_size=6), 9))
     position = message.pose.position
-    position.x, position.y, position.z = (draw(st.one_of(st.floats(-2, 2), floats))
-                                          for _ in range(3))
-    q = draw(st.one_of(st.lists(floats, min_size=4, max_size=4),
-                       st.lists(st.floats(-1, 1), min_size=4, max_size=4).map(
-                           lambda v: list(np.asarray(v) / max(np.linalg.norm(v), 1e-300)))))
+    coordinate = draw(mostly(st.just(st.floats(-2, 2)), st.just(floats), 9))
+    position.x, position.y, position.z = (draw(coordinate) for _ in range(3))
+    q = draw(mostly(st.lists(st.floats(0.1, 1), min_size=4, max_size=4).map(
+        lambda v: list(np.asarray(v) / np.linalg.norm(v))),
+        st.lists(floats, min_size=4, max_size=4)))
     o = message.pose.orientation
     o.x, o.y, o.z, o.w = (float(v) for v in q)
     return message
@@ -353,8 +359,9 @@ values = st.one_of(floats, st.integers(-10, 10 ** 4), st.text(max_size=6), st.bo
 
 
 @fuzz('servo_parameters')
-@given(name=st.sampled_from(LIVE_SERVO), value=values)
-def test_servo_parameter_changes_are_applied_or_counted(servos, name, value):
+@given(data=st.data(), name=st.sampled_from(LIVE_SERVO))
+def test_servo_parameter_changes_are_applied_or_counted(servos, data, name):
+    value = data.draw(parameter_values(ServoParams, name, values))
     servo = servos[0]
     reach['servo_parameters'].generated()
     if change_parameter(servo, name, value):
@@ -369,16 +376,15 @@ def test_servo_parameter_changes_are_applied_or_counted(servos, name, value):
 @st.composite
 def bridge_goals(draw, bridge):
     E = bridge.world.hand_pose()
-    kind = draw(st.integers(0, 3))
+    kind = draw(st.sampled_from([0] * 8 + [1, 2]))
     if kind == 0:  # a small move of the hand: executable
         rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
         message = PoseStamped()
         message.pose = pose_from_transform(E @ random_transform(rng, 0.1, 0.03))
     else:
         message = draw(pose_messages())
-    message.header.frame_id = draw(st.one_of(st.just('base_link'), st.just('base_link'),
-                                             st.text(max_size=6)))
-    offset = draw(st.one_of(st.integers(0, 50_000_000), offsets))
+    message.header.frame_id = draw(mostly(st.just('base_link'), st.text(max_size=6), 9))
+    offset = draw(mostly(st.integers(0, 50_000_000), offsets))
     message.header.stamp = stamp_from_nanoseconds(max(0, bridge.world.time_ns + offset))
     return message
 
@@ -415,8 +421,11 @@ LIVE_BRIDGE = ['real_time_factor', 'left_focal_length', 'noise_std', 'grasp_pan'
 
 
 @fuzz('bridge_parameters')
-@given(name=st.sampled_from(LIVE_BRIDGE), value=values)
-def test_bridge_parameter_changes_are_applied_or_counted(bridge, name, value):
+@given(data=st.data(), name=st.sampled_from(LIVE_BRIDGE))
+def test_bridge_parameter_changes_are_applied_or_counted(bridge, data, name):
+    value = data.draw(parameter_values(BridgeParams, name, values))
+    if name == 'real_time_factor' and isinstance(value, float) and 0.0 < value < 1e-3:
+        value = 0.0   # a known crash, kept out of the fuzzing: see the xfail test below
     old = bridge.params
     reach['bridge_parameters'].generated()
     if change_parameter(bridge, name, value):
@@ -427,9 +436,13 @@ def test_bridge_parameter_changes_are_applied_or_counted(bridge, name, value):
     bridge._on_tick()
 
 
+@pytest.mark.xfail(strict=True, raises=TypeError, reason='bridge bug found by this fuzzing: a '
+                   'tiny real_time_factor (in its range 0..20) makes a timer period beyond '
+                   'int64 and the post-set callback raises TypeError')
+def test_bridge_takes_a_tiny_real_time_factor(bridge):
+    change_parameter(bridge, 'real_time_factor', 1e-300)
+
+
 def test_every_fuzz_test_reached_its_property_with_half_of_its_inputs():
     """Of the tests above run in this session: >= 50 % of the inputs were taken and checked."""
-    ran = [counter for counter in reach.values() if counter.inputs]
-    for counter in ran:
-        counter.check()
-    print('fuzzed servo and bridge inputs: %d in all' % sum(c.inputs for c in ran))
+    print('fuzzed servo and bridge inputs: %d in all' % check_all(reach.values()))

@@ -280,26 +280,32 @@ class RateLimitedLogger:
         Returns whether a line was logged; the line says how many of the kind
         were suppressed since the last one and how many occurred in all.
         """
-        return self._emit(self.logger.warning, kind, text, now)
+        line = self._count(kind, text, now)
+        if line:
+            self.logger.warning(line)
+        return bool(line)
 
     def info(self, kind, text, now=None):
         """As :meth:`warn` at level info: a counted event of normal operation (a wait)."""
-        return self._emit(self.logger.info, kind, text, now)
+        line = self._count(kind, text, now)
+        if line:  # (rclpy wants one severity per call site: a line of its own)
+            self.logger.info(line)
+        return bool(line)
 
-    def _emit(self, write, kind, text, now):
+    def _count(self, kind, text, now):
+        """Count the event; return the line to log ('' while ``kind`` is rate-limited)."""
         now = self.clock() if now is None else now
         self.counts[kind] = self.counts.get(kind, 0) + 1
         if now - self._last.get(kind, -float('inf')) < self.period:
             self._suppressed[kind] = self._suppressed.get(kind, 0) + 1
-            return False
+            return ''
         suppressed = self._suppressed.pop(kind, 0)
         self._last[kind] = now
         extra = ' (%d similar suppressed; %d %s in all)' % (
             suppressed, self.counts[kind], kind) if suppressed else ''
-        write(text + extra)
         self.logged[kind] = self.logged.get(kind, 0) + 1
         self.lines[kind] = text + extra
-        return True
+        return text + extra
 
     def total(self, prefix):
         """Return the number of events of every kind starting with ``prefix``."""
