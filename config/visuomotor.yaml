@@ -54,7 +54,8 @@
 /**/servo:
   ros__parameters:
     mode: idle              # idle | explore | servo (live)
-    tolerance: 1.0          # px, mean absolute image error
+    tolerance: 1.0          # px, mean absolute image error of the inlier targets
+    outlier_threshold: 5.0  # px: a target above it and 3x the median error is an outlier
     confidence_threshold: 0.02
     feature_timeout: 0.5    # s of simulated time
     max_translation: 0.05   # m per step

@@ -13,8 +13,10 @@ those whose handling reached the checks of an accepted input
 (``fuzzing.Reach``); the last test requires at least half of each test's.
 """
 
+import time
+
 from conftest import node_of
-from fuzzing import check_all, Reach
+from fuzzing import check_all, mostly, Reach
 from geometry_msgs.msg import PoseStamped
 from hypothesis import given, HealthCheck, settings, strategies as st
 import numpy as np
@@ -39,8 +41,14 @@ reach = {name: Reach(name) for name in EXAMPLES}
 
 
 def refusals(node):
-    """Return the number of refused or dropped inputs the node counted so far."""
-    return sum(node.log.counts.values())
+    """Return the number of inputs the node refused so far (not those left without a partner).
+
+    An image or a feature table dropped because its partner (the other
+    camera's image, the hand pose) never came is counted when a later input
+    arrives: it says nothing about the input at hand.
+    """
+    return sum(n for kind, n in node.log.counts.items()
+               if not kind.endswith('_unpaired') and kind != 'images_buffer_full')
 
 
 def fuzz(name):
@@ -50,8 +58,19 @@ def fuzz(name):
 
 
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
-stamps = st.one_of(st.integers(0, 2 ** 31 - 1).map(lambda s: s * 1_000_000_000),
-                   st.integers(0, 2 ** 62), st.just(0))
+wild_stamps = st.one_of(st.integers(0, 2 ** 31 - 1).map(lambda s: s * 1_000_000_000),
+                        st.integers(0, 2 ** 62), st.just(0))
+newest = {'stamp': 0}
+
+
+def fresh(step):
+    """Return a stamp after every earlier fresh one and not ahead of the wall clock (ns)."""
+    newest['stamp'] = max(newest['stamp'] + step, time.time_ns() - 50_000_000)
+    return newest['stamp']
+
+
+#: Mostly fresh stamps (in order, near the nodes' clock), else anywhere.
+stamps = mostly(st.integers(1, 1_000_000).map(fresh), wild_stamps)
 texts = st.text(max_size=12)
 
 
@@ -85,7 +104,7 @@ def images(draw):
     stamp = draw(stamps)
     message.header.stamp = stamp_from_nanoseconds(stamp)
     message.header.frame_id = draw(st.sampled_from(['left', '', 'x' * 40]))
-    kind = draw(st.sampled_from(['scene', 'noise', 'small', 'raw']))
+    kind = draw(st.sampled_from(['scene'] * 5 + ['noise'] * 2 + ['small', 'raw']))
     rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
     if kind == 'raw':
         message.encoding = draw(st.sampled_from(['rgb8', 'bgr8', 'mono8', '16UC1', 'rgba8', '']))
@@ -99,7 +118,7 @@ def images(draw):
         size = (int(rng.integers(1, 30)), int(rng.integers(1, 30)), 3) if kind == 'small' \
             else (60, 80, 3)
         pixels = rng.integers(0, 256, size, dtype=np.uint8)
-    encoding = draw(st.sampled_from(['rgb8', 'bgr8', 'mono8']))
+    encoding = draw(st.sampled_from(['rgb8'] * 3 + ['bgr8'] * 2 + ['mono8']))
     if encoding == 'mono8':
         pixels = pixels[..., 0].copy()
     pad = draw(st.integers(0, 3))
@@ -109,7 +128,7 @@ def images(draw):
     message.height, message.width = pixels.shape[0], pixels.shape[1]
     message.step = rows.shape[1]
     message.data = rows.tobytes()
-    mutation = draw(st.sampled_from(['none', 'none', 'step', 'height', 'width', 'cut']))
+    mutation = draw(st.sampled_from(['none'] * 12 + ['step', 'height', 'width', 'cut']))
     if mutation == 'step':
         message.step = draw(st.integers(0, 2 ** 32 - 1))
     elif mutation == 'height':
@@ -135,12 +154,19 @@ def feed_image(node, side, message, partner):
         copy.header, copy.encoding, copy.height, copy.width, copy.step, copy.data = (
             message.header, message.encoding, message.height, message.width, message.step,
             message.data)
+        if partner == 'resized' and copy.height > 1:  # a pair of two sizes
+            copy.height -= 1
+            copy.data = bytes(copy.data)[:copy.height * copy.step]
         node._on_image('right' if side == 'left' else 'left', copy)
     check_tracker(node)
 
 
+#: The other camera's image of the same stamp: mostly, sometimes none or of another size.
+partners = st.sampled_from([True] * 8 + [False, 'resized'])
+
+
 @fuzz('images')
-@given(message=images(), side=st.sampled_from(['left', 'right']), partner=st.booleans())
+@given(message=images(), side=st.sampled_from(['left', 'right']), partner=partners)
 def test_tracker_images(trackers, message, side, partner):
     seen['images'] += 1
     reach['images'].generated()
@@ -151,7 +177,7 @@ def test_tracker_images(trackers, message, side, partner):
 
 
 @fuzz('ssd_images')
-@given(message=images(), side=st.sampled_from(['left', 'right']), partner=st.booleans())
+@given(message=images(), side=st.sampled_from(['left', 'right']), partner=partners)
 def test_ssd_tracker_images(trackers, message, side, partner):
     seen['ssd_images'] += 1
     reach['ssd_images'].generated()
@@ -163,17 +189,20 @@ def test_ssd_tracker_images(trackers, message, side, partner):
 
 # -- feature tables --------------------------------------------------------------------------
 
-coordinates = st.one_of(st.floats(-1.0, 700.0), floats)
+#: A table's coordinates: in the images mostly, else plausible or wild.
+coordinates = mostly(st.just(st.floats(0.0, 479.0)),
+                     st.just(st.one_of(st.floats(-1.0, 700.0), floats)))
 
 
-MUTATIONS = ['none'] * 6 + ['drop', 'duplicate', 'type', 'offset', 'count', 'step', 'height',
-                            'width', 'data', 'endian', 'ids', 'same_id']
+MUTATIONS = ['none'] * 40 + ['drop', 'duplicate', 'type', 'offset', 'count', 'step',
+                             'height', 'width', 'data', 'endian', 'ids', 'same_id']
 
 
 @st.composite
 def tables(draw, ids=st.integers(0, 2 ** 32 - 1), values=coordinates):
     """Return a STEREO_FEATURES table of wild values, then maybe with a broken layout."""
     n = draw(st.integers(0, 8))
+    values = draw(values)
     features = {draw(ids): [draw(values) for _ in range(4)] for _ in range(n)}
     message = features_message(features, stamp_from_nanoseconds(draw(stamps)))
     mutation = draw(st.sampled_from(MUTATIONS))
@@ -209,7 +238,7 @@ def tables(draw, ids=st.integers(0, 2 ** 32 - 1), values=coordinates):
 
 @fuzz('init')
 @given(message=tables(), targets=st.lists(st.integers(0, 5), max_size=6, unique=True),
-       good=st.booleans())
+       good=st.sampled_from([True] * 4 + [False]))
 def test_ssd_tracker_init(trackers, message, targets, good):
     seen['init'] += 1
     reach['init'].generated()
@@ -268,10 +297,11 @@ def test_learner_features(learners, message, which):
 
 # -- hand poses ------------------------------------------------------------------------------
 
-names = st.one_of(st.just(list(WAM_DH.names)), st.lists(st.sampled_from(
-    list(WAM_DH.names) + ['gripper', '']), max_size=9), st.lists(texts, max_size=3))
-positions = st.one_of(st.lists(st.floats(-3.5, 3.5), min_size=7, max_size=7),
-                      st.lists(floats, max_size=9))
+names = mostly(st.just(list(WAM_DH.names)), st.one_of(st.lists(st.sampled_from(
+    list(WAM_DH.names) + ['gripper', '']), max_size=9), st.lists(texts, max_size=3)))
+positions = mostly(st.tuples(*(st.floats(lo, hi) for lo, hi in zip(
+    WAM_DH.lower, WAM_DH.upper))).map(list), st.one_of(
+        st.lists(st.floats(-3.5, 3.5), min_size=7, max_size=7), st.lists(floats, max_size=9)))
 
 
 @fuzz('joints')
@@ -292,9 +322,12 @@ def test_learner_joint_states(learners, joint_names, values, stamp):
 
 
 @fuzz('poses')
-@given(values=st.lists(st.one_of(st.floats(-2.0, 2.0), floats), min_size=7, max_size=7),
-       unit=st.booleans(), frame=st.sampled_from(['base_link', 'base_link', 'world', '']),
-       stamp=stamps)
+@given(values=mostly(
+    st.lists(st.floats(-2.0, 2.0), min_size=7, max_size=7).filter(
+        lambda v: np.linalg.norm(v[3:]) > 1e-3),
+    st.lists(st.one_of(st.floats(-2.0, 2.0), floats), min_size=7, max_size=7)),
+       unit=st.sampled_from([True] * 9 + [False]),
+       frame=st.sampled_from(['base_link'] * 8 + ['world', '']), stamp=stamps)
 def test_learner_poses(learners, values, unit, frame, stamp):
     seen['poses'] += 1
     reach['poses'].generated()
@@ -359,7 +392,6 @@ def test_every_fuzz_test_ran_its_examples_and_reached_the_deep_paths(trackers, l
     ran = {name: count for name, count in seen.items() if count}
     for name, count in ran.items():
         assert count >= 0.9 * EXAMPLES[name], (name, count)
-    check_all(reach.values())
     tracker, ssd = trackers
     learner, pose_learner = learners
     print('fuzzed node inputs: %s, %d in all; pairs tracked %d (ssd %d); frames learned %d '
@@ -368,6 +400,7 @@ def test_every_fuzz_test_ran_its_examples_and_reached_the_deep_paths(trackers, l
              pose_learner.counts['frames'], learner.learner.stats.rank1_updates,
              learner.learner.stats.bootstrap_samples, tracker.log.counts, learner.log.counts))
     print('ssd refusals: %s' % ssd.log.counts)
+    check_all(reach.values())
     if 'images' in ran:
         assert tracker.pairs >= 50
     if 'init' in ran:
