@@ -23,11 +23,11 @@ TIMEOUT = 300.0
 #: Live prediction error after the exploration (px, largest coordinate): 0.36-0.58 measured
 #: over runs; allowed up to the largest plus a margin.
 PREDICTION_MEASURED_PX, PREDICTION_MARGIN_PX = 0.58, 0.2
-#: Pose error after servoing back to the taught view at TOLERANCE: 0.73 mm, 0.064 deg
-#: measured; allowed up to that plus a margin (the depth a 0.05 px error leaves open is
-#: ~0.3 mm at 0.5 m).
-POSE_MEASURED_MM, POSE_MARGIN_MM = 0.73, 1.3
-POSE_MEASURED_DEG, POSE_MARGIN_DEG = 0.064, 0.2
+#: Pose error after servoing back to the taught view at TOLERANCE: 0.73-1.20 mm and
+#: 0.064-0.103 deg measured (two runs); allowed up to the largest plus a margin (the depth a
+#: 0.05 px error leaves open is ~0.3 mm at 0.5 m).
+POSE_MEASURED_MM, POSE_MARGIN_MM = 1.2, 1.3
+POSE_MEASURED_DEG, POSE_MARGIN_DEG = 0.103, 0.2
 
 
 @pytest.fixture(scope='module')
@@ -100,6 +100,14 @@ def test_servo_returns_to_the_taught_pose_from_a_displaced_one(running):
     assert float(final['image_error_px']) < TOLERANCE, 'converged means within the tolerance'
     assert 1000 * error_m < POSE_MEASURED_MM + POSE_MARGIN_MM
     assert np.degrees(error_rad) < POSE_MEASURED_DEG + POSE_MARGIN_DEG
+    # Converged is a state: in servo mode again at the goal it holds, sending nothing.
+    sent, start = len(observer.goals_sent), len(observer.servo)
+    observer.set_parameters('servo', mode='servo')
+    assert observer.wait_sim(3.0, TIMEOUT)
+    states = [v.get('state') for _, v in observer.servo[start:] if v.get('mode') == 'servo']
+    observer.set_parameters('servo', mode='idle')
+    assert states and set(states) == {'converged'}, states
+    assert len(observer.goals_sent) == sent
 
 
 def test_no_motion_command_after_the_feature_timeout_once_the_tracker_dies(running):
