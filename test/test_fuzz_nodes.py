@@ -7,10 +7,16 @@ names, quaternions, frames, stamps jumping anywhere). No exception may
 escape a callback; afterwards the buffers stay within their caps and the
 learner's model changes only when a frame was actually learned from.
 Derandomised (hypothesis' fixed seed): runs are repeatable. The examples of
-all tests add up to :data:`TOTAL` (>= 5 000) generated inputs.
+all tests add up to :data:`TOTAL` (>= 5 000) generated inputs. Each test counts
+the inputs the node took (no refusal counted; for paired frames: learned from),
+those whose handling reached the checks of an accepted input
+(``fuzzing.Reach``); the last test requires at least half of each test's.
 """
 
+import time
+
 from conftest import node_of
+from fuzzing import check_all, mostly, Reach
 from geometry_msgs.msg import PoseStamped
 from hypothesis import given, HealthCheck, settings, strategies as st
 import numpy as np
@@ -31,6 +37,18 @@ EXAMPLES = {'images': 1500, 'ssd_images': 400, 'init': 400, 'features': 1400, 'j
 TOTAL = sum(EXAMPLES.values())
 assert TOTAL >= 5000
 seen = dict.fromkeys(EXAMPLES, 0)
+reach = {name: Reach(name) for name in EXAMPLES}
+
+
+def refusals(node):
+    """Return the number of inputs the node refused so far (not those left without a partner).
+
+    An image or a feature table dropped because its partner (the other
+    camera's image, the hand pose) never came is counted when a later input
+    arrives: it says nothing about the input at hand.
+    """
+    return sum(n for kind, n in node.log.counts.items()
+               if not kind.endswith('_unpaired') and kind != 'images_buffer_full')
 
 
 def fuzz(name):
@@ -40,8 +58,19 @@ def fuzz(name):
 
 
 floats = st.floats(allow_nan=True, allow_infinity=True, width=64)
-stamps = st.one_of(st.integers(0, 2 ** 31 - 1).map(lambda s: s * 1_000_000_000),
-                   st.integers(0, 2 ** 62), st.just(0))
+wild_stamps = st.one_of(st.integers(0, 2 ** 31 - 1).map(lambda s: s * 1_000_000_000),
+                        st.integers(0, 2 ** 62), st.just(0))
+newest = {'stamp': 0}
+
+
+def fresh(step):
+    """Return a stamp after every earlier fresh one and not ahead of the wall clock (ns)."""
+    newest['stamp'] = max(newest['stamp'] + step, time.time_ns() - 50_000_000)
+    return newest['stamp']
+
+
+#: Mostly fresh stamps (in order, near the nodes' clock), else anywhere.
+stamps = mostly(st.integers(1, 1_000_000).map(fresh), wild_stamps)
 texts = st.text(max_size=12)
 
 
@@ -75,7 +104,7 @@ def images(draw):
     stamp = draw(stamps)
     message.header.stamp = stamp_from_nanoseconds(stamp)
     message.header.frame_id = draw(st.sampled_from(['left', '', 'x' * 40]))
-    kind = draw(st.sampled_from(['scene', 'noise', 'small', 'raw']))
+    kind = draw(st.sampled_from(['scene'] * 5 + ['noise'] * 2 + ['small', 'raw']))
     rng = np.random.default_rng(draw(st.integers(0, 2 ** 32 - 1)))
     if kind == 'raw':
         message.encoding = draw(st.sampled_from(['rgb8', 'bgr8', 'mono8', '16UC1', 'rgba8', '']))
@@ -89,7 +118,7 @@ def images(draw):
         size = (int(rng.integers(1, 30)), int(rng.integers(1, 30)), 3) if kind == 'small' \
             else (60, 80, 3)
         pixels = rng.integers(0, 256, size, dtype=np.uint8)
-    encoding = draw(st.sampled_from(['rgb8', 'bgr8', 'mono8']))
+    encoding = draw(st.sampled_from(['rgb8'] * 3 + ['bgr8'] * 2 + ['mono8']))
     if encoding == 'mono8':
         pixels = pixels[..., 0].copy()
     pad = draw(st.integers(0, 3))
@@ -99,7 +128,7 @@ def images(draw):
     message.height, message.width = pixels.shape[0], pixels.shape[1]
     message.step = rows.shape[1]
     message.data = rows.tobytes()
-    mutation = draw(st.sampled_from(['none', 'none', 'step', 'height', 'width', 'cut']))
+    mutation = draw(st.sampled_from(['none'] * 12 + ['step', 'height', 'width', 'cut']))
     if mutation == 'step':
         message.step = draw(st.integers(0, 2 ** 32 - 1))
     elif mutation == 'height':
@@ -125,37 +154,55 @@ def feed_image(node, side, message, partner):
         copy.header, copy.encoding, copy.height, copy.width, copy.step, copy.data = (
             message.header, message.encoding, message.height, message.width, message.step,
             message.data)
+        if partner == 'resized' and copy.height > 1:  # a pair of two sizes
+            copy.height -= 1
+            copy.data = bytes(copy.data)[:copy.height * copy.step]
         node._on_image('right' if side == 'left' else 'left', copy)
     check_tracker(node)
 
 
+#: The other camera's image of the same stamp: mostly, sometimes none or of another size.
+partners = st.sampled_from([True] * 8 + [False, 'resized'])
+
+
 @fuzz('images')
-@given(message=images(), side=st.sampled_from(['left', 'right']), partner=st.booleans())
+@given(message=images(), side=st.sampled_from(['left', 'right']), partner=partners)
 def test_tracker_images(trackers, message, side, partner):
     seen['images'] += 1
+    reach['images'].generated()
+    before = refusals(trackers[0])
     feed_image(trackers[0], side, message, partner)
+    if refusals(trackers[0]) == before:
+        reach['images'].reached()
 
 
 @fuzz('ssd_images')
-@given(message=images(), side=st.sampled_from(['left', 'right']), partner=st.booleans())
+@given(message=images(), side=st.sampled_from(['left', 'right']), partner=partners)
 def test_ssd_tracker_images(trackers, message, side, partner):
     seen['ssd_images'] += 1
+    reach['ssd_images'].generated()
+    before = refusals(trackers[1])
     feed_image(trackers[1], side, message, partner)
+    if refusals(trackers[1]) == before:
+        reach['ssd_images'].reached()
 
 
 # -- feature tables --------------------------------------------------------------------------
 
-coordinates = st.one_of(st.floats(-1.0, 700.0), floats)
+#: A table's coordinates: in the images mostly, else plausible or wild.
+coordinates = mostly(st.just(st.floats(0.0, 479.0)),
+                     st.just(st.one_of(st.floats(-1.0, 700.0), floats)))
 
 
-MUTATIONS = ['none'] * 6 + ['drop', 'duplicate', 'type', 'offset', 'count', 'step', 'height',
-                            'width', 'data', 'endian', 'ids', 'same_id']
+MUTATIONS = ['none'] * 40 + ['drop', 'duplicate', 'type', 'offset', 'count', 'step',
+                             'height', 'width', 'data', 'endian', 'ids', 'same_id']
 
 
 @st.composite
 def tables(draw, ids=st.integers(0, 2 ** 32 - 1), values=coordinates):
     """Return a STEREO_FEATURES table of wild values, then maybe with a broken layout."""
     n = draw(st.integers(0, 8))
+    values = draw(values)
     features = {draw(ids): [draw(values) for _ in range(4)] for _ in range(n)}
     message = features_message(features, stamp_from_nanoseconds(draw(stamps)))
     mutation = draw(st.sampled_from(MUTATIONS))
@@ -191,10 +238,12 @@ def tables(draw, ids=st.integers(0, 2 ** 32 - 1), values=coordinates):
 
 @fuzz('init')
 @given(message=tables(), targets=st.lists(st.integers(0, 5), max_size=6, unique=True),
-       good=st.booleans())
+       good=st.sampled_from([True] * 4 + [False]))
 def test_ssd_tracker_init(trackers, message, targets, good):
     seen['init'] += 1
+    reach['init'].generated()
     node = trackers[1]
+    before = refusals(node)
     if good:  # points of the discs scene: the templates are cut, then tracked
         message = features_message({i: np.r_[CENTRES[i], CENTRES[i] - [12.0, 0.0]]
                                     for i in targets})
@@ -202,6 +251,8 @@ def test_ssd_tracker_init(trackers, message, targets, good):
     if node._pending_init is not None:  # taken on the next pair
         feed_image(node, 'left', pair_image(node), True)
     check_tracker(node)
+    if refusals(node) == before:
+        reach['init'].reached()
 
 
 def pair_image(node):
@@ -234,40 +285,54 @@ def check_learner(node, frames, before):
 @given(message=tables(), which=st.integers(0, 1))
 def test_learner_features(learners, message, which):
     seen['features'] += 1
+    reach['features'].generated()
     node = learners[which]
     frames, before = node.counts['frames'], fingerprint(node.learner)
+    refused = refusals(node)
     node._on_features(message)
     check_learner(node, frames, before)
+    if refusals(node) == refused:
+        reach['features'].reached()
 
 
 # -- hand poses ------------------------------------------------------------------------------
 
-names = st.one_of(st.just(list(WAM_DH.names)), st.lists(st.sampled_from(
-    list(WAM_DH.names) + ['gripper', '']), max_size=9), st.lists(texts, max_size=3))
-positions = st.one_of(st.lists(st.floats(-3.5, 3.5), min_size=7, max_size=7),
-                      st.lists(floats, max_size=9))
+names = mostly(st.just(list(WAM_DH.names)), st.one_of(st.lists(st.sampled_from(
+    list(WAM_DH.names) + ['gripper', '']), max_size=9), st.lists(texts, max_size=3)))
+positions = mostly(st.tuples(*(st.floats(lo, hi) for lo, hi in zip(
+    WAM_DH.lower, WAM_DH.upper))).map(list), st.one_of(
+        st.lists(st.floats(-3.5, 3.5), min_size=7, max_size=7), st.lists(floats, max_size=9)))
 
 
 @fuzz('joints')
 @given(joint_names=names, values=positions, stamp=stamps)
 def test_learner_joint_states(learners, joint_names, values, stamp):
     seen['joints'] += 1
+    reach['joints'].generated()
     node = learners[0]
+    refused = refusals(node)
     message = JointState()
     message.header.stamp = stamp_from_nanoseconds(stamp)
     message.name, message.position = joint_names, values
     frames, before = node.counts['frames'], fingerprint(node.learner)
     node.poses._on_joints(message)
     check_learner(node, frames, before)
+    if refusals(node) == refused:
+        reach['joints'].reached()
 
 
 @fuzz('poses')
-@given(values=st.lists(st.one_of(st.floats(-2.0, 2.0), floats), min_size=7, max_size=7),
-       unit=st.booleans(), frame=st.sampled_from(['base_link', 'base_link', 'world', '']),
-       stamp=stamps)
+@given(values=mostly(
+    st.lists(st.floats(-2.0, 2.0), min_size=7, max_size=7).filter(
+        lambda v: np.linalg.norm(v[3:]) > 1e-3),
+    st.lists(st.one_of(st.floats(-2.0, 2.0), floats), min_size=7, max_size=7)),
+       unit=st.sampled_from([True] * 9 + [False]),
+       frame=st.sampled_from(['base_link'] * 8 + ['world', '']), stamp=stamps)
 def test_learner_poses(learners, values, unit, frame, stamp):
     seen['poses'] += 1
+    reach['poses'].generated()
     node = learners[1]
+    refused = refusals(node)
     message = PoseStamped()
     message.header.stamp = stamp_from_nanoseconds(stamp)
     message.header.frame_id = frame
@@ -280,6 +345,8 @@ def test_learner_poses(learners, values, unit, frame, stamp):
     frames, before = node.counts['frames'], fingerprint(node.learner)
     node.poses._on_pose(message)
     check_learner(node, frames, before)
+    if refusals(node) == refused:
+        reach['poses'].reached()
 
 
 # -- paired frames: the learning path itself -------------------------------------------------
@@ -297,6 +364,7 @@ clock = {'stamp': 5 * 10 ** 18}
 def test_learner_paired_frames(learners, offsets, noise, drop, gap):
     """Frames of the synthetic rig, poses at the same stamps; noise, missing targets."""
     seen['frames'] += 1
+    reach['frames'].generated()
     node = learners[0]
     clock['stamp'] += 1_000_000 + gap
     q = np.clip(np.array(WAM_READY) + offsets, WAM_DH.lower, WAM_DH.upper)
@@ -312,6 +380,8 @@ def test_learner_paired_frames(learners, offsets, noise, drop, gap):
     node._on_features(features_message({i: np.clip(v, 0.0, 639.0) for i, v in
                                         features.items()}, stamp))
     check_learner(node, frames, before)
+    if node.counts['frames'] > frames:
+        reach['frames'].reached()
 
 
 def test_every_fuzz_test_ran_its_examples_and_reached_the_deep_paths(trackers, learners):
@@ -330,6 +400,7 @@ def test_every_fuzz_test_ran_its_examples_and_reached_the_deep_paths(trackers, l
              pose_learner.counts['frames'], learner.learner.stats.rank1_updates,
              learner.learner.stats.bootstrap_samples, tracker.log.counts, learner.log.counts))
     print('ssd refusals: %s' % ssd.log.counts)
+    check_all(reach.values())
     if 'images' in ran:
         assert tracker.pairs >= 50
     if 'init' in ran:
