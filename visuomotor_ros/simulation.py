@@ -29,10 +29,11 @@ Ground truth for tests and experiments (never for the learner): per camera K,
 the targets' positions in B and the hand pose ``^B E_S``.
 """
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import os
 import tempfile
 
+import cv2
 import numpy as np
 import pybullet
 from pybullet_utils import bullet_client
@@ -148,6 +149,354 @@ def project_points(M, points):
     points = check_finite('points', points, (None, 3))
     x = points @ M[:, :3].T + M[:, 3]
     return x[:, :2] / x[:, 2:3]
+
+
+# -- lens distortion -------------------------------------------------------------------------
+
+#: The plumb_bob coefficients, in the order of ``sensor_msgs/CameraInfo.d`` and OpenCV's.
+DISTORTION_NAMES = ('k1', 'k2', 'p1', 'p2', 'k3')
+NO_DISTORTION = (0.0,) * 5
+#: Largest |coefficient| accepted, per name: far beyond a webcam's lens.
+DISTORTION_LIMITS = (1.0, 1.0, 0.05, 0.05, 1.0)
+#: Largest amplitude (px) of the unmodelled warp.
+MAX_WARP_PX = 5.0
+#: Periods of the unmodelled warp across the image (along u, along v) and, per camera,
+#: its four phases (rad): see :meth:`Lens.warp`.
+WARP_CYCLES = (2.5, 2.0)
+WARP_PHASES = {'left': (0.4, 1.3, 2.2, 0.9), 'right': (1.7, 0.2, 0.8, 2.9)}
+#: A distorted image is rendered from a pinhole one at most this many times its width
+#: and height (the undistorted field of view its pixels come from).
+MAX_CANVAS_SCALE = 2.0
+#: The lens of the three worlds of the ``prediction`` experiment (issue 10): per camera
+#: plumb_bob (k1, k2, p1, p2, k3) and the unmodelled warp's amplitude (px). 'model_family'
+#: holds only what the rig model holds (k1, k2, p1, p2); 'unmodeled' adds k3 = 0.01 (0.05 px
+#: at r = 0.6, 5 px in the image corners at r = 1) and the 1 px warp.
+DISTORTION_WORLDS = {
+    'pinhole': {'left': NO_DISTORTION, 'right': NO_DISTORTION, 'warp_px': 0.0},
+    'model_family': {'left': (-0.25, 0.05, 0.001, 0.001, 0.0),
+                     'right': (-0.25, 0.05, 0.001, 0.001, 0.0), 'warp_px': 0.0},
+    'unmodeled': {'left': (-0.25, 0.05, 0.001, 0.001, 0.01),
+                  'right': (-0.25, 0.05, 0.001, 0.001, 0.01), 'warp_px': 1.0},
+}
+#: Through a lens that is no pinhole, the bodies are rendered this many times finer
+#: per axis, then averaged down (anti-aliased), before the remap.
+LENS_SUPERSAMPLING = 2
+#: Newton's iterations and tolerance (px) when inverting a lens.
+_INVERSE_ITERATIONS = 30
+_INVERSE_TOLERANCE = 1e-6
+
+
+def check_distortion(coefficients, name='distortion'):
+    """Return plumb_bob coefficients ``(k1, k2, p1, p2, k3)`` as float64, shape (5,).
+
+    Raises ``ValueError`` for a wrong length, NaN/Inf or a coefficient beyond
+    :data:`DISTORTION_LIMITS`.
+    """
+    coefficients = check_finite(name + ' (k1, k2, p1, p2, k3)', coefficients, (5,))
+    for key, value, limit in zip(DISTORTION_NAMES, coefficients, DISTORTION_LIMITS):
+        if abs(value) > limit:
+            raise ValueError('%s %s = %g is beyond +-%g' % (name, key, value, limit))
+    return coefficients
+
+
+def check_warp(amplitude):
+    """Return the unmodelled warp's amplitude (px) as a float in [0, MAX_WARP_PX]."""
+    amplitude = float(check_finite('warp amplitude', amplitude, ()))
+    if not 0.0 <= amplitude <= MAX_WARP_PX:
+        raise ValueError('warp amplitude must be in [0, %g] px, got %g' % (MAX_WARP_PX,
+                                                                           amplitude))
+    return amplitude
+
+
+def distort_normalised(xy, coefficients, jacobian=False):
+    """Apply the plumb_bob distortion to normalised image points.
+
+    OpenCV's model (``cv2.projectPoints`` with D = (k1, k2, p1, p2, k3), the
+    ROS ``plumb_bob``): with ``r^2 = x^2 + y^2`` and ``c = 1 + k1 r^2 + k2 r^4 + k3 r^6``,
+    ``x_d = x c + 2 p1 x y + p2 (r^2 + 2 x^2)``, ``y_d = y c + p1 (r^2 + 2 y^2) + 2 p2 x y``.
+
+    Parameters
+    ----------
+    xy : array, shape (N, 2)
+        Undistorted normalised points ``(X / Z, Y / Z)``.
+    coefficients : array, shape (5,)
+        ``(k1, k2, p1, p2, k3)``.
+    jacobian : bool
+        Also return ``d xy_d / d xy``.
+
+    Returns
+    -------
+    xy_d : array, shape (N, 2)
+    J : array, shape (N, 2, 2)
+        Only with ``jacobian``.
+    """
+    xy = np.asarray(xy, dtype=np.float64)
+    x_d, y_d, J = _plumb_bob(xy[:, 0].copy(), xy[:, 1].copy(), coefficients, jacobian)
+    out = np.column_stack([x_d, y_d])
+    return (out, _stack_jacobian(J)) if jacobian else out
+
+
+def _stack_jacobian(J):
+    """Return the 2 x 2 Jacobian ``((a, b), (c, d))`` of 1-D component arrays as (N, 2, 2)."""
+    return np.stack([np.stack(J[0], axis=-1), np.stack(J[1], axis=-1)], axis=1)
+
+
+def _plumb_bob(x, y, coefficients, jacobian):
+    """Return ``x_d, y_d`` (N,) of :func:`distort_normalised` and ``((a, b), (c, d))`` or None."""
+    k1, k2, p1, p2, k3 = coefficients
+    xx, yy, xy2 = x * x, y * y, 2.0 * x * y
+    r2 = xx + yy
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    x_d = x * radial + p1 * xy2 + p2 * (r2 + 2.0 * xx)
+    y_d = y * radial + p1 * (r2 + 2.0 * yy) + p2 * xy2
+    if not jacobian:
+        return x_d, y_d, None
+    slope = k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2)  # d radial / d r^2
+    cross = xy2 * slope + 2.0 * (p1 * x + p2 * y)
+    return x_d, y_d, ((radial + 2.0 * xx * slope + 2.0 * p1 * y + 6.0 * p2 * x, cross),
+                      (cross, radial + 2.0 * yy * slope + 6.0 * p1 * y + 2.0 * p2 * x))
+
+
+@dataclass(frozen=True)
+class Lens:
+    """One camera's image formation: pinhole K, plumb_bob distortion, an unmodelled warp.
+
+    A point (X, Y, Z) of the optical frame goes to the normalised point
+    ``x = (X / Z, Y / Z)``, to ``x_d`` by :func:`distort_normalised` (plumb_bob,
+    what ``CameraInfo`` holds), to the pixel ``p_d = K (x_d, 1)``, and to the
+    observed pixel ``p = p_d + w(p_d)`` by the smooth warp :meth:`warp`, the
+    "unmodelled" distortion (no CameraInfo model can express it). Frozen and
+    hashable: a world keys its renders on it.
+
+    Attributes
+    ----------
+    K : tuple of 3 tuples of 3 floats
+        The pinhole matrix.
+    size : (int, int)
+        (width, height) of the image (pixels).
+    distortion : tuple of 5 floats
+        ``(k1, k2, p1, p2, k3)``; all zero and ``warp_px = 0``: a pinhole camera.
+    warp_px : float
+        Peak of each pixel component of the warp (px), in [0, :data:`MAX_WARP_PX`].
+    warp_phases : tuple of 4 floats
+        The warp's phases (rad), per camera in :data:`WARP_PHASES`.
+
+    Raises
+    ------
+    ValueError
+        From :func:`check_distortion` and :func:`check_warp`, or when the lens
+        is not one-to-one over the image (the radial distortion folds back, or
+        Newton's inverse fails) or its pixels would come from a field of view
+        more than :data:`MAX_CANVAS_SCALE` times the pinhole image's.
+    """
+
+    K: tuple
+    size: tuple
+    distortion: tuple = NO_DISTORTION
+    warp_px: float = 0.0
+    warp_phases: tuple = (0.0, 0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        """Canonicalise the fields, then check that the lens is invertible over the image."""
+        K = check_finite('K', self.K, (3, 3))
+        if K[0, 0] <= 0.0 or K[1, 1] <= 0.0 or np.any(K[2] != (0.0, 0.0, 1.0)):
+            raise ValueError('K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0')
+        object.__setattr__(self, 'K', tuple(tuple(float(v) for v in row) for row in K))
+        object.__setattr__(self, 'size', tuple(int(v) for v in self.size))
+        object.__setattr__(self, 'distortion',
+                           tuple(float(v) for v in check_distortion(self.distortion)))
+        object.__setattr__(self, 'warp_px', check_warp(self.warp_px))
+        object.__setattr__(self, 'warp_phases', tuple(
+            float(v) for v in check_finite('warp phases', self.warp_phases, (4,))))
+        if not self.pinhole:
+            reason = self._inverse_reason()
+            if reason:
+                raise ValueError('distortion %s with a %g px warp: %s'
+                                 % (list(self.distortion), self.warp_px, reason))
+
+    @property
+    def pinhole(self):
+        """True if the lens has neither distortion nor warp."""
+        return self.warp_px == 0.0 and not any(self.distortion)
+
+    @property
+    def matrix(self):
+        """K as an array (3, 3)."""
+        return np.array(self.K)
+
+    def warp(self, pixels, jacobian=False):
+        """Return the unmodelled warp ``w(p)`` (N, 2) at pixels ``p`` (N, 2) (and ``dw/dp``).
+
+        ``w_u = A sin(a u + f0) cos(b v + f1)``, ``w_v = A cos(a u + f2) sin(b v + f3)``
+        with ``A = warp_px``, ``a = 2 pi c_u / width``, ``b = 2 pi c_v / height``
+        (:data:`WARP_CYCLES` periods across the image): smooth, at most ``warp_px``
+        per component, its gradient at most ``2 pi c A / size`` (0.025 px/px for 1 px
+        at 640 x 480). ``dw/dp`` is (N, 2, 2).
+        """
+        pixels = np.asarray(pixels, dtype=np.float64)
+        w_u, w_v, J = self._warp(pixels[:, 0].copy(), pixels[:, 1].copy(), jacobian)
+        out = np.column_stack([w_u, w_v])
+        return (out, _stack_jacobian(J)) if jacobian else out
+
+    def _warp(self, u, v, jacobian):
+        """Return the warp's components (N,) at pixels (u, v) and ``((a, b), (c, d))`` or None."""
+        a = 2.0 * np.pi * WARP_CYCLES[0] / self.size[0]
+        b = 2.0 * np.pi * WARP_CYCLES[1] / self.size[1]
+        f, A = self.warp_phases, self.warp_px
+        au, bv = a * u, b * v
+        s0, c1, c2, s3 = (np.sin(au + f[0]), np.cos(bv + f[1]), np.cos(au + f[2]),
+                          np.sin(bv + f[3]))
+        w_u, w_v = A * s0 * c1, A * c2 * s3
+        if not jacobian:
+            return w_u, w_v, None
+        c0, s1, s2, c3 = (np.cos(au + f[0]), np.sin(bv + f[1]), np.sin(au + f[2]),
+                          np.cos(bv + f[3]))
+        return w_u, w_v, ((A * a * c0 * c1, -A * b * s0 * s1),
+                          (-A * a * s2 * s3, A * b * c2 * c3))
+
+    def pixels_from_normalised(self, xy, jacobian=False):
+        """Return the observed pixels (N, 2) of undistorted normalised points ``xy`` (N, 2).
+
+        With ``jacobian``, also ``d p / d xy`` (N, 2, 2).
+        """
+        xy = np.asarray(xy, dtype=np.float64)
+        u, v, J = self._forward(xy[:, 0].copy(), xy[:, 1].copy(), jacobian)
+        out = np.column_stack([u, v])
+        return (out, _stack_jacobian(J)) if jacobian else out
+
+    def _forward(self, x, y, jacobian):
+        """Return the observed pixels (u, v) of normalised (x, y) (N,) and their Jacobian."""
+        (fx, skew, cx), (_, fy, cy), _ = self.K
+        x_d, y_d, Jd = _plumb_bob(x, y, self.distortion, jacobian)
+        u, v = fx * x_d + skew * y_d + cx, fy * y_d + cy
+        J = None
+        if jacobian:
+            (a, b), (c, d) = Jd
+            J = ((fx * a + skew * c, fx * b + skew * d), (fy * c, fy * d))
+        if self.warp_px:
+            w_u, w_v, Jw = self._warp(u, v, jacobian)
+            if jacobian:
+                (a, b), (c, d) = J
+                (wa, wb), (wc, wd) = Jw
+                J = ((a + wa * a + wb * c, b + wa * b + wb * d),
+                     (c + wc * a + wd * c, d + wc * b + wd * d))
+            u, v = u + w_u, v + w_v
+        return u, v, J
+
+    def project(self, points):
+        """Return the observed pixels (N, 2) of points (N, 3) in the optical frame (Z > 0).
+
+        Without distortion and warp this is the pinhole ``K (X / Z, Y / Z, 1)``;
+        with them, ``cv2.projectPoints`` with D, then the warp.
+        """
+        points = check_finite('points', points, (None, 3))
+        xy = points[:, :2] / points[:, 2:3]
+        if self.pinhole:
+            K = self.matrix
+            return xy @ K[:2, :2].T + K[:2, 2]
+        return self.pixels_from_normalised(xy)
+
+    def normalised_from_pixels(self, pixels, start=None):
+        """Invert :meth:`pixels_from_normalised` by Newton's method.
+
+        Parameters
+        ----------
+        pixels : array, shape (N, 2)
+            Observed pixels.
+        start : array, shape (N, 2), optional
+            First guess of the normalised points; by default the pixels through
+            ``K^-1`` (after removing the warp).
+
+        Returns
+        -------
+        xy : array, shape (N, 2)
+            The undistorted normalised points.
+        error : array, shape (N,)
+            Each one's remaining error (px; below 1e-6 where the lens is invertible).
+        """
+        pixels = np.asarray(pixels, dtype=np.float64)
+        if start is None:
+            K = self.matrix
+            guess = pixels - self.warp(pixels) if self.warp_px else pixels
+            start = np.linalg.solve(K[:2, :2], (guess - K[:2, 2]).T).T
+        x, y = (np.array(c, dtype=np.float64) for c in np.asarray(start).T)
+        pu, pv = pixels[:, 0].copy(), pixels[:, 1].copy()
+        for _ in range(_INVERSE_ITERATIONS):
+            u, v, ((a, b), (c, d)) = self._forward(x, y, True)
+            ru, rv = pu - u, pv - v
+            if max(np.abs(ru).max(), np.abs(rv).max()) < 1e-3 * _INVERSE_TOLERANCE:
+                break
+            with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+                det = a * d - b * c
+                dx, dy = (d * ru - b * rv) / det, (a * rv - c * ru) / det
+            x += np.where(np.isfinite(dx), dx, 0.0)
+            y += np.where(np.isfinite(dy), dy, 0.0)
+        u, v, _ = self._forward(x, y, False)
+        return np.column_stack([x, y]), np.hypot(pu - u, pv - v)
+
+    def source_maps(self, spacing=8):
+        """Return the pinhole pixels (map_u, map_v), each (H, W), that every observed pixel sees.
+
+        ``K (normalised_from_pixels(p), 1)`` for each pixel centre ``p`` of the
+        image: what ``cv2.remap`` needs to turn the pinhole render into this
+        lens's image. Solved on a grid every ``spacing`` px first; its bilinear
+        interpolation starts Newton on every pixel (converged in 2-3 steps).
+        """
+        width, height = self.size
+        gu = np.append(np.arange(0.0, width - 1.0, spacing), width - 1.0)
+        gv = np.append(np.arange(0.0, height - 1.0, spacing), height - 1.0)
+        coarse, _ = self.normalised_from_pixels(
+            np.stack(np.meshgrid(gu, gv), axis=-1).reshape(-1, 2))
+        coarse = coarse.reshape(len(gv), len(gu), 2)
+        u, v = np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64)
+        i = np.minimum(np.searchsorted(gu, u, side='right') - 1, len(gu) - 2)
+        j = np.minimum(np.searchsorted(gv, v, side='right') - 1, len(gv) - 2)
+        a = ((u - gu[i]) / (gu[i + 1] - gu[i]))[None, :, None]
+        b = ((v - gv[j]) / (gv[j + 1] - gv[j]))[:, None, None]
+        rows = coarse[j][:, i] * (1.0 - a) + coarse[j][:, i + 1] * a
+        below = coarse[j + 1][:, i] * (1.0 - a) + coarse[j + 1][:, i + 1] * a
+        start = (rows * (1.0 - b) + below * b).reshape(-1, 2)
+        V, U = np.mgrid[0:height, 0:width].astype(np.float64)
+        xy, _ = self.normalised_from_pixels(np.column_stack([U.ravel(), V.ravel()]), start)
+        K = self.matrix
+        source = xy @ K[:2, :2].T + K[:2, 2]
+        return source[:, 0].reshape(height, width), source[:, 1].reshape(height, width)
+
+    def _inverse_reason(self):
+        """Return why the lens is not one-to-one over the image ('' if it is).
+
+        Checked on the image's border (every 4 px) and a 16 x 12 grid inside:
+        Newton converges everywhere; the radial distortion ``r c(r^2)`` keeps
+        rising out to the largest radius that the image sees (else it folds and
+        two points of the scene share a pixel); the sources fit the canvas.
+        """
+        width, height = self.size
+        u = np.arange(0.0, width, 4.0)
+        v = np.arange(0.0, height, 4.0)
+        border = np.concatenate([np.column_stack([u, np.zeros_like(u)]),
+                                 np.column_stack([u, np.full_like(u, height - 1.0)]),
+                                 np.column_stack([np.zeros_like(v), v]),
+                                 np.column_stack([np.full_like(v, width - 1.0), v])])
+        gu, gv = np.meshgrid(np.linspace(0.0, width - 1.0, 16), np.linspace(0.0, height - 1.0, 12))
+        pixels = np.concatenate([border, np.column_stack([gu.ravel(), gv.ravel()])])
+        xy, error = self.normalised_from_pixels(pixels)
+        _, J = self.pixels_from_normalised(xy, jacobian=True)
+        if not np.all(error < _INVERSE_TOLERANCE) or np.any(np.linalg.det(J) <= 0.0):
+            return 'not invertible over the image (Newton fails, worst %.3g px)' % np.nanmax(
+                error)
+        k1, k2, _, _, k3 = self.distortion
+        r2 = np.linspace(0.0, float(np.max(np.sum(xy ** 2, axis=1))), 200)
+        slope = 1.0 + r2 * (3.0 * k1 + r2 * (5.0 * k2 + 7.0 * k3 * r2))
+        if np.any(slope <= 0.05):
+            return ('the radial distortion folds back at r = %.3f, inside the image'
+                    % np.sqrt(r2[np.argmax(slope <= 0.05)]))
+        K = self.matrix
+        source = xy @ K[:2, :2].T + K[:2, 2]
+        extent = source.max(axis=0) - source.min(axis=0)
+        if np.any(extent > MAX_CANVAS_SCALE * np.array(self.size)):
+            return ('its image would need a pinhole render of %d x %d pixels (more than %g x '
+                    'the image)' % (extent[0], extent[1], MAX_CANVAS_SCALE))
+        return ''
 
 
 @dataclass(frozen=True)
@@ -292,6 +641,16 @@ class WorldConfig:
         cost is per viewport pixel: ~5x faster). 'tinyrenderer': TinyRenderer
         draws the whole image, table included. Both give the same image up to
         texel rounding (checked by the tests).
+    left_distortion, right_distortion : tuple of 5 floats
+        Each camera's plumb_bob lens distortion ``(k1, k2, p1, p2, k3)`` (OpenCV's
+        model, ``CameraInfo.d``); all zero (the default): a pinhole camera, and the
+        images are exactly those of a world without this option.
+    warp_px : float
+        Amplitude (px, each pixel component's peak, in [0, 5]) of a smooth image
+        warp that both cameras add after their plumb_bob distortion: the
+        "unmodelled" distortion that neither the learners' rig model nor a
+        ``CameraInfo`` holds (:meth:`Lens.warp`: ~2 periods across the image,
+        other phases per camera). 0 (the default): none.
     """
 
     camera: CameraSpec = field(default_factory=CameraSpec)
@@ -302,9 +661,12 @@ class WorldConfig:
     scene: str = None
     urdf: str = None
     table_renderer: str = 'raycast'
+    left_distortion: tuple = NO_DISTORTION
+    right_distortion: tuple = NO_DISTORTION
+    warp_px: float = 0.0
 
     def __post_init__(self):
-        """Check the start configuration, the speed limits, the seed and the renderer."""
+        """Check the start configuration, the speed limits, the seed, the renderer, the lenses."""
         if self.table_renderer not in ('raycast', 'tinyrenderer'):
             raise ValueError("table_renderer must be 'raycast' or 'tinyrenderer', got %r"
                              % (self.table_renderer,))
@@ -320,6 +682,17 @@ class WorldConfig:
         object.__setattr__(self, 'velocity_limits', tuple(float(v) for v in limits))
         if int(self.seed) != self.seed or self.seed < 0:
             raise ValueError('seed must be a non-negative integer, got %r' % (self.seed,))
+        for side in SIDES:
+            lens = self.lens(side)
+            object.__setattr__(self, side + '_distortion', lens.distortion)
+        object.__setattr__(self, 'warp_px', lens.warp_px)
+
+    def lens(self, side):
+        """Return camera ``side``'s initial :class:`Lens` (raises ``ValueError`` if invalid)."""
+        camera = self.camera
+        return Lens(camera.intrinsics(), (camera.width, camera.height),
+                    getattr(self, check_side(side) + '_distortion'), self.warp_px,
+                    WARP_PHASES[side])
 
 
 # -- inverse kinematics ----------------------------------------------------------------------
@@ -535,6 +908,30 @@ def tga_bytes(image):
     return header + np.ascontiguousarray(image[..., ::-1]).tobytes()
 
 
+def _block_mean(image, scale):
+    """Return the mean of each ``scale`` x ``scale`` block of an image (sH, sW, 3) uint8."""
+    if scale == 1:
+        return image
+    size = (image.shape[1] // scale, image.shape[0] // scale)
+    return cv2.resize(image, size, interpolation=cv2.INTER_AREA)
+
+
+@dataclass(frozen=True)
+class _View:
+    """How a world renders one camera: a pinhole render, remapped through the lens if any.
+
+    ``K`` (3, 3) and ``size`` (width, height) of the pinhole render; ``rays``,
+    the normalised coordinates (x (W,), y (H,)) of its pixel columns and rows;
+    ``maps``, ``cv2.remap``'s fixed-point maps from the lens's image to the
+    render (None: the render is the image).
+    """
+
+    K: np.ndarray
+    size: tuple
+    rays: tuple
+    maps: tuple = None
+
+
 class WamWorld:
     """The simulated WAM with its eye-in-hand stereo rig, in its own pybullet client.
 
@@ -562,8 +959,7 @@ class WamWorld:
         self._noise_rng = np.random.default_rng(self.config.seed)
         self._noise_std = self.config.camera.noise_std
         self._render_cache = {}
-        camera = self.config.camera
-        self._K = {side: camera.intrinsics() for side in SIDES}
+        self._lenses = {side: self.config.lens(side) for side in SIDES}
         self._scene = load_scene(self.config.scene)
         self._table_height = float(self._scene['table']['top_height'])
         self._build()
@@ -606,7 +1002,7 @@ class WamWorld:
                  + self._light['lightDiffuseCoeff'] * max(0.0, light[2] / np.linalg.norm(light)))
         self._shaded_texture = np.clip(np.rint(self._table_texture * shade), 0,
                                        255).astype(np.uint8)
-        self._rays = {side: self._rays_for(side) for side in SIDES}
+        self._views = {side: self._view_for(side) for side in SIDES}
 
     def _build_rig(self):
         """Create the rig's visual body: a bar and two camera housings, behind the optics."""
@@ -686,12 +1082,29 @@ class WamWorld:
             self._static_boxes = np.concatenate([self._static_boxes,
                                                  [[centre - half, centre + half]]])
 
-    def _rays_for(self, side):
-        """Return the normalised image coordinates (x (W,), y (H,)) of camera ``side``."""
-        K = self._K[side]
-        width, height = self.config.camera.width, self.config.camera.height
-        return (((np.arange(width) - K[0, 2]) / K[0, 0]).astype(np.float32),
+    def _view_for(self, side):
+        """Return the :class:`_View` that renders camera ``side`` through its lens.
+
+        A pinhole lens renders the image itself. Otherwise the pinhole render
+        covers the bounding box of the pixels that the lens's image sees (its K
+        shifted to that box) and ``cv2.remap`` turns it into the lens's image:
+        the maps are computed here, once per change of the lens.
+        """
+        lens = self._lenses[side]
+        K, (width, height), maps = lens.matrix, lens.size, None
+        if not lens.pinhole:
+            map_u, map_v = lens.source_maps()
+            u0, v0 = int(np.floor(map_u.min())) - 2, int(np.floor(map_v.min())) - 2
+            width = int(np.ceil(map_u.max())) + 3 - u0
+            height = int(np.ceil(map_v.max())) + 3 - v0
+            K = K.copy()
+            K[0, 2] -= u0
+            K[1, 2] -= v0
+            maps = cv2.convertMaps((map_u - u0).astype(np.float32),
+                                   (map_v - v0).astype(np.float32), cv2.CV_16SC2)
+        rays = (((np.arange(width) - K[0, 2]) / K[0, 0]).astype(np.float32),
                 ((np.arange(height) - K[1, 2]) / K[1, 1]).astype(np.float32))
+        return _View(K, (width, height), rays, maps)
 
     def close(self):
         """Disconnect the pybullet client (idempotent)."""
@@ -765,7 +1178,20 @@ class WamWorld:
 
     def intrinsics(self, side):
         """Return camera ``side``'s K (3, 3); a copy."""
-        return self._K[check_side(side)].copy()
+        return self._lenses[check_side(side)].matrix
+
+    def lens(self, side):
+        """Return camera ``side``'s :class:`Lens` (K, plumb_bob distortion, warp)."""
+        return self._lenses[check_side(side)]
+
+    def distortion(self, side):
+        """Return camera ``side``'s plumb_bob coefficients ``(k1, k2, p1, p2, k3)``, shape (5,)."""
+        return np.array(self._lenses[check_side(side)].distortion)
+
+    @property
+    def warp_px(self):
+        """Amplitude (px) of the unmodelled warp of both cameras (0: none)."""
+        return self._lenses['left'].warp_px
 
     def hand_from_rig(self):
         """Return the rig mounting ``^S E_G`` (4, 4), grasp change included."""
@@ -783,8 +1209,21 @@ class WamWorld:
         """Return ``M = K . ^C E_S`` (3, 4): pixel ~ ``M @ [P_S; 1]`` for a point in S.
 
         ``M[2, 3]`` is c4, the depth of the hand frame's origin in the camera.
+        With lens distortion this is the pinhole part: the observed pixel is
+        :meth:`pixels_from_hand_points`.
         """
-        return self._K[check_side(side)] @ invert_transform(self.hand_from_camera(side))[:3]
+        return self.intrinsics(side) @ invert_transform(self.hand_from_camera(side))[:3]
+
+    def pixels_from_hand_points(self, side, points):
+        """Return the observed pixels (N, 2) of points (N, 3) in the hand frame S.
+
+        The ground-truth projection through camera ``side``'s whole lens
+        (:meth:`Lens.project`: pinhole, plumb_bob distortion, warp), at any hand
+        pose (the points are in S). Points must lie in front of the camera.
+        """
+        points = check_finite('points', points, (None, 3))
+        E = invert_transform(self.hand_from_camera(side))
+        return self._lenses[side].project(points @ E[:3, :3].T + E[:3, 3])
 
     @property
     def target_names(self):
@@ -809,8 +1248,11 @@ class WamWorld:
         return self._targets @ E[:3, :3].T + E[:3, 3]
 
     def target_pixels(self, side):
-        """Return the ground-truth pixels (N, 2) of the targets' centres in camera ``side``."""
-        return project_points(self.camera_matrix(side), self.target_positions_in_hand())
+        """Return the ground-truth pixels (N, 2) of the targets' centres in camera ``side``.
+
+        Through the lens: ``cv2.projectPoints`` with the camera's D, then the warp.
+        """
+        return self.pixels_from_hand_points(side, self.target_positions_in_hand())
 
     def target_depths(self, side):
         """Return the targets' depths (N,) in camera ``side`` (m)."""
@@ -841,12 +1283,38 @@ class WamWorld:
         self._dirty = True
 
     def set_focal_length(self, side, focal_length):
-        """Change camera ``side``'s focal length (pixels, fx = fy); the principal point stays."""
+        """Change camera ``side``'s focal length (pixels, fx = fy); the principal point stays.
+
+        Raises ``ValueError`` (and changes nothing) if the lens would not be
+        invertible over the image with it (see :class:`Lens`).
+        """
         focal_length = check_positive('focal length', focal_length)
-        K = self._K[check_side(side)].copy()
+        K = self.intrinsics(side)
         K[0, 0] = K[1, 1] = focal_length
-        self._K[side] = K
-        self._rays[side] = self._rays_for(side)
+        self._set_lens(side, replace(self._lenses[side], K=K))
+
+    def set_distortion(self, side, coefficients):
+        """Change camera ``side``'s plumb_bob distortion ``(k1, k2, p1, p2, k3)`` (5,).
+
+        The remap's maps are recomputed once here (~0.1 s at 640 x 480), not per
+        frame. Raises ``ValueError`` (and changes nothing) for invalid
+        coefficients or a lens not invertible over the image.
+        """
+        self._set_lens(side, replace(self._lenses[check_side(side)],
+                                     distortion=tuple(check_distortion(coefficients))))
+
+    def set_warp(self, amplitude):
+        """Change the unmodelled warp's amplitude (px, in [0, 5]) of both cameras."""
+        amplitude = check_warp(amplitude)
+        lenses = {side: replace(self._lenses[side], warp_px=amplitude) for side in SIDES}
+        for side in SIDES:
+            self._set_lens(side, lenses[side])
+
+    def _set_lens(self, side, lens):
+        """Install camera ``side``'s new lens and its view (nothing to do if unchanged)."""
+        if lens != self._lenses[side]:
+            self._lenses[side] = lens
+            self._views[side] = self._view_for(side)
 
     def set_noise(self, std):
         """Set the standard deviation of the Gaussian pixel noise (grey levels, >= 0)."""
@@ -956,12 +1424,13 @@ class WamWorld:
     def render(self, side):
         """Render camera ``side``: an RGB image (H, W, 3) uint8 (row 0 at the top).
 
-        While nothing moves (arm at rest, same grasp and focal length) the
-        noise-free render is reused; the pixel noise is drawn afresh every call.
+        While nothing moves (arm at rest, same grasp and lens) the noise-free
+        render is reused; the pixel noise is drawn afresh every call, on the
+        lens's (distorted) image.
         """
         check_side(side)
         self._sync()
-        key = (self._q.tobytes(), self._grasp, self._K[side].tobytes())
+        key = (self._q.tobytes(), self._grasp, self._lenses[side])
         cached = self._render_cache.get(side)
         if cached is None or cached[0] != key:
             cached = (key, self._render_clean(side))
@@ -977,10 +1446,30 @@ class WamWorld:
 
         With the ray-cast table, TinyRenderer draws only the window of the image
         that the other bodies can cover (its cost is per pixel of the viewport).
+        Through a lens that is no pinhole, the pinhole render of its view is
+        remapped (bilinear) to the lens's image.
         """
-        width, height = self.image_size
+        rgb = self._render_view(side)
+        maps = self._views[side].maps
+        if maps is None:
+            return rgb
+        return cv2.remap(rgb, maps[0], maps[1], cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=BACKGROUND)
+
+    def _render_view(self, side):
+        """Render the pinhole view of camera ``side`` (:class:`_View`), (h, w, 3) uint8.
+
+        Through a lens that is no pinhole, the bodies (TinyRenderer's part) are
+        drawn :data:`LENS_SUPERSAMPLING` x finer and averaged down: anti-aliased
+        edges keep their sub-pixel position through the remap's interpolation
+        (aliased ones would lose it to a tracker's thresholds).
+        """
+        view = self._views[side]
+        width, height = view.size
+        scale = 1 if view.maps is None else LENS_SUPERSAMPLING
         if self.config.table_renderer == 'tinyrenderer':
-            return np.ascontiguousarray(self._tiny_render(side, (0, 0, width, height))[0])
+            drawn = self._tiny_render(side, (0, 0, width, height), scale)[0]
+            return np.ascontiguousarray(_block_mean(drawn, scale))
         grey, hit = self._cast_table(side)
         rgb = np.empty((height, width, 3), dtype=np.uint8)
         rgb[...] = grey[..., None]
@@ -989,22 +1478,31 @@ class WamWorld:
         window = self._object_window(side)
         if window is not None:
             u0, v0, u1, v1 = window
-            drawn, depth = self._tiny_render(side, window)
-            np.copyto(rgb[v0:v1, u0:u1], drawn, where=(depth < CLEAR_DEPTH)[..., None])
+            drawn, depth = self._tiny_render(side, window, scale)
+            under = rgb[v0:v1, u0:u1]
+            if scale > 1:
+                under = cv2.resize(under, drawn.shape[1::-1], interpolation=cv2.INTER_NEAREST)
+            np.copyto(under, drawn, where=(depth < CLEAR_DEPTH)[..., None])
+            if scale > 1:
+                rgb[v0:v1, u0:u1] = _block_mean(under, scale)
         return rgb
 
-    def _tiny_render(self, side, window):
+    def _tiny_render(self, side, window, scale=1):
         """Render the pixel window ``(u0, v0, u1, v1)`` (end exclusive) with TinyRenderer.
 
         Returns its RGB (h, w, 3) uint8 and depth buffer (h, w): the same pixels
-        as a full render, through K shifted by the window's corner.
+        as a full render, through K shifted by the window's corner. With
+        ``scale`` > 1, ``scale`` x finer: (scale h, scale w), the fine pixels
+        ``scale u + (scale - 1) / 2`` (their centres tile each coarse pixel).
         """
         u0, v0, u1, v1 = window
         camera = self.config.camera
-        K = self._K[side].copy()
+        K = self._views[side].K.copy()
         K[0, 2] -= u0
         K[1, 2] -= v0
-        width, height = u1 - u0, v1 - v0
+        K[:2] *= scale
+        K[:2, 2] += (scale - 1) / 2.0
+        width, height = scale * (u1 - u0), scale * (v1 - v0)
         projection = opengl_projection(K, width, height, camera.near, camera.far)
         view = opengl_view(self.base_from_camera(side))
         _, _, rgba, depth, _ = self._client.getCameraImage(
@@ -1015,7 +1513,7 @@ class WamWorld:
         return rgb, np.asarray(depth).reshape(height, width)
 
     def _object_window(self, side):
-        """Return the pixel window covering every body but the table, or None if none shows.
+        """Return the window of the view covering every body but the table (None: none shows).
 
         From the bodies' axis-aligned boxes (targets, blocks, the arm's links):
         boxes wholly outside one plane of the view frustum are dropped; the rest,
@@ -1023,9 +1521,10 @@ class WamWorld:
         corners in front of it and of their edges' crossings of it. The rig is
         never visible (it lies behind the optical centres).
         """
-        width, height = self.image_size
+        view = self._views[side]
+        width, height = view.size
         near = self.config.camera.near
-        K = self._K[side]
+        K = view.K
         boxes = [self._static_boxes]
         boxes += [np.array(self._client.getAABB(self._robot, link))[None]
                   for link in range(-1, self._client.getNumJoints(self._robot))]
@@ -1065,7 +1564,7 @@ class WamWorld:
         """
         E = self.base_from_camera(side)
         R, o = E[:3, :3], E[:3, 3]
-        x, y = self._rays[side]
+        x, y = self._views[side].rays
         x0, y0, sx, sy = self._table_box
         size = self._shaded_texture.shape[0]
         height = self._table_height - o[2]
