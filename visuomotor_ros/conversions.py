@@ -6,7 +6,7 @@ and validates what it reads, raising ``ValueError`` with an actionable message.
 * ``builtin_interfaces/Time``: :func:`stamp_from_nanoseconds`, :func:`nanoseconds_from_stamp`
 * ``sensor_msgs/Image``: :func:`image_from_array`, :func:`array_from_image`
 * ``sensor_msgs/CameraInfo``: :func:`camera_info_from_intrinsics`,
-  :func:`intrinsics_from_camera_info`
+  :func:`intrinsics_from_camera_info`, :func:`distortion_from_camera_info`
 * ``geometry_msgs/Pose(Stamped)``: :func:`pose_from_transform`, :func:`transform_from_pose`,
   :func:`pose_stamped_from_transform`, :func:`transform_from_pose_stamped`
 * ``sensor_msgs/JointState``: :func:`joint_state_from_positions`,
@@ -154,8 +154,16 @@ def array_from_image(message, encoding='rgb8'):
 
 # -- sensor_msgs/CameraInfo ------------------------------------------------------------------
 
-def camera_info_from_intrinsics(K, width, height, stamp=None, frame_id=''):
-    """Return a ``sensor_msgs/CameraInfo`` of a distortion-free pinhole camera.
+def camera_info_from_intrinsics(K, width, height, stamp=None, frame_id='', distortion=None):
+    """Return a ``sensor_msgs/CameraInfo`` of a camera with plumb_bob lens distortion.
+
+    ROS conventions (REP 104, ``image_proc``): ``distortion_model`` 'plumb_bob',
+    ``D = (k1, k2, p1, p2, k3)`` (OpenCV's model: ``cv2.projectPoints`` with K and
+    D gives the raw image's pixels), ``K`` the raw image's camera matrix; no
+    rectification (``R = I``: a single, unrectified camera) and ``P = [K | 0]``,
+    the projection of the undistorted image that ``image_proc`` makes with K
+    kept. Distortion that plumb_bob cannot express (the simulation's
+    unmodelled warp) is not in the message.
 
     Parameters
     ----------
@@ -166,17 +174,21 @@ def camera_info_from_intrinsics(K, width, height, stamp=None, frame_id=''):
     stamp : builtin_interfaces/Time, optional
     frame_id : str
         The camera's optical frame.
+    distortion : array, shape (5,), optional
+        ``(k1, k2, p1, p2, k3)``; None (the default): a distortion-free pinhole (D = 0).
     """
     K = check_finite('K', K, (3, 3))
     if K[0, 0] <= 0.0 or K[1, 1] <= 0.0 or np.any(K[2] != (0.0, 0.0, 1.0)):
         raise ValueError('K must be [[fx, s, cx], [0, fy, cy], [0, 0, 1]] with fx, fy > 0')
+    D = np.zeros(5) if distortion is None else check_finite(
+        'distortion (k1, k2, p1, p2, k3)', distortion, (5,))
     message = CameraInfo()
     if stamp is not None:
         message.header.stamp = stamp
     message.header.frame_id = frame_id
     message.width, message.height = int(width), int(height)
     message.distortion_model = 'plumb_bob'
-    message.d = [0.0] * 5
+    message.d = D.tolist()
     message.k = K.ravel().tolist()
     message.r = np.eye(3).ravel().tolist()
     message.p = np.hstack([K, np.zeros((3, 1))]).ravel().tolist()
@@ -189,6 +201,20 @@ def intrinsics_from_camera_info(message):
     if K[0, 0] <= 0.0 or K[1, 1] <= 0.0:
         raise ValueError('CameraInfo holds no calibration (fx or fy <= 0)')
     return K
+
+
+def distortion_from_camera_info(message):
+    """Return the plumb_bob coefficients ``(k1, k2, p1, p2, k3)`` (5,) of a ``CameraInfo``.
+
+    An empty D (an uncalibrated camera, by the ROS convention) is no distortion.
+    Raises ``ValueError`` for another distortion model, a D of another length or NaN.
+    """
+    if message.distortion_model != 'plumb_bob':
+        raise ValueError("CameraInfo distortion model %r is not 'plumb_bob'"
+                         % message.distortion_model)
+    if len(message.d) == 0:
+        return np.zeros(5)
+    return check_finite('CameraInfo.d', np.asarray(message.d, dtype=float), (5,))
 
 
 # -- geometry_msgs/Pose and PoseStamped ------------------------------------------------------

@@ -1190,7 +1190,7 @@ class WamWorld:
 
     @property
     def warp_px(self):
-        """Amplitude (px) of the unmodelled warp of both cameras (0: none)."""
+        """Amplitude (px) of the left camera's unmodelled warp (:meth:`set_warp` sets both)."""
         return self._lenses['left'].warp_px
 
     def hand_from_rig(self):
@@ -1288,29 +1288,47 @@ class WamWorld:
         Raises ``ValueError`` (and changes nothing) if the lens would not be
         invertible over the image with it (see :class:`Lens`).
         """
-        focal_length = check_positive('focal length', focal_length)
-        K = self.intrinsics(side)
-        K[0, 0] = K[1, 1] = focal_length
-        self._set_lens(side, replace(self._lenses[side], K=K))
+        self.set_lens(side, focal_length=focal_length)
 
     def set_distortion(self, side, coefficients):
         """Change camera ``side``'s plumb_bob distortion ``(k1, k2, p1, p2, k3)`` (5,).
 
-        The remap's maps are recomputed once here (~0.1 s at 640 x 480), not per
-        frame. Raises ``ValueError`` (and changes nothing) for invalid
-        coefficients or a lens not invertible over the image.
+        Raises ``ValueError`` (and changes nothing) for invalid coefficients or
+        a lens not invertible over the image.
         """
-        self._set_lens(side, replace(self._lenses[check_side(side)],
-                                     distortion=tuple(check_distortion(coefficients))))
+        self.set_lens(side, distortion=coefficients)
 
     def set_warp(self, amplitude):
         """Change the unmodelled warp's amplitude (px, in [0, 5]) of both cameras."""
-        amplitude = check_warp(amplitude)
-        lenses = {side: replace(self._lenses[side], warp_px=amplitude) for side in SIDES}
+        lenses = {side: self._changed_lens(side, warp_px=amplitude) for side in SIDES}
         for side in SIDES:
-            self._set_lens(side, lenses[side])
+            self._install_lens(side, lenses[side])
 
-    def _set_lens(self, side, lens):
+    def set_lens(self, side, focal_length=None, distortion=None, warp_px=None):
+        """Change camera ``side``'s focal length, distortion and warp at once (None: kept).
+
+        The render's maps are recomputed once here when the lens is no pinhole
+        (~0.5 s at 640 x 480), never per frame; nothing happens if nothing
+        changes. Raises ``ValueError`` (and changes nothing) if the new lens is
+        invalid (see :class:`Lens`).
+        """
+        self._install_lens(side, self._changed_lens(side, focal_length, distortion, warp_px))
+
+    def _changed_lens(self, side, focal_length=None, distortion=None, warp_px=None):
+        """Return camera ``side``'s lens with the given values replaced (checked)."""
+        lens = self._lenses[check_side(side)]
+        changes = {}
+        if focal_length is not None:
+            K = lens.matrix
+            K[0, 0] = K[1, 1] = check_positive('focal length', focal_length)
+            changes['K'] = K
+        if distortion is not None:
+            changes['distortion'] = tuple(check_distortion(distortion))
+        if warp_px is not None:
+            changes['warp_px'] = check_warp(warp_px)
+        return replace(lens, **changes)
+
+    def _install_lens(self, side, lens):
         """Install camera ``side``'s new lens and its view (nothing to do if unchanged)."""
         if lens != self._lenses[side]:
             self._lenses[side] = lens

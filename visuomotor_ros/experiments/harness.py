@@ -17,7 +17,8 @@ import numpy as np
 
 from visuomotor_ros.core import geometry, visuomotor
 from visuomotor_ros.core.kinematics import forward_kinematics
-from visuomotor_ros.simulation import CameraSpec, WamWorld, WorldConfig
+from visuomotor_ros.simulation import (CameraSpec, DISTORTION_WORLDS, NO_DISTORTION, SIDES,
+                                       WamWorld, WorldConfig)
 from visuomotor_ros.tracking import ColourDetector
 
 
@@ -28,6 +29,41 @@ class Frame:
     time: float
     features: dict
     pose: np.ndarray
+
+
+def lens_options(distortion=None):
+    """Return the :class:`WorldConfig` lens options of a world's distortion.
+
+    Parameters
+    ----------
+    distortion : None, str or dict
+        None: pinhole cameras. A name of
+        :data:`~visuomotor_ros.simulation.DISTORTION_WORLDS`: 'pinhole',
+        'model_family' (k1 = -0.25, k2 = 0.05, p1 = p2 = 0.001 in both cameras,
+        what the rig model holds) or 'unmodeled' (the same plus k3 = 0.01 and
+        the 1 px warp, which it does not). A dict with any of 'left', 'right'
+        (plumb_bob ``(k1, k2, p1, p2, k3)``, zeros by default) and 'warp_px'
+        (px, 0 by default).
+
+    Returns
+    -------
+    dict
+        ``left_distortion``, ``right_distortion`` and ``warp_px``.
+    """
+    if distortion is None:
+        distortion = {}
+    elif isinstance(distortion, str):
+        if distortion not in DISTORTION_WORLDS:
+            raise ValueError('unknown distortion world %r; known: %s'
+                             % (distortion, ', '.join(DISTORTION_WORLDS)))
+        distortion = DISTORTION_WORLDS[distortion]
+    unknown = set(distortion) - {'left', 'right', 'warp_px'}
+    if unknown:
+        raise ValueError("distortion keys must be 'left', 'right', 'warp_px', got %s"
+                         % sorted(unknown))
+    return {'left_distortion': tuple(distortion.get('left', NO_DISTORTION)),
+            'right_distortion': tuple(distortion.get('right', NO_DISTORTION)),
+            'warp_px': float(distortion.get('warp_px', 0.0))}
 
 
 class SimulatedRobot:
@@ -43,11 +79,19 @@ class SimulatedRobot:
         Camera rate (Hz): simulated time between frames.
     width, height : int
         Image size.
+    distortion : None, str or dict
+        The cameras' lens distortion (see :func:`lens_options`): None (pinhole),
+        'pinhole', 'model_family', 'unmodeled', or
+        ``{'left': (k1, k2, p1, p2, k3), 'right': ..., 'warp_px': ...}``. The
+        tracker sees the distorted images; the ground truth
+        (:meth:`true_state`, :meth:`visible_at`) goes through the same lens.
     """
 
-    def __init__(self, seed=0, noise_std=0.0, rate=30.0, width=640, height=480):
-        self.world = WamWorld(WorldConfig(camera=CameraSpec(width=width, height=height,
-                                                            noise_std=noise_std), seed=seed))
+    def __init__(self, seed=0, noise_std=0.0, rate=30.0, width=640, height=480,
+                 distortion=None):
+        camera = CameraSpec(width=width, height=height, noise_std=noise_std)
+        self.world = WamWorld(WorldConfig(camera=camera, seed=seed,
+                                          **lens_options(distortion)))
         self.detector = ColourDetector()
         self.rng = np.random.default_rng(seed)
         self.period = 1.0 / rate
@@ -109,11 +153,10 @@ class SimulatedRobot:
         """Return True if the targets (``ids``) project inside both images at hand ``pose``."""
         P_S = self.targets_in_hand(pose)
         width, height = self.world.image_size
-        for side in ('left', 'right'):
-            p = self.world.camera_matrix(side) @ P_S
-            if np.any(p[2] <= 0.0):
+        for side in SIDES:
+            if np.any((self.world.camera_matrix(side) @ P_S)[2] <= 0.0):
                 return False
-            u, v = p[0] / p[2], p[1] / p[2]
+            u, v = self.world.pixels_from_hand_points(side, P_S[:3].T).T
             chosen = slice(None) if ids is None else list(ids)
             if (np.any(u[chosen] < margin) or np.any(u[chosen] > width - 1 - margin)
                     or np.any(v[chosen] < margin) or np.any(v[chosen] > height - 1 - margin)):
@@ -121,21 +164,37 @@ class SimulatedRobot:
         return True
 
     def true_parameters(self, target, pose=None):
-        """Return the exact pixel-unit parameters (2, 36) of a target at a hand pose."""
+        """Return the exact pixel-unit parameters (2, 36) of a target at a hand pose.
+
+        Eq. 11 of the pinhole cameras ``M``: exact without lens distortion; with
+        it, the parameters of the pinhole part only (the observed motion is
+        :meth:`true_state`'s).
+        """
         pose = self.world.hand_pose() if pose is None else pose
         P_S = self.targets_in_hand(pose)[:3, target]
         return np.stack([visuomotor.parameters_from_camera(self.world.camera_matrix(side), P_S)
                          for side in ('left', 'right')])
 
     def true_state(self, target, pose=None):
-        """Return the noise-free stereo point (4,) of a target at a hand pose."""
+        """Return the noise-free stereo point (Lx, Ly, Rx, Ry) of targets at a hand pose.
+
+        The ground truth through both cameras' whole lens (pinhole, plumb_bob
+        distortion, unmodelled warp), at any hand pose ``^B E_S`` (4, 4; the
+        current one by default), visited or not.
+
+        Parameters
+        ----------
+        target : int or sequence of int
+            A target's index, or several.
+
+        Returns
+        -------
+        array, shape (4,) for one target, (n, 4) for a sequence of n
+        """
         pose = self.world.hand_pose() if pose is None else pose
-        P_S = self.targets_in_hand(pose)[:, target]
-        out = []
-        for side in ('left', 'right'):
-            p = self.world.camera_matrix(side) @ P_S
-            out.extend(p[:2] / p[2])
-        return np.array(out)
+        P_S = self.targets_in_hand(pose)[:3, np.atleast_1d(target)].T
+        state = np.hstack([self.world.pixels_from_hand_points(side, P_S) for side in SIDES])
+        return state if np.ndim(target) else state[0]
 
     def pose_for_state(self, target, state, start=None):
         """Return a hand pose near ``start`` that puts ``target`` at ``state`` (ground truth).

@@ -18,6 +18,14 @@ an IK failure (out of reach, joint limits, table) is ``unreachable``. Each kind
 is logged at most once per second and counted; the counters go out on
 ``/diagnostics`` once per simulated second.
 
+Lens distortion: each camera's plumb_bob coefficients (``left_distortion``,
+``right_distortion``: k1, k2, p1, p2, k3) and the unmodelled warp (``warp_px``)
+are rendered (see :class:`visuomotor_ros.simulation.Lens`), go out in
+CameraInfo (D; the warp cannot be expressed there) and may change live, like
+the focal lengths and the grasp: the on-set callback refuses (and counts) a
+lens that is invalid or not one-to-one over the image, the post-set callback
+applies the change to the world at once.
+
 Every parameter, topic and frame is documented in the README section
 "Simulation and the bridge node".
 """
@@ -42,8 +50,9 @@ from visuomotor_ros.conversions import (camera_info_from_intrinsics, image_from_
 from visuomotor_ros.core.kinematics import WAM_READY
 from visuomotor_ros.nodes.common import CountsParameterRefusals, RateLimitedLogger, run
 from visuomotor_ros.servoing import check_box, in_box, WORKSPACE_MAX, WORKSPACE_MIN
-from visuomotor_ros.simulation import (CameraSpec, Grasp, RigSpec, SIDES, WamWorld,
-                                       WorldConfig)
+from visuomotor_ros.simulation import (CameraSpec, DISTORTION_LIMITS, Grasp, intrinsics_matrix,
+                                       Lens, MAX_WARP_PX, NO_DISTORTION, RigSpec, SIDES,
+                                       WamWorld, WARP_PHASES, WorldConfig)
 
 LIVE = 'live'
 STATUS_NAME = 'wam_sim/motion'
@@ -74,6 +83,15 @@ class BridgeParams:
                                     20.0, 5000.0, live=True)
     right_focal_length: float = spec(500.0, 'right camera focal length fx = fy (pixels)',
                                      20.0, 5000.0, live=True)
+    left_distortion: tuple = spec(NO_DISTORTION, 'left camera lens distortion, plumb_bob '
+                                  '(k1, k2, p1, p2, k3) as in its CameraInfo D; all 0: a '
+                                  'pinhole', live=True)
+    right_distortion: tuple = spec(NO_DISTORTION, 'right camera lens distortion, plumb_bob '
+                                   '(k1, k2, p1, p2, k3) as in its CameraInfo D; all 0: a '
+                                   'pinhole', live=True)
+    warp_px: float = spec(0.0, 'amplitude (px) of a smooth image warp both cameras add after '
+                          'their plumb_bob distortion: an unmodelled distortion that '
+                          'CameraInfo cannot express; 0: none', 0.0, MAX_WARP_PX, live=True)
     noise_std: float = spec(0.0, 'std of Gaussian pixel noise (grey levels)', 0.0, 64.0,
                             live=True)
     seed: int = spec(0, 'seed of the pixel noise and of the IK restarts', 0, 2 ** 31 - 1)
@@ -134,6 +152,10 @@ def descriptor(item):
         result.additional_constraints = '3 values, norm <= 0.1 m'
     if item.name.startswith('workspace_'):
         result.additional_constraints = '3 finite values; workspace_min < workspace_max'
+    if item.name.endswith('_distortion'):
+        result.additional_constraints = (
+            '5 finite values, |k1|, |k2|, |k3| <= %g, |p1|, |p2| <= %g; the lens must be '
+            'one-to-one over the image' % (DISTORTION_LIMITS[0], DISTORTION_LIMITS[2]))
     return result
 
 
@@ -169,9 +191,38 @@ def world_config_from_params(params):
 def world_from_params(params):
     """Return the :class:`WamWorld` the bridge runs for ``params``, live settings applied."""
     world = WamWorld(world_config_from_params(params))
-    world.set_focal_length('right', params.right_focal_length)
-    world.set_grasp(params.grasp_pan, params.grasp_tilt, params.grasp_offset)
+    apply_live_params(world, params)
     return world
+
+
+def apply_live_params(world, params):
+    """Apply the live parameters of ``params`` to ``world`` (lenses, grasp, noise).
+
+    Each lens changes at once (focal length, distortion, warp together); an
+    unchanged lens costs nothing.
+    """
+    for side in SIDES:
+        world.set_lens(side, getattr(params, side + '_focal_length'),
+                       getattr(params, side + '_distortion'), params.warp_px)
+    world.set_grasp(params.grasp_pan, params.grasp_tilt, params.grasp_offset)
+    world.set_noise(params.noise_std)
+
+
+def lens_refusal(params):
+    """Return why the lenses of ``params`` are invalid ('' if they are valid).
+
+    The check :class:`WamWorld` makes when the lenses change: coefficients
+    (length 5, finite, within :data:`DISTORTION_LIMITS`) and invertibility over the image.
+    """
+    try:
+        for side in SIDES:
+            K = intrinsics_matrix(getattr(params, side + '_focal_length'), params.width,
+                                  params.height)
+            Lens(K, (params.width, params.height), getattr(params, side + '_distortion'),
+                 params.warp_px, WARP_PHASES[side])
+    except (ValueError, TypeError) as error:
+        return '%s: %s' % (side + '_distortion', error)
+    return ''
 
 
 def format_stamp(stamp):
@@ -322,6 +373,12 @@ class BridgeNode(CountsParameterRefusals, Node):
                            proposed.get('workspace_max', self.params.workspace_max))
         if reason:
             return SetParametersResult(successful=False, reason='workspace: ' + reason)
+        lenses = {name: (tuple(value) if name.endswith('_distortion') else value)
+                  for name, value in proposed.items()
+                  if name.endswith(('_distortion', '_focal_length')) or name == 'warp_px'}
+        reason = lens_refusal(replace(self.params, **lenses))
+        if reason:
+            return SetParametersResult(successful=False, reason=reason)
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, parameters):
@@ -333,10 +390,7 @@ class BridgeNode(CountsParameterRefusals, Node):
             return
         self.params = replace(self.params, **changes)
         p = self.params
-        self.world.set_grasp(p.grasp_pan, p.grasp_tilt, p.grasp_offset)
-        self.world.set_focal_length('left', p.left_focal_length)
-        self.world.set_focal_length('right', p.right_focal_length)
-        self.world.set_noise(p.noise_std)
+        apply_live_params(self.world, p)
         self.timer.timer_period_ns = int(self._wall_period(p.real_time_factor) * 1e9)
         self.get_logger().info('parameters changed: %s' % changes)
 
@@ -382,7 +436,8 @@ class BridgeNode(CountsParameterRefusals, Node):
             image = world.render(side)
             self.image_pubs[side].publish(image_from_array(image, 'rgb8', stamp, frames[side]))
             self.info_pubs[side].publish(camera_info_from_intrinsics(
-                world.intrinsics(side), width, height, stamp, frames[side]))
+                world.intrinsics(side), width, height, stamp, frames[side],
+                world.distortion(side)))
 
     def _publish_world_status(self):
         """Publish the world's motion status if it changed."""
