@@ -7,7 +7,8 @@ import pytest
 from sensor_msgs.msg import Image, JointState
 
 from visuomotor_ros.conversions import (array_from_image, camera_info_from_intrinsics,
-                                        image_from_array, intrinsics_from_camera_info,
+                                        distortion_from_camera_info, image_from_array,
+                                        intrinsics_from_camera_info,
                                         InvalidMessage,
                                         joint_state_from_positions, nanoseconds_from_stamp,
                                         pose_from_transform, pose_stamped_from_transform,
@@ -104,6 +105,31 @@ def test_camera_info_holds_k_and_a_distortion_free_projection():
     np.testing.assert_array_equal(np.reshape(info.r, (3, 3)), np.eye(3))
     assert list(info.d) == [0.0] * 5 and info.distortion_model == 'plumb_bob'
     np.testing.assert_array_equal(intrinsics_from_camera_info(info), K)
+
+
+def test_camera_info_carries_plumb_bob_d_with_k_and_p():
+    K = np.array([[500.0, 0.0, 319.5], [0.0, 500.0, 239.5], [0.0, 0.0, 1.0]])
+    D = (-0.25, 0.05, 0.001, 0.001, 0.01)
+    info = camera_info_from_intrinsics(K, 640, 480, frame_id='left', distortion=D)
+    assert info.distortion_model == 'plumb_bob' and list(info.d) == list(D)
+    np.testing.assert_array_equal(np.reshape(info.k, (3, 3)), K)
+    np.testing.assert_array_equal(np.reshape(info.p, (3, 4)), np.hstack([K, np.zeros((3, 1))]))
+    np.testing.assert_array_equal(np.reshape(info.r, (3, 3)), np.eye(3))
+    np.testing.assert_array_equal(distortion_from_camera_info(info), D)
+    np.testing.assert_array_equal(distortion_from_camera_info(camera_info_from_intrinsics(
+        K, 640, 480)), np.zeros(5))
+    info.d = []
+    np.testing.assert_array_equal(distortion_from_camera_info(info), np.zeros(5))
+    with pytest.raises(ValueError, match='shape'):
+        camera_info_from_intrinsics(K, 640, 480, distortion=(0.1, 0.0))
+    with pytest.raises(ValueError, match='NaN'):
+        camera_info_from_intrinsics(K, 640, 480, distortion=(np.nan,) * 5)
+    info.d = [0.1, 0.0, 0.0]
+    with pytest.raises(ValueError, match='shape'):
+        distortion_from_camera_info(info)
+    info.distortion_model = 'equidistant'
+    with pytest.raises(ValueError, match="not 'plumb_bob'"):
+        distortion_from_camera_info(info)
 
 
 def test_bad_intrinsics_are_refused():

@@ -488,8 +488,8 @@ class Lens:
         r2 = np.linspace(0.0, float(np.max(np.sum(xy ** 2, axis=1))), 200)
         slope = 1.0 + r2 * (3.0 * k1 + r2 * (5.0 * k2 + 7.0 * k3 * r2))
         if np.any(slope <= 0.05):
-            return ('the radial distortion folds back at r = %.3f, inside the image'
-                    % np.sqrt(r2[np.argmax(slope <= 0.05)]))
+            return ('the radial distortion folds back (or nearly: d r_d / d r <= 0.05) at '
+                    'r = %.3f, inside the image' % np.sqrt(r2[np.argmax(slope <= 0.05)]))
         K = self.matrix
         source = xy @ K[:2, :2].T + K[:2, 2]
         extent = source.max(axis=0) - source.min(axis=0)
