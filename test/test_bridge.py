@@ -22,9 +22,9 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from rosgraph_msgs.msg import Clock
 from sensor_msgs.msg import CameraInfo, Image, JointState
-from test_simulation import blob_centroids
 
-from visuomotor_ros.conversions import (array_from_image, intrinsics_from_camera_info,
+from visuomotor_ros.conversions import (array_from_image, distortion_from_camera_info,
+                                        intrinsics_from_camera_info,
                                         nanoseconds_from_stamp, pose_stamped_from_transform,
                                         positions_from_joint_state, stamp_from_nanoseconds,
                                         transform_from_pose_stamped)
@@ -32,7 +32,8 @@ from visuomotor_ros.core.geometry import invert_transform, random_transform, rot
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.nodes.bridge import (BridgeNode, BridgeParams, descriptor, format_stamp,
                                          status_message, world_from_params)
-from visuomotor_ros.simulation import project_points, SIDES
+from visuomotor_ros.simulation import SIDES
+from visuomotor_ros.tracking import ColourDetector
 
 #: A per-run offset of J1 (rad): the run's unique payload, small enough to keep targets in view.
 UNIQUE_J1 = 0.0002 * (1 + os.getpid() % 240)
@@ -159,13 +160,13 @@ def params_of(**overrides):
 
 
 def centroid_errors(image, world, q, side):
-    """Return rendered centroids minus the ground truth through ``world``'s matrix at ``q``."""
+    """Return tracked centroids minus the ground truth through ``world``'s lens at ``q``."""
     E = invert_transform(forward_kinematics(q))
-    truth = project_points(world.camera_matrix(side),
-                           world.target_positions() @ E[:3, :3].T + E[:3, 3])
-    centroids, counts = blob_centroids(image, world.target_colours())
-    assert np.all(counts > 20), counts
-    return centroids - truth, truth
+    truth = world.pixels_from_hand_points(side, world.target_positions() @ E[:3, :3].T
+                                          + E[:3, 3])
+    points = ColourDetector().points(image)
+    assert sorted(points) == list(range(len(truth))), sorted(points)
+    return np.array([points[i] for i in range(len(truth))]) - truth, truth
 
 
 def test_streams_stereo_images_on_sim_time_with_true_centroids(ros_env, tmp_path, graph):
@@ -281,7 +282,10 @@ def test_executes_goals_and_refuses_bad_ones(ros_env, tmp_path):
 
 
 def test_grasp_change_moves_targets_as_predicted(ros_env, tmp_path, graph):
-    overrides = dict(real_time_factor=0.0, start_configuration=START, noise_std=0.0)
+    # Under lens distortion given on the command line (the graph's way to set one).
+    overrides = dict(real_time_factor=0.0, start_configuration=START, noise_std=0.0,
+                     left_distortion=(-0.25, 0.05, 0.001, 0.001, 0.0),
+                     right_distortion=(-0.2, 0.04, 0.0, 0.001, 0.0))
     grasp = dict(grasp_pan=0.05, grasp_tilt=-0.04, grasp_offset=[0.01, 0.0, 0.005])
     with running_bridge(ros_env, tmp_path, **overrides):
         assert graph.spin_until(lambda: len(graph.stereo_stamps()) >= 1)
@@ -308,9 +312,13 @@ def test_grasp_change_moves_targets_as_predicted(ros_env, tmp_path, graph):
         np.testing.assert_allclose(q, START, atol=1e-12)
         assert intrinsics_from_camera_info(graph.infos['right'][stamp])[0, 0] == 540.0
         for side in SIDES:
+            np.testing.assert_array_equal(distortion_from_camera_info(graph.infos[side][stamp]),
+                                          overrides[side + '_distortion'])
+        for side in SIDES:
             errors, truth = centroid_errors(array_from_image(graph.images[side][stamp]),
                                             world, q, side)
-            old, _ = blob_centroids(old_images[side], world.target_colours())
+            old = np.array([centroid for _, centroid in sorted(
+                ColourDetector().points(old_images[side]).items())])
             print('%s after the grasp change: moved %.1f px, error %.3f px'
                   % (side, np.linalg.norm(truth - old, axis=1).min(), np.abs(errors).max()))
             assert np.linalg.norm(truth - old, axis=1).min() > 5.0
@@ -417,3 +425,147 @@ def test_node_in_process_ticks_validates_goals_and_parameters():
         listener.destroy_node()
         node.destroy_node()
         rclpy.shutdown(context=context)
+
+
+class InProcessBridge:
+    """A :class:`BridgeNode` driven by hand, and a listener keeping what it publishes."""
+
+    def __init__(self, **overrides):
+        self.context = rclpy.Context()
+        rclpy.init(context=self.context)
+        parameters = [Parameter(name, value=list(value) if isinstance(value, tuple) else value)
+                      for name, value in overrides.items()]
+        self.node = BridgeNode(context=self.context, parameter_overrides=parameters)
+        self.node.timer.cancel()  # ticks are driven by hand
+        self.listener = rclpy.create_node('listener', context=self.context)
+        self.executor = SingleThreadedExecutor(context=self.context)
+        self.executor.add_node(self.node)
+        self.executor.add_node(self.listener)
+        self.images = {side: {} for side in SIDES}
+        self.infos = {side: {} for side in SIDES}
+        for side in SIDES:
+            self.listener.create_subscription(Image, 'stereo/%s/image_raw' % side,
+                                              Graph._keep(self.images[side], 10), 10)
+            self.listener.create_subscription(CameraInfo, 'stereo/%s/camera_info' % side,
+                                              Graph._keep(self.infos[side], 10), 10)
+
+    def tick(self):
+        """Advance one frame; return its stamp (ns) once both images and infos arrived."""
+        self.node._on_tick()
+        stamp = self.node.world.time_ns
+        deadline = time.monotonic() + TIMEOUT
+        while time.monotonic() < deadline and not all(
+                stamp in store for store in list(self.images.values()) + list(
+                    self.infos.values())):
+            self.executor.spin_once(timeout_sec=0.05)
+        assert all(stamp in store for store in self.images.values()), 'no images'
+        return stamp
+
+    def set(self, **params):
+        """Set parameters on the node (as the parameter service does); return the results."""
+        kinds = {list: Parameter.Type.DOUBLE_ARRAY, float: Parameter.Type.DOUBLE}
+        return self.node.set_parameters([Parameter(name, kinds[type(value)], value)
+                                         for name, value in params.items()])
+
+    def close(self):
+        self.executor.shutdown()
+        self.listener.destroy_node()
+        self.node.destroy_node()
+        rclpy.shutdown(context=self.context)
+
+
+MODEL_FAMILY = [-0.25, 0.05, 0.001, 0.001, 0.0]
+
+
+def test_lens_parameters_change_live_and_bad_ones_are_refused_and_counted():
+    bridge = InProcessBridge(width=160, height=120, left_focal_length=125.0,
+                             right_focal_length=125.0)
+    try:
+        node = bridge.node
+        stamp = bridge.tick()
+        for side in SIDES:  # the defaults: pinhole cameras, D = 0
+            assert list(bridge.infos[side][stamp].d) == [0.0] * 5
+            assert bridge.infos[side][stamp].distortion_model == 'plumb_bob'
+        bad = {'wrong length': [0.1, 0.0, 0.0, 0.0],
+               'NaN': [float('nan'), 0.0, 0.0, 0.0, 0.0],
+               'k too large': [2.0, 0.0, 0.0, 0.0, 0.0],
+               'p too large': [0.0, 0.0, 0.5, 0.0, 0.0],
+               'folding lens': [-0.6, 0.0, 0.0, 0.0, 0.0]}
+        reasons = {}
+        for label, value in bad.items():
+            result = bridge.set(left_distortion=value)[0]
+            assert not result.successful, label
+            reasons[label] = result.reason
+        print('refusals: %s' % reasons)
+        assert 'shape' in reasons['wrong length'] and 'NaN' in reasons['NaN']
+        assert 'k1 = 2 is beyond' in reasons['k too large']
+        assert 'p1 = 0.5 is beyond' in reasons['p too large']
+        assert 'not invertible' in reasons['folding lens']
+        assert not bridge.set(warp_px=6.0)[0].successful  # rclpy's range
+        # A focal length that is fine alone but not with the lens proposed with it.
+        assert not node.set_parameters_atomically([
+            Parameter('right_distortion', value=[-0.23, 0.0, 0.0, 0.0, 0.0]),
+            Parameter('right_focal_length', value=100.0)]).successful
+        assert node.counters()['parameters_refused'] == len(bad) + 2
+        assert node.params.left_distortion == (0.0,) * 5 and not any(node.world.distortion('left'))
+
+        assert all(r.successful for r in bridge.set(left_distortion=MODEL_FAMILY,
+                                                    right_distortion=[0.1, 0.0, 0.0, 0.0, 0.02],
+                                                    warp_px=1.0, right_focal_length=130.0))
+        assert node.params.left_distortion == tuple(MODEL_FAMILY)
+        np.testing.assert_array_equal(node.world.distortion('left'), MODEL_FAMILY)
+        assert node.world.lens('right').warp_px == 1.0 and node.world.warp_px == 1.0
+        stamp = bridge.tick()
+        assert list(bridge.infos['left'][stamp].d) == MODEL_FAMILY
+        assert list(bridge.infos['right'][stamp].d) == [0.1, 0.0, 0.0, 0.0, 0.02]
+        assert bridge.infos['right'][stamp].k[0] == 130.0
+        assert node.counters()['parameters_refused'] == len(bad) + 2
+        # Back to the defaults: the pinhole images again.
+        pinhole = world_from_params(BridgeParams(width=160, height=120, left_focal_length=125.0,
+                                                 right_focal_length=125.0))
+        assert all(r.successful for r in bridge.set(left_distortion=[0.0] * 5,
+                                                    right_distortion=[0.0] * 5, warp_px=0.0,
+                                                    right_focal_length=125.0))
+        stamp = bridge.tick()
+        for side in SIDES:
+            np.testing.assert_array_equal(array_from_image(bridge.images[side][stamp]),
+                                          pinhole.render(side))
+        pinhole.close()
+    finally:
+        bridge.close()
+
+
+def test_a_live_grasp_change_during_a_motion_moves_the_distorted_features_as_predicted():
+    # The demo's change (3 deg pan, 3 deg tilt, 1 cm) while the arm moves, under distortion.
+    lens = dict(left_distortion=tuple(MODEL_FAMILY), right_distortion=tuple(MODEL_FAMILY))
+    bridge = InProcessBridge(**lens)
+    detector = ColourDetector()
+    try:
+        node = bridge.node
+        goal = node.world.hand_pose() @ random_transform(np.random.default_rng(9), 0.1, 0.03)
+        node._on_goal(pose_stamped_from_transform(goal, stamp_from_nanoseconds(1), 'base_link'))
+        assert node.world.moving
+        stamp = bridge.tick()
+        before = detector.track(*(array_from_image(bridge.images[side][stamp])
+                                  for side in SIDES))
+        grasp = dict(grasp_pan=float(np.radians(3.0)), grasp_tilt=float(np.radians(3.0)),
+                     grasp_offset=[0.01, 0.0, 0.0])
+        assert all(r.successful for r in bridge.set(**grasp))
+        stamp = bridge.tick()
+        assert node.world.moving  # the change came during the motion
+        q = node.world.joint_positions
+        after = detector.track(*(array_from_image(bridge.images[side][stamp]) for side in SIDES))
+        truth_world = world_from_params(params_of(**lens, **grasp))
+        P_S = truth_world.target_positions() @ invert_transform(forward_kinematics(q))[:3, :3].T
+        P_S += invert_transform(forward_kinematics(q))[:3, 3]
+        truth = np.hstack([truth_world.pixels_from_hand_points(side, P_S) for side in SIDES])
+        truth_world.close()
+        errors = np.array([after[i] - truth[i] for i in after])
+        moved = np.array([np.abs(after[i] - before[i]).max() for i in after if i in before])
+        print('live grasp change while moving: features moved %.1f-%.1f px, tracked vs true '
+              'max %.3f px' % (moved.min(), moved.max(), np.abs(errors).max()))
+        assert len(after) == 6 and moved.min() > 10.0
+        assert np.abs(errors).max() < 0.4  # measured 0.2 px
+        np.testing.assert_allclose(node.world.hand_from_rig(), truth_world.hand_from_rig())
+    finally:
+        bridge.close()
