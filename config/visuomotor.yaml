@@ -16,6 +16,13 @@
     workspace_min: [0.25, -0.6, 0.15]
     workspace_max: [1.0, 0.6, 1.0]
     max_goal_age: 5.0
+    # Lens distortion per camera, plumb_bob (k1, k2, p1, p2, k3) as in CameraInfo's D, and
+    # a smooth unmodelled warp (px) of both cameras that CameraInfo cannot express; all 0:
+    # pinhole cameras. Live, e.g. the learner's own model family:
+    #   ros2 param set /bridge left_distortion "[-0.25, 0.05, 0.001, 0.001, 0.0]"
+    left_distortion: [0.0, 0.0, 0.0, 0.0, 0.0]
+    right_distortion: [0.0, 0.0, 0.0, 0.0, 0.0]
+    warp_px: 0.0
 
 /**/tracker:
   ros__parameters:
