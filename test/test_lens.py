@@ -117,7 +117,7 @@ def test_source_maps_invert_the_lens_at_every_pixel(name):
     error = np.abs(lens.pixels_from_normalised(xy) - np.column_stack([u.ravel(), v.ravel()]))
     print('%s: maps reproject to %.2g px; the corners see %.0f px beyond the image'
           % (name, error.max(), -map_u.min()))
-    assert error.max() < 1e-6
+    assert error.max() < 1e-4  # the maps' tolerance; cv2.remap resolves 1/32 px
     assert map_u.min() < -50.0  # barrel: the image sees beyond the pinhole's field of view
 
 

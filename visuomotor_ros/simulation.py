@@ -181,7 +181,7 @@ DISTORTION_WORLDS = {
 #: Through a lens that is no pinhole, the bodies are rendered this many times finer
 #: per axis, then averaged down (anti-aliased), before the remap.
 LENS_SUPERSAMPLING = 2
-#: Newton's iterations and tolerance (px) when inverting a lens.
+#: Newton's iterations when inverting a lens, and the error (px) beyond which it has failed.
 _INVERSE_ITERATIONS = 30
 _INVERSE_TOLERANCE = 1e-6
 
@@ -396,7 +396,7 @@ class Lens:
             return xy @ K[:2, :2].T + K[:2, 2]
         return self.pixels_from_normalised(xy)
 
-    def normalised_from_pixels(self, pixels, start=None):
+    def normalised_from_pixels(self, pixels, start=None, tolerance=1e-9):
         """Invert :meth:`pixels_from_normalised` by Newton's method.
 
         Parameters
@@ -406,6 +406,8 @@ class Lens:
         start : array, shape (N, 2), optional
             First guess of the normalised points; by default the pixels through
             ``K^-1`` (after removing the warp).
+        tolerance : float
+            Newton stops once every point reproduces its pixel to this (px).
 
         Returns
         -------
@@ -424,15 +426,17 @@ class Lens:
         for _ in range(_INVERSE_ITERATIONS):
             u, v, ((a, b), (c, d)) = self._forward(x, y, True)
             ru, rv = pu - u, pv - v
-            if max(np.abs(ru).max(), np.abs(rv).max()) < 1e-3 * _INVERSE_TOLERANCE:
+            if max(np.abs(ru).max(), np.abs(rv).max()) < tolerance:
                 break
             with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
                 det = a * d - b * c
                 dx, dy = (d * ru - b * rv) / det, (a * rv - c * ru) / det
             x += np.where(np.isfinite(dx), dx, 0.0)
             y += np.where(np.isfinite(dy), dy, 0.0)
-        u, v, _ = self._forward(x, y, False)
-        return np.column_stack([x, y]), np.hypot(pu - u, pv - v)
+        else:
+            u, v, _ = self._forward(x, y, False)
+            ru, rv = pu - u, pv - v
+        return np.column_stack([x, y]), np.hypot(ru, rv)
 
     def source_maps(self, spacing=8):
         """Return the pinhole pixels (map_u, map_v), each (H, W), that every observed pixel sees.
@@ -440,7 +444,8 @@ class Lens:
         ``K (normalised_from_pixels(p), 1)`` for each pixel centre ``p`` of the
         image: what ``cv2.remap`` needs to turn the pinhole render into this
         lens's image. Solved on a grid every ``spacing`` px first; its bilinear
-        interpolation starts Newton on every pixel (converged in 2-3 steps).
+        interpolation (within 0.1 px) starts Newton on every pixel, stopped at
+        1e-4 px (usually after one step; ``cv2.remap`` resolves 1/32 px).
         """
         width, height = self.size
         gu = np.append(np.arange(0.0, width - 1.0, spacing), width - 1.0)
@@ -457,7 +462,8 @@ class Lens:
         below = coarse[j + 1][:, i] * (1.0 - a) + coarse[j + 1][:, i + 1] * a
         start = (rows * (1.0 - b) + below * b).reshape(-1, 2)
         V, U = np.mgrid[0:height, 0:width].astype(np.float64)
-        xy, _ = self.normalised_from_pixels(np.column_stack([U.ravel(), V.ravel()]), start)
+        xy, _ = self.normalised_from_pixels(np.column_stack([U.ravel(), V.ravel()]), start,
+                                            tolerance=1e-4)
         K = self.matrix
         source = xy @ K[:2, :2].T + K[:2, 2]
         return source[:, 0].reshape(height, width), source[:, 1].reshape(height, width)
