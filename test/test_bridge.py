@@ -569,3 +569,51 @@ def test_a_live_grasp_change_during_a_motion_moves_the_distorted_features_as_pre
         np.testing.assert_allclose(node.world.hand_from_rig(), truth_world.hand_from_rig())
     finally:
         bridge.close()
+
+
+def test_lens_parameter_changes_are_applied_or_refused_and_counted_over_random_values():
+    bridge = InProcessBridge(width=48, height=32, left_focal_length=40.0,
+                             right_focal_length=40.0)
+    rng = np.random.default_rng(31)
+    node = bridge.node
+    outcomes = {'applied': 0, 'refused': 0}
+    try:
+        for k in range(120):
+            name = ('left_distortion', 'right_distortion', 'warp_px')[k % 3]
+            kind = rng.integers(5)
+            if name == 'warp_px':
+                value = Parameter(name, value=float(rng.uniform(-1.0, 7.0)))
+            elif kind == 0:  # a wrong length
+                value = Parameter(name, value=list(rng.uniform(-0.1, 0.1, rng.choice(
+                    [0, 1, 3, 4, 6, 8]))))
+            elif kind == 1:  # NaN or Inf somewhere
+                coefficients = list(rng.uniform(-0.1, 0.1, 5))
+                coefficients[rng.integers(5)] = float(rng.choice([np.nan, np.inf, -np.inf]))
+                value = Parameter(name, value=coefficients)
+            elif kind == 2:  # integers: the wrong type
+                value = Parameter(name, value=[int(v) for v in rng.integers(-1, 2, 5)])
+            else:  # anything from harmless to folding or beyond the limits
+                value = Parameter(name, value=list(rng.uniform(-1.0, 1.0, 5) * (
+                    0.8, 0.5, 0.03, 0.03, 0.5) * rng.choice([0.3, 1.0, 2.5])))
+            before, old = node.counters()['parameters_refused'], node.params
+            result = node.set_parameters([value])[0]
+            assert node.counters()['parameters_refused'] - before == (not result.successful)
+            if result.successful:
+                outcomes['applied'] += 1
+                expected = tuple(value.value) if name != 'warp_px' else value.value
+                assert getattr(node.params, name) == expected
+                side = name.split('_')[0]
+                if name == 'warp_px':
+                    assert node.world.warp_px == value.value
+                else:
+                    np.testing.assert_array_equal(node.world.distortion(side), expected)
+                    stamp = bridge.tick()
+                    assert tuple(bridge.infos[side][stamp].d) == expected
+            else:
+                outcomes['refused'] += 1
+                assert node.params == old and result.reason
+            node._on_tick()  # the world still renders
+    finally:
+        bridge.close()
+    print('random lens parameters: %s' % outcomes)
+    assert outcomes['applied'] >= 20 and outcomes['refused'] >= 40
