@@ -6,13 +6,16 @@ through the colour tracker, which sees the distorted images as a tracker node
 would; the harness's named worlds against the same.
 """
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
 
 from visuomotor_ros.core.geometry import random_transform, transform_from
 from visuomotor_ros.experiments.harness import lens_options, SimulatedRobot
-from visuomotor_ros.simulation import (check_distortion, DISTORTION_LIMITS, DISTORTION_WORLDS,
+from visuomotor_ros.simulation import (CameraSpec, check_distortion, DISTORTION_LIMITS,
+                                       DISTORTION_WORLDS,
                                        distort_normalised, intrinsics_matrix, Lens,
                                        NO_DISTORTION, project_points, SIDES, WamWorld,
                                        WARP_CYCLES, WARP_PHASES, WorldConfig)
@@ -182,6 +185,17 @@ def test_tracked_targets_land_where_the_ground_truth_says(name, max_error, mean_
     assert np.abs(errors).max() < max_error and np.abs(errors).mean() < mean_error
     if name != 'pinhole':
         assert max(shifts) > 3.0  # far more than the tolerance: a lens ignored would fail
+
+
+def test_both_table_renderers_agree_through_a_lens():
+    camera = CameraSpec(width=320, height=240, focal_length=250.0)
+    config = WorldConfig(camera=camera, **lens_options('unmodeled'))
+    with WamWorld(replace(config, table_renderer='tinyrenderer')) as reference, \
+            WamWorld(config) as fast:
+        for side in SIDES:
+            difference = np.abs(reference.render(side).astype(int) - fast.render(side))
+            # Measured 1.9 grey levels: the reference's table is supersampled too.
+            assert difference.mean() < 2.5 and np.mean(difference > 30) < 1e-3
 
 
 def test_ground_truth_is_project_points_then_the_warp():
