@@ -23,9 +23,17 @@ Frames and conventions
   image's top-left pixel is (0, 0) and the principal point defaults to
   ``((W - 1) / 2, (H - 1) / 2)``. The OpenGL projection handed to TinyRenderer
   is built from K so that rendered images obey this (checked by the tests).
+* Lens distortion (:class:`Lens`, off by default): per camera, OpenCV's plumb_bob
+  ``(k1, k2, p1, p2, k3)`` on the normalised coordinates (``cv2.projectPoints``,
+  CameraInfo's D), then an optional smooth "unmodelled" warp of ``warp_px`` pixels
+  that no CameraInfo model expresses. The image is the pinhole render of a wider
+  view, bodies supersampled 2 x, remapped with ``cv2.remap`` through maps that
+  send each distorted pixel to its undistorted source (computed once per lens
+  change); the ground truth goes through the same lens.
 
 Ground truth for tests and experiments (never for the learner): per camera K,
-``^S E_C`` and the 3x4 matrix ``M = K . ^C E_S`` (pixel ~ ``M @ [P_S; 1]``),
+the lens, ``^S E_C`` and the 3x4 matrix ``M = K . ^C E_S`` (the pinhole pixel ~
+``M @ [P_S; 1]``; the observed one :meth:`WamWorld.pixels_from_hand_points`),
 the targets' positions in B and the hand pose ``^B E_S``.
 """
 
