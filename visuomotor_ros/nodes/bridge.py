@@ -214,14 +214,14 @@ def lens_refusal(params):
     The check :class:`WamWorld` makes when the lenses change: coefficients
     (length 5, finite, within :data:`DISTORTION_LIMITS`) and invertibility over the image.
     """
-    try:
-        for side in SIDES:
-            K = intrinsics_matrix(getattr(params, side + '_focal_length'), params.width,
-                                  params.height)
-            Lens(K, (params.width, params.height), getattr(params, side + '_distortion'),
+    for side in SIDES:
+        focal_length = getattr(params, side + '_focal_length')
+        try:
+            Lens(intrinsics_matrix(focal_length, params.width, params.height),
+                 (params.width, params.height), getattr(params, side + '_distortion'),
                  params.warp_px, WARP_PHASES[side])
-    except (ValueError, TypeError) as error:
-        return '%s: %s' % (side + '_distortion', error)
+        except (ValueError, TypeError) as error:
+            return '%s lens (focal length %g px): %s' % (side, focal_length, error)
     return ''
 
 
