@@ -177,8 +177,8 @@ WARP_PHASES = {'left': (0.4, 1.3, 2.2, 0.9), 'right': (1.7, 0.2, 0.8, 2.9)}
 MAX_CANVAS_SCALE = 2.0
 #: The lens of the three worlds of the ``prediction`` experiment (issue 10): per camera
 #: plumb_bob (k1, k2, p1, p2, k3) and the unmodelled warp's amplitude (px). 'model_family'
-#: holds only what the rig model holds (k1, k2, p1, p2); 'unmodeled' adds k3 = 0.01 (0.05 px
-#: at r = 0.6, 5 px in the image corners at r = 1) and the 1 px warp.
+#: holds only what the rig model holds (k1, k2, p1, p2); 'unmodeled' adds k3 = 0.01 (0.04 px
+#: at r = 0.5, 5 px in the image corners at r = 1) and the 1 px warp.
 DISTORTION_WORLDS = {
     'pinhole': {'left': NO_DISTORTION, 'right': NO_DISTORTION, 'warp_px': 0.0},
     'model_family': {'left': (-0.25, 0.05, 0.001, 0.001, 0.0),
