@@ -34,7 +34,7 @@ side, which improves the conditioning of Eq. 15 by orders of magnitude;
 :meth:`VisuomotorLearner.parameters` returns pixel-unit parameters.
 """
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 import json
 import os
 import tempfile
@@ -45,12 +45,21 @@ from visuomotor_ros.core import rls, tiles, visuomotor
 from visuomotor_ros.core.geometry import (check_finite, check_transform, invert_transform,
                                           rotation_angle, transform_from,
                                           rotation_from_rotvec)
+from visuomotor_ros.core.rig import RigConfig, RigModel
 
-MODES = ('extended', 'paper')
+#: ``hybrid``: the rig model with tiles on its residual (default); ``rig``: the rig model
+#: alone; ``extended``: tiles only (prediction-error RLS); ``paper``: tiles with Eq. 12's RLS.
+MODES = ('hybrid', 'rig', 'extended', 'paper')
+#: Modes whose tiles learn the whole visuomotor function (bootstrapped from their samples).
+TILE_MODES = ('extended', 'paper')
+#: Modes that hold a rig model (``core.rig``).
+RIG_MODES = ('hybrid', 'rig')
 AVERAGES = ('precision', 'mean')
 PAIRINGS = ('all', 'novel')
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the rig model (modes hybrid and rig)
 _SAMPLE = 16  # phi (12), p1 (2), p2 (2)
+#: A hybrid sample adds the rig model's prediction of p2 (2) and its Jacobian (2 x 36).
+_HYBRID_SAMPLE = _SAMPLE + 2 + 2 * 36
 _CHECK_EVERY = 16  # samples between two conditioning checks of a tile
 
 
@@ -76,7 +85,19 @@ class LearnerConfig:
     forgetting : float
         Exponential forgetting factor per rank-1 update, in (0, 1].
     mode : str
-        ``'extended'`` (prediction-error RLS) or ``'paper'`` (Eq. 12 RLS).
+        ``'hybrid'`` (default): the global rig model (``core.rig``) gives every
+        state's parameters (Eq. 11 of its two cameras and the triangulated
+        point) and the tiles learn only its residual; ``'rig'``: the rig model
+        alone; ``'extended'``: tiles only, prediction-error RLS; ``'paper'``:
+        tiles only, Eq. 12's RLS.
+    rig : RigConfig or dict, optional
+        Settings of the rig model (modes ``hybrid`` and ``rig``); its image
+        size is the learner's.
+    residual_prior : float
+        Prior covariance (``Sigma_0 = residual_prior I``, in units of the
+        innovation variance, normalised coordinates) of a hybrid tile's
+        residual parameters, which start at 0: the rig model's parameters are
+        the tiles' prior.
     image_size : tuple of 2 int
         Image width and height (px), for the normalisation only.
     normalise : bool
@@ -151,7 +172,7 @@ class LearnerConfig:
     budget: int = 20000
     min_pixel_change: float = 2.0
     forgetting: float = 1.0
-    mode: str = 'extended'
+    mode: str = 'hybrid'
     image_size: tuple = (640, 480)
     normalise: bool = True
     bootstrap_min_samples: int = 48
@@ -171,11 +192,24 @@ class LearnerConfig:
     change_cooldown: int = 64
     max_trace: float = 1e4
     change_reset: str = 'scale'
+    rig: RigConfig = None
+    residual_prior: float = 1e3
 
     def __post_init__(self):
         """Validate every field; raise ``ValueError`` naming the bad one."""
         object.__setattr__(self, 'tile_widths', tuple(float(w) for w in self.tile_widths))
         object.__setattr__(self, 'image_size', tuple(int(v) for v in self.image_size))
+        rig = self.rig
+        if rig is None:
+            rig = RigConfig(image_size=self.image_size)
+        elif isinstance(rig, dict):
+            rig = RigConfig(**dict(rig, image_size=rig.get('image_size', self.image_size)))
+        if not isinstance(rig, RigConfig):
+            raise ValueError('rig must be a RigConfig or a dict of its fields, got %r' % (rig,))
+        if tuple(rig.image_size) != self.image_size:
+            raise ValueError('rig.image_size %s differs from image_size %s'
+                             % (tuple(rig.image_size), self.image_size))
+        object.__setattr__(self, 'rig', rig)
         if len(self.tile_widths) != 4 or min(self.tile_widths) <= 0.0:
             raise ValueError('tile_widths must be 4 positive widths (px)')
         if len(self.image_size) != 2 or min(self.image_size) <= 0:
@@ -204,6 +238,7 @@ class LearnerConfig:
             ('change_cooldown', self.change_cooldown >= 0),
             ('change_reset', self.change_reset in rls.CHANGE_RESETS),
             ('max_trace', self.max_trace > 0.0),
+            ('residual_prior', self.residual_prior > 0.0),
         ]
         for name, ok in checks:
             if not ok:
@@ -250,6 +285,19 @@ class _Frame:
     states: np.ndarray
     serial: int = -1
     paired: set = field(default_factory=set)
+
+
+@dataclass
+class _Estimate:
+    """Eq. 18 for one state, with what it is made of (for confidence and prediction)."""
+
+    state: np.ndarray     # (4,)
+    slots: np.ndarray     # (N,) the state's tile slots, -1 where not held
+    theta: np.ndarray     # (2, 36) pixel units, NaN where none
+    native: np.ndarray    # (2, 36) the estimators' coordinates (psi, normalised; theta in paper)
+    residual: np.ndarray  # (2, 36) hybrid: the tiles' weighted mean residual over the rig
+    active: np.ndarray    # (2, N) tiles averaged
+    weights: np.ndarray   # (2, N) their normalised weights
 
 
 @dataclass
@@ -328,11 +376,14 @@ class VisuomotorLearner:
             self._scale = max(width, height) / 2.0
         else:
             self._centre, self._scale = np.zeros(2), 1.0
-        self._to_pixels = np.linalg.inv(
-            visuomotor.normalisation_matrix(self._centre, self._scale))
+        self._from_pixels = visuomotor.normalisation_matrix(self._centre, self._scale)
+        self._to_pixels = np.linalg.inv(self._from_pixels)
         self._boot = [{}, {}]
         self._rng = np.random.default_rng(config.seed)
-        empty = (np.zeros(0, dtype=np.int64), np.zeros((0, _SAMPLE)), np.zeros(0, dtype=np.int64))
+        self.rig = RigModel(config.rig) if config.mode in RIG_MODES else None
+        self._width = _HYBRID_SAMPLE if config.mode == 'hybrid' else _SAMPLE
+        empty = (np.zeros(0, dtype=np.int64), np.zeros((0, self._width)),
+                 np.zeros(0, dtype=np.int64))
         self._pending = [empty, empty]
         self.queue = []
         self.stats = LearnerStats()
@@ -345,6 +396,12 @@ class VisuomotorLearner:
     def observe(self, features, pose):
         """Learn from one frame; return the number of rank-1 updates made.
 
+        The tiles learn from the frame's pairs with the queue (with the rig
+        model as it stood before the frame, in mode ``hybrid``), then the rig
+        model takes the frame. A rig-model change alarm (grasp or camera
+        change) forgets the tiles' residuals and the queue, whose states were
+        seen before the change.
+
         Parameters
         ----------
         features : mapping
@@ -355,21 +412,44 @@ class VisuomotorLearner:
         Raises
         ------
         ValueError
-            On bad features or a non-rigid pose; the learner is then unchanged.
+            On bad features or a non-rigid pose, or a frame whose tiles do not
+            fit the store; the learner is then unchanged (every counter too).
         """
         ids, states = check_features(features)
         pose = check_transform(pose, 'pose')
         if len(ids):
             self.coder.coordinates(states)
+        undo = (replace(self.stats), self._tick, self._anonymous,
+                [(f, set(f.paired)) for f in self.queue])
+        try:
+            count = self._observe_tiles(ids, states, pose)
+        except ValueError:
+            self.stats, self._tick, self._anonymous, paired = undo
+            for queued, partners in paired:
+                queued.paired = partners
+            raise
+        if self.rig is not None:
+            step = self.rig.observe(dict(zip(ids.tolist(), states)), pose)
+            if step.alarm:
+                self.forget_residuals()
+                self.queue = []
+                self.stats.change_alarms += 1
+                self.stats.queue_clears += 1
+        return count
+
+    def _observe_tiles(self, ids, states, pose):
+        """The tiles' part of :meth:`observe` (Sec. VII: queue, pairs, updates)."""
         self.stats.frames += 1
         self._tick += 1
+        self.stats.last_updates = 0
         frame = _Frame(pose, ids, states, serial=self._tick)
         if not len(ids) or not self._moved(frame):
-            self.stats.last_updates = 0
             return 0
         kept, admitted = self._queue_plan(frame)
         count = 0
-        if admitted or self.config.pairing == 'all':
+        learning = self.config.mode != 'rig' and (self.config.mode != 'hybrid'
+                                                  or self.rig.observable)
+        if learning and (admitted or self.config.pairing == 'all'):
             alarms = sum(bank.alarms for bank in self.banks)
             self._updated_tiles = 0
             samples, cost_skipped = self._pair_samples(frame)
@@ -480,7 +560,47 @@ class VisuomotorLearner:
         data[:, :12] = [r[2] for r in rows]
         data[:, 12:14] = (np.array([r[3] for r in rows]) - self._centre) / self._scale
         data[:, 14:16] = (np.array([r[4] for r in rows]) - self._centre) / self._scale
+        if self.config.mode == 'hybrid':
+            cams, state, data = self._rig_columns(cams, state, data)
+            if not len(cams):
+                return None, skipped
         return (cams, state, data), skipped
+
+    def _rig_columns(self, cams, states, data):
+        """Append the rig model's prediction of each sample's p2 and its Jacobian (hybrid).
+
+        A hybrid tile holds a residual ``delta`` of the depth-ratio parameters
+        over the rig model's (``psi = psi_rig(s1) + delta``); linearised at
+        ``delta = 0`` its prediction of a sample is ``p2_rig + J delta``, with
+        ``p2_rig`` the rig model's own (exact, distorted) prediction and ``J``
+        the depth-ratio Jacobian (``visuomotor.ratio_prediction_jacobian``) at
+        the rig's parameters of ``s1``. Samples the rig cannot predict (a point
+        that would pass behind a camera) are dropped.
+        """
+        phi = data[:, :12]
+        H = np.zeros((len(data), 4, 4))
+        H[:, :3, :4] = np.swapaxes(phi.reshape(-1, 4, 3), 1, 2)
+        H[:, 3, 3] = 1.0
+        predicted = np.empty((len(data), 4))
+        _, first, inverse = np.unique(phi, axis=0, return_index=True, return_inverse=True)
+        inverse = inverse.ravel()
+        for g, i in enumerate(first.tolist()):
+            members = np.flatnonzero(inverse == g)
+            predicted[members] = self.rig.predict(states[members], H[i])
+        rows = np.arange(len(data))
+        p2_rig = (predicted.reshape(-1, 2, 2)[rows, cams] - self._centre) / self._scale
+        psi = self._rig_native(self.rig.parameters(states)[rows, cams])
+        _, J, ratio = visuomotor.ratio_prediction_jacobian(psi, phi, data[:, 12:14])
+        out = np.concatenate([data, p2_rig, J.reshape(len(data), -1)], axis=1)
+        ok = np.all(np.isfinite(out), axis=1) & (ratio > 0.0)
+        return cams[ok], states[ok], out[ok]
+
+    def _rig_native(self, theta_px):
+        """Return the depth-ratio parameters (normalised units) of pixel-unit theta (..., 36)."""
+        theta = np.einsum('pq,...q->...p', self._from_pixels, theta_px)
+        with np.errstate(invalid='ignore', divide='ignore'):
+            kappa = 1.0 + theta[..., 24:36] @ visuomotor.PHI_IDENTITY
+            return theta / kappa[..., None]
 
     def _learn(self, samples):
         """Distribute samples to their tiles: bootstrap buffers or rank-1 updates."""
@@ -491,6 +611,8 @@ class VisuomotorLearner:
             self.banks[c].clear(created)
             for slot in created.tolist():
                 self._boot[c].pop(slot, None)
+        if self.config.mode == 'hybrid':
+            self._start_residuals(created)
         job_slot = slots.ravel()
         job_sample = np.repeat(np.arange(len(cams)), N)
         job_cam = cams[job_sample]
@@ -502,6 +624,24 @@ class VisuomotorLearner:
             self._defer(c, job_slot[mine & active], data[job_sample[mine & active]], created)
             count += self._flush(c)
         return count
+
+    def _start_residuals(self, slots):
+        """Start hybrid tiles at the rig model's parameters: residual 0, prior covariance."""
+        if not len(slots):
+            return
+        dim = visuomotor.N_PARAMETERS
+        prior = np.broadcast_to(self.config.residual_prior * np.eye(dim), (len(slots), dim, dim))
+        for bank in self.banks:
+            bank.start(slots, np.zeros((len(slots), dim)), prior)
+
+    def forget_residuals(self):
+        """Forget every tile (after a rig change: residuals of the old rig hold nothing back)."""
+        self.store.clear()
+        for c, bank in enumerate(self.banks):
+            bank.clear(np.arange(bank.capacity))
+            self._boot[c] = {}
+            self._pending[c] = (np.zeros(0, dtype=np.int64), np.zeros((0, self._width)),
+                                np.zeros(0, dtype=np.int64))
 
     def _defer(self, c, slots, rows, created):
         """Add samples to camera ``c``'s pending updates; drop those of re-used slots."""
@@ -612,7 +752,7 @@ class VisuomotorLearner:
         self._updated_tiles += len(unique)
         rank = np.arange(len(slots)) - np.repeat(starts, counts)
         group = np.repeat(np.arange(len(unique)), counts)
-        padded = np.vstack([data, np.r_[visuomotor.PHI_IDENTITY, np.zeros(4)]])
+        padded = np.vstack([data, np.r_[visuomotor.PHI_IDENTITY, np.zeros(data.shape[1] - 12)]])
         pad = len(data)
         done = 0
         for round_start in range(0, int(counts.max()), cfg.max_block):
@@ -631,10 +771,16 @@ class VisuomotorLearner:
         return done
 
     def _apply(self, bank, slots, block):
-        """Build the rows of one block (b, k, 16) of samples and update the bank."""
+        """Build the rows of one block (b, k, 16 or 90) of samples and update the bank."""
         phi, p1, p2 = block[..., :12], block[..., 12:14], block[..., 14:16]
         theta = bank.theta[slots][:, None, :]
-        if self.config.mode == 'extended':
+        if self.config.mode == 'hybrid':
+            # Linear in the residual: rows J (the rig's Jacobian), innovations measured -
+            # (rig prediction + J delta). Padding rows are zeros and change nothing.
+            J = block[..., _HYBRID_SAMPLE - 72:].reshape(block.shape[:2] + (2, -1))
+            innovation = p2 - block[..., _SAMPLE:_SAMPLE + 2] - np.einsum(
+                'bkrp,bkp->bkr', J, np.broadcast_to(theta, J.shape[:2] + (theta.shape[-1],)))
+        elif self.config.mode == 'extended':
             predicted, J, ratio = visuomotor.ratio_prediction_jacobian(theta, phi, p1)
             live = ratio > 0.0
             innovation = np.where(live[..., None], p2 - predicted, 0.0)
@@ -655,29 +801,54 @@ class VisuomotorLearner:
     def parameters(self, state):
         """Return the pixel-unit parameters of stereo state ``state`` (4,): Eq. 18, shape (2, 36).
 
-        The mean over the state's bootstrapped tiles; a camera without any is NaN.
+        Tile modes: the mean over the state's bootstrapped tiles (weighted by
+        their precision unless ``average='mean'``); a camera without any is
+        NaN. Rig modes: the rig model's parameters of the state (Eq. 11 of
+        its cameras and the triangulated point), plus, in ``hybrid``, the
+        precision-weighted mean residual of the state's tiles that learned;
+        NaN before the rig model has a first estimate.
         """
-        theta, _ = self._estimate(state)
-        return theta
+        return self._estimate(state).theta
 
     def _estimate(self, state):
+        """Eq. 18 for one state: an :class:`_Estimate` (theta and what it is made of)."""
         state, slots = self._tile_slots(state)
-        theta = np.full((2, visuomotor.N_PARAMETERS), np.nan)
-        active = np.zeros((2, len(slots)), dtype=bool)
-        for c in range(2):
-            active[c] = (slots >= 0) & self.banks[c].active[np.maximum(slots, 0)]
-            bank, index = self.banks[c], np.maximum(slots, 0)
-            weights = None
-            if self.config.average == 'precision':
-                weights = 1.0 / np.maximum(bank.noise[index], 1e-12)
-            mean, count = tiles.tile_average(bank.theta[index], active[c], weights)
+        cfg = self.config
+        dim = visuomotor.N_PARAMETERS
+        estimate = _Estimate(state, slots, np.full((2, dim), np.nan), np.full((2, dim), np.nan),
+                             np.zeros((2, dim)), np.zeros((2, len(slots)), dtype=bool),
+                             np.zeros((2, len(slots))))
+        base = None
+        if self.rig is not None:
+            base = self._rig_native(self.rig.parameters(state[None])[0])
+        for c, bank in enumerate(self.banks):
+            index = np.maximum(slots, 0)
+            active = (slots >= 0) & bank.active[index]
+            if cfg.mode == 'hybrid':
+                active &= bank.updates[index] > 0   # a tile that never learned is the prior
+            elif cfg.mode == 'rig':
+                active[:] = False
+            weights = active.astype(np.float64)
+            if cfg.average == 'precision':
+                weights = weights / np.maximum(bank.noise[index], 1e-12)
+            mean, count = tiles.tile_average(bank.theta[index], active, weights)
+            estimate.active[c] = active
             if count:
-                theta[c] = self._to_pixels @ self._theta_from_native(mean)
-        return theta, (state, slots, active)
+                estimate.weights[c] = weights / weights.sum()
+            if base is not None:
+                estimate.residual[c] = mean if count else 0.0
+                native = base[c] + estimate.residual[c]
+            elif count:
+                native = mean
+            else:
+                continue
+            estimate.native[c] = native
+            estimate.theta[c] = self._to_pixels @ self._theta_from_native(native)
+        return estimate
 
     def _theta_from_native(self, params):
         """Return theta (normalised units) of the estimators' own parameters."""
-        if self.config.mode == 'extended':
+        if self.config.mode != 'paper':
             return visuomotor.theta_from_ratio_parameters(params)
         return params
 
@@ -686,15 +857,20 @@ class VisuomotorLearner:
 
         The tile of tiling ``tiling`` that holds ``state`` (4,); NaN and 0 for a
         camera whose tile is not held or not bootstrapped (for experiments that
-        follow a single tile, like the paper's Fig. 4).
+        follow a single tile, like the paper's Fig. 4). In ``hybrid`` the tile's
+        parameters are the rig model's of the state plus the tile's residual.
         """
         state, slots = self._tile_slots(state)
         slot = int(slots[tiling])
         theta = np.full((2, visuomotor.N_PARAMETERS), np.nan)
         updates = np.zeros(2, dtype=np.int64)
+        base = None
+        if self.rig is not None:
+            base = self._rig_native(self.rig.parameters(state[None])[0])
         for c, bank in enumerate(self.banks):
             if slot >= 0 and bank.active[slot]:
-                theta[c] = self._to_pixels @ self._theta_from_native(bank.theta[slot])
+                native = bank.theta[slot] if base is None else base[c] + bank.theta[slot]
+                theta[c] = self._to_pixels @ self._theta_from_native(native)
                 updates[c] = bank.updates[slot]
         return theta, updates
 
@@ -720,43 +896,73 @@ class VisuomotorLearner:
         return rows
 
     def confidence(self, state):
-        """Return the :class:`Confidence` of the parameters of ``state`` (4,)."""
-        theta, (state, slots, active) = self._estimate(state)
-        N = self.config.tilings
-        n_tiles = active.sum(axis=1)
+        """Return the :class:`Confidence` of the parameters of ``state`` (4,).
+
+        It rates exactly the parameters :meth:`parameters` returns. Tile modes:
+        coverage is the share of the state's tiles that are bootstrapped and
+        ``sigma_px`` the predicted pixel deviation of the precision-weighted
+        mean (Jacobian at that mean, covariance the same weighted mean of the
+        tiles' covariances, since a state's tiles learn from the same samples). Rig modes:
+        coverage is 1 once the rig model is observable (0 before) and
+        ``sigma_px`` the rig model's own predicted pixel deviation, so the servo
+        may move as soon as the rig is observable.
+        """
+        e = self._estimate(state)
+        n_tiles = e.active.sum(axis=1)
         sigma_px = np.full(2, np.inf)
         updates = np.zeros(2)
-        for c in range(2):
-            if not n_tiles[c]:
-                continue
-            used = slots[active[c]]
-            bank = self.banks[c]
-            mean_sigma = bank.sigma[used].mean(axis=0)
-            noise = bank.noise[used].mean()
-            theta_n = bank.theta[used].mean(axis=0)
-            p1 = (state[2 * c:2 * c + 2] - self._centre) / self._scale
-            if self.config.mode == 'extended':
-                _, J, _ = visuomotor.ratio_prediction_jacobian(theta_n, self._references, p1)
-            else:
-                _, J, _ = visuomotor.prediction_jacobian(theta_n, self._references, p1)
-            variance = np.einsum('mrp,pq,mrq->mr', J, mean_sigma, J).mean()
-            sigma_px[c] = self._scale * np.sqrt(max(noise * variance, 0.0))
-            updates[c] = bank.updates[used].mean()
-        coverage = n_tiles / N
+        for c, bank in enumerate(self.banks):
+            if n_tiles[c]:
+                updates[c] = bank.updates[e.slots[e.active[c]]].mean()
+        if self.rig is not None:
+            coverage = np.full(2, 1.0 if self.rig.observable else 0.0)
+            if np.all(np.isfinite(e.theta)):
+                sigma_px = np.asarray(self.rig.sigma_px(e.state[None])[0], dtype=np.float64)
+        else:
+            coverage = n_tiles / self.config.tilings
+            for c, bank in enumerate(self.banks):
+                if not n_tiles[c]:
+                    continue
+                used = e.slots[e.active[c]]
+                w = e.weights[c][e.active[c]]
+                # The tiles of a state learn from the same samples (their errors are
+                # correlated, not independent): the weighted mean of their covariances.
+                cov = np.einsum('t,tpq->pq', w * bank.noise[used], bank.sigma[used])
+                p1 = (e.state[2 * c:2 * c + 2] - self._centre) / self._scale
+                if self.config.mode == 'extended':
+                    _, J, _ = visuomotor.ratio_prediction_jacobian(e.native[c], self._references,
+                                                                   p1)
+                else:
+                    _, J, _ = visuomotor.prediction_jacobian(e.native[c], self._references, p1)
+                variance = np.einsum('mrp,pq,mrq->mr', J, cov, J).mean()
+                sigma_px[c] = self._scale * np.sqrt(max(variance, 0.0))
         value = float(np.min(coverage / (1.0 + sigma_px ** 2)))
-        return Confidence(n_tiles, coverage, sigma_px, updates, value, theta)
+        return Confidence(n_tiles, coverage, sigma_px, updates, value, e.theta)
 
     def predict(self, state, H):
         """Return the stereo point (4,) of state ``state`` (4,) after hand motion ``H`` (4, 4).
 
-        Raises ``ValueError`` when a camera has no bootstrapped tile for the state.
+        Tile modes: Eq. 12 with :meth:`parameters`. Rig modes: the rig model's
+        exact prediction through its lens model, plus (``hybrid``) the tiles'
+        residual, linearised as the tiles learn it (``p2_rig + J delta``).
+        Raises ``ValueError`` when a camera has no parameters for the state.
         """
-        theta = self.parameters(state)
-        if np.isnan(theta).any():
-            raise ValueError('no bootstrapped tile for this state in at least one camera')
-        state = np.asarray(state, dtype=np.float64)
-        return np.concatenate([visuomotor.predict(theta[c], H, state[2 * c:2 * c + 2])
-                               for c in range(2)])
+        e = self._estimate(state)
+        if np.isnan(e.theta).any():
+            raise ValueError('no parameters for this state in at least one camera')
+        H = check_transform(H, 'H')
+        if self.rig is None:
+            return np.concatenate([visuomotor.predict(e.theta[c], H, e.state[2 * c:2 * c + 2])
+                                   for c in range(2)])
+        predicted = np.asarray(self.rig.predict(e.state[None], H)[0], dtype=np.float64).copy()
+        phi = visuomotor.motion_features(H)
+        for c in range(2):
+            if not e.active[c].any():
+                continue
+            p1 = (e.state[2 * c:2 * c + 2] - self._centre) / self._scale
+            _, J, _ = visuomotor.ratio_prediction_jacobian(e.native[c] - e.residual[c], phi, p1)
+            predicted[2 * c:2 * c + 2] += self._scale * (J @ e.residual[c])
+        return predicted
 
     # -------------------------------------------------------------- lifecycle
     def reset(self):
@@ -806,6 +1012,9 @@ class VisuomotorLearner:
             arrays['cam%d_boot_data' % c] = (
                 np.stack([e[0] for _, e in boot]) if boot
                 else np.zeros((0, self.config.bootstrap_max_samples, _SAMPLE)))
+        if self.rig is not None:
+            for name, value in self.rig.get_state().items():
+                arrays['rig_' + name] = np.asarray(value)
         arrays['queue_poses'] = np.array([f.pose for f in self.queue]).reshape(-1, 4, 4)
         arrays['queue_sizes'] = np.array([len(f.ids) for f in self.queue], dtype=np.int64)
         arrays['queue_ids'] = (np.concatenate([f.ids for f in self.queue])
@@ -932,6 +1141,13 @@ class VisuomotorLearner:
         except ValueError as error:
             raise ValueError('learner file %s is corrupted: %s' % (path, error)) from None
         fresh = VisuomotorLearner(self.config)
+        if fresh.rig is not None:
+            try:
+                fresh.rig.set_state({name[4:]: value for name, value in arrays.items()
+                                     if name.startswith('rig_')})
+            except (KeyError, ValueError, TypeError) as error:
+                raise ValueError('learner file %s holds a bad rig model: %s'
+                                 % (path, error)) from None
         try:
             fresh._restore(arrays)
             if 'stats' in arrays:  # the counters (files of older versions lack them)

@@ -45,7 +45,7 @@ from visuomotor_ros.conversions import (InvalidMessage, nanoseconds_from_stamp,
                                         transform_from_pose_stamped)
 from visuomotor_ros.core.geometry import invert_transform
 from visuomotor_ros.core.kinematics import DHTable, forward_kinematics, WAM_DH
-from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
+from visuomotor_ros.core.learner import LearnerConfig, MODES, VisuomotorLearner
 from visuomotor_ros.interfaces import (features_from_message, PARAMETERS, PREDICTED_FEATURES,
                                        table_message)
 from visuomotor_ros.nodes.common import (add_validation, declare_params, param, RateLimitedLogger,
@@ -226,8 +226,12 @@ class LearnerParams(KinematicsParams):
     min_pixel_change: float = param(2.0, 'pairs moving a target less than this (px) are '
                                     'skipped', 0.0, 100.0)
     forgetting: float = param(1.0, 'exponential forgetting factor per rank-1 update', 0.5, 1.0)
-    mode: str = param('extended', "'extended': RLS on the prediction error; 'paper': "
-                      "the paper's RLS on Eq. 12", choices=('extended', 'paper'))
+    mode: str = param('hybrid', "'hybrid': the global rig model with tiles on its residual; "
+                      "'rig': the rig model alone; 'extended': tiles only, RLS on the "
+                      "prediction error; 'paper': tiles only, the paper's RLS on Eq. 12",
+                      choices=MODES)
+    residual_prior: float = param(1e3, 'hybrid: prior covariance of a tile residual (units of '
+                                  'the innovation variance, normalised coordinates)', 1e-6, 1e12)
     image_width: int = param(640, 'image width (px), for normalisation and checks', 16, 8192)
     image_height: int = param(480, 'image height (px)', 16, 8192)
     features_topic: str = param('features', 'input: STEREO_FEATURES PointCloud2')
@@ -255,6 +259,7 @@ def learner_config(params):
                          capacity=params.capacity, queue_length=params.queue_length,
                          budget=params.budget, min_pixel_change=params.min_pixel_change,
                          forgetting=params.forgetting, mode=params.mode,
+                         residual_prior=params.residual_prior,
                          image_size=(params.image_width, params.image_height))
 
 
@@ -292,6 +297,35 @@ def parameter_rows(learner, features):
         rows.append(np.concatenate([state, [confidence.value], confidence.tiles,
                                     confidence.sigma_px, *confidence.parameters]))
     return ids, np.array(rows).reshape(len(ids), len(PARAMETERS) - 1)
+
+
+def rig_diagnostics(learner):
+    """Return the rig model's diagnostics values (``rig_*`` keys; none without a rig model)."""
+    if learner.rig is None:
+        return {}
+    status = learner.rig.status()
+    return {
+        'rig_observable': status.observable,
+        'rig_reason': status.reason,
+        'rig_frames': status.frames,
+        'rig_rows': status.rows,
+        'rig_reprojection_rms_px': '%.4f' % status.reprojection_rms_px,
+        'rig_sigma_px': '%.4f' % status.sigma_px,
+        'rig_change_alarms': status.alarms,
+        'rig_refits': status.refits,
+    }
+
+
+def learner_readiness(learner):
+    """Return (ready, message) for the diagnostics: is the learner's model usable yet?"""
+    if learner.rig is not None:
+        if learner.rig.observable:
+            return True, 'rig model observable'
+        return False, 'rig model not observable yet: %s' % learner.rig.status().reason
+    _, boot = learner.tile_counts()
+    if boot.min() > 0:
+        return True, 'learning'
+    return False, 'no bootstrapped tile yet'
 
 
 class LearnerNode(Node):
@@ -554,11 +588,14 @@ class LearnerNode(Node):
             'tilings': self.learner.config.tilings,
             'tile_widths': ' '.join('%g' % w for w in self.learner.config.tile_widths),
             'budget': self.learner.config.budget,
+            'mode': self.learner.config.mode,
+            **rig_diagnostics(self.learner),
         }
-        level = DiagnosticStatus.OK if boot.min() > 0 else DiagnosticStatus.WARN
+        ready, message = learner_readiness(self.learner)
+        level = DiagnosticStatus.OK if ready else DiagnosticStatus.WARN
         return DiagnosticStatus(
             level=level, name='%s: visuomotor learner' % self.get_fully_qualified_name(),
-            message='learning' if boot.min() > 0 else 'no bootstrapped tile yet',
+            message=message,
             hardware_id='visuomotor', values=[KeyValue(key=k, value=str(v))
                                               for k, v in values.items()])
 

@@ -1,0 +1,216 @@
+"""The hybrid learner (rig model under the tiles) against a synthetic rig's exact cameras."""
+
+import numpy as np
+import pytest
+
+from visuomotor_ros import synthetic
+from visuomotor_ros.core import geometry, visuomotor
+from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
+
+
+def explore(learner, rig, rng, E_home, targets, frames, noise_rng=None):
+    """Feed ``frames`` exploration frames; return the rank-1 updates made."""
+    updates = 0
+    for E in synthetic.explore_poses(rng, E_home, frames):
+        updates += learner.observe(rig.observe(E, targets, noise_rng), E)
+    return updates
+
+
+def random_states(rng, rig, E_home, count):
+    """Return ``count`` (E, P_B, state) at random hand poses the exploration did not visit."""
+    out = []
+    while len(out) < count:
+        E = E_home @ geometry.random_transform(rng, 0.25, 0.08)
+        P_S = np.array([rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1), rng.uniform(0.5, 0.7)])
+        P_B = (E @ np.append(P_S, 1.0))[:3]
+        s, depth = rig.project(E, P_B[None])
+        if rig.visible(s, depth, margin=40.0)[0]:
+            out.append((E, P_B, s[0]))
+    return out
+
+
+def test_noise_free_hybrid_gives_the_true_parameters_of_unvisited_states():
+    rng = np.random.default_rng(30)
+    rig = synthetic.SyntheticRig()
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=4)
+    learner = VisuomotorLearner(mode='hybrid')
+    explore(learner, rig, rng, E_home, targets, 120)
+    assert learner.rig.observable, learner.rig.status()
+    worst = 0.0
+    tests = random_states(np.random.default_rng(31), rig, E_home, 40)
+    for E, P_B, state in tests:
+        truth = rig.true_parameters(E, P_B)
+        got = learner.parameters(state)
+        worst = max(worst, np.abs(got - truth).max() / np.abs(truth).max())
+        confidence = learner.confidence(state)
+        assert np.array_equal(confidence.parameters, got)
+        assert confidence.coverage.tolist() == [1.0, 1.0]
+    print('\nnoise-free hybrid: worst relative parameter error %.2e over %d unvisited states'
+          % (worst, len(tests)))
+    assert worst < 1e-6
+
+
+def prediction_mae(learner, rig, tests, rng):
+    """Mean absolute true-motion prediction error (px) at the states of ``tests``."""
+    errors = []
+    for E, P_B, state in tests:
+        E2 = E @ geometry.random_transform(rng, 0.2, 0.06)
+        s2, depth = rig.project(E2, P_B[None])
+        if not rig.visible(s2, depth)[0]:
+            continue
+        H = geometry.invert_transform(E2) @ E
+        errors.append(np.abs(learner.predict(state, H) - s2[0]))
+    return float(np.mean(errors)), len(errors)
+
+
+@pytest.mark.parametrize('mode', ['hybrid', 'rig'])
+def test_noisy_rig_modes_predict_unvisited_states_far_better_than_tiles(mode, capsys):
+    """0.25 px noise, 4 targets, 300 frames; prediction at 100 random unvisited states."""
+    results = {}
+    for arm in (mode, 'extended'):
+        rng = np.random.default_rng(32)
+        rig = synthetic.SyntheticRig(noise=0.25)
+        E_home = synthetic.home_pose()
+        targets = synthetic.scene_targets(rng, E_home, rig, n=4)
+        learner = VisuomotorLearner(mode=arm)
+        explore(learner, rig, rng, E_home, targets, 300, np.random.default_rng(33))
+        tests = random_states(np.random.default_rng(34), rig, E_home, 100)
+        ok = [t for t in tests if np.isfinite(learner.parameters(t[2])).all()]
+        results[arm] = (prediction_mae(learner, rig, ok, np.random.default_rng(35))
+                        if ok else (np.inf, 0), len(ok))
+    with capsys.disabled():
+        for arm, ((mae, n), known) in results.items():
+            print('\n%s: %d of 100 unvisited states have parameters; true-motion MAE %.4f px '
+                  '(%d motions)' % (arm, known, mae, n))
+    (mae, n), known = results[mode]
+    assert known == 100 and n >= 80
+    # Measured 0.02-0.03 px (rig modes); the tiles alone know few of these states.
+    assert mae < 0.06
+    tiles_mae, tiles_known = results['extended'][0][0], results['extended'][1]
+    assert tiles_known < 100 or tiles_mae > 5 * mae
+
+
+def test_grasp_change_forgets_the_residuals_and_relearns():
+    rng = np.random.default_rng(36)
+    rig = synthetic.SyntheticRig(noise=0.1)
+    noise = np.random.default_rng(37)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=4)
+    learner = VisuomotorLearner(mode='hybrid')
+    explore(learner, rig, rng, E_home, targets, 200, noise)
+    assert learner.rig.observable and learner.tile_counts()[0] > 0
+    before = learner.stats.change_alarms
+    change = geometry.transform_from(geometry.rotation_from_rotvec(
+        np.radians([3.0, 3.0, 0.0])), [0.01, 0.0, 0.0])
+    rig.mounts = [change @ m for m in rig.mounts]
+    frames = 0
+    for E in synthetic.explore_poses(rng, E_home, 60):
+        learner.observe(rig.observe(E, targets, noise), E)
+        frames += 1
+        if learner.stats.change_alarms > before:
+            break
+    assert learner.stats.change_alarms > before, 'the grasp change was not detected'
+    print('\ngrasp change detected after %d frames' % frames)
+    assert learner.tile_counts()[0] == 0 or learner.stats.queue_clears > 0
+    explore(learner, rig, rng, E_home, targets, 60, noise)
+    tests = random_states(np.random.default_rng(38), rig, E_home, 40)
+    mae, n = prediction_mae(learner, rig, tests, np.random.default_rng(39))
+    print('after 60 more frames: true-motion MAE %.4f px (%d motions)' % (mae, n))
+    assert n >= 30 and mae < 0.1
+
+
+def state_of(learner):
+    """Everything a refused frame must leave as it was."""
+    return (repr(learner.stats), learner._tick, learner._anonymous,
+            [(f.serial, sorted(f.paired), f.states.tobytes()) for f in learner.queue],
+            learner.store.keys.tobytes(), [b.theta.tobytes() for b in learner.banks],
+            [b.sigma.tobytes() for b in learner.banks],
+            None if learner.rig is None else
+            {k: np.asarray(v).tobytes() for k, v in learner.rig.get_state().items()})
+
+
+@pytest.mark.parametrize('mode', ['hybrid', 'extended'])
+def test_a_refused_frame_leaves_the_learner_unchanged(mode):
+    """Bad values and a frame whose tiles overflow the store: ValueError, nothing changed."""
+    rng = np.random.default_rng(40)
+    rig = synthetic.SyntheticRig()
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=4)
+    learner = VisuomotorLearner(LearnerConfig(mode=mode, pairing='novel', tilings=32,
+                                              capacity=128))
+    refused = 0
+    for k, E in enumerate(synthetic.explore_poses(rng, E_home, 60)):
+        features = rig.observe(E, targets)
+        if k % 7 == 3:
+            before = state_of(learner)
+            bad = dict(features)
+            bad[0] = (np.nan, 1.0, 2.0, 3.0)
+            with pytest.raises(ValueError):
+                learner.observe(bad, E)
+            with pytest.raises(ValueError):
+                learner.observe(features, np.eye(4) * 2.0)
+            assert state_of(learner) == before
+        before = state_of(learner)
+        try:
+            learner.observe(features, E)
+        except ValueError as error:
+            assert 'tiles' in str(error)
+            assert state_of(learner) == before
+            refused += 1
+    print('\n%s: %d frames refused for overflowing the store, each left the learner as it was'
+          % (mode, refused))
+    assert refused > 0
+
+
+def test_confidence_rates_the_precision_weighted_parameters_it_returns():
+    rng = np.random.default_rng(41)
+    rig = synthetic.SyntheticRig(noise=0.25)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=4)
+    home_state, _ = rig.project(E_home, targets)
+    learner = VisuomotorLearner(mode='extended')
+    explore(learner, rig, rng, E_home, targets, 300, np.random.default_rng(42))
+    checked = 0
+    for state in home_state:
+        confidence = learner.confidence(state)
+        assert np.array_equal(confidence.parameters, learner.parameters(state), equal_nan=True)
+        if confidence.tiles.min() == 0:
+            continue
+        for c, bank in enumerate(learner.banks):
+            slots = learner.store.find(learner.coder.keys(state[None])[0])
+            used = slots[(slots >= 0) & bank.active[np.maximum(slots, 0)]]
+            w = 1.0 / np.maximum(bank.noise[used], 1e-12)
+            w = w / w.sum()
+            psi = w @ bank.theta[used]
+            assert np.allclose(learner._to_pixels @ visuomotor.theta_from_ratio_parameters(psi),
+                               confidence.parameters[c], rtol=1e-10, atol=0.0)
+            cov = np.einsum('t,tpq->pq', w * bank.noise[used], bank.sigma[used])
+            p1 = (state[2 * c:2 * c + 2] - learner._centre) / learner._scale
+            _, J, _ = visuomotor.ratio_prediction_jacobian(psi, learner._references, p1)
+            sigma = learner._scale * np.sqrt(np.einsum('mrp,pq,mrq->mr', J, cov, J).mean())
+            assert confidence.sigma_px[c] == pytest.approx(sigma, rel=1e-9)
+            checked += 1
+    print('\nconfidence checked against an independent computation for %d state-cameras'
+          % checked)
+    assert checked >= 4
+
+
+def test_save_and_load_keep_the_rig_model(tmp_path):
+    rng = np.random.default_rng(43)
+    rig = synthetic.SyntheticRig(noise=0.1)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=4)
+    home_state, _ = rig.project(E_home, targets)
+    learner = VisuomotorLearner(mode='hybrid')
+    explore(learner, rig, rng, E_home, targets, 150, np.random.default_rng(44))
+    path = str(tmp_path / 'hybrid.npz')
+    learner.save(path)
+    loaded = VisuomotorLearner(mode='hybrid')
+    loaded.load(path)
+    assert loaded.rig.observable == learner.rig.observable
+    H = geometry.transform_from(geometry.rotation_from_rotvec([0.05, -0.1, 0.02]),
+                                [0.02, 0.01, -0.03])
+    for state in home_state:
+        assert np.array_equal(loaded.parameters(state), learner.parameters(state))
+        assert np.array_equal(loaded.predict(state, H), learner.predict(state, H))
