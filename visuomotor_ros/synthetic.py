@@ -44,6 +44,10 @@ class SyntheticRig:
         Mounting angles (rad).
     noise : float
         Standard deviation of the Gaussian pixel noise of :meth:`observe`.
+    distortion : array, shape (2, 5), optional
+        OpenCV plumb_bob coefficients ``(k1, k2, p1, p2, k3)`` per camera
+        (left, right), applied to the normalised coordinates exactly as
+        ``cv2.projectPoints`` does. ``None`` (default): pinhole cameras.
     """
 
     width: int = 640
@@ -54,9 +58,12 @@ class SyntheticRig:
     toe_in: float = np.radians(3.0)
     tilt: float = np.radians(2.0)
     noise: float = 0.0
+    distortion: object = None
 
     def __post_init__(self):
-        """Build the intrinsics and the two mountings."""
+        """Build the intrinsics and the two mountings; check the distortion."""
+        if self.distortion is not None:
+            self.distortion = geometry.check_finite('distortion', self.distortion, (2, 5))
         self.K = np.array([[self.focal, 0.0, (self.width - 1) / 2.0],
                            [0.0, self.focal, (self.height - 1) / 2.0],
                            [0.0, 0.0, 1.0]])
@@ -89,9 +96,21 @@ class SyntheticRig:
         depth = np.empty((len(P_B), 2))
         for k, M in enumerate(self.camera_matrices()):
             p = M @ P_S
-            out[:, 2 * k:2 * k + 2] = (p[:2] / p[2]).T
+            if self.distortion is None:
+                out[:, 2 * k:2 * k + 2] = (p[:2] / p[2]).T
+            else:
+                pixels = (p[:2] / p[2]).T
+                normalised = (pixels - self.K[:2, 2]) @ np.linalg.inv(self.K[:2, :2]).T
+                distorted = distort(normalised, self.distortion[k])
+                out[:, 2 * k:2 * k + 2] = distorted @ self.K[:2, :2].T + self.K[:2, 2]
             depth[:, k] = p[2]
         return out, depth
+
+    def true_cameras(self):
+        """Return the true ``K`` (2, 3, 3), ``^C E_S`` (2, 4, 4) and distortion (2, 5)."""
+        distortion = np.zeros((2, 5)) if self.distortion is None else self.distortion.copy()
+        return (np.stack([self.K, self.K]),
+                np.stack([geometry.invert_transform(m) for m in self.mounts]), distortion)
 
     def visible(self, s, depth, margin=8.0):
         """Return a mask (n,) of points in front of both cameras and inside both images."""
@@ -114,6 +133,25 @@ class SyntheticRig:
         P_S = (geometry.invert_transform(E_BS) @ np.append(P_B, 1.0))[:3]
         return np.stack([visuomotor.parameters_from_camera(M, P_S)
                          for M in self.camera_matrices()])
+
+
+def distort(x, coefficients):
+    """Return plumb_bob-distorted normalised points (n, 2), as ``cv2.projectPoints``.
+
+    Parameters
+    ----------
+    x : array, shape (n, 2)
+        Undistorted normalised coordinates ``(X/Z, Y/Z)``.
+    coefficients : array, shape (4,) or (5,)
+        ``(k1, k2, p1, p2[, k3])``.
+    """
+    k1, k2, p1, p2 = coefficients[:4]
+    k3 = coefficients[4] if len(coefficients) > 4 else 0.0
+    u, v = x[:, 0], x[:, 1]
+    r2 = u * u + v * v
+    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+    return np.stack([u * radial + 2.0 * p1 * u * v + p2 * (r2 + 2.0 * u * u),
+                     v * radial + p1 * (r2 + 2.0 * v * v) + 2.0 * p2 * u * v], axis=1)
 
 
 def home_pose():

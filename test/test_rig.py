@@ -1,0 +1,413 @@
+"""The stereo rig model (``core.rig``) against the exact synthetic rig."""
+
+import math
+
+from hypothesis import given, HealthCheck, settings, strategies as st
+import numpy as np
+import pytest
+
+from visuomotor_ros import synthetic
+from visuomotor_ros.core import geometry, visuomotor
+from visuomotor_ros.core.rig import RigConfig, RigModel, RigStatus, RigStep
+
+FAMILY = np.array([[-0.25, 0.05, 0.001, 0.001, 0.0]] * 2)
+
+
+def scene(seed, n=4, noise=0.0, distortion=None):
+    """Return a seeded rig, home pose, targets and rng."""
+    rng = np.random.default_rng(seed)
+    rig = synthetic.SyntheticRig(noise=noise, distortion=distortion)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=n)
+    return rig, E_home, targets, rng
+
+
+def explore(model, rig, rng, poses, targets):
+    """Feed the poses; return the 1-based frame at which the model first became observable."""
+    first = None
+    for n, E in enumerate(poses):
+        model.observe(rig.observe(E, targets, rng if rig.noise else None), E)
+        if first is None and model.observable:
+            first = n + 1
+    return first
+
+
+def held_out(rng, rig, E_home, targets, count):
+    """Random states the arm never visited and random motions from them: (s1, H, s2)."""
+    tests = []
+    while len(tests) < count:
+        E1 = E_home @ geometry.random_transform(rng, 0.3, 0.10)
+        E2 = E1 @ geometry.random_transform(rng, 0.2, 0.05)
+        s1, d1 = rig.project(E1, targets)
+        s2, d2 = rig.project(E2, targets)
+        ok = rig.visible(s1, d1) & rig.visible(s2, d2)
+        if ok.any():
+            j = int(np.flatnonzero(ok)[0])
+            tests.append((s1[j], geometry.invert_transform(E2) @ E1, s2[j], E1, targets[j]))
+    return tests
+
+
+def prediction_errors(model, tests):
+    return np.array([np.abs(model.predict(s1, H) - s2) for s1, H, s2, _, _ in tests])
+
+
+def local_affine(K, d, P_C):
+    """Independent derivation: the affine map of undistorted to distorted pixels at P_C."""
+    def h(ut):
+        xn = np.linalg.solve(K, np.append(ut, 1.0))[:2]
+        return (K @ np.append(synthetic.distort(xn[None], d)[0], 1.0))[:2]
+    u0 = (K @ (P_C / P_C[2]))[:2]
+    J = np.empty((2, 2))
+    for k in range(2):
+        e = np.zeros(2)
+        e[k] = 1e-4
+        J[:, k] = (h(u0 + e) - h(u0 - e)) / 2e-4
+    A = np.eye(3)
+    A[:2, :2] = J
+    A[:2, 2] = h(u0) - J @ u0
+    return A
+
+
+# ------------------------------------------------------------------ settings
+@pytest.mark.parametrize('settings_', [
+    {'window': 2}, {'recent': 0}, {'loss': 'l1'}, {'max_sigma_px': 0.0},
+    {'change_threshold': 1.0}, {'image_size': (0, 480)}, {'image_size': 'big'},
+    {'min_frames': 100}, {'max_condition': float('nan')}, {'distortion': 'yes'},
+    {'iterations': 0}, {'consistency_gate': True}])
+def test_bad_settings_are_refused(settings_):
+    with pytest.raises(ValueError, match='image_size|invalid rig setting'):
+        RigConfig(**settings_)
+
+
+def test_config_or_settings_not_both():
+    with pytest.raises(ValueError, match='either'):
+        RigModel(RigConfig(), window=10)
+
+
+def test_before_the_start_nothing_confident():
+    model = RigModel()
+    status = model.status()
+    assert isinstance(status, RigStatus) and not status.observable and status.reason
+    assert np.all(np.isinf(model.sigma_px(np.full((3, 4), 300.0))))
+    for call in (model.cameras, model.intrinsics, model.distortion, model.camera_poses):
+        with pytest.raises(ValueError, match='not initialised'):
+            call()
+    with pytest.raises(ValueError, match='not initialised'):
+        model.parameters(np.full((1, 4), 300.0))
+    with pytest.raises(ValueError, match='not initialised'):
+        model.predict(np.full((1, 4), 300.0), np.eye(4))
+    step = model.observe({}, np.eye(4))
+    assert step == RigStep(False, 0, (), 0.0, False)
+
+
+# ---------------------------------------------------------------- noise-free
+@pytest.fixture(scope='module')
+def noise_free_family():
+    rig, E_home, targets, rng = scene(20, distortion=FAMILY)
+    model = RigModel()
+    first = explore(model, rig, rng, synthetic.explore_poses(rng, E_home, 60), targets)
+    return model, rig, E_home, targets, first
+
+
+def test_noise_free_recovers_the_cameras_and_distortion(noise_free_family, capsys):
+    model, rig, E_home, targets, first = noise_free_family
+    with capsys.disabled():
+        print('\nnoise-free, distortion family, 4 targets: observable at frame %s' % first)
+    assert first is not None and first <= 30
+    K, E_CS, D = rig.true_cameras()
+    M_true = np.einsum('cij,cjk->cik', K, E_CS[:, :3])
+    assert np.abs(model.cameras() - M_true).max() < 1e-6 * np.abs(M_true).max()
+    assert np.abs(model.intrinsics() - K).max() < 1e-6 * np.abs(K).max()
+    assert np.abs(model.distortion() - D[:, :4]).max() < 1e-6 * np.abs(D).max()
+    poses = model.camera_poses()
+    assert np.abs(poses - np.stack(rig.mounts)).max() < 1e-6
+    status = model.status()
+    assert status.observable and status.reason == '' and status.reprojection_rms_px < 1e-6
+    assert status.distortion_free and math.isfinite(status.condition)
+
+
+def test_noise_free_predicts_triangulates_and_linearises(noise_free_family):
+    model, rig, E_home, targets, _ = noise_free_family
+    tests = held_out(np.random.default_rng(21), rig, E_home, targets, 40)
+    assert prediction_errors(model, tests).max() < 1e-6
+    K, E_CS, D = rig.true_cameras()
+    M_true = np.einsum('cij,cjk->cik', K, E_CS[:, :3])
+    for s1, _, _, E1, X in tests[:10]:
+        P = (geometry.invert_transform(E1) @ np.append(X, 1.0))[:3]
+        assert np.abs(model.triangulate(s1) - P).max() < 1e-8
+        theta = model.parameters(s1[None])[0]
+        for c in range(2):
+            A = local_affine(K[c], D[c], (E_CS[c] @ np.append(P, 1.0))[:3])
+            truth = visuomotor.parameters_from_camera(A @ M_true[c], P)
+            # The reference Jacobian is a central difference: ~1e-8 relative.
+            assert np.abs(theta[c] - truth).max() < 1e-6 * np.abs(truth).max()
+
+
+def test_noise_free_pinhole_parameters_are_eq11_of_the_truth():
+    rig, E_home, targets, rng = scene(22)
+    model = RigModel()
+    first = explore(model, rig, rng, synthetic.explore_poses(rng, E_home, 40), targets)
+    assert first is not None
+    assert np.abs(model.distortion()).max() < 1e-9
+    for s1, _, _, E1, X in held_out(np.random.default_rng(23), rig, E_home, targets, 10):
+        truth = rig.true_parameters(E1, X)
+        theta = model.parameters(s1)
+        assert np.abs(theta - truth).max() < 1e-6 * np.abs(truth).max()
+
+
+# --------------------------------------------------------------------- noise
+@pytest.mark.parametrize('noise, distortion, margin', [(0.25, None, 0.02),
+                                                       (0.1, FAMILY, 0.02)])
+def test_noisy_prediction_at_held_out_states(noise, distortion, margin, capsys):
+    rig, E_home, targets, rng = scene(24, noise=noise, distortion=distortion)
+    model = RigModel()
+    first = explore(model, rig, rng, synthetic.explore_poses(rng, E_home, 300), targets)
+    errors = prediction_errors(model, held_out(np.random.default_rng(25), rig, E_home,
+                                               targets, 120))
+    sigma = model.status().sigma_px
+    with capsys.disabled():
+        print('\nnoise %.2f px, %s: observable at frame %s; held-out MAE %.4f px, '
+              'max %.3f px; sigma_px %.4f' % (noise, 'distorted' if distortion is not None
+                                              else 'pinhole', first, errors.mean(),
+                                              errors.max(), sigma))
+    assert first is not None and first <= 40
+    # Measured MAE 0.010 (pinhole, 0.25 px) and 0.005 (distorted, 0.1 px): + margin.
+    assert errors.mean() < 0.01 * noise / 0.25 + margin
+    assert model.observable
+
+
+# -------------------------------------------------------------- degeneracies
+def _rotations_about(axis, rng, count):
+    for k in range(count):
+        yield geometry.transform_from(
+            geometry.rotation_from_rotvec(np.asarray(axis) * rng.uniform(-0.3, 0.3)),
+            rng.uniform(-0.05, 0.05, 3))
+
+
+@pytest.mark.parametrize('case', ['translation', 'one_axis', 'few_frames'])
+def test_degenerate_exploration_stays_unobservable(case):
+    rig, E_home, targets, rng = scene(26, noise=0.1)
+    model = RigModel()
+    if case == 'translation':
+        poses = [E_home @ geometry.transform_from(np.eye(3), rng.uniform(-0.1, 0.1, 3))
+                 for _ in range(120)]
+    elif case == 'one_axis':
+        poses = [E_home @ D for D in _rotations_about([0.0, 0.0, 1.0], rng, 120)]
+    else:
+        poses = list(synthetic.explore_poses(rng, E_home, 6))
+    for E in poses:
+        model.observe(rig.observe(E, targets, rng), E)
+        status = model.status()
+        assert not model.observable and status.reason
+        assert not any(isinstance(v, float) and math.isnan(v) for v in status.__dict__.values())
+    sigma = model.sigma_px(rig.project(E_home, targets)[0])
+    assert not np.any(np.isnan(sigma))
+    assert np.all(sigma > model.config.max_sigma_px) or not model.initialised
+
+
+# ------------------------------------------------------------------ outliers
+def _run_with(faults, seed=27, frames=120):
+    rig, E_home, targets, rng = scene(seed, n=5, noise=0.1)
+    model = RigModel()
+    rejected = 0
+    for n, E in enumerate(synthetic.explore_poses(rng, E_home, frames)):
+        features = rig.observe(E, targets, rng)
+        faults(n, features)
+        step = model.observe(features, E)
+        rejected += len(step.rejected_ids)
+        assert not step.alarm
+    return model, rejected, rig, E_home, targets
+
+
+def test_mis_tracked_targets_do_not_corrupt_the_model(capsys):
+    clean, _, rig, E_home, targets = _run_with(lambda n, f: None)
+
+    def faults(n, features):
+        # One swap during the start, then mis-tracking in one frame out of five.
+        if (n == 5 or n > 40 and n % 10 == 3) and 0 in features and 1 in features:
+            features[0], features[1] = features[1], features[0]  # wrong ids: a swap
+        if (n == 9 or n > 40 and n % 10 == 7) and 2 in features:  # a 20 px jump
+            features[2] = features[2] + np.array([20.0, -5.0, 20.0, -5.0])
+    faulty, rejected, _, _, _ = _run_with(faults)
+    tests = held_out(np.random.default_rng(28), rig, E_home, targets, 100)
+    e_clean = prediction_errors(clean, tests).mean()
+    e_faulty = prediction_errors(faulty, tests).mean()
+    with capsys.disabled():
+        print('\nmis-tracking: %d target observations gated; held-out MAE clean %.4f px, '
+              'with faults %.4f px' % (rejected, e_clean, e_faulty))
+    assert faulty.observable and rejected > 0
+    assert e_faulty < e_clean + 0.01
+
+
+def test_a_target_that_moved_is_reinitialised():
+    rig, E_home, targets, rng = scene(29, n=4, noise=0.1)
+    model = RigModel()
+    poses = list(synthetic.explore_poses(rng, E_home, 140))
+    explore(model, rig, rng, poses[:80], targets)
+    assert model.observable
+    moved = targets.copy()
+    moved[3] += np.array([0.02, 0.0, 0.0])
+    alarms = model.status().alarms
+    explore(model, rig, rng, poses[80:], moved)
+    status = model.status()
+    assert status.reinitialised >= 1 and status.alarms == alarms and model.observable
+
+
+@pytest.mark.parametrize('bad', [
+    ({0: (1.0, 2.0, float('nan'), 4.0)}, None),
+    ({0: (1.0, 2.0, 3.0)}, None),
+    ({'a': (1.0, 2.0, 3.0, 4.0)}, None),
+    ([(1.0, 2.0, 3.0, 4.0)], None),
+    (None, np.diag([1.0, 1.0, 2.0, 1.0])),
+    (None, np.eye(3)),
+    (None, np.full((4, 4), np.inf)),
+])
+def test_a_refused_frame_leaves_the_model_unchanged(bad, noise_free_family):
+    model, rig, E_home, targets, _ = noise_free_family
+    features, pose = bad
+    features = rig.observe(E_home, targets) if features is None else features
+    pose = E_home if pose is None else pose
+    before = model.get_state()
+    with pytest.raises(ValueError):
+        model.observe(features, pose)
+    after = model.get_state()
+    assert before.keys() == after.keys()
+    assert all(np.array_equal(before[k], after[k]) for k in before)
+
+
+# -------------------------------------------------------------------- change
+def _grasp_change(rig, pan=3.0, tilt=3.0, shift=0.01):
+    G = geometry.transform_from(
+        geometry.rotation_from_rotvec([0.0, np.radians(pan), 0.0])
+        @ geometry.rotation_from_rotvec([np.radians(tilt), 0.0, 0.0]), [shift, 0.0, 0.0])
+    rig.mounts = [G @ m for m in rig.mounts]
+
+
+def test_grasp_change_alarms_and_reconverges(capsys):
+    rig, E_home, targets, rng = scene(30, n=4, noise=0.1, distortion=FAMILY)
+    model = RigModel()
+    poses = list(synthetic.explore_poses(rng, E_home, 200))
+    explore(model, rig, rng, poses[:100], targets)
+    assert model.observable and model.status().alarms == 0
+    _grasp_change(rig)
+    frames, alarm_at = None, None
+    for n, E in enumerate(poses[100:]):
+        step = model.observe(rig.observe(E, targets, rng), E)
+        if step.alarm and alarm_at is None:
+            alarm_at = n
+        if alarm_at is not None and frames is None and model.observable:
+            frames = n - alarm_at + 1
+    errors = prediction_errors(model, held_out(np.random.default_rng(31), rig, E_home,
+                                               targets, 100))
+    with capsys.disabled():
+        print('\ngrasp change: alarm at frame %s after it, observable again %s frames later;'
+              ' held-out MAE after 100 frames %.4f px' % (alarm_at, frames, errors.mean()))
+    assert alarm_at == 0 and model.status().alarms == 1
+    assert frames is not None and frames <= 10
+    assert errors.mean() < 0.03
+
+
+@pytest.mark.parametrize('world, limit', [('family', 0), ('unmodelled', 2)])
+def test_no_false_alarms_in_a_long_clean_run(world, limit, capsys):
+    distortion = FAMILY.copy()
+    if world == 'unmodelled':
+        distortion[:, 4] = 0.4  # k3: outside the model
+    rig, E_home, targets, rng = scene(32, n=6, noise=0.1, distortion=distortion)
+    model = RigModel()
+    explore(model, rig, rng, synthetic.explore_poses(rng, E_home, 400), targets)
+    status = model.status()
+    with capsys.disabled():
+        print('\n%s distortion, 400 frames: %d alarms, %d gated, residual RMS %.3f px'
+              % (world, status.alarms, status.rejected, status.reprojection_rms_px))
+    assert status.alarms <= limit
+
+
+# --------------------------------------------------------------- checkpoints
+def test_state_round_trip_gives_identical_predictions(noise_free_family):
+    model, rig, E_home, targets, _ = noise_free_family
+    copy = RigModel()
+    copy.set_state(model.get_state())
+    states = rig.project(E_home, targets)[0]
+    H = geometry.random_transform(np.random.default_rng(33), 0.1, 0.03)
+    assert np.array_equal(copy.predict(states, H), model.predict(states, H))
+    assert np.array_equal(copy.parameters(states), model.parameters(states))
+    assert np.array_equal(copy.sigma_px(states), model.sigma_px(states))
+    assert copy.status() == model.status()
+    # Both continue identically.
+    E = E_home @ geometry.random_transform(np.random.default_rng(34), 0.2, 0.05)
+    features = rig.observe(E, targets)
+    a, b = RigModel(), RigModel()
+    a.set_state(model.get_state())
+    b.set_state(model.get_state())
+    assert a.observe(features, E) == b.observe(features, E)
+
+
+@pytest.mark.parametrize('change', ['missing', 'extra', 'nan', 'shape', 'rotation',
+                                    'unknown_target', 'phase', 'sizes'])
+def test_set_state_refuses_bad_arrays(change, noise_free_family):
+    model = noise_free_family[0]
+    arrays = model.get_state()
+    if change == 'missing':
+        del arrays['intrinsics']
+    elif change == 'extra':
+        arrays['junk'] = np.zeros(1)
+    elif change == 'nan':
+        arrays['target_points'] = arrays['target_points'] * np.nan
+    elif change == 'shape':
+        arrays['distortion'] = np.zeros((2, 5))
+    elif change == 'rotation':
+        arrays['rotations'] = arrays['rotations'] * 2.0
+    elif change == 'unknown_target':
+        arrays['observation_ids'] = arrays['observation_ids'] + 1000
+    elif change == 'phase':
+        arrays['phase'] = np.array(7)
+    else:
+        arrays['frame_sizes'] = arrays['frame_sizes'] + 1
+    before = model.get_state()
+    target = RigModel()
+    target.set_state(before)
+    with pytest.raises(ValueError, match='rig state|must have shape|NaN'):
+        target.set_state(arrays)
+    after = target.get_state()
+    assert all(np.array_equal(before[k], after[k]) for k in before)
+
+
+# ---------------------------------------------------------------------- fuzz
+_values = st.one_of(st.floats(allow_nan=True, allow_infinity=True, width=64),
+                    st.just(300.0), st.text(max_size=2), st.none())
+_features = st.one_of(
+    st.dictionaries(st.one_of(st.integers(-3, 3), st.text(max_size=1), st.floats()),
+                    st.lists(_values, min_size=0, max_size=5), max_size=4),
+    st.lists(st.floats(), max_size=4), st.none(), st.text(max_size=3))
+_poses = st.one_of(st.lists(st.lists(st.floats(allow_nan=True), min_size=4, max_size=4),
+                            min_size=3, max_size=5),
+                   st.just('pose'), st.none(),
+                   st.builds(lambda s: np.diag([1.0, 1.0, s, 1.0]), st.floats(-2.0, 2.0)))
+
+
+def test_fuzz_observe_refuses_bad_input_without_changing_state(noise_free_family, capsys):
+    model = noise_free_family[0]
+    arrays = model.get_state()
+    counts = {'refused': 0, 'total': 0}
+
+    @settings(max_examples=150, derandomize=True, deadline=None,
+              suppress_health_check=[HealthCheck.too_slow])
+    @given(features=_features, pose=_poses)
+    def fuzz(features, pose):
+        copy = RigModel()
+        copy.set_state(arrays)
+        counts['total'] += 1
+        try:
+            step = copy.observe(features, pose)
+        except ValueError:
+            after = copy.get_state()
+            counts['refused'] += 1
+            assert all(np.array_equal(arrays[k], after[k]) for k in arrays)
+            return
+        assert isinstance(step, RigStep)
+
+    fuzz()
+    with capsys.disabled():
+        print('\nfuzz: %d of %d inputs refused and checked unchanged'
+              % (counts['refused'], counts['total']))
+    assert counts['refused'] >= 0.5 * counts['total']
