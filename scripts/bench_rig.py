@@ -8,7 +8,9 @@ A seeded synthetic rig (0.1 px noise, the model's own distortion family,
 - start: the frame at which the linear start succeeded and its cost, and the
   frame at which the model became observable;
 - steady state: median and 90th percentile of ``observe`` over the frames
-  after the model became observable (the window full), and ``status()``.
+  after the model became observable, wall clock and the thread's CPU time
+  (less sensitive to a loaded machine; the load average is recorded), and
+  ``status()``.
 
 Writes ``results/bench_rig.json``; with ``--quick`` (fewer frames) it writes
 to a temporary directory unless ``--results`` names the output file.
@@ -42,19 +44,21 @@ def run(frames, seed, targets=6):
     E_home = synthetic.home_pose()
     points = synthetic.scene_targets(rng, E_home, rig, n=targets)
     model = RigModel()
-    times, started, observable, start_ms = [], None, None, None
+    times, cpu, started, observable, start_ms = [], [], None, None, None
     for n, E in enumerate(synthetic.explore_poses(rng, E_home, frames)):
         features = rig.observe(E, points, rng)
         was = model.initialised
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         model.observe(features, E)
         elapsed = 1e3 * (time.perf_counter() - t0)
         times.append(elapsed)
+        cpu.append(1e3 * (time.thread_time() - c0))
         if started is None and model.initialised and not was:
             started, start_ms = n + 1, elapsed
         if observable is None and model.observable:
             observable = n + 1
     steady = np.array(times[observable:] if observable else times)
+    steady_cpu = np.array(cpu[observable:] if observable else cpu)
     status = model.status()
     return {
         'targets': targets, 'frames': frames, 'seed': seed,
@@ -63,6 +67,9 @@ def run(frames, seed, targets=6):
         'steady_ms': {'median': float(np.median(steady)),
                       'p90': float(np.percentile(steady, 90)),
                       'max': float(steady.max()), 'frames': int(len(steady))},
+        'steady_cpu_ms': {'median': float(np.median(steady_cpu)),
+                          'p90': float(np.percentile(steady_cpu, 90))},
+        'load_average': os.getloadavg()[0],
         'goal_ms': GOAL_MS,
         'status': {k: (v if not isinstance(v, float) or np.isfinite(v) else str(v))
                    for k, v in status.__dict__.items()},
@@ -97,6 +104,9 @@ def main():
     os.makedirs(os.path.dirname(os.path.abspath(output)), exist_ok=True)
     with open(output, 'w') as stream:
         json.dump(result, stream, indent=2)
+    print('  steady state CPU  median %.2f ms, p90 %.2f ms (thread CPU time; load average '
+          '%.1f)' % (result['steady_cpu_ms']['median'], result['steady_cpu_ms']['p90'],
+                     result['load_average']))
     print('wrote %s' % output)
 
 

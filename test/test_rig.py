@@ -7,16 +7,19 @@ import numpy as np
 import pytest
 
 from visuomotor_ros import synthetic
-from visuomotor_ros.core import geometry, visuomotor
+from visuomotor_ros.core import geometry, rig as rig_module, visuomotor
 from visuomotor_ros.core.rig import RigConfig, RigModel, RigStatus, RigStep
 
 FAMILY = np.array([[-0.25, 0.05, 0.001, 0.001, 0.0]] * 2)
+#: Outside the model: k3 and a thin prism (OpenCV's 12 coefficients), plus a 1 px warp.
+UNMODELLED = np.array([[-0.25, 0.05, 0.001, 0.001, 0.3, 0.0, 0.0, 0.0,
+                        0.004, 0.002, -0.003, 0.002]] * 2)
 
 
-def scene(seed, n=4, noise=0.0, distortion=None):
+def scene(seed, n=4, noise=0.0, distortion=None, warp=0.0):
     """Return a seeded rig, home pose, targets and rng."""
     rng = np.random.default_rng(seed)
-    rig = synthetic.SyntheticRig(noise=noise, distortion=distortion)
+    rig = synthetic.SyntheticRig(noise=noise, distortion=distortion, warp=warp)
     E_home = synthetic.home_pose()
     targets = synthetic.scene_targets(rng, E_home, rig, n=n)
     return rig, E_home, targets, rng
@@ -66,6 +69,44 @@ def local_affine(K, d, P_C):
     A[:2, :2] = J
     A[:2, 2] = h(u0) - J @ u0
     return A
+
+
+# ------------------------------------------------------------------ projection
+@pytest.mark.parametrize('coefficients', [FAMILY[0], UNMODELLED[0]])
+def test_distortion_is_opencvs(coefficients):
+    """The synthetic truth and the model's projection both equal cv2.projectPoints."""
+    cv2 = pytest.importorskip('cv2')
+    rng = np.random.default_rng(40)
+    P = rng.uniform(-0.3, 0.3, (60, 3)) + [0.0, 0.0, 1.0]
+    K = np.array([[500.0, 0.0, 320.0], [0.0, 510.0, 240.0], [0.0, 0.0, 1.0]])
+    reference = cv2.projectPoints(P, np.zeros(3), np.zeros(3), K, coefficients)[0][:, 0]
+    truth = synthetic.distort(P[:, :2] / P[:, 2:], coefficients) @ K[:2, :2].T + K[:2, 2]
+    assert np.abs(truth - reference).max() < 1e-9
+    if not np.any(coefficients[4:]):
+        model = rig_module.project(np.array([500.0, 510.0, 0.0, 320.0, 240.0]), np.eye(3),
+                                   np.zeros(3), coefficients[:4], P)[0]
+        assert np.abs(model - reference).max() < 1e-9
+
+
+def test_projection_jacobians_match_finite_differences():
+    rng = np.random.default_rng(41)
+    k = np.array([480.0, 490.0, 0.5, 320.0, 240.0])
+    R = geometry.random_rotation(rng, 0.2)
+    t = np.array([0.05, -0.02, 0.1])
+    d = np.array([-0.25, 0.05, 0.001, -0.002])
+    P = rng.uniform(-0.2, 0.2, (5, 3)) + [0.0, 0.0, 0.6]
+    uv, _, J, JP = rig_module.project(k, R, t, d, P, jacobian=True)
+    h = 1e-6
+    for i in range(15):
+        step = np.zeros(15)
+        step[i] = h
+        moved = [k + step[:5], geometry.rotation_from_rotvec(step[5:8]) @ R, t + step[8:11],
+                 d + step[11:]]
+        numeric = (rig_module.project(*moved, P)[0] - uv) / h
+        assert np.abs(numeric - J[:, :, i]).max() < 1e-3 * max(1.0, np.abs(J[:, :, i]).max())
+    for i in range(3):
+        numeric = (rig_module.project(k, R, t, d, P + h * np.eye(3)[i])[0] - uv) / h
+        assert np.abs(numeric - JP[:, :, i]).max() < 1e-3 * np.abs(JP).max()
 
 
 # ------------------------------------------------------------------ settings
@@ -156,9 +197,9 @@ def test_noise_free_pinhole_parameters_are_eq11_of_the_truth():
 
 
 # --------------------------------------------------------------------- noise
-@pytest.mark.parametrize('noise, distortion, margin', [(0.25, None, 0.02),
-                                                       (0.1, FAMILY, 0.02)])
-def test_noisy_prediction_at_held_out_states(noise, distortion, margin, capsys):
+@pytest.mark.parametrize('noise, distortion, limit', [(0.25, None, 0.035),
+                                                      (0.1, FAMILY, 0.02)])
+def test_noisy_prediction_at_held_out_states(noise, distortion, limit, capsys):
     rig, E_home, targets, rng = scene(24, noise=noise, distortion=distortion)
     model = RigModel()
     first = explore(model, rig, rng, synthetic.explore_poses(rng, E_home, 300), targets)
@@ -170,9 +211,10 @@ def test_noisy_prediction_at_held_out_states(noise, distortion, margin, capsys):
               'max %.3f px; sigma_px %.4f' % (noise, 'distorted' if distortion is not None
                                               else 'pinhole', first, errors.mean(),
                                               errors.max(), sigma))
+    # Measured: observable at frame 17 (both); MAE 0.0245 px (pinhole, 0.25 px noise) and
+    # 0.0100 px (distorted, 0.1 px noise). Limits: 40 frames; MAE + 0.01 px.
     assert first is not None and first <= 40
-    # Measured MAE 0.010 (pinhole, 0.25 px) and 0.005 (distorted, 0.1 px): + margin.
-    assert errors.mean() < 0.01 * noise / 0.25 + margin
+    assert errors.mean() < limit
     assert model.observable
 
 
@@ -307,12 +349,12 @@ def test_grasp_change_alarms_and_reconverges(capsys):
     assert errors.mean() < 0.03
 
 
-@pytest.mark.parametrize('world, limit', [('family', 0), ('unmodelled', 2)])
+@pytest.mark.parametrize('world, limit', [('pinhole', 0), ('family', 0), ('unmodelled', 2)])
 def test_no_false_alarms_in_a_long_clean_run(world, limit, capsys):
-    distortion = FAMILY.copy()
-    if world == 'unmodelled':
-        distortion[:, 4] = 0.4  # k3: outside the model
-    rig, E_home, targets, rng = scene(32, n=6, noise=0.1, distortion=distortion)
+    """Measured: no alarm in any of the three worlds (residual RMS 0.71 px unmodelled)."""
+    distortion = {'pinhole': None, 'family': FAMILY, 'unmodelled': UNMODELLED}[world]
+    rig, E_home, targets, rng = scene(32, n=6, noise=0.1, distortion=distortion,
+                                      warp=1.0 if world == 'unmodelled' else 0.0)
     model = RigModel()
     explore(model, rig, rng, synthetic.explore_poses(rng, E_home, 400), targets)
     status = model.status()

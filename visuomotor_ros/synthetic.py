@@ -44,10 +44,18 @@ class SyntheticRig:
         Mounting angles (rad).
     noise : float
         Standard deviation of the Gaussian pixel noise of :meth:`observe`.
-    distortion : array, shape (2, 5), optional
-        OpenCV plumb_bob coefficients ``(k1, k2, p1, p2, k3)`` per camera
-        (left, right), applied to the normalised coordinates exactly as
-        ``cv2.projectPoints`` does. ``None`` (default): pinhole cameras.
+    distortion : array, shape (2, 5) or (2, 12), optional
+        OpenCV distortion coefficients per camera (left, right), applied to the
+        normalised coordinates exactly as ``cv2.projectPoints`` does: plumb_bob
+        ``(k1, k2, p1, p2, k3)``, or OpenCV's 12-coefficient model ``(k1, k2, p1,
+        p2, k3, k4, k5, k6, s1, s2, s3, s4)`` (rational radial and thin prism: a
+        distortion outside plumb_bob). ``None`` (default): pinhole cameras.
+    warp : float
+        Amplitude (px) of a smooth local image warp applied after the lens,
+        ``x += warp sin(2 pi y / warp_period)``, ``y += warp sin(2 pi x /
+        warp_period)``: an effect no global lens model holds. 0 (default): none.
+    warp_period : float
+        Its period (px).
     """
 
     width: int = 640
@@ -59,11 +67,15 @@ class SyntheticRig:
     tilt: float = np.radians(2.0)
     noise: float = 0.0
     distortion: object = None
+    warp: float = 0.0
+    warp_period: float = 160.0
 
     def __post_init__(self):
         """Build the intrinsics and the two mountings; check the distortion."""
         if self.distortion is not None:
-            self.distortion = geometry.check_finite('distortion', self.distortion, (2, 5))
+            self.distortion = geometry.check_finite('distortion', self.distortion, (2, None))
+            if self.distortion.shape[1] not in (5, 12):
+                raise ValueError('distortion must have 5 or 12 coefficients per camera')
         self.K = np.array([[self.focal, 0.0, (self.width - 1) / 2.0],
                            [0.0, self.focal, (self.height - 1) / 2.0],
                            [0.0, 0.0, 1.0]])
@@ -103,11 +115,15 @@ class SyntheticRig:
                 normalised = (pixels - self.K[:2, 2]) @ np.linalg.inv(self.K[:2, :2]).T
                 distorted = distort(normalised, self.distortion[k])
                 out[:, 2 * k:2 * k + 2] = distorted @ self.K[:2, :2].T + self.K[:2, 2]
+            if self.warp:
+                x, y = out[:, 2 * k].copy(), out[:, 2 * k + 1].copy()
+                out[:, 2 * k] += self.warp * np.sin(2.0 * np.pi * y / self.warp_period)
+                out[:, 2 * k + 1] += self.warp * np.sin(2.0 * np.pi * x / self.warp_period)
             depth[:, k] = p[2]
         return out, depth
 
     def true_cameras(self):
-        """Return the true ``K`` (2, 3, 3), ``^C E_S`` (2, 4, 4) and distortion (2, 5)."""
+        """Return the true ``K`` (2, 3, 3), ``^C E_S`` (2, 4, 4) and distortion (2, 5 or 12)."""
         distortion = np.zeros((2, 5)) if self.distortion is None else self.distortion.copy()
         return (np.stack([self.K, self.K]),
                 np.stack([geometry.invert_transform(m) for m in self.mounts]), distortion)
@@ -136,22 +152,25 @@ class SyntheticRig:
 
 
 def distort(x, coefficients):
-    """Return plumb_bob-distorted normalised points (n, 2), as ``cv2.projectPoints``.
+    """Return distorted normalised points (n, 2), exactly as ``cv2.projectPoints``.
 
     Parameters
     ----------
     x : array, shape (n, 2)
         Undistorted normalised coordinates ``(X/Z, Y/Z)``.
-    coefficients : array, shape (4,) or (5,)
-        ``(k1, k2, p1, p2[, k3])``.
+    coefficients : array, shape (4,), (5,) or (12,)
+        ``(k1, k2, p1, p2[, k3[, k4, k5, k6, s1, s2, s3, s4]])``, OpenCV's order.
     """
-    k1, k2, p1, p2 = coefficients[:4]
-    k3 = coefficients[4] if len(coefficients) > 4 else 0.0
+    c = np.zeros(12)
+    c[:len(coefficients)] = coefficients
+    k1, k2, p1, p2, k3, k4, k5, k6, s1, s2, s3, s4 = c
     u, v = x[:, 0], x[:, 1]
     r2 = u * u + v * v
-    radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
-    return np.stack([u * radial + 2.0 * p1 * u * v + p2 * (r2 + 2.0 * u * u),
-                     v * radial + p1 * (r2 + 2.0 * v * v) + 2.0 * p2 * u * v], axis=1)
+    radial = (1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))) / (1.0 + r2 * (k4 + r2 * (k5 + r2 * k6)))
+    return np.stack([u * radial + 2.0 * p1 * u * v + p2 * (r2 + 2.0 * u * u)
+                     + r2 * (s1 + r2 * s2),
+                     v * radial + p1 * (r2 + 2.0 * v * v) + 2.0 * p2 * u * v
+                     + r2 * (s3 + r2 * s4)], axis=1)
 
 
 def home_pose():

@@ -119,6 +119,9 @@ class RigConfig:
     excitation_length : float
         Length (m) weighing translation against rotation (rad) in the pose
         distance that chooses keyframes.
+    hysteresis : float
+        Once observable, ``max_sigma_px`` and ``consistency_gate`` are relaxed
+        by this factor (>= 1) for staying observable.
     """
 
     image_size: tuple = (640, 480)
@@ -143,6 +146,7 @@ class RigConfig:
     min_distortion_radius: float = 0.15
     max_init_residual_px: float = 1.0
     excitation_length: float = 0.1
+    hysteresis: float = 2.0
 
     def __post_init__(self):
         """Validate every field; raise ``ValueError`` naming the bad one."""
@@ -183,6 +187,7 @@ class RigConfig:
             ('min_distortion_radius', self.min_distortion_radius >= 0.0),
             ('max_init_residual_px', self.max_init_residual_px > 0.0),
             ('excitation_length', self.excitation_length > 0.0),
+            ('hysteresis', self.hysteresis >= 1.0),
         ]
         for name, ok in checks:
             if not ok:
@@ -279,52 +284,57 @@ class RigStatus:
 
 
 # ---------------------------------------------------------------- projection
-def distort(x, d):
+def distort(x, d, jacobian=True):
     """Return plumb_bob-distorted normalised points and the Jacobians.
 
     Parameters
     ----------
-    x : array, shape (n, 2)
+    x : array, shape (..., n, 2)
         Undistorted normalised coordinates.
-    d : array, shape (4,)
-        ``(k1, k2, p1, p2)``.
+    d : array, shape (..., 4)
+        ``(k1, k2, p1, p2)`` (a leading camera axis broadcasts against x's).
+    jacobian : bool
+        Also return the derivatives.
 
     Returns
     -------
-    xd : array, shape (n, 2)
-    J_x : array, shape (n, 2, 2)
-        ``d xd / d x``.
-    J_d : array, shape (n, 2, 4)
-        ``d xd / d (k1, k2, p1, p2)``.
+    xd : array, shape (..., n, 2)
+    J_x : array, shape (..., n, 2, 2)
+        ``d xd / d x`` (only with ``jacobian``).
+    J_d : array, shape (..., n, 2, 4)
+        ``d xd / d (k1, k2, p1, p2)`` (only with ``jacobian``).
     """
-    k1, k2, p1, p2 = d
-    u, v = x[:, 0], x[:, 1]
-    r2 = u * u + v * v
+    k1, k2, p1, p2 = (d[..., i, None] for i in range(4))
+    u, v = x[..., 0], x[..., 1]
+    uu, vv, uv = u * u, v * v, u * v
+    r2 = uu + vv
     radial = 1.0 + r2 * (k1 + r2 * k2)
-    uv = u * v
-    xd = np.stack([u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * u * u),
-                   v * radial + p1 * (r2 + 2.0 * v * v) + 2.0 * p2 * uv], axis=1)
+    xd = np.empty(np.broadcast_shapes(x.shape, d.shape[:-1] + (1, 2)))
+    xd[..., 0] = u * radial + 2.0 * p1 * uv + p2 * (r2 + 2.0 * uu)
+    xd[..., 1] = v * radial + p1 * (r2 + 2.0 * vv) + 2.0 * p2 * uv
+    if not jacobian:
+        return xd
     slope = 2.0 * (k1 + 2.0 * k2 * r2)  # d radial / d r2, times 2
-    J_x = np.empty((len(x), 2, 2))
-    J_x[:, 0, 0] = radial + u * u * slope + 2.0 * p1 * v + 6.0 * p2 * u
-    J_x[:, 0, 1] = uv * slope + 2.0 * p1 * u + 2.0 * p2 * v
-    J_x[:, 1, 0] = uv * slope + 2.0 * p1 * u + 2.0 * p2 * v
-    J_x[:, 1, 1] = radial + v * v * slope + 6.0 * p1 * v + 2.0 * p2 * u
-    J_d = np.empty((len(x), 2, 4))
-    J_d[:, 0, 0] = u * r2
-    J_d[:, 0, 1] = u * r2 * r2
-    J_d[:, 0, 2] = 2.0 * uv
-    J_d[:, 0, 3] = r2 + 2.0 * u * u
-    J_d[:, 1, 0] = v * r2
-    J_d[:, 1, 1] = v * r2 * r2
-    J_d[:, 1, 2] = r2 + 2.0 * v * v
-    J_d[:, 1, 3] = 2.0 * uv
+    J_x = np.empty(xd.shape + (2,))
+    J_x[..., 0, 0] = radial + uu * slope + 2.0 * p1 * v + 6.0 * p2 * u
+    J_x[..., 0, 1] = uv * slope + 2.0 * p1 * u + 2.0 * p2 * v
+    J_x[..., 1, 0] = J_x[..., 0, 1]
+    J_x[..., 1, 1] = radial + vv * slope + 6.0 * p1 * v + 2.0 * p2 * u
+    J_d = np.empty(xd.shape + (4,))
+    J_d[..., 0, 0] = u * r2
+    J_d[..., 0, 1] = u * r2 * r2
+    J_d[..., 0, 2] = 2.0 * uv
+    J_d[..., 0, 3] = r2 + 2.0 * uu
+    J_d[..., 1, 0] = v * r2
+    J_d[..., 1, 1] = v * r2 * r2
+    J_d[..., 1, 2] = r2 + 2.0 * vv
+    J_d[..., 1, 3] = 2.0 * uv
     return xd, J_x, J_d
 
 
 def undistort(xd, d, iterations=20):
-    """Invert :func:`distort` by Newton's method (n, 2) -> (n, 2); exact to ~1e-15."""
-    x = xd.copy()
+    """Invert :func:`distort` by Newton's method, (..., n, 2) -> (..., n, 2); to ~1e-15."""
+    x = np.array(xd, dtype=np.float64)
     for _ in range(iterations):
         y, J_x, _ = distort(x, d)
         step = np.linalg.solve(J_x, (xd - y)[..., None])[..., 0]
@@ -335,66 +345,73 @@ def undistort(xd, d, iterations=20):
 
 
 def intrinsic_matrix(k):
-    """Return ``K`` (3, 3) of ``k = (fx, fy, skew, cx, cy)``."""
-    return np.array([[k[0], k[2], k[3]], [0.0, k[1], k[4]], [0.0, 0.0, 1.0]])
+    """Return ``K`` (..., 3, 3) of ``k = (fx, fy, skew, cx, cy)`` (..., 5)."""
+    k = np.asarray(k, dtype=np.float64)
+    K = np.zeros(k.shape[:-1] + (3, 3))
+    K[..., 0, 0], K[..., 1, 1], K[..., 0, 1] = k[..., 0], k[..., 1], k[..., 2]
+    K[..., 0, 2], K[..., 1, 2], K[..., 2, 2] = k[..., 3], k[..., 4], 1.0
+    return K
 
 
 def project(k, R, t, d, P, jacobian=False):
-    """Project hand-frame points through one camera (K, ^C E_S, distortion).
+    """Project hand-frame points through cameras (K, ^C E_S, distortion), as cv2.projectPoints.
 
     Parameters
     ----------
-    k : array, shape (5,)
+    k : array, shape (..., 5)
         ``(fx, fy, skew, cx, cy)``.
-    R, t : array, shape (3, 3), (3,)
+    R, t : array, shape (..., 3, 3), (..., 3)
         ``^C E_S``.
-    d : array, shape (4,)
+    d : array, shape (..., 4)
         ``(k1, k2, p1, p2)``.
-    P : array, shape (n, 3)
-        Points in the hand frame S.
+    P : array, shape (n, 3) or (..., n, 3)
+        Points in the hand frame S (shared by the cameras, or per camera).
     jacobian : bool
         Also return the derivatives.
 
     Returns
     -------
-    uv : array, shape (n, 2)
+    uv : array, shape (..., n, 2)
         Pixels.
-    depth : array, shape (n,)
+    depth : array, shape (..., n)
         ``P_C[2]``.
-    J_camera : array, shape (n, 2, 15)
+    J_camera : array, shape (..., n, 2, 15)
         With respect to (fx, fy, skew, cx, cy, dw, dt, k1, k2, p1, p2), where the
         pose moves as ``R <- exp([dw]x) R, t <- t + dt`` (only with ``jacobian``).
-    J_point : array, shape (n, 2, 3)
+    J_point : array, shape (..., n, 2, 3)
         With respect to P (only with ``jacobian``).
     """
-    RP = P @ R.T
-    Pc = RP + t
-    z = Pc[:, 2]
-    xn = Pc[:, :2] / z[:, None]
-    xd, J_x, J_d = distort(xn, d)
-    fx, fy, s, cx, cy = k
-    uv = np.stack([fx * xd[:, 0] + s * xd[:, 1] + cx, fy * xd[:, 1] + cy], axis=1)
+    RP = P @ np.swapaxes(R, -1, -2)
+    Pc = RP + t[..., None, :]
+    z = Pc[..., 2]
+    xn = Pc[..., :2] / z[..., None]
+    fx, fy, s, cx, cy = (k[..., i, None] for i in range(5))
     if not jacobian:
+        xd = distort(xn, d, jacobian=False)
+        uv = np.stack([fx * xd[..., 0] + s * xd[..., 1] + cx, fy * xd[..., 1] + cy], axis=-1)
         return uv, z
-    n = len(P)
-    K2 = np.array([[fx, s], [0.0, fy]])
-    J_proj = np.zeros((n, 2, 3))  # d xn / d Pc
-    J_proj[:, 0, 0] = 1.0 / z
-    J_proj[:, 1, 1] = 1.0 / z
-    J_proj[:, :, 2] = -xn / z[:, None]
-    A = np.einsum('ij,njk->nik', K2, J_x)  # d uv / d xn
-    J_Pc = A @ J_proj  # d uv / d Pc
-    J = np.zeros((n, 2, N_CAMERA))
-    J[:, 0, 0] = xd[:, 0]
-    J[:, 1, 1] = xd[:, 1]
-    J[:, 0, 2] = xd[:, 1]
-    J[:, 0, 3] = 1.0
-    J[:, 1, 4] = 1.0
+    xd, J_x, J_d = distort(xn, d)
+    uv = np.stack([fx * xd[..., 0] + s * xd[..., 1] + cx, fy * xd[..., 1] + cy], axis=-1)
+    K2 = np.zeros(k.shape[:-1] + (2, 2))
+    K2[..., 0, 0], K2[..., 0, 1], K2[..., 1, 1] = k[..., 0], k[..., 2], k[..., 1]
+    K2 = K2[..., None, :, :]
+    inverse_z = 1.0 / z
+    J_proj = np.zeros(z.shape + (2, 3))  # d xn / d Pc
+    J_proj[..., 0, 0] = inverse_z
+    J_proj[..., 1, 1] = inverse_z
+    J_proj[..., :, 2] = -xn * inverse_z[..., None]
+    J_Pc = (K2 @ J_x) @ J_proj  # d uv / d Pc
+    J = np.zeros(z.shape + (2, N_CAMERA))
+    J[..., 0, 0] = xd[..., 0]
+    J[..., 1, 1] = xd[..., 1]
+    J[..., 0, 2] = xd[..., 1]
+    J[..., 0, 3] = 1.0
+    J[..., 1, 4] = 1.0
     # d Pc / d dw = -[R P]x, so d uv / d dw = J_Pc @ -[RP]x = cross(RP, rows of J_Pc).
-    J[:, :, _W] = np.cross(RP[:, None, :], J_Pc)
-    J[:, :, _T] = J_Pc
-    J[:, :, _D] = np.einsum('ij,njk->nik', K2, J_d)
-    return uv, z, J, J_Pc @ R
+    J[..., :, _W] = np.cross(RP[..., None, :], J_Pc)
+    J[..., :, _T] = J_Pc
+    J[..., :, _D] = K2 @ J_d
+    return uv, z, J, J_Pc @ R[..., None, :, :]
 
 
 def _rq(A):
@@ -482,19 +499,22 @@ class _Problem:
     """The window's observations, flattened for one solve."""
 
     def __init__(self, frames, ids, points):
-        slot = {int(i): n for n, i in enumerate(ids)}
-        fi, ti, xy = [], [], []
-        for f, frame in enumerate(frames):
-            for i, value in zip(frame.ids, frame.xy):
-                s = slot.get(int(i))
-                if s is not None:
-                    fi.append(f)
-                    ti.append(s)
-                    xy.append(value)
+        """Flatten the observations of ``frames`` of the targets ``ids`` (sorted, (T,))."""
+        if frames:
+            sizes = [len(f.ids) for f in frames]
+            all_ids = np.concatenate([f.ids for f in frames])
+            all_xy = np.concatenate([f.xy for f in frames])
+            all_frames = np.repeat(np.arange(len(frames)), sizes)
+        else:
+            all_ids, all_xy = np.zeros(0, dtype=np.int64), np.zeros((0, 4))
+            all_frames = np.zeros(0, dtype=np.int64)
+        slot = np.searchsorted(ids, all_ids)
+        held = slot < len(ids)
+        held[held] = ids[slot[held]] == all_ids[held]
         self.ids = ids
-        self.frame = np.asarray(fi, dtype=np.int64)
-        self.target = np.asarray(ti, dtype=np.int64)
-        self.xy = np.asarray(xy, dtype=np.float64).reshape(-1, 4)
+        self.frame = all_frames[held]
+        self.target = slot[held]
+        self.xy = all_xy[held]
         poses = np.array([frame.pose for frame in frames]).reshape(-1, 4, 4)
         self.R = poses[self.frame, :3, :3]
         self.t = poses[self.frame, :3, 3]
@@ -891,13 +911,27 @@ class RigModel:
             problem = _Problem(self._frames, ids[seen], points[seen])
         return problem
 
+    def _stereo(self, P, cams=None, jacobian=False):
+        """Return the stereo points (n, 4) of hand-frame points P (n, 3) under both cameras.
+
+        With ``jacobian`` also the derivatives (n, 4, 30) with respect to both
+        cameras' parameters (block diagonal) and (n, 4, 3) with respect to P.
+        """
+        k, R, t, d = (self._k, self._R, self._t, self._d) if cams is None else cams
+        out = project(k, R, t, d, P, jacobian)
+        n = len(P)
+        uv = out[0].transpose(1, 0, 2).reshape(n, 4)
+        if not jacobian:
+            return uv
+        J, JP = out[2], out[3]
+        Jc = np.zeros((n, 4, 2 * N_CAMERA))
+        Jc[:, :2, :N_CAMERA] = J[0]
+        Jc[:, 2:, N_CAMERA:] = J[1]
+        return uv, Jc, JP.transpose(1, 0, 2, 3).reshape(n, 4, 3)
+
     def _project_both(self, P, k=None, R=None, t=None, d=None):
-        """Stereo points (n, 4) of hand-frame points P (n, 3) under the cameras."""
-        k = self._k if k is None else k
-        R = self._R if R is None else R
-        t = self._t if t is None else t
-        d = self._d if d is None else d
-        return np.concatenate([project(k[c], R[c], t[c], d[c], P)[0] for c in range(2)], axis=1)
+        """Return the stereo points (n, 4) of hand-frame points P (n, 3) under the cameras."""
+        return self._stereo(P, None if k is None else (k, R, t, d))
 
     def _residuals(self, problem, cams, points):
         """Residual norms (N, 2) per observation and camera."""
@@ -919,13 +953,8 @@ class RigModel:
         """Return whether the image coverage fixes the distortion (90th percentile radius)."""
         if not self.config.distortion or not len(problem.xy):
             return False
-        xy = problem.xy.reshape(-1, 2, 2)
-        radius = []
-        for c in range(2):
-            K2 = np.array([[self._k[c, 0], self._k[c, 2]], [0.0, self._k[c, 1]]])
-            x = np.linalg.solve(K2, (xy[:, c] - self._k[c, 3:5]).T).T
-            radius.append(np.linalg.norm(x, axis=1))
-        return bool(np.percentile(np.concatenate(radius), 90) >= self.config.min_distortion_radius)
+        radius = np.linalg.norm(self._normalised(problem.xy), axis=2)
+        return bool(np.percentile(radius, 90) >= self.config.min_distortion_radius)
 
     def _set_scale(self, norms):
         if norms.size:
@@ -936,15 +965,9 @@ class RigModel:
         k, R, t, d = cams
         P = problem.hand_points(points)
         n = len(P)
-        Jc = np.zeros((n, 4, 2 * N_CAMERA))
-        Jx = np.empty((n, 4, 3))
-        error = np.empty((n, 4))
-        for c in range(2):
-            uv, _, J, JP = project(k[c], R[c], t[c], d[c], P, jacobian=True)
-            error[:, 2 * c:2 * c + 2] = uv - problem.xy[:, 2 * c:2 * c + 2]
-            Jc[:, 2 * c:2 * c + 2, c * N_CAMERA:(c + 1) * N_CAMERA] = J
-            Jx[:, 2 * c:2 * c + 2] = JP
-        Jx = np.einsum('nki,nji->nkj', Jx, problem.R)  # d/dX = d/dP R_f^T
+        uv, Jc, Jx = self._stereo(P, cams, jacobian=True)
+        error = uv - problem.xy
+        Jx = Jx @ np.swapaxes(problem.R, 1, 2)  # d/dX = d/dP R_f^T
         Jc = Jc[:, :, mask]
         norms = np.linalg.norm(error.reshape(n, 2, 2), axis=2)
         rho, w = _robust(norms / scale, self.config.loss)
@@ -986,11 +1009,16 @@ class RigModel:
         points = problem.points
         self._set_scale(self._residuals(problem, cams, points))
         lam = 1e-4
+        converged = False
         rounds = max(1, iterations // 10)
         per_round = max(1, iterations // rounds)
         for r in range(rounds):
             if r:
+                previous = self._scale
                 self._set_scale(self._residuals(problem, cams, points))
+                if converged and abs(self._scale / previous - 1.0) < 0.05:
+                    break
+                converged = False
             scale = self._scale
             mask = self._free_mask()
             system = self._normal_equations(problem, cams, points, scale, mask)
@@ -1005,9 +1033,12 @@ class RigModel:
                 if np.isfinite(new_cost) and new_cost <= cost:
                     cams, points = new_cams, new_points
                     lam = max(lam / 10.0, 1e-9)
-                    system = self._normal_equations(problem, cams, points, scale, mask)
-                    if cost - new_cost <= 1e-15 * max(cost, 1e-300):
+                    if cost - new_cost <= 1e-6 * cost:
+                        # Converged: the normal matrix of the previous estimate serves
+                        # the covariance (it differs by a negligible step).
+                        converged = True
                         break
+                    system = self._normal_equations(problem, cams, points, scale, mask)
                 else:
                     lam *= 10.0
                     if lam > 1e8:
@@ -1016,6 +1047,8 @@ class RigModel:
         for i, X in zip(problem.ids, points):
             self._targets[int(i)][0] = X
         _, U, V, W, _, _, norms = system
+        if converged:
+            norms = self._residuals(problem, cams, points)
         self._rms = float(np.sqrt(np.mean(norms ** 2) / 2.0))
         self._set_scale(norms)
         # The normal matrix of the last accepted estimate (its weights at the scale of the
@@ -1082,14 +1115,9 @@ class RigModel:
         for _ in range(iterations):
             P = problem.hand_points(points)
             n = len(P)
-            J = np.empty((n, 4, 6))
-            error = np.empty((n, 4))
-            for c in range(2):
-                uv, _, _, JP = project(self._k[c], self._R[c], self._t[c], self._d[c], P,
-                                       jacobian=True)
-                error[:, 2 * c:2 * c + 2] = uv - problem.xy[:, 2 * c:2 * c + 2]
-                J[:, 2 * c:2 * c + 2, :3] = np.cross(P[:, None, :], JP)
-                J[:, 2 * c:2 * c + 2, 3:] = JP
+            uv, _, JP = self._stereo(P, jacobian=True)
+            error = uv - problem.xy
+            J = np.concatenate([np.cross(P[:, None, :], JP), JP], axis=2)
             norms = np.linalg.norm(error.reshape(n, 2, 2), axis=2)
             w = np.repeat(_robust(norms / self._scale, self.config.loss)[1], 2, axis=1)
             A = np.einsum('nki,nk,nkj->ij', J, w, J)
@@ -1156,18 +1184,29 @@ class RigModel:
         return ('rotation about fewer than two axes (second rotation spread %.3g rad < %.3g)'
                 % (self._rotation_spread(), self.config.min_rotation))
 
-    def _latest_states(self):
-        """Return the latest stereo state of every target in the window, shape (n, 4)."""
-        seen, states = set(), []
+    def _latest_points(self):
+        """Return the hand-frame points (n, 3) of the window's targets at their latest frame.
+
+        These are the model's estimates of the targets' latest states: the
+        reference states of the status' ``sigma_px``.
+        """
+        seen, points = set(), []
         for frame in reversed(self._frames):
-            for i, value in zip(frame.ids, frame.xy):
-                if int(i) not in seen:
+            for i in frame.ids:
+                X = self._targets[int(i)][0]
+                if int(i) not in seen and X is not None:
                     seen.add(int(i))
-                    states.append(value)
-        return np.array(states).reshape(-1, 4)
+                    points.append((X - frame.pose[:3, 3]) @ frame.pose[:3, :3])
+        return np.array(points).reshape(-1, 3)
 
     def _update_status(self):
-        """Decide observability; set the reason."""
+        """Decide observability; set the reason.
+
+        Once observable, the sigma and consistency thresholds are relaxed by
+        ``hysteresis`` so that one unusual state or frame does not make the
+        verdict flicker; the structural conditions are not relaxed.
+        """
+        relax = self.config.hysteresis if self._observable else 1.0
         self._observable = False
         self._sigma = math.inf
         if self._phase == 'collecting':
@@ -1179,20 +1218,20 @@ class RigModel:
             self._reason = ('normal matrix ill-conditioned (condition %.3g >= %.3g)'
                             % (self._condition, self.config.max_condition))
             return
-        sigma = self._sigma_of(self._latest_states())
+        sigma = self._sigma_of(P=self._latest_points())
         self._sigma = float(sigma.max()) if sigma.size else math.inf
-        if not self._sigma <= self.config.max_sigma_px:
+        if not self._sigma <= relax * self.config.max_sigma_px:
             self._reason = ('predicted pixel std %.3g px > %.3g px'
-                            % (self._sigma, self.config.max_sigma_px))
+                            % (self._sigma, relax * self.config.max_sigma_px))
             return
         history = self._consistency
         if len(history) < self.config.consistency_frames:
             self._reason = ('consistency: %d of %d new frames predicted so far'
                             % (len(history), self.config.consistency_frames))
             return
-        if max(history) > self.config.consistency_gate:
+        if max(history) > relax * self.config.consistency_gate:
             self._reason = ('inconsistent: new frames predicted at %.3g x the residual level '
-                            '(gate %.3g)' % (max(history), self.config.consistency_gate))
+                            '(gate %.3g)' % (max(history), relax * self.config.consistency_gate))
             return
         self._observable = True
         self._trusted = True
@@ -1233,7 +1272,7 @@ class RigModel:
     def intrinsics(self):
         """Return ``K`` per camera (2, 3, 3)."""
         self._require()
-        return np.stack([intrinsic_matrix(k) for k in self._k])
+        return intrinsic_matrix(self._k)
 
     def distortion(self):
         """Return ``(k1, k2, p1, p2)`` per camera (2, 4)."""
@@ -1258,45 +1297,45 @@ class RigModel:
             raise ValueError('states must have shape (n, 4) or (4,), got %s' % (states.shape,))
         return np.atleast_2d(states), states.ndim == 1
 
+    def _normalised(self, states):
+        """Return the distorted normalised coordinates (2, n, 2) of stereo states (n, 4)."""
+        uv = states.reshape(-1, 2, 2).transpose(1, 0, 2)
+        k = self._k[:, None, :]
+        y = (uv[..., 1] - k[..., 4]) / k[..., 1]
+        x = (uv[..., 0] - k[..., 3] - k[..., 2] * y) / k[..., 0]
+        return np.stack([x, y], axis=-1)
+
     def _triangulate(self, states, iterations=5):
-        """Hand-frame points (n, 3) of stereo states (n, 4) and a validity mask (n,).
+        """Return hand-frame points (n, 3) of stereo states (n, 4) and a validity mask (n,).
 
         Undistort, linear two-view DLT in normalised coordinates, then Gauss-Newton
         on the reprojection error in the distorted images (the ML point).
         """
         n = len(states)
-        A = np.zeros((n, 4, 4))
-        for c in range(2):
-            K2 = np.array([[self._k[c, 0], self._k[c, 2]], [0.0, self._k[c, 1]]])
-            xd = np.linalg.solve(K2, (states[:, 2 * c:2 * c + 2] - self._k[c, 3:5]).T).T
-            x = undistort(xd, self._d[c])
-            E = np.c_[self._R[c], self._t[c]]
-            A[:, 2 * c] = x[:, 0:1] * E[2] - E[0]
-            A[:, 2 * c + 1] = x[:, 1:2] * E[2] - E[1]
+        x = undistort(self._normalised(states), self._d)  # (2, n, 2)
+        E = np.concatenate([self._R, self._t[:, :, None]], axis=2)  # (2, 3, 4)
+        A = np.empty((n, 4, 4))
+        A[:, 0::2] = x[..., 0:1].transpose(1, 0, 2) * E[None, :, 2] - E[None, :, 0]
+        A[:, 1::2] = x[..., 1:2].transpose(1, 0, 2) * E[None, :, 2] - E[None, :, 1]
         A /= np.linalg.norm(A, axis=2, keepdims=True)
-        _, _, Vt = np.linalg.svd(A)
-        h = Vt[:, -1]
+        h = np.linalg.svd(A)[2][:, -1]
         with np.errstate(divide='ignore', invalid='ignore'):
             P = h[:, :3] / h[:, 3:4]
         ok = np.all(np.isfinite(P), axis=1)
         P[~ok] = 0.0
         for _ in range(iterations):
-            J = np.empty((n, 4, 3))
-            e = np.empty((n, 4))
-            for c in range(2):
-                uv, _, _, JP = project(self._k[c], self._R[c], self._t[c], self._d[c], P,
-                                       jacobian=True)
-                e[:, 2 * c:2 * c + 2] = uv - states[:, 2 * c:2 * c + 2]
-                J[:, 2 * c:2 * c + 2] = JP
+            uv, _, J = self._stereo(P, jacobian=True)
+            e = uv - states
             Jt = J.transpose(0, 2, 1)
             step = np.linalg.solve(Jt @ J + 1e-12 * np.eye(3), -(Jt @ e[..., None]))[..., 0]
             step[~ok] = 0.0
             P = P + step
             if np.abs(step).max(initial=0.0) < 1e-13:
                 break
-        depth = np.stack([(P @ self._R[c].T + self._t[c])[:, 2] for c in range(2)], axis=1)
-        ok &= np.all(np.isfinite(P), axis=1) & np.all(depth > 0.0, axis=1)
-        P[~np.all(np.isfinite(P), axis=1)] = 0.0
+        finite = np.all(np.isfinite(P), axis=1)
+        P[~finite] = 0.0
+        depth = (P @ np.swapaxes(self._R, 1, 2) + self._t[:, None, :])[..., 2]  # (2, n)
+        ok &= finite & np.all(depth > 0.0, axis=0)
         return P, ok
 
     def triangulate(self, states):
@@ -1339,7 +1378,7 @@ class RigModel:
         xn = Pc[:, :2] / Pc[:, 2:3]
         xd, J_x, _ = distort(xn, d)
         K2 = np.array([[k[0], k[2]], [0.0, k[1]]])
-        Jh = np.einsum('ij,njk,kl->nil', K2, J_x, np.linalg.inv(K2))
+        Jh = K2 @ J_x @ np.linalg.inv(K2)
         undistorted = xn @ K2.T + k[3:5]
         distorted = xd @ K2.T + k[3:5]
         A = np.zeros((len(P), 3, 3))
@@ -1375,32 +1414,25 @@ class RigModel:
             sigma = self._sigma_of(states)
         return sigma[0] if single else sigma
 
-    def _sigma_of(self, states):
-        """Predicted pixel std (n, 2) of states (n, 4); inf where they do not triangulate."""
-        n = len(states)
+    def _sigma_of(self, states=None, P=None):
+        """Return the predicted pixel std (n, 2) of states (n, 4), or of hand points P (n, 3).
+
+        inf where a state does not triangulate.
+        """
+        if P is None:
+            P, ok = self._triangulate(states)
+        else:
+            ok = np.ones(len(P), dtype=bool)
+        n = len(P)
         if not n:
             return np.zeros((0, 2))
-        P, ok = self._triangulate(states)
-        Jt = np.zeros((n, 4, 2 * N_CAMERA))
-        JP = np.empty((n, 4, 3))
-        for c in range(2):
-            _, _, J, JPc = project(self._k[c], self._R[c], self._t[c], self._d[c], P,
-                                   jacobian=True)
-            Jt[:, 2 * c:2 * c + 2, c * N_CAMERA:(c + 1) * N_CAMERA] = J
-            JP[:, 2 * c:2 * c + 2] = JPc
+        _, Jt, JP = self._stereo(P, jacobian=True)
         JPt = JP.transpose(0, 2, 1)
         dP = -np.linalg.solve(JPt @ JP + 1e-12 * np.eye(3), JPt @ Jt)  # (n, 3, 30)
         H = self._references
         m = len(H)
-        Q = np.einsum('mij,nj->mni', H[:, :3, :3], P) + H[None, :, :3, 3].transpose(1, 0, 2)
-        Q = Q.reshape(-1, 3)
-        Jq = np.zeros((m * n, 4, 2 * N_CAMERA))
-        JQ = np.empty((m * n, 4, 3))
-        for c in range(2):
-            _, _, J, JPc = project(self._k[c], self._R[c], self._t[c], self._d[c], Q,
-                                   jacobian=True)
-            Jq[:, 2 * c:2 * c + 2, c * N_CAMERA:(c + 1) * N_CAMERA] = J
-            JQ[:, 2 * c:2 * c + 2] = JPc
+        Q = (P @ np.swapaxes(H[:, :3, :3], 1, 2) + H[:, None, :3, 3]).reshape(-1, 3)
+        _, Jq, JQ = self._stereo(Q, jacobian=True)
         HR = np.repeat(H[:, None, :3, :3], n, axis=1).reshape(-1, 3, 3)
         total = Jq + (JQ @ HR) @ np.tile(dP, (m, 1, 1))
         variance = np.sum((total @ self._covariance) * total, axis=2)
@@ -1436,7 +1468,7 @@ class RigModel:
             'consistency': np.array(self._consistency, dtype=np.float64),
             'counters': np.array([self._serial, self._alarms, self._refits, self._rejected,
                                   self._reinitialised, self._restarts, self._inconsistent,
-                                  self._trusted], dtype=np.int64),
+                                  self._trusted, self._observable], dtype=np.int64),
             'scalars': np.array([self._scale, self._rms, self._condition]),
             'distortion_free': np.array(self._free_distortion),
             'covariance': (self._covariance.copy() if self._covariance is not None
@@ -1505,7 +1537,7 @@ class RigModel:
         covariance = check_finite('covariance', a['covariance'], (None, 2 * N_CAMERA))
         if len(covariance) not in (0, 2 * N_CAMERA):
             raise ValueError('rig state covariance must be (0, 30) or (30, 30)')
-        if counters.shape != (8,) or scalars.shape != (3,) or a['consistency'].ndim != 1:
+        if counters.shape != (9,) or scalars.shape != (3,) or a['consistency'].ndim != 1:
             raise ValueError('rig state counters/scalars have the wrong shape')
         if np.any(np.isnan(scalars)) or np.any(np.isnan(a['consistency'])):
             raise ValueError('rig state scalars contain NaN')
@@ -1523,8 +1555,8 @@ class RigModel:
             start += size
         self._consistency = [float(v) for v in a['consistency']]
         (self._serial, self._alarms, self._refits, self._rejected, self._reinitialised,
-         self._restarts, self._inconsistent, trusted) = (int(v) for v in counters)
-        self._trusted = bool(trusted)
+         self._restarts, self._inconsistent, trusted, observable) = (int(v) for v in counters)
+        self._trusted, self._observable = bool(trusted), bool(observable)
         self._scale, self._rms, self._condition = (float(v) for v in scalars)
         self._free_distortion = bool(a['distortion_free'])
         self._covariance = covariance.copy() if len(covariance) else None
