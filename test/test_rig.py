@@ -197,8 +197,8 @@ def test_noise_free_pinhole_parameters_are_eq11_of_the_truth():
 
 
 # --------------------------------------------------------------------- noise
-@pytest.mark.parametrize('noise, distortion, limit', [(0.25, None, 0.035),
-                                                      (0.1, FAMILY, 0.02)])
+@pytest.mark.parametrize('noise, distortion, limit', [(0.25, None, 0.026),
+                                                      (0.1, FAMILY, 0.016)])
 def test_noisy_prediction_at_held_out_states(noise, distortion, limit, capsys):
     rig, E_home, targets, rng = scene(24, noise=noise, distortion=distortion)
     model = RigModel()
@@ -211,8 +211,8 @@ def test_noisy_prediction_at_held_out_states(noise, distortion, limit, capsys):
               'max %.3f px; sigma_px %.4f' % (noise, 'distorted' if distortion is not None
                                               else 'pinhole', first, errors.mean(),
                                               errors.max(), sigma))
-    # Measured: observable at frame 17 (both); MAE 0.0245 px (pinhole, 0.25 px noise) and
-    # 0.0100 px (distorted, 0.1 px noise). Limits: 40 frames; MAE + 0.01 px.
+    # Measured: observable at frame 17 (both); MAE 0.0161 px (pinhole, 0.25 px noise) and
+    # 0.0062 px (distorted, 0.1 px noise). Limits: 40 frames; MAE + 0.01 px.
     assert first is not None and first <= 40
     assert errors.mean() < limit
     assert model.observable

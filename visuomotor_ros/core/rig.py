@@ -47,7 +47,7 @@ import numpy as np
 from visuomotor_ros.core import learner, visuomotor
 from visuomotor_ros.core.geometry import (check_finite, check_transform, check_transforms,
                                           invert_transform, rotation_angle,
-                                          rotation_from_rotvec)
+                                          rotation_from_rotvec, rotvec_from_rotation)
 
 LOSSES = ('linear', 'huber', 'cauchy')
 PHASES = ('collecting', 'mount', 'full')
@@ -122,6 +122,12 @@ class RigConfig:
     hysteresis : float
         Once observable, ``max_sigma_px`` and ``consistency_gate`` are relaxed
         by this factor (>= 1) for staying observable.
+    prior_decay : float
+        A frame evicted from the window is not lost: its observations,
+        linearised, join an information prior on the cameras and points (the
+        recursive information form of the window), which is multiplied by this
+        factor at every eviction (memory ``1 / (1 - prior_decay)`` frames; 0:
+        a plain sliding window).
     """
 
     image_size: tuple = (640, 480)
@@ -147,6 +153,7 @@ class RigConfig:
     max_init_residual_px: float = 1.0
     excitation_length: float = 0.1
     hysteresis: float = 2.0
+    prior_decay: float = 0.995
 
     def __post_init__(self):
         """Validate every field; raise ``ValueError`` naming the bad one."""
@@ -188,6 +195,7 @@ class RigConfig:
             ('max_init_residual_px', self.max_init_residual_px > 0.0),
             ('excitation_length', self.excitation_length > 0.0),
             ('hysteresis', self.hysteresis >= 1.0),
+            ('prior_decay', 0.0 <= self.prior_decay <= 1.0),
         ]
         for name, ok in checks:
             if not ok:
@@ -388,10 +396,14 @@ def project(k, R, t, d, P, jacobian=False):
     fx, fy, s, cx, cy = (k[..., i, None] for i in range(5))
     if not jacobian:
         xd = distort(xn, d, jacobian=False)
-        uv = np.stack([fx * xd[..., 0] + s * xd[..., 1] + cx, fy * xd[..., 1] + cy], axis=-1)
+        uv = np.empty_like(xd)
+        uv[..., 0] = fx * xd[..., 0] + s * xd[..., 1] + cx
+        uv[..., 1] = fy * xd[..., 1] + cy
         return uv, z
     xd, J_x, J_d = distort(xn, d)
-    uv = np.stack([fx * xd[..., 0] + s * xd[..., 1] + cx, fy * xd[..., 1] + cy], axis=-1)
+    uv = np.empty_like(xd)
+    uv[..., 0] = fx * xd[..., 0] + s * xd[..., 1] + cx
+    uv[..., 1] = fy * xd[..., 1] + cy
     K2 = np.zeros(k.shape[:-1] + (2, 2))
     K2[..., 0, 0], K2[..., 0, 1], K2[..., 1, 1] = k[..., 0], k[..., 2], k[..., 1]
     K2 = K2[..., None, :, :]
@@ -408,7 +420,10 @@ def project(k, R, t, d, P, jacobian=False):
     J[..., 0, 3] = 1.0
     J[..., 1, 4] = 1.0
     # d Pc / d dw = -[R P]x, so d uv / d dw = J_Pc @ -[RP]x = cross(RP, rows of J_Pc).
-    J[..., :, _W] = np.cross(RP[..., None, :], J_Pc)
+    a0, a1, a2 = (RP[..., None, i] for i in range(3))
+    J[..., :, 5] = a1 * J_Pc[..., 2] - a2 * J_Pc[..., 1]
+    J[..., :, 6] = a2 * J_Pc[..., 0] - a0 * J_Pc[..., 2]
+    J[..., :, 7] = a0 * J_Pc[..., 1] - a1 * J_Pc[..., 0]
     J[..., :, _T] = J_Pc
     J[..., :, _D] = K2 @ J_d
     return uv, z, J, J_Pc @ R[..., None, :, :]
@@ -576,6 +591,7 @@ class RigModel:
         self._trusted = False
         self._reason = 'collecting: no frames yet'
         self._observable = False
+        self._clear_prior()
 
     # ------------------------------------------------------------------ observe
     def observe(self, features, pose):
@@ -665,6 +681,7 @@ class RigModel:
             self._inconsistent = 0
             self._trusted = False
             self._restarts += 1
+            self._clear_prior()
 
     def _level(self):
         """Return the residual level that normalises innovations (px)."""
@@ -693,12 +710,14 @@ class RigModel:
         self._frames = []
         self._consistency = []
         self._inconsistent = 0
+        self._prior_forget_poses()
         for entry in self._targets.values():
             entry[2] = 0
         self._phase = 'mount'
 
     def _forget_target(self, i):
-        """Drop target ``i``'s point and its observations from the window."""
+        """Drop target ``i``'s point and its observations from the window and the prior."""
+        self._prior_drop(i)
         self._targets[i][0] = None
         self._targets[i][2] = 0
         for frame in self._frames:
@@ -746,7 +765,10 @@ class RigModel:
         shift = np.linalg.norm(poses[:len(old), None, :3, 3] - poses[None, :, :3, 3], axis=-1)
         distance = angle + shift / self.config.excitation_length
         distance[np.arange(len(old)), np.arange(len(old))] = np.inf
-        del self._frames[int(np.argmin(distance.min(axis=1)))]
+        index = int(np.argmin(distance.min(axis=1)))
+        if self._phase != 'collecting':
+            self._absorb(self._frames[index])
+        del self._frames[index]
 
     # --------------------------------------------------------------- the start
     def _try_start(self):
@@ -906,7 +928,7 @@ class RigModel:
                        dtype=np.int64)
         points = np.array([self._targets[int(i)][0] for i in ids]).reshape(-1, 3)
         problem = _Problem(self._frames, ids, points)
-        seen = problem.onehot.sum(axis=1) > 0
+        seen = (problem.onehot.sum(axis=1) > 0) | np.isin(ids, self._prior_ids)
         if not seen.all():
             problem = _Problem(self._frames, ids[seen], points[seen])
         return problem
@@ -960,15 +982,18 @@ class RigModel:
         if norms.size:
             self._scale = max(float(np.median(norms)) / _MEDIAN_NORM, self.config.min_scale_px)
 
-    def _normal_equations(self, problem, cams, points, scale, mask):
-        """Return (cost, U (p, p), V (T, 3, 3), W (T, p, 3), b_c (p,), b_X (T, 3))."""
+    def _normal_equations(self, problem, cams, points, scale, mask, prior=True):
+        """Return (cost, U (p, p), V (T, 3, 3), W (T, p, 3), b_c (p,), b_X (T, 3), norms).
+
+        The robust Gauss-Newton normal equations of the window's observations
+        (and of the prior, with ``prior``), for the free camera parameters ``mask``.
+        """
         k, R, t, d = cams
         P = problem.hand_points(points)
         n = len(P)
         uv, Jc, Jx = self._stereo(P, cams, jacobian=True)
         error = uv - problem.xy
         Jx = Jx @ np.swapaxes(problem.R, 1, 2)  # d/dX = d/dP R_f^T
-        Jc = Jc[:, :, mask]
         norms = np.linalg.norm(error.reshape(n, 2, 2), axis=2)
         rho, w = _robust(norms / scale, self.config.loss)
         cost = scale ** 2 * float(rho.sum())
@@ -983,7 +1008,147 @@ class RigModel:
         V = (G @ (wJx.transpose(0, 2, 1) @ Jx).reshape(n, 9)).reshape(-1, 3, 3)
         W = (G @ (wJct @ Jx).reshape(n, -1)).reshape(len(G), -1, 3)
         b_X = -(G @ (wJx.transpose(0, 2, 1) @ error[..., None])[..., 0])
-        return cost, U, V, W, b_c, b_X, norms
+        if prior:
+            cost += self._add_prior(problem, cams, points, U, V, W, b_c, b_X)
+        return cost, U[np.ix_(mask, mask)], V, W[:, mask], b_c[mask], b_X, norms
+
+    # ------------------------------------------------------ the information prior
+    def _clear_prior(self):
+        """Forget the information of evicted frames (and their rotation spread)."""
+        self._prior_ids = np.zeros(0, dtype=np.int64)
+        self._prior_H = np.zeros((2 * N_CAMERA, 2 * N_CAMERA))
+        self._prior_g = np.zeros(2 * N_CAMERA)
+        self._prior_cams = (self._k.copy(), self._R.copy(), self._t.copy(), self._d.copy())
+        self._prior_points = np.zeros((0, 3))
+        self._excitation = np.zeros(13)  # count, sum of rotation vectors, sum of outer products
+        self._rotation_reference = None
+
+    def _prior_delta(self, cams, points_by_id):
+        """Return the tangent step (30 + 3 m,) from the prior's linearisation point."""
+        k0, R0, t0, d0 = self._prior_cams
+        k, R, t, d = cams
+        delta = np.empty(2 * N_CAMERA + 3 * len(self._prior_ids))
+        for c in range(2):
+            o = c * N_CAMERA
+            delta[o:o + 5] = k[c] - k0[c]
+            delta[o + 5:o + 8] = rotvec_from_rotation(R[c] @ R0[c].T)
+            delta[o + 8:o + 11] = t[c] - t0[c]
+            delta[o + 11:o + 15] = d[c] - d0[c]
+        delta[2 * N_CAMERA:] = (points_by_id - self._prior_points).ravel()
+        return delta
+
+    def _prior_slots(self, problem):
+        """Return the problem's target slots (m,) of the prior's targets."""
+        return np.searchsorted(problem.ids, self._prior_ids)
+
+    def _prior_cost(self, problem, cams, points):
+        """Return the prior's cost ``g . delta + delta^T H delta / 2`` at an estimate."""
+        if not self._prior_H.any():
+            return 0.0
+        delta = self._prior_delta(cams, points[self._prior_slots(problem)])
+        return float(self._prior_g @ delta + 0.5 * delta @ self._prior_H @ delta)
+
+    def _add_prior(self, problem, cams, points, U, V, W, b_c, b_X):
+        """Add the prior's terms to the full normal equations in place; return its cost."""
+        if not self._prior_H.any():
+            return 0.0
+        slots = self._prior_slots(problem)
+        delta = self._prior_delta(cams, points[slots])
+        H = self._prior_H
+        gradient = self._prior_g + H @ delta
+        c = 2 * N_CAMERA
+        U += H[:c, :c]
+        b_c -= gradient[:c]
+        for n, j in enumerate(slots):
+            block = slice(c + 3 * n, c + 3 * n + 3)
+            V[j] += H[block, block]
+            W[j] += H[:c, block]
+            b_X[j] -= gradient[block]
+        return float(self._prior_g @ delta + 0.5 * delta @ H @ delta)
+
+    def _absorb(self, frame):
+        """Fold an evicted frame's linearised observations into the prior (then decay it).
+
+        The frame's factors are linearised at the current estimate with the
+        current robust weights; the old prior is moved to the same
+        linearisation point first (its gradient re-evaluated there). Every
+        residual involves one target, so the prior's point blocks stay block
+        diagonal and it fits the Schur complement as the window's data do.
+        """
+        ids = np.array(sorted(int(i) for i in frame.ids if self._targets[int(i)][0] is not None),
+                       dtype=np.int64)
+        if not len(ids) or not math.isfinite(self._scale):
+            return
+        cams = (self._k, self._R, self._t, self._d)
+        points = np.array([self._targets[int(i)][0] for i in ids])
+        problem = _Problem([frame], ids, points)
+        _, U, V, W, b_c, b_X, _ = self._normal_equations(
+            problem, cams, points, self._scale, np.ones(2 * N_CAMERA, dtype=bool), prior=False)
+        union = np.union1d(self._prior_ids, ids)
+        c = 2 * N_CAMERA
+        size = c + 3 * len(union)
+        H, g = np.zeros((size, size)), np.zeros(size)
+        old = np.searchsorted(union, self._prior_ids)
+        index = np.concatenate([np.arange(c)]
+                               + [c + 3 * j + np.arange(3) for j in old]).astype(int)
+        if self._prior_H.any():
+            current = np.array([self._targets[int(i)][0] for i in self._prior_ids]).reshape(-1, 3)
+            delta = self._prior_delta(cams, current)
+            H[np.ix_(index, index)] = self._prior_H
+            g[index] = self._prior_g + self._prior_H @ delta
+        H[:c, :c] += U
+        g[:c] -= b_c
+        for n, j in enumerate(np.searchsorted(union, ids)):
+            block = slice(c + 3 * j, c + 3 * j + 3)
+            H[block, block] += V[n]
+            H[:c, block] += W[n]
+            H[block, :c] += W[n].T
+            g[block] -= b_X[n]
+        decay = self.config.prior_decay
+        self._prior_H, self._prior_g, self._prior_ids = decay * H, decay * g, union
+        self._prior_cams = tuple(a.copy() for a in cams)
+        self._prior_points = np.array([self._targets[int(i)][0] for i in union])
+        v = self._rotation_vectors([frame])[0]
+        self._excitation += np.concatenate([[1.0], v, np.outer(v, v).ravel()])
+
+    def _prior_forget_poses(self):
+        """Marginalise the camera poses out of the prior (a mounting change moved them).
+
+        What the evicted frames said about K, the distortion and the targets'
+        base-frame points stays valid after a change of the mounting.
+        """
+        self._excitation = np.zeros(13)
+        self._rotation_reference = None
+        if not self._prior_H.any():
+            return
+        pose = np.concatenate([o + np.arange(5, 11) for o in (0, N_CAMERA)])
+        keep = np.setdiff1d(np.arange(len(self._prior_g)), pose)
+        H, g = self._prior_H, self._prior_g
+        inverse = np.linalg.pinv(H[np.ix_(pose, pose)])
+        Hab = H[np.ix_(keep, pose)]
+        reduced_H = H[np.ix_(keep, keep)] - Hab @ inverse @ Hab.T
+        reduced_g = g[keep] - Hab @ inverse @ g[pose]
+        self._prior_H = np.zeros_like(H)
+        self._prior_g = np.zeros_like(g)
+        self._prior_H[np.ix_(keep, keep)] = reduced_H
+        self._prior_g[keep] = reduced_g
+
+    def _prior_drop(self, i):
+        """Marginalise target ``i``'s point out of the prior (Schur complement)."""
+        where = np.flatnonzero(self._prior_ids == i)
+        if not len(where):
+            return
+        c = 2 * N_CAMERA
+        drop = c + 3 * int(where[0]) + np.arange(3)
+        keep = np.setdiff1d(np.arange(len(self._prior_g)), drop)
+        H, g = self._prior_H, self._prior_g
+        Hbb = H[np.ix_(drop, drop)]
+        inverse = np.linalg.pinv(Hbb)
+        Hab = H[np.ix_(keep, drop)]
+        self._prior_H = H[np.ix_(keep, keep)] - Hab @ inverse @ Hab.T
+        self._prior_g = g[keep] - Hab @ inverse @ g[drop]
+        self._prior_ids = np.delete(self._prior_ids, where[0])
+        self._prior_points = np.delete(self._prior_points, where[0], axis=0)
 
     def _apply(self, cams, points, mask, delta_c, delta_X):
         """Return cameras and points moved by a step (the pose by left rotation)."""
@@ -1009,7 +1174,7 @@ class RigModel:
         points = problem.points
         self._set_scale(self._residuals(problem, cams, points))
         lam = 1e-4
-        converged = False
+        converged, stale = False, False
         rounds = max(1, iterations // 10)
         per_round = max(1, iterations // rounds)
         for r in range(rounds):
@@ -1022,23 +1187,29 @@ class RigModel:
             scale = self._scale
             mask = self._free_mask()
             system = self._normal_equations(problem, cams, points, scale, mask)
-            for _ in range(per_round):
+            for iteration in range(per_round):
                 cost, U, V, W, b_c, b_X, _ = system
                 step = self._schur_step(U, V, W, b_c, b_X, lam)
                 if step is None:
                     lam *= 10.0
                     continue
                 new_cams, new_points = self._apply(cams, points, mask, *step)
-                new_cost = self._cost(self._residuals(problem, new_cams, new_points), scale)
+                new_norms = self._residuals(problem, new_cams, new_points)
+                new_cost = (self._cost(new_norms, scale)
+                            + self._prior_cost(problem, new_cams, new_points))
                 if np.isfinite(new_cost) and new_cost <= cost:
-                    cams, points = new_cams, new_points
+                    cams, points, norms = new_cams, new_points, new_norms
                     lam = max(lam / 10.0, 1e-9)
+                    # Converged, or the last iteration: the normal matrix of the previous
+                    # estimate serves the covariance (it differs by one small step).
+                    stale = True
                     if cost - new_cost <= 1e-6 * cost:
-                        # Converged: the normal matrix of the previous estimate serves
-                        # the covariance (it differs by a negligible step).
                         converged = True
                         break
+                    if r == rounds - 1 and iteration == per_round - 1:
+                        break
                     system = self._normal_equations(problem, cams, points, scale, mask)
+                    stale = False
                 else:
                     lam *= 10.0
                     if lam > 1e8:
@@ -1046,9 +1217,9 @@ class RigModel:
         self._k, self._R, self._t, self._d = cams
         for i, X in zip(problem.ids, points):
             self._targets[int(i)][0] = X
-        _, U, V, W, _, _, norms = system
-        if converged:
-            norms = self._residuals(problem, cams, points)
+        _, U, V, W, _, _, system_norms = system
+        if not stale:
+            norms = system_norms
         self._rms = float(np.sqrt(np.mean(norms ** 2) / 2.0))
         self._set_scale(norms)
         # The normal matrix of the last accepted estimate (its weights at the scale of the
@@ -1156,22 +1327,33 @@ class RigModel:
         self._covariance = T @ cov6 @ T.T
 
     # ------------------------------------------------------------ observability
-    def _rotation_spread(self):
-        """Second singular value of the window's rotation vectors (rad RMS)."""
-        if len(self._frames) < 2:
-            return 0.0
-        R0 = self._frames[0].pose[:3, :3]
-        R = np.einsum('ji,njk->nik', R0, np.array([f.pose[:3, :3] for f in self._frames]))
+    def _rotation_vectors(self, frames):
+        """Return the rotation vectors (n, 3) of frames' hand orientations (reference frame)."""
+        if self._rotation_reference is None:
+            self._rotation_reference = frames[0].pose[:3, :3].copy()
+        R = np.einsum('ji,njk->nik', self._rotation_reference,
+                      np.array([f.pose[:3, :3] for f in frames]))
         angle = rotation_angle(R)[:, None]
         axis = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0],
                          R[:, 1, 0] - R[:, 0, 1]], axis=1)
         sine = np.linalg.norm(axis, axis=1, keepdims=True)
         # Rotation vectors (log map) for angles below pi; near pi the axis is noisy
         # but the spread it measures only needs to be coarse.
-        vectors = axis * np.where(sine > 1e-12, angle / np.maximum(sine, 1e-300), 0.5)
-        vectors -= vectors.mean(axis=0)
-        sv = np.linalg.svd(vectors, compute_uv=False)
-        return float(sv[1] / math.sqrt(len(vectors)))
+        return axis * np.where(sine > 1e-12, angle / np.maximum(sine, 1e-300), 0.5)
+
+    def _rotation_spread(self):
+        """Return the second principal spread (rad RMS) of the hand's rotation vectors.
+
+        Over the window's frames and the evicted frames folded into the prior.
+        """
+        if len(self._frames) < 2:
+            return 0.0
+        vectors = self._rotation_vectors(self._frames)
+        count = len(vectors) + self._excitation[0]
+        mean = (vectors.sum(axis=0) + self._excitation[1:4]) / count
+        scatter = vectors.T @ vectors + self._excitation[4:].reshape(3, 3)
+        scatter = scatter / count - np.outer(mean, mean)
+        return float(math.sqrt(max(np.linalg.eigvalsh(scatter)[1], 0.0)))
 
     def _excited(self):
         return (len(self._frames) >= self.config.min_frames
@@ -1473,6 +1655,14 @@ class RigModel:
             'distortion_free': np.array(self._free_distortion),
             'covariance': (self._covariance.copy() if self._covariance is not None
                            else np.zeros((0, 2 * N_CAMERA))),
+            'prior_ids': self._prior_ids.copy(), 'prior_H': self._prior_H.copy(),
+            'prior_g': self._prior_g.copy(), 'prior_intrinsics': self._prior_cams[0].copy(),
+            'prior_rotations': self._prior_cams[1].copy(),
+            'prior_translations': self._prior_cams[2].copy(),
+            'prior_distortion': self._prior_cams[3].copy(),
+            'prior_points': self._prior_points.copy(), 'excitation': self._excitation.copy(),
+            'rotation_reference': (np.zeros((0, 3)) if self._rotation_reference is None
+                                   else self._rotation_reference.copy()),
         }
 
     def set_state(self, arrays):
@@ -1511,6 +1701,8 @@ class RigModel:
                              % (n, self.config.max_targets))
         points = check_finite('target_points', a['target_points'], (n, 3))
         has = a['target_has_point']
+        if has.dtype != bool:
+            raise ValueError('rig state target_has_point must be boolean')
         last = a['target_last_seen']
         jumps = a['target_jumps']
         for name, value in (('target_has_point', has), ('target_last_seen', last),
@@ -1534,6 +1726,26 @@ class RigModel:
             raise ValueError('rig state observations name unknown targets')
         counters = a['counters']
         scalars = a['scalars']
+        prior_ids = a['prior_ids']
+        m = len(prior_ids) if prior_ids.ndim == 1 else -1
+        if (m < 0 or (m and prior_ids.dtype.kind not in 'iu')
+                or not np.isin(prior_ids, ids[has]).all()
+                or np.any(np.diff(prior_ids) <= 0)):
+            raise ValueError('rig state prior_ids must be sorted targets with points')
+        size = 2 * N_CAMERA + 3 * m
+        prior = [check_finite('prior_H', a['prior_H'], (size, size)),
+                 check_finite('prior_g', a['prior_g'], (size,)),
+                 check_finite('prior_intrinsics', a['prior_intrinsics'], (2, 5)),
+                 check_finite('prior_rotations', a['prior_rotations'], (2, 3, 3)),
+                 check_finite('prior_translations', a['prior_translations'], (2, 3)),
+                 check_finite('prior_distortion', a['prior_distortion'], (2, 4)),
+                 check_finite('prior_points', a['prior_points'], (m, 3)),
+                 check_finite('excitation', a['excitation'], (13,)),
+                 check_finite('rotation_reference', a['rotation_reference'], (None, 3))]
+        asymmetry = np.abs(prior[0] - prior[0].T).max(initial=0.0)
+        if len(prior[-1]) not in (0, 3) or asymmetry > 1e-6 * (
+                1.0 + np.abs(prior[0]).max(initial=0.0)):
+            raise ValueError('rig state prior is inconsistent (H symmetric, reference 3x3)')
         covariance = check_finite('covariance', a['covariance'], (None, 2 * N_CAMERA))
         if len(covariance) not in (0, 2 * N_CAMERA):
             raise ValueError('rig state covariance must be (0, 30) or (30, 30)')
@@ -1560,6 +1772,11 @@ class RigModel:
         self._scale, self._rms, self._condition = (float(v) for v in scalars)
         self._free_distortion = bool(a['distortion_free'])
         self._covariance = covariance.copy() if len(covariance) else None
+        self._prior_ids = prior_ids.astype(np.int64)
+        self._prior_H, self._prior_g = prior[0].copy(), prior[1].copy()
+        self._prior_cams = tuple(v.copy() for v in prior[2:6])
+        self._prior_points, self._excitation = prior[6].copy(), prior[7].copy()
+        self._rotation_reference = prior[8].copy() if len(prior[8]) else None
         if self._phase == 'collecting':
             self._reason = 'collecting: restored'
         else:
