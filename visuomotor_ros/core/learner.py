@@ -43,8 +43,7 @@ import numpy as np
 
 from visuomotor_ros.core import rls, tiles, visuomotor
 from visuomotor_ros.core.geometry import (check_finite, check_transform, invert_transform,
-                                          rotation_angle, transform_from,
-                                          rotation_from_rotvec)
+                                          rotation_angle)
 from visuomotor_ros.core.rig import RigConfig, RigModel
 
 #: ``hybrid``: the rig model with tiles on its residual (default); ``rig``: the rig model
@@ -315,36 +314,6 @@ class LearnerStats:
     queue_clears: int = 0
 
 
-def check_features(features):
-    """Return sorted ids (n,) and stereo points (n, 4) of ``{target_id: (Lx, Ly, Rx, Ry)}``.
-
-    Raises ``ValueError`` for a non-mapping, non-integer ids, wrong shapes or NaN/Inf.
-    """
-    if not hasattr(features, 'items'):
-        raise ValueError('features must be a mapping {target_id: (Lx, Ly, Rx, Ry)}')
-    ids, states = [], []
-    for key, value in features.items():
-        if isinstance(key, (bool, str, bytes)) or not isinstance(key, (int, np.integer)) \
-                and not (isinstance(key, float) and key.is_integer()):
-            raise ValueError('target ids must be integers, got %r' % (key,))
-        ids.append(int(key))
-        states.append(check_finite('features[%r]' % (key,), value, (4,)))
-    if not ids:
-        return np.zeros(0, dtype=np.int64), np.zeros((0, 4))
-    order = np.argsort(ids)
-    return np.asarray(ids, dtype=np.int64)[order], np.asarray(states)[order]
-
-
-def _reference_motions():
-    """Six rotations of 0.1 rad and six translations of 3 cm about/along the axes."""
-    motions = []
-    for axis in np.eye(3):
-        for sign in (1.0, -1.0):
-            motions.append(transform_from(rotation_from_rotvec(0.1 * sign * axis), np.zeros(3)))
-            motions.append(transform_from(np.eye(3), 0.03 * sign * axis))
-    return visuomotor.motion_features(np.stack(motions))
-
-
 class VisuomotorLearner:
     """Learns the visuomotor function of a stereo rig online (Secs. IV, V, VII).
 
@@ -390,7 +359,7 @@ class VisuomotorLearner:
         self._tick = 0
         self._updated_tiles = 0
         self._anonymous = -1
-        self._references = _reference_motions()
+        self._references = visuomotor.reference_motions()
 
     # ----------------------------------------------------------------- learning
     def observe(self, features, pose):
@@ -415,7 +384,7 @@ class VisuomotorLearner:
             On bad features or a non-rigid pose, or a frame whose tiles do not
             fit the store; the learner is then unchanged (every counter too).
         """
-        ids, states = check_features(features)
+        ids, states = visuomotor.check_features(features)
         pose = check_transform(pose, 'pose')
         if len(ids):
             self.coder.coordinates(states)
@@ -438,7 +407,7 @@ class VisuomotorLearner:
         return count
 
     def _observe_tiles(self, ids, states, pose):
-        """The tiles' part of :meth:`observe` (Sec. VII: queue, pairs, updates)."""
+        """Learn the frame's pairs in the tiles (Sec. VII: queue, pairs, updates)."""
         self.stats.frames += 1
         self._tick += 1
         self.stats.last_updates = 0
@@ -581,19 +550,39 @@ class VisuomotorLearner:
         H = np.zeros((len(data), 4, 4))
         H[:, :3, :4] = np.swapaxes(phi.reshape(-1, 4, 3), 1, 2)
         H[:, 3, 3] = 1.0
-        predicted = np.empty((len(data), 4))
+        predicted = np.full((len(data), 4), np.nan)
         _, first, inverse = np.unique(phi, axis=0, return_index=True, return_inverse=True)
         inverse = inverse.ravel()
         for g, i in enumerate(first.tolist()):
             members = np.flatnonzero(inverse == g)
-            predicted[members] = self.rig.predict(states[members], H[i])
+            predicted[members] = self._rig_rows(self.rig.predict, (4,), states[members], H[i])
         rows = np.arange(len(data))
         p2_rig = (predicted.reshape(-1, 2, 2)[rows, cams] - self._centre) / self._scale
-        psi = self._rig_native(self.rig.parameters(states)[rows, cams])
+        psi = self._rig_native(self._rig_rows(self.rig.parameters, (2, 36), states)[rows, cams])
         _, J, ratio = visuomotor.ratio_prediction_jacobian(psi, phi, data[:, 12:14])
         out = np.concatenate([data, p2_rig, J.reshape(len(data), -1)], axis=1)
         ok = np.all(np.isfinite(out), axis=1) & (ratio > 0.0)
         return cams[ok], states[ok], out[ok]
+
+    @staticmethod
+    def _rig_rows(method, shape, states, *args):
+        """Call a rig-model method on states (n, 4); NaN rows for the states it cannot take.
+
+        The rig model refuses a whole call (ValueError) before its first
+        estimate, or when one state triangulates behind a camera; then each
+        state is tried alone. ``shape`` is the method's output shape per state.
+        """
+        try:
+            return np.asarray(method(states, *args), dtype=np.float64).reshape(
+                (len(states),) + shape)
+        except ValueError:
+            out = np.full((len(states),) + shape, np.nan)
+        for n in range(len(states)):
+            try:
+                out[n] = np.asarray(method(states[n:n + 1], *args), dtype=np.float64)[0]
+            except ValueError:
+                continue
+        return out
 
     def _rig_native(self, theta_px):
         """Return the depth-ratio parameters (normalised units) of pixel-unit theta (..., 36)."""
@@ -820,7 +809,7 @@ class VisuomotorLearner:
                              np.zeros((2, len(slots))))
         base = None
         if self.rig is not None:
-            base = self._rig_native(self.rig.parameters(state[None])[0])
+            base = self._rig_native(self._rig_rows(self.rig.parameters, (2, 36), state[None])[0])
         for c, bank in enumerate(self.banks):
             index = np.maximum(slots, 0)
             active = (slots >= 0) & bank.active[index]
@@ -829,12 +818,14 @@ class VisuomotorLearner:
             elif cfg.mode == 'rig':
                 active[:] = False
             weights = active.astype(np.float64)
-            if cfg.average == 'precision':
+            if cfg.average == 'precision' and cfg.mode != 'hybrid':
                 weights = weights / np.maximum(bank.noise[index], 1e-12)
             mean, count = tiles.tile_average(bank.theta[index], active, weights)
             estimate.active[c] = active
             if count:
                 estimate.weights[c] = weights / weights.sum()
+                if cfg.mode == 'hybrid' and cfg.average == 'precision':
+                    mean = residual_average(bank.theta[slots[active]], bank.sigma[slots[active]])
             if base is not None:
                 estimate.residual[c] = mean if count else 0.0
                 native = base[c] + estimate.residual[c]
@@ -866,7 +857,7 @@ class VisuomotorLearner:
         updates = np.zeros(2, dtype=np.int64)
         base = None
         if self.rig is not None:
-            base = self._rig_native(self.rig.parameters(state[None])[0])
+            base = self._rig_native(self._rig_rows(self.rig.parameters, (2, 36), state[None])[0])
         for c, bank in enumerate(self.banks):
             if slot >= 0 and bank.active[slot]:
                 native = bank.theta[slot] if base is None else base[c] + bank.theta[slot]
@@ -917,7 +908,7 @@ class VisuomotorLearner:
         if self.rig is not None:
             coverage = np.full(2, 1.0 if self.rig.observable else 0.0)
             if np.all(np.isfinite(e.theta)):
-                sigma_px = np.asarray(self.rig.sigma_px(e.state[None])[0], dtype=np.float64)
+                sigma_px = self._rig_rows(self.rig.sigma_px, (2,), e.state[None])[0]
         else:
             coverage = n_tiles / self.config.tilings
             for c, bank in enumerate(self.banks):
@@ -954,7 +945,7 @@ class VisuomotorLearner:
         if self.rig is None:
             return np.concatenate([visuomotor.predict(e.theta[c], H, e.state[2 * c:2 * c + 2])
                                    for c in range(2)])
-        predicted = np.asarray(self.rig.predict(e.state[None], H)[0], dtype=np.float64).copy()
+        predicted = self.rig.predict(e.state[None], H)[0].astype(np.float64)
         phi = visuomotor.motion_features(H)
         for c in range(2):
             if not e.active[c].any():
@@ -1178,6 +1169,20 @@ class VisuomotorLearner:
             self.queue.append(_Frame(pose, arrays['queue_ids'][offset:offset + size],
                                      arrays['queue_states'][offset:offset + size]))
             offset += size
+
+
+def residual_average(residuals, sigmas):
+    """Eq. 18 for hybrid tiles: their residuals (t, p) averaged by precision matrix.
+
+    ``(sum_t Sigma_t^-1)^-1 sum_t Sigma_t^-1 delta_t``: each tile counts in
+    the directions its data excited; in the others its prior (0, the rig
+    model's parameters) does. The tiles share one innovation variance, the
+    rig model's residual, so it cancels.
+    """
+    information = np.linalg.inv(sigmas)
+    information = 0.5 * (information + np.swapaxes(information, 1, 2))
+    total = information.sum(axis=0)
+    return np.linalg.solve(total, np.einsum('tpq,tq->p', information, residuals))
 
 
 def bootstrap_parameters(phi, p1, p2, mode, rcond, iterations):

@@ -44,7 +44,7 @@ import math
 
 import numpy as np
 
-from visuomotor_ros.core import learner, visuomotor
+from visuomotor_ros.core import visuomotor
 from visuomotor_ros.core.geometry import (check_finite, check_transform, check_transforms,
                                           invert_transform, rotation_angle,
                                           rotation_from_rotvec, rotvec_from_rotation)
@@ -493,7 +493,7 @@ def _null_vector(A, message, group=1, rounds=6, rcond=1e-9):
 
 def _reference_transforms():
     """Return the reference motions of ``learner`` as 4x4 transforms (12, 4, 4)."""
-    phi = learner._reference_motions()
+    phi = visuomotor.reference_motions()
     H = np.zeros((len(phi), 4, 4))
     H[:, :3, :3] = phi[:, :9].reshape(-1, 3, 3).transpose(0, 2, 1)
     H[:, :3, 3] = phi[:, 9:]
@@ -613,7 +613,7 @@ class RigModel:
         ValueError
             On bad features or a non-rigid pose; the model is then unchanged.
         """
-        ids, xy = learner.check_features(features)
+        ids, xy = visuomotor.check_features(features)
         pose = check_transform(pose, 'pose')
         if np.abs(pose[:3, 3]).max() > 1e3 or np.abs(xy).max(initial=0.0) > 1e6:
             raise ValueError('pose translation (m) or features (px) out of range')
@@ -1580,6 +1580,29 @@ class RigModel:
         P = self.triangulate(states).reshape(-1, 3)
         out = self._project_both(P @ H[:3, :3].T + H[:3, 3])
         return out[0] if single else out
+
+    def project(self, points):
+        """Return the stereo points (n, 4) of hand-frame points (n, 3) through both cameras."""
+        self._require()
+        points = check_finite('points', points, (None, 3))
+        return self._project_both(points)
+
+    def reproject(self, ids, pose):
+        """Return the model's stereo points (n, 4) of targets ``ids`` at hand pose ``pose``.
+
+        Each target's point is the model's own estimate (in the base frame);
+        NaN rows for targets the model has no point for. The difference to the
+        observed points is what the model does not hold (its residual).
+        """
+        self._require()
+        pose = check_transform(pose, 'pose')
+        out = np.full((len(ids), 4), np.nan)
+        known = [n for n, i in enumerate(ids)
+                 if self._targets.get(int(i), [None])[0] is not None]
+        if known:
+            X = np.array([self._targets[int(ids[n])][0] for n in known])
+            out[known] = self._project_both((X - pose[:3, 3]) @ pose[:3, :3])
+        return out
 
     def sigma_px(self, states):
         """Return the predicted pixel std (n, 2) of states (n, 4) at the reference motions.

@@ -26,7 +26,8 @@ ahead of it): they keep the same sign while the point stays in front.
 
 import numpy as np
 
-from visuomotor_ros.core.geometry import check_finite, check_transforms
+from visuomotor_ros.core.geometry import (check_finite, check_transforms, rotation_from_rotvec,
+                                          transform_from)
 
 N_PARAMETERS = 36
 #: phi(I): the motion features of the identity, (e1, e2, e3, 0).
@@ -297,3 +298,37 @@ def ratio_prediction_jacobian(psi, phi, p1):
     p2 = (p1 + u) / D[..., None]
     J = ratio_regressor(phi, p1, p2) / D[..., None, None]
     return p2, J, D
+
+
+def check_features(features):
+    """Return sorted ids (n,) and stereo points (n, 4) of ``{target_id: (Lx, Ly, Rx, Ry)}``.
+
+    Raises ``ValueError`` for a non-mapping, non-integer ids, wrong shapes or NaN/Inf.
+    """
+    if not hasattr(features, 'items'):
+        raise ValueError('features must be a mapping {target_id: (Lx, Ly, Rx, Ry)}')
+    ids, states = [], []
+    for key, value in features.items():
+        if isinstance(key, (bool, str, bytes)) or not isinstance(key, (int, np.integer)) \
+                and not (isinstance(key, float) and key.is_integer()):
+            raise ValueError('target ids must be integers, got %r' % (key,))
+        ids.append(int(key))
+        states.append(check_finite('features[%r]' % (key,), value, (4,)))
+    if not ids:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, 4))
+    order = np.argsort(ids)
+    return np.asarray(ids, dtype=np.int64)[order], np.asarray(states)[order]
+
+
+def reference_motions():
+    """Return the motion features (12, 12) of 0.1 rad rotations and 3 cm translations.
+
+    About / along each axis of the hand frame: the motions at which learned
+    parameters are rated (a predicted pixel deviation) by the learner and the rig model.
+    """
+    motions = []
+    for axis in np.eye(3):
+        for sign in (1.0, -1.0):
+            motions.append(transform_from(rotation_from_rotvec(0.1 * sign * axis), np.zeros(3)))
+            motions.append(transform_from(np.eye(3), 0.03 * sign * axis))
+    return motion_features(np.stack(motions))
