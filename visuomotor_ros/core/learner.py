@@ -44,6 +44,7 @@ import numpy as np
 from visuomotor_ros.core import rls, tiles, visuomotor
 from visuomotor_ros.core.geometry import (check_finite, check_transform, invert_transform,
                                           rotation_angle)
+from visuomotor_ros.core.residual import ImageResidual, parameters_through_field
 from visuomotor_ros.core.rig import RigConfig, RigModel
 
 #: ``hybrid``: the rig model with tiles on its residual (default); ``rig``: the rig model
@@ -53,6 +54,8 @@ MODES = ('hybrid', 'rig', 'extended', 'paper')
 TILE_MODES = ('extended', 'paper')
 #: Modes that hold a rig model (``core.rig``).
 RIG_MODES = ('hybrid', 'rig')
+#: What a hybrid learner's tiles learn (``LearnerConfig.residual``).
+RESIDUALS = ('image', 'state')
 AVERAGES = ('precision', 'mean')
 PAIRINGS = ('all', 'novel')
 FORMAT_VERSION = 2  # 2: the rig model (modes hybrid and rig)
@@ -92,11 +95,24 @@ class LearnerConfig:
     rig : RigConfig or dict, optional
         Settings of the rig model (modes ``hybrid`` and ``rig``); its image
         size is the learner's.
+    residual : str
+        What the hybrid's tiles learn of the rig model's residual: ``'image'``
+        (default): a residual displacement field per camera over the image,
+        tile coded in 2-D (``core.residual``); ``'state'``: 36 parameters per
+        4-D tile of the stereo state (this class's tiles, Eqs. 14-18), added to
+        the rig model's parameters.
+    residual_width, residual_tilings : float, int
+        Tile width (px) and tilings of the image residual field.
+    residual_weight : float
+        Prior weight (in observations) of an image tile's residual 0.
+    residual_gate_px : float
+        Observations whose residual exceeds this (px, any coordinate) are not
+        learned by the image field (a mis-tracked target, a change).
     residual_prior : float
-        Prior covariance (``Sigma_0 = residual_prior I``, in units of the
-        innovation variance, normalised coordinates) of a hybrid tile's
-        residual parameters, which start at 0: the rig model's parameters are
-        the tiles' prior.
+        ``residual='state'``: prior covariance (``Sigma_0 = residual_prior I``,
+        in units of the innovation variance, normalised coordinates) of a
+        tile's residual parameters, which start at 0: the rig model's
+        parameters are the tiles' prior.
     image_size : tuple of 2 int
         Image width and height (px), for the normalisation only.
     normalise : bool
@@ -192,7 +208,12 @@ class LearnerConfig:
     max_trace: float = 1e4
     change_reset: str = 'scale'
     rig: RigConfig = None
-    residual_prior: float = 1e3
+    residual: str = 'image'
+    residual_width: float = 32.0
+    residual_tilings: int = 16
+    residual_weight: float = 2.0
+    residual_gate_px: float = 3.0
+    residual_prior: float = 0.1
 
     def __post_init__(self):
         """Validate every field; raise ``ValueError`` naming the bad one."""
@@ -237,6 +258,11 @@ class LearnerConfig:
             ('change_cooldown', self.change_cooldown >= 0),
             ('change_reset', self.change_reset in rls.CHANGE_RESETS),
             ('max_trace', self.max_trace > 0.0),
+            ('residual', self.residual in RESIDUALS),
+            ('residual_width', self.residual_width > 0.0),
+            ('residual_tilings', 1 <= self.residual_tilings <= tiles.MAX_TILINGS),
+            ('residual_weight', self.residual_weight > 0.0),
+            ('residual_gate_px', self.residual_gate_px > 0.0),
             ('residual_prior', self.residual_prior > 0.0),
         ]
         for name, ok in checks:
@@ -350,7 +376,12 @@ class VisuomotorLearner:
         self._boot = [{}, {}]
         self._rng = np.random.default_rng(config.seed)
         self.rig = RigModel(config.rig) if config.mode in RIG_MODES else None
-        self._width = _HYBRID_SAMPLE if config.mode == 'hybrid' else _SAMPLE
+        self.field = None
+        if config.mode == 'hybrid' and config.residual == 'image':
+            self.field = ImageResidual(config.image_size, config.residual_width,
+                                       config.residual_tilings, config.residual_weight)
+        self._state_tiles = config.mode == 'hybrid' and config.residual == 'state'
+        self._width = _HYBRID_SAMPLE if self._state_tiles else _SAMPLE
         empty = (np.zeros(0, dtype=np.int64), np.zeros((0, self._width)),
                  np.zeros(0, dtype=np.int64))
         self._pending = [empty, empty]
@@ -404,7 +435,18 @@ class VisuomotorLearner:
                 self.queue = []
                 self.stats.change_alarms += 1
                 self.stats.queue_clears += 1
+            elif self.field is not None and self.rig.observable and len(ids):
+                self._learn_field(ids, states, pose)
         return count
+
+    def _learn_field(self, ids, states, pose):
+        """Feed the image residual field this frame's residuals to the rig model's points."""
+        model = self.rig.reproject(ids, pose)
+        residual = states - model
+        keep = np.all(np.isfinite(model), axis=1) & (
+            np.abs(residual).max(axis=1) <= self.config.residual_gate_px)
+        if keep.any():
+            self.field.update(model[keep], residual[keep])
 
     def _observe_tiles(self, ids, states, pose):
         """Learn the frame's pairs in the tiles (Sec. VII: queue, pairs, updates)."""
@@ -416,8 +458,7 @@ class VisuomotorLearner:
             return 0
         kept, admitted = self._queue_plan(frame)
         count = 0
-        learning = self.config.mode != 'rig' and (self.config.mode != 'hybrid'
-                                                  or self.rig.observable)
+        learning = self.config.mode in TILE_MODES or (self._state_tiles and self.rig.observable)
         if learning and (admitted or self.config.pairing == 'all'):
             alarms = sum(bank.alarms for bank in self.banks)
             self._updated_tiles = 0
@@ -529,7 +570,7 @@ class VisuomotorLearner:
         data[:, :12] = [r[2] for r in rows]
         data[:, 12:14] = (np.array([r[3] for r in rows]) - self._centre) / self._scale
         data[:, 14:16] = (np.array([r[4] for r in rows]) - self._centre) / self._scale
-        if self.config.mode == 'hybrid':
+        if self._state_tiles:
             cams, state, data = self._rig_columns(cams, state, data)
             if not len(cams):
                 return None, skipped
@@ -600,7 +641,7 @@ class VisuomotorLearner:
             self.banks[c].clear(created)
             for slot in created.tolist():
                 self._boot[c].pop(slot, None)
-        if self.config.mode == 'hybrid':
+        if self._state_tiles:
             self._start_residuals(created)
         job_slot = slots.ravel()
         job_sample = np.repeat(np.arange(len(cams)), N)
@@ -624,7 +665,15 @@ class VisuomotorLearner:
             bank.start(slots, np.zeros((len(slots), dim)), prior)
 
     def forget_residuals(self):
-        """Forget every tile (after a rig change: residuals of the old rig hold nothing back)."""
+        """After a rig change: forget every tile, down-weight the image residual field.
+
+        The tiles' residuals belong to the old rig and would hold predictions
+        back; the image field describes the cameras' images, which a grasp
+        change leaves as they were, so it is only down-weighted (to 10 %) and
+        re-learns quickly if the cameras themselves changed.
+        """
+        if self.field is not None:
+            self.field.downweight(0.1)
         self.store.clear()
         for c, bank in enumerate(self.banks):
             bank.clear(np.arange(bank.capacity))
@@ -763,7 +812,7 @@ class VisuomotorLearner:
         """Build the rows of one block (b, k, 16 or 90) of samples and update the bank."""
         phi, p1, p2 = block[..., :12], block[..., 12:14], block[..., 14:16]
         theta = bank.theta[slots][:, None, :]
-        if self.config.mode == 'hybrid':
+        if self._state_tiles:
             # Linear in the residual: rows J (the rig's Jacobian), innovations measured -
             # (rig prediction + J delta). Padding rows are zeros and change nothing.
             J = block[..., _HYBRID_SAMPLE - 72:].reshape(block.shape[:2] + (2, -1))
@@ -807,24 +856,22 @@ class VisuomotorLearner:
         estimate = _Estimate(state, slots, np.full((2, dim), np.nan), np.full((2, dim), np.nan),
                              np.zeros((2, dim)), np.zeros((2, len(slots)), dtype=bool),
                              np.zeros((2, len(slots))))
-        base = None
-        if self.rig is not None:
-            base = self._rig_native(self._rig_rows(self.rig.parameters, (2, 36), state[None])[0])
+        base = None if self.rig is None else self._rig_base(state)
         for c, bank in enumerate(self.banks):
             index = np.maximum(slots, 0)
             active = (slots >= 0) & bank.active[index]
-            if cfg.mode == 'hybrid':
+            if self._state_tiles:
                 active &= bank.updates[index] > 0   # a tile that never learned is the prior
-            elif cfg.mode == 'rig':
+            elif cfg.mode not in TILE_MODES:
                 active[:] = False
             weights = active.astype(np.float64)
-            if cfg.average == 'precision' and cfg.mode != 'hybrid':
+            if cfg.average == 'precision' and not self._state_tiles:
                 weights = weights / np.maximum(bank.noise[index], 1e-12)
             mean, count = tiles.tile_average(bank.theta[index], active, weights)
             estimate.active[c] = active
             if count:
                 estimate.weights[c] = weights / weights.sum()
-                if cfg.mode == 'hybrid' and cfg.average == 'precision':
+                if self._state_tiles and cfg.average == 'precision':
                     mean = residual_average(bank.theta[slots[active]], bank.sigma[slots[active]])
             if base is not None:
                 estimate.residual[c] = mean if count else 0.0
@@ -836,6 +883,22 @@ class VisuomotorLearner:
             estimate.native[c] = native
             estimate.theta[c] = self._to_pixels @ self._theta_from_native(native)
         return estimate
+
+    def _rig_base(self, state):
+        """Return the rig model's parameters (2, 36) of ``state`` (4,), native units; NaN if none.
+
+        With the image residual field, the state is first corrected to the rig
+        model's image (``x_m + delta(x_m) = state``) and the parameters are
+        carried through the field's local affine map.
+        """
+        if self.field is None:
+            theta = self._rig_rows(self.rig.parameters, (2, 36), state[None])[0]
+        else:
+            model = self.field.correct(state[None])
+            theta = parameters_through_field(
+                self._rig_rows(self.rig.parameters, (2, 36), model)[0], model[0],
+                self.field.offset(model)[0], self.field.jacobian(model)[0])
+        return self._rig_native(theta)
 
     def _theta_from_native(self, params):
         """Return theta (normalised units) of the estimators' own parameters."""
@@ -855,9 +918,7 @@ class VisuomotorLearner:
         slot = int(slots[tiling])
         theta = np.full((2, visuomotor.N_PARAMETERS), np.nan)
         updates = np.zeros(2, dtype=np.int64)
-        base = None
-        if self.rig is not None:
-            base = self._rig_native(self._rig_rows(self.rig.parameters, (2, 36), state[None])[0])
+        base = None if self.rig is None else self._rig_base(state)
         for c, bank in enumerate(self.banks):
             if slot >= 0 and bank.active[slot]:
                 native = bank.theta[slot] if base is None else base[c] + bank.theta[slot]
@@ -945,6 +1006,9 @@ class VisuomotorLearner:
         if self.rig is None:
             return np.concatenate([visuomotor.predict(e.theta[c], H, e.state[2 * c:2 * c + 2])
                                    for c in range(2)])
+        if self.field is not None:
+            model = self.rig.predict(self.field.correct(e.state[None]), H)
+            return (model + self.field.offset(model))[0]
         predicted = self.rig.predict(e.state[None], H)[0].astype(np.float64)
         phi = visuomotor.motion_features(H)
         for c in range(2):
@@ -1006,6 +1070,9 @@ class VisuomotorLearner:
         if self.rig is not None:
             for name, value in self.rig.get_state().items():
                 arrays['rig_' + name] = np.asarray(value)
+        if self.field is not None:
+            for name, value in self.field.state().items():
+                arrays['field_' + name] = value
         arrays['queue_poses'] = np.array([f.pose for f in self.queue]).reshape(-1, 4, 4)
         arrays['queue_sizes'] = np.array([len(f.ids) for f in self.queue], dtype=np.int64)
         arrays['queue_ids'] = (np.concatenate([f.ids for f in self.queue])
@@ -1138,6 +1205,13 @@ class VisuomotorLearner:
                                      if name.startswith('rig_')})
             except (KeyError, ValueError, TypeError) as error:
                 raise ValueError('learner file %s holds a bad rig model: %s'
+                                 % (path, error)) from None
+        if fresh.field is not None:
+            try:
+                fresh.field.restore({name[6:]: value for name, value in arrays.items()
+                                     if name.startswith('field_')})
+            except (KeyError, ValueError, TypeError) as error:
+                raise ValueError('learner file %s holds a bad residual field: %s'
                                  % (path, error)) from None
         try:
             fresh._restore(arrays)
