@@ -86,30 +86,97 @@ def test_sigma_stays_symmetric_positive_definite_over_100000_updates():
     assert bank.min_eigenvalue(slots).min() > 0.0
 
 
-def test_forgetting_tracks_a_change_and_does_not_wind_up():
-    rng = np.random.default_rng(5)
+def track_change(mode, forgetting, seed=5, dim=6):
+    """Return the final parameter error after the truth flips at row 600 of 1200."""
+    rng = np.random.default_rng(seed)
+    bank = rls.RLSBank(1, dim=dim, forgetting=forgetting, max_trace=1e3, forgetting_mode=mode)
+    bank.start(np.array([0]), np.zeros((1, dim)), np.eye(dim)[None])
+    truth = np.ones(dim)
+    for k in range(1200):
+        if k == 600:
+            truth = -np.ones(dim)
+        row = rng.normal(size=(1, 1, dim))
+        y = row[0, 0] @ truth + 0.01 * rng.normal()
+        bank.update(np.array([0]), row, np.array([[y - row[0, 0] @ bank.theta[0]]]))
+    return np.abs(bank.theta[0] - truth).max()
+
+
+@pytest.mark.parametrize('mode, forgetting', [('exponential', 0.98), ('directional', 0.9)])
+def test_forgetting_tracks_a_change(mode, forgetting):
+    # Directional forgetting forgets 1 - lambda of the information along each row
+    # only: with rows spread over 6 directions its memory is ~6 / (1 - lambda) rows.
+    error = track_change(mode, forgetting)
+    print('%s lambda %.2f: error %.2g after the change (no forgetting: %.2g)'
+          % (mode, forgetting, error, track_change(mode, 1.0)))
+    assert error < 0.05 < track_change(mode, 1.0)
+
+
+def test_exponential_forgetting_stops_at_max_trace():
     dim = 6
-    results = {}
-    for forgetting in (1.0, 0.98):
-        bank = rls.RLSBank(1, dim=dim, forgetting=forgetting, max_trace=1e3)
-        bank.start(np.array([0]), np.zeros((1, dim)), np.eye(dim)[None])
-        truth = np.ones(dim)
-        for k in range(1200):
-            if k == 600:
-                truth = -np.ones(dim)
-            row = rng.normal(size=(1, 1, dim))
-            y = row[0, 0] @ truth + 0.01 * rng.normal()
-            bank.update(np.array([0]), row, np.array([[y - row[0, 0] @ bank.theta[0]]]))
-        results[forgetting] = np.abs(bank.theta[0] - truth).max()
-    assert results[0.98] < 0.05 < results[1.0]
-    # No excitation at all: forgetting stops once the trace passes max_trace.
-    bank = rls.RLSBank(1, dim=dim, forgetting=0.9, max_trace=50.0)
+    bank = rls.RLSBank(1, dim=dim, forgetting=0.9, max_trace=50.0, forgetting_mode='exponential')
     bank.start(np.array([0]), np.zeros((1, dim)), np.eye(dim)[None])
     row = np.zeros((1, 1, dim))
     row[0, 0, 0] = 1.0
     for _ in range(500):
         bank.update(np.array([0]), row, np.zeros((1, 1)))
     assert np.trace(bank.sigma[0]) < 50.0 / 0.9 ** 1 + 1.0
+
+
+def test_directional_forgetting_forgets_only_excited_directions():
+    # One direction excited by unit rows: its information settles at 1 / (1 - lambda);
+    # the five others keep theirs exactly (no wind-up), with no guard at all.
+    dim, lam = 6, 0.9
+    bank = rls.RLSBank(1, dim=dim, forgetting=lam, max_trace=np.inf)
+    bank.start(np.array([0]), np.zeros((1, dim)), 0.5 * np.eye(dim)[None])
+    row = np.zeros((1, 4, dim))
+    row[0, :, 0] = 1.0
+    for _ in range(200):
+        bank.update(np.array([0]), row, np.zeros((1, 4)))
+    information = np.linalg.inv(bank.sigma[0])
+    assert abs(information[0, 0] - 1.0 / (1.0 - lam)) < 1e-9
+    assert np.allclose(information[1:, 1:], 2.0 * np.eye(dim - 1), rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize('mode', rls.FORGETTING_MODES)
+def test_a_block_of_k_rows_equals_k_rank1_updates_with_forgetting(mode):
+    rng = np.random.default_rng(6)
+    dim = 36
+    A = rng.normal(size=(16, dim))
+    e = rng.normal(size=16)
+    X = rng.normal(size=(80, dim))
+    sigma0 = np.linalg.inv(X.T @ X)
+    sigma0 = 0.5 * (sigma0 + sigma0.T)
+    banks = [rls.RLSBank(1, dim=dim, forgetting=0.9, forgetting_mode=mode, max_trace=np.inf)
+             for _ in range(2)]
+    for bank in banks:
+        bank.start(np.array([0]), np.zeros((1, dim)), sigma0[None])
+    banks[0].update(np.array([0]), A[None], e[None])
+    for i in range(16):   # one row at a time, innovation at the current theta
+        innovation = e[i] - A[i] @ banks[1].theta[0]
+        banks[1].update(np.array([0]), A[None, i:i + 1], np.array([[innovation]]))
+    for name in ('theta', 'sigma'):
+        a, b = getattr(banks[0], name)[0], getattr(banks[1], name)[0]
+        assert np.abs(a - b).max() <= 1e-10 * np.abs(b).max()
+
+
+def test_update_refuses_bad_input_and_leaves_the_bank_unchanged():
+    bank = rls.RLSBank(3, dim=4)
+    bank.start(np.array([0, 1]), np.zeros((2, 4)), np.stack([np.eye(4)] * 2))
+    rows = np.ones((1, 2, 4))
+    e = np.zeros((1, 2))
+    bad = [(np.array([0]), np.full((1, 2, 4), np.nan), e, 'NaN'),
+           (np.array([0]), rows, np.array([[np.inf, 0.0]]), 'NaN'),
+           (np.array([0]), np.ones((1, 2, 5)), e, 'shape'),
+           (np.array([0, 0]), np.ones((2, 2, 4)), np.zeros((2, 2)), 'distinct'),
+           (np.array([3]), rows, e, 'range'),
+           (np.array([-1]), rows, e, 'range'),
+           (np.array([2]), rows, e, 'bootstrapped'),
+           (np.array([0.5]), rows, e, 'integers')]
+    for slots, A, innovation, match in bad:
+        with pytest.raises(ValueError, match=match):
+            bank.update(slots, A, innovation)
+    assert np.array_equal(bank.theta[:2], np.zeros((2, 4)))
+    assert np.array_equal(bank.sigma[:2], np.stack([np.eye(4)] * 2))
 
 
 def test_covariance_reset_keeps_parameters_and_only_touches_active_slots():

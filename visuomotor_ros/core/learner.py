@@ -41,7 +41,7 @@ import tempfile
 
 import numpy as np
 
-from visuomotor_ros.core import rls, tiles, visuomotor
+from visuomotor_ros.core import kernels, rls, tiles, visuomotor
 from visuomotor_ros.core.geometry import (check_finite, check_transform, invert_transform,
                                           rotation_angle, transform_from,
                                           rotation_from_rotvec)
@@ -69,7 +69,12 @@ class LearnerConfig:
     queue_length : int
         Visited states kept for pairing (Sec. VII).
     budget : int
-        Rank-1 updates spent per frame, at most.
+        Rank-1 updates per frame, at most: a true cap on what one
+        :meth:`VisuomotorLearner.observe` applies, deferred samples included.
+        A frame's new samples are limited to the budget left after the rows
+        already waiting (each sample costs 2 rows in each of its N tiles,
+        counted whether the tile updates or bootstraps), so a flush never
+        exceeds it.
     min_pixel_change : float
         Pairs whose image change in a camera is below this (px) are skipped,
         and a frame that moved no target by this much is not queued.
@@ -137,11 +142,20 @@ class LearnerConfig:
         ``change_gain`` times its smallest one, so the old estimate stays a
         prior of bounded weight in every direction and the poorly excited
         directions are not inflated further).
+    forgetting_mode : str
+        ``'directional'`` (default): a fraction ``1 - forgetting`` of the
+        information along each incoming row is forgotten, none in the
+        directions the rows do not excite, so there is no covariance wind-up
+        and no guard is needed; along a direction that gets a fraction f of a
+        tile's rows the memory is about ``1 / (f (1 - forgetting))`` rows.
+        ``'exponential'``: Eq. 16 with ``forgetting``, every direction
+        forgets, guarded by ``max_trace`` (``rls.RLSBank``).
     max_trace : float
-        Forgetting is suspended for a tile whose ``trace(Sigma)`` (normalised
-        units) exceeds this (``rls.RLSBank``): a guard against covariance
-        wind-up. Poorly excited tiles can start above 1e4, which turns
-        forgetting off for them; ``inf`` removes the guard.
+        With ``forgetting_mode='exponential'`` only: forgetting is suspended
+        for a tile whose ``trace(Sigma)`` (normalised units) exceeds this, a
+        guard against covariance wind-up. Poorly excited tiles can start
+        above 1e4, which turns forgetting off for them; ``inf`` removes the
+        guard.
     """
 
     tile_widths: tuple = (32.0, 32.0, 32.0, 32.0)
@@ -171,6 +185,7 @@ class LearnerConfig:
     change_cooldown: int = 64
     max_trace: float = 1e4
     change_reset: str = 'scale'
+    forgetting_mode: str = 'directional'
 
     def __post_init__(self):
         """Validate every field; raise ``ValueError`` naming the bad one."""
@@ -204,6 +219,7 @@ class LearnerConfig:
             ('change_cooldown', self.change_cooldown >= 0),
             ('change_reset', self.change_reset in rls.CHANGE_RESETS),
             ('max_trace', self.max_trace > 0.0),
+            ('forgetting_mode', self.forgetting_mode in rls.FORGETTING_MODES),
         ]
         for name, ok in checks:
             if not ok:
@@ -320,7 +336,8 @@ class VisuomotorLearner:
                                   change_threshold=config.change_threshold,
                                   change_gain=config.change_gain,
                                   change_cooldown=config.change_cooldown,
-                                  change_reset=config.change_reset)
+                                  change_reset=config.change_reset,
+                                  forgetting_mode=config.forgetting_mode)
                       for _ in range(2)]
         width, height = config.image_size
         if config.normalise:
@@ -443,7 +460,7 @@ class VisuomotorLearner:
             partners.append((score, old, H_forward))
         partners.sort(key=lambda item: -item[0])
         cost_per_sample = 2 * cfg.tilings
-        budget = cfg.budget
+        budget = cfg.budget - 2 * sum(len(pending[0]) for pending in self._pending)
         rows = []
         skipped = 0
         for score, old, H_forward in partners:
@@ -535,7 +552,7 @@ class VisuomotorLearner:
         if not due.any():
             return 0
         self._pending[c] = (slots[~due], rows[~due], ticks[~due])
-        return self._update(c, slots[due], np.arange(int(due.sum())), rows[due])
+        return self._update(c, slots[due], rows[due])
 
     def flush(self):
         """Apply every pending rank-1 update now; return how many were applied."""
@@ -600,51 +617,24 @@ class VisuomotorLearner:
                 del self._boot[c][slot]
             self.stats.bootstrapped_tiles += int(ok.sum())
 
-    def _update(self, c, slots, sample_index, data):
-        """Rank-1 updates of camera ``c``'s bootstrapped tiles, in vectorised blocks."""
+    def _update(self, c, slots, data):
+        """Rank-1 updates of camera ``c``'s bootstrapped tiles from their samples (m, 16).
+
+        Each tile's samples are applied in their order, in blocks of
+        ``max_block`` samples whose rows are built at the tile's parameters
+        after the previous block (``kernels.learn_samples``, Eqs. 14 and 16).
+        """
         if not len(slots):
             return 0
-        cfg = self.config
         bank = self.banks[c]
         order = np.argsort(slots, kind='stable')
-        slots, sample_index = slots[order], sample_index[order]
-        unique, starts, counts = np.unique(slots, return_index=True, return_counts=True)
+        unique, starts = np.unique(slots[order], return_index=True)
         self._updated_tiles += len(unique)
-        rank = np.arange(len(slots)) - np.repeat(starts, counts)
-        group = np.repeat(np.arange(len(unique)), counts)
-        padded = np.vstack([data, np.r_[visuomotor.PHI_IDENTITY, np.zeros(4)]])
-        pad = len(data)
-        done = 0
-        for round_start in range(0, int(counts.max()), cfg.max_block):
-            in_round = (rank >= round_start) & (rank < round_start + cfg.max_block)
-            g = group[in_round]
-            width = np.minimum(counts - round_start, cfg.max_block)
-            for low, high in ((1, 1), (2, 2), (3, 4), (5, cfg.max_block)):
-                chosen = np.flatnonzero((width >= low) & (width <= high))
-                if not len(chosen):
-                    continue
-                k = int(width[chosen].max())
-                table = np.full((len(unique), k), pad, dtype=np.int64)
-                sel = np.isin(g, chosen)
-                table[g[sel], rank[in_round][sel] - round_start] = sample_index[in_round][sel]
-                done += self._apply(bank, unique[chosen], padded[table[chosen]])
-        return done
-
-    def _apply(self, bank, slots, block):
-        """Build the rows of one block (b, k, 16) of samples and update the bank."""
-        phi, p1, p2 = block[..., :12], block[..., 12:14], block[..., 14:16]
-        theta = bank.theta[slots][:, None, :]
-        if self.config.mode == 'extended':
-            predicted, J, ratio = visuomotor.ratio_prediction_jacobian(theta, phi, p1)
-            live = ratio > 0.0
-            innovation = np.where(live[..., None], p2 - predicted, 0.0)
-            J = np.where(live[..., None, None], J, 0.0)
-        else:
-            J = visuomotor._regressor(phi, p1, p2)
-            innovation = (p2 - p1) - np.einsum('bkrp,bkp->bkr', J, np.broadcast_to(
-                theta, J.shape[:2] + (visuomotor.N_PARAMETERS,)))
-        b, k = block.shape[:2]
-        return bank.update(slots, J.reshape(b, 2 * k, -1), innovation.reshape(b, 2 * k))
+        live, square, bad = kernels.learn_samples(
+            bank.theta, bank.sigma, unique, np.append(starts, len(slots)).astype(np.int64),
+            np.ascontiguousarray(data[order]), self.config.mode == 'extended',
+            self.config.max_block, *bank.forgetting_arguments())
+        return bank.record(unique, live, square, bad)
 
     # ------------------------------------------------------------------- query
     def _tile_slots(self, state):

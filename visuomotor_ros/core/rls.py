@@ -7,23 +7,31 @@ batch solution (Eq. 15 with ``Sigma_0^-1 = 0``: ``Sigma_1 = (A^T A)^-1``),
 after which :meth:`RLSBank.update` applies Eqs. 14 and 16.
 
 An update call takes, for each of b distinct slots, a block of k rows ``A``
-(k, p) with innovations ``e`` (k,)::
+(k, p) with innovations ``e`` (k,) computed at the slot's parameters before
+the block. The block is applied as k rank-1 updates in a row, row i with the
+innovation ``e_i - a_i . (theta_{i-1} - theta_0)`` (its innovation at the
+parameters the earlier rows left), i.e. exactly the paper's rank-1 update
+(Eqs. 14 and 16) repeated k times, forgetting included::
 
-    G     = A Sigma A^T + lambda^k I                      (k, k)
-    K     = Sigma A^T G^-1                                 the gain of Eq. 14
-    theta = theta + K e                                    Eq. 14
-    Sigma = (Sigma - K A Sigma) / lambda^k                 Eq. 16
+    g     = Sigma a,   s = lambda + a^T g
+    theta = theta + g e / s                                 Eq. 14
+    Sigma = (Sigma - g g^T / s) / lambda                    Eq. 16
 
-With k = 1 this is the paper's rank-1 update (the inversion collapses to a
-scalar); a block of k rows is, in exact arithmetic, the same as k rank-1
-updates in a row (matrix inversion lemma), and is counted as k rank-1 updates.
-One linear solve with G gives both the gain and the downdate.
-Rows of zeros with zero innovation are no-ops, so blocks can be padded.
+The compiled kernel (``kernels.bank_update``) blocks the k updates (one
+pass over Sigma for the k products, one rank-k downdate of its upper
+triangle). Rows of zeros are no-ops (no update, no forgetting), so blocks can
+be padded.
 
-``lambda`` is an exponential forgetting factor per row (1: none). Forgetting
-is suspended for a slot whose ``trace(Sigma)`` exceeds ``max_trace``, which
-stops covariance wind-up in directions that receive no excitation.
-``Sigma`` is kept symmetric after every update, and a slot whose diagonal
+``lambda`` is a forgetting factor per row (1: none), of one of two kinds
+(``forgetting_mode``): ``'directional'`` (the default) forgets only the
+information along each incoming row (``Sigma^-1 <- Sigma^-1 + beta a a^T``,
+``beta = 1 - (1 - lambda) / (a^T Sigma a)``, see ``kernels``), so directions
+the data do not excite keep their information and never wind up, while the
+well-excited ones forget at the rate lambda; ``'exponential'`` is Eq. 16
+above, which forgets in every direction; for it, forgetting is suspended for
+a slot whose ``trace(Sigma)`` exceeds ``max_trace``, a guard against the
+wind-up of the unexcited directions (it ignores ``max_trace`` otherwise).
+``Sigma`` is exactly symmetric after every update, and a slot whose diagonal
 turns non-positive is repaired by clipping its eigenvalues, so Sigma stays
 positive definite over long runs.
 
@@ -52,12 +60,15 @@ in ``last_alarms`` (the learner may re-bootstrap them).
 
 import numpy as np
 
-#: Slots per vectorised step: a block of this many 36 x 36 covariances stays in cache.
-CHUNK = 96
+from visuomotor_ros.core import kernels
+from visuomotor_ros.core.geometry import check_finite
+
 #: Weight of one update call in the fast innovation average of the change detection.
 FAST = 0.3
 #: What a change alarm does to Sigma (see the module's docstring).
 CHANGE_RESETS = ('scale', 'excited')
+#: Kinds of forgetting (see the module's docstring).
+FORGETTING_MODES = ('directional', 'exponential')
 
 
 class RLSBank:
@@ -72,7 +83,7 @@ class RLSBank:
     forgetting : float
         Forgetting factor lambda in (0, 1] per rank-1 row.
     max_trace : float
-        Forgetting is suspended for slots with ``trace(Sigma) > max_trace``.
+        Exponential forgetting is suspended for slots with ``trace(Sigma) > max_trace``.
     change_threshold : float
         Ratio of the fast to the slow mean squared innovation that signals a
         change (0: no change detection).
@@ -83,10 +94,14 @@ class RLSBank:
     change_reset : str
         ``'scale'`` (Sigma x gain) or ``'excited'`` (eigenvalues raised to at
         least gain x the smallest one) on an alarm.
+    forgetting_mode : str
+        ``'directional'`` (forget along the incoming rows only) or
+        ``'exponential'`` (forget in every direction, guarded by ``max_trace``).
     """
 
     def __init__(self, capacity, dim=36, forgetting=1.0, max_trace=1e4, change_threshold=0.0,
-                 change_gain=100.0, change_cooldown=64, change_reset='scale'):
+                 change_gain=100.0, change_cooldown=64, change_reset='scale',
+                 forgetting_mode='directional'):
         if not 0.0 < forgetting <= 1.0:
             raise ValueError('forgetting factor must be in (0, 1], got %r' % (forgetting,))
         if not (change_threshold == 0.0 or change_threshold > 1.0) or change_gain < 1.0 \
@@ -97,6 +112,12 @@ class RLSBank:
         if change_reset not in CHANGE_RESETS:
             raise ValueError('change_reset must be one of %s, got %r'
                              % (CHANGE_RESETS, change_reset))
+        if forgetting_mode not in FORGETTING_MODES:
+            raise ValueError('forgetting_mode must be one of %s, got %r'
+                             % (FORGETTING_MODES, forgetting_mode))
+        if not max_trace > 0.0:
+            raise ValueError('max_trace must be positive, got %r' % (max_trace,))
+        self.forgetting_mode = forgetting_mode
         self.change_reset = change_reset
         self.last_alarms = np.zeros(0, dtype=np.int64)
         self.change_threshold = float(change_threshold)
@@ -152,57 +173,80 @@ class RLSBank:
         rows : array, shape (b, k, p)
             Regressor rows ``A`` (zero rows are padding).
         innovations : array, shape (b, k)
-            ``b - A theta`` (paper) or ``measured - predicted`` (extended), 0 for padding.
+            ``b - A theta`` (paper) or ``measured - predicted`` (extended), 0 for padding,
+            at the slots' parameters before this call.
 
         Returns
         -------
         int
             The number of non-padding rows applied (rank-1 updates).
+
+        Raises
+        ------
+        ValueError
+            On wrong shapes, NaN/Inf, or slots that are out of range, repeated
+            or not bootstrapped; the bank is then unchanged.
         """
-        if len(slots) > CHUNK:
-            count, hits = 0, []
-            for i in range(0, len(slots), CHUNK):
-                count += self.update(slots[i:i + CHUNK], rows[i:i + CHUNK],
-                                     innovations[i:i + CHUNK])
-                hits.append(self.last_alarms)
-            self.last_alarms = np.concatenate(hits)
-            return count
-        slots = np.asarray(slots, dtype=np.int64)
+        slots = self.check_slots(slots)
+        rows = check_finite('rows', rows, (len(slots), None, self.dim))
+        innovations = check_finite('innovations', innovations, rows.shape[:2])
+        if not len(slots):
+            self.last_alarms = np.zeros(0, dtype=np.int64)
+            return 0
+        live, square, bad = kernels.bank_update(
+            self.theta, self.sigma, slots, np.ascontiguousarray(rows),
+            np.ascontiguousarray(innovations), *self.forgetting_arguments())
+        return self.record(slots, live, square, bad)
+
+    def check_slots(self, slots):
+        """Return ``slots`` as int64 (b,) after checking they are distinct and bootstrapped."""
+        slots = np.asarray(slots)
+        if slots.ndim != 1 or (len(slots) and slots.dtype.kind not in 'iu'):
+            raise ValueError('slots must be a 1-D array of integers, got %s %s'
+                             % (slots.dtype, slots.shape))
+        slots = slots.astype(np.int64)
+        if len(slots) and (slots.min() < 0 or slots.max() >= self.capacity):
+            raise ValueError('slots out of range [0, %d)' % self.capacity)
+        if len(np.unique(slots)) != len(slots):
+            raise ValueError('slots of one update must be distinct')
+        if not np.all(self.active[slots]):
+            raise ValueError('slots must be bootstrapped before their rank-1 updates')
+        return slots
+
+    def forgetting_arguments(self):
+        """Return the kernels' forgetting arguments ``(lambda, directional, max_trace)``."""
+        return self.forgetting, self.forgetting_mode == 'directional', self.max_trace
+
+    def record(self, slots, live, square, bad):
+        """Book-keeping after a kernel call: repairs, noise averages, counts, change detection.
+
+        Parameters
+        ----------
+        slots : array of int64, shape (b,)
+        live : array of int64, shape (b,)
+            Rows applied per slot.
+        square : array, shape (b,)
+            Sum of their squared innovations.
+        bad : array of bool, shape (b,)
+            Slots whose Sigma lost a positive diagonal.
+
+        Returns
+        -------
+        int
+            The rows applied.
+        """
         self.last_alarms = np.zeros(0, dtype=np.int64)
-        rows = np.ascontiguousarray(rows, dtype=np.float64)
-        k = rows.shape[1]
-        live = np.any(rows != 0.0, axis=2)
-        count = int(live.sum())
-        sigma = self.sigma[slots]
-        SA = np.matmul(sigma, np.ascontiguousarray(np.swapaxes(rows, 1, 2)))
-        lam = np.ones(len(slots))
-        if self.forgetting < 1.0:
-            under = np.trace(sigma, axis1=1, axis2=2) < self.max_trace
-            lam = np.where(under, self.forgetting ** live.sum(axis=1), 1.0)
-        G = np.matmul(rows, SA)
-        G += lam[:, None, None] * np.eye(k)
-        # [X | x] = G^-1 [A Sigma | e]: the gain times e is Sigma A^T x (Eq. 14) and the
-        # downdate of Eq. 16 is Sigma A^T X.
-        rhs = np.concatenate([np.swapaxes(SA, 1, 2), innovations[:, :, None]], axis=2)
-        solved = np.linalg.solve(G, rhs)
-        self.theta[slots] += np.matmul(SA, solved[:, :, self.dim:])[:, :, 0]
-        sigma -= np.matmul(SA, np.ascontiguousarray(solved[:, :, :self.dim]))
-        sigma = (sigma + np.swapaxes(sigma, 1, 2)) * (0.5 / lam[:, None, None])
-        bad = np.diagonal(sigma, axis1=1, axis2=2).min(axis=1) <= 0.0
         if np.any(bad):
-            sigma[bad] = _repair(sigma[bad])
+            self.sigma[slots[bad]] = _repair(self.sigma[slots[bad]])
             self.repairs += int(bad.sum())
-        self.sigma[slots] = sigma
-        n_live = np.maximum(live.sum(axis=1), 1)
-        mean_square = (innovations ** 2).sum(axis=1) / n_live
+        mean_square = square / np.maximum(live, 1)
         started = self.updates[slots] == 0
         self.noise[slots] = np.where(started & (self.noise[slots] == 0.0), mean_square,
                                      0.98 * self.noise[slots] + 0.02 * mean_square)
-        self.updates[slots] += live.sum(axis=1)
+        self.updates[slots] += live
         if self.change_threshold > 0.0:
-            self._detect(slots, np.where(live.any(axis=1), mean_square, self.fast[slots]),
-                         live.sum(axis=1))
-        return count
+            self._detect(slots, np.where(live > 0, mean_square, self.fast[slots]), live)
+        return int(live.sum())
 
     def _detect(self, slots, mean_square, rows):
         """Change detection: alarm on slots whose fast innovation average left the slow one."""

@@ -1,0 +1,330 @@
+"""Compiled kernels of the learner's hot path (numba): the RLS bank, tile keys, Eq. 18.
+
+These are the only implementations of their computations; the Python
+modules (``rls``, ``tiles``, ``learner``) validate their inputs at the
+boundary (shapes, NaN/Inf, slot ranges) and call them. Every kernel is
+compiled eagerly, for the exact array types it is given, when this module is
+imported (``cache=True``: the machine code is kept in ``__pycache__``, so
+only the first import on a machine pays the compilation), never inside a
+frame.
+
+The RLS kernels apply Eqs. 14 and 16 as a sequence of rank-1 updates, one
+per row, but blocked: for a slot's block of k rows the products
+``h_i = Sigma a_i`` are formed once (reading Sigma's rows, since Sigma is
+symmetric), each later row is corrected by the earlier rank-1 terms in the
+k-dimensional span, and Sigma is downdated once by the rank-k sum, on its
+upper triangle only, then mirrored. In exact arithmetic the result is the
+sequence of k rank-1 updates (with forgetting too): the innovation of row i
+is corrected by the parameter change of rows 1 to i-1.
+
+Forgetting per rank-1 row with factor lambda, two kinds:
+
+- exponential: ``Sigma <- (Sigma - g g^T / s) / lambda``, ``s = lambda + a^T Sigma a``;
+  the information of every direction decays, so directions that are not
+  excited wind up;
+- directional (Kulhavy's; Bittanti, Bolzern and Campi 1990): only the
+  information along the incoming row decays, ``Sigma^-1 <- Sigma^-1 + beta a a^T``
+  with ``beta = 1 - (1 - lambda) / (a^T Sigma a)``, i.e. a fraction
+  ``1 - lambda`` of the information along ``a`` is forgotten before the row is
+  added with weight 1. Unexcited directions keep their information (no
+  wind-up); a direction excited by rows of norm alpha settles at the
+  information ``alpha^2 / (1 - lambda)``. The gain is the same as the
+  exponential one (``theta += g e / s``); Sigma becomes ``Sigma - beta g g^T / s``.
+
+With lambda = 1 both are the paper's rank-1 update.
+"""
+
+import numpy as np
+from numba import njit
+
+#: phi(I) of ``visuomotor.PHI_IDENTITY``, as the kernels use it.
+_PHI_I = np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
+_P = 36
+
+_BANK = ('Tuple((int64[::1], float64[::1], boolean[::1]))(float64[:, ::1], float64[:, :, ::1], '
+         'int64[::1], float64[:, :, ::1], float64[:, ::1], float64, boolean, float64)')
+_LEARN = ('Tuple((int64[::1], float64[::1], boolean[::1]))(float64[:, ::1], float64[:, :, ::1], '
+          'int64[::1], int64[::1], float64[:, ::1], boolean, int64, float64, boolean, '
+          'float64)')
+
+
+@njit(cache=True)
+def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
+    """Apply the rows ``A[:k]`` (innovations ``e[:k]`` at the incoming theta) to one slot.
+
+    ``theta`` (p,) and ``sigma`` (p, p) are updated in place; ``H`` (>= k, p),
+    ``C`` (>= k,) and ``dtheta`` (p,) are work space. Zero rows are skipped
+    (no update, no forgetting). Returns the rows applied and the sum of their
+    squared innovations.
+    """
+    p = theta.shape[0]
+    for i in range(k):
+        for r in range(p):
+            H[i, r] = 0.0
+        for c in range(p):
+            a = A[i, c]
+            if a != 0.0:
+                for r in range(p):
+                    H[i, r] += a * sigma[c, r]      # Sigma a = sum of Sigma's rows (symmetric)
+    for r in range(p):
+        dtheta[r] = 0.0
+    scale = 1.0       # exponential: Sigma_i = scale * (Sigma_0 - sum_j C_j h_j h_j^T)
+    live = 0
+    square = 0.0
+    for i in range(k):
+        nonzero = False
+        for c in range(p):
+            if A[i, c] != 0.0:
+                nonzero = True
+                break
+        if not nonzero:
+            C[i] = 0.0
+            continue
+        for j in range(i):
+            if C[j] != 0.0:
+                dot = 0.0
+                for r in range(p):
+                    dot += H[j, r] * A[i, r]
+                f = C[j] * dot
+                for r in range(p):
+                    H[i, r] -= f * H[j, r]
+        eps = 0.0
+        moved = 0.0
+        for r in range(p):
+            eps += A[i, r] * H[i, r]
+            moved += A[i, r] * dtheta[r]
+        eps *= scale                                # a^T Sigma_{i-1} a
+        s = lam + eps
+        f = scale * (e[i] - moved) / s              # Eq. 14 with the innovation at theta_{i-1}
+        for r in range(p):
+            dtheta[r] += f * H[i, r]
+        if directional:
+            C[i] = (1.0 - (1.0 - lam) / eps) / s if eps > 0.0 else 1.0 / s
+        else:
+            C[i] = scale / s
+            scale /= lam
+        live += 1
+        square += e[i] * e[i]
+    for r in range(p):                              # Eq. 16, rank k, upper triangle
+        for i in range(k):
+            f = C[i] * H[i, r]
+            if f != 0.0:
+                for c in range(r, p):
+                    sigma[r, c] -= f * H[i, c]
+    for r in range(p):
+        if scale != 1.0:
+            for c in range(r, p):
+                sigma[r, c] *= scale
+        for c in range(r):
+            sigma[r, c] = sigma[c, r]
+        theta[r] += dtheta[r]
+    return live, square
+
+
+@njit(cache=True)
+def _slot_forgetting(sigma, lam, directional, max_trace):
+    """Return the forgetting factor of one slot: exponential forgetting stops over max_trace."""
+    if directional or lam == 1.0:
+        return lam
+    trace = 0.0
+    for r in range(sigma.shape[0]):
+        trace += sigma[r, r]
+    return lam if trace < max_trace else 1.0
+
+
+@njit(cache=True)
+def _positive_diagonal(sigma):
+    for r in range(sigma.shape[0]):
+        if not sigma[r, r] > 0.0:
+            return False
+    return True
+
+
+@njit(_BANK, cache=True)
+def bank_update(theta, sigma, slots, rows, innovations, lam, directional, max_trace):
+    """Blocks of rank-1 updates (Eqs. 14, 16) of distinct ``slots`` of a bank, in place.
+
+    Parameters
+    ----------
+    theta : array, shape (capacity, p)
+    sigma : array, shape (capacity, p, p)
+    slots : array of int64, shape (b,)
+        Distinct, valid slots (checked by the caller).
+    rows : array, shape (b, k, p)
+    innovations : array, shape (b, k)
+    lam : float
+        Forgetting factor per row.
+    directional : bool
+        Directional (True) or exponential forgetting.
+    max_trace : float
+        Exponential forgetting is suspended for a slot whose ``trace(Sigma)``
+        is at least this when the call starts.
+
+    Returns
+    -------
+    live : array of int64, shape (b,)
+        Non-zero rows applied per slot.
+    square : array, shape (b,)
+        Sum of their squared innovations.
+    bad : array of bool, shape (b,)
+        Slots whose Sigma has a non-positive diagonal entry after the update.
+    """
+    b, k, p = rows.shape
+    live = np.zeros(b, dtype=np.int64)
+    square = np.zeros(b)
+    bad = np.zeros(b, dtype=np.bool_)
+    H = np.empty((k, p))
+    C = np.empty(k)
+    dtheta = np.empty(p)
+    for n in range(b):
+        s = slots[n]
+        forget = _slot_forgetting(sigma[s], lam, directional, max_trace)
+        live[n], square[n] = _rows_update(theta[s], sigma[s], rows[n], innovations[n], k,
+                                          forget, directional, H, C, dtheta)
+        bad[n] = not _positive_diagonal(sigma[s])
+    return live, square, bad
+
+
+@njit(cache=True)
+def _sample_rows(params, sample, extended, A, e, i):
+    """Write the two rows of one sample (phi 12, p1 2, p2 2) at ``params`` into A[i:i+2], e."""
+    for r in range(_P):
+        A[i, r] = 0.0
+        A[i + 1, r] = 0.0
+    e[i] = 0.0
+    e[i + 1] = 0.0
+    if extended:
+        # ratio_prediction_jacobian: rows of ratio_regressor at the predicted point, over D.
+        D = 1.0
+        ux = 0.0
+        uy = 0.0
+        for m in range(12):
+            d = sample[m] - _PHI_I[m]
+            D += params[24 + m] * d
+            ux += params[m] * d
+            uy += params[12 + m] * d
+        if not D > 0.0:
+            return
+        x2 = (sample[12] + ux) / D
+        y2 = (sample[13] + uy) / D
+        for m in range(12):
+            d = (sample[m] - _PHI_I[m]) / D
+            A[i, m] = d
+            A[i + 1, 12 + m] = d
+            A[i, 24 + m] = -x2 * d
+            A[i + 1, 24 + m] = -y2 * d
+        e[i] = sample[14] - x2
+        e[i + 1] = sample[15] - y2
+    else:
+        # Eq. 12's rows (visuomotor._regressor) and their innovation b - A theta.
+        ex = sample[14] - sample[12]
+        ey = sample[15] - sample[13]
+        for m in range(12):
+            d = sample[m] - _PHI_I[m]
+            cx = -(sample[14] * sample[m] - sample[12] * _PHI_I[m])
+            cy = -(sample[15] * sample[m] - sample[13] * _PHI_I[m])
+            A[i, m] = d
+            A[i + 1, 12 + m] = d
+            A[i, 24 + m] = cx
+            A[i + 1, 24 + m] = cy
+            ex -= d * params[m] + cx * params[24 + m]
+            ey -= d * params[12 + m] + cy * params[24 + m]
+        e[i] = ex
+        e[i + 1] = ey
+
+
+@njit(_LEARN, cache=True)
+def learn_samples(theta, sigma, slots, starts, samples, extended, max_block, lam, directional,
+                  max_trace):
+    """Apply the learner's rank-1 updates: each slot's samples, in blocks of ``max_block``.
+
+    The rows of a block are built at the slot's parameters after the previous
+    block (``visuomotor.ratio_prediction_jacobian`` rows and innovations
+    ``p2 - predicted`` if ``extended``, Eq. 12's rows and ``b - A theta``
+    otherwise; a sample whose predicted depth ratio is not positive gives zero
+    rows), then applied as rank-1 updates (:func:`bank_update`).
+
+    Parameters
+    ----------
+    theta, sigma : arrays, shapes (capacity, 36), (capacity, 36, 36)
+    slots : array of int64, shape (b,)
+        Distinct, valid slots (checked by the caller).
+    starts : array of int64, shape (b + 1,)
+        Slot n owns ``samples[starts[n]:starts[n + 1]]``.
+    samples : array, shape (m, 16)
+        ``phi (12), p1 (2), p2 (2)`` in normalised image coordinates.
+    extended : bool
+    max_block : int
+    lam, directional, max_trace : as :func:`bank_update`.
+
+    Returns
+    -------
+    live, square, bad : as :func:`bank_update`.
+    """
+    b = slots.shape[0]
+    live = np.zeros(b, dtype=np.int64)
+    square = np.zeros(b)
+    bad = np.zeros(b, dtype=np.bool_)
+    k = 2 * max_block
+    A = np.empty((k, _P))
+    e = np.empty(k)
+    H = np.empty((k, _P))
+    C = np.empty(k)
+    dtheta = np.empty(_P)
+    for n in range(b):
+        s = slots[n]
+        forget = _slot_forgetting(sigma[s], lam, directional, max_trace)
+        for first in range(starts[n], starts[n + 1], max_block):
+            last = min(first + max_block, starts[n + 1])
+            for j in range(first, last):
+                _sample_rows(theta[s], samples[j], extended, A, e, 2 * (j - first))
+            count, sq = _rows_update(theta[s], sigma[s], A, e, 2 * (last - first), forget,
+                                     directional, H, C, dtheta)
+            live[n] += count
+            square[n] += sq
+        bad[n] = not _positive_diagonal(sigma[s])
+    return live, square, bad
+
+
+@njit('int64[:, ::1](float64[:, ::1], float64[:, ::1], float64[::1], int64, int64)', cache=True)
+def tile_keys(states, offsets, widths, bits, bias):
+    """Return the key (Eq. 17) of every tile of every state, shape (m, N).
+
+    ``key = tiling << 4 bits | c_0 + bias << 3 bits | ... | c_3 + bias`` with
+    ``c_d = floor((s_d + offsets[n, d]) / widths[d])``; the caller checks the range.
+    """
+    m = states.shape[0]
+    N = offsets.shape[0]
+    keys = np.empty((m, N), dtype=np.int64)
+    for i in range(m):
+        for n in range(N):
+            key = np.int64(n)
+            for d in range(4):
+                c = np.int64(np.floor((states[i, d] + offsets[n, d]) / widths[d])) + bias
+                key = (key << bits) | c
+            keys[i, n] = key
+    return keys
+
+
+@njit('Tuple((float64[:, ::1], int64[::1]))(float64[:, :, ::1], boolean[:, ::1], '
+      'float64[:, ::1])', cache=True)
+def tile_average(values, active, weights):
+    """Return Eq. 18, the weighted mean of the active tiles (m, N, p): (m, p), count (m,).
+
+    NaN where no tile is active (or their weights sum to 0).
+    """
+    m, N, p = values.shape
+    mean = np.zeros((m, p))
+    count = np.zeros(m, dtype=np.int64)
+    for i in range(m):
+        norm = 0.0
+        for n in range(N):
+            if active[i, n]:
+                count[i] += 1
+                w = weights[i, n]
+                norm += w
+                for r in range(p):
+                    mean[i, r] += w * values[i, n, r]
+        for r in range(p):
+            mean[i, r] = mean[i, r] / norm if count[i] > 0 and norm != 0.0 else np.nan
+    return mean, count
