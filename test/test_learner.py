@@ -1,5 +1,7 @@
 """The online learner against the exact parameters of a synthetic stereo rig."""
 
+import copy
+import dataclasses
 import os
 
 import numpy as np
@@ -129,11 +131,23 @@ def test_budget_queue_and_pixel_threshold(trained):
     assert learner.observe(frame, E_home) == 0, 'an unchanged frame teaches nothing'
     assert len(learner.queue) == queued
     assert len(learner.queue) <= learner.config.queue_length
-    small = VisuomotorLearner(LearnerConfig(budget=640, queue_length=24))
-    counts = [small.observe(rig.observe(E, targets, rng), E)
-              for E in synthetic.explore_poses(rng, E_home, 120)]
-    assert max(counts) <= 640
-    assert len(small.store) <= small.config.capacity
+    assert len(learner.store) <= learner.config.capacity
+
+
+@pytest.mark.parametrize('budget', [600, 2000, 6000])
+def test_budget_caps_every_frame_deferred_flushes_included(trained, budget):
+    # The trained learner's tiles are bootstrapped, so the frames make rank-1
+    # updates (and defer some): the cap must hold for every one of 300 frames.
+    learner, rig, _, E_home, targets, _ = trained
+    capped = copy.deepcopy(learner)
+    capped.config = dataclasses.replace(capped.config, budget=budget)
+    rng = np.random.default_rng(budget)
+    counts = np.array([capped.observe(rig.observe(E, targets, rng), E)
+                       for E in synthetic.explore_poses(rng, E_home, 300)])
+    print('budget %d: %d of 300 frames updated, max %d, mean %.0f rank-1 updates per frame'
+          % (budget, np.count_nonzero(counts), counts.max(), counts.mean()))
+    assert counts.max() <= budget
+    assert np.count_nonzero(counts) >= 150 and counts.max() >= budget // 2, 'the cap must bite'
 
 
 def test_capacity_bounds_memory_by_evicting_old_tiles():

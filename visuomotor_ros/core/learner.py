@@ -447,77 +447,103 @@ class VisuomotorLearner:
         return kept, bool(len(kept) < len(self.queue) or nearest >= cfg.queue_spacing)
 
     def _pair_samples(self, frame):
-        """Build the samples of this frame's pairs, most excited first, within the budget."""
+        """Build the samples of this frame's pairs, most excited first, within the budget.
+
+        The budget left for new samples is ``budget`` minus the rows already
+        waiting (:meth:`_flush`); a target seen in both frames of a pair gives,
+        per camera where it moved, two samples (one per direction) of 2 rows
+        in each of its N tiles.
+
+        Returns
+        -------
+        samples : tuple
+            ``cams`` (m,), ``state`` (m, 4) (the stereo state a sample starts
+            from: its tiles), ``data`` (m, 16) (phi, p1, p2; normalised).
+        skipped : int
+            Target pairs skipped (too little motion or image change).
+        """
         cfg = self.config
-        partners = []
         novel = cfg.pairing == 'novel'
-        for old in self.queue:
-            if novel and old.serial in frame.paired:
-                continue
-            H_forward = invert_transform(old.pose) @ frame.pose   # ^{S_old} E_{S_new}
-            score = (rotation_angle(H_forward[:3, :3])
-                     + np.linalg.norm(H_forward[:3, 3]) / cfg.excitation_length)
-            partners.append((score, old, H_forward))
-        partners.sort(key=lambda item: -item[0])
-        cost_per_sample = 2 * cfg.tilings
+        partners = [old for old in self.queue if not (novel and old.serial in frame.paired)]
         budget = cfg.budget - 2 * sum(len(pending[0]) for pending in self._pending)
-        rows = []
+        cost = 4 * cfg.tilings           # two samples of 2 rows in each of N tiles
         skipped = 0
-        for score, old, H_forward in partners:
-            if score < cfg.min_excitation:
-                skipped += len(old.ids)
-                continue
-            if budget < 2 * cost_per_sample:
-                break
-            common, i_new, i_old = np.intersect1d(frame.ids, old.ids, return_indices=True)
-            if not len(common):
-                continue
-            if novel:
-                frame.paired.add(old.serial)
-                old.paired.add(frame.serial)
+        pieces = []
+        if partners:
+            H_forward = np.matmul(invert_transform(np.stack([old.pose for old in partners])),
+                                  frame.pose)                  # ^{S_old} E_{S_new}
+            score = (rotation_angle(H_forward[:, :3, :3])
+                     + np.linalg.norm(H_forward[:, :3, 3], axis=1) / cfg.excitation_length)
             phi_f = visuomotor.motion_features(H_forward)
             phi_b = visuomotor.motion_features(invert_transform(H_forward))
-            s_new, s_old = frame.states[i_new], old.states[i_old]
-            for c in range(2):
-                cam = slice(2 * c, 2 * c + 2)
-                moved = np.linalg.norm(s_new[:, cam] - s_old[:, cam], axis=1) >= \
-                    cfg.min_pixel_change
-                skipped += int((~moved).sum())
-                for t in np.flatnonzero(moved):
-                    if budget < 2 * cost_per_sample:
-                        break
-                    rows.append((c, s_new[t], phi_f, s_new[t, cam], s_old[t, cam]))
-                    rows.append((c, s_old[t], phi_b, s_old[t, cam], s_new[t, cam]))
-                    budget -= 2 * cost_per_sample
-        if not rows:
-            return None, skipped
-        cams = np.array([r[0] for r in rows], dtype=np.int64)
-        state = np.array([r[1] for r in rows])
-        data = np.empty((len(rows), _SAMPLE))
-        data[:, :12] = [r[2] for r in rows]
-        data[:, 12:14] = (np.array([r[3] for r in rows]) - self._centre) / self._scale
-        data[:, 14:16] = (np.array([r[4] for r in rows]) - self._centre) / self._scale
+            for p in np.argsort(-score, kind='stable').tolist():
+                old = partners[p]
+                if score[p] < cfg.min_excitation:
+                    skipped += len(old.ids)
+                    continue
+                if budget < cost:
+                    break
+                common, i_new, i_old = np.intersect1d(frame.ids, old.ids, return_indices=True)
+                if not len(common):
+                    continue
+                if novel:
+                    frame.paired.add(old.serial)
+                    old.paired.add(frame.serial)
+                s_new, s_old = frame.states[i_new], old.states[i_old]
+                change = np.hypot(s_new[:, 0::2] - s_old[:, 0::2], s_new[:, 1::2] - s_old[:, 1::2])
+                for c in range(2):
+                    moved = np.flatnonzero(change[:, c] >= cfg.min_pixel_change)
+                    skipped += len(common) - len(moved)
+                    moved = moved[:max(budget // cost, 0)]
+                    budget -= cost * len(moved)
+                    if len(moved):
+                        cam = slice(2 * c, 2 * c + 2)
+                        a, b = s_new[moved], s_old[moved]
+                        pieces.append((c, np.stack([a, b], axis=1), np.stack([phi_f[p], phi_b[p]]),
+                                       np.stack([a[:, cam], b[:, cam]], axis=1),
+                                       np.stack([b[:, cam], a[:, cam]], axis=1)))
+        m = 2 * sum(len(piece[1]) for piece in pieces)
+        cams = np.empty(m, dtype=np.int64)
+        state = np.empty((m, 4))
+        data = np.empty((m, _SAMPLE))
+        row = 0
+        for c, states, phi, p1, p2 in pieces:
+            n = 2 * len(states)
+            cams[row:row + n] = c
+            state[row:row + n] = states.reshape(n, 4)
+            data[row:row + n, :12] = np.tile(phi, (n // 2, 1))
+            data[row:row + n, 12:14] = p1.reshape(n, 2)
+            data[row:row + n, 14:16] = p2.reshape(n, 2)
+            row += n
+        data[:, 12:16] = (data[:, 12:16] - np.tile(self._centre, 2)) / self._scale
         return (cams, state, data), skipped
 
     def _learn(self, samples):
-        """Distribute samples to their tiles: bootstrap buffers or rank-1 updates."""
+        """Distribute samples to their tiles (bootstrap buffers or deferred updates); flush.
+
+        Returns the rank-1 updates applied, at most ``budget`` (:meth:`_flush`).
+        """
         cams, state, data = samples
         N = self.config.tilings
-        slots, created = self.store.acquire(self.coder.keys(state), self._tick)
-        for c in range(2):
-            self.banks[c].clear(created)
-            for slot in created.tolist():
-                self._boot[c].pop(slot, None)
-        job_slot = slots.ravel()
-        job_sample = np.repeat(np.arange(len(cams)), N)
-        job_cam = cams[job_sample]
+        created = np.zeros(0, dtype=np.int64)
+        if len(cams):
+            slots, created = self.store.acquire(self.coder.keys(state), self._tick)
+            for c in range(2):
+                self.banks[c].clear(created)
+                for slot in created.tolist():
+                    self._boot[c].pop(slot, None)
+            job_slot = slots.ravel()
+            job_sample = np.repeat(np.arange(len(cams)), N)
+            job_cam = cams[job_sample]
         count = 0
         for c in range(2):
-            mine = job_cam == c
-            active = self.banks[c].active[job_slot]
-            self._collect(c, job_slot[mine & ~active], job_sample[mine & ~active], data)
-            self._defer(c, job_slot[mine & active], data[job_sample[mine & active]], created)
-            count += self._flush(c)
+            if len(cams):
+                mine = job_cam == c
+                active = self.banks[c].active[job_slot]
+                self._collect(c, job_slot[mine & ~active], job_sample[mine & ~active], data)
+                self._defer(c, job_slot[mine & active], data[job_sample[mine & active]],
+                            created)
+            count += self._flush(c, limit=self.config.budget - count)
         return count
 
     def _defer(self, c, slots, rows, created):
@@ -529,13 +555,15 @@ class VisuomotorLearner:
                             np.concatenate([old_ticks[keep],
                                             np.full(len(slots), self._tick, dtype=np.int64)]))
 
-    def _flush(self, c, everything=False):
+    def _flush(self, c, everything=False, limit=None):
         """Apply the pending samples of tiles that have a full block or waited long enough.
 
         A tile touched by one sample per frame would otherwise be read and
         written whole (36 x 36 doubles) for two rows: deferring its samples
         until ``max_block`` of them are pending, or for at most ``max_delay``
-        frames, moves the update from memory-bound to compute-bound.
+        frames, moves the update from memory-bound to compute-bound. At most
+        ``limit`` rows (2 per sample) are applied, the oldest samples first;
+        the others stay pending.
         """
         slots, rows, ticks = self._pending[c]
         if not len(slots):
@@ -549,6 +577,10 @@ class VisuomotorLearner:
             np.minimum.at(oldest, inverse, ticks)
             ready = (counts >= cfg.max_block) | (oldest <= self._tick - cfg.max_delay)
             due = ready[inverse]
+        if limit is not None:
+            due = np.flatnonzero(due)
+            due = np.isin(np.arange(len(slots)),
+                          due[np.argsort(ticks[due], kind='stable')[:max(limit // 2, 0)]])
         if not due.any():
             return 0
         self._pending[c] = (slots[~due], rows[~due], ticks[~due])
