@@ -90,3 +90,13 @@ def test_tile_average_is_eq_18_over_active_tiles():
     assert count == 0 and np.isnan(mean).all()
     mean, _ = tiles.tile_average(values, np.ones(4, dtype=bool), weights=np.array([1, 0, 0, 3]))
     assert np.allclose(mean, (values[0] + 3 * values[3]) / 4)
+
+
+@pytest.mark.parametrize('tilings', range(1, 65))
+def test_offsets_are_distinct_along_every_axis(tilings):
+    coder = tiles.TileCoder((32.0, 24.0, 40.0, 16.0), tilings)
+    for d in range(4):
+        assert len(np.unique(coder.offsets[:, d])) == tilings, 'axis %d' % d
+    assert np.all((coder.offsets >= 0.0) & (coder.offsets < coder.widths))
+    if np.gcd(tilings, 105) == 1:   # the paper's 32 and every N coprime to 3, 5, 7: unchanged
+        assert tiles.displacements(tilings).tolist() == [1, 3, 5, 7]

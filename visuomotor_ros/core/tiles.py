@@ -2,10 +2,13 @@
 
 A state ``s = (Lx, Ly, Rx, Ry)`` (pixels) lies in one tile of each of N
 tilings (Eq. 17). Tiling n is shifted by ``offset[n, d] = ((n * k_d) mod N) / N
-* width_d`` with ``k = (1, 3, 5, 7)``: the first odd numbers, which spread
-the tilings' corners over the tile instead of along its diagonal. A tile is
+* width_d`` with ``k`` the first four odd numbers coprime with N
+(:func:`displacements`; ``(1, 3, 5, 7)`` unless 3, 5 or 7 divides N): odd
+numbers spread the tilings' corners over the tile instead of along its
+diagonal, and a ``k_d`` coprime with N makes the N offsets along every axis
+distinct (with ``k_d = 3`` and N = 6 there would be only two). A tile is
 named by one int64 key: the tiling number and the four integer tile
-coordinates, 12 bits each.
+coordinates, 12 bits each (computed by ``kernels.tile_keys``).
 
 :class:`TileStore` keeps only visited tiles, each in a slot of fixed-size
 arrays owned by the estimators. It holds at most ``capacity`` tiles; when a
@@ -17,13 +20,19 @@ tiles' parameters) is :func:`tile_average`.
 
 import numpy as np
 
+from visuomotor_ros.core import kernels
 from visuomotor_ros.core.geometry import check_finite
 
-DISPLACEMENT = np.array([1, 3, 5, 7])
 _BITS = 12
 _BIAS = 1 << (_BITS - 1)
 _MASK = (1 << _BITS) - 1
 MAX_TILINGS = 1 << 14
+
+
+def displacements(tilings):
+    """Return the displacements ``k`` (4,) of N tilings: the first odd numbers coprime to N."""
+    k = [v for v in range(1, 8 * tilings + 8, 2) if np.gcd(v, tilings) == 1][:4]
+    return np.array(k, dtype=np.int64)
 
 
 class TileCoder:
@@ -47,24 +56,28 @@ class TileCoder:
         self.widths = widths
         self.tilings = int(tilings)
         n = np.arange(self.tilings)[:, None]
-        self.offsets = ((n * DISPLACEMENT[None, :]) % self.tilings) / self.tilings * widths
+        self.offsets = ((n * displacements(self.tilings)[None, :]) % self.tilings) \
+            / self.tilings * widths
         self._limit = (_BIAS - 1) * widths
 
-    def coordinates(self, states):
-        """Return the integer tile coordinates of states (m, 4), shape (m, N, 4)."""
+    def check_states(self, states):
+        """Return states (m, 4) as float64; ``ValueError`` on NaN/Inf, shape or range."""
         states = check_finite('states', states, (None, 4))
         if np.any(np.abs(states) >= self._limit):
             raise ValueError('stereo state outside the tile coder range (|s| < %s px)'
                              % self._limit.tolist())
+        return states
+
+    def coordinates(self, states):
+        """Return the integer tile coordinates of states (m, 4), shape (m, N, 4)."""
+        states = self.check_states(states)
         return np.floor((states[:, None, :] + self.offsets[None]) / self.widths).astype(np.int64)
 
     def keys(self, states):
         """Return the key of every tile of every state, shape (m, N), int64 (Eq. 17)."""
-        c = self.coordinates(states) + _BIAS
-        key = np.arange(self.tilings, dtype=np.int64)[None, :] << (4 * _BITS)
-        for d in range(4):
-            key = key | (c[..., d] << ((3 - d) * _BITS))
-        return key
+        states = self.check_states(states)
+        return kernels.tile_keys(np.ascontiguousarray(states), self.offsets, self.widths,
+                                 _BITS, _BIAS)
 
     @staticmethod
     def decode(keys):
@@ -195,13 +208,15 @@ def tile_average(values, active, weights=None):
     count : array of int, shape (...,)
         How many tiles the mean is over.
     """
+    values = np.asarray(values, dtype=np.float64)
     active = np.asarray(active, dtype=bool)
-    count = active.sum(axis=-1)
-    w = active.astype(np.float64)
-    if weights is not None:
-        w = w * np.asarray(weights, dtype=np.float64)
-    total = np.einsum('...np,...n->...p', values, w)
-    norm = w.sum(axis=-1)
-    with np.errstate(invalid='ignore', divide='ignore'):
-        mean = total / norm[..., None]
-    return np.where(count[..., None] > 0, mean, np.nan), count
+    if values.ndim < 2 or active.shape != values.shape[:-1]:
+        raise ValueError('values (..., N, p) and active (..., N) do not match: %s, %s'
+                         % (values.shape, active.shape))
+    weights = (np.ones(active.shape) if weights is None
+               else np.array(np.broadcast_to(np.asarray(weights, dtype=np.float64), active.shape)))
+    N, p = values.shape[-2:]
+    mean, count = kernels.tile_average(np.ascontiguousarray(values.reshape(-1, N, p)),
+                                       np.ascontiguousarray(active.reshape(-1, N)),
+                                       np.ascontiguousarray(weights.reshape(-1, N)))
+    return mean.reshape(active.shape[:-1] + (p,)), count.reshape(active.shape[:-1])

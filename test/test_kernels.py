@@ -1,0 +1,177 @@
+"""The compiled kernels against slow numpy references (Eqs. 14, 16, 17, 18).
+
+The references live here only: the kernels are the code. Equality is to
+1e-10 relative on the learner's states, Sigma, theta and predictions, for
+both cameras, both modes and both kinds of forgetting.
+"""
+
+import copy
+
+import numpy as np
+import pytest
+
+from visuomotor_ros import synthetic
+from visuomotor_ros.core import geometry, kernels, tiles, visuomotor
+from visuomotor_ros.core.learner import VisuomotorLearner
+
+
+def reference_rank1(bank, slot, rows, innovations):
+    """Apply rows one at a time (numpy): Eqs. 14 and 16, innovation at the current theta."""
+    lam, directional, max_trace = bank.forgetting_arguments()
+    if not directional and np.trace(bank.sigma[slot]) >= max_trace:
+        lam = 1.0
+    theta0 = bank.theta[slot].copy()
+    live, square = 0, 0.0
+    for a, e in zip(rows, innovations):
+        if not a.any():
+            continue
+        sigma = bank.sigma[slot]
+        g = sigma @ a
+        eps = a @ g
+        s = lam + eps
+        bank.theta[slot] += g * (e - a @ (bank.theta[slot] - theta0)) / s
+        if directional:
+            sigma = sigma - (1.0 - (1.0 - lam) / eps) * np.outer(g, g) / s
+        else:
+            sigma = (sigma - np.outer(g, g) / s) / lam
+        bank.sigma[slot] = 0.5 * (sigma + sigma.T)
+        live += 1
+        square += e * e
+    return live, square
+
+
+class ReferenceLearner(VisuomotorLearner):
+    """The learner with its update kernel replaced by the numpy reference."""
+
+    def _update(self, c, slots, data):
+        if not len(slots):
+            return 0
+        bank, cfg = self.banks[c], self.config
+        order = np.argsort(slots, kind='stable')
+        slots, data = slots[order], data[order]
+        unique, starts = np.unique(slots, return_index=True)
+        ends = np.append(starts[1:], len(slots))
+        self._updated_tiles += len(unique)
+        live = np.zeros(len(unique), dtype=np.int64)
+        square = np.zeros(len(unique))
+        for n, (slot, a, b) in enumerate(zip(unique, starts, ends)):
+            for first in range(a, b, cfg.max_block):
+                block = data[first:min(first + cfg.max_block, b)]
+                phi, p1, p2 = block[:, :12], block[:, 12:14], block[:, 14:16]
+                theta = bank.theta[slot]
+                if cfg.mode == 'extended':
+                    predicted, J, D = visuomotor.ratio_prediction_jacobian(theta, phi, p1)
+                    e = np.where((D > 0.0)[:, None], p2 - predicted, 0.0)
+                    J = np.where((D > 0.0)[:, None, None], J, 0.0)
+                else:
+                    J = visuomotor._regressor(phi, p1, p2)
+                    e = (p2 - p1) - J @ theta
+                count, sq = reference_rank1(bank, slot, J.reshape(-1, 36), e.reshape(-1))
+                live[n] += count
+                square[n] += sq
+        bad = np.diagonal(bank.sigma[unique], axis1=1, axis2=2).min(axis=1) <= 0.0
+        return bank.record(unique, live, square, bad)
+
+
+def stream(seed, count):
+    rng = np.random.default_rng(seed)
+    rig = synthetic.SyntheticRig(noise=0.25)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=3)
+    return [(rig.observe(E, targets, rng), E)
+            for E in synthetic.explore_poses(rng, E_home, count)], rig, targets, E_home
+
+
+@pytest.mark.parametrize('mode, forgetting, forgetting_mode', [
+    ('extended', 1.0, 'directional'), ('paper', 1.0, 'directional'),
+    ('extended', 0.95, 'directional'), ('paper', 0.95, 'exponential'),
+    ('extended', 0.95, 'exponential')])
+def test_compiled_learning_equals_the_numpy_reference(mode, forgetting, forgetting_mode):
+    frames, rig, targets, E_home = stream(21, 90)
+    settings = dict(mode=mode, forgetting=forgetting, forgetting_mode=forgetting_mode,
+                    tilings=4, tile_widths=(96.0,) * 4, queue_length=12, budget=6000,
+                    max_trace=1e3)
+    compiled, reference = VisuomotorLearner(**settings), ReferenceLearner(**settings)
+    counts = [(compiled.observe(*f), reference.observe(*f)) for f in frames]
+    assert all(a == b for a, b in counts)
+    total = sum(a for a, _ in counts)
+    assert total > 5000, 'the comparison covers rank-1 updates'
+    worst = 0.0
+    for c in range(2):
+        one, two = compiled.banks[c], reference.banks[c]
+        assert np.array_equal(one.active, two.active) and one.active.sum() >= 8
+        held = np.flatnonzero(one.active)
+        for name in ('theta', 'sigma', 'noise'):
+            a, b = getattr(one, name)[held], getattr(two, name)[held]
+            error = np.abs(a - b).max(axis=tuple(range(1, a.ndim))) / np.maximum(
+                np.abs(b).max(axis=tuple(range(1, b.ndim))), 1e-300)
+            worst = max(worst, error.max())
+        assert np.array_equal(one.updates, two.updates)
+    assert np.array_equal(compiled.store.keys, reference.store.keys)
+    rng = np.random.default_rng(2)
+    motions = [geometry.random_transform(rng, 0.1, 0.03) for _ in range(5)]
+    compared = 0
+    for state in [s for f in frames[-20:] for s in f[0].values()]:
+        for H in motions:
+            try:
+                expected = reference.predict(state, H)
+            except ValueError:
+                continue
+            # Eq. 12's prediction divides by the depth ratio (1 + w2) / (1 + w1): where
+            # it is far from 1 the prediction amplifies any difference in theta.
+            theta = reference.parameters(state)[:, 24:]
+            ratio = (1.0 + theta @ visuomotor.motion_features(H)) / (
+                1.0 + theta @ visuomotor.PHI_IDENTITY)
+            if np.any(np.abs(np.log(np.abs(ratio))) > np.log(1.5)):
+                continue
+            got = compiled.predict(state, H)
+            worst = max(worst, np.abs(got - expected).max() / np.abs(expected).max())
+            compared += 1
+    print('%s, lambda %.2f %s: %d rank-1 updates, %d predictions, worst relative difference '
+          '%.1e' % (mode, forgetting, forgetting_mode, total, compared, worst))
+    assert compared > 0 and worst <= 1e-10
+
+
+def test_bank_update_with_forgetting_equals_the_reference_over_many_blocks():
+    rng = np.random.default_rng(8)
+    for directional in (True, False):
+        bank = VisuomotorLearner(forgetting=0.9, max_trace=np.inf, capacity=8,
+                                 tilings=4, forgetting_mode='directional' if directional
+                                 else 'exponential').banks[0]
+        bank.start(np.arange(8), rng.normal(size=(8, 36)), np.stack([np.eye(36)] * 8))
+        twin = copy.deepcopy(bank)
+        for _ in range(20):
+            rows = rng.normal(size=(8, 6, 36))
+            rows[:, 5] = 0.0                        # padding
+            e = rng.normal(size=(8, 6))
+            e[:, 5] = 0.0
+            assert bank.update(np.arange(8), rows, e) == 40
+            for s in range(8):
+                reference_rank1(twin, s, rows[s], e[s])
+        for name in ('theta', 'sigma'):
+            a, b = getattr(bank, name), getattr(twin, name)
+            assert np.abs(a - b).max() <= 1e-10 * np.abs(b).max()
+
+
+def test_tile_keys_and_average_equal_their_references():
+    rng = np.random.default_rng(9)
+    coder = tiles.TileCoder((20.0, 30.0, 40.0, 50.0), tilings=7)
+    states = rng.uniform(-2000, 2000, size=(200, 4))
+    c = np.floor((states[:, None, :] + coder.offsets[None]) / coder.widths).astype(np.int64)
+    c += tiles._BIAS
+    expected = np.arange(7, dtype=np.int64)[None, :] << (4 * tiles._BITS)
+    for d in range(4):
+        expected = expected | (c[..., d] << ((3 - d) * tiles._BITS))
+    assert np.array_equal(coder.keys(states), expected)
+    values = rng.normal(size=(5, 7, 36))
+    active = rng.uniform(size=(5, 7)) < 0.5
+    active[0] = False
+    weights = rng.uniform(0.1, 2.0, size=(5, 7))
+    mean, count = tiles.tile_average(values, active, weights)
+    w = active * weights
+    with np.errstate(invalid='ignore'):
+        reference = np.einsum('mnp,mn->mp', values, w) / w.sum(axis=1)[:, None]
+    assert np.array_equal(count, active.sum(axis=1))
+    assert np.isnan(mean[0]).all()
+    assert np.allclose(mean[1:], reference[1:], rtol=1e-12, atol=0)
+    assert kernels.tile_keys.signatures and kernels.tile_average.signatures
