@@ -328,3 +328,243 @@ def tile_average(values, active, weights):
         for r in range(p):
             mean[i, r] = mean[i, r] / norm if count[i] > 0 and norm != 0.0 else np.nan
     return mean, count
+
+
+# ------------------------------------------------------------------ the servo's solve (Sec. VI)
+#: Loss codes of :func:`solver_refine` (``solver.LOSSES`` in this order).
+LINEAR, HUBER, CAUCHY = 0, 1, 2
+
+
+@njit('Tuple((float64[::1], float64[:, :, ::1], float64[:, ::1]))(float64[:, :, ::1], '
+      'float64[:, ::1], float64[:, ::1], float64[:, ::1])', cache=True)
+def solver_residual(thetas, current, goal, H):
+    """Return predicted minus goal (4 n,), the predictions (n, 2, 2) and denominators (n, 2).
+
+    Eq. 12 solved for the new point (``visuomotor.predict``) for every target
+    ``thetas`` (n, 2, 36) from ``current`` (n, 4) under the motion ``H`` (4, 4).
+    """
+    n = thetas.shape[0]
+    phi = np.empty(12)
+    for j in range(4):
+        for i in range(3):
+            phi[3 * j + i] = H[i, j]
+    r = np.empty(4 * n)
+    predicted = np.empty((n, 2, 2))
+    denominator = np.empty((n, 2))
+    for i in range(n):
+        for c in range(2):
+            w1 = 0.0
+            w2 = 0.0
+            ux = 0.0
+            uy = 0.0
+            for m in range(12):
+                d = phi[m] - _PHI_I[m]
+                w1 += thetas[i, c, 24 + m] * _PHI_I[m]
+                w2 += thetas[i, c, 24 + m] * phi[m]
+                ux += thetas[i, c, m] * d
+                uy += thetas[i, c, 12 + m] * d
+            D = 1.0 + w2
+            x = (current[i, 2 * c] * (1.0 + w1) + ux) / D
+            y = (current[i, 2 * c + 1] * (1.0 + w1) + uy) / D
+            predicted[i, c, 0] = x
+            predicted[i, c, 1] = y
+            denominator[i, c] = D
+            r[4 * i + 2 * c] = x - goal[i, 2 * c]
+            r[4 * i + 2 * c + 1] = y - goal[i, 2 * c + 1]
+    return r, predicted, denominator
+
+
+@njit('float64[:, ::1](float64[:, ::1])', cache=True)
+def features_jacobian(H):
+    """Return d phi(exp(xi) H) / d xi at xi = 0 (12, 6), ``xi = (v, w)``: ``d r_i = w x r_i``."""
+    D = np.zeros((12, 6))
+    for j in range(4):
+        a, b, c = H[0, j], H[1, j], H[2, j]
+        # -[col]x: the rows of d col / d w
+        D[3 * j, 4], D[3 * j, 5] = c, -b
+        D[3 * j + 1, 3], D[3 * j + 1, 5] = -c, a
+        D[3 * j + 2, 3], D[3 * j + 2, 4] = b, -a
+    for i in range(3):
+        D[9 + i, i] = 1.0
+    return D
+
+
+@njit('float64[:, ::1](float64[:, :, ::1], float64[:, :, ::1], float64[:, ::1], '
+      'float64[:, ::1])', cache=True)
+def solver_jacobian(thetas, predicted, denominator, H):
+    """Return d(predicted) / d xi (4 n, 6) for the left perturbation ``exp(xi) H``.
+
+    ``d x2 / d phi = (theta_x - x2 theta_c) / (1 + w2)`` chained with :func:`features_jacobian`.
+    """
+    n = thetas.shape[0]
+    D = features_jacobian(H)
+    J = np.zeros((4 * n, 6))
+    for i in range(n):
+        for c in range(2):
+            for k in range(2):
+                row = 4 * i + 2 * c + k
+                for m in range(12):
+                    d = (thetas[i, c, 12 * k + m]
+                         - predicted[i, c, k] * thetas[i, c, 24 + m]) / denominator[i, c]
+                    for q in range(6):
+                        J[row, q] += d * D[m, q]
+    return J
+
+
+@njit(cache=True)
+def _target_weights(rw, loss, scale, out):
+    """IRLS weights ``rho'(m) / (2 m)`` per target norm m of the residuals ``rw`` (4 n,)."""
+    for i in range(rw.shape[0] // 4):
+        m = 0.0
+        for j in range(4):
+            m += rw[4 * i + j] ** 2
+        m = np.sqrt(m)
+        if loss == LINEAR:
+            w = 1.0
+        elif loss == HUBER:
+            w = 1.0 if m <= scale else scale / max(m, 1e-300)
+        else:
+            w = 1.0 / (1.0 + (m / scale) ** 2)
+        for j in range(4):
+            out[4 * i + j] = w
+
+
+@njit(cache=True)
+def _cost(rw, loss, scale):
+    """Return ``sum rho(m_i)`` over the targets' residual norms (``|r|^2`` if linear)."""
+    total = 0.0
+    for i in range(rw.shape[0] // 4):
+        m2 = 0.0
+        for j in range(4):
+            m2 += rw[4 * i + j] ** 2
+        if loss == LINEAR:
+            total += m2
+        elif loss == HUBER:
+            m = np.sqrt(m2)
+            total += m2 if m <= scale else 2.0 * scale * m - scale ** 2
+        else:
+            total += scale ** 2 * np.log1p(m2 / scale ** 2)
+    return total
+
+
+@njit(cache=True)
+def _solve6(A, b, x):
+    """Solve ``A x = b`` (6 x 6) by Gaussian elimination with pivoting; False if singular."""
+    M = A.copy()
+    y = b.copy()
+    for k in range(6):
+        p = k
+        for i in range(k + 1, 6):
+            if abs(M[i, k]) > abs(M[p, k]):
+                p = i
+        if not abs(M[p, k]) > 0.0:
+            return False
+        if p != k:
+            for j in range(6):
+                M[k, j], M[p, j] = M[p, j], M[k, j]
+            y[k], y[p] = y[p], y[k]
+        for i in range(k + 1, 6):
+            f = M[i, k] / M[k, k]
+            for j in range(k, 6):
+                M[i, j] -= f * M[k, j]
+            y[i] -= f * y[k]
+    for k in range(5, -1, -1):
+        s = y[k]
+        for j in range(k + 1, 6):
+            s -= M[k, j] * x[j]
+        x[k] = s / M[k, k]
+    return True
+
+
+@njit(cache=True)
+def _twist_times(step, H):
+    """Return ``transform_from_twist(step) @ H``: ``R = exp([w]x)`` (Rodrigues), ``t = v``."""
+    w0, w1, w2 = step[3], step[4], step[5]
+    angle = np.sqrt(w0 * w0 + w1 * w1 + w2 * w2)
+    K = np.array([[0.0, -w2, w1], [w2, 0.0, -w0], [-w1, w0, 0.0]])
+    KK = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for m in range(3):
+                KK[i, j] += K[i, m] * K[m, j]
+    if angle < 1e-8:
+        a, b = 1.0, 0.5
+    else:
+        a, b = np.sin(angle) / angle, (1.0 - np.cos(angle)) / angle ** 2
+    E = np.eye(4)
+    for i in range(3):
+        for j in range(3):
+            E[i, j] += a * K[i, j] + b * KK[i, j]
+        E[i, 3] = step[i]
+    out = np.zeros((4, 4))
+    for i in range(4):
+        for j in range(4):
+            for m in range(4):
+                out[i, j] += E[i, m] * H[m, j]
+    return out
+
+
+@njit('Tuple((float64[:, ::1], float64))(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], '
+      'float64[::1], float64[:, ::1], int64, float64, int64, float64)', cache=True)
+def solver_refine(thetas, current, goal, row_weights, H, loss, scale, max_iterations,
+                  tolerance):
+    """Levenberg-Marquardt (IRLS if robust) on SE(3) from ``H``; return ``(H, cost)``.
+
+    ``solver._refine`` documents it; the rotation of the returned H is not
+    re-projected on SO(3) here (the caller does).
+    """
+    r, predicted, denominator = solver_residual(thetas, current, goal, H)
+    m = r.shape[0]
+    rw = r * row_weights
+    cost = _cost(rw, loss, scale)
+    damping = 1e-6
+    irls = np.empty(m)
+    normal = np.empty((6, 6))
+    trial = np.empty((6, 6))
+    gradient = np.empty(6)
+    step = np.empty(6)
+    for _ in range(max_iterations):
+        J = solver_jacobian(thetas, predicted, denominator, H)
+        rw = r * row_weights
+        _target_weights(rw, loss, scale, irls)
+        for p in range(6):
+            g = 0.0
+            for i in range(m):
+                g += J[i, p] * row_weights[i] * irls[i] * rw[i]
+            gradient[p] = g
+            for q in range(6):
+                s = 0.0
+                for i in range(m):
+                    s += J[i, p] * J[i, q] * row_weights[i] ** 2 * irls[i]
+                normal[p, q] = s
+        while True:
+            for p in range(6):
+                for q in range(6):
+                    trial[p, q] = normal[p, q]
+                trial[p, p] += damping * normal[p, p]
+            if not _solve6(trial, gradient, step):
+                return H, cost
+            small = True
+            for p in range(6):
+                step[p] = -step[p]
+            if np.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) >= tolerance or np.sqrt(
+                    step[3] ** 2 + step[4] ** 2 + step[5] ** 2) >= tolerance:
+                small = False
+            H_new = _twist_times(step, H)
+            r_new, predicted_new, denominator_new = solver_residual(thetas, current, goal, H_new)
+            in_front = True
+            for i in range(denominator.shape[0]):
+                for c in range(2):
+                    if not denominator_new[i, c] * denominator[i, c] > 0.0:
+                        in_front = False
+            cost_new = _cost(r_new * row_weights, loss, scale) if in_front else np.inf
+            if cost_new <= cost:
+                break
+            damping *= 10.0
+            if damping > 1e12 or small:     # no step lowers the cost: converged
+                return H, cost
+        damping = max(damping / 10.0, 1e-12)
+        H, r, predicted, denominator, cost = H_new, r_new, predicted_new, denominator_new, cost_new
+        if small:
+            break
+    return H, cost

@@ -25,9 +25,9 @@ identity and the better result kept.
 
 import numpy as np
 
-from visuomotor_ros.core.geometry import (
-    check_finite, project_to_so3, skew, transform_from, transform_from_twist)
-from visuomotor_ros.core.visuomotor import _predict, motion_features, PHI_IDENTITY
+from visuomotor_ros.core import kernels
+from visuomotor_ros.core.geometry import check_finite, project_to_so3, transform_from
+from visuomotor_ros.core.visuomotor import PHI_IDENTITY
 
 LOSSES = ('linear', 'huber', 'cauchy')
 _X, _Y, _C = slice(0, 12), slice(12, 24), slice(24, 36)
@@ -113,63 +113,23 @@ def _features_jacobian(H):
     """Return d phi(exp(xi) H) / d xi at xi = 0, shape (12, 6), for ``xi = (v, w)``.
 
     The left perturbation rotates every column: ``d r_i = w x r_i`` and
-    ``d t = v + w x t``.
+    ``d t = v + w x t`` (``kernels.features_jacobian``).
     """
-    D = np.zeros((12, 6))
-    for i in range(3):
-        D[3 * i:3 * i + 3, 3:] = -skew(H[:3, i])
-    D[9:, :3] = np.eye(3)
-    D[9:, 3:] = -skew(H[:3, 3])
-    return D
+    return kernels.features_jacobian(np.ascontiguousarray(H, dtype=np.float64))
 
 
 def _residual(thetas, current, goal, H):
-    """Return predicted minus goal (4 n,) and the Eq. 12 denominators (n, 2), no validation."""
-    phi = motion_features(H)
-    predicted, denominator = _predict(thetas, phi, current.reshape(-1, 2, 2))
-    return (predicted - goal.reshape(-1, 2, 2)).reshape(-1), predicted, denominator
+    """Return predicted minus goal (4 n,), the predictions (n, 2, 2) and denominators (n, 2)."""
+    return kernels.solver_residual(thetas, current, goal, np.ascontiguousarray(H))
 
 
 def _jacobian(thetas, predicted, denominator, H):
     """Return d(predicted) / d xi, shape (4 n, 6), for the left perturbation ``exp(xi) H``.
 
     ``d x2 / d phi = (theta_x - x2 theta_c) / (1 + w2)`` (Eq. 12 solved for x2),
-    chained with :func:`_features_jacobian`.
+    chained with :func:`_features_jacobian` (``kernels.solver_jacobian``).
     """
-    blocks = np.stack([thetas[..., _X], thetas[..., _Y]], axis=2)      # (n, 2, 2, 12)
-    d_phi = (blocks - predicted[..., None] * thetas[..., None, _C]) / denominator[..., None, None]
-    return d_phi.reshape(-1, 12) @ _features_jacobian(H)
-
-
-def _target_norms(r):
-    """Return the norm of each target's four residuals (n,) from ``r`` (4 n,)."""
-    return np.linalg.norm(r.reshape(-1, 4), axis=1)
-
-
-def _loss_weights(r, loss, scale):
-    """Return IRLS weights (4 n,) of residuals ``r``: ``rho'(m) / (2 m)`` per target norm m."""
-    if loss == 'linear':
-        return np.ones_like(r)
-    m = _target_norms(r)
-    if loss == 'huber':
-        w = np.where(m <= scale, 1.0, scale / np.maximum(m, 1e-300))
-    else:
-        w = 1.0 / (1.0 + (m / scale) ** 2)
-    return np.repeat(w, 4)
-
-
-def _cost(r, loss, scale):
-    """Return the cost ``sum rho(m_i)`` over the targets' residual norms (``|r|^2`` if linear).
-
-    Huber: ``rho(m) = m^2`` up to ``scale``, ``2 scale m - scale^2`` beyond;
-    Cauchy: ``rho(m) = scale^2 log(1 + m^2 / scale^2)``.
-    """
-    if loss == 'linear':
-        return float(r @ r)
-    m = _target_norms(r)
-    if loss == 'huber':
-        return float(np.sum(np.where(m <= scale, m ** 2, 2.0 * scale * m - scale ** 2)))
-    return float(np.sum(scale ** 2 * np.log1p((m / scale) ** 2)))
+    return kernels.solver_jacobian(thetas, predicted, denominator, np.ascontiguousarray(H))
 
 
 def check_rank(J, what):
@@ -187,34 +147,26 @@ def check_rank(J, what):
 
 
 def _refine(thetas, current, goal, row_weights, H, loss, scale, max_iterations, tolerance):
-    """Levenberg-Marquardt (IRLS if robust) on SE(3) from ``H``; return ``(H, cost)``."""
-    r, predicted, denominator = _residual(thetas, current, goal, H)
-    cost = _cost(r * row_weights, loss, scale)
-    damping = 1e-6
-    for _ in range(max_iterations):
-        J = _jacobian(thetas, predicted, denominator, H) * row_weights[:, None]
-        rw = r * row_weights
-        irls = _loss_weights(rw, loss, scale)
-        normal = (J * irls[:, None]).T @ J
-        gradient = (J * irls[:, None]).T @ rw
-        diagonal = np.diag(np.diag(normal))
-        while True:
-            step = -np.linalg.solve(normal + damping * diagonal, gradient)
-            H_new = transform_from_twist(step) @ H
-            H_new[:3, :3] = project_to_so3(H_new[:3, :3])
-            r_new, predicted_new, denominator_new = _residual(thetas, current, goal, H_new)
-            in_front = np.all(denominator_new * denominator > 0.0)
-            cost_new = _cost(r_new * row_weights, loss, scale) if in_front else np.inf
-            if cost_new <= cost:
-                break
-            damping *= 10.0
-            if damping > 1e12:
-                return H, cost
-        damping = max(damping / 10.0, 1e-12)
-        H, r, predicted, denominator, cost = H_new, r_new, predicted_new, denominator_new, cost_new
-        if np.linalg.norm(step[:3]) < tolerance and np.linalg.norm(step[3:]) < tolerance:
-            break
-    return H, cost
+    """Levenberg-Marquardt (IRLS if robust) on SE(3) from ``H``; return ``(H, cost)``.
+
+    Compiled (``kernels.solver_refine``): each iteration weighs the targets by
+    the loss (IRLS), solves the damped normal equations for a twist, and
+    accepts the step if it lowers the cost with every point still in front
+    (damping / 10), else retries with damping x 10. It stops when a step is
+    below ``tolerance`` in both parts, when no step lowers the cost, or after
+    ``max_iterations``.
+    """
+    H, cost = kernels.solver_refine(thetas, current, goal, row_weights, np.ascontiguousarray(H),
+                                    LOSSES.index(loss), float(scale), int(max_iterations),
+                                    float(tolerance))
+    return _rigid(H), cost
+
+
+def _rigid(H):
+    """Return ``H`` with its rotation block projected on SO(3) (products of steps drift)."""
+    H = H.copy()
+    H[:3, :3] = project_to_so3(H[:3, :3])
+    return H
 
 
 def solve_transform(thetas, current, goal, weights=None, loss='linear', scale=1.0,
@@ -268,7 +220,8 @@ def solve_transform(thetas, current, goal, weights=None, loss='linear', scale=1.
         (the image errors do not fix all 6 degrees of freedom: targets
         identical or collinear, zero parameters).
     """
-    thetas, current, goal, weights = check_solver_inputs(thetas, current, goal, weights)
+    thetas, current, goal, weights = (np.ascontiguousarray(a) for a in check_solver_inputs(
+        thetas, current, goal, weights))
     if loss not in LOSSES:
         raise ValueError('loss must be one of %s, got %r' % (', '.join(LOSSES), loss))
     if not np.isfinite(scale) or scale <= 0.0:
