@@ -48,7 +48,7 @@ _LEARN = ('Tuple((int64[::1], float64[::1], boolean[::1]))(float64[:, ::1], floa
           'float64)')
 
 
-@njit(cache=True)
+@njit(cache=True, fastmath={'reassoc', 'contract', 'nsz'})
 def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
     """Apply the rows ``A[:k]`` (innovations ``e[:k]`` at the incoming theta) to one slot.
 
@@ -58,14 +58,13 @@ def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
     squared innovations.
     """
     p = theta.shape[0]
-    for i in range(k):
-        for r in range(p):
-            H[i, r] = 0.0
-        for c in range(p):
+    H[:k] = 0.0
+    for c in range(p):                              # Sigma a = sum of Sigma's rows (symmetric)
+        for i in range(k):
             a = A[i, c]
             if a != 0.0:
                 for r in range(p):
-                    H[i, r] += a * sigma[c, r]      # Sigma a = sum of Sigma's rows (symmetric)
+                    H[i, r] += a * sigma[c, r]
     for r in range(p):
         dtheta[r] = 0.0
     scale = 1.0       # exponential: Sigma_i = scale * (Sigma_0 - sum_j C_j h_j h_j^T)
@@ -105,19 +104,19 @@ def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
             scale /= lam
         live += 1
         square += e[i] * e[i]
-    for r in range(p):                              # Eq. 16, rank k, upper triangle
+    for r in range(p):                              # Eq. 16, rank k
         for i in range(k):
             f = C[i] * H[i, r]
             if f != 0.0:
-                for c in range(r, p):
+                for c in range(p):
                     sigma[r, c] -= f * H[i, c]
-    for r in range(p):
         if scale != 1.0:
-            for c in range(r, p):
+            for c in range(p):
                 sigma[r, c] *= scale
-        for c in range(r):
-            sigma[r, c] = sigma[c, r]
         theta[r] += dtheta[r]
+    for r in range(p):                              # exactly symmetric: the upper triangle
+        for c in range(r + 1, p):
+            sigma[c, r] = sigma[r, c]
     return live, square
 
 
@@ -568,3 +567,54 @@ def solver_refine(thetas, current, goal, row_weights, H, loss, scale, max_iterat
         if small:
             break
     return H, cost
+
+
+# --------------------------------------------------------- the bootstrap buffers (Sec. IV)
+@njit('boolean[::1](int64[::1], float64[:, :, ::1], int64[::1], int64[::1], int64[::1], '
+      'int64[::1], float64[:, ::1], float64[::1], int64, int64)', cache=True)
+def collect_samples(rows, data, count, checked, starts, sample_index, samples, uniform,
+                    min_samples, check_every):
+    """Append samples to bootstrap buffers (a uniform reservoir once full); flag ready tiles.
+
+    Parameters
+    ----------
+    rows : array of int64, shape (b,)
+        Distinct buffer rows (of ``data``) of b tiles.
+    data : array, shape (buffers, size, 16)
+    count, checked : arrays of int64, shape (buffers,)
+        Samples a buffer has received, and its count at its last conditioning check.
+    starts : array of int64, shape (b + 1,)
+        Tile n receives ``samples[sample_index[starts[n]:starts[n + 1]]]``.
+    sample_index : array of int64
+    samples : array, shape (m, 16)
+    uniform : array, shape (len(sample_index),)
+        Uniform numbers in [0, 1), one per received sample: a sample arriving
+        at a full buffer that has received c replaces row ``floor(u (c + 1))``
+        if that is below ``size`` (reservoir sampling: the buffer stays a
+        uniform sample of everything the tile received).
+    min_samples, check_every : int
+        A tile is ready for a conditioning check when it holds ``min_samples``
+        and received ``check_every`` samples since its last check.
+
+    Returns
+    -------
+    ready : array of bool, shape (b,)
+    """
+    b = rows.shape[0]
+    size = data.shape[1]
+    ready = np.zeros(b, dtype=np.bool_)
+    for n in range(b):
+        q = rows[n]
+        for j in range(starts[n], starts[n + 1]):
+            if count[q] < size:
+                target = count[q]
+            else:
+                target = min(np.int64(uniform[j] * (count[q] + 1)), count[q])
+            if target < size:
+                for r in range(samples.shape[1]):
+                    data[q, target, r] = samples[sample_index[j], r]
+            count[q] += 1
+        if min(count[q], size) >= min_samples and count[q] - checked[q] >= check_every:
+            checked[q] = count[q]
+            ready[n] = True
+    return ready

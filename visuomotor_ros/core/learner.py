@@ -313,6 +313,75 @@ def _reference_motions():
     return visuomotor.motion_features(np.stack(motions))
 
 
+class _Reservoirs:
+    """The bootstrap buffers of one camera's tiles, pooled in arrays for the kernels.
+
+    A mapping ``slot -> [samples (size, 16), count, checked]`` for the tiles
+    that are collecting (read-only entries; ``__setitem__`` loads one), as
+    checkpoints use it, over the arrays ``data`` (buffers, size, 16),
+    ``count`` and ``checked`` that ``kernels.collect_samples`` fills.
+    """
+
+    def __init__(self, capacity, size):
+        self.index = np.full(capacity, -1, dtype=np.int64)
+        self.data = np.empty((0, size, _SAMPLE))
+        self.count = np.zeros(0, dtype=np.int64)
+        self.checked = np.zeros(0, dtype=np.int64)
+        self._free = np.zeros(0, dtype=np.int64)
+
+    def rows(self, slots):
+        """Return the buffer rows of ``slots`` (distinct), giving empty buffers to new ones."""
+        rows = self.index[slots]
+        new = slots[rows < 0]
+        if len(new) > len(self._free):
+            grow = max(len(new) - len(self._free), len(self.count), 64)
+            size = len(self.count)
+            self.data = np.concatenate([self.data, np.empty((grow,) + self.data.shape[1:])])
+            self.count = np.concatenate([self.count, np.zeros(grow, dtype=np.int64)])
+            self.checked = np.concatenate([self.checked, np.zeros(grow, dtype=np.int64)])
+            self._free = np.concatenate([np.arange(size + grow - 1, size - 1, -1), self._free])
+        given, self._free = self._free[len(self._free) - len(new):], \
+            self._free[:len(self._free) - len(new)]
+        self.index[new] = given
+        self.count[given] = 0
+        self.checked[given] = 0
+        return self.index[slots]
+
+    def remove(self, slots):
+        """Drop the buffers of ``slots`` (those that have none are ignored)."""
+        slots = np.asarray(slots, dtype=np.int64)
+        rows = self.index[slots]
+        held = rows >= 0
+        self._free = np.concatenate([self._free, rows[held]])
+        self.index[slots[held]] = -1
+
+    def __contains__(self, slot):
+        """Return True if ``slot`` is collecting samples."""
+        return bool(self.index[slot] >= 0)
+
+    def __len__(self):
+        """Return the number of tiles collecting samples."""
+        return int(np.count_nonzero(self.index >= 0))
+
+    def __getitem__(self, slot):
+        """Return ``[samples (size, 16), count, checked]`` of ``slot``."""
+        row = self.index[slot]
+        if row < 0:
+            raise KeyError(slot)
+        return [self.data[row], int(self.count[row]), int(self.checked[row])]
+
+    def __setitem__(self, slot, entry):
+        """Load ``[samples (<= size, 16), count, checked]`` into the buffer of ``slot``."""
+        row = self.rows(np.array([slot], dtype=np.int64))[0]
+        samples = np.asarray(entry[0])
+        self.data[row, :len(samples)] = samples
+        self.count[row], self.checked[row] = entry[1], entry[2]
+
+    def items(self):
+        """Return ``(slot, entry)`` of every collecting tile, by slot."""
+        return [(int(slot), self[slot]) for slot in np.flatnonzero(self.index >= 0)]
+
+
 class VisuomotorLearner:
     """Learns the visuomotor function of a stereo rig online (Secs. IV, V, VII).
 
@@ -347,7 +416,8 @@ class VisuomotorLearner:
             self._centre, self._scale = np.zeros(2), 1.0
         self._to_pixels = np.linalg.inv(
             visuomotor.normalisation_matrix(self._centre, self._scale))
-        self._boot = [{}, {}]
+        self._boot = [_Reservoirs(config.capacity, config.bootstrap_max_samples)
+                      for _ in range(2)]
         self._rng = np.random.default_rng(config.seed)
         empty = (np.zeros(0, dtype=np.int64), np.zeros((0, _SAMPLE)), np.zeros(0, dtype=np.int64))
         self._pending = [empty, empty]
@@ -530,8 +600,7 @@ class VisuomotorLearner:
             slots, created = self.store.acquire(self.coder.keys(state), self._tick)
             for c in range(2):
                 self.banks[c].clear(created)
-                for slot in created.tolist():
-                    self._boot[c].pop(slot, None)
+                self._boot[c].remove(created)
             job_slot = slots.ravel()
             job_sample = np.repeat(np.arange(len(cams)), N)
             job_cam = cams[job_sample]
@@ -593,47 +662,37 @@ class VisuomotorLearner:
         return count
 
     def _collect(self, c, slots, sample_index, data):
-        """Append samples to the bootstrap buffers of camera ``c``; bootstrap ready tiles."""
+        """Append samples to the bootstrap buffers of camera ``c``; bootstrap ready tiles.
+
+        Reservoir sampling (``kernels.collect_samples``): a tile's buffer stays
+        a uniform sample of all its samples, so its excitation does not
+        collapse onto the latest motion.
+        """
         if not len(slots):
             return
         cfg = self.config
         order = np.argsort(slots, kind='stable')
         slots, sample_index = slots[order], sample_index[order]
         unique, starts = np.unique(slots, return_index=True)
-        ends = np.append(starts[1:], len(slots))
         self.stats.bootstrap_samples += len(slots)
-        ready = []
-        for slot, a, b in zip(unique.tolist(), starts.tolist(), ends.tolist()):
-            entry = self._boot[c].get(slot)
-            if entry is None:
-                entry = self._boot[c][slot] = [np.empty((cfg.bootstrap_max_samples, _SAMPLE)),
-                                               0, 0]
-            # Reservoir sampling: the buffer stays a uniform sample of all the tile's
-            # samples, so its excitation does not collapse onto the latest motion.
-            for k in sample_index[a:b].tolist():
-                if entry[1] < cfg.bootstrap_max_samples:
-                    entry[0][entry[1]] = data[k]
-                else:
-                    j = int(self._rng.integers(0, entry[1] + 1))
-                    if j < cfg.bootstrap_max_samples:
-                        entry[0][j] = data[k]
-                entry[1] += 1
-            if (min(entry[1], cfg.bootstrap_max_samples) >= cfg.bootstrap_min_samples
-                    and entry[1] - entry[2] >= _CHECK_EVERY):
-                entry[2] = entry[1]
-                ready.append(slot)
-        if ready:
-            self._bootstrap(c, ready)
+        pool = self._boot[c]
+        rows = pool.rows(unique)
+        ready = kernels.collect_samples(
+            rows, pool.data, pool.count, pool.checked, np.append(starts, len(slots)),
+            sample_index.astype(np.int64), np.ascontiguousarray(data),
+            self._rng.random(len(slots)), cfg.bootstrap_min_samples, _CHECK_EVERY)
+        if ready.any():
+            self._bootstrap(c, unique[ready])
 
     def _bootstrap(self, c, ready):
-        """Bootstrap the tiles ``ready`` whose samples are well conditioned, in batches."""
+        """Bootstrap the tiles ``ready`` (array of slots) whose samples are well conditioned."""
         cfg = self.config
-        by_size = {}
-        for slot in ready:
-            n = min(self._boot[c][slot][1], cfg.bootstrap_max_samples)
-            by_size.setdefault(n - n % _CHECK_EVERY, []).append(slot)
-        for n, group in by_size.items():
-            buf = np.stack([self._boot[c][slot][0][:n] for slot in group])
+        pool = self._boot[c]
+        held = np.minimum(pool.count[pool.index[ready]], cfg.bootstrap_max_samples)
+        sizes = held - held % _CHECK_EVERY
+        for n in np.unique(sizes).tolist():
+            group = ready[sizes == n]
+            buf = pool.data[pool.index[group], :n]
             # Tiles of one state first collect the same samples: solve each set once.
             digest = [hash(b.tobytes()) for b in buf]
             _, first, inverse = np.unique(digest, return_index=True, return_inverse=True)
@@ -642,11 +701,10 @@ class VisuomotorLearner:
                 cfg.bootstrap_rcond, cfg.refine_iterations))
             if not np.any(ok):
                 continue
-            slots = np.asarray(group, dtype=np.int64)[ok]
-            seen = np.array([2 * self._boot[c][slot][1] for slot in slots.tolist()])
+            slots = group[ok]
+            seen = 2 * pool.count[pool.index[slots]]
             self.banks[c].start(slots, theta[ok], sigma[ok], noise=noise[ok], rows=seen)
-            for slot in slots.tolist():
-                del self._boot[c][slot]
+            pool.remove(slots)
             self.stats.bootstrapped_tiles += int(ok.sum())
 
     def _update(self, c, slots, data):

@@ -139,9 +139,12 @@ class RLSBank:
         self.alarms = 0
 
     def clear(self, slots):
-        """Empty ``slots``: no estimate, not bootstrapped."""
+        """Empty ``slots``: no estimate, not bootstrapped.
+
+        Their Sigma is left as it was: only :meth:`start` gives an empty slot
+        a Sigma, and nothing reads it before.
+        """
         self.theta[slots] = 0.0
-        self.sigma[slots] = 0.0
         self.active[slots] = False
         self.updates[slots] = 0
         self.noise[slots] = 0.0
