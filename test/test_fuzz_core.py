@@ -10,7 +10,7 @@ from hypothesis import given, HealthCheck, settings, strategies as st
 from hypothesis.extra import numpy as hnp
 
 from visuomotor_ros import interfaces, synthetic
-from visuomotor_ros.core import geometry, solver, tiles, visuomotor
+from visuomotor_ros.core import geometry, kernels, rls, solver, tiles, visuomotor
 from visuomotor_ros.core.learner import VisuomotorLearner
 
 FUZZ = settings(max_examples=400, deadline=None, derandomize=True,
@@ -124,3 +124,89 @@ def test_features_message_parsing(data, width, step, names):
         interfaces.features_from_message(message, 640, 480)
     except ValueError:
         pass
+
+
+def unchanged_outside(before, after, slots):
+    """Return True if every array of ``after`` equals ``before`` outside the rows ``slots``."""
+    others = np.setdiff1d(np.arange(len(before[0])), slots)
+    return all(np.array_equal(a[others], b[others], equal_nan=True)
+               for a, b in zip(before, after))
+
+
+def test_rls_kernel_refuses_bad_input_and_never_writes_outside_its_slots():
+    reached = []
+
+    @FUZZ
+    @given(dim=st.sampled_from([3, 36]), k=st.integers(0, 5),
+           slots=st.lists(st.integers(0, 6), max_size=5, unique=True),
+           bad=st.sampled_from([None] * 6 + ['nan', 'inf', 'range', 'repeat', 'shape', 'empty']),
+           forgetting=st.sampled_from([1.0, 0.9]), mode=st.sampled_from(rls.FORGETTING_MODES),
+           seed=st.integers(0, 1000))
+    def run(dim, k, slots, bad, forgetting, mode, seed):
+        rng = np.random.default_rng(seed)
+        bank = rls.RLSBank(8, dim=dim, forgetting=forgetting, forgetting_mode=mode)
+        bank.start(np.arange(7), rng.normal(size=(7, dim)), np.stack([np.eye(dim)] * 7))
+        slots = list(slots) + {'range': [8], 'repeat': slots[:1], 'empty': [7]}.get(bad, [])
+        rows = rng.normal(size=(len(slots), k, dim + (bad == 'shape'))) * rng.choice(
+            [1e-3, 1.0, 1e3])
+        e = rng.normal(size=(len(slots), k))
+        if bad in ('nan', 'inf') and rows.size:
+            rows.flat[rng.integers(rows.size)] = np.nan if bad == 'nan' else np.inf
+        before = [a.copy() for a in (bank.theta, bank.sigma, bank.noise, bank.updates)]
+        try:
+            bank.update(np.array(slots, dtype=np.int64), rows, e)
+        except ValueError:
+            after = (bank.theta, bank.sigma, bank.noise, bank.updates)
+            assert unchanged_outside(before, after, []), 'a refused update changed the bank'
+            reached.append(False)
+            return
+        after = (bank.theta, bank.sigma, bank.noise, bank.updates)
+        assert unchanged_outside(before, after, slots)
+        assert np.all(np.isfinite(bank.theta[slots])) and np.all(np.isfinite(bank.sigma[slots]))
+        reached.append(True)
+
+    run()
+    print('RLS kernel: %d of %d inputs reached the property' % (sum(reached), len(reached)))
+    assert sum(reached) >= 0.5 * len(reached)
+
+
+def test_learner_kernels_never_write_outside_their_slots():
+    reached = []
+
+    @FUZZ
+    @given(picks=st.lists(st.integers(0, 15), min_size=1, max_size=6, unique=True),
+           counts=st.lists(st.integers(0, 40), min_size=6, max_size=6),
+           extended=st.booleans(), block=st.integers(1, 8), seed=st.integers(0, 1000),
+           motion=st.sampled_from([0.01, 0.3, 3.0]))
+    def run(picks, counts, extended, block, seed, motion):
+        rng = np.random.default_rng(seed)
+        slots = np.array(sorted(picks), dtype=np.int64)
+        sizes = np.array(counts[:len(slots)], dtype=np.int64)
+        starts = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        samples = np.empty((int(starts[-1]), 16))
+        for i in range(len(samples)):
+            H = geometry.random_transform(rng, motion, 0.1 * motion)
+            samples[i, :12] = visuomotor.motion_features(H)
+            samples[i, 12:] = rng.uniform(-1, 1, size=4)
+        theta = rng.normal(size=(16, 36)) * 0.1
+        sigma = np.stack([np.eye(36)] * 16)
+        before = [theta.copy(), sigma.copy()]
+        live, square, bad = kernels.learn_samples(theta, sigma, slots, starts, samples,
+                                                  extended, block, 0.95, True, 1e4)
+        assert unchanged_outside(before, (theta, sigma), slots)
+        assert np.all(live <= 2 * sizes) and np.all(square >= 0.0)
+        # The reservoir kernel: only the buffers of its rows change.
+        data = rng.normal(size=(16, 8, 16))
+        count = rng.integers(0, 20, size=16)
+        checked = np.minimum(count, rng.integers(0, 20, size=16))
+        before = [data.copy(), count.copy(), checked.copy()]
+        kernels.collect_samples(slots, data, count, checked, starts,
+                                np.arange(len(samples), dtype=np.int64), samples,
+                                rng.uniform(size=len(samples)), 4, 16)
+        assert unchanged_outside(before, (data, count, checked), slots)
+        assert np.array_equal(count[slots], before[1][slots] + sizes)
+        reached.append(True)
+
+    run()
+    print('learner kernels: %d of %d inputs reached the property' % (sum(reached), len(reached)))
+    assert sum(reached) >= 0.5 * len(reached)
