@@ -41,7 +41,7 @@ import tempfile
 
 import numpy as np
 
-from visuomotor_ros.core import rls, tiles, visuomotor
+from visuomotor_ros.core import kernels, rls, tiles, visuomotor
 from visuomotor_ros.core.geometry import (check_finite, check_transform, invert_transform,
                                           rotation_angle)
 from visuomotor_ros.core.residual import ImageResidual, parameters_through_field
@@ -54,14 +54,10 @@ MODES = ('hybrid', 'rig', 'extended', 'paper')
 TILE_MODES = ('extended', 'paper')
 #: Modes that hold a rig model (``core.rig``).
 RIG_MODES = ('hybrid', 'rig')
-#: What a hybrid learner's tiles learn (``LearnerConfig.residual``).
-RESIDUALS = ('image', 'state')
 AVERAGES = ('precision', 'mean')
 PAIRINGS = ('all', 'novel')
 FORMAT_VERSION = 2  # 2: the rig model (modes hybrid and rig)
 _SAMPLE = 16  # phi (12), p1 (2), p2 (2)
-#: A hybrid sample adds the rig model's prediction of p2 (2) and its Jacobian (2 x 36).
-_HYBRID_SAMPLE = _SAMPLE + 2 + 2 * 36
 _CHECK_EVERY = 16  # samples between two conditioning checks of a tile
 
 
@@ -80,7 +76,12 @@ class LearnerConfig:
     queue_length : int
         Visited states kept for pairing (Sec. VII).
     budget : int
-        Rank-1 updates spent per frame, at most.
+        Rank-1 updates per frame, at most: a true cap on what one
+        :meth:`VisuomotorLearner.observe` applies, deferred samples included.
+        A frame's new samples are limited to the budget left after the rows
+        already waiting (each sample costs 2 rows in each of its N tiles,
+        counted whether the tile updates or bootstraps), so a flush never
+        exceeds it.
     min_pixel_change : float
         Pairs whose image change in a camera is below this (px) are skipped,
         and a frame that moved no target by this much is not queued.
@@ -95,24 +96,16 @@ class LearnerConfig:
     rig : RigConfig or dict, optional
         Settings of the rig model (modes ``hybrid`` and ``rig``); its image
         size is the learner's.
-    residual : str
-        What the hybrid's tiles learn of the rig model's residual: ``'image'``
-        (default): a residual displacement field per camera over the image,
-        tile coded in 2-D (``core.residual``); ``'state'``: 36 parameters per
-        4-D tile of the stereo state (this class's tiles, Eqs. 14-18), added to
-        the rig model's parameters.
     residual_width, residual_tilings : float, int
-        Tile width (px) and tilings of the image residual field.
+        Tile width (px) and tilings of the hybrid's image residual field
+        (``core.residual``: what the rig model does not hold, per camera over
+        the image, tile coded in 2-D).
     residual_weight : float
-        Prior weight (in observations) of an image tile's residual 0.
+        Prior weight (in observations) of an image tile's residual 0 (the rig
+        model's own image).
     residual_gate_px : float
         Observations whose residual exceeds this (px, any coordinate) are not
         learned by the image field (a mis-tracked target, a change).
-    residual_prior : float
-        ``residual='state'``: prior covariance (``Sigma_0 = residual_prior I``,
-        in units of the innovation variance, normalised coordinates) of a
-        tile's residual parameters, which start at 0: the rig model's
-        parameters are the tiles' prior.
     image_size : tuple of 2 int
         Image width and height (px), for the normalisation only.
     normalise : bool
@@ -173,11 +166,20 @@ class LearnerConfig:
         ``change_gain`` times its smallest one, so the old estimate stays a
         prior of bounded weight in every direction and the poorly excited
         directions are not inflated further).
+    forgetting_mode : str
+        ``'directional'`` (default): a fraction ``1 - forgetting`` of the
+        information along each incoming row is forgotten, none in the
+        directions the rows do not excite, so there is no covariance wind-up
+        and no guard is needed; along a direction that gets a fraction f of a
+        tile's rows the memory is about ``1 / (f (1 - forgetting))`` rows.
+        ``'exponential'``: Eq. 16 with ``forgetting``, every direction
+        forgets, guarded by ``max_trace`` (``rls.RLSBank``).
     max_trace : float
-        Forgetting is suspended for a tile whose ``trace(Sigma)`` (normalised
-        units) exceeds this (``rls.RLSBank``): a guard against covariance
-        wind-up. Poorly excited tiles can start above 1e4, which turns
-        forgetting off for them; ``inf`` removes the guard.
+        With ``forgetting_mode='exponential'`` only: forgetting is suspended
+        for a tile whose ``trace(Sigma)`` (normalised units) exceeds this, a
+        guard against covariance wind-up. Poorly excited tiles can start
+        above 1e4, which turns forgetting off for them; ``inf`` removes the
+        guard.
     """
 
     tile_widths: tuple = (32.0, 32.0, 32.0, 32.0)
@@ -208,12 +210,11 @@ class LearnerConfig:
     max_trace: float = 1e4
     change_reset: str = 'scale'
     rig: RigConfig = None
-    residual: str = 'image'
     residual_width: float = 32.0
     residual_tilings: int = 16
     residual_weight: float = 2.0
     residual_gate_px: float = 3.0
-    residual_prior: float = 0.1
+    forgetting_mode: str = 'directional'
 
     def __post_init__(self):
         """Validate every field; raise ``ValueError`` naming the bad one."""
@@ -258,12 +259,11 @@ class LearnerConfig:
             ('change_cooldown', self.change_cooldown >= 0),
             ('change_reset', self.change_reset in rls.CHANGE_RESETS),
             ('max_trace', self.max_trace > 0.0),
-            ('residual', self.residual in RESIDUALS),
             ('residual_width', self.residual_width > 0.0),
             ('residual_tilings', 1 <= self.residual_tilings <= tiles.MAX_TILINGS),
             ('residual_weight', self.residual_weight > 0.0),
             ('residual_gate_px', self.residual_gate_px > 0.0),
-            ('residual_prior', self.residual_prior > 0.0),
+            ('forgetting_mode', self.forgetting_mode in rls.FORGETTING_MODES),
         ]
         for name, ok in checks:
             if not ok:
@@ -319,8 +319,7 @@ class _Estimate:
     state: np.ndarray     # (4,)
     slots: np.ndarray     # (N,) the state's tile slots, -1 where not held
     theta: np.ndarray     # (2, 36) pixel units, NaN where none
-    native: np.ndarray    # (2, 36) the estimators' coordinates (psi, normalised; theta in paper)
-    residual: np.ndarray  # (2, 36) hybrid: the tiles' weighted mean residual over the rig
+    native: np.ndarray    # (2, 36) tile modes: the estimators' own coordinates
     active: np.ndarray    # (2, N) tiles averaged
     weights: np.ndarray   # (2, N) their normalised weights
 
@@ -338,6 +337,75 @@ class LearnerStats:
     last_updates: int = 0
     change_alarms: int = 0
     queue_clears: int = 0
+
+
+class _Reservoirs:
+    """The bootstrap buffers of one camera's tiles, pooled in arrays for the kernels.
+
+    A mapping ``slot -> [samples (size, 16), count, checked]`` for the tiles
+    that are collecting (read-only entries; ``__setitem__`` loads one), as
+    checkpoints use it, over the arrays ``data`` (buffers, size, 16),
+    ``count`` and ``checked`` that ``kernels.collect_samples`` fills.
+    """
+
+    def __init__(self, capacity, size):
+        self.index = np.full(capacity, -1, dtype=np.int64)
+        self.data = np.empty((0, size, _SAMPLE))
+        self.count = np.zeros(0, dtype=np.int64)
+        self.checked = np.zeros(0, dtype=np.int64)
+        self._free = np.zeros(0, dtype=np.int64)
+
+    def rows(self, slots):
+        """Return the buffer rows of ``slots`` (distinct), giving empty buffers to new ones."""
+        rows = self.index[slots]
+        new = slots[rows < 0]
+        if len(new) > len(self._free):
+            grow = max(len(new) - len(self._free), len(self.count), 64)
+            size = len(self.count)
+            self.data = np.concatenate([self.data, np.empty((grow,) + self.data.shape[1:])])
+            self.count = np.concatenate([self.count, np.zeros(grow, dtype=np.int64)])
+            self.checked = np.concatenate([self.checked, np.zeros(grow, dtype=np.int64)])
+            self._free = np.concatenate([np.arange(size + grow - 1, size - 1, -1), self._free])
+        given, self._free = self._free[len(self._free) - len(new):], \
+            self._free[:len(self._free) - len(new)]
+        self.index[new] = given
+        self.count[given] = 0
+        self.checked[given] = 0
+        return self.index[slots]
+
+    def remove(self, slots):
+        """Drop the buffers of ``slots`` (those that have none are ignored)."""
+        slots = np.asarray(slots, dtype=np.int64)
+        rows = self.index[slots]
+        held = rows >= 0
+        self._free = np.concatenate([self._free, rows[held]])
+        self.index[slots[held]] = -1
+
+    def __contains__(self, slot):
+        """Return True if ``slot`` is collecting samples."""
+        return bool(self.index[slot] >= 0)
+
+    def __len__(self):
+        """Return the number of tiles collecting samples."""
+        return int(np.count_nonzero(self.index >= 0))
+
+    def __getitem__(self, slot):
+        """Return ``[samples (size, 16), count, checked]`` of ``slot``."""
+        row = self.index[slot]
+        if row < 0:
+            raise KeyError(slot)
+        return [self.data[row], int(self.count[row]), int(self.checked[row])]
+
+    def __setitem__(self, slot, entry):
+        """Load ``[samples (<= size, 16), count, checked]`` into the buffer of ``slot``."""
+        row = self.rows(np.array([slot], dtype=np.int64))[0]
+        samples = np.asarray(entry[0])
+        self.data[row, :len(samples)] = samples
+        self.count[row], self.checked[row] = entry[1], entry[2]
+
+    def items(self):
+        """Return ``(slot, entry)`` of every collecting tile, by slot."""
+        return [(int(slot), self[slot]) for slot in np.flatnonzero(self.index >= 0)]
 
 
 class VisuomotorLearner:
@@ -363,7 +431,8 @@ class VisuomotorLearner:
                                   change_threshold=config.change_threshold,
                                   change_gain=config.change_gain,
                                   change_cooldown=config.change_cooldown,
-                                  change_reset=config.change_reset)
+                                  change_reset=config.change_reset,
+                                  forgetting_mode=config.forgetting_mode)
                       for _ in range(2)]
         width, height = config.image_size
         if config.normalise:
@@ -371,18 +440,17 @@ class VisuomotorLearner:
             self._scale = max(width, height) / 2.0
         else:
             self._centre, self._scale = np.zeros(2), 1.0
-        self._from_pixels = visuomotor.normalisation_matrix(self._centre, self._scale)
-        self._to_pixels = np.linalg.inv(self._from_pixels)
-        self._boot = [{}, {}]
+        self._to_pixels = np.linalg.inv(
+            visuomotor.normalisation_matrix(self._centre, self._scale))
+        self._boot = [_Reservoirs(config.capacity, config.bootstrap_max_samples)
+                      for _ in range(2)]
         self._rng = np.random.default_rng(config.seed)
         self.rig = RigModel(config.rig) if config.mode in RIG_MODES else None
         self.field = None
-        if config.mode == 'hybrid' and config.residual == 'image':
+        if config.mode == 'hybrid':
             self.field = ImageResidual(config.image_size, config.residual_width,
                                        config.residual_tilings, config.residual_weight)
-        self._state_tiles = config.mode == 'hybrid' and config.residual == 'state'
-        self._width = _HYBRID_SAMPLE if self._state_tiles else _SAMPLE
-        empty = (np.zeros(0, dtype=np.int64), np.zeros((0, self._width)),
+        empty = (np.zeros(0, dtype=np.int64), np.zeros((0, _SAMPLE)),
                  np.zeros(0, dtype=np.int64))
         self._pending = [empty, empty]
         self.queue = []
@@ -431,10 +499,12 @@ class VisuomotorLearner:
         if self.rig is not None:
             step = self.rig.observe(dict(zip(ids.tolist(), states)), pose)
             if step.alarm:
-                self.forget_residuals()
-                self.queue = []
+                # The residual field describes the cameras' images, which a grasp
+                # change leaves as they were: down-weighted (to 10 %), it re-learns
+                # quickly should the cameras themselves have changed.
                 self.stats.change_alarms += 1
-                self.stats.queue_clears += 1
+                if self.field is not None:
+                    self.field.downweight(0.1)
             elif self.field is not None and self.rig.observable and len(ids):
                 self._learn_field(ids, states, pose)
         return count
@@ -458,7 +528,7 @@ class VisuomotorLearner:
             return 0
         kept, admitted = self._queue_plan(frame)
         count = 0
-        learning = self.config.mode in TILE_MODES or (self._state_tiles and self.rig.observable)
+        learning = self.config.mode in TILE_MODES
         if learning and (admitted or self.config.pairing == 'all'):
             alarms = sum(bank.alarms for bank in self.banks)
             self._updated_tiles = 0
@@ -520,90 +590,76 @@ class VisuomotorLearner:
         return kept, bool(len(kept) < len(self.queue) or nearest >= cfg.queue_spacing)
 
     def _pair_samples(self, frame):
-        """Build the samples of this frame's pairs, most excited first, within the budget."""
+        """Build the samples of this frame's pairs, most excited first, within the budget.
+
+        The budget left for new samples is ``budget`` minus the rows already
+        waiting (:meth:`_flush`); a target seen in both frames of a pair gives,
+        per camera where it moved, two samples (one per direction) of 2 rows
+        in each of its N tiles.
+
+        Returns
+        -------
+        samples : tuple
+            ``cams`` (m,), ``state`` (m, 4) (the stereo state a sample starts
+            from: its tiles), ``data`` (m, 16) (phi, p1, p2; normalised).
+        skipped : int
+            Target pairs skipped (too little motion or image change).
+        """
         cfg = self.config
-        partners = []
         novel = cfg.pairing == 'novel'
-        for old in self.queue:
-            if novel and old.serial in frame.paired:
-                continue
-            H_forward = invert_transform(old.pose) @ frame.pose   # ^{S_old} E_{S_new}
-            score = (rotation_angle(H_forward[:3, :3])
-                     + np.linalg.norm(H_forward[:3, 3]) / cfg.excitation_length)
-            partners.append((score, old, H_forward))
-        partners.sort(key=lambda item: -item[0])
-        cost_per_sample = 2 * cfg.tilings
-        budget = cfg.budget
-        rows = []
+        partners = [old for old in self.queue if not (novel and old.serial in frame.paired)]
+        budget = cfg.budget - 2 * sum(len(pending[0]) for pending in self._pending)
+        cost = 4 * cfg.tilings           # two samples of 2 rows in each of N tiles
         skipped = 0
-        for score, old, H_forward in partners:
-            if score < cfg.min_excitation:
-                skipped += len(old.ids)
-                continue
-            if budget < 2 * cost_per_sample:
-                break
-            common, i_new, i_old = np.intersect1d(frame.ids, old.ids, return_indices=True)
-            if not len(common):
-                continue
-            if novel:
-                frame.paired.add(old.serial)
-                old.paired.add(frame.serial)
+        pieces = []
+        if partners:
+            H_forward = np.matmul(invert_transform(np.stack([old.pose for old in partners])),
+                                  frame.pose)                  # ^{S_old} E_{S_new}
+            score = (rotation_angle(H_forward[:, :3, :3])
+                     + np.linalg.norm(H_forward[:, :3, 3], axis=1) / cfg.excitation_length)
             phi_f = visuomotor.motion_features(H_forward)
             phi_b = visuomotor.motion_features(invert_transform(H_forward))
-            s_new, s_old = frame.states[i_new], old.states[i_old]
-            for c in range(2):
-                cam = slice(2 * c, 2 * c + 2)
-                moved = np.linalg.norm(s_new[:, cam] - s_old[:, cam], axis=1) >= \
-                    cfg.min_pixel_change
-                skipped += int((~moved).sum())
-                for t in np.flatnonzero(moved):
-                    if budget < 2 * cost_per_sample:
-                        break
-                    rows.append((c, s_new[t], phi_f, s_new[t, cam], s_old[t, cam]))
-                    rows.append((c, s_old[t], phi_b, s_old[t, cam], s_new[t, cam]))
-                    budget -= 2 * cost_per_sample
-        if not rows:
-            return None, skipped
-        cams = np.array([r[0] for r in rows], dtype=np.int64)
-        state = np.array([r[1] for r in rows])
-        data = np.empty((len(rows), _SAMPLE))
-        data[:, :12] = [r[2] for r in rows]
-        data[:, 12:14] = (np.array([r[3] for r in rows]) - self._centre) / self._scale
-        data[:, 14:16] = (np.array([r[4] for r in rows]) - self._centre) / self._scale
-        if self._state_tiles:
-            cams, state, data = self._rig_columns(cams, state, data)
-            if not len(cams):
-                return None, skipped
+            for p in np.argsort(-score, kind='stable').tolist():
+                old = partners[p]
+                if score[p] < cfg.min_excitation:
+                    skipped += len(old.ids)
+                    continue
+                if budget < cost:
+                    break
+                common, i_new, i_old = np.intersect1d(frame.ids, old.ids, return_indices=True)
+                if not len(common):
+                    continue
+                if novel:
+                    frame.paired.add(old.serial)
+                    old.paired.add(frame.serial)
+                s_new, s_old = frame.states[i_new], old.states[i_old]
+                change = np.hypot(s_new[:, 0::2] - s_old[:, 0::2], s_new[:, 1::2] - s_old[:, 1::2])
+                for c in range(2):
+                    moved = np.flatnonzero(change[:, c] >= cfg.min_pixel_change)
+                    skipped += len(common) - len(moved)
+                    moved = moved[:max(budget // cost, 0)]
+                    budget -= cost * len(moved)
+                    if len(moved):
+                        cam = slice(2 * c, 2 * c + 2)
+                        a, b = s_new[moved], s_old[moved]
+                        pieces.append((c, np.stack([a, b], axis=1), np.stack([phi_f[p], phi_b[p]]),
+                                       np.stack([a[:, cam], b[:, cam]], axis=1),
+                                       np.stack([b[:, cam], a[:, cam]], axis=1)))
+        m = 2 * sum(len(piece[1]) for piece in pieces)
+        cams = np.empty(m, dtype=np.int64)
+        state = np.empty((m, 4))
+        data = np.empty((m, _SAMPLE))
+        row = 0
+        for c, states, phi, p1, p2 in pieces:
+            n = 2 * len(states)
+            cams[row:row + n] = c
+            state[row:row + n] = states.reshape(n, 4)
+            data[row:row + n, :12] = np.tile(phi, (n // 2, 1))
+            data[row:row + n, 12:14] = p1.reshape(n, 2)
+            data[row:row + n, 14:16] = p2.reshape(n, 2)
+            row += n
+        data[:, 12:16] = (data[:, 12:16] - np.tile(self._centre, 2)) / self._scale
         return (cams, state, data), skipped
-
-    def _rig_columns(self, cams, states, data):
-        """Append the rig model's prediction of each sample's p2 and its Jacobian (hybrid).
-
-        A hybrid tile holds a residual ``delta`` of the depth-ratio parameters
-        over the rig model's (``psi = psi_rig(s1) + delta``); linearised at
-        ``delta = 0`` its prediction of a sample is ``p2_rig + J delta``, with
-        ``p2_rig`` the rig model's own (exact, distorted) prediction and ``J``
-        the depth-ratio Jacobian (``visuomotor.ratio_prediction_jacobian``) at
-        the rig's parameters of ``s1``. Samples the rig cannot predict (a point
-        that would pass behind a camera) are dropped.
-        """
-        phi = data[:, :12]
-        H = np.zeros((len(data), 4, 4))
-        H[:, :3, :4] = np.swapaxes(phi.reshape(-1, 4, 3), 1, 2)
-        H[:, 3, 3] = 1.0
-        predicted = np.full((len(data), 4), np.nan)
-        _, first, inverse = np.unique(phi, axis=0, return_index=True, return_inverse=True)
-        inverse = inverse.ravel()
-        for g, i in enumerate(first.tolist()):
-            members = np.flatnonzero(inverse == g)
-            predicted[members] = self._rig_rows(self.rig.predict, (4,), states[members], H[i])
-        rows = np.arange(len(data))
-        p2_rig = (predicted.reshape(-1, 2, 2)[rows, cams] - self._centre) / self._scale
-        psi = self._rig_native(self._rig_rows(self.rig.parameters, (2, 36), states)[rows, cams])
-        _, J, ratio = visuomotor.ratio_prediction_jacobian(psi, phi, data[:, 12:14])
-        out = np.concatenate([data, p2_rig, J.reshape(len(data), -1)], axis=1)
-        ok = np.all(np.isfinite(out), axis=1) & (ratio > 0.0)
-        return cams[ok], states[ok], out[ok]
 
     @staticmethod
     def _rig_rows(method, shape, states, *args):
@@ -625,61 +681,32 @@ class VisuomotorLearner:
                 continue
         return out
 
-    def _rig_native(self, theta_px):
-        """Return the depth-ratio parameters (normalised units) of pixel-unit theta (..., 36)."""
-        theta = np.einsum('pq,...q->...p', self._from_pixels, theta_px)
-        with np.errstate(invalid='ignore', divide='ignore'):
-            kappa = 1.0 + theta[..., 24:36] @ visuomotor.PHI_IDENTITY
-            return theta / kappa[..., None]
-
     def _learn(self, samples):
-        """Distribute samples to their tiles: bootstrap buffers or rank-1 updates."""
+        """Distribute samples to their tiles (bootstrap buffers or deferred updates); flush.
+
+        Returns the rank-1 updates applied, at most ``budget`` (:meth:`_flush`).
+        """
         cams, state, data = samples
         N = self.config.tilings
-        slots, created = self.store.acquire(self.coder.keys(state), self._tick)
-        for c in range(2):
-            self.banks[c].clear(created)
-            for slot in created.tolist():
-                self._boot[c].pop(slot, None)
-        if self._state_tiles:
-            self._start_residuals(created)
-        job_slot = slots.ravel()
-        job_sample = np.repeat(np.arange(len(cams)), N)
-        job_cam = cams[job_sample]
+        created = np.zeros(0, dtype=np.int64)
+        if len(cams):
+            slots, created = self.store.acquire(self.coder.keys(state), self._tick)
+            for c in range(2):
+                self.banks[c].clear(created)
+                self._boot[c].remove(created)
+            job_slot = slots.ravel()
+            job_sample = np.repeat(np.arange(len(cams)), N)
+            job_cam = cams[job_sample]
         count = 0
         for c in range(2):
-            mine = job_cam == c
-            active = self.banks[c].active[job_slot]
-            self._collect(c, job_slot[mine & ~active], job_sample[mine & ~active], data)
-            self._defer(c, job_slot[mine & active], data[job_sample[mine & active]], created)
-            count += self._flush(c)
+            if len(cams):
+                mine = job_cam == c
+                active = self.banks[c].active[job_slot]
+                self._collect(c, job_slot[mine & ~active], job_sample[mine & ~active], data)
+                self._defer(c, job_slot[mine & active], data[job_sample[mine & active]],
+                            created)
+            count += self._flush(c, limit=self.config.budget - count)
         return count
-
-    def _start_residuals(self, slots):
-        """Start hybrid tiles at the rig model's parameters: residual 0, prior covariance."""
-        if not len(slots):
-            return
-        dim = visuomotor.N_PARAMETERS
-        prior = np.broadcast_to(self.config.residual_prior * np.eye(dim), (len(slots), dim, dim))
-        for bank in self.banks:
-            bank.start(slots, np.zeros((len(slots), dim)), prior)
-
-    def forget_residuals(self):
-        """After a rig change: forget every tile, down-weight the image residual field.
-
-        The tiles' residuals belong to the old rig and would hold predictions
-        back; the image field describes the cameras' images, which a grasp
-        change leaves as they were, so it is only down-weighted (to 10 %) and
-        re-learns quickly if the cameras themselves changed.
-        """
-        if self.field is not None:
-            self.field.downweight(0.1)
-        self.store.clear()
-        for c, bank in enumerate(self.banks):
-            bank.clear(np.arange(bank.capacity))
-            self._boot[c] = {}
-            self._pending[c] = (np.zeros(0, dtype=np.int64), np.zeros((0, self._width)),
-                                np.zeros(0, dtype=np.int64))
 
     def _defer(self, c, slots, rows, created):
         """Add samples to camera ``c``'s pending updates; drop those of re-used slots."""
@@ -690,13 +717,15 @@ class VisuomotorLearner:
                             np.concatenate([old_ticks[keep],
                                             np.full(len(slots), self._tick, dtype=np.int64)]))
 
-    def _flush(self, c, everything=False):
+    def _flush(self, c, everything=False, limit=None):
         """Apply the pending samples of tiles that have a full block or waited long enough.
 
         A tile touched by one sample per frame would otherwise be read and
         written whole (36 x 36 doubles) for two rows: deferring its samples
         until ``max_block`` of them are pending, or for at most ``max_delay``
-        frames, moves the update from memory-bound to compute-bound.
+        frames, moves the update from memory-bound to compute-bound. At most
+        ``limit`` rows (2 per sample) are applied, the oldest samples first;
+        the others stay pending.
         """
         slots, rows, ticks = self._pending[c]
         if not len(slots):
@@ -710,10 +739,14 @@ class VisuomotorLearner:
             np.minimum.at(oldest, inverse, ticks)
             ready = (counts >= cfg.max_block) | (oldest <= self._tick - cfg.max_delay)
             due = ready[inverse]
+        if limit is not None:
+            due = np.flatnonzero(due)
+            due = np.isin(np.arange(len(slots)),
+                          due[np.argsort(ticks[due], kind='stable')[:max(limit // 2, 0)]])
         if not due.any():
             return 0
         self._pending[c] = (slots[~due], rows[~due], ticks[~due])
-        return self._update(c, slots[due], np.arange(int(due.sum())), rows[due])
+        return self._update(c, slots[due], rows[due])
 
     def flush(self):
         """Apply every pending rank-1 update now; return how many were applied."""
@@ -722,47 +755,37 @@ class VisuomotorLearner:
         return count
 
     def _collect(self, c, slots, sample_index, data):
-        """Append samples to the bootstrap buffers of camera ``c``; bootstrap ready tiles."""
+        """Append samples to the bootstrap buffers of camera ``c``; bootstrap ready tiles.
+
+        Reservoir sampling (``kernels.collect_samples``): a tile's buffer stays
+        a uniform sample of all its samples, so its excitation does not
+        collapse onto the latest motion.
+        """
         if not len(slots):
             return
         cfg = self.config
         order = np.argsort(slots, kind='stable')
         slots, sample_index = slots[order], sample_index[order]
         unique, starts = np.unique(slots, return_index=True)
-        ends = np.append(starts[1:], len(slots))
         self.stats.bootstrap_samples += len(slots)
-        ready = []
-        for slot, a, b in zip(unique.tolist(), starts.tolist(), ends.tolist()):
-            entry = self._boot[c].get(slot)
-            if entry is None:
-                entry = self._boot[c][slot] = [np.empty((cfg.bootstrap_max_samples, _SAMPLE)),
-                                               0, 0]
-            # Reservoir sampling: the buffer stays a uniform sample of all the tile's
-            # samples, so its excitation does not collapse onto the latest motion.
-            for k in sample_index[a:b].tolist():
-                if entry[1] < cfg.bootstrap_max_samples:
-                    entry[0][entry[1]] = data[k]
-                else:
-                    j = int(self._rng.integers(0, entry[1] + 1))
-                    if j < cfg.bootstrap_max_samples:
-                        entry[0][j] = data[k]
-                entry[1] += 1
-            if (min(entry[1], cfg.bootstrap_max_samples) >= cfg.bootstrap_min_samples
-                    and entry[1] - entry[2] >= _CHECK_EVERY):
-                entry[2] = entry[1]
-                ready.append(slot)
-        if ready:
-            self._bootstrap(c, ready)
+        pool = self._boot[c]
+        rows = pool.rows(unique)
+        ready = kernels.collect_samples(
+            rows, pool.data, pool.count, pool.checked, np.append(starts, len(slots)),
+            sample_index.astype(np.int64), np.ascontiguousarray(data),
+            self._rng.random(len(slots)), cfg.bootstrap_min_samples, _CHECK_EVERY)
+        if ready.any():
+            self._bootstrap(c, unique[ready])
 
     def _bootstrap(self, c, ready):
-        """Bootstrap the tiles ``ready`` whose samples are well conditioned, in batches."""
+        """Bootstrap the tiles ``ready`` (array of slots) whose samples are well conditioned."""
         cfg = self.config
-        by_size = {}
-        for slot in ready:
-            n = min(self._boot[c][slot][1], cfg.bootstrap_max_samples)
-            by_size.setdefault(n - n % _CHECK_EVERY, []).append(slot)
-        for n, group in by_size.items():
-            buf = np.stack([self._boot[c][slot][0][:n] for slot in group])
+        pool = self._boot[c]
+        held = np.minimum(pool.count[pool.index[ready]], cfg.bootstrap_max_samples)
+        sizes = held - held % _CHECK_EVERY
+        for n in np.unique(sizes).tolist():
+            group = ready[sizes == n]
+            buf = pool.data[pool.index[group], :n]
             # Tiles of one state first collect the same samples: solve each set once.
             digest = [hash(b.tobytes()) for b in buf]
             _, first, inverse = np.unique(digest, return_index=True, return_inverse=True)
@@ -771,64 +794,30 @@ class VisuomotorLearner:
                 cfg.bootstrap_rcond, cfg.refine_iterations))
             if not np.any(ok):
                 continue
-            slots = np.asarray(group, dtype=np.int64)[ok]
-            seen = np.array([2 * self._boot[c][slot][1] for slot in slots.tolist()])
+            slots = group[ok]
+            seen = 2 * pool.count[pool.index[slots]]
             self.banks[c].start(slots, theta[ok], sigma[ok], noise=noise[ok], rows=seen)
-            for slot in slots.tolist():
-                del self._boot[c][slot]
+            pool.remove(slots)
             self.stats.bootstrapped_tiles += int(ok.sum())
 
-    def _update(self, c, slots, sample_index, data):
-        """Rank-1 updates of camera ``c``'s bootstrapped tiles, in vectorised blocks."""
+    def _update(self, c, slots, data):
+        """Rank-1 updates of camera ``c``'s bootstrapped tiles from their samples (m, 16).
+
+        Each tile's samples are applied in their order, in blocks of
+        ``max_block`` samples whose rows are built at the tile's parameters
+        after the previous block (``kernels.learn_samples``, Eqs. 14 and 16).
+        """
         if not len(slots):
             return 0
-        cfg = self.config
         bank = self.banks[c]
         order = np.argsort(slots, kind='stable')
-        slots, sample_index = slots[order], sample_index[order]
-        unique, starts, counts = np.unique(slots, return_index=True, return_counts=True)
+        unique, starts = np.unique(slots[order], return_index=True)
         self._updated_tiles += len(unique)
-        rank = np.arange(len(slots)) - np.repeat(starts, counts)
-        group = np.repeat(np.arange(len(unique)), counts)
-        padded = np.vstack([data, np.r_[visuomotor.PHI_IDENTITY, np.zeros(data.shape[1] - 12)]])
-        pad = len(data)
-        done = 0
-        for round_start in range(0, int(counts.max()), cfg.max_block):
-            in_round = (rank >= round_start) & (rank < round_start + cfg.max_block)
-            g = group[in_round]
-            width = np.minimum(counts - round_start, cfg.max_block)
-            for low, high in ((1, 1), (2, 2), (3, 4), (5, cfg.max_block)):
-                chosen = np.flatnonzero((width >= low) & (width <= high))
-                if not len(chosen):
-                    continue
-                k = int(width[chosen].max())
-                table = np.full((len(unique), k), pad, dtype=np.int64)
-                sel = np.isin(g, chosen)
-                table[g[sel], rank[in_round][sel] - round_start] = sample_index[in_round][sel]
-                done += self._apply(bank, unique[chosen], padded[table[chosen]])
-        return done
-
-    def _apply(self, bank, slots, block):
-        """Build the rows of one block (b, k, 16 or 90) of samples and update the bank."""
-        phi, p1, p2 = block[..., :12], block[..., 12:14], block[..., 14:16]
-        theta = bank.theta[slots][:, None, :]
-        if self._state_tiles:
-            # Linear in the residual: rows J (the rig's Jacobian), innovations measured -
-            # (rig prediction + J delta). Padding rows are zeros and change nothing.
-            J = block[..., _HYBRID_SAMPLE - 72:].reshape(block.shape[:2] + (2, -1))
-            innovation = p2 - block[..., _SAMPLE:_SAMPLE + 2] - np.einsum(
-                'bkrp,bkp->bkr', J, np.broadcast_to(theta, J.shape[:2] + (theta.shape[-1],)))
-        elif self.config.mode == 'extended':
-            predicted, J, ratio = visuomotor.ratio_prediction_jacobian(theta, phi, p1)
-            live = ratio > 0.0
-            innovation = np.where(live[..., None], p2 - predicted, 0.0)
-            J = np.where(live[..., None, None], J, 0.0)
-        else:
-            J = visuomotor._regressor(phi, p1, p2)
-            innovation = (p2 - p1) - np.einsum('bkrp,bkp->bkr', J, np.broadcast_to(
-                theta, J.shape[:2] + (visuomotor.N_PARAMETERS,)))
-        b, k = block.shape[:2]
-        return bank.update(slots, J.reshape(b, 2 * k, -1), innovation.reshape(b, 2 * k))
+        live, square, bad = kernels.learn_samples(
+            bank.theta, bank.sigma, unique, np.append(starts, len(slots)).astype(np.int64),
+            np.ascontiguousarray(data[order]), self.config.mode == 'extended',
+            self.config.max_block, *bank.forgetting_arguments())
+        return bank.record(unique, live, square, bad)
 
     # ------------------------------------------------------------------- query
     def _tile_slots(self, state):
@@ -841,68 +830,53 @@ class VisuomotorLearner:
 
         Tile modes: the mean over the state's bootstrapped tiles (weighted by
         their precision unless ``average='mean'``); a camera without any is
-        NaN. Rig modes: the rig model's parameters of the state (Eq. 11 of
-        its cameras and the triangulated point), plus, in ``hybrid``, the
-        precision-weighted mean residual of the state's tiles that learned;
-        NaN before the rig model has a first estimate.
+        NaN. Rig modes: the rig model's parameters of the state (Eq. 11 of its
+        cameras, through its lens model, at the triangulated point; in
+        ``hybrid`` through the image residual field too); NaN before the rig
+        model has a first estimate.
         """
         return self._estimate(state).theta
 
     def _estimate(self, state):
         """Eq. 18 for one state: an :class:`_Estimate` (theta and what it is made of)."""
         state, slots = self._tile_slots(state)
-        cfg = self.config
         dim = visuomotor.N_PARAMETERS
         estimate = _Estimate(state, slots, np.full((2, dim), np.nan), np.full((2, dim), np.nan),
-                             np.zeros((2, dim)), np.zeros((2, len(slots)), dtype=bool),
-                             np.zeros((2, len(slots))))
-        base = None if self.rig is None else self._rig_base(state)
+                             np.zeros((2, len(slots)), dtype=bool), np.zeros((2, len(slots))))
+        if self.rig is not None:
+            estimate.theta = self._rig_theta(state)
+            return estimate
         for c, bank in enumerate(self.banks):
             index = np.maximum(slots, 0)
             active = (slots >= 0) & bank.active[index]
-            if self._state_tiles:
-                active &= bank.updates[index] > 0   # a tile that never learned is the prior
-            elif cfg.mode not in TILE_MODES:
-                active[:] = False
             weights = active.astype(np.float64)
-            if cfg.average == 'precision' and not self._state_tiles:
+            if self.config.average == 'precision':
                 weights = weights / np.maximum(bank.noise[index], 1e-12)
             mean, count = tiles.tile_average(bank.theta[index], active, weights)
             estimate.active[c] = active
             if count:
                 estimate.weights[c] = weights / weights.sum()
-                if self._state_tiles and cfg.average == 'precision':
-                    mean = residual_average(bank.theta[slots[active]], bank.sigma[slots[active]])
-            if base is not None:
-                estimate.residual[c] = mean if count else 0.0
-                native = base[c] + estimate.residual[c]
-            elif count:
-                native = mean
-            else:
-                continue
-            estimate.native[c] = native
-            estimate.theta[c] = self._to_pixels @ self._theta_from_native(native)
+                estimate.native[c] = mean
+                estimate.theta[c] = self._to_pixels @ self._theta_from_native(mean)
         return estimate
 
-    def _rig_base(self, state):
-        """Return the rig model's parameters (2, 36) of ``state`` (4,), native units; NaN if none.
+    def _rig_theta(self, state):
+        """Return the rig model's pixel-unit parameters (2, 36) of ``state`` (4,); NaN if none.
 
         With the image residual field, the state is first corrected to the rig
         model's image (``x_m + delta(x_m) = state``) and the parameters are
         carried through the field's local affine map.
         """
         if self.field is None:
-            theta = self._rig_rows(self.rig.parameters, (2, 36), state[None])[0]
-        else:
-            model = self.field.correct(state[None])
-            theta = parameters_through_field(
-                self._rig_rows(self.rig.parameters, (2, 36), model)[0], model[0],
-                self.field.offset(model)[0], self.field.jacobian(model)[0])
-        return self._rig_native(theta)
+            return self._rig_rows(self.rig.parameters, (2, 36), state[None])[0]
+        model = self.field.correct(state[None])
+        return parameters_through_field(
+            self._rig_rows(self.rig.parameters, (2, 36), model)[0], model[0],
+            self.field.offset(model)[0], self.field.jacobian(model)[0])
 
     def _theta_from_native(self, params):
         """Return theta (normalised units) of the estimators' own parameters."""
-        if self.config.mode != 'paper':
+        if self.config.mode == 'extended':
             return visuomotor.theta_from_ratio_parameters(params)
         return params
 
@@ -911,18 +885,15 @@ class VisuomotorLearner:
 
         The tile of tiling ``tiling`` that holds ``state`` (4,); NaN and 0 for a
         camera whose tile is not held or not bootstrapped (for experiments that
-        follow a single tile, like the paper's Fig. 4). In ``hybrid`` the tile's
-        parameters are the rig model's of the state plus the tile's residual.
+        follow a single tile, like the paper's Fig. 4).
         """
         state, slots = self._tile_slots(state)
         slot = int(slots[tiling])
         theta = np.full((2, visuomotor.N_PARAMETERS), np.nan)
         updates = np.zeros(2, dtype=np.int64)
-        base = None if self.rig is None else self._rig_base(state)
         for c, bank in enumerate(self.banks):
             if slot >= 0 and bank.active[slot]:
-                native = bank.theta[slot] if base is None else base[c] + bank.theta[slot]
-                theta[c] = self._to_pixels @ self._theta_from_native(native)
+                theta[c] = self._to_pixels @ self._theta_from_native(bank.theta[slot])
                 updates[c] = bank.updates[slot]
         return theta, updates
 
@@ -995,29 +966,23 @@ class VisuomotorLearner:
         """Return the stereo point (4,) of state ``state`` (4,) after hand motion ``H`` (4, 4).
 
         Tile modes: Eq. 12 with :meth:`parameters`. Rig modes: the rig model's
-        exact prediction through its lens model, plus (``hybrid``) the tiles'
-        residual, linearised as the tiles learn it (``p2_rig + J delta``).
-        Raises ``ValueError`` when a camera has no parameters for the state.
+        exact prediction through its lens model (in ``hybrid`` from the state
+        corrected by the image residual field, the prediction moved back by
+        the field where it lands). Raises ``ValueError`` when a camera has no
+        parameters for the state.
         """
-        e = self._estimate(state)
-        if np.isnan(e.theta).any():
-            raise ValueError('no parameters for this state in at least one camera')
+        state = check_finite('state', state, (4,))
         H = check_transform(H, 'H')
-        if self.rig is None:
-            return np.concatenate([visuomotor.predict(e.theta[c], H, e.state[2 * c:2 * c + 2])
-                                   for c in range(2)])
-        if self.field is not None:
-            model = self.rig.predict(self.field.correct(e.state[None]), H)
+        if self.rig is not None:
+            if self.field is None:
+                return self.rig.predict(state[None], H)[0]
+            model = self.rig.predict(self.field.correct(state[None]), H)
             return (model + self.field.offset(model))[0]
-        predicted = self.rig.predict(e.state[None], H)[0].astype(np.float64)
-        phi = visuomotor.motion_features(H)
-        for c in range(2):
-            if not e.active[c].any():
-                continue
-            p1 = (e.state[2 * c:2 * c + 2] - self._centre) / self._scale
-            _, J, _ = visuomotor.ratio_prediction_jacobian(e.native[c] - e.residual[c], phi, p1)
-            predicted[2 * c:2 * c + 2] += self._scale * (J @ e.residual[c])
-        return predicted
+        theta = self.parameters(state)
+        if np.isnan(theta).any():
+            raise ValueError('no parameters for this state in at least one camera')
+        return np.concatenate([visuomotor.predict(theta[c], H, state[2 * c:2 * c + 2])
+                               for c in range(2)])
 
     # -------------------------------------------------------------- lifecycle
     def reset(self):
@@ -1243,20 +1208,6 @@ class VisuomotorLearner:
             self.queue.append(_Frame(pose, arrays['queue_ids'][offset:offset + size],
                                      arrays['queue_states'][offset:offset + size]))
             offset += size
-
-
-def residual_average(residuals, sigmas):
-    """Eq. 18 for hybrid tiles: their residuals (t, p) averaged by precision matrix.
-
-    ``(sum_t Sigma_t^-1)^-1 sum_t Sigma_t^-1 delta_t``: each tile counts in
-    the directions its data excited; in the others its prior (0, the rig
-    model's parameters) does. The tiles share one innovation variance, the
-    rig model's residual, so it cancels.
-    """
-    information = np.linalg.inv(sigmas)
-    information = 0.5 * (information + np.swapaxes(information, 1, 2))
-    total = information.sum(axis=0)
-    return np.linalg.solve(total, np.einsum('tpq,tq->p', information, residuals))
 
 
 def bootstrap_parameters(phi, p1, p2, mode, rcond, iterations):
