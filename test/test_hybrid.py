@@ -29,6 +29,19 @@ def random_states(rng, rig, E_home, count):
     return out
 
 
+def scene_states(rng, rig, E_home, targets, count):
+    """Return ``count`` (E, P_B, state) of the scene's targets at random unvisited hand poses."""
+    out = []
+    while len(out) < count:
+        E = E_home @ geometry.random_transform(rng, 0.25, 0.08)
+        s, depth = rig.project(E, targets)
+        visible = np.flatnonzero(rig.visible(s, depth, margin=40.0))
+        if len(visible):
+            i = int(rng.choice(visible))
+            out.append((E, targets[i], s[i]))
+    return out
+
+
 def test_noise_free_hybrid_gives_the_true_parameters_of_unvisited_states():
     rng = np.random.default_rng(30)
     rig = synthetic.SyntheticRig()
@@ -91,16 +104,16 @@ def test_noisy_rig_modes_predict_unvisited_states_far_better_than_tiles(mode, ca
     assert tiles_known < 100 or tiles_mae > 5 * mae
 
 
-def test_grasp_change_forgets_the_residuals_and_relearns():
+def test_grasp_change_is_detected_and_relearned():
     rng = np.random.default_rng(36)
     rig = synthetic.SyntheticRig(noise=0.1)
     noise = np.random.default_rng(37)
     E_home = synthetic.home_pose()
     targets = synthetic.scene_targets(rng, E_home, rig, n=4)
     learner = VisuomotorLearner(mode='hybrid')
-    explore(learner, rig, rng, E_home, targets, 200, noise)
-    assert learner.rig.observable and learner.tile_counts()[0] > 0
-    before = learner.stats.change_alarms
+    explore(learner, rig, rng, E_home, targets, 150, noise)
+    assert learner.rig.observable and learner.stats.change_alarms == 0
+    weight = learner.field.weight.sum()
     change = geometry.transform_from(geometry.rotation_from_rotvec(
         np.radians([3.0, 3.0, 0.0])), [0.01, 0.0, 0.0])
     rig.mounts = [change @ m for m in rig.mounts]
@@ -108,16 +121,40 @@ def test_grasp_change_forgets_the_residuals_and_relearns():
     for E in synthetic.explore_poses(rng, E_home, 60):
         learner.observe(rig.observe(E, targets, noise), E)
         frames += 1
-        if learner.stats.change_alarms > before:
+        if learner.stats.change_alarms:
             break
-    assert learner.stats.change_alarms > before, 'the grasp change was not detected'
+    assert learner.stats.change_alarms == 1, 'the grasp change was not detected'
+    assert learner.field.weight.sum() <= 0.1 * weight + 1e-9, 'the residual field was kept'
     print('\ngrasp change detected after %d frames' % frames)
-    assert learner.tile_counts()[0] == 0 or learner.stats.queue_clears > 0
-    explore(learner, rig, rng, E_home, targets, 60, noise)
+    explore(learner, rig, rng, E_home, targets, 40, noise)
     tests = random_states(np.random.default_rng(38), rig, E_home, 40)
     mae, n = prediction_mae(learner, rig, tests, np.random.default_rng(39))
-    print('after 60 more frames: true-motion MAE %.4f px (%d motions)' % (mae, n))
+    print('after 40 more frames: true-motion MAE %.4f px (%d motions)' % (mae, n))
     assert n >= 30 and mae < 0.1
+
+
+def test_the_residual_field_holds_what_the_rig_model_does_not(capsys):
+    """A 1 px smooth image warp outside the lens family: the hybrid beats the rig model.
+
+    At the scene's targets seen from random hand poses the exploration did not
+    visit: the field holds the residual where targets have been seen in the images.
+    """
+    results = {}
+    for arm in ('rig', 'hybrid'):
+        rng = np.random.default_rng(45)
+        rig = synthetic.SyntheticRig(noise=0.25, warp=1.0, warp_period=256.0)
+        E_home = synthetic.home_pose()
+        targets = synthetic.scene_targets(rng, E_home, rig, n=4)
+        learner = VisuomotorLearner(mode=arm)
+        explore(learner, rig, rng, E_home, targets, 200, np.random.default_rng(46))
+        tests = scene_states(np.random.default_rng(47), rig, E_home, targets, 100)
+        results[arm] = prediction_mae(learner, rig, tests, np.random.default_rng(48))
+    with capsys.disabled():
+        print('\nunder a 1 px warp, 200 frames: rig model %.3f px, hybrid %.3f px (%d motions)'
+              % (results['rig'][0], results['hybrid'][0], results['hybrid'][1]))
+    assert results['hybrid'][1] >= 80
+    # Measured ratio 0.81 (0.347 / 0.427 px); margin 0.09.
+    assert results['hybrid'][0] < 0.9 * results['rig'][0]
 
 
 def state_of(learner):
@@ -127,12 +164,14 @@ def state_of(learner):
             learner.store.keys.tobytes(), [b.theta.tobytes() for b in learner.banks],
             [b.sigma.tobytes() for b in learner.banks],
             None if learner.rig is None else
-            {k: np.asarray(v).tobytes() for k, v in learner.rig.get_state().items()})
+            {k: np.asarray(v).tobytes() for k, v in learner.rig.get_state().items()},
+            None if learner.field is None else
+            {k: np.asarray(v).tobytes() for k, v in learner.field.state().items()})
 
 
 @pytest.mark.parametrize('mode', ['hybrid', 'extended'])
 def test_a_refused_frame_leaves_the_learner_unchanged(mode):
-    """Bad values and a frame whose tiles overflow the store: ValueError, nothing changed."""
+    """Bad values, and (tiles) a frame whose tiles overflow the store: nothing changes."""
     rng = np.random.default_rng(40)
     rig = synthetic.SyntheticRig()
     E_home = synthetic.home_pose()
@@ -160,7 +199,7 @@ def test_a_refused_frame_leaves_the_learner_unchanged(mode):
             refused += 1
     print('\n%s: %d frames refused for overflowing the store, each left the learner as it was'
           % (mode, refused))
-    assert refused > 0
+    assert refused > 0 or mode == 'hybrid'   # the hybrid holds no 4-D tiles
 
 
 def test_confidence_rates_the_precision_weighted_parameters_it_returns():

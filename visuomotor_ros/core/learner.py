@@ -106,6 +106,9 @@ class LearnerConfig:
     residual_gate_px : float
         Observations whose residual exceeds this (px, any coordinate) are not
         learned by the image field (a mis-tracked target, a change).
+    residual_forgetting : float
+        Exponential forgetting per observation of an image tile, in (0, 1]:
+        the rig model keeps improving, and residuals to its early estimates go stale.
     image_size : tuple of 2 int
         Image width and height (px), for the normalisation only.
     normalise : bool
@@ -214,6 +217,7 @@ class LearnerConfig:
     residual_tilings: int = 16
     residual_weight: float = 2.0
     residual_gate_px: float = 3.0
+    residual_forgetting: float = 1.0
     forgetting_mode: str = 'directional'
 
     def __post_init__(self):
@@ -263,6 +267,7 @@ class LearnerConfig:
             ('residual_tilings', 1 <= self.residual_tilings <= tiles.MAX_TILINGS),
             ('residual_weight', self.residual_weight > 0.0),
             ('residual_gate_px', self.residual_gate_px > 0.0),
+            ('residual_forgetting', 0.0 < self.residual_forgetting <= 1.0),
             ('forgetting_mode', self.forgetting_mode in rls.FORGETTING_MODES),
         ]
         for name, ok in checks:
@@ -449,7 +454,8 @@ class VisuomotorLearner:
         self.field = None
         if config.mode == 'hybrid':
             self.field = ImageResidual(config.image_size, config.residual_width,
-                                       config.residual_tilings, config.residual_weight)
+                                       config.residual_tilings, config.residual_weight,
+                                       config.residual_forgetting)
         empty = (np.zeros(0, dtype=np.int64), np.zeros((0, _SAMPLE)),
                  np.zeros(0, dtype=np.int64))
         self._pending = [empty, empty]
@@ -497,7 +503,11 @@ class VisuomotorLearner:
                 queued.paired = partners
             raise
         if self.rig is not None:
-            step = self.rig.observe(dict(zip(ids.tolist(), states)), pose)
+            seen = states
+            if self.field is not None and self.field.observations and len(ids):
+                # The rig model learns the images as the field explains them.
+                seen = self.field.correct(states)
+            step = self.rig.observe(dict(zip(ids.tolist(), seen)), pose)
             if step.alarm:
                 # The residual field describes the cameras' images, which a grasp
                 # change leaves as they were: down-weighted (to 10 %), it re-learns

@@ -70,6 +70,7 @@ class ImageResidual:
         shape = (2, self.tilings) + self.grid
         self.weight = np.zeros(shape)
         self.mean = np.zeros(shape + (2,))
+        self.square = np.zeros(shape)   # mean |r|^2 of the tile's residuals
         self.observations = 0
 
     def _cells(self, points):
@@ -94,16 +95,28 @@ class ImageResidual:
             np.add.at(count, (tiling, row, col), 1.0)
             spread = np.broadcast_to(residuals[:, None, 2 * c:2 * c + 2], row.shape + (2,))
             np.add.at(total, (tiling, row, col), spread)
+            squares = np.zeros(count.shape)
+            np.add.at(squares, (tiling, row, col), np.broadcast_to(
+                (residuals[:, None, 2 * c:2 * c + 2] ** 2).sum(axis=2), row.shape))
             seen = count > 0
             kept = self.weight[c] * self.forgetting ** count
             weight = kept + count
             self.mean[c][seen] = ((kept[seen, None] * self.mean[c][seen] + total[seen])
                                   / weight[seen, None])
+            self.square[c][seen] = (kept[seen] * self.square[c][seen] + squares[seen]) \
+                / weight[seen]
             self.weight[c] = weight
         self.observations += len(points)
 
     def offset(self, points):
-        """Return ``delta`` (n, 4) at stereo points (n, 4): Eq. 18 by precision, prior included."""
+        """Return ``delta`` (n, 4) at stereo points (n, 4): Eq. 18 by precision, prior included.
+
+        Then shrunk by its significance: with ``v`` the variance of the
+        estimate (the tiles' residual variance over their weight, prior
+        included), ``delta`` is scaled by ``max(0, 1 - 2 v / |delta|^2)``, so a
+        field of pure noise (a rig model that holds everything) stays at 0
+        while a residual well above its noise passes almost unchanged.
+        """
         points = check_finite('points', points, (None, 4))
         out = np.empty_like(points)
         tiling = np.arange(self.tilings)[None, :]
@@ -111,8 +124,16 @@ class ImageResidual:
             row, col = self._cells(points[:, 2 * c:2 * c + 2])
             w = self.weight[c, tiling, row, col]
             m = self.mean[c, tiling, row, col]
-            out[:, 2 * c:2 * c + 2] = np.einsum('nt,ntk->nk', w, m) / (
+            delta = np.einsum('nt,ntk->nk', w, m) / (
                 w.sum(axis=1) + self.tilings * self.prior_weight)[:, None]
+            spread = np.maximum(self.square[c, tiling, row, col] - (m ** 2).sum(axis=2), 0.0)
+            # The tilings of a point share most observations: the variance of one
+            # tile's mean, not of an average of independent ones.
+            variance = np.mean(0.5 * spread / (w + self.prior_weight), axis=1)
+            size = (delta ** 2).sum(axis=1)
+            with np.errstate(invalid='ignore', divide='ignore'):
+                keep = np.where(size > 0.0, np.maximum(0.0, 1.0 - 2.0 * variance / size), 0.0)
+            out[:, 2 * c:2 * c + 2] = delta * keep[:, None]
         return out
 
     def jacobian(self, points):
@@ -147,19 +168,23 @@ class ImageResidual:
     def state(self):
         """Return the field as arrays (for checkpoints)."""
         return {'weight': self.weight.copy(), 'mean': self.mean.copy(),
-                'observations': np.array(self.observations)}
+                'square': self.square.copy(), 'observations': np.array(self.observations)}
 
     def restore(self, arrays):
         """Load :meth:`state` arrays back; ``ValueError`` on wrong shapes or values."""
         weight = np.asarray(arrays['weight'], dtype=np.float64)
         mean = np.asarray(arrays['mean'], dtype=np.float64)
-        if weight.shape != self.weight.shape or mean.shape != self.mean.shape:
-            raise ValueError('residual field arrays of shapes %s, %s, expected %s, %s'
-                             % (weight.shape, mean.shape, self.weight.shape, self.mean.shape))
+        square = np.asarray(arrays['square'], dtype=np.float64)
+        if weight.shape != self.weight.shape or mean.shape != self.mean.shape \
+                or square.shape != self.square.shape:
+            raise ValueError('residual field arrays of shapes %s, %s, %s, expected %s, %s, %s'
+                             % (weight.shape, mean.shape, square.shape, self.weight.shape,
+                                self.mean.shape, self.square.shape))
         if not (np.all(np.isfinite(weight)) and np.all(np.isfinite(mean))
-                and np.all(weight >= 0.0)):
+                and np.all(np.isfinite(square)) and np.all(weight >= 0.0)
+                and np.all(square >= 0.0)):
             raise ValueError('residual field arrays hold NaN/Inf or negative weights')
-        self.weight, self.mean = weight.copy(), mean.copy()
+        self.weight, self.mean, self.square = weight.copy(), mean.copy(), square.copy()
         self.observations = int(arrays['observations'])
 
 
