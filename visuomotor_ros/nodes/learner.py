@@ -46,6 +46,7 @@ from visuomotor_ros.conversions import (InvalidMessage, nanoseconds_from_stamp,
 from visuomotor_ros.core.geometry import invert_transform
 from visuomotor_ros.core.kinematics import DHTable, forward_kinematics, WAM_DH
 from visuomotor_ros.core.learner import LearnerConfig, MODES, VisuomotorLearner
+from visuomotor_ros.core.rig import RigConfig
 from visuomotor_ros.interfaces import (features_from_message, PARAMETERS, PREDICTED_FEATURES,
                                        table_message)
 from visuomotor_ros.nodes.common import (add_validation, declare_params, param, RateLimitedLogger,
@@ -226,12 +227,31 @@ class LearnerParams(KinematicsParams):
     min_pixel_change: float = param(2.0, 'pairs moving a target less than this (px) are '
                                     'skipped', 0.0, 100.0)
     forgetting: float = param(1.0, 'exponential forgetting factor per rank-1 update', 0.5, 1.0)
-    mode: str = param('hybrid', "'hybrid': the global rig model with tiles on its residual; "
-                      "'rig': the rig model alone; 'extended': tiles only, RLS on the "
-                      "prediction error; 'paper': tiles only, the paper's RLS on Eq. 12",
+    mode: str = param(LearnerConfig.mode, "'hybrid': the global rig model with an image "
+                      "residual field; 'rig': the rig model alone; 'extended': tiles only, RLS "
+                      "on the prediction error; 'paper': tiles only, the paper's RLS on Eq. 12",
                       choices=MODES)
-    residual_prior: float = param(1e3, 'hybrid: prior covariance of a tile residual (units of '
-                                  'the innovation variance, normalised coordinates)', 1e-6, 1e12)
+    rig_window: int = param(RigConfig.window, 'rig model: keyframes kept in its window', 8,
+                            1000)
+    rig_max_targets: int = param(RigConfig.max_targets, 'rig model: targets it estimates at '
+                                 'most', 1, 1000)
+    rig_loss: str = param(RigConfig.loss, 'rig model: robust loss of its fit',
+                          choices=('linear', 'huber', 'cauchy'))
+    rig_distortion: bool = param(RigConfig.distortion, 'rig model: estimate the lens '
+                                 'distortion (k1, k2, p1, p2)')
+    rig_max_sigma_px: float = param(RigConfig.max_sigma_px, 'rig model: observable once its '
+                                    'predicted pixel deviation is below this (px)', 1e-3, 100.0)
+    rig_change_threshold: float = param(RigConfig.change_threshold, 'rig model: a grasp or '
+                                        'camera change is raised when the innovations exceed '
+                                        'this many times the residual level', 1.5, 1000.0)
+    residual_width: float = param(LearnerConfig.residual_width, 'hybrid: tile width of the '
+                                  'image residual field (px)', 4.0, 1024.0)
+    residual_tilings: int = param(LearnerConfig.residual_tilings, 'hybrid: tilings of the '
+                                  'image residual field', 1, 64)
+    residual_weight: float = param(LearnerConfig.residual_weight, 'hybrid: prior weight '
+                                   '(observations) of a residual tile', 1e-3, 1e6)
+    residual_gate_px: float = param(LearnerConfig.residual_gate_px, 'hybrid: residuals above '
+                                    'this (px) are not learned', 0.01, 100.0)
     image_width: int = param(640, 'image width (px), for normalisation and checks', 16, 8192)
     image_height: int = param(480, 'image height (px)', 16, 8192)
     features_topic: str = param('features', 'input: STEREO_FEATURES PointCloud2')
@@ -259,8 +279,17 @@ def learner_config(params):
                          capacity=params.capacity, queue_length=params.queue_length,
                          budget=params.budget, min_pixel_change=params.min_pixel_change,
                          forgetting=params.forgetting, mode=params.mode,
-                         residual_prior=params.residual_prior,
-                         image_size=(params.image_width, params.image_height))
+                         image_size=(params.image_width, params.image_height),
+                         rig=RigConfig(image_size=(params.image_width, params.image_height),
+                                       window=params.rig_window,
+                                       max_targets=params.rig_max_targets,
+                                       loss=params.rig_loss, distortion=params.rig_distortion,
+                                       max_sigma_px=params.rig_max_sigma_px,
+                                       change_threshold=params.rig_change_threshold),
+                         residual_width=params.residual_width,
+                         residual_tilings=params.residual_tilings,
+                         residual_weight=params.residual_weight,
+                         residual_gate_px=params.residual_gate_px)
 
 
 def predicted_rows(learner, previous, features, motion):
@@ -317,7 +346,7 @@ def rig_diagnostics(learner):
 
 
 def learner_readiness(learner):
-    """Return (ready, message) for the diagnostics: is the learner's model usable yet?"""
+    """Return whether the learner's model is usable yet, and a message saying why (or not)."""
     if learner.rig is not None:
         if learner.rig.observable:
             return True, 'rig model observable'
