@@ -8,7 +8,7 @@ PYTEST_ARGS ?=
 
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
-.PHONY: all venv demo demo-core test bench experiments soak lint clean
+.PHONY: all venv demo demo-core test bench experiments soak lint docs clean
 
 all: test
 
@@ -22,6 +22,7 @@ venv: $(STAMP)
 
 demo: $(STAMP)
 	$(PY) -m visuomotor_ros.graph_demo
+	$(PY) -m visuomotor_ros.docs
 
 demo-core: $(STAMP)
 	$(PY) -m visuomotor_ros.demo
@@ -32,19 +33,27 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) scripts/bench_core.py
 	$(PY) scripts/bench_latency.py
+	$(PY) -m visuomotor_ros.docs
 
-# Every experiment of the README's results table (Sec. VIII and beyond), into results/.
+# Every experiment of docs/experiments.md (Sec. VIII and beyond), into results/; each target
+# that writes a committed results/*.json then re-renders the docs' tables from it (make docs).
 experiments: $(STAMP)
 	$(PY) -m visuomotor_ros.experiments.convergence
 	$(PY) -m visuomotor_ros.experiments.adaptation
 	$(PY) -m visuomotor_ros.experiments.accuracy
 	$(PY) -m visuomotor_ros.experiments.servo_benchmark
+	$(PY) -m visuomotor_ros.docs
 
 soak: $(STAMP)
 	$(PY) scripts/soak.py
+	$(PY) -m visuomotor_ros.docs
 
 lint: $(STAMP)
 	$(PY) -m flake8
+
+# Render the generated tables of README.md and docs/ from the parameter specs and results/*.json.
+docs: $(STAMP)
+	$(PY) -m visuomotor_ros.docs
 
 clean:
 	rm -rf $(VENV) build install log results/*.tmp

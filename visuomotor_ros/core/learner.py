@@ -34,22 +34,29 @@ side, which improves the conditioning of Eq. 15 by orders of magnitude;
 :meth:`VisuomotorLearner.parameters` returns pixel-unit parameters.
 """
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 import json
 import os
 import tempfile
 
 import numpy as np
 
-from visuomotor_ros.core import rls, tiles, visuomotor
+from visuomotor_ros.core import kernels, rls, tiles, visuomotor
 from visuomotor_ros.core.geometry import (check_finite, check_transform, invert_transform,
-                                          rotation_angle, transform_from,
-                                          rotation_from_rotvec)
+                                          rotation_angle)
+from visuomotor_ros.core.residual import ImageResidual, parameters_through_field
+from visuomotor_ros.core.rig import RigConfig, RigModel
 
-MODES = ('extended', 'paper')
+#: ``hybrid``: the rig model with tiles on its residual (default); ``rig``: the rig model
+#: alone; ``extended``: tiles only (prediction-error RLS); ``paper``: tiles with Eq. 12's RLS.
+MODES = ('hybrid', 'rig', 'extended', 'paper')
+#: Modes whose tiles learn the whole visuomotor function (bootstrapped from their samples).
+TILE_MODES = ('extended', 'paper')
+#: Modes that hold a rig model (``core.rig``).
+RIG_MODES = ('hybrid', 'rig')
 AVERAGES = ('precision', 'mean')
 PAIRINGS = ('all', 'novel')
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the rig model (modes hybrid and rig)
 _SAMPLE = 16  # phi (12), p1 (2), p2 (2)
 _CHECK_EVERY = 16  # samples between two conditioning checks of a tile
 
@@ -69,14 +76,39 @@ class LearnerConfig:
     queue_length : int
         Visited states kept for pairing (Sec. VII).
     budget : int
-        Rank-1 updates spent per frame, at most.
+        Rank-1 updates per frame, at most: a true cap on what one
+        :meth:`VisuomotorLearner.observe` applies, deferred samples included.
+        A frame's new samples are limited to the budget left after the rows
+        already waiting (each sample costs 2 rows in each of its N tiles,
+        counted whether the tile updates or bootstraps), so a flush never
+        exceeds it.
     min_pixel_change : float
         Pairs whose image change in a camera is below this (px) are skipped,
         and a frame that moved no target by this much is not queued.
     forgetting : float
         Exponential forgetting factor per rank-1 update, in (0, 1].
     mode : str
-        ``'extended'`` (prediction-error RLS) or ``'paper'`` (Eq. 12 RLS).
+        ``'hybrid'`` (default): the global rig model (``core.rig``) gives every
+        state's parameters (Eq. 11 of its two cameras and the triangulated
+        point) and the tiles learn only its residual; ``'rig'``: the rig model
+        alone; ``'extended'``: tiles only, prediction-error RLS; ``'paper'``:
+        tiles only, Eq. 12's RLS.
+    rig : RigConfig or dict, optional
+        Settings of the rig model (modes ``hybrid`` and ``rig``); its image
+        size is the learner's.
+    residual_width, residual_tilings : float, int
+        Tile width (px) and tilings of the hybrid's image residual field
+        (``core.residual``: what the rig model does not hold, per camera over
+        the image, tile coded in 2-D).
+    residual_weight : float
+        Prior weight (in observations) of an image tile's residual 0 (the rig
+        model's own image).
+    residual_gate_px : float
+        Observations whose residual exceeds this (px, any coordinate) are not
+        learned by the image field (a mis-tracked target, a change).
+    residual_forgetting : float
+        Exponential forgetting per observation of an image tile, in (0, 1]:
+        the rig model keeps improving, and residuals to its early estimates go stale.
     image_size : tuple of 2 int
         Image width and height (px), for the normalisation only.
     normalise : bool
@@ -137,11 +169,20 @@ class LearnerConfig:
         ``change_gain`` times its smallest one, so the old estimate stays a
         prior of bounded weight in every direction and the poorly excited
         directions are not inflated further).
+    forgetting_mode : str
+        ``'directional'`` (default): a fraction ``1 - forgetting`` of the
+        information along each incoming row is forgotten, none in the
+        directions the rows do not excite, so there is no covariance wind-up
+        and no guard is needed; along a direction that gets a fraction f of a
+        tile's rows the memory is about ``1 / (f (1 - forgetting))`` rows.
+        ``'exponential'``: Eq. 16 with ``forgetting``, every direction
+        forgets, guarded by ``max_trace`` (``rls.RLSBank``).
     max_trace : float
-        Forgetting is suspended for a tile whose ``trace(Sigma)`` (normalised
-        units) exceeds this (``rls.RLSBank``): a guard against covariance
-        wind-up. Poorly excited tiles can start above 1e4, which turns
-        forgetting off for them; ``inf`` removes the guard.
+        With ``forgetting_mode='exponential'`` only: forgetting is suspended
+        for a tile whose ``trace(Sigma)`` (normalised units) exceeds this, a
+        guard against covariance wind-up. Poorly excited tiles can start
+        above 1e4, which turns forgetting off for them; ``inf`` removes the
+        guard.
     """
 
     tile_widths: tuple = (32.0, 32.0, 32.0, 32.0)
@@ -151,7 +192,7 @@ class LearnerConfig:
     budget: int = 20000
     min_pixel_change: float = 2.0
     forgetting: float = 1.0
-    mode: str = 'extended'
+    mode: str = 'hybrid'
     image_size: tuple = (640, 480)
     normalise: bool = True
     bootstrap_min_samples: int = 48
@@ -171,11 +212,29 @@ class LearnerConfig:
     change_cooldown: int = 64
     max_trace: float = 1e4
     change_reset: str = 'scale'
+    rig: RigConfig = None
+    residual_width: float = 32.0
+    residual_tilings: int = 16
+    residual_weight: float = 2.0
+    residual_gate_px: float = 3.0
+    residual_forgetting: float = 1.0
+    forgetting_mode: str = 'directional'
 
     def __post_init__(self):
         """Validate every field; raise ``ValueError`` naming the bad one."""
         object.__setattr__(self, 'tile_widths', tuple(float(w) for w in self.tile_widths))
         object.__setattr__(self, 'image_size', tuple(int(v) for v in self.image_size))
+        rig = self.rig
+        if rig is None:
+            rig = RigConfig(image_size=self.image_size)
+        elif isinstance(rig, dict):
+            rig = RigConfig(**dict(rig, image_size=rig.get('image_size', self.image_size)))
+        if not isinstance(rig, RigConfig):
+            raise ValueError('rig must be a RigConfig or a dict of its fields, got %r' % (rig,))
+        if tuple(rig.image_size) != self.image_size:
+            raise ValueError('rig.image_size %s differs from image_size %s'
+                             % (tuple(rig.image_size), self.image_size))
+        object.__setattr__(self, 'rig', rig)
         if len(self.tile_widths) != 4 or min(self.tile_widths) <= 0.0:
             raise ValueError('tile_widths must be 4 positive widths (px)')
         if len(self.image_size) != 2 or min(self.image_size) <= 0:
@@ -204,6 +263,12 @@ class LearnerConfig:
             ('change_cooldown', self.change_cooldown >= 0),
             ('change_reset', self.change_reset in rls.CHANGE_RESETS),
             ('max_trace', self.max_trace > 0.0),
+            ('residual_width', self.residual_width > 0.0),
+            ('residual_tilings', 1 <= self.residual_tilings <= tiles.MAX_TILINGS),
+            ('residual_weight', self.residual_weight > 0.0),
+            ('residual_gate_px', self.residual_gate_px > 0.0),
+            ('residual_forgetting', 0.0 < self.residual_forgetting <= 1.0),
+            ('forgetting_mode', self.forgetting_mode in rls.FORGETTING_MODES),
         ]
         for name, ok in checks:
             if not ok:
@@ -253,6 +318,18 @@ class _Frame:
 
 
 @dataclass
+class _Estimate:
+    """Eq. 18 for one state, with what it is made of (for confidence and prediction)."""
+
+    state: np.ndarray     # (4,)
+    slots: np.ndarray     # (N,) the state's tile slots, -1 where not held
+    theta: np.ndarray     # (2, 36) pixel units, NaN where none
+    native: np.ndarray    # (2, 36) tile modes: the estimators' own coordinates
+    active: np.ndarray    # (2, N) tiles averaged
+    weights: np.ndarray   # (2, N) their normalised weights
+
+
+@dataclass
 class LearnerStats:
     """Counters of the learner's work."""
 
@@ -267,34 +344,73 @@ class LearnerStats:
     queue_clears: int = 0
 
 
-def check_features(features):
-    """Return sorted ids (n,) and stereo points (n, 4) of ``{target_id: (Lx, Ly, Rx, Ry)}``.
+class _Reservoirs:
+    """The bootstrap buffers of one camera's tiles, pooled in arrays for the kernels.
 
-    Raises ``ValueError`` for a non-mapping, non-integer ids, wrong shapes or NaN/Inf.
+    A mapping ``slot -> [samples (size, 16), count, checked]`` for the tiles
+    that are collecting (read-only entries; ``__setitem__`` loads one), as
+    checkpoints use it, over the arrays ``data`` (buffers, size, 16),
+    ``count`` and ``checked`` that ``kernels.collect_samples`` fills.
     """
-    if not hasattr(features, 'items'):
-        raise ValueError('features must be a mapping {target_id: (Lx, Ly, Rx, Ry)}')
-    ids, states = [], []
-    for key, value in features.items():
-        if isinstance(key, (bool, str, bytes)) or not isinstance(key, (int, np.integer)) \
-                and not (isinstance(key, float) and key.is_integer()):
-            raise ValueError('target ids must be integers, got %r' % (key,))
-        ids.append(int(key))
-        states.append(check_finite('features[%r]' % (key,), value, (4,)))
-    if not ids:
-        return np.zeros(0, dtype=np.int64), np.zeros((0, 4))
-    order = np.argsort(ids)
-    return np.asarray(ids, dtype=np.int64)[order], np.asarray(states)[order]
 
+    def __init__(self, capacity, size):
+        self.index = np.full(capacity, -1, dtype=np.int64)
+        self.data = np.empty((0, size, _SAMPLE))
+        self.count = np.zeros(0, dtype=np.int64)
+        self.checked = np.zeros(0, dtype=np.int64)
+        self._free = np.zeros(0, dtype=np.int64)
 
-def _reference_motions():
-    """Six rotations of 0.1 rad and six translations of 3 cm about/along the axes."""
-    motions = []
-    for axis in np.eye(3):
-        for sign in (1.0, -1.0):
-            motions.append(transform_from(rotation_from_rotvec(0.1 * sign * axis), np.zeros(3)))
-            motions.append(transform_from(np.eye(3), 0.03 * sign * axis))
-    return visuomotor.motion_features(np.stack(motions))
+    def rows(self, slots):
+        """Return the buffer rows of ``slots`` (distinct), giving empty buffers to new ones."""
+        rows = self.index[slots]
+        new = slots[rows < 0]
+        if len(new) > len(self._free):
+            grow = max(len(new) - len(self._free), len(self.count), 64)
+            size = len(self.count)
+            self.data = np.concatenate([self.data, np.empty((grow,) + self.data.shape[1:])])
+            self.count = np.concatenate([self.count, np.zeros(grow, dtype=np.int64)])
+            self.checked = np.concatenate([self.checked, np.zeros(grow, dtype=np.int64)])
+            self._free = np.concatenate([np.arange(size + grow - 1, size - 1, -1), self._free])
+        given, self._free = self._free[len(self._free) - len(new):], \
+            self._free[:len(self._free) - len(new)]
+        self.index[new] = given
+        self.count[given] = 0
+        self.checked[given] = 0
+        return self.index[slots]
+
+    def remove(self, slots):
+        """Drop the buffers of ``slots`` (those that have none are ignored)."""
+        slots = np.asarray(slots, dtype=np.int64)
+        rows = self.index[slots]
+        held = rows >= 0
+        self._free = np.concatenate([self._free, rows[held]])
+        self.index[slots[held]] = -1
+
+    def __contains__(self, slot):
+        """Return True if ``slot`` is collecting samples."""
+        return bool(self.index[slot] >= 0)
+
+    def __len__(self):
+        """Return the number of tiles collecting samples."""
+        return int(np.count_nonzero(self.index >= 0))
+
+    def __getitem__(self, slot):
+        """Return ``[samples (size, 16), count, checked]`` of ``slot``."""
+        row = self.index[slot]
+        if row < 0:
+            raise KeyError(slot)
+        return [self.data[row], int(self.count[row]), int(self.checked[row])]
+
+    def __setitem__(self, slot, entry):
+        """Load ``[samples (<= size, 16), count, checked]`` into the buffer of ``slot``."""
+        row = self.rows(np.array([slot], dtype=np.int64))[0]
+        samples = np.asarray(entry[0])
+        self.data[row, :len(samples)] = samples
+        self.count[row], self.checked[row] = entry[1], entry[2]
+
+    def items(self):
+        """Return ``(slot, entry)`` of every collecting tile, by slot."""
+        return [(int(slot), self[slot]) for slot in np.flatnonzero(self.index >= 0)]
 
 
 class VisuomotorLearner:
@@ -320,7 +436,8 @@ class VisuomotorLearner:
                                   change_threshold=config.change_threshold,
                                   change_gain=config.change_gain,
                                   change_cooldown=config.change_cooldown,
-                                  change_reset=config.change_reset)
+                                  change_reset=config.change_reset,
+                                  forgetting_mode=config.forgetting_mode)
                       for _ in range(2)]
         width, height = config.image_size
         if config.normalise:
@@ -330,20 +447,34 @@ class VisuomotorLearner:
             self._centre, self._scale = np.zeros(2), 1.0
         self._to_pixels = np.linalg.inv(
             visuomotor.normalisation_matrix(self._centre, self._scale))
-        self._boot = [{}, {}]
+        self._boot = [_Reservoirs(config.capacity, config.bootstrap_max_samples)
+                      for _ in range(2)]
         self._rng = np.random.default_rng(config.seed)
-        empty = (np.zeros(0, dtype=np.int64), np.zeros((0, _SAMPLE)), np.zeros(0, dtype=np.int64))
+        self.rig = RigModel(config.rig) if config.mode in RIG_MODES else None
+        self.field = None
+        if config.mode == 'hybrid':
+            self.field = ImageResidual(config.image_size, config.residual_width,
+                                       config.residual_tilings, config.residual_weight,
+                                       config.residual_forgetting)
+        empty = (np.zeros(0, dtype=np.int64), np.zeros((0, _SAMPLE)),
+                 np.zeros(0, dtype=np.int64))
         self._pending = [empty, empty]
         self.queue = []
         self.stats = LearnerStats()
         self._tick = 0
         self._updated_tiles = 0
         self._anonymous = -1
-        self._references = _reference_motions()
+        self._references = visuomotor.reference_motions()
 
     # ----------------------------------------------------------------- learning
     def observe(self, features, pose):
         """Learn from one frame; return the number of rank-1 updates made.
+
+        The tiles learn from the frame's pairs with the queue (with the rig
+        model as it stood before the frame, in mode ``hybrid``), then the rig
+        model takes the frame. A rig-model change alarm (grasp or camera
+        change) forgets the tiles' residuals and the queue, whose states were
+        seen before the change.
 
         Parameters
         ----------
@@ -355,21 +486,60 @@ class VisuomotorLearner:
         Raises
         ------
         ValueError
-            On bad features or a non-rigid pose; the learner is then unchanged.
+            On bad features or a non-rigid pose, or a frame whose tiles do not
+            fit the store; the learner is then unchanged (every counter too).
         """
-        ids, states = check_features(features)
+        ids, states = visuomotor.check_features(features)
         pose = check_transform(pose, 'pose')
         if len(ids):
             self.coder.coordinates(states)
+        undo = (replace(self.stats), self._tick, self._anonymous,
+                [(f, set(f.paired)) for f in self.queue])
+        try:
+            count = self._observe_tiles(ids, states, pose)
+        except ValueError:
+            self.stats, self._tick, self._anonymous, paired = undo
+            for queued, partners in paired:
+                queued.paired = partners
+            raise
+        if self.rig is not None:
+            seen = states
+            if self.field is not None and self.field.observations and len(ids):
+                # The rig model learns the images as the field explains them.
+                seen = self.field.correct(states)
+            step = self.rig.observe(dict(zip(ids.tolist(), seen)), pose)
+            if step.alarm:
+                # The residual field describes the cameras' images, which a grasp
+                # change leaves as they were: down-weighted (to 10 %), it re-learns
+                # quickly should the cameras themselves have changed.
+                self.stats.change_alarms += 1
+                if self.field is not None:
+                    self.field.downweight(0.1)
+            elif self.field is not None and self.rig.observable and len(ids):
+                self._learn_field(ids, states, pose)
+        return count
+
+    def _learn_field(self, ids, states, pose):
+        """Feed the image residual field this frame's residuals to the rig model's points."""
+        model = self.rig.reproject(ids, pose)
+        residual = states - model
+        keep = np.all(np.isfinite(model), axis=1) & (
+            np.abs(residual).max(axis=1) <= self.config.residual_gate_px)
+        if keep.any():
+            self.field.update(model[keep], residual[keep])
+
+    def _observe_tiles(self, ids, states, pose):
+        """Learn the frame's pairs in the tiles (Sec. VII: queue, pairs, updates)."""
         self.stats.frames += 1
         self._tick += 1
+        self.stats.last_updates = 0
         frame = _Frame(pose, ids, states, serial=self._tick)
         if not len(ids) or not self._moved(frame):
-            self.stats.last_updates = 0
             return 0
         kept, admitted = self._queue_plan(frame)
         count = 0
-        if admitted or self.config.pairing == 'all':
+        learning = self.config.mode in TILE_MODES
+        if learning and (admitted or self.config.pairing == 'all'):
             alarms = sum(bank.alarms for bank in self.banks)
             self._updated_tiles = 0
             samples, cost_skipped = self._pair_samples(frame)
@@ -430,77 +600,122 @@ class VisuomotorLearner:
         return kept, bool(len(kept) < len(self.queue) or nearest >= cfg.queue_spacing)
 
     def _pair_samples(self, frame):
-        """Build the samples of this frame's pairs, most excited first, within the budget."""
+        """Build the samples of this frame's pairs, most excited first, within the budget.
+
+        The budget left for new samples is ``budget`` minus the rows already
+        waiting (:meth:`_flush`); a target seen in both frames of a pair gives,
+        per camera where it moved, two samples (one per direction) of 2 rows
+        in each of its N tiles.
+
+        Returns
+        -------
+        samples : tuple
+            ``cams`` (m,), ``state`` (m, 4) (the stereo state a sample starts
+            from: its tiles), ``data`` (m, 16) (phi, p1, p2; normalised).
+        skipped : int
+            Target pairs skipped (too little motion or image change).
+        """
         cfg = self.config
-        partners = []
         novel = cfg.pairing == 'novel'
-        for old in self.queue:
-            if novel and old.serial in frame.paired:
-                continue
-            H_forward = invert_transform(old.pose) @ frame.pose   # ^{S_old} E_{S_new}
-            score = (rotation_angle(H_forward[:3, :3])
-                     + np.linalg.norm(H_forward[:3, 3]) / cfg.excitation_length)
-            partners.append((score, old, H_forward))
-        partners.sort(key=lambda item: -item[0])
-        cost_per_sample = 2 * cfg.tilings
-        budget = cfg.budget
-        rows = []
+        partners = [old for old in self.queue if not (novel and old.serial in frame.paired)]
+        budget = cfg.budget - 2 * sum(len(pending[0]) for pending in self._pending)
+        cost = 4 * cfg.tilings           # two samples of 2 rows in each of N tiles
         skipped = 0
-        for score, old, H_forward in partners:
-            if score < cfg.min_excitation:
-                skipped += len(old.ids)
-                continue
-            if budget < 2 * cost_per_sample:
-                break
-            common, i_new, i_old = np.intersect1d(frame.ids, old.ids, return_indices=True)
-            if not len(common):
-                continue
-            if novel:
-                frame.paired.add(old.serial)
-                old.paired.add(frame.serial)
+        pieces = []
+        if partners:
+            H_forward = np.matmul(invert_transform(np.stack([old.pose for old in partners])),
+                                  frame.pose)                  # ^{S_old} E_{S_new}
+            score = (rotation_angle(H_forward[:, :3, :3])
+                     + np.linalg.norm(H_forward[:, :3, 3], axis=1) / cfg.excitation_length)
             phi_f = visuomotor.motion_features(H_forward)
             phi_b = visuomotor.motion_features(invert_transform(H_forward))
-            s_new, s_old = frame.states[i_new], old.states[i_old]
-            for c in range(2):
-                cam = slice(2 * c, 2 * c + 2)
-                moved = np.linalg.norm(s_new[:, cam] - s_old[:, cam], axis=1) >= \
-                    cfg.min_pixel_change
-                skipped += int((~moved).sum())
-                for t in np.flatnonzero(moved):
-                    if budget < 2 * cost_per_sample:
-                        break
-                    rows.append((c, s_new[t], phi_f, s_new[t, cam], s_old[t, cam]))
-                    rows.append((c, s_old[t], phi_b, s_old[t, cam], s_new[t, cam]))
-                    budget -= 2 * cost_per_sample
-        if not rows:
-            return None, skipped
-        cams = np.array([r[0] for r in rows], dtype=np.int64)
-        state = np.array([r[1] for r in rows])
-        data = np.empty((len(rows), _SAMPLE))
-        data[:, :12] = [r[2] for r in rows]
-        data[:, 12:14] = (np.array([r[3] for r in rows]) - self._centre) / self._scale
-        data[:, 14:16] = (np.array([r[4] for r in rows]) - self._centre) / self._scale
+            for p in np.argsort(-score, kind='stable').tolist():
+                old = partners[p]
+                if score[p] < cfg.min_excitation:
+                    skipped += len(old.ids)
+                    continue
+                if budget < cost:
+                    break
+                common, i_new, i_old = np.intersect1d(frame.ids, old.ids, return_indices=True)
+                if not len(common):
+                    continue
+                if novel:
+                    frame.paired.add(old.serial)
+                    old.paired.add(frame.serial)
+                s_new, s_old = frame.states[i_new], old.states[i_old]
+                change = np.hypot(s_new[:, 0::2] - s_old[:, 0::2], s_new[:, 1::2] - s_old[:, 1::2])
+                for c in range(2):
+                    moved = np.flatnonzero(change[:, c] >= cfg.min_pixel_change)
+                    skipped += len(common) - len(moved)
+                    moved = moved[:max(budget // cost, 0)]
+                    budget -= cost * len(moved)
+                    if len(moved):
+                        cam = slice(2 * c, 2 * c + 2)
+                        a, b = s_new[moved], s_old[moved]
+                        pieces.append((c, np.stack([a, b], axis=1), np.stack([phi_f[p], phi_b[p]]),
+                                       np.stack([a[:, cam], b[:, cam]], axis=1),
+                                       np.stack([b[:, cam], a[:, cam]], axis=1)))
+        m = 2 * sum(len(piece[1]) for piece in pieces)
+        cams = np.empty(m, dtype=np.int64)
+        state = np.empty((m, 4))
+        data = np.empty((m, _SAMPLE))
+        row = 0
+        for c, states, phi, p1, p2 in pieces:
+            n = 2 * len(states)
+            cams[row:row + n] = c
+            state[row:row + n] = states.reshape(n, 4)
+            data[row:row + n, :12] = np.tile(phi, (n // 2, 1))
+            data[row:row + n, 12:14] = p1.reshape(n, 2)
+            data[row:row + n, 14:16] = p2.reshape(n, 2)
+            row += n
+        data[:, 12:16] = (data[:, 12:16] - np.tile(self._centre, 2)) / self._scale
         return (cams, state, data), skipped
 
+    @staticmethod
+    def _rig_rows(method, shape, states, *args):
+        """Call a rig-model method on states (n, 4); NaN rows for the states it cannot take.
+
+        The rig model refuses a whole call (ValueError) before its first
+        estimate, or when one state triangulates behind a camera; then each
+        state is tried alone. ``shape`` is the method's output shape per state.
+        """
+        try:
+            return np.asarray(method(states, *args), dtype=np.float64).reshape(
+                (len(states),) + shape)
+        except ValueError:
+            out = np.full((len(states),) + shape, np.nan)
+        for n in range(len(states)):
+            try:
+                out[n] = np.asarray(method(states[n:n + 1], *args), dtype=np.float64)[0]
+            except ValueError:
+                continue
+        return out
+
     def _learn(self, samples):
-        """Distribute samples to their tiles: bootstrap buffers or rank-1 updates."""
+        """Distribute samples to their tiles (bootstrap buffers or deferred updates); flush.
+
+        Returns the rank-1 updates applied, at most ``budget`` (:meth:`_flush`).
+        """
         cams, state, data = samples
         N = self.config.tilings
-        slots, created = self.store.acquire(self.coder.keys(state), self._tick)
-        for c in range(2):
-            self.banks[c].clear(created)
-            for slot in created.tolist():
-                self._boot[c].pop(slot, None)
-        job_slot = slots.ravel()
-        job_sample = np.repeat(np.arange(len(cams)), N)
-        job_cam = cams[job_sample]
+        created = np.zeros(0, dtype=np.int64)
+        if len(cams):
+            slots, created = self.store.acquire(self.coder.keys(state), self._tick)
+            for c in range(2):
+                self.banks[c].clear(created)
+                self._boot[c].remove(created)
+            job_slot = slots.ravel()
+            job_sample = np.repeat(np.arange(len(cams)), N)
+            job_cam = cams[job_sample]
         count = 0
         for c in range(2):
-            mine = job_cam == c
-            active = self.banks[c].active[job_slot]
-            self._collect(c, job_slot[mine & ~active], job_sample[mine & ~active], data)
-            self._defer(c, job_slot[mine & active], data[job_sample[mine & active]], created)
-            count += self._flush(c)
+            if len(cams):
+                mine = job_cam == c
+                active = self.banks[c].active[job_slot]
+                self._collect(c, job_slot[mine & ~active], job_sample[mine & ~active], data)
+                self._defer(c, job_slot[mine & active], data[job_sample[mine & active]],
+                            created)
+            count += self._flush(c, limit=self.config.budget - count)
         return count
 
     def _defer(self, c, slots, rows, created):
@@ -512,13 +727,15 @@ class VisuomotorLearner:
                             np.concatenate([old_ticks[keep],
                                             np.full(len(slots), self._tick, dtype=np.int64)]))
 
-    def _flush(self, c, everything=False):
+    def _flush(self, c, everything=False, limit=None):
         """Apply the pending samples of tiles that have a full block or waited long enough.
 
         A tile touched by one sample per frame would otherwise be read and
         written whole (36 x 36 doubles) for two rows: deferring its samples
         until ``max_block`` of them are pending, or for at most ``max_delay``
-        frames, moves the update from memory-bound to compute-bound.
+        frames, moves the update from memory-bound to compute-bound. At most
+        ``limit`` rows (2 per sample) are applied, the oldest samples first;
+        the others stay pending.
         """
         slots, rows, ticks = self._pending[c]
         if not len(slots):
@@ -532,10 +749,14 @@ class VisuomotorLearner:
             np.minimum.at(oldest, inverse, ticks)
             ready = (counts >= cfg.max_block) | (oldest <= self._tick - cfg.max_delay)
             due = ready[inverse]
+        if limit is not None:
+            due = np.flatnonzero(due)
+            due = np.isin(np.arange(len(slots)),
+                          due[np.argsort(ticks[due], kind='stable')[:max(limit // 2, 0)]])
         if not due.any():
             return 0
         self._pending[c] = (slots[~due], rows[~due], ticks[~due])
-        return self._update(c, slots[due], np.arange(int(due.sum())), rows[due])
+        return self._update(c, slots[due], rows[due])
 
     def flush(self):
         """Apply every pending rank-1 update now; return how many were applied."""
@@ -544,47 +765,37 @@ class VisuomotorLearner:
         return count
 
     def _collect(self, c, slots, sample_index, data):
-        """Append samples to the bootstrap buffers of camera ``c``; bootstrap ready tiles."""
+        """Append samples to the bootstrap buffers of camera ``c``; bootstrap ready tiles.
+
+        Reservoir sampling (``kernels.collect_samples``): a tile's buffer stays
+        a uniform sample of all its samples, so its excitation does not
+        collapse onto the latest motion.
+        """
         if not len(slots):
             return
         cfg = self.config
         order = np.argsort(slots, kind='stable')
         slots, sample_index = slots[order], sample_index[order]
         unique, starts = np.unique(slots, return_index=True)
-        ends = np.append(starts[1:], len(slots))
         self.stats.bootstrap_samples += len(slots)
-        ready = []
-        for slot, a, b in zip(unique.tolist(), starts.tolist(), ends.tolist()):
-            entry = self._boot[c].get(slot)
-            if entry is None:
-                entry = self._boot[c][slot] = [np.empty((cfg.bootstrap_max_samples, _SAMPLE)),
-                                               0, 0]
-            # Reservoir sampling: the buffer stays a uniform sample of all the tile's
-            # samples, so its excitation does not collapse onto the latest motion.
-            for k in sample_index[a:b].tolist():
-                if entry[1] < cfg.bootstrap_max_samples:
-                    entry[0][entry[1]] = data[k]
-                else:
-                    j = int(self._rng.integers(0, entry[1] + 1))
-                    if j < cfg.bootstrap_max_samples:
-                        entry[0][j] = data[k]
-                entry[1] += 1
-            if (min(entry[1], cfg.bootstrap_max_samples) >= cfg.bootstrap_min_samples
-                    and entry[1] - entry[2] >= _CHECK_EVERY):
-                entry[2] = entry[1]
-                ready.append(slot)
-        if ready:
-            self._bootstrap(c, ready)
+        pool = self._boot[c]
+        rows = pool.rows(unique)
+        ready = kernels.collect_samples(
+            rows, pool.data, pool.count, pool.checked, np.append(starts, len(slots)),
+            sample_index.astype(np.int64), np.ascontiguousarray(data),
+            self._rng.random(len(slots)), cfg.bootstrap_min_samples, _CHECK_EVERY)
+        if ready.any():
+            self._bootstrap(c, unique[ready])
 
     def _bootstrap(self, c, ready):
-        """Bootstrap the tiles ``ready`` whose samples are well conditioned, in batches."""
+        """Bootstrap the tiles ``ready`` (array of slots) whose samples are well conditioned."""
         cfg = self.config
-        by_size = {}
-        for slot in ready:
-            n = min(self._boot[c][slot][1], cfg.bootstrap_max_samples)
-            by_size.setdefault(n - n % _CHECK_EVERY, []).append(slot)
-        for n, group in by_size.items():
-            buf = np.stack([self._boot[c][slot][0][:n] for slot in group])
+        pool = self._boot[c]
+        held = np.minimum(pool.count[pool.index[ready]], cfg.bootstrap_max_samples)
+        sizes = held - held % _CHECK_EVERY
+        for n in np.unique(sizes).tolist():
+            group = ready[sizes == n]
+            buf = pool.data[pool.index[group], :n]
             # Tiles of one state first collect the same samples: solve each set once.
             digest = [hash(b.tobytes()) for b in buf]
             _, first, inverse = np.unique(digest, return_index=True, return_inverse=True)
@@ -593,58 +804,30 @@ class VisuomotorLearner:
                 cfg.bootstrap_rcond, cfg.refine_iterations))
             if not np.any(ok):
                 continue
-            slots = np.asarray(group, dtype=np.int64)[ok]
-            seen = np.array([2 * self._boot[c][slot][1] for slot in slots.tolist()])
+            slots = group[ok]
+            seen = 2 * pool.count[pool.index[slots]]
             self.banks[c].start(slots, theta[ok], sigma[ok], noise=noise[ok], rows=seen)
-            for slot in slots.tolist():
-                del self._boot[c][slot]
+            pool.remove(slots)
             self.stats.bootstrapped_tiles += int(ok.sum())
 
-    def _update(self, c, slots, sample_index, data):
-        """Rank-1 updates of camera ``c``'s bootstrapped tiles, in vectorised blocks."""
+    def _update(self, c, slots, data):
+        """Rank-1 updates of camera ``c``'s bootstrapped tiles from their samples (m, 16).
+
+        Each tile's samples are applied in their order, in blocks of
+        ``max_block`` samples whose rows are built at the tile's parameters
+        after the previous block (``kernels.learn_samples``, Eqs. 14 and 16).
+        """
         if not len(slots):
             return 0
-        cfg = self.config
         bank = self.banks[c]
         order = np.argsort(slots, kind='stable')
-        slots, sample_index = slots[order], sample_index[order]
-        unique, starts, counts = np.unique(slots, return_index=True, return_counts=True)
+        unique, starts = np.unique(slots[order], return_index=True)
         self._updated_tiles += len(unique)
-        rank = np.arange(len(slots)) - np.repeat(starts, counts)
-        group = np.repeat(np.arange(len(unique)), counts)
-        padded = np.vstack([data, np.r_[visuomotor.PHI_IDENTITY, np.zeros(4)]])
-        pad = len(data)
-        done = 0
-        for round_start in range(0, int(counts.max()), cfg.max_block):
-            in_round = (rank >= round_start) & (rank < round_start + cfg.max_block)
-            g = group[in_round]
-            width = np.minimum(counts - round_start, cfg.max_block)
-            for low, high in ((1, 1), (2, 2), (3, 4), (5, cfg.max_block)):
-                chosen = np.flatnonzero((width >= low) & (width <= high))
-                if not len(chosen):
-                    continue
-                k = int(width[chosen].max())
-                table = np.full((len(unique), k), pad, dtype=np.int64)
-                sel = np.isin(g, chosen)
-                table[g[sel], rank[in_round][sel] - round_start] = sample_index[in_round][sel]
-                done += self._apply(bank, unique[chosen], padded[table[chosen]])
-        return done
-
-    def _apply(self, bank, slots, block):
-        """Build the rows of one block (b, k, 16) of samples and update the bank."""
-        phi, p1, p2 = block[..., :12], block[..., 12:14], block[..., 14:16]
-        theta = bank.theta[slots][:, None, :]
-        if self.config.mode == 'extended':
-            predicted, J, ratio = visuomotor.ratio_prediction_jacobian(theta, phi, p1)
-            live = ratio > 0.0
-            innovation = np.where(live[..., None], p2 - predicted, 0.0)
-            J = np.where(live[..., None, None], J, 0.0)
-        else:
-            J = visuomotor._regressor(phi, p1, p2)
-            innovation = (p2 - p1) - np.einsum('bkrp,bkp->bkr', J, np.broadcast_to(
-                theta, J.shape[:2] + (visuomotor.N_PARAMETERS,)))
-        b, k = block.shape[:2]
-        return bank.update(slots, J.reshape(b, 2 * k, -1), innovation.reshape(b, 2 * k))
+        live, square, bad = kernels.learn_samples(
+            bank.theta, bank.sigma, unique, np.append(starts, len(slots)).astype(np.int64),
+            np.ascontiguousarray(data[order]), self.config.mode == 'extended',
+            self.config.max_block, *bank.forgetting_arguments())
+        return bank.record(unique, live, square, bad)
 
     # ------------------------------------------------------------------- query
     def _tile_slots(self, state):
@@ -655,25 +838,51 @@ class VisuomotorLearner:
     def parameters(self, state):
         """Return the pixel-unit parameters of stereo state ``state`` (4,): Eq. 18, shape (2, 36).
 
-        The mean over the state's bootstrapped tiles; a camera without any is NaN.
+        Tile modes: the mean over the state's bootstrapped tiles (weighted by
+        their precision unless ``average='mean'``); a camera without any is
+        NaN. Rig modes: the rig model's parameters of the state (Eq. 11 of its
+        cameras, through its lens model, at the triangulated point; in
+        ``hybrid`` through the image residual field too); NaN before the rig
+        model has a first estimate.
         """
-        theta, _ = self._estimate(state)
-        return theta
+        return self._estimate(state).theta
 
     def _estimate(self, state):
+        """Eq. 18 for one state: an :class:`_Estimate` (theta and what it is made of)."""
         state, slots = self._tile_slots(state)
-        theta = np.full((2, visuomotor.N_PARAMETERS), np.nan)
-        active = np.zeros((2, len(slots)), dtype=bool)
-        for c in range(2):
-            active[c] = (slots >= 0) & self.banks[c].active[np.maximum(slots, 0)]
-            bank, index = self.banks[c], np.maximum(slots, 0)
-            weights = None
+        dim = visuomotor.N_PARAMETERS
+        estimate = _Estimate(state, slots, np.full((2, dim), np.nan), np.full((2, dim), np.nan),
+                             np.zeros((2, len(slots)), dtype=bool), np.zeros((2, len(slots))))
+        if self.rig is not None:
+            estimate.theta = self._rig_theta(state)
+            return estimate
+        for c, bank in enumerate(self.banks):
+            index = np.maximum(slots, 0)
+            active = (slots >= 0) & bank.active[index]
+            weights = active.astype(np.float64)
             if self.config.average == 'precision':
-                weights = 1.0 / np.maximum(bank.noise[index], 1e-12)
-            mean, count = tiles.tile_average(bank.theta[index], active[c], weights)
+                weights = weights / np.maximum(bank.noise[index], 1e-12)
+            mean, count = tiles.tile_average(bank.theta[index], active, weights)
+            estimate.active[c] = active
             if count:
-                theta[c] = self._to_pixels @ self._theta_from_native(mean)
-        return theta, (state, slots, active)
+                estimate.weights[c] = weights / weights.sum()
+                estimate.native[c] = mean
+                estimate.theta[c] = self._to_pixels @ self._theta_from_native(mean)
+        return estimate
+
+    def _rig_theta(self, state):
+        """Return the rig model's pixel-unit parameters (2, 36) of ``state`` (4,); NaN if none.
+
+        With the image residual field, the state is first corrected to the rig
+        model's image (``x_m + delta(x_m) = state``) and the parameters are
+        carried through the field's local affine map.
+        """
+        if self.field is None:
+            return self._rig_rows(self.rig.parameters, (2, 36), state[None])[0]
+        model = self.field.correct(state[None])
+        return parameters_through_field(
+            self._rig_rows(self.rig.parameters, (2, 36), model)[0], model[0],
+            self.field.offset(model)[0], self.field.jacobian(model)[0])
 
     def _theta_from_native(self, params):
         """Return theta (normalised units) of the estimators' own parameters."""
@@ -720,41 +929,68 @@ class VisuomotorLearner:
         return rows
 
     def confidence(self, state):
-        """Return the :class:`Confidence` of the parameters of ``state`` (4,)."""
-        theta, (state, slots, active) = self._estimate(state)
-        N = self.config.tilings
-        n_tiles = active.sum(axis=1)
+        """Return the :class:`Confidence` of the parameters of ``state`` (4,).
+
+        It rates exactly the parameters :meth:`parameters` returns. Tile modes:
+        coverage is the share of the state's tiles that are bootstrapped and
+        ``sigma_px`` the predicted pixel deviation of the precision-weighted
+        mean (Jacobian at that mean, covariance the same weighted mean of the
+        tiles' covariances, since a state's tiles learn from the same samples). Rig modes:
+        coverage is 1 once the rig model is observable (0 before) and
+        ``sigma_px`` the rig model's own predicted pixel deviation, so the servo
+        may move as soon as the rig is observable.
+        """
+        e = self._estimate(state)
+        n_tiles = e.active.sum(axis=1)
         sigma_px = np.full(2, np.inf)
         updates = np.zeros(2)
-        for c in range(2):
-            if not n_tiles[c]:
-                continue
-            used = slots[active[c]]
-            bank = self.banks[c]
-            mean_sigma = bank.sigma[used].mean(axis=0)
-            noise = bank.noise[used].mean()
-            theta_n = bank.theta[used].mean(axis=0)
-            p1 = (state[2 * c:2 * c + 2] - self._centre) / self._scale
-            if self.config.mode == 'extended':
-                _, J, _ = visuomotor.ratio_prediction_jacobian(theta_n, self._references, p1)
-            else:
-                _, J, _ = visuomotor.prediction_jacobian(theta_n, self._references, p1)
-            variance = np.einsum('mrp,pq,mrq->mr', J, mean_sigma, J).mean()
-            sigma_px[c] = self._scale * np.sqrt(max(noise * variance, 0.0))
-            updates[c] = bank.updates[used].mean()
-        coverage = n_tiles / N
+        for c, bank in enumerate(self.banks):
+            if n_tiles[c]:
+                updates[c] = bank.updates[e.slots[e.active[c]]].mean()
+        if self.rig is not None:
+            coverage = np.full(2, 1.0 if self.rig.observable else 0.0)
+            if np.all(np.isfinite(e.theta)):
+                sigma_px = self._rig_rows(self.rig.sigma_px, (2,), e.state[None])[0]
+        else:
+            coverage = n_tiles / self.config.tilings
+            for c, bank in enumerate(self.banks):
+                if not n_tiles[c]:
+                    continue
+                used = e.slots[e.active[c]]
+                w = e.weights[c][e.active[c]]
+                # The tiles of a state learn from the same samples (their errors are
+                # correlated, not independent): the weighted mean of their covariances.
+                cov = np.einsum('t,tpq->pq', w * bank.noise[used], bank.sigma[used])
+                p1 = (e.state[2 * c:2 * c + 2] - self._centre) / self._scale
+                if self.config.mode == 'extended':
+                    _, J, _ = visuomotor.ratio_prediction_jacobian(e.native[c], self._references,
+                                                                   p1)
+                else:
+                    _, J, _ = visuomotor.prediction_jacobian(e.native[c], self._references, p1)
+                variance = np.einsum('mrp,pq,mrq->mr', J, cov, J).mean()
+                sigma_px[c] = self._scale * np.sqrt(max(variance, 0.0))
         value = float(np.min(coverage / (1.0 + sigma_px ** 2)))
-        return Confidence(n_tiles, coverage, sigma_px, updates, value, theta)
+        return Confidence(n_tiles, coverage, sigma_px, updates, value, e.theta)
 
     def predict(self, state, H):
         """Return the stereo point (4,) of state ``state`` (4,) after hand motion ``H`` (4, 4).
 
-        Raises ``ValueError`` when a camera has no bootstrapped tile for the state.
+        Tile modes: Eq. 12 with :meth:`parameters`. Rig modes: the rig model's
+        exact prediction through its lens model (in ``hybrid`` from the state
+        corrected by the image residual field, the prediction moved back by
+        the field where it lands). Raises ``ValueError`` when a camera has no
+        parameters for the state.
         """
+        state = check_finite('state', state, (4,))
+        H = check_transform(H, 'H')
+        if self.rig is not None:
+            if self.field is None:
+                return self.rig.predict(state[None], H)[0]
+            model = self.rig.predict(self.field.correct(state[None]), H)
+            return (model + self.field.offset(model))[0]
         theta = self.parameters(state)
         if np.isnan(theta).any():
-            raise ValueError('no bootstrapped tile for this state in at least one camera')
-        state = np.asarray(state, dtype=np.float64)
+            raise ValueError('no parameters for this state in at least one camera')
         return np.concatenate([visuomotor.predict(theta[c], H, state[2 * c:2 * c + 2])
                                for c in range(2)])
 
@@ -806,6 +1042,12 @@ class VisuomotorLearner:
             arrays['cam%d_boot_data' % c] = (
                 np.stack([e[0] for _, e in boot]) if boot
                 else np.zeros((0, self.config.bootstrap_max_samples, _SAMPLE)))
+        if self.rig is not None:
+            for name, value in self.rig.get_state().items():
+                arrays['rig_' + name] = np.asarray(value)
+        if self.field is not None:
+            for name, value in self.field.state().items():
+                arrays['field_' + name] = value
         arrays['queue_poses'] = np.array([f.pose for f in self.queue]).reshape(-1, 4, 4)
         arrays['queue_sizes'] = np.array([len(f.ids) for f in self.queue], dtype=np.int64)
         arrays['queue_ids'] = (np.concatenate([f.ids for f in self.queue])
@@ -932,6 +1174,20 @@ class VisuomotorLearner:
         except ValueError as error:
             raise ValueError('learner file %s is corrupted: %s' % (path, error)) from None
         fresh = VisuomotorLearner(self.config)
+        if fresh.rig is not None:
+            try:
+                fresh.rig.set_state({name[4:]: value for name, value in arrays.items()
+                                     if name.startswith('rig_')})
+            except (KeyError, ValueError, TypeError) as error:
+                raise ValueError('learner file %s holds a bad rig model: %s'
+                                 % (path, error)) from None
+        if fresh.field is not None:
+            try:
+                fresh.field.restore({name[6:]: value for name, value in arrays.items()
+                                     if name.startswith('field_')})
+            except (KeyError, ValueError, TypeError) as error:
+                raise ValueError('learner file %s holds a bad residual field: %s'
+                                 % (path, error)) from None
         try:
             fresh._restore(arrays)
             if 'stats' in arrays:  # the counters (files of older versions lack them)
