@@ -281,6 +281,51 @@ def test_mis_tracked_targets_do_not_corrupt_the_model(capsys):
     assert e_faulty < e_clean + 0.01
 
 
+def test_a_wrong_id_swap_among_three_targets_is_not_a_change():
+    """Two of three targets jumping is a majority: the mounting fit must refuse it."""
+    rig, E_home, targets, rng = scene(35, n=3, noise=0.1)
+    model = RigModel()
+    poses = list(synthetic.explore_poses(rng, E_home, 120))
+    explore(model, rig, rng, poses[:80], targets)
+    assert model.observable
+    before = model.cameras()
+    for n, E in enumerate(poses[80:]):
+        features = rig.observe(E, targets, rng)
+        swap = n % 6 == 1 and len(features) == 3
+        if swap:
+            features[0], features[1] = features[1], features[0]
+        step = model.observe(features, E)
+        assert not step.alarm
+        if swap:
+            assert set(step.rejected_ids) == {0, 1}
+    assert model.status().alarms == 0 and model.observable
+    assert np.abs(model.cameras() - before).max() < 1e-3 * np.abs(before).max()
+
+
+def test_a_camera_change_restarts_the_model(capsys):
+    """A focal change is no mounting change: after persist_frames frames, a fresh start."""
+    rig, E_home, targets, rng = scene(36, n=5, noise=0.1)
+    model = RigModel()
+    poses = list(synthetic.explore_poses(rng, E_home, 160))
+    explore(model, rig, rng, poses[:80], targets)
+    assert model.observable
+    rig.K = rig.K @ np.diag([1.1, 1.1, 1.0]) + np.diag([0.0, 0.0, 0.0])
+    rig.K[:2, 2] = [(rig.width - 1) / 2.0, (rig.height - 1) / 2.0]
+    lost, back = None, None
+    for n, E in enumerate(poses[80:]):
+        model.observe(rig.observe(E, targets, rng), E)
+        if lost is None and not model.observable:
+            lost = n
+        if lost is not None and back is None and model.observable:
+            back = n
+    status = model.status()
+    with capsys.disabled():
+        print('\ncamera change (focal x 1.1): %d alarm(s); unobservable from frame %s after '
+              'it, observable again at frame %s' % (status.alarms, lost, back))
+    assert status.alarms == 1 and lost <= 2 and back is not None and model.observable
+    assert np.abs(model.intrinsics()[:, 0, 0] - 550.0).max() < 1.0
+
+
 def test_a_target_that_moved_is_reinitialised():
     rig, E_home, targets, rng = scene(29, n=4, noise=0.1)
     model = RigModel()

@@ -588,6 +588,7 @@ class RigModel:
         self._reinitialised = 0
         self._restarts = 0
         self._inconsistent = 0
+        self._unexplained = 0
         self._trusted = False
         self._reason = 'collecting: no frames yet'
         self._observable = False
@@ -628,8 +629,20 @@ class RigModel:
             if not self._trusted:
                 jumped[:] = False  # no model to judge by yet: the robust solve decides
             elif n_jumped >= 2 and 2 * n_jumped > n_known:
-                alarm = True
-                self._change()
+                if self._mount_explains(ids, xy, pose):
+                    alarm = True
+                    self._change()
+                else:
+                    # Not a mounting change: a wrong-id swap among few targets (gated
+                    # below) or, if it persists, a change of the cameras themselves.
+                    self._unexplained += 1
+                    if self._unexplained >= self.config.persist_frames:
+                        alarm = True
+                        self._alarms += 1
+                        self._start_again()
+                        jumped[:] = False
+            if n_jumped < 2 or 2 * n_jumped <= n_known:
+                self._unexplained = 0
             if not alarm:
                 for i, j, k in zip(ids, jumped, known):
                     if k:
@@ -676,12 +689,26 @@ class RigModel:
         self._inconsistent = self._inconsistent + 1 if ratio > self.config.consistency_gate else 0
         limit = self.config.consistency_frames * (4 if self._trusted else 1)
         if self._inconsistent >= limit:
-            self._phase = 'collecting'
-            self._consistency = []
-            self._inconsistent = 0
-            self._trusted = False
             self._restarts += 1
-            self._clear_prior()
+            self._start_again(keep_frames=True)
+
+    def _start_again(self, keep_frames=False):
+        """Go back to collecting (a wrong model, or cameras that changed): a new start.
+
+        The window's frames are kept for the new start when they are still
+        valid (a wrong start), dropped after a change of the cameras.
+        """
+        self._phase = 'collecting'
+        self._consistency = []
+        self._inconsistent = 0
+        self._unexplained = 0
+        self._trusted = False
+        self._observable = False
+        self._clear_prior()
+        if not keep_frames:
+            self._frames = []
+            for entry in self._targets.values():
+                entry[0], entry[2] = None, 0
 
     def _level(self):
         """Return the residual level that normalises innovations (px)."""
@@ -1271,26 +1298,28 @@ class RigModel:
         full[np.ix_(mask, mask)] = cov
         self._covariance = full
 
-    def _solve_mount(self, iterations):
-        """Gauss-Newton on the mounting change shared by both cameras (points fixed in B).
+    def _fit_mount(self, problem, iterations):
+        """Return (R (2, 3, 3), t (2, 3), normal matrix (6, 6)) of the mounting fit.
 
-        ``^C E_S <- ^C E_S D`` for both cameras with ``D = (exp(dw), dt)``, i.e.
-        ``^S E_C <- D^-1 ^S E_C``: G = D^-1.
+        Robust Gauss-Newton on the mounting change shared by both cameras (K,
+        distortion and the base-frame points fixed): ``^C E_S <- ^C E_S D`` for
+        both cameras with ``D = (exp(dw), dt)``, i.e. ``^S E_C <- G ^S E_C`` with
+        ``G = D^-1``. Nothing of the model changes.
         """
-        problem = self._problem()
-        if not len(problem.xy):
-            return
+        R, t = self._R.copy(), self._t.copy()
         points = problem.points
-        self._set_scale(self._residuals(problem, (self._k, self._R, self._t, self._d), points))
+        cams = (self._k, R, t, self._d)
+        norms = self._residuals(problem, cams, points)
+        scale = max(float(np.median(norms)) / _MEDIAN_NORM, self.config.min_scale_px)
         A = np.zeros((6, 6))
         for _ in range(iterations):
             P = problem.hand_points(points)
             n = len(P)
-            uv, _, JP = self._stereo(P, jacobian=True)
+            uv, _, JP = self._stereo(P, cams, jacobian=True)
             error = uv - problem.xy
             J = np.concatenate([np.cross(P[:, None, :], JP), JP], axis=2)
             norms = np.linalg.norm(error.reshape(n, 2, 2), axis=2)
-            w = np.repeat(_robust(norms / self._scale, self.config.loss)[1], 2, axis=1)
+            w = np.repeat(_robust(norms / scale, self.config.loss)[1], 2, axis=1)
             A = np.einsum('nki,nk,nkj->ij', J, w, J)
             b = -np.einsum('nki,nk,nk->i', J, w, error)
             try:
@@ -1299,11 +1328,36 @@ class RigModel:
                 break
             D = rotation_from_rotvec(step[:3])
             for c in range(2):
-                self._t[c] = self._R[c] @ step[3:] + self._t[c]
-                self._R[c] = self._R[c] @ D
+                t[c] = R[c] @ step[3:] + t[c]
+                R[c] = R[c] @ D
             if np.abs(step).max() < 1e-13:
                 break
-        norms = self._residuals(problem, (self._k, self._R, self._t, self._d), points)
+        return R, t, A
+
+    def _mount_explains(self, ids, xy, pose):
+        """Return whether a mounting change alone explains a frame whose targets jumped.
+
+        The trial fit (on this frame's known targets) must bring every target
+        back within half the change threshold; a wrong-id swap among few
+        targets, or a change of the cameras themselves, does not pass.
+        """
+        known = np.array([self._targets.get(int(i), [None])[0] is not None for i in ids])
+        order = np.argsort(ids[known])
+        ids_k, xy_k = ids[known][order], xy[known][order]
+        points = np.array([self._targets[int(i)][0] for i in ids_k])
+        problem = _Problem([_Frame(0, pose, ids_k, xy_k)], ids_k, points)
+        R, t, _ = self._fit_mount(problem, 10)
+        error = self._stereo(problem.hand_points(points), (self._k, R, t, self._d)) - xy_k
+        per_target = np.sqrt(np.mean(error ** 2, axis=1))
+        return bool(per_target.max() <= 0.5 * self.config.change_threshold * self._level())
+
+    def _solve_mount(self, iterations):
+        """Fit the mounting change on the window (see :meth:`_fit_mount`) and apply it."""
+        problem = self._problem()
+        if not len(problem.xy):
+            return
+        self._R, self._t, A = self._fit_mount(problem, iterations)
+        norms = self._residuals(problem, (self._k, self._R, self._t, self._d), problem.points)
         self._set_scale(norms)
         self._rms = float(np.sqrt(np.mean(norms ** 2) / 2.0))
         self._set_mount_covariance(A)
@@ -1392,6 +1446,11 @@ class RigModel:
         self._observable = False
         self._sigma = math.inf
         if self._phase == 'collecting':
+            return
+        if self._unexplained:
+            self._reason = ('most targets jumped, not as a mounting change would move them '
+                            '(%d frame(s); a camera change restarts after %d)'
+                            % (self._unexplained, self.config.persist_frames))
             return
         if self._phase == 'full' and not self._excited():
             self._reason = self._excitation_reason()
@@ -1650,7 +1709,8 @@ class RigModel:
             'consistency': np.array(self._consistency, dtype=np.float64),
             'counters': np.array([self._serial, self._alarms, self._refits, self._rejected,
                                   self._reinitialised, self._restarts, self._inconsistent,
-                                  self._trusted, self._observable], dtype=np.int64),
+                                  self._trusted, self._observable, self._unexplained],
+                                 dtype=np.int64),
             'scalars': np.array([self._scale, self._rms, self._condition]),
             'distortion_free': np.array(self._free_distortion),
             'covariance': (self._covariance.copy() if self._covariance is not None
@@ -1749,7 +1809,7 @@ class RigModel:
         covariance = check_finite('covariance', a['covariance'], (None, 2 * N_CAMERA))
         if len(covariance) not in (0, 2 * N_CAMERA):
             raise ValueError('rig state covariance must be (0, 30) or (30, 30)')
-        if counters.shape != (9,) or scalars.shape != (3,) or a['consistency'].ndim != 1:
+        if counters.shape != (10,) or scalars.shape != (3,) or a['consistency'].ndim != 1:
             raise ValueError('rig state counters/scalars have the wrong shape')
         if np.any(np.isnan(scalars)) or np.any(np.isnan(a['consistency'])):
             raise ValueError('rig state scalars contain NaN')
@@ -1767,7 +1827,8 @@ class RigModel:
             start += size
         self._consistency = [float(v) for v in a['consistency']]
         (self._serial, self._alarms, self._refits, self._rejected, self._reinitialised,
-         self._restarts, self._inconsistent, trusted, observable) = (int(v) for v in counters)
+         self._restarts, self._inconsistent, trusted, observable,
+         self._unexplained) = (int(v) for v in counters)
         self._trusted, self._observable = bool(trusted), bool(observable)
         self._scale, self._rms, self._condition = (float(v) for v in scalars)
         self._free_distortion = bool(a['distortion_free'])
