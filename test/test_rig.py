@@ -371,27 +371,35 @@ def _grasp_change(rig, pan=3.0, tilt=3.0, shift=0.01):
 
 
 def test_grasp_change_alarms_and_reconverges(capsys):
+    """3 deg pan, 3 deg tilt, 1 cm on both mounts after 200 frames (4 targets, 0.1 px noise)."""
     rig, E_home, targets, rng = scene(30, n=4, noise=0.1, distortion=FAMILY)
     model = RigModel()
-    poses = list(synthetic.explore_poses(rng, E_home, 200))
-    explore(model, rig, rng, poses[:100], targets)
+    poses = list(synthetic.explore_poses(rng, E_home, 260))
+    explore(model, rig, rng, poses[:200], targets)
     assert model.observable and model.status().alarms == 0
+    before = prediction_errors(model, held_out(np.random.default_rng(31), rig, E_home,
+                                               targets, 100)).mean()
     _grasp_change(rig)
-    frames, alarm_at = None, None
-    for n, E in enumerate(poses[100:]):
+    tests = held_out(np.random.default_rng(31), rig, E_home, targets, 100)
+    frames, alarm_at, curve = None, None, {}
+    for n, E in enumerate(poses[200:]):
         step = model.observe(rig.observe(E, targets, rng), E)
         if step.alarm and alarm_at is None:
             alarm_at = n
         if alarm_at is not None and frames is None and model.observable:
             frames = n - alarm_at + 1
-    errors = prediction_errors(model, held_out(np.random.default_rng(31), rig, E_home,
-                                               targets, 100))
+        if n + 1 in (1, 2, 4, 10, 30, 60):
+            curve[n + 1] = prediction_errors(model, tests).mean()
     with capsys.disabled():
         print('\ngrasp change: alarm at frame %s after it, observable again %s frames later;'
-              ' held-out MAE after 100 frames %.4f px' % (alarm_at, frames, errors.mean()))
+              ' held-out MAE before %.4f px, after (frames: px) %s' % (
+                  alarm_at, frames, before,
+                  ', '.join('%d: %.4f' % item for item in curve.items())))
+    # Measured: alarm at 0, observable after 4 frames; MAE 0.0092 px before, 0.0154 at 4,
+    # 0.0125 at 10, 0.0110 at 60 frames after. Limits: 10 frames; 0.025 px from 4 frames on.
     assert alarm_at == 0 and model.status().alarms == 1
     assert frames is not None and frames <= 10
-    assert errors.mean() < 0.03
+    assert max(curve[4], curve[10], curve[30], curve[60]) < 0.025
 
 
 @pytest.mark.parametrize('world, limit', [('pinhole', 0), ('family', 0), ('unmodelled', 2)])

@@ -47,7 +47,7 @@ import numpy as np
 from visuomotor_ros.core import learner, visuomotor
 from visuomotor_ros.core.geometry import (check_finite, check_transform, check_transforms,
                                           invert_transform, rotation_angle,
-                                          rotation_from_rotvec, rotvec_from_rotation)
+                                          rotation_from_rotvec, rotvec_from_rotation, skew)
 
 LOSSES = ('linear', 'huber', 'cauchy')
 PHASES = ('collecting', 'mount', 'full')
@@ -737,7 +737,6 @@ class RigModel:
         self._frames = []
         self._consistency = []
         self._inconsistent = 0
-        self._prior_forget_poses()
         for entry in self._targets.values():
             entry[2] = 0
         self._phase = 'mount'
@@ -1138,27 +1137,23 @@ class RigModel:
         v = self._rotation_vectors([frame])[0]
         self._excitation += np.concatenate([[1.0], v, np.outer(v, v).ravel()])
 
-    def _prior_forget_poses(self):
-        """Marginalise the camera poses out of the prior (a mounting change moved them).
+    def _prior_move(self, D_R, t_D):
+        """Carry the prior through a mounting change ``^C E_S <- ^C E_S D`` of both cameras.
 
-        What the evicted frames said about K, the distortion and the targets'
-        base-frame points stays valid after a change of the mounting.
+        Its factors constrained the old poses; with ``R_old = R D_R^T`` and
+        ``t_old = t - R D_R^T t_D`` they constrain the new ones, and with the
+        linearisation point moved the same way the tangent map is the identity
+        but for ``dt_old = dt + [R0 t_D]x dw`` (first order). K, the distortion
+        and the base-frame points are untouched by the change.
         """
-        self._excitation = np.zeros(13)
-        self._rotation_reference = None
-        if not self._prior_H.any():
-            return
-        pose = np.concatenate([o + np.arange(5, 11) for o in (0, N_CAMERA)])
-        keep = np.setdiff1d(np.arange(len(self._prior_g)), pose)
-        H, g = self._prior_H, self._prior_g
-        inverse = np.linalg.pinv(H[np.ix_(pose, pose)])
-        Hab = H[np.ix_(keep, pose)]
-        reduced_H = H[np.ix_(keep, keep)] - Hab @ inverse @ Hab.T
-        reduced_g = g[keep] - Hab @ inverse @ g[pose]
-        self._prior_H = np.zeros_like(H)
-        self._prior_g = np.zeros_like(g)
-        self._prior_H[np.ix_(keep, keep)] = reduced_H
-        self._prior_g[keep] = reduced_g
+        k0, R0, t0, d0 = self._prior_cams
+        T = np.eye(len(self._prior_g))
+        for c in range(2):
+            o = c * N_CAMERA
+            T[o + 8:o + 11, o + 5:o + 8] = skew(R0[c] @ t_D)
+        self._prior_cams = (k0, R0 @ D_R, t0 + R0 @ t_D, d0)
+        self._prior_H = T.T @ self._prior_H @ T
+        self._prior_g = T.T @ self._prior_g
 
     def _prior_drop(self, i):
         """Marginalise target ``i``'s point out of the prior (Schur complement)."""
@@ -1356,7 +1351,11 @@ class RigModel:
         problem = self._problem()
         if not len(problem.xy):
             return
-        self._R, self._t, A = self._fit_mount(problem, iterations)
+        R, t, A = self._fit_mount(problem, iterations)
+        D_R = self._R[0].T @ R[0]
+        t_D = self._R[0].T @ (t[0] - self._t[0])
+        self._R, self._t = R, t
+        self._prior_move(D_R, t_D)
         norms = self._residuals(problem, (self._k, self._R, self._t, self._d), problem.points)
         self._set_scale(norms)
         self._rms = float(np.sqrt(np.mean(norms ** 2) / 2.0))
