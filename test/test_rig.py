@@ -247,6 +247,20 @@ def test_degenerate_exploration_stays_unobservable(case):
     assert np.all(sigma > model.config.max_sigma_px) or not model.initialised
 
 
+def test_one_target_seen_from_many_poses_is_observable(capsys):
+    """Its hand-frame points sweep 3-D space: the rig is fixed by one target (measured 25)."""
+    rig, E_home, targets, rng = scene(50, n=1, noise=0.1)
+    model = RigModel()
+    first = explore(model, rig, rng, synthetic.explore_poses(rng, E_home, 200), targets)
+    errors = prediction_errors(model, held_out(np.random.default_rng(51), rig, E_home,
+                                               targets, 100))
+    with capsys.disabled():
+        print('\none target: observable at frame %s, held-out MAE %.4f px' % (first,
+                                                                              errors.mean()))
+    # Measured: frame 25, MAE 0.0253 px; limits 40 frames, 0.04 px.
+    assert first is not None and first <= 40 and errors.mean() < 0.04
+
+
 # ------------------------------------------------------------------ outliers
 def _run_with(faults, seed=27, frames=120):
     rig, E_home, targets, rng = scene(seed, n=5, noise=0.1)

@@ -14,21 +14,34 @@ Model, per camera c (as ``cv2.projectPoints``)::
 
 The targets are fixed in the base frame B between frames, so observation j of
 frame f is ``u = pi_c(^B E_S(f)^-1 X_j)`` with an unknown base point ``X_j``.
-The estimator is a sliding-window bundle adjustment:
+The estimator is a bundle adjustment over a sliding window in recursive
+information form:
 
 - a bounded window of frames (the most recent ones plus keyframes kept for
   their diversity of hand poses) and a bounded set of targets (least recently
-  seen evicted first);
+  seen evicted first); a frame leaving the window is not lost: its observations,
+  linearised at the current estimate, join an information prior on the cameras
+  and points (decayed by ``prior_decay`` per eviction), so the accuracy keeps
+  growing with the data at a bounded cost per frame;
 - a robust (Cauchy, Huber or linear) Levenberg-Marquardt over both cameras
   (K 5, pose 6, distortion 4 each) and the base-frame points, the points
   eliminated by the Schur complement; warm-started, a few iterations per frame;
-- a linear start: per camera, the lifted DLT of ``u ~ M (^B E_S)^-1 X_j``, which
-  is linear in M and in the products ``X_j m_r^T`` (m_r the rows of M's first
-  three columns), then RQ of M into K [R | t];
+- a linear start from nothing: every observation is a stereo correspondence
+  of the one rigid camera pair, so the normalised 8-point algorithm gives F and
+  a projective reconstruction ``P = T Y``; the targets being fixed in B,
+  ``[R_f | t_f] T Y = X_j (t4 . Y)`` is linear in T and the lifted ``X_j t4^T``
+  (the metric upgrade from the FK motions); then ``M = P_c T^-1`` and RQ into
+  K [R | t]. Both linear steps are iteratively reweighted, and a start that
+  does not refine to a low robust residual is retried on subsets of frames;
 - change detection on the innovations of all targets (normalised by the
-  window's own robust residual level): an alarm drops the frames before the
-  change, estimates the mounting change G shared by both cameras
-  (``^S E_C <- G ^S E_C``, points fixed in B), then everything.
+  window's own robust residual level): when most targets jump and a trial fit
+  of a mounting change G shared by both cameras (``^S E_C <- G ^S E_C``, K,
+  distortion and the points fixed in B) explains the frame, an alarm drops the
+  frames before the change, fits G (the prior carried through it), then
+  everything; when it does not (a wrong-id swap among few targets) the frame's
+  jumping targets are gated, and if that persists (a change of the cameras
+  themselves) the model starts again. One target jumping alone is gated, and
+  re-initialised if it keeps jumping (it moved).
 
 With K [R | t] and metric FK translations the model has no gauge freedom left
 (M's scale and sign are fixed by ``K[2, 2] = 1`` and ``det R = +1``); the
@@ -36,7 +49,7 @@ distortion is frozen while the image coverage cannot fix it. Observability is
 judged strictly: frames, rotation about two axes, the conditioning of the
 camera block of the normal matrix, the predicted pixel standard deviation at
 reference motions, and the consistency of the model's predictions of newly
-arriving frames.
+arriving frames (a model that keeps mispredicting them starts again).
 """
 
 from dataclasses import dataclass, fields
