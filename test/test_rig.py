@@ -218,6 +218,30 @@ def test_noisy_prediction_at_held_out_states(noise, distortion, limit, capsys):
     assert model.observable
 
 
+def test_sigma_px_is_calibrated(capsys):
+    """The predicted std matches the true error of the reference motions' predictions."""
+    ratios = []
+    for seed in range(4):
+        rig, E_home, targets, rng = scene(60 + seed, noise=0.25, distortion=FAMILY)
+        model = RigModel()
+        explore(model, rig, rng, synthetic.explore_poses(rng, E_home, 50), targets)
+        assert model.observable
+        states = rig.project(E_home, targets)[0]
+        sigma = model.sigma_px(states)
+        errors = []
+        for H in rig_module._reference_transforms():
+            truth = rig.project(E_home @ geometry.invert_transform(H), targets)[0]
+            errors.append(model.predict(states, H) - truth)
+        rms = np.sqrt(np.mean(np.array(errors).reshape(12, -1, 2, 2) ** 2, axis=(0, 3)))
+        ratios.append((rms / sigma).ravel())
+    ratios = np.concatenate(ratios)
+    with capsys.disabled():
+        print('\nsigma_px calibration (true RMS / sigma_px, 16 target-cameras): median %.2f, '
+              'max %.2f' % (np.median(ratios), ratios.max()))
+    # Measured: median 0.85-0.95, max < 2 over seeds; limits: median in [0.5, 1.5], max < 3.
+    assert 0.5 < np.median(ratios) < 1.5 and ratios.max() < 3.0
+
+
 # -------------------------------------------------------------- degeneracies
 def _rotations_about(axis, rng, count):
     for k in range(count):

@@ -855,7 +855,9 @@ class RigModel:
             norms = self._residuals(self._problem(), (self._k, self._R, self._t, self._d),
                                     self._problem().points)
             tail = float(np.percentile(norms, 90)) / level if norms.size else math.inf
-            if (math.isfinite(level) and level <= self.config.max_init_residual_px
+            if not self._cameras_valid():
+                failure = 'linear start refused (it refined to invalid cameras)'
+            elif (math.isfinite(level) and level <= self.config.max_init_residual_px
                     and tail <= 4.0):
                 if best is None or level < best[0]:
                     best = (level, self.get_state())
@@ -871,6 +873,11 @@ class RigModel:
         self._refits += 1
         self._consistency = []
         self._update_status()
+
+    def _cameras_valid(self):
+        """Return whether the cameras are finite with positive focal lengths."""
+        cams = (self._k, self._R, self._t, self._d)
+        return bool(all(np.all(np.isfinite(a)) for a in cams) and np.all(self._k[:, :2] > 0.0))
 
     def _linear_start(self, used, subset):
         """Closed-form start: return ([(k, R, t)] * 2, base points (n, 3)) of targets ``used``.
