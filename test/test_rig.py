@@ -364,6 +364,24 @@ def test_a_camera_change_restarts_the_model(capsys):
     assert np.abs(model.intrinsics()[:, 0, 0] - 550.0).max() < 1.0
 
 
+def test_one_bad_hand_pose_is_no_change():
+    """A glitch of FK moves every target like a mounting change, for one frame only."""
+    rig, E_home, targets, rng = scene(37, n=4, noise=0.1)
+    model = RigModel()
+    poses = list(synthetic.explore_poses(rng, E_home, 120))
+    explore(model, rig, rng, poses[:80], targets)
+    before = model.cameras()
+    for n, E in enumerate(poses[80:]):
+        features = rig.observe(E, targets, rng)
+        if n % 10 == 5:  # the pixels of E, reported with a pose 2 cm / 2 deg off
+            E = E @ geometry.transform_from(geometry.rotation_from_rotvec([0.0, 0.035, 0.0]),
+                                            [0.02, 0.0, 0.0])
+        step = model.observe(features, E)
+        assert not step.alarm
+    assert model.status().alarms == 0 and model.observable
+    assert np.abs(model.cameras() - before).max() < 1e-3 * np.abs(before).max()
+
+
 def test_a_target_that_moved_is_reinitialised():
     rig, E_home, targets, rng = scene(29, n=4, noise=0.1)
     model = RigModel()
@@ -433,9 +451,10 @@ def test_grasp_change_alarms_and_reconverges(capsys):
               ' held-out MAE before %.4f px, after (frames: px) %s' % (
                   alarm_at, frames, before,
                   ', '.join('%d: %.4f' % item for item in curve.items())))
-    # Measured: alarm at 0, observable after 4 frames; MAE 0.0092 px before, 0.0154 at 4,
-    # 0.0125 at 10, 0.0110 at 60 frames after. Limits: 10 frames; 0.025 px from 4 frames on.
-    assert alarm_at == 0 and model.status().alarms == 1
+    # Measured: alarm at frame 1 (confirm_frames = 2), observable 4 frames after it; MAE
+    # 0.0092 px before, 0.0152 at 4, 0.0126 at 10, 0.0107 at 60 frames after the change.
+    # Limits: 10 frames; 0.025 px from 4 frames on.
+    assert alarm_at == model.config.confirm_frames - 1 and model.status().alarms == 1
     assert frames is not None and frames <= 10
     assert max(curve[4], curve[10], curve[30], curve[60]) < 0.025
 
@@ -544,3 +563,46 @@ def test_fuzz_observe_refuses_bad_input_without_changing_state(noise_free_family
         print('\nfuzz: %d of %d inputs refused and checked unchanged'
               % (counts['refused'], counts['total']))
     assert counts['refused'] >= 0.5 * counts['total']
+
+
+def test_fuzz_valid_but_wild_sequences_never_raise(capsys):
+    """Valid frames (rigid poses, finite pixels) never raise, and the status holds no NaN.
+
+    Sequences mix a real rig's frames with random pixels, random poses, repeated
+    poses and dropped targets.
+    """
+    rig, E_home, targets, _ = scene(70, n=4, noise=0.1)
+    counts = {'frames': 0, 'sequences': 0}
+
+    @settings(max_examples=40, derandomize=True, deadline=None,
+              suppress_health_check=[HealthCheck.too_slow])
+    @given(seed=st.integers(0, 2 ** 31),
+           kinds=st.lists(st.integers(0, 4), min_size=5, max_size=40))
+    def fuzz(seed, kinds):
+        rng = np.random.default_rng(seed)
+        model = RigModel()
+        counts['sequences'] += 1
+        E = E_home
+        for kind in kinds:
+            if kind != 3:  # 3: the same pose again
+                E = E_home @ geometry.random_transform(rng, 0.3, 0.1)
+            features = rig.observe(E, targets, rng)
+            if kind == 1:  # random pixels
+                features = {i: rng.uniform(0.0, 640.0, 4) for i in range(int(rng.integers(6)))}
+            elif kind == 2:  # random pose for the real pixels
+                E = geometry.random_transform(rng, 3.0, 2.0)
+            elif kind == 4 and features:  # drop a target
+                features.pop(next(iter(features)))
+            step = model.observe(features, E)
+            counts['frames'] += 1
+            status = model.status()
+            assert isinstance(step, RigStep) and math.isfinite(step.innovation_px)
+            assert not any(isinstance(v, float) and math.isnan(v)
+                           for v in status.__dict__.values())
+            assert not np.any(np.isnan(model.sigma_px(np.full((1, 4), 300.0))))
+
+    fuzz()
+    with capsys.disabled():
+        print('\nfuzz of valid sequences: %d sequences, %d frames, none raised'
+              % (counts['sequences'], counts['frames']))
+    assert counts['frames'] >= 100

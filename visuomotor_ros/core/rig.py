@@ -121,7 +121,12 @@ class RigConfig:
         Consistent: innovation RMS below this many times the residual level.
     persist_frames : int
         A target jumping alone for this many consecutive frames has moved: it is
-        re-initialised.
+        re-initialised; most targets jumping, unexplained by a mounting change,
+        for this many frames is a change of the cameras: a fresh start.
+    confirm_frames : int
+        Consecutive frames in which most targets jump as a mounting change
+        would move them before a change alarm (one frame could be a bad hand
+        pose, which moves every target the same way); those frames are gated.
     min_scale_px : float
         Floor of the robust residual level (px).
     min_distortion_radius : float
@@ -161,6 +166,7 @@ class RigConfig:
     consistency_frames: int = 3
     consistency_gate: float = 5.0
     persist_frames: int = 3
+    confirm_frames: int = 2
     min_scale_px: float = 0.02
     min_distortion_radius: float = 0.15
     max_init_residual_px: float = 1.0
@@ -203,6 +209,7 @@ class RigConfig:
             ('consistency_frames', self.consistency_frames >= 1),
             ('consistency_gate', self.consistency_gate > 1.0),
             ('persist_frames', self.persist_frames >= 1),
+            ('confirm_frames', self.confirm_frames >= 1),
             ('min_scale_px', self.min_scale_px > 0.0),
             ('min_distortion_radius', self.min_distortion_radius >= 0.0),
             ('max_init_residual_px', self.max_init_residual_px > 0.0),
@@ -256,7 +263,7 @@ class RigStatus:
     rows : int
         Residual rows in the window.
     reprojection_rms_px : float
-        RMS of the window's residuals (px; inf before the start).
+        RMS of the window's inlier residuals (px per coordinate; inf before the start).
     sigma_px : float
         Predicted pixel std at the reference motions, worst target and camera
         (px; inf when not initialised or ill-conditioned).
@@ -283,6 +290,9 @@ class RigStatus:
         Targets re-initialised after jumping persistently.
     restarts : int
         Starts abandoned because the model kept mispredicting new frames.
+    outliers : int
+        Window residuals (per target and camera) outside the inlier band of
+        ``reprojection_rms_px`` (down-weighted by the robust loss).
     """
 
     observable: bool
@@ -302,6 +312,7 @@ class RigStatus:
     rejected: int = 0
     reinitialised: int = 0
     restarts: int = 0
+    outliers: int = 0
 
 
 # ---------------------------------------------------------------- projection
@@ -590,6 +601,8 @@ class RigModel:
         self._serial = 0
         self._scale = math.inf
         self._rms = math.inf
+        self._outliers = 0
+        self._previous = None  # the cameras before a fresh start: a candidate for it
         self._free_distortion = False
         self._covariance = None
         self._condition = math.inf
@@ -602,6 +615,7 @@ class RigModel:
         self._restarts = 0
         self._inconsistent = 0
         self._unexplained = 0
+        self._explained = 0
         self._trusted = False
         self._reason = 'collecting: no frames yet'
         self._observable = False
@@ -643,8 +657,12 @@ class RigModel:
                 jumped[:] = False  # no model to judge by yet: the robust solve decides
             elif n_jumped >= 2 and 2 * n_jumped > n_known:
                 if self._mount_explains(ids, xy, pose):
-                    alarm = True
-                    self._change()
+                    # A mounting change, or one bad hand pose (which moves every target
+                    # as a mounting change would): an alarm once it persists.
+                    self._explained += 1
+                    if self._explained >= self.config.confirm_frames:
+                        alarm = True
+                        self._change()
                 else:
                     # Not a mounting change: a wrong-id swap among few targets (gated
                     # below) or, if it persists, a change of the cameras themselves.
@@ -655,7 +673,7 @@ class RigModel:
                         self._start_again()
                         jumped[:] = False
             if n_jumped < 2 or 2 * n_jumped <= n_known:
-                self._unexplained = 0
+                self._unexplained = self._explained = 0
             if not alarm:
                 for i, j, k in zip(ids, jumped, known):
                     if k:
@@ -711,10 +729,12 @@ class RigModel:
         The window's frames are kept for the new start when they are still
         valid (a wrong start), dropped after a change of the cameras.
         """
+        if self._phase != 'collecting' and self._cameras_valid():
+            self._previous = tuple(a.copy() for a in (self._k, self._R, self._t, self._d))
         self._phase = 'collecting'
         self._consistency = []
         self._inconsistent = 0
-        self._unexplained = 0
+        self._unexplained = self._explained = 0
         self._trusted = False
         self._observable = False
         self._clear_prior()
@@ -750,6 +770,7 @@ class RigModel:
         self._frames = []
         self._consistency = []
         self._inconsistent = 0
+        self._explained = 0
         for entry in self._targets.values():
             entry[2] = 0
         self._phase = 'mount'
@@ -816,7 +837,11 @@ class RigModel:
         The start uses every frame first; if that fails or its refined robust
         residual level is too high (a mis-tracked target in the window), it is
         retried without every third frame (three ways) and without either half,
-        and the candidate with the lowest robust cost on all the data is kept.
+        and the candidate with the lowest robust residual level on all the data
+        is kept. After a fresh start was forced (a model that kept mispredicting,
+        or a camera change), the cameras from before it are a candidate too,
+        tried first: they are right if the restart was a misdiagnosis and close
+        after a moderate camera change.
         """
         counts = {}
         for frame in self._frames:
@@ -835,18 +860,26 @@ class RigModel:
         subsets = [np.arange(n)] + [np.flatnonzero(np.arange(n) % 3 != r) for r in range(3)] + [
             np.arange(n // 2, n), np.arange(n - n // 2)]
         best, failure = None, 'no candidate'
-        for number, subset in enumerate(subsets):
-            try:
-                cameras, points = self._linear_start(used, subset)
-            except (ValueError, np.linalg.LinAlgError) as error:
-                failure = 'linear start failed (%s)' % error
-                continue
+        previous = self._previous
+        for number in range(len(subsets) + (previous is not None)):
+            if previous is not None and number == 0:
+                cameras, points = previous, None  # the model before a fresh start
+            else:
+                try:
+                    subset = subsets[number - (previous is not None)]
+                    ((k0, R0, t0), (k1, R1, t1)), points = self._linear_start(used, subset)
+                except (ValueError, np.linalg.LinAlgError) as error:
+                    failure = 'linear start failed (%s)' % error
+                    continue
+                cameras = (np.stack([k0, k1]), np.stack([R0, R1]), np.stack([t0, t1]),
+                           np.zeros((2, 4)))
             self.set_state(saved)
-            for c in range(2):
-                self._k[c], self._R[c], self._t[c] = cameras[c]
-            self._d[:] = 0.0
-            for i, X in zip(used, points):
-                self._targets[i][0] = X
+            self._k, self._R, self._t, self._d = (np.array(a, dtype=np.float64) for a in cameras)
+            for entry in self._targets.values():
+                entry[0] = None
+            if points is not None:
+                for i, X in zip(used, points):
+                    self._targets[i][0] = X
             self._triangulate_missing()
             self._phase = 'full'
             self._free_distortion = False
@@ -861,7 +894,7 @@ class RigModel:
                     and tail <= 4.0):
                 if best is None or level < best[0]:
                     best = (level, self.get_state())
-                if number == 0:
+                if number == (previous is not None):
                     break
             else:
                 failure = ('linear start refused (robust residual level %.3g px, 90th '
@@ -1023,6 +1056,20 @@ class RigModel:
             return False
         radius = np.linalg.norm(self._normalised(problem.xy), axis=2)
         return bool(np.percentile(radius, 90) >= self.config.min_distortion_radius)
+
+    def _set_rms(self, norms):
+        """Set the reprojection RMS (px per coordinate) of the inliers and the outlier count.
+
+        Inliers: residual norms within ``3 sqrt(2)`` times the robust level (a
+        gated-out mis-track in the window would otherwise dominate the RMS).
+        """
+        if not norms.size:
+            self._rms, self._outliers = math.inf, 0
+            return
+        level = max(float(np.median(norms)) / _MEDIAN_NORM, self.config.min_scale_px)
+        inliers = norms <= 3.0 * math.sqrt(2.0) * level
+        self._outliers = int((~inliers).sum())
+        self._rms = float(np.sqrt(np.mean(norms[inliers] ** 2) / 2.0))
 
     def _set_scale(self, norms):
         if norms.size:
@@ -1262,7 +1309,7 @@ class RigModel:
         _, U, V, W, _, _, system_norms = system
         if not stale:
             norms = system_norms
-        self._rms = float(np.sqrt(np.mean(norms ** 2) / 2.0))
+        self._set_rms(norms)
         self._set_scale(norms)
         # The normal matrix of the last accepted estimate (its weights at the scale of the
         # round), rescaled to the new residual level.
@@ -1378,7 +1425,7 @@ class RigModel:
         self._prior_move(D_R, t_D)
         norms = self._residuals(problem, (self._k, self._R, self._t, self._d), problem.points)
         self._set_scale(norms)
-        self._rms = float(np.sqrt(np.mean(norms ** 2) / 2.0))
+        self._set_rms(norms)
         self._set_mount_covariance(A)
 
     def _set_mount_covariance(self, A):
@@ -1443,14 +1490,24 @@ class RigModel:
         """Return the hand-frame points (n, 3) of the window's targets at their latest frame.
 
         These are the model's estimates of the targets' latest states: the
-        reference states of the status' ``sigma_px``.
+        reference states of the status' ``sigma_px``. Only targets seen in at
+        least three frames of the window (or held by the prior) count when there
+        are any: a target seen once (a new id, perhaps a mis-track) has a poorly
+        known point and says nothing about the cameras.
         """
+        counts = {}
+        for frame in self._frames:
+            for i in frame.ids:
+                counts[int(i)] = counts.get(int(i), 0) + 1
+        held = set(int(i) for i in self._prior_ids)
+        established = {i for i, c in counts.items() if c >= 3 or i in held}
         seen, points = set(), []
         for frame in reversed(self._frames):
             for i in frame.ids:
-                X = self._targets[int(i)][0]
-                if int(i) not in seen and X is not None:
-                    seen.add(int(i))
+                i = int(i)
+                X = self._targets[i][0]
+                if i not in seen and X is not None and (i in established or not established):
+                    seen.add(i)
                     points.append((X - frame.pose[:3, 3]) @ frame.pose[:3, :3])
         return np.array(points).reshape(-1, 3)
 
@@ -1470,6 +1527,11 @@ class RigModel:
             self._reason = ('most targets jumped, not as a mounting change would move them '
                             '(%d frame(s); a camera change restarts after %d)'
                             % (self._unexplained, self.config.persist_frames))
+            return
+        if self._explained:
+            self._reason = ('most targets jumped as a mounting change would move them (%d '
+                            'frame(s); an alarm after %d)'
+                            % (self._explained, self.config.confirm_frames))
             return
         if self._phase == 'full' and not self._excited():
             self._reason = self._excitation_reason()
@@ -1517,7 +1579,7 @@ class RigModel:
             targets=len(self._targets), scale_px=self._scale, condition=self._condition,
             distortion_free=self._free_distortion, frames_seen=self._serial,
             rejected=self._rejected, reinitialised=self._reinitialised,
-            restarts=self._restarts)
+            restarts=self._restarts, outliers=self._outliers)
 
     # ------------------------------------------------------------------ outputs
     def _require(self):
@@ -1584,10 +1646,18 @@ class RigModel:
         ok = np.all(np.isfinite(P), axis=1)
         P[~ok] = 0.0
         for _ in range(iterations):
-            uv, _, J = self._stereo(P, jacobian=True)
+            with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+                uv, _, J = self._stereo(P, jacobian=True)
             e = uv - states
+            ok &= np.all(np.isfinite(J), axis=(1, 2)) & np.all(np.isfinite(e), axis=1)
+            J[~ok], e[~ok] = np.eye(4, 3), 0.0
             Jt = J.transpose(0, 2, 1)
-            step = np.linalg.solve(Jt @ J + 1e-12 * np.eye(3), -(Jt @ e[..., None]))[..., 0]
+            JtJ = Jt @ J
+            JtJ += (1e-12 * np.trace(JtJ, axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(3)
+            try:
+                step = np.linalg.solve(JtJ, -(Jt @ e[..., None]))[..., 0]
+            except np.linalg.LinAlgError:
+                break
             step[~ok] = 0.0
             P = P + step
             if np.abs(step).max(initial=0.0) < 1e-13:
@@ -1728,9 +1798,9 @@ class RigModel:
             'consistency': np.array(self._consistency, dtype=np.float64),
             'counters': np.array([self._serial, self._alarms, self._refits, self._rejected,
                                   self._reinitialised, self._restarts, self._inconsistent,
-                                  self._trusted, self._observable, self._unexplained],
-                                 dtype=np.int64),
-            'scalars': np.array([self._scale, self._rms, self._condition]),
+                                  self._trusted, self._observable, self._unexplained,
+                                  self._explained], dtype=np.int64),
+            'scalars': np.array([self._scale, self._rms, self._condition, self._outliers]),
             'distortion_free': np.array(self._free_distortion),
             'covariance': (self._covariance.copy() if self._covariance is not None
                            else np.zeros((0, 2 * N_CAMERA))),
@@ -1742,6 +1812,9 @@ class RigModel:
             'prior_points': self._prior_points.copy(), 'excitation': self._excitation.copy(),
             'rotation_reference': (np.zeros((0, 3)) if self._rotation_reference is None
                                    else self._rotation_reference.copy()),
+            'previous_cameras': (np.zeros((0, 21)) if self._previous is None else np.concatenate(
+                [self._previous[0], self._previous[1].reshape(2, 9), self._previous[2],
+                 self._previous[3]], axis=1)),
         }
 
     def set_state(self, arrays):
@@ -1825,10 +1898,13 @@ class RigModel:
         if len(prior[-1]) not in (0, 3) or asymmetry > 1e-6 * (
                 1.0 + np.abs(prior[0]).max(initial=0.0)):
             raise ValueError('rig state prior is inconsistent (H symmetric, reference 3x3)')
+        previous = check_finite('previous_cameras', a['previous_cameras'], (None, 21))
+        if len(previous) not in (0, 2):
+            raise ValueError('rig state previous_cameras must be (0, 21) or (2, 21)')
         covariance = check_finite('covariance', a['covariance'], (None, 2 * N_CAMERA))
         if len(covariance) not in (0, 2 * N_CAMERA):
             raise ValueError('rig state covariance must be (0, 30) or (30, 30)')
-        if counters.shape != (10,) or scalars.shape != (3,) or a['consistency'].ndim != 1:
+        if counters.shape != (11,) or scalars.shape != (4,) or a['consistency'].ndim != 1:
             raise ValueError('rig state counters/scalars have the wrong shape')
         if np.any(np.isnan(scalars)) or np.any(np.isnan(a['consistency'])):
             raise ValueError('rig state scalars contain NaN')
@@ -1847,9 +1923,10 @@ class RigModel:
         self._consistency = [float(v) for v in a['consistency']]
         (self._serial, self._alarms, self._refits, self._rejected, self._reinitialised,
          self._restarts, self._inconsistent, trusted, observable,
-         self._unexplained) = (int(v) for v in counters)
+         self._unexplained, self._explained) = (int(v) for v in counters)
         self._trusted, self._observable = bool(trusted), bool(observable)
-        self._scale, self._rms, self._condition = (float(v) for v in scalars)
+        self._scale, self._rms, self._condition = (float(v) for v in scalars[:3])
+        self._outliers = int(scalars[3])
         self._free_distortion = bool(a['distortion_free'])
         self._covariance = covariance.copy() if len(covariance) else None
         self._prior_ids = prior_ids.astype(np.int64)
@@ -1857,6 +1934,9 @@ class RigModel:
         self._prior_cams = tuple(v.copy() for v in prior[2:6])
         self._prior_points, self._excitation = prior[6].copy(), prior[7].copy()
         self._rotation_reference = prior[8].copy() if len(prior[8]) else None
+        self._previous = ((previous[:, :5].copy(), previous[:, 5:14].reshape(2, 3, 3).copy(),
+                           previous[:, 14:17].copy(), previous[:, 17:].copy())
+                          if len(previous) else None)
         if self._phase == 'collecting':
             self._reason = 'collecting: restored'
         else:
