@@ -446,6 +446,8 @@ def test_grasp_change_alarms_and_reconverges(capsys):
             frames = n - alarm_at + 1
         if n + 1 in (1, 2, 4, 10, 30, 60):
             curve[n + 1] = prediction_errors(model, tests).mean()
+        if n == 0:
+            assert not model.observable, 'confident on the first frame after the change'
     with capsys.disabled():
         print('\ngrasp change: alarm at frame %s after it, observable again %s frames later;'
               ' held-out MAE before %.4f px, after (frames: px) %s' % (

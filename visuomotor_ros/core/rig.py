@@ -692,6 +692,7 @@ class RigModel:
         self._rejected += len(rejected)
         ids, xy = ids[keep], xy[keep]
         if not len(ids):
+            self._update_status()
             return RigStep(False, 0, rejected, innovation, alarm)
         used = self._add_frame(ids, xy, pose)
         if self._phase == 'collecting':
