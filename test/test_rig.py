@@ -477,10 +477,12 @@ def test_no_false_alarms_in_a_long_clean_run(world, limit, capsys):
 
 
 # --------------------------------------------------------------- checkpoints
-def test_state_round_trip_gives_identical_predictions(noise_free_family):
+def test_state_round_trip_gives_identical_predictions(noise_free_family, tmp_path):
     model, rig, E_home, targets, _ = noise_free_family
+    np.savez(tmp_path / 'rig.npz', **model.get_state())  # a checkpoint file
     copy = RigModel()
-    copy.set_state(model.get_state())
+    with np.load(tmp_path / 'rig.npz') as arrays:
+        copy.set_state(arrays)
     states = rig.project(E_home, targets)[0]
     H = geometry.random_transform(np.random.default_rng(33), 0.1, 0.03)
     assert np.array_equal(copy.predict(states, H), model.predict(states, H))
@@ -494,6 +496,11 @@ def test_state_round_trip_gives_identical_predictions(noise_free_family):
     a.set_state(model.get_state())
     b.set_state(model.get_state())
     assert a.observe(features, E) == b.observe(features, E)
+
+
+def test_set_state_refuses_a_window_larger_than_its_own(noise_free_family):
+    with pytest.raises(ValueError, match='at most 20'):
+        RigModel(window=20).set_state(noise_free_family[0].get_state())
 
 
 @pytest.mark.parametrize('change', ['missing', 'extra', 'nan', 'shape', 'rotation',
