@@ -27,7 +27,9 @@ from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.interfaces import features_message
 from visuomotor_ros.nodes.learner import LearnerNode
 
-SMALL = dict(tilings=4, capacity=512, budget=1000, queue_length=16, diagnostics_period=0.1)
+# The tiles' learner (mode extended): these tests follow tiles and their samples.
+SMALL = dict(mode='extended', tilings=4, capacity=512, budget=1000, queue_length=16,
+             diagnostics_period=0.1)
 SECOND = 1_000_000_000
 
 

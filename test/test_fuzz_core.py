@@ -255,7 +255,7 @@ def test_learner_observe():
         pose=mostly(st.integers(0, 20).map(rigid), wild))
     def run(features, pose):
         reach.generated()
-        learner = VisuomotorLearner(queue_length=4, tilings=4, capacity=64)
+        learner = VisuomotorLearner(mode='extended', queue_length=4, tilings=4, capacity=64)
         try:
             learner.observe(features, pose)
         except ValueError:

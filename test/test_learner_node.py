@@ -25,7 +25,8 @@ from visuomotor_ros.interfaces import (features_message, PARAMETERS, PREDICTED_F
                                        table_from_message)
 from visuomotor_ros.nodes.learner import LearnerNode
 
-SMALL = dict(tilings=4, capacity=512, budget=2000, queue_length=16)
+# The tiles' learner (mode extended) unless a test says otherwise (the hybrid: below).
+SMALL = dict(mode='extended', tilings=4, capacity=512, budget=2000, queue_length=16)
 
 
 class Harness:

@@ -232,7 +232,8 @@ def test_an_untrained_learner_gives_zero_confidence_and_the_servo_holds(scene):
     # The measure the servo gates on: VisuomotorLearner.confidence(state).value, the
     # PARAMETERS confidence column (min over cameras of coverage / (1 + sigma_px^2)).
     _, rig, home, targets = scene
-    learner = VisuomotorLearner(LearnerConfig(tilings=4, tile_widths=(128.0,) * 4))
+    learner = VisuomotorLearner(LearnerConfig(mode='extended', tilings=4,
+                                              tile_widths=(128.0,) * 4))
     states, _ = rig.project(home @ random_transform(np.random.default_rng(2), 0.1, 0.03),
                             targets)
     ids, rows = parameter_rows(learner, {i: s for i, s in enumerate(states)})

@@ -990,7 +990,7 @@ class VisuomotorLearner:
             return (model + self.field.offset(model))[0]
         theta = self.parameters(state)
         if np.isnan(theta).any():
-            raise ValueError('no parameters for this state in at least one camera')
+            raise ValueError('no bootstrapped tile for this state in at least one camera')
         return np.concatenate([visuomotor.predict(theta[c], H, state[2 * c:2 * c + 2])
                                for c in range(2)])
 

@@ -14,21 +14,34 @@ Model, per camera c (as ``cv2.projectPoints``)::
 
 The targets are fixed in the base frame B between frames, so observation j of
 frame f is ``u = pi_c(^B E_S(f)^-1 X_j)`` with an unknown base point ``X_j``.
-The estimator is a sliding-window bundle adjustment:
+The estimator is a bundle adjustment over a sliding window in recursive
+information form:
 
 - a bounded window of frames (the most recent ones plus keyframes kept for
   their diversity of hand poses) and a bounded set of targets (least recently
-  seen evicted first);
+  seen evicted first); a frame leaving the window is not lost: its observations,
+  linearised at the current estimate, join an information prior on the cameras
+  and points (decayed by ``prior_decay`` per eviction), so the accuracy keeps
+  growing with the data at a bounded cost per frame;
 - a robust (Cauchy, Huber or linear) Levenberg-Marquardt over both cameras
   (K 5, pose 6, distortion 4 each) and the base-frame points, the points
   eliminated by the Schur complement; warm-started, a few iterations per frame;
-- a linear start: per camera, the lifted DLT of ``u ~ M (^B E_S)^-1 X_j``, which
-  is linear in M and in the products ``X_j m_r^T`` (m_r the rows of M's first
-  three columns), then RQ of M into K [R | t];
+- a linear start from nothing: every observation is a stereo correspondence
+  of the one rigid camera pair, so the normalised 8-point algorithm gives F and
+  a projective reconstruction ``P = T Y``; the targets being fixed in B,
+  ``[R_f | t_f] T Y = X_j (t4 . Y)`` is linear in T and the lifted ``X_j t4^T``
+  (the metric upgrade from the FK motions); then ``M = P_c T^-1`` and RQ into
+  K [R | t]. Both linear steps are iteratively reweighted, and a start that
+  does not refine to a low robust residual is retried on subsets of frames;
 - change detection on the innovations of all targets (normalised by the
-  window's own robust residual level): an alarm drops the frames before the
-  change, estimates the mounting change G shared by both cameras
-  (``^S E_C <- G ^S E_C``, points fixed in B), then everything.
+  window's own robust residual level): when most targets jump and a trial fit
+  of a mounting change G shared by both cameras (``^S E_C <- G ^S E_C``, K,
+  distortion and the points fixed in B) explains the frame, an alarm drops the
+  frames before the change, fits G (the prior carried through it), then
+  everything; when it does not (a wrong-id swap among few targets) the frame's
+  jumping targets are gated, and if that persists (a change of the cameras
+  themselves) the model starts again. One target jumping alone is gated, and
+  re-initialised if it keeps jumping (it moved).
 
 With K [R | t] and metric FK translations the model has no gauge freedom left
 (M's scale and sign are fixed by ``K[2, 2] = 1`` and ``det R = +1``); the
@@ -36,7 +49,7 @@ distortion is frozen while the image coverage cannot fix it. Observability is
 judged strictly: frames, rotation about two axes, the conditioning of the
 camera block of the normal matrix, the predicted pixel standard deviation at
 reference motions, and the consistency of the model's predictions of newly
-arriving frames.
+arriving frames (a model that keeps mispredicting them starts again).
 """
 
 from dataclasses import dataclass, fields
@@ -47,7 +60,7 @@ import numpy as np
 from visuomotor_ros.core import visuomotor
 from visuomotor_ros.core.geometry import (check_finite, check_transform, check_transforms,
                                           invert_transform, rotation_angle,
-                                          rotation_from_rotvec, rotvec_from_rotation)
+                                          rotation_from_rotvec, rotvec_from_rotation, skew)
 
 LOSSES = ('linear', 'huber', 'cauchy')
 PHASES = ('collecting', 'mount', 'full')
@@ -108,7 +121,12 @@ class RigConfig:
         Consistent: innovation RMS below this many times the residual level.
     persist_frames : int
         A target jumping alone for this many consecutive frames has moved: it is
-        re-initialised.
+        re-initialised; most targets jumping, unexplained by a mounting change,
+        for this many frames is a change of the cameras: a fresh start.
+    confirm_frames : int
+        Consecutive frames in which most targets jump as a mounting change
+        would move them before a change alarm (one frame could be a bad hand
+        pose, which moves every target the same way); those frames are gated.
     min_scale_px : float
         Floor of the robust residual level (px).
     min_distortion_radius : float
@@ -148,6 +166,7 @@ class RigConfig:
     consistency_frames: int = 3
     consistency_gate: float = 5.0
     persist_frames: int = 3
+    confirm_frames: int = 2
     min_scale_px: float = 0.02
     min_distortion_radius: float = 0.15
     max_init_residual_px: float = 1.0
@@ -190,6 +209,7 @@ class RigConfig:
             ('consistency_frames', self.consistency_frames >= 1),
             ('consistency_gate', self.consistency_gate > 1.0),
             ('persist_frames', self.persist_frames >= 1),
+            ('confirm_frames', self.confirm_frames >= 1),
             ('min_scale_px', self.min_scale_px > 0.0),
             ('min_distortion_radius', self.min_distortion_radius >= 0.0),
             ('max_init_residual_px', self.max_init_residual_px > 0.0),
@@ -243,7 +263,7 @@ class RigStatus:
     rows : int
         Residual rows in the window.
     reprojection_rms_px : float
-        RMS of the window's residuals (px; inf before the start).
+        RMS of the window's inlier residuals (px per coordinate; inf before the start).
     sigma_px : float
         Predicted pixel std at the reference motions, worst target and camera
         (px; inf when not initialised or ill-conditioned).
@@ -270,6 +290,9 @@ class RigStatus:
         Targets re-initialised after jumping persistently.
     restarts : int
         Starts abandoned because the model kept mispredicting new frames.
+    outliers : int
+        Window residuals (per target and camera) outside the inlier band of
+        ``reprojection_rms_px`` (down-weighted by the robust loss).
     """
 
     observable: bool
@@ -289,6 +312,7 @@ class RigStatus:
     rejected: int = 0
     reinitialised: int = 0
     restarts: int = 0
+    outliers: int = 0
 
 
 # ---------------------------------------------------------------- projection
@@ -577,6 +601,8 @@ class RigModel:
         self._serial = 0
         self._scale = math.inf
         self._rms = math.inf
+        self._outliers = 0
+        self._previous = None  # the cameras before a fresh start: a candidate for it
         self._free_distortion = False
         self._covariance = None
         self._condition = math.inf
@@ -588,6 +614,8 @@ class RigModel:
         self._reinitialised = 0
         self._restarts = 0
         self._inconsistent = 0
+        self._unexplained = 0
+        self._explained = 0
         self._trusted = False
         self._reason = 'collecting: no frames yet'
         self._observable = False
@@ -628,8 +656,24 @@ class RigModel:
             if not self._trusted:
                 jumped[:] = False  # no model to judge by yet: the robust solve decides
             elif n_jumped >= 2 and 2 * n_jumped > n_known:
-                alarm = True
-                self._change()
+                if self._mount_explains(ids, xy, pose):
+                    # A mounting change, or one bad hand pose (which moves every target
+                    # as a mounting change would): an alarm once it persists.
+                    self._explained += 1
+                    if self._explained >= self.config.confirm_frames:
+                        alarm = True
+                        self._change()
+                else:
+                    # Not a mounting change: a wrong-id swap among few targets (gated
+                    # below) or, if it persists, a change of the cameras themselves.
+                    self._unexplained += 1
+                    if self._unexplained >= self.config.persist_frames:
+                        alarm = True
+                        self._alarms += 1
+                        self._start_again()
+                        jumped[:] = False
+            if n_jumped < 2 or 2 * n_jumped <= n_known:
+                self._unexplained = self._explained = 0
             if not alarm:
                 for i, j, k in zip(ids, jumped, known):
                     if k:
@@ -648,6 +692,7 @@ class RigModel:
         self._rejected += len(rejected)
         ids, xy = ids[keep], xy[keep]
         if not len(ids):
+            self._update_status()
             return RigStep(False, 0, rejected, innovation, alarm)
         used = self._add_frame(ids, xy, pose)
         if self._phase == 'collecting':
@@ -676,12 +721,28 @@ class RigModel:
         self._inconsistent = self._inconsistent + 1 if ratio > self.config.consistency_gate else 0
         limit = self.config.consistency_frames * (4 if self._trusted else 1)
         if self._inconsistent >= limit:
-            self._phase = 'collecting'
-            self._consistency = []
-            self._inconsistent = 0
-            self._trusted = False
             self._restarts += 1
-            self._clear_prior()
+            self._start_again(keep_frames=True)
+
+    def _start_again(self, keep_frames=False):
+        """Go back to collecting (a wrong model, or cameras that changed): a new start.
+
+        The window's frames are kept for the new start when they are still
+        valid (a wrong start), dropped after a change of the cameras.
+        """
+        if self._phase != 'collecting' and self._cameras_valid():
+            self._previous = tuple(a.copy() for a in (self._k, self._R, self._t, self._d))
+        self._phase = 'collecting'
+        self._consistency = []
+        self._inconsistent = 0
+        self._unexplained = self._explained = 0
+        self._trusted = False
+        self._observable = False
+        self._clear_prior()
+        if not keep_frames:
+            self._frames = []
+            for entry in self._targets.values():
+                entry[0], entry[2] = None, 0
 
     def _level(self):
         """Return the residual level that normalises innovations (px)."""
@@ -710,7 +771,7 @@ class RigModel:
         self._frames = []
         self._consistency = []
         self._inconsistent = 0
-        self._prior_forget_poses()
+        self._explained = 0
         for entry in self._targets.values():
             entry[2] = 0
         self._phase = 'mount'
@@ -777,7 +838,11 @@ class RigModel:
         The start uses every frame first; if that fails or its refined robust
         residual level is too high (a mis-tracked target in the window), it is
         retried without every third frame (three ways) and without either half,
-        and the candidate with the lowest robust cost on all the data is kept.
+        and the candidate with the lowest robust residual level on all the data
+        is kept. After a fresh start was forced (a model that kept mispredicting,
+        or a camera change), the cameras from before it are a candidate too,
+        tried first: they are right if the restart was a misdiagnosis and close
+        after a moderate camera change.
         """
         counts = {}
         for frame in self._frames:
@@ -796,18 +861,26 @@ class RigModel:
         subsets = [np.arange(n)] + [np.flatnonzero(np.arange(n) % 3 != r) for r in range(3)] + [
             np.arange(n // 2, n), np.arange(n - n // 2)]
         best, failure = None, 'no candidate'
-        for number, subset in enumerate(subsets):
-            try:
-                cameras, points = self._linear_start(used, subset)
-            except (ValueError, np.linalg.LinAlgError) as error:
-                failure = 'linear start failed (%s)' % error
-                continue
+        previous = self._previous
+        for number in range(len(subsets) + (previous is not None)):
+            if previous is not None and number == 0:
+                cameras, points = previous, None  # the model before a fresh start
+            else:
+                try:
+                    subset = subsets[number - (previous is not None)]
+                    ((k0, R0, t0), (k1, R1, t1)), points = self._linear_start(used, subset)
+                except (ValueError, np.linalg.LinAlgError) as error:
+                    failure = 'linear start failed (%s)' % error
+                    continue
+                cameras = (np.stack([k0, k1]), np.stack([R0, R1]), np.stack([t0, t1]),
+                           np.zeros((2, 4)))
             self.set_state(saved)
-            for c in range(2):
-                self._k[c], self._R[c], self._t[c] = cameras[c]
-            self._d[:] = 0.0
-            for i, X in zip(used, points):
-                self._targets[i][0] = X
+            self._k, self._R, self._t, self._d = (np.array(a, dtype=np.float64) for a in cameras)
+            for entry in self._targets.values():
+                entry[0] = None
+            if points is not None:
+                for i, X in zip(used, points):
+                    self._targets[i][0] = X
             self._triangulate_missing()
             self._phase = 'full'
             self._free_distortion = False
@@ -816,11 +889,13 @@ class RigModel:
             norms = self._residuals(self._problem(), (self._k, self._R, self._t, self._d),
                                     self._problem().points)
             tail = float(np.percentile(norms, 90)) / level if norms.size else math.inf
-            if (math.isfinite(level) and level <= self.config.max_init_residual_px
+            if not self._cameras_valid():
+                failure = 'linear start refused (it refined to invalid cameras)'
+            elif (math.isfinite(level) and level <= self.config.max_init_residual_px
                     and tail <= 4.0):
                 if best is None or level < best[0]:
                     best = (level, self.get_state())
-                if number == 0:
+                if number == (previous is not None):
                     break
             else:
                 failure = ('linear start refused (robust residual level %.3g px, 90th '
@@ -832,6 +907,11 @@ class RigModel:
         self._refits += 1
         self._consistency = []
         self._update_status()
+
+    def _cameras_valid(self):
+        """Return whether the cameras are finite with positive focal lengths."""
+        cams = (self._k, self._R, self._t, self._d)
+        return bool(all(np.all(np.isfinite(a)) for a in cams) and np.all(self._k[:, :2] > 0.0))
 
     def _linear_start(self, used, subset):
         """Closed-form start: return ([(k, R, t)] * 2, base points (n, 3)) of targets ``used``.
@@ -978,6 +1058,20 @@ class RigModel:
         radius = np.linalg.norm(self._normalised(problem.xy), axis=2)
         return bool(np.percentile(radius, 90) >= self.config.min_distortion_radius)
 
+    def _set_rms(self, norms):
+        """Set the reprojection RMS (px per coordinate) of the inliers and the outlier count.
+
+        Inliers: residual norms within ``3 sqrt(2)`` times the robust level (a
+        gated-out mis-track in the window would otherwise dominate the RMS).
+        """
+        if not norms.size:
+            self._rms, self._outliers = math.inf, 0
+            return
+        level = max(float(np.median(norms)) / _MEDIAN_NORM, self.config.min_scale_px)
+        inliers = norms <= 3.0 * math.sqrt(2.0) * level
+        self._outliers = int((~inliers).sum())
+        self._rms = float(np.sqrt(np.mean(norms[inliers] ** 2) / 2.0))
+
     def _set_scale(self, norms):
         if norms.size:
             self._scale = max(float(np.median(norms)) / _MEDIAN_NORM, self.config.min_scale_px)
@@ -1111,27 +1205,23 @@ class RigModel:
         v = self._rotation_vectors([frame])[0]
         self._excitation += np.concatenate([[1.0], v, np.outer(v, v).ravel()])
 
-    def _prior_forget_poses(self):
-        """Marginalise the camera poses out of the prior (a mounting change moved them).
+    def _prior_move(self, D_R, t_D):
+        """Carry the prior through a mounting change ``^C E_S <- ^C E_S D`` of both cameras.
 
-        What the evicted frames said about K, the distortion and the targets'
-        base-frame points stays valid after a change of the mounting.
+        Its factors constrained the old poses; with ``R_old = R D_R^T`` and
+        ``t_old = t - R D_R^T t_D`` they constrain the new ones, and with the
+        linearisation point moved the same way the tangent map is the identity
+        but for ``dt_old = dt + [R0 t_D]x dw`` (first order). K, the distortion
+        and the base-frame points are untouched by the change.
         """
-        self._excitation = np.zeros(13)
-        self._rotation_reference = None
-        if not self._prior_H.any():
-            return
-        pose = np.concatenate([o + np.arange(5, 11) for o in (0, N_CAMERA)])
-        keep = np.setdiff1d(np.arange(len(self._prior_g)), pose)
-        H, g = self._prior_H, self._prior_g
-        inverse = np.linalg.pinv(H[np.ix_(pose, pose)])
-        Hab = H[np.ix_(keep, pose)]
-        reduced_H = H[np.ix_(keep, keep)] - Hab @ inverse @ Hab.T
-        reduced_g = g[keep] - Hab @ inverse @ g[pose]
-        self._prior_H = np.zeros_like(H)
-        self._prior_g = np.zeros_like(g)
-        self._prior_H[np.ix_(keep, keep)] = reduced_H
-        self._prior_g[keep] = reduced_g
+        k0, R0, t0, d0 = self._prior_cams
+        T = np.eye(len(self._prior_g))
+        for c in range(2):
+            o = c * N_CAMERA
+            T[o + 8:o + 11, o + 5:o + 8] = skew(R0[c] @ t_D)
+        self._prior_cams = (k0, R0 @ D_R, t0 + R0 @ t_D, d0)
+        self._prior_H = T.T @ self._prior_H @ T
+        self._prior_g = T.T @ self._prior_g
 
     def _prior_drop(self, i):
         """Marginalise target ``i``'s point out of the prior (Schur complement)."""
@@ -1220,7 +1310,7 @@ class RigModel:
         _, U, V, W, _, _, system_norms = system
         if not stale:
             norms = system_norms
-        self._rms = float(np.sqrt(np.mean(norms ** 2) / 2.0))
+        self._set_rms(norms)
         self._set_scale(norms)
         # The normal matrix of the last accepted estimate (its weights at the scale of the
         # round), rescaled to the new residual level.
@@ -1271,26 +1361,28 @@ class RigModel:
         full[np.ix_(mask, mask)] = cov
         self._covariance = full
 
-    def _solve_mount(self, iterations):
-        """Gauss-Newton on the mounting change shared by both cameras (points fixed in B).
+    def _fit_mount(self, problem, iterations):
+        """Return (R (2, 3, 3), t (2, 3), normal matrix (6, 6)) of the mounting fit.
 
-        ``^C E_S <- ^C E_S D`` for both cameras with ``D = (exp(dw), dt)``, i.e.
-        ``^S E_C <- D^-1 ^S E_C``: G = D^-1.
+        Robust Gauss-Newton on the mounting change shared by both cameras (K,
+        distortion and the base-frame points fixed): ``^C E_S <- ^C E_S D`` for
+        both cameras with ``D = (exp(dw), dt)``, i.e. ``^S E_C <- G ^S E_C`` with
+        ``G = D^-1``. Nothing of the model changes.
         """
-        problem = self._problem()
-        if not len(problem.xy):
-            return
+        R, t = self._R.copy(), self._t.copy()
         points = problem.points
-        self._set_scale(self._residuals(problem, (self._k, self._R, self._t, self._d), points))
+        cams = (self._k, R, t, self._d)
+        norms = self._residuals(problem, cams, points)
+        scale = max(float(np.median(norms)) / _MEDIAN_NORM, self.config.min_scale_px)
         A = np.zeros((6, 6))
         for _ in range(iterations):
             P = problem.hand_points(points)
             n = len(P)
-            uv, _, JP = self._stereo(P, jacobian=True)
+            uv, _, JP = self._stereo(P, cams, jacobian=True)
             error = uv - problem.xy
             J = np.concatenate([np.cross(P[:, None, :], JP), JP], axis=2)
             norms = np.linalg.norm(error.reshape(n, 2, 2), axis=2)
-            w = np.repeat(_robust(norms / self._scale, self.config.loss)[1], 2, axis=1)
+            w = np.repeat(_robust(norms / scale, self.config.loss)[1], 2, axis=1)
             A = np.einsum('nki,nk,nkj->ij', J, w, J)
             b = -np.einsum('nki,nk,nk->i', J, w, error)
             try:
@@ -1299,13 +1391,42 @@ class RigModel:
                 break
             D = rotation_from_rotvec(step[:3])
             for c in range(2):
-                self._t[c] = self._R[c] @ step[3:] + self._t[c]
-                self._R[c] = self._R[c] @ D
+                t[c] = R[c] @ step[3:] + t[c]
+                R[c] = R[c] @ D
             if np.abs(step).max() < 1e-13:
                 break
-        norms = self._residuals(problem, (self._k, self._R, self._t, self._d), points)
+        return R, t, A
+
+    def _mount_explains(self, ids, xy, pose):
+        """Return whether a mounting change alone explains a frame whose targets jumped.
+
+        The trial fit (on this frame's known targets) must bring every target
+        back within half the change threshold; a wrong-id swap among few
+        targets, or a change of the cameras themselves, does not pass.
+        """
+        known = np.array([self._targets.get(int(i), [None])[0] is not None for i in ids])
+        order = np.argsort(ids[known])
+        ids_k, xy_k = ids[known][order], xy[known][order]
+        points = np.array([self._targets[int(i)][0] for i in ids_k])
+        problem = _Problem([_Frame(0, pose, ids_k, xy_k)], ids_k, points)
+        R, t, _ = self._fit_mount(problem, 10)
+        error = self._stereo(problem.hand_points(points), (self._k, R, t, self._d)) - xy_k
+        per_target = np.sqrt(np.mean(error ** 2, axis=1))
+        return bool(per_target.max() <= 0.5 * self.config.change_threshold * self._level())
+
+    def _solve_mount(self, iterations):
+        """Fit the mounting change on the window (see :meth:`_fit_mount`) and apply it."""
+        problem = self._problem()
+        if not len(problem.xy):
+            return
+        R, t, A = self._fit_mount(problem, iterations)
+        D_R = self._R[0].T @ R[0]
+        t_D = self._R[0].T @ (t[0] - self._t[0])
+        self._R, self._t = R, t
+        self._prior_move(D_R, t_D)
+        norms = self._residuals(problem, (self._k, self._R, self._t, self._d), problem.points)
         self._set_scale(norms)
-        self._rms = float(np.sqrt(np.mean(norms ** 2) / 2.0))
+        self._set_rms(norms)
         self._set_mount_covariance(A)
 
     def _set_mount_covariance(self, A):
@@ -1370,14 +1491,24 @@ class RigModel:
         """Return the hand-frame points (n, 3) of the window's targets at their latest frame.
 
         These are the model's estimates of the targets' latest states: the
-        reference states of the status' ``sigma_px``.
+        reference states of the status' ``sigma_px``. Only targets seen in at
+        least three frames of the window (or held by the prior) count when there
+        are any: a target seen once (a new id, perhaps a mis-track) has a poorly
+        known point and says nothing about the cameras.
         """
+        counts = {}
+        for frame in self._frames:
+            for i in frame.ids:
+                counts[int(i)] = counts.get(int(i), 0) + 1
+        held = set(int(i) for i in self._prior_ids)
+        established = {i for i, c in counts.items() if c >= 3 or i in held}
         seen, points = set(), []
         for frame in reversed(self._frames):
             for i in frame.ids:
-                X = self._targets[int(i)][0]
-                if int(i) not in seen and X is not None:
-                    seen.add(int(i))
+                i = int(i)
+                X = self._targets[i][0]
+                if i not in seen and X is not None and (i in established or not established):
+                    seen.add(i)
                     points.append((X - frame.pose[:3, 3]) @ frame.pose[:3, :3])
         return np.array(points).reshape(-1, 3)
 
@@ -1392,6 +1523,16 @@ class RigModel:
         self._observable = False
         self._sigma = math.inf
         if self._phase == 'collecting':
+            return
+        if self._unexplained:
+            self._reason = ('most targets jumped, not as a mounting change would move them '
+                            '(%d frame(s); a camera change restarts after %d)'
+                            % (self._unexplained, self.config.persist_frames))
+            return
+        if self._explained:
+            self._reason = ('most targets jumped as a mounting change would move them (%d '
+                            'frame(s); an alarm after %d)'
+                            % (self._explained, self.config.confirm_frames))
             return
         if self._phase == 'full' and not self._excited():
             self._reason = self._excitation_reason()
@@ -1439,7 +1580,7 @@ class RigModel:
             targets=len(self._targets), scale_px=self._scale, condition=self._condition,
             distortion_free=self._free_distortion, frames_seen=self._serial,
             rejected=self._rejected, reinitialised=self._reinitialised,
-            restarts=self._restarts)
+            restarts=self._restarts, outliers=self._outliers)
 
     # ------------------------------------------------------------------ outputs
     def _require(self):
@@ -1506,10 +1647,18 @@ class RigModel:
         ok = np.all(np.isfinite(P), axis=1)
         P[~ok] = 0.0
         for _ in range(iterations):
-            uv, _, J = self._stereo(P, jacobian=True)
+            with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
+                uv, _, J = self._stereo(P, jacobian=True)
             e = uv - states
+            ok &= np.all(np.isfinite(J), axis=(1, 2)) & np.all(np.isfinite(e), axis=1)
+            J[~ok], e[~ok] = np.eye(4, 3), 0.0
             Jt = J.transpose(0, 2, 1)
-            step = np.linalg.solve(Jt @ J + 1e-12 * np.eye(3), -(Jt @ e[..., None]))[..., 0]
+            JtJ = Jt @ J
+            JtJ += (1e-12 * np.trace(JtJ, axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(3)
+            try:
+                step = np.linalg.solve(JtJ, -(Jt @ e[..., None]))[..., 0]
+            except np.linalg.LinAlgError:
+                break
             step[~ok] = 0.0
             P = P + step
             if np.abs(step).max(initial=0.0) < 1e-13:
@@ -1673,8 +1822,9 @@ class RigModel:
             'consistency': np.array(self._consistency, dtype=np.float64),
             'counters': np.array([self._serial, self._alarms, self._refits, self._rejected,
                                   self._reinitialised, self._restarts, self._inconsistent,
-                                  self._trusted, self._observable], dtype=np.int64),
-            'scalars': np.array([self._scale, self._rms, self._condition]),
+                                  self._trusted, self._observable, self._unexplained,
+                                  self._explained], dtype=np.int64),
+            'scalars': np.array([self._scale, self._rms, self._condition, self._outliers]),
             'distortion_free': np.array(self._free_distortion),
             'covariance': (self._covariance.copy() if self._covariance is not None
                            else np.zeros((0, 2 * N_CAMERA))),
@@ -1686,6 +1836,9 @@ class RigModel:
             'prior_points': self._prior_points.copy(), 'excitation': self._excitation.copy(),
             'rotation_reference': (np.zeros((0, 3)) if self._rotation_reference is None
                                    else self._rotation_reference.copy()),
+            'previous_cameras': (np.zeros((0, 21)) if self._previous is None else np.concatenate(
+                [self._previous[0], self._previous[1].reshape(2, 9), self._previous[2],
+                 self._previous[3]], axis=1)),
         }
 
     def set_state(self, arrays):
@@ -1769,10 +1922,13 @@ class RigModel:
         if len(prior[-1]) not in (0, 3) or asymmetry > 1e-6 * (
                 1.0 + np.abs(prior[0]).max(initial=0.0)):
             raise ValueError('rig state prior is inconsistent (H symmetric, reference 3x3)')
+        previous = check_finite('previous_cameras', a['previous_cameras'], (None, 21))
+        if len(previous) not in (0, 2):
+            raise ValueError('rig state previous_cameras must be (0, 21) or (2, 21)')
         covariance = check_finite('covariance', a['covariance'], (None, 2 * N_CAMERA))
         if len(covariance) not in (0, 2 * N_CAMERA):
             raise ValueError('rig state covariance must be (0, 30) or (30, 30)')
-        if counters.shape != (9,) or scalars.shape != (3,) or a['consistency'].ndim != 1:
+        if counters.shape != (11,) or scalars.shape != (4,) or a['consistency'].ndim != 1:
             raise ValueError('rig state counters/scalars have the wrong shape')
         if np.any(np.isnan(scalars)) or np.any(np.isnan(a['consistency'])):
             raise ValueError('rig state scalars contain NaN')
@@ -1790,9 +1946,11 @@ class RigModel:
             start += size
         self._consistency = [float(v) for v in a['consistency']]
         (self._serial, self._alarms, self._refits, self._rejected, self._reinitialised,
-         self._restarts, self._inconsistent, trusted, observable) = (int(v) for v in counters)
+         self._restarts, self._inconsistent, trusted, observable,
+         self._unexplained, self._explained) = (int(v) for v in counters)
         self._trusted, self._observable = bool(trusted), bool(observable)
-        self._scale, self._rms, self._condition = (float(v) for v in scalars)
+        self._scale, self._rms, self._condition = (float(v) for v in scalars[:3])
+        self._outliers = int(scalars[3])
         self._free_distortion = bool(a['distortion_free'])
         self._covariance = covariance.copy() if len(covariance) else None
         self._prior_ids = prior_ids.astype(np.int64)
@@ -1800,6 +1958,9 @@ class RigModel:
         self._prior_cams = tuple(v.copy() for v in prior[2:6])
         self._prior_points, self._excitation = prior[6].copy(), prior[7].copy()
         self._rotation_reference = prior[8].copy() if len(prior[8]) else None
+        self._previous = ((previous[:, :5].copy(), previous[:, 5:14].reshape(2, 3, 3).copy(),
+                           previous[:, 14:17].copy(), previous[:, 17:].copy())
+                          if len(previous) else None)
         if self._phase == 'collecting':
             self._reason = 'collecting: restored'
         else:
