@@ -87,7 +87,8 @@ def trackers():
 
 @pytest.fixture(scope='module')
 def learners():
-    small = dict(tilings=2, capacity=256, budget=300, queue_length=8, pose_buffer=20)
+    small = dict(mode='extended', tilings=2, capacity=256, budget=300, queue_length=8,
+                 pose_buffer=20)
     made = [node_of(LearnerNode, **small), node_of(LearnerNode, pose_source='pose', **small)]
     yield made[0][1], made[1][1]
     for context, node in made:

@@ -98,7 +98,7 @@ def trained():
     rig = synthetic.SyntheticRig(noise=0.25)
     E_home = synthetic.home_pose()
     targets = synthetic.scene_targets(rng, E_home, rig, n=2)
-    learner = VisuomotorLearner(capacity=4096, queue_length=24)
+    learner = VisuomotorLearner(mode='extended', capacity=4096, queue_length=24)
     explore(learner, rig, rng, E_home, targets, 120)
     home_state, _ = rig.project(E_home, targets)
     return learner, rig, rng, E_home, targets, home_state
@@ -155,7 +155,7 @@ def test_capacity_bounds_memory_by_evicting_old_tiles():
     rig = synthetic.SyntheticRig(noise=0.25)
     E_home = synthetic.home_pose()
     targets = synthetic.scene_targets(rng, E_home, rig, n=2)
-    learner = VisuomotorLearner(capacity=512, queue_length=8, tilings=8)
+    learner = VisuomotorLearner(mode='extended', capacity=512, queue_length=8, tilings=8)
     explore(learner, rig, rng, E_home, targets, 150)
     assert len(learner.store) <= 512 and learner.store.evictions > 0
     home_state, _ = rig.project(E_home, targets)
@@ -164,7 +164,7 @@ def test_capacity_bounds_memory_by_evicting_old_tiles():
 
 def test_confidence_grows_with_learning(trained):
     learner, _, _, _, _, home_state = trained
-    fresh = VisuomotorLearner(LearnerConfig(queue_length=24))
+    fresh = VisuomotorLearner(LearnerConfig(mode='extended', queue_length=24))
     empty = fresh.confidence(home_state[0])
     assert empty.value == 0.0 and np.isinf(empty.sigma_px).all() and empty.tiles.sum() == 0
     with pytest.raises(ValueError, match='no bootstrapped tile'):
@@ -206,7 +206,7 @@ def test_load_refuses_bad_files_and_keeps_the_model(trained, tmp_path):
     np.savez(str(pickled), format_version=np.array(1), config=evil)
     with pytest.raises(ValueError, match='cannot read|not a visuomotor'):
         learner.load(str(pickled))
-    other = VisuomotorLearner(LearnerConfig(tilings=16, queue_length=24))
+    other = VisuomotorLearner(LearnerConfig(mode='extended', tilings=16, queue_length=24))
     with pytest.raises(ValueError, match='another configuration.*tilings'):
         other.load(path)
     assert same(before, snapshot(learner))
@@ -233,8 +233,8 @@ def test_config_validation():
     with pytest.raises(ValueError, match='mode'):
         LearnerConfig(mode='magic')
     with pytest.raises(ValueError, match='tile_widths'):
-        LearnerConfig(tile_widths=(32, 32, 32))
+        LearnerConfig(mode='extended', tile_widths=(32, 32, 32))
     with pytest.raises(ValueError, match='capacity'):
-        LearnerConfig(capacity=8, tilings=32)
+        LearnerConfig(mode='extended', capacity=8, tilings=32)
     with pytest.raises(ValueError, match='forgetting'):
-        LearnerConfig(forgetting=0.0)
+        LearnerConfig(mode='extended', forgetting=0.0)

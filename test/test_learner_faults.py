@@ -33,7 +33,8 @@ from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
 from visuomotor_ros.interfaces import features_from_message, features_message
 
-WRITER_CONFIG = LearnerConfig(tilings=8, capacity=2048, budget=500, queue_length=16)
+WRITER_CONFIG = LearnerConfig(mode='extended', tilings=8, capacity=2048, budget=500,
+                              queue_length=16)
 
 
 def digest(learner):
@@ -149,7 +150,8 @@ class Driver:
 
 
 def start_learner(path, env, log):
-    args = ['--ros-args', '-p', 'tilings:=4', '-p', 'capacity:=512', '-p', 'budget:=2000',
+    args = ['--ros-args', '-p', 'mode:=extended', '-p', 'tilings:=4', '-p', 'capacity:=512',
+            '-p', 'budget:=2000',
             '-p', 'queue_length:=16', '-p', 'checkpoint_path:=%s' % path,
             '-p', 'checkpoint_period:=0.5', '-p', 'diagnostics_period:=0.2']
     return subprocess.Popen([node_executable('learner')] + args, env=env, stdout=log,
@@ -169,7 +171,8 @@ def test_the_learner_killed_and_restarted_resumes_from_its_checkpoint(ros_env, t
             driver.values().get('checkpoints_saved', 0)) >= 2), driver.values()
         process.send_signal(signal.SIGKILL)
         process.wait()
-        on_disk = VisuomotorLearner(LearnerConfig(tilings=4, capacity=512, budget=2000,
+        on_disk = VisuomotorLearner(LearnerConfig(mode='extended', tilings=4, capacity=512,
+                                                  budget=2000,
                                                   queue_length=16,
                                                   tile_widths=(128.0,) * 4))
         on_disk.load(path)

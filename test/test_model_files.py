@@ -23,7 +23,7 @@ from visuomotor_ros.core.kinematics import forward_kinematics, WAM_READY
 from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
 from visuomotor_ros.nodes.learner import LearnerNode
 
-CONFIG = LearnerConfig(tilings=4, capacity=512, budget=2000, queue_length=16)
+CONFIG = LearnerConfig(mode='extended', tilings=4, capacity=512, budget=2000, queue_length=16)
 
 
 def model_state(learner):
@@ -142,7 +142,8 @@ def test_corrupted_bytes_are_refused_by_the_archive_checksums(saved, tmp_path):
 
 def test_a_file_of_another_configuration_is_refused(saved, tmp_path):
     path, _, _ = saved
-    other = trained_learner(frames=12, config=LearnerConfig(tilings=2, capacity=512,
+    other = trained_learner(frames=12, config=LearnerConfig(mode='extended', tilings=2,
+                                                            capacity=512,
                                                             budget=2000, queue_length=16))
     message = refuses(path, other, 'another configuration', 'tilings')
     assert 'capacity' not in message
@@ -209,6 +210,7 @@ def test_the_node_refuses_a_bad_checkpoint_keeps_it_aside_and_starts_fresh(saved
     rclpy.init(context=context)
     try:
         node = LearnerNode(context=context, parameter_overrides=[
+            Parameter('mode', value=config['mode']),
             Parameter('tilings', value=config['tilings']),
             Parameter('checkpoint_path', value=str(bad))])
         try:

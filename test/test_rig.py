@@ -218,6 +218,30 @@ def test_noisy_prediction_at_held_out_states(noise, distortion, limit, capsys):
     assert model.observable
 
 
+def test_sigma_px_is_calibrated(capsys):
+    """The predicted std matches the true error of the reference motions' predictions."""
+    ratios = []
+    for seed in range(4):
+        rig, E_home, targets, rng = scene(60 + seed, noise=0.25, distortion=FAMILY)
+        model = RigModel()
+        explore(model, rig, rng, synthetic.explore_poses(rng, E_home, 50), targets)
+        assert model.observable
+        states = rig.project(E_home, targets)[0]
+        sigma = model.sigma_px(states)
+        errors = []
+        for H in rig_module._reference_transforms():
+            truth = rig.project(E_home @ geometry.invert_transform(H), targets)[0]
+            errors.append(model.predict(states, H) - truth)
+        rms = np.sqrt(np.mean(np.array(errors).reshape(12, -1, 2, 2) ** 2, axis=(0, 3)))
+        ratios.append((rms / sigma).ravel())
+    ratios = np.concatenate(ratios)
+    with capsys.disabled():
+        print('\nsigma_px calibration (true RMS / sigma_px, 16 target-cameras): median %.2f, '
+              'max %.2f' % (np.median(ratios), ratios.max()))
+    # Measured: median 0.85-0.95, max < 2 over seeds; limits: median in [0.5, 1.5], max < 3.
+    assert 0.5 < np.median(ratios) < 1.5 and ratios.max() < 3.0
+
+
 # -------------------------------------------------------------- degeneracies
 def _rotations_about(axis, rng, count):
     for k in range(count):
@@ -245,6 +269,20 @@ def test_degenerate_exploration_stays_unobservable(case):
     sigma = model.sigma_px(rig.project(E_home, targets)[0])
     assert not np.any(np.isnan(sigma))
     assert np.all(sigma > model.config.max_sigma_px) or not model.initialised
+
+
+def test_one_target_seen_from_many_poses_is_observable(capsys):
+    """Its hand-frame points sweep 3-D space: the rig is fixed by one target (measured 25)."""
+    rig, E_home, targets, rng = scene(50, n=1, noise=0.1)
+    model = RigModel()
+    first = explore(model, rig, rng, synthetic.explore_poses(rng, E_home, 200), targets)
+    errors = prediction_errors(model, held_out(np.random.default_rng(51), rig, E_home,
+                                               targets, 100))
+    with capsys.disabled():
+        print('\none target: observable at frame %s, held-out MAE %.4f px' % (first,
+                                                                              errors.mean()))
+    # Measured: frame 25, MAE 0.0253 px; limits 40 frames, 0.04 px.
+    assert first is not None and first <= 40 and errors.mean() < 0.04
 
 
 # ------------------------------------------------------------------ outliers
@@ -279,6 +317,69 @@ def test_mis_tracked_targets_do_not_corrupt_the_model(capsys):
               'with faults %.4f px' % (rejected, e_clean, e_faulty))
     assert faulty.observable and rejected > 0
     assert e_faulty < e_clean + 0.01
+
+
+def test_a_wrong_id_swap_among_three_targets_is_not_a_change():
+    """Two of three targets jumping is a majority: the mounting fit must refuse it."""
+    rig, E_home, targets, rng = scene(35, n=3, noise=0.1)
+    model = RigModel()
+    poses = list(synthetic.explore_poses(rng, E_home, 120))
+    explore(model, rig, rng, poses[:80], targets)
+    assert model.observable
+    before = model.cameras()
+    for n, E in enumerate(poses[80:]):
+        features = rig.observe(E, targets, rng)
+        swap = n % 6 == 1 and len(features) == 3
+        if swap:
+            features[0], features[1] = features[1], features[0]
+        step = model.observe(features, E)
+        assert not step.alarm
+        if swap:
+            assert set(step.rejected_ids) == {0, 1}
+    assert model.status().alarms == 0 and model.observable
+    assert np.abs(model.cameras() - before).max() < 1e-3 * np.abs(before).max()
+
+
+def test_a_camera_change_restarts_the_model(capsys):
+    """A focal change is no mounting change: after persist_frames frames, a fresh start."""
+    rig, E_home, targets, rng = scene(36, n=5, noise=0.1)
+    model = RigModel()
+    poses = list(synthetic.explore_poses(rng, E_home, 160))
+    explore(model, rig, rng, poses[:80], targets)
+    assert model.observable
+    rig.K = rig.K @ np.diag([1.1, 1.1, 1.0]) + np.diag([0.0, 0.0, 0.0])
+    rig.K[:2, 2] = [(rig.width - 1) / 2.0, (rig.height - 1) / 2.0]
+    lost, back = None, None
+    for n, E in enumerate(poses[80:]):
+        model.observe(rig.observe(E, targets, rng), E)
+        if lost is None and not model.observable:
+            lost = n
+        if lost is not None and back is None and model.observable:
+            back = n
+    status = model.status()
+    with capsys.disabled():
+        print('\ncamera change (focal x 1.1): %d alarm(s); unobservable from frame %s after '
+              'it, observable again at frame %s' % (status.alarms, lost, back))
+    assert status.alarms == 1 and lost <= 2 and back is not None and model.observable
+    assert np.abs(model.intrinsics()[:, 0, 0] - 550.0).max() < 1.0
+
+
+def test_one_bad_hand_pose_is_no_change():
+    """A glitch of FK moves every target like a mounting change, for one frame only."""
+    rig, E_home, targets, rng = scene(37, n=4, noise=0.1)
+    model = RigModel()
+    poses = list(synthetic.explore_poses(rng, E_home, 120))
+    explore(model, rig, rng, poses[:80], targets)
+    before = model.cameras()
+    for n, E in enumerate(poses[80:]):
+        features = rig.observe(E, targets, rng)
+        if n % 10 == 5:  # the pixels of E, reported with a pose 2 cm / 2 deg off
+            E = E @ geometry.transform_from(geometry.rotation_from_rotvec([0.0, 0.035, 0.0]),
+                                            [0.02, 0.0, 0.0])
+        step = model.observe(features, E)
+        assert not step.alarm
+    assert model.status().alarms == 0 and model.observable
+    assert np.abs(model.cameras() - before).max() < 1e-3 * np.abs(before).max()
 
 
 def test_a_target_that_moved_is_reinitialised():
@@ -326,27 +427,38 @@ def _grasp_change(rig, pan=3.0, tilt=3.0, shift=0.01):
 
 
 def test_grasp_change_alarms_and_reconverges(capsys):
+    """3 deg pan, 3 deg tilt, 1 cm on both mounts after 200 frames (4 targets, 0.1 px noise)."""
     rig, E_home, targets, rng = scene(30, n=4, noise=0.1, distortion=FAMILY)
     model = RigModel()
-    poses = list(synthetic.explore_poses(rng, E_home, 200))
-    explore(model, rig, rng, poses[:100], targets)
+    poses = list(synthetic.explore_poses(rng, E_home, 260))
+    explore(model, rig, rng, poses[:200], targets)
     assert model.observable and model.status().alarms == 0
+    before = prediction_errors(model, held_out(np.random.default_rng(31), rig, E_home,
+                                               targets, 100)).mean()
     _grasp_change(rig)
-    frames, alarm_at = None, None
-    for n, E in enumerate(poses[100:]):
+    tests = held_out(np.random.default_rng(31), rig, E_home, targets, 100)
+    frames, alarm_at, curve = None, None, {}
+    for n, E in enumerate(poses[200:]):
         step = model.observe(rig.observe(E, targets, rng), E)
         if step.alarm and alarm_at is None:
             alarm_at = n
         if alarm_at is not None and frames is None and model.observable:
             frames = n - alarm_at + 1
-    errors = prediction_errors(model, held_out(np.random.default_rng(31), rig, E_home,
-                                               targets, 100))
+        if n + 1 in (1, 2, 4, 10, 30, 60):
+            curve[n + 1] = prediction_errors(model, tests).mean()
+        if n == 0:
+            assert not model.observable, 'confident on the first frame after the change'
     with capsys.disabled():
         print('\ngrasp change: alarm at frame %s after it, observable again %s frames later;'
-              ' held-out MAE after 100 frames %.4f px' % (alarm_at, frames, errors.mean()))
-    assert alarm_at == 0 and model.status().alarms == 1
+              ' held-out MAE before %.4f px, after (frames: px) %s' % (
+                  alarm_at, frames, before,
+                  ', '.join('%d: %.4f' % item for item in curve.items())))
+    # Measured: alarm at frame 1 (confirm_frames = 2), observable 4 frames after it; MAE
+    # 0.0092 px before, 0.0152 at 4, 0.0126 at 10, 0.0107 at 60 frames after the change.
+    # Limits: 10 frames; 0.025 px from 4 frames on.
+    assert alarm_at == model.config.confirm_frames - 1 and model.status().alarms == 1
     assert frames is not None and frames <= 10
-    assert errors.mean() < 0.03
+    assert max(curve[4], curve[10], curve[30], curve[60]) < 0.025
 
 
 @pytest.mark.parametrize('world, limit', [('pinhole', 0), ('family', 0), ('unmodelled', 2)])
@@ -365,10 +477,12 @@ def test_no_false_alarms_in_a_long_clean_run(world, limit, capsys):
 
 
 # --------------------------------------------------------------- checkpoints
-def test_state_round_trip_gives_identical_predictions(noise_free_family):
+def test_state_round_trip_gives_identical_predictions(noise_free_family, tmp_path):
     model, rig, E_home, targets, _ = noise_free_family
+    np.savez(tmp_path / 'rig.npz', **model.get_state())  # a checkpoint file
     copy = RigModel()
-    copy.set_state(model.get_state())
+    with np.load(tmp_path / 'rig.npz') as arrays:
+        copy.set_state(arrays)
     states = rig.project(E_home, targets)[0]
     H = geometry.random_transform(np.random.default_rng(33), 0.1, 0.03)
     assert np.array_equal(copy.predict(states, H), model.predict(states, H))
@@ -382,6 +496,11 @@ def test_state_round_trip_gives_identical_predictions(noise_free_family):
     a.set_state(model.get_state())
     b.set_state(model.get_state())
     assert a.observe(features, E) == b.observe(features, E)
+
+
+def test_set_state_refuses_a_window_larger_than_its_own(noise_free_family):
+    with pytest.raises(ValueError, match='at most 20'):
+        RigModel(window=20).set_state(noise_free_family[0].get_state())
 
 
 @pytest.mark.parametrize('change', ['missing', 'extra', 'nan', 'shape', 'rotation',
@@ -453,3 +572,46 @@ def test_fuzz_observe_refuses_bad_input_without_changing_state(noise_free_family
         print('\nfuzz: %d of %d inputs refused and checked unchanged'
               % (counts['refused'], counts['total']))
     assert counts['refused'] >= 0.5 * counts['total']
+
+
+def test_fuzz_valid_but_wild_sequences_never_raise(capsys):
+    """Valid frames (rigid poses, finite pixels) never raise, and the status holds no NaN.
+
+    Sequences mix a real rig's frames with random pixels, random poses, repeated
+    poses and dropped targets.
+    """
+    rig, E_home, targets, _ = scene(70, n=4, noise=0.1)
+    counts = {'frames': 0, 'sequences': 0}
+
+    @settings(max_examples=40, derandomize=True, deadline=None,
+              suppress_health_check=[HealthCheck.too_slow])
+    @given(seed=st.integers(0, 2 ** 31),
+           kinds=st.lists(st.integers(0, 4), min_size=5, max_size=40))
+    def fuzz(seed, kinds):
+        rng = np.random.default_rng(seed)
+        model = RigModel()
+        counts['sequences'] += 1
+        E = E_home
+        for kind in kinds:
+            if kind != 3:  # 3: the same pose again
+                E = E_home @ geometry.random_transform(rng, 0.3, 0.1)
+            features = rig.observe(E, targets, rng)
+            if kind == 1:  # random pixels
+                features = {i: rng.uniform(0.0, 640.0, 4) for i in range(int(rng.integers(6)))}
+            elif kind == 2:  # random pose for the real pixels
+                E = geometry.random_transform(rng, 3.0, 2.0)
+            elif kind == 4 and features:  # drop a target
+                features.pop(next(iter(features)))
+            step = model.observe(features, E)
+            counts['frames'] += 1
+            status = model.status()
+            assert isinstance(step, RigStep) and math.isfinite(step.innovation_px)
+            assert not any(isinstance(v, float) and math.isnan(v)
+                           for v in status.__dict__.values())
+            assert not np.any(np.isnan(model.sigma_px(np.full((1, 4), 300.0))))
+
+    fuzz()
+    with capsys.disabled():
+        print('\nfuzz of valid sequences: %d sequences, %d frames, none raised'
+              % (counts['sequences'], counts['frames']))
+    assert counts['frames'] >= 100
