@@ -8,6 +8,7 @@ the checkpoint with the one the learner node saved: the same frames in, the
 same parameters out.
 """
 
+from dataclasses import replace
 import os
 
 from builtin_interfaces.msg import Time
@@ -30,6 +31,9 @@ from visuomotor_ros.recording import (bag_topics, BagWriter, header_stamp_ns, ke
 
 EXPLORE_SECONDS = 40.0
 THIN_PERIOD = 0.5
+#: The learner's mode in the recorded run: the rig model, its residual field and the tiles
+#: all learn, and all of them are in the checkpoint compared.
+MODE = 'hybrid'
 TIMEOUT = 240.0
 
 
@@ -133,7 +137,8 @@ def recorded_run(tmp_path):
     try:
         recorder = start_recording(observer, bag, THIN_PERIOD)
         start_recorded_graph(graph, observer, recorder, bridge={'real_time_factor': 1.0},
-                             learner={'checkpoint_path': online, 'checkpoint_period': 0.0})
+                             learner={'checkpoint_path': online, 'checkpoint_period': 0.0,
+                                      'mode': MODE})
         explore(observer, EXPLORE_SECONDS, TIMEOUT)
         frames = stop_recording(observer, graph, recorder, 60.0)
         recorder = None
@@ -184,22 +189,29 @@ def test_a_recorded_run_reads_back_and_learns_offline_to_the_online_model(record
     # Thinned to one image per 0.5 s of the 15 Hz camera.
     assert topics['/joint_states'][1] > 5 * len(left)
     config = os.path.join(os.path.dirname(__file__), '..', 'config', 'visuomotor.yaml')
-    params = learner_params_from_file(config)
+    params = replace(learner_params_from_file(config), mode=MODE)
     frames, source, unpaired = frames_from_bag(bag, params)
     assert (source, unpaired, len(frames)) == ('learned', 0, learned_online)
     learner = learn(frames, params)
     offline = str(tmp_path / 'offline.npz')
     learner.save(offline)
+    with np.load(online) as saved:
+        rig_arrays = [name for name in saved.files if name.startswith('rig_')]
+    assert rig_arrays, 'the checkpoint holds the rig model'
     largest = checkpoint_difference(online, offline)
     print('largest difference between the online and offline learner files: %.3g' % largest)
-    held, boot = learner.tile_counts()
-    print('%d frames, %d rank-1 updates, tiles bootstrapped %s' % (
-        len(frames), learner.stats.rank1_updates, boot.tolist()))
-    assert learner.stats.rank1_updates > 0 and boot.min() > 0
+    status = learner.rig.status()
+    print('%d frames; rig model observable %s (%s), %d keyframes, reprojection %.3f px' % (
+        len(frames), status.observable, status.reason, status.frames,
+        status.reprojection_rms_px))
+    assert status.observable   # what is compared is a learned model
     assert largest <= 1e-9
     # The command does the same and writes a file the learner node loads.
     command = str(tmp_path / 'command.npz')
-    assert main([bag, '-o', command, '--params-file', config]) == 0
+    overrides = tmp_path / 'mode.yaml'
+    overrides.write_text(open(config).read() + '\n/**/learner:\n  ros__parameters:\n'
+                         '    mode: %s\n' % MODE)
+    assert main([bag, '-o', command, '--params-file', str(overrides)]) == 0
     assert checkpoint_difference(online, command) <= 1e-9
     node_learner = VisuomotorLearner(learner_config(params))
     node_learner.load(command)
