@@ -91,3 +91,10 @@
     joint_lower: [-2.6, -2.0, -2.8, -0.9, -4.76, -1.6, -3.0]
     joint_upper: [2.6, 2.0, 2.8, 3.1, 1.24, 1.6, 3.0]
     base_height: 0.346
+
+/**/visualizer:
+  ros__parameters:
+    # The overlay and markers (sim.launch.py starts it; visualizer:=false leaves it out).
+    # The simulation's ground truth (truth/* markers): false on a robot.
+    ground_truth: true
+    period: 0.1             # s between overlays, at most

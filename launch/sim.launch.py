@@ -1,6 +1,7 @@
 """The simulated graph: bridge (pybullet WAM), tracker, learner and servo on simulated time.
 
-Usage: ``ros2 launch visuomotor_ros sim.launch.py [params_file:=...] [use_sim_time:=true]``.
+Usage: ``ros2 launch visuomotor_ros sim.launch.py [params_file:=...] [use_sim_time:=true]
+[visualizer:=false]``.
 
 The arguments and nodes are ``visuomotor_ros.launch_params.LAUNCH_FILES['sim.launch.py']``;
 every argument reaches its nodes: its value goes in a second parameter file,

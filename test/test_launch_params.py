@@ -25,11 +25,12 @@ from visuomotor_ros.nodes.bridge import BridgeParams
 from visuomotor_ros.nodes.learner import LearnerParams
 from visuomotor_ros.nodes.servo import ServoParams
 from visuomotor_ros.nodes.tracker import TrackerParams
+from visuomotor_ros.nodes.visualizer import VisualizerParams
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 CONFIG = os.path.join(ROOT, 'config', 'visuomotor.yaml')
 SPECS = {'bridge': BridgeParams, 'tracker': TrackerParams, 'learner': LearnerParams,
-         'servo': ServoParams}
+         'servo': ServoParams, 'visualizer': VisualizerParams}
 
 
 def received_by_rclpy(arguments, name, namespace=None):
@@ -181,7 +182,9 @@ def test_every_launch_argument_reaches_its_nodes(launch_file, argument, tmp_path
     expected = lp.typed(argument, values[argument.name])
     nodes, _ = lp.LAUNCH_FILES[launch_file]
     entries = launched(launch_file, values, tmp_path)
-    assert [name for name, _, _ in entries] == list(nodes)
+    # (An argument that starts nodes leaves them out when false.)
+    assert [name for name, _, _ in entries] == [n for n in nodes
+                                                if n not in argument.starts or expected]
     for name, parameters, remappings in entries:
         assert parameters[0] == CONFIG, 'the params file comes first'
         if argument.remaps:
@@ -253,3 +256,15 @@ def test_the_launch_files_build_their_description_from_launch_params(launch_file
     imports = [(n.module, [a.name for a in n.names]) for n in tree.body
                if isinstance(n, ast.ImportFrom)]
     assert ('visuomotor_ros.launch_params', ['launch_description']) in imports
+
+
+def test_the_visualizer_starts_with_the_simulation_unless_told_not_to(tmp_path):
+    values = defaults('sim.launch.py')
+    entries = {name: parameters for name, parameters, _ in
+               launched('sim.launch.py', values, tmp_path)}
+    assert list(entries) == list(lp.SIM_NODES) + ['visualizer']
+    got = lp.resolve(lp.sources_from_launch(entries['visualizer'], '/visualizer'), '/visualizer')
+    assert got['ground_truth'] is True and got['use_sim_time'] is True
+    values['visualizer'] = 'false'
+    assert [name for name, _, _ in launched('sim.launch.py', values, tmp_path)] == list(
+        lp.SIM_NODES)

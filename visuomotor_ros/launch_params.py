@@ -203,6 +203,8 @@ class Argument:
         The parameter's type (the launch argument is a string).
     remaps : str
         The topic it remaps in every node ('' if none).
+    starts : tuple of str
+        The nodes it starts (a bool argument: 'false' leaves them out).
     """
 
     name: str
@@ -212,18 +214,25 @@ class Argument:
     nodes: tuple = ()
     kind: type = str
     remaps: str = ''
+    starts: tuple = ()
 
 
 PARAMS_FILE = Argument('params_file', None, 'parameter file of all nodes')
 SIM_NODES = ('bridge', 'tracker', 'learner', 'servo')
+#: The simulation's nodes with the visualizer (overlay and markers), which the launch
+#: argument ``visualizer`` leaves out.
+SIM_GRAPH = SIM_NODES + ('visualizer',)
 ROBOT_NODES = ('tracker', 'learner', 'servo')
 
 #: Launch file -> (nodes, arguments).
 LAUNCH_FILES = {
-    'sim.launch.py': (SIM_NODES, (
+    'sim.launch.py': (SIM_GRAPH, (
         PARAMS_FILE,
         Argument('use_sim_time', 'true', 'run on the bridge clock (/clock)', 'use_sim_time',
-                 SIM_NODES, bool),
+                 SIM_GRAPH, bool),
+        Argument('visualizer', 'true', 'start the visualizer (visuomotor/overlay, '
+                 'visuomotor/markers); it costs nothing while nobody watches', kind=bool,
+                 starts=('visualizer',)),
     )),
     'visuomotor.launch.py': (ROBOT_NODES, (
         PARAMS_FILE,
@@ -251,6 +260,17 @@ def typed(argument, text):
     return argument.kind(text)
 
 
+def started(launch_file, values):
+    """Return the nodes of ``launch_file`` that the argument ``values`` start, in order.
+
+    A node named in an argument's ``starts`` is left out when that argument is false.
+    """
+    nodes, arguments = LAUNCH_FILES[launch_file]
+    off = {node for a in arguments if a.starts and not typed(a, values[a.name])
+           for node in a.starts}
+    return [node for node in nodes if node not in off]
+
+
 def node_launch(launch_file, values, write=None):
     """Return ``[(node, parameters, remappings)]`` of a launch file for launch argument values.
 
@@ -272,12 +292,12 @@ def node_launch(launch_file, values, write=None):
         then the file of the launch arguments' overrides) and its
         ``remappings`` ``[(topic, new topic)]``.
     """
-    nodes, arguments = LAUNCH_FILES[launch_file]
+    _, arguments = LAUNCH_FILES[launch_file]
     write = write or _write_temporary
     params_file = values['params_file']
     params_text = _read(params_file)
     launched = []
-    for node in nodes:
+    for node in started(launch_file, values):
         overrides = {a.parameter: typed(a, values[a.name]) for a in arguments
                      if node in a.nodes}
         parameters = [params_file]
