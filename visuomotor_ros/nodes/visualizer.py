@@ -377,7 +377,7 @@ class VisualizerNode(Node):
                 return None
             step = servo_step(pose, table, {int(i): r[4:] for i, r in zip(ids, rows)}, 0.0,
                               defaults.confidence_threshold, 1e6, 1e6, defaults.min_targets,
-                              defaults.loss, defaults.robust_scale)
+                              defaults.loss, defaults.robust_scale, defaults.outlier_threshold)
         except ValueError as error:
             self.log.warn('rejected inputs', 'goal hand pose not estimated: %s' % error)
             return None
