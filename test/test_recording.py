@@ -141,6 +141,7 @@ def recorded_run(tmp_path):
                                       'mode': MODE})
         explore(observer, EXPLORE_SECONDS, TIMEOUT)
         frames = stop_recording(observer, graph, recorder, 60.0)
+        print('\njoint states the recorder lost and its spare filled in: %s' % recorder.filled)
         recorder = None
     finally:
         if recorder is not None:
@@ -166,14 +167,13 @@ def test_a_recorded_run_reads_back_and_learns_offline_to_the_online_model(record
     stamped = ('/features', '/joint_states', '/visuomotor/parameters',
                '/stereo/left/image_raw', '/stereo/right/image_raw')
     stamps = {topic: [] for topic in stamped}
-    for topic, _, log_time, data in read_bag(bag, stamped):
+    for topic, _, log_time, data in read_bag(bag, stamped, log_time_order=True):
         stamps[topic].append((header_stamp_ns(data), log_time))
     for topic in stamped:
+        # In log-time order (the recorder's simulated clock, as ros2 bag play reads a bag):
+        # header stamps strictly increase, no message is there twice.
         header = [s for s, _ in stamps[topic]]
         assert all(b > a for a, b in zip(header, header[1:])), topic
-        # Log times are the recorder's simulated clock: they never go back.
-        logs = [log for _, log in stamps[topic]]
-        assert all(b >= a for a, b in zip(logs, logs[1:])), topic
     joints = {s for s, _ in stamps['/joint_states']}
     assert {s for s, _ in stamps['/features']} <= joints
     left = [s for s, _ in stamps['/stereo/left/image_raw']]

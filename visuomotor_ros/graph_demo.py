@@ -469,11 +469,15 @@ def finish_recording(observer, graph, recording, checkpoint, bag):
     offline = checkpoint + '.offline.npz'
     learn(frames, params).save(offline)
     topics = bag_topics(bag)
+    try:
+        difference = checkpoint_difference(checkpoint, offline)
+    except ValueError as error:  # not the same model: say how
+        difference = 'the files differ: %s' % error
     return {'path': os.path.abspath(bag), 'megabytes': os.path.getsize(bag) / 1e6,
             'topics': {topic: count for topic, (_, count) in sorted(topics.items())},
             'frames_learned_online': learned, 'frames_replayed': len(frames),
-            'frames_without_pose': unpaired,
-            'offline_vs_online_largest_difference': checkpoint_difference(checkpoint, offline),
+            'frames_without_pose': unpaired, 'joint_states_filled_in': dict(recording.filled),
+            'offline_vs_online_largest_difference': difference,
             'exit_codes': codes}
 
 

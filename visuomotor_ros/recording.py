@@ -177,7 +177,13 @@ class BagWriter:
         self._writer.start(profile='ros2', library='visuomotor_ros')
         self._schemas, self._channels, self._sequence = {}, {}, {}
         self.counts = {}
+        self.stamps = {}   # topic -> header stamps written, for the topics tracked
         self._lock = threading.Lock()  # recorders on several threads may share a writer
+
+    def track(self, topic):
+        """Keep the header stamps written on ``topic`` (a type that starts with a Header)."""
+        with self._lock:
+            self.stamps.setdefault(topic, set())
 
     def channel(self, topic, type_name):
         """Return the channel id of ``topic`` (registering it and its schema once)."""
@@ -206,6 +212,8 @@ class BagWriter:
                                                       else publish_time_ns))
             self._sequence[topic] += 1
             self.counts[topic] += 1
+            if topic in self.stamps:
+                self.stamps[topic].add(header_stamp_ns(data))
 
     def close(self):
         """Write the summary (index, statistics) and close the file."""
@@ -356,57 +364,102 @@ class BagRecording:
     the offline learner needs every joint state of the learned frames. The
     log times are each recorder's simulated clock.
 
+    The ``spare`` topics (the joint states) are received a second time, by a
+    third participant: a message the recorder lost and the spare received is
+    written when the bag closes, with the log time it was received at (so
+    that readers in log-time order, as ``ros2 bag play`` and Foxglove, place
+    it where it belongs); ``filled`` counts them per topic.
+
     Parameters
     ----------
     path : str
         The ``.mcap`` file.
     thin_period : float
         Seconds of image stamps between kept stereo pairs.
+    spare : mapping
+        ``{topic: type name}`` received twice (types that start with a Header).
     """
 
-    def __init__(self, path, thin_period=1.0):
+    def __init__(self, path, thin_period=1.0,
+                 spare=(('/joint_states', 'sensor_msgs/msg/JointState'),)):
+        from rclpy.qos import QoSProfile
+        self.writer = BagWriter(path)
+        self.spare_types = dict(spare)
+        self.spares = {topic: {} for topic in self.spare_types}
+        self.filled = {}
+        self.parts = []
+        for topic in self.spare_types:
+            self.writer.track(topic)
+        for name, heavy in (('bag_recorder', False), ('bag_recorder_images', True)):
+            context, node = self._start(name)
+            self.parts[-1] += (Recorder(node, self.writer, thin_period,
+                                        types=lambda t, heavy=heavy:
+                                        (t in THINNED_TYPES) == heavy),)
+        context, node = self._start('bag_recorder_spare')
+        for topic, type_name in self.spare_types.items():
+            node.create_subscription(message_class(type_name), topic,
+                                     lambda data, topic=topic: self._on_spare(topic, data),
+                                     QoSProfile(depth=500), raw=True)
+        self.parts[-1] += (None,)
+        self.recorder = self.parts[0][-1]
+
+    def _start(self, name):
+        """Start a node in a context and an executor thread of its own; return both."""
         import rclpy
         from rclpy.executors import SingleThreadedExecutor
         from rclpy.parameter import Parameter
-        self.writer = BagWriter(path)
-        self.parts = []
-        for name, heavy in (('bag_recorder', False), ('bag_recorder_images', True)):
-            context = rclpy.Context()
-            rclpy.init(context=context)
-            node = rclpy.create_node(name, context=context, parameter_overrides=[
-                Parameter('use_sim_time', value=True)])
-            recorder = Recorder(node, self.writer, thin_period,
-                                types=lambda t, heavy=heavy: (t in THINNED_TYPES) == heavy)
-            executor = SingleThreadedExecutor(context=context)
-            executor.add_node(node)
-            thread = threading.Thread(target=executor.spin, daemon=True)
-            thread.start()
-            self.parts.append((context, node, recorder, executor, thread))
-        self.recorder = self.parts[0][2]
+        context = rclpy.Context()
+        rclpy.init(context=context)
+        node = rclpy.create_node(name, context=context, parameter_overrides=[
+            Parameter('use_sim_time', value=True)])
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        thread = threading.Thread(target=executor.spin, daemon=True)
+        thread.start()
+        self.parts.append((context, node, executor, thread))
+        return context, node
+
+    def _on_spare(self, topic, data):
+        node = self.parts[-1][1]
+        self.spares[topic][header_stamp_ns(data)] = (bytes(data),
+                                                     node.get_clock().now().nanoseconds)
+        if len(self.spares[topic]) >= 200:  # forget what the recorder has written
+            written = self.writer.stamps[topic]
+            for stamp in [s for s in self.spares[topic] if s in written]:
+                del self.spares[topic][stamp]
 
     def close(self):
-        """Stop the threads, finish the bag; return ``{topic: messages}``."""
+        """Stop the threads, fill what the recorder lost, finish the bag; return the counts."""
         import rclpy
-        for context, node, recorder, executor, thread in self.parts:
+        for context, node, executor, thread, recorder in self.parts:
             executor.shutdown()
             thread.join(timeout=30.0)
-            recorder.close(finish=False)
+            if recorder is not None:
+                recorder.close(finish=False)
             node.destroy_node()
             rclpy.try_shutdown(context=context)
+        for topic, received in self.spares.items():
+            lost = sorted(s for s in received if s not in self.writer.stamps[topic])
+            for stamp in lost:
+                data, log_time = received[stamp]
+                self.writer.write(topic, self.spare_types[topic], data, log_time)
+            self.filled[topic] = len(lost)
         self.writer.close()
         return dict(self.writer.counts)
 
 
-def read_bag(path, topics=None):
-    """Yield ``(topic, type_name, log_time_ns, data)`` of a bag's messages, in file order.
+def read_bag(path, topics=None, log_time_order=False):
+    """Yield ``(topic, type_name, log_time_ns, data)`` of a bag's messages.
 
-    File order is the order the recorder received them in (per topic: the
-    order they were published in).
+    In file order by default: the order the recorder received them in (per
+    topic: the order they were published in, but for messages a
+    :class:`BagRecording` filled in at the end); in log-time order with
+    ``log_time_order``.
     """
     with open(path, 'rb') as stream:
         reader = make_reader(stream)
         for schema, channel, message in reader.iter_messages(topics=topics,
-                                                             log_time_order=False):
+                                                             log_time_order=log_time_order):
             yield channel.topic, schema.name, message.log_time, message.data
 
 
