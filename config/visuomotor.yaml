@@ -32,15 +32,24 @@
 
 /**/learner:
   ros__parameters:
-    # Tile coding (Eqs. 17-18): width per coordinate Lx, Ly, Rx, Ry (px), tilings.
-    tile_widths: [128.0, 128.0, 128.0, 128.0]
-    tilings: 8
-    capacity: 8192
+    # hybrid: the global rig model (both cameras and their lens distortion, in the hand
+    # frame) with an image residual field; rig: the rig model alone; extended / paper:
+    # the paper's tiles only (docs/rig_model.md).
+    mode: hybrid
+    rig_window: 40          # rig model: keyframes in its sliding window
+    rig_loss: cauchy
+    rig_distortion: true
+    residual_width: 32.0    # image residual field: tile width (px), tilings
+    residual_tilings: 16
+    # Tile coding of the tile modes (Eqs. 17-18), the paper's: 32 px per coordinate
+    # Lx, Ly, Rx, Ry, 32 tilings.
+    tile_widths: [32.0, 32.0, 32.0, 32.0]
+    tilings: 32
+    capacity: 16384
     queue_length: 48        # visited states kept for pairing (Sec. VII)
-    budget: 4000            # rank-1 updates per frame, at most
+    budget: 30000           # rank-1 updates per frame, at most
     min_pixel_change: 2.0   # px
     forgetting: 1.0
-    mode: extended
     image_width: 640
     image_height: 480
     pose_source: joint_states   # or: pose (a PoseStamped topic, pose_topic)

@@ -430,8 +430,10 @@ class VisuomotorLearner:
             raise ValueError('pass either a LearnerConfig or settings, not both')
         self.config = config
         self.coder = tiles.TileCoder(config.tile_widths, config.tilings)
-        self.store = tiles.TileStore(config.capacity)
-        self.banks = [rls.RLSBank(config.capacity, forgetting=config.forgetting,
+        # The rig modes learn no tiles: a store of one state's tiles keeps the API.
+        capacity = config.capacity if config.mode in TILE_MODES else config.tilings
+        self.store = tiles.TileStore(capacity)
+        self.banks = [rls.RLSBank(capacity, forgetting=config.forgetting,
                                   max_trace=config.max_trace,
                                   change_threshold=config.change_threshold,
                                   change_gain=config.change_gain,
@@ -447,7 +449,7 @@ class VisuomotorLearner:
             self._centre, self._scale = np.zeros(2), 1.0
         self._to_pixels = np.linalg.inv(
             visuomotor.normalisation_matrix(self._centre, self._scale))
-        self._boot = [_Reservoirs(config.capacity, config.bootstrap_max_samples)
+        self._boot = [_Reservoirs(capacity, config.bootstrap_max_samples)
                       for _ in range(2)]
         self._rng = np.random.default_rng(config.seed)
         self.rig = RigModel(config.rig) if config.mode in RIG_MODES else None
@@ -1200,8 +1202,8 @@ class VisuomotorLearner:
 
     def _restore(self, arrays):
         held = arrays['held'].astype(np.int64)
-        keys = np.full(self.config.capacity, -1, dtype=np.int64)
-        last_used = np.zeros(self.config.capacity, dtype=np.int64)
+        keys = np.full(self.store.capacity, -1, dtype=np.int64)
+        last_used = np.zeros(self.store.capacity, dtype=np.int64)
         keys[held] = arrays['keys']
         last_used[held] = arrays['last_used']
         self.store.restore(keys, last_used)
