@@ -145,31 +145,40 @@ class StageTimer:
 
     def __init__(self, learner):
         self.seconds = {name: 0.0 for name, _, _ in STAGES}
+        self.cpu = {name: 0.0 for name, _, _ in STAGES}
         for name, owner, method in STAGES:
             target = learner if owner is None else getattr(learner, owner)
             setattr(target, method, self._timed(name, getattr(target, method)))
 
     def _timed(self, name, function):
         def timed(*args, **kwargs):
-            start = time.perf_counter()
+            start, cpu = time.perf_counter(), time.process_time()
             try:
                 return function(*args, **kwargs)
             finally:
                 self.seconds[name] += time.perf_counter() - start
+                self.cpu[name] += time.process_time() - cpu
         return timed
 
 
 def stage_costs(learner, stream):
-    """Return each stage's milliseconds per frame and microseconds per rank-1 update."""
+    """Return each stage's ms per frame and us per rank-1 update (wall and CPU time)."""
     trial = copy.deepcopy(learner)
     timer = StageTimer(trial)
+    cpu = time.process_time()
     updates, times = timed_frames(trial, stream)
-    s = dict(timer.seconds)
-    s['flush'] -= s['updates']            # _flush calls _update: its own share only
-    s['other'] = float(np.sum(times)) - sum(s.values())
-    return {name: {'ms_per_frame': 1e3 * value / len(stream),
-                   'us_per_update': 1e6 * value / max(updates, 1)}
-            for name, value in s.items()}
+    cpu = time.process_time() - cpu
+    result = {}
+    for clock, total in ((timer.seconds, float(np.sum(times))), (timer.cpu, cpu)):
+        s = dict(clock)
+        s['flush'] -= s['updates']            # _flush calls _update: its own share only
+        s['other'] = total - sum(s.values())
+        for name, value in s.items():
+            row = result.setdefault(name, {})
+            prefix = '' if clock is timer.seconds else 'cpu_'
+            row[prefix + 'ms_per_frame'] = 1e3 * value / len(stream)
+            row[prefix + 'us_per_update'] = 1e6 * value / max(updates, 1)
+    return result
 
 
 def averaging_us(repeats=2000, tilings=32, seed=0):
@@ -225,21 +234,26 @@ def sweep_budgets(warm, tail, repeats):
         for _ in range(repeats):
             trial = copy.deepcopy(warm)
             trial.config = dataclasses.replace(trial.config, budget=budget)
-            counts, times = [], []
+            counts, times, cpu = [], [], []
             for features, pose in tail:
-                start = time.perf_counter()
+                start, cpu_start = time.perf_counter(), time.process_time()
                 counts.append(trial.observe(features, pose))
                 times.append(time.perf_counter() - start)
-            runs.append((np.array(counts), np.array(times)))
-        counts = np.concatenate([c for c, _ in runs])
-        times = np.concatenate([t for _, t in runs])
+                cpu.append(time.process_time() - cpu_start)
+            runs.append((np.array(counts), np.array(times), np.array(cpu)))
+        counts = np.concatenate([run[0] for run in runs])
+        times = np.concatenate([run[1] for run in runs])
+        cpu = np.concatenate([run[2] for run in runs])
         row = {'budget': budget, 'repetitions': repeats,
                'updates_per_frame': float(counts.mean()),
                'updates_per_frame_max': int(counts.max()),
                'seconds_per_frame_mean': float(times.mean()),
                'seconds_per_frame_max': float(times.max()),
                'frames_over_period': int(np.sum(times > FRAME_S)),
-               'frames_over_period_per_repetition': [int(np.sum(t > FRAME_S)) for _, t in runs],
+               'frames_over_period_per_repetition': [int(np.sum(run[1] > FRAME_S))
+                                                     for run in runs],
+               'cpu_seconds_per_frame_max': float(cpu.max()),
+               'frames_over_period_cpu': int(np.sum(cpu > FRAME_S)),
                'cap_held': bool(counts.max() <= budget)}
         sweep.append(row)
         print('  budget %6d: %.0f updates/frame (max %d), %.1f ms mean, %.1f ms max, %d of %d '
@@ -248,12 +262,16 @@ def sweep_budgets(warm, tail, repeats):
                                        1e3 * row['seconds_per_frame_mean'],
                                        1e3 * row['seconds_per_frame_max'],
                                        row['frames_over_period'], len(times)), flush=True)
-    sustained = None
+    sustained = sustained_cpu = None
     for row in sweep:
         if row['frames_over_period']:
             break
         sustained = row
-    return sweep, sustained
+    for row in sweep:
+        if row['frames_over_period_cpu']:
+            break
+        sustained_cpu = row
+    return sweep, sustained, sustained_cpu
 
 
 def bench_learner(frames, warmup, seed, sweep_frames, repeats):
@@ -290,7 +308,8 @@ def bench_learner(frames, warmup, seed, sweep_frames, repeats):
     hot['cpu_us_per_update'] = hot_cpu
     tail = stream[warmup + frames:]
     hot['stages'] = stage_costs(warm, stream[warmup:warmup + frames])
-    sweep, sustained = sweep_budgets(warm, tail, repeats)
+    sweep, sustained, sustained_cpu = sweep_budgets(warm, tail, repeats)
+    hot['sustained_budget_cpu_time'] = sustained_cpu['budget'] if sustained_cpu else 0
     return hot, sweep, sustained, memory
 
 
@@ -377,6 +396,7 @@ def main():
                                       result['sustained_updates_per_frame_mean']),
          '%.1fx (goal %d)' % (result['updates_per_30hz_frame_sustained'] / PAPER_BUDGET,
                               BUDGET_GOAL)),
+        ('budget sustained by CPU time (load-free)', '%d' % hot['sustained_budget_cpu_time'], ''),
         ('tile store', '%d tiles, %.0f MB' % (hot['tiles_held'], hot['tile_store_bytes'] / 1e6),
          ''),
         ('Eq. 18 average over 32 tiles', '%.1f us' % hot['averaging_us_per_state'], ''),
@@ -385,8 +405,9 @@ def main():
     ]
     rows += [('solve_transform, 6 targets, %s' % loss, '%.2f ms' % ms, '')
              for loss, ms in solve.items()]
-    rows += [('  stage %s' % name, '%.2f ms/frame, %.3f us/update' % (
-        cost['ms_per_frame'], cost['us_per_update']), '') for name, cost in hot['stages'].items()]
+    rows += [('  stage %s (wall; CPU)' % name, '%.2f ms/frame, %.3f; %.3f us/update' % (
+        cost['ms_per_frame'], cost['us_per_update'], cost['cpu_us_per_update']), '')
+        for name, cost in hot['stages'].items()]
     if memory:
         rows.append(('tile store after %d updates' % memory['after_updates'],
                      '%d tiles, %.1f MB (RSS +%.1f MB)' % (

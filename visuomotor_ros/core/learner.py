@@ -334,11 +334,13 @@ class _Reservoirs:
         rows = self.index[slots]
         new = slots[rows < 0]
         if len(new) > len(self._free):
-            grow = max(len(new) - len(self._free), len(self.count), 64)
+            # Grow by at least half, in place: a large array is remapped, not copied
+            # (no view of the buffers outlives a call, so no reference check).
             size = len(self.count)
-            self.data = np.concatenate([self.data, np.empty((grow,) + self.data.shape[1:])])
-            self.count = np.concatenate([self.count, np.zeros(grow, dtype=np.int64)])
-            self.checked = np.concatenate([self.checked, np.zeros(grow, dtype=np.int64)])
+            grow = max(len(new) - len(self._free), size // 2, 64)
+            self.data.resize((size + grow,) + self.data.shape[1:], refcheck=False)
+            self.count.resize(size + grow, refcheck=False)
+            self.checked.resize(size + grow, refcheck=False)
             self._free = np.concatenate([np.arange(size + grow - 1, size - 1, -1), self._free])
         given, self._free = self._free[len(self._free) - len(new):], \
             self._free[:len(self._free) - len(new)]
@@ -368,7 +370,7 @@ class _Reservoirs:
         row = self.index[slot]
         if row < 0:
             raise KeyError(slot)
-        return [self.data[row], int(self.count[row]), int(self.checked[row])]
+        return [self.data[row].copy(), int(self.count[row]), int(self.checked[row])]
 
     def __setitem__(self, slot, entry):
         """Load ``[samples (<= size, 16), count, checked]`` into the buffer of ``slot``."""

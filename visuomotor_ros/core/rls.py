@@ -339,10 +339,12 @@ def batch_solution(A, b, rcond):
     normal = np.matmul(AsT, As)
     w = np.linalg.eigvalsh(normal)
     ok = enough & (w[..., 0] > (rcond ** 2) * w[..., -1])
-    eye = np.eye(A.shape[-1])
-    inverse = np.linalg.inv(np.where(ok[..., None, None], normal, eye))
-    theta = np.matmul(inverse, np.matmul(AsT, b[..., None]))[..., 0] / norms
-    sigma = inverse / (norms[..., :, None] * norms[..., None, :])
-    theta = np.where(ok[..., None], theta, np.nan)
-    sigma = np.where(ok[..., None, None], sigma, np.nan)
+    # Only the well-conditioned problems are solved (most bootstrap checks fail).
+    theta = np.full(A.shape[:-2] + A.shape[-1:], np.nan)
+    sigma = np.full(normal.shape, np.nan)
+    if np.any(ok):
+        inverse = np.linalg.inv(normal[ok])
+        scale = norms[ok]
+        theta[ok] = np.matmul(inverse, np.matmul(AsT[ok], b[ok][..., None]))[..., 0] / scale
+        sigma[ok] = inverse / (scale[..., :, None] * scale[..., None, :])
     return theta, sigma, ok
