@@ -210,3 +210,38 @@ def test_learner_kernels_never_write_outside_their_slots():
     run()
     print('learner kernels: %d of %d inputs reached the property' % (sum(reached), len(reached)))
     assert sum(reached) >= 0.5 * len(reached)
+
+
+def test_solve_transform_on_valid_shapes_returns_a_rigid_motion_or_refuses():
+    # Shapes that pass validation (3-8 targets), parameters near a real rig's or
+    # garbage, goals near or far, a NaN now and then: every input that is not
+    # refused must give a rigid motion and a finite residual.
+    reached = []
+    rig = synthetic.SyntheticRig()
+    E = synthetic.home_pose()
+
+    @FUZZ
+    @given(n=st.integers(3, 8), seed=st.integers(0, 10_000),
+           noise=st.sampled_from([0.0, 1e-3, 0.1, 10.0]), far=st.sampled_from([0.5, 20.0, 500.0]),
+           loss=st.sampled_from(solver.LOSSES), nan=st.integers(0, 19))
+    def run(n, seed, noise, far, loss, nan):
+        rng = np.random.default_rng(seed)
+        targets = synthetic.scene_targets(rng, E, rig, n=n)
+        current, _ = rig.project(E, targets)
+        thetas = np.stack([rig.true_parameters(E, t) for t in targets])
+        thetas = thetas * (1.0 + noise * rng.normal(size=thetas.shape))
+        goal = current + rng.normal(scale=far, size=current.shape)
+        if nan == 0:
+            goal[0, 0] = np.nan
+        try:
+            H, residual = solver.solve_transform(thetas, current, goal, loss=loss, scale=2.0)
+        except ValueError:
+            reached.append(False)
+            return
+        geometry.check_transform(H)
+        assert np.isfinite(residual)
+        reached.append(True)
+
+    run()
+    print('solve_transform: %d of %d inputs reached the property' % (sum(reached), len(reached)))
+    assert sum(reached) >= 0.5 * len(reached)
