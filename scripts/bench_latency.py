@@ -16,8 +16,10 @@ Figures (wall time, this process's clock at publish and at receipt):
 - features -> parameters (the learner's share, incl. its learning of the frame),
 - features -> goal (end to end), median / p90 / max, against the goal of 5 ms.
 
-Usage: ``python scripts/bench_latency.py [--samples N] [--budget B]``; writes
-``results/bench_latency.json``.
+Usage: ``python scripts/bench_latency.py [--samples N] [--budget B] [--quick]
+[--results DIR]``; writes ``bench_latency.json`` and appends one line per run to
+``bench_latency_history.jsonl`` in ``--results`` (default ``results/``; ``--quick``,
+a smoke run of 10 samples, writes to a temporary folder unless ``--results`` is given).
 """
 
 import argparse
@@ -196,9 +198,15 @@ def run(samples, budget, seed, output, gap=0.3):
         'exit_codes': codes,
         'logs': folder,
     }
+    report['time'] = time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())
     os.makedirs(os.path.dirname(output) or '.', exist_ok=True)
     with open(output, 'w') as stream:
         json.dump(report, stream, indent=2)
+    history = os.path.join(os.path.dirname(output) or '.', 'bench_latency_history.jsonl')
+    with open(history, 'a') as stream:
+        stream.write(json.dumps({key: report[key] for key in (
+            'time', 'samples', 'budget', 'gap_s', 'features_to_goal_ms',
+            'features_to_parameters_ms', 'goal_met')}) + '\n')
     return report
 
 
@@ -211,8 +219,17 @@ def main():
     parser.add_argument('--gap', type=float, default=0.3,
                         help='seconds between a goal and the next features, so the learner has '
                         'finished learning the previous frame (0.05 measures a busy learner)')
-    parser.add_argument('--output', default=os.path.join('results', 'bench_latency.json'))
+    parser.add_argument('--quick', action='store_true',
+                        help='a smoke run (10 samples), into a temporary folder')
+    parser.add_argument('--results', default=None,
+                        help='folder of bench_latency.json and its history (default results/, '
+                             'a temporary folder with --quick)')
     args = parser.parse_args()
+    if args.quick:
+        args.samples = min(args.samples, 10)
+    folder = args.results or (tempfile.mkdtemp(prefix='bench_latency_') if args.quick
+                              else 'results')
+    args.output = os.path.join(folder, 'bench_latency.json')
     report = run(args.samples, args.budget, args.seed, args.output, args.gap)
     goal, learn = report['features_to_goal_ms'], report['features_to_parameters_ms']
     print('\n%-40s %s' % ('figure', 'measured'))
