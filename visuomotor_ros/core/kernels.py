@@ -59,7 +59,16 @@ def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
     """
     p = theta.shape[0]
     H[:k] = 0.0
-    for c in range(p):                              # Sigma a = sum of Sigma's rows (symmetric)
+    c = 0
+    while c + 4 <= p:                               # Sigma a = sum of Sigma's rows (symmetric)
+        for i in range(k):
+            a0, a1, a2, a3 = A[i, c], A[i, c + 1], A[i, c + 2], A[i, c + 3]
+            if a0 != 0.0 or a1 != 0.0 or a2 != 0.0 or a3 != 0.0:
+                for r in range(p):
+                    H[i, r] += (a0 * sigma[c, r] + a1 * sigma[c + 1, r]) + (
+                        a2 * sigma[c + 2, r] + a3 * sigma[c + 3, r])
+        c += 4
+    for c in range(c, p):
         for i in range(k):
             a = A[i, c]
             if a != 0.0:
@@ -104,12 +113,19 @@ def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
             scale /= lam
         live += 1
         square += e[i] * e[i]
-    for r in range(p):                              # Eq. 16, rank k
-        for i in range(k):
-            f = C[i] * H[i, r]
-            if f != 0.0:
-                for c in range(p):
-                    sigma[r, c] -= f * H[i, c]
+    for r in range(p):                              # Eq. 16, rank k, 4 rows per pass
+        i = 0
+        while i + 4 <= k:
+            f0, f1 = C[i] * H[i, r], C[i + 1] * H[i + 1, r]
+            f2, f3 = C[i + 2] * H[i + 2, r], C[i + 3] * H[i + 3, r]
+            for c in range(p):
+                sigma[r, c] -= (f0 * H[i, c] + f1 * H[i + 1, c]) + (
+                    f2 * H[i + 2, c] + f3 * H[i + 3, c])
+            i += 4
+        for j in range(i, k):
+            f = C[j] * H[j, r]
+            for c in range(p):
+                sigma[r, c] -= f * H[j, c]
         if scale != 1.0:
             for c in range(p):
                 sigma[r, c] *= scale
