@@ -142,10 +142,18 @@ def test_budget_caps_every_frame_deferred_flushes_included(trained, budget):
     capped = copy.deepcopy(learner)
     capped.config = dataclasses.replace(capped.config, budget=budget)
     rng = np.random.default_rng(budget)
-    counts = np.array([capped.observe(rig.observe(E, targets, rng), E)
-                       for E in synthetic.explore_poses(rng, E_home, 300)])
-    print('budget %d: %d of 300 frames updated, max %d, mean %.0f rank-1 updates per frame'
-          % (budget, np.count_nonzero(counts), counts.max(), counts.mean()))
+    counts, waiting = [], []
+    for E in synthetic.explore_poses(rng, E_home, 300):
+        counts.append(capped.observe(rig.observe(E, targets, rng), E))
+        waiting.append(2 * sum(len(pending[0]) for pending in capped._pending))
+    counts = np.array(counts)
+    # The rows left waiting stay bounded: at most max_delay + 1 budgets (after the
+    # trained learner's own backlog, made with budget 20 000, has drained).
+    assert max(waiting[20:]) <= (capped.config.max_delay + 1) * budget, max(waiting[20:])
+    print('budget %d: %d of 300 frames updated, max %d, mean %.0f rank-1 updates per frame; '
+          'at most %d rows waiting (bound %d)'
+          % (budget, np.count_nonzero(counts), counts.max(), counts.mean(), max(waiting[20:]),
+             (capped.config.max_delay + 1) * budget))
     assert counts.max() <= budget
     assert np.count_nonzero(counts) >= 150 and counts.max() >= budget // 2, 'the cap must bite'
 

@@ -70,11 +70,12 @@ class LearnerConfig:
         Visited states kept for pairing (Sec. VII).
     budget : int
         Rank-1 updates per frame, at most: a true cap on what one
-        :meth:`VisuomotorLearner.observe` applies, deferred samples included.
-        A frame's new samples are limited to the budget left after the rows
-        already waiting (each sample costs 2 rows in each of its N tiles,
-        counted whether the tile updates or bootstraps), so a flush never
-        exceeds it.
+        :meth:`VisuomotorLearner.observe` applies, deferred samples included
+        (the oldest waiting samples go first, the others wait for the next
+        frame). A frame's new samples are limited to the budget too (each
+        costs 2 rows in each of its N tiles, counted whether the tile updates
+        or bootstraps), so the samples waiting stay bounded (by about
+        ``max_delay + 1`` budgets).
     min_pixel_change : float
         Pairs whose image change in a camera is below this (px) are skipped,
         and a frame that moved no target by this much is not queued.
@@ -521,10 +522,10 @@ class VisuomotorLearner:
     def _pair_samples(self, frame):
         """Build the samples of this frame's pairs, most excited first, within the budget.
 
-        The budget left for new samples is ``budget`` minus the rows already
-        waiting (:meth:`_flush`); a target seen in both frames of a pair gives,
-        per camera where it moved, two samples (one per direction) of 2 rows
-        in each of its N tiles.
+        New samples are limited to ``budget`` rows: a target seen in both
+        frames of a pair gives, per camera where it moved, two samples (one per
+        direction) of 2 rows in each of its N tiles. (The rank-1 updates a frame
+        applies are capped by :meth:`_flush`.)
 
         Returns
         -------
@@ -537,7 +538,7 @@ class VisuomotorLearner:
         cfg = self.config
         novel = cfg.pairing == 'novel'
         partners = [old for old in self.queue if not (novel and old.serial in frame.paired)]
-        budget = cfg.budget - 2 * sum(len(pending[0]) for pending in self._pending)
+        budget = cfg.budget
         cost = 4 * cfg.tilings           # two samples of 2 rows in each of N tiles
         skipped = 0
         pieces = []
