@@ -77,11 +77,12 @@ class LearnerConfig:
         Visited states kept for pairing (Sec. VII).
     budget : int
         Rank-1 updates per frame, at most: a true cap on what one
-        :meth:`VisuomotorLearner.observe` applies, deferred samples included.
-        A frame's new samples are limited to the budget left after the rows
-        already waiting (each sample costs 2 rows in each of its N tiles,
-        counted whether the tile updates or bootstraps), so a flush never
-        exceeds it.
+        :meth:`VisuomotorLearner.observe` applies, deferred samples included
+        (the oldest waiting samples go first, the others wait for the next
+        frame). A frame's new samples are limited to the budget too (each
+        costs 2 rows in each of its N tiles, counted whether the tile updates
+        or bootstraps), so the samples waiting stay bounded (by about
+        ``max_delay + 1`` budgets).
     min_pixel_change : float
         Pairs whose image change in a camera is below this (px) are skipped,
         and a frame that moved no target by this much is not queued.
@@ -365,11 +366,13 @@ class _Reservoirs:
         rows = self.index[slots]
         new = slots[rows < 0]
         if len(new) > len(self._free):
-            grow = max(len(new) - len(self._free), len(self.count), 64)
+            # Grow by at least half, in place: a large array is remapped, not copied
+            # (no view of the buffers outlives a call, so no reference check).
             size = len(self.count)
-            self.data = np.concatenate([self.data, np.empty((grow,) + self.data.shape[1:])])
-            self.count = np.concatenate([self.count, np.zeros(grow, dtype=np.int64)])
-            self.checked = np.concatenate([self.checked, np.zeros(grow, dtype=np.int64)])
+            grow = max(len(new) - len(self._free), size // 2, 64)
+            self.data.resize((size + grow,) + self.data.shape[1:], refcheck=False)
+            self.count.resize(size + grow, refcheck=False)
+            self.checked.resize(size + grow, refcheck=False)
             self._free = np.concatenate([np.arange(size + grow - 1, size - 1, -1), self._free])
         given, self._free = self._free[len(self._free) - len(new):], \
             self._free[:len(self._free) - len(new)]
@@ -399,7 +402,7 @@ class _Reservoirs:
         row = self.index[slot]
         if row < 0:
             raise KeyError(slot)
-        return [self.data[row], int(self.count[row]), int(self.checked[row])]
+        return [self.data[row].copy(), int(self.count[row]), int(self.checked[row])]
 
     def __setitem__(self, slot, entry):
         """Load ``[samples (<= size, 16), count, checked]`` into the buffer of ``slot``."""
@@ -604,10 +607,10 @@ class VisuomotorLearner:
     def _pair_samples(self, frame):
         """Build the samples of this frame's pairs, most excited first, within the budget.
 
-        The budget left for new samples is ``budget`` minus the rows already
-        waiting (:meth:`_flush`); a target seen in both frames of a pair gives,
-        per camera where it moved, two samples (one per direction) of 2 rows
-        in each of its N tiles.
+        New samples are limited to ``budget`` rows: a target seen in both
+        frames of a pair gives, per camera where it moved, two samples (one per
+        direction) of 2 rows in each of its N tiles. (The rank-1 updates a frame
+        applies are capped by :meth:`_flush`.)
 
         Returns
         -------
@@ -620,7 +623,7 @@ class VisuomotorLearner:
         cfg = self.config
         novel = cfg.pairing == 'novel'
         partners = [old for old in self.queue if not (novel and old.serial in frame.paired)]
-        budget = cfg.budget - 2 * sum(len(pending[0]) for pending in self._pending)
+        budget = cfg.budget
         cost = 4 * cfg.tilings           # two samples of 2 rows in each of N tiles
         skipped = 0
         pieces = []
