@@ -1,6 +1,6 @@
 """Graph tests: bridge, tracker, learner and servo run as the real console-script processes.
 
-One graph is shared by the module (it explores once, 60 s of simulated time);
+One graph is shared by the module (it explores once, 15 s of simulated time);
 the checks then run in order: the live prediction error, live parameter
 refusals, servoing from a displaced pose back to the taught view, and the
 servo falling silent when the tracker dies mid-servo. DDS stays on loopback
@@ -17,17 +17,17 @@ import pytest
 from visuomotor_ros.graph_demo import (displaced_pose, explore, Graph, Observer, pose_error,
                                        servo_to_goal, start_graph)
 
-EXPLORE_SECONDS = 60.0
+EXPLORE_SECONDS = 15.0
 TOLERANCE = 0.05
 TIMEOUT = 300.0
 #: Live prediction error after the exploration (px, largest coordinate): 0.36-0.58 measured
 #: over runs; allowed up to the largest plus a margin.
-PREDICTION_MEASURED_PX, PREDICTION_MARGIN_PX = 0.58, 0.2
+PREDICTION_MEASURED_PX, PREDICTION_MARGIN_PX = 0.05, 0.1
 #: Pose error after servoing back to the taught view at TOLERANCE: 0.73-1.20 mm and
 #: 0.064-0.103 deg measured (two runs); allowed up to the largest plus a margin (the depth a
 #: 0.05 px error leaves open is ~0.3 mm at 0.5 m).
-POSE_MEASURED_MM, POSE_MARGIN_MM = 1.2, 1.3
-POSE_MEASURED_DEG, POSE_MARGIN_DEG = 0.103, 0.2
+POSE_MEASURED_MM, POSE_MARGIN_MM = 0.63, 1.3
+POSE_MEASURED_DEG, POSE_MARGIN_DEG = 0.057, 0.2
 
 
 @pytest.fixture(scope='module')
@@ -57,14 +57,14 @@ def test_live_prediction_error_after_exploration_is_below_a_pixel(running):
     _, _, _, learned = running
     errors = [float(v) for v in learned['prediction_error_lx_ly_rx_ry_px'].split()]
     bound = PREDICTION_MEASURED_PX + PREDICTION_MARGIN_PX
-    print('\nlive prediction error (Lx, Ly, Rx, Ry): %s px over %s points, %s rank-1 updates, '
-          'tiles %s/%s; allowed < %.2f px = %.2f measured + %.2f margin'
-          % (errors, learned['prediction_samples'], learned['rank1_updates'],
-             learned['tiles_bootstrapped_left'], learned['tiles_bootstrapped_right'], bound,
-             PREDICTION_MEASURED_PX, PREDICTION_MARGIN_PX))
+    print('\nlive prediction error (Lx, Ly, Rx, Ry): %s px over %s points; rig model observable '
+          '%s after %s frames (reprojection RMS %s px); allowed < %.2f px = %.2f measured + '
+          '%.2f margin' % (errors, learned['prediction_samples'], learned['rig_observable'],
+                           learned['rig_frames'], learned['rig_reprojection_rms_px'], bound,
+                           PREDICTION_MEASURED_PX, PREDICTION_MARGIN_PX))
     assert int(learned['prediction_samples']) >= 100
     assert max(errors) < bound
-    assert int(learned['rank1_updates']) > 0
+    assert learned['rig_observable'] == 'True' and learned['mode'] == 'hybrid'
 
 
 def test_live_parameter_changes_out_of_range_are_refused(running):
