@@ -41,6 +41,8 @@ setup(
             'tracker = visuomotor_ros.nodes.tracker:main',
             'learner = visuomotor_ros.nodes.learner:main',
             'servo = visuomotor_ros.nodes.servo:main',
+            'visualizer = visuomotor_ros.nodes.visualizer:main',
+            'learn_from_bag = visuomotor_ros.learn_from_bag:main',
         ],
     },
 )
