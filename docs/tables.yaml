@@ -442,12 +442,12 @@ demo:
   columns:
     - {header: value, text: ''}
   rows:
-    - {label: 'exploration (s of simulated time)', path: explore_seconds_sim, format: '{:.0f}'}
-    - {label: 'rank-1 updates learned', path: rank1_updates, format: '{:,}', thousands: true}
-    - {label: 'tiles bootstrapped, left / right', path: tiles_bootstrapped, format: '{:d}',
-       join: ' / '}
+    - {label: 'exploration until the rig model is observable (s of simulated time)',
+       path: explore_seconds_sim, format: '{:.1f}'}
+    - {label: 'rig model: frames, reprojection RMS (px)',
+       paths: [rig_frames, rig_reprojection_rms_px], format: '{}'}
     - {label: 'live prediction error Lx, Ly, Rx, Ry (px)',
-       path: live_prediction_error_lx_ly_rx_ry_px, format: '{:.2f}'}
+       path: live_prediction_error_lx_ly_rx_ry_px, format: '{:.3f}'}
     - {label: 'displacement from the goal (mm, °)', path: displacement_mm_deg,
        format: '{:.1f}'}
     - {label: 'servo image error per iteration (px)', path: servo_image_errors_px,
@@ -455,6 +455,15 @@ demo:
     - {label: 'converged / iterations / tolerance (px)',
        paths: [servo_converged, servo_iterations, servo_tolerance_px], format: '{}'}
     - {label: 'final pose error (mm, °)', path: final_pose_error_mm_deg, format: '{:.2f}'}
+    - {label: 'live grasp change: change alarms, re-exploration (s of simulated time)',
+       paths: [grasp_change_alarms, reexplore_seconds_sim], format: '{}'}
+    - {label: 'after the grasp change: image error per iteration (px)',
+       path: after_grasp_change.servo_image_errors_px, format: '{:.3g}', join: ' → '}
+    - {label: 'after the grasp change: converged / iterations',
+       paths: [after_grasp_change.servo_converged, after_grasp_change.servo_iterations],
+       format: '{}'}
+    - {label: 'after the grasp change: final pose error (mm, °)',
+       path: after_grasp_change.final_pose_error_mm_deg, format: '{:.2f}'}
     - {label: 'exit codes', path: exit_codes, format: '{}'}
 
 # Waiting for results/prediction.json (the rig-model and hybrid learners); add it with

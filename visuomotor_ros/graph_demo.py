@@ -2,9 +2,12 @@
 
 Run ``python -m visuomotor_ros.graph_demo`` (``make demo``). Headless: the
 four console scripts start as separate processes (DDS on loopback), the servo
-explores for a span of simulated time while the learner learns, the goal view
-is captured at home, the arm is sent to a seeded displaced pose (~5-10 cm,
-~10 degrees) with the servo idle, then the servo brings it back. Progress goes
+explores until the learner's rig model is observable, the goal view is
+captured at home, the arm is sent to a seeded displaced pose (~5-10 cm, ~10
+degrees) with the servo idle, then the servo brings it back. Then the grasp
+on the rig changes live (the bridge's grasp parameters: 3 deg pan, 3 deg tilt,
+1 cm), the servo explores until the rig model has re-learned, and servos
+again to a goal view captured with the new grasp. Progress goes
 to stdout every few seconds; the summary to ``results/demo.json`` with plots
 ``results/demo_prediction_error.png``, ``results/demo_servo_error.png`` and
 ``results/demo_stereo_goal.png``. The visualizer runs too: ``results/demo_overlay.png`` is
@@ -486,11 +489,10 @@ def _progress_printer(observer, period):
             return
         last[0] = now
         values, servo = observer.learner_values(), observer.servo_values()
-        print('  t_sim %6.1f s | rank-1 updates %8s | tiles L/R %s/%s | live prediction '
-              'error %s px | servo %s %s' % (
-                  observer.clock_ns / 1e9, values.get('rank1_updates', '-'),
-                  values.get('tiles_bootstrapped_left', '-'),
-                  values.get('tiles_bootstrapped_right', '-'),
+        print('  t_sim %6.1f s | rig model observable %s (%s frames, reprojection %s px) | '
+              'live prediction error %s px | servo %s %s' % (
+                  observer.clock_ns / 1e9, values.get('rig_observable', '-'),
+                  values.get('rig_frames', '-'), values.get('rig_reprojection_rms_px', '-'),
                   values.get('prediction_error_px', '-'), servo.get('mode', '-'),
                   servo.get('hold', '')), flush=True)
     return progress
@@ -534,12 +536,86 @@ def _plots(results_dir, observer, record, goal_images):
         plt.close(figure)
 
 
-def run_demo(explore_seconds=60.0, seed=3, results_dir='results', tolerance=0.05,
+#: The live grasp change of the demo (Fig. 5 of the paper): 3 deg pan, 3 deg tilt, 1 cm.
+GRASP_CHANGE = {'grasp_pan': float(np.radians(3.0)), 'grasp_tilt': float(np.radians(3.0)),
+                'grasp_offset': [0.01, 0.0, 0.0]}
+
+
+def explore_until_observable(observer, max_seconds, timeout, progress=None, alarms=0):
+    """Explore until the learner's rig model is observable; return the simulated seconds.
+
+    Observable after at least ``alarms`` change alarms (re-learning after a grasp
+    change), judged on learner diagnostics stamped after the start. Returns None
+    if it is not within ``max_seconds`` of simulated time; the servo is idle after.
+    """
+    start = observer.clock_ns
+    results = observer.set_parameters('servo', mode='explore')
+    if not results or not results[0].successful:
+        raise RuntimeError('servo refused explore mode: %s' % results)
+
+    def ready():
+        fresh = [v for t, v in observer.learner if t > start]
+        return bool(fresh) and fresh[-1].get('rig_observable') == 'True' and int(
+            fresh[-1].get('rig_change_alarms', 0)) >= alarms
+
+    observer.spin_until(lambda: ready() or observer.clock_ns - start >= max_seconds * 1e9,
+                        timeout, progress)
+    observer.set_parameters('servo', mode='idle')
+    return (observer.clock_ns - start) / 1e9 if ready() else None
+
+
+def servo_episode(observer, home, seed, max_iterations, timeout, progress=None,
+                  overlays=False):
+    """Capture the goal view at ``home``, displace the arm (seeded), servo back; return a record.
+
+    With ``overlays`` the record holds the overlay picture after the servo's first step.
+    """
+    assert observer.move_arm(home, 60.0) == 'reached', 'the arm did not return home'
+    observer.wait_sim(0.5, 30.0)
+    capture = observer.capture_goal()
+    print('goal captured at home: %s' % capture.message, flush=True)
+    goal_images = {side: array_from_image(m) for side, m in observer.images.items()}
+    displaced = displaced_pose(home, seed)
+    state = observer.move_arm(displaced, 60.0)
+    offset = pose_error(home, displaced)
+    print('arm displaced by %.1f mm, %.1f deg: %s' % (
+        1000 * offset[0], np.degrees(offset[1]), state), flush=True)
+    observer.wait_sim(0.5, 30.0)
+    snapshots = OverlaySnapshots(observer, observer.clock_ns) if overlays else None
+    record = servo_to_goal(observer, max_iterations, timeout, progress)
+    observer.wait_sim(0.3, 30.0)
+    final = pose_error(home, observer.ee_pose[1])
+    record.update(goal_images=goal_images, offset=offset, final_pose=final,
+                  overlay=snapshots.picture() if snapshots else None)
+    return record
+
+
+def episode_summary(record):
+    """Return the JSON figures of one servo episode."""
+    return {
+        'displacement_mm_deg': [1000 * record['offset'][0],
+                                float(np.degrees(record['offset'][1]))],
+        'servo_converged': record['converged'],
+        'servo_iterations': int(record['final'].get('iteration', 0)),
+        'servo_image_errors_px': record['errors'],
+        'final_image_error_px': float(record['final'].get('image_error_px', 'nan')),
+        'final_pose_error_mm_deg': [1000 * record['final_pose'][0],
+                                    float(np.degrees(record['final_pose'][1]))],
+    }
+
+
+def run_demo(max_explore_seconds=30.0, seed=3, results_dir='results', tolerance=0.05,
              max_iterations=10, timeout=600.0, bag=None, thin_period=1.0):
     """Run the whole demo; return the summary dict (also written to ``results/demo.json``).
 
-    Every topic goes to the bag ``bag`` (default ``<log folder>/demo.mcap``),
-    images thinned to one stereo pair per ``thin_period`` s of simulated time.
+    Explores only until the learner's rig model is observable (at most
+    ``max_explore_seconds`` of simulated time), captures the goal view, is
+    displaced and servos back; then changes the grasp on the rig live (the
+    bridge's grasp parameters, :data:`GRASP_CHANGE`), explores until the rig
+    model has re-learned, and servos again to a goal view captured with the
+    new grasp. Every topic goes to the bag ``bag`` (default
+    ``<log folder>/demo.mcap``), images thinned to one stereo pair per
+    ``thin_period`` s of simulated time.
     """
     os.makedirs(results_dir, exist_ok=True)
     log_dir = tempfile.mkdtemp(prefix='visuomotor-demo-')
@@ -558,47 +634,43 @@ def run_demo(explore_seconds=60.0, seed=3, results_dir='results', tolerance=0.05
                              learner={'checkpoint_path': checkpoint, 'checkpoint_period': 0.0})
         graph.start('visualizer', ground_truth=True)
         home = observer.ee_pose[1]
-        print('exploring for %g s of simulated time' % explore_seconds, flush=True)
-        explore(observer, explore_seconds, timeout, progress)
+        print('exploring until the rig model is observable (at most %g s of simulated time)'
+              % max_explore_seconds, flush=True)
+        explored = explore_until_observable(observer, max_explore_seconds, timeout, progress)
         learned = dict(observer.learner_values())
-        assert observer.move_arm(home, 60.0) == 'reached', 'the arm did not return home'
-        observer.wait_sim(0.5, 30.0)
-        capture = observer.capture_goal()
-        print('goal captured at home: %s' % capture.message, flush=True)
-        goal_images = {side: array_from_image(m) for side, m in observer.images.items()}
-        displaced = displaced_pose(home, seed)
-        state = observer.move_arm(displaced, 60.0)
-        offset = pose_error(home, displaced)
-        print('arm displaced by %.1f mm, %.1f deg: %s' % (
-            1000 * offset[0], np.degrees(offset[1]), state), flush=True)
-        observer.wait_sim(0.5, 30.0)
-        overlays = OverlaySnapshots(observer, observer.clock_ns)
-        record = servo_to_goal(observer, max_iterations, timeout, progress)
-        record['tolerance'] = tolerance
-        observer.wait_sim(0.3, 30.0)
-        final = pose_error(home, observer.ee_pose[1])
-        overlay = overlays.picture()
+        print('rig model observable after %s s of simulated time' % explored, flush=True)
+        first = servo_episode(observer, home, seed, max_iterations, timeout, progress,
+                              overlays=True)
+        print('changing the grasp on the rig live: %s' % GRASP_CHANGE, flush=True)
+        results = observer.set_parameters('bridge', **GRASP_CHANGE)
+        if not results or not all(r.successful for r in results):
+            raise RuntimeError('the bridge refused the grasp change: %s' % results)
+        alarms = int(observer.learner_values().get('rig_change_alarms', 0)) + 1
+        relearned = explore_until_observable(observer, max_explore_seconds, timeout, progress,
+                                             alarms=alarms)
+        after = dict(observer.learner_values())
+        print('rig model re-learned after %s s of simulated time' % relearned, flush=True)
+        second = servo_episode(observer, home, seed + 1, max_iterations, timeout, progress)
         summary = {
-            'explore_seconds_sim': explore_seconds,
-            'rank1_updates': int(learned.get('rank1_updates', 0)),
-            'tiles_bootstrapped': [int(learned.get('tiles_bootstrapped_left', 0)),
-                                   int(learned.get('tiles_bootstrapped_right', 0))],
+            'explore_seconds_sim': explored,
+            'rig_frames': int(learned.get('rig_frames', 0)),
+            'rig_reprojection_rms_px': float(learned.get('rig_reprojection_rms_px', 'nan')),
             'live_prediction_error_px': float(learned.get('prediction_error_px', 'nan')),
             'live_prediction_error_lx_ly_rx_ry_px': [
                 float(v) for v in learned.get('prediction_error_lx_ly_rx_ry_px', '').split()],
-            'displacement_mm_deg': [1000 * offset[0], float(np.degrees(offset[1]))],
-            'servo_converged': record['converged'],
-            'servo_iterations': int(record['final'].get('iteration', 0)),
-            'servo_image_errors_px': record['errors'],
-            'final_image_error_px': float(record['final'].get('image_error_px', 'nan')),
-            'final_pose_error_mm_deg': [1000 * final[0], float(np.degrees(final[1]))],
+            **episode_summary(first),
             'servo_tolerance_px': tolerance,
+            'grasp_change': GRASP_CHANGE,
+            'grasp_change_alarms': int(after.get('rig_change_alarms', 0)),
+            'reexplore_seconds_sim': relearned,
+            'after_grasp_change': episode_summary(second),
             'wall_seconds': time.monotonic() - started,
         }
-        _plots(results_dir, observer, record, goal_images)
-        if overlay is not None:
+        first['tolerance'] = tolerance
+        _plots(results_dir, observer, first, first['goal_images'])
+        if first['overlay'] is not None:
             summary['overlay'] = write_overlay_png(os.path.join(results_dir, 'demo_overlay.png'),
-                                                   overlay)
+                                                   first['overlay'])
         summary['bag'] = finish_recording(observer, graph, recording, checkpoint, bag)
         stopped = summary['bag'].pop('exit_codes')
         recording = None
@@ -616,8 +688,9 @@ def run_demo(explore_seconds=60.0, seed=3, results_dir='results', tolerance=0.05
 def main(argv=None):
     """Run the demo and print its summary."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--explore-seconds', type=float, default=60.0,
-                        help='simulated seconds of exploration')
+    parser.add_argument('--max-explore-seconds', type=float, default=30.0,
+                        help='simulated seconds of exploration at most, each time (it stops '
+                             'as soon as the rig model is observable)')
     parser.add_argument('--seed', type=int, default=3, help='seed of the displaced pose')
     parser.add_argument('--results', default='results', help='output folder')
     parser.add_argument('--tolerance', type=float, default=0.05,
@@ -627,7 +700,7 @@ def main(argv=None):
     parser.add_argument('--thin-period', type=float, default=1.0,
                         help='simulated seconds between the stereo pairs kept in the bag')
     args = parser.parse_args(argv)
-    summary = run_demo(args.explore_seconds, args.seed, args.results, args.tolerance,
+    summary = run_demo(args.max_explore_seconds, args.seed, args.results, args.tolerance,
                        bag=args.bag, thin_period=args.thin_period)
     print('\nsummary')
     for key, value in summary.items():
