@@ -7,8 +7,8 @@
 
 /**/bridge:
   ros__parameters:
-    camera_rate: 15.0
-    real_time_factor: 0.5
+    camera_rate: 30.0
+    real_time_factor: 1.0
     width: 640
     height: 480
     # Safety: goals whose hand position leaves this box (m, base_link) are rejected,
