@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Image
+import yaml
 
 from visuomotor_ros.conversions import image_from_array
 from visuomotor_ros.core.learner import VisuomotorLearner
@@ -170,10 +171,12 @@ def test_a_recorded_run_reads_back_and_learns_offline_to_the_online_model(record
     for topic, _, log_time, data in read_bag(bag, stamped, log_time_order=True):
         stamps[topic].append((header_stamp_ns(data), log_time))
     for topic in stamped:
-        # In log-time order (the recorder's simulated clock, as ros2 bag play reads a bag):
-        # header stamps strictly increase, no message is there twice.
         header = [s for s, _ in stamps[topic]]
-        assert all(b > a for a, b in zip(header, header[1:])), topic
+        assert len(set(header)) == len(header), 'a message twice on %s' % topic
+        if topic != '/joint_states':   # (its fill-ins have the spare's log times)
+            # In log-time order (the recorder's simulated clock, as ros2 bag play reads a
+            # bag) the header stamps strictly increase.
+            assert all(b > a for a, b in zip(header, header[1:])), topic
     joints = {s for s, _ in stamps['/joint_states']}
     assert {s for s, _ in stamps['/features']} <= joints
     left = [s for s, _ in stamps['/stereo/left/image_raw']]
@@ -209,8 +212,10 @@ def test_a_recorded_run_reads_back_and_learns_offline_to_the_online_model(record
     # The command does the same and writes a file the learner node loads.
     command = str(tmp_path / 'command.npz')
     overrides = tmp_path / 'mode.yaml'
-    overrides.write_text(open(config).read() + '\n/**/learner:\n  ros__parameters:\n'
-                         '    mode: %s\n' % MODE)
+    with open(config) as stream:
+        document = yaml.safe_load(stream)
+    document['/**/learner']['ros__parameters']['mode'] = MODE
+    overrides.write_text(yaml.safe_dump(document))
     assert main([bag, '-o', command, '--params-file', str(overrides)]) == 0
     assert checkpoint_difference(online, command) <= 1e-9
     node_learner = VisuomotorLearner(learner_config(params))

@@ -366,9 +366,10 @@ class BagRecording:
 
     The ``spare`` topics (the joint states) are received a second time, by a
     third participant: a message the recorder lost and the spare received is
-    written when the bag closes, with the log time it was received at (so
-    that readers in log-time order, as ``ros2 bag play`` and Foxglove, place
-    it where it belongs); ``filled`` counts them per topic.
+    written when the bag closes, with the log time it was received at (its
+    stamp if that is later), so that readers in log-time order, as ``ros2 bag
+    play`` and Foxglove, place it about where it belongs; ``filled`` counts
+    them per topic.
 
     Parameters
     ----------
@@ -442,7 +443,8 @@ class BagRecording:
             lost = sorted(s for s in received if s not in self.writer.stamps[topic])
             for stamp in lost:
                 data, log_time = received[stamp]
-                self.writer.write(topic, self.spare_types[topic], data, log_time)
+                # (Never before its stamp: the spare's clock starts at 0 until /clock comes.)
+                self.writer.write(topic, self.spare_types[topic], data, max(log_time, stamp))
             self.filled[topic] = len(lost)
         self.writer.close()
         return dict(self.writer.counts)
