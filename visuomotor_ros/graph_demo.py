@@ -428,7 +428,7 @@ class OverlaySnapshots:
 
     def __init__(self, observer, after_ns, topic='visuomotor/overlay'):
         self.observer, self.after_ns = observer, after_ns
-        self.first = self.newest = None
+        self.first = self.later = self.newest = None
         self.subscription = observer.node.create_subscription(Image, topic, self._on_image,
                                                               QoSProfile(depth=5))
 
@@ -438,11 +438,17 @@ class OverlaySnapshots:
             return
         steps = [stamp for stamp, _ in self.observer.goals_sent if stamp > self.after_ns]
         if steps and nanoseconds_from_stamp(message.header.stamp) > min(steps):
-            self.first = message
+            if self.observer.servo_values().get('iteration') == '1':
+                self.first = message   # during the first step
+            elif self.later is None:
+                self.later = message   # a loaded host drew nothing during it
 
     def picture(self):
-        """Return the overlay after the first step (else the newest, or None)."""
-        return self.first if self.first is not None else self.newest
+        """Return the overlay during the first step (else the first after it, or the newest)."""
+        for picture in (self.first, self.later, self.newest):
+            if picture is not None:
+                return picture
+        return None
 
 
 def write_overlay_png(path, message):
