@@ -77,11 +77,11 @@ def prediction_mae(learner, rig, tests, rng):
     return float(np.mean(errors)), len(errors)
 
 
-@pytest.mark.parametrize('mode', ['hybrid', 'rig'])
-def test_noisy_rig_modes_predict_unvisited_states_far_better_than_tiles(mode, capsys):
-    """0.25 px noise, 4 targets, 300 frames; prediction at 100 random unvisited states."""
+@pytest.fixture(scope='module')
+def noisy_runs():
+    """0.25 px noise, 4 targets, 300 frames: per arm, the unvisited states known and the MAE."""
     results = {}
-    for arm in (mode, 'extended'):
+    for arm in ('hybrid', 'rig', 'extended'):
         rng = np.random.default_rng(32)
         rig = synthetic.SyntheticRig(noise=0.25)
         E_home = synthetic.home_pose()
@@ -92,15 +92,24 @@ def test_noisy_rig_modes_predict_unvisited_states_far_better_than_tiles(mode, ca
         ok = [t for t in tests if np.isfinite(learner.parameters(t[2])).all()]
         results[arm] = (prediction_mae(learner, rig, ok, np.random.default_rng(35))
                         if ok else (np.inf, 0), len(ok))
+    return results
+
+
+@pytest.mark.parametrize('mode', ['hybrid', 'rig'])
+def test_noisy_rig_modes_predict_unvisited_states_far_better_than_tiles(
+        mode, noisy_runs, capsys):
+    """Prediction at 100 random states the exploration never visited."""
     with capsys.disabled():
-        for arm, ((mae, n), known) in results.items():
+        for arm in (mode, 'extended'):
+            (mae, n), known = noisy_runs[arm]
             print('\n%s: %d of 100 unvisited states have parameters; true-motion MAE %.4f px '
                   '(%d motions)' % (arm, known, mae, n))
-    (mae, n), known = results[mode]
+    (mae, n), known = noisy_runs[mode]
     assert known == 100 and n >= 80
-    # Measured 0.02-0.03 px (rig modes); the tiles alone know few of these states.
-    assert mae < 0.06
-    tiles_mae, tiles_known = results['extended'][0][0], results['extended'][1]
+    # Measured 0.0195 (rig) and 0.0257 px (hybrid); margin 0.03 px. The tiles alone know
+    # fewer of these states and predict them far worse.
+    assert mae < 0.056
+    (tiles_mae, _), tiles_known = noisy_runs['extended']
     assert tiles_known < 100 or tiles_mae > 5 * mae
 
 

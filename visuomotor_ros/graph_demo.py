@@ -276,7 +276,10 @@ class Observer:
 
     def move_arm(self, pose, timeout):
         """Send ``pose`` to the bridge; wait until it is reached; return the final state."""
-        stamp_ns = max(self.clock_ns, 1) + 7
+        # Newer than any goal seen on goal_pose (the servo's clock may be ahead of
+        # ours): the bridge refuses a goal not newer than the last one it accepted.
+        newest = max([stamp for stamp, _ in self.goals_sent], default=0)
+        stamp_ns = max(self.clock_ns, newest, 1) + 7
         key = '%d.%09d' % divmod(stamp_ns, 1_000_000_000)
         self.goal_pub.publish(pose_stamped_from_transform(
             pose, stamp_from_nanoseconds(stamp_ns), 'base_link'))
