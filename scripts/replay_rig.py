@@ -1,0 +1,90 @@
+#!/usr/bin/env python3
+"""Replay a bag's learner frames into the rig model alone; report when it became observable.
+
+The frames are those ``learn_from_bag`` feeds the learner (the learner's own
+frames: its features and the forward kinematics of the joint states), the rig
+model configured as the learner node configures it from the parameter file.
+Until the rig model is observable the hybrid learner feeds it the raw
+features, so up to that frame this is the online model exactly. Deterministic
+(the rig model has no random choice; the seed is RigConfig's).
+
+Printed: every change of ``status().reason`` (simulated seconds since the first
+frame, frames fed, window frames, reason) and the frame and simulated time at
+which the model first became observable.
+
+Usage: ``python scripts/replay_rig.py BAG [--params-file PATH] [--window N]
+[--frames auto|learned|features] [--stride K] [--until SECONDS]`` (``--stride 2`` keeps every second frame: a
+slower bridge, roughly).
+"""
+
+import os
+
+os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')  # one core, before numpy loads
+os.environ.setdefault('OMP_NUM_THREADS', '1')
+
+import argparse  # noqa: E402
+from dataclasses import replace  # noqa: E402
+import sys  # noqa: E402
+
+from visuomotor_ros.core.rig import RigModel  # noqa: E402
+from visuomotor_ros.learn_from_bag import (FRAME_SOURCES, frames_from_bag,  # noqa: E402
+                                           learner_params_from_file)
+from visuomotor_ros.nodes.learner import learner_config  # noqa: E402
+
+
+def replay(frames, config, until=None, log=print):
+    """Feed ``frames`` ((stamp ns, features, pose) list) to a new RigModel of ``config``.
+
+    Returns
+    -------
+    dict
+        ``frames`` and ``seconds`` (since the first frame) at the first
+        observable frame (None if never), and the model.
+    """
+    model = RigModel(config)
+    start = frames[0][0] if frames else 0
+    reason = None
+    for n, (stamp, features, pose) in enumerate(frames, 1):
+        seconds = (stamp - start) * 1e-9
+        if until is not None and seconds > until:
+            break
+        model.observe(features, pose)
+        status = model.status()
+        text = 'observable' if model.observable else status.reason
+        if text != reason:
+            log('t=%6.2f s  %4d frames  %3d in window  %s'
+                % (seconds, n, len(model._frames), text))
+            reason = text
+        if model.observable:
+            return {'frames': n, 'seconds': seconds, 'model': model}
+    return {'frames': None, 'seconds': None, 'model': model}
+
+
+def main(argv=None):
+    """Replay the bag; print the reasons and the time to observable."""
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('bag')
+    parser.add_argument('--params-file', default='config/visuomotor.yaml')
+    parser.add_argument('--frames', choices=FRAME_SOURCES, default='auto',
+                        help="the bag's frames to replay (learn_from_bag's --frames)")
+    parser.add_argument('--window', type=int, default=None, help='override rig_window')
+    parser.add_argument('--stride', type=int, default=1, help='keep every k-th frame')
+    parser.add_argument('--until', type=float, default=None, help='stop after (s)')
+    args = parser.parse_args(argv)
+    params = learner_params_from_file(args.params_file)
+    if args.window is not None:
+        params = replace(params, rig_window=args.window)
+    frames, source, unpaired = frames_from_bag(args.bag, params, args.frames)
+    frames = frames[::args.stride]
+    print('%d frames (%s, %d without a hand pose), rig window %d'
+          % (len(frames), source, unpaired, params.rig_window))
+    result = replay(frames, learner_config(params).rig, args.until)
+    if result['frames'] is None:
+        print('never observable')
+        return 1
+    print('observable at frame %d, %.2f s' % (result['frames'], result['seconds']))
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
