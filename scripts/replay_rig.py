@@ -10,11 +10,12 @@ features, so up to that frame this is the online model exactly. Deterministic
 
 Printed: every change of ``status().reason`` (simulated seconds since the first
 frame, frames fed, window frames, reason) and the frame and simulated time at
-which the model first became observable.
+which the model first became observable, its cameras, and the process time spent in
+``observe`` (the online learner drops frames while it is busy).
 
 Usage: ``python scripts/replay_rig.py BAG [--params-file PATH] [--window N]
-[--frames auto|learned|features] [--stride K] [--until SECONDS]`` (``--stride 2`` keeps every second frame: a
-slower bridge, roughly).
+[--frames auto|learned|features] [--stride K] [--until SECONDS]`` (``--stride 2``
+keeps every second frame: a slower bridge, roughly).
 """
 
 import os
@@ -25,6 +26,9 @@ os.environ.setdefault('OMP_NUM_THREADS', '1')
 import argparse  # noqa: E402
 from dataclasses import replace  # noqa: E402
 import sys  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
 
 from visuomotor_ros.core.rig import RigModel  # noqa: E402
 from visuomotor_ros.learn_from_bag import (FRAME_SOURCES, frames_from_bag,  # noqa: E402
@@ -39,16 +43,20 @@ def replay(frames, config, until=None, log=print):
     -------
     dict
         ``frames`` and ``seconds`` (since the first frame) at the first
-        observable frame (None if never), and the model.
+        observable frame (None if never), the model and ``cpu``: the process
+        time (s) of every ``observe`` (not deterministic: for information).
     """
     model = RigModel(config)
     start = frames[0][0] if frames else 0
     reason = None
+    cpu = []
     for n, (stamp, features, pose) in enumerate(frames, 1):
         seconds = (stamp - start) * 1e-9
         if until is not None and seconds > until:
             break
+        clock = time.process_time()
         model.observe(features, pose)
+        cpu.append(time.process_time() - clock)
         status = model.status()
         text = 'observable' if model.observable else status.reason
         if text != reason:
@@ -56,8 +64,8 @@ def replay(frames, config, until=None, log=print):
                 % (seconds, n, len(model._frames), text))
             reason = text
         if model.observable:
-            return {'frames': n, 'seconds': seconds, 'model': model}
-    return {'frames': None, 'seconds': None, 'model': model}
+            return {'frames': n, 'seconds': seconds, 'model': model, 'cpu': cpu}
+    return {'frames': None, 'seconds': None, 'model': model, 'cpu': cpu}
 
 
 def main(argv=None):
@@ -79,10 +87,20 @@ def main(argv=None):
     print('%d frames (%s, %d without a hand pose), rig window %d'
           % (len(frames), source, unpaired, params.rig_window))
     result = replay(frames, learner_config(params).rig, args.until)
+    cpu = result['cpu']
+    print('CPU in observe: %.2f s in all, %.2f s at most (one frame), %d frames over 0.1 s'
+          % (sum(cpu), max(cpu, default=0.0), sum(c > 0.1 for c in cpu)))
     if result['frames'] is None:
         print('never observable')
         return 1
     print('observable at frame %d, %.2f s' % (result['frames'], result['seconds']))
+    model = result['model']
+    K = model.intrinsics()
+    print('intrinsics (fx, fy, skew, cx, cy) per camera:',
+          K[:, [0, 1, 0, 0, 1], [0, 1, 1, 2, 2]].round(1).tolist())
+    print('baseline %.4f m, reprojection RMS %.3g px'
+          % (float(np.linalg.norm(np.diff(model.camera_poses()[:, :3, 3], axis=0))),
+             model.status().reprojection_rms_px))
     return 0
 
 

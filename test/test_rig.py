@@ -285,6 +285,56 @@ def test_one_target_seen_from_many_poses_is_observable(capsys):
     assert first is not None and first <= 40 and errors.mean() < 0.04
 
 
+def _slow_dense_poses(rng, E_home, count, rate=30.0):
+    """Yield a slow smooth exploration sampled at ``rate`` Hz (the demo's first seconds).
+
+    The hand translates along three axes (3 cm, under 4 cm/s) from the start,
+    rotations (up to 0.1 rad about all axes) ramp in after 2 s, as the graph's
+    exploration does: the rotations stay small while the rotation-spread gate
+    first passes.
+    """
+    phase = rng.uniform(0.0, 2.0 * math.pi, 6)
+    for n in range(count):
+        t = n / rate
+        p = 0.03 * np.sin(np.array([0.9, 1.3, 0.7]) * t + phase[:3])
+        r = max(t - 2.0, 0.0)
+        w = 0.1 * min(r / 3.0, 1.0) * np.sin(np.array([0.8, 1.1, 0.6]) * r + phase[3:])
+        yield E_home @ geometry.transform_from(geometry.rotation_from_rotvec(w), p)
+
+
+def test_slow_dense_motion_starts_at_the_rotation_gate(capsys):
+    """30 Hz frames of a slow motion: the start succeeds as soon as the rotations allow.
+
+    The lifted linear start only sees the motions' second-order effects; on
+    these frames it refined to wrong or invalid cameras for ~4 s after the
+    gate (measured on the lifted start alone: gate at frame 179, start 295).
+    """
+    rig, E_home, targets, rng = scene(0, n=6, noise=0.05)
+    model = RigModel()
+    gate = start = first = None
+    for n, E in enumerate(_slow_dense_poses(rng, E_home, 400)):
+        model.observe(rig.observe(E, targets, rng), E)
+        if gate is None and model._excited():
+            gate = n + 1
+        if start is None and model.initialised:
+            start = n + 1
+        if model.observable:
+            first = n + 1
+            break
+    K = model.intrinsics() if first else None
+    errors = prediction_errors(model, held_out(np.random.default_rng(1), rig, E_home,
+                                               targets, 100)) if first else np.inf
+    with capsys.disabled():
+        print('\nslow dense motion: gate at frame %s, start %s, observable %s, held-out MAE '
+              '%.4f px' % (gate, start, first, np.mean(errors)))
+    # Measured: gate 179, start 179, observable 182, MAE 0.044 px; limits: start within 3
+    # frames of the gate, observable within 10, focal lengths within 1 %, MAE 0.08 px.
+    assert gate is not None and start is not None and start <= gate + 3
+    assert first is not None and first <= gate + 10
+    assert np.allclose(K[:, [0, 1], [0, 1]], rig.K[[0, 1], [0, 1]], rtol=0.01)
+    assert np.mean(errors) < 0.08
+
+
 # ------------------------------------------------------------------ outliers
 def _run_with(faults, seed=27, frames=120):
     rig, E_home, targets, rng = scene(seed, n=5, noise=0.1)

@@ -67,6 +67,8 @@ PHASES = ('collecting', 'mount', 'full')
 N_CAMERA = 15  # fx, fy, skew, cx, cy, rotation (3), translation (3), k1, k2, p1, p2
 _K, _W, _T, _D = slice(0, 5), slice(5, 8), slice(8, 11), slice(11, 15)
 _HUBER, _CAUCHY = 1.345, 2.3849
+# Focal lengths the hand-eye start guesses, relative to the image's larger side.
+_FOCAL_GUESSES = (0.5, 1.0, 2.0)
 _MEDIAN_NORM = math.sqrt(2.0 * math.log(2.0))  # median of |e| (2-D, unit sigma per axis)
 FORMAT_VERSION = 1
 
@@ -833,16 +835,20 @@ class RigModel:
 
     # --------------------------------------------------------------- the start
     def _try_start(self):
-        """Attempt the linear start and a full solve; stay collecting if it fails.
+        """Attempt a start and a full solve; stay collecting if it fails.
 
-        The start uses every frame first; if that fails or its refined robust
-        residual level is too high (a mis-tracked target in the window), it is
-        retried without every third frame (three ways) and without either half,
-        and the candidate with the lowest robust residual level on all the data
-        is kept. After a fresh start was forced (a model that kept mispredicting,
-        or a camera change), the cameras from before it are a candidate too,
-        tried first: they are right if the restart was a misdiagnosis and close
-        after a moderate camera change.
+        The candidates, each refined by a full solve: the first-order hand-eye
+        start (:meth:`_hand_eye_start`) on every frame, once per guessed focal
+        length (``_FOCAL_GUESSES`` of the image size); if none of them refines to
+        a low robust residual level, the lifted linear start
+        (:meth:`_linear_start`) on every frame, and, if that fails or its refined
+        level is too high (a mis-tracked target in the window), without every
+        third frame (three ways) and without either half. The candidate with the
+        lowest robust residual level on all the data is kept. After a fresh start
+        was forced (a model that kept mispredicting, or a camera change), the
+        cameras from before it are a candidate too, tried first: they are right if
+        the restart was a misdiagnosis and close after a moderate camera change.
+        Whichever is kept still has to predict new frames before it is observable.
         """
         counts = {}
         for frame in self._frames:
@@ -858,19 +864,28 @@ class RigModel:
             return
         saved = self.get_state()
         n = len(self._frames)
-        subsets = [np.arange(n)] + [np.flatnonzero(np.arange(n) % 3 != r) for r in range(3)] + [
+        everything = np.arange(n)
+        subsets = [everything] + [np.flatnonzero(np.arange(n) % 3 != r) for r in range(3)] + [
             np.arange(n // 2, n), np.arange(n - n // 2)]
+        focal = 2.0 * self._half
+        candidates = ([('previous', None)] if self._previous is not None else []) + [
+            ('hand-eye', factor * focal) for factor in _FOCAL_GUESSES] + [
+            ('lifted', subset) for subset in subsets]
         best, failure = None, 'no candidate'
-        previous = self._previous
-        for number in range(len(subsets) + (previous is not None)):
-            if previous is not None and number == 0:
-                cameras, points = previous, None  # the model before a fresh start
+        for kind, argument in candidates:
+            if best is not None and kind == 'lifted':
+                break  # a hand-eye start (or the previous cameras) refined well
+            if kind == 'previous':
+                cameras, points = self._previous, None  # the model before a fresh start
             else:
                 try:
-                    subset = subsets[number - (previous is not None)]
-                    ((k0, R0, t0), (k1, R1, t1)), points = self._linear_start(used, subset)
+                    if kind == 'hand-eye':
+                        start = self._hand_eye_start(used, everything, argument)
+                    else:
+                        start = self._linear_start(used, argument)
+                    ((k0, R0, t0), (k1, R1, t1)), points = start
                 except (ValueError, np.linalg.LinAlgError) as error:
-                    failure = 'linear start failed (%s)' % error
+                    failure = '%s start failed (%s)' % (kind, error)
                     continue
                 cameras = (np.stack([k0, k1]), np.stack([R0, R1]), np.stack([t0, t1]),
                            np.zeros((2, 4)))
@@ -890,16 +905,16 @@ class RigModel:
                                     self._problem().points)
             tail = float(np.percentile(norms, 90)) / level if norms.size else math.inf
             if not self._cameras_valid():
-                failure = 'linear start refused (it refined to invalid cameras)'
+                failure = '%s start refused (it refined to invalid cameras)' % kind
             elif (math.isfinite(level) and level <= self.config.max_init_residual_px
                     and tail <= 4.0):
                 if best is None or level < best[0]:
                     best = (level, self.get_state())
-                if number == (previous is not None):
+                if kind == 'lifted' and argument is everything:
                     break
             else:
-                failure = ('linear start refused (robust residual level %.3g px, 90th '
-                           'percentile %.3g x that)' % (level, tail))
+                failure = ('%s start refused (robust residual level %.3g px, 90th '
+                           'percentile %.3g x that)' % (kind, level, tail))
         self.set_state(saved if best is None else best[1])
         if best is None:
             self._reason = 'collecting: %s' % failure
@@ -913,20 +928,10 @@ class RigModel:
         cams = (self._k, self._R, self._t, self._d)
         return bool(all(np.all(np.isfinite(a)) for a in cams) and np.all(self._k[:, :2] > 0.0))
 
-    def _linear_start(self, used, subset):
-        """Closed-form start: return ([(k, R, t)] * 2, base points (n, 3)) of targets ``used``.
+    def _observations(self, used, subset):
+        """Return the poses (N, 4, 4), target slots (N,) and stereo points (N, 2, 2) of a start.
 
-        1. Every observation of the window is a stereo correspondence of one rigid
-           pair of cameras (the hand-frame points ``^B E_S(f)^-1 X_j`` fill 3-D space
-           as the hand moves): the normalised 8-point algorithm gives F, and with it
-           the projective cameras ``[I | 0]``, ``[[e']x F | e']`` and projective points
-           ``Y`` (the true points are ``P = T Y`` for an unknown 4x4 T).
-        2. The targets are fixed in B: ``[R_f | t_f] T Y = X_j (t4 . Y)`` (t4 the last
-           row of T), linear and homogeneous in T and the lifted ``Z_j = X_j t4^T``:
-           16 + 12 n unknowns, 3 equations per observation.
-        3. ``M_c = P_c T^-1`` and RQ into K [R | t].
-
-        ``subset`` (indices into the window) selects the frames used.
+        The observations of the targets ``used`` in the window's frames ``subset``.
         """
         slot = {i: n for n, i in enumerate(used)}
         poses, target, xy = [], [], []
@@ -936,11 +941,20 @@ class RigModel:
                     poses.append(frame.pose)
                     target.append(slot[int(i)])
                     xy.append(value)
-        poses, target = np.array(poses), np.array(target)
-        xy = np.array(xy).reshape(-1, 2, 2)
-        N, m = len(poses), len(used)
-        if N < 8 or 3 * N < 16 + 12 * m - 1:
-            raise ValueError('too few observations (%d) for %d targets' % (N, m))
+        return np.array(poses).reshape(-1, 4, 4), np.array(target, dtype=np.int64), np.array(
+            xy).reshape(-1, 2, 2)
+
+    @staticmethod
+    def _fundamental(xy):
+        """Return the normalised 8-point algorithm's ``F, normalisers, x`` of stereo points.
+
+        ``xy`` (N, 2, 2) are the stereo points, ``normalisers`` (2, 3, 3) Hartley's
+        similarities of the two images and ``x`` (2, N, 3) the normalised homogeneous
+        points, F (3, 3) rank 2 with ``x_R^T F x_L = 0``, unit norm, and ``U`` its left
+        singular vectors (the epipole of the right image is ``U[:, 2]``).
+        ``ValueError`` when the points do not fix F.
+        """
+        N = len(xy)
         normalisers, x = [], []
         for c in range(2):
             centre = xy[:, c].mean(axis=0)
@@ -956,6 +970,31 @@ class RigModel:
         F = _null_vector(rows, 'the stereo correspondences do not fix F (coplanar points)')
         U, sv, Vt = np.linalg.svd(F.reshape(3, 3))
         F = U @ np.diag([sv[0], sv[1], 0.0]) @ Vt
+        return F / np.linalg.norm(F), U, np.array(normalisers), np.array(x)
+
+    def _linear_start(self, used, subset):
+        """Closed-form start: return ([(k, R, t)] * 2, base points (n, 3)) of targets ``used``.
+
+        1. Every observation of the window is a stereo correspondence of one rigid
+           pair of cameras (the hand-frame points ``^B E_S(f)^-1 X_j`` fill 3-D space
+           as the hand moves): the normalised 8-point algorithm gives F, and with it
+           the projective cameras ``[I | 0]``, ``[[e']x F | e']`` and projective points
+           ``Y`` (the true points are ``P = T Y`` for an unknown 4x4 T).
+        2. The targets are fixed in B: ``[R_f | t_f] T Y = X_j (t4 . Y)`` (t4 the last
+           row of T), linear and homogeneous in T and the lifted ``Z_j = X_j t4^T``:
+           16 + 12 n unknowns, 3 equations per observation.
+        3. ``M_c = P_c T^-1`` and RQ into K [R | t].
+
+        ``subset`` (indices into the window) selects the frames used. The lifting
+        only sees the motions' second-order effects (a linear map ``Z_j`` absorbs
+        their first-order ones), so it needs large rotations: for small ones see
+        :meth:`_hand_eye_start`.
+        """
+        poses, target, xy = self._observations(used, subset)
+        N, m = len(poses), len(used)
+        if N < 8 or 3 * N < 16 + 12 * m - 1:
+            raise ValueError('too few observations (%d) for %d targets' % (N, m))
+        F, U, normalisers, x = self._fundamental(xy)
         e = U[:, 2]  # F^T e = 0
         ex = np.array([[0.0, -e[2], e[1]], [e[2], 0.0, -e[0]], [-e[1], e[0], 0.0]])
         projective = [np.c_[np.eye(3), np.zeros(3)], np.c_[ex @ F, e]]
@@ -988,6 +1027,90 @@ class RigModel:
             k, R, t = camera_from_matrix(M)
             if not np.all(np.isfinite(k)) or np.mean((P_S @ R.T + t)[:, 2] > 0.0) < 0.5:
                 raise ValueError('the linear start puts the targets behind camera %d' % c)
+            cameras.append((k, R, t))
+        return cameras, X
+
+    def _hand_eye_start(self, used, subset, focal):
+        """First-order start: return ([(k, R, t)] * 2, base points (n, 3)) of targets ``used``.
+
+        1. A guessed camera ``K0`` (focal length ``focal`` px, the principal point
+           at the image centre) makes F an essential matrix ``E = K0^T F K0``: the
+           relative pose ``[R_rl | t_rl]`` of the cameras (unit baseline, the
+           decomposition with most points in front of both) and, triangulated, the
+           left camera's points ``c`` of every observation.
+        2. The targets are fixed in B: ``X_j = R_f (A c + a) + t_f``, linear in the
+           general 3x3 ``A`` (the hand-eye rotation, the baseline's metric scale and
+           the first-order error of ``K0``), ``a`` and the points: 12 + 3 n unknowns,
+           3 equations per observation, with the metric FK translations as right-hand
+           side (iteratively reweighted, Cauchy). Unlike the lifting of
+           :meth:`_linear_start` this sees the motions' first-order effects: the
+           hand's translations alone fix ``A``, the rotations ``a``.
+        3. ``M_L = K0 [A^-1 | -A^-1 a]``, ``M_R = K0 [R_rl | t_rl] M_L'`` and RQ into
+           K [R | t] (K takes up what ``A`` holds of ``K0``'s error).
+
+        ``subset`` (indices into the window) selects the frames used.
+        """
+        poses, target, xy = self._observations(used, subset)
+        N, m = len(poses), len(used)
+        if N < 8 or 3 * N < 12 + 3 * m + 3:
+            raise ValueError('too few observations (%d) for %d targets' % (N, m))
+        F, _, normalisers, _ = self._fundamental(xy)
+        K0 = np.array([[focal, 0.0, self._centre[0]], [0.0, focal, self._centre[1]],
+                       [0.0, 0.0, 1.0]])
+        E = K0.T @ normalisers[1].T @ F @ normalisers[0] @ K0
+        U, _, Vt = np.linalg.svd(E)
+        U, Vt = U * np.sign(np.linalg.det(U)), Vt * np.sign(np.linalg.det(Vt))
+        W = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+        n = np.concatenate([xy, np.ones((N, 2, 1))], axis=2) @ np.linalg.inv(K0).T  # rays
+        best = None
+        for R_rl, t_rl in ((U @ W @ Vt, U[:, 2]), (U @ W @ Vt, -U[:, 2]),
+                           (U @ W.T @ Vt, U[:, 2]), (U @ W.T @ Vt, -U[:, 2])):
+            projective = [np.c_[np.eye(3), np.zeros(3)], np.c_[R_rl, t_rl]]
+            A = np.empty((N, 4, 4))
+            for c, P in enumerate(projective):
+                A[:, 2 * c] = n[:, c, 0:1] * P[2] - P[0]
+                A[:, 2 * c + 1] = n[:, c, 1:2] * P[2] - P[1]
+            Y = np.linalg.svd(A)[2][:, -1]
+            with np.errstate(divide='ignore', invalid='ignore'):
+                c_points = Y[:, :3] / Y[:, 3:]
+            front = np.mean((c_points[:, 2] > 0.0) & ((c_points @ R_rl.T + t_rl)[:, 2] > 0.0))
+            if best is None or front > best[0]:
+                best = (front, R_rl, t_rl, c_points)
+        front, R_rl, t_rl, c_points = best
+        if not front >= 0.5 or not np.all(np.isfinite(c_points)):
+            raise ValueError('the essential matrix puts the targets behind the cameras')
+        Rf, tf = poses[:, :3, :3], poses[:, :3, 3]
+        design = np.zeros((N, 3, 12 + 3 * m))
+        design[:, :, :9] = -(Rf[:, :, :, None] * c_points[:, None, None, :]).reshape(N, 3, 9)
+        design[:, :, 9:12] = -Rf
+        design[np.arange(N)[:, None], np.arange(3), 12 + 3 * target[:, None] + np.arange(3)] = 1.0
+        design = design.reshape(3 * N, -1)
+        scale = np.linalg.norm(design, axis=0)
+        weights = np.ones(N)
+        for _ in range(4):
+            root = np.repeat(np.sqrt(weights), 3)[:, None]
+            solution, _, rank, _ = np.linalg.lstsq(design / scale * root, tf.ravel() * root[:, 0],
+                                                   rcond=None)
+            if rank < design.shape[1]:
+                raise ValueError('the hand poses do not fix the hand-eye transform '
+                                 '(translation along fewer than three axes)')
+            residual = np.linalg.norm((design @ (solution / scale) - tf.ravel()).reshape(N, 3),
+                                      axis=1)
+            level = np.median(residual) / 0.6745 + 1e-12
+            weights = 1.0 / (1.0 + (residual / (_CAUCHY * level)) ** 2)
+        solution = solution / scale
+        A, a, X = solution[:9].reshape(3, 3), solution[9:12], solution[12:].reshape(m, 3)
+        try:
+            A_inverse = np.linalg.inv(A)
+        except np.linalg.LinAlgError:
+            raise ValueError('the hand-eye transform is singular') from None
+        left = np.r_[np.c_[A_inverse, -A_inverse @ a], [[0.0, 0.0, 0.0, 1.0]]]
+        cameras = []
+        P_S = np.einsum('nji,nj->ni', Rf, X[target] - tf)
+        for c, relative in enumerate((np.c_[np.eye(3), np.zeros(3)], np.c_[R_rl, t_rl])):
+            k, R, t = camera_from_matrix(K0 @ relative @ left)
+            if not np.all(np.isfinite(k)) or np.mean((P_S @ R.T + t)[:, 2] > 0.0) < 0.5:
+                raise ValueError('the hand-eye start puts the targets behind camera %d' % c)
             cameras.append((k, R, t))
         return cameras, X
 
