@@ -26,13 +26,20 @@ information form:
 - a robust (Cauchy, Huber or linear) Levenberg-Marquardt over both cameras
   (K 5, pose 6, distortion 4 each) and the base-frame points, the points
   eliminated by the Schur complement; warm-started, a few iterations per frame;
-- a linear start from nothing: every observation is a stereo correspondence
-  of the one rigid camera pair, so the normalised 8-point algorithm gives F and
-  a projective reconstruction ``P = T Y``; the targets being fixed in B,
-  ``[R_f | t_f] T Y = X_j (t4 . Y)`` is linear in T and the lifted ``X_j t4^T``
-  (the metric upgrade from the FK motions); then ``M = P_c T^-1`` and RQ into
-  K [R | t]. Both linear steps are iteratively reweighted, and a start that
-  does not refine to a low robust residual is retried on subsets of frames;
+- a start from nothing: every observation is a stereo correspondence of the
+  one rigid camera pair, so the normalised 8-point algorithm gives F. First, a
+  guessed camera ``K0`` (a few focal lengths) makes it an essential matrix, the
+  left camera's points ``c`` follow by triangulation, and the targets being
+  fixed in B, ``X_j = R_f (A c + a) + t_f`` is linear in a general 3x3 ``A``
+  (hand-eye rotation, scale, and the first-order error of ``K0``), ``a`` and
+  the points, the FK translations its right-hand side; then RQ of
+  ``K0 [A^-1 | -A^-1 a]`` (and of the right camera through E) into K [R | t].
+  This sees the motions' first-order effects, so small slow motions suffice.
+  Failing that, the lifted projective start: ``P = T Y``,
+  ``[R_f | t_f] T Y = X_j (t4 . Y)`` linear in T and ``X_j t4^T``, which only
+  sees their second-order effects (large rotations). The linear steps are
+  iteratively reweighted; the candidate that refines to the lowest robust
+  residual is kept, and the lifted start is retried on subsets of frames;
 - change detection on the innovations of all targets (normalised by the
   window's own robust residual level): when most targets jump and a trial fit
   of a mounting change G shared by both cameras (``^S E_C <- G ^S E_C``, K,
