@@ -14,7 +14,7 @@ which the model first became observable, its cameras, and the process time spent
 ``observe`` (the online learner drops frames while it is busy).
 
 Usage: ``python scripts/replay_rig.py BAG [--params-file PATH] [--window N]
-[--frames auto|learned|features] [--stride K] [--until SECONDS]`` (``--stride 2``
+[--frames auto|learned|features] [--stride K] [--until SECONDS] [--busy F]`` (``--stride 2``
 keeps every second frame: a slower bridge, roughly).
 """
 
@@ -24,6 +24,7 @@ os.environ.setdefault('OPENBLAS_NUM_THREADS', '1')  # one core, before numpy loa
 os.environ.setdefault('OMP_NUM_THREADS', '1')
 
 import argparse  # noqa: E402
+import math  # noqa: E402
 from dataclasses import replace  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
@@ -36,8 +37,12 @@ from visuomotor_ros.learn_from_bag import (FRAME_SOURCES, frames_from_bag,  # no
 from visuomotor_ros.nodes.learner import learner_config  # noqa: E402
 
 
-def replay(frames, config, until=None, log=print):
+def replay(frames, config, until=None, log=print, busy=0.0):
     """Feed ``frames`` ((stamp ns, features, pose) list) to a new RigModel of ``config``.
+
+    With ``busy`` > 0 a frame is skipped while the model is still busy with an
+    earlier one, for ``busy`` times the process time that one took (a node
+    that drops frames while it computes; not deterministic).
 
     Returns
     -------
@@ -50,13 +55,18 @@ def replay(frames, config, until=None, log=print):
     start = frames[0][0] if frames else 0
     reason = None
     cpu = []
+    free = -math.inf
     for n, (stamp, features, pose) in enumerate(frames, 1):
         seconds = (stamp - start) * 1e-9
         if until is not None and seconds > until:
             break
+        if seconds < free:
+            continue
         clock = time.process_time()
         model.observe(features, pose)
         cpu.append(time.process_time() - clock)
+        if busy > 0.0:
+            free = seconds + busy * cpu[-1]
         status = model.status()
         text = 'observable' if model.observable else status.reason
         if text != reason:
@@ -78,6 +88,9 @@ def main(argv=None):
     parser.add_argument('--window', type=int, default=None, help='override rig_window')
     parser.add_argument('--stride', type=int, default=1, help='keep every k-th frame')
     parser.add_argument('--until', type=float, default=None, help='stop after (s)')
+    parser.add_argument('--busy', type=float, default=0.0,
+                        help='skip frames while busy for this many times the process time '
+                        'of the last frame (0: feed every frame)')
     args = parser.parse_args(argv)
     params = learner_params_from_file(args.params_file)
     if args.window is not None:
@@ -86,7 +99,7 @@ def main(argv=None):
     frames = frames[::args.stride]
     print('%d frames (%s, %d without a hand pose), rig window %d'
           % (len(frames), source, unpaired, params.rig_window))
-    result = replay(frames, learner_config(params).rig, args.until)
+    result = replay(frames, learner_config(params).rig, args.until, busy=args.busy)
     cpu = result['cpu']
     print('CPU in observe: %.2f s in all, %.2f s at most (one frame), %d frames over 0.1 s'
           % (sum(cpu), max(cpu, default=0.0), sum(c > 0.1 for c in cpu)))
