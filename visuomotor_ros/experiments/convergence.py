@@ -1,41 +1,57 @@
-"""Experiment 1 of Sec. VIII (Fig. 4): convergence of the 36 parameters of one tile.
+"""Experiment 1 of Sec. VIII (Fig. 4): how fast the visuomotor function of s1 converges.
 
 The simulated WAM explores around its ready pose (random motions of up to
-0.3 rad / 10 cm, back home every other motion); the learner sees the tracked
-stereo point of one target (the paper's trackers follow one target) and the
-forward kinematics, nothing else. After every frame, the 36 parameters of the
-tile of the initial state ``s1`` (tiling 0) are recorded against the tile's
-rank-1 updates, with the mean absolute error of that tile's prediction of 40
-held-out, noise-free motions from ``s1`` (ground truth of the simulation).
+0.3 rad / 10 cm that keep the four targets 0-3 in view, back home every
+other motion, camera at 30 Hz); every learner arm (``arms``: ``paper``,
+``tiles``, ``rig``, ``hybrid``, the core's defaults, i.e. the paper's 32 px
+tiles and 32 tilings) sees the same frames: the stereo points of the four
+targets and the forward kinematics, nothing else. Features are the targets'
+projections through the simulation's true cameras plus Gaussian noise of
+``--noise-px`` (0.1 px) per coordinate (``--features tracked`` renders both
+images and runs the colour tracker instead). Four targets, not the paper's
+one, because a rig model needs several points to be observable; the tiles of
+the followed state only ever see target 0 (the others are far from it).
 
-Several learner variants watch the same frames of the same seeded run (an
-ablation on identical data): ``baseline`` is the core's defaults,
-``novel pairs`` adds the excitation-aware pairing (``pairing='novel'``: no
-pair twice, only frames that enter the queue), ``improved`` also skips pairs
-whose motion scores below 0.3 instead of 0.15 (``min_excitation``). The
-paper's 32 x 32 x 32 x 32 px tiles are used. One tiling is learned by
-default: the followed tile (tiling 0, never offset) has its own estimator,
-and with one target the update budget never binds, so the other 31 tilings
-would not change it (``--tilings 32`` checks that, 30x slower).
+The followed quantity, after every frame, with the mean absolute error of
+its prediction of 40 held-out, noise-free motions from the initial state
+``s1`` of target 0 (ground truth of the simulation):
 
-Updates are counted as the paper's x axis: every row the tile consumed,
-i.e. the rows of the samples it collected before its batch bootstrap plus
-its rank-1 updates since (``VisuomotorLearner.tile_rows``).
+- ``paper``, ``tiles``: the 36 parameters of the tile of ``s1`` (tiling 0),
+  the paper's Fig. 4, against the tile's rank-1 updates: every row the tile
+  consumed (its bootstrap samples' rows plus its rank-1 updates since,
+  ``VisuomotorLearner.tile_rows``);
+- ``rig``, ``hybrid``: the learner's prediction at ``s1``
+  (``learner.predict(s1, H)``, exact through the rig model's lens model) and
+  its parameters of ``s1`` (``learner.parameters``). A rig-model update is
+  counted as the rows that involve the followed target: its stereo point in
+  a frame gives 2 rows per camera (x and y), as one pair gives a tile 2 rows
+  of Eq. 12, so a frame in which target 0 is seen counts 2 updates (per
+  camera). The rig model also uses the other targets' rows; those are not
+  counted (they are the other targets' updates).
+
+Frames are counted from the first frame (the one that gives ``s1``),
+whatever the arm.
+
+The floor: the protocol's ``s1`` is noisy (the first frame's noise), so even
+the true cameras cannot predict the noise-free held-out states exactly. The
+floor is the error of the true cameras' prediction from the noisy ``s1``
+(``s1`` triangulated through the true camera matrices, Eq. 11 of the truth at
+that point): what a perfect model would score in this protocol.
 
 Settling (the definition used for every number reported): the smallest
-update count ``u`` such that at every later frame (i) the tile's held-out
+update count ``u`` such that at every later frame (i) the held-out
 prediction error is within ``1.25 x e_final + 0.05 px`` and (ii) each
 camera's parameters are within 5 % of their final value (relative Euclidean
 distance of the 36-vector of depth-ratio parameters ``psi = theta / (1 +
 w1)``, which the data identify; theta's overall scale they hardly do), where
-final values are the median error and the
-parameters over the last 10 % of the run. A run that has not bootstrapped
-the tile, or whose last frames are still outside the band, has not settled
+final values are the median error and the parameters over the last 10 % of
+the run; its frame is the frame of that update. A run that never has an
+estimate, or whose last frames are still outside the band, has not settled
 (reported as null).
 
 Usage::
 
-    python -m visuomotor_ros.experiments.convergence [--updates 1500] [--seeds 0 1 2]
+    python -m visuomotor_ros.experiments.convergence [--frames 450] [--seeds 0 1 2]
     python -m visuomotor_ros.experiments.convergence --quick
 
 Writes ``results/convergence.{json,png}``.
@@ -48,42 +64,44 @@ import numpy as np
 
 from visuomotor_ros.core import geometry, visuomotor
 from visuomotor_ros.core.kinematics import forward_kinematics
-from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
+from visuomotor_ros.experiments import arms as arms_
 from visuomotor_ros.experiments.harness import Progress, pyplot, SimulatedRobot, write_report
 
 PAPER_SETTLE = 500
-GOAL_SETTLE = 150
+#: Goals of issue 10 (the default arm): frames, updates, settled error above the floor (px).
+GOAL_SETTLE_FRAMES, GOAL_SETTLE_UPDATES, GOAL_ABOVE_FLOOR = 90, 150, 0.02
 #: Settling band: error <= SLACK * final + FLOOR (px); parameters within PARAMETER_BAND.
 SLACK, FLOOR, PARAMETER_BAND = 1.25, 0.05, 0.05
-VARIANTS = {
-    'baseline': {},
-    'novel pairs': {'pairing': 'novel'},
-    'improved': {'pairing': 'novel', 'min_excitation': 0.3},
-}
+TARGETS = (0, 1, 2, 3)
+FOLLOWED = 0
+#: Rows a frame that sees the followed target gives the rig model, per camera.
+RIG_ROWS_PER_FRAME = 2
 
 
-def learner_config(image_size, tile_width=32.0, tilings=1, **options):
-    """Return the experiment's learner configuration with ``options`` on top."""
-    return LearnerConfig(image_size=image_size, tilings=tilings, tile_widths=(tile_width,) * 4,
-                         capacity=4096, **options)
+def learner_options(image_size):
+    """Return the options every arm gets on top of the core's defaults (the paper's tiles)."""
+    return {'image_size': tuple(image_size), 'capacity': 8192}
 
 
 class Source:
-    """Frames of the simulated robot: tracked features of one target, or its projection.
+    """Frames of the simulated robot: tracked features of the targets, or their projections.
 
     ``features='tracked'`` renders both images and runs the colour tracker
-    (the real pipeline); ``'projected'`` projects the target through the
-    simulation's true cameras and adds Gaussian noise of ``noise_px`` (for
-    fast tests: no rendering).
+    (the real pipeline); ``'projected'`` projects the targets through the
+    simulation's true cameras and adds Gaussian noise of ``noise_px`` (no
+    rendering); a projected target outside an image is not seen.
+    ``robot_options`` go to :class:`SimulatedRobot`.
     """
 
-    def __init__(self, seed, features='tracked', noise_px=0.1):
+    def __init__(self, seed, features='projected', noise_px=0.1, targets=TARGETS,
+                 **robot_options):
         if features not in ('tracked', 'projected'):
             raise ValueError('features must be tracked or projected, got %r' % (features,))
-        self.robot = SimulatedRobot(seed=seed)
+        self.robot = SimulatedRobot(seed=seed, **robot_options)
         self.features, self.noise_px = features, noise_px
         self.rng = np.random.default_rng(seed + 1000)
-        self.target = 0
+        self.targets = tuple(targets)
+        self.target = FOLLOWED
         self.frames = 0
 
     def close(self):
@@ -91,17 +109,21 @@ class Source:
         self.robot.close()
 
     def frame(self):
-        """Return ``(features {target: state}, FK pose)`` of the current frame, or None."""
+        """Return ``(features {target: state}, FK pose)`` of the current frame."""
         self.frames += 1
         robot = self.robot
         if self.features == 'tracked':
             frame = robot.frame()
-            if self.target not in frame.features:
-                return None
-            return {self.target: frame.features[self.target]}, frame.pose
+            return {t: frame.features[t] for t in self.targets if t in frame.features}, frame.pose
         pose = forward_kinematics(robot.world.joint_positions)
-        state = robot.true_state(self.target, pose) + self.rng.normal(0.0, self.noise_px, 4)
-        return {self.target: state}, pose
+        width, height = robot.world.image_size
+        out = {}
+        for t in self.targets:
+            state = robot.true_state(t, pose) + self.rng.normal(0.0, self.noise_px, 4)
+            x, y = state[0::2], state[1::2]
+            if np.all((x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)):
+                out[t] = state
+        return out, pose
 
     def move(self, goal, max_time=6.0):
         """Move the hand to ``goal``; yield every frame on the way."""
@@ -112,9 +134,7 @@ class Source:
         while robot.world.moving and elapsed < max_time:
             robot.world.step(robot.period)
             elapsed += robot.period
-            frame = self.frame()
-            if frame is not None:
-                yield frame
+            yield self.frame()
 
     def explore(self, home):
         """Yield the frames of endless exploration around ``home`` (home every other motion)."""
@@ -124,7 +144,7 @@ class Source:
                 goal = home
             else:
                 self.robot.home = home
-                goal = self.robot.random_goal(0.3, 0.10, [self.target])
+                goal = self.robot.random_goal(0.3, 0.10, list(self.targets))
             yield from self.move(goal)
             k += 1
 
@@ -150,6 +170,28 @@ def tile_error(theta, state, tests):
     return float(np.mean(errors))
 
 
+def triangulate(cameras, state):
+    """Return the point (3,) that the cameras (2 of (3, 4)) see at ``state`` (4,): linear DLT."""
+    rows = []
+    for M, (x, y) in zip(cameras, np.reshape(state, (2, 2))):
+        rows.extend([x * M[2] - M[0], y * M[2] - M[1]])
+    X = np.linalg.svd(np.array(rows))[2][-1]
+    return X[:3] / X[3]
+
+
+def floor_error(robot, target, state, tests):
+    """The protocol's floor (px): the true cameras' prediction of ``tests`` from ``state``.
+
+    ``state`` (4,) is the noisy s1 of ``target`` at the robot's current pose;
+    it is triangulated through the true camera matrices and Eq. 11 of the
+    truth at that point predicts the held-out motions (pinhole world).
+    """
+    cameras = [robot.world.camera_matrix(side) for side in ('left', 'right')]
+    P = triangulate(cameras, state)
+    theta = np.stack([visuomotor.parameters_from_camera(M, P) for M in cameras])
+    return tile_error(theta, state, tests)
+
+
 def identified(theta):
     """Return the depth-ratio parameters psi = theta / (1 + w1) (pixel units), shape (2, 36).
 
@@ -170,13 +212,14 @@ def settle_point(updates, values, limit):
     return int(updates[above[-1] + 1])
 
 
-def summarise(updates, errors, thetas, frames, origin=0, reference=None):
-    """Settling figures of one tile's records (updates counted from ``origin``).
+def summarise(updates, errors, thetas, frames, origin=0, reference=None, frame_origin=0):
+    """Settling figures of one arm's records (updates from ``origin``, frames from ``frame_origin``).
 
     The error band is around the run's final error, or around ``reference``
     (px) when given (experiment 2: the accuracy before the change).
     """
     updates = np.asarray(updates) - origin
+    frames = np.asarray(frames) - frame_origin
     errors = np.asarray(errors, dtype=float)
     thetas = identified(thetas)
     tail = max(3, len(errors) // 10)
@@ -190,37 +233,54 @@ def summarise(updates, errors, thetas, frames, origin=0, reference=None):
     settle = None if by_error is None or by_parameters is None else max(by_error, by_parameters)
     started = np.flatnonzero(np.isfinite(errors))
     frame = None if settle is None else int(frames[int(np.searchsorted(updates, settle))])
-    return {'final_error_px': final,
-            'error_band_px': band,
+    return {'final_error_px': final if np.isfinite(final) else None,
+            'error_band_px': band if np.isfinite(band) else None,
             'settle_updates': settle,
-            'settle_frame': frame,
+            'settle_frames': frame,
             'settle_prediction_updates': by_error,
             'settle_parameters_updates': by_parameters,
-            'bootstrap_updates': int(updates[started[0]]) if len(started) else None,
+            'first_estimate_updates': int(updates[started[0]]) if len(started) else None,
+            'first_estimate_frames': int(frames[started[0]]) if len(started) else None,
             'updates_recorded': int(updates[-1])}
 
 
 class Follower:
-    """One learner variant and the record of the followed tile."""
+    """One learner arm and the record of its followed quantity at ``state``.
 
-    def __init__(self, name, config, state):
-        self.name = name
-        self.learner = VisuomotorLearner(config)
-        self.state = state
+    Tile arms follow the tile of ``state`` (tiling 0) and record when its
+    update count changes; rig arms follow the learner's prediction and
+    parameters at ``state`` and record every frame that sees the followed
+    target (:data:`RIG_ROWS_PER_FRAME` updates each).
+    """
+
+    def __init__(self, name, learner, state, target=FOLLOWED):
+        self.name, self.learner, self.state, self.target = name, learner, state, target
+        self.follows_rig = name in arms_.RIG_ARMS
+        self.rig_rows = 0
         self.records = []
 
     def observe(self, features, pose, frame, time, tests):
-        """Learn from one frame and record the tile (if its update count changed)."""
+        """Learn from one frame and record the followed quantity (if its update count changed)."""
         self.learner.observe(features, pose)
-        rows = int(self.learner.tile_rows(self.state).min())
-        if self.records and rows == self.records[-1]['updates']:
-            return
-        theta, _ = self.learner.tile_parameters(self.state)
+        if self.follows_rig:
+            if self.target not in features:
+                return
+            self.rig_rows += RIG_ROWS_PER_FRAME
+            rows = self.rig_rows
+            theta = self.learner.parameters(self.state)
+            errors = arms_.prediction_errors(self.learner, [(self.state, H, a) for H, a in tests])
+            error = float(errors.mean()) if np.all(np.isfinite(errors)) else np.nan
+        else:
+            rows = int(self.learner.tile_rows(self.state).min())
+            if self.records and rows == self.records[-1]['updates']:
+                return
+            theta, _ = self.learner.tile_parameters(self.state)
+            error = tile_error(theta, self.state, tests)
         self.records.append({'updates': rows, 'frame': frame, 'time': time, 'theta': theta,
-                             'error_px': tile_error(theta, self.state, tests)})
+                             'error_px': error})
 
     def updates(self):
-        """Return the tile's update count so far."""
+        """Return the followed quantity's update count so far."""
         return self.records[-1]['updates'] if self.records else 0
 
     def columns(self, first=0, last=None):
@@ -230,60 +290,56 @@ class Follower:
                 [r['theta'] for r in part], [r['frame'] for r in part])
 
 
-def run_until(source, followers, home, tests, goal, name, max_frames, start=None):
-    """Feed frames to every follower until each has ``goal`` more tile updates (or a cap)."""
-    start = [f.updates() for f in followers] if start is None else start
-    progress = Progress(name, goal)
-    frames = 0
-    for features, pose in source.explore(home):
+def run_frames(source, followers, home, tests, frames, name):
+    """Feed ``frames`` exploration frames around ``home`` to every follower."""
+    progress = Progress(name, frames)
+    for k, (features, pose) in enumerate(source.explore(home)):
         for f in followers:
             f.observe(features, pose, source.frames, source.robot.world.time, tests)
-        frames += 1
-        done = min(f.updates() - s for f, s in zip(followers, start))
-        progress(min(done, goal), ' '.join(
+        progress(k + 1, ' '.join(
             '%s %d upd %.3g px' % (f.name, f.updates(),
                                    f.records[-1]['error_px'] if f.records else np.nan)
             for f in followers))
-        if done >= goal or frames >= max_frames:
-            return frames
+        if k + 1 >= frames:
+            return
 
 
-def start_run(seed, features, variants, tile_width, tilings, tests):
-    """Build the source, the followed state s1, held-out tests and the followers.
-
-    ``variants`` maps a name to its ``LearnerConfig`` options.
-    """
-    source = Source(seed, features)
-    first = None
-    while first is None:
-        first = source.frame()
+def start_run(seed, features, arms, tests, noise_px=0.1, **robot_options):
+    """Build the source, the followed state s1, held-out tests and the followers (per arm)."""
+    source = Source(seed, features, noise_px, **robot_options)
+    first = source.frame()
+    if source.target not in first[0]:
+        source.close()
+        raise RuntimeError('the followed target is not seen at the initial pose')
     state = np.asarray(first[0][source.target], dtype=float)
     rng = np.random.default_rng(seed + 1)
     before = held_out(source.robot, source.target, source.robot.home, tests, rng)
-    image_size = source.robot.world.image_size
-    followers = [Follower(name, learner_config(image_size, tile_width, tilings, **options), state)
-                 for name, options in variants.items()]
+    learners = arms_.learners(arms, **learner_options(source.robot.world.image_size))
+    followers = [Follower(name, learner, state) for name, learner in learners.items()]
     for f in followers:
-        f.learner.observe(*first)
+        f.observe(*first, source.frames, source.robot.world.time, before)
     return source, state, rng, before, followers
 
 
-def run_seed(seed, updates, variants, features='tracked', tile_width=32.0, tilings=1,
-             tests=40, max_frames=20000):
-    """Experiment 1 for one seed; return a per-variant report and the followers."""
-    source, state, _, before, followers = start_run(seed, features,
-                                                    {v: VARIANTS[v] for v in variants},
-                                                    tile_width, tilings, tests)
+def run_seed(seed, frames, arms, features='projected', tests=40, noise_px=0.1):
+    """Experiment 1 for one seed; return a per-arm report, the followers and the truth."""
+    source, state, _, before, followers = start_run(seed, features, arms, tests, noise_px)
     try:
-        frames = run_until(source, followers, source.robot.home, before, updates,
-                           'convergence seed %d' % seed, max_frames)
+        floor = floor_error(source.robot, source.target, state, before)
+        run_frames(source, followers, source.robot.home, before, frames - 1,
+                   'convergence seed %d' % seed)
         truth = source.robot.true_parameters(source.target, source.robot.home)
         report = {}
         for f in followers:
-            report[f.name] = summarise(*f.columns())
-            report[f.name]['truth_relative_error'] = relative_to_truth(f.records[-1]['theta'],
-                                                                       truth)
-            report[f.name]['frames'] = frames
+            part = summarise(*f.columns())
+            part['floor_px'] = floor
+            part['above_floor_px'] = (None if part['final_error_px'] is None
+                                      else part['final_error_px'] - floor)
+            part['truth_relative_error'] = relative_to_truth(f.records[-1]['theta'], truth)
+            part['frames'] = source.frames
+            part['rig_status'] = arms_.rig_status(f.learner)
+            part['rank1_updates'] = f.learner.stats.rank1_updates
+            report[f.name] = part
         return report, followers, truth
     finally:
         source.close()
@@ -291,6 +347,8 @@ def run_seed(seed, updates, variants, features='tracked', tile_width=32.0, tilin
 
 def thinned(records, most=250):
     """Return at most ``most`` (updates, frame, error) records, evenly spread (for the JSON)."""
+    if not records:
+        return []
     keep = np.unique(np.linspace(0, len(records) - 1, min(most, len(records))).astype(int))
     return [{'updates': records[i]['updates'], 'frame': records[i]['frame'],
              'error_px': records[i]['error_px']} for i in keep.tolist()]
@@ -305,17 +363,33 @@ def relative_to_truth(theta, truth):
 def spread(values):
     """Median (None counted as infinite), min, max of the finite values, how many were None."""
     finite = [v for v in values if v is not None and np.isfinite(v)]
-    median = float(np.median([np.inf if v is None else v for v in values]))
+    median = float(np.median([np.inf if v is None or not np.isfinite(v) else v
+                              for v in values]))
     return {'median': median if np.isfinite(median) else None,
             'min': float(min(finite)) if finite else None,
             'max': float(max(finite)) if finite else None,
             'not_settled': len(values) - len(finite), 'values': values}
 
 
-def aggregate(per_seed, variants, keys):
-    """Median and spread over seeds of ``keys`` for each variant."""
+def aggregate(per_seed, arms, keys):
+    """Median and spread over seeds of ``keys`` for each arm."""
     return {name: {key: spread([run[name][key] for run in per_seed]) for key in keys}
-            for name in variants}
+            for name in arms}
+
+
+def goals(summary, arm=arms_.DEFAULT):
+    """Return issue 10's Fig. 4 goals for ``arm``: each with its value and whether it is met."""
+    entry = summary.get(arm)
+    if entry is None:
+        return None
+
+    def check(key, limit):
+        value = entry[key]['median']
+        return {'median': value, 'limit': limit,
+                'met': bool(value is not None and value <= limit)}
+    return {'settle_frames': check('settle_frames', GOAL_SETTLE_FRAMES),
+            'settle_updates': check('settle_updates', GOAL_SETTLE_UPDATES),
+            'above_floor_px': check('above_floor_px', GOAL_ABOVE_FLOOR)}
 
 
 def largest(truth, count=10):
@@ -328,6 +402,8 @@ def largest(truth, count=10):
 
 def plot_parameters(axis, follower, truth, change=None, label=''):
     """Plot the left camera's 10 largest parameters psi / truth vs updates."""
+    if not follower.records:
+        return
     updates = np.array([r['updates'] for r in follower.records])
     thetas = identified(np.array([r['theta'] for r in follower.records]))
     truth = identified(truth)
@@ -341,66 +417,83 @@ def plot_parameters(axis, follower, truth, change=None, label=''):
         axis.axvline(change, color='r', linestyle='--', linewidth=1)
 
 
-def plot_errors(axis, runs, colours, change=None):
-    """Plot the tile prediction error vs updates, every seed, every variant."""
+def plot_errors(axis, runs, key, floors=None):
+    """Plot the held-out prediction error vs ``key`` ('updates' or 'frame'), every seed, arm."""
+    plotted = False
     for seed, followers in runs:
         for f in followers:
-            axis.semilogy([r['updates'] for r in f.records], [r['error_px'] for r in f.records],
-                          color=colours[f.name], linewidth=0.8, alpha=0.8,
-                          label='%s' % f.name if seed == runs[0][0] else None)
-    axis.axvline(PAPER_SETTLE, color='grey', linestyle=':', linewidth=1)
-    if change is not None:
-        axis.axvline(change, color='r', linestyle='--', linewidth=1)
-    axis.set_xscale('log')
-    axis.set_ylabel('tile prediction MAE (px)')
-    axis.set_xlabel('rank-1 updates of the tile (log)')
+            shown = [r for r in f.records if r[key] > 0 and r['error_px'] > 0]
+            plotted = plotted or bool(shown)
+            axis.plot([r[key] for r in shown], [r['error_px'] for r in shown],
+                      color=arms_.COLOURS[f.name], linewidth=0.8, alpha=0.8,
+                      label=f.name if seed == runs[0][0] else None)
+    for floor in floors or ():
+        axis.axhline(floor, color='k', linestyle=':', linewidth=0.8)
+    if plotted:
+        axis.set_xscale('log')
+        axis.set_yscale('log')
+    axis.set_ylabel('prediction MAE at s1 (px)')
     axis.legend(fontsize=8)
     axis.grid(True, alpha=0.3)
 
 
-COLOURS = {'baseline': 'tab:blue', 'novel pairs': 'tab:purple', 'improved': 'tab:orange'}
-
-
-def run(updates=1500, seeds=(0, 1, 2), features='projected', tile_width=32.0, tilings=1,
-        results='results', max_frames=20000, variants=tuple(VARIANTS)):
+def run(frames=450, seeds=(0, 1, 2), features='projected', results='results',
+        arms=arms_.ARMS, noise_px=0.1):
     """Run experiment 1 for every seed; write results/convergence.{json,png}; return the report."""
+    arms = arms_.check_arms(arms)
     per_seed, runs = [], []
     for seed in seeds:
-        report, followers, truth = run_seed(seed, updates, variants, features, tile_width,
-                                            tilings, max_frames=max_frames)
+        report, followers, truth = run_seed(seed, frames, arms, features, noise_px=noise_px)
         per_seed.append(report)
         runs.append((seed, followers, truth))
-    keys = ('settle_updates', 'settle_frame', 'final_error_px', 'bootstrap_updates')
-    summary = aggregate(per_seed, variants, keys)
-    improved = summary[variants[-1]]['settle_updates']
+    keys = ('settle_updates', 'settle_frames', 'final_error_px', 'floor_px', 'above_floor_px',
+            'first_estimate_updates', 'first_estimate_frames')
+    summary = aggregate(per_seed, arms, keys)
     out = {
-        'experiment': 'Fig. 4: convergence of the tile of the initial state',
+        'experiment': 'Fig. 4: convergence of the visuomotor function of the initial state',
         'settle_definition': __doc__.split('Settling (')[1].split('\n\n')[0],
-        'paper_settle_updates': PAPER_SETTLE, 'goal_settle_updates': GOAL_SETTLE,
-        'goal_met': bool(improved['not_settled'] == 0 and improved['max'] is not None
-                         and improved['median'] <= GOAL_SETTLE),
-        'config': {'tile_width_px': tile_width, 'tilings': tilings, 'features': features,
-                   'updates': updates, 'seeds': list(seeds),
-                   'variants': {v: VARIANTS[v] for v in variants}},
+        'update_counting': __doc__.split('The followed quantity')[1].split('\n\n')[0],
+        'floor_definition': __doc__.split('The floor: ')[1].split('\n\n')[0],
+        'paper_settle_updates': PAPER_SETTLE,
+        'goals': {'settle_frames': GOAL_SETTLE_FRAMES, 'settle_updates': GOAL_SETTLE_UPDATES,
+                  'above_floor_px': GOAL_ABOVE_FLOOR},
+        'goals_met': {arm: goals(summary, arm) for arm in arms if arm in arms_.RIG_ARMS},
+        'config': {'frames': frames, 'features': features, 'noise_px': noise_px,
+                   'targets': list(TARGETS), 'followed_target': FOLLOWED,
+                   'seeds': list(seeds), 'arms': {a: arms_.MODES[a] for a in arms},
+                   'learner': arms_.describe_config(arms_.arm_config(
+                       arms[0], **learner_options((640, 480))))},
         'summary': summary, 'per_seed': per_seed,
         'records': {str(seed): {f.name: thinned(f.records) for f in followers}
                     for seed, followers, _ in runs},
     }
     os.makedirs(results, exist_ok=True)
+    plot(runs, per_seed, os.path.join(results, 'convergence.png'))
+    write_report(results, 'convergence', out)
+    return out
+
+
+def plot(runs, per_seed, path):
+    """Fig. 4: seed 0's parameters per arm; every seed's error vs updates and vs frames."""
     plt = pyplot()
-    figure, axes = plt.subplots(len(variants) + 1, 1, figsize=(8, 2.6 * (len(variants) + 1)))
     seed, followers, truth = runs[0]
+    figure, axes = plt.subplots(len(followers) + 2, 1,
+                                figsize=(8, 2.4 * (len(followers) + 2)))
     for axis, f in zip(axes, followers):
         plot_parameters(axis, f, truth, label='%s, seed %d: the 10 largest left-camera '
                         'parameters psi / true value' % (f.name, seed))
-    plot_errors(axes[-1], [(s, fs) for s, fs, _ in runs], COLOURS)
-    axes[-1].set_title('held-out prediction error of the tile (dotted: paper ~%d)'
-                       % PAPER_SETTLE, fontsize=9)
+    floors = [per_seed[k][followers[0].name]['floor_px'] for k in range(len(runs))]
+    pairs = [(s, fs) for s, fs, _ in runs]
+    plot_errors(axes[-2], pairs, 'updates', floors)
+    axes[-2].axvline(PAPER_SETTLE, color='grey', linestyle=':', linewidth=1)
+    axes[-2].set_xlabel('updates of the followed quantity (log; rig arms: 2 per frame)')
+    axes[-2].set_title('held-out prediction error at s1 (dotted: the floors; grey: paper ~%d '
+                       'updates)' % PAPER_SETTLE, fontsize=9)
+    plot_errors(axes[-1], pairs, 'frame', floors)
+    axes[-1].set_xlabel('frames (log)')
     figure.tight_layout()
-    figure.savefig(os.path.join(results, 'convergence.png'), dpi=90)
+    figure.savefig(path, dpi=80)
     plt.close(figure)
-    write_report(results, 'convergence', out)
-    return out
 
 
 def describe(name, stats):
@@ -414,34 +507,41 @@ def describe(name, stats):
     return text
 
 
-def add_common_arguments(parser, updates):
+def add_common_arguments(parser, frames):
     """Arguments shared by the convergence and adaptation commands."""
-    parser.add_argument('--updates', type=int, default=updates,
-                        help='tile updates to run (default %(default)s)')
+    parser.add_argument('--frames', type=int, default=frames,
+                        help='frames to run (default %(default)s)')
     parser.add_argument('--seeds', type=int, nargs='+', default=[0, 1, 2])
     parser.add_argument('--features', choices=('tracked', 'projected'), default='projected')
-    parser.add_argument('--tile-width', type=float, default=32.0)
-    parser.add_argument('--tilings', type=int, default=1)
-    parser.add_argument('--max-frames', type=int, default=20000)
+    parser.add_argument('--noise-px', type=float, default=0.1,
+                        help='noise of the projected features (px, default %(default)s)')
+    parser.add_argument('--arms', nargs='+', default=list(arms_.ARMS), choices=arms_.ARMS)
     parser.add_argument('--results', default='results')
     parser.add_argument('--quick', action='store_true',
-                        help='a short check: projected features, few updates, seeds 0 1')
+                        help='a short check: projected features, few frames, seeds 0 1')
 
 
 def main(argv=None):
     """Command line entry point."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_common_arguments(parser, 1500)
+    add_common_arguments(parser, 450)
     args = parser.parse_args(argv)
     if args.quick:
-        args.features, args.updates, args.seeds = 'projected', 400, [0, 1]
-    out = run(args.updates, args.seeds, args.features, args.tile_width, args.tilings,
-              args.results, args.max_frames)
-    print('settling (tile updates; paper ~%d, goal <= %d):' % (PAPER_SETTLE, GOAL_SETTLE))
+        args.features, args.frames, args.seeds = 'projected', 150, [0, 1]
+    out = run(args.frames, args.seeds, args.features, args.results, args.arms, args.noise_px)
+    print('settling (frames / updates; paper ~%d updates; goal <= %d frames, <= %d updates, '
+          '<= %.2f px above the floor):' % (PAPER_SETTLE, GOAL_SETTLE_FRAMES,
+                                            GOAL_SETTLE_UPDATES, GOAL_ABOVE_FLOOR))
     for name, stats in out['summary'].items():
-        print('  ' + describe(name, stats['settle_updates'])
-              + '; final error median %.3f px' % (stats['final_error_px']['median'] or np.nan))
-    print('goal met: %s; wrote %s/convergence.{json,png}' % (out['goal_met'], args.results))
+        print('  %s; %s; final error median %s px, floor %.3f px' % (
+            describe(name + ' frames', stats['settle_frames']),
+            describe('updates', stats['settle_updates']),
+            _px(stats['final_error_px']['median']), stats['floor_px']['median']))
+    print('goals: %s; wrote %s/convergence.{json,png}' % (out['goals_met'], args.results))
+
+
+def _px(value):
+    return 'n/a' if value is None else '%.3f' % value
 
 
 if __name__ == '__main__':
