@@ -180,7 +180,7 @@ def triangulate(cameras, state):
 
 
 def floor_error(robot, target, state, tests):
-    """The protocol's floor (px): the true cameras' prediction of ``tests`` from ``state``.
+    """Return the protocol's floor (px): the true cameras' prediction of ``tests`` from ``state``.
 
     ``state`` (4,) is the noisy s1 of ``target`` at the robot's current pose;
     it is triangulated through the true camera matrices and Eq. 11 of the
@@ -213,7 +213,9 @@ def settle_point(updates, values, limit):
 
 
 def summarise(updates, errors, thetas, frames, origin=0, reference=None, frame_origin=0):
-    """Settling figures of one arm's records (updates from ``origin``, frames from ``frame_origin``).
+    """Return the settling figures of one arm's records.
+
+    Updates are counted from ``origin``, frames from ``frame_origin``.
 
     The error band is around the run's final error, or around ``reference``
     (px) when given (experiment 2: the accuracy before the change).
