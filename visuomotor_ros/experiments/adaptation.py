@@ -37,7 +37,7 @@ import numpy as np
 from visuomotor_ros.experiments import arms as arms_
 from visuomotor_ros.experiments import convergence as cv
 from visuomotor_ros.experiments import harness
-from visuomotor_ros.experiments.harness import pyplot, write_report
+from visuomotor_ros.experiments.harness import pyplot, results_folder, write_report
 
 PAPER_RESETTLE = 500
 #: Goals of issue 10 (the default arm).
@@ -209,6 +209,7 @@ def main(argv=None):
     parser.add_argument('--after', type=int, default=150,
                         help='frames after the grasp change (default %(default)s)')
     args = parser.parse_args(argv)
+    args.results = results_folder(args.results, args.quick, 'adaptation')
     if args.quick:
         args.frames, args.after, args.seeds = 150, 60, [0, 1]
     out = run(args.frames, args.after, args.seeds, args.features, args.results, args.arms,

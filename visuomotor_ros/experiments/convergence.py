@@ -65,7 +65,8 @@ import numpy as np
 from visuomotor_ros.core import geometry, visuomotor
 from visuomotor_ros.core.kinematics import forward_kinematics
 from visuomotor_ros.experiments import arms as arms_
-from visuomotor_ros.experiments.harness import Progress, pyplot, SimulatedRobot, write_report
+from visuomotor_ros.experiments.harness import (Progress, pyplot, results_folder, SimulatedRobot,
+                                                write_report)
 
 PAPER_SETTLE = 500
 #: Goals of issue 10 (the default arm): frames, updates, settled error above the floor (px).
@@ -518,7 +519,8 @@ def add_common_arguments(parser, frames):
     parser.add_argument('--noise-px', type=float, default=0.1,
                         help='noise of the projected features (px, default %(default)s)')
     parser.add_argument('--arms', nargs='+', default=list(arms_.ARMS), choices=arms_.ARMS)
-    parser.add_argument('--results', default='results')
+    parser.add_argument('--results', help='output folder (default results/; --quick: a new '
+                        'temporary folder)')
     parser.add_argument('--quick', action='store_true',
                         help='a short check: projected features, few frames, seeds 0 1')
 
@@ -528,6 +530,7 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     add_common_arguments(parser, 450)
     args = parser.parse_args(argv)
+    args.results = results_folder(args.results, args.quick, 'convergence')
     if args.quick:
         args.features, args.frames, args.seeds = 'projected', 150, [0, 1]
     out = run(args.frames, args.seeds, args.features, args.results, args.arms, args.noise_px)
