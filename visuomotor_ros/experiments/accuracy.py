@@ -23,11 +23,14 @@ in both cameras:
 
 Beside the paper's figures we measure, on the same frames:
 
-- ``fk_prediction``: the learned function's prediction of the current
-  states from the *true* motion, ``sk_i - predict(theta(s1_i), H, s1_i)``
-  (what the servo relies on; Table I's figure can be small while this is
-  not, since H^ is fitted to the very image variations it is compared with:
-  16 equations, 6 unknowns).
+- ``fk_prediction``: the learner's prediction of the current states from
+  the *true* motion, ``sk_i - learner.predict(s1_i, H)`` (Eq. 12 with the
+  parameters for the tile arms, the rig model's exact prediction through its
+  lens model for the rig arms): what the servo relies on. Table I's figure
+  can be small while this is not, since H^ is fitted to the very image
+  variations it is compared with (16 equations, 6 unknowns); the figure
+  ``true_motion_prediction.png`` plots it per arm, beside Table I's figure
+  and the oracle's floor, so that Table I does not flatter the model.
 - ``oracle``: the exact parameters of the initial states (from the camera
   matrices, ``parameters_from_camera``) with the tracked states: the floor
   set by tracking alone.
@@ -38,21 +41,18 @@ Beside the paper's figures we measure, on the same frames:
   what remains is the tracker's error on the rendered images (pixel
   sampling, the ellipse bias of a sphere's image), reported per coordinate.
 
-Estimators (the ablation runs on the same frames of the same seeds):
-``ours`` is the core's extended depth-ratio RLS with the precision-weighted
-tile average; ``mean`` is the same RLS with the paper's plain tile mean
-(Eq. 18); ``paper`` is the paper's algebraic Eq. 12 RLS with the plain
-tile mean. All use the tiles of the node graph (128 px, 8
-tilings, budget 4 000 rank-1 updates per frame) and a bootstrap reciprocal
-condition number of 5e-4 (the core's 2e-3 is never reached by the tiles of
-target 3, near the top of the images, in 500 frames).
+Estimators, on the same frames of the same seeds: the four arms of
+``arms`` (``paper``, ``tiles``, ``rig``, ``hybrid``), the core's defaults,
+i.e. the paper's 32 px tiles and 32 tilings (``--tile-width`` /
+``--tilings`` change every arm's tiles). The reports also carry ``ours``, a
+copy of the default arm's (``hybrid``) figures, under the name the earlier
+reports used for the package's learner.
 
 The camera runs at 10 Hz of simulated time (the paper's is 30 Hz): at 30 Hz
 the extra frames lie along the same motions (the learner queues states only
 12 px apart) and triple the cost per motion. Motions: ``SimulatedRobot``'s
 seeded random goals, up to 0.3 rad and 10 cm, that keep the four targets
-20 px inside both images. ``--tile-width`` / ``--tilings`` change both
-learners' tiles.
+20 px inside both images.
 
 Statistics: every figure is computed per seed; the report gives the median
 over seeds and the spread (min, max). The "settled" window is the second
@@ -74,34 +74,45 @@ import os
 import numpy as np
 
 from visuomotor_ros.core import geometry, visuomotor
-from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
+from visuomotor_ros.core.learner import VisuomotorLearner
 from visuomotor_ros.core.solver import solve_transform
+from visuomotor_ros.experiments import arms as arms_
 from visuomotor_ros.experiments.harness import (Progress, pyplot, results_folder, SimulatedRobot,
                                                 write_report)
 
 TARGETS = (0, 1, 2, 3)
 COORDINATES = ('Lx', 'Ly', 'Rx', 'Ry')
 PAPER_TABLE_I = (0.3579, 0.3745, 0.7356, 0.5094)
-GOAL_PX = 0.25
-LEARNED = ('ours', 'mean', 'paper')
+#: Goal of issue 10: Table I <= 0.1 px per coordinate (the default arm, four targets).
+GOAL_PX = 0.1
+LEARNED = arms_.ARMS
+#: The name earlier reports gave the package's learner: now the default arm.
+OURS = 'ours'
 REFERENCES = ('oracle', 'truth')
 WINDOW = 50  # frames of the running medians in the Fig. 7 plot
 
 
-def learner_configs(image_size, tile_width=128.0, tilings=8):
-    """Return the learners compared, by name: ours, ours with the plain mean, the paper's."""
-    common = dict(image_size=image_size, tile_widths=(float(tile_width),) * 4, tilings=tilings,
-                  capacity=8192, budget=4000, bootstrap_rcond=5e-4)
-    return {'ours': LearnerConfig(mode='extended', average='precision', **common),
-            'mean': LearnerConfig(mode='extended', average='mean', **common),
-            'paper': LearnerConfig(mode='paper', average='mean', **common)}
+def learner_configs(image_size, tile_width=None, tilings=None):
+    """Return the arms' learner configurations, by name (``arms``), with the experiment's tiles.
+
+    ``tile_width`` (px, all 4 coordinates) and ``tilings`` default to the
+    core's (the paper's 32 px and 32 tilings).
+    """
+    options = {'image_size': tuple(image_size), 'capacity': 8192}
+    if tile_width is not None:
+        options['tile_widths'] = (float(tile_width),) * 4
+    if tilings is not None:
+        options['tilings'] = int(tilings)
+    return {arm: arms_.arm_config(arm, **options) for arm in LEARNED}
 
 
-def measure(thetas, initial, current, H_true):
+def measure(thetas, initial, current, H_true, predicted=None):
     """Return one frame's errors for the parameters ``thetas`` (n, 2, 36) of the initial states.
 
     ``initial``, ``current`` (n, 4) are the stereo states at ``E_1`` and ``E_k``,
-    ``H_true = inv(E_k) E_1``. Returns a dict: ``translation`` |t^ - t| (3,) m,
+    ``H_true = inv(E_k) E_1``; ``predicted`` (n, 4), optional, the learner's
+    own prediction of ``current`` from the true motion (default: Eq. 12 with
+    ``thetas``). Returns a dict: ``translation`` |t^ - t| (3,) m,
     ``orientation`` 1/2 sum r^_i x r_i (3,) rad, ``image`` Delta - Delta_e
     (n, 4) px (the reprojected estimate), ``fk_prediction`` (n, 4) px (the
     prediction from the true motion), ``residual`` (the solver's RMS, px);
@@ -114,7 +125,8 @@ def measure(thetas, initial, current, H_true):
     return {'translation': np.abs(H[:3, 3] - H_true[:3, 3]),
             'orientation': geometry.orientation_error(H[:3, :3], H_true[:3, :3]),
             'image': current - reproject(thetas, H, initial),
-            'fk_prediction': current - reproject(thetas, H_true, initial),
+            'fk_prediction': current - (reproject(thetas, H_true, initial)
+                                        if predicted is None else predicted),
             'residual': residual}
 
 
@@ -151,8 +163,8 @@ def motions(robot, count):
             yield k, frame
 
 
-def run_seed(seed, n_motions, rate=10.0, noise_std=0.0, progress=True, tile_width=128.0,
-             tilings=8):
+def run_seed(seed, n_motions, rate=10.0, noise_std=0.0, progress=True, tile_width=None,
+             tilings=None):
     """Run the protocol on one seed; return the per-frame records of every estimator."""
     robot = SimulatedRobot(seed=seed, noise_std=noise_std, rate=rate)
     try:
@@ -189,7 +201,8 @@ def run_seed(seed, n_motions, rate=10.0, noise_std=0.0, progress=True, tile_widt
             for name, learner in learners.items():
                 thetas = np.array([learner.parameters(s) for s in initial])
                 if not np.isnan(thetas).any():
-                    record[name] = measure(thetas, initial, current, H_true)
+                    predicted = np.array([arms_.predict(learner, s, H_true) for s in initial])
+                    record[name] = measure(thetas, initial, current, H_true, predicted)
             if report is not None and k != last:
                 last = k
                 report(k + 1, 'frame %d, %s' % (len(records), _status(record)))
@@ -277,9 +290,9 @@ def aggregate(runs, names):
     return out
 
 
-def goal_check(summary, window='all'):
+def goal_check(summary, window='all', arm=arms_.DEFAULT):
     """Return whether Table I (all four targets, median over seeds) is <= GOAL_PX everywhere."""
-    entry = summary.get('ours', {})
+    entry = summary.get(arm, {})
     if not entry.get('complete'):
         return False
     return bool(np.all(entry[window]['table_I_all_targets_px']['median'] <= GOAL_PX))
@@ -303,8 +316,9 @@ def plot_euclidean(run, path):
     """Fig. 7: |t^ - t| and 1/2 sum r^ x r over frames (one seed), with the paper's estimator."""
     plt = pyplot()
     figure, axes = plt.subplots(3, 1, figsize=(9, 9), sharex=True)
-    frame, translation = _series(run['records'], 'ours', 'translation')
-    _, orientation = _series(run['records'], 'ours', 'orientation')
+    arm = arms_.DEFAULT
+    frame, translation = _series(run['records'], arm, 'translation')
+    _, orientation = _series(run['records'], arm, 'orientation')
     for i, axis_name in enumerate('xyz'):
         axes[0].plot(frame, 1e3 * translation[:, i], linewidth=0.8, label='t' + axis_name)
         axes[1].plot(frame, np.degrees(orientation[:, i]), linewidth=0.8,
@@ -315,7 +329,8 @@ def plot_euclidean(run, path):
     axes[2].semilogy([r['frame'] for r in moved],
                      rolling_median([1e3 * r['motion']['translation'] for r in moved]),
                      color='0.6', linewidth=1, label='|t| of the motion')
-    for name, style in (('ours', '-'), ('paper', '--'), ('oracle', ':')):
+    for name, style in (('hybrid', '-'), ('rig', '-.'), ('tiles', '--'), ('paper', '--'),
+                        ('oracle', ':')):
         f, t = _series(run['records'], name, 'translation')
         if len(f):
             axes[2].semilogy(f, rolling_median(1e3 * np.linalg.norm(t, axis=1)), style,
@@ -324,7 +339,7 @@ def plot_euclidean(run, path):
     axes[2].set_ylim(0.1, 300.0)
     axes[2].set_xlabel('frame')
     axes[0].set_title('Euclidean error, visuomotor function vs forward kinematics '
-                      '(Fig. 7; seed %d, ours)' % run['seed'])
+                      '(Fig. 7; seed %d, %s)' % (run['seed'], arm))
     for axis in axes:
         axis.grid(True, alpha=0.3)
         axis.legend(fontsize=7, loc='upper right')
@@ -338,13 +353,13 @@ def plot_image(run, summary, path):
     plt = pyplot()
     figure, axes = plt.subplots(5, 1, figsize=(9, 11), sharex=False,
                                 gridspec_kw={'height_ratios': [1, 1, 1, 1, 1.1]})
-    frame, image = _series(run['records'], 'ours', 'image')
+    frame, image = _series(run['records'], arms_.DEFAULT, 'image')
     for i, coordinate in enumerate(COORDINATES):
         axes[i].plot(frame, image[:, 0, i], linewidth=0.7)
         axes[i].set_ylabel('D%s - D%s_e (px)' % (coordinate, coordinate), fontsize=8)
         axes[i].grid(True, alpha=0.3)
     axes[0].set_title('Reprojected transform vs measured variation, target 0 '
-                      '(Fig. 8; seed %d, ours)' % run['seed'])
+                      '(Fig. 8; seed %d, %s)' % (run['seed'], arms_.DEFAULT))
     axes[3].set_xlabel('frame')
     rows, labels = [['%.4f' % v for v in PAPER_TABLE_I]], ['paper (one target)']
     for name in LEARNED + ('oracle',):
@@ -370,7 +385,56 @@ def plot_image(run, summary, path):
     plt.close(figure)
 
 
-def compact(run, name='ours', points=500):
+def plot_true_motion(runs, summary, path):
+    """Plot the learner's prediction of the true motion per arm (seed 0) beside Table I's figure.
+
+    Top: seed 0's running median over frames of the mean absolute
+    ``fk_prediction`` (4 targets, 4 coordinates) per arm, solid, and of
+    Table I's reprojection error, dashed, with the oracle's (exact parameters,
+    tracked states) true-motion error as the floor. Bottom: each arm's
+    median over seeds of both, over all frames with an estimate.
+    """
+    plt = pyplot()
+    figure, axes = plt.subplots(2, 1, figsize=(9, 8), gridspec_kw={'height_ratios': [2, 1]})
+    run = runs[0]
+    for name in LEARNED + ('oracle',):
+        colour = arms_.COLOURS.get(name, 'k')
+        frame, fk = _series(run['records'], name, 'fk_prediction')
+        if not len(frame):
+            continue
+        axes[0].semilogy(frame, rolling_median(np.nanmean(np.abs(fk), axis=(1, 2))),
+                         color=colour, linestyle=':' if name == 'oracle' else '-',
+                         linewidth=1, label='%s: true-motion prediction' % name)
+        if name != 'oracle':
+            _, image = _series(run['records'], name, 'image')
+            axes[0].semilogy(frame, rolling_median(np.abs(image).mean(axis=(1, 2))),
+                             color=colour, linestyle='--', linewidth=0.8,
+                             label='%s: Table I reprojection' % name)
+    axes[0].axhline(GOAL_PX, color='grey', linestyle=':', linewidth=1)
+    axes[0].set_xlabel('frame')
+    axes[0].set_ylabel('MAE, 4 targets (px), median over %d frames' % WINDOW)
+    axes[0].set_title('Prediction of the true (FK) motion vs the reprojection of Table I '
+                      '(seed %d)' % run['seed'], fontsize=10)
+    axes[0].legend(fontsize=7, ncol=2)
+    axes[0].grid(True, alpha=0.3)
+    names = [n for n in LEARNED + ('oracle',) if summary.get(n, {}).get('complete')]
+    x = np.arange(len(names))
+    for offset, key, label in ((-0.2, 'fk_prediction_mae_px', 'true-motion prediction'),
+                               (0.2, 'table_I_all_targets_px', 'Table I reprojection')):
+        values = [float(np.mean(summary[n]['all'][key]['median'])) for n in names]
+        axes[1].bar(x + offset, values, width=0.4, label=label)
+    axes[1].set_xticks(x)
+    axes[1].set_xticklabels(names)
+    axes[1].set_yscale('log')
+    axes[1].set_ylabel('MAE (px), median over seeds')
+    axes[1].legend(fontsize=8)
+    axes[1].grid(True, alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(path, dpi=80)
+    plt.close(figure)
+
+
+def compact(run, name=arms_.DEFAULT, points=500):
     """Return about ``points`` frames of one run's series for the JSON (rounded, one estimator)."""
     frames = [r for r in run['records'] if r.get(name) is not None]
     out = []
@@ -385,7 +449,7 @@ def compact(run, name='ours', points=500):
 
 
 def run(seeds=(0, 1, 2), n_motions=300, rate=10.0, noise_std=0.0, results='results',
-        progress=True, tile_width=128.0, tilings=8):
+        progress=True, tile_width=None, tilings=None):
     """Run both experiments on every seed; write the JSON and PNG files; return both reports."""
     runs = [run_seed(seed, n_motions, rate, noise_std, progress, tile_width, tilings)
             for seed in seeds]
@@ -398,9 +462,10 @@ def finish(runs, n_motions, rate, noise_std, results):
     summary = aggregate(runs, LEARNED + REFERENCES)
     setup = {'seeds': list(seeds), 'motions': n_motions, 'rate_hz': rate,
              'noise_std_grey_levels': noise_std, 'targets': list(TARGETS),
-             'learners': {name: vars(config) for name, config in
-                          learner_configs((640, 480), runs[0].get('tile_width', 128.0),
-                                          runs[0].get('tilings', 8)).items()},
+             'learners': {name: arms_.describe_config(config) for name, config in
+                          learner_configs((640, 480), runs[0].get('tile_width'),
+                                          runs[0].get('tilings')).items()},
+             'aliases': {OURS: arms_.DEFAULT},
              'tracking_error_per_seed': [tracking_summary(r['records']) for r in runs],
              'rank1_updates_per_seed': [r['rank1_updates'] for r in runs]}
     keys_euclid = ('translation_mae_mm', 'translation_error_norm_median_mm',
@@ -419,6 +484,7 @@ def finish(runs, n_motions, rate, noise_std, results):
             out[name] = {'frames': entry['frames'], 'first_frame': entry['first_frame']}
             for window in ('all', 'settled'):
                 out[name][window] = {k: entry[window][k] for k in keys}
+        out[OURS] = out[arms_.DEFAULT]
         return out
 
     euclidean = dict(setup, experiment='Fig. 7: Euclidean error', summary=part(keys_euclid),
@@ -429,9 +495,10 @@ def finish(runs, n_motions, rate, noise_std, results):
                  goal_met_all=goal_check(summary, 'all'),
                  goal_met_settled=goal_check(summary, 'settled'))
     os.makedirs(results, exist_ok=True)
-    if summary['ours'].get('complete'):
+    if summary[arms_.DEFAULT].get('complete'):
         plot_euclidean(runs[0], os.path.join(results, 'euclidean_error.png'))
         plot_image(runs[0], summary, os.path.join(results, 'image_error.png'))
+    plot_true_motion(runs, summary, os.path.join(results, 'true_motion_prediction.png'))
     write_report(results, 'euclidean_error', euclidean)
     write_report(results, 'image_error', image)
     return euclidean, image
@@ -451,8 +518,9 @@ def main(argv=None):
                         help='pixel noise of the rendered images (grey levels)')
     parser.add_argument('--results', help='output folder (default results/; --quick: a new '
                         'temporary folder)')
-    parser.add_argument('--tile-width', type=float, default=128.0, help='px, all 4 coordinates')
-    parser.add_argument('--tilings', type=int, default=8)
+    parser.add_argument('--tile-width', type=float,
+                        help="px, all 4 coordinates (default: the core's, 32)")
+    parser.add_argument('--tilings', type=int, help="default: the core's, 32")
     parser.add_argument('--quick', action='store_true',
                         help='one seed, 40 motions: a smoke run (tests)')
     args = parser.parse_args(argv)
