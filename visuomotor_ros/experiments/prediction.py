@@ -59,7 +59,7 @@ def world_options(world):
     """Return the :class:`SimulatedRobot` options of a lens world."""
     if world not in WORLDS:
         raise ValueError('world must be one of %s, got %r' % (', '.join(WORLDS), world))
-    return {} if world == 'pinhole' else {'world': world}
+    return {'distortion': world}
 
 
 def held_out_states(robot, count, rng, targets=cv.TARGETS):
