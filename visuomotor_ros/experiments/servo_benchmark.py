@@ -19,7 +19,13 @@ Default: two training seeds (0, 1) with 50 start poses each, 100 starts in all.
    success criterion (mean absolute image error over the five targets below
    1 px, every target tracked):
 
-   - *ours*: ``servoing.servo_step`` with the learner's parameters of the
+   - *ours*: ``servoing.servo_step`` with the parameters of the package's
+     default learner, the ``hybrid`` arm (``arms``: the rig model with tiles
+     on its residual; the report's ``hybrid`` is the same runs), trained with
+     the paper's tiles (32 px, 32 tilings); the other learner arms of
+     ``--learners`` (default ``rig``: the rig model alone) servo the same
+     starts the same way, each on its own learner trained on the same frames,
+     under their arm names; ``ours`` uses the learner's parameters of the
      current states (the servo node's settings: Cauchy loss, 2 px scale,
      confidence >= 0.02);
    - *IBVS*: ``baselines.ibvs_step`` with the ground-truth K, hand-eye
@@ -74,7 +80,7 @@ import numpy as np
 
 from visuomotor_ros import baselines
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
-from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
+from visuomotor_ros.experiments import arms as arms_
 from visuomotor_ros.experiments.harness import (Progress, pyplot, results_folder, SimulatedRobot,
                                                 write_report)
 from visuomotor_ros.servoing import (convergence, image_error, limit_motion, OUTLIER_FACTOR,
@@ -92,6 +98,9 @@ GOAL_MEDIAN_ITERATIONS = 3
 #: Goal of issue 14: with one target mis-tracked, the robust servo (Cauchy) ends converged
 #: with the four good targets within the tolerance in this share of the starts.
 GOAL_OUTLIERS = 0.95
+#: Goals of issue 10 for the default learner arm: every start succeeds, and its final pose
+#: error (median translation, successful runs) is no worse than calibrated IBVS's.
+GOAL_SUCCESS_ALL = 1.0
 #: What the paper reports for its servo (Sec. VIII, IX): a single control iteration.
 PAPER_ITERATIONS = 1
 
@@ -121,9 +130,10 @@ class Settings:
     probe_translation: float = 0.01
     probe_rotation: float = 0.02
     broyden_length: float = 0.1
-    tile_width: float = 128.0
-    tilings: int = 8
-    budget: int = 4000
+    tile_width: float = 32.0
+    tilings: int = 32
+    budget: int = 20000
+    learners: tuple = ('rig',)
     ablations: bool = True
     arms: tuple = ()
 
@@ -168,23 +178,35 @@ def draw_starts(robot, count, rng, settings):
     return starts
 
 
+def learner_arms(settings):
+    """Return the learner arms a run trains: the default arm first, then ``settings.learners``."""
+    others = tuple(a for a in settings.learners if a != arms_.DEFAULT)
+    return arms_.check_arms((arms_.DEFAULT,) + others)
+
+
 def train(robot, settings, seed):
-    """Explore around home and return the trained learner (tracked features and FK only)."""
-    learner = VisuomotorLearner(LearnerConfig(
-        image_size=robot.world.image_size, tile_widths=(settings.tile_width,) * 4,
-        tilings=settings.tilings, capacity=8192, budget=settings.budget, seed=seed))
+    """Explore around home; return ``{arm: trained learner}`` (tracked features and FK only).
+
+    Every arm of :func:`learner_arms` learns from the same frames.
+    """
+    learners = arms_.learners(learner_arms(settings), image_size=robot.world.image_size,
+                              tile_widths=(settings.tile_width,) * 4, tilings=settings.tilings,
+                              capacity=8192, budget=settings.budget, seed=seed)
     progress = Progress('train seed %d' % seed, settings.explore_motions)
     done = 0
     for k in range(settings.explore_motions):
         goal = robot.home if k % 2 == 0 else robot.random_goal(
             settings.explore_rotation, settings.explore_translation, list(TARGETS))
         for frame in robot.move(goal):
-            learner.observe(frame.features, frame.pose)
+            for learner in learners.values():
+                learner.observe(frame.features, frame.pose)
         done += 1
-        progress(done, 'motions, %d rank-1 updates, %s tiles bootstrapped'
-                 % (learner.stats.rank1_updates, learner.tile_counts()[1].tolist()))
-    learner.flush()
-    return learner
+        progress(done, 'motions, ' + ', '.join(
+            '%s %d rank-1 updates' % (arm, learner.stats.rank1_updates)
+            for arm, learner in learners.items()))
+    for learner in learners.values():
+        learner.flush()
+    return learners
 
 
 def probe_jacobian(robot, settings):
@@ -411,7 +433,8 @@ def run_seed(settings, seed, progress_name='servo'):
     """Train on seed ``seed`` and run every experiment on its starts; return the raw runs."""
     robot = SimulatedRobot(seed=seed, rate=settings.camera_rate)
     try:
-        learner = train(robot, settings, seed)
+        learners = train(robot, settings, seed)
+        learner = learners[arms_.DEFAULT]
         home_frame = go_to(robot, robot.home)
         goal = {i: np.asarray(home_frame.features[i], float) for i in TARGETS}
         jacobian = probe_jacobian(robot, settings)
@@ -419,7 +442,8 @@ def run_seed(settings, seed, progress_name='servo'):
         starts = draw_starts(robot, settings.starts, rng, settings)
         methods = {'ours': Ours(learner, settings), 'ibvs': IBVS(robot, settings),
                    'broyden': Broyden(jacobian, settings)}
-        kinds = list(METHODS) + ['single_step']
+        others = [arm for arm in learners if arm != arms_.DEFAULT]
+        kinds = list(METHODS) + others + ['single_step']
         if settings.ablations:
             kinds += ['%s_%s' % (kind, loss) for kind in CORRUPTIONS for loss in ROBUST_LOSSES]
         if settings.arms:
@@ -431,6 +455,10 @@ def run_seed(settings, seed, progress_name='servo'):
                 if name in runs:
                     runs[name].append(servo(robot, methods[name], start, goal, robot.home,
                                             settings))
+            for arm in others:
+                if arm in runs:
+                    runs[arm].append(servo(robot, Ours(learners[arm], settings), start, goal,
+                                           robot.home, settings))
             if 'single_step' in runs:
                 runs['single_step'].append(servo(robot, Ours(learner, settings, limits=False),
                                                  start, goal, robot.home, settings, cap=1))
@@ -453,7 +481,12 @@ def run_seed(settings, seed, progress_name='servo'):
         return runs, {'tiles_bootstrapped': learner.tile_counts()[1].tolist(),
                       'rank1_updates': learner.stats.rank1_updates,
                       'explore_sim_time_s': robot.world.time,
-                      'goal_view': goal}
+                      'goal_view': goal,
+                      'arms': {arm: {'mode': arms_.MODES[arm],
+                                     'tiles_bootstrapped': lr.tile_counts()[1].tolist(),
+                                     'rank1_updates': lr.stats.rank1_updates,
+                                     'rig_status': arms_.rig_status(lr)}
+                               for arm, lr in learners.items()}}
     finally:
         robot.close()
 
@@ -518,6 +551,12 @@ def build_report(raw):
         'per_start': {key: per_start(value) for key, value in runs.items()},
     }
     report['goals']['outliers_success_rate'] = GOAL_OUTLIERS
+    report['goals']['issue_10'] = {'success_rate': GOAL_SUCCESS_ALL,
+                                   'translation_mm_median': 'no worse than ibvs'}
+    if 'ours' in report['summary']:
+        # The default learner arm under its arm name (the same runs).
+        report['summary'][arms_.DEFAULT] = report['summary']['ours']
+        report['aliases'] = {'ours': arms_.DEFAULT}
     report['stop_rule'] = ('servoing.convergence, as the servo node: inlier targets (error '
                            'within outlier_threshold or %g x the median) mean error below '
                            'the tolerance' % OUTLIER_FACTOR)
@@ -527,6 +566,15 @@ def build_report(raw):
         met['success_rate'] = ours['success_rate'] >= GOAL_SUCCESS
         met['iterations_median'] = (ours['iterations_median'] is not None
                                     and ours['iterations_median'] <= GOAL_MEDIAN_ITERATIONS)
+    ibvs = report['summary'].get('ibvs')
+    for arm in arms_.ARMS:
+        entry = report['summary'].get(arm)
+        if entry is None or ibvs is None:
+            continue
+        ours_mm, ibvs_mm = entry['translation_mm_median'], ibvs['translation_mm_median']
+        met['%s_success_all' % arm] = entry['success_rate'] >= GOAL_SUCCESS_ALL
+        met['%s_pose_error_vs_ibvs' % arm] = bool(ours_mm is not None and ibvs_mm is not None
+                                                  and ours_mm <= ibvs_mm)
     for kind in CORRUPTIONS:
         robust = report['summary'].get('%s_cauchy' % kind)
         if robust is not None:
@@ -628,6 +676,8 @@ def main(argv=None):
     parser.add_argument('--quick', action='store_true',
                         help='a few starts after a short training (for tests, smoke runs)')
     parser.add_argument('--no-ablations', action='store_true')
+    parser.add_argument('--learners', nargs='*', choices=arms_.ARMS,
+                        help='learner arms beside the default (hybrid, as ours); default rig')
     parser.add_argument('--gain', type=float)
     parser.add_argument('--loss', choices=('linear', 'huber', 'cauchy'),
                         help="our servo's loss on clean starts (default cauchy, the node's)")
@@ -652,7 +702,8 @@ def main(argv=None):
     changes = {'starts': args.starts, 'explore_motions': args.explore, 'gain': args.gain,
                'loss': args.loss, 'seeds': tuple(args.seeds) if args.seeds else None,
                'outlier_threshold': args.outlier_threshold,
-               'arms': tuple(args.arms) if args.arms else None}
+               'arms': tuple(args.arms) if args.arms else None,
+               'learners': tuple(args.learners) if args.learners is not None else None}
     settings = replace(settings, **{k: v for k, v in changes.items() if v is not None})
     if args.no_ablations:
         settings = replace(settings, ablations=False)
@@ -676,6 +727,17 @@ def main(argv=None):
                       100 * robust['success_rate'], robust['runs'],
                       'met' if report['goals_met']['%s_cauchy' % kind] else 'NOT met',
                       settings.tolerance, 100 * robust['each_within_tolerance_rate']))
+    met = report['goals_met']
+    for arm in learner_arms(settings):
+        if '%s_success_all' % arm in met:
+            entry = report['summary'][arm]
+            print('goal (issue 10): %s 100 %% success (%.0f %%: %s), final translation median no '
+                  'worse than IBVS (%s mm vs %s mm: %s)' % (
+                      arm, 100 * entry['success_rate'],
+                      'met' if met['%s_success_all' % arm] else 'NOT met',
+                      entry['translation_mm_median'],
+                      report['summary']['ibvs']['translation_mm_median'],
+                      'met' if met['%s_pose_error_vs_ibvs' % arm] else 'NOT met'))
 
 
 if __name__ == '__main__':
