@@ -33,10 +33,12 @@ bench: $(STAMP)
 	$(PY) scripts/bench_core.py
 	$(PY) scripts/bench_latency.py
 
-# Every experiment of the README's results table (Sec. VIII and beyond), into results/.
+# Every experiment of the README's results table (Sec. VIII and beyond), into results/,
+# each with the learner arms paper, tiles, rig and hybrid on identical frames.
 experiments: $(STAMP)
 	$(PY) -m visuomotor_ros.experiments.convergence
 	$(PY) -m visuomotor_ros.experiments.adaptation
+	$(PY) -m visuomotor_ros.experiments.prediction
 	$(PY) -m visuomotor_ros.experiments.accuracy
 	$(PY) -m visuomotor_ros.experiments.servo_benchmark
 
