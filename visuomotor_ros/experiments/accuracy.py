@@ -164,8 +164,11 @@ def motions(robot, count):
 
 
 def run_seed(seed, n_motions, rate=10.0, noise_std=0.0, progress=True, tile_width=None,
-             tilings=None):
-    """Run the protocol on one seed; return the per-frame records of every estimator."""
+             tilings=None, arms=LEARNED):
+    """Run the protocol on one seed; return the per-frame records of every estimator.
+
+    ``arms`` (default all of :data:`LEARNED`) are the learner arms run.
+    """
     robot = SimulatedRobot(seed=seed, noise_std=noise_std, rate=rate)
     try:
         first = robot.frame()
@@ -177,7 +180,8 @@ def run_seed(seed, n_motions, rate=10.0, noise_std=0.0, progress=True, tile_widt
         exact, initial_true = exact_parameters(robot, E1)
         learners = {name: VisuomotorLearner(config)
                     for name, config in learner_configs(robot.world.image_size, tile_width,
-                                                        tilings).items()}
+                                                        tilings).items()
+                    if name in arms_.check_arms(arms)}
         records = []
         last = None
         report = Progress('accuracy seed %d' % seed, n_motions) if progress else None
@@ -217,6 +221,8 @@ def run_seed(seed, n_motions, rate=10.0, noise_std=0.0, progress=True, tile_widt
 def _status(record):
     parts = []
     for name in LEARNED:
+        if name not in record and 'oracle' not in record:
+            continue
         m = record.get(name)
         error = 'n/a' if m is None else '%.3f px' % np.abs(m['image']).mean()
         parts.append('%s %s' % (name, error))
