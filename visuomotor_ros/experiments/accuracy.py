@@ -221,8 +221,6 @@ def run_seed(seed, n_motions, rate=10.0, noise_std=0.0, progress=True, tile_widt
 def _status(record):
     parts = []
     for name in LEARNED:
-        if name not in record and 'oracle' not in record:
-            continue
         m = record.get(name)
         error = 'n/a' if m is None else '%.3f px' % np.abs(m['image']).mean()
         parts.append('%s %s' % (name, error))
