@@ -6,9 +6,9 @@
 - adaptation on the synthetic rig: after a change of the camera mounting,
   with the target brought back to its state, change detection brings the
   prediction error back down, without it the error stays high;
-- experiment 1 on the simulated WAM (seed 0, projected features): the
-  excitation-aware pairing bootstraps the tile of s1 with far fewer updates,
-  and its parameters approach the true ones.
+- experiment 1's floor: the true cameras predict exactly from a noise-free
+  s1 and 0.1 px of noise on s1 sets the floor the arms are compared with
+  (the arms themselves: ``test_experiment_arms``).
 """
 
 import numpy as np
@@ -147,25 +147,21 @@ def test_change_detection_re_adapts_after_a_change_of_mounting():
     assert on < 2.0 and off > 5 * on, (on, off)
 
 
-def test_experiment_one_pairing_bootstraps_with_fewer_updates():
-    """Seed 0 on the simulated WAM, until the improved variant's tile of s1 bootstraps."""
-    source, state, _, tests, followers = convergence.start_run(
-        0, 'projected', {v: convergence.VARIANTS[v] for v in ('baseline', 'improved')}, 32.0, 1,
-        20)
-    baseline, improved = followers
+def test_the_floor_is_exact_for_a_noise_free_s1_and_set_by_the_noise_otherwise():
+    """The true cameras predict from a noise-free s1 exactly; 0.1 px on s1 sets the floor."""
+    robot = harness.SimulatedRobot(seed=0)
     try:
-        for features, pose in source.explore(source.robot.home):
-            for f in followers:
-                f.observe(features, pose, source.frames, 0.0, tests)
-            if np.isfinite(improved.records[-1]['error_px']) or source.frames > 1500:
-                break
-        truth = source.robot.true_parameters(source.target, source.robot.home)
+        rng = np.random.default_rng(1)
+        tests = convergence.held_out(robot, 0, robot.home, 40, rng)
+        s1 = robot.true_state(0, robot.home)
+        assert convergence.floor_error(robot, 0, s1, tests) < 1e-6
+        floors = [convergence.floor_error(robot, 0, s1 + rng.normal(0.0, 0.1, 4), tests)
+                  for _ in range(20)]
     finally:
-        source.close()
-    assert np.isfinite(improved.records[-1]['error_px']), 'the improved tile bootstrapped'
-    assert baseline.updates() > 10 * improved.updates(), (baseline.updates(), improved.updates())
-    assert improved.records[-1]['error_px'] < 2.0
-    assert max(convergence.relative_to_truth(improved.records[-1]['theta'], truth)) < 0.3
+        robot.close()
+    # Measured: median 0.085 px, at most 0.14 px, over these 20 draws of 0.1 px noise; the
+    # bounds leave a factor 3-4 either side.
+    assert 0.02 < np.median(floors) < 0.3, floors
 
 
 def test_novel_pairing_keeps_its_partner_sets_bounded_and_survives_a_checkpoint(tmp_path):
