@@ -32,11 +32,13 @@ Usage::
 
     python -m visuomotor_ros.experiments.prediction [--seeds 0 1 2] [--worlds pinhole ...]
     python -m visuomotor_ros.experiments.prediction --quick
+    python -m visuomotor_ros.experiments.prediction --merge a/prediction.json b/prediction.json
 
 Writes ``results/prediction.{json,png}``.
 """
 
 import argparse
+import json
 import os
 import time
 
@@ -135,20 +137,26 @@ def _px(value):
 
 
 def summarise(per_seed, arms, worlds, frames):
-    """Return ``summary[arm][world][frames_N][key]`` spreads over the seeds."""
+    """Return ``summary[arm][world][frames_N][key]`` spreads over the seeds that ran the arm.
+
+    ``per_seed`` is ``{seed: {world: {arm: figures}}}``; ``seeds`` in an
+    entry lists the seeds it is made of.
+    """
     out = {}
     for arm in arms:
         out[arm] = {}
         for world in worlds:
-            out[arm][world] = {}
+            runs = {seed: run[world][arm] for seed, run in sorted(per_seed.items())
+                    if arm in run.get(world, {})}
+            if not runs:
+                continue
+            entry = {'seeds': [int(seed) for seed in runs]}
             for n in frames:
                 name = 'frames_%d' % n
-                runs = [run[world][arm][name] for run in per_seed]
-                out[arm][world][name] = {key: cv.spread([r[key] for r in runs])
-                                         for key in ('mae_px', 'median_px', 'p90_px',
-                                                     'coverage')}
-            out[arm][world]['ms_per_frame'] = cv.spread(
-                [run[world][arm]['ms_per_frame'] for run in per_seed])
+                entry[name] = {key: cv.spread([r[name][key] for r in runs.values()])
+                               for key in ('mae_px', 'median_px', 'p90_px', 'coverage')}
+            entry['ms_per_frame'] = cv.spread([r['ms_per_frame'] for r in runs.values()])
+            out[arm][world] = entry
     return out
 
 
@@ -187,9 +195,48 @@ def run(seeds=(0, 1, 2), worlds=WORLDS, arms=arms_.ARMS, frames=CHECKPOINTS, sta
     worlds = tuple(worlds)
     for world in worlds:
         world_options(world)
-    per_seed = [{world: run_world(seed, world, arms, frames, states, noise_px)
-                 for world in worlds} for seed in seeds]
-    summary = summarise(per_seed, arms, worlds, sorted(frames))
+    per_seed = {str(seed): {world: run_world(seed, world, arms, frames, states, noise_px)
+                            for world in worlds} for seed in seeds}
+    config = {'seeds': list(seeds), 'worlds': list(worlds), 'frames': sorted(frames),
+              'states': states, 'noise_px': noise_px, 'arms': list(arms)}
+    return publish(per_seed, config, results)
+
+
+def merge(paths, results):
+    """Merge the runs of several ``prediction.json`` (same protocol); publish; return the report.
+
+    The runs of one seed are identical frames whichever process ran them
+    (seeded, projected features), so arms run apart (e.g. the slow tile arms
+    in a process of their own) are compared on the same frames. Refuses
+    files of different protocols (frames, states, noise).
+    """
+    per_seed, config = {}, None
+    for path in paths:
+        with open(path) as stream:
+            report = json.load(stream)
+        mine = {k: report['config'][k] for k in ('frames', 'states', 'noise_px')}
+        if config is None:
+            config = dict(mine, seeds=[], worlds=[], arms=[])
+        elif any(config[k] != v for k, v in mine.items()):
+            raise ValueError('%s has another protocol: %s vs %s' % (path, mine, config))
+        runs = report['per_seed']
+        if isinstance(runs, list):  # the first format: a list in the order of the seeds
+            runs = {str(seed): run for seed, run in zip(report['config']['seeds'], runs)}
+        for seed, worlds in runs.items():
+            for world, entries in worlds.items():
+                per_seed.setdefault(seed, {}).setdefault(world, {}).update(entries)
+        for key in ('seeds', 'worlds', 'arms'):
+            config[key] += [v for v in report['config'][key] if v not in config[key]]
+    config['arms'] = [a for a in arms_.ARMS if a in config['arms']]
+    config['worlds'] = [w for w in WORLDS if w in config['worlds']]
+    config['merged_from'] = list(paths)
+    return publish(per_seed, config, results)
+
+
+def publish(per_seed, config, results):
+    """Summarise ``per_seed`` ({seed: {world: {arm: figures}}}); write JSON and PNG."""
+    arms, worlds, frames = config['arms'], config['worlds'], config['frames']
+    summary = summarise(per_seed, arms, worlds, frames)
     out = {
         'experiment': 'true-motion prediction at held-out random states',
         'protocol': __doc__.split('Protocol, per seed and world:')[1].split('\n\n')[1],
@@ -197,17 +244,16 @@ def run(seeds=(0, 1, 2), worlds=WORLDS, arms=arms_.ARMS, frames=CHECKPOINTS, sta
         'goals': {'frames': GOAL_FRAMES, 'mae_px': GOAL_MAE_PX,
                   'unmodeled_hybrid_over_rig': GOAL_UNMODELED_RATIO},
         'goals_met': goals(summary, worlds),
-        'config': {'seeds': list(seeds), 'worlds': list(worlds), 'frames': sorted(frames),
-                   'states': states, 'noise_px': noise_px, 'targets': list(cv.TARGETS),
-                   'test_motion': {'rotation_rad': TEST_ROTATION,
-                                   'translation_m': TEST_TRANSLATION},
-                   'arms': {a: arms_.MODES[a] for a in arms},
-                   'learner': arms_.describe_config(arms_.arm_config(
-                       arms[0], **cv.learner_options((640, 480))))},
+        'config': dict(config, targets=list(cv.TARGETS),
+                       test_motion={'rotation_rad': TEST_ROTATION,
+                                    'translation_m': TEST_TRANSLATION},
+                       modes={a: arms_.MODES[a] for a in arms},
+                       learner=arms_.describe_config(arms_.arm_config(
+                           arms[0], **cv.learner_options((640, 480))))),
         'summary': summary, 'per_seed': per_seed,
     }
     os.makedirs(results, exist_ok=True)
-    plot(summary, arms, worlds, sorted(frames), os.path.join(results, 'prediction.png'))
+    plot(summary, arms, worlds, frames, os.path.join(results, 'prediction.png'))
     write_report(results, 'prediction', out)
     return out
 
@@ -218,6 +264,8 @@ def plot(summary, arms, worlds, frames, path):
     figure, axes = plt.subplots(1, len(worlds), figsize=(4.2 * len(worlds), 4), squeeze=False)
     for axis, world in zip(axes[0], worlds):
         for arm in arms:
+            if world not in summary[arm]:
+                continue
             stats = [summary[arm][world]['frames_%d' % n]['mae_px'] for n in frames]
             shown = [(n, s) for n, s in zip(frames, stats) if s['median'] is not None]
             if not shown:
@@ -256,12 +304,17 @@ def main(argv=None):
                         'temporary folder)')
     parser.add_argument('--quick', action='store_true',
                         help='a short check: seed 0, 50 and 150 frames, 40 states')
+    parser.add_argument('--merge', nargs='+', metavar='JSON',
+                        help='no runs: merge the runs of these prediction.json files')
     args = parser.parse_args(argv)
     args.results = results_folder(args.results, args.quick, 'prediction')
     if args.quick:
         args.seeds, args.frames, args.states = [0], [50, 150], 40
-    out = run(args.seeds, args.worlds, args.arms, args.frames, args.states, args.noise_px,
-              args.results)
+    if args.merge:
+        out = merge(args.merge, args.results)
+    else:
+        out = run(args.seeds, args.worlds, args.arms, args.frames, args.states,
+                  args.noise_px, args.results)
     for arm, worlds in out['summary'].items():
         for world, entry in worlds.items():
             print('%-7s %-13s %s' % (arm, world, ', '.join(
