@@ -203,7 +203,7 @@ def run_seed(seed, n_motions, rate=10.0, noise_std=0.0, progress=True, tile_widt
             record['oracle'] = measure(exact, initial, current, H_true)
             record['truth'] = measure(exact, initial_true, current_true, H_true)
             for name, learner in learners.items():
-                thetas = np.array([learner.parameters(s) for s in initial])
+                thetas = np.array([arms_.parameters(learner, s) for s in initial])
                 if not np.isnan(thetas).any():
                     predicted = np.array([arms_.predict(learner, s, H_true) for s in initial])
                     record[name] = measure(thetas, initial, current, H_true, predicted)

@@ -123,23 +123,49 @@ def goals(summary, arm=arms_.DEFAULT):
     return out
 
 
+KEYS = (('resettle_frames', 'resettle_updates', 'final_error_px', 'floor_px',
+         'peak_error_after_change_px', 'change_alarms')
+        + tuple('error_at_%d_frames_px' % n for n in CHECKPOINTS))
+
+
+def after_change(records, origin, frame, most=150):
+    """Return the thinned records after the change, updates and frames counted from it."""
+    return [dict(r, updates=r['updates'] - origin, frame=r['frame'] - frame)
+            for r in cv.thinned(records, most)]
+
+
 def run(before=300, after=150, seeds=(0, 1, 2), features='projected', results='results',
         arms=arms_.ARMS, noise_px=0.1):
     """Run experiment 2 for every seed; write results/adaptation.{json,png}; return the report."""
     arms = arms_.check_arms(arms)
-    per_seed, runs = [], []
+    per_seed, records, panels = {}, {}, {}
     for seed in seeds:
-        report, followers, truths, marks = run_seed(seed, before, after, arms, features,
-                                                    noise_px=noise_px)
-        per_seed.append(report)
-        runs.append((seed, followers, truths, marks))
-    keys = (('resettle_frames', 'resettle_updates', 'final_error_px', 'floor_px',
-             'peak_error_after_change_px', 'change_alarms')
-            + tuple('error_at_%d_frames_px' % n for n in CHECKPOINTS))
-    summary = cv.aggregate(per_seed, arms, keys)
+        report, followers, (_, truth_after), marks = run_seed(seed, before, after, arms,
+                                                              features, noise_px=noise_px)
+        per_seed[str(seed)] = report
+        records[str(seed)] = {f.name: after_change(f.records[index:], origin, frame)
+                              for f, (index, origin, frame) in zip(followers, marks)}
+        if seed == seeds[0]:
+            panels = {f.name: cv.parameter_ratios(f.records[index:], truth_after, origin=frame)
+                      for f, (index, origin, frame) in zip(followers, marks)}
+    config = {'frames_before': before, 'features': features, 'noise_px': noise_px,
+              'seeds': list(seeds), 'arms': list(arms), 'frames': {arm: after for arm in arms},
+              'panel_seed': seeds[0]}
+    return publish(per_seed, records, panels, config, results)
+
+
+def merge(paths, results):
+    """Merge the arms of several ``adaptation.json`` (``convergence.merge_reports``)."""
+    return publish(*cv.merge_reports(paths), results)
+
+
+def publish(per_seed, records, panels, config, results):
+    """Summarise, write results/adaptation.{json,png}; return the report."""
+    arms = config['arms']
+    summary = cv.aggregate(per_seed, arms, KEYS)
     for arm in arms:
         summary[arm]['before_final_error_px'] = cv.spread(
-            [run[arm]['before']['final_error_px'] for run in per_seed])
+            [run[arm]['before']['final_error_px'] for run in per_seed.values() if arm in run])
     out = {
         'experiment': 'Fig. 6: re-convergence at s1 after a change of grasp',
         'settle_definition': cv.__doc__.split('Settling (')[1].split('\n\n')[0],
@@ -150,45 +176,38 @@ def run(before=300, after=150, seeds=(0, 1, 2), features='projected', results='r
         'goals': {'resettle_frames': GOAL_RESETTLE_FRAMES,
                   'resettle_updates': GOAL_RESETTLE_UPDATES},
         'goals_met': {arm: goals(summary, arm) for arm in arms if arm in arms_.RIG_ARMS},
-        'config': {'frames_before': before, 'frames_after': after, 'features': features,
-                   'noise_px': noise_px, 'targets': list(cv.TARGETS),
-                   'followed_target': cv.FOLLOWED, 'seeds': list(seeds),
-                   'arms': {a: arms_.MODES[a] for a in arms}},
+        'config': dict(config, targets=list(cv.TARGETS), followed_target=cv.FOLLOWED,
+                       modes={a: arms_.MODES[a] for a in arms},
+                       frames_after=config['frames']),
         'summary': summary, 'per_seed': per_seed,
-        'records': {str(seed): {f.name: cv.thinned(f.records, 150) for f in followers}
-                    for seed, followers, _, _ in runs},
+        'records_after_change': records, 'records': records, 'parameter_panels': panels,
     }
     os.makedirs(results, exist_ok=True)
-    plot(runs, os.path.join(results, 'adaptation.png'))
+    plot(out, os.path.join(results, 'adaptation.png'))
     write_report(results, 'adaptation', out)
     return out
 
 
-def plot(runs, path):
-    """Fig. 6: seed 0's parameters per arm, every seed's error, vs frames from the change."""
+def plot(report, path):
+    """Fig. 6: the first seed's parameters per arm and every seed's error, from the change."""
     plt = pyplot()
-    seed, followers, (truth_before, truth_after), marks = runs[0]
-    figure, axes = plt.subplots(len(followers) + 1, 1, figsize=(8, 2.4 * (len(followers) + 1)),
+    arms = [a for a in report['config']['arms'] if a in report['parameter_panels']]
+    seed = report['config']['panel_seed']
+    figure, axes = plt.subplots(len(arms) + 1, 1, figsize=(8, 2.4 * (len(arms) + 1)),
                                 sharex=True)
-    truth = cv.identified(truth_after)
-    for axis, f, (index, origin, frame) in zip(axes, followers, marks):
-        if f.records:
-            since = np.array([r['frame'] for r in f.records]) - frame
-            psi = cv.identified(np.array([r['theta'] for r in f.records]))
-            for i in cv.largest(truth):
-                axis.plot(since, psi[:, 0, i] / truth[0, i], linewidth=0.8)
-        axis.axhline(1.0, color='k', linestyle=':', linewidth=0.8)
+    for axis, arm in zip(axes, arms):
+        cv.plot_parameters(axis, report['parameter_panels'][arm], key='frame',
+                           label='%s, seed %d: the 10 largest left-camera parameters psi / '
+                           'true value after the change' % (arm, seed))
         axis.axvline(0, color='r', linestyle='--', linewidth=1)
-        axis.set_ylim(0.0, 2.0)
-        axis.set_ylabel('psi / true after')
-        axis.set_title('%s, seed %d: the 10 largest left-camera parameters psi / true value '
-                       'after the change' % (f.name, seed), fontsize=9)
     bottom = axes[-1]
-    for seed, followers, _, marks in runs:
-        for f, (index, origin, frame) in zip(followers, marks):
-            bottom.semilogy([r['frame'] - frame for r in f.records],
-                            [r['error_px'] for r in f.records], color=arms_.COLOURS[f.name],
-                            linewidth=0.8, label=f.name if seed == runs[0][0] else None)
+    first = report['config']['seeds'][0]
+    for seed, by_arm in sorted(report['records'].items()):
+        for arm, part in by_arm.items():
+            shown = [r for r in part if r['error_px'] is not None and r['error_px'] > 0]
+            bottom.semilogy([r['frame'] for r in shown], [r['error_px'] for r in shown],
+                            color=arms_.COLOURS[arm], linewidth=0.8,
+                            label=arm if int(seed) == first else None)
     bottom.axvline(0, color='r', linestyle='--', linewidth=1)
     bottom.axvline(GOAL_RESETTLE_FRAMES, color='grey', linestyle=':', linewidth=1)
     bottom.set_xlabel('frames from the grasp change')
@@ -212,8 +231,11 @@ def main(argv=None):
     args.results = results_folder(args.results, args.quick, 'adaptation')
     if args.quick:
         args.frames, args.after, args.seeds = 150, 60, [0, 1]
-    out = run(args.frames, args.after, args.seeds, args.features, args.results, args.arms,
-              args.noise_px)
+    if args.merge:
+        out = merge(args.merge, args.results)
+    else:
+        out = run(args.frames, args.after, args.seeds, args.features, args.results, args.arms,
+                  args.noise_px)
     print('re-convergence after the grasp change (frames / updates from the change; goal <= '
           '%d frames, <= %d updates):' % (GOAL_RESETTLE_FRAMES, GOAL_RESETTLE_UPDATES))
     for name, stats in out['summary'].items():

@@ -53,6 +53,14 @@ def learners(arms, **options):
     return {arm: VisuomotorLearner(arm_config(arm, **options)) for arm in check_arms(arms)}
 
 
+def parameters(learner, state):
+    """Return what the learner holds for ``state`` (Eq. 18), shape (2, 36); NaN where none."""
+    try:
+        return np.asarray(learner.parameters(state), dtype=float)
+    except ValueError:
+        return np.full((2, 36), np.nan)
+
+
 def predict(learner, state, H):
     """Return the learner's prediction (4,) of ``state`` after ``H``; NaN where it has none."""
     try:

@@ -58,6 +58,7 @@ Writes ``results/convergence.{json,png}``.
 """
 
 import argparse
+import json
 import os
 
 import numpy as np
@@ -270,7 +271,7 @@ class Follower:
                 return
             self.rig_rows += RIG_ROWS_PER_FRAME
             rows = self.rig_rows
-            theta = self.learner.parameters(self.state)
+            theta = arms_.parameters(self.learner, self.state)
             errors = arms_.prediction_errors(self.learner, [(self.state, H, a) for H, a in tests])
             error = float(errors.mean()) if np.all(np.isfinite(errors)) else np.nan
         else:
@@ -375,8 +376,9 @@ def spread(values):
 
 
 def aggregate(per_seed, arms, keys):
-    """Median and spread over seeds of ``keys`` for each arm."""
-    return {name: {key: spread([run[name][key] for run in per_seed]) for key in keys}
+    """Median and spread over the seeds that ran each arm of ``keys`` ({seed: {arm: part}})."""
+    return {name: {key: spread([run[name][key] for run in per_seed.values() if name in run])
+                   for key in keys}
             for name in arms}
 
 
@@ -403,55 +405,127 @@ def largest(truth, count=10):
     return np.argsort(-np.abs(truth[0]))[:count]
 
 
-def plot_parameters(axis, follower, truth, change=None, label=''):
-    """Plot the left camera's 10 largest parameters psi / truth vs updates."""
-    if not follower.records:
-        return
-    updates = np.array([r['updates'] for r in follower.records])
-    thetas = identified(np.array([r['theta'] for r in follower.records]))
-    truth = identified(truth)
-    for i in largest(truth):
-        axis.plot(updates, thetas[:, 0, i] / truth[0, i], linewidth=0.8)
+def parameter_ratios(records, truth, most=250, origin=0):
+    """Return the data of a parameter panel: psi / truth of the 10 largest left-camera psi.
+
+    ``records`` are one follower's, ``truth`` (2, 36) the true parameters;
+    thinned to ``most`` records; frames counted from ``origin``.
+    """
+    if not records:
+        return {'updates': [], 'frame': [], 'ratios': []}
+    keep = np.unique(np.linspace(0, len(records) - 1, min(most, len(records))).astype(int))
+    psi = identified(np.array([records[i]['theta'] for i in keep]))
+    true = identified(truth)
+    chosen = largest(true)
+    with np.errstate(invalid='ignore', divide='ignore'):
+        ratios = psi[:, 0, chosen] / true[0, chosen]
+    return {'updates': [records[i]['updates'] for i in keep],
+            'frame': [records[i]['frame'] - origin for i in keep],
+            'ratios': np.where(np.isfinite(ratios), ratios, np.nan).round(4)}
+
+
+def plot_parameters(axis, panel, label='', key='updates'):
+    """Plot a :func:`parameter_ratios` panel against ``key`` ('updates' or 'frame')."""
+    ratios = np.array(panel['ratios'], dtype=float)
+    if len(ratios):
+        axis.plot(panel[key], ratios, linewidth=0.8)
     axis.axhline(1.0, color='k', linestyle=':', linewidth=0.8)
     axis.set_ylim(0.0, 2.0)
     axis.set_ylabel('psi / true value')
     axis.set_title(label, fontsize=9)
-    if change is not None:
-        axis.axvline(change, color='r', linestyle='--', linewidth=1)
 
 
-def plot_errors(axis, runs, key, floors=None):
-    """Plot the held-out prediction error vs ``key`` ('updates' or 'frame'), every seed, arm."""
+def plot_errors(axis, records, key, floors=None):
+    """Plot the held-out prediction error vs ``key`` ('updates' or 'frame'), every seed, arm.
+
+    ``records`` is ``{seed: {arm: thinned records}}``.
+    """
     plotted = False
-    for seed, followers in runs:
-        for f in followers:
-            shown = [r for r in f.records if r[key] > 0 and r['error_px'] > 0]
+    first = sorted(records)[0] if records else None
+    for seed, by_arm in sorted(records.items()):
+        for name, part in by_arm.items():
+            shown = [r for r in part if r[key] > 0 and r['error_px'] is not None
+                     and r['error_px'] > 0]
             plotted = plotted or bool(shown)
             axis.plot([r[key] for r in shown], [r['error_px'] for r in shown],
-                      color=arms_.COLOURS[f.name], linewidth=0.8, alpha=0.8,
-                      label=f.name if seed == runs[0][0] else None)
+                      color=arms_.COLOURS[name], linewidth=0.8, alpha=0.8,
+                      label=name if seed == first else None)
     for floor in floors or ():
         axis.axhline(floor, color='k', linestyle=':', linewidth=0.8)
     if plotted:
         axis.set_xscale('log')
         axis.set_yscale('log')
+        axis.legend(fontsize=8)
     axis.set_ylabel('prediction MAE at s1 (px)')
-    axis.legend(fontsize=8)
     axis.grid(True, alpha=0.3)
+
+
+KEYS = ('settle_updates', 'settle_frames', 'final_error_px', 'floor_px', 'above_floor_px',
+        'first_estimate_updates', 'first_estimate_frames')
 
 
 def run(frames=450, seeds=(0, 1, 2), features='projected', results='results',
         arms=arms_.ARMS, noise_px=0.1):
     """Run experiment 1 for every seed; write results/convergence.{json,png}; return the report."""
     arms = arms_.check_arms(arms)
-    per_seed, runs = [], []
+    per_seed, records, panels = {}, {}, {}
     for seed in seeds:
         report, followers, truth = run_seed(seed, frames, arms, features, noise_px=noise_px)
-        per_seed.append(report)
-        runs.append((seed, followers, truth))
-    keys = ('settle_updates', 'settle_frames', 'final_error_px', 'floor_px', 'above_floor_px',
-            'first_estimate_updates', 'first_estimate_frames')
-    summary = aggregate(per_seed, arms, keys)
+        per_seed[str(seed)] = report
+        records[str(seed)] = {f.name: thinned(f.records) for f in followers}
+        if seed == seeds[0]:
+            panels = {f.name: parameter_ratios(f.records, truth) for f in followers}
+    config = {'features': features, 'noise_px': noise_px, 'seeds': list(seeds),
+              'arms': list(arms), 'frames': {arm: frames for arm in arms},
+              'panel_seed': seeds[0]}
+    return publish(per_seed, records, panels, config, results)
+
+
+def merge_reports(paths):
+    """Return ``(per_seed, records, panels, config)`` of several reports of the same protocol.
+
+    A seed's frames are identical whichever process ran them (seeded,
+    projected features), so arms run apart (the slow tile arms in a process
+    of their own) are compared on the same frames; an arm may have run for
+    more frames than another (a longer run of the same frames). Raises
+    ``ValueError`` for reports of another protocol (features, noise, the
+    parameter panels' seed, frames before a change).
+    """
+    per_seed, records, panels, config = {}, {}, {}, None
+    for path in paths:
+        with open(path) as stream:
+            report = json.load(stream)
+        mine = report['config']
+        fixed = {k: v for k, v in mine.items() if k in MERGE_FIXED}
+        if config is None:
+            config = dict(fixed, seeds=[], arms=[], frames={})
+        elif any(config.get(k) != v for k, v in fixed.items()):
+            raise ValueError('%s has another protocol: %s' % (path, fixed))
+        for seed, part in report['per_seed'].items():
+            per_seed.setdefault(seed, {}).update(part)
+            records.setdefault(seed, {}).update(report['records'][seed])
+        panels.update(report['parameter_panels'])
+        config['seeds'] += [v for v in mine['seeds'] if v not in config['seeds']]
+        config['arms'] += [a for a in mine['arms'] if a not in config['arms']]
+        config['frames'].update(mine['frames'])
+    config['arms'] = [a for a in arms_.ARMS if a in config['arms']]
+    config['merged_from'] = list(paths)
+    return per_seed, records, panels, config
+
+
+#: What reports must share to be merged.
+MERGE_FIXED = ('features', 'noise_px', 'panel_seed', 'frames_before')
+
+
+def merge(paths, results):
+    """Merge the arms of several ``convergence.json`` (:func:`merge_reports`); publish them."""
+    return publish(*merge_reports(paths), results)
+
+
+def publish(per_seed, records, panels, config, results):
+    """Summarise, write results/convergence.{json,png}; return the report."""
+    arms = config['arms']
+    summary = aggregate(per_seed, arms, KEYS)
     out = {
         'experiment': 'Fig. 4: convergence of the visuomotor function of the initial state',
         'settle_definition': __doc__.split('Settling (')[1].split('\n\n')[0],
@@ -461,38 +535,41 @@ def run(frames=450, seeds=(0, 1, 2), features='projected', results='results',
         'goals': {'settle_frames': GOAL_SETTLE_FRAMES, 'settle_updates': GOAL_SETTLE_UPDATES,
                   'above_floor_px': GOAL_ABOVE_FLOOR},
         'goals_met': {arm: goals(summary, arm) for arm in arms if arm in arms_.RIG_ARMS},
-        'config': {'frames': frames, 'features': features, 'noise_px': noise_px,
-                   'targets': list(TARGETS), 'followed_target': FOLLOWED,
-                   'seeds': list(seeds), 'arms': {a: arms_.MODES[a] for a in arms},
-                   'learner': arms_.describe_config(arms_.arm_config(
-                       arms[0], **learner_options((640, 480))))},
-        'summary': summary, 'per_seed': per_seed,
-        'records': {str(seed): {f.name: thinned(f.records) for f in followers}
-                    for seed, followers, _ in runs},
+        'config': dict(config, targets=list(TARGETS), followed_target=FOLLOWED,
+                       modes={a: arms_.MODES[a] for a in arms},
+                       learner=arms_.describe_config(arms_.arm_config(
+                           arms[0], **learner_options((640, 480))))),
+        'summary': summary, 'per_seed': per_seed, 'records': records,
+        'parameter_panels': panels,
     }
     os.makedirs(results, exist_ok=True)
-    plot(runs, per_seed, os.path.join(results, 'convergence.png'))
+    plot(out, os.path.join(results, 'convergence.png'))
     write_report(results, 'convergence', out)
     return out
 
 
-def plot(runs, per_seed, path):
-    """Fig. 4: seed 0's parameters per arm; every seed's error vs updates and vs frames."""
+def floors_of(per_seed):
+    """Return each seed's floor (px) of a report's ``per_seed``."""
+    return [next(iter(run.values()))['floor_px'] for run in per_seed.values() if run]
+
+
+def plot(report, path):
+    """Fig. 4: the first seed's parameters per arm; every seed's error vs updates and frames."""
     plt = pyplot()
-    seed, followers, truth = runs[0]
-    figure, axes = plt.subplots(len(followers) + 2, 1,
-                                figsize=(8, 2.4 * (len(followers) + 2)))
-    for axis, f in zip(axes, followers):
-        plot_parameters(axis, f, truth, label='%s, seed %d: the 10 largest left-camera '
-                        'parameters psi / true value' % (f.name, seed))
-    floors = [per_seed[k][followers[0].name]['floor_px'] for k in range(len(runs))]
-    pairs = [(s, fs) for s, fs, _ in runs]
-    plot_errors(axes[-2], pairs, 'updates', floors)
+    arms = [a for a in report['config']['arms'] if a in report['parameter_panels']]
+    seed = report['config']['panel_seed']
+    figure, axes = plt.subplots(len(arms) + 2, 1, figsize=(8, 2.4 * (len(arms) + 2)))
+    for axis, arm in zip(axes, arms):
+        plot_parameters(axis, report['parameter_panels'][arm],
+                        label='%s, seed %d: the 10 largest left-camera parameters psi / '
+                        'true value' % (arm, seed))
+    floors = floors_of(report['per_seed'])
+    plot_errors(axes[-2], report['records'], 'updates', floors)
     axes[-2].axvline(PAPER_SETTLE, color='grey', linestyle=':', linewidth=1)
     axes[-2].set_xlabel('updates of the followed quantity (log; rig arms: 2 per frame)')
     axes[-2].set_title('held-out prediction error at s1 (dotted: the floors; grey: paper ~%d '
                        'updates)' % PAPER_SETTLE, fontsize=9)
-    plot_errors(axes[-1], pairs, 'frame', floors)
+    plot_errors(axes[-1], report['records'], 'frame', floors)
     axes[-1].set_xlabel('frames (log)')
     figure.tight_layout()
     figure.savefig(path, dpi=80)
@@ -523,6 +600,8 @@ def add_common_arguments(parser, frames):
                         'temporary folder)')
     parser.add_argument('--quick', action='store_true',
                         help='a short check: projected features, few frames, seeds 0 1')
+    parser.add_argument('--merge', nargs='+', metavar='JSON',
+                        help='no runs: merge the arms of these reports (same protocol)')
 
 
 def main(argv=None):
@@ -533,7 +612,11 @@ def main(argv=None):
     args.results = results_folder(args.results, args.quick, 'convergence')
     if args.quick:
         args.features, args.frames, args.seeds = 'projected', 150, [0, 1]
-    out = run(args.frames, args.seeds, args.features, args.results, args.arms, args.noise_px)
+    if args.merge:
+        out = merge(args.merge, args.results)
+    else:
+        out = run(args.frames, args.seeds, args.features, args.results, args.arms,
+                  args.noise_px)
     print('settling (frames / updates; paper ~%d updates; goal <= %d frames, <= %d updates, '
           '<= %.2f px above the floor):' % (PAPER_SETTLE, GOAL_SETTLE_FRAMES,
                                             GOAL_SETTLE_UPDATES, GOAL_ABOVE_FLOOR))
