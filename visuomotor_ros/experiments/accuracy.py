@@ -453,9 +453,9 @@ def compact(run, name=arms_.DEFAULT, points=500):
 
 
 def run(seeds=(0, 1, 2), n_motions=300, rate=10.0, noise_std=0.0, results='results',
-        progress=True, tile_width=None, tilings=None):
+        progress=True, tile_width=None, tilings=None, arms=LEARNED):
     """Run both experiments on every seed; write the JSON and PNG files; return both reports."""
-    runs = [run_seed(seed, n_motions, rate, noise_std, progress, tile_width, tilings)
+    runs = [run_seed(seed, n_motions, rate, noise_std, progress, tile_width, tilings, arms)
             for seed in seeds]
     return finish(runs, n_motions, rate, noise_std, results)
 
@@ -525,13 +525,16 @@ def main(argv=None):
     parser.add_argument('--tile-width', type=float,
                         help="px, all 4 coordinates (default: the core's, 32)")
     parser.add_argument('--tilings', type=int, help="default: the core's, 32")
+    parser.add_argument('--arms', nargs='+', default=list(LEARNED), choices=LEARNED,
+                        help='learner arms to run (default all; the others are reported '
+                        'as not run)')
     parser.add_argument('--quick', action='store_true',
                         help='one seed, 40 motions: a smoke run (tests)')
     args = parser.parse_args(argv)
     seeds, count = (args.seeds[:1], 40) if args.quick else (args.seeds, args.motions)
     args.results = results_folder(args.results, args.quick, 'accuracy')
     euclidean, image = run(seeds, count, args.rate, args.noise_std, args.results,
-                           tile_width=args.tile_width, tilings=args.tilings)
+                           tile_width=args.tile_width, tilings=args.tilings, arms=args.arms)
     print_summary(euclidean, image, seeds)
 
 

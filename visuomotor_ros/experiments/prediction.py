@@ -153,8 +153,10 @@ def summarise(per_seed, arms, worlds, frames):
             entry = {'seeds': [int(seed) for seed in runs]}
             for n in frames:
                 name = 'frames_%d' % n
-                entry[name] = {key: cv.spread([r[name][key] for r in runs.values()])
-                               for key in ('mae_px', 'median_px', 'p90_px', 'coverage')}
+                ran = [r[name] for r in runs.values() if name in r]
+                if ran:   # an arm merged from a shorter run has no later checkpoints
+                    entry[name] = {key: cv.spread([r[key] for r in ran])
+                                   for key in ('mae_px', 'median_px', 'p90_px', 'coverage')}
             entry['ms_per_frame'] = cv.spread([r['ms_per_frame'] for r in runs.values()])
             out[arm][world] = entry
     return out
@@ -207,18 +209,21 @@ def merge(paths, results):
 
     The runs of one seed are identical frames whichever process ran them
     (seeded, projected features), so arms run apart (e.g. the slow tile arms
-    in a process of their own) are compared on the same frames. Refuses
-    files of different protocols (frames, states, noise).
+    in a process of their own) are compared on the same frames, and a later
+    file's runs of a (seed, world, arm) replace an earlier one's; an arm may
+    have run to fewer checkpoints than another. Refuses files of different
+    protocols (held-out states, noise).
     """
     per_seed, config = {}, None
     for path in paths:
         with open(path) as stream:
             report = json.load(stream)
-        mine = {k: report['config'][k] for k in ('frames', 'states', 'noise_px')}
+        mine = {k: report['config'][k] for k in ('states', 'noise_px')}
         if config is None:
-            config = dict(mine, seeds=[], worlds=[], arms=[])
+            config = dict(mine, seeds=[], worlds=[], arms=[], frames=[])
         elif any(config[k] != v for k, v in mine.items()):
             raise ValueError('%s has another protocol: %s vs %s' % (path, mine, config))
+        config['frames'] = sorted(set(config['frames']) | set(report['config']['frames']))
         runs = report['per_seed']
         if isinstance(runs, list):  # the first format: a list in the order of the seeds
             runs = {str(seed): run for seed, run in zip(report['config']['seeds'], runs)}
@@ -266,8 +271,9 @@ def plot(summary, arms, worlds, frames, path):
         for arm in arms:
             if world not in summary[arm]:
                 continue
-            stats = [summary[arm][world]['frames_%d' % n]['mae_px'] for n in frames]
-            shown = [(n, s) for n, s in zip(frames, stats) if s['median'] is not None]
+            stats = [summary[arm][world].get('frames_%d' % n, {}).get('mae_px') for n in frames]
+            shown = [(n, s) for n, s in zip(frames, stats)
+                     if s is not None and s['median'] is not None]
             if not shown:
                 continue
             x = [n for n, _ in shown]
