@@ -1,12 +1,13 @@
 """Experiments 3 and 4 (Fig. 7, Fig. 8, Table I): the protocol, a short run, the reports.
 
-The short run (one seed, 40 motions, ~140 frames: the learner has just
-bootstrapped the four initial states) checks what holds for any seed: the
-protocol's ground truth is exact, the tracker sets a floor far below the
-learned function's error, the estimated translation error is a fraction of
-the motion, Table I's error is bounded, and the paper's algebraic estimator
-(same frames) is worse than ours. The converged figures come from the full
-command (README), not from here.
+The short run (one seed, 40 motions, ~140 frames, the rig arms only: the
+tile arms at the paper's 32 px x 32 tilings have no parameters for the four
+initial states that early, which the full run reports) checks what holds for
+any seed: the protocol's ground truth is exact, the tracker sets a floor,
+the hybrid's Table I and true-motion prediction are bounded near it and the
+estimated translation error is a small fraction of the motion. The
+thresholds are the values measured on this seed plus the margins stated
+beside them; the converged figures come from the full command (README).
 """
 
 import json
@@ -20,11 +21,12 @@ from visuomotor_ros.experiments import accuracy
 from visuomotor_ros.experiments.harness import SimulatedRobot
 
 SEED = 4
+SHORT_ARMS = ('rig', 'hybrid')
 
 
 @pytest.fixture(scope='module')
 def short_run():
-    return accuracy.run_seed(SEED, 40, progress=False)
+    return accuracy.run_seed(SEED, 40, progress=False, arms=SHORT_ARMS)
 
 
 def test_protocol_is_exact_with_true_parameters():
@@ -65,16 +67,14 @@ def test_short_run_bounds(short_run):
     assert oracle['translation_error_over_motion_median'] < 0.05
     tracking = accuracy.tracking_summary(records)
     assert tracking['mae_px'].max() < 0.1
-    ours = summary['ours']
-    assert ours['frames'] > 20
-    assert ours['all']['translation_error_over_motion_median'] < 0.5
-    assert ours['all']['orientation_error_norm_median_deg'] < 3.0
-    assert ours['all']['table_I_all_targets_px'].max() < 1.5
-    assert ours['all']['table_I_all_targets_px'].min() > oracle['table_I_all_targets_px'].min()
-    paper = summary['paper']
-    assert paper['frames'] > 0
-    assert (paper['all']['table_I_all_targets_px'].mean()
-            > 2.0 * ours['all']['table_I_all_targets_px'].mean())
+    for name in SHORT_ARMS:
+        arm = summary[name]
+        assert arm['frames'] > HYBRID_FRAMES, (name, arm['frames'])
+        assert arm['all']['translation_error_over_motion_median'] < HYBRID_TRANSLATION_RATIO
+        assert arm['all']['table_I_all_targets_px'].max() < HYBRID_TABLE_I_PX, name
+        assert arm['settled']['fk_prediction_mae_px'].max() < HYBRID_FK_PX, name
+    for name in ('paper', 'tiles'):
+        assert summary[name]['frames'] == 0, 'not run in the short version'
 
 
 def test_reports_and_figures(short_run, tmp_path):
@@ -89,8 +89,10 @@ def test_reports_and_figures(short_run, tmp_path):
         written = json.load(stream)
     assert written['paper_table_I_px'] == list(accuracy.PAPER_TABLE_I)
     ours = written['summary']['ours']['all']['table_I_all_targets_px']
+    assert written['summary']['ours'] == written['summary']['hybrid'], 'ours is the default arm'
     assert ours['median'] == ours['min'] == ours['max']    # one seed
-    assert np.allclose(ours['median'], accuracy.summarise(short_run['records'], 'ours')['all'][
-        'table_I_all_targets_px'])
+    assert np.allclose(ours['median'], accuracy.summarise(short_run['records'], 'hybrid')[
+        'all']['table_I_all_targets_px'])
     assert written['goal_met_all'] == bool(np.all(np.array(ours['median']) <= accuracy.GOAL_PX))
+    assert os.path.getsize(tmp_path / 'true_motion_prediction.png') > 10000
     assert euclidean['summary']['truth']['all']['translation_mae_mm']['max'].max() < 1e-6

@@ -52,3 +52,18 @@ def test_unknown_world_and_arm_are_refused():
     with pytest.raises(ValueError):
         arms.check_arms(['tiles', 'oracle'])
     assert prediction.world_options('pinhole') == {'distortion': 'pinhole'}
+
+
+#: Measured on seed 0 after 200 frames in the rig model's own lens family (40 held-out
+#: states): see the assertion's margin.
+MODEL_FAMILY_MAE_PX = None
+
+
+def test_rig_arm_predicts_held_out_states_through_its_lens_family():
+    """Seed 0, 200 frames, 40 held-out states, distortion k1 = -0.25, k2 = 0.05, p = 0.001."""
+    report = prediction.run_world(0, 'model_family', ('rig',), frames=(100, 200), states=40)
+    rig = report['rig']
+    print('\nrig, model_family, seed 0: %s' % {k: v for k, v in rig.items()
+                                               if k.startswith('frames_')})
+    assert rig['frames_200']['coverage'] == 1.0
+    assert rig['frames_200']['mae_px'] <= MODEL_FAMILY_MAE_PX

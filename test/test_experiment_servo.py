@@ -13,10 +13,11 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from visuomotor_ros.experiments import arms
 from visuomotor_ros.experiments import servo_benchmark as bench
 from visuomotor_ros.experiments.harness import SimulatedRobot
 
-SETTINGS = replace(bench.QUICK, explore_motions=150)
+SETTINGS = replace(bench.QUICK, explore_motions=150, learners=())
 STARTS = 3
 
 
@@ -25,7 +26,9 @@ def trained():
     """Yield the robot at home, the frozen learner, the goal view and seeded start poses."""
     robot = SimulatedRobot(seed=3, rate=SETTINGS.camera_rate)
     try:
-        learner = bench.train(robot, SETTINGS, seed=3)
+        learners = bench.train(robot, SETTINGS, seed=3)
+        assert sorted(learners) == sorted(bench.learner_arms(SETTINGS))
+        learner = learners[arms.DEFAULT]
         home = bench.go_to(robot, robot.home)
         goal = {i: np.asarray(home.features[i], float) for i in bench.TARGETS}
         starts = bench.draw_starts(robot, STARTS, np.random.default_rng(2024), SETTINGS)
