@@ -1,12 +1,12 @@
 """The prediction experiment in short: held-out states, scoring, and the arms' ordering.
 
-Short runs (seed 0, 150 frames, 40 held-out states, the rig arms only: the
-tile arms have no prediction at any held-out state that early, which the
-full run shows) check what the full experiment reports: the rig model
-predicts true motions at states the exploration never started from, in the
-pinhole world and through its own lens family, and its error grows without
-bound in neither. Thresholds sit at the values measured on seed 0 plus the
-margin stated beside each.
+The short run (seed 0, 200 frames, 40 held-out states, the rig arm only: the
+tile arms have no prediction at almost any held-out state that early, and
+the hybrid's 32 tilings make it slow, which the full run reports) checks
+what the full experiment reports: the rig model predicts true motions at
+states the exploration never started from through its own lens family (the
+pinhole world is its special case). The threshold sits at the value
+measured on seed 0 plus the margin stated beside it.
 """
 
 import numpy as np
@@ -55,8 +55,9 @@ def test_unknown_world_and_arm_are_refused():
 
 
 #: Measured on seed 0 after 200 frames in the rig model's own lens family (40 held-out
-#: states): see the assertion's margin.
-MODEL_FAMILY_MAE_PX = None
+#: states): 0.019 px (0.054 px after 100 frames); the bound leaves 0.021 px of margin and
+#: stays below the goal of issue 10 at 300 frames (0.05 px).
+MODEL_FAMILY_MAE_PX = 0.04
 
 
 def test_rig_arm_predicts_held_out_states_through_its_lens_family():
