@@ -23,7 +23,7 @@ change is measured as in ``convergence``, with the new cameras.
 
 Usage::
 
-    python -m visuomotor_ros.experiments.adaptation [--frames 300] [--after 150]
+    python -m visuomotor_ros.experiments.adaptation [--frames 300] [--after 100]
     python -m visuomotor_ros.experiments.adaptation --quick
 
 Writes ``results/adaptation.{json,png}``.
@@ -134,7 +134,7 @@ def after_change(records, origin, frame, most=150):
             for r in cv.thinned(records, most)]
 
 
-def run(before=300, after=150, seeds=(0, 1, 2), features='projected', results='results',
+def run(before=300, after=100, seeds=(0, 1, 2), features='projected', results='results',
         arms=arms_.ARMS, noise_px=0.1):
     """Run experiment 2 for every seed; write results/adaptation.{json,png}; return the report."""
     arms = arms_.check_arms(arms)
@@ -225,7 +225,7 @@ def main(argv=None):
     """Command line entry point."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     cv.add_common_arguments(parser, 300)
-    parser.add_argument('--after', type=int, default=150,
+    parser.add_argument('--after', type=int, default=100,
                         help='frames after the grasp change (default %(default)s)')
     args = parser.parse_args(argv)
     args.results = results_folder(args.results, args.quick, 'adaptation')

@@ -51,7 +51,7 @@ estimate, or whose last frames are still outside the band, has not settled
 
 Usage::
 
-    python -m visuomotor_ros.experiments.convergence [--frames 450] [--seeds 0 1 2]
+    python -m visuomotor_ros.experiments.convergence [--frames 300] [--seeds 0 1 2]
     python -m visuomotor_ros.experiments.convergence --quick
 
 Writes ``results/convergence.{json,png}``.
@@ -464,7 +464,7 @@ KEYS = ('settle_updates', 'settle_frames', 'final_error_px', 'floor_px', 'above_
         'first_estimate_updates', 'first_estimate_frames')
 
 
-def run(frames=450, seeds=(0, 1, 2), features='projected', results='results',
+def run(frames=300, seeds=(0, 1, 2), features='projected', results='results',
         arms=arms_.ARMS, noise_px=0.1):
     """Run experiment 1 for every seed; write results/convergence.{json,png}; return the report."""
     arms = arms_.check_arms(arms)
@@ -607,7 +607,7 @@ def add_common_arguments(parser, frames):
 def main(argv=None):
     """Command line entry point."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    add_common_arguments(parser, 450)
+    add_common_arguments(parser, 300)
     args = parser.parse_args(argv)
     args.results = results_folder(args.results, args.quick, 'convergence')
     if args.quick:
