@@ -22,6 +22,14 @@ from visuomotor_ros.experiments.harness import SimulatedRobot
 
 SEED = 4
 SHORT_ARMS = ('rig', 'hybrid')
+#: Measured on seed 4 (rig / hybrid): 132 frames with an estimate; |t^ - t| / |t| 0.017 /
+#: 0.018; Table I (4 targets) at most 0.052 px per coordinate; settled true-motion
+#: prediction at most 0.060 / 0.065 px (the oracle's floor: 0.060 px). Margins: 32 frames,
+#: a factor 2, the goal of issue 10 (0.1 px), a factor ~1.8.
+HYBRID_FRAMES = 100
+HYBRID_TRANSLATION_RATIO = 0.04
+HYBRID_TABLE_I_PX = 0.1
+HYBRID_FK_PX = 0.12
 
 
 @pytest.fixture(scope='module')
