@@ -427,8 +427,12 @@ def parameter_ratios(records, truth, most=250, origin=0):
 def plot_parameters(axis, panel, label='', key='updates'):
     """Plot a :func:`parameter_ratios` panel against ``key`` ('updates' or 'frame')."""
     ratios = np.array(panel['ratios'], dtype=float)
-    if len(ratios):
+    if len(ratios) and np.isfinite(ratios).any():
         axis.plot(panel[key], ratios, linewidth=0.8)
+    else:
+        axis.text(0.5, 0.5, 'no estimate in this run', ha='center', va='center',
+                  transform=axis.transAxes)
+        axis.set_xticks([])
     axis.axhline(1.0, color='k', linestyle=':', linewidth=0.8)
     axis.set_ylim(0.0, 2.0)
     axis.set_ylabel('psi / true value')
