@@ -1,6 +1,6 @@
 """The servo benchmark on the simulated WAM: our servo converges; robust beats least squares.
 
-One short exploration trains the learner (tracked features and forward
+One short exploration trains the default (hybrid) learner (tracked features and forward
 kinematics only, as in ``servo_benchmark``); it is frozen and then servos from
 a few seeded start poses drawn like the benchmark's (up to 10 cm and 15 deg
 from the taught pose). The starts' seed differs from the benchmark's, and the
