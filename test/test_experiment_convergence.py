@@ -20,6 +20,9 @@ from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
 from visuomotor_ros.experiments import convergence, harness
 
 GAIN = 1e4
+#: These tests exercise the tiles' own machinery (pairing, rows, change detection): the
+#: tiles-only learner, not the default hybrid.
+TILES = 'extended'
 
 
 def linear_stream(rng, theta, blocks, k=2, noise=0.1):
@@ -84,7 +87,7 @@ def test_novel_pairing_never_repeats_a_pair_and_still_learns():
     E_home = synthetic.home_pose()
     targets = synthetic.scene_targets(np.random.default_rng(3), E_home, rig, n=1)
     home_state = rig.project(E_home, targets)[0][0]
-    learners = {p: VisuomotorLearner(LearnerConfig(pairing=p, tilings=2))
+    learners = {p: VisuomotorLearner(LearnerConfig(mode=TILES, pairing=p, tilings=2))
                 for p in ('all', 'novel')}
     for pairing, learner in learners.items():
         synthetic_run(np.random.default_rng(4), rig, E_home, targets, 120, learner)
@@ -101,7 +104,7 @@ def test_tile_rows_count_the_bootstrap_samples():
     E_home = synthetic.home_pose()
     targets = synthetic.scene_targets(np.random.default_rng(6), E_home, rig, n=1)
     home_state = rig.project(E_home, targets)[0][0]
-    learner = VisuomotorLearner(LearnerConfig(tilings=1, pairing='novel'))
+    learner = VisuomotorLearner(LearnerConfig(mode=TILES, tilings=1, pairing='novel'))
     rng = np.random.default_rng(7)
     previous = 0
     for E in synthetic.explore_poses(rng, E_home, 160):
@@ -126,7 +129,7 @@ def adapted_error(detect):
     targets = synthetic.scene_targets(rng, E_home, before, n=1)
     home_state = before.project(E_home, targets)[0][0]
     options = {'change_threshold': 10.0, 'change_gain': GAIN} if detect else {}
-    learner = VisuomotorLearner(LearnerConfig(tilings=4, pairing='novel', **options))
+    learner = VisuomotorLearner(LearnerConfig(mode=TILES, tilings=4, pairing='novel', **options))
     synthetic_run(rng, before, E_home, targets, 240, learner)
     tests = synthetic.held_out_motions(rng, before, E_home, targets, 30)
     error_before = synthetic.prediction_error(learner, home_state[None], tests)[0].mean()
@@ -168,7 +171,7 @@ def test_novel_pairing_keeps_its_partner_sets_bounded_and_survives_a_checkpoint(
     rig = synthetic.SyntheticRig(noise=0.25)
     E_home = synthetic.home_pose()
     targets = synthetic.scene_targets(np.random.default_rng(8), E_home, rig, n=1)
-    config = LearnerConfig(tilings=1, pairing='novel', queue_length=8)
+    config = LearnerConfig(mode=TILES, tilings=1, pairing='novel', queue_length=8)
     learner = VisuomotorLearner(config)
     synthetic_run(np.random.default_rng(9), rig, E_home, targets, 60, learner)
     assert max(len(f.paired) for f in learner.queue) <= config.queue_length
