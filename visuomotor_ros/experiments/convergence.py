@@ -491,9 +491,10 @@ def merge_reports(paths):
     A seed's frames are identical whichever process ran them (seeded,
     projected features), so arms run apart (the slow tile arms in a process
     of their own) are compared on the same frames; an arm may have run for
-    more frames than another (a longer run of the same frames). Raises
-    ``ValueError`` for reports of another protocol (features, noise, the
-    parameter panels' seed, frames before a change).
+    more frames than another (a longer run of the same frames). The
+    parameter panels are those of the first report's seed. Raises
+    ``ValueError`` for reports of another protocol (features, noise, frames
+    before a change).
     """
     per_seed, records, panels, config = {}, {}, {}, None
     for path in paths:
@@ -502,13 +503,14 @@ def merge_reports(paths):
         mine = report['config']
         fixed = {k: v for k, v in mine.items() if k in MERGE_FIXED}
         if config is None:
-            config = dict(fixed, seeds=[], arms=[], frames={})
+            config = dict(fixed, seeds=[], arms=[], frames={}, panel_seed=mine['panel_seed'])
         elif any(config.get(k) != v for k, v in fixed.items()):
             raise ValueError('%s has another protocol: %s' % (path, fixed))
         for seed, part in report['per_seed'].items():
             per_seed.setdefault(seed, {}).update(part)
             records.setdefault(seed, {}).update(report['records'][seed])
-        panels.update(report['parameter_panels'])
+        if mine['panel_seed'] == config['panel_seed']:
+            panels.update(report['parameter_panels'])
         config['seeds'] += [v for v in mine['seeds'] if v not in config['seeds']]
         config['arms'] += [a for a in mine['arms'] if a not in config['arms']]
         config['frames'].update(mine['frames'])
@@ -518,7 +520,7 @@ def merge_reports(paths):
 
 
 #: What reports must share to be merged.
-MERGE_FIXED = ('features', 'noise_px', 'panel_seed', 'frames_before')
+MERGE_FIXED = ('features', 'noise_px', 'frames_before')
 
 
 def merge(paths, results):
