@@ -432,7 +432,6 @@ def plot_parameters(axis, panel, label='', key='updates'):
     else:
         axis.text(0.5, 0.5, 'no estimate in this run', ha='center', va='center',
                   transform=axis.transAxes)
-        axis.set_xticks([])
     axis.axhline(1.0, color='k', linestyle=':', linewidth=0.8)
     axis.set_ylim(0.0, 2.0)
     axis.set_ylabel('psi / true value')
