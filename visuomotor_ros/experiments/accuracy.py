@@ -415,6 +415,7 @@ def plot_true_motion(runs, summary, path):
                              color=colour, linestyle='--', linewidth=0.8,
                              label='%s: Table I reprojection' % name)
     axes[0].axhline(GOAL_PX, color='grey', linestyle=':', linewidth=1)
+    axes[0].set_ylim(bottom=1e-3)   # the first frames hardly move: no error to show
     axes[0].set_xlabel('frame')
     axes[0].set_ylabel('MAE, 4 targets (px), median over %d frames' % WINDOW)
     axes[0].set_title('Prediction of the true (FK) motion vs the reprojection of Table I '
