@@ -35,11 +35,13 @@ bench: $(STAMP)
 	$(PY) scripts/bench_latency.py
 	$(PY) -m visuomotor_ros.docs
 
-# Every experiment of docs/experiments.md (Sec. VIII and beyond), into results/; each target
-# that writes a committed results/*.json then re-renders the docs' tables from it (make docs).
+# Every experiment of docs/experiments.md (Sec. VIII and beyond), into results/, each with
+# the learner arms paper, tiles, rig and hybrid on identical frames; then the docs' tables
+# are re-rendered from the JSON (make docs).
 experiments: $(STAMP)
 	$(PY) -m visuomotor_ros.experiments.convergence
 	$(PY) -m visuomotor_ros.experiments.adaptation
+	$(PY) -m visuomotor_ros.experiments.prediction
 	$(PY) -m visuomotor_ros.experiments.accuracy
 	$(PY) -m visuomotor_ros.experiments.servo_benchmark
 	$(PY) -m visuomotor_ros.docs

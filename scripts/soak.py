@@ -233,7 +233,7 @@ def overrides(args, checkpoint):
                    'right_focal_length': args.focal_length,
                    'camera_rate': args.camera_rate, 'real_time_factor': args.real_time_factor},
         'tracker': {},
-        'learner': {'image_width': args.width, 'image_height': args.height,
+        'learner': {'mode': args.mode, 'image_width': args.width, 'image_height': args.height,
                     'tile_widths': [args.tile_width] * 4, 'capacity': args.capacity,
                     'budget': args.budget, 'checkpoint_path': checkpoint,
                     'checkpoint_period': args.checkpoint_period},
@@ -523,6 +523,10 @@ def main(argv=None):
     parser.add_argument('--camera-rate', type=float, default=30.0, help='simulated Hz')
     parser.add_argument('--real-time-factor', type=float, default=0.0,
                         help='simulated over wall time (0: as fast as possible)')
+    parser.add_argument('--mode', default='extended',
+                        choices=('extended', 'paper', 'hybrid', 'rig'),
+                        help="the learner's mode (default: the tiles, whose store the soak "
+                             'fills and evicts from)')
     parser.add_argument('--tile-width', type=float, default=64.0, help='px, all 4 coordinates')
     parser.add_argument('--capacity', type=int, default=320, help='tiles the learner holds')
     parser.add_argument('--budget', type=int, default=4000, help='rank-1 updates per frame')

@@ -1,6 +1,6 @@
 """The servo benchmark on the simulated WAM: our servo converges; robust beats least squares.
 
-One short exploration trains the learner (tracked features and forward
+One short exploration trains the default (hybrid) learner (tracked features and forward
 kinematics only, as in ``servo_benchmark``); it is frozen and then servos from
 a few seeded start poses drawn like the benchmark's (up to 10 cm and 15 deg
 from the taught pose). The starts' seed differs from the benchmark's, and the
@@ -13,12 +13,13 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from visuomotor_ros.experiments import arms
 from visuomotor_ros.experiments import servo_benchmark as bench
 from visuomotor_ros.experiments.harness import SimulatedRobot
 from visuomotor_ros.nodes.servo import ServoParams
 from visuomotor_ros.servoing import convergence
 
-SETTINGS = replace(bench.QUICK, explore_motions=150)
+SETTINGS = replace(bench.QUICK, explore_motions=150, learners=())
 STARTS = 3
 
 
@@ -27,7 +28,9 @@ def trained():
     """Yield the robot at home, the frozen learner, the goal view and seeded start poses."""
     robot = SimulatedRobot(seed=3, rate=SETTINGS.camera_rate)
     try:
-        learner = bench.train(robot, SETTINGS, seed=3)
+        learners = bench.train(robot, SETTINGS, seed=3)
+        assert sorted(learners) == sorted(bench.learner_arms(SETTINGS))
+        learner = learners[arms.DEFAULT]
         home = bench.go_to(robot, robot.home)
         goal = {i: np.asarray(home.features[i], float) for i in bench.TARGETS}
         starts = bench.draw_starts(robot, STARTS, np.random.default_rng(2024), SETTINGS)

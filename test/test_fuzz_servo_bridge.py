@@ -385,7 +385,12 @@ def bridge_goals(draw, bridge):
         message = draw(pose_messages())
     message.header.frame_id = draw(mostly(st.just('base_link'), st.text(max_size=6), 9))
     offset = draw(mostly(st.integers(0, 50_000_000), offsets))
-    message.header.stamp = stamp_from_nanoseconds(max(0, bridge.world.time_ns + offset))
+    stamp = max(0, bridge.world.time_ns + offset)
+    if 0 <= offset <= 50_000_000:
+        # A fresh stamp is newer than the last accepted goal (the world's clock stands
+        # still here, so a fresh stamp would otherwise often be out of order).
+        stamp = max(stamp, bridge._last_goal_ns + 1)
+    message.header.stamp = stamp_from_nanoseconds(stamp)
     return message
 
 

@@ -135,7 +135,7 @@ def test_compiled_learning_equals_the_numpy_reference(mode, forgetting, forgetti
 def test_bank_update_with_forgetting_equals_the_reference_over_many_blocks():
     rng = np.random.default_rng(8)
     for directional in (True, False):
-        bank = VisuomotorLearner(forgetting=0.9, max_trace=np.inf, capacity=8,
+        bank = VisuomotorLearner(mode='extended', forgetting=0.9, max_trace=np.inf, capacity=8,
                                  tilings=4, forgetting_mode='directional' if directional
                                  else 'exponential').banks[0]
         bank.start(np.arange(8), rng.normal(size=(8, 36)), np.stack([np.eye(36)] * 8))
