@@ -137,7 +137,9 @@ def recorded_run(tmp_path):
     recorder = None
     try:
         recorder = start_recording(observer, bag, THIN_PERIOD)
-        start_recorded_graph(graph, observer, recorder, bridge={'real_time_factor': 1.0},
+        # The 15 Hz camera this test's thinning and loss bounds are measured at.
+        start_recorded_graph(graph, observer, recorder,
+                             bridge={'camera_rate': 15.0, 'real_time_factor': 1.0},
                              learner={'checkpoint_path': online, 'checkpoint_period': 0.0,
                                       'mode': MODE})
         explore(observer, EXPLORE_SECONDS, TIMEOUT)
