@@ -217,7 +217,7 @@ class LearnerConfig:
     residual_width: float = 32.0
     residual_tilings: int = 16
     residual_weight: float = 2.0
-    residual_gate_px: float = 3.0
+    residual_gate_px: float = 10.0
     residual_forgetting: float = 1.0
     forgetting_mode: str = 'directional'
 
