@@ -7,6 +7,9 @@ STAMP := $(VENV)/.visuomotor-installed
 PYTEST_ARGS ?=
 
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+# One BLAS thread per process: the nodes, tests and experiments run side by side on few
+# cores, and a multi-threaded OpenBLAS there made single SVDs ten times slower.
+export OPENBLAS_NUM_THREADS ?= 1
 
 .PHONY: all venv demo demo-core test bench experiments soak lint docs clean
 
