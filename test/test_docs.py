@@ -300,6 +300,28 @@ def test_a_missing_key_fails_loudly_with_its_name(tmp_path, summary, message):
     assert docs.main(['--root', root]) == 2
 
 
+def test_an_absent_arm_is_its_if_missing_text_and_an_all_null_cell_its_if_null_text(tmp_path):
+    root = str(tmp_path)
+    summary = dict(SUMMARY, tiles={'settle_updates': {'median': None},
+                                   'error': {'median': None, 'max': None}})
+    tiny_repository(root, summary)
+    spec = SPEC.replace("template: '{0} (max {1})'}",
+                        "template: '{0} (max {1})', if_null: none, if_missing: '—'}")
+    write(root, 'docs/tables.yaml', spec + '    - {label: tiles, key: tiles}\n')
+    docs.render_all(root)
+    text = read_from(root, 'docs/page.md')
+    assert '| tiles | never | none | **no** |' in text
+    assert '| rig model | never | 0.20 (max 0.30) | **no** |' in text
+    # the goal column has no if_missing: the absent arm still fails there, naming its key
+    write(root, 'docs/tables.yaml', spec + '    - {label: hybrid, key: hybrid, cells: '
+          '{settle: {if_missing: not run}, goal met: {text: x}}}\n')
+    docs.render_all(root)
+    assert '| hybrid | not run | — | x |' in read_from(root, 'docs/page.md')
+    write(root, 'docs/tables.yaml', spec + '    - {label: hybrid, key: hybrid}\n')
+    with pytest.raises(docs.DocsError, match=re.escape("no key 'summary.hybrid.settle_updates")):
+        docs.render_all(root)
+
+
 def test_a_missing_file_a_null_without_text_and_a_missing_spec_fail_loudly(tmp_path):
     root = str(tmp_path)
     tiny_repository(root, SUMMARY)

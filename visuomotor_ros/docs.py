@@ -47,11 +47,14 @@ import yaml
 DOC_FILES = ('README.md', 'docs/*.md')
 #: Keys of a cell spec (see :func:`render_cell`); a row may carry them for all its cells.
 CELL_KEYS = ('text', 'path', 'paths', 'template', 'format', 'formats', 'scale', 'if_null',
-             'join', 'source', 'if_true', 'if_false', 'at_most', 'at_least', 'thousands')
+             'if_missing', 'join', 'source', 'if_true', 'if_false', 'at_most', 'at_least',
+             'thousands')
 #: Keys of a table spec, of a column and of a row (besides the cell-spec keys).
 TABLE_KEYS = ('source', 'command', 'row_header', 'columns', 'rows', 'note')
 COLUMN_KEYS = ('header',)
 ROW_KEYS = ('label', 'key', 'cells')
+#: Stands for a value whose key is absent (a cell with ``if_missing``).
+ABSENT = object()
 #: The table specs, relative to the repository root.
 TABLE_SPECS = 'docs/tables.yaml'
 
@@ -326,7 +329,10 @@ def render_cell(cell, key, default_source, root, cache, where):
     values, ``format`` (a Python format string, default ``'{:.3g}'``),
     ``scale`` (a factor applied first), ``thousands`` (thin-space thousands
     separators for ``{:,}``), ``if_null`` (the text of a JSON null; without it
-    a null is an error), ``if_true`` / ``if_false``, ``at_most`` /
+    a null is an error; a cell of several paths that are all null is that text
+    once), ``if_missing`` (the text of a value whose key is absent, e.g. an arm
+    not run in one world; without it a missing key is an error), ``if_true`` /
+    ``if_false``, ``at_most`` /
     ``at_least`` (the cell shows whether the value meets the bound, see
     :func:`compare`), ``source`` (another JSON file) and ``join`` (for lists
     and objects).
@@ -343,14 +349,26 @@ def render_cell(cell, key, default_source, root, cache, where):
     formats = cell.get('formats', [cell.get('format', '{:.3g}')] * len(paths))
     if len(formats) != len(paths):
         raise DocsError('%s: %d formats for %d paths' % (where, len(formats), len(paths)))
-    values = []
+    values, raw = [], []
     for path, number in zip(paths, formats):
         keys = [k.replace('{key}', str(key)) for k in split_path(path)]
-        value = lookup(document, keys, source)
+        try:
+            value = lookup(document, keys, source)
+        except DocsError:
+            if 'if_missing' not in cell:
+                raise
+            values.append(str(cell['if_missing']))
+            raw.append(ABSENT)
+            continue
+        raw.append(value)
         where_value = '%s: %s %s' % (where, source, '.'.join(keys))
         if 'at_most' in cell or 'at_least' in cell:
             value = compare(value, cell, document, source, key, where_value)
         values.append(format_value(value, dict(cell, format=number), where_value))
+    if len(raw) > 1 and 'if_null' in cell and all(v is None for v in raw):
+        return str(cell['if_null'])
+    if len(raw) > 1 and 'if_missing' in cell and all(v is ABSENT for v in raw):
+        return str(cell['if_missing'])
     template = cell.get('template', ' / '.join('{%d}' % i for i in range(len(values))))
     return template.format(*values)
 
