@@ -19,7 +19,10 @@
 #   format: '{:.2f}'                 Python format of each number (default '{:.3g}')
 #   formats: ['{:.0f}', '{:.2f}']    one format per path of `paths`
 #   scale: 1e-6                      multiplies numbers before formatting
-#   if_null: never                   text of a JSON null (without it, null is an error)
+#   if_null: never                   text of a JSON null (without it, null is an error); a
+#                                    cell of several paths that are all null shows it once
+#   if_missing: '—'                  text of an absent key (an arm not run in a world);
+#                                    without it, an absent key is an error
 #   at_most / at_least: 5.0 | path   the cell is the check yes/no instead of the value
 #   if_true / if_false               texts of booleans (default yes / **no**)
 #   thousands: true                  thin-space thousands separators (with '{:,.0f}')
@@ -28,7 +31,7 @@
 #   source: results/other.json       this cell's JSON
 #
 # To add a row: append {label: ..., key: ...} to `rows`; e.g. for the arms of
-# results/convergence.json `summary.<arm>.settle_updates.median`, key: <arm>.
+# results/convergence.json `summary.<arm>.settle_frames.median`, key: <arm>.
 
 headline:
   command: make experiments; make bench
@@ -39,63 +42,123 @@ headline:
     - {header: goal, text: ''}
     - {header: 'met?', text: ''}
   rows:
-    - label: 'Fig. 4: updates until the initial tile settles (median of 3 seeds)'
+    - label: 'Fig. 4: frames until the prediction at s1 settles (hybrid, median over seeds)'
+      source: results/convergence.json
+      cells:
+        paper: {text: '—'}
+        ours: {paths: [summary.hybrid.settle_frames.median, config.seeds],
+               formats: ['{:.0f}', '{:d}'], template: '{0} (seeds {1})', if_null: never}
+        goal: {path: goals.settle_frames, format: '≤ {:.0f}'}
+        'met?': {path: goals_met.hybrid.settle_frames.met}
+    - label: 'Fig. 4: updates until it settles (hybrid)'
       source: results/convergence.json
       cells:
         paper: {path: paper_settle_updates, format: '~{:.0f}'}
-        ours: {path: summary.improved.settle_updates.median, format: '{:,.0f}', thousands: true,
+        ours: {path: summary.hybrid.settle_updates.median, format: '{:,.0f}', thousands: true,
                if_null: never}
-        goal: {path: goal_settle_updates, format: '≤ {:.0f}'}
-        'met?': {path: goal_met}
-    - label: 'Fig. 6: updates to re-settle after a grasp change (best arm)'
+        goal: {path: goals.settle_updates, format: '≤ {:.0f}'}
+        'met?': {path: goals_met.hybrid.settle_updates.met}
+    - label: 'Fig. 6: frames to re-settle after a grasp change (hybrid)'
+      source: results/adaptation.json
+      cells:
+        paper: {text: '—'}
+        ours: {paths: [summary.hybrid.resettle_frames.median, config.seeds],
+               formats: ['{:.0f}', '{:d}'], template: '{0} (seeds {1})',
+               if_null: not within the run}
+        goal: {path: goals.resettle_frames, format: '≤ {:.0f}'}
+        'met?': {path: goals_met.hybrid.resettle_frames.met}
+    - label: 'Fig. 6: updates to re-settle (hybrid)'
       source: results/adaptation.json
       cells:
         paper: {path: paper_resettle_updates, format: '~{:.0f}'}
-        ours: {paths: ['summary.detection, excited x1e4.settle_updates.median',
-                       'summary.detection, excited x1e4.error_at_1000_px.median'],
-               formats: ['{:.0f}', '{:.2f}'], if_null: not within the run,
-               template: '{0} ({1} px left at +1 000)'}
-        goal: {path: goal_resettle_updates, format: '≤ {:.0f}'}
-        'met?': {path: goal_met}
-    - label: 'Table I: image-space MAE Lx, Ly, Rx, Ry (px; 4 targets)'
+        ours: {path: summary.hybrid.resettle_updates.median, format: '{:,.0f}', thousands: true,
+               if_null: not within the run}
+        goal: {path: goals.resettle_updates, format: '≤ {:.0f}'}
+        'met?': {path: goals_met.hybrid.resettle_updates.met}
+    - label: 'true-motion prediction after 300 frames, pinhole lens (hybrid, px)'
+      source: results/prediction.json
+      cells:
+        paper: {text: '—'}
+        ours: {paths: [summary.hybrid.pinhole.frames_300.mae_px.median, config.seeds],
+               formats: ['{:.3f}', '{:d}'], template: '{0} (seeds {1})', if_null: no estimate}
+        goal: {path: goals.mae_px, format: '≤ {:.2f}'}
+        'met?': {path: goals_met.hybrid_pinhole.met}
+    - label: "the same, distortion of the rig model's family (hybrid, px)"
+      source: results/prediction.json
+      cells:
+        paper: {text: '—'}
+        ours: {path: summary.hybrid.model_family.frames_300.mae_px.median, format: '{:.3f}',
+               if_null: no estimate}
+        goal: {path: goals.mae_px, format: '≤ {:.2f}'}
+        'met?': {path: goals_met.hybrid_model_family.met}
+    - label: 'the same, distortion the rig model cannot hold: hybrid vs rig model alone (px)'
+      source: results/prediction.json
+      cells:
+        paper: {text: '—'}
+        ours: {paths: [summary.hybrid.unmodeled.frames_300.mae_px.median,
+                       summary.rig.unmodeled.frames_300.mae_px.median],
+               format: '{:.3f}', template: '{0} (rig {1})', if_null: no estimate}
+        goal: {path: goals.unmodeled_hybrid_over_rig, format: 'hybrid ≤ {:.1f} × rig'}
+        'met?': {path: goals_met.hybrid_over_rig_unmodeled.met}
+    - label: 'Table I: image-space MAE Lx, Ly, Rx, Ry (px; 4 targets; hybrid)'
       source: results/image_error.json
       cells:
         paper: {path: paper_table_I_px, format: '{:.3f}'}
-        ours: {path: summary.ours.all.table_I_all_targets_px.median, format: '{:.3f}'}
+        ours: {path: summary.hybrid.all.table_I_all_targets_px.median, format: '{:.3f}'}
         goal: {path: goal_px, format: '≤ {:.2f} each'}
         'met?': {path: goal_met_all}
-    - label: 'Fig. 7: translation MAE x, y, z of the estimated transform (mm)'
+    - label: 'Fig. 7: translation MAE x, y, z of the estimated transform (mm; hybrid)'
       source: results/euclidean_error.json
       cells:
         paper: {text: plot only}
-        ours: {path: summary.ours.all.translation_mae_mm.median, format: '{:.1f}'}
+        ours: {path: summary.hybrid.all.translation_mae_mm.median, format: '{:.1f}'}
         goal: {text: '—'}
         'met?': {text: '—'}
-    - label: 'servo benchmark, 100 starts ≤ 10 cm / 15°: success'
+    - label: 'servo benchmark: success (hybrid)'
       source: results/servo_benchmark.json
       cells:
         paper: {text: 'single step, no rate'}
-        ours: {paths: [summary.ours.success_rate, summary.ibvs.success_rate,
-                       summary.broyden.success_rate],
-               format: '{:.0%}', template: '{0} (IBVS {1}, Broyden {2})'}
-        goal: {path: goals.success_rate, format: '≥ {:.0%}'}
-        'met?': {path: goals_met.success_rate}
-    - label: 'servo benchmark: iterations, median / p90'
+        ours: {paths: [summary.hybrid.success_rate, summary.ibvs.success_rate,
+                       summary.broyden.success_rate, summary.hybrid.runs],
+               formats: ['{:.0%}', '{:.0%}', '{:.0%}', '{:d}'],
+               template: '{0} (IBVS {1}, Broyden {2}; {3} starts)'}
+        goal: {path: goals.issue_10.success_rate, format: '{:.0%}'}
+        'met?': {path: goals_met.hybrid_success_all}
+    - label: 'servo benchmark: final pose error, median (hybrid vs calibrated IBVS)'
+      source: results/servo_benchmark.json
+      cells:
+        paper: {text: '—'}
+        ours: {paths: [summary.hybrid.translation_mm_median, summary.hybrid.rotation_deg_median,
+                       summary.ibvs.translation_mm_median, summary.ibvs.rotation_deg_median],
+               format: '{:.2f}', template: '{0} mm / {1}° (IBVS {2} mm / {3}°)'}
+        goal: {path: goals.issue_10.translation_mm_median}
+        'met?': {path: goals_met.hybrid_pose_error_vs_ibvs}
+    - label: 'servo benchmark: iterations, median / p90 (hybrid)'
       source: results/servo_benchmark.json
       cells:
         paper: {path: paper.iterations, format: '{:.0f} (single step)'}
-        ours: {paths: [summary.ours.iterations_median, summary.ours.iterations_p90],
+        ours: {paths: [summary.hybrid.iterations_median, summary.hybrid.iterations_p90],
                format: '{:.0f}'}
         goal: {path: goals.iterations_median, format: 'median ≤ {:.0f}'}
         'met?': {path: goals_met.iterations_median}
-    - label: 'one of five targets jumps 20 px: success (Cauchy / Huber / least squares)'
+    - label: 'one of five targets jumps 20 px: success (Cauchy; Huber / least squares)'
       source: results/servo_benchmark.json
       cells:
         paper: {text: '—'}
         ours: {paths: [summary.jump_cauchy.success_rate, summary.jump_huber.success_rate,
-                       summary.jump_linear.success_rate], format: '{:.0%}'}
-        goal: {text: '—'}
-        'met?': {text: '—'}
+                       summary.jump_linear.success_rate], format: '{:.0%}',
+               template: '{0} ({1} / {2})'}
+        goal: {path: goals.outliers_success_rate, format: 'Cauchy ≥ {:.0%}'}
+        'met?': {path: goals_met.jump_cauchy}
+    - label: 'one of five targets has a wrong id: success (Cauchy; Huber / least squares)'
+      source: results/servo_benchmark.json
+      cells:
+        paper: {text: '—'}
+        ours: {paths: [summary.wrong_id_cauchy.success_rate, summary.wrong_id_huber.success_rate,
+                       summary.wrong_id_linear.success_rate], format: '{:.0%}',
+               template: '{0} ({1} / {2})'}
+        goal: {path: goals.outliers_success_rate, format: 'Cauchy ≥ {:.0%}'}
+        'met?': {path: goals_met.wrong_id_cauchy}
     - label: 'rank-1 update, learner hot path (µs)'
       source: results/bench_core.json
       cells:
@@ -121,13 +184,14 @@ headline:
 convergence:
   source: results/convergence.json
   command: .venv/bin/python -m visuomotor_ros.experiments.convergence
-  row_header: pairing (LearnerConfig)
+  row_header: learner arm
   columns:
-    - header: rows consumed before the bootstrap, median (min–max)
-      paths: ['summary.{key}.bootstrap_updates.median', 'summary.{key}.bootstrap_updates.min',
-              'summary.{key}.bootstrap_updates.max']
+    - header: frames until settled, median (min–max)
+      paths: ['summary.{key}.settle_frames.median', 'summary.{key}.settle_frames.min',
+              'summary.{key}.settle_frames.max']
       format: '{:,.0f}'
       thousands: true
+      if_null: never
       template: '{0} ({1}–{2})'
     - header: updates until settled, median (min–max)
       paths: ['summary.{key}.settle_updates.median', 'summary.{key}.settle_updates.min',
@@ -137,103 +201,218 @@ convergence:
       if_null: never
       template: '{0} ({1}–{2})'
     - header: seeds never settled
-      path: 'summary.{key}.settle_updates.not_settled'
+      path: 'summary.{key}.settle_frames.not_settled'
       format: '{:d}'
-    - header: frames until settled, median
-      path: 'summary.{key}.settle_frame.median'
-      format: '{:,.0f}'
-      thousands: true
-      if_null: never
     - header: final held-out error, median (min–max) px
       paths: ['summary.{key}.final_error_px.median', 'summary.{key}.final_error_px.min',
               'summary.{key}.final_error_px.max']
-      format: '{:.2f}'
+      format: '{:.3f}'
+      if_null: no estimate
       template: '{0} ({1}–{2})'
+    - header: floor, median (px)
+      path: 'summary.{key}.floor_px.median'
+      format: '{:.3f}'
+    - header: above the floor, median (px)
+      path: 'summary.{key}.above_floor_px.median'
+      format: '{:+.3f}'
+      if_null: no estimate
+    - header: frames per run
+      path: 'config.frames.{key}'
+      format: '{:,}'
+      thousands: true
+    - {header: seeds, path: config.seeds, format: '{:d}'}
   rows:
-    - {label: "`all` (the core's default)", key: baseline}
-    - {label: '`novel`', key: novel pairs}
-    - {label: '`novel`, `min_excitation` 0.3', key: improved}
+    - {label: "`paper` (the paper's tiles and RLS)", key: paper}
+    - {label: '`tiles` (extended RLS)', key: tiles}
+    - {label: '`rig` (rig model alone)', key: rig}
+    - {label: '`hybrid` (rig model + residual tiles; default)', key: hybrid}
 
 adaptation:
   source: results/adaptation.json
   command: .venv/bin/python -m visuomotor_ros.experiments.adaptation
-  row_header: arm
+  row_header: learner arm
   columns:
-    - header: '+150 updates (px)'
-      paths: ['summary.{key}.error_at_150_px.median', 'summary.{key}.error_at_150_px.min',
-              'summary.{key}.error_at_150_px.max']
-      format: '{:.2f}'
-      template: '{0} ({1}–{2})'
-    - header: '+500'
-      paths: ['summary.{key}.error_at_500_px.median', 'summary.{key}.error_at_500_px.min',
-              'summary.{key}.error_at_500_px.max']
-      format: '{:.2f}'
-      template: '{0} ({1}–{2})'
-    - header: '+1 000'
-      paths: ['summary.{key}.error_at_1000_px.median', 'summary.{key}.error_at_1000_px.min',
-              'summary.{key}.error_at_1000_px.max']
-      format: '{:.2f}'
-      template: '{0} ({1}–{2})'
-    - header: peak after the change
-      path: 'summary.{key}.peak_error_after_change_px.median'
-      format: '{:.2f}'
-    - header: updates until re-settled, median
-      path: 'summary.{key}.settle_updates.median'
-      format: '{:.0f}'
+    - header: frames until re-settled, median (min–max)
+      paths: ['summary.{key}.resettle_frames.median', 'summary.{key}.resettle_frames.min',
+              'summary.{key}.resettle_frames.max']
+      format: '{:,.0f}'
+      thousands: true
       if_null: not within the run
+      template: '{0} ({1}–{2})'
+    - header: updates until re-settled, median
+      path: 'summary.{key}.resettle_updates.median'
+      format: '{:,.0f}'
+      thousands: true
+      if_null: not within the run
+    - header: error before the change (px)
+      path: 'summary.{key}.before_final_error_px.median'
+      format: '{:.3f}'
+      if_null: no estimate
+    - header: peak after the change (px)
+      path: 'summary.{key}.peak_error_after_change_px.median'
+      format: '{:.3f}'
+      if_null: no estimate
+    - header: '+10 / +30 / +100 frames (px)'
+      paths: ['summary.{key}.error_at_10_frames_px.median',
+              'summary.{key}.error_at_30_frames_px.median',
+              'summary.{key}.error_at_100_frames_px.median']
+      format: '{:.3f}'
+      if_null: no estimate
+    - header: change alarms, median
+      path: 'summary.{key}.change_alarms.median'
+      format: '{:.0f}'
+    - header: frames before / after
+      paths: [config.frames_before, 'config.frames_after.{key}']
+      format: '{:,}'
+      thousands: true
+    - {header: seeds, path: config.seeds, format: '{:d}'}
   rows:
-    - {label: "no adaptation (the paper's RLS)", key: no adaptation}
-    - {label: 'forgetting λ = 0.995, no wind-up guard', key: forgetting}
-    - {label: 'change detection, Σ × 1e4', key: detection x1e4}
-    - {label: 'change detection, Σ × 100', key: detection}
-    - {label: 'change detection, reset in the excited subspace × 1e4',
-       key: 'detection, excited x1e4'}
+    - {label: '`paper`', key: paper}
+    - {label: '`tiles`', key: tiles}
+    - {label: '`rig`', key: rig}
+    - {label: '`hybrid` (default)', key: hybrid}
+
+prediction:
+  source: results/prediction.json
+  command: .venv/bin/python -m visuomotor_ros.experiments.prediction
+  row_header: lens world
+  columns:
+    - header: '`paper`'
+      paths: ['summary.paper.{key}.frames_300.mae_px.median',
+              'summary.paper.{key}.frames_300.coverage.median']
+      formats: ['{:.3f}', '{:.0%}']
+      template: '{0} ({1})'
+      if_null: no estimate
+      if_missing: '—'
+    - header: '`tiles`'
+      paths: ['summary.tiles.{key}.frames_300.mae_px.median',
+              'summary.tiles.{key}.frames_300.coverage.median']
+      formats: ['{:.3f}', '{:.0%}']
+      template: '{0} ({1})'
+      if_null: no estimate
+      if_missing: '—'
+    - header: '`rig`'
+      paths: ['summary.rig.{key}.frames_300.mae_px.median',
+              'summary.rig.{key}.frames_300.coverage.median']
+      formats: ['{:.3f}', '{:.0%}']
+      template: '{0} ({1})'
+      if_null: no estimate
+      if_missing: '—'
+    - header: '`hybrid`'
+      paths: ['summary.hybrid.{key}.frames_300.mae_px.median',
+              'summary.hybrid.{key}.frames_300.coverage.median']
+      formats: ['{:.3f}', '{:.0%}']
+      template: '{0} ({1})'
+      if_null: no estimate
+      if_missing: '—'
+    - {header: states, path: config.states, format: '{:d}'}
+    - {header: seeds, path: config.seeds, format: '{:d}'}
+  rows:
+    - {label: pinhole, key: pinhole}
+    - {label: "the rig model's distortion family", key: model_family}
+    - {label: 'unmodelled distortion (k3, image warp)', key: unmodeled}
+  note: >-
+    After 300 frames: mean absolute error (px) of the predicted true motion at the held-out
+    states, median over seeds, with the share of states the arm has a prediction for in
+    brackets; '—': the arm was not run in that world.
+
+prediction_frames:
+  source: results/prediction.json
+  command: .venv/bin/python -m visuomotor_ros.experiments.prediction
+  row_header: 'lens world: `rig` / `hybrid` (px)'
+  columns:
+    - header: 50 frames
+      paths: ['summary.rig.{key}.frames_50.mae_px.median',
+              'summary.hybrid.{key}.frames_50.mae_px.median']
+      format: '{:.3f}'
+      if_null: no estimate
+      if_missing: '—'
+    - header: 100 frames
+      paths: ['summary.rig.{key}.frames_100.mae_px.median',
+              'summary.hybrid.{key}.frames_100.mae_px.median']
+      format: '{:.3f}'
+      if_null: no estimate
+      if_missing: '—'
+    - header: 300 frames
+      paths: ['summary.rig.{key}.frames_300.mae_px.median',
+              'summary.hybrid.{key}.frames_300.mae_px.median']
+      format: '{:.3f}'
+      if_null: no estimate
+      if_missing: '—'
+    - header: 1 000 frames
+      paths: ['summary.rig.{key}.frames_1000.mae_px.median',
+              'summary.hybrid.{key}.frames_1000.mae_px.median']
+      format: '{:.3f}'
+      if_null: no estimate
+      if_missing: '—'
+    - header: ms per frame
+      paths: ['summary.rig.{key}.ms_per_frame.median', 'summary.hybrid.{key}.ms_per_frame.median']
+      format: '{:.0f}'
+      if_missing: '—'
+  rows:
+    - {label: pinhole, key: pinhole}
+    - {label: "the rig model's distortion family", key: model_family}
+    - {label: 'unmodelled distortion', key: unmodeled}
+  note: >-
+    Mean absolute error of the predicted true motion, median over seeds; 'no estimate': no
+    prediction yet; '—': that frame count was not run for the arm.
 
 image_error:
   source: results/image_error.json
   command: .venv/bin/python -m visuomotor_ros.experiments.accuracy
   row_header: estimator
   columns:
+    - header: frames with an estimate (per seed)
+      path: 'summary.{key}.frames'
+      format: '{:,}'
+      thousands: true
     - header: Table I, 4 targets (px)
       path: 'summary.{key}.all.table_I_all_targets_px.median'
       format: '{:.3f}'
+      if_missing: '—'
     - header: Table I, target 0 (px)
       path: 'summary.{key}.all.table_I_target0_px.median'
       format: '{:.3f}'
+      if_missing: '—'
     - header: Table I, second half of the frames (px)
       path: 'summary.{key}.settled.table_I_all_targets_px.median'
       format: '{:.3f}'
+      if_missing: '—'
     - header: prediction of the true motion (px)
       path: 'summary.{key}.all.fk_prediction_mae_px.median'
       format: '{:.3f}'
+      if_missing: '—'
   rows:
-    - {label: 'ours (extended RLS, precision-weighted average)', key: ours}
-    - {label: 'extended RLS, plain mean (Eq. 18)', key: mean}
-    - {label: "the paper's algebraic RLS, plain mean", key: paper}
+    - {label: "`paper` (the paper's tiles and RLS)", key: paper}
+    - {label: '`tiles` (extended RLS)', key: tiles}
+    - {label: '`rig` (rig model alone)', key: rig}
+    - {label: '`hybrid` (default)', key: hybrid}
     - {label: 'exact parameters, tracked states (the tracking floor)', key: oracle}
     - {label: 'exact parameters, noise-free states (checks the protocol)', key: truth,
-       format: '{:.1e}'}
+       format: '{:.1e}', cells: {'frames with an estimate (per seed)': {format: '{:,}'}}}
   note: >-
-    Median over seeds of the mean absolute error per coordinate (Lx, Ly, Rx, Ry). The
-    paper's Table I (one target): see the headline table.
+    Median over seeds of the mean absolute error per coordinate (Lx, Ly, Rx, Ry); '—': the
+    arm never had parameters for the four initial states within the run. The paper's
+    Table I (one target): see the headline table.
 
 table_I_spread:
   source: results/image_error.json
   command: .venv/bin/python -m visuomotor_ros.experiments.accuracy
   row_header: coordinate
   columns:
-    - header: median (px)
-      path: 'summary.ours.all.table_I_all_targets_px.median.{key}'
+    - header: hybrid, median (px)
+      path: 'summary.hybrid.all.table_I_all_targets_px.median.{key}'
       format: '{:.3f}'
     - header: min over seeds
-      path: 'summary.ours.all.table_I_all_targets_px.min.{key}'
+      path: 'summary.hybrid.all.table_I_all_targets_px.min.{key}'
       format: '{:.3f}'
     - header: max over seeds
-      path: 'summary.ours.all.table_I_all_targets_px.max.{key}'
+      path: 'summary.hybrid.all.table_I_all_targets_px.max.{key}'
       format: '{:.3f}'
     - header: paper (one target)
       path: 'paper_table_I_px.{key}'
       format: '{:.4f}'
+    - {header: seeds, path: seeds, format: '{:d}'}
   rows:
     - {label: Lx, key: 0}
     - {label: Ly, key: 1}
@@ -248,65 +427,81 @@ euclidean_error:
     - header: translation MAE x, y, z (mm)
       path: 'summary.{key}.all.translation_mae_mm.median'
       format: '{:.2f}'
+      if_missing: '—'
     - header: orientation MAE (°)
       path: 'summary.{key}.all.orientation_mae_deg.median'
-      format: '{:.2f}'
+      format: '{:.3f}'
+      if_missing: '—'
     - header: translation error / motion, median
       path: 'summary.{key}.all.translation_error_over_motion_median.median'
       format: '{:.3f}'
+      if_missing: '—'
   rows:
-    - {label: ours, key: ours}
-    - {label: 'extended RLS, plain mean', key: mean}
-    - {label: "the paper's algebraic RLS", key: paper}
+    - {label: '`paper`', key: paper}
+    - {label: '`tiles`', key: tiles}
+    - {label: '`rig`', key: rig}
+    - {label: '`hybrid` (default)', key: hybrid}
     - {label: 'exact parameters, tracked states', key: oracle}
+  note: >-
+    '—': the arm never had parameters for the four initial states within the run.
 
 tracking_floor:
   source: results/image_error.json
   command: .venv/bin/python -m visuomotor_ros.experiments.accuracy
-  row_header: seed
+  row_header: run (position in `seeds`)
   columns:
     - header: tracked − true, mean absolute Lx, Ly, Rx, Ry (px)
       path: 'tracking_error_per_seed.{key}.mae_px'
       format: '{:.3f}'
+      if_missing: not run
     - header: largest (px)
       path: 'tracking_error_per_seed.{key}.max_px'
       format: '{:.2f}'
+      if_missing: not run
   rows:
-    - {label: '0', key: '0'}
-    - {label: '1', key: '1'}
-    - {label: '2', key: '2'}
+    - {label: '1st', key: '0'}
+    - {label: '2nd', key: '1'}
+    - {label: '3rd', key: '2'}
 
 servo_benchmark:
   source: results/servo_benchmark.json
   command: .venv/bin/python -m visuomotor_ros.experiments.servo_benchmark
   row_header: method
   columns:
+    - {header: runs (starts × seeds), path: 'summary.{key}.runs', format: '{:d}'}
     - {header: success, path: 'summary.{key}.success_rate', format: '{:.0%}'}
     - header: iterations median / p90
       paths: ['summary.{key}.iterations_median', 'summary.{key}.iterations_p90']
       format: '{:.0f}'
+      if_null: '—'
     - header: final pose error, median (p90)
       paths: ['summary.{key}.translation_mm_median', 'summary.{key}.rotation_deg_median',
               'summary.{key}.translation_mm_p90', 'summary.{key}.rotation_deg_p90']
       format: '{:.2f}'
+      if_null: '—'
       template: '{0} mm / {1}° ({2} mm / {3}°)'
     - header: final image error, median (px)
       path: 'summary.{key}.final_error_px_median'
       format: '{:.2f}'
+      if_null: '—'
   rows:
-    - {label: 'ours (learned, uncalibrated; Cauchy)', key: ours}
+    - {label: '`hybrid` (learned, uncalibrated; Cauchy; the default)', key: hybrid}
+    - {label: '`rig` (learned, uncalibrated; Cauchy)', key: rig}
     - {label: 'IBVS (calibrated)', key: ibvs}
     - {label: 'Broyden (uncalibrated)', key: broyden}
-    - {label: "ours, the paper's single step", key: single_step}
+    - {label: "`hybrid`, the paper's single step", key: single_step}
   note: >-
-    Iterations and errors are over the successful runs of each method (100 starts).
+    Iterations and errors are over the successful runs of each method.
 
 servo_robust:
   source: results/servo_benchmark.json
   command: .venv/bin/python -m visuomotor_ros.experiments.servo_benchmark
   row_header: one of five targets mis-tracked, loss
   columns:
+    - {header: runs (starts × seeds), path: 'summary.{key}.runs', format: '{:d}'}
     - {header: success, path: 'summary.{key}.success_rate', format: '{:.0%}'}
+    - {header: each good target within tolerance, path: 'summary.{key}.each_within_tolerance_rate',
+       format: '{:.0%}'}
     - header: iterations median / p90
       paths: ['summary.{key}.iterations_median', 'summary.{key}.iterations_p90']
       format: '{:.0f}'
@@ -322,6 +517,8 @@ servo_robust:
     - {label: '20 px jump, least squares', key: jump_linear}
     - {label: '20 px jump, Huber', key: jump_huber}
     - {label: '20 px jump, Cauchy', key: jump_cauchy}
+  note: >-
+    Our servo with the `hybrid` learner and the given loss.
 
 bench_core:
   source: results/bench_core.json
@@ -465,21 +662,3 @@ demo:
     - {label: 'after the grasp change: final pose error (mm, °)',
        path: after_grasp_change.final_pose_error_mm_deg, format: '{:.2f}'}
     - {label: 'exit codes', path: exit_codes, format: '{}'}
-
-# Waiting for results/prediction.json (the rig-model and hybrid learners); add it with
-# a marker `<!-- BEGIN GENERATED: table prediction -->` in docs/experiments.md:
-# prediction:
-#   source: results/prediction.json
-#   command: .venv/bin/python -m visuomotor_ros.experiments.prediction
-#   row_header: learner
-#   columns:
-#     - {header: pinhole, path: 'summary.{key}.pinhole.frames_300.mae_px.median', format: '{:.2f}'}
-#     - {header: model family, path: 'summary.{key}.model_family.frames_300.mae_px.median',
-#        format: '{:.2f}'}
-#     - {header: unmodelled, path: 'summary.{key}.unmodeled.frames_300.mae_px.median',
-#        format: '{:.2f}'}
-#   rows:
-#     - {label: "the paper's tiles", key: paper}
-#     - {label: tiles, key: tiles}
-#     - {label: rig model, key: rig}
-#     - {label: hybrid, key: hybrid}
