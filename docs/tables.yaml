@@ -104,14 +104,16 @@ headline:
       source: results/image_error.json
       cells:
         paper: {path: paper_table_I_px, format: '{:.3f}'}
-        ours: {path: summary.hybrid.all.table_I_all_targets_px.median, format: '{:.3f}'}
+        ours: {path: summary.hybrid.all.table_I_all_targets_px.median, format: '{:.3f}',
+               if_null: no estimate, if_missing: no estimate}
         goal: {path: goal_px, format: '≤ {:.2f} each'}
         'met?': {path: goal_met_all}
     - label: 'Fig. 7: translation MAE x, y, z of the estimated transform (mm; hybrid)'
       source: results/euclidean_error.json
       cells:
         paper: {text: plot only}
-        ours: {path: summary.hybrid.all.translation_mae_mm.median, format: '{:.1f}'}
+        ours: {path: summary.hybrid.all.translation_mae_mm.median, format: '{:.1f}',
+               if_null: no estimate, if_missing: no estimate}
         goal: {text: '—'}
         'met?': {text: '—'}
     - label: 'servo benchmark: success (hybrid)'
@@ -130,7 +132,8 @@ headline:
         paper: {text: '—'}
         ours: {paths: [summary.hybrid.translation_mm_median, summary.hybrid.rotation_deg_median,
                        summary.ibvs.translation_mm_median, summary.ibvs.rotation_deg_median],
-               format: '{:.2f}', template: '{0} mm / {1}° (IBVS {2} mm / {3}°)'}
+               format: '{:.2f}', template: '{0} mm / {1}° (IBVS {2} mm / {3}°)',
+               if_null: no successful run}
         goal: {path: goals.issue_10.translation_mm_median}
         'met?': {path: goals_met.hybrid_pose_error_vs_ibvs}
     - label: 'servo benchmark: iterations, median / p90 (hybrid)'
@@ -138,7 +141,7 @@ headline:
       cells:
         paper: {path: paper.iterations, format: '{:.0f} (single step)'}
         ours: {paths: [summary.hybrid.iterations_median, summary.hybrid.iterations_p90],
-               format: '{:.0f}'}
+               format: '{:.0f}', if_null: no successful run}
         goal: {path: goals.iterations_median, format: 'median ≤ {:.0f}'}
         'met?': {path: goals_met.iterations_median}
     - label: 'one of five targets jumps 20 px: success (Cauchy; Huber / least squares)'
@@ -212,6 +215,7 @@ convergence:
     - header: floor, median (px)
       path: 'summary.{key}.floor_px.median'
       format: '{:.3f}'
+      if_null: '—'
     - header: above the floor, median (px)
       path: 'summary.{key}.above_floor_px.median'
       format: '{:+.3f}'
@@ -261,6 +265,7 @@ adaptation:
     - header: change alarms, median
       path: 'summary.{key}.change_alarms.median'
       format: '{:.0f}'
+      if_null: '—'
     - header: frames before / after
       paths: [config.frames_before, 'config.frames_after.{key}']
       format: '{:,}'
@@ -348,6 +353,7 @@ prediction_frames:
     - header: ms per frame
       paths: ['summary.rig.{key}.ms_per_frame.median', 'summary.hybrid.{key}.ms_per_frame.median']
       format: '{:.0f}'
+      if_null: '—'
       if_missing: '—'
   rows:
     - {label: pinhole, key: pinhole}
@@ -370,18 +376,22 @@ image_error:
       path: 'summary.{key}.all.table_I_all_targets_px.median'
       format: '{:.3f}'
       if_missing: '—'
+      if_null: '—'
     - header: Table I, target 0 (px)
       path: 'summary.{key}.all.table_I_target0_px.median'
       format: '{:.3f}'
       if_missing: '—'
+      if_null: '—'
     - header: Table I, second half of the frames (px)
       path: 'summary.{key}.settled.table_I_all_targets_px.median'
       format: '{:.3f}'
       if_missing: '—'
+      if_null: '—'
     - header: prediction of the true motion (px)
       path: 'summary.{key}.all.fk_prediction_mae_px.median'
       format: '{:.3f}'
       if_missing: '—'
+      if_null: '—'
   rows:
     - {label: "`paper` (the paper's tiles and RLS)", key: paper}
     - {label: '`tiles` (extended RLS)', key: tiles}
@@ -403,12 +413,18 @@ table_I_spread:
     - header: hybrid, median (px)
       path: 'summary.hybrid.all.table_I_all_targets_px.median.{key}'
       format: '{:.3f}'
+      if_null: '—'
+      if_missing: '—'
     - header: min over seeds
       path: 'summary.hybrid.all.table_I_all_targets_px.min.{key}'
       format: '{:.3f}'
+      if_null: '—'
+      if_missing: '—'
     - header: max over seeds
       path: 'summary.hybrid.all.table_I_all_targets_px.max.{key}'
       format: '{:.3f}'
+      if_null: '—'
+      if_missing: '—'
     - header: paper (one target)
       path: 'paper_table_I_px.{key}'
       format: '{:.4f}'
@@ -428,14 +444,17 @@ euclidean_error:
       path: 'summary.{key}.all.translation_mae_mm.median'
       format: '{:.2f}'
       if_missing: '—'
+      if_null: '—'
     - header: orientation MAE (°)
       path: 'summary.{key}.all.orientation_mae_deg.median'
       format: '{:.3f}'
       if_missing: '—'
+      if_null: '—'
     - header: translation error / motion, median
       path: 'summary.{key}.all.translation_error_over_motion_median.median'
       format: '{:.3f}'
       if_missing: '—'
+      if_null: '—'
   rows:
     - {label: '`paper`', key: paper}
     - {label: '`tiles`', key: tiles}
