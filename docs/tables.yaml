@@ -1,7 +1,8 @@
 # Results tables of README.md and docs/*.md: one spec per table, rendered by
 # `make docs` (python -m visuomotor_ros.docs) between the markers
 #   <!-- BEGIN GENERATED: table NAME --> ... <!-- END GENERATED: table NAME -->
-# and checked by test/test_docs.py. A missing file or key fails with its name.
+# and checked by test/test_docs.py. A missing file or key fails with its name (unless
+# the cell gives `if_missing`: an arm not run in some world shows that text).
 #
 # A spec:
 #   source:      the default JSON (relative to the repository root)

@@ -24,7 +24,9 @@ Kinds of block (the words after ``GENERATED:``):
     :func:`render_table`); the command that writes the JSON is printed under it.
 
 A key, file or docstring entry that is missing fails loudly with its name
-(:class:`DocsError`); nothing is ever rendered blank.
+(:class:`DocsError`), unless a table cell names the text of an absent key
+(``if_missing``, e.g. an arm not run in one world); nothing is ever rendered
+blank.
 
 Usage::
 
