@@ -227,7 +227,8 @@ def test_graph_survives_a_bridge_restart(tmp_path):
         for name in ('tracker', 'learner', 'servo'):
             assert graph.processes[name].poll() is None, graph.output(name)
         assert int(servo['time_jumps']) >= 1 and reached, servo
-        assert int(after['rank1_updates']) > int(before['rank1_updates']), 'learning continues'
+        assert int(after['frames_learned']) > int(before['frames_learned']), \
+            'learning continues'
         observer.set_parameters('servo', mode='idle')
     finally:
         observer.close()

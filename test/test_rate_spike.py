@@ -156,7 +156,7 @@ def test_learner_and_servo_stay_bounded_under_ten_times_the_feature_rate(tmp_pat
     second = [int(v['frames_learned']) for phase, v in driver.learner if phase == 'second']
     first = [int(v['frames_learned']) for phase, v in driver.learner if phase == 'first']
     assert first and second and max(second) > max(first), (first, second)
-    assert int(final['rank1_updates']) > 0
+    assert int(final['rig_frames']) > 0   # the default (hybrid) learner's rig model
     # The servo kept pairing fresh parameters with poses until the end: image errors on new
     # data (too_few_targets is computed after the freshness and pose checks).
     errors = {v['image_error_px'] for phase, v in driver.servo
