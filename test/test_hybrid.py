@@ -262,3 +262,22 @@ def test_save_and_load_keep_the_rig_model(tmp_path):
     for state in home_state:
         assert np.array_equal(loaded.parameters(state), learner.parameters(state))
         assert np.array_equal(loaded.predict(state, H), learner.predict(state, H))
+
+
+def test_rig_confidences_of_many_states_equal_the_state_by_state_ones():
+    rng = np.random.default_rng(49)
+    rig = synthetic.SyntheticRig(noise=0.25)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=6)
+    learner = VisuomotorLearner(mode='hybrid')
+    explore(learner, rig, rng, E_home, targets, 60, np.random.default_rng(50))
+    states = np.array(list(rig.observe(E_home, targets, rng).values()))
+    many = learner.rig_confidences(states)
+    assert len(many) == len(states) == 6
+    for state, batch in zip(states, many):
+        one = learner.confidence(state)
+        assert np.allclose(batch.parameters, one.parameters, rtol=1e-12, atol=0.0)
+        assert np.allclose(batch.sigma_px, one.sigma_px, rtol=1e-12) and batch.value == one.value
+        assert batch.coverage.tolist() == one.coverage.tolist()
+    with pytest.raises(ValueError, match='rig mode'):
+        VisuomotorLearner(mode='extended').rig_confidences(states)

@@ -859,7 +859,7 @@ class VisuomotorLearner:
         estimate = _Estimate(state, slots, np.full((2, dim), np.nan), np.full((2, dim), np.nan),
                              np.zeros((2, len(slots)), dtype=bool), np.zeros((2, len(slots))))
         if self.rig is not None:
-            estimate.theta = self._rig_theta(state)
+            estimate.theta = self._rig_theta(state[None])[0]
             return estimate
         for c, bank in enumerate(self.banks):
             index = np.maximum(slots, 0)
@@ -875,19 +875,41 @@ class VisuomotorLearner:
                 estimate.theta[c] = self._to_pixels @ self._theta_from_native(mean)
         return estimate
 
-    def _rig_theta(self, state):
-        """Return the rig model's pixel-unit parameters (2, 36) of ``state`` (4,); NaN if none.
+    def _rig_theta(self, states):
+        """Return the rig model's pixel-unit parameters (n, 2, 36) of states (n, 4); NaN if none.
 
-        With the image residual field, the state is first corrected to the rig
-        model's image (``x_m + delta(x_m) = state``) and the parameters are
+        With the image residual field, each state is first corrected to the
+        rig model's image (``x_m + delta(x_m) = state``) and the parameters are
         carried through the field's local affine map.
         """
         if self.field is None:
-            return self._rig_rows(self.rig.parameters, (2, 36), state[None])[0]
-        model = self.field.correct(state[None])
-        return parameters_through_field(
-            self._rig_rows(self.rig.parameters, (2, 36), model)[0], model[0],
-            self.field.offset(model)[0], self.field.jacobian(model)[0])
+            return self._rig_rows(self.rig.parameters, (2, 36), states)
+        model = self.field.correct(states)
+        theta = self._rig_rows(self.rig.parameters, (2, 36), model)
+        offset, jacobian = self.field.offset(model), self.field.jacobian(model)
+        return np.stack([parameters_through_field(theta[n], model[n], offset[n], jacobian[n])
+                         for n in range(len(states))])
+
+    def rig_confidences(self, states):
+        """Return the :class:`Confidence` of each of states (n, 4) at once (rig modes).
+
+        The same values as :meth:`confidence` state by state, with one call of
+        the rig model for all states (the learner node rates every target of a
+        frame).
+        """
+        if self.rig is None:
+            raise ValueError('rig_confidences needs a rig mode (hybrid or rig)')
+        states = check_finite('states', states, (None, 4))
+        theta = self._rig_theta(states)
+        sigma = self._rig_rows(self.rig.sigma_px, (2,), states)
+        coverage = np.full(2, 1.0 if self.rig.observable else 0.0)
+        out = []
+        for n in range(len(states)):
+            sigma_px = sigma[n] if np.all(np.isfinite(theta[n])) else np.full(2, np.inf)
+            value = float(np.min(coverage / (1.0 + sigma_px ** 2)))
+            out.append(Confidence(np.zeros(2, dtype=np.int64), coverage.copy(), sigma_px,
+                                  np.zeros(2), value, theta[n]))
+        return out
 
     def _theta_from_native(self, params):
         """Return theta (normalised units) of the estimators' own parameters."""

@@ -321,10 +321,13 @@ def predicted_rows(learner, previous, features, motion):
 def parameter_rows(learner, features):
     """Return ids and PARAMETERS rows (n, 81) for the states ``features``."""
     ids = sorted(features)
+    states = np.array([features[i] for i in ids], dtype=float).reshape(len(ids), 4)
+    if learner.rig is not None:
+        confidences = learner.rig_confidences(states)   # one rig-model call for all
+    else:
+        confidences = [learner.confidence(s) for s in states]  # with the parameters
     rows = []
-    for i in ids:
-        state = np.asarray(features[i], dtype=float)
-        confidence = learner.confidence(state)  # with the parameters: one tile lookup
+    for state, confidence in zip(states, confidences):
         rows.append(np.concatenate([state, [confidence.value], confidence.tiles,
                                     confidence.sigma_px, *confidence.parameters]))
     return ids, np.array(rows).reshape(len(ids), len(PARAMETERS) - 1)
