@@ -185,9 +185,13 @@ def test_the_learner_killed_and_restarted_resumes_from_its_checkpoint(ros_env, t
         assert int(values['tiles_held']) == tiles, 'resumed from the checkpoint'
         assert int(values['rank1_updates']) == updates and values['checkpoint_refused'] == '0'
         assert driver.spin(lambda: driver.node.count_subscribers('features') > 0)
-        driver.frames(20)
-        assert driver.spin(lambda: int(driver.values().get('rank1_updates', 0)) > updates), \
-            'learning goes on'
+        def learned_more():
+            # Frames keep coming (a restarted node busy with its first frames drops the
+            # ones that wait: depth 1) until the learner has learned from some.
+            driver.frames(2)
+            return int(driver.values().get('rank1_updates', 0)) > updates
+
+        assert driver.spin(learned_more, timeout=120.0), 'learning goes on'
         print('learner killed after %d rank-1 updates on disk (%d tiles); restarted with them, '
               'then %s' % (updates, tiles, driver.values()['rank1_updates']))
     finally:

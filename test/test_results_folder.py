@@ -37,13 +37,13 @@ class Recorder:
 
 
 def _summary():
-    return {'summary': {}, 'goal_met': True}
+    return {'summary': {}, 'goals_met': {}}
 
 
 EXPERIMENTS = {
     # module: (run's results position, keyword, what run returns)
-    'convergence': (convergence, 5, 'results', _summary()),
-    'adaptation': (adaptation, 6, 'results', _summary()),
+    'convergence': (convergence, 3, 'results', _summary()),
+    'adaptation': (adaptation, 4, 'results', _summary()),
     'accuracy': (accuracy, 4, 'results', (None, None)),
     'servo_benchmark': (servo_benchmark, 1, 'results', {'summary': {}, 'goals_met': {}}),
 }
