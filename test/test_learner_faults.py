@@ -185,6 +185,7 @@ def test_the_learner_killed_and_restarted_resumes_from_its_checkpoint(ros_env, t
         assert int(values['tiles_held']) == tiles, 'resumed from the checkpoint'
         assert int(values['rank1_updates']) == updates and values['checkpoint_refused'] == '0'
         assert driver.spin(lambda: driver.node.count_subscribers('features') > 0)
+
         def learned_more():
             # Frames keep coming (a restarted node busy with its first frames drops the
             # ones that wait: depth 1) until the learner has learned from some.
