@@ -82,6 +82,8 @@ def test_servo_returns_to_the_taught_pose_from_a_displaced_one(running):
     _, observer, home, _ = running
     assert observer.move_arm(home, 60.0) == 'reached'
     assert observer.wait_sim(0.5, 30.0)
+    # The goal view from features of the home pose (the tracker may lag under load).
+    assert observer.wait_features_since(observer.clock_ns)
     assert observer.capture_goal().success
     displaced = displaced_pose(home, seed=3)
     assert observer.move_arm(displaced, 60.0) == 'reached'

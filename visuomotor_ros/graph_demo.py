@@ -241,6 +241,15 @@ class Observer:
         target = self.clock_ns + int(seconds * 1e9)
         return self.spin_until(lambda: self.clock_ns >= target, timeout, progress)
 
+    def wait_features_since(self, stamp_ns, timeout=30.0):
+        """Spin until tracked features stamped at or after ``stamp_ns`` arrived; return whether.
+
+        The tracker may lag the simulation under load: a goal view captured at a
+        pose must come from features of that pose.
+        """
+        return self.spin_until(lambda: self.features is not None
+                               and self.features[0] >= stamp_ns, timeout)
+
     def servo_values(self):
         """Return the servo's latest status values (empty before any)."""
         return self.servo[-1][1] if self.servo else {}
@@ -585,6 +594,7 @@ def servo_episode(observer, home, seed, max_iterations, timeout, progress=None,
     """
     assert observer.move_arm(home, 60.0) == 'reached', 'the arm did not return home'
     observer.wait_sim(0.5, 30.0)
+    assert observer.wait_features_since(observer.clock_ns), 'no features at home'
     capture = observer.capture_goal()
     print('goal captured at home: %s' % capture.message, flush=True)
     goal_images = {side: array_from_image(m) for side, m in observer.images.items()}
