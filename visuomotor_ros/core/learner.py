@@ -1,6 +1,12 @@
 """The online learner of the visuomotor function: Sec. V (tile coding) and Sec. VII (queue).
 
-:class:`VisuomotorLearner` holds, for each camera, one estimator of the 36
+By default (``mode='hybrid'``) the learner is the global rig model of
+``core.rig`` (both cameras and their lens distortion in the hand frame, from
+which Eq. 11 gives any state's parameters) with the image residual field of
+``core.residual``; ``mode='rig'`` is the rig model alone. The modes below are
+the paper's tiles (docs/rig_model.md compares them).
+
+In the tile modes :class:`VisuomotorLearner` holds, for each camera, one estimator of the 36
 parameters per visited tile of the 4-D stereo state. Every frame it receives
 the tracked stereo points ``{target_id: (Lx, Ly, Rx, Ry)}`` and the hand pose
 ``^B E_S`` from forward kinematics. It pairs the new frame with the frames in
@@ -12,7 +18,7 @@ Estimators (see ``rls``):
 
 - ``mode='paper'``: the paper's algebraic RLS on the rows of Eq. 12, built
   from the measured new point (Eqs. 14-16).
-- ``mode='extended'`` (default): RLS on the prediction error, in the
+- ``mode='extended'``: RLS on the prediction error, in the
   depth-ratio coordinates ``psi = theta / (1 + w1)`` of
   ``visuomotor.ratio_regressor``. Its rows are the derivative of the
   predicted new point with respect to psi (the depth-ratio form of Eq. 12's
@@ -47,7 +53,7 @@ from visuomotor_ros.core.geometry import (check_finite, check_transform, invert_
 from visuomotor_ros.core.residual import ImageResidual, parameters_through_field
 from visuomotor_ros.core.rig import RigConfig, RigModel
 
-#: ``hybrid``: the rig model with tiles on its residual (default); ``rig``: the rig model
+#: ``hybrid``: the rig model with an image residual field (default); ``rig``: the rig model
 #: alone; ``extended``: tiles only (prediction-error RLS); ``paper``: tiles with Eq. 12's RLS.
 MODES = ('hybrid', 'rig', 'extended', 'paper')
 #: Modes whose tiles learn the whole visuomotor function (bootstrapped from their samples).
@@ -475,11 +481,12 @@ class VisuomotorLearner:
     def observe(self, features, pose):
         """Learn from one frame; return the number of rank-1 updates made.
 
-        The tiles learn from the frame's pairs with the queue (with the rig
-        model as it stood before the frame, in mode ``hybrid``), then the rig
-        model takes the frame. A rig-model change alarm (grasp or camera
-        change) forgets the tiles' residuals and the queue, whose states were
-        seen before the change.
+        Tile modes: the tiles learn from the frame's pairs with the queue
+        (Sec. VII). Rig modes: the rig model takes the frame (in ``hybrid``
+        corrected by the image residual field, which then learns the frame's
+        residuals to the rig model's points); a change alarm (grasp or camera
+        change) down-weights the residual field. The return value counts the
+        tiles' rank-1 updates (0 in the rig modes).
 
         Parameters
         ----------

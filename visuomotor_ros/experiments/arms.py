@@ -3,7 +3,7 @@
 - ``paper``: the paper's tiles with Eq. 12's algebraic RLS (``mode='paper'``);
 - ``tiles``: tiles only, the prediction-error RLS (``mode='extended'``);
 - ``rig``: the global stereo-rig model alone (``mode='rig'``, ``core.rig``);
-- ``hybrid``: the rig model with tiles learning its residual (``mode='hybrid'``,
+- ``hybrid``: the rig model with an image residual field (``mode='hybrid'``,
   the core's default).
 
 Every arm is the core's ``LearnerConfig`` defaults (the paper's configuration:
