@@ -2,7 +2,8 @@
 
 Runs ``scripts/soak.py`` (the command that makes ``results/soak.json``) as a
 process: bridge, tracker, learner and servo as their console scripts, the
-bridge as fast as it can (320x240), the learner's tile store capped at 256
+bridge at twice real time (320x240; as fast as it can, it runs the 2 000 frames
+in a second or two, too short to sample memory), the learner's tile store capped at 256
 tiles so that its least-recently-used eviction works during the run. The
 checks read the soak's JSON: tiles never above the cap, tiles evicted, no
 ERROR line in any node's log, every node exiting 0 after SIGINT, and each
@@ -21,10 +22,11 @@ from conftest import node_executable
 SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'scripts', 'soak.py')
 FRAMES = 2000
 CAPACITY = 256
-#: Largest second-half growth of a node's resident memory measured in this test (MB: 1.8 in
-#: the run of issue 14, 0.11 on the branch of its fix) and the margin allowed above it (a
+#: Largest second-half growth of a node's resident memory measured in this test (MB: 5.3-6.0,
+#: the learner, whose pooled bootstrap buffers grow towards their bound of 256 tiles x 2
+#: cameras x 16 KB = 8.4 MB; the other nodes <= 0.14) and the margin allowed above it (a
 #: leak of one 320x240 stereo pair per frame would add ~460 MB over the second half).
-MEASURED_MB = 1.8
+MEASURED_MB = 6.0
 MARGIN_MB = 3.0
 GROWTH_MB = MEASURED_MB + MARGIN_MB
 
@@ -32,7 +34,7 @@ GROWTH_MB = MEASURED_MB + MARGIN_MB
 def test_short_soak_keeps_memory_bounded_and_evicts_tiles(tmp_path, ros_env):
     assert node_executable('learner')
     command = [sys.executable, SCRIPT, '--frames', str(FRAMES), '--capacity', str(CAPACITY),
-               '--real-time-factor', '0', '--checkpoint-period', '5', '--sample-period', '1',
+               '--real-time-factor', '2', '--checkpoint-period', '5', '--sample-period', '1',
                '--progress-period', '10', '--results', str(tmp_path),
                '--log-dir', str(tmp_path / 'logs')]
     run = subprocess.run(command, env=ros_env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
