@@ -170,6 +170,27 @@ def test_capacity_bounds_memory_by_evicting_old_tiles():
     assert learner.confidence(home_state[0]).tiles.min() > 0, 'hot tiles survive eviction'
 
 
+def test_bootstrap_buffers_never_outgrow_the_store():
+    """The pooled bootstrap buffers grow to one per slot at most, within the stated bound."""
+    rng = np.random.default_rng(15)
+    rig = synthetic.SyntheticRig(noise=0.25)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=2)
+    capacity = 160  # growing by half from 128 buffers would give 192
+    learner = VisuomotorLearner(mode='extended', capacity=capacity, queue_length=8, tilings=8)
+    bound = learner.memory_bound_bytes()
+    rows = []
+    for E in synthetic.explore_poses(rng, E_home, 120):
+        learner.observe(rig.observe(E, targets, rng), E)
+        rows.append(max(len(pool.count) for pool in learner._boot))
+        held = sum(pool.data.nbytes + pool.count.nbytes + pool.checked.nbytes
+                   for pool in learner._boot)
+        assert held <= bound
+    print('bootstrap buffer rows: max %d of %d slots; evictions %d'
+          % (max(rows), capacity, learner.store.evictions))
+    assert max(rows) == capacity and learner.store.evictions > 0, 'the pool must reach the cap'
+
+
 def test_confidence_grows_with_learning(trained):
     learner, _, _, _, _, home_state = trained
     fresh = VisuomotorLearner(LearnerConfig(mode='extended', queue_length=24))

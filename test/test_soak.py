@@ -7,8 +7,10 @@ in a second or two, too short to sample memory), the learner's tile store capped
 tiles so that its least-recently-used eviction works during the run. The
 checks read the soak's JSON: tiles never above the cap, tiles evicted, no
 ERROR line in any node's log, every node exiting 0 after SIGINT, and each
-node's resident memory growing over the second half by less than the largest
-growth measured plus a stated margin (``MEASURED_MB``, ``MARGIN_MB``). Nothing
+node's resident memory growing over the second half by less than a stated
+margin above the largest growth measured (bridge, tracker, servo) or above
+what the learner's tiles may hold (``LEARNER_BOUND_MB``, from the learner's
+own ``memory_bound_bytes``). Nothing
 here asserts a rate or a duration.
 """
 
@@ -19,16 +21,20 @@ import sys
 
 from conftest import node_executable
 
+from visuomotor_ros.core.learner import VisuomotorLearner
+
 SCRIPT = os.path.join(os.path.dirname(os.path.abspath(__file__)), '..', 'scripts', 'soak.py')
 FRAMES = 2000
 CAPACITY = 256
-#: Largest second-half growth of a node's resident memory measured in this test (MB: 5.3-6.0,
-#: the learner, whose pooled bootstrap buffers grow towards their bound of 256 tiles x 2
-#: cameras x 16 KB = 8.4 MB; the other nodes <= 0.14) and the margin allowed above it (a
-#: leak of one 320x240 stereo pair per frame would add ~460 MB over the second half).
-MEASURED_MB = 6.0
+#: Largest second-half growth of the resident memory of the bridge, tracker and servo measured
+#: in this test (MB, <= 0.43) and the margin allowed above it and above the learner's bound
+#: (a leak of one 320x240 stereo pair per frame would add ~460 MB over the second half).
+MEASURED_MB = 0.5
 MARGIN_MB = 3.0
-GROWTH_MB = MEASURED_MB + MARGIN_MB
+#: The learner may grow by what its tiles may hold (the banks' pages are touched as tiles
+#: fill, the bootstrap buffers grow to one per slot; measured 5.3-10.5 MB against 13.2 MB).
+LEARNER_BOUND_MB = VisuomotorLearner(mode='extended',
+                                     capacity=CAPACITY).memory_bound_bytes() / 2.0**20
 
 
 def test_short_soak_keeps_memory_bounded_and_evicts_tiles(tmp_path, ros_env):
@@ -60,10 +66,12 @@ def test_short_soak_keeps_memory_bounded_and_evicts_tiles(tmp_path, ros_env):
     assert evicted > 0, tiles
     assert soak['learner_final']['frames_learned'] > 0
     growth = {name: memory['second_half_growth_mb'] for name, memory in soak['memory'].items()}
-    print('second-half memory growth (MB): %s; allowed < %.1f MB = %.1f measured + %.1f margin'
-          % ({k: None if v is None else round(v, 2) for k, v in growth.items()}, GROWTH_MB,
-             MEASURED_MB, MARGIN_MB))
+    allowed = {name: (LEARNER_BOUND_MB if name == 'learner' else MEASURED_MB) + MARGIN_MB
+               for name in growth}
+    print('second-half memory growth (MB): %s; allowed < %s (measured or bound + %.1f margin)'
+          % ({k: None if v is None else round(v, 2) for k, v in growth.items()},
+             {k: round(v, 1) for k, v in allowed.items()}, MARGIN_MB))
     for name, memory in soak['memory'].items():
         assert memory['second_half_growth_mb'] is not None, name
-        assert memory['second_half_growth_mb'] < GROWTH_MB, (name, memory)
+        assert memory['second_half_growth_mb'] < allowed[name], (name, memory)
     assert run.returncode == 0, run.stdout[-3000:]

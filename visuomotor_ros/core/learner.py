@@ -361,6 +361,7 @@ class _Reservoirs:
     """
 
     def __init__(self, capacity, size):
+        self.capacity = int(capacity)
         self.index = np.full(capacity, -1, dtype=np.int64)
         self.data = np.empty((0, size, _SAMPLE))
         self.count = np.zeros(0, dtype=np.int64)
@@ -373,9 +374,10 @@ class _Reservoirs:
         new = slots[rows < 0]
         if len(new) > len(self._free):
             # Grow by at least half, in place: a large array is remapped, not copied
-            # (no view of the buffers outlives a call, so no reference check).
+            # (no view of the buffers outlives a call, so no reference check); never
+            # beyond one buffer per slot of the store.
             size = len(self.count)
-            grow = max(len(new) - len(self._free), size // 2, 64)
+            grow = min(max(len(new) - len(self._free), size // 2, 64), self.capacity - size)
             self.data.resize((size + grow,) + self.data.shape[1:], refcheck=False)
             self.count.resize(size + grow, refcheck=False)
             self.checked.resize(size + grow, refcheck=False)
@@ -394,6 +396,12 @@ class _Reservoirs:
         held = rows >= 0
         self._free = np.concatenate([self._free, rows[held]])
         self.index[slots[held]] = -1
+
+    def bound_bytes(self):
+        """Return the bytes the buffers hold when every slot of the store collects."""
+        return self.capacity * (self.data.shape[1] * _SAMPLE * self.data.itemsize
+                                + self.count.itemsize + self.checked.itemsize + 8) \
+            + self.index.nbytes
 
     def __contains__(self, slot):
         """Return True if ``slot`` is collecting samples."""
@@ -1042,6 +1050,18 @@ class VisuomotorLearner:
         held = np.flatnonzero(self.store.keys >= 0)
         for bank in self.banks:
             bank.reset_covariance(held, variance)
+
+    def memory_bound_bytes(self):
+        """Return the bytes the tiles may hold at most: banks and bootstrap buffers.
+
+        The banks are allocated at their capacity (their pages are touched as
+        tiles fill); the bootstrap buffers grow up to one per slot. The rig
+        model's and the residual field's arrays are of fixed size and not
+        counted.
+        """
+        banks = sum(value.nbytes for bank in self.banks for value in vars(bank).values()
+                    if isinstance(value, np.ndarray))
+        return banks + sum(pool.bound_bytes() for pool in self._boot)
 
     def tile_counts(self):
         """Return (tiles held, bootstrapped tiles per camera (2,))."""
