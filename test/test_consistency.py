@@ -5,10 +5,10 @@ import pytest
 
 from visuomotor_ros import synthetic
 from visuomotor_ros.core import geometry
-from visuomotor_ros.core.consistency import mistracked, tracking_residuals
+from visuomotor_ros.core.consistency import mistracked, mistracked_targets, tracking_residuals
 from visuomotor_ros.core.learner import VisuomotorLearner
 
-GATE_PX = 10.0
+GATE_PX = 10.0  # the learner's residual_gate_px default
 
 
 @pytest.fixture(scope='module')
@@ -46,6 +46,7 @@ def views(rig, E_home, targets, count, seed):
 def test_a_jump_or_a_wrong_id_is_flagged_and_good_targets_never_are(trained, mode, capsys):
     learners, rig, E_home, targets = trained
     learner = learners[mode]
+    assert learner.config.residual_gate_px == GATE_PX
     rng = np.random.default_rng(42)
     clean, jumps, swaps = [], 0, 0
     tests = views(rig, E_home, targets, 30, 43)
@@ -59,6 +60,7 @@ def test_a_jump_or_a_wrong_id_is_flagged_and_good_targets_never_are(trained, mod
         jumped[bad] += 20.0 * np.tile([np.cos(angle), np.sin(angle)], 2)
         flags = mistracked(tracking_residuals(learner, ids, jumped, E), GATE_PX)
         jumps += int(flags[bad] and flags.sum() == 1)
+        assert np.array_equal(mistracked_targets(learner, ids, jumped, E), flags)
         swapped = states.copy()
         other = (bad + 1) % len(ids)
         swapped[bad] = states[other]  # the tracker gives another target's point

@@ -83,3 +83,17 @@ def mistracked(residuals, gate_px):
     if 2 * int(flagged.sum()) >= int(known.sum()):
         flagged[:] = False
     return flagged
+
+
+def mistracked_targets(learner, ids, states, pose):
+    """Return which of the targets ``ids`` the learner's rig model says are mis-tracked (n,).
+
+    :func:`mistracked` of :func:`tracking_residuals` with the learner's
+    ``residual_gate_px`` as the gate (the same bound above which the residual
+    field does not learn a residual). All False for tile modes and before the
+    rig model is observable. The learner node and the servo benchmark rate a
+    mis-tracked target's parameters with confidence 0, so the servo leaves it
+    out of its solve.
+    """
+    residuals = tracking_residuals(learner, ids, states, pose)
+    return mistracked(residuals, learner.config.residual_gate_px)
