@@ -51,6 +51,7 @@ os.environ.setdefault('OMP_NUM_THREADS', '1')
 import argparse  # noqa: E402
 import copy  # noqa: E402
 import dataclasses  # noqa: E402
+import functools  # noqa: E402
 import json  # noqa: E402
 import subprocess  # noqa: E402
 import sys  # noqa: E402
@@ -68,10 +69,13 @@ FRAME_S = 1.0 / 30.0
 PAPER_BUDGET = 3000
 BUDGET_GOAL = 30000
 BUDGETS = (3000, 6000, 12000, 18000, 24000, 30000, 36000, 48000)
-#: observe()'s stages: (name, object attribute path, method) timed by wrapping.
-STAGES = (('pairing', None, '_pair_samples'), ('keys', 'coder', 'keys'),
-          ('lookup', 'store', 'acquire'), ('bootstrap', None, '_collect'),
-          ('updates', None, '_update'), ('flush', None, '_flush'))
+#: observe()'s stages of the tiles: (name, dotted attribute path of the object, method)
+#: timed by wrapping (the pairing stage does not include the sample building).
+STAGES = (('pairing', 'tile_learner.visited', 'pair'), ('keys', 'coder', 'keys'),
+          ('lookup', 'store', 'acquire'),
+          ('bootstrap', 'tile_learner', '_collect_bootstrap_samples'),
+          ('updates', 'tile_learner', '_rank1_update'),
+          ('flush', 'tile_learner', '_apply_due_updates'))
 
 
 def bench_kernel(capacity, tiles, rows, repeats, rng):
@@ -147,7 +151,7 @@ class StageTimer:
         self.seconds = {name: 0.0 for name, _, _ in STAGES}
         self.cpu = {name: 0.0 for name, _, _ in STAGES}
         for name, owner, method in STAGES:
-            target = learner if owner is None else getattr(learner, owner)
+            target = functools.reduce(getattr, owner.split('.'), learner)
             setattr(target, method, self._timed(name, getattr(target, method)))
 
     def _timed(self, name, function):
@@ -171,7 +175,7 @@ def stage_costs(learner, stream):
     result = {}
     for clock, total in ((timer.seconds, float(np.sum(times))), (timer.cpu, cpu)):
         s = dict(clock)
-        s['flush'] -= s['updates']            # _flush calls _update: its own share only
+        s['flush'] -= s['updates']  # _apply_due_updates calls _rank1_update: its own share only
         s['other'] = total - sum(s.values())
         for name, value in s.items():
             row = result.setdefault(name, {})

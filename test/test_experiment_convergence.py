@@ -186,7 +186,7 @@ def test_novel_pairing_keeps_its_partner_sets_bounded_and_survives_a_checkpoint(
     E = E_home @ geometry.random_transform(rng, 0.3, 0.1)
     queued = len(restored.queue)
     restored.observe(rig.observe(E, targets, rng), E)
-    assert restored.queue[-1].serial == restored._tick, 'the new frame was queued'
+    assert restored.queue[-1].serial == restored.tile_learner.tick, 'the new frame was queued'
     assert len(restored.queue[-1].paired) >= queued - 1, 'paired with every restored frame'
     assert len({f.serial for f in restored.queue}) == len(restored.queue)
 

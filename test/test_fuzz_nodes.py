@@ -268,7 +268,7 @@ def pair_image(node):
 
 def fingerprint(learner):
     stats = learner.stats
-    return (stats.rank1_updates, stats.bootstrap_samples, learner._tick,
+    return (stats.rank1_updates, stats.bootstrap_samples, learner.tile_learner.tick,
             int((learner.store.keys >= 0).sum()))
 
 

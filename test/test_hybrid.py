@@ -168,7 +168,7 @@ def test_the_residual_field_holds_what_the_rig_model_does_not(capsys):
 
 def state_of(learner):
     """Everything a refused frame must leave as it was."""
-    return (repr(learner.stats), learner._tick, learner._anonymous,
+    return (repr(learner.stats), learner.tile_learner.tick, learner.tile_learner.visited.anonymous,
             [(f.serial, sorted(f.paired), f.states.tobytes()) for f in learner.queue],
             learner.store.keys.tobytes(), [b.theta.tobytes() for b in learner.banks],
             [b.sigma.tobytes() for b in learner.banks],
@@ -220,6 +220,7 @@ def test_confidence_rates_the_precision_weighted_parameters_it_returns():
     learner = VisuomotorLearner(mode='extended')
     explore(learner, rig, rng, E_home, targets, 300, np.random.default_rng(42))
     checked = 0
+    norm, references = learner.tile_learner.normalisation, learner.tile_learner.references
     for state in home_state:
         confidence = learner.confidence(state)
         assert np.array_equal(confidence.parameters, learner.parameters(state), equal_nan=True)
@@ -231,12 +232,12 @@ def test_confidence_rates_the_precision_weighted_parameters_it_returns():
             w = 1.0 / np.maximum(bank.noise[used], 1e-12)
             w = w / w.sum()
             psi = w @ bank.theta[used]
-            assert np.allclose(learner._to_pixels @ visuomotor.theta_from_ratio_parameters(psi),
+            assert np.allclose(norm.to_pixels @ visuomotor.theta_from_ratio_parameters(psi),
                                confidence.parameters[c], rtol=1e-10, atol=0.0)
             cov = np.einsum('t,tpq->pq', w * bank.noise[used], bank.sigma[used])
-            p1 = (state[2 * c:2 * c + 2] - learner._centre) / learner._scale
-            _, J, _ = visuomotor.ratio_prediction_jacobian(psi, learner._references, p1)
-            sigma = learner._scale * np.sqrt(np.einsum('mrp,pq,mrq->mr', J, cov, J).mean())
+            p1 = (state[2 * c:2 * c + 2] - norm.centre) / norm.scale
+            _, J, _ = visuomotor.ratio_prediction_jacobian(psi, references, p1)
+            sigma = norm.scale * np.sqrt(np.einsum('mrp,pq,mrq->mr', J, cov, J).mean())
             assert confidence.sigma_px[c] == pytest.approx(sigma, rel=1e-9)
             checked += 1
     print('\nconfidence checked against an independent computation for %d state-cameras'

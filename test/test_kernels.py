@@ -13,6 +13,7 @@ import pytest
 from visuomotor_ros import synthetic
 from visuomotor_ros.core import geometry, kernels, tiles, visuomotor
 from visuomotor_ros.core.learner import VisuomotorLearner
+from visuomotor_ros.core.tile_learner import TileLearner
 
 
 def reference_rank1(bank, slot, rows, innovations):
@@ -40,10 +41,10 @@ def reference_rank1(bank, slot, rows, innovations):
     return live, square
 
 
-class ReferenceLearner(VisuomotorLearner):
-    """The learner with its update kernel replaced by the numpy reference."""
+class ReferenceTiles(TileLearner):
+    """The tile learner with its update kernel replaced by the numpy reference."""
 
-    def _update(self, c, slots, data):
+    def _rank1_update(self, c, slots, data):
         if not len(slots):
             return 0
         bank, cfg = self.banks[c], self.config
@@ -73,6 +74,13 @@ class ReferenceLearner(VisuomotorLearner):
         return bank.record(unique, live, square, bad)
 
 
+def reference_learner(**settings):
+    """Return a learner whose tiles make their rank-1 updates with :class:`ReferenceTiles`."""
+    learner = VisuomotorLearner(**settings)
+    learner.tile_learner = ReferenceTiles(learner.config)
+    return learner
+
+
 def stream(seed, count):
     rng = np.random.default_rng(seed)
     rig = synthetic.SyntheticRig(noise=0.25)
@@ -91,7 +99,8 @@ def test_compiled_learning_equals_the_numpy_reference(mode, forgetting, forgetti
     settings = dict(mode=mode, forgetting=forgetting, forgetting_mode=forgetting_mode,
                     tilings=4, tile_widths=(96.0,) * 4, queue_length=12, budget=6000,
                     max_trace=1e3)
-    compiled, reference = VisuomotorLearner(**settings), ReferenceLearner(**settings)
+    assert '_rank1_update' in vars(TileLearner), 'the reference replaces a real stage'
+    compiled, reference = VisuomotorLearner(**settings), reference_learner(**settings)
     counts = [(compiled.observe(*f), reference.observe(*f)) for f in frames]
     assert all(a == b for a, b in counts)
     total = sum(a for a, _ in counts)

@@ -84,7 +84,7 @@ def snapshot(learner):
     held = np.flatnonzero(learner.store.keys >= 0)
     return (learner.store.keys.copy(), [b.theta[held].copy() for b in learner.banks],
             [b.sigma[held].copy() for b in learner.banks], len(learner.queue),
-            learner.stats.rank1_updates, learner._tick)
+            learner.stats.rank1_updates, learner.tile_learner.tick)
 
 
 def same(a, b):
@@ -145,7 +145,7 @@ def test_budget_caps_every_frame_deferred_flushes_included(trained, budget):
     counts, waiting = [], []
     for E in synthetic.explore_poses(rng, E_home, 300):
         counts.append(capped.observe(rig.observe(E, targets, rng), E))
-        waiting.append(2 * sum(len(pending[0]) for pending in capped._pending))
+        waiting.append(2 * sum(len(pending) for pending in capped.tile_learner.pending))
     counts = np.array(counts)
     # The rows left waiting stay bounded: at most max_delay + 1 budgets (after the
     # trained learner's own backlog, made with budget 20 000, has drained).
@@ -182,9 +182,9 @@ def test_bootstrap_buffers_never_outgrow_the_store():
     rows = []
     for E in synthetic.explore_poses(rng, E_home, 120):
         learner.observe(rig.observe(E, targets, rng), E)
-        rows.append(max(len(pool.count) for pool in learner._boot))
+        rows.append(max(len(pool.count) for pool in learner.tile_learner.buffers))
         held = sum(pool.data.nbytes + pool.count.nbytes + pool.checked.nbytes
-                   for pool in learner._boot)
+                   for pool in learner.tile_learner.buffers)
         assert held <= bound
     print('bootstrap buffer rows: max %d of %d slots; evictions %d'
           % (max(rows), capacity, learner.store.evictions))

@@ -30,14 +30,15 @@ def model_state(learner):
     """Return every array of a learner's state: tiles, estimators, bootstrap data, queue."""
     held = np.flatnonzero(learner.store.keys >= 0)
     state = {'keys': learner.store.keys.copy(), 'last_used': learner.store.last_used.copy(),
-             'tick': np.array(learner._tick), 'rank1': np.array(learner.stats.rank1_updates)}
+             'tick': np.array(learner.tile_learner.tick),
+             'rank1': np.array(learner.stats.rank1_updates)}
     for c, bank in enumerate(learner.banks):
         for name, value in bank.state(held).items():
             state['cam%d_%s' % (c, name)] = value.copy()
-        for slot, entry in learner._boot[c].items():
-            count = min(entry[1], learner.config.bootstrap_max_samples)
+        for slot, entry in learner.tile_learner.buffers[c].items():
+            count = min(entry.count, learner.config.bootstrap_max_samples)
             state['cam%d_boot_%d' % (c, slot)] = np.concatenate(
-                [entry[0][:count].ravel(), [entry[1]]])
+                [entry.samples[:count].ravel(), [entry.count]])
     state['queue'] = np.concatenate([np.concatenate([f.pose.ravel(), f.ids, f.states.ravel()])
                                      for f in learner.queue]) if learner.queue else np.zeros(0)
     return state

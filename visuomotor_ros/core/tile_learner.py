@@ -1,0 +1,522 @@
+"""The tiles of Secs. V and VII: one estimator of the 36 parameters per visited tile.
+
+:class:`TileLearner` holds, for each camera, an ``rls.RLSBank`` over the
+slots of a ``tiles.TileStore`` of the 4-D stereo state, and the queue of
+visited states (``core.pairing``). One frame runs through the stages of
+Sec. VII, each a method named after it:
+
+1. pairing (``VisitedQueue.pair``) and sample building
+   (``pairing.build_samples``): the frame's pairs with the queue, as rows
+   ``(phi, p1, p2)`` of Eq. 12;
+2. routing (:meth:`TileLearner._route_samples`): each sample to its N tiles
+   (Eq. 17);
+3. bootstrap (:meth:`TileLearner._collect_bootstrap_samples`,
+   :meth:`TileLearner._bootstrap_tiles`): a tile without an estimate buffers
+   its samples until Eq. 15 with ``Sigma_0^-1 = 0`` is well conditioned;
+4. deferral (:meth:`TileLearner._defer_updates`,
+   :meth:`TileLearner._apply_due_updates`): a bootstrapped tile's samples
+   wait until a block is full or ``max_delay`` frames passed;
+5. rank-1 update (:meth:`TileLearner._rank1_update`): Eqs. 14 and 16 (or the
+   extended mode's prediction-error rows), in the compiled kernel.
+
+Queries average a state's tiles (:meth:`TileLearner.average`, Eq. 18).
+"""
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from visuomotor_ros.core import kernels, rls, tiles, visuomotor
+from visuomotor_ros.core.bootstrap import BootstrapBuffers, bootstrap_parameters, SAMPLE_WIDTH
+from visuomotor_ros.core.geometry import check_finite
+from visuomotor_ros.core.pairing import (build_samples, ImageNormalisation, QueuedFrame,
+                                         QueueUndo, VisitedQueue)
+
+#: Modes whose tiles learn the whole visuomotor function (bootstrapped from their samples).
+TILE_MODES = ('extended', 'paper')
+
+
+@dataclass
+class LearnerStats:
+    """Counters of the learner's work."""
+
+    frames: int = 0
+    frames_queued: int = 0
+    rank1_updates: int = 0
+    bootstrap_samples: int = 0
+    bootstrapped_tiles: int = 0
+    skipped_pairs: int = 0
+    last_updates: int = 0
+    change_alarms: int = 0
+    queue_clears: int = 0
+
+
+@dataclass
+class PendingSamples:
+    """The samples waiting for one camera's bootstrapped tiles (the deferral stage).
+
+    Attributes
+    ----------
+    slots : array of int64, shape (k,)
+        The tile of each sample.
+    samples : array, shape (k, 16)
+        ``phi, p1, p2`` (normalised).
+    ticks : array of int64, shape (k,)
+        The frame (tick) each arrived in.
+    """
+
+    slots: np.ndarray
+    samples: np.ndarray
+    ticks: np.ndarray
+
+    @classmethod
+    def empty(cls):
+        """Return no samples."""
+        return cls(np.zeros(0, dtype=np.int64), np.zeros((0, SAMPLE_WIDTH)),
+                   np.zeros(0, dtype=np.int64))
+
+    def __len__(self):
+        """Return the number of samples waiting."""
+        return len(self.slots)
+
+    def added(self, slots, samples, tick, dropped):
+        """Return these samples without those of slots ``dropped``, plus new ones at ``tick``."""
+        keep = ~np.isin(self.slots, dropped)
+        return PendingSamples(np.concatenate([self.slots[keep], slots]),
+                              np.concatenate([self.samples[keep], samples]),
+                              np.concatenate([self.ticks[keep],
+                                              np.full(len(slots), tick, dtype=np.int64)]))
+
+    def due(self, tick, max_block, max_delay, limit=None):
+        """Return the mask (k,) of samples whose tile has ``max_block`` or waited ``max_delay``.
+
+        ``tick=None`` makes every sample due. At most ``limit`` rows (2 per
+        sample) are due, the oldest samples first.
+        """
+        if tick is None:
+            due = np.ones(len(self.slots), dtype=bool)
+        else:
+            unique, inverse, counts = np.unique(self.slots, return_inverse=True,
+                                                return_counts=True)
+            oldest = np.full(len(unique), np.iinfo(np.int64).max)
+            np.minimum.at(oldest, inverse, self.ticks)
+            ready = (counts >= max_block) | (oldest <= tick - max_delay)
+            due = ready[inverse]
+        if limit is not None:
+            due = np.flatnonzero(due)
+            due = np.isin(np.arange(len(self.slots)),
+                          due[np.argsort(self.ticks[due], kind='stable')[:max(limit // 2, 0)]])
+        return due
+
+    def select(self, mask):
+        """Return the samples of ``mask`` (k,)."""
+        return PendingSamples(self.slots[mask], self.samples[mask], self.ticks[mask])
+
+
+@dataclass
+class TileEstimate:
+    """Eq. 18 for one state, with what it is made of (for confidence and prediction).
+
+    Attributes
+    ----------
+    state : array, shape (4,)
+    slots : array of int64, shape (N,)
+        The state's tile slots, -1 where not held.
+    theta : array, shape (2, 36)
+        Pixel-unit parameters per camera, NaN where none.
+    native : array, shape (2, 36)
+        The estimators' own coordinates (tile modes), NaN where none.
+    active : array of bool, shape (2, N)
+        The tiles averaged.
+    weights : array, shape (2, N)
+        Their normalised weights.
+    """
+
+    state: np.ndarray
+    slots: np.ndarray
+    theta: np.ndarray
+    native: np.ndarray
+    active: np.ndarray
+    weights: np.ndarray
+
+    @classmethod
+    def empty(cls, state, slots):
+        """Return the estimate of no tile: NaN parameters."""
+        dim = visuomotor.N_PARAMETERS
+        return cls(state, slots, np.full((2, dim), np.nan), np.full((2, dim), np.nan),
+                   np.zeros((2, len(slots)), dtype=bool), np.zeros((2, len(slots))))
+
+
+@dataclass
+class FrameUndo:
+    """What a frame refused midway (:meth:`TileLearner.observe`) must leave as it was."""
+
+    stats: LearnerStats
+    tick: int
+    queue: QueueUndo
+
+
+class TileLearner:
+    """Per camera, one estimator per visited tile of the stereo state, fed by the queue.
+
+    Parameters
+    ----------
+    config : LearnerConfig
+        In the rig modes (not in ``TILE_MODES``) the store holds one state's
+        tiles and nothing is learned: the queue and the counters are kept.
+
+    Attributes
+    ----------
+    coder : tiles.TileCoder
+    store : tiles.TileStore
+    banks : list of 2 rls.RLSBank
+        The estimators of the left and right camera, one per store slot.
+    buffers : list of 2 BootstrapBuffers
+        The samples of the tiles not bootstrapped yet, per camera.
+    pending : list of 2 PendingSamples
+        The deferred samples of bootstrapped tiles, per camera.
+    visited : pairing.VisitedQueue
+    stats : LearnerStats
+    tick : int
+        Frames observed (the serial of the last one).
+    normalisation : pairing.ImageNormalisation
+    references : array, shape (m, 4, 4)
+        Reference motions the confidence predicts (``visuomotor.reference_motions``).
+    """
+
+    def __init__(self, config):
+        self._config = config
+        self.coder = tiles.TileCoder(config.tile_widths, config.tilings)
+        capacity = config.capacity if config.mode in TILE_MODES else config.tilings
+        self.store = tiles.TileStore(capacity)
+        self.banks = [rls.RLSBank(capacity, forgetting=config.forgetting,
+                                  max_trace=config.max_trace,
+                                  change_threshold=config.change_threshold,
+                                  change_gain=config.change_gain,
+                                  change_cooldown=config.change_cooldown,
+                                  change_reset=config.change_reset,
+                                  forgetting_mode=config.forgetting_mode)
+                      for _ in range(2)]
+        self.normalisation = ImageNormalisation.of_image(config.image_size, config.normalise)
+        self.buffers = [BootstrapBuffers(capacity, config.bootstrap_max_samples)
+                        for _ in range(2)]
+        self.rng = np.random.default_rng(config.seed)
+        self.pending = [PendingSamples.empty(), PendingSamples.empty()]
+        self.visited = VisitedQueue(config)
+        self.stats = LearnerStats()
+        self.tick = 0
+        self.references = visuomotor.reference_motions()
+        self._updated_tiles = 0
+
+    @property
+    def config(self):
+        """The :class:`LearnerConfig`; assigning one (e.g. another budget) applies it."""
+        return self._config
+
+    @config.setter
+    def config(self, config):
+        self._config = config
+        self.visited.config = config
+
+    # ----------------------------------------------------------------- learning
+    def observe(self, ids, states, pose):
+        """Learn one checked frame (Sec. VII); return the rank-1 updates made.
+
+        Parameters
+        ----------
+        ids : array of int, shape (n,)
+        states : array, shape (n, 4)
+            ``visuomotor.check_features``' ids and stereo states (px).
+        pose : array, shape (4, 4)
+            Hand pose ``^B E_S`` (checked).
+
+        Raises
+        ------
+        ValueError
+            On a state outside the tile coder's range, or a frame whose tiles
+            do not fit the store; every counter, the tick and the queue's
+            partner sets are then as they were.
+        """
+        if len(ids):
+            self.coder.coordinates(states)
+        undo = FrameUndo(replace(self.stats), self.tick, self.visited.snapshot())
+        try:
+            return self._learn_frame(ids, states, pose)
+        except ValueError:
+            self.stats, self.tick = undo.stats, undo.tick
+            self.visited.restore(undo.queue)
+            raise
+
+    def _learn_frame(self, ids, states, pose):
+        """Queue the frame and learn its pairs (Sec. VII: queue, pairs, updates)."""
+        self.stats.frames += 1
+        self.tick += 1
+        self.stats.last_updates = 0
+        frame = QueuedFrame(pose, ids, states, serial=self.tick)
+        if not len(ids) or not self.visited.moved(frame):
+            return 0
+        kept, admitted = self.visited.plan(frame)
+        count = 0
+        if self.config.mode in TILE_MODES and (admitted or self.config.pairing == 'all'):
+            count, cleared = self._learn_pairs(frame)
+            if cleared:
+                kept = []
+        if admitted:
+            self.stats.frames_queued += 1
+        self.visited.settle(kept, frame, admitted)
+        self.stats.rank1_updates += count
+        self.stats.last_updates = count
+        return count
+
+    def _learn_pairs(self, frame):
+        """Pair the frame with the queue, build and route its samples; return (updates, clear).
+
+        ``clear``: at least half of the tiles updated alarmed (change
+        detection), so the queue's states, seen before the change, must go.
+        """
+        alarms = sum(bank.alarms for bank in self.banks)
+        self._updated_tiles = 0
+        pairs, skipped = self.visited.pair(frame)
+        self.stats.skipped_pairs += skipped
+        count = self._route_samples(build_samples(pairs, self.normalisation))
+        alarms = sum(bank.alarms for bank in self.banks) - alarms
+        self.stats.change_alarms += alarms
+        clear = bool(alarms and 2 * alarms >= self._updated_tiles)
+        if clear:
+            self.stats.queue_clears += 1
+        return count, clear
+
+    def _route_samples(self, samples):
+        """Send each sample to its N tiles (Eq. 17): bootstrap buffers or deferred updates.
+
+        New tiles are acquired in the store (a tile evicted and re-used starts
+        empty). Then per camera the due deferred samples are applied; returns
+        the rank-1 updates applied, at most ``budget`` (:meth:`_apply_due_updates`).
+        """
+        N = self.config.tilings
+        created = np.zeros(0, dtype=np.int64)
+        if len(samples.cams):
+            slots, created = self.store.acquire(self.coder.keys(samples.states), self.tick)
+            for c in range(2):
+                self.banks[c].clear(created)
+                self.buffers[c].remove(created)
+            job_slot = slots.ravel()
+            job_sample = np.repeat(np.arange(len(samples.cams)), N)
+            job_cam = samples.cams[job_sample]
+        count = 0
+        for c in range(2):
+            if len(samples.cams):
+                mine = job_cam == c
+                active = self.banks[c].active[job_slot]
+                self._collect_bootstrap_samples(c, job_slot[mine & ~active],
+                                                job_sample[mine & ~active], samples.data)
+                self._defer_updates(c, job_slot[mine & active],
+                                    samples.data[job_sample[mine & active]], created)
+            count += self._apply_due_updates(c, limit=self.config.budget - count)
+        return count
+
+    def _collect_bootstrap_samples(self, c, slots, sample_index, data):
+        """Buffer samples of camera ``c``'s tiles without an estimate; bootstrap ready tiles.
+
+        ``slots`` (k,) receive ``data[sample_index]`` (``data`` (m, 16)); the
+        buffers are uniform reservoirs (``BootstrapBuffers.collect``).
+        """
+        if not len(slots):
+            return
+        order = np.argsort(slots, kind='stable')
+        slots, sample_index = slots[order], sample_index[order]
+        self.stats.bootstrap_samples += len(slots)
+        ready = self.buffers[c].collect(slots, sample_index, data, self.rng.random(len(slots)),
+                                        self.config.bootstrap_min_samples)
+        if len(ready):
+            self._bootstrap_tiles(c, ready)
+
+    def _bootstrap_tiles(self, c, ready):
+        """Bootstrap the tiles ``ready`` (slots) whose samples are well conditioned (Eq. 15).
+
+        Eq. 15 with ``Sigma_0^-1 = 0`` on the buffered samples
+        (:func:`bootstrap.bootstrap_parameters`); a tile that passes starts
+        its estimator (``Sigma_1``, Sec. IV) and drops its buffer.
+        """
+        cfg = self.config
+        buffers = self.buffers[c]
+        for group, samples in buffers.checked_samples(ready):
+            # Tiles of one state first collect the same samples: solve each set once.
+            digest = [hash(b.tobytes()) for b in samples]
+            _, first, inverse = np.unique(digest, return_index=True, return_inverse=True)
+            theta, sigma, noise, ok = (value[inverse] for value in bootstrap_parameters(
+                samples[first, :, :12], samples[first, :, 12:14], samples[first, :, 14:16],
+                cfg.mode, cfg.bootstrap_rcond, cfg.refine_iterations))
+            if not np.any(ok):
+                continue
+            slots = group[ok]
+            self.banks[c].start(slots, theta[ok], sigma[ok], noise=noise[ok],
+                                rows=2 * buffers.received(slots))
+            buffers.remove(slots)
+            self.stats.bootstrapped_tiles += int(ok.sum())
+
+    def _defer_updates(self, c, slots, samples, created):
+        """Add samples (k, 16) of camera ``c``'s tiles ``slots`` to its pending updates.
+
+        Those pending for the slots just ``created`` (evicted and re-used) are dropped.
+        """
+        self.pending[c] = self.pending[c].added(slots, samples, self.tick, created)
+
+    def _apply_due_updates(self, c, everything=False, limit=None):
+        """Apply the pending samples of tiles that have a full block or waited long enough.
+
+        A tile touched by one sample per frame would otherwise be read and
+        written whole (36 x 36 doubles) for two rows: deferring its samples
+        until ``max_block`` of them are pending, or for at most ``max_delay``
+        frames, moves the update from memory-bound to compute-bound. At most
+        ``limit`` rows (2 per sample) are applied, the oldest samples first;
+        the others stay pending. Returns the rank-1 updates applied.
+        """
+        pending = self.pending[c]
+        if not len(pending):
+            return 0
+        due = pending.due(None if everything else self.tick, self.config.max_block,
+                          self.config.max_delay, limit)
+        if not due.any():
+            return 0
+        self.pending[c] = pending.select(~due)
+        return self._rank1_update(c, pending.slots[due], pending.samples[due])
+
+    def _rank1_update(self, c, slots, data):
+        """Rank-1 updates of camera ``c``'s bootstrapped tiles from their samples (m, 16).
+
+        Each tile's samples are applied in their order, in blocks of
+        ``max_block`` samples whose rows are built at the tile's parameters
+        after the previous block (``kernels.learn_samples``, Eqs. 14 and 16).
+        Returns the rows applied.
+        """
+        if not len(slots):
+            return 0
+        bank = self.banks[c]
+        order = np.argsort(slots, kind='stable')
+        unique, starts = np.unique(slots[order], return_index=True)
+        self._updated_tiles += len(unique)
+        live, square, bad = kernels.learn_samples(
+            bank.theta, bank.sigma, unique, np.append(starts, len(slots)).astype(np.int64),
+            np.ascontiguousarray(data[order]), self.config.mode == 'extended',
+            self.config.max_block, *bank.forgetting_arguments())
+        return bank.record(unique, live, square, bad)
+
+    def flush(self):
+        """Apply every pending rank-1 update now; return how many were applied."""
+        count = sum(self._apply_due_updates(c, everything=True) for c in range(2))
+        self.stats.rank1_updates += count
+        return count
+
+    # ------------------------------------------------------------------- query
+    def tile_slots(self, state):
+        """Return the checked state (4,) and the slots (N,) of its tiles, -1 where not held."""
+        state = check_finite('state', state, (4,))
+        return state, self.store.find(self.coder.keys(state[None])[0])
+
+    def average(self, state, slots):
+        """Return the :class:`TileEstimate` of ``state`` over its tiles ``slots`` (Eq. 18).
+
+        The mean of the bootstrapped tiles' parameters, weighted by their
+        precision (inverse innovation variance) unless ``average='mean'``.
+        """
+        estimate = TileEstimate.empty(state, slots)
+        for c, bank in enumerate(self.banks):
+            index = np.maximum(slots, 0)
+            active = (slots >= 0) & bank.active[index]
+            weights = active.astype(np.float64)
+            if self.config.average == 'precision':
+                weights = weights / np.maximum(bank.noise[index], 1e-12)
+            mean, count = tiles.tile_average(bank.theta[index], active, weights)
+            estimate.active[c] = active
+            if count:
+                estimate.weights[c] = weights / weights.sum()
+                estimate.native[c] = mean
+                estimate.theta[c] = self.normalisation.to_pixels @ self.theta_from_native(mean)
+        return estimate
+
+    def rate(self, estimate):
+        """Return ``(tiles, coverage, sigma_px, updates)``, each (2,), of a :class:`TileEstimate`.
+
+        ``sigma_px``: the predicted pixel deviation of the weighted mean over
+        the reference motions (Jacobian at that mean, covariance the same
+        weighted mean of the tiles' covariances), inf without tiles.
+        """
+        tiles_used = estimate.active.sum(axis=1)
+        sigma_px = np.full(2, np.inf)
+        updates = np.zeros(2)
+        for c, bank in enumerate(self.banks):
+            if tiles_used[c]:
+                updates[c] = bank.updates[estimate.slots[estimate.active[c]]].mean()
+                sigma_px[c] = self._sigma_px(c, estimate)
+        return tiles_used, tiles_used / self.config.tilings, sigma_px, updates
+
+    def _sigma_px(self, c, estimate):
+        """Return camera ``c``'s predicted pixel deviation of ``estimate`` (see :meth:`rate`)."""
+        bank, norm = self.banks[c], self.normalisation
+        used = estimate.slots[estimate.active[c]]
+        w = estimate.weights[c][estimate.active[c]]
+        # The tiles of a state learn from the same samples (their errors are
+        # correlated, not independent): the weighted mean of their covariances.
+        cov = np.einsum('t,tpq->pq', w * bank.noise[used], bank.sigma[used])
+        p1 = norm.points(estimate.state[2 * c:2 * c + 2])
+        if self.config.mode == 'extended':
+            _, J, _ = visuomotor.ratio_prediction_jacobian(estimate.native[c], self.references,
+                                                           p1)
+        else:
+            _, J, _ = visuomotor.prediction_jacobian(estimate.native[c], self.references, p1)
+        variance = np.einsum('mrp,pq,mrq->mr', J, cov, J).mean()
+        return norm.scale * np.sqrt(max(variance, 0.0))
+
+    def theta_from_native(self, params):
+        """Return theta (normalised units) of the estimators' own parameters."""
+        if self.config.mode == 'extended':
+            return visuomotor.theta_from_ratio_parameters(params)
+        return params
+
+    def tile_parameters(self, state, tiling=0):
+        """Return one tile's pixel-unit parameters (2, 36) and rank-1 updates (2,).
+
+        See ``VisuomotorLearner.tile_parameters``.
+        """
+        state, slots = self.tile_slots(state)
+        slot = int(slots[tiling])
+        theta = np.full((2, visuomotor.N_PARAMETERS), np.nan)
+        updates = np.zeros(2, dtype=np.int64)
+        for c, bank in enumerate(self.banks):
+            if slot >= 0 and bank.active[slot]:
+                theta[c] = self.normalisation.to_pixels @ self.theta_from_native(bank.theta[slot])
+                updates[c] = bank.updates[slot]
+        return theta, updates
+
+    def tile_rows(self, state, tiling=0):
+        """Return the rows one tile has consumed, per camera (2,); see ``VisuomotorLearner``."""
+        state, slots = self.tile_slots(state)
+        slot = int(slots[tiling])
+        rows = np.zeros(2, dtype=np.int64)
+        for c, bank in enumerate(self.banks):
+            if slot < 0:
+                continue
+            if bank.active[slot]:
+                rows[c] = bank.bootstrap_rows[slot] + bank.updates[slot]
+            elif slot in self.buffers[c]:
+                rows[c] = 2 * self.buffers[c][slot].count
+        return rows
+
+    # -------------------------------------------------------------- lifecycle
+    def reset_covariance(self, variance=1.0):
+        """Covariance reset of every bootstrapped tile (to adapt after a change)."""
+        held = np.flatnonzero(self.store.keys >= 0)
+        for bank in self.banks:
+            bank.reset_covariance(held, variance)
+
+    def memory_bound_bytes(self):
+        """Return the bytes the tiles may hold at most: banks and bootstrap buffers."""
+        banks = sum(value.nbytes for bank in self.banks for value in vars(bank).values()
+                    if isinstance(value, np.ndarray))
+        return banks + sum(buffers.bound_bytes() for buffers in self.buffers)
+
+    def tile_counts(self):
+        """Return (tiles held, bootstrapped tiles per camera (2,))."""
+        held = np.flatnonzero(self.store.keys >= 0)
+        return len(held), np.array([int(b.active[held].sum()) for b in self.banks])
