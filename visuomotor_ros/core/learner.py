@@ -49,10 +49,10 @@ import numpy as np
 from visuomotor_ros.core import persistence, rls, tiles, visuomotor
 from visuomotor_ros.core.geometry import check_finite, check_transform
 from visuomotor_ros.core.persistence import FORMAT_VERSION  # noqa: F401 (the learner's API)
-from visuomotor_ros.core.residual import ImageResidual, parameters_through_field
-from visuomotor_ros.core.rig import RigConfig, RigModel
-from visuomotor_ros.core.tile_learner import (LearnerStats, TILE_MODES,  # noqa: F401
-                                              TileEstimate, TileLearner)
+from visuomotor_ros.core.rig import RigConfig
+from visuomotor_ros.core.rig_learner import RigLearner
+from visuomotor_ros.core.tile_learner import LearnerStats, TileLearner  # noqa: F401
+from visuomotor_ros.core.tile_model import TILE_MODES, TileEstimate  # noqa: F401
 
 #: ``hybrid``: the rig model with an image residual field (default); ``rig``: the rig model
 #: alone; ``extended``: tiles only (prediction-error RLS); ``paper``: tiles with Eq. 12's RLS.
@@ -314,11 +314,11 @@ class Confidence:
 class VisuomotorLearner:
     """Learns the visuomotor function of a stereo rig online (Secs. IV, V, VII).
 
-    The modes' parts, composed: the tiles (:class:`TileLearner`: the queue
-    of visited states and one estimator per tile; in the rig modes it keeps
-    only the queue and the counters), the rig model (``rig``, modes
-    ``hybrid`` and ``rig``) and the image residual field (``field``,
-    ``hybrid``); persistence is ``core.persistence``.
+    The modes' parts, composed: the tiles (``tile_learner.TileLearner``:
+    the queue of visited states and one estimator per tile; in the rig modes
+    it keeps only the queue and the counters) and, in the modes ``hybrid``
+    and ``rig``, the rig model with the image residual field
+    (``rig_learner.RigLearner``). Checkpoints: ``core.persistence``.
 
     Parameters
     ----------
@@ -328,9 +328,9 @@ class VisuomotorLearner:
 
     Attributes
     ----------
-    tile_learner : TileLearner
-    rig : rig.RigModel or None
-    field : residual.ImageResidual or None
+    tile_learner : tile_learner.TileLearner
+    rig_learner : rig_learner.RigLearner or None
+        None in the tile modes.
     """
 
     def __init__(self, config=None, **settings):
@@ -339,12 +339,7 @@ class VisuomotorLearner:
         elif settings:
             raise ValueError('pass either a LearnerConfig or settings, not both')
         self.tile_learner = TileLearner(config)
-        self.rig = RigModel(config.rig) if config.mode in RIG_MODES else None
-        self.field = None
-        if config.mode == 'hybrid':
-            self.field = ImageResidual(config.image_size, config.residual_width,
-                                       config.residual_tilings, config.residual_weight,
-                                       config.residual_forgetting)
+        self.rig_learner = RigLearner(config) if config.mode in RIG_MODES else None
 
     @property
     def config(self):
@@ -360,9 +355,15 @@ class VisuomotorLearner:
         """The :class:`LearnerStats` counters."""
         return self.tile_learner.stats
 
-    @stats.setter
-    def stats(self, stats):
-        self.tile_learner.stats = stats
+    @property
+    def rig(self):
+        """The rig model (``rig.RigModel``) of the modes ``hybrid`` and ``rig``, else None."""
+        return None if self.rig_learner is None else self.rig_learner.rig
+
+    @property
+    def field(self):
+        """The image residual field of ``hybrid``, a ``residual.ImageResidual``; else None."""
+        return None if self.rig_learner is None else self.rig_learner.field
 
     @property
     def coder(self):
@@ -411,61 +412,16 @@ class VisuomotorLearner:
         ids, states = visuomotor.check_features(features)
         pose = check_transform(pose, 'pose')
         count = self.tile_learner.observe(ids, states, pose)
-        if self.rig is not None:
-            self._observe_rig(ids, states, pose)
-        return count
-
-    def _observe_rig(self, ids, states, pose):
-        """Feed the rig model one frame, then the residual field its residuals (hybrid)."""
-        seen = states
-        if self.field is not None and self.field.observations and len(ids):
-            # The rig model learns the images as the field explains them.
-            seen = self.field.correct(states)
-        step = self.rig.observe(dict(zip(ids.tolist(), seen)), pose)
-        if step.alarm:
-            # The residual field describes the cameras' images, which a grasp
-            # change leaves as they were: down-weighted (to 10 %), it re-learns
-            # quickly should the cameras themselves have changed.
+        if self.rig_learner is not None and self.rig_learner.observe(
+                ids, states, pose, self.config.residual_gate_px):
             self.stats.change_alarms += 1
-            if self.field is not None:
-                self.field.downweight(0.1)
-        elif self.field is not None and self.rig.observable and len(ids):
-            self._learn_residual_field(ids, states, pose)
-
-    def _learn_residual_field(self, ids, states, pose):
-        """Feed the image residual field this frame's residuals to the rig model's points."""
-        model = self.rig.reproject(ids, pose)
-        residual = states - model
-        keep = np.all(np.isfinite(model), axis=1) & (
-            np.abs(residual).max(axis=1) <= self.config.residual_gate_px)
-        if keep.any():
-            self.field.update(model[keep], residual[keep])
+        return count
 
     def flush(self):
         """Apply every pending rank-1 update now; return how many were applied."""
         return self.tile_learner.flush()
 
     # ------------------------------------------------------------------- query
-    @staticmethod
-    def _rig_rows(method, shape, states, *args):
-        """Call a rig-model method on states (n, 4); NaN rows for the states it cannot take.
-
-        The rig model refuses a whole call (ValueError) before its first
-        estimate, or when one state triangulates behind a camera; then each
-        state is tried alone. ``shape`` is the method's output shape per state.
-        """
-        try:
-            return np.asarray(method(states, *args), dtype=np.float64).reshape(
-                (len(states),) + shape)
-        except ValueError:
-            out = np.full((len(states),) + shape, np.nan)
-        for n in range(len(states)):
-            try:
-                out[n] = np.asarray(method(states[n:n + 1], *args), dtype=np.float64)[0]
-            except ValueError:
-                continue
-        return out
-
     def parameters(self, state):
         """Return the pixel-unit parameters of stereo state ``state`` (4,): Eq. 18, shape (2, 36).
 
@@ -481,26 +437,11 @@ class VisuomotorLearner:
     def _estimate(self, state):
         """Return the :class:`TileEstimate` of ``state`` (4,); rig modes: the rig's theta."""
         state, slots = self.tile_learner.tile_slots(state)
-        if self.rig is None:
+        if self.rig_learner is None:
             return self.tile_learner.average(state, slots)
         estimate = TileEstimate.empty(state, slots)
-        estimate.theta = self._rig_theta(state[None])[0]
+        estimate.theta = self.rig_learner.parameters(state[None])[0]
         return estimate
-
-    def _rig_theta(self, states):
-        """Return the rig model's pixel-unit parameters (n, 2, 36) of states (n, 4); NaN if none.
-
-        With the image residual field, each state is first corrected to the
-        rig model's image (``x_m + delta(x_m) = state``) and the parameters are
-        carried through the field's local affine map.
-        """
-        if self.field is None:
-            return self._rig_rows(self.rig.parameters, (2, 36), states)
-        model = self.field.correct(states)
-        theta = self._rig_rows(self.rig.parameters, (2, 36), model)
-        offset, jacobian = self.field.offset(model), self.field.jacobian(model)
-        return np.stack([parameters_through_field(theta[n], model[n], offset[n], jacobian[n])
-                         for n in range(len(states))])
 
     def rig_confidences(self, states):
         """Return the :class:`Confidence` of each of states (n, 4) at once (rig modes).
@@ -509,12 +450,12 @@ class VisuomotorLearner:
         the rig model for all states (the learner node rates every target of a
         frame).
         """
-        if self.rig is None:
+        if self.rig_learner is None:
             raise ValueError('rig_confidences needs a rig mode (hybrid or rig)')
         states = check_finite('states', states, (None, 4))
-        theta = self._rig_theta(states)
-        sigma = self._rig_rows(self.rig.sigma_px, (2,), states)
-        coverage = np.full(2, 1.0 if self.rig.observable else 0.0)
+        theta = self.rig_learner.parameters(states)
+        sigma = self.rig_learner.sigma_px(states)
+        coverage = self.rig_learner.coverage
         out = []
         for n in range(len(states)):
             sigma_px = sigma[n] if np.all(np.isfinite(theta[n])) else np.full(2, np.inf)
@@ -557,10 +498,10 @@ class VisuomotorLearner:
         """
         e = self._estimate(state)
         n_tiles, coverage, sigma_px, updates = self.tile_learner.rate(e)
-        if self.rig is not None:
-            coverage = np.full(2, 1.0 if self.rig.observable else 0.0)
+        if self.rig_learner is not None:
+            coverage = self.rig_learner.coverage
             if np.all(np.isfinite(e.theta)):
-                sigma_px = self._rig_rows(self.rig.sigma_px, (2,), e.state[None])[0]
+                sigma_px = self.rig_learner.sigma_px(e.state[None])[0]
         value = float(np.min(coverage / (1.0 + sigma_px ** 2)))
         return Confidence(n_tiles, coverage, sigma_px, updates, value, e.theta)
 
@@ -575,11 +516,8 @@ class VisuomotorLearner:
         """
         state = check_finite('state', state, (4,))
         H = check_transform(H, 'H')
-        if self.rig is not None:
-            if self.field is None:
-                return self.rig.predict(state[None], H)[0]
-            model = self.rig.predict(self.field.correct(state[None]), H)
-            return (model + self.field.offset(model))[0]
+        if self.rig_learner is not None:
+            return self.rig_learner.predict(state, H)
         theta = self.parameters(state)
         if np.isnan(theta).any():
             raise ValueError('no bootstrapped tile for this state in at least one camera')

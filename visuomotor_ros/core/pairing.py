@@ -154,20 +154,24 @@ def excitation(H, length):
 class VisitedQueue:
     """The list of visited states of Sec. VII (Fig. 3), kept diverse, and its pairing.
 
-    Parameters
+    Its methods read the learner's settings from the ``config``
+    (``LearnerConfig``) they are given: ``queue_length``,
+    ``min_pixel_change``, ``queue_spacing``, ``pairing``, ``budget``,
+    ``tilings``, ``excitation_length`` and ``min_excitation``.
+
+    Attributes
     ----------
-    config : LearnerConfig
-        Reads ``queue_length``, ``min_pixel_change``, ``queue_spacing``,
-        ``pairing``, ``budget``, ``tilings``, ``excitation_length`` and
-        ``min_excitation``.
+    frames : list of QueuedFrame
+        The queue, oldest first.
+    anonymous : int
+        The last serial given to a frame restored from a checkpoint.
     """
 
-    def __init__(self, config):
-        self.config = config
+    def __init__(self):
         self.frames = []
         self.anonymous = -1
 
-    def moved(self, frame):
+    def moved(self, frame, config):
         """Return True unless the last queued frame shows the same state (< min change)."""
         if not self.frames:
             return True
@@ -175,7 +179,7 @@ class VisitedQueue:
         if not np.array_equal(last.ids, frame.ids):
             return True
         change = np.abs(last.states - frame.states).max()
-        return bool(change >= self.config.min_pixel_change)
+        return bool(change >= config.min_pixel_change)
 
     def snapshot(self):
         """Return a :class:`QueueUndo` of the serials and partner sets :meth:`restore` resets."""
@@ -187,7 +191,7 @@ class VisitedQueue:
         for queued, partners in undo.paired:
             queued.paired = partners
 
-    def plan(self, frame):
+    def plan(self, frame, config):
         """Decide whether the frame enters the queue (Sec. VII's list, kept diverse).
 
         A queued frame of the same state (within ``min_pixel_change``) is
@@ -204,7 +208,6 @@ class VisitedQueue:
         admitted : bool
             Whether ``frame`` enters the queue.
         """
-        cfg = self.config
         kept = []
         nearest = np.inf
         for old in self.frames:
@@ -216,20 +219,20 @@ class VisitedQueue:
             old.paired &= live
             distance = (np.abs(old.states - frame.states).max()
                         if np.array_equal(old.ids, frame.ids) else np.inf)
-            if distance >= cfg.min_pixel_change:
+            if distance >= config.min_pixel_change:
                 kept.append(old)
                 nearest = min(nearest, distance)
             else:
                 frame.paired |= old.paired
-        return kept, bool(len(kept) < len(self.frames) or nearest >= cfg.queue_spacing)
+        return kept, bool(len(kept) < len(self.frames) or nearest >= config.queue_spacing)
 
-    def settle(self, kept, frame, admitted):
+    def settle(self, kept, frame, admitted, config):
         """Make the queue ``kept`` plus ``frame`` if ``admitted``, the newest ``queue_length``."""
         if admitted:
             kept.append(frame)
-        self.frames = kept[-self.config.queue_length:]
+        self.frames = kept[-config.queue_length:]
 
-    def pair(self, frame):
+    def pair(self, frame, config):
         """Pair ``frame`` with the queued frames, most excited motion first, within the budget.
 
         The pairing stage of Sec. VII (Fig. 3). Motions scoring below
@@ -246,23 +249,22 @@ class VisitedQueue:
         skipped : int
             Target pairs skipped (too little motion or image change).
         """
-        cfg = self.config
-        novel = cfg.pairing == 'novel'
+        novel = config.pairing == 'novel'
         partners = [old for old in self.frames if not (novel and old.serial in frame.paired)]
-        budget = cfg.budget
-        cost = 4 * cfg.tilings           # two samples of 2 rows in each of N tiles
+        budget = config.budget
+        cost = 4 * config.tilings  # two samples of 2 rows in each of N tiles
         skipped = 0
         pairs = []
         if not partners:
             return pairs, skipped
         H_forward = np.matmul(invert_transform(np.stack([old.pose for old in partners])),
-                              frame.pose)                      # ^{S_old} E_{S_new}
-        score = excitation(H_forward, cfg.excitation_length)
+                              frame.pose)  # ^{S_old} E_{S_new}
+        score = excitation(H_forward, config.excitation_length)
         phi = np.stack([visuomotor.motion_features(H_forward),
                         visuomotor.motion_features(invert_transform(H_forward))], axis=1)
         for p in np.argsort(-score, kind='stable').tolist():
             old = partners[p]
-            if score[p] < cfg.min_excitation:
+            if score[p] < config.min_excitation:
                 skipped += len(old.ids)
                 continue
             if budget < cost:
@@ -276,7 +278,7 @@ class VisitedQueue:
             s_new, s_old = frame.states[i_new], old.states[i_old]
             change = np.hypot(s_new[:, 0::2] - s_old[:, 0::2], s_new[:, 1::2] - s_old[:, 1::2])
             for c in range(2):
-                moved = np.flatnonzero(change[:, c] >= cfg.min_pixel_change)
+                moved = np.flatnonzero(change[:, c] >= config.min_pixel_change)
                 skipped += len(common) - len(moved)
                 moved = moved[:max(budget // cost, 0)]
                 budget -= cost * len(moved)

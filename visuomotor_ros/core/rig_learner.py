@@ -1,0 +1,137 @@
+"""The learner's rig modes: the rig model, in ``hybrid`` with the image residual field.
+
+``mode='rig'``: the global rig model of ``core.rig`` (both cameras and their
+lens distortion in the hand frame), from which Eq. 11 gives any state's
+parameters. ``mode='hybrid'``: the rig model learns the images as the image
+residual field of ``core.residual`` explains them, and the field learns the
+residuals of the frames to the rig model's points (what the model does not
+hold). :class:`RigLearner` holds both and answers for states (n, 4).
+"""
+
+import numpy as np
+
+from visuomotor_ros.core.residual import ImageResidual, parameters_through_field
+from visuomotor_ros.core.rig import RigModel
+
+
+class RigLearner:
+    """The rig model (modes ``hybrid`` and ``rig``) and, in ``hybrid``, its residual field.
+
+    Parameters
+    ----------
+    config : LearnerConfig
+        Its ``rig`` settings and, in ``hybrid``, the ``residual_*`` ones.
+
+    Attributes
+    ----------
+    rig : rig.RigModel
+    field : residual.ImageResidual or None
+        None in mode ``rig``.
+    """
+
+    def __init__(self, config):
+        self.rig = RigModel(config.rig)
+        self.field = None
+        if config.mode == 'hybrid':
+            self.field = ImageResidual(config.image_size, config.residual_width,
+                                       config.residual_tilings, config.residual_weight,
+                                       config.residual_forgetting)
+
+    @property
+    def coverage(self):
+        """Return the confidence's coverage, shape (2,): 1 once the rig is observable, else 0."""
+        return np.full(2, 1.0 if self.rig.observable else 0.0)
+
+    def observe(self, ids, states, pose, gate_px):
+        """Feed the rig model one frame, then the residual field its residuals (``hybrid``).
+
+        Parameters
+        ----------
+        ids : array of int, shape (n,)
+        states : array, shape (n, 4)
+            Checked target ids and stereo states (px).
+        pose : array, shape (4, 4)
+            Hand pose ``^B E_S``.
+        gate_px : float
+            Residuals above this (px, any coordinate) are not learned by the field.
+
+        Returns
+        -------
+        bool
+            The rig model's change alarm (a grasp or camera change): the field
+            is then down-weighted and learns nothing from this frame.
+        """
+        seen = states
+        if self.field is not None and self.field.observations and len(ids):
+            # The rig model learns the images as the field explains them.
+            seen = self.field.correct(states)
+        step = self.rig.observe(dict(zip(ids.tolist(), seen)), pose)
+        if step.alarm:
+            # The residual field describes the cameras' images, which a grasp
+            # change leaves as they were: down-weighted (to 10 %), it re-learns
+            # quickly should the cameras themselves have changed.
+            if self.field is not None:
+                self.field.downweight(0.1)
+        elif self.field is not None and self.rig.observable and len(ids):
+            self._learn_residual_field(ids, states, pose, gate_px)
+        return bool(step.alarm)
+
+    def _learn_residual_field(self, ids, states, pose, gate_px):
+        """Feed the image residual field this frame's residuals to the rig model's points."""
+        model = self.rig.reproject(ids, pose)
+        residual = states - model
+        keep = np.all(np.isfinite(model), axis=1) & (np.abs(residual).max(axis=1) <= gate_px)
+        if keep.any():
+            self.field.update(model[keep], residual[keep])
+
+    @staticmethod
+    def rows(method, shape, states, *args):
+        """Call a rig-model method on states (n, 4); NaN rows for the states it cannot take.
+
+        The rig model refuses a whole call (ValueError) before its first
+        estimate, or when one state triangulates behind a camera; then each
+        state is tried alone. ``shape`` is the method's output shape per state.
+        """
+        try:
+            return np.asarray(method(states, *args), dtype=np.float64).reshape(
+                (len(states),) + shape)
+        except ValueError:
+            out = np.full((len(states),) + shape, np.nan)
+        for n in range(len(states)):
+            try:
+                out[n] = np.asarray(method(states[n:n + 1], *args), dtype=np.float64)[0]
+            except ValueError:
+                continue
+        return out
+
+    def parameters(self, states):
+        """Return the pixel-unit theta of states (n, 4), shape (n, 2, 36); NaN where none.
+
+        Eq. 11 of the rig model's cameras at the triangulated point. With the
+        image residual field, each state is first corrected to the rig model's
+        image (``x_m + delta(x_m) = state``) and the parameters are carried
+        through the field's local affine map.
+        """
+        if self.field is None:
+            return self.rows(self.rig.parameters, (2, 36), states)
+        model = self.field.correct(states)
+        theta = self.rows(self.rig.parameters, (2, 36), model)
+        offset, jacobian = self.field.offset(model), self.field.jacobian(model)
+        return np.stack([parameters_through_field(theta[n], model[n], offset[n], jacobian[n])
+                         for n in range(len(states))])
+
+    def sigma_px(self, states):
+        """Return the rig model's predicted pixel deviation (n, 2) of states (n, 4); NaN: none."""
+        return self.rows(self.rig.sigma_px, (2,), states)
+
+    def predict(self, state, H):
+        """Return the stereo point (4,) of ``state`` (4,) after hand motion ``H`` (4, 4).
+
+        The rig model's exact prediction through its lens model; in ``hybrid``
+        from the state corrected by the image residual field, the prediction
+        moved back by the field where it lands.
+        """
+        if self.field is None:
+            return self.rig.predict(state[None], H)[0]
+        model = self.rig.predict(self.field.correct(state[None]), H)
+        return (model + self.field.offset(model))[0]
