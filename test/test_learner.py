@@ -9,7 +9,9 @@ import pytest
 
 from visuomotor_ros import synthetic
 from visuomotor_ros.core import geometry
+from visuomotor_ros.core.bootstrap import BootstrapBuffers, BootstrapEntry
 from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
+from visuomotor_ros.core.tile_learner import PendingSamples
 
 
 def far_motions(rng, rig, E_home, targets, count, home_state, min_distance=70.0):
@@ -267,3 +269,39 @@ def test_config_validation():
         LearnerConfig(mode='extended', capacity=8, tilings=32)
     with pytest.raises(ValueError, match='forgetting'):
         LearnerConfig(mode='extended', forgetting=0.0)
+
+
+def test_deferred_samples_are_due_by_block_or_delay_and_the_oldest_first_within_a_limit():
+    rng = np.random.default_rng(16)
+    pending = PendingSamples.empty().added(np.array([3, 3, 5]), rng.normal(size=(3, 16)), 1,
+                                           np.zeros(0, dtype=np.int64))
+    first = pending.samples.copy()
+    # Slot 5 was evicted and re-used: its waiting sample goes.
+    pending = pending.added(np.array([3, 7]), rng.normal(size=(2, 16)), 2, np.array([5]))
+    assert pending.slots.tolist() == [3, 3, 3, 7] and pending.ticks.tolist() == [1, 1, 2, 2]
+    np.testing.assert_array_equal(pending.samples[:2], first[:2])
+    assert pending.due(2, 3, 4).tolist() == [True, True, True, False], 'a full block of 3'
+    assert pending.due(5, 8, 4).tolist() == [True, True, True, False], 'slot 3 waited 4 frames'
+    assert pending.due(6, 8, 4).tolist() == [True] * 4
+    assert pending.due(6, 8, 4, limit=5).tolist() == [True, True, False, False], 'oldest first'
+    assert pending.due(None, 8, 4, limit=0).tolist() == [False] * 4
+    rest = pending.select(~pending.due(2, 3, 4))
+    assert rest.slots.tolist() == [7] and len(rest) == 1
+
+
+def test_bootstrap_buffers_give_and_take_named_entries():
+    buffers = BootstrapBuffers(capacity=4, size=32)
+    samples = np.random.default_rng(17).normal(size=(20, 16))
+    buffers[2] = BootstrapEntry(samples, 25, 16)
+    assert 2 in buffers and 1 not in buffers and len(buffers) == 1
+    entry = buffers[2]
+    assert (entry.count, entry.checked) == (25, 16) and entry.samples.shape == (32, 16)
+    np.testing.assert_array_equal(entry.samples[:20], samples)
+    assert buffers.received(np.array([2])).tolist() == [25]
+    [(group, held)] = buffers.checked_samples(np.array([2]))
+    assert group.tolist() == [2] and held.shape == (1, 16, 16), 'held samples, a multiple of 16'
+    assert [slot for slot, _ in buffers.items()] == [2]
+    buffers.remove([2, 3])
+    assert len(buffers) == 0
+    with pytest.raises(KeyError):
+        buffers[2]

@@ -7,7 +7,8 @@ tiles to ``core.tile_learner``), with the settings, states and answers of
 bootstrapped and tiles still collecting samples) and a hybrid one (rig model
 and residual field), each after 60 frames of the synthetic rig with 2
 targets. The bad files a loader must refuse are ``test_model_files.py``'s;
-writes killed mid-way are ``test_learner_faults.py``'s.
+writes that fail or are killed mid-way ``test_learner.py``'s and
+``test_learner_faults.py``'s.
 """
 
 import json
@@ -16,7 +17,6 @@ import os
 import numpy as np
 import pytest
 
-from visuomotor_ros.core import persistence
 from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
 
 DATA = os.path.join(os.path.dirname(os.path.abspath(__file__)), 'data')
@@ -64,19 +64,3 @@ def test_a_format_2_file_of_earlier_code_loads_answers_as_then_and_saves_back_un
     for key in old:
         assert old[key].dtype == new[key].dtype, key
         np.testing.assert_array_equal(old[key], new[key], err_msg=key)
-
-
-def test_a_failed_write_keeps_the_previous_file_and_leaves_no_temporary(tmp_path):
-    path = str(tmp_path / 'model.npz')
-    persistence.write_atomic(path, {'a': np.arange(3)})
-    with pytest.raises(ValueError, match='cannot be written'):
-        persistence.write_atomic(path, {'a': np.arange(3), 'b': _Unwritable()})
-    assert os.listdir(tmp_path) == ['model.npz']
-    np.testing.assert_array_equal(arrays_of(path)['a'], np.arange(3))
-
-
-class _Unwritable:
-    """A value whose conversion to an array fails midway through ``np.savez``."""
-
-    def __array__(self, dtype=None, copy=None):
-        raise ValueError('this array cannot be written')

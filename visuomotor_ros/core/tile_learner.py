@@ -179,7 +179,7 @@ class TileLearner(TileModel):
             raise
 
     def _learn_frame(self, ids, states, pose):
-        """Queue the frame and learn its pairs (Sec. VII: queue, pairs, updates)."""
+        """Queue the frame and learn its pairs (Sec. VII, Fig. 3: queue, pairs, updates)."""
         self.stats.frames += 1
         self.tick += 1
         self.stats.last_updates = 0
@@ -202,7 +202,8 @@ class TileLearner(TileModel):
     def _learn_pairs(self, frame):
         """Pair the frame with the queue, build and route its samples; return (updates, clear).
 
-        ``clear``: at least half of the tiles updated alarmed (change
+        Sec. VII: the new state and every queued one teach each other, in
+        both directions (Fig. 3). ``clear``: at least half of the tiles updated alarmed (change
         detection), so the queue's states, seen before the change, must go.
         """
         alarms = sum(bank.alarms for bank in self.banks)
@@ -249,8 +250,10 @@ class TileLearner(TileModel):
     def _collect_bootstrap_samples(self, c, slots, sample_index, data):
         """Buffer samples of camera ``c``'s tiles without an estimate; bootstrap ready tiles.
 
-        ``slots`` (k,) receive ``data[sample_index]`` (``data`` (m, 16)); the
-        buffers are uniform reservoirs (``BootstrapBuffers.collect``).
+        Sec. IV's bootstrap gathers rows until Eq. 15 can be solved once:
+        ``slots`` (k,) receive ``data[sample_index]`` (``data`` (m, 16)) into
+        uniform reservoirs (``BootstrapBuffers.collect``); the tiles due for
+        a conditioning check go to :meth:`_bootstrap_tiles`.
         """
         if not len(slots):
             return
@@ -289,17 +292,21 @@ class TileLearner(TileModel):
     def _defer_updates(self, c, slots, samples, created):
         """Add samples (k, 16) of camera ``c``'s tiles ``slots`` to its pending updates.
 
-        Those pending for the slots just ``created`` (evicted and re-used) are dropped.
+        The deferral stage: their rows (Eq. 12) wait for the rank-1 updates of
+        Eqs. 14 and 16 (:meth:`_apply_due_updates`). Those pending for the
+        slots just ``created`` (evicted and re-used) are dropped.
         """
         self.pending[c] = self.pending[c].added(slots, samples, self.tick, created)
 
     def _apply_due_updates(self, c, everything=False, limit=None):
         """Apply the pending samples of tiles that have a full block or waited long enough.
 
-        A tile touched by one sample per frame would otherwise be read and
-        written whole (36 x 36 doubles) for two rows: deferring its samples
-        until ``max_block`` of them are pending, or for at most ``max_delay``
-        frames, moves the update from memory-bound to compute-bound. At most
+        The deferral stage's end: the due samples go to the rank-1 updates of
+        Eqs. 14 and 16 (:meth:`_rank1_update`). A tile touched by one sample
+        per frame would otherwise be read and written whole (36 x 36 doubles)
+        for two rows: deferring its samples until ``max_block`` of them are
+        pending, or for at most ``max_delay`` frames, moves the update from
+        memory-bound to compute-bound. At most
         ``limit`` rows (2 per sample) are applied, the oldest samples first;
         the others stay pending. Returns the rank-1 updates applied.
         """

@@ -129,9 +129,11 @@ class TileModel:
     def rate(self, estimate):
         """Return ``(tiles, coverage, sigma_px, updates)``, each (2,), of a :class:`TileEstimate`.
 
-        ``sigma_px``: the predicted pixel deviation of the weighted mean over
-        the reference motions (Jacobian at that mean, covariance the same
-        weighted mean of the tiles' covariances), inf without tiles.
+        ``tiles``: the bootstrapped tiles averaged (of N), ``coverage`` their
+        share; ``sigma_px``: the predicted pixel deviation of Eq. 12's
+        prediction with the Eq. 18 mean over the reference motions (Jacobian
+        at that mean, covariance the same weighted mean of the tiles'
+        covariances), inf without tiles; ``updates``: their mean rank-1 updates.
         """
         tiles_used = estimate.active.sum(axis=1)
         sigma_px = np.full(2, np.inf)
