@@ -203,8 +203,9 @@ class TileLearner(TileModel):
         """Pair the frame with the queue, build and route its samples; return (updates, clear).
 
         Sec. VII: the new state and every queued one teach each other, in
-        both directions (Fig. 3). ``clear``: at least half of the tiles updated alarmed (change
-        detection), so the queue's states, seen before the change, must go.
+        both directions (Fig. 3). ``clear``: at least half of the tiles
+        updated alarmed (change detection), so the queue's states, seen before
+        the change, must go.
         """
         alarms = sum(bank.alarms for bank in self.banks)
         self._updated_tiles = 0
