@@ -48,19 +48,16 @@ _LEARN = ('Tuple((int64[::1], float64[::1], boolean[::1]))(float64[:, ::1], floa
           'float64)')
 
 
-@njit(cache=True, fastmath={'reassoc', 'contract', 'nsz'})
-def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
-    """Apply the rows ``A[:k]`` (innovations ``e[:k]`` at the incoming theta) to one slot.
+_FASTMATH = {'reassoc', 'contract', 'nsz'}
 
-    ``theta`` (p,) and ``sigma`` (p, p) are updated in place; ``H`` (>= k, p),
-    ``C`` (>= k,) and ``dtheta`` (p,) are work space. Zero rows are skipped
-    (no update, no forgetting). Returns the rows applied and the sum of their
-    squared innovations.
-    """
-    p = theta.shape[0]
+
+@njit(inline='always', fastmath=_FASTMATH)
+def _sigma_products(sigma, A, k, H):
+    """Write ``H[i] = Sigma a_i`` for the rows ``A[:k]``, as sums of Sigma's rows (symmetric)."""
+    p = sigma.shape[0]
     H[:k] = 0.0
     c = 0
-    while c + 4 <= p:                               # Sigma a = sum of Sigma's rows (symmetric)
+    while c + 4 <= p:                               # 4 columns of A per pass
         for i in range(k):
             a0, a1, a2, a3 = A[i, c], A[i, c + 1], A[i, c + 2], A[i, c + 3]
             if a0 != 0.0 or a1 != 0.0 or a2 != 0.0 or a3 != 0.0:
@@ -74,6 +71,18 @@ def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
             if a != 0.0:
                 for r in range(p):
                     H[i, r] += a * sigma[c, r]
+
+
+@njit(inline='always', fastmath=_FASTMATH)
+def _row_gains(A, e, k, lam, directional, H, C, dtheta):
+    """Turn ``H[:k]`` into the rows' gain directions and ``C[:k]`` into their downdate weights.
+
+    Row i's ``h_i`` is corrected by the rank-1 terms of the rows before it,
+    its innovation by their parameter change (summed in ``dtheta``, Eq. 14);
+    a zero row gets ``C = 0``. Returns the final exponential scale of Sigma,
+    the rows applied and the sum of their squared innovations.
+    """
+    p = A.shape[1]
     for r in range(p):
         dtheta[r] = 0.0
     scale = 1.0       # exponential: Sigma_i = scale * (Sigma_0 - sum_j C_j h_j h_j^T)
@@ -113,7 +122,14 @@ def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
             scale /= lam
         live += 1
         square += e[i] * e[i]
-    for r in range(p):                              # Eq. 16, rank k, 4 rows per pass
+    return scale, live, square
+
+
+@njit(inline='always', fastmath=_FASTMATH)
+def _downdate(theta, sigma, k, H, C, dtheta, scale):
+    """Apply Eq. 16 as one rank-k downdate of Sigma's upper triangle, mirror it, add dtheta."""
+    p = theta.shape[0]
+    for r in range(p):                              # 4 rows per pass
         i = 0
         while i + 4 <= k:
             f0, f1 = C[i] * H[i, r], C[i + 1] * H[i + 1, r]
@@ -133,6 +149,21 @@ def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
     for r in range(p):                              # exactly symmetric: the upper triangle
         for c in range(r + 1, p):
             sigma[c, r] = sigma[r, c]
+
+
+@njit(cache=True, fastmath=_FASTMATH)
+def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
+    """Apply the rows ``A[:k]`` (innovations ``e[:k]`` at the incoming theta) to one slot.
+
+    ``theta`` (p,) and ``sigma`` (p, p) are updated in place; ``H`` (>= k, p),
+    ``C`` (>= k,) and ``dtheta`` (p,) are work space. Zero rows are skipped
+    (no update, no forgetting). Returns the rows applied and the sum of their
+    squared innovations. The three steps are inlined (``inline='always'``):
+    compiled as one function, as fast as the single body was.
+    """
+    _sigma_products(sigma, A, k, H)
+    scale, live, square = _row_gains(A, e, k, lam, directional, H, C, dtheta)
+    _downdate(theta, sigma, k, H, C, dtheta, scale)
     return live, square
 
 
@@ -519,6 +550,52 @@ def _twist_times(step, H):
     return out
 
 
+@njit(inline='always')
+def _normal_equations(J, row_weights, irls, rw, gradient, normal):
+    """Write the IRLS-weighted gradient ``J^T W r`` (6,) and normal matrix ``J^T W J`` (6, 6)."""
+    m = rw.shape[0]
+    for p in range(6):
+        g = 0.0
+        for i in range(m):
+            g += J[i, p] * row_weights[i] * irls[i] * rw[i]
+        gradient[p] = g
+        for q in range(6):
+            s = 0.0
+            for i in range(m):
+                s += J[i, p] * J[i, q] * row_weights[i] ** 2 * irls[i]
+            normal[p, q] = s
+
+
+@njit(inline='always')
+def _in_front(denominator_new, denominator):
+    """Return True if every point keeps the sign of its Eq. 12 denominator (stays in front)."""
+    for i in range(denominator.shape[0]):
+        for c in range(2):
+            if not denominator_new[i, c] * denominator[i, c] > 0.0:
+                return False
+    return True
+
+
+@njit(inline='always')
+def _damped_step(normal, gradient, damping, tolerance, trial, step):
+    """Solve the normal equations damped by ``damping`` for the twist ``step`` (6,).
+
+    Returns whether they were solvable and whether the step is below
+    ``tolerance`` in both its translation and rotation parts.
+    """
+    for p in range(6):
+        for q in range(6):
+            trial[p, q] = normal[p, q]
+        trial[p, p] += damping * normal[p, p]
+    if not _solve6(trial, gradient, step):
+        return False, True
+    for p in range(6):
+        step[p] = -step[p]
+    small = not (np.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) >= tolerance or np.sqrt(
+        step[3] ** 2 + step[4] ** 2 + step[5] ** 2) >= tolerance)
+    return True, small
+
+
 @njit('Tuple((float64[:, ::1], float64))(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], '
       'float64[::1], float64[:, ::1], int64, float64, int64, float64)', cache=True)
 def solver_refine(thetas, current, goal, row_weights, H, loss, scale, max_iterations,
@@ -526,12 +603,12 @@ def solver_refine(thetas, current, goal, row_weights, H, loss, scale, max_iterat
     """Levenberg-Marquardt (IRLS if robust) on SE(3) from ``H``; return ``(H, cost)``.
 
     ``solver._refine`` documents it; the rotation of the returned H is not
-    re-projected on SO(3) here (the caller does).
+    re-projected on SO(3) here (the caller does). The steps are inlined
+    helpers (``inline='always'``): compiled as one function.
     """
     r, predicted, denominator = solver_residual(thetas, current, goal, H)
     m = r.shape[0]
-    rw = r * row_weights
-    cost = _cost(rw, loss, scale)
+    cost = _cost(r * row_weights, loss, scale)
     damping = 1e-6
     irls = np.empty(m)
     normal = np.empty((6, 6))
@@ -542,36 +619,14 @@ def solver_refine(thetas, current, goal, row_weights, H, loss, scale, max_iterat
         J = solver_jacobian(thetas, predicted, denominator, H)
         rw = r * row_weights
         _target_weights(rw, loss, scale, irls)
-        for p in range(6):
-            g = 0.0
-            for i in range(m):
-                g += J[i, p] * row_weights[i] * irls[i] * rw[i]
-            gradient[p] = g
-            for q in range(6):
-                s = 0.0
-                for i in range(m):
-                    s += J[i, p] * J[i, q] * row_weights[i] ** 2 * irls[i]
-                normal[p, q] = s
+        _normal_equations(J, row_weights, irls, rw, gradient, normal)
         while True:
-            for p in range(6):
-                for q in range(6):
-                    trial[p, q] = normal[p, q]
-                trial[p, p] += damping * normal[p, p]
-            if not _solve6(trial, gradient, step):
+            solvable, small = _damped_step(normal, gradient, damping, tolerance, trial, step)
+            if not solvable:
                 return H, cost
-            small = True
-            for p in range(6):
-                step[p] = -step[p]
-            if np.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) >= tolerance or np.sqrt(
-                    step[3] ** 2 + step[4] ** 2 + step[5] ** 2) >= tolerance:
-                small = False
             H_new = _twist_times(step, H)
             r_new, predicted_new, denominator_new = solver_residual(thetas, current, goal, H_new)
-            in_front = True
-            for i in range(denominator.shape[0]):
-                for c in range(2):
-                    if not denominator_new[i, c] * denominator[i, c] > 0.0:
-                        in_front = False
+            in_front = _in_front(denominator_new, denominator)
             cost_new = _cost(r_new * row_weights, loss, scale) if in_front else np.inf
             if cost_new <= cost:
                 break
