@@ -23,6 +23,8 @@ does not reach a small residual, the refinement is also started from the
 identity and the better result kept.
 """
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from visuomotor_ros.core import kernels
@@ -222,6 +224,20 @@ def solve_transform(thetas, current, goal, weights=None, loss='linear', scale=1.
     """
     thetas, current, goal, weights = (np.ascontiguousarray(a) for a in check_solver_inputs(
         thetas, current, goal, weights))
+    check_solver_options(thetas, loss, scale)
+    problem = _Problem(thetas, current, goal, np.sqrt(np.repeat(weights, 4)), scale,
+                       max_iterations, tolerance)
+    problem.check_rank()
+    H = problem.best(linear_solution(thetas, current, goal, weights), loss, restart_px)
+    return H, problem.rms(H)
+
+
+def check_solver_options(thetas, loss, scale):
+    """Raise ``ValueError`` for an unknown loss, a non-positive scale or degenerate ``thetas``.
+
+    Degenerate: Eq. 12's denominator ``1 + c . P / c4`` of a target's current
+    state (``thetas`` (n, 2, 36)) is zero (a point in the camera plane).
+    """
     if loss not in LOSSES:
         raise ValueError('loss must be one of %s, got %r' % (', '.join(LOSSES), loss))
     if not np.isfinite(scale) or scale <= 0.0:
@@ -229,34 +245,69 @@ def solve_transform(thetas, current, goal, weights=None, loss='linear', scale=1.
     if np.any(np.abs(1.0 + thetas[..., _C] @ PHI_IDENTITY) < 1e-12):
         raise ValueError('degenerate parameters: Eq. 12 denominator 1 + c.P / c4 is zero '
                          'in the current state (point in the camera plane)')
-    row_weights = np.sqrt(np.repeat(weights, 4))
-    identity = np.eye(4)
-    r, predicted, denominator = _residual(thetas, current, goal, identity)
-    check_rank(_jacobian(thetas, predicted, denominator, identity) * row_weights[:, None],
-               'the image errors')
 
-    def rms(H):
-        return float(np.sqrt(np.mean(_residual(thetas, current, goal, H)[0] ** 2)))
 
-    def refine(H, which):
-        return _refine(thetas, current, goal, row_weights, H, which, scale,
-                       max_iterations, tolerance)
+@dataclass(frozen=True)
+class _Problem:
+    """One :func:`solve_transform`: its checked inputs and the refinement's settings.
 
-    def solve_from(H):
+    ``thetas`` (n, 2, 36), ``current`` and ``goal`` (n, 4) contiguous;
+    ``row_weights`` (4 n,), the square roots of the targets' weights per row.
+    """
+
+    thetas: np.ndarray
+    current: np.ndarray
+    goal: np.ndarray
+    row_weights: np.ndarray
+    scale: float
+    max_iterations: int
+    tolerance: float
+
+    def residual(self, H):
+        """Return :func:`_residual` at the motion ``H`` (4, 4)."""
+        return _residual(self.thetas, self.current, self.goal, H)
+
+    def rms(self, H):
+        """Return the RMS (px) of predicted minus goal over all 4 n coordinates (unweighted)."""
+        return float(np.sqrt(np.mean(self.residual(H)[0] ** 2)))
+
+    def check_rank(self):
+        """Raise ``ValueError`` unless the weighted image errors fix all 6 DOF at the identity."""
+        identity = np.eye(4)
+        _, predicted, denominator = self.residual(identity)
+        check_rank(_jacobian(self.thetas, predicted, denominator, identity)
+                   * self.row_weights[:, None], 'the image errors')
+
+    def refine(self, H, loss):
+        """Return :func:`_refine` from ``H`` with ``loss``: ``(H, cost)``."""
+        return _refine(self.thetas, self.current, self.goal, self.row_weights, H, loss,
+                       self.scale, self.max_iterations, self.tolerance)
+
+    def solve_from(self, H, loss):
+        """Return ``(H, cost)`` refined from ``H``; Cauchy's also from Huber's, the lower cost.
+
+        The redescending loss is not convex: it runs from the start and from
+        the (convex) Huber solution.
+        """
         if loss != 'cauchy':
-            return refine(H, loss)
-        # The redescending loss is not convex: try it from the start and from
-        # the (convex) Huber solution, keep the lower cost.
-        return min(refine(H, loss), refine(refine(H, 'huber')[0], loss), key=lambda x: x[1])
+            return self.refine(H, loss)
+        return min(self.refine(H, loss), self.refine(self.refine(H, 'huber')[0], loss),
+                   key=lambda x: x[1])
 
-    best = None
-    start = linear_solution(thetas, current, goal, weights)
-    if start is not None:
-        denominator_start = _residual(thetas, current, goal, start)[2]
-        if np.all(denominator_start * denominator > 0.0):
-            best = solve_from(start)
-    if best is None or rms(best[0]) > restart_px:
-        other = solve_from(identity)
-        if best is None or other[1] < best[1]:
-            best = other
-    return best[0], rms(best[0])
+    def best(self, start, loss, restart_px):
+        """Return the best motion (4, 4) from the linear ``start`` (or None) and the identity.
+
+        The run from ``start`` counts only if it keeps every point in front of
+        the cameras; the identity is tried when there is none or it ends with an
+        RMS above ``restart_px``; the lower cost wins.
+        """
+        identity = np.eye(4)
+        denominator = self.residual(identity)[2]
+        best = None
+        if start is not None and np.all(self.residual(start)[2] * denominator > 0.0):
+            best = self.solve_from(start, loss)
+        if best is None or self.rms(best[0]) > restart_px:
+            other = self.solve_from(identity, loss)
+            if best is None or other[1] < best[1]:
+                best = other
+        return best[0]
