@@ -78,6 +78,26 @@ def draw_overlay(left, right, current=None, goal=None, predicted=None, status=''
     -------
     array of uint8, shape (H + BAND, 2 W, 3)
     """
+    canvas = _side_by_side(left, right)
+    width = canvas.shape[1] // 2
+    current, goal, predicted = current or {}, goal or {}, predicted or {}
+    for camera, offset in ((0, 0), (1, width)):
+        def at(features, i):
+            value = features.get(i)
+            return None if value is None else np.asarray(value, float)[2 * camera:2 * camera + 2]
+        _draw_errors(canvas, current, goal, at, offset)
+        _draw_features(canvas, current, goal, predicted, at, offset)
+    cv2.putText(canvas, status, (6, BAND - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.5, COLOURS['text'],
+                1, cv2.LINE_AA)
+    _legend(canvas, 2 * width - 4)
+    return canvas
+
+
+def _side_by_side(left, right):
+    """Return the canvas (H + BAND, 2 W, 3): the status band over the two images, a divider.
+
+    Raises ``ValueError`` unless ``left`` and ``right`` are uint8 images (H, W, 3) of one size.
+    """
     left, right = np.asarray(left), np.asarray(right)
     if left.shape != right.shape or left.ndim != 3 or left.shape[2] != 3 \
             or left.dtype != np.uint8:
@@ -89,39 +109,46 @@ def draw_overlay(left, right, current=None, goal=None, predicted=None, status=''
     canvas[BAND:, :width] = left
     canvas[BAND:, width:] = right
     cv2.line(canvas, (width, BAND), (width, height + BAND - 1), COLOURS['band'], 1)
-    current, goal, predicted = current or {}, goal or {}, predicted or {}
-    for camera, offset in ((0, 0), (1, width)):
-        def at(features, i):
-            value = features.get(i)
-            return None if value is None else np.asarray(value, float)[2 * camera:2 * camera + 2]
-        for i in sorted(set(current) & set(goal)):
-            a, b = at(current, i), at(goal, i)
-            if _valid(a) and _valid(b) and np.hypot(*(b - a)) > 0.5:
-                tip = min(0.5, 8.0 / np.hypot(*(b - a)))  # an 8 px arrowhead
-                cv2.arrowedLine(canvas, _point(*a, offset), _point(*b, offset), COLOURS['error'],
-                                1, cv2.LINE_AA, _SHIFT, tip)
-        for i in sorted(goal):
-            p = at(goal, i)
-            if _valid(p):
-                x, y = _point(*p, offset)
-                cv2.rectangle(canvas, (x - 6 * _ONE, y - 6 * _ONE), (x + 6 * _ONE, y + 6 * _ONE),
-                              COLOURS['goal'], 1, cv2.LINE_AA, _SHIFT)
-        for i in sorted(predicted):
-            p = at(predicted, i)
-            if _valid(p):
-                cv2.circle(canvas, _point(*p, offset), 9 * _ONE, COLOURS['predicted'], 1,
-                           cv2.LINE_AA, _SHIFT)
-        for i in sorted(current):
-            p = at(current, i)
-            if _valid(p):
-                cv2.circle(canvas, _point(*p, offset), 4 * _ONE, COLOURS['current'], -1,
-                           cv2.LINE_AA, _SHIFT)
-        for i in sorted(current):  # the ids last, over the lines
-            p = at(current, i)
-            if _valid(p):
-                _text(canvas, str(i), (int(p[0] + offset) - 16, int(p[1] + BAND) + 16),
-                      COLOURS['current'])
-    cv2.putText(canvas, status, (6, BAND - 8), cv2.FONT_HERSHEY_SIMPLEX, 0.5, COLOURS['text'],
-                1, cv2.LINE_AA)
-    _legend(canvas, 2 * width - 4)
     return canvas
+
+
+def _draw_errors(canvas, current, goal, at, offset):
+    """Draw the error arrows (cyan) from each target's tracked to its goal point, if > 0.5 px.
+
+    ``at(features, i)`` is target i's point (2,) in this camera (None: not there);
+    ``offset`` the camera's column on the canvas.
+    """
+    for i in sorted(set(current) & set(goal)):
+        a, b = at(current, i), at(goal, i)
+        if _valid(a) and _valid(b) and np.hypot(*(b - a)) > 0.5:
+            tip = min(0.5, 8.0 / np.hypot(*(b - a)))  # an 8 px arrowhead
+            cv2.arrowedLine(canvas, _point(*a, offset), _point(*b, offset), COLOURS['error'],
+                            1, cv2.LINE_AA, _SHIFT, tip)
+
+
+def _draw_features(canvas, current, goal, predicted, at, offset):
+    """Draw one camera's goals (red squares), predictions (yellow rings), tracked points and ids.
+
+    ``at`` and ``offset`` as in :func:`_draw_errors`; the ids last, over the lines.
+    """
+    for i in sorted(goal):
+        p = at(goal, i)
+        if _valid(p):
+            x, y = _point(*p, offset)
+            cv2.rectangle(canvas, (x - 6 * _ONE, y - 6 * _ONE), (x + 6 * _ONE, y + 6 * _ONE),
+                          COLOURS['goal'], 1, cv2.LINE_AA, _SHIFT)
+    for i in sorted(predicted):
+        p = at(predicted, i)
+        if _valid(p):
+            cv2.circle(canvas, _point(*p, offset), 9 * _ONE, COLOURS['predicted'], 1,
+                       cv2.LINE_AA, _SHIFT)
+    for i in sorted(current):
+        p = at(current, i)
+        if _valid(p):
+            cv2.circle(canvas, _point(*p, offset), 4 * _ONE, COLOURS['current'], -1,
+                       cv2.LINE_AA, _SHIFT)
+    for i in sorted(current):
+        p = at(current, i)
+        if _valid(p):
+            _text(canvas, str(i), (int(p[0] + offset) - 16, int(p[1] + BAND) + 16),
+                  COLOURS['current'])
