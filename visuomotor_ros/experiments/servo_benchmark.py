@@ -583,14 +583,28 @@ def build_report(raw):
     return report
 
 
+#: The methods' names in the figure.
+LABELS = {'ours': 'ours (learned)', 'ibvs': 'IBVS (calibrated)',
+          'broyden': 'Broyden (uncalibrated)'}
+
+
 def plot(report, runs, path):
     """Draw the figure: error per iteration, iterations, robust ablation, single step."""
     plt = pyplot()
-    summary = report['summary']
     figure, axes = plt.subplots(2, 2, figsize=(12, 9))
-    labels = {'ours': 'ours (learned)', 'ibvs': 'IBVS (calibrated)',
-              'broyden': 'Broyden (uncalibrated)'}
-    axis = axes[0, 0]
+    _plot_errors(axes[0, 0], report, runs)
+    _plot_iterations(axes[0, 1], report, runs)
+    _plot_ablation(axes[1, 0], report['summary'])
+    _plot_single_step(axes[1, 1], report, runs)
+    for axis in axes.ravel():
+        axis.grid(True, alpha=0.3)
+    figure.tight_layout()
+    figure.savefig(path, dpi=90)
+    plt.close(figure)
+
+
+def _plot_errors(axis, report, runs):
+    """Draw each method's median image error per iteration, with its 10-90 % band."""
     cap = report['settings']['iterations']
     for name in METHODS:
         table = np.full((len(runs[name]), cap + 1), np.nan)
@@ -599,26 +613,33 @@ def plot(report, runs, path):
             table[k, :len(e)] = e
             table[k, len(e):] = e[-1] if r['success'] else np.nan
         median = np.nanmedian(table, axis=0)
-        axis.semilogy(np.arange(cap + 1), median, marker='o', label=labels[name])
+        axis.semilogy(np.arange(cap + 1), median, marker='o', label=LABELS[name])
         axis.fill_between(np.arange(cap + 1), np.nanpercentile(table, 10, axis=0),
                           np.nanpercentile(table, 90, axis=0), alpha=0.15)
     axis.axhline(report['settings']['tolerance'], color='k', linestyle=':', linewidth=1)
     axis.set_xlabel('iteration (commanded motions)')
     axis.set_ylabel('mean image error (px): median, 10-90 %')
     axis.legend()
-    axis.set_title('Servo from %d starts' % summary['ours']['runs'])
-    axis = axes[0, 1]
+    axis.set_title('Servo from %d starts' % report['summary']['ours']['runs'])
+
+
+def _plot_iterations(axis, report, runs):
+    """Draw the histograms of the iterations of each method's successful runs."""
+    cap = report['settings']['iterations']
     bins = np.arange(-0.5, cap + 1.5)
     for k, name in enumerate(METHODS):
         counts = [r['iterations'] for r in runs[name] if r['success']]
         axis.hist(np.asarray(counts) + 0.25 * (k - 1), bins=bins + 0.25 * (k - 1), width=0.25,
-                  label='%s: %.0f %% success' % (labels[name],
-                                                 100 * summary[name]['success_rate']))
+                  label='%s: %.0f %% success' % (LABELS[name],
+                                                 100 * report['summary'][name]['success_rate']))
     axis.set_xlabel('iterations to < %.1f px (successful runs)'
                     % report['settings']['tolerance'])
     axis.set_ylabel('starts')
     axis.legend()
-    axis = axes[1, 0]
+
+
+def _plot_ablation(axis, summary):
+    """Draw the success rates of the corrupted runs: least squares (red) vs robust (green)."""
     names = [k for k in summary if k.startswith(CORRUPTIONS)]
     if names:
         rates = [100 * summary[k]['success_rate'] for k in names]
@@ -631,7 +652,10 @@ def plot(report, runs, path):
         axis.set_ylabel('success (%)')
         axis.set_ylim(0, 105)
     axis.set_title('One of 5 targets mis-tracked: least squares vs robust')
-    axis = axes[1, 1]
+
+
+def _plot_single_step(axis, report, runs):
+    """Draw the distributions of the final errors: the paper's single step vs the closed loop."""
     single = np.array([r['final_error_px'] for r in runs['single_step']], float)
     closed = np.array([r['final_error_px'] for r in runs['ours']], float)
     first = np.array([r['errors_px'][1] if len(r['errors_px']) > 1 else r['errors_px'][0]
@@ -646,11 +670,6 @@ def plot(report, runs, path):
     axis.set_ylabel('fraction of starts')
     axis.legend()
     axis.set_title("Closed loop vs the paper's single step")
-    for axis in axes.ravel():
-        axis.grid(True, alpha=0.3)
-    figure.tight_layout()
-    figure.savefig(path, dpi=90)
-    plt.close(figure)
 
 
 def table(report):
@@ -669,6 +688,24 @@ def table(report):
 
 
 def main(argv=None):
+    """Run the benchmark (or rebuild its report with ``--replot``); print the table and goals."""
+    args = _parser().parse_args(argv)
+    results = results_folder(args.results, args.quick or bool(args.arms), 'servo_benchmark')
+    if args.replot:
+        with open(args.replot) as stream:
+            report = publish(json.load(stream), results, args.name)
+        print('\n'.join(table(report)))
+        return
+    settings = settings_from(args)
+    report = run(settings, results, args.name)
+    print('\n'.join(table(report)))
+    print('written to %s' % results)
+    for line in goal_lines(report, settings):
+        print(line)
+
+
+def _parser():
+    """Return the command line's parser."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--starts', type=int, help='start poses per seed (default 50)')
     parser.add_argument('--seeds', type=int, nargs='+', help='training seeds (default 0 1)')
@@ -691,13 +728,11 @@ def main(argv=None):
     parser.add_argument('--name', default='servo_benchmark')
     parser.add_argument('--replot', metavar='RUNS_JSON',
                         help='no runs: rebuild the report and figure from a raw runs file')
-    args = parser.parse_args(argv)
-    results = results_folder(args.results, args.quick or bool(args.arms), 'servo_benchmark')
-    if args.replot:
-        with open(args.replot) as stream:
-            report = publish(json.load(stream), results, args.name)
-        print('\n'.join(table(report)))
-        return
+    return parser
+
+
+def settings_from(args):
+    """Return the :class:`Settings` of the parsed command line (QUICK's with ``--quick``)."""
     settings = QUICK if args.quick else Settings()
     changes = {'starts': args.starts, 'explore_motions': args.explore, 'gain': args.gain,
                'loss': args.loss, 'seeds': tuple(args.seeds) if args.seeds else None,
@@ -707,37 +742,41 @@ def main(argv=None):
     settings = replace(settings, **{k: v for k, v in changes.items() if v is not None})
     if args.no_ablations:
         settings = replace(settings, ablations=False)
-    report = run(settings, results, args.name)
-    print('\n'.join(table(report)))
-    print('written to %s' % results)
+    return settings
+
+
+def goal_lines(report, settings):
+    """Return the lines that say which goals the report met (issues 5, 14 and 10)."""
+    lines = []
     ours = report['summary'].get('ours')
     if ours is not None:
-        print('goal: >= %.0f %% success (ours %.0f %%: %s), median <= %d iterations (ours %s: '
-              '%s); paper: a single step' % (
-                  100 * GOAL_SUCCESS, 100 * ours['success_rate'],
-                  'met' if report['goals_met']['success_rate'] else 'NOT met',
-                  GOAL_MEDIAN_ITERATIONS, ours['iterations_median'],
-                  'met' if report['goals_met']['iterations_median'] else 'NOT met'))
+        lines.append('goal: >= %.0f %% success (ours %.0f %%: %s), median <= %d iterations '
+                     '(ours %s: %s); paper: a single step' % (
+                         100 * GOAL_SUCCESS, 100 * ours['success_rate'],
+                         'met' if report['goals_met']['success_rate'] else 'NOT met',
+                         GOAL_MEDIAN_ITERATIONS, ours['iterations_median'],
+                         'met' if report['goals_met']['iterations_median'] else 'NOT met'))
     for kind in CORRUPTIONS:
         robust = report['summary'].get('%s_cauchy' % kind)
         if robust is not None:
-            print('goal: %s_cauchy ends converged with the good targets < %g px in >= %.0f %% '
-                  '(%.0f %% of %d starts: %s; each of the four < %g px: %.0f %%)' % (
-                      kind, settings.tolerance, 100 * GOAL_OUTLIERS,
-                      100 * robust['success_rate'], robust['runs'],
-                      'met' if report['goals_met']['%s_cauchy' % kind] else 'NOT met',
-                      settings.tolerance, 100 * robust['each_within_tolerance_rate']))
+            lines.append('goal: %s_cauchy ends converged with the good targets < %g px in >= '
+                         '%.0f %% (%.0f %% of %d starts: %s; each of the four < %g px: %.0f %%)'
+                         % (kind, settings.tolerance, 100 * GOAL_OUTLIERS,
+                            100 * robust['success_rate'], robust['runs'],
+                            'met' if report['goals_met']['%s_cauchy' % kind] else 'NOT met',
+                            settings.tolerance, 100 * robust['each_within_tolerance_rate']))
     met = report['goals_met']
     for arm in learner_arms(settings):
         if '%s_success_all' % arm in met:
             entry = report['summary'][arm]
-            print('goal (issue 10): %s 100 %% success (%.0f %%: %s), final translation median no '
-                  'worse than IBVS (%s mm vs %s mm: %s)' % (
-                      arm, 100 * entry['success_rate'],
-                      'met' if met['%s_success_all' % arm] else 'NOT met',
-                      entry['translation_mm_median'],
-                      report['summary']['ibvs']['translation_mm_median'],
-                      'met' if met['%s_pose_error_vs_ibvs' % arm] else 'NOT met'))
+            lines.append('goal (issue 10): %s 100 %% success (%.0f %%: %s), final translation '
+                         'median no worse than IBVS (%s mm vs %s mm: %s)' % (
+                             arm, 100 * entry['success_rate'],
+                             'met' if met['%s_success_all' % arm] else 'NOT met',
+                             entry['translation_mm_median'],
+                             report['summary']['ibvs']['translation_mm_median'],
+                             'met' if met['%s_pose_error_vs_ibvs' % arm] else 'NOT met'))
+    return lines
 
 
 if __name__ == '__main__':
