@@ -647,7 +647,6 @@ def run_demo(max_explore_seconds=30.0, seed=3, results_dir='results', tolerance=
     started = time.monotonic()
     graph = Graph(log_dir)
     observer = Observer()
-    progress = _progress_printer(observer, 5.0)
     summary, stopped = {}, {}
     recording = start_recording(observer, bag, thin_period)
     try:
@@ -656,44 +655,9 @@ def run_demo(max_explore_seconds=30.0, seed=3, results_dir='results', tolerance=
         start_recorded_graph(graph, observer, recording, servo={'tolerance': tolerance},
                              learner={'checkpoint_path': checkpoint, 'checkpoint_period': 0.0})
         graph.start('visualizer', ground_truth=True)
-        home = observer.ee_pose[1]
-        print('exploring until the rig model is observable (at most %g s of simulated time)'
-              % max_explore_seconds, flush=True)
-        explored = explore_until_observable(observer, max_explore_seconds, timeout, progress)
-        learned = dict(observer.learner_values())
-        print('rig model observable after %s s of simulated time' % explored, flush=True)
-        first = servo_episode(observer, home, seed, max_iterations, timeout, progress,
-                              overlays=True)
-        print('changing the grasp on the rig live: %s' % GRASP_CHANGE, flush=True)
-        results = observer.set_parameters('bridge', **GRASP_CHANGE)
-        if not results or not all(r.successful for r in results):
-            raise RuntimeError('the bridge refused the grasp change: %s' % results)
-        alarms = int(observer.learner_values().get('rig_change_alarms', 0)) + 1
-        relearned = explore_until_observable(observer, max_explore_seconds, timeout, progress,
-                                             alarms=alarms)
-        after = dict(observer.learner_values())
-        print('rig model re-learned after %s s of simulated time' % relearned, flush=True)
-        second = servo_episode(observer, home, seed + 1, max_iterations, timeout, progress)
-        summary = {
-            'explore_seconds_sim': explored,
-            'rig_frames': int(learned.get('rig_frames', 0)),
-            'rig_reprojection_rms_px': float(learned.get('rig_reprojection_rms_px', 'nan')),
-            'live_prediction_error_px': float(learned.get('prediction_error_px', 'nan')),
-            'live_prediction_error_lx_ly_rx_ry_px': [
-                float(v) for v in learned.get('prediction_error_lx_ly_rx_ry_px', '').split()],
-            **episode_summary(first),
-            'servo_tolerance_px': tolerance,
-            'grasp_change': GRASP_CHANGE,
-            'grasp_change_alarms': int(after.get('rig_change_alarms', 0)),
-            'reexplore_seconds_sim': relearned,
-            'after_grasp_change': episode_summary(second),
-            'wall_seconds': time.monotonic() - started,
-        }
-        first['tolerance'] = tolerance
-        _plots(results_dir, observer, first, first['goal_images'])
-        if first['overlay'] is not None:
-            summary['overlay'] = write_overlay_png(os.path.join(results_dir, 'demo_overlay.png'),
-                                                   first['overlay'])
+        summary, first = _demo_episodes(observer, max_explore_seconds, seed, tolerance,
+                                        max_iterations, timeout, started)
+        _demo_pictures(results_dir, observer, first, tolerance, summary)
         summary['bag'] = finish_recording(observer, graph, recording, checkpoint, bag)
         stopped = summary['bag'].pop('exit_codes')
         recording = None
@@ -706,6 +670,72 @@ def run_demo(max_explore_seconds=30.0, seed=3, results_dir='results', tolerance=
     with open(os.path.join(results_dir, 'demo.json'), 'w') as stream:
         json.dump(summary, stream, indent=2)
     return summary
+
+
+def _demo_episodes(observer, max_explore_seconds, seed, tolerance, max_iterations, timeout,
+                   started):
+    """Explore, servo, change the grasp, re-explore, servo again; return (summary, first).
+
+    ``first`` is the record of the first servo episode (:func:`servo_episode`,
+    with overlays); the summary's wall time counts from ``started``
+    (``time.monotonic()``).
+    """
+    progress = _progress_printer(observer, 5.0)
+    home = observer.ee_pose[1]
+    print('exploring until the rig model is observable (at most %g s of simulated time)'
+          % max_explore_seconds, flush=True)
+    explored = explore_until_observable(observer, max_explore_seconds, timeout, progress)
+    learned = dict(observer.learner_values())
+    print('rig model observable after %s s of simulated time' % explored, flush=True)
+    first = servo_episode(observer, home, seed, max_iterations, timeout, progress,
+                          overlays=True)
+    relearned, after, second = _after_grasp_change(observer, home, seed + 1,
+                                                   max_explore_seconds, max_iterations,
+                                                   timeout, progress)
+    return {
+        'explore_seconds_sim': explored,
+        'rig_frames': int(learned.get('rig_frames', 0)),
+        'rig_reprojection_rms_px': float(learned.get('rig_reprojection_rms_px', 'nan')),
+        'live_prediction_error_px': float(learned.get('prediction_error_px', 'nan')),
+        'live_prediction_error_lx_ly_rx_ry_px': [
+            float(v) for v in learned.get('prediction_error_lx_ly_rx_ry_px', '').split()],
+        **episode_summary(first),
+        'servo_tolerance_px': tolerance,
+        'grasp_change': GRASP_CHANGE,
+        'grasp_change_alarms': int(after.get('rig_change_alarms', 0)),
+        'reexplore_seconds_sim': relearned,
+        'after_grasp_change': episode_summary(second),
+        'wall_seconds': time.monotonic() - started,
+    }, first
+
+
+def _after_grasp_change(observer, home, seed, max_explore_seconds, max_iterations, timeout,
+                        progress):
+    """Change the grasp live (:data:`GRASP_CHANGE`), re-learn, servo with a new goal view.
+
+    Returns the simulated seconds it explored, the learner's values after it
+    re-learned, and the servo episode's record (displaced by ``seed``).
+    """
+    print('changing the grasp on the rig live: %s' % GRASP_CHANGE, flush=True)
+    results = observer.set_parameters('bridge', **GRASP_CHANGE)
+    if not results or not all(r.successful for r in results):
+        raise RuntimeError('the bridge refused the grasp change: %s' % results)
+    alarms = int(observer.learner_values().get('rig_change_alarms', 0)) + 1
+    relearned = explore_until_observable(observer, max_explore_seconds, timeout, progress,
+                                         alarms=alarms)
+    after = dict(observer.learner_values())
+    print('rig model re-learned after %s s of simulated time' % relearned, flush=True)
+    return relearned, after, servo_episode(observer, home, seed, max_iterations, timeout,
+                                           progress)
+
+
+def _demo_pictures(results_dir, observer, first, tolerance, summary):
+    """Write the demo's plots and its overlay picture (its path into ``summary``)."""
+    first['tolerance'] = tolerance
+    _plots(results_dir, observer, first, first['goal_images'])
+    if first['overlay'] is not None:
+        summary['overlay'] = write_overlay_png(os.path.join(results_dir, 'demo_overlay.png'),
+                                               first['overlay'])
 
 
 def main(argv=None):
