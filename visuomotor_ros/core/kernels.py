@@ -566,36 +566,6 @@ def _normal_equations(J, row_weights, irls, rw, gradient, normal):
             normal[p, q] = s
 
 
-@njit(inline='always')
-def _in_front(denominator_new, denominator):
-    """Return True if every point keeps the sign of its Eq. 12 denominator (stays in front)."""
-    for i in range(denominator.shape[0]):
-        for c in range(2):
-            if not denominator_new[i, c] * denominator[i, c] > 0.0:
-                return False
-    return True
-
-
-@njit(inline='always')
-def _damped_step(normal, gradient, damping, tolerance, trial, step):
-    """Solve the normal equations damped by ``damping`` for the twist ``step`` (6,).
-
-    Returns whether they were solvable and whether the step is below
-    ``tolerance`` in both its translation and rotation parts.
-    """
-    for p in range(6):
-        for q in range(6):
-            trial[p, q] = normal[p, q]
-        trial[p, p] += damping * normal[p, p]
-    if not _solve6(trial, gradient, step):
-        return False, True
-    for p in range(6):
-        step[p] = -step[p]
-    small = not (np.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) >= tolerance or np.sqrt(
-        step[3] ** 2 + step[4] ** 2 + step[5] ** 2) >= tolerance)
-    return True, small
-
-
 @njit('Tuple((float64[:, ::1], float64))(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], '
       'float64[::1], float64[:, ::1], int64, float64, int64, float64)', cache=True)
 def solver_refine(thetas, current, goal, row_weights, H, loss, scale, max_iterations,
@@ -603,8 +573,11 @@ def solver_refine(thetas, current, goal, row_weights, H, loss, scale, max_iterat
     """Levenberg-Marquardt (IRLS if robust) on SE(3) from ``H``; return ``(H, cost)``.
 
     ``solver._refine`` documents it; the rotation of the returned H is not
-    re-projected on SO(3) here (the caller does). The steps are inlined
-    helpers (``inline='always'``): compiled as one function.
+    re-projected on SO(3) here (the caller does). The normal equations are an
+    inlined helper; the damped step and the in-front check stay in this body:
+    as ``inline='always'`` helpers too they made it 2.3-2.5 % slower (CPU time,
+    paired runs of 60 refinements; the normal equations' helper alone: within
+    noise).
     """
     r, predicted, denominator = solver_residual(thetas, current, goal, H)
     m = r.shape[0]
@@ -621,12 +594,25 @@ def solver_refine(thetas, current, goal, row_weights, H, loss, scale, max_iterat
         _target_weights(rw, loss, scale, irls)
         _normal_equations(J, row_weights, irls, rw, gradient, normal)
         while True:
-            solvable, small = _damped_step(normal, gradient, damping, tolerance, trial, step)
-            if not solvable:
+            for p in range(6):
+                for q in range(6):
+                    trial[p, q] = normal[p, q]
+                trial[p, p] += damping * normal[p, p]
+            if not _solve6(trial, gradient, step):
                 return H, cost
+            small = True
+            for p in range(6):
+                step[p] = -step[p]
+            if np.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) >= tolerance or np.sqrt(
+                    step[3] ** 2 + step[4] ** 2 + step[5] ** 2) >= tolerance:
+                small = False
             H_new = _twist_times(step, H)
             r_new, predicted_new, denominator_new = solver_residual(thetas, current, goal, H_new)
-            in_front = _in_front(denominator_new, denominator)
+            in_front = True
+            for i in range(denominator.shape[0]):
+                for c in range(2):
+                    if not denominator_new[i, c] * denominator[i, c] > 0.0:
+                        in_front = False
             cost_new = _cost(r_new * row_weights, loss, scale) if in_front else np.inf
             if cost_new <= cost:
                 break
