@@ -281,7 +281,8 @@ def sweep_budgets(warm, tail, repeats):
 def bench_learner(frames, warmup, seed, sweep_frames, repeats):
     """Return steady-state figures of observe() on the synthetic rig, and the budget sweep."""
     stream = synthetic_stream(warmup + frames + sweep_frames, seed)
-    learner = VisuomotorLearner(capacity=16384)
+    # The tiles of Sec. VII (the hybrid default learns no tiles: it would time nothing).
+    learner = VisuomotorLearner(mode='extended', capacity=16384)
     before = resident_bytes()
     memory = None
     total_updates = 0
