@@ -10,7 +10,10 @@ A seeded synthetic rig (0.1 px noise, the model's own distortion family,
 - steady state: median and 90th percentile of ``observe`` over the frames
   after the model became observable, wall clock and the thread's CPU time
   (less sensitive to a loaded machine; the load average is recorded), and
-  ``status()``.
+  ``status()``;
+- outputs: per steady frame, ``parameters`` and ``sigma_px`` of the frame's
+  targets (what the learner node computes to rate every target), timed
+  after ``observe``.
 
 Writes ``results/bench_rig.json``; with ``--quick`` (fewer frames) it writes
 to a temporary directory unless ``--results`` names the output file.
@@ -36,6 +39,23 @@ from visuomotor_ros.core.rig import RigModel  # noqa: E402
 GOAL_MS = 5.0
 
 
+def time_outputs(model, states):
+    """Return the milliseconds of ``parameters``, ``sigma_px`` and both, of states (n, 4)."""
+    t0 = time.perf_counter()
+    model.parameters(states)
+    t1 = time.perf_counter()
+    model.sigma_px(states)
+    t2 = time.perf_counter()
+    return 1e3 * (t1 - t0), 1e3 * (t2 - t1), 1e3 * (t2 - t0)
+
+
+def summary(samples):
+    """Return median and 90th percentile of each column (parameters, sigma_px, both)."""
+    return {name: {'median': float(np.median(samples[:, n])) if len(samples) else None,
+                   'p90': float(np.percentile(samples[:, n], 90)) if len(samples) else None}
+            for n, name in enumerate(('parameters', 'sigma_px', 'both'))}
+
+
 def run(frames, seed, targets=6):
     """Return the benchmark's figures (a dict) for one seeded run."""
     rng = np.random.default_rng(seed)
@@ -45,6 +65,7 @@ def run(frames, seed, targets=6):
     points = synthetic.scene_targets(rng, E_home, rig, n=targets)
     model = RigModel()
     times, cpu, started, observable, start_ms = [], [], None, None, None
+    outputs = []
     for n, E in enumerate(synthetic.explore_poses(rng, E_home, frames)):
         features = rig.observe(E, points, rng)
         was = model.initialised
@@ -57,6 +78,8 @@ def run(frames, seed, targets=6):
             started, start_ms = n + 1, elapsed
         if observable is None and model.observable:
             observable = n + 1
+        if observable is not None:
+            outputs.append(time_outputs(model, np.array(list(features.values()))))
     steady = np.array(times[observable:] if observable else times)
     steady_cpu = np.array(cpu[observable:] if observable else cpu)
     status = model.status()
@@ -69,6 +92,7 @@ def run(frames, seed, targets=6):
                       'max': float(steady.max()), 'frames': int(len(steady))},
         'steady_cpu_ms': {'median': float(np.median(steady_cpu)),
                           'p90': float(np.percentile(steady_cpu, 90))},
+        'outputs_ms': summary(np.array(outputs).reshape(-1, 3)),
         'load_average': os.getloadavg()[0],
         'goal_ms': GOAL_MS,
         'status': {k: (v if not isinstance(v, float) or np.isfinite(v) else str(v))
@@ -107,6 +131,10 @@ def main():
     print('  steady state CPU  median %.2f ms, p90 %.2f ms (thread CPU time; load average '
           '%.1f)' % (result['steady_cpu_ms']['median'], result['steady_cpu_ms']['p90'],
                      result['load_average']))
+    for name, value in result['outputs_ms'].items():
+        if value['median'] is not None:
+            print('  %-17s median %.3f ms, p90 %.3f ms (%d targets, after observe)'
+                  % (name, value['median'], value['p90'], result['targets']))
     print('wrote %s' % output)
 
 

@@ -71,7 +71,7 @@ def replay(frames, config, until=None, log=print, busy=0.0):
         text = 'observable' if model.observable else status.reason
         if text != reason:
             log('t=%6.2f s  %4d frames  %3d in window  %s'
-                % (seconds, n, len(model._frames), text))
+                % (seconds, n, model.status().frames, text))
             reason = text
         if model.observable:
             return {'frames': n, 'seconds': seconds, 'model': model, 'cpu': cpu}

@@ -229,7 +229,7 @@ def test_sigma_px_is_calibrated(capsys):
         states = rig.project(E_home, targets)[0]
         sigma = model.sigma_px(states)
         errors = []
-        for H in rig_module._reference_transforms():
+        for H in rig_module.reference_transforms():
             truth = rig.project(E_home @ geometry.invert_transform(H), targets)[0]
             errors.append(model.predict(states, H) - truth)
         rms = np.sqrt(np.mean(np.array(errors).reshape(12, -1, 2, 2) ** 2, axis=(0, 3)))

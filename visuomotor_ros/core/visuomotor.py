@@ -46,30 +46,34 @@ def parameters_from_camera(M, P):
 
     Parameters
     ----------
-    M : array, shape (3, 4)
-        Camera matrix mapping homogeneous hand-frame points to pixels.
-    P : array, shape (3,)
+    M : array, shape (3, 4) or (n, 3, 4)
+        Camera matrix mapping homogeneous hand-frame points to pixels (one per point).
+    P : array, shape (3,) or (n, 3)
         The point in the hand frame S.
 
     Returns
     -------
-    theta : array, shape (36,)
+    theta : array, shape (36,) or (n, 36)
         ``[X a, Y a, Z a, a, X b, Y b, Z b, b, X c, Y c, Z c, c] / c4``.
 
     Raises
     ------
     ValueError
         If ``c4`` is numerically zero (the hand frame's origin lies in the
-        camera's principal plane), or on NaN/Inf or wrong shapes.
+        camera's principal plane) for any of them, or on NaN/Inf or wrong shapes.
     """
-    M = check_finite('M', M, (3, 4))
-    P = check_finite('P', P, (3,))
-    c4 = M[2, 3]
-    if abs(c4) <= 1e-9 * np.abs(M).max():
+    single = np.ndim(M) == 2
+    M = check_finite('M', M, (3, 4) if single else (None, 3, 4))
+    P = check_finite('P', P, (3,) if single else (len(M), 3))
+    M, P = (M[None], P[None]) if single else (M, P)
+    c4 = M[:, 2, 3]
+    if np.any(np.abs(c4) <= 1e-9 * np.abs(M).max(axis=(1, 2), initial=0.0)):
         raise ValueError('c4 = M[2, 3] is numerically zero: the hand frame origin lies in the '
                          "camera's principal plane, so Eq. 11 cannot be normalised")
-    rows = M[:, :3] / c4
-    return np.concatenate([np.concatenate([P[0] * r, P[1] * r, P[2] * r, r]) for r in rows])
+    rows = (M[:, :, :3] / c4[:, None, None])[:, :, None, :]  # (n, 3, 1, 3)
+    blocks = np.concatenate([P[:, None, :, None] * rows, rows], axis=2)  # (n, 3, 4, 3)
+    theta = blocks.reshape(len(M), N_PARAMETERS)
+    return theta[0] if single else theta
 
 
 def check_theta(theta, name='theta'):

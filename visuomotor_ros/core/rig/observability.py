@@ -1,0 +1,156 @@
+"""When the rig model can be trusted: excitation, predicted pixel std, the verdict.
+
+Observability is judged strictly: frames, rotation about two axes, the
+conditioning of the camera block of the normal matrix, the predicted pixel
+standard deviation at reference motions, and the consistency of the model's
+predictions of newly arriving frames (:mod:`.change`).
+"""
+
+import math
+
+import numpy as np
+
+from visuomotor_ros.core import visuomotor
+from visuomotor_ros.core.geometry import rotation_angle
+from visuomotor_ros.core.rig.camera import stereo
+
+
+def reference_transforms():
+    """Return the reference motions of ``learner`` as 4x4 transforms (12, 4, 4)."""
+    phi = visuomotor.reference_motions()
+    H = np.zeros((len(phi), 4, 4))
+    H[:, :3, :3] = phi[:, :9].reshape(-1, 3, 3).transpose(0, 2, 1)
+    H[:, :3, 3] = phi[:, 9:]
+    H[:, 3, 3] = 1.0
+    return H
+
+
+class Excitation:
+    """The spread of the hand's orientations: the window's and the evicted frames'.
+
+    Attributes
+    ----------
+    reference : array, shape (3, 3), or None
+        The orientation the rotation vectors are taken from (the first one seen).
+    sums : array, shape (13,)
+        Of the evicted frames: count, sum of rotation vectors, sum of their outer products.
+    """
+
+    def __init__(self):
+        self.clear()
+
+    def clear(self):
+        """Forget the evicted frames and the reference orientation."""
+        self.sums = np.zeros(13)  # count, sum of rotation vectors, sum of outer products
+        self.reference = None
+
+    def vectors(self, frames):
+        """Return the rotation vectors (n, 3) of frames' hand orientations (reference frame)."""
+        if self.reference is None:
+            self.reference = frames[0].pose[:3, :3].copy()
+        R = np.einsum('ji,njk->nik', self.reference,
+                      np.array([f.pose[:3, :3] for f in frames]))
+        angle = rotation_angle(R)[:, None]
+        axis = np.stack([R[:, 2, 1] - R[:, 1, 2], R[:, 0, 2] - R[:, 2, 0],
+                         R[:, 1, 0] - R[:, 0, 1]], axis=1)
+        sine = np.linalg.norm(axis, axis=1, keepdims=True)
+        # Rotation vectors (log map) for angles below pi; near pi the axis is noisy
+        # but the spread it measures only needs to be coarse.
+        return axis * np.where(sine > 1e-12, angle / np.maximum(sine, 1e-300), 0.5)
+
+    def add(self, frame):
+        """Count an evicted frame's orientation."""
+        v = self.vectors([frame])[0]
+        self.sums += np.concatenate([[1.0], v, np.outer(v, v).ravel()])
+
+    def spread(self, frames):
+        """Return the second principal spread (rad RMS) of the hand's rotation vectors.
+
+        Over the window's ``frames`` and the evicted frames counted by :meth:`add`.
+        """
+        if len(frames) < 2:
+            return 0.0
+        vectors = self.vectors(frames)
+        count = len(vectors) + self.sums[0]
+        mean = (vectors.sum(axis=0) + self.sums[1:4]) / count
+        scatter = vectors.T @ vectors + self.sums[4:].reshape(3, 3)
+        scatter = scatter / count - np.outer(mean, mean)
+        return float(math.sqrt(max(np.linalg.eigvalsh(scatter)[1], 0.0)))
+
+    def excited(self, frames, config):
+        """Return whether the window has enough frames and rotation about two axes."""
+        return (len(frames) >= config.min_frames
+                and self.spread(frames) >= config.min_rotation)
+
+    def reason(self, frames, config):
+        """Return why the window is not excited (see :meth:`excited`)."""
+        if len(frames) < config.min_frames:
+            return '%d frames in the window, need %d' % (len(frames), config.min_frames)
+        return ('rotation about fewer than two axes (second rotation spread %.3g rad < %.3g)'
+                % (self.spread(frames), config.min_rotation))
+
+
+def sigma_of(cams, covariance, references, P, ok=None):
+    """Return the predicted pixel std (n, 2) of hand points P (n, 3) at the reference motions.
+
+    The camera covariance (30, 30) propagated to the predictions of the
+    reference motions ``references`` (m, 4, 4) of each point (RMS over them),
+    the point moving with the cameras as triangulation would move it; inf
+    where ``ok`` (n,) is false.
+    """
+    ok = np.ones(len(P), dtype=bool) if ok is None else ok
+    n = len(P)
+    if not n:
+        return np.zeros((0, 2))
+    _, Jt, JP = stereo(cams, P, jacobian=True)
+    JPt = JP.transpose(0, 2, 1)
+    dP = -np.linalg.solve(JPt @ JP + 1e-12 * np.eye(3), JPt @ Jt)  # (n, 3, 30)
+    H = references
+    m = len(H)
+    Q = (P @ np.swapaxes(H[:, :3, :3], 1, 2) + H[:, None, :3, 3]).reshape(-1, 3)
+    _, Jq, JQ = stereo(cams, Q, jacobian=True)
+    HR = np.repeat(H[:, None, :3, :3], n, axis=1).reshape(-1, 3, 3)
+    total = Jq + (JQ @ HR) @ np.tile(dP, (m, 1, 1))
+    variance = np.sum((total @ covariance) * total, axis=2)
+    variance = np.maximum(variance, 0.0).reshape(m, n, 2, 2)
+    sigma = np.sqrt(variance.mean(axis=(0, 3)))
+    sigma[~ok] = np.inf
+    return sigma
+
+
+def verdict(config, relax, monitor, fit, unexcited, sigma):
+    """Return (observable, reason, sigma_px) of an initialised model.
+
+    In order: no frame of most targets jumping (``monitor``, a
+    :class:`.change.Monitor`), excitation (``unexcited()``: why not, or ''),
+    a well-conditioned camera covariance (``fit``, a :class:`.solver.Fit`),
+    the predicted pixel std (``sigma()``, worst over the latest states) and
+    the consistency of new frames; the sigma and consistency thresholds
+    relaxed by ``relax``. Callables are called only when reached.
+    """
+    if monitor.unexplained:
+        return False, ('most targets jumped, not as a mounting change would move them '
+                       '(%d frame(s); a camera change restarts after %d)'
+                       % (monitor.unexplained, config.persist_frames)), math.inf
+    if monitor.explained:
+        return False, ('most targets jumped as a mounting change would move them (%d '
+                       'frame(s); an alarm after %d)'
+                       % (monitor.explained, config.confirm_frames)), math.inf
+    reason = unexcited()
+    if reason:
+        return False, reason, math.inf
+    if fit.covariance is None:
+        return False, ('normal matrix ill-conditioned (condition %.3g >= %.3g)'
+                       % (fit.condition, config.max_condition)), math.inf
+    worst = sigma()
+    if not worst <= relax * config.max_sigma_px:
+        return False, ('predicted pixel std %.3g px > %.3g px'
+                       % (worst, relax * config.max_sigma_px)), worst
+    history = monitor.consistency
+    if len(history) < config.consistency_frames:
+        return False, ('consistency: %d of %d new frames predicted so far'
+                       % (len(history), config.consistency_frames)), worst
+    if max(history) > relax * config.consistency_gate:
+        return False, ('inconsistent: new frames predicted at %.3g x the residual level '
+                       '(gate %.3g)' % (max(history), relax * config.consistency_gate)), worst
+    return True, '', worst
