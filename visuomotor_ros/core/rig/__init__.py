@@ -36,7 +36,7 @@ information form. Its rooms:
 """
 
 from visuomotor_ros.core.rig.camera import (camera_from_matrix, distort, intrinsic_matrix,
-                                                N_CAMERA, project, undistort)
+                                            N_CAMERA, project, undistort)
 from visuomotor_ros.core.rig.config import LOSSES, PHASES, RigConfig, RigStatus, RigStep
 from visuomotor_ros.core.rig.model import RigModel
 from visuomotor_ros.core.rig.observability import reference_transforms

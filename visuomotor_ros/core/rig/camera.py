@@ -102,8 +102,8 @@ def project(k, R, t, d, P, jacobian=False):
         ``(k1, k2, p1, p2)``.
     P : array, shape (n, 3) or (..., n, 3)
         Points in the hand frame S (shared by the cameras, or per camera).
-    jacobian : bool
-        Also return the derivatives.
+    jacobian : bool or 'point'
+        Also return the derivatives (``'point'``: ``J_point`` only).
 
     Returns
     -------
@@ -115,7 +115,7 @@ def project(k, R, t, d, P, jacobian=False):
         With respect to (fx, fy, skew, cx, cy, dw, dt, k1, k2, p1, p2), where the
         pose moves as ``R <- exp([dw]x) R, t <- t + dt`` (only with ``jacobian``).
     J_point : array, shape (..., n, 2, 3)
-        With respect to P (only with ``jacobian``).
+        With respect to P (only with ``jacobian``; after ``depth`` with ``'point'``).
     """
     RP = P @ np.swapaxes(R, -1, -2)
     Pc = RP + t[..., None, :]
@@ -124,7 +124,10 @@ def project(k, R, t, d, P, jacobian=False):
     if not jacobian:
         return _pixels(k, distort(xn, d, jacobian=False)), z
     xd, J_x, J_d = distort(xn, d)
-    J, J_Pc = _jacobians(k, RP, xn, z, xd, J_x, J_d)
+    J_Pc = _point_jacobian(k, xn, z, J_x)
+    if jacobian == 'point':
+        return _pixels(k, xd), z, J_Pc @ R[..., None, :, :]
+    J = _camera_jacobian(k, RP, xd, J_Pc, J_d)
     return _pixels(k, xd), z, J, J_Pc @ R[..., None, :, :]
 
 
@@ -137,22 +140,35 @@ def _pixels(k, xd):
     return uv
 
 
-def _jacobians(k, RP, xn, z, xd, J_x, J_d):
-    """Return :func:`project`'s ``J_camera`` (..., n, 2, 15) and ``d uv / d P_C`` (..., n, 2, 3).
+def _point_jacobian(k, xn, z, J_x):
+    """Return ``d uv / d P_C`` (..., n, 2, 3) of :func:`project`.
 
-    ``RP`` is ``R P`` (..., n, 3), ``xn``, ``xd`` the undistorted and distorted
-    normalised points, ``z`` the depths, ``J_x``, ``J_d`` :func:`distort`'s Jacobians.
+    ``xn`` are the undistorted normalised points, ``z`` the depths, ``J_x``
+    :func:`distort`'s Jacobian.
     """
-    K2 = np.zeros(k.shape[:-1] + (2, 2))
-    K2[..., 0, 0], K2[..., 0, 1], K2[..., 1, 1] = k[..., 0], k[..., 2], k[..., 1]
-    K2 = K2[..., None, :, :]
+    K2 = _focal_block(k)
     inverse_z = 1.0 / z
     J_proj = np.zeros(z.shape + (2, 3))  # d xn / d Pc
     J_proj[..., 0, 0] = inverse_z
     J_proj[..., 1, 1] = inverse_z
     J_proj[..., :, 2] = -xn * inverse_z[..., None]
-    J_Pc = (K2 @ J_x) @ J_proj  # d uv / d Pc
-    J = np.zeros(z.shape + (2, N_CAMERA))
+    return (K2 @ J_x) @ J_proj
+
+
+def _focal_block(k):
+    """Return K's upper-left 2x2 block (..., 1, 2, 2) of ``k`` (..., 5)."""
+    K2 = np.zeros(k.shape[:-1] + (2, 2))
+    K2[..., 0, 0], K2[..., 0, 1], K2[..., 1, 1] = k[..., 0], k[..., 2], k[..., 1]
+    return K2[..., None, :, :]
+
+
+def _camera_jacobian(k, RP, xd, J_Pc, J_d):
+    """Return :func:`project`'s ``J_camera`` (..., n, 2, 15).
+
+    ``RP`` is ``R P`` (..., n, 3), ``xd`` the distorted normalised points,
+    ``J_Pc`` from :func:`_point_jacobian`, ``J_d`` :func:`distort`'s Jacobian.
+    """
+    J = np.zeros(J_Pc.shape[:-2] + (2, N_CAMERA))
     J[..., 0, 0] = xd[..., 0]
     J[..., 1, 1] = xd[..., 1]
     J[..., 0, 2] = xd[..., 1]
@@ -164,8 +180,8 @@ def _jacobians(k, RP, xn, z, xd, J_x, J_d):
     J[..., :, 6] = a2 * J_Pc[..., 0] - a0 * J_Pc[..., 2]
     J[..., :, 7] = a0 * J_Pc[..., 1] - a1 * J_Pc[..., 0]
     J[..., :, T_SLICE] = J_Pc
-    J[..., :, D_SLICE] = K2 @ J_d
-    return J, J_Pc
+    J[..., :, D_SLICE] = _focal_block(k) @ J_d
+    return J
 
 
 def rq(A):
@@ -193,13 +209,13 @@ def camera_from_matrix(M):
     return np.array([K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]]), R, t
 
 
-
 # ------------------------------------------------------------------ the stereo pair
 def stereo(cams, P, jacobian=False):
     """Return the stereo points (n, 4) of hand-frame points P (n, 3) under both cameras.
 
     With ``jacobian`` also the derivatives (n, 4, 30) with respect to both
-    cameras' parameters (block diagonal) and (n, 4, 3) with respect to P.
+    cameras' parameters (block diagonal) and (n, 4, 3) with respect to P; with
+    ``jacobian='point'`` only the latter.
     """
     k, R, t, d = cams
     out = project(k, R, t, d, P, jacobian)
@@ -207,6 +223,8 @@ def stereo(cams, P, jacobian=False):
     uv = out[0].transpose(1, 0, 2).reshape(n, 4)
     if not jacobian:
         return uv
+    if jacobian == 'point':
+        return uv, out[2].transpose(1, 0, 2, 3).reshape(n, 4, 3)
     J, JP = out[2], out[3]
     Jc = np.zeros((n, 4, 2 * N_CAMERA))
     Jc[:, :2, :N_CAMERA] = J[0]
@@ -269,7 +287,7 @@ def triangulate(cams, states, iterations=5):
     P, ok = _linear_points(cams, states)
     for _ in range(iterations):
         with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
-            uv, _, J = stereo(cams, P, jacobian=True)
+            uv, J = stereo(cams, P, jacobian='point')
         e = uv - states
         ok &= np.all(np.isfinite(J), axis=(1, 2)) & np.all(np.isfinite(e), axis=1)
         J[~ok], e[~ok] = np.eye(4, 3), 0.0
@@ -289,6 +307,26 @@ def triangulate(cams, states, iterations=5):
     depth = (P @ np.swapaxes(cams[1], 1, 2) + cams[2][:, None, :])[..., 2]  # (2, n)
     ok &= finite & np.all(depth > 0.0, axis=0)
     return P, ok
+
+
+class LastTriangulation:
+    """:func:`triangulate` remembering its last answer (one frame's states, asked twice).
+
+    A caller asking for the parameters and then the predicted pixel std of the
+    same states (the learner rating every target of a frame) triangulates once.
+    The answer is reused only for the same states under the same cameras (by
+    value), and handed out as copies.
+    """
+
+    def __init__(self):
+        self._key, self._value = None, None
+
+    def __call__(self, cams, states):
+        """Return :func:`triangulate`'s ``(P (n, 3), ok (n,))`` of states (n, 4)."""
+        key = (states.shape, states.tobytes(), b''.join(a.tobytes() for a in cams))
+        if key != self._key:
+            self._key, self._value = key, triangulate(cams, states)
+        return self._value[0].copy(), self._value[1].copy()
 
 
 def local_affine(cams, c, P):

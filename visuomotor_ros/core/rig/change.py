@@ -56,7 +56,7 @@ class Monitor:
         self.consistency = []
 
     def counters(self):
-        """Return the counters (10,) int64 in the order of ``COUNTERS``."""
+        """Return the counters as (10,) int64, in the order of ``COUNTERS``."""
         return np.array([getattr(self, name) for name in COUNTERS], dtype=np.int64)
 
     def set_counters(self, values):
@@ -73,7 +73,7 @@ class Monitor:
         self.observable = False
 
     def record(self, ratio, config):
-        """Record a frame's innovation ratio; return whether the model must start again.
+        """Record a frame's innovation ratio; True if the model must start again.
 
         A model that mispredicts new frames (beyond the consistency gate) for
         ``consistency_frames`` frames in a row before it was ever observable (4x
@@ -130,3 +130,81 @@ def mount_explains(cams, window, ids, xy, pose, config, level):
     error = stereo((cams[0], R, t, cams[3]), problem.hand_points(points)) - xy_k
     per_target = np.sqrt(np.mean(error ** 2, axis=1))
     return bool(per_target.max() <= 0.5 * config.change_threshold * level)
+
+
+def judge(model, ids, xy, pose):
+    """Return (keep (n,) bool, innovation px, alarm) of a new frame of ``model`` (a RigModel).
+
+    Called before the frame enters the window; raises the alarms, gates and
+    re-initialises targets, and starts the model again as this module describes.
+    """
+    keep = np.ones(len(ids), dtype=bool)
+    if model._phase == 'collecting':
+        return keep, 0.0, False
+    limit = model.config.change_threshold * model._level()
+    innovation, jumped, known = innovations(model._cams, model._window, ids, xy, pose, limit)
+    n_known, n_jumped = int(known.sum()), int(jumped.sum())
+    alarm = False
+    if not model._monitor.trusted:
+        jumped[:] = False  # no model to judge by yet: the robust solve decides
+    elif n_jumped >= 2 and 2 * n_jumped > n_known:
+        alarm = _most_jumped(model, ids, xy, pose, jumped)
+    if n_jumped < 2 or 2 * n_jumped <= n_known:
+        model._monitor.unexplained = model._monitor.explained = 0
+    if not alarm:
+        keep = _gate(model, ids, jumped, known, n_known, innovation)
+    return keep, innovation, alarm
+
+
+def _most_jumped(model, ids, xy, pose, jumped):
+    """Most targets jumped: return whether that is (now) a change alarm."""
+    m = model._monitor
+    if mount_explains(model._cams, model._window, ids, xy, pose, model.config, model._level()):
+        # A mounting change, or one bad hand pose (which moves every target as a
+        # mounting change would): an alarm once it persists.
+        m.explained += 1
+        if m.explained >= model.config.confirm_frames:
+            _alarm(model)
+            return True
+        return False
+    # Not a mounting change: a wrong-id swap among few targets (gated) or, if it
+    # persists, a change of the cameras themselves.
+    m.unexplained += 1
+    if m.unexplained >= model.config.persist_frames:
+        m.alarms += 1
+        model._start_again()
+        jumped[:] = False
+        return True
+    return False
+
+
+def _gate(model, ids, jumped, known, n_known, innovation):
+    """Count the known targets' jumps; return which observations to keep (n,) bool.
+
+    A target jumping for ``persist_frames`` frames has moved: re-initialised
+    (and kept). The innovation of the others is checked for consistency.
+    """
+    targets = model._window.targets
+    for i, j, k in zip(ids, jumped, known):
+        if k:
+            entry = targets[int(i)]
+            entry[2] = entry[2] + 1 if j else 0
+    keep = ~jumped
+    moved = [int(i) for i in ids[jumped] if targets[int(i)][2] >= model.config.persist_frames]
+    for i in moved:
+        model._forget_target(i)
+        model._monitor.reinitialised += 1
+    keep |= np.isin(ids, moved)
+    if n_known - int(jumped.sum()) > 0:
+        if model._monitor.record(innovation / model._level(), model.config):
+            model._start_again(keep_frames=True)
+    return keep
+
+
+def _alarm(model):
+    """Raise a change alarm: drop the frames before it, re-estimate the mounting first."""
+    m = model._monitor
+    m.alarms += 1
+    model._window.clear(points=False)
+    m.consistency, m.inconsistent, m.explained = [], 0, 0
+    model._phase = 'mount'

@@ -1,4 +1,4 @@
-"""The rig model's settings (:class:`RigConfig`) and what it reports (:class:`RigStep`, :class:`RigStatus`)."""
+"""The rig model's settings (:class:`RigConfig`) and reports (RigStep, RigStatus)."""
 
 from dataclasses import dataclass, fields
 import math
@@ -251,4 +251,3 @@ class RigStatus:
     reinitialised: int = 0
     restarts: int = 0
     outliers: int = 0
-

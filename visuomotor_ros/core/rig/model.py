@@ -13,13 +13,13 @@ import numpy as np
 
 from visuomotor_ros.core import visuomotor
 from visuomotor_ros.core.geometry import check_finite, check_transform, invert_transform
-from visuomotor_ros.core.rig import camera, start, state
-from visuomotor_ros.core.rig.change import innovations, Monitor, mount_explains
+from visuomotor_ros.core.rig import camera, change, solver, start, state
+from visuomotor_ros.core.rig.change import Monitor
 from visuomotor_ros.core.rig.config import RigConfig, RigStatus, RigStep
 from visuomotor_ros.core.rig.observability import (Excitation, reference_transforms,
-                                                       sigma_of, verdict)
+                                                   sigma_of, update_status)
 from visuomotor_ros.core.rig.prior import InformationPrior
-from visuomotor_ros.core.rig.solver import Fit, fit_mount, residuals, solve_window
+from visuomotor_ros.core.rig.solver import Fit
 from visuomotor_ros.core.rig.window import Window
 
 
@@ -58,6 +58,7 @@ class RigModel:
         self._monitor = Monitor()
         self._excitation = Excitation()
         self._prior = InformationPrior(self._cams)
+        self._triangulate = camera.LastTriangulation()
 
     # ------------------------------------------------------------------ observe
     def observe(self, features, pose):
@@ -86,87 +87,17 @@ class RigModel:
         self._window.serial += 1
         if not len(ids):
             return RigStep(False, 0, (), 0.0, False)
-        keep, innovation, alarm = self._judge(ids, xy, pose)
+        keep, innovation, alarm = change.judge(self, ids, xy, pose)
         rejected = tuple(int(i) for i in ids[~keep])
         self._monitor.rejected += len(rejected)
         ids, xy = ids[keep], xy[keep]
         if not len(ids):
-            self._update_status()
+            update_status(self)
             return RigStep(False, 0, rejected, innovation, alarm)
         used = self._add_frame(ids, xy, pose)
         self._solve(alarm)
-        self._update_status()
+        update_status(self)
         return RigStep(True, 4 * used, rejected, float(innovation), alarm)
-
-    def _judge(self, ids, xy, pose):
-        """Return (keep (n,) bool, innovation px, alarm) of a new frame (:mod:`.change`)."""
-        keep = np.ones(len(ids), dtype=bool)
-        if self._phase == 'collecting':
-            return keep, 0.0, False
-        limit = self.config.change_threshold * self._level()
-        innovation, jumped, known = innovations(self._cams, self._window, ids, xy, pose, limit)
-        n_known, n_jumped = int(known.sum()), int(jumped.sum())
-        alarm = False
-        if not self._monitor.trusted:
-            jumped[:] = False  # no model to judge by yet: the robust solve decides
-        elif n_jumped >= 2 and 2 * n_jumped > n_known:
-            alarm = self._most_jumped(ids, xy, pose, jumped)
-        if n_jumped < 2 or 2 * n_jumped <= n_known:
-            self._monitor.unexplained = self._monitor.explained = 0
-        if not alarm:
-            keep = self._gate(ids, jumped, known, n_known, innovation)
-        return keep, innovation, alarm
-
-    def _most_jumped(self, ids, xy, pose, jumped):
-        """Most targets jumped: return whether that is (now) a change alarm."""
-        m = self._monitor
-        if mount_explains(self._cams, self._window, ids, xy, pose, self.config, self._level()):
-            # A mounting change, or one bad hand pose (which moves every target as a
-            # mounting change would): an alarm once it persists.
-            m.explained += 1
-            if m.explained >= self.config.confirm_frames:
-                self._change()
-                return True
-            return False
-        # Not a mounting change: a wrong-id swap among few targets (gated) or, if it
-        # persists, a change of the cameras themselves.
-        m.unexplained += 1
-        if m.unexplained >= self.config.persist_frames:
-            m.alarms += 1
-            self._start_again()
-            jumped[:] = False
-            return True
-        return False
-
-    def _gate(self, ids, jumped, known, n_known, innovation):
-        """Count the known targets' jumps; return which observations to keep (n,) bool.
-
-        A target jumping for ``persist_frames`` frames has moved: re-initialised
-        (and kept). The innovation of the others is checked for consistency.
-        """
-        targets = self._window.targets
-        for i, j, k in zip(ids, jumped, known):
-            if k:
-                entry = targets[int(i)]
-                entry[2] = entry[2] + 1 if j else 0
-        keep = ~jumped
-        moved = [int(i) for i in ids[jumped] if targets[int(i)][2] >= self.config.persist_frames]
-        for i in moved:
-            self._forget_target(i)
-            self._monitor.reinitialised += 1
-        keep |= np.isin(ids, moved)
-        if n_known - int(jumped.sum()) > 0:
-            if self._monitor.record(innovation / self._level(), self.config):
-                self._start_again(keep_frames=True)
-        return keep
-
-    def _change(self):
-        """Raise a change alarm: drop the frames before it, re-estimate the mounting first."""
-        m = self._monitor
-        m.alarms += 1
-        self._window.clear(points=False)
-        m.consistency, m.inconsistent, m.explained = [], 0, 0
-        self._phase = 'mount'
 
     def _start_again(self, keep_frames=False):
         """Go back to collecting (a wrong model, or cameras that changed): a new start.
@@ -219,87 +150,22 @@ class RigModel:
                            self._fit.scale, self.config.loss, self.config.prior_decay)
         self._excitation.add(frame)
 
-    # ------------------------------------------------------------------ solving
     def _solve(self, alarm):
         """Start, re-fit the mounting (after an alarm) or refine, by phase."""
         if self._phase == 'collecting':
             start.try_start(self)
         elif self._phase == 'mount':
-            self._solve_mount(10 if alarm else self.config.iterations)
+            solver.solve_mount(self, 10 if alarm else self.config.iterations)
             if self._excited():
                 self._phase = 'full'
                 self._monitor.refits += 1
-                self._solve_full(self.config.init_iterations)
+                solver.solve_full(self, self.config.init_iterations)
         else:
-            self._solve_full(self.config.iterations)
-
-    def _solve_full(self, iterations):
-        """Refine both cameras and the window's points (:func:`.solver.solve_window`)."""
-        problem = self._window.problem(self._prior.ids)
-        if not len(problem.xy):
-            return
-        if not self._fit.free_distortion and self._coverage_allows_distortion(problem):
-            self._fit.free_distortion = True
-        c = self.config
-        self._cams, points = solve_window(problem, self._cams, self._fit, self._prior, c.loss,
-                                          c.min_scale_px, c.max_condition, iterations)
-        for i, X in zip(problem.ids, points):
-            self._window.targets[int(i)][0] = X
-
-    def _coverage_allows_distortion(self, problem):
-        """Return whether the image coverage fixes the distortion (90th percentile radius)."""
-        if not self.config.distortion or not len(problem.xy):
-            return False
-        radius = np.linalg.norm(camera.normalised(self._cams, problem.xy), axis=2)
-        return bool(np.percentile(radius, 90) >= self.config.min_distortion_radius)
-
-    def _solve_mount(self, iterations):
-        """Fit the mounting change on the window (:func:`.solver.fit_mount`) and apply it."""
-        problem = self._window.problem(self._prior.ids)
-        if not len(problem.xy):
-            return
-        floor = self.config.min_scale_px
-        R, t, A = fit_mount(problem, self._cams, self.config.loss, floor, iterations)
-        k, R0, t0, d = self._cams
-        D_R = R0[0].T @ R[0]
-        t_D = R0[0].T @ (t[0] - t0[0])
-        self._cams = (k, R, t, d)
-        self._prior.move(D_R, t_D)
-        norms = residuals(problem, self._cams, problem.points)
-        self._fit.set_scale(norms, floor)
-        self._fit.set_rms(norms, floor)
-        self._fit.set_mount_covariance(A, R)
+            solver.solve_full(self, self.config.iterations)
 
     # ------------------------------------------------------------ observability
     def _excited(self):
         return self._excitation.excited(self._window.frames, self.config)
-
-    def _update_status(self):
-        """Decide observability and the reason (:func:`.observability.verdict`).
-
-        Once observable, the sigma and consistency thresholds are relaxed by
-        ``hysteresis`` so that one unusual state or frame does not make the
-        verdict flicker; the structural conditions are not relaxed.
-        """
-        m = self._monitor
-        relax = self.config.hysteresis if m.observable else 1.0
-        m.observable, m.sigma = False, math.inf
-        if self._phase == 'collecting':
-            return
-        frames = self._window.frames
-
-        def unexcited():
-            if self._phase == 'full' and not self._excited():
-                return self._excitation.reason(frames, self.config)
-            return ''
-
-        def sigma():
-            P = self._window.latest_points(self._prior.ids)
-            s = sigma_of(self._cams, self._fit.covariance, self._references, P)
-            return float(s.max()) if s.size else math.inf
-        m.observable, m.reason, m.sigma = verdict(self.config, relax, m, self._fit, unexcited,
-                                                  sigma)
-        m.trusted = m.trusted or m.observable
 
     @property
     def observable(self):
@@ -369,7 +235,7 @@ class RigModel:
         """
         self._require()
         states, single = self._check_states(states)
-        P, ok = camera.triangulate(self._cams, states)
+        P, ok = self._triangulate(self._cams, states)
         if not ok.all():
             raise ValueError('states %s triangulate behind a camera' % np.flatnonzero(~ok))
         return P[0] if single else P
@@ -433,7 +299,7 @@ class RigModel:
         if not self.initialised or self._fit.covariance is None:
             sigma = np.full((len(states), 2), np.inf)
         else:
-            P, ok = camera.triangulate(self._cams, states)
+            P, ok = self._triangulate(self._cams, states)
             sigma = sigma_of(self._cams, self._fit.covariance, self._references, P, ok)
         return sigma[0] if single else sigma
 

@@ -45,7 +45,7 @@ class Excitation:
         self.reference = None
 
     def vectors(self, frames):
-        """Return the rotation vectors (n, 3) of frames' hand orientations (reference frame)."""
+        """Return the frames' rotation vectors, (n, 3), of hand orientations (reference frame)."""
         if self.reference is None:
             self.reference = frames[0].pose[:3, :3].copy()
         R = np.einsum('ji,njk->nik', self.reference,
@@ -64,7 +64,7 @@ class Excitation:
         self.sums += np.concatenate([[1.0], v, np.outer(v, v).ravel()])
 
     def spread(self, frames):
-        """Return the second principal spread (rad RMS) of the hand's rotation vectors.
+        """Return the second principal spread, rad RMS, of the hand's rotation vectors.
 
         Over the window's ``frames`` and the evicted frames counted by :meth:`add`.
         """
@@ -154,3 +154,31 @@ def verdict(config, relax, monitor, fit, unexcited, sigma):
         return False, ('inconsistent: new frames predicted at %.3g x the residual level '
                        '(gate %.3g)' % (max(history), relax * config.consistency_gate)), worst
     return True, '', worst
+
+
+def update_status(model):
+    """Decide whether ``model`` (a RigModel) is observable, and why not (:func:`verdict`).
+
+    Once observable, the sigma and consistency thresholds are relaxed by
+    ``hysteresis`` so that one unusual state or frame does not make the
+    verdict flicker; the structural conditions are not relaxed.
+    """
+    m = model._monitor
+    relax = model.config.hysteresis if m.observable else 1.0
+    m.observable, m.sigma = False, math.inf
+    if model._phase == 'collecting':
+        return
+    frames = model._window.frames
+
+    def unexcited():
+        if model._phase == 'full' and not model._excited():
+            return model._excitation.reason(frames, model.config)
+        return ''
+
+    def sigma():
+        P = model._window.latest_points(model._prior.ids)
+        s = sigma_of(model._cams, model._fit.covariance, model._references, P)
+        return float(s.max()) if s.size else math.inf
+    m.observable, m.reason, m.sigma = verdict(model.config, relax, m, model._fit, unexcited,
+                                              sigma)
+    m.trusted = m.trusted or m.observable

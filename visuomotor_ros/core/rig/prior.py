@@ -42,7 +42,7 @@ class InformationPrior:
         self.points = np.zeros((0, 3))
 
     def delta(self, cams, points_by_id):
-        """Return the tangent step (30 + 3 m,) from the prior's linearisation point."""
+        """Tangent step (30 + 3 m,) from the prior's linearisation point."""
         k0, R0, t0, d0 = self.cams
         k, R, t, d = cams
         delta = np.empty(2 * N_CAMERA + 3 * len(self.ids))
@@ -56,7 +56,7 @@ class InformationPrior:
         return delta
 
     def slots(self, problem):
-        """Return the problem's target slots (m,) of the prior's targets."""
+        """Return the problem's target slots, (m,), of the prior's targets."""
         return np.searchsorted(problem.ids, self.ids)
 
     def cost(self, problem, cams, points):

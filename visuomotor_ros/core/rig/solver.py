@@ -15,8 +15,8 @@ import math
 import numpy as np
 
 from visuomotor_ros.core.geometry import rotation_from_rotvec
-from visuomotor_ros.core.rig.camera import (D_SLICE, K_SLICE, N_CAMERA, stereo, T_SLICE,
-                                                W_SLICE)
+from visuomotor_ros.core.rig.camera import (D_SLICE, K_SLICE, N_CAMERA, normalised, stereo,
+                                            T_SLICE, W_SLICE)
 
 HUBER, CAUCHY = 1.345, 2.3849
 MEDIAN_NORM = math.sqrt(2.0 * math.log(2.0))  # median of |e| (2-D, unit sigma per axis)
@@ -122,7 +122,7 @@ class Fit:
         self.rms = float(np.sqrt(np.mean(norms[inliers] ** 2) / 2.0))
 
     def set_covariance(self, U, V, W, mask, max_condition):
-        """Set the camera covariance (30, 30) of normal equations' blocks (None if ill-conditioned).
+        """Set the camera covariance (30, 30) of normal-equation blocks (None: ill-conditioned).
 
         The Schur complement's camera block, scaled to unit diagonal for the
         condition number (at most ``max_condition``), inverted and scaled by
@@ -342,7 +342,7 @@ def fit_mount(problem, cams, loss, floor, iterations):
     for _ in range(iterations):
         P = problem.hand_points(points)
         n = len(P)
-        uv, _, JP = stereo(cams, P, jacobian=True)
+        uv, JP = stereo(cams, P, jacobian='point')
         error = uv - problem.xy
         J = np.concatenate([np.cross(P[:, None, :], JP), JP], axis=2)
         norms = np.linalg.norm(error.reshape(n, 2, 2), axis=2)
@@ -360,3 +360,47 @@ def fit_mount(problem, cams, loss, floor, iterations):
         if np.abs(step).max() < 1e-13:
             break
     return R, t, A
+
+
+# ------------------------------------------------------------ on the rig model
+def solve_full(model, iterations):
+    """Refine ``model``'s cameras and window points (:func:`solve_window`).
+
+    The distortion is freed once the image coverage fixes it (``min_distortion_radius``).
+    """
+    problem = model._window.problem(model._prior.ids)
+    if not len(problem.xy):
+        return
+    if not model._fit.free_distortion and _coverage_allows_distortion(model, problem):
+        model._fit.free_distortion = True
+    c = model.config
+    model._cams, points = solve_window(problem, model._cams, model._fit, model._prior, c.loss,
+                                       c.min_scale_px, c.max_condition, iterations)
+    for i, X in zip(problem.ids, points):
+        model._window.targets[int(i)][0] = X
+
+
+def _coverage_allows_distortion(model, problem):
+    """Return whether the image coverage fixes the distortion (90th percentile radius)."""
+    if not model.config.distortion or not len(problem.xy):
+        return False
+    radius = np.linalg.norm(normalised(model._cams, problem.xy), axis=2)
+    return bool(np.percentile(radius, 90) >= model.config.min_distortion_radius)
+
+
+def solve_mount(model, iterations):
+    """Fit the mounting change on ``model``'s window (:func:`fit_mount`) and apply it."""
+    problem = model._window.problem(model._prior.ids)
+    if not len(problem.xy):
+        return
+    floor = model.config.min_scale_px
+    R, t, A = fit_mount(problem, model._cams, model.config.loss, floor, iterations)
+    k, R0, t0, d = model._cams
+    D_R = R0[0].T @ R[0]
+    t_D = R0[0].T @ (t[0] - t0[0])
+    model._cams = (k, R, t, d)
+    model._prior.move(D_R, t_D)
+    norms = residuals(problem, model._cams, problem.points)
+    model._fit.set_scale(norms, floor)
+    model._fit.set_rms(norms, floor)
+    model._fit.set_mount_covariance(A, R)

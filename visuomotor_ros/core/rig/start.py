@@ -21,7 +21,8 @@ import math
 import numpy as np
 
 from visuomotor_ros.core.rig.camera import camera_from_matrix, valid
-from visuomotor_ros.core.rig.solver import CAUCHY, residuals
+from visuomotor_ros.core.rig.observability import update_status
+from visuomotor_ros.core.rig.solver import CAUCHY, residuals, solve_full
 
 # Focal lengths the hand-eye start guesses, relative to the image's larger side.
 FOCAL_GUESSES = (0.5, 1.0, 2.0)
@@ -333,7 +334,7 @@ def try_start(model):
         return
     model._monitor.refits += 1
     model._monitor.consistency = []
-    model._update_status()
+    update_status(model)
 
 
 def _candidate(model, kind, argument, used):
@@ -362,7 +363,7 @@ def _refine(model, cameras, points, used):
     window.triangulate_missing(model._cams)
     model._phase = 'full'
     model._fit.free_distortion = False
-    model._solve_full(model.config.init_iterations)
+    solve_full(model, model.config.init_iterations)
     level = model._fit.scale
     problem = window.problem(model._prior.ids)
     norms = residuals(problem, model._cams, problem.points)

@@ -10,6 +10,7 @@ import numpy as np
 from visuomotor_ros.core.geometry import check_finite, check_transforms
 from visuomotor_ros.core.rig.camera import N_CAMERA
 from visuomotor_ros.core.rig.config import PHASES
+from visuomotor_ros.core.rig.observability import update_status
 from visuomotor_ros.core.rig.window import Frame
 
 FORMAT_VERSION = 1
@@ -221,4 +222,4 @@ def _restore(model, c):
     if model._phase == 'collecting':
         model._monitor.reason = 'collecting: restored'
     else:
-        model._update_status()
+        update_status(model)

@@ -43,11 +43,11 @@ class Window:
         return counts
 
     def known(self, ids):
-        """Return whether each of ``ids`` (n,) has a point (n,) bool."""
+        """Whether each of targets ``ids`` (n,) has a point: (n,) bool."""
         return np.array([self.targets.get(int(i), [None])[0] is not None for i in ids])
 
     def points(self, ids):
-        """Return the base-frame points (n, 3) of targets ``ids`` that have one."""
+        """Return the base-frame points, (n, 3), of targets ``ids`` that have one."""
         return np.array([self.targets[int(i)][0] for i in ids])
 
     def forget(self, i):

@@ -1,0 +1,119 @@
+"""The rooms of the rig model package (``core.rig``): each piece against its definition."""
+
+import numpy as np
+import pytest
+
+from visuomotor_ros import synthetic
+from visuomotor_ros.core import visuomotor
+from visuomotor_ros.core.rig import camera, change, start
+from visuomotor_ros.core.rig import RigModel
+from visuomotor_ros.core.rig.prior import InformationPrior
+
+FAMILY = np.array([[-0.25, 0.05, 0.001, 0.001, 0.0]] * 2)
+
+
+@pytest.fixture(scope='module')
+def observable_model():
+    """Return a rig model observable on a seeded synthetic rig with distortion, and states."""
+    rng = np.random.default_rng(5)
+    rig = synthetic.SyntheticRig(noise=0.1, distortion=FAMILY)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=6)
+    model = RigModel()
+    for E in synthetic.explore_poses(rng, E_home, 60):
+        features = rig.observe(E, targets, rng)
+        model.observe(features, E)
+    assert model.observable, model.status()
+    return model, np.array(list(features.values()))
+
+
+def test_parameters_from_camera_of_a_stack_equals_one_by_one():
+    rng = np.random.default_rng(0)
+    M = rng.normal(size=(20, 3, 4))
+    P = rng.normal(size=(20, 3))
+    many = visuomotor.parameters_from_camera(M, P)
+    assert many.shape == (20, 36)
+    for n in range(20):
+        assert np.array_equal(many[n], visuomotor.parameters_from_camera(M[n], P[n]))
+    M[7, 2, 3] = 0.0
+    with pytest.raises(ValueError, match='c4'):
+        visuomotor.parameters_from_camera(M, P)
+    with pytest.raises(ValueError, match='shape'):
+        visuomotor.parameters_from_camera(M, P[:5])
+
+
+def test_parameters_of_all_states_equal_eq11_state_by_state(observable_model):
+    """Batched Eq. 11 through the local affine lens map, bit for bit."""
+    model, states = observable_model
+    cams = model._cams
+    P = model.triangulate(states)
+    M = camera.pinhole(cams)
+    theta = model.parameters(states)
+    for c in range(2):
+        A = camera.local_affine(cams, c, P)
+        for n in range(len(P)):
+            one = visuomotor.parameters_from_camera(A[n] @ M[c], P[n])
+            assert np.array_equal(theta[n, c], one)
+
+
+def test_point_jacobian_alone_equals_the_full_one(observable_model):
+    model, states = observable_model
+    P = model.triangulate(states)
+    uv, _, JP = camera.stereo(model._cams, P, jacobian=True)
+    uv_point, JP_point = camera.stereo(model._cams, P, jacobian='point')
+    assert np.array_equal(uv, uv_point) and np.array_equal(JP, JP_point)
+
+
+def test_last_triangulation_is_triangulate_and_hands_out_copies(observable_model):
+    model, states = observable_model
+    memo = camera.LastTriangulation()
+    P, ok = camera.triangulate(model._cams, states)
+    first, first_ok = memo(model._cams, states)
+    first[:] = 0.0  # the caller's copy
+    again, again_ok = memo(model._cams, states)
+    assert np.array_equal(again, P) and np.array_equal(again_ok, ok) and ok.all()
+    moved = (model._cams[0], model._cams[1], model._cams[2] + 0.01, model._cams[3])
+    assert np.array_equal(memo(moved, states)[0], camera.triangulate(moved, states)[0])
+    assert not np.array_equal(memo(moved, states)[0], P)
+
+
+def test_sigma_px_after_parameters_equals_a_fresh_model(observable_model):
+    model, states = observable_model
+    fresh = RigModel(model.config)
+    fresh.set_state(model.get_state())
+    model.parameters(states)
+    assert np.array_equal(model.sigma_px(states), fresh.sigma_px(states))
+
+
+def test_dropping_a_point_from_the_prior_marginalises_it():
+    """Schur complement: the kept block of the inverse is the inverse of the result."""
+    rng = np.random.default_rng(3)
+    cams = (np.ones((2, 5)), np.tile(np.eye(3), (2, 1, 1)), np.zeros((2, 3)), np.zeros((2, 4)))
+    prior = InformationPrior(cams)
+    size = 30 + 3 * 3
+    root = rng.normal(size=(size + 5, size))
+    prior.H, prior.g = root.T @ root, rng.normal(size=size)
+    prior.ids, prior.points = np.array([2, 5, 9]), rng.normal(size=(3, 3))
+    covariance = np.linalg.inv(prior.H)
+    prior.drop(5)
+    keep = np.r_[np.arange(33), np.arange(36, 39)]
+    assert prior.ids.tolist() == [2, 9] and prior.H.shape == (36, 36)
+    assert np.allclose(np.linalg.inv(prior.H), covariance[np.ix_(keep, keep)], rtol=1e-9)
+
+
+def test_monitor_counters_round_trip():
+    monitor = change.Monitor()
+    values = np.arange(1, 11)
+    values[6:8] = (1, 0)  # trusted, observable
+    monitor.set_counters(values)
+    assert monitor.trusted is True and monitor.observable is False
+    assert monitor.counters().tolist() == values.tolist()
+
+
+def test_start_candidates_in_order():
+    kinds = start.candidates(None, 9, 640.0)
+    assert [k for k, _ in kinds] == ['hand-eye'] * 3 + ['lifted'] * 6
+    assert [a for _, a in kinds[:3]] == [320.0, 640.0, 1280.0]
+    assert kinds[3][1].tolist() == list(range(9))
+    assert all(len(a) < 9 for _, a in kinds[4:])
+    assert start.candidates(object(), 9, 640.0)[0][0] == 'previous'
