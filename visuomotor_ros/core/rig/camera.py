@@ -29,8 +29,8 @@ def distort(x, d, jacobian=True):
         Undistorted normalised coordinates.
     d : array, shape (..., 4)
         ``(k1, k2, p1, p2)`` (a leading camera axis broadcasts against x's).
-    jacobian : bool
-        Also return the derivatives.
+    jacobian : bool or 'x'
+        Also return the derivatives (``'x'``: ``J_x`` only).
 
     Returns
     -------
@@ -38,7 +38,7 @@ def distort(x, d, jacobian=True):
     J_x : array, shape (..., n, 2, 2)
         ``d xd / d x`` (only with ``jacobian``).
     J_d : array, shape (..., n, 2, 4)
-        ``d xd / d (k1, k2, p1, p2)`` (only with ``jacobian``).
+        ``d xd / d (k1, k2, p1, p2)`` (only with ``jacobian=True``).
     """
     k1, k2, p1, p2 = (d[..., i, None] for i in range(4))
     u, v = x[..., 0], x[..., 1]
@@ -56,6 +56,8 @@ def distort(x, d, jacobian=True):
     J_x[..., 0, 1] = uv * slope + 2.0 * p1 * u + 2.0 * p2 * v
     J_x[..., 1, 0] = J_x[..., 0, 1]
     J_x[..., 1, 1] = radial + vv * slope + 6.0 * p1 * v + 2.0 * p2 * u
+    if jacobian == 'x':
+        return xd, J_x
     J_d = np.empty(xd.shape + (4,))
     J_d[..., 0, 0] = u * r2
     J_d[..., 0, 1] = u * r2 * r2
@@ -72,7 +74,7 @@ def undistort(xd, d, iterations=20):
     """Invert :func:`distort` by Newton's method, (..., n, 2) -> (..., n, 2); to ~1e-15."""
     x = np.array(xd, dtype=np.float64)
     for _ in range(iterations):
-        y, J_x, _ = distort(x, d)
+        y, J_x = distort(x, d, jacobian='x')
         step = np.linalg.solve(J_x, (xd - y)[..., None])[..., 0]
         x += step
         if np.abs(step).max(initial=0.0) < 1e-15:
@@ -123,10 +125,11 @@ def project(k, R, t, d, P, jacobian=False):
     xn = Pc[..., :2] / z[..., None]
     if not jacobian:
         return _pixels(k, distort(xn, d, jacobian=False)), z
+    if jacobian == 'point':
+        xd, J_x = distort(xn, d, jacobian='x')
+        return _pixels(k, xd), z, _point_jacobian(k, xn, z, J_x) @ R[..., None, :, :]
     xd, J_x, J_d = distort(xn, d)
     J_Pc = _point_jacobian(k, xn, z, J_x)
-    if jacobian == 'point':
-        return _pixels(k, xd), z, J_Pc @ R[..., None, :, :]
     J = _camera_jacobian(k, RP, xd, J_Pc, J_d)
     return _pixels(k, xd), z, J, J_Pc @ R[..., None, :, :]
 
@@ -334,7 +337,7 @@ def local_affine(cams, c, P):
     k, R, t, d = (a[c] for a in cams)
     Pc = P @ R.T + t
     xn = Pc[:, :2] / Pc[:, 2:3]
-    xd, J_x, _ = distort(xn, d)
+    xd, J_x = distort(xn, d, jacobian='x')
     K2 = np.array([[k[0], k[2]], [0.0, k[1]]])
     Jh = K2 @ J_x @ np.linalg.inv(K2)
     undistorted = xn @ K2.T + k[3:5]
