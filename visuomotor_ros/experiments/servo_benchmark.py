@@ -48,7 +48,10 @@ Default: two training seeds (0, 1) with 50 start poses each, 100 starts in all.
    mis-tracked on every current frame, either a *wrong id* (its features are
    those of the sixth target) or a *jump* (its stereo point is 20 px off in
    both images, seeded direction); our servo with plain least squares
-   ('linear'), Huber and Cauchy. These stop on the node's rule applied to
+   ('linear'), Huber and Cauchy, rating the targets as the learner node does
+   (a target the rig model images far from where it is tracked,
+   ``core.consistency``, gets confidence 0 and stays out of the solve; a
+   tile learner has no such check). These stop on the node's rule applied to
    what the servo sees (the corrupted features) and succeed when the run ends
    ``converged`` with the four correctly tracked targets (their true
    features) within the tolerance: their mean error, as the node's tolerance
@@ -79,6 +82,7 @@ import os
 import numpy as np
 
 from visuomotor_ros import baselines
+from visuomotor_ros.core.consistency import mistracked_targets
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
 from visuomotor_ros.experiments import arms as arms_
 from visuomotor_ros.experiments.harness import (Progress, pyplot, results_folder, SimulatedRobot,
@@ -242,12 +246,15 @@ class Ours:
     def command(self, frame, goal):
         """Return (goal pose or None, hold reason); the stop is decided by :func:`servo`."""
         s = self.settings
+        ids = [i for i in goal if i in frame.features]
+        states = np.array([np.asarray(frame.features[i], float) for i in ids]).reshape(-1, 4)
+        # As the learner node rates them: a target the rig model says is mis-tracked
+        # gets confidence 0 (core.consistency).
+        wrong = mistracked_targets(self.learner, ids, states, frame.pose)
         table = {}
-        for i in goal:
-            if i in frame.features:
-                state = np.asarray(frame.features[i], float)
-                table[i] = (state, self.learner.confidence(state).value,
-                            self.learner.parameters(state))
+        for i, state, mistracked in zip(ids, states, wrong):
+            confidence = 0.0 if mistracked else self.learner.confidence(state).value
+            table[i] = (state, confidence, self.learner.parameters(state))
         step = servo_step(frame.pose, table, goal, tolerance=0.0,
                           confidence_threshold=s.confidence_threshold,
                           max_translation=s.max_translation if self.limits else 1e3,

@@ -95,11 +95,11 @@ class RigConfig:
     max_sigma_px: float = 0.25
     change_threshold: float = 12.0
     seed: int = 0
-    iterations: int = 2
+    iterations: int = 4
     init_iterations: int = 60
     min_frames: int = 8
     min_init_observations: int = 5
-    min_rotation: float = 0.03
+    min_rotation: float = 0.02
     max_condition: float = 1e12
     consistency_frames: int = 3
     consistency_gate: float = 5.0

@@ -26,6 +26,9 @@ from visuomotor_ros.core.rig.solver import CAUCHY, residuals, solve_full
 
 # Focal lengths the hand-eye start guesses, relative to the image's larger side.
 FOCAL_GUESSES = (0.5, 1.0, 2.0)
+#: The kept start is refined by up to this many more full solves while its robust
+#: residual level falls by more than this share each time (:func:`_settle`).
+SETTLE_ROUNDS, SETTLE_GAIN = 5, 0.05
 
 
 def candidates(previous, n, image_side):
@@ -294,7 +297,8 @@ def try_start(model):
     4x that), the lifted linear start on every frame, and, if that fails or its
     refined level is too high (a mis-tracked target in the window), on the
     subsets. The candidate with the lowest robust residual level on all the
-    data is kept; it still has to predict new frames before it is observable.
+    data is kept and refined while its level still falls (:func:`_settle`); it
+    still has to predict new frames before it is observable.
     """
     window, config = model._window, model.config
     used = sorted(i for i, c in window.counts().items() if c >= config.min_init_observations)
@@ -332,9 +336,33 @@ def try_start(model):
     if best is None:
         model._monitor.reason = 'collecting: %s' % failure
         return
+    _settle(model, best)
     model._monitor.refits += 1
     model._monitor.consistency = []
     update_status(model)
+
+
+def _settle(model, best):
+    """Refine the kept start (``best``: level, state) while its robust residual level falls.
+
+    A start far from the cameras (a guessed focal length, no distortion) can
+    need several times ``init_iterations`` along a flat valley of the cost:
+    stopped early, at a level a few times the noise, it is a wrong model that
+    the data may never pull out again. Up to :data:`SETTLE_ROUNDS` more full
+    solves, each kept only if its cameras are valid and its level is lower,
+    while the level falls by more than :data:`SETTLE_GAIN` each time.
+    """
+    level = best[0]
+    for _ in range(SETTLE_ROUNDS):
+        solve_full(model, model.config.init_iterations)
+        if not (valid(model._cams) and model._fit.scale < level):
+            model.set_state(best[1])
+            return
+        improved = model._fit.scale < (1.0 - SETTLE_GAIN) * level
+        best = (model._fit.scale, model.get_state())
+        level = model._fit.scale
+        if not improved:
+            return
 
 
 def _candidate(model, kind, argument, used):
