@@ -35,7 +35,9 @@ def test_a_format_2_file_of_earlier_code_loads_answers_as_then_and_saves_back_un
         name, tmp_path):
     expected = EXPECTED[name]
     path = os.path.join(DATA, 'learner_v2_%s.npz' % name)
-    learner = VisuomotorLearner(LearnerConfig(**expected['config']))
+    # The rig model's settings as saved (their defaults may have changed since).
+    saved = json.loads(str(arrays_of(path)['config']))
+    learner = VisuomotorLearner(LearnerConfig(**dict(expected['config'], rig=saved['rig'])))
     learner.load(path)
     assert vars(learner.stats) == expected['stats']
     assert len(learner.queue) == expected['queue']
