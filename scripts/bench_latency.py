@@ -109,8 +109,7 @@ def run(samples, budget, seed, output, gap=0.3):
     from visuomotor_ros.conversions import (pose_stamped_from_transform,
                                             stamp_from_nanoseconds, transform_from_pose_stamped)
     from visuomotor_ros.core import geometry
-    from visuomotor_ros.interfaces import features_message
-    from visuomotor_ros.nodes.bridge import format_stamp, status_message
+    from visuomotor_ros.interfaces import features_message, format_stamp, status_message
 
     folder = tempfile.mkdtemp(prefix='bench_latency_')
     checkpoint = os.path.join(folder, 'learner.npz')

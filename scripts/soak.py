@@ -38,7 +38,7 @@ completed with every node exiting 0 and no ERROR line, else 1.
 
 The capacity must exceed the tiles one frame's samples need at once (up to
 ~170 at 320x240 with 64 px tiles and 8 tilings): below that the learner
-refuses such frames (a WARN line, ``rejected_features``).
+refuses such frames (a WARN line, ``features_rejected``).
 """
 
 import argparse
@@ -58,7 +58,7 @@ LOG_LINE = re.compile(r'\[(WARN|ERROR|FATAL)\]')
 BUFFER_KEY = re.compile(r'pending|buffer|queue|dropped|backlog')
 LEARNER_COUNTERS = ('rank1_updates', 'frames_learned', 'frames_dropped', 'tiles_held',
                     'tiles_bootstrapped_left', 'tiles_bootstrapped_right', 'queue_length',
-                    'rejected_features', 'rejected_poses', 'unpaired_features')
+                    'features_rejected', 'poses_rejected', 'features_unpaired')
 
 
 def memory_of(pid):

@@ -69,11 +69,8 @@ def parameter_values(params_class, name, wild):
     """
     item = params_class.__dataclass_fields__[name]
     default = item.default
-    if 'param' in item.metadata:      # common.param
-        spec = item.metadata['param']
-        low, high, choices = spec.low, spec.high, spec.choices
-    else:                             # the bridge's own spec: a range only
-        (low, high), choices = item.metadata['range'], None
+    spec = item.metadata['param']     # made by nodes.common.param
+    low, high, choices = spec.low, spec.high, spec.choices
     if choices is not None:
         valid = st.sampled_from(choices)
     elif isinstance(default, bool):

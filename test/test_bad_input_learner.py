@@ -183,7 +183,7 @@ def empty(message):
 ])
 def test_bad_features_are_refused(learner, key, change, words):
     refused(learner, key, lambda: learner.node._on_features(features_with(learner, change)),
-            words, total='rejected_features')
+            words, total='features_rejected')
 
 
 def test_too_many_targets_are_refused(learner):
@@ -192,7 +192,7 @@ def test_too_many_targets_are_refused(learner):
         learner.feed_pose(stamp, q)
         many = {i: (10.0 + i, 20.0, 5.0 + i, 20.0) for i in range(65)}
         learner.node._on_features(features_message(many, stamp_from_nanoseconds(stamp)))
-    refused(learner, 'features_too_many', feed, ('65 targets',), total='rejected_features')
+    refused(learner, 'features_too_many', feed, ('65 targets',), total='features_rejected')
 
 
 def joints_message(stamp, names=WAM_DH.names, positions=WAM_READY):
@@ -225,7 +225,7 @@ def test_bad_joint_states_are_refused(learner, key, names, positions, words):
         learner.node.poses._on_joints(_joint_state(names, positions,
                                                    stamp_from_nanoseconds(learner.stamp)))
     length = len(learner.node.poses.poses)
-    refused(learner, key, feed, words, total='rejected_poses')
+    refused(learner, key, feed, words, total='poses_rejected')
     assert len(learner.node.poses.poses) <= length + 1, 'no refused pose was stored'
 
 
@@ -250,7 +250,7 @@ def test_bad_hand_poses_are_refused(pose_learner, key, change, words):
             elif name != 'frame':
                 setattr(message.pose.orientation, name[1], value)
         h.node.poses._on_pose(message)
-    refused(h, key, feed, words, total='rejected_poses')
+    refused(h, key, feed, words, total='poses_rejected')
 
 
 def test_stale_features_beyond_the_pairing_tolerance_are_dropped(learner):
@@ -260,7 +260,7 @@ def test_stale_features_beyond_the_pairing_tolerance_are_dropped(learner):
         learner.feed_pose(stamp + 20_000_000, q)
         learner.stamp += 20_000_000
         learner.node._on_features(features_message(features, stamp_from_nanoseconds(stamp)))
-    refused(learner, 'unpaired_features', feed, ('no hand pose within 0.005 s',),
+    refused(learner, 'features_unpaired', feed, ('no hand pose within 0.005 s',),
             kind='features_unpaired')
 
 
@@ -272,7 +272,7 @@ def test_out_of_order_features_are_refused(learner):
         learner.node._on_features(features_message(features,
                                                    stamp_from_nanoseconds(last - 25_000_000)))
     refused(learner, 'features_out_of_order', feed, ('not newer than the last frame',),
-            total='rejected_features')
+            total='features_rejected')
 
 
 def test_features_waiting_for_their_pose_are_bounded(learner):
@@ -389,10 +389,10 @@ def test_clock_jumping_back_clears_buffers_and_refuses_messages_from_before():
         h.stamp = 1 * SECOND
         # Messages sent before the restart and arriving after it are ahead of the clock.
         refused(h, 'poses_future_stamp', lambda: h.feed_pose(99 * SECOND, WAM_READY),
-                ('ahead of the clock',), times=1, total='rejected_poses')
+                ('ahead of the clock',), times=1, total='poses_rejected')
         refused(h, 'features_future_stamp', lambda: h.node._on_features(
             features_message({0: (1.0, 2.0, 3.0, 4.0)}, stamp_from_nanoseconds(99 * SECOND))),
-            ('ahead of the clock',), times=1, total='rejected_features')
+            ('ahead of the clock',), times=1, total='features_rejected')
         work = learned(h.node.learner)
         trained(h, frames=6)
         assert learned(h.node.learner) > work, 'learning goes on'
@@ -405,9 +405,9 @@ def test_diagnostics_hold_every_counter_and_buffer_size(learner):
     keys = set(learner.values())
     for key in ('pending_features', 'pose_buffer_length', 'pose_buffer_capacity',
                 'poses_evicted', 'queue_length', 'queue_capacity', 'frames_dropped',
-                'rejected_features', 'rejected_poses', 'unpaired_features', 'time_jumps',
-                'parameters_refused', 'checkpoints_saved', 'checkpoint_failures',
-                'checkpoint_refused', 'features_layout', 'features_non_finite',
+                'features_rejected', 'poses_rejected', 'features_unpaired', 'time_jumps',
+                'parameters_refused', 'checkpoints_saved', 'checkpoints_failed',
+                'checkpoints_refused', 'features_layout', 'features_non_finite',
                 'features_outside_image', 'features_duplicate_ids', 'features_empty',
                 'features_out_of_order', 'features_future_stamp', 'poses_joint_count',
                 'poses_joint_names', 'poses_joint_limits', 'poses_non_finite',

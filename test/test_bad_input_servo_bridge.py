@@ -134,63 +134,63 @@ GOOD = [300.0, 200.0, 280.0, 200.0]
 SERVO_CASES = {
     # name: (callback, message factory (harness -> message), counter)
     'features NaN': ('_on_features', lambda h: features_with(
-        [[NAN, 1, 2, 3], GOOD, GOOD], h.time_ns), 'rejected_features'),
+        [[NAN, 1, 2, 3], GOOD, GOOD], h.time_ns), 'features_rejected'),
     'features Inf': ('_on_features', lambda h: features_with(
-        [[1, INF, 2, 3], GOOD, GOOD], h.time_ns), 'rejected_features'),
+        [[1, INF, 2, 3], GOOD, GOOD], h.time_ns), 'features_rejected'),
     'features outside the image': ('_on_features', lambda h: features_with(
-        [[700.0, 10, 20, 30], GOOD], h.time_ns), 'rejected_features'),
+        [[700.0, 10, 20, 30], GOOD], h.time_ns), 'features_rejected'),
     'features negative coordinate': ('_on_features', lambda h: features_with(
-        [[-3.0, 10, 20, 30], GOOD], h.time_ns), 'rejected_features'),
+        [[-3.0, 10, 20, 30], GOOD], h.time_ns), 'features_rejected'),
     'features duplicate ids': ('_on_features', lambda h: features_of(h, edit=duplicate_ids),
-                               'rejected_features'),
+                               'features_rejected'),
     'features empty message': ('_on_features', lambda h: PointCloud2(),
-                               'rejected_features'),
+                               'features_rejected'),
     'features malformed layout': ('_on_features', lambda h: features_of(h, edit=wrong_layout),
-                                  'rejected_features'),
+                                  'features_rejected'),
     'features data size': ('_on_features', lambda h: features_of(h, edit=bad_size),
-                           'rejected_features'),
+                           'features_rejected'),
     'features no target': ('_on_features', lambda h: features_message(
-        {}, stamp_from_nanoseconds(h.time_ns), FRAME), 'empty_features'),
+        {}, stamp_from_nanoseconds(h.time_ns), FRAME), 'features_empty'),
     'features wrong frame': ('_on_features', lambda h: features_of(h, frame='right_camera'),
-                             'wrong_frame'),
+                             'messages_wrong_frame'),
     'features stale': ('_on_features', lambda h: features_of(h, h.time_ns - 600_000_000),
-                       'stale_messages'),
+                       'messages_stale'),
     'features from the future': ('_on_features', lambda h: features_of(
-        h, h.time_ns + 600_000_000), 'future_stamps'),
+        h, h.time_ns + 600_000_000), 'messages_future_stamp'),
     'parameters NaN state': ('_on_parameters', lambda h: parameters_with(h, 'state', NAN),
-                             'rejected_parameters'),
+                             'parameter_tables_rejected'),
     'parameters state outside the image': ('_on_parameters', lambda h: parameters_with(
-        h, 'state', 1e4), 'rejected_parameters'),
+        h, 'state', 1e4), 'parameter_tables_rejected'),
     'parameters NaN confidence': ('_on_parameters', lambda h: parameters_with(
-        h, 'confidence', NAN), 'rejected_parameters'),
+        h, 'confidence', NAN), 'parameter_tables_rejected'),
     'parameters confidence above 1': ('_on_parameters', lambda h: parameters_with(
-        h, 'confidence', 1.5), 'rejected_parameters'),
+        h, 'confidence', 1.5), 'parameter_tables_rejected'),
     'parameters Inf theta': ('_on_parameters', lambda h: parameters_with(h, 'theta', INF),
-                             'rejected_parameters'),
+                             'parameter_tables_rejected'),
     'parameters duplicate ids': ('_on_parameters', lambda h: parameters_of(
-        h, edit=duplicate_ids), 'rejected_parameters'),
+        h, edit=duplicate_ids), 'parameter_tables_rejected'),
     'parameters empty message': ('_on_parameters', lambda h: PointCloud2(),
-                                 'rejected_parameters'),
+                                 'parameter_tables_rejected'),
     'parameters malformed layout': ('_on_parameters', lambda h: parameters_of(
-        h, edit=wrong_layout), 'rejected_parameters'),
+        h, edit=wrong_layout), 'parameter_tables_rejected'),
     'parameters wrong frame': ('_on_parameters', lambda h: parameters_of(h, frame='world'),
-                               'wrong_frame'),
+                               'messages_wrong_frame'),
     'parameters stale': ('_on_parameters', lambda h: parameters_of(h, h.time_ns - 10 ** 9),
-                         'stale_messages'),
+                         'messages_stale'),
     'parameters from the future': ('_on_parameters', lambda h: parameters_of(
-        h, h.time_ns + 10 ** 9), 'future_stamps'),
+        h, h.time_ns + 10 ** 9), 'messages_future_stamp'),
     'goal features NaN': ('_on_goal_features', lambda h: features_with(
-        [[NAN, 1, 2, 3], GOOD, GOOD], h.time_ns), 'rejected_goal_features'),
+        [[NAN, 1, 2, 3], GOOD, GOOD], h.time_ns), 'goal_features_rejected'),
     'goal features outside the image': ('_on_goal_features', lambda h: features_with(
-        [[10, 10, 20, 500.0], GOOD, GOOD], h.time_ns), 'rejected_goal_features'),
+        [[10, 10, 20, 500.0], GOOD, GOOD], h.time_ns), 'goal_features_rejected'),
     'goal features duplicate ids': ('_on_goal_features', lambda h: features_of(
-        h, edit=duplicate_ids), 'rejected_goal_features'),
+        h, edit=duplicate_ids), 'goal_features_rejected'),
     'goal features without targets': ('_on_goal_features', lambda h: features_message(
-        {}, stamp_from_nanoseconds(h.time_ns), FRAME), 'rejected_goal_features'),
+        {}, stamp_from_nanoseconds(h.time_ns), FRAME), 'goal_features_rejected'),
     'goal features malformed': ('_on_goal_features', lambda h: PointCloud2(),
-                                'rejected_goal_features'),
+                                'goal_features_rejected'),
     'goal features wrong frame': ('_on_goal_features', lambda h: features_of(
-        h, frame='base_link'), 'wrong_frame'),
+        h, frame='base_link'), 'messages_wrong_frame'),
 }
 
 
@@ -211,10 +211,10 @@ def test_servo_refuses_out_of_order_stamps(servo):
         servo.advance(0.1, step=0.1)
         _, features, parameters = servo.frame(Q_AWAY)
         getattr(servo.node, callback)(features if name == 'features' else parameters)
-        before = servo.count('out_of_order')
+        before = servo.count('messages_out_of_order')
         _, features, parameters = servo.frame(Q_AWAY, servo.time_ns - 50_000_000)
         getattr(servo.node, callback)(features if name == 'features' else parameters)
-        assert servo.count('out_of_order') == before + 1
+        assert servo.count('messages_out_of_order') == before + 1
     acts(servo)
 
 
@@ -232,9 +232,9 @@ def test_servo_refuses_bad_joint_states(servo, case):
     message = JointState(header=joints.header, name=list(joints.name),
                          position=list(joints.position))
     JOINT_CASES[case](message)
-    before = servo.count('rejected_poses')
+    before = servo.count('poses_rejected')
     servo.node.poses._on_joints(message)
-    assert servo.count('rejected_poses') == before + 1
+    assert servo.count('poses_rejected') == before + 1
     acts(servo)
 
 
@@ -253,9 +253,9 @@ def test_servo_refuses_bad_hand_poses(pose_servo, case):
     h.advance(0.02, step=0.02)
     message = pose_message(Q_AWAY, h.time_ns)
     POSE_CASES[case](message)
-    before = h.count('rejected_poses')
+    before = h.count('poses_rejected')
     h.node.poses._on_pose(message)
-    assert h.count('rejected_poses') == before + 1
+    assert h.count('poses_rejected') == before + 1
     acts(h)
 
 
@@ -372,24 +372,24 @@ def far_goal(b, position):
 
 
 BRIDGE_CASES = {
-    'NaN position': (edit_pose(lambda p: setattr(p.position, 'x', NAN)), 'rejected_goals',
+    'NaN position': (edit_pose(lambda p: setattr(p.position, 'x', NAN)), 'goals_invalid',
                      'NaN'),
     'Inf orientation': (edit_pose(lambda p: setattr(p.orientation, 'z', -INF)),
-                        'rejected_goals', 'NaN or Inf'),
+                        'goals_invalid', 'NaN or Inf'),
     'zero quaternion': (edit_pose(lambda p: [setattr(p.orientation, k, 0.0) for k in 'xyzw']),
-                        'rejected_goals', 'quaternion'),
+                        'goals_invalid', 'quaternion'),
     'non-unit quaternion': (edit_pose(lambda p: setattr(p.orientation, 'w', 3.0)),
-                            'rejected_goals', 'unit'),
-    'wrong frame': (lambda b: b.goal(frame='hand'), 'wrong_frame', "'hand'"),
-    'empty frame': (lambda b: b.goal(frame=''), 'wrong_frame', 'expected'),
-    'stale stamp': (lambda b: b.goal(stamp_ns=0), 'stale_goals', 'stale'),
+                            'goals_invalid', 'unit'),
+    'wrong frame': (lambda b: b.goal(frame='hand'), 'goals_wrong_frame', "'hand'"),
+    'empty frame': (lambda b: b.goal(frame=''), 'goals_wrong_frame', 'expected'),
+    'stale stamp': (lambda b: b.goal(stamp_ns=0), 'goals_stale', 'stale'),
     'stamp from the future': (lambda b: b.goal(stamp_ns=b.node.world.time_ns + 10 ** 10),
-                              'future_goals', 'after the simulated time'),
+                              'goals_future_stamp', 'after the simulated time'),
     'out of order stamp': (lambda b: b.goal(stamp_ns=b.node._last_goal_ns),
-                           'out_of_order_goals', 'out of order'),
-    'outside the workspace box': (lambda b: far_goal(b, (0.6, 0.0, 0.05)), 'outside_workspace',
-                                  'workspace box'),
-    'out of reach': (lambda b: far_goal(b, (0.95, 0.0, 0.95)), 'unreachable_goals',
+                           'goals_out_of_order', 'out of order'),
+    'outside the workspace box': (lambda b: far_goal(b, (0.6, 0.0, 0.05)),
+                                  'goals_outside_workspace', 'workspace box'),
+    'out of reach': (lambda b: far_goal(b, (0.95, 0.0, 0.95)), 'goals_unreachable',
                      'out of reach'),
 }
 
@@ -469,7 +469,7 @@ def test_bridge_publishes_its_counters_once_per_simulated_second(bridge):
             executor.spin_once(timeout_sec=0.02)
         status = [s for a in arrays for s in a.status if 'wam_sim bridge' in s.name][-1]
         values = {kv.key: kv.value for kv in status.values}
-        assert int(values['goals_received']) >= 1 and 'stale_goals' in values
+        assert int(values['goals_received']) >= 1 and 'goals_stale' in values
         assert math.isfinite(float(values['sim_time']))
     finally:
         executor.shutdown()

@@ -136,7 +136,7 @@ def test_malformed_images_are_refused(tracker, key, changes, words):
     tracker.good_pair()
     after = refused(tracker, key, lambda: tracker.node._on_image(
         'left', broken(tracker.next_stamp(), **changes)), words)
-    assert int(after['rejected_images']) >= 3
+    assert int(after['images_rejected']) >= 3
     assert after['pending_left'] == '0' and after['pending_right'] == '0'
 
 
@@ -241,7 +241,7 @@ def test_bad_init_features_are_refused_by_the_ssd_tracker():
         nan = features_message({0: (np.nan, 2.0, 3.0, 4.0)})
         h.node._on_init(nan)
         assert h.node.log.counts == {'init_duplicate_ids': 1, 'init_non_finite': 1}
-        assert h.values()['rejected_init'] == '2' and h.node._pending_init is None
+        assert h.values()['init_rejected'] == '2' and h.node._pending_init is None
         h.node._on_init(features_message({i: np.r_[c, c - [12.0, 0.0]]
                                           for i, c in enumerate(CENTRES)}))
         left, right = pair(h.next_stamp())
@@ -286,8 +286,8 @@ def test_diagnostics_are_published_with_every_counter(tracker):
     status = tracker.diagnostics[-1].status[0]
     keys = {kv.key for kv in status.values}
     for key in ('pairs_processed', 'pending_left', 'pending_right', 'pair_buffer',
-                'frames_dropped', 'rejected_images', 'images_encoding', 'images_step',
+                'frames_dropped', 'images_rejected', 'images_encoding', 'images_step',
                 'images_data_size', 'images_empty', 'images_size_mismatch', 'images_unpaired',
                 'images_buffer_full', 'images_out_of_order', 'images_future_stamp',
-                'time_jumps', 'parameters_refused', 'rejected_init'):
+                'time_jumps', 'parameters_refused', 'init_rejected'):
         assert key in keys, key

@@ -30,8 +30,9 @@ from visuomotor_ros.conversions import (array_from_image, distortion_from_camera
                                         transform_from_pose_stamped)
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
-from visuomotor_ros.nodes.bridge import (BridgeNode, BridgeParams, descriptor, format_stamp,
-                                         status_message, world_from_params)
+from visuomotor_ros.interfaces import format_stamp, status_message
+from visuomotor_ros.nodes.bridge import BridgeNode, BridgeParams, world_from_params
+from visuomotor_ros.nodes.common import descriptor, param_spec
 from visuomotor_ros.simulation import SIDES
 from visuomotor_ros.tracking import ColourDetector
 
@@ -354,9 +355,9 @@ def test_status_message_layout():
 
 def test_every_parameter_has_a_descriptor_with_its_range():
     for item in fields(BridgeParams):
-        d = descriptor(item)
-        assert d.description and d.read_only == (not item.metadata['live'])
-        low, high = item.metadata['range']
+        d, spec = descriptor(item), param_spec(item)
+        assert d.description and d.read_only == spec.read_only
+        low = spec.low
         if isinstance(item.default, float) and low is not None:
             assert d.floating_point_range[0].from_value <= item.default <= (
                 d.floating_point_range[0].to_value)

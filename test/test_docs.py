@@ -198,7 +198,7 @@ def test_the_quick_start_names_what_the_nodes_declare():
             node, name, value = words[3].lstrip('/'), words[4], yaml.safe_load(words[5])
             module, spec_class = spec_class_of(node)
             item = {f.name: f for f in fields(spec_class)}[name]
-            assert not docs.parameter_descriptor(module, item).read_only, words
+            assert not docs.parameter_descriptor(item).read_only, words
             assert type(value) is type(item.default), (words, type(item.default))
             assert check_value(item, value) == '', check_value(item, value)
         elif words[1:3] == ['service', 'call']:

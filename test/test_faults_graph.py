@@ -25,7 +25,8 @@ from test_servo_node import Harness, make_scene, motion_status, Q_AWAY, T0
 from visuomotor_ros.conversions import (nanoseconds_from_stamp,
                                         stamp_from_nanoseconds)
 from visuomotor_ros.graph_demo import Graph, Observer, start_graph, values_of
-from visuomotor_ros.nodes.bridge import BridgeNode, format_stamp
+from visuomotor_ros.interfaces import format_stamp
+from visuomotor_ros.nodes.bridge import BridgeNode
 from visuomotor_ros.nodes.servo import ServoNode
 from visuomotor_ros.nodes.tracker import TrackerNode
 
@@ -170,7 +171,7 @@ def test_refused_goals_back_off_and_the_servo_recovers_after_a_bridge_restart():
               'without it at a 0.3 s dwell)' % len(during))
         assert 3 <= len(during) <= 6, during
         assert all(g.outcome(s) == 'rejected' for s in during if s > refused_from)
-        assert 'backoff' in holds and int(g.servo_values()['failed_motions']) >= 3
+        assert 'backoff' in holds and int(g.servo_values()['motions_failed']) >= 3
         # The bridge restarts: its clock begins at 0 again, with the default workspace.
         g.start_bridge()
         restart = len(g.goals)

@@ -47,9 +47,10 @@ assert TOTAL >= 3000
 reach = {name: Reach(name) for name in EXAMPLES}
 
 #: Counters of refused tables and stamps (the servo's status keys).
-TABLE_REFUSALS = ('wrong_frame', 'future_stamps', 'stale_messages', 'out_of_order')
-BRIDGE_REFUSALS = ('rejected_goals', 'wrong_frame', 'stale_goals', 'future_goals',
-                   'out_of_order_goals', 'outside_workspace', 'unreachable_goals')
+TABLE_REFUSALS = ('messages_wrong_frame', 'messages_future_stamp', 'messages_stale',
+                  'messages_out_of_order')
+BRIDGE_REFUSALS = ('goals_invalid', 'goals_wrong_frame', 'goals_stale', 'goals_future_stamp',
+                   'goals_out_of_order', 'goals_outside_workspace', 'goals_unreachable')
 
 
 def fuzz(name):
@@ -197,7 +198,7 @@ def test_servo_features_are_taken_or_counted(servos, table, frame, offset):
     before, old = counts(servo), servo.features
     servo._on_features(table)
     after = counts(servo)
-    refused = sum(after[k] - before[k] for k in TABLE_REFUSALS + ('rejected_features',))
+    refused = sum(after[k] - before[k] for k in TABLE_REFUSALS + ('features_rejected',))
     taken = servo.features is not old
     assert refused + taken == 1, (before, after)
     if taken:
@@ -227,7 +228,7 @@ def test_servo_parameters_are_taken_or_counted_and_goals_stay_safe(servos, data,
     before, old, sent = counts(servo), servo.parameters, servo.last_goal_ns
     servo._on_parameters(message)
     after = counts(servo)
-    refused = sum(after[k] - before[k] for k in TABLE_REFUSALS + ('rejected_parameters',))
+    refused = sum(after[k] - before[k] for k in TABLE_REFUSALS + ('parameter_tables_rejected',))
     assert refused + (servo.parameters is not old) == 1, (before, after)
     if servo.parameters is not old:
         reach['parameters'].reached()
@@ -246,7 +247,7 @@ def test_servo_goal_features_are_taken_or_counted(servos, table, frame):
     before, old = counts(servo), servo.goal
     servo._on_goal_features(table)
     after = counts(servo)
-    refused = sum(after[k] - before[k] for k in ('wrong_frame', 'rejected_goal_features'))
+    refused = sum(after[k] - before[k] for k in ('messages_wrong_frame', 'goal_features_rejected'))
     assert refused + (servo.goal is not old) == 1
     if servo.goal is not old:
         reach['goal_features'].reached()
@@ -268,9 +269,9 @@ def test_servo_joint_states_are_taken_or_counted(servos, names, positions, offse
     reach['joints'].generated()
     message = JointState(name=names, position=positions)
     message.header.stamp = stamp_near(servo, offset)
-    before, held = counts(servo)['rejected_poses'], dict(servo.poses.poses)
+    before, held = counts(servo)['poses_rejected'], dict(servo.poses.poses)
     servo.poses._on_joints(message)
-    refused = counts(servo)['rejected_poses'] - before
+    refused = counts(servo)['poses_rejected'] - before
     assert refused in (0, 1) and (refused == 1) == (servo.poses.poses == held)
     if not refused:
         reach['joints'].reached()
@@ -299,9 +300,9 @@ def test_servo_hand_poses_are_taken_or_counted(servos, message, offset):
     servo = servos[1]
     reach['poses'].generated()
     message.header.stamp = stamp_near(servo, offset)
-    before, held = counts(servo)['rejected_poses'], dict(servo.poses.poses)
+    before, held = counts(servo)['poses_rejected'], dict(servo.poses.poses)
     servo.poses._on_pose(message)
-    refused = counts(servo)['rejected_poses'] - before
+    refused = counts(servo)['poses_rejected'] - before
     assert refused in (0, 1) and (refused == 1) == (servo.poses.poses == held)
     if not refused:
         reach['poses'].reached()
@@ -399,7 +400,7 @@ def bridge_goals(draw, bridge):
 def test_bridge_goals_are_executed_or_counted(bridge, data):
     reach['bridge_goals'].generated()
     message = data.draw(bridge_goals(bridge))
-    before, received = counts(bridge), bridge.log.counts.get('goals received', 0)
+    before, received = counts(bridge), bridge.log.counts.get('goals_received', 0)
     last = bridge._last_goal_ns
     bridge._on_goal(message)
     after = counts(bridge)

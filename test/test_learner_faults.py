@@ -183,7 +183,7 @@ def test_the_learner_killed_and_restarted_resumes_from_its_checkpoint(ros_env, t
         assert driver.spin(lambda: driver.status), 'no diagnostics after the restart'
         values = driver.values()
         assert int(values['tiles_held']) == tiles, 'resumed from the checkpoint'
-        assert int(values['rank1_updates']) == updates and values['checkpoint_refused'] == '0'
+        assert int(values['rank1_updates']) == updates and values['checkpoints_refused'] == '0'
         assert driver.spin(lambda: driver.node.count_subscribers('features') > 0)
 
         def learned_more():

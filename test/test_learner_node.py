@@ -117,7 +117,7 @@ def test_refuses_bad_input_and_counts_it():
         assert h.spin(lambda: h.node.log.counts.get('features_outside_image') and
                       h.node.log.counts.get('poses_joint_names'))
         values = {kv.key: kv.value for kv in h.node.diagnostics().values}
-        assert values['rejected_features'] == '1' and values['rejected_poses'] == '1'
+        assert values['features_rejected'] == '1' and values['poses_rejected'] == '1'
         assert values['features_outside_image'] == '1' and values['poses_joint_names'] == '1'
         assert h.node.learner.stats.frames == 0
     finally:

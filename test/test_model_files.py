@@ -4,7 +4,7 @@ Every bad file raises ``ValueError`` with a message naming the problem, leaves
 the learner loading it unchanged (its state arrays compared before/after) and
 never runs code: a pickle whose unpickling would create a marker file is
 refused and the marker never appears. The learner node starting on such a
-file logs the error, counts it (``checkpoint_refused``), keeps the file as
+file logs the error, counts it (``checkpoints_refused``), keeps the file as
 ``<path>.refused`` and starts fresh.
 """
 
@@ -216,7 +216,7 @@ def test_the_node_refuses_a_bad_checkpoint_keeps_it_aside_and_starts_fresh(saved
             Parameter('checkpoint_path', value=str(bad))])
         try:
             values = {kv.key: kv.value for kv in node.diagnostics().values}
-            assert values['checkpoint_refused'] == '1' and values['tiles_held'] == '0'
+            assert values['checkpoints_refused'] == '1' and values['tiles_held'] == '0'
             assert not bad.exists() and (tmp_path / 'learner.npz.refused').exists()
             assert not leftover.exists()
         finally:

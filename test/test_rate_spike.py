@@ -151,7 +151,7 @@ def test_learner_and_servo_stay_bounded_under_ten_times_the_feature_rate(tmp_pat
     # The pose buffer is bounded by its cap, not by a lack of poses.
     assert int(final['pose_buffer_length']) == POSE_BUFFER
     assert int(final['poses_evicted']) > 0
-    assert int(final['rejected_features']) == 0 and int(final['rejected_poses']) == 0
+    assert int(final['features_rejected']) == 0 and int(final['poses_rejected']) == 0
     # The learner keeps learning to the end of the spike.
     second = [int(v['frames_learned']) for phase, v in driver.learner if phase == 'second']
     first = [int(v['frames_learned']) for phase, v in driver.learner if phase == 'first']

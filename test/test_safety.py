@@ -26,9 +26,10 @@ from visuomotor_ros.core.geometry import (invert_transform, random_transform, ro
                                           transform_from)
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.core.learner import LearnerConfig, VisuomotorLearner
-from visuomotor_ros.interfaces import features_message, PARAMETERS, table_message
+from visuomotor_ros.interfaces import (features_message, PARAMETERS, parameters_from_message,
+                                       table_message)
 from visuomotor_ros.nodes.learner import parameter_rows
-from visuomotor_ros.nodes.servo import EXPLORE_DRAWS, parameters_from_message
+from visuomotor_ros.nodes.servo import EXPLORE_DRAWS
 from visuomotor_ros.servoing import clamp_to_workspace, in_box, servo_step
 from visuomotor_ros.simulation import CameraSpec, solve_ik, WamWorld, WorldConfig
 
@@ -88,7 +89,7 @@ def test_servo_clamps_goals_into_the_workspace_and_holds_at_its_boundary(scene):
         h.goal_view()
         feed_pose(h, away)
         goal = sent_goal(h)
-        assert goal is not None and h.count('workspace_clamped') == 1
+        assert goal is not None and h.count('goals_clamped') == 1
         assert in_box(goal[:3, 3], h.node.params.workspace_min, h.node.params.workspace_max)
         assert goal[0, 3] == pytest.approx(away[0, 3] - 0.01)  # on the box's face
         # At the face, with the goal beyond it: no step is left, the servo holds.
@@ -130,7 +131,7 @@ def test_exploration_goals_outside_the_workspace_are_refused(scene):
                 sent.append(h.node.motion[0])
                 h.node._on_motion_status(motion_status('reached', h.node.motion[0]))
                 h.advance(0.4, step=0.1)  # the dwell
-        assert len(sent) >= 4 and h.count('workspace_refused') >= 1
+        assert len(sent) >= 4 and h.count('goals_outside_workspace') >= 1
         assert h.spin(lambda: len(h.goals) >= len(sent))
         for message in h.goals:
             assert in_box(transform_from_pose_stamped(message)[:3, 3],
@@ -141,12 +142,12 @@ def test_exploration_goals_outside_the_workspace_are_refused(scene):
         assert h.node.set_parameters_atomically([
             Parameter('workspace_min', value=[x + 0.2, -1.0, 0.0]),
             Parameter('workspace_max', value=[x + 0.5, 1.0, 2.0])]).successful
-        refused, last = h.count('workspace_refused'), h.node.last_goal_ns
+        refused, last = h.count('goals_outside_workspace'), h.node.last_goal_ns
         h.advance(0.5, step=0.1)
         h.feed(WAM_READY)
         h.node._on_tick()
         assert h.values()['hold'] == 'workspace'
-        assert h.count('workspace_refused') >= refused + EXPLORE_DRAWS
+        assert h.count('goals_outside_workspace') >= refused + EXPLORE_DRAWS
         assert h.node.motion is None and h.node.last_goal_ns == last
     finally:
         h.close()
@@ -163,7 +164,7 @@ def test_bridge_refuses_goals_outside_its_live_workspace():
         b.node._on_goal(b.goal(dz=0.01))
         state, values = b.status()
         assert state == 'rejected' and 'workspace box' in values['reason']
-        assert b.count('outside_workspace') == 1
+        assert b.count('goals_outside_workspace') == 1
         b.tick(5)
         np.testing.assert_array_equal(b.node.world.joint_positions, q)
         b.node._on_goal(b.goal(dz=-0.01))  # inside: executed

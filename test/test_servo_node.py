@@ -23,9 +23,9 @@ from visuomotor_ros.conversions import (joint_state_from_positions, nanoseconds_
 from visuomotor_ros.core.geometry import (invert_transform, random_transform, rotation_angle,
                                           rotation_from_rotvec, transform_from)
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
-from visuomotor_ros.interfaces import features_message, PARAMETERS, table_message
-from visuomotor_ros.nodes.servo import (parameters_from_message, ServoNode, ServoParams,
-                                        WAIT_HOLDS)
+from visuomotor_ros.interfaces import (features_message, PARAMETERS, parameters_from_message,
+                                       table_message)
+from visuomotor_ros.nodes.servo import ServoNode, ServoParams, WAIT_HOLDS
 from visuomotor_ros.nodes.common import check_value
 from visuomotor_ros.servoing import Explorer, image_error, limit_motion, servo_step
 
@@ -264,7 +264,7 @@ def test_node_servos_on_fresh_inputs_and_holds_on_stale_ones(scene):
         assert h.spin(lambda: h.statuses and {kv.key: kv.value for kv in h.statuses[-1].values}
                       .get('hold') == 'stale_features')
         assert len(h.goals) == 1, 'no command on stale features'
-        assert h.count('motion_timeouts') == 1
+        assert h.count('motions_timed_out') == 1
     finally:
         h.close()
 

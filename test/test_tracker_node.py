@@ -22,8 +22,7 @@ from visuomotor_ros.conversions import (image_from_array, nanoseconds_from_stamp
                                         stamp_from_nanoseconds)
 from visuomotor_ros.interfaces import features_from_message, features_message
 from visuomotor_ros.nodes.bridge import world_from_params
-from visuomotor_ros.nodes.common import (check_value, descriptor, RateLimitedLogger,
-                                         validate_parameters)
+from visuomotor_ros.nodes.common import check_value, descriptor, RateLimitedLogger, refusal
 from visuomotor_ros.nodes.tracker import TrackerNode, TrackerParams
 from visuomotor_ros.simulation import SIDES, WamWorld
 
@@ -210,8 +209,7 @@ def test_every_parameter_has_a_descriptor_and_checks_its_values():
     assert 'odd' in check_value(by_name['template_size'], 20)
     assert 'integer' in check_value(by_name['min_area'], 2.5)
     assert '[1.0, 90.0]' in check_value(by_name['hue_tolerance'], 91.0)
-    result = validate_parameters(TrackerParams, [Parameter('use_sim_time', value=True)])
-    assert result.successful
+    assert refusal(TrackerParams(), [Parameter('use_sim_time', value=True)]) == ''
 
 
 def test_rate_limited_logger_counts_every_event():

@@ -133,20 +133,17 @@ def _load_class(dotted):
 
 
 # -- parameter tables -------------------------------------------------------------------------
-def parameter_descriptor(module, item):
+def parameter_descriptor(item):
     """Return the ``ParameterDescriptor`` a node declares for dataclass field ``item``.
 
-    Fields made by ``nodes.common.param`` use ``common.descriptor``; a module
-    with its own spec helper (the bridge) provides ``descriptor(item)``.
+    Every node's spec is made by ``nodes.common.param``; its descriptor is
+    ``nodes.common.descriptor`` (what ``ros2 param describe`` shows).
     """
     from visuomotor_ros.nodes import common
-    if 'param' in item.metadata:
-        return common.descriptor(item)
-    own = getattr(module, 'descriptor', None)
-    if own is None or not item.metadata:
-        raise DocsError('%s.%s: no parameter spec for field %r (make it with '
-                        'nodes.common.param)' % (module.__name__, item.name, item.name))
-    return own(item)
+    if 'param' not in item.metadata:
+        raise DocsError('field %r has no parameter spec (make it with nodes.common.param)'
+                        % item.name)
+    return common.descriptor(item)
 
 
 def parameter_type(item):
@@ -154,11 +151,7 @@ def parameter_type(item):
     default = item.default
     names = {bool: 'bool', int: 'integer', float: 'double', str: 'string'}
     if isinstance(default, tuple):
-        if default:
-            element = type(default[0])
-        else:
-            spec = item.metadata.get('param')
-            element = spec.element if spec is not None else float
+        element = type(default[0]) if default else item.metadata['param'].element
         return names.get(element, element.__name__) + '[]'
     return names.get(type(default), type(default).__name__)
 
@@ -176,13 +169,13 @@ def parameter_range(descriptor):
 
 def render_parameters(dotted):
     """Return the markdown table of the node parameter dataclass ``dotted``."""
-    module, spec_class = _load_class(dotted)
+    _, spec_class = _load_class(dotted)
     lines = ['| parameter | type | default | range / choices | live | description |',
              '|---|---|---|---|---|---|']
     for item in fields(spec_class):
         if item.default is MISSING:
             raise DocsError('%s.%s has no default' % (dotted, item.name))
-        descriptor = parameter_descriptor(module, item)
+        descriptor = parameter_descriptor(item)
         if not descriptor.description:
             raise DocsError('%s.%s has no description' % (dotted, item.name))
         lines.append('| `%s` | %s | %s | %s | %s | %s |' % (

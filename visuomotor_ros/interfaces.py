@@ -25,8 +25,16 @@ that it carries a stamp and a frame and any ROS tool can read it:
     std of a prediction, px) and ``theta_l_0 .. theta_l_35``,
     ``theta_r_0 .. theta_r_35``: the pixel-unit parameters of Eqs. 11-12 for
     the state, in the paper's order. NaN where a camera has no estimate.
+
+The motion status (topic ``motion_status``; the bridge, read by the servo) is a
+``diagnostic_msgs/DiagnosticStatus`` named ``wam_sim/motion``: the layout of
+:func:`status_message`, each goal named by :func:`format_stamp` of its stamp.
+
+Each layout's parsing sits beside it (``*_from_message``), with the checks of
+the values parameters give in the same units (a pose, a workspace corner).
 """
 
+from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 import numpy as np
 from sensor_msgs.msg import PointCloud2, PointField
 
@@ -137,12 +145,49 @@ def features_from_message(message, width=None, height=None):
         raise InvalidMessage('duplicate_ids', 'features hold duplicate target ids')
     finite_values('features', values)
     if width is not None and height is not None and len(values):
-        x, y = values[:, 0::2], values[:, 1::2]
-        if np.any(x < -0.5) or np.any(x > width - 0.5) or np.any(y < -0.5) \
-                or np.any(y > height - 0.5):
-            raise InvalidMessage('outside_image', 'feature coordinates outside the %dx%d images'
-                                 % (width, height))
+        check_in_image(values, width, height, 'feature')
     return {int(i): v for i, v in zip(ids, values)}
+
+
+def check_in_image(states, width, height, what):
+    """Raise if stereo states (n, 4) fall outside ``width`` x ``height`` images.
+
+    Raises :class:`~visuomotor_ros.conversions.InvalidMessage` 'outside_image'
+    (a ``ValueError``) naming ``what`` (e.g. 'feature').
+    """
+    x, y = states[:, 0::2], states[:, 1::2]
+    if np.any(x < -0.5) or np.any(x > width - 0.5) or np.any(y < -0.5) \
+            or np.any(y > height - 0.5):
+        raise InvalidMessage('outside_image', '%s coordinates outside the %dx%d images'
+                             % (what, width, height))
+
+
+def parameters_from_message(message, width=None, height=None):
+    """Return ``{target_id: (state (4,), confidence, theta (2, 36))}`` of a PARAMETERS table.
+
+    Raises ``ValueError`` for a malformed table, duplicate ids, a state with
+    NaN/Inf (or, with an image size, outside the images), a confidence that
+    is not a number in [0, 1], or an infinite parameter (NaN marks a camera
+    without an estimate and is allowed: such a target is not used).
+    """
+    ids, values = table_from_message(message, PARAMETERS)
+    if len(np.unique(ids)) != len(ids):
+        raise ValueError('parameters hold duplicate target ids')
+    states, confidence = values[:, :4], values[:, 4]
+    if not np.all(np.isfinite(states)):
+        raise ValueError('parameter states contain NaN or Inf')
+    if width is not None and len(states):
+        check_in_image(states, width, height, 'parameter state')
+    if not np.all((confidence >= 0.0) & (confidence <= 1.0)):
+        raise ValueError('confidence must be a number in [0, 1], got %s'
+                         % confidence[~((confidence >= 0.0) & (confidence <= 1.0))][:3])
+    if np.any(np.isinf(values[:, 9:])):
+        raise ValueError('parameters contain Inf')
+    table = {}
+    for i, row in zip(ids.tolist(), values):
+        theta = np.stack([row[9:45], row[45:81]])
+        table[int(i)] = (row[:4].copy(), float(row[4]), theta)
+    return table
 
 
 def predicted_after(parameters, goal, motion):
@@ -178,3 +223,51 @@ def predicted_after(parameters, goal, motion):
         except ValueError:
             pass
     return ids, rows
+
+
+# -- pose values of parameters, the motion status ----------------------------------------------
+def pose_values_refusal(values):
+    """Return '' if ``values`` is a pose ``x, y, z, qx, qy, qz, qw`` (7 finite) or empty."""
+    if values and (len(values) != 7 or not all(np.isfinite(v) for v in values)):
+        return 'give x, y, z, qx, qy, qz, qw (7 finite values) or nothing'
+    return ''
+
+
+def corner_refusal(values):
+    """Return '' if ``values`` is a point ``x, y, z`` (3 finite values, m), else why not."""
+    if len(values) != 3 or not all(np.isfinite(v) for v in values):
+        return 'give x, y, z (3 finite values, m)'
+    return ''
+
+
+#: ``name`` of the bridge's motion status (a ``diagnostic_msgs/DiagnosticStatus``).
+STATUS_NAME = 'wam_sim/motion'
+
+
+def format_stamp(stamp):
+    """Return a stamp as ``'sec.nanosec'`` with 9 decimals: the motion status' ``goal_stamp``.
+
+    The bridge names each goal by its header's stamp so; the servo matches
+    the status of its goal by it.
+    """
+    return '%d.%09d' % (stamp.sec, stamp.nanosec)
+
+
+def status_message(state, goal_stamp, reason='', position_error=float('nan'),
+                   angle_error=float('nan'), duration=0.0):
+    """Return the ``DiagnosticStatus`` of a goal.
+
+    Layout: ``name`` 'wam_sim/motion'; ``message`` the state ('idle', 'moving',
+    'reached', 'unreachable' or 'rejected'); ``level`` OK, except ERROR for
+    'unreachable' and 'rejected'; ``hardware_id`` 'wam_sim'; ``values``: 'state',
+    'goal_stamp' (the goal header's stamp as 'sec.nanosec', '' for 'idle'),
+    'reason', 'position_error' (m), 'angle_error' (rad), 'duration' (s of
+    simulated time of the planned motion).
+    """
+    failed = state in ('unreachable', 'rejected')
+    values = {'state': state, 'goal_stamp': goal_stamp or '', 'reason': reason,
+              'position_error': '%.9g' % position_error, 'angle_error': '%.9g' % angle_error,
+              'duration': '%.6f' % duration}
+    return DiagnosticStatus(level=DiagnosticStatus.ERROR if failed else DiagnosticStatus.OK,
+                            name=STATUS_NAME, message=state, hardware_id='wam_sim',
+                            values=[KeyValue(key=k, value=v) for k, v in values.items()])

@@ -45,7 +45,8 @@ from visuomotor_ros.core.kinematics import forward_kinematics
 from visuomotor_ros.core.learner import VisuomotorLearner
 from visuomotor_ros.experiments.harness import Progress
 from visuomotor_ros.interfaces import features_from_message, PARAMETERS, table_from_message
-from visuomotor_ros.nodes.learner import dh_table_from_params, learner_config, LearnerParams
+from visuomotor_ros.nodes.learner import learner_config, LearnerParams
+from visuomotor_ros.nodes.poses import dh_table_from_params
 from visuomotor_ros.recording import read_messages
 
 FRAME_SOURCES = ('auto', 'learned', 'features')

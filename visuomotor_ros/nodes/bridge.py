@@ -7,7 +7,8 @@ paces the ticks to ``real_time_factor``; on a slow host simulated time slows
 down instead of frames being dropped (0 = as fast as possible). Goals
 (``geometry_msgs/PoseStamped`` of the hand in the base frame) are executed by
 IK and a joint-space motion; the motion's status goes out as a
-``diagnostic_msgs/DiagnosticStatus`` (layout in :func:`status_message`).
+``diagnostic_msgs/DiagnosticStatus`` (layout in
+:func:`visuomotor_ros.interfaces.status_message`).
 
 Goals are checked before the IK runs: NaN/Inf, a quaternion off unit norm, a
 frame other than ``base_frame``, a stamp more than ``max_goal_age`` away from
@@ -30,13 +31,12 @@ Every parameter, topic and frame is documented in the README section
 "Simulation and the bridge node".
 """
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, replace
+from typing import ClassVar
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 import numpy as np
-from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
-                                SetParametersResult)
 from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
@@ -48,134 +48,132 @@ from visuomotor_ros.conversions import (camera_info_from_intrinsics, image_from_
                                         pose_stamped_from_transform, stamp_from_nanoseconds,
                                         transform_from_pose_stamped)
 from visuomotor_ros.core.kinematics import WAM_READY
-from visuomotor_ros.nodes.common import CountsParameterRefusals, RateLimitedLogger, run
-from visuomotor_ros.servoing import check_box, in_box, WORKSPACE_MAX, WORKSPACE_MIN
+from visuomotor_ros.interfaces import format_stamp, status_message
+from visuomotor_ros.nodes.common import (live_names, param, PARAMETERS_REFUSED, RateLimitedLogger,
+                                         refusal_from, run, SpecParameters, workspace_refusal)
+from visuomotor_ros.servoing import in_box, WORKSPACE_MAX, WORKSPACE_MIN
 from visuomotor_ros.simulation import (CameraSpec, DISTORTION_LIMITS, Grasp, intrinsics_matrix,
                                        Lens, MAX_WARP_PX, NO_DISTORTION, RigSpec, SIDES,
                                        WamWorld, WARP_PHASES, WorldConfig)
 
-LIVE = 'live'
-STATUS_NAME = 'wam_sim/motion'
-#: Counted events (kinds of the rate-limited log), published on /diagnostics as
-#: ``<kind with underscores>``: every goal received, then each reason to refuse one.
-COUNTERS = ('goals received', 'rejected goals', 'wrong frame', 'stale goals', 'future goals',
-            'out of order goals', 'outside workspace', 'unreachable goals',
-            'parameters_refused')
+#: Counted events (kinds of the rate-limited log), published on /diagnostics under these
+#: keys: every goal received, then each reason to refuse one, then refused parameter changes.
+COUNTERS = ('goals_received', 'goals_invalid', 'goals_wrong_frame', 'goals_stale',
+            'goals_future_stamp', 'goals_out_of_order', 'goals_outside_workspace',
+            'goals_unreachable', PARAMETERS_REFUSED)
 
 
-def spec(default, description, low=None, high=None, live=False):
-    """Return a dataclass field carrying a parameter's descriptor data."""
-    return field(default=default, metadata={'description': description, 'range': (low, high),
-                                            'live': live})
+def grasp_from_params(params):
+    """Return the :class:`Grasp` of ``params`` (ValueError: pan, tilt or offset invalid)."""
+    return Grasp(params.grasp_pan, params.grasp_tilt, tuple(params.grasp_offset))
+
+
+#: Why the grasp change is invalid ('' if valid): the check :class:`Grasp` makes (pan and
+#: tilt within limits, an offset of 3 values with norm <= 0.1 m), a check of combinations.
+grasp_refusal = refusal_from(grasp_from_params)
+
+
+def lens_refusal(params):
+    """Return why the lenses of ``params`` are invalid ('' if they are valid): a combination.
+
+    The check :class:`WamWorld` makes when the lenses change: coefficients
+    (length 5, finite, within :data:`DISTORTION_LIMITS`) and invertibility over the image.
+    """
+    for side in SIDES:
+        focal_length = getattr(params, side + '_focal_length')
+        try:
+            Lens(intrinsics_matrix(focal_length, params.width, params.height),
+                 (params.width, params.height), getattr(params, side + '_distortion'),
+                 params.warp_px, WARP_PHASES[side])
+        except (ValueError, TypeError) as error:
+            return '%s lens (focal length %g px): %s' % (side, focal_length, error)
+    return ''
+
+
+#: ``additional_constraints`` of the lens distortion parameters.
+DISTORTION_CONSTRAINTS = ('5 finite values, |k1|, |k2|, |k3| <= %g, |p1|, |p2| <= %g; the lens '
+                          'must be one-to-one over the image'
+                          % (DISTORTION_LIMITS[0], DISTORTION_LIMITS[2]))
+WORKSPACE_CONSTRAINTS = '3 finite values; workspace_min < workspace_max'
 
 
 @dataclass(frozen=True)
 class BridgeParams:
     """The bridge's parameters, their defaults, ranges and descriptions (one spec)."""
 
-    camera_rate: float = spec(30.0, 'camera frame rate (Hz of simulated time); each frame '
-                              'advances simulated time by 1 / camera_rate', 1.0, 120.0)
-    real_time_factor: float = spec(1.0, 'simulated seconds per wall-clock second the bridge '
-                                   'aims for; 0 = as fast as possible', 0.0, 20.0, live=True)
-    width: int = spec(640, 'image width (pixels)', 16, 4096)
-    height: int = spec(480, 'image height (pixels)', 16, 4096)
-    left_focal_length: float = spec(500.0, 'left camera focal length fx = fy (pixels)',
-                                    20.0, 5000.0, live=True)
-    right_focal_length: float = spec(500.0, 'right camera focal length fx = fy (pixels)',
-                                     20.0, 5000.0, live=True)
-    left_distortion: tuple = spec(NO_DISTORTION, 'left camera lens distortion, plumb_bob '
-                                  '(k1, k2, p1, p2, k3) as in its CameraInfo D; all 0: a '
-                                  'pinhole', live=True)
-    right_distortion: tuple = spec(NO_DISTORTION, 'right camera lens distortion, plumb_bob '
+    camera_rate: float = param(30.0, 'camera frame rate (Hz of simulated time); each frame '
+                               'advances simulated time by 1 / camera_rate', 1.0, 120.0)
+    real_time_factor: float = param(1.0, 'simulated seconds per wall-clock second the bridge '
+                                    'aims for; 0 = as fast as possible', 0.0, 20.0,
+                                    read_only=False)
+    width: int = param(640, 'image width (pixels)', 16, 4096)
+    height: int = param(480, 'image height (pixels)', 16, 4096)
+    left_focal_length: float = param(500.0, 'left camera focal length fx = fy (pixels)',
+                                     20.0, 5000.0, read_only=False)
+    right_focal_length: float = param(500.0, 'right camera focal length fx = fy (pixels)',
+                                      20.0, 5000.0, read_only=False)
+    left_distortion: tuple = param(NO_DISTORTION, 'left camera lens distortion, plumb_bob '
                                    '(k1, k2, p1, p2, k3) as in its CameraInfo D; all 0: a '
-                                   'pinhole', live=True)
-    warp_px: float = spec(0.0, 'amplitude (px) of a smooth image warp both cameras add after '
-                          'their plumb_bob distortion: an unmodelled distortion that '
-                          'CameraInfo cannot express; 0: none', 0.0, MAX_WARP_PX, live=True)
-    noise_std: float = spec(0.0, 'std of Gaussian pixel noise (grey levels)', 0.0, 64.0,
-                            live=True)
-    seed: int = spec(0, 'seed of the pixel noise and of the IK restarts', 0, 2 ** 31 - 1)
-    start_configuration: tuple = spec(
+                                   'pinhole', read_only=False,
+                                   constraints=DISTORTION_CONSTRAINTS)
+    right_distortion: tuple = param(NO_DISTORTION, 'right camera lens distortion, plumb_bob '
+                                    '(k1, k2, p1, p2, k3) as in its CameraInfo D; all 0: a '
+                                    'pinhole', read_only=False,
+                                    constraints=DISTORTION_CONSTRAINTS)
+    warp_px: float = param(0.0, 'amplitude (px) of a smooth image warp both cameras add after '
+                           'their plumb_bob distortion: an unmodelled distortion that '
+                           'CameraInfo cannot express; 0: none', 0.0, MAX_WARP_PX,
+                           read_only=False)
+    noise_std: float = param(0.0, 'std of Gaussian pixel noise (grey levels)', 0.0, 64.0,
+                             read_only=False)
+    seed: int = param(0, 'seed of the pixel noise and of the IK restarts', 0, 2 ** 31 - 1)
+    start_configuration: tuple = param(
         tuple(float(v) for v in WAM_READY),
-        'initial joint positions J1..J7 (rad), within the joint limits; the ready pose')
-    velocity_limit: float = spec(1.0, 'joint speed limit of the motions (rad/s, all joints)',
-                                 0.05, 5.0)
-    baseline: float = spec(0.10, 'distance between the optical centres (m)', 0.01, 0.5)
-    standoff: float = spec(0.10, 'rig distance ahead of the flange along the tool axis (m)',
-                           0.02, 0.5)
-    toe_in: float = spec(float(np.radians(3.0)), 'toe-in of each camera (rad)', -0.35, 0.35)
-    tilt: float = spec(float(np.radians(2.0)), 'downward pitch of both cameras (rad)',
-                       -0.35, 0.35)
-    grasp_pan: float = spec(0.0, 'grasp change: pan of the rig about its vertical axis (rad)',
-                            -0.5235987755982988, 0.5235987755982988, live=True)
-    grasp_tilt: float = spec(0.0, 'grasp change: tilt of the rig about its horizontal axis '
-                             '(rad)', -0.5235987755982988, 0.5235987755982988, live=True)
-    grasp_offset: tuple = spec((0.0, 0.0, 0.0), 'grasp change: shift of the rig (m, rig '
-                               'frame: x right, y down, z forward), norm <= 0.1', live=True)
-    base_frame: str = spec('base_link', 'frame of the base (mounting plane); goals must use it')
-    hand_frame: str = spec('hand', 'name of the hand frame (flange, DH frame 7) that ee_pose and '
-                           'goal_pose place; no tf is published')
-    left_frame: str = spec('left_camera_optical', 'optical frame of the left camera')
-    right_frame: str = spec('right_camera_optical', 'optical frame of the right camera')
-    left_image_topic: str = spec('stereo/left/image_raw', 'left image topic (rgb8)')
-    left_info_topic: str = spec('stereo/left/camera_info', 'left CameraInfo topic')
-    right_image_topic: str = spec('stereo/right/image_raw', 'right image topic (rgb8)')
-    right_info_topic: str = spec('stereo/right/camera_info', 'right CameraInfo topic')
-    joint_states_topic: str = spec('joint_states', 'JointState topic')
-    ee_pose_topic: str = spec('ee_pose', 'ground-truth hand pose topic (PoseStamped)')
-    goal_topic: str = spec('goal_pose', 'Cartesian goal topic (PoseStamped, base frame)')
-    status_topic: str = spec('motion_status', 'motion status topic (DiagnosticStatus)')
-    workspace_min: tuple = spec(WORKSPACE_MIN, 'lower corner (x, y, z in base_frame, m) of the '
-                                "box the hand frame's origin must stay in: a goal outside is "
-                                "refused ('rejected', with the reason)", live=True)
-    workspace_max: tuple = spec(WORKSPACE_MAX, 'upper corner (x, y, z in base_frame, m) of the '
-                                'workspace box', live=True)
-    max_goal_age: float = spec(5.0, 'goals stamped more than this (s) before or after the '
-                               "simulated time are refused ('rejected': stale, or from another "
-                               'run of the clock); 0 accepts any stamp', 0.0, 3600.0, live=True)
+        'initial joint positions J1..J7 (rad), within the joint limits; the ready pose',
+        constraints='7 values within the WAM joint limits')
+    velocity_limit: float = param(1.0, 'joint speed limit of the motions (rad/s, all joints)',
+                                  0.05, 5.0)
+    baseline: float = param(0.10, 'distance between the optical centres (m)', 0.01, 0.5)
+    standoff: float = param(0.10, 'rig distance ahead of the flange along the tool axis (m)',
+                            0.02, 0.5)
+    toe_in: float = param(float(np.radians(3.0)), 'toe-in of each camera (rad)', -0.35, 0.35)
+    tilt: float = param(float(np.radians(2.0)), 'downward pitch of both cameras (rad)',
+                        -0.35, 0.35)
+    grasp_pan: float = param(0.0, 'grasp change: pan of the rig about its vertical axis (rad)',
+                             -0.5235987755982988, 0.5235987755982988, read_only=False)
+    grasp_tilt: float = param(0.0, 'grasp change: tilt of the rig about its horizontal axis '
+                              '(rad)', -0.5235987755982988, 0.5235987755982988,
+                              read_only=False)
+    grasp_offset: tuple = param((0.0, 0.0, 0.0), 'grasp change: shift of the rig (m, rig '
+                                'frame: x right, y down, z forward), norm <= 0.1',
+                                read_only=False, constraints='3 values, norm <= 0.1 m')
+    base_frame: str = param('base_link', 'frame of the base (mounting plane); goals must use '
+                            'it')
+    hand_frame: str = param('hand', 'name of the hand frame (flange, DH frame 7) that ee_pose '
+                            'and goal_pose place; no tf is published')
+    left_frame: str = param('left_camera_optical', 'optical frame of the left camera')
+    right_frame: str = param('right_camera_optical', 'optical frame of the right camera')
+    left_image_topic: str = param('stereo/left/image_raw', 'left image topic (rgb8)')
+    left_info_topic: str = param('stereo/left/camera_info', 'left CameraInfo topic')
+    right_image_topic: str = param('stereo/right/image_raw', 'right image topic (rgb8)')
+    right_info_topic: str = param('stereo/right/camera_info', 'right CameraInfo topic')
+    joint_states_topic: str = param('joint_states', 'JointState topic')
+    ee_pose_topic: str = param('ee_pose', 'ground-truth hand pose topic (PoseStamped)')
+    goal_topic: str = param('goal_pose', 'Cartesian goal topic (PoseStamped, base frame)')
+    status_topic: str = param('motion_status', 'motion status topic (DiagnosticStatus)')
+    workspace_min: tuple = param(WORKSPACE_MIN, 'lower corner (x, y, z in base_frame, m) of the '
+                                 "box the hand frame's origin must stay in: a goal outside is "
+                                 "refused ('rejected', with the reason)", read_only=False,
+                                 constraints=WORKSPACE_CONSTRAINTS)
+    workspace_max: tuple = param(WORKSPACE_MAX, 'upper corner (x, y, z in base_frame, m) of the '
+                                 'workspace box', read_only=False,
+                                 constraints=WORKSPACE_CONSTRAINTS)
+    max_goal_age: float = param(5.0, 'goals stamped more than this (s) before or after the '
+                                "simulated time are refused ('rejected': stale, or from "
+                                'another run of the clock); 0 accepts any stamp', 0.0, 3600.0,
+                                read_only=False)
 
-
-def descriptor(item):
-    """Return the ``ParameterDescriptor`` of a :class:`BridgeParams` field."""
-    meta = item.metadata
-    result = ParameterDescriptor(name=item.name, description=meta['description'],
-                                 read_only=not meta['live'])
-    low, high = meta['range']
-    if low is not None and isinstance(item.default, float):
-        result.floating_point_range = [FloatingPointRange(from_value=float(low),
-                                                          to_value=float(high))]
-    elif low is not None and isinstance(item.default, int):
-        result.integer_range = [IntegerRange(from_value=int(low), to_value=int(high), step=1)]
-    if item.name == 'start_configuration':
-        result.additional_constraints = '7 values within the WAM joint limits'
-    if item.name == 'grasp_offset':
-        result.additional_constraints = '3 values, norm <= 0.1 m'
-    if item.name.startswith('workspace_'):
-        result.additional_constraints = '3 finite values; workspace_min < workspace_max'
-    if item.name.endswith('_distortion'):
-        result.additional_constraints = (
-            '5 finite values, |k1|, |k2|, |k3| <= %g, |p1|, |p2| <= %g; the lens must be '
-            'one-to-one over the image' % (DISTORTION_LIMITS[0], DISTORTION_LIMITS[2]))
-    return result
-
-
-def declare_params(node):
-    """Declare every :class:`BridgeParams` parameter on ``node``; return their values.
-
-    Raises
-    ------
-    rclpy.exceptions.ParameterException
-        If an override is outside its range or of the wrong type.
-    ValueError
-        If a structural value is invalid (e.g. a start configuration outside the limits).
-    """
-    values = {}
-    for item in fields(BridgeParams):
-        default = list(item.default) if isinstance(item.default, tuple) else item.default
-        parameter = node.declare_parameter(item.name, default, descriptor(item))
-        value = parameter.value
-        values[item.name] = tuple(value) if isinstance(item.default, tuple) else value
-    return BridgeParams(**values)
+    combinations: ClassVar[tuple] = (grasp_refusal, workspace_refusal, lens_refusal)
 
 
 def world_config_from_params(params):
@@ -208,58 +206,58 @@ def apply_live_params(world, params):
     world.set_noise(params.noise_std)
 
 
-def lens_refusal(params):
-    """Return why the lenses of ``params`` are invalid ('' if they are valid).
+def goal_refusal(message, params, now, last_goal_ns):
+    """Return the goal (4, 4) of a ``PoseStamped`` and why it is refused, if it is.
 
-    The check :class:`WamWorld` makes when the lenses change: coefficients
-    (length 5, finite, within :data:`DISTORTION_LIMITS`) and invertibility over the image.
+    Parameters
+    ----------
+    message : geometry_msgs.msg.PoseStamped
+    params : BridgeParams
+    now, last_goal_ns : int
+        Simulated time and the stamp of the last accepted goal (ns).
+
+    Returns
+    -------
+    goal : array, shape (4, 4) or None
+    refusal : tuple or None
+        ``(counter kind, reason)`` (see :data:`COUNTERS`); None: the goal is accepted.
     """
-    for side in SIDES:
-        focal_length = getattr(params, side + '_focal_length')
-        try:
-            Lens(intrinsics_matrix(focal_length, params.width, params.height),
-                 (params.width, params.height), getattr(params, side + '_distortion'),
-                 params.warp_px, WARP_PHASES[side])
-        except (ValueError, TypeError) as error:
-            return '%s lens (focal length %g px): %s' % (side, focal_length, error)
-    return ''
+    p, stamp = params, nanoseconds_from_stamp(message.header.stamp)
+    try:
+        goal = transform_from_pose_stamped(message)
+    except ValueError as error:
+        goal, invalid = None, ('goals_invalid', str(error))
+    else:
+        invalid = None
+    if message.header.frame_id != p.base_frame:
+        return goal, ('goals_wrong_frame', 'pose is in frame %r, expected %r' % (
+            message.header.frame_id, p.base_frame))
+    if p.max_goal_age > 0.0 and now - stamp > p.max_goal_age * 1e9:
+        return goal, ('goals_stale', 'stale: stamped %.3f s before the simulated time '
+                      '(max_goal_age %g s)' % ((now - stamp) / 1e9, p.max_goal_age))
+    if p.max_goal_age > 0.0 and stamp - now > p.max_goal_age * 1e9:
+        return goal, ('goals_future_stamp', 'stamped %.3f s after the simulated time '
+                      '(max_goal_age %g s; a client on the clock of an earlier run?)'
+                      % ((stamp - now) / 1e9, p.max_goal_age))
+    if stamp <= last_goal_ns:
+        return goal, ('goals_out_of_order', 'out of order: not newer than the last accepted '
+                      'goal %s' % format_stamp(stamp_from_nanoseconds(last_goal_ns)))
+    if invalid is not None:
+        return goal, invalid
+    if not in_box(goal[:3, 3], p.workspace_min, p.workspace_max):
+        return goal, ('goals_outside_workspace', 'hand position %s outside the workspace box '
+                      '%s..%s' % (np.round(goal[:3, 3], 4).tolist(), list(p.workspace_min),
+                                  list(p.workspace_max)))
+    return goal, None
 
 
-def format_stamp(stamp):
-    """Return a stamp as ``'sec.nanosec'`` with 9 decimals (the goal key of the status)."""
-    return '%d.%09d' % (stamp.sec, stamp.nanosec)
-
-
-def status_message(state, goal_stamp, reason='', position_error=float('nan'),
-                   angle_error=float('nan'), duration=0.0):
-    """Return the ``DiagnosticStatus`` of a goal.
-
-    Layout: ``name`` 'wam_sim/motion'; ``message`` the state ('idle', 'moving',
-    'reached', 'unreachable' or 'rejected'); ``level`` OK, except ERROR for
-    'unreachable' and 'rejected'; ``hardware_id`` 'wam_sim'; ``values``: 'state',
-    'goal_stamp' (the goal header's stamp as 'sec.nanosec', '' for 'idle'),
-    'reason', 'position_error' (m), 'angle_error' (rad), 'duration' (s of
-    simulated time of the planned motion).
-    """
-    failed = state in ('unreachable', 'rejected')
-    values = {'state': state, 'goal_stamp': goal_stamp or '', 'reason': reason,
-              'position_error': '%.9g' % position_error, 'angle_error': '%.9g' % angle_error,
-              'duration': '%.6f' % duration}
-    return DiagnosticStatus(level=DiagnosticStatus.ERROR if failed else DiagnosticStatus.OK,
-                            name=STATUS_NAME, message=state, hardware_id='wam_sim',
-                            values=[KeyValue(key=k, value=v) for k, v in values.items()])
-
-
-class BridgeNode(CountsParameterRefusals, Node):
+class BridgeNode(SpecParameters, Node):
     """Publishes the simulated WAM's clock, images and joint states; executes goals."""
 
     def __init__(self, **kwargs):
         super().__init__('bridge', **kwargs)
         self.log = RateLimitedLogger(self)
-        self.params = declare_params(self)
-        reason = check_box(self.params.workspace_min, self.params.workspace_max)
-        if reason:
-            raise ValueError('workspace: ' + reason)
+        self.params = self.declare_spec(BridgeParams)
         self.world = world_from_params(self.params)
         self.period = 1.0 / self.params.camera_rate
         self._last_status = None
@@ -281,7 +279,6 @@ class BridgeNode(CountsParameterRefusals, Node):
             QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE,
                        durability=DurabilityPolicy.TRANSIENT_LOCAL))
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', reliable)
-        self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.create_subscription(PoseStamped, p.goal_topic, self._on_goal, reliable)
         # A steady clock: the bridge makes simulated time, it must not wait for it.
@@ -308,39 +305,12 @@ class BridgeNode(CountsParameterRefusals, Node):
         if self._ticks % max(1, int(round(self.params.camera_rate))) == 0:
             self._publish_diagnostics(stamp)
 
-    def _refusal(self, message):
-        """Return (counter kind, reason) if goal ``message`` must be refused, else None."""
-        p = self.params
-        if message.header.frame_id != p.base_frame:
-            return 'wrong frame', 'pose is in frame %r, expected %r' % (
-                message.header.frame_id, p.base_frame)
-        stamp, now = nanoseconds_from_stamp(message.header.stamp), self.world.time_ns
-        if p.max_goal_age > 0.0 and now - stamp > p.max_goal_age * 1e9:
-            return 'stale goals', 'stale: stamped %.3f s before the simulated time ' \
-                '(max_goal_age %g s)' % ((now - stamp) / 1e9, p.max_goal_age)
-        if p.max_goal_age > 0.0 and stamp - now > p.max_goal_age * 1e9:
-            return 'future goals', 'stamped %.3f s after the simulated time (max_goal_age %g s; ' \
-                'a client on the clock of an earlier run?)' % ((stamp - now) / 1e9,
-                                                               p.max_goal_age)
-        if stamp <= self._last_goal_ns:
-            return 'out of order goals', 'out of order: not newer than the last accepted goal ' \
-                '%s' % format_stamp(stamp_from_nanoseconds(self._last_goal_ns))
-        return None
-
     def _on_goal(self, message):
         """Validate a goal pose and hand it to the world; report the outcome."""
         goal_stamp = format_stamp(message.header.stamp)
-        self.log.counts['goals received'] = self.log.counts.get('goals received', 0) + 1
-        p = self.params
-        refusal = self._refusal(message)
-        try:
-            goal = transform_from_pose_stamped(message)
-        except ValueError as error:
-            refusal = refusal or ('rejected goals', str(error))
-        if refusal is None and not in_box(goal[:3, 3], p.workspace_min, p.workspace_max):
-            refusal = ('outside workspace', 'hand position %s outside the workspace box %s..%s'
-                       % (np.round(goal[:3, 3], 4).tolist(), list(p.workspace_min),
-                          list(p.workspace_max)))
+        self.log.counts['goals_received'] = self.log.counts.get('goals_received', 0) + 1
+        goal, refusal = goal_refusal(message, self.params, self.world.time_ns,
+                                     self._last_goal_ns)
         if refusal is not None:
             kind, reason = refusal
             self.log.warn(kind, 'goal %s rejected (%s), the arm holds still: %s'
@@ -351,7 +321,7 @@ class BridgeNode(CountsParameterRefusals, Node):
         previous = self.world.status if self.world.moving else None
         status = self.world.move_to(goal, goal_id=goal_stamp)
         if status.state == 'unreachable':
-            self.log.warn('unreachable goals', 'goal %s unreachable, the arm stays put: %s'
+            self.log.warn('goals_unreachable', 'goal %s unreachable, the arm stays put: %s'
                           % (goal_stamp, status.reason))
         elif previous is not None and previous.goal_id != goal_stamp:
             # The old goal ends here: say so, so that a client waiting for it does not hang.
@@ -359,33 +329,11 @@ class BridgeNode(CountsParameterRefusals, Node):
                                                 'replaced by goal %s' % goal_stamp))
         self._publish_world_status()
 
-    def _validate_parameters(self, parameters):
-        """Refuse live changes the world would reject (ranges are checked by rclpy)."""
-        proposed = {p.name: p.value for p in parameters}
-        grasp = {name: proposed.get('grasp_' + name,
-                                    getattr(self.params, 'grasp_' + name))
-                 for name in ('pan', 'tilt', 'offset')}
-        try:
-            Grasp(grasp['pan'], grasp['tilt'], tuple(grasp['offset']))
-        except (ValueError, TypeError) as error:
-            return SetParametersResult(successful=False, reason=str(error))
-        reason = check_box(proposed.get('workspace_min', self.params.workspace_min),
-                           proposed.get('workspace_max', self.params.workspace_max))
-        if reason:
-            return SetParametersResult(successful=False, reason='workspace: ' + reason)
-        lenses = {name: (tuple(value) if name.endswith('_distortion') else value)
-                  for name, value in proposed.items()
-                  if name.endswith(('_distortion', '_focal_length')) or name == 'warp_px'}
-        reason = lens_refusal(replace(self.params, **lenses))
-        if reason:
-            return SetParametersResult(successful=False, reason=reason)
-        return SetParametersResult(successful=True)
-
     def _apply_parameters(self, parameters):
         """Apply accepted live changes to the world and the timer."""
         changes = {p.name: (tuple(p.value) if isinstance(getattr(self.params, p.name), tuple)
                             else p.value)
-                   for p in parameters if p.name in self._live_names()}
+                   for p in parameters if p.name in live_names(BridgeParams)}
         if not changes:
             return
         self.params = replace(self.params, **changes)
@@ -394,15 +342,10 @@ class BridgeNode(CountsParameterRefusals, Node):
         self.timer.timer_period_ns = int(self._wall_period(p.real_time_factor) * 1e9)
         self.get_logger().info('parameters changed: %s' % changes)
 
-    @staticmethod
-    def _live_names():
-        """Return the names of the parameters that may change at run time."""
-        return {item.name for item in fields(BridgeParams) if item.metadata['live']}
-
     # -- publishing --------------------------------------------------------------------------
     def counters(self):
         """Return the counted events ``{key: count}`` (see :data:`COUNTERS`)."""
-        return {kind.replace(' ', '_'): self.log.counts.get(kind, 0) for kind in COUNTERS}
+        return {kind: self.log.counts.get(kind, 0) for kind in COUNTERS}
 
     def diagnostics(self):
         """Return the bridge's ``DiagnosticStatus``: the counters and the simulated time."""

@@ -1,8 +1,18 @@
 """Helpers shared by the package's nodes: parameter specs, rate-limited logs, ``main``.
 
-A node's parameters are one frozen dataclass whose fields are made by
-:func:`param`; :func:`declare_params` declares them all with their
-``ParameterDescriptor`` and returns an instance holding the values::
+Parameters: one declarative spec per node, in the spirit of PickNik's
+generate_parameter_library. The spec is a frozen dataclass whose fields are
+made by :func:`param` (description, range, read-only or live, choices, the
+check of one value); the checks of combinations sit beside it, as pure
+functions ``check(values) -> str`` in the class attribute ``combinations``.
+A node declares it with :meth:`SpecParameters.declare_spec`: every
+parameter is declared once with its ``ParameterDescriptor``, the values at
+start-up and every proposed change go through :func:`refusal`, and every
+refused change (by rclpy or by the checks) is logged and counted as
+``parameters_refused``::
+
+    def gain_below_rate(values):
+        return '' if values.gain < values.rate else 'gain must stay below rate'
 
     @dataclass(frozen=True)
     class MyParams:
@@ -10,20 +20,24 @@ A node's parameters are one frozen dataclass whose fields are made by
         mode: str = param('fast', 'how to run', choices=('fast', 'slow'))
         gain: float = param(0.5, 'controller gain', 0.0, 1.0, read_only=False)
 
-    class MyNode(Node):
+        combinations: ClassVar[tuple] = (gain_below_rate,)
+
+    class MyNode(SpecParameters, Node):
         def __init__(self, **kwargs):
             super().__init__('my_node', **kwargs)
-            self.params = declare_params(self, MyParams)
-            add_validation(self, MyParams)  # refuses bad runtime values with a message
+            self.log = RateLimitedLogger(self)
+            self.params = self.declare_spec(MyParams)
             self.add_post_set_parameters_callback(
                 lambda changed: setattr(self, 'params', updated(self.params, changed)))
 
     def main(args=None):
         run(MyNode, args)
 
-Helpers take a ``node`` argument rather than subclassing ``Node``.
+Everything but the declaration and the mix-in is pure (no node needed).
+Other helpers take a ``node`` argument rather than subclassing ``Node``.
 """
 
+import array
 from dataclasses import dataclass, field, fields, replace
 import signal
 import sys
@@ -38,9 +52,13 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
 
+from visuomotor_ros.servoing import check_box
+
 #: Element types of array parameters, for declaring an empty default.
 _ARRAY_TYPES = {float: Parameter.Type.DOUBLE_ARRAY, int: Parameter.Type.INTEGER_ARRAY,
                 str: Parameter.Type.STRING_ARRAY, bool: Parameter.Type.BOOL_ARRAY}
+#: The counter (kind of the rate-limited log) of refused parameter changes, in every node.
+PARAMETERS_REFUSED = 'parameters_refused'
 
 
 @dataclass(frozen=True)
@@ -53,7 +71,7 @@ class ParamSpec:
     low, high : float or int, optional
         Inclusive range of a scalar number (rclpy enforces it).
     read_only : bool
-        Structural settings are read-only (set at start-up only).
+        Structural settings are read-only (set at start-up only); False: live.
     constraints : str
         Free text for ``additional_constraints``.
     choices : tuple of str, optional
@@ -90,6 +108,11 @@ def param_spec(item):
     return item.metadata['param']
 
 
+def live_names(spec_class):
+    """Return the names of the parameters of ``spec_class`` that may change at run time."""
+    return {item.name for item in fields(spec_class) if not param_spec(item).read_only}
+
+
 def descriptor(item):
     """Return the ``ParameterDescriptor`` of a dataclass field made by :func:`param`."""
     spec = param_spec(item)
@@ -109,6 +132,23 @@ def descriptor(item):
     return result
 
 
+def _type_refusal(name, default, value):
+    """Return '' if ``value`` has the type of ``default``, else a message."""
+    if isinstance(default, tuple):
+        # (the parameter services give an array.array for a double or integer array)
+        if not isinstance(value, (list, tuple, array.array)):
+            return '%s must be a list, got %r' % (name, value)
+    elif isinstance(default, (bool, str)):
+        if not isinstance(value, type(default)):
+            return '%s must be a %s, got %r' % (name, type(default).__name__, value)
+    elif isinstance(default, (int, float)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or (
+                isinstance(default, int) and not isinstance(value, int)):
+            return '%s must be a%s, got %r' % (
+                name, 'n integer' if isinstance(default, int) else ' number', value)
+    return ''
+
+
 def check_value(item, value):
     """Return '' if ``value`` suits the parameter of field ``item``, else a message.
 
@@ -117,19 +157,12 @@ def check_value(item, value):
     parameter's name in it, also for values it never sees, e.g. in tests).
     """
     spec, name, default = param_spec(item), item.name, item.default
-    if isinstance(default, tuple):
-        if not isinstance(value, (list, tuple)):
-            return '%s must be a list, got %r' % (name, value)
-    elif isinstance(default, bool) or isinstance(default, str):
-        if not isinstance(value, type(default)):
-            return '%s must be a %s, got %r' % (name, type(default).__name__, value)
-    elif isinstance(default, (int, float)):
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or (
-                isinstance(default, int) and not isinstance(value, int)):
-            return '%s must be a%s, got %r' % (
-                name, 'n integer' if isinstance(default, int) else ' number', value)
-        if spec.low is not None and not spec.low <= value <= spec.high:
-            return '%s must be in [%s, %s], got %r' % (name, spec.low, spec.high, value)
+    reason = _type_refusal(name, default, value)
+    if reason:
+        return reason
+    if isinstance(default, (int, float)) and not isinstance(default, bool) \
+            and spec.low is not None and not spec.low <= value <= spec.high:
+        return '%s must be in [%s, %s], got %r' % (name, spec.low, spec.high, value)
     if spec.choices is not None and value not in spec.choices:
         return '%s must be one of %s, got %r' % (name, ', '.join(spec.choices), value)
     if spec.check is not None:
@@ -139,19 +172,87 @@ def check_value(item, value):
     return ''
 
 
+def combination_refusal(values):
+    """Return why the parameter values ``values`` do not fit together ('' if they do).
+
+    Runs the checks of combinations of their spec (the class attribute
+    ``combinations``: pure functions ``check(values) -> str``), in order.
+    """
+    for check in getattr(type(values), 'combinations', ()):
+        reason = check(values)
+        if reason:
+            return reason
+    return ''
+
+
+def refusal_from(*builders):
+    """Return a check of combinations: '' if every ``builder(values)`` succeeds, else why not.
+
+    For values that a constructor checks together (e.g. a settings dataclass
+    of the core): the check returns the message of the ``ValueError`` (or
+    ``TypeError``) the first failing builder raises.
+    """
+    def check(values):
+        for build in builders:
+            try:
+                build(values)
+            except (ValueError, TypeError) as error:
+                return str(error)
+        return ''
+    return check
+
+
+def updated(values, parameters):
+    """Return the params dataclass ``values`` with ``parameters`` (name, value) applied.
+
+    Names outside the spec (e.g. ``use_sim_time``) are ignored.
+    """
+    names = {item.name: item for item in fields(values)}
+    changes = {p.name: tuple(p.value) if isinstance(names[p.name].default, tuple) else p.value
+               for p in parameters if p.name in names}
+    return replace(values, **changes) if changes else values
+
+
+def refusal(values, parameters):
+    """Return why a proposed change must be refused ('' if it is acceptable).
+
+    Pure: the on-set answer of every node. Each value as :func:`check_value`
+    checks it, then the values as they would be after the change as
+    :func:`combination_refusal` checks them.
+
+    Parameters
+    ----------
+    values : dataclass
+        The current values (an instance of the node's spec).
+    parameters : iterable
+        The proposed change: objects with ``name`` and ``value`` (e.g.
+        ``rclpy.parameter.Parameter``); names outside the spec are left to rclpy.
+    """
+    parameters = list(parameters)
+    by_name = {item.name: item for item in fields(values)}
+    for parameter in parameters:
+        item = by_name.get(parameter.name)
+        if item is not None:
+            reason = check_value(item, parameter.value)
+            if reason:
+                return reason
+    return combination_refusal(updated(values, parameters))
+
+
 def declare_params(node, spec_class):
     """Declare every parameter of ``spec_class`` on ``node``; return an instance of the values.
 
     Each is declared once, with its descriptor; overrides (command line,
-    YAML, ``parameter_overrides``) are checked by rclpy (type, range) and by
-    :func:`check_value` (choices, the spec's check).
+    YAML, ``parameter_overrides``) are checked by rclpy (type, range), by
+    :func:`check_value` (choices, the spec's check) and, all together, by
+    :func:`combination_refusal`.
 
     Raises
     ------
     rclpy.exceptions.ParameterException
         If rclpy refuses an override (out of range, wrong type).
     ValueError
-        If a value fails :func:`check_value`.
+        If a value fails :func:`check_value`, or the values do not fit together.
     """
     values = {}
     for item in fields(spec_class):
@@ -167,88 +268,61 @@ def declare_params(node, spec_class):
         if reason:
             raise ValueError(reason)
         values[item.name] = value
-    return spec_class(**values)
+    values = spec_class(**values)
+    reason = combination_refusal(values)
+    if reason:
+        raise ValueError(reason)
+    return values
 
 
-def validate_parameters(spec_class, parameters):
-    """Return the ``SetParametersResult`` of a proposed change (an on-set callback's answer).
+def workspace_refusal(values):
+    """Return why the workspace box of ``values`` is invalid ('' if valid): a combination.
 
-    Refuses (with the reason) any value :func:`check_value` rejects; names
-    outside ``spec_class`` (e.g. ``use_sim_time``) are left to rclpy.
+    ``values.workspace_min`` must lie below ``values.workspace_max`` (3 finite values each).
     """
-    by_name = {item.name: item for item in fields(spec_class)}
-    for parameter in parameters:
-        item = by_name.get(parameter.name)
-        if item is None:
-            continue
-        reason = check_value(item, parameter.value)
-        if reason:
-            return SetParametersResult(successful=False, reason=reason)
-    return SetParametersResult(successful=True)
+    reason = check_box(values.workspace_min, values.workspace_max)
+    return 'workspace: ' + reason if reason else ''
 
 
-def add_validation(node, spec_class, log=None, consistency=None):
-    """Register :func:`validate_parameters` of ``spec_class`` as an on-set callback.
+class SpecParameters:
+    """Mix-in for an ``rclpy`` node whose parameters come from one spec (see the module).
 
-    Parameters
-    ----------
-    node : rclpy.node.Node
-    spec_class : dataclass type
-        The node's parameters (fields made by :func:`param`).
-    log : RateLimitedLogger, optional
-        Every refused change (wrong type, out of range, read-only, a failed
-        check, an inconsistent combination) is logged and counted as
-        'parameters_refused', also those rclpy refuses before the on-set
-        callback runs (seen by a pre-set callback).
-    consistency : callable, optional
-        ``consistency(proposed_values) -> str``: '' if the values (the params
-        dataclass with the change applied) fit together, else why not.
+    :meth:`declare_spec` declares them and registers :func:`refusal` of
+    ``self.params`` as the on-set callback. Every refused change
+    (``set_parameters``, ``set_parameters_atomically``: the parameter
+    services' path), whether by rclpy (type, range, read-only) or by the
+    spec's checks, is logged and counted by ``self.log`` (a
+    :class:`RateLimitedLogger`) as :data:`PARAMETERS_REFUSED`: observed on the
+    result, so each refusal is counted once, whoever refused it.
     """
-    by_name = {item.name: item for item in fields(spec_class)}
 
-    def refused(reason):
-        if log is not None:
-            log.warn('parameters_refused', 'parameter change refused: %s' % reason)
-        return SetParametersResult(successful=False, reason=reason)
+    def declare_spec(self, spec_class):
+        """Declare ``spec_class`` (:func:`declare_params`); validate changes; return the values."""
+        values = declare_params(self, spec_class)
+        self.add_on_set_parameters_callback(self._validate_change)
+        return values
 
-    def pre_set(parameters):
-        # rclpy checks types, ranges and read-only before the on-set callbacks: count those.
-        for parameter in parameters:
-            item = by_name.get(parameter.name)
-            if item is None or not node.has_parameter(parameter.name):
-                continue
-            current, spec = node.get_parameter(parameter.name), param_spec(item)
-            if node.describe_parameter(parameter.name).read_only:
-                refused('%s is read-only' % parameter.name)
-            elif parameter.type_ != current.type_:
-                refused('%s must be of type %s, got %s %r' % (
-                    parameter.name, current.type_.name, parameter.type_.name, parameter.value))
-            elif spec.low is not None and not spec.low <= parameter.value <= spec.high:
-                refused(check_value(item, parameter.value))
-        return parameters
+    def _validate_change(self, parameters):
+        reason = refusal(self.params, parameters)
+        return SetParametersResult(successful=not reason, reason=reason)
 
-    def on_set(parameters):
-        result = validate_parameters(spec_class, parameters)
-        if not result.successful:
-            return refused(result.reason)
-        if consistency is not None and hasattr(node, 'params'):
-            proposed = updated(node.params, [q for q in parameters if q.name in by_name])
-            reason = consistency(proposed)
-            if reason:
-                return refused(reason)
+    def set_parameters(self, parameter_list):
+        """Set parameters one by one (see ``Node.set_parameters``); count the refusals."""
+        results = super().set_parameters(parameter_list)
+        for parameter, result in zip(parameter_list, results):
+            self._count_refusal([parameter], result)
+        return results
+
+    def set_parameters_atomically(self, parameter_list):
+        """Set parameters at once (see ``Node.set_parameters_atomically``); count a refusal."""
+        result = super().set_parameters_atomically(parameter_list)
+        self._count_refusal(parameter_list, result)
         return result
 
-    if log is not None:
-        node.add_pre_set_parameters_callback(pre_set)
-    node.add_on_set_parameters_callback(on_set)
-
-
-def updated(values, parameters):
-    """Return the params dataclass ``values`` with accepted ``parameters`` applied."""
-    names = {item.name: item for item in fields(values)}
-    changes = {p.name: tuple(p.value) if isinstance(names[p.name].default, tuple) else p.value
-               for p in parameters if p.name in names}
-    return replace(values, **changes) if changes else values
+    def _count_refusal(self, parameters, result):
+        if not result.successful:
+            self.log.warn(PARAMETERS_REFUSED, 'parameter change %s refused: %s' % (
+                ', '.join(q.name for q in parameters), result.reason))
 
 
 class RateLimitedLogger:
@@ -377,36 +451,6 @@ class TimeGuard:
         if self._handle is not None:
             self._handle.unregister()
             self._handle = None
-
-
-class CountsParameterRefusals:
-    """Mix-in for an ``rclpy`` node: refused parameter changes are logged and counted.
-
-    Every change (``set_parameters``, ``set_parameters_atomically`` — the
-    parameter services' path) goes through these; a refusal, whether by rclpy
-    (type, range, read-only) or by the node's own checks, calls
-    ``self.log.warn('parameters_refused', ...)`` (a
-    :class:`RateLimitedLogger`), the kind :func:`add_validation` counts too: a node
-    uses one or the other. Needs no rclpy import.
-    """
-
-    def set_parameters(self, parameter_list):
-        """Set parameters one by one (see ``Node.set_parameters``); count the refusals."""
-        results = super().set_parameters(parameter_list)
-        for parameter, result in zip(parameter_list, results):
-            self._count_refusal([parameter], result)
-        return results
-
-    def set_parameters_atomically(self, parameter_list):
-        """Set parameters at once (see ``Node.set_parameters_atomically``); count a refusal."""
-        result = super().set_parameters_atomically(parameter_list)
-        self._count_refusal(parameter_list, result)
-        return result
-
-    def _count_refusal(self, parameters, result):
-        if not result.successful:
-            self.log.warn('parameters_refused', 'parameter change %s refused: %s' % (
-                ', '.join(q.name for q in parameters), result.reason))
 
 
 def run(node_factory, args=None):

@@ -33,186 +33,35 @@ import glob
 import os
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PoseStamped
 import numpy as np
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
-from sensor_msgs.msg import JointState, PointCloud2
+from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 from visualization_msgs.msg import MarkerArray
 
 from visuomotor_ros.conversions import (InvalidMessage, nanoseconds_from_stamp,
-                                        positions_from_joint_state, stamp_from_nanoseconds,
-                                        transform_from_pose_stamped)
+                                        stamp_from_nanoseconds)
 from visuomotor_ros.core.geometry import invert_transform
-from visuomotor_ros.core.kinematics import DHTable, forward_kinematics, WAM_DH
 from visuomotor_ros.core.learner import LearnerConfig, MODES, VisuomotorLearner
 from visuomotor_ros.core.rig import RigConfig
 from visuomotor_ros.interfaces import (features_from_message, PARAMETERS, PREDICTED_FEATURES,
                                        table_message)
 from visuomotor_ros.markers import publish_learner_markers
-from visuomotor_ros.nodes.common import (add_validation, declare_params, param, RateLimitedLogger,
-                                         run, TimeGuard, updated)
+from visuomotor_ros.nodes.common import (param, PARAMETERS_REFUSED, RateLimitedLogger, run,
+                                         SpecParameters, TimeGuard, updated)
+from visuomotor_ros.nodes.poses import KinematicsParams, POSE_REJECTIONS, PoseBuffer
 
-POSE_SOURCES = ('joint_states', 'pose')
 #: Kinds of refused features, each a counter ``features_<kind>`` in the diagnostics
-#: (``rejected_features`` is their sum).
+#: (``features_rejected`` is their sum); ``learner_refused``: by the core learner.
 FEATURE_REJECTIONS = ('layout', 'non_finite', 'outside_image', 'duplicate_ids', 'empty',
-                      'too_many', 'out_of_order', 'future_stamp', 'refused')
-#: Kinds of refused hand poses, counters ``poses_<kind>`` (``rejected_poses`` is their sum).
-POSE_REJECTIONS = ('joint_count', 'joint_names', 'joint_limits', 'non_finite', 'quaternion',
-                   'frame_id', 'layout', 'future_stamp')
+                      'too_many', 'out_of_order', 'future_stamp', 'learner_refused')
 
 
 def _positive_widths(widths):
     if len(widths) != 4 or min(widths) <= 0.0:
         return 'give 4 positive tile widths (px), one per coordinate Lx, Ly, Rx, Ry'
     return ''
-
-
-def _finite(values):
-    return '' if all(np.isfinite(v) for v in values) else 'values must be finite'
-
-
-@dataclass(frozen=True)
-class KinematicsParams:
-    """Where the hand pose comes from: FK of joint states (a DH table) or a pose topic."""
-
-    pose_source: str = param('joint_states', "'joint_states': forward kinematics of the DH "
-                             "table below; 'pose': a PoseStamped of the hand in base_frame",
-                             choices=POSE_SOURCES)
-    joint_states_topic: str = param('joint_states', 'JointState topic (pose_source '
-                                    'joint_states)')
-    pose_topic: str = param('ee_pose', 'hand pose topic (PoseStamped, pose_source pose)')
-    base_frame: str = param('base_link', 'frame of hand poses (pose_source pose)')
-    joint_names: tuple = param(WAM_DH.names, 'joint names of the DH rows, in order',
-                               element=str)
-    dh_a: tuple = param(WAM_DH.a, 'standard DH a per joint (m)', check=_finite)
-    dh_alpha: tuple = param(WAM_DH.alpha, 'standard DH alpha per joint (rad)', check=_finite)
-    dh_d: tuple = param(WAM_DH.d, 'standard DH d per joint (m)', check=_finite)
-    dh_offset: tuple = param(WAM_DH.offset, 'standard DH theta offset per joint (rad)',
-                             check=_finite)
-    joint_lower: tuple = param(WAM_DH.lower, 'lower joint limits (rad)', check=_finite)
-    joint_upper: tuple = param(WAM_DH.upper, 'upper joint limits (rad)', check=_finite)
-    base_height: float = param(WAM_DH.base_height, 'height of the first joint frame above '
-                               'the base frame (m)', -10.0, 10.0)
-    pose_buffer: int = param(120, 'hand poses kept for pairing by stamp', 2, 10000)
-    pair_tolerance: float = param(0.005, 'largest stamp difference (s) between features and '
-                                  'the hand pose they are paired with', 0.0, 1.0)
-    joint_limit_margin: float = param(0.05, 'joint states further than this (rad) outside '
-                                      "the DH table's limits are refused", 0.0, 10.0)
-
-
-def dh_table_from_params(params):
-    """Return the :class:`DHTable` of a :class:`KinematicsParams` (ValueError if inconsistent)."""
-    try:
-        return DHTable(a=tuple(params.dh_a), alpha=tuple(params.dh_alpha), d=tuple(params.dh_d),
-                       offset=tuple(params.dh_offset), lower=tuple(params.joint_lower),
-                       upper=tuple(params.joint_upper), base_height=params.base_height,
-                       names=tuple(params.joint_names))
-    except ValueError as error:
-        raise ValueError('joint_names, dh_a, dh_alpha, dh_d, dh_offset, joint_lower, '
-                         'joint_upper disagree: %s' % error) from None
-
-
-class PoseBuffer:
-    """Hand poses by stamp (ns), from joint states (FK) or pose messages, for pairing.
-
-    At most ``params.pose_buffer`` poses are kept (the oldest evicted, counted
-    in ``evicted``).
-
-    Parameters
-    ----------
-    node : rclpy.node.Node
-        Subscribes on it; ``on_pose(stamp_ns)`` is called after each pose is stored.
-    params : KinematicsParams
-    log : RateLimitedLogger
-        Counts (and logs) rejected pose messages: as 'rejected poses', or with
-        ``detailed`` per kind as ``poses_<kind>`` (see :data:`POSE_REJECTIONS`).
-    on_pose : callable, optional
-    guard : TimeGuard, optional
-        Checks each stamp (a jump back is the guard's owner's business, a
-        stamp ahead of the clock is refused). Without it, a stamp older than
-        every stored pose clears the buffer (time went back).
-    detailed : bool
-    """
-
-    def __init__(self, node, params, log, on_pose=None, guard=None, detailed=False):
-        self.params, self.log, self.on_pose = params, log, on_pose
-        self.guard, self.detailed = guard, detailed
-        self.dh = dh_table_from_params(params)
-        self.poses = {}
-        self.evicted = 0
-        if params.pose_source == 'joint_states':
-            node.create_subscription(JointState, params.joint_states_topic, self._on_joints,
-                                     QoSProfile(depth=50))
-        else:
-            node.create_subscription(PoseStamped, params.pose_topic, self._on_pose,
-                                     QoSProfile(depth=50))
-
-    def _refuse(self, kind, text):
-        self.log.warn('poses_' + kind if self.detailed else 'rejected poses', text)
-
-    def _on_joints(self, message):
-        try:
-            q = positions_from_joint_state(message, self.dh.names, self.dh.lower,
-                                           self.dh.upper, self.params.joint_limit_margin)
-            pose = forward_kinematics(q, self.dh)
-        except InvalidMessage as error:
-            self._refuse(error.kind, 'joint states rejected: %s' % error)
-            return
-        self._store(nanoseconds_from_stamp(message.header.stamp), pose)
-
-    def _on_pose(self, message):
-        try:
-            pose = transform_from_pose_stamped(message, self.params.base_frame)
-        except InvalidMessage as error:
-            self._refuse(error.kind, 'hand pose rejected: %s' % error)
-            return
-        self._store(nanoseconds_from_stamp(message.header.stamp), pose)
-
-    def _store(self, stamp, pose):
-        if self.guard is not None:
-            if self.guard.check(stamp, 'poses') == 'future':
-                self._refuse('future_stamp', 'hand pose at %d ns rejected: stamp ahead of the '
-                             'clock (sent before a time jump?)' % stamp)
-                return
-        elif self.poses and stamp < min(self.poses):
-            self.poses.clear()  # time went back (simulation restarted)
-        self.poses[stamp] = pose
-        while len(self.poses) > self.params.pose_buffer:
-            del self.poses[min(self.poses)]
-            self.evicted += 1
-        if self.on_pose is not None:
-            self.on_pose(stamp)
-
-    def forget_after(self, stamp):
-        """Drop the poses stamped after ``stamp`` (ns), of a timeline the clock went back from."""
-        for later in [s for s in self.poses if s > stamp]:
-            del self.poses[later]
-
-    def newest(self):
-        """Return the newest stamp (ns) and pose (4, 4) as a pair, or None."""
-        if not self.poses:
-            return None
-        stamp = max(self.poses)
-        return stamp, self.poses[stamp]
-
-    def lookup(self, stamp):
-        """Return the pose nearest ``stamp`` within the tolerance, and a status.
-
-        ``status`` is 'ok', 'wait' (no pose that recent yet: it may still come)
-        or 'missing' (poses around ``stamp`` exist, none close enough).
-        """
-        tolerance = int(self.params.pair_tolerance * 1e9)
-        if not self.poses:
-            return None, 'wait'
-        nearest = min(self.poses, key=lambda s: abs(s - stamp))
-        if abs(nearest - stamp) <= tolerance:
-            return self.poses[nearest], 'ok'
-        if max(self.poses) < stamp + tolerance:
-            return None, 'wait'
-        return None, 'missing'
 
 
 @dataclass(frozen=True)
@@ -333,6 +182,21 @@ def parameter_rows(learner, features):
     return ids, np.array(rows).reshape(len(ids), len(PARAMETERS) - 1)
 
 
+def rejection_values(counts, time_jumps):
+    """Return the diagnostics counters of refused input, from the log's ``counts`` by kind.
+
+    ``features_rejected`` and ``poses_rejected`` are the sums of the
+    ``features_<kind>`` (:data:`FEATURE_REJECTIONS`) and ``poses_<kind>``
+    (:data:`POSE_REJECTIONS`) counters, which follow them.
+    """
+    features = {'features_' + k: counts.get('features_' + k, 0) for k in FEATURE_REJECTIONS}
+    poses = {'poses_' + k: counts.get('poses_' + k, 0) for k in POSE_REJECTIONS}
+    return {'features_rejected': sum(features.values()), 'poses_rejected': sum(poses.values()),
+            'features_unpaired': counts.get('features_unpaired', 0), **features, **poses,
+            'time_jumps': time_jumps,
+            PARAMETERS_REFUSED: counts.get(PARAMETERS_REFUSED, 0)}
+
+
 def rig_diagnostics(learner):
     """Return the rig model's diagnostics values (``rig_*`` keys; none without a rig model)."""
     if learner.rig is None:
@@ -362,23 +226,22 @@ def learner_readiness(learner):
     return False, 'no bootstrapped tile yet'
 
 
-class LearnerNode(Node):
+class LearnerNode(SpecParameters, Node):
     """Pairs stereo features with hand poses, learns, publishes parameters and predictions."""
 
     def __init__(self, **kwargs):
         super().__init__('learner', **kwargs)
-        self.params = declare_params(self, LearnerParams)
+        self.log = RateLimitedLogger(self)
+        self.params = self.declare_spec(LearnerParams)
         p = self.params
         self.learner = VisuomotorLearner(learner_config(p))
-        self.log = RateLimitedLogger(self)
         self.errors = deque(maxlen=p.error_window)
         self.pending = None
         self.previous = None
-        self.counts = {'frames': 0, 'dropped': 0, 'checkpoints': 0, 'checkpoint_refused': 0}
+        self.counts = {'frames': 0, 'dropped': 0, 'checkpoints': 0, 'checkpoints_refused': 0}
         self._last_diag = None
         self._saved_updates = None
         self._load_checkpoint()
-        add_validation(self, LearnerParams, self.log)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.time = TimeGuard(self, p.time_jump_threshold, self._on_time_jump)
         self.parameters_pub = self.create_publisher(PointCloud2, p.parameters_topic, 10)
@@ -502,7 +365,7 @@ class LearnerNode(Node):
         try:
             self.learner.observe(features, pose)
         except ValueError as error:
-            self._refuse('refused', stamp, 'refused by the learner: %s' % error)
+            self._refuse('learner_refused', stamp, 'refused by the learner: %s' % error)
             return
         self.counts['frames'] += 1
         self.previous = (stamp, features, pose)
@@ -536,7 +399,7 @@ class LearnerNode(Node):
         try:
             self.learner.load(path)
         except (ValueError, OSError) as error:
-            self.counts['checkpoint_refused'] += 1
+            self.counts['checkpoints_refused'] += 1
             aside = path + '.refused'
             try:
                 os.replace(path, aside)
@@ -557,7 +420,7 @@ class LearnerNode(Node):
         try:
             self.learner.save(path)
         except OSError as error:
-            self.log.warn('checkpoint_failures', 'cannot save %s: %s' % (path, error))
+            self.log.warn('checkpoints_failed', 'cannot save %s: %s' % (path, error))
             return False, 'cannot save %s: %s' % (path, error)
         self.counts['checkpoints'] += 1
         self._saved_updates = self.learner.stats.rank1_updates
@@ -594,10 +457,6 @@ class LearnerNode(Node):
         held, boot = self.learner.tile_counts()
         errors = np.array(self.errors).reshape(-1, 4)
         mean = errors.mean(axis=0) if len(errors) else np.full(4, np.nan)
-        counts = self.log.counts
-        rejected_features = {'features_' + k: counts.get('features_' + k, 0)
-                             for k in FEATURE_REJECTIONS}
-        rejected_poses = {'poses_' + k: counts.get('poses_' + k, 0) for k in POSE_REJECTIONS}
         values = {
             'updates_per_second': '%.1f' % rate,
             'rank1_updates': stats.rank1_updates,
@@ -617,15 +476,10 @@ class LearnerNode(Node):
             'prediction_error_px': '%.4f' % float(np.mean(mean)),
             'prediction_error_lx_ly_rx_ry_px': ' '.join('%.4f' % v for v in mean),
             'prediction_samples': len(errors),
-            'rejected_features': sum(rejected_features.values()),
-            'rejected_poses': sum(rejected_poses.values()),
-            'unpaired_features': counts.get('features_unpaired', 0),
-            **rejected_features, **rejected_poses,
-            'time_jumps': self.time.jumps,
-            'parameters_refused': counts.get('parameters_refused', 0),
+            **rejection_values(self.log.counts, self.time.jumps),
             'checkpoints_saved': self.counts['checkpoints'],
-            'checkpoint_failures': counts.get('checkpoint_failures', 0),
-            'checkpoint_refused': self.counts['checkpoint_refused'],
+            'checkpoints_failed': self.log.counts.get('checkpoints_failed', 0),
+            'checkpoints_refused': self.counts['checkpoints_refused'],
             'tilings': self.learner.config.tilings,
             'tile_widths': ' '.join('%g' % w for w in self.learner.config.tile_widths),
             'budget': self.learner.config.budget,

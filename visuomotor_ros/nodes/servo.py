@@ -39,11 +39,11 @@ goals outside it are refused and the next one drawn).
 """
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 import numpy as np
-from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
@@ -53,12 +53,13 @@ from visuomotor_ros.conversions import (nanoseconds_from_stamp, pose_stamped_fro
                                         stamp_from_nanoseconds, transform_from_pose)
 from visuomotor_ros.core.geometry import rotation_angle
 from visuomotor_ros.core.solver import LOSSES
-from visuomotor_ros.interfaces import (features_from_message, PARAMETERS, predicted_after,
-                                       SERVO_PREDICTION, table_from_message, table_message)
-from visuomotor_ros.nodes.common import (CountsParameterRefusals, declare_params, param,
-                                         RateLimitedLogger, run, updated, validate_parameters)
-from visuomotor_ros.nodes.learner import KinematicsParams, PoseBuffer
-from visuomotor_ros.servoing import (backoff_delay, check_box, clamp_to_workspace,
+from visuomotor_ros.interfaces import (corner_refusal, features_from_message, format_stamp,
+                                       parameters_from_message, pose_values_refusal,
+                                       predicted_after, SERVO_PREDICTION, table_message)
+from visuomotor_ros.nodes.common import (param, PARAMETERS_REFUSED, RateLimitedLogger, run,
+                                         SpecParameters, updated, workspace_refusal)
+from visuomotor_ros.nodes.poses import KinematicsParams, PoseBuffer
+from visuomotor_ros.servoing import (backoff_delay, clamp_to_workspace,
                                      convergence, converged_detail, Explorer, format_outliers,
                                      HOLD_REASONS, in_box, moved_away, servo_step,
                                      WORKSPACE_MAX, WORKSPACE_MIN)
@@ -68,68 +69,23 @@ MODES = ('idle', 'explore', 'servo')
 QUIET_HOLDS = ('idle', 'moving', 'settling', 'converged')
 #: Waits of normal operation: logged at level info (rate-limited) and counted.
 WAIT_HOLDS = ('no_features', 'no_parameters', 'low_confidence', 'pose_wait')
-#: Counted events (kinds of the rate-limited log); ``servo/status`` holds each as
-#: ``<kind with underscores>`` (e.g. ``rejected_features``), 0 until it happens.
-COUNTERS = ('rejected features', 'rejected parameters', 'rejected goal features',
-            'rejected poses', 'wrong frame', 'stale messages', 'future stamps', 'out of order',
-            'empty features', 'time jumps', 'parameters_refused', 'failed motions',
-            'motion timeouts', 'workspace clamped', 'workspace refused', 'low_confidence',
-            'no_features', 'no_parameters', 'pose_wait')
+#: Counted events: ``{kind of the rate-limited log: key in servo/status}``, 0 until it
+#: happens. Keys name what was counted, then what happened to it (as in every node); the
+#: waits are counted under the name of their hold.
+COUNTERS = {'rejected features': 'features_rejected',
+            'rejected parameters': 'parameter_tables_rejected',
+            'rejected goal features': 'goal_features_rejected',
+            'poses_rejected': 'poses_rejected',
+            'wrong frame': 'messages_wrong_frame', 'stale messages': 'messages_stale',
+            'future stamps': 'messages_future_stamp', 'out of order': 'messages_out_of_order',
+            'empty features': 'features_empty', 'time jumps': 'time_jumps',
+            PARAMETERS_REFUSED: PARAMETERS_REFUSED, 'failed motions': 'motions_failed',
+            'motion timeouts': 'motions_timed_out', 'workspace clamped': 'goals_clamped',
+            'workspace refused': 'goals_outside_workspace',
+            'low_confidence': 'low_confidence', 'no_features': 'no_features',
+            'no_parameters': 'no_parameters', 'pose_wait': 'pose_wait'}
 #: Exploration goals drawn per control tick at most when they fall outside the workspace.
 EXPLORE_DRAWS = 10
-
-
-def _pose_values(values):
-    if values and (len(values) != 7 or not all(np.isfinite(v) for v in values)):
-        return 'give x, y, z, qx, qy, qz, qw (7 finite values) or nothing'
-    return ''
-
-
-def format_stamp(stamp):
-    """Return a stamp as ``'sec.nanosec'`` (the bridge's ``goal_stamp`` key)."""
-    return '%d.%09d' % (stamp.sec, stamp.nanosec)
-
-
-def _corner(values):
-    if len(values) != 3 or not all(np.isfinite(v) for v in values):
-        return 'give x, y, z (3 finite values, m)'
-    return ''
-
-
-def check_in_image(states, width, height, what):
-    """Raise ``ValueError`` if stereo states (n, 4) fall outside ``width`` x ``height`` images."""
-    x, y = states[:, 0::2], states[:, 1::2]
-    if np.any(x < -0.5) or np.any(x > width - 0.5) or np.any(y < -0.5) \
-            or np.any(y > height - 0.5):
-        raise ValueError('%s coordinates outside the %dx%d images' % (what, width, height))
-
-
-def parameters_from_message(message, width=None, height=None):
-    """Return ``{target_id: (state (4,), confidence, theta (2, 36))}`` of a PARAMETERS table.
-
-    Raises ``ValueError`` for a malformed table, duplicate ids, a state with
-    NaN/Inf (or, with an image size, outside the images), a confidence that
-    is not a number in [0, 1], or an infinite parameter (NaN marks a camera
-    without an estimate and is allowed: such a target is not used).
-    """
-    ids, values = table_from_message(message, PARAMETERS)
-    if len(np.unique(ids)) != len(ids):
-        raise ValueError('parameters hold duplicate target ids')
-    states, confidence = values[:, :4], values[:, 4]
-    if not np.all(np.isfinite(states)):
-        raise ValueError('parameter states contain NaN or Inf')
-    if width is not None and len(states):
-        check_in_image(states, width, height, 'parameter state')
-    if not np.all((confidence >= 0.0) & (confidence <= 1.0)):
-        raise ValueError('confidence must be a number in [0, 1], got %s'
-                         % confidence[~((confidence >= 0.0) & (confidence <= 1.0))][:3])
-    if np.any(np.isinf(values[:, 9:])):
-        raise ValueError('parameters contain Inf')
-    table = {}
-    for i, row in zip(ids.tolist(), values):
-        theta = np.stack([row[9:45], row[45:81]])
-        table[int(i)] = (row[:4].copy(), float(row[4]), theta)
-    return table
 
 
 @dataclass(frozen=True)
@@ -178,9 +134,9 @@ class ServoParams(KinematicsParams):
     workspace_min: tuple = param(WORKSPACE_MIN, 'lower corner (x, y, z in base_frame, m) of '
                                  "the box the hand frame's origin must stay in: servo goals "
                                  'are clamped into it, exploration goals outside it refused',
-                                 check=_corner, read_only=False)
+                                 check=corner_refusal, read_only=False)
     workspace_max: tuple = param(WORKSPACE_MAX, 'upper corner (x, y, z in base_frame, m) of '
-                                 'the workspace box', check=_corner, read_only=False)
+                                 'the workspace box', check=corner_refusal, read_only=False)
     loss: str = param('cauchy', 'loss of solve_transform on each target error (cauchy '
                       'rejects a target mis-tracked by tens of px, huber only gross outliers: '
                       'see the README servo benchmark)', choices=LOSSES,
@@ -207,41 +163,23 @@ class ServoParams(KinematicsParams):
     explore_seed: int = param(0, 'seed of the exploration motions', 0, 2 ** 31 - 1)
     home_pose: tuple = param((), 'home of the exploration (x, y, z, qx, qy, qz, qw in '
                              'base_frame); empty: the hand pose when exploration starts',
-                             check=_pose_values)
+                             check=pose_values_refusal)
     control_period: float = param(0.05, 'period (s, node clock) of the control loop', 0.005,
                                   1.0)
     diagnostics_period: float = param(1.0, 'seconds (node clock) between two copies of the '
                                       'status on /diagnostics', 0.05, 60.0)
 
-
-def validate_servo_parameters(current, parameters):
-    """Return the ``SetParametersResult`` of a proposed change of :class:`ServoParams`.
-
-    Each value as :func:`validate_parameters` checks it, and the workspace box
-    (lower corner below the upper one) as it would be after the change.
-    """
-    result = validate_parameters(ServoParams, parameters)
-    if not result.successful:
-        return result
-    proposed = {q.name: q.value for q in parameters}
-    reason = check_box(proposed.get('workspace_min', current.workspace_min),
-                       proposed.get('workspace_max', current.workspace_max))
-    if reason:
-        return SetParametersResult(successful=False, reason='workspace: ' + reason)
-    return result
+    combinations: ClassVar[tuple] = KinematicsParams.combinations + (workspace_refusal,)
 
 
-class ServoNode(CountsParameterRefusals, Node):
+class ServoNode(SpecParameters, Node):
     """Explores for the learner or servos the features to a taught goal view."""
 
     def __init__(self, **kwargs):
         super().__init__('servo', **kwargs)
         self.log = RateLimitedLogger(self)
-        self.params = declare_params(self, ServoParams)
+        self.params = self.declare_spec(ServoParams)
         p = self.params
-        reason = check_box(p.workspace_min, p.workspace_max)
-        if reason:
-            raise ValueError('workspace: ' + reason)
         self.features = None        # (stamp ns, {id: (4,)})
         self.parameters = None      # (stamp ns, {id: (state, confidence, theta)})
         self.goal = None
@@ -260,8 +198,6 @@ class ServoNode(CountsParameterRefusals, Node):
         self.last = {'hold': 'idle', 'detail': '', 'error': float('nan'),
                      'residual': float('nan'), 'scale': 1.0, 'targets': 0, 'outcome': '',
                      'outcome_reason': '', 'outliers': {}, 'inliers': 0}
-        self.add_on_set_parameters_callback(
-            lambda parameters: validate_servo_parameters(self.params, parameters))
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.goal_pub = self.create_publisher(PoseStamped, p.goal_topic, 10)
         self.status_pub = self.create_publisher(DiagnosticStatus, p.status_topic, 10)
@@ -618,7 +554,7 @@ class ServoNode(CountsParameterRefusals, Node):
     def counters(self):
         """Return the counted events: ``{status key: count}`` (see :data:`COUNTERS`)."""
         counts = self.log.counts
-        return {kind.replace(' ', '_'): counts.get(kind, 0) for kind in COUNTERS}
+        return {key: counts.get(kind, 0) for kind, key in COUNTERS.items()}
 
     def status(self):
         """Return the servo's ``DiagnosticStatus``."""

@@ -13,6 +13,7 @@ Topics and parameters are documented in the README section "Tracker node".
 """
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
@@ -23,8 +24,8 @@ from sensor_msgs.msg import Image, PointCloud2
 from visuomotor_ros.conversions import (array_from_image, InvalidMessage,
                                         nanoseconds_from_stamp, stamp_from_nanoseconds)
 from visuomotor_ros.interfaces import features_from_message, features_message
-from visuomotor_ros.nodes.common import (add_validation, declare_params, param,
-                                         RateLimitedLogger, run, TimeGuard, updated)
+from visuomotor_ros.nodes.common import (param, PARAMETERS_REFUSED, RateLimitedLogger,
+                                         refusal_from, run, SpecParameters, TimeGuard, updated)
 from visuomotor_ros.tracking import (ColourDetector, DetectorSettings, SCENE_HUES,
                                      StereoTemplateTracker, TemplateSettings)
 
@@ -51,6 +52,24 @@ def _check_points(points):
 
 def _check_odd(value):
     return '' if value % 2 == 1 else 'must be odd'
+
+
+def detector_settings(params):
+    """Return the :class:`DetectorSettings` of ``params`` (ValueError if inconsistent)."""
+    return DetectorSettings(tuple(params.target_hues), params.hue_tolerance,
+                            params.min_saturation, params.min_value, params.saturation_ramp,
+                            params.min_area, params.max_area, params.border_margin)
+
+
+def template_settings(params):
+    """Return the :class:`TemplateSettings` of ``params`` (ValueError if inconsistent)."""
+    return TemplateSettings(params.template_size, params.search_radius, params.lost_threshold,
+                            params.recover_threshold, params.refine_iterations)
+
+
+#: '' if the detector's and templates' settings fit together (e.g. ``min_area`` <=
+#: ``max_area``), else why not: the check of combinations of :class:`TrackerParams`.
+settings_refusal = refusal_from(detector_settings, template_settings)
 
 
 @dataclass(frozen=True)
@@ -109,28 +128,7 @@ class TrackerParams:
                                        'jump (simulation restarted): the buffers are cleared',
                                        0.001, 3600.0)
 
-
-def detector_settings(params):
-    """Return the :class:`DetectorSettings` of ``params`` (ValueError if inconsistent)."""
-    return DetectorSettings(tuple(params.target_hues), params.hue_tolerance,
-                            params.min_saturation, params.min_value, params.saturation_ramp,
-                            params.min_area, params.max_area, params.border_margin)
-
-
-def template_settings(params):
-    """Return the :class:`TemplateSettings` of ``params`` (ValueError if inconsistent)."""
-    return TemplateSettings(params.template_size, params.search_radius, params.lost_threshold,
-                            params.recover_threshold, params.refine_iterations)
-
-
-def settings_reason(params):
-    """Return '' if the detector's and templates' settings of ``params`` fit together."""
-    try:
-        detector_settings(params)
-        template_settings(params)
-    except ValueError as error:
-        return str(error)
-    return ''
+    combinations: ClassVar[tuple] = (settings_refusal,)
 
 
 def image_qos(params):
@@ -141,24 +139,23 @@ def image_qos(params):
                       reliability=reliability, durability=DurabilityPolicy.VOLATILE)
 
 
-class TrackerNode(Node):
+class TrackerNode(SpecParameters, Node):
     """Pairs stereo images by stamp, finds the targets, publishes stereo features."""
 
     def __init__(self, **kwargs):
         super().__init__('tracker', **kwargs)
-        self.params = declare_params(self, TrackerParams)
+        self.log = RateLimitedLogger(self)
+        self.params = self.declare_spec(TrackerParams)
         p = self.params
         self.detector = ColourDetector(detector_settings(p))
         self.ssd = StereoTemplateTracker(template_settings(p))
         values = np.asarray(p.initial_points, dtype=float).reshape(-1, 4)
         self._pending_init = {i: v for i, v in enumerate(values)} if len(values) else None
         self.encodings = ('rgb8', 'bgr8', 'mono8') if p.method == 'ssd' else ('rgb8', 'bgr8')
-        self.log = RateLimitedLogger(self)
         self.buffers = {side: {} for side in SIDES}
         self.pairs = 0
         self.last_pair = None  # stamp (ns) of the newest processed pair
         self.time = TimeGuard(self, p.time_jump_threshold, self._on_time_jump)
-        add_validation(self, TrackerParams, self.log, settings_reason)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.features_pub = self.create_publisher(PointCloud2, p.features_topic,
                                                   QoSProfile(depth=10))
@@ -299,13 +296,13 @@ class TrackerNode(Node):
                   'pending_right': len(self.buffers['right']),
                   'pair_buffer': self.params.pair_buffer,
                   'frames_dropped': sum(counts.get('images_' + k, 0) for k in IMAGE_DROPS),
-                  'rejected_images': sum(counts.get('images_' + k, 0)
+                  'images_rejected': sum(counts.get('images_' + k, 0)
                                          for k in IMAGE_REJECTIONS)}
         for kind in IMAGE_REJECTIONS + IMAGE_DROPS:
             values['images_' + kind] = counts.get('images_' + kind, 0)
-        values['rejected_init'] = self.log.total('init_')
+        values['init_rejected'] = self.log.total('init_')
         values['time_jumps'] = self.time.jumps
-        values['parameters_refused'] = counts.get('parameters_refused', 0)
+        values[PARAMETERS_REFUSED] = counts.get(PARAMETERS_REFUSED, 0)
         return DiagnosticStatus(
             level=DiagnosticStatus.OK, name='%s: stereo tracker' % self.get_fully_qualified_name(),
             message='%s, %d pairs' % (self.params.method, self.pairs), hardware_id='visuomotor',

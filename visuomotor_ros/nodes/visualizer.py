@@ -46,16 +46,16 @@ from visualization_msgs.msg import MarkerArray
 
 from visuomotor_ros.conversions import (array_from_image, image_from_array, InvalidMessage,
                                         marker_from_points, nanoseconds_from_stamp,
-                                        positions_from_joint_state, transform_from_pose_stamped)
+                                        transform_from_pose_stamped)
 from visuomotor_ros.core.geometry import invert_transform
-from visuomotor_ros.core.kinematics import forward_kinematics
-from visuomotor_ros.interfaces import features_from_message, SERVO_PREDICTION, \
-    table_from_message
+from visuomotor_ros.interfaces import (features_from_message, parameters_from_message,
+                                       SERVO_PREDICTION, table_from_message)
 from visuomotor_ros.markers import (axes_segments, axis_colours, COLOURS, rig_markers,
                                     step_geometry, transform_points)
-from visuomotor_ros.nodes.common import declare_params, param, RateLimitedLogger, run
-from visuomotor_ros.nodes.learner import dh_table_from_params, KinematicsParams
-from visuomotor_ros.nodes.servo import parameters_from_message, ServoParams
+from visuomotor_ros.nodes.common import param, RateLimitedLogger, run, SpecParameters
+from visuomotor_ros.nodes.poses import dh_table_from_params, hand_pose_from_message, \
+    KinematicsParams
+from visuomotor_ros.nodes.servo import ServoParams
 from visuomotor_ros.overlay import draw_overlay, status_line
 from visuomotor_ros.servoing import servo_step
 
@@ -138,14 +138,14 @@ def _keep(buffer, stamp, message):
         buffer.popitem(last=False)
 
 
-class VisualizerNode(Node):
+class VisualizerNode(SpecParameters, Node):
     """Draws the overlay and the markers while someone subscribes to them."""
 
     def __init__(self, **kwargs):
         super().__init__('visualizer', **kwargs)
-        self.params = declare_params(self, VisualizerParams)
-        p = self.params
         self.log = RateLimitedLogger(self)
+        self.params = self.declare_spec(VisualizerParams)
+        p = self.params
         self.dh = dh_table_from_params(p)
         self.images = {side: OrderedDict() for side in SIDES}
         self.features = OrderedDict()
@@ -282,7 +282,7 @@ class VisualizerNode(Node):
                 goal = {int(i): r[4:] for i, r in zip(ids, rows)}
                 predicted = {int(i): r[:4] for i, r in zip(ids, rows)}
         except ValueError as error:
-            self.log.warn('rejected inputs', 'overlay input rejected: %s' % error)
+            self.log.warn('inputs_rejected', 'overlay input rejected: %s' % error)
             self.last_overlay = stamp
             return None
         values = self._status_values()
@@ -312,13 +312,9 @@ class VisualizerNode(Node):
         if message is None:
             return None
         try:
-            if isinstance(message, JointState):
-                q = positions_from_joint_state(message, self.dh.names, self.dh.lower,
-                                               self.dh.upper, self.params.joint_limit_margin)
-                return forward_kinematics(q, self.dh)
-            return transform_from_pose_stamped(message, self.params.base_frame)
+            return hand_pose_from_message(message, self.dh, self.params)
         except InvalidMessage as error:
-            self.log.warn('rejected inputs', 'hand pose rejected: %s' % error)
+            self.log.warn('inputs_rejected', 'hand pose rejected: %s' % error)
             return None
 
     def marker_array(self):
@@ -344,7 +340,7 @@ class VisualizerNode(Node):
                                                         colour, p.base_frame, stamp, 0.004,
                                                         axis_colours(goal_axes)))
             except ValueError as error:
-                self.log.warn('rejected inputs', 'goal pose rejected: %s' % error)
+                self.log.warn('inputs_rejected', 'goal pose rejected: %s' % error)
         goal_hand = self.goal_hand_pose()
         if goal_hand is not None:
             axes = axes_segments(goal_hand, 0.08)
@@ -379,7 +375,7 @@ class VisualizerNode(Node):
                               defaults.confidence_threshold, 1e6, 1e6, defaults.min_targets,
                               defaults.loss, defaults.robust_scale, defaults.outlier_threshold)
         except ValueError as error:
-            self.log.warn('rejected inputs', 'goal hand pose not estimated: %s' % error)
+            self.log.warn('inputs_rejected', 'goal hand pose not estimated: %s' % error)
             return None
         return step.goal_pose
 
@@ -394,7 +390,7 @@ class VisualizerNode(Node):
                 self.scene = np.array([t['position'] for t in load_scene()['targets']])
             points = transform_points(invert_transform(pose), self.scene)
         except (ValueError, OSError) as error:
-            self.log.warn('rejected inputs', 'ground truth not drawn: %s' % error)
+            self.log.warn('inputs_rejected', 'ground truth not drawn: %s' % error)
             return []
         return rig_markers(cameras, list(range(len(points))), points, pose, stamp,
                            self.params.base_frame, self.params.hand_frame, 'truth').markers
