@@ -99,7 +99,7 @@ def test_value_checks_of_the_pose_layouts():
 def test_the_kinematics_spec_is_shared_by_the_nodes_that_take_hand_poses():
     for spec_class in (learner.LearnerParams, servo.ServoParams, visualizer.VisualizerParams):
         assert issubclass(spec_class, KinematicsParams)
-        assert set(KinematicsParams.combinations) <= set(spec_class.combinations)
+        assert KinematicsParams.combinations.items() <= spec_class.combinations.items()
 
 
 def test_counter_keys_have_one_style():

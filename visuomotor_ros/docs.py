@@ -13,7 +13,8 @@ Kinds of block (the words after ``GENERATED:``):
     A node's parameter table from its frozen parameter dataclass: each field's
     ``ParameterDescriptor`` (the one the node declares, so what
     ``ros2 param describe`` shows) gives the description, range, constraints
-    and read-only flag; the field's default gives type and default.
+    and read-only flag; the field's default gives type and default. Under the
+    table, what the spec's checks of combinations require (its ``combinations``).
 ``config <module>.<Class>``
     A configuration dataclass (e.g. ``LearnerConfig``): type and description
     from the numpydoc ``Attributes`` section of its docstring, defaults from
@@ -168,7 +169,10 @@ def parameter_range(descriptor):
 
 
 def render_parameters(dotted):
-    """Return the markdown table of the node parameter dataclass ``dotted``."""
+    """Return the markdown table of the node parameter dataclass ``dotted``.
+
+    Followed by a line naming what its checks of combinations require, if it has any.
+    """
     _, spec_class = _load_class(dotted)
     lines = ['| parameter | type | default | range / choices | live | description |',
              '|---|---|---|---|---|---|']
@@ -182,6 +186,10 @@ def render_parameters(dotted):
             item.name, parameter_type(item), cell_text(format_default(item.default)),
             cell_text(parameter_range(descriptor)), '' if descriptor.read_only else 'live',
             cell_text(descriptor.description)))
+    together = getattr(spec_class, 'combinations', {})
+    if together:
+        lines += ['', 'Checked together, at start-up and on every change: %s.'
+                  % '; '.join(together)]
     return '\n'.join(lines) + '\n'
 
 

@@ -173,7 +173,11 @@ class BridgeParams:
                                 'another run of the clock); 0 accepts any stamp', 0.0, 3600.0,
                                 read_only=False)
 
-    combinations: ClassVar[tuple] = (grasp_refusal, workspace_refusal, lens_refusal)
+    combinations: ClassVar[dict] = {
+        'grasp_pan, grasp_tilt, grasp_offset: a grasp change within its limits': grasp_refusal,
+        'workspace_min < workspace_max on every axis': workspace_refusal,
+        'each lens (its focal length, distortion and warp_px, at width x height) one-to-one '
+        'over the image': lens_refusal}
 
 
 def world_config_from_params(params):

@@ -4,7 +4,8 @@ Parameters: one declarative spec per node, in the spirit of PickNik's
 generate_parameter_library. The spec is a frozen dataclass whose fields are
 made by :func:`param` (description, range, read-only or live, choices, the
 check of one value); the checks of combinations sit beside it, as pure
-functions ``check(values) -> str`` in the class attribute ``combinations``.
+functions ``check(values) -> str`` in the class attribute ``combinations``
+(``{what must hold: check}``; the docs print what must hold under the table).
 A node declares it with :meth:`SpecParameters.declare_spec`: every
 parameter is declared once with its ``ParameterDescriptor``, the values at
 start-up and every proposed change go through :func:`refusal`, and every
@@ -20,7 +21,7 @@ refused change (by rclpy or by the checks) is logged and counted as
         mode: str = param('fast', 'how to run', choices=('fast', 'slow'))
         gain: float = param(0.5, 'controller gain', 0.0, 1.0, read_only=False)
 
-        combinations: ClassVar[tuple] = (gain_below_rate,)
+        combinations: ClassVar[dict] = {'gain < rate': gain_below_rate}
 
     class MyNode(SpecParameters, Node):
         def __init__(self, **kwargs):
@@ -176,9 +177,10 @@ def combination_refusal(values):
     """Return why the parameter values ``values`` do not fit together ('' if they do).
 
     Runs the checks of combinations of their spec (the class attribute
-    ``combinations``: pure functions ``check(values) -> str``), in order.
+    ``combinations``: ``{what must hold: check}``, pure functions
+    ``check(values) -> str``), in order.
     """
-    for check in getattr(type(values), 'combinations', ()):
+    for check in getattr(type(values), 'combinations', {}).values():
         reason = check(values)
         if reason:
             return reason

@@ -75,7 +75,9 @@ class KinematicsParams:
     joint_limit_margin: float = param(0.05, 'joint states further than this (rad) outside '
                                       "the DH table's limits are refused", 0.0, 10.0)
 
-    combinations: ClassVar[tuple] = (dh_refusal,)
+    combinations: ClassVar[dict] = {
+        'joint_names, dh_a, dh_alpha, dh_d, dh_offset, joint_lower, joint_upper: one entry '
+        'per joint, joint_lower <= joint_upper': dh_refusal}
 
 
 def hand_pose_from_message(message, dh, params):

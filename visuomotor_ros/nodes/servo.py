@@ -169,7 +169,9 @@ class ServoParams(KinematicsParams):
     diagnostics_period: float = param(1.0, 'seconds (node clock) between two copies of the '
                                       'status on /diagnostics', 0.05, 60.0)
 
-    combinations: ClassVar[tuple] = KinematicsParams.combinations + (workspace_refusal,)
+    combinations: ClassVar[dict] = {
+        **KinematicsParams.combinations,
+        'workspace_min < workspace_max on every axis': workspace_refusal}
 
 
 class ServoNode(SpecParameters, Node):

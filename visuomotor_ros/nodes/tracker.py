@@ -128,7 +128,9 @@ class TrackerParams:
                                        'jump (simulation restarted): the buffers are cleared',
                                        0.001, 3600.0)
 
-    combinations: ClassVar[tuple] = (settings_refusal,)
+    combinations: ClassVar[dict] = {
+        'min_area <= max_area, lost_threshold <= recover_threshold (the detector and template '
+        'settings)': settings_refusal}
 
 
 def image_qos(params):
