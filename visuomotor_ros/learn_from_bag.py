@@ -39,14 +39,12 @@ import sys
 import numpy as np
 import yaml
 
-from visuomotor_ros.conversions import (InvalidMessage, nanoseconds_from_stamp,
-                                        positions_from_joint_state)
-from visuomotor_ros.core.kinematics import forward_kinematics
+from visuomotor_ros.conversions import InvalidMessage, nanoseconds_from_stamp
 from visuomotor_ros.core.learner import VisuomotorLearner
 from visuomotor_ros.experiments.harness import Progress
 from visuomotor_ros.interfaces import features_from_message, PARAMETERS, table_from_message
 from visuomotor_ros.nodes.learner import learner_config, LearnerParams
-from visuomotor_ros.nodes.poses import dh_table_from_params
+from visuomotor_ros.nodes.poses import dh_table_from_params, hand_pose_from_message
 from visuomotor_ros.recording import read_messages
 
 FRAME_SOURCES = ('auto', 'learned', 'features')
@@ -95,13 +93,12 @@ class PoseTrack:
     def add(self, message):
         """Add a ``sensor_msgs/JointState``; count a refused one."""
         try:
-            q = positions_from_joint_state(message, self.dh.names, self.dh.lower,
-                                           self.dh.upper, self.params.joint_limit_margin)
+            pose = hand_pose_from_message(message, self.dh, self.params)
         except InvalidMessage:
             self.refused += 1
             return
         self.stamps.append(nanoseconds_from_stamp(message.header.stamp))
-        self.poses.append(forward_kinematics(q, self.dh))
+        self.poses.append(pose)
 
     def lookup(self, stamp):
         """Return the pose (4, 4) nearest ``stamp`` (ns) within ``pair_tolerance``, or None."""
