@@ -363,3 +363,17 @@ def test_the_goal_hand_pose_the_model_implies_is_where_the_goal_view_was_taken()
     finally:
         node.destroy_node()
         rclpy.shutdown(context=context)
+
+
+def test_a_refused_parameter_change_is_counted_as_in_every_node():
+    from rclpy.parameter import Parameter
+    context, node = node_of(VisualizerNode)
+    try:
+        result = node.set_parameters([Parameter('period', value=0.5)])[0]
+        assert not result.successful and 'read-only' in result.reason
+        assert node.log.counts == {'parameters_refused': 1}
+        assert 'period' in node.log.lines['parameters_refused']
+        assert node.params.period == 0.1
+    finally:
+        node.destroy_node()
+        rclpy.shutdown(context=context)
