@@ -8,9 +8,9 @@ functions ``check(values) -> str`` in the class attribute ``combinations``
 (``{what must hold: check}``; the docs print what must hold under the table).
 A node declares it with :meth:`SpecParameters.declare_spec`: every
 parameter is declared once with its ``ParameterDescriptor``, the values at
-start-up and every proposed change go through :func:`refusal`, and every
-refused change (by rclpy or by the checks) is logged and counted as
-``parameters_refused``::
+start-up and every proposed change go through the same checks
+(:func:`refusal`), and every refused change (by rclpy or by the checks) is
+logged and counted as ``parameters_refused``::
 
     def gain_below_rate(values):
         return '' if values.gain < values.rate else 'gain must stay below rate'
