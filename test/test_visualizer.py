@@ -299,7 +299,7 @@ def test_the_learner_node_publishes_its_rig_estimate_once_watched():
         features = {2: (100.0, 200.0, 90.0, 200.0)}
         stamp = stamp_from_nanoseconds(7)
         node._publish_rig_markers(stamp, features, np.eye(4))   # no rig model: nothing
-        node.learner.rig = _Rig()
+        node.learner.rig_learner.rig = _Rig()  # (the learner reads its rig from there)
         received = []
         watcher.create_subscription(MarkerArray, 'visuomotor/markers', received.append, 5)
         assert _spin(executor, lambda: node.markers_pub.get_subscription_count() > 0)
