@@ -112,3 +112,20 @@ def test_the_rule():
         mistracked([1.0], 0.0)
     with pytest.raises(ValueError, match='states'):
         tracking_residuals(VisuomotorLearner(mode='rig'), [0, 1], np.zeros((3, 4)), np.eye(4))
+
+
+def test_the_learner_node_rates_a_mistracked_target_with_confidence_0(trained):
+    """``parameter_rows`` with the hand pose: the jumped target's confidence is 0, no other."""
+    from visuomotor_ros.nodes.learner import parameter_rows
+    learners, rig, E_home, targets = trained
+    learner = learners['hybrid']
+    E, ids, states = views(rig, E_home, targets, 1, 46)[0]
+    features = {i: s for i, s in zip(ids, states)}
+    features[ids[2]] = states[2] + 20.0
+    plain_ids, plain, none = parameter_rows(learner, features)
+    got_ids, rows, mistracked = parameter_rows(learner, features, E)
+    assert none == [] and mistracked == [ids[2]] and got_ids == plain_ids == ids
+    assert rows[2, 4] == 0.0 and plain[2, 4] > 0.0
+    keep = np.arange(len(ids)) != 2
+    np.testing.assert_array_equal(rows[keep], plain[keep])
+    np.testing.assert_array_equal(np.delete(rows[2], 4), np.delete(plain[2], 4))

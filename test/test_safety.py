@@ -237,7 +237,7 @@ def test_an_untrained_learner_gives_zero_confidence_and_the_servo_holds(scene):
                                               tile_widths=(128.0,) * 4))
     states, _ = rig.project(home @ random_transform(np.random.default_rng(2), 0.1, 0.03),
                             targets)
-    ids, rows = parameter_rows(learner, {i: s for i, s in enumerate(states)})
+    ids, rows, _ = parameter_rows(learner, {i: s for i, s in enumerate(states)})
     parameters = parameters_from_message(table_message(PARAMETERS, ids, rows))
     assert all(entry[1] == 0.0 for entry in parameters.values())
     goal_states, _ = rig.project(home, targets)

@@ -42,6 +42,7 @@ from visualization_msgs.msg import MarkerArray
 
 from visuomotor_ros.conversions import (InvalidMessage, nanoseconds_from_stamp,
                                         stamp_from_nanoseconds)
+from visuomotor_ros.core.consistency import mistracked_targets
 from visuomotor_ros.core.geometry import invert_transform
 from visuomotor_ros.core.learner import LearnerConfig, MODES, VisuomotorLearner
 from visuomotor_ros.core.rig import RigConfig
@@ -167,19 +168,29 @@ def predicted_rows(learner, previous, features, motion):
     return ids, np.array(rows).reshape(len(ids), 8)
 
 
-def parameter_rows(learner, features):
-    """Return ids and PARAMETERS rows (n, 81) for the states ``features``."""
+def parameter_rows(learner, features, pose=None):
+    """Return ids, PARAMETERS rows (n, 81) for the states ``features`` and the mis-tracked ids.
+
+    With the hand ``pose`` (4, 4) of the features, a target the rig model
+    images far from where it is tracked (:func:`core.consistency.mistracked_targets`:
+    a jump, a wrong id) is rated with confidence 0, so that the servo leaves it
+    out of its solve; its ids are the third value.
+    """
     ids = sorted(features)
     states = np.array([features[i] for i in ids], dtype=float).reshape(len(ids), 4)
     if learner.rig is not None:
         confidences = learner.rig_confidences(states)   # one rig-model call for all
     else:
         confidences = [learner.confidence(s) for s in states]  # with the parameters
+    wrong = (np.zeros(len(ids), dtype=bool) if pose is None
+             else mistracked_targets(learner, ids, states, pose))
     rows = []
-    for state, confidence in zip(states, confidences):
-        rows.append(np.concatenate([state, [confidence.value], confidence.tiles,
+    for state, confidence, mistracked in zip(states, confidences, wrong):
+        value = 0.0 if mistracked else confidence.value
+        rows.append(np.concatenate([state, [value], confidence.tiles,
                                     confidence.sigma_px, *confidence.parameters]))
-    return ids, np.array(rows).reshape(len(ids), len(PARAMETERS) - 1)
+    return ids, np.array(rows).reshape(len(ids), len(PARAMETERS) - 1), \
+        [i for i, w in zip(ids, wrong) if w]
 
 
 def rejection_values(counts, time_jumps):
@@ -193,7 +204,7 @@ def rejection_values(counts, time_jumps):
     poses = {'poses_' + k: counts.get('poses_' + k, 0) for k in POSE_REJECTIONS}
     return {'features_rejected': sum(features.values()), 'poses_rejected': sum(poses.values()),
             'features_unpaired': counts.get('features_unpaired', 0), **features, **poses,
-            'time_jumps': time_jumps,
+            'time_jumps': time_jumps, 'targets_mistracked': counts.get('targets_mistracked', 0),
             PARAMETERS_REFUSED: counts.get(PARAMETERS_REFUSED, 0)}
 
 
@@ -348,7 +359,11 @@ class LearnerNode(SpecParameters, Node):
             self.learner.clear_queue()  # time went back: the queue's poses are void
             self.previous = None
         ros_stamp = stamp_from_nanoseconds(stamp)
-        ids, rows = parameter_rows(self.learner, features)
+        ids, rows, mistracked = parameter_rows(self.learner, features, pose)
+        if mistracked:
+            self.log.warn('targets_mistracked', 'targets %s at %d ns are far from where the rig '
+                          'model images them (a jump or a wrong id): rated with confidence 0'
+                          % (mistracked, stamp))
         self.parameters_pub.publish(table_message(PARAMETERS, ids, rows, ros_stamp,
                                                   header.frame_id))
         if self.previous is not None:
