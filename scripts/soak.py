@@ -31,6 +31,13 @@ shared 2-core machine, 100 000 frames in ~30 min), learner tiles 64 px
 (full after ~3 000 frames, evicting from then on), a checkpoint every 20 s of
 simulated time.
 
+The real-time check of the paper's configuration (issue 11: 30 Hz, 640x480,
+real time, the default hybrid learner; ``real_time`` in the JSON: the
+learner's ``frames_learned`` against the tracker's ``pairs_processed``)::
+
+    .venv/bin/python scripts/soak.py --name realtime --mode hybrid --frames 18000
+        --width 640 --height 480 --focal-length 500 --real-time-factor 1  # (one line)
+
 DDS stays on loopback; the domain is ``ROS_DOMAIN_ID`` or 23 (outside the
 test suite's 50-99). SIGINT/SIGTERM (or ``--max-minutes``) end the run early
 and the report is still written, marked incomplete. Exit status: 0 if the run
@@ -227,7 +234,7 @@ class EvictionCounter:
 
 def overrides(args, checkpoint):
     """Return the per-node parameter overrides of the soak (the settings it reports)."""
-    return {
+    params = {
         'bridge': {'width': args.width, 'height': args.height,
                    'left_focal_length': args.focal_length,
                    'right_focal_length': args.focal_length,
@@ -239,6 +246,31 @@ def overrides(args, checkpoint):
                     'checkpoint_period': args.checkpoint_period},
         'servo': {'mode': 'explore', 'explore_seed': args.seed},
     }
+    if args.mode in ('hybrid', 'rig'):
+        for key in ('tile_widths', 'capacity', 'budget'):
+            del params['learner'][key]  # the rig modes learn no tiles: the YAML's hold
+    return params
+
+
+def real_time(samples, learner, wall):
+    """Return what the learner kept up with: frames learned against the tracker's pairs.
+
+    ``learned_share`` is the learner's ``frames_learned`` over the tracker's
+    ``pairs_processed`` (stereo pairs it published features for), both at the
+    last sample; ``bridge_frames_per_wall_s`` the simulated frames over the
+    wall time (the bridge's real rate).
+    """
+    tracker = {}
+    for sample in samples:
+        for name, values in sample['other'].items():
+            if 'tracker' in name and 'pairs_processed' in values:
+                tracker = values
+    pairs = tracker.get('pairs_processed')
+    learned = learner.get('frames_learned')
+    frames = samples[-1]['frames'] if samples else 0
+    return {'tracker_pairs_processed': pairs, 'frames_learned': learned,
+            'learned_share': (learned / pairs) if pairs and learned is not None else None,
+            'bridge_frames_per_wall_s': frames / wall if wall > 0 else None}
 
 
 def summarise(args, settings, samples, evictions, problems, codes, completed, wall, log_dir):
@@ -319,6 +351,7 @@ def summarise(args, settings, samples, evictions, problems, codes, completed, wa
     if np.nanmax(tiles, initial=0) > args.capacity:
         warnings.append('tiles held exceeded the capacity')
     return {
+        'real_time': real_time(samples, last, wall),
         'command': ' '.join(['scripts/soak.py'] + sys.argv[1:]),
         'frames_requested': args.frames, 'frames_run': run_frames, 'completed': completed,
         'wall_seconds': wall, 'simulated_seconds': run_frames / args.camera_rate,
@@ -502,9 +535,9 @@ def run_soak(args):
             problems[name] = log_problems(stream.read())
     summary = summarise(args, settings, samples, evictions, problems, codes, completed, wall,
                         log_dir)
-    write_json(os.path.join(args.results, 'soak.json'), summary)
+    write_json(os.path.join(args.results, args.name + '.json'), summary)
     if samples:
-        plot(os.path.join(args.results, 'soak.png'), summary, samples)
+        plot(os.path.join(args.results, args.name + '.png'), summary, samples)
     errors = sum(1 for lines in problems.values() for line in lines
                  if '[WARN]' not in line)
     ok = completed and all(code == 0 for code in codes.values()) and errors == 0
@@ -516,6 +549,8 @@ def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument('--frames', type=int, default=100000, help='bridge frames to run')
     parser.add_argument('--results', default='results', help='output folder')
+    parser.add_argument('--name', default='soak',
+                        help='output file name (default soak: <results>/soak.json and .png)')
     parser.add_argument('--log-dir', default=None, help='node logs (default: a temp folder)')
     parser.add_argument('--width', type=int, default=320)
     parser.add_argument('--height', type=int, default=240)
@@ -555,7 +590,13 @@ def main(argv=None):
         summary['tiles']['evicted_from_checkpoints_lower_bound']))
     print('  exit codes %s; log problems %s; warnings %s' % (
         summary['exit_codes'], summary['log_problems'], summary['warnings']))
-    print('written %s/soak.json and soak.png' % args.results)
+    share = summary['real_time']['learned_share']
+    print("  learned %s of the tracker's %s stereo pairs (%s); bridge %.1f frames per wall s"
+          % (summary['real_time']['frames_learned'],
+             summary['real_time']['tracker_pairs_processed'],
+             'n/a' if share is None else '%.1f %%' % (100 * share),
+             summary['real_time']['bridge_frames_per_wall_s'] or float('nan')))
+    print('written %s/%s.json and %s.png' % (args.results, args.name, args.name))
     return status
 
 
