@@ -61,7 +61,6 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 import numpy as np
 
 NODES = ('bridge', 'tracker', 'learner', 'servo')
-LOG_LINE = re.compile(r'\[(WARN|ERROR|FATAL)\]')
 BUFFER_KEY = re.compile(r'pending|buffer|queue|dropped|backlog')
 LEARNER_COUNTERS = ('rank1_updates', 'frames_learned', 'frames_dropped', 'tiles_held',
                     'tiles_bootstrapped_left', 'tiles_bootstrapped_right', 'queue_length',
@@ -93,15 +92,6 @@ def numeric(values):
         except (TypeError, ValueError):
             continue
     return out
-
-
-def log_problems(text):
-    """Return the WARN/ERROR/FATAL lines and traceback headers of a node's output."""
-    lines = []
-    for line in text.splitlines():
-        if LOG_LINE.search(line) or line.startswith('Traceback'):
-            lines.append(line.strip())
-    return lines
 
 
 def problem_kind(line):
@@ -485,7 +475,7 @@ def run_soak(args):
     SIGINT or SIGTERM end the run early; the report is still written (incomplete).
     """
     signal.signal(signal.SIGTERM, _interrupt)
-    from visuomotor_ros.graph_demo import Graph
+    from visuomotor_ros.graph_demo import Graph, log_problems
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     os.environ.setdefault('ROS_DOMAIN_ID', '23')
     os.makedirs(args.results, exist_ok=True)
@@ -529,10 +519,7 @@ def run_soak(args):
     evictions.poll()  # the checkpoint written on shutdown
     if samples:
         samples[-1]['evicted'] = evictions.evicted
-    problems = {}
-    for name in graph.processes:
-        with open(os.path.join(log_dir, name + '.log')) as stream:
-            problems[name] = log_problems(stream.read())
+    problems = {name: log_problems(graph.output(name)) for name in graph.processes}
     summary = summarise(args, settings, samples, evictions, problems, codes, completed, wall,
                         log_dir)
     write_json(os.path.join(args.results, args.name + '.json'), summary)

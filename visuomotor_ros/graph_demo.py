@@ -23,6 +23,7 @@ and driving them) are reused by ``test/test_graph.py``.
 import argparse
 import json
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -52,6 +53,8 @@ from visuomotor_ros.interfaces import features_from_message, PREDICTED_FEATURES,
 from visuomotor_ros.paths import share_file
 
 NODES = ('bridge', 'tracker', 'learner', 'servo')
+#: A node's log line of a warning or worse.
+LOG_PROBLEM = re.compile(r'\[(WARN|ERROR|FATAL)\]')
 
 
 def node_command(name):
@@ -122,7 +125,8 @@ class Graph:
     def output(self, name):
         """Return what node ``name`` has printed so far."""
         log = self.logs[name]
-        log.flush()
+        if not log.closed:
+            log.flush()
         with open(log.name) as stream:
             return stream.read()
 
@@ -149,6 +153,12 @@ class Graph:
             if not self.logs[name].closed:
                 codes[name] = self.stop(name)
         return codes
+
+
+def log_problems(text):
+    """Return the WARN/ERROR/FATAL lines and traceback headers of a node's output."""
+    return [line.strip() for line in text.splitlines()
+            if LOG_PROBLEM.search(line) or line.startswith('Traceback')]
 
 
 def values_of(status):
@@ -667,6 +677,8 @@ def run_demo(max_explore_seconds=30.0, seed=3, results_dir='results', tolerance=
         observer.close()
         codes = graph.stop_all()
         summary['exit_codes'] = dict(stopped, **codes)
+    summary['log_problems'] = {name: log_problems(graph.output(name))
+                               for name in graph.processes}
     with open(os.path.join(results_dir, 'demo.json'), 'w') as stream:
         json.dump(summary, stream, indent=2)
     return summary
