@@ -382,6 +382,24 @@ def servo_to_goal(observer, max_iterations, timeout, progress=None):
             'converged': converged and final.get('state') == 'converged'}
 
 
+def hold_at_goal(observer, seconds, progress=None):
+    """Servo at the reached goal for ``seconds`` (wall), then idle as long; return the states.
+
+    What a user's session ends with: the servo holds ``converged`` while the
+    goal holds, then is switched to ``idle``. Returns the servo states seen in
+    each half (``servo/status`` ``state``).
+    """
+    seen = {}
+    for mode in ('servo', 'idle'):
+        start = len(observer.servo)
+        observer.set_parameters('servo', mode=mode)
+        observer.spin_until(lambda: False, seconds, progress)
+        seen[mode] = sorted({values.get('state', '') for _, values in observer.servo[start:]
+                             if values.get('mode') == mode})
+    return {'seconds_each': seconds, 'servo_states_in_servo_mode': seen['servo'],
+            'servo_states_in_idle_mode': seen['idle']}
+
+
 def start_recording(observer, path, thin_period=1.0):
     """Record every topic of the graph to the bag ``path`` (a :class:`BagRecording`).
 
@@ -638,17 +656,21 @@ def episode_summary(record):
 
 
 def run_demo(max_explore_seconds=30.0, seed=3, results_dir='results', tolerance=0.05,
-             max_iterations=10, timeout=600.0, bag=None, thin_period=1.0):
-    """Run the whole demo; return the summary dict (also written to ``results/demo.json``).
+             max_iterations=10, timeout=600.0, bag=None, thin_period=1.0, hold_seconds=0.0,
+             name='demo', pictures=True):
+    """Run the whole demo; return the summary dict (also written to ``results/<name>.json``).
 
     Explores only until the learner's rig model is observable (at most
     ``max_explore_seconds`` of simulated time), captures the goal view, is
     displaced and servos back; then changes the grasp on the rig live (the
     bridge's grasp parameters, :data:`GRASP_CHANGE`), explores until the rig
     model has re-learned, and servos again to a goal view captured with the
-    new grasp. Every topic goes to the bag ``bag`` (default
+    new grasp; with ``hold_seconds``, it then holds at that goal and idles
+    (:func:`hold_at_goal`). Every topic goes to the bag ``bag`` (default
     ``<log folder>/demo.mcap``), images thinned to one stereo pair per
-    ``thin_period`` s of simulated time.
+    ``thin_period`` s of simulated time. ``log_problems`` lists every node's
+    WARN/ERROR lines. The summary is written to ``<results_dir>/<name>.json``, the
+    pictures (``pictures``) to ``<results_dir>/demo_*.png``.
     """
     os.makedirs(results_dir, exist_ok=True)
     log_dir = tempfile.mkdtemp(prefix='visuomotor-demo-')
@@ -667,7 +689,12 @@ def run_demo(max_explore_seconds=30.0, seed=3, results_dir='results', tolerance=
         graph.start('visualizer', ground_truth=True)
         summary, first = _demo_episodes(observer, max_explore_seconds, seed, tolerance,
                                         max_iterations, timeout, started)
-        _demo_pictures(results_dir, observer, first, tolerance, summary)
+        if hold_seconds > 0.0:
+            print('holding at the goal for %g s, then idle for %g s'
+                  % (hold_seconds, hold_seconds), flush=True)
+            summary['hold'] = hold_at_goal(observer, hold_seconds)
+        if pictures:
+            _demo_pictures(results_dir, observer, first, tolerance, summary)
         summary['bag'] = finish_recording(observer, graph, recording, checkpoint, bag)
         stopped = summary['bag'].pop('exit_codes')
         recording = None
@@ -679,7 +706,7 @@ def run_demo(max_explore_seconds=30.0, seed=3, results_dir='results', tolerance=
         summary['exit_codes'] = dict(stopped, **codes)
     summary['log_problems'] = {name: log_problems(graph.output(name))
                                for name in graph.processes}
-    with open(os.path.join(results_dir, 'demo.json'), 'w') as stream:
+    with open(os.path.join(results_dir, name + '.json'), 'w') as stream:
         json.dump(summary, stream, indent=2)
     return summary
 
@@ -764,13 +791,21 @@ def main(argv=None):
                         help='the bag to write (default: demo.mcap in the log folder)')
     parser.add_argument('--thin-period', type=float, default=1.0,
                         help='simulated seconds between the stereo pairs kept in the bag')
+    parser.add_argument('--hold-seconds', type=float, default=0.0,
+                        help='after the second episode, servo at its goal for this many wall '
+                             'seconds, then idle as long (a session to count warnings over)')
+    parser.add_argument('--name', default='demo', help='the summary: <results>/<name>.json')
+    parser.add_argument('--no-pictures', action='store_true', help='write no demo_*.png')
     args = parser.parse_args(argv)
     summary = run_demo(args.max_explore_seconds, args.seed, args.results, args.tolerance,
-                       bag=args.bag, thin_period=args.thin_period)
+                       bag=args.bag, thin_period=args.thin_period,
+                       hold_seconds=args.hold_seconds, name=args.name,
+                       pictures=not args.no_pictures)
     print('\nsummary')
     for key, value in summary.items():
         print('  %s: %s' % (key, value))
-    print('written %s/demo.json and demo_*.png' % args.results)
+    pictures = '' if args.no_pictures else ' and demo_*.png'
+    print('written %s/%s.json%s' % (args.results, args.name, pictures))
     if 'bag' in summary:
         print('bag of %d topics: %s (open it in Foxglove, or `ros2 bag info` it)' % (
             len(summary['bag']['topics']), summary['bag']['path']))
