@@ -34,6 +34,7 @@ from visuomotor_ros.interfaces import (features_message, PARAMETERS, STEREO_FEAT
                                        table_message)
 from visuomotor_ros.nodes.bridge import BridgeNode, BridgeParams
 from visuomotor_ros.nodes.servo import ServoNode, ServoParams
+from visuomotor_ros.servo_machine import send
 from visuomotor_ros.servoing import in_box
 
 EXAMPLES = {'features': 600, 'parameters': 700, 'goal_features': 250, 'joints': 250,
@@ -320,7 +321,7 @@ def test_servo_motion_statuses_never_break_it(servos, state, own, extra):
     servo = servos[1]
     reach['motion_status'].generated()
     if servo.motion is None:
-        servo._send(np.eye(4), 'servo', now_ns(servo))
+        servo.state, _ = send(servo.state, np.eye(4), 'servo', now_ns(servo))
     key = servo.motion[0] if own else '1.000000000'
     message = motion_status(state, key)
     message.values += [KeyValue(key=k, value=v) for k, v in extra]

@@ -5,6 +5,7 @@ with them one step of Sec. VI lands on the goal; the holds (confidence,
 too few targets, stale features) and the step limits are checked directly.
 """
 
+from dataclasses import replace
 import time
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -392,12 +393,13 @@ def test_waits_of_normal_operation_are_info_and_counted_not_warnings(scene):
         assert h.values()['hold'] == 'pose_wait' and h.count('pose_wait') == 1
         # No parameters at all (fresh features, the learner silent): a wait too.
         h.node.parameters = None
-        h.node._servo(h.time_ns)
+        h.node._on_tick()
         assert h.values()['hold'] == 'no_parameters' and h.count('no_parameters') == 1
         assert not warnings_logged(h), h.node.log.logged
         status = h.node.status()
         assert status.message == 'holding' and status.level == DiagnosticStatus.OK
-        h.node._hold('degenerate')
+        h.node.state = replace(h.node.state, report=replace(h.node.state.report,
+                                                            hold='degenerate'))
         assert h.node.status().level == DiagnosticStatus.WARN
     finally:
         h.close()
