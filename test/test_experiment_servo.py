@@ -54,14 +54,18 @@ def test_our_servo_converges_from_every_start(trained):
         assert run['translation_mm'] < 30.0 and run['rotation_deg'] < 2.0, run
 
 
-def test_robust_solve_beats_least_squares_with_a_20px_outlier(trained):
-    """Cauchy (redescending) converges on the four good targets; least squares does not.
+def test_robust_solve_beats_least_squares_with_a_20px_outlier(trained, monkeypatch):
+    """With the outlier in the solve, Cauchy converges on the four good targets; LS does not.
 
     With five targets a 20 px jump of one of them is largely explained by a
     hand motion, so Huber's bounded influence still leaves ~2 px on the good
-    targets (the benchmark reports it); the redescending loss rejects it.
+    targets (the benchmark reports it); the redescending loss rejects it. The
+    learner's mis-track check (``core.consistency``) is switched off here, so
+    that the loss alone has to reject the jump.
     """
     robot, learner, goal, starts = trained
+    monkeypatch.setattr(bench, 'mistracked_targets',
+                        lambda learner, ids, states, pose: np.zeros(len(ids), dtype=bool))
     rng = np.random.default_rng(7)
     for start in starts:
         target = int(rng.choice(bench.TARGETS))
@@ -79,6 +83,22 @@ def test_robust_solve_beats_least_squares_with_a_20px_outlier(trained):
         # Least squares spreads the 20 px over all targets and stays off (1.6-2.8 px measured).
         assert not runs['linear']['success'], runs['linear']
         assert runs['linear']['final_error_px'] > runs['cauchy']['final_error_px'] + 0.5
+
+
+def test_a_mistracked_target_is_left_out_as_the_node_does(trained):
+    """As the learner node rates it (confidence 0), the jumped target is out of every solve."""
+    robot, learner, goal, starts = trained
+    rng = np.random.default_rng(7)
+    for start in starts:
+        target = int(rng.choice(bench.TARGETS))
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        corrupt = bench.corruptor('jump', target, np.array([np.cos(angle), np.sin(angle)]),
+                                  SETTINGS.jump_px)
+        for loss in ('linear', 'cauchy'):
+            run = bench.servo(robot, bench.Ours(learner, SETTINGS, loss=loss), start, goal,
+                              robot.home, SETTINGS, corrupt=corrupt, outlier=target)
+            assert run['success'] and run['stopped'] == 'converged', (loss, run)
+            assert run['outliers_reported'] == [target], (loss, run)
 
 
 def test_every_run_stops_on_the_servo_nodes_rule(trained, monkeypatch):
