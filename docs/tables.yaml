@@ -682,3 +682,4 @@ demo:
     - {label: 'after the grasp change: final pose error (mm, °)',
        path: after_grasp_change.final_pose_error_mm_deg, format: '{:.2f}'}
     - {label: 'exit codes', path: exit_codes, format: '{}'}
+    - {label: 'WARN or ERROR lines in the logs', path: log_problem_counts, format: '{}'}

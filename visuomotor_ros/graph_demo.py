@@ -706,6 +706,8 @@ def run_demo(max_explore_seconds=30.0, seed=3, results_dir='results', tolerance=
         summary['exit_codes'] = dict(stopped, **codes)
     summary['log_problems'] = {name: log_problems(graph.output(name))
                                for name in graph.processes}
+    summary['log_problem_counts'] = {name: len(lines)
+                                     for name, lines in summary['log_problems'].items()}
     with open(os.path.join(results_dir, name + '.json'), 'w') as stream:
         json.dump(summary, stream, indent=2)
     return summary

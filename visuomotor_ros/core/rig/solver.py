@@ -313,7 +313,7 @@ def _round(it, problem, scale, mask, loss, prior, iterations, last):
             # Converged, or the last iteration: the normal matrix of the previous
             # estimate serves the covariance (it differs by one small step).
             it.stale = True
-            if cost - new_cost <= 1e-6 * cost:
+            if cost - new_cost <= 1e-4 * cost:
                 it.converged = True
                 return
             if last and iteration == iterations - 1:
