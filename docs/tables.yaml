@@ -184,6 +184,13 @@ headline:
         ours: {path: features_to_goal_ms.median, format: '{:.1f}'}
         goal: {path: goal_ms, format: '≤ {:.0f}'}
         'met?': {path: goal_met}
+    - label: 'the graph at 30 Hz, 640 × 480, real time: stereo pairs learned (10 min)'
+      source: results/realtime.json
+      cells:
+        paper: {text: 'every frame'}
+        ours: {path: real_time.learned_share, scale: 100.0, format: '{:.1f} %'}
+        goal: {text: '≥ 95 %'}
+        'met?': {path: real_time.learned_share, at_least: 0.95}
 
 convergence:
   source: results/convergence.json
@@ -683,3 +690,27 @@ demo:
        path: after_grasp_change.final_pose_error_mm_deg, format: '{:.2f}'}
     - {label: 'exit codes', path: exit_codes, format: '{}'}
     - {label: 'WARN or ERROR lines in the logs', path: log_problem_counts, format: '{}'}
+
+realtime:
+  source: results/realtime.json
+  command: >-
+    .venv/bin/python scripts/soak.py --name realtime --mode hybrid --frames 18000 --width 640
+    --height 480 --focal-length 500 --real-time-factor 1
+  row_header: figure
+  columns:
+    - {header: value, text: ''}
+  rows:
+    - {label: 'stereo frames run / completed', paths: [frames_run, completed], format: '{:,}',
+       thousands: true}
+    - {label: 'wall / simulated seconds', paths: [wall_seconds, simulated_seconds],
+       format: '{:.0f}'}
+    - {label: 'bridge stereo frames per wall second', path: real_time.bridge_frames_per_wall_s,
+       format: '{:.1f}'}
+    - {label: "tracker's stereo pairs / frames the learner learned",
+       paths: [real_time.tracker_pairs_processed, real_time.frames_learned],
+       format: '{:,.0f}', thousands: true}
+    - {label: 'share of the pairs learned (goal ≥ 95 %)', path: real_time.learned_share,
+       scale: 100.0, format: '{:.1f} %'}
+    - {label: 'exit codes bridge / tracker / learner / servo',
+       paths: [exit_codes.bridge, exit_codes.tracker, exit_codes.learner, exit_codes.servo],
+       format: '{}'}
