@@ -277,15 +277,22 @@ def test_out_of_order_features_are_refused(learner):
 
 def test_features_waiting_for_their_pose_are_bounded(learner):
     before = learner.values()
-    for _ in range(5):  # five frames whose poses have not come yet: only the newest waits
-        stamp, q, features = learner.frame()
+    limit = learner.node.params.waiting_frames
+    assert limit == 3
+    frames = []
+    for n in range(5):  # five frames whose poses have not come yet: the newest three wait
+        frames.append(learner.frame())
+        stamp, q, features = frames[-1]
         learner.node._on_features(features_message(features, stamp_from_nanoseconds(stamp)))
-        assert learner.values()['pending_features'] == '1'
+        assert learner.values()['pending_features'] == str(min(n + 1, limit))
     after = learner.values()
-    assert int(after['frames_dropped']) == int(before['frames_dropped']) + 4
-    learner.feed_pose(stamp, q)  # the newest is learned from once its pose comes
+    assert int(after['frames_dropped']) == int(before['frames_dropped']) + 5 - limit
+    for stamp, q, _ in frames[-2:]:  # their poses come late, in order: each is learned from
+        learner.feed_pose(stamp, q)
     assert learner.values()['pending_features'] == '0'
-    assert int(learner.values()['frames_learned']) == int(after['frames_learned']) + 1
+    # The third newest got no pose within the pairing tolerance: dropped as unpaired.
+    assert int(learner.values()['frames_learned']) == int(after['frames_learned']) + 2
+    assert int(learner.values()['features_unpaired']) == int(after['features_unpaired']) + 1
 
 
 def test_the_pose_buffer_is_bounded(learner):

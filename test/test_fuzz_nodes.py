@@ -273,7 +273,7 @@ def fingerprint(learner):
 
 
 def check_learner(node, frames, before):
-    assert int(node.pending is not None) <= 1
+    assert len(node.waiting) <= node.params.waiting_frames
     assert len(node.poses.poses) <= node.params.pose_buffer
     assert len(node.learner.queue) <= node.learner.config.queue_length
     if node.counts['frames'] == frames:

@@ -37,6 +37,7 @@ SPIKE_HZ = 10 * NOMINAL_HZ
 SPIKE_FRAMES = 1500        # 10 s at 150 Hz
 POSE_BUFFER = 120
 QUEUE_LENGTH = 48
+WAITING_FRAMES = 3  # the learner's default waiting_frames
 GROWTH_MB = 30.0
 FRAME = 'left_camera_optical'  # the tracker's (the left image's) frame
 
@@ -145,7 +146,7 @@ def test_learner_and_servo_stay_bounded_under_ten_times_the_feature_rate(tmp_pat
     # Buffers at or below their caps in every diagnostics message of the spike.
     assert len(during) >= 5
     for values in during:
-        assert int(values['pending_features']) <= 1, values
+        assert int(values['pending_features']) <= WAITING_FRAMES, values
         assert int(values['pose_buffer_length']) <= POSE_BUFFER, values
         assert int(values['queue_length']) <= QUEUE_LENGTH, values
     # The pose buffer is bounded by its cap, not by a lack of poses.

@@ -4,8 +4,9 @@ Every stereo-features message is paired by stamp with a hand pose (forward
 kinematics of ``sensor_msgs/JointState`` with the DH table given as
 parameters, or a ``geometry_msgs/PoseStamped`` topic) and fed to
 :class:`visuomotor_ros.core.learner.VisuomotorLearner`. Learning costs tens of
-milliseconds per frame, so frames are never queued: only the newest features
-waiting for their pose are kept, older ones are dropped (and counted).
+milliseconds per frame, so few frames wait: at most ``waiting_frames``
+features messages wait for their pose (a pose may arrive just after the next
+features), older ones are dropped (and counted).
 
 For every processed frame it publishes, with the features' stamp:
 
@@ -119,6 +120,9 @@ class LearnerParams(KinematicsParams):
                               'min_pixel_change) over which the live prediction error is '
                               'averaged', 1, 100000)
     max_targets: int = param(64, 'features messages with more targets are refused', 1, 10000)
+    waiting_frames: int = param(3, 'features messages kept waiting for their hand pose (in '
+                                'stamp order; beyond it the oldest is dropped, counted as '
+                                'frames_dropped)', 1, 100)
     time_jump_threshold: float = param(1.0, 'a stamp this many seconds before the newest one, '
                                        'or the node clock going back this far, is a time jump '
                                        '(simulation restarted): buffers and the queue are '
@@ -247,7 +251,7 @@ class LearnerNode(SpecParameters, Node):
         p = self.params
         self.learner = VisuomotorLearner(learner_config(p))
         self.errors = deque(maxlen=p.error_window)
-        self.pending = None
+        self.waiting = deque()  # (stamp, features, header), oldest first
         self.previous = None
         self.counts = {'frames': 0, 'dropped': 0, 'checkpoints': 0, 'checkpoints_refused': 0}
         self._last_diag = None
@@ -260,9 +264,10 @@ class LearnerNode(SpecParameters, Node):
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.markers_pub = self.create_publisher(MarkerArray, 'visuomotor/markers', 10)
         self.poses = PoseBuffer(self, p, self.log, self._on_pose, self.time, detailed=True)
-        # Depth 1: while a frame is learned from, only the newest features wait.
+        # While a frame is learned from, at most waiting_frames features messages wait
+        # (here, and for their hand pose).
         self.create_subscription(PointCloud2, p.features_topic, self._on_features,
-                                 QoSProfile(depth=1))
+                                 QoSProfile(depth=p.waiting_frames))
         self.create_service(Trigger, '~/save', self._on_save)
         self.create_service(Trigger, '~/reset', self._on_reset)
         self.create_timer(p.diagnostics_period, self._publish_diagnostics)
@@ -293,14 +298,15 @@ class LearnerNode(SpecParameters, Node):
             self._refuse('future_stamp', stamp, 'stamp ahead of the clock (sent before a time '
                          'jump?)')
             return
-        newest = max([stamp - 1] + [f[0] for f in (self.previous, self.pending) if f])
+        newest = max([stamp - 1] + [f[0] for f in [self.previous, *self.waiting] if f])
         if stamp <= newest:
             self._refuse('out_of_order', stamp, 'not newer than the last frame (%d ns)' % newest)
             return
-        if self.pending is not None:
+        self.waiting.append((stamp, features, message.header))
+        while len(self.waiting) > self.params.waiting_frames:
+            self.waiting.popleft()
             self.counts['dropped'] += 1
-        self.pending = (stamp, features, message.header)
-        self._try_pending()
+        self._try_waiting()
 
     def _refuse(self, kind, stamp, why):
         self.log.warn('features_' + kind, 'features at %d ns rejected: %s' % (stamp, why))
@@ -308,14 +314,15 @@ class LearnerNode(SpecParameters, Node):
     def _on_time_jump(self, reason):
         """Time went back (simulation restarted): forget poses, the waiting frame, the queue."""
         self.poses.poses.clear()
-        self.pending, self.previous = None, None
+        self.waiting.clear()
+        self.previous = None
         self.learner.clear_queue()
         self.log.warn('time_jumps', 'time jumped back (%s): pose buffer, waiting features and '
                       'the queue of visited states cleared, the model kept' % reason)
 
     def _on_pose(self, stamp):
-        if self.pending is not None:
-            self._try_pending()
+        if self.waiting:
+            self._try_waiting()
 
     def _on_save(self, request, response):
         response.success, response.message = self.save_checkpoint()
@@ -324,7 +331,8 @@ class LearnerNode(SpecParameters, Node):
     def _on_reset(self, request, response):
         self.learner.reset()
         self.errors.clear()
-        self.previous, self.pending = None, None
+        self.previous = None
+        self.waiting.clear()
         response.success, response.message = True, 'learner reset'
         self.get_logger().info('learner reset: every tile and the queue forgotten')
         return response
@@ -335,17 +343,19 @@ class LearnerNode(SpecParameters, Node):
             self._set_checkpoint_timer()
 
     # -- learning ----------------------------------------------------------------------------
-    def _try_pending(self):
-        stamp, features, header = self.pending
-        pose, status = self.poses.lookup(stamp)
-        if status == 'wait':
-            return
-        self.pending = None
-        if status == 'missing':
-            self.log.warn('features_unpaired', 'features at %d ns dropped: no hand pose within '
-                          '%g s' % (stamp, self.params.pair_tolerance))
-            return
-        self.process(stamp, features, pose, header)
+    def _try_waiting(self):
+        """Learn from the waiting features, oldest first, while their hand poses are known."""
+        while self.waiting:
+            stamp, features, header = self.waiting[0]
+            pose, status = self.poses.lookup(stamp)
+            if status == 'wait':
+                return  # the later features wait for later poses still
+            self.waiting.popleft()
+            if status == 'missing':
+                self.log.warn('features_unpaired', 'features at %d ns dropped: no hand pose '
+                              'within %g s' % (stamp, self.params.pair_tolerance))
+                continue
+            self.process(stamp, features, pose, header)
 
     def process(self, stamp, features, pose, header):
         """Publish this frame's parameters, predict it from the previous one, then learn from it.
@@ -477,7 +487,7 @@ class LearnerNode(SpecParameters, Node):
             'rank1_updates': stats.rank1_updates,
             'frames_learned': self.counts['frames'],
             'frames_dropped': self.counts['dropped'],
-            'pending_features': int(self.pending is not None),
+            'pending_features': len(self.waiting),
             'pose_buffer_length': len(self.poses.poses),
             'pose_buffer_capacity': self.params.pose_buffer,
             'poses_evicted': self.poses.evicted,
