@@ -50,12 +50,11 @@ def tracking_residuals(learner, ids, states, pose):
     states = check_finite('states', states, (len(ids), 4))
     pose = check_transform(pose, 'pose')
     out = np.full(len(ids), np.nan)
-    rig = getattr(learner, 'rig', None)
-    if rig is None or not rig.observable or not len(ids):
+    rig_learner = learner.rig_learner
+    if rig_learner is None or not rig_learner.rig.observable or not len(ids):
         return out
-    model = rig.reproject(list(ids), pose)
-    field = getattr(learner, 'field', None)
-    seen = field.correct(states) if field is not None and field.observations else states
+    model = rig_learner.rig.reproject(list(ids), pose)
+    seen = rig_learner.in_model_image(states)
     known = np.all(np.isfinite(model), axis=1)
     out[known] = np.abs(seen[known] - model[known]).max(axis=1)
     return out

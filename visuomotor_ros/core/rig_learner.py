@@ -61,10 +61,8 @@ class RigLearner:
             The rig model's change alarm (a grasp or camera change): the field
             is then down-weighted and learns nothing from this frame.
         """
-        seen = states
-        if self.field is not None and self.field.observations and len(ids):
-            # The rig model learns the images as the field explains them.
-            seen = self.field.correct(states)
+        # The rig model learns the images as the field explains them.
+        seen = self.in_model_image(states)
         step = self.rig.observe(dict(zip(ids.tolist(), seen)), pose)
         if step.alarm:
             # The residual field describes the cameras' images, which a grasp
@@ -75,6 +73,16 @@ class RigLearner:
         elif self.field is not None and self.rig.observable and len(ids):
             self._learn_residual_field(ids, states, pose, gate_px)
         return bool(step.alarm)
+
+    def in_model_image(self, states):
+        """Return observed states (n, 4) in the rig model's image: corrected by the field.
+
+        The field's correction (``x_m + delta(x_m) = state``) once it has learned
+        anything; the states themselves in ``rig`` mode and before.
+        """
+        if self.field is None or not self.field.observations or not len(states):
+            return states
+        return self.field.correct(states)
 
     def _learn_residual_field(self, ids, states, pose, gate_px):
         """Feed the image residual field this frame's residuals to the rig model's points."""
