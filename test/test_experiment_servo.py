@@ -54,6 +54,17 @@ def test_our_servo_converges_from_every_start(trained):
         assert run['translation_mm'] < 30.0 and run['rotation_deg'] < 2.0, run
 
 
+def jumped(starts, seed=7):
+    """Yield (start, target, corrupt): each start with one seeded target jumping 20 px."""
+    rng = np.random.default_rng(seed)
+    for start in starts:
+        target = int(rng.choice(bench.TARGETS))
+        angle = rng.uniform(0.0, 2.0 * np.pi)
+        yield start, target, bench.corruptor('jump', target,
+                                             np.array([np.cos(angle), np.sin(angle)]),
+                                             SETTINGS.jump_px)
+
+
 def test_robust_solve_beats_least_squares_with_a_20px_outlier(trained, monkeypatch):
     """With the outlier in the solve, Cauchy converges on the four good targets; LS does not.
 
@@ -66,12 +77,7 @@ def test_robust_solve_beats_least_squares_with_a_20px_outlier(trained, monkeypat
     robot, learner, goal, starts = trained
     monkeypatch.setattr(bench, 'mistracked_targets',
                         lambda learner, ids, states, pose: np.zeros(len(ids), dtype=bool))
-    rng = np.random.default_rng(7)
-    for start in starts:
-        target = int(rng.choice(bench.TARGETS))
-        angle = rng.uniform(0.0, 2.0 * np.pi)
-        corrupt = bench.corruptor('jump', target, np.array([np.cos(angle), np.sin(angle)]),
-                                  SETTINGS.jump_px)
+    for start, target, corrupt in jumped(starts):
         runs = {loss: bench.servo(robot, bench.Ours(learner, SETTINGS, loss=loss), start, goal,
                                   robot.home, SETTINGS, corrupt=corrupt, outlier=target)
                 for loss in ('linear', 'cauchy')}
@@ -88,12 +94,7 @@ def test_robust_solve_beats_least_squares_with_a_20px_outlier(trained, monkeypat
 def test_a_mistracked_target_is_left_out_as_the_node_does(trained):
     """As the learner node rates it (confidence 0), the jumped target is out of every solve."""
     robot, learner, goal, starts = trained
-    rng = np.random.default_rng(7)
-    for start in starts:
-        target = int(rng.choice(bench.TARGETS))
-        angle = rng.uniform(0.0, 2.0 * np.pi)
-        corrupt = bench.corruptor('jump', target, np.array([np.cos(angle), np.sin(angle)]),
-                                  SETTINGS.jump_px)
+    for start, target, corrupt in jumped(starts):
         for loss in ('linear', 'cauchy'):
             run = bench.servo(robot, bench.Ours(learner, SETTINGS, loss=loss), start, goal,
                               robot.home, SETTINGS, corrupt=corrupt, outlier=target)
