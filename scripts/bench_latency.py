@@ -16,8 +16,18 @@ Figures (wall time, this process's clock at publish and at receipt):
 - features -> parameters (the learner's share, incl. its learning of the frame),
 - features -> goal (end to end), median / p90 / max, against the goal of 5 ms.
 
+``--stages`` measures instead, in this process and without DDS, what each
+node does on the path (the same functions in the same order: the learner's
+parsing of the features, :func:`~visuomotor_ros.nodes.learner.parameter_rows`
+and its parts, the PARAMETERS message; the servo's parsing, its machine's
+decision with ``servo_step`` and ``solve_transform`` in it, the goal message),
+in CPU time of this thread (``time.thread_time``, what a shared machine does not
+inflate) and wall time, median / p90 per stage; the learning of each frame
+follows its parameters, as in the node, but is not on the path.
+
 Usage: ``python scripts/bench_latency.py [--samples N] [--budget B] [--quick]
-[--results DIR]``; writes ``bench_latency.json`` and appends one line per run to
+[--stages] [--results DIR]``; writes ``bench_latency.json`` (``--stages``:
+``bench_latency_stages.json``) and appends one line per run to
 ``bench_latency_history.jsonl`` in ``--results`` (default ``results/``; ``--quick``,
 a smoke run of 10 samples, writes to a temporary folder unless ``--results`` is given).
 """
@@ -100,6 +110,15 @@ class Probe:
     def _on_goal(self, message):
         self.goal = (time.perf_counter(), message)
         self.event.set()
+
+
+def write_report(report, output, keys):
+    """Write ``report`` to ``output`` (.json); add its ``keys`` to ``<output>_history.jsonl``."""
+    os.makedirs(os.path.dirname(output) or '.', exist_ok=True)
+    with open(output, 'w') as stream:
+        json.dump(report, stream, indent=2)
+    with open(output[:-len('.json')] + '_history.jsonl', 'a') as stream:
+        stream.write(json.dumps({key: report[key] for key in keys}) + '\n')
 
 
 def run(samples, budget, seed, output, gap=0.3):
@@ -198,14 +217,125 @@ def run(samples, budget, seed, output, gap=0.3):
         'logs': folder,
     }
     report['time'] = time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())
-    os.makedirs(os.path.dirname(output) or '.', exist_ok=True)
-    with open(output, 'w') as stream:
-        json.dump(report, stream, indent=2)
-    history = os.path.join(os.path.dirname(output) or '.', 'bench_latency_history.jsonl')
-    with open(history, 'a') as stream:
-        stream.write(json.dumps({key: report[key] for key in (
-            'time', 'samples', 'budget', 'gap_s', 'features_to_goal_ms',
-            'features_to_parameters_ms', 'goal_met')}) + '\n')
+    write_report(report, output, ('time', 'samples', 'budget', 'gap_s', 'features_to_goal_ms',
+                                  'features_to_parameters_ms', 'goal_met'))
+    return report
+
+
+class StageClock:
+    """Per-stage CPU (``thread_time``) and wall (``perf_counter``) milliseconds."""
+
+    def __init__(self):
+        self.cpu, self.wall = {}, {}
+
+    def time(self, name, function, *args):
+        """Return ``function(*args)``, its CPU and wall time added to stage ``name``."""
+        cpu, wall = time.thread_time(), time.perf_counter()
+        value = function(*args)
+        self.cpu.setdefault(name, []).append((time.thread_time() - cpu) * 1e3)
+        self.wall.setdefault(name, []).append((time.perf_counter() - wall) * 1e3)
+        return value
+
+    def add(self, other):
+        """Append the times of ``other`` (a StageClock) to this one's."""
+        for mine, theirs in ((self.cpu, other.cpu), (self.wall, other.wall)):
+            for name, values in theirs.items():
+                mine.setdefault(name, []).extend(values)
+
+    def report(self, path):
+        """Return ``{stage: {cpu_ms, wall_ms: {median, p90}}}`` and the ``path`` stages' sum."""
+        def figures(values):
+            values = np.array(values)
+            return {'median': float(np.median(values)), 'p90': float(np.percentile(values, 90))}
+        out = {name: {'cpu_ms': figures(self.cpu[name]), 'wall_ms': figures(self.wall[name])}
+               for name in self.cpu}
+        out['path (sum of its stages)'] = {
+            'cpu_ms': figures(np.sum([self.cpu[name] for name in path], axis=0)),
+            'wall_ms': figures(np.sum([self.wall[name] for name in path], axis=0))}
+        return out
+
+
+#: The stages on the path features -> goal, in order (``--stages``); the others are parts of
+#: them (``of ...``) or off the path.
+PATH = ('learner: features_from_message', 'learner: parameter_rows',
+        'learner: table_message (PARAMETERS)', 'servo: parameters_from_message',
+        'servo: step (ParametersIn)', 'servo: goal PoseStamped')
+
+
+def stages(samples, budget, seed, output, gap=0.3):
+    """Time each node's work on the path in-process (no DDS); return the report."""
+    from visuomotor_ros.conversions import pose_stamped_from_transform, stamp_from_nanoseconds
+    from visuomotor_ros.core import geometry
+    from visuomotor_ros.core.consistency import mistracked_targets
+    from visuomotor_ros.core.learner import VisuomotorLearner
+    from visuomotor_ros.core.solver import solve_transform
+    from visuomotor_ros.interfaces import (features_from_message, features_message, PARAMETERS,
+                                           parameters_from_message, table_message)
+    from visuomotor_ros.nodes.learner import learner_config, LearnerParams, parameter_rows
+    from visuomotor_ros.nodes.servo import ServoParams
+    from visuomotor_ros.servo_machine import (Clock, FeaturesIn, HandPose, initial_state,
+                                              Inputs, ParametersIn, SetGoal, step)
+    from visuomotor_ros.servoing import servo_step
+
+    folder = tempfile.mkdtemp(prefix='bench_latency_')
+    checkpoint = os.path.join(folder, 'learner.npz')
+    print('training a learner checkpoint on the synthetic rig ...', flush=True)
+    rig, targets, home = train_checkpoint(checkpoint, budget, seed)
+    learner = VisuomotorLearner(learner_config(LearnerParams(budget=budget)))
+    learner.load(checkpoint)
+    # The bench's servo: servo mode, tolerance 0.05 px, every confidence used.
+    params = dataclasses.replace(ServoParams(), mode='servo', tolerance=0.05,
+                                 confidence_threshold=0.0)
+    goal_view = dataclasses.replace(rig, noise=0.0).observe(home, targets)
+    rng = np.random.default_rng(seed + 1)
+    clock = StageClock()
+    E = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
+    now = time.time_ns()
+    while len(clock.cpu.get(PATH[-1], ())) < samples:
+        now += int(gap * 1e9)
+        features = rig.observe(E, targets, rng)
+        message = features_message(features, stamp_from_nanoseconds(now), FRAME)
+        sample = StageClock()
+        # The learner node: _on_features -> process, up to publishing the parameters.
+        parsed = sample.time(PATH[0], features_from_message, message, 640, 480)
+        ids, rows, _ = sample.time(PATH[1], parameter_rows, learner, parsed, E)
+        states = np.array([parsed[i] for i in ids])
+        sample.time('  of it: rig_confidences', learner.rig_confidences, states)
+        sample.time('  of it: mistracked_targets', mistracked_targets, learner, ids, states, E)
+        table = sample.time(PATH[2], table_message, PARAMETERS, ids, rows,
+                            message.header.stamp, FRAME)
+        # The servo node: _on_parameters -> the machine's decision -> the goal message.
+        parameters = sample.time(PATH[3], parameters_from_message, table, 640, 480)
+        state = initial_state()
+        for event in (Clock(), SetGoal(goal_view), FeaturesIn(now, FRAME, parsed)):
+            state, _ = step(state, Inputs(event, now, params, HandPose(), None))
+        state, out = sample.time(PATH[4], step, state, Inputs(
+            ParametersIn(now, FRAME, parameters), now, params, HandPose(E, 'ok'), now))
+        sample.time('  of it: servo_step', servo_step, E, parameters, goal_view,
+                    params.tolerance, params.confidence_threshold, params.max_translation,
+                    params.max_rotation, params.min_targets, params.loss,
+                    params.robust_scale, params.outlier_threshold)
+        used = [i for i in sorted(parameters) if i in goal_view]
+        sample.time('  of it: solve_transform', solve_transform,
+                    np.stack([parameters[i][2] for i in used]),
+                    np.stack([parameters[i][0] for i in used]),
+                    np.stack([goal_view[i] for i in used]), None, params.loss,
+                    params.robust_scale)
+        # After the parameters the learner learns the frame (off the path).
+        sample.time('learner: observe (after publishing)', learner.observe, parsed, E)
+        if out.command is None:  # converged or held: no goal, a new start pose
+            E = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
+            continue
+        sample.time(PATH[5], pose_stamped_from_transform, out.command.pose,
+                    stamp_from_nanoseconds(out.command.stamp_ns), 'base_link')
+        clock.add(sample)
+        error = np.mean([np.abs(features[i] - goal_view[i]).mean() for i in goal_view])
+        E = out.command.pose if error >= 0.3 else home @ geometry.random_transform(
+            rng, np.radians(8.0), 0.04)
+    report = {'samples': samples, 'budget': budget, 'seed': seed, 'path_stages': list(PATH),
+              'stages': clock.report(PATH),
+              'time': time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}
+    write_report(report, output, ('time', 'samples', 'budget', 'stages'))
     return report
 
 
@@ -220,6 +350,9 @@ def main():
                         'finished learning the previous frame (0.05 measures a busy learner)')
     parser.add_argument('--quick', action='store_true',
                         help='a smoke run (10 samples), into a temporary folder')
+    parser.add_argument('--stages', action='store_true',
+                        help="time each node's work on the path in this process, without DDS "
+                        '(CPU and wall time per stage)')
     parser.add_argument('--results', default=None,
                         help='folder of bench_latency.json and its history (default results/, '
                              'a temporary folder with --quick)')
@@ -228,8 +361,18 @@ def main():
         args.samples = min(args.samples, 10)
     folder = args.results or (tempfile.mkdtemp(prefix='bench_latency_') if args.quick
                               else 'results')
-    args.output = os.path.join(folder, 'bench_latency.json')
-    report = run(args.samples, args.budget, args.seed, args.output, args.gap)
+    if args.stages:
+        output = os.path.join(folder, 'bench_latency_stages.json')
+        report = stages(args.samples, args.budget, args.seed, output, args.gap)
+        print('\n%-44s %-22s %s' % ('stage (ms, median / p90)', 'CPU (thread_time)', 'wall'))
+        for name, figures in report['stages'].items():
+            print('%-44s %-22s %s' % (name, *('%.3f / %.3f' % (figures[clock]['median'],
+                                                               figures[clock]['p90'])
+                                              for clock in ('cpu_ms', 'wall_ms'))))
+        print('wrote %s' % output)
+        return
+    output = os.path.join(folder, 'bench_latency.json')
+    report = run(args.samples, args.budget, args.seed, output, args.gap)
     goal, learn = report['features_to_goal_ms'], report['features_to_parameters_ms']
     print('\n%-40s %s' % ('figure', 'measured'))
     if learn:
@@ -239,7 +382,7 @@ def main():
           % ('features -> goal (end to end)', goal['median'], goal['p90'], goal['max']))
     print('%-40s %.0f ms: %s' % ('goal', GOAL_MS, 'met' if report['goal_met'] else 'NOT met'))
     print('exit codes: %s' % report['exit_codes'])
-    print('wrote %s' % args.output)
+    print('wrote %s' % output)
 
 
 if __name__ == '__main__':

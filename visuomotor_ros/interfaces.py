@@ -48,8 +48,14 @@ PARAMETERS = (STEREO_FEATURES + ('confidence', 'tiles_l', 'tiles_r', 'sigma_l', 
               + tuple('theta_r_%d' % i for i in range(36)))
 
 
-def _dtype(fields):
-    return np.dtype([(name, '<u4' if name == 'id' else '<f8') for name in fields])
+def _layout(fields):
+    """Return the packed layout of a table: its dtype (``id`` UINT32, then FLOAT64 values).
+
+    The dtype ``[('id', '<u4'), ('values', '<f8', (k,))]`` (``k = len(fields) - 1``)
+    has the bytes of one named field after the other, so a table of n points is
+    written in two assignments; the fields' offsets are ``4 + 8 j``.
+    """
+    return np.dtype([('id', '<u4'), ('values', '<f8', (len(fields) - 1,))])
 
 
 def table_message(fields, ids, values, stamp=None, frame_id=''):
@@ -61,21 +67,20 @@ def table_message(fields, ids, values, stamp=None, frame_id=''):
     values = np.asarray(values, dtype=np.float64).reshape(len(ids), len(fields) - 1)
     if np.any(ids < 0) or len(np.unique(ids)) != len(ids):
         raise ValueError('target ids must be distinct and non-negative')
-    dtype = _dtype(fields)
-    table = np.zeros(len(ids), dtype=dtype)
+    dtype = _layout(fields)
+    table = np.empty(len(ids), dtype=dtype)
     table['id'] = ids
-    for k, name in enumerate(fields[1:]):
-        table[name] = values[:, k]
+    table['values'] = values
     message = PointCloud2()
     if stamp is not None:
         message.header.stamp = stamp
     message.header.frame_id = frame_id
     message.height = 1
     message.width = len(ids)
-    message.fields = [PointField(name=name, offset=dtype.fields[name][1],
-                                 datatype=PointField.UINT32 if name == 'id'
-                                 else PointField.FLOAT64, count=1)
-                      for name in fields]
+    message.fields = [PointField(name=fields[0], offset=0, datatype=PointField.UINT32,
+                                 count=1)] + [
+        PointField(name=name, offset=4 + 8 * j, datatype=PointField.FLOAT64, count=1)
+        for j, name in enumerate(fields[1:])]
     message.is_bigendian = False
     message.point_step = dtype.itemsize
     message.row_step = dtype.itemsize * len(ids)
@@ -89,7 +94,9 @@ def table_from_message(message, fields):
 
     Raises :class:`~visuomotor_ros.conversions.InvalidMessage` 'layout' (a
     ``ValueError``) for a malformed layout: missing or repeated fields, wrong
-    types, offsets or sizes that do not match the data, or height != 1.
+    types, offsets or sizes that do not match the data, or height != 1. The
+    fields may lie anywhere in a point (any offsets, other fields between):
+    every value column is gathered from its offset in one indexing of the bytes.
     """
     by_name = {f.name: f for f in message.fields}
     if len(by_name) != len(message.fields):
@@ -104,25 +111,22 @@ def table_from_message(message, fields):
     if len(message.data) != n * step or (n and step <= 0):
         raise InvalidMessage('layout', 'table data is %d bytes, expected width %d x point_step '
                              '%d' % (len(message.data), n, step))
-    data = np.frombuffer(bytes(message.data), dtype=np.uint8).reshape(n, step) if n else None
-    ids = np.zeros(n, dtype=np.int64)
-    values = np.zeros((n, len(fields) - 1))
+    offsets = np.empty(len(fields), dtype=np.int64)
+    types = (PointField.UINT32, PointField.FLOAT64)
     for k, name in enumerate(fields):
         field = by_name[name]
-        want = PointField.UINT32 if name == 'id' else PointField.FLOAT64
-        size = 4 if name == 'id' else 8
-        if field.datatype != want or field.count != 1 or field.offset + size > step:
+        size = 4 if k == 0 else 8
+        if field.datatype != types[k > 0] or field.count != 1 or field.offset + size > step:
             raise InvalidMessage('layout', 'table field %s has the wrong type, count or offset'
                                  % name)
-        if not n:
-            continue
-        raw = np.ascontiguousarray(data[:, field.offset:field.offset + size])
-        column = raw.view('<u4' if name == 'id' else '<f8')[:, 0]
-        if name == 'id':
-            ids = column.astype(np.int64)
-        else:
-            values[:, k - 1] = column
-    return ids, values
+        offsets[k] = field.offset
+    if not n:
+        return np.zeros(0, dtype=np.int64), np.zeros((0, len(fields) - 1))
+    data = np.frombuffer(message.data, dtype=np.uint8).reshape(n, step)
+    ids = np.ascontiguousarray(data[:, offsets[0] + np.arange(4)]).view('<u4')[:, 0]
+    raw = data[:, offsets[1:, None] + np.arange(8)]                # (n, k, 8) bytes
+    values = np.ascontiguousarray(raw).view('<f8')[..., 0].astype(np.float64)
+    return ids.astype(np.int64), values
 
 
 def features_message(features, stamp=None, frame_id=''):
@@ -183,11 +187,9 @@ def parameters_from_message(message, width=None, height=None):
                          % confidence[~((confidence >= 0.0) & (confidence <= 1.0))][:3])
     if np.any(np.isinf(values[:, 9:])):
         raise ValueError('parameters contain Inf')
-    table = {}
-    for i, row in zip(ids.tolist(), values):
-        theta = np.stack([row[9:45], row[45:81]])
-        table[int(i)] = (row[:4].copy(), float(row[4]), theta)
-    return table
+    thetas = values[:, 9:].reshape(len(ids), 2, 36)
+    return {i: (state, c, theta) for i, state, c, theta in zip(
+        ids.tolist(), states.copy(), confidence.tolist(), thetas)}
 
 
 def predicted_after(parameters, goal, motion):
