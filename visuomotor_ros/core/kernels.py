@@ -572,9 +572,15 @@ def solver_refine(thetas, current, goal, row_weights, H, loss, scale, max_iterat
                   tolerance):
     """Levenberg-Marquardt (IRLS if robust) on SE(3) from ``H``; return ``(H, cost)``.
 
-    ``solver._refine`` documents it; the rotation of the returned H is not
-    re-projected on SO(3) here (the caller does). The normal equations are an
-    inlined helper; the damped step and the in-front check stay in this body:
+    Each iteration weighs the targets by the loss (IRLS), solves the damped
+    normal equations for a twist, and accepts the step if it lowers the cost
+    with every point still in front (damping / 10), else retries with damping
+    x 10. It stops when a step is below ``tolerance`` in both parts, when no
+    step lowers the cost, or after ``max_iterations``. The rotation of the
+    returned H is not re-projected on SO(3) here (:func:`_rigid` does).
+
+    The normal equations are an inlined helper; the damped step and the
+    in-front check stay in this body:
     as ``inline='always'`` helpers too they made it 2.3-2.5 % slower (CPU time,
     paired runs of 60 refinements; the normal equations' helper alone: within
     noise).
@@ -624,6 +630,101 @@ def solver_refine(thetas, current, goal, row_weights, H, loss, scale, max_iterat
         if small:
             break
     return H, cost
+
+
+@njit(cache=True)
+def _rigid(H):
+    """Return ``H`` (4, 4) with its rotation block replaced by the nearest rotation.
+
+    Products of steps drift from SO(3) by rounding only, so the block ``R``
+    is near a rotation with ``det R > 0``; its nearest rotation (the
+    orthogonal polar factor, what an SVD gives) is the limit of Newton's
+    iteration ``R <- (R + R^-T) / 2``, which converges quadratically from
+    there (``R^-T`` is the cofactor matrix over the determinant).
+    """
+    out = H.copy()
+    R = H[:3, :3].copy()
+    C = np.empty((3, 3))
+    for _ in range(30):
+        for i in range(3):
+            for j in range(3):
+                i1, i2, j1, j2 = (i + 1) % 3, (i + 2) % 3, (j + 1) % 3, (j + 2) % 3
+                C[i, j] = R[i1, j1] * R[i2, j2] - R[i1, j2] * R[i2, j1]
+        det = R[0, 0] * C[0, 0] + R[0, 1] * C[0, 1] + R[0, 2] * C[0, 2]
+        change = 0.0
+        for i in range(3):
+            for j in range(3):
+                value = 0.5 * (R[i, j] + C[i, j] / det)
+                change = max(change, abs(value - R[i, j]))
+                out[i, j] = value
+        R[:, :] = out[:3, :3]
+        if not change > 1e-15:
+            break
+    return out
+
+
+@njit(cache=True)
+def _solve_from(thetas, current, goal, row_weights, H, loss, scale, max_iterations, tolerance):
+    """Return ``(H, cost)`` refined from ``H``; Cauchy's also from Huber's, the lower cost.
+
+    The redescending loss is not convex: it runs from the start and from the
+    (convex) Huber solution; on equal costs the run from the start wins.
+    """
+    H1, cost1 = solver_refine(thetas, current, goal, row_weights, H, loss, scale,
+                              max_iterations, tolerance)
+    H1 = _rigid(H1)
+    if loss != CAUCHY:
+        return H1, cost1
+    Hh, _ = solver_refine(thetas, current, goal, row_weights, H, HUBER, scale,
+                          max_iterations, tolerance)
+    H2, cost2 = solver_refine(thetas, current, goal, row_weights, _rigid(Hh), CAUCHY, scale,
+                              max_iterations, tolerance)
+    if cost2 < cost1:
+        return _rigid(H2), cost2
+    return H1, cost1
+
+
+@njit(cache=True)
+def _rms(thetas, current, goal, H):
+    """Return the RMS (px) of predicted minus goal over all 4 n coordinates (unweighted)."""
+    r = solver_residual(thetas, current, goal, H)[0]
+    return np.sqrt(np.mean(r * r))
+
+
+@njit('Tuple((float64[:, ::1], float64))(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], '
+      'float64[::1], float64[:, ::1], boolean, int64, float64, int64, float64, float64)',
+      cache=True)
+def solver_solve(thetas, current, goal, row_weights, start, has_start, loss, scale,
+                 max_iterations, tolerance, restart_px):
+    """Return the best motion (4, 4) from the linear ``start`` and the identity, and its RMS.
+
+    The refinement (``solver.solve_transform``): Levenberg-Marquardt (IRLS if
+    robust, :func:`solver_refine`) on SE(3), each result's rotation projected
+    (:func:`_rigid`). The run from ``start`` (if ``has_start``) counts only if
+    it keeps every point in front of the cameras; the identity is tried when
+    there is none or it ends with an RMS above ``restart_px``; the lower cost
+    wins. Loss codes as :func:`solver_refine`'s.
+    """
+    identity = np.eye(4)
+    front = solver_residual(thetas, current, goal, identity)[2]
+    found = False
+    best, cost = identity, np.inf
+    if has_start:
+        moved = solver_residual(thetas, current, goal, start)[2]
+        found = True
+        for i in range(front.shape[0]):
+            for c in range(2):
+                if not moved[i, c] * front[i, c] > 0.0:
+                    found = False
+        if found:
+            best, cost = _solve_from(thetas, current, goal, row_weights, start, loss, scale,
+                                     max_iterations, tolerance)
+    if not found or _rms(thetas, current, goal, best) > restart_px:
+        other, other_cost = _solve_from(thetas, current, goal, row_weights, identity, loss,
+                                        scale, max_iterations, tolerance)
+        if not found or other_cost < cost:
+            best, cost = other, other_cost
+    return best, _rms(thetas, current, goal, best)
 
 
 # --------------------------------------------------------- the bootstrap buffers (Sec. IV)

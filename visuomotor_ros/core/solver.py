@@ -23,8 +23,6 @@ does not reach a small residual, the refinement is also started from the
 identity and the better result kept.
 """
 
-from dataclasses import dataclass
-
 import numpy as np
 
 from visuomotor_ros.core import kernels
@@ -148,29 +146,6 @@ def check_rank(J, what):
                          'zero-weighted parameters)' % (what, rank))
 
 
-def _refine(thetas, current, goal, row_weights, H, loss, scale, max_iterations, tolerance):
-    """Levenberg-Marquardt (IRLS if robust) on SE(3) from ``H``; return ``(H, cost)``.
-
-    Compiled (``kernels.solver_refine``): each iteration weighs the targets by
-    the loss (IRLS), solves the damped normal equations for a twist, and
-    accepts the step if it lowers the cost with every point still in front
-    (damping / 10), else retries with damping x 10. It stops when a step is
-    below ``tolerance`` in both parts, when no step lowers the cost, or after
-    ``max_iterations``.
-    """
-    H, cost = kernels.solver_refine(thetas, current, goal, row_weights, np.ascontiguousarray(H),
-                                    LOSSES.index(loss), float(scale), int(max_iterations),
-                                    float(tolerance))
-    return _rigid(H), cost
-
-
-def _rigid(H):
-    """Return ``H`` with its rotation block projected on SO(3) (products of steps drift)."""
-    H = H.copy()
-    H[:3, :3] = project_to_so3(H[:3, :3])
-    return H
-
-
 def solve_transform(thetas, current, goal, weights=None, loss='linear', scale=1.0,
                     max_iterations=50, tolerance=1e-12, restart_px=0.5):
     """Return the hand motion that moves the targets' stereo points to their goals (Sec. VI).
@@ -225,11 +200,14 @@ def solve_transform(thetas, current, goal, weights=None, loss='linear', scale=1.
     thetas, current, goal, weights = (np.ascontiguousarray(a) for a in check_solver_inputs(
         thetas, current, goal, weights))
     check_solver_options(thetas, loss, scale)
-    problem = _Problem(thetas, current, goal, np.sqrt(np.repeat(weights, 4)), scale,
-                       max_iterations, tolerance)
-    problem.check_rank()
-    H = problem.best(linear_solution(thetas, current, goal, weights), loss, restart_px)
-    return H, problem.rms(H)
+    row_weights = np.sqrt(np.repeat(weights, 4))
+    check_image_rank(thetas, current, goal, row_weights)
+    start = linear_solution(thetas, current, goal, weights)
+    # The refinements from the linear start and the identity, and the choice, compiled.
+    return kernels.solver_solve(thetas, current, goal, row_weights,
+                                np.eye(4) if start is None else np.ascontiguousarray(start),
+                                start is not None, LOSSES.index(loss), float(scale),
+                                int(max_iterations), float(tolerance), float(restart_px))
 
 
 def check_solver_options(thetas, loss, scale):
@@ -247,67 +225,13 @@ def check_solver_options(thetas, loss, scale):
                          'in the current state (point in the camera plane)')
 
 
-@dataclass(frozen=True)
-class _Problem:
-    """One :func:`solve_transform`: its checked inputs and the refinement's settings.
+def check_image_rank(thetas, current, goal, row_weights):
+    """Raise ``ValueError`` unless the weighted image errors fix all 6 DOF at the identity.
 
     ``thetas`` (n, 2, 36), ``current`` and ``goal`` (n, 4) contiguous;
     ``row_weights`` (4 n,), the square roots of the targets' weights per row.
     """
-
-    thetas: np.ndarray
-    current: np.ndarray
-    goal: np.ndarray
-    row_weights: np.ndarray
-    scale: float
-    max_iterations: int
-    tolerance: float
-
-    def residual(self, H):
-        """Return :func:`_residual` at the motion ``H`` (4, 4)."""
-        return _residual(self.thetas, self.current, self.goal, H)
-
-    def rms(self, H):
-        """Return the RMS (px) of predicted minus goal over all 4 n coordinates (unweighted)."""
-        return float(np.sqrt(np.mean(self.residual(H)[0] ** 2)))
-
-    def check_rank(self):
-        """Raise ``ValueError`` unless the weighted image errors fix all 6 DOF at the identity."""
-        identity = np.eye(4)
-        _, predicted, denominator = self.residual(identity)
-        check_rank(_jacobian(self.thetas, predicted, denominator, identity)
-                   * self.row_weights[:, None], 'the image errors')
-
-    def refine(self, H, loss):
-        """Return :func:`_refine` from ``H`` with ``loss``: ``(H, cost)``."""
-        return _refine(self.thetas, self.current, self.goal, self.row_weights, H, loss,
-                       self.scale, self.max_iterations, self.tolerance)
-
-    def solve_from(self, H, loss):
-        """Return ``(H, cost)`` refined from ``H``; Cauchy's also from Huber's, the lower cost.
-
-        The redescending loss is not convex: it runs from the start and from
-        the (convex) Huber solution.
-        """
-        if loss != 'cauchy':
-            return self.refine(H, loss)
-        return min(self.refine(H, loss), self.refine(self.refine(H, 'huber')[0], loss),
-                   key=lambda x: x[1])
-
-    def best(self, start, loss, restart_px):
-        """Return the best motion (4, 4) from the linear ``start`` (or None) and the identity.
-
-        The run from ``start`` counts only if it keeps every point in front of
-        the cameras; the identity is tried when there is none or it ends with an
-        RMS above ``restart_px``; the lower cost wins.
-        """
-        identity = np.eye(4)
-        denominator = self.residual(identity)[2]
-        best = None
-        if start is not None and np.all(self.residual(start)[2] * denominator > 0.0):
-            best = self.solve_from(start, loss)
-        if best is None or self.rms(best[0]) > restart_px:
-            other = self.solve_from(identity, loss)
-            if best is None or other[1] < best[1]:
-                best = other
-        return best[0]
+    identity = np.eye(4)
+    _, predicted, denominator = _residual(thetas, current, goal, identity)
+    check_rank(_jacobian(thetas, predicted, denominator, identity) * row_weights[:, None],
+               'the image errors')
