@@ -188,13 +188,14 @@ def parameter_rows(learner, features, pose=None):
         confidences = [learner.confidence(s) for s in states]  # with the parameters
     wrong = (np.zeros(len(ids), dtype=bool) if pose is None
              else mistracked_targets(learner, ids, states, pose))
-    rows = []
-    for state, confidence, mistracked in zip(states, confidences, wrong):
-        value = 0.0 if mistracked else confidence.value
-        rows.append(np.concatenate([state, [value], confidence.tiles,
-                                    confidence.sigma_px, *confidence.parameters]))
-    return ids, np.array(rows).reshape(len(ids), len(PARAMETERS) - 1), \
-        [i for i, w in zip(ids, wrong) if w]
+    rows = np.empty((len(ids), len(PARAMETERS) - 1))
+    if len(ids):
+        rows[:, :4] = states
+        rows[:, 4] = np.where(wrong, 0.0, [c.value for c in confidences])
+        rows[:, 5:7] = [c.tiles for c in confidences]
+        rows[:, 7:9] = [c.sigma_px for c in confidences]
+        rows[:, 9:] = np.reshape([c.parameters for c in confidences], (len(ids), -1))
+    return ids, rows, [i for i, w in zip(ids, wrong) if w]
 
 
 def rejection_values(counts, time_jumps):
@@ -370,12 +371,12 @@ class LearnerNode(SpecParameters, Node):
             self.previous = None
         ros_stamp = stamp_from_nanoseconds(stamp)
         ids, rows, mistracked = parameter_rows(self.learner, features, pose)
+        self.parameters_pub.publish(table_message(PARAMETERS, ids, rows, ros_stamp,
+                                                  header.frame_id))
         if mistracked:
             self.log.warn('targets_mistracked', 'targets %s at %d ns are far from where the rig '
                           'model images them (a jump or a wrong id): rated with confidence 0'
                           % (mistracked, stamp))
-        self.parameters_pub.publish(table_message(PARAMETERS, ids, rows, ros_stamp,
-                                                  header.frame_id))
         if self.previous is not None:
             motion = invert_transform(pose) @ self.previous[2]
             ids, rows = predicted_rows(self.learner, self.previous[1], features, motion)
