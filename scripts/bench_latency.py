@@ -13,8 +13,12 @@ features -> learner (learn + parameters) -> servo (solve) -> goal.
 
 Figures (wall time, this process's clock at publish and at receipt):
 
-- features -> parameters (the learner's share, incl. its learning of the frame),
-- features -> goal (end to end), median / p90 / max, against the goal of 5 ms.
+- features -> parameters (the learner's share),
+- features -> goal (end to end), median / p90 / max, against the goal of 5 ms,
+- the transport floor (``floor_ms``): both figures through two stand-in
+  processes that answer at once with prebuilt messages of the same sizes
+  (``rclpy.spin``, the same topics), measured first in the same run: what
+  DDS and rclpy's executors take without any work of the nodes.
 
 ``--stages`` measures instead, in this process and without DDS, what each
 node does on the path (the same functions in the same order: rclpy's
@@ -124,6 +128,82 @@ def write_report(report, output, keys):
         stream.write(json.dumps({key: report[key] for key in keys}) + '\n')
 
 
+def relay(kind):
+    """Run a stand-in node doing no work: 'learner' answers features, 'servo' parameters.
+
+    The transport floor of the path (``--floor`` in the report): the same
+    topics, messages of the same sizes and the same executor (``rclpy.spin``)
+    as the real nodes, each message answered at once with a prebuilt one.
+    """
+    import rclpy
+    from geometry_msgs.msg import PoseStamped
+    from rclpy.executors import ExternalShutdownException
+    from rclpy.qos import QoSProfile
+    from sensor_msgs.msg import PointCloud2
+    from visuomotor_ros.interfaces import PARAMETERS, table_message
+
+    rclpy.init()
+    node = rclpy.create_node('bench_latency_relay_' + kind)
+    if kind == 'learner':
+        publisher = node.create_publisher(PointCloud2, 'visuomotor/parameters', 10)
+        tables = {}
+
+        def answer(message):
+            n = message.width
+            if n not in tables:
+                tables[n] = table_message(PARAMETERS, range(n), np.zeros((n, len(PARAMETERS) - 1)))
+            tables[n].header = message.header
+            publisher.publish(tables[n])
+        node.create_subscription(PointCloud2, 'features', answer, QoSProfile(depth=3))
+    else:
+        publisher = node.create_publisher(PoseStamped, 'goal_pose', 10)
+        goal = PoseStamped()
+        goal.pose.orientation.w = 1.0
+
+        def answer(message):
+            goal.header = message.header
+            publisher.publish(goal)
+        node.create_subscription(PointCloud2, 'visuomotor/parameters', answer,
+                                 QoSProfile(depth=5))
+    try:
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+
+
+def floor(probe, samples, features, gap):
+    """Return the features -> goal and features -> parameters times (ms) through relays."""
+    from visuomotor_ros.conversions import stamp_from_nanoseconds
+    from visuomotor_ros.interfaces import features_message
+    processes = [subprocess.Popen([sys.executable, os.path.abspath(__file__), '--relay', kind])
+                 for kind in ('learner', 'servo')]
+    goal, parameters = [], []
+    try:
+        time.sleep(3.0)  # discovery
+        for _ in range(samples * 2):
+            if len(goal) >= samples:
+                break
+            message = features_message(features, stamp_from_nanoseconds(time.time_ns()), FRAME)
+            probe.event.clear()
+            probe.parameters_at, probe.goal = None, None
+            sent = time.perf_counter()
+            probe.features_pub.publish(message)
+            if probe.event.wait(2.0):
+                goal.append((probe.goal[0] - sent) * 1e3)
+                if probe.parameters_at is not None:
+                    parameters.append((probe.parameters_at - sent) * 1e3)
+            time.sleep(gap)
+    finally:
+        for process in processes:
+            process.send_signal(signal.SIGINT)
+        for process in processes:
+            process.wait(timeout=20)
+    return goal, parameters
+
+
 def run(samples, budget, seed, output, gap=0.3):
     """Measure ``samples`` features -> goal passes; return the report."""
     import rclpy
@@ -148,9 +228,6 @@ def run(samples, budget, seed, output, gap=0.3):
     }
     goal_view = dataclasses.replace(rig, noise=0.0).observe(home, targets)
     latencies, learner_share, errors = [], [], []
-    logs = {name: open(os.path.join(folder, name + '.log'), 'w') for name in commands}
-    processes = {name: subprocess.Popen(command, stdout=logs[name], stderr=subprocess.STDOUT)
-                 for name, command in commands.items()}
     rclpy.init()
     node = rclpy.create_node('bench_latency_probe')
     probe = Probe(node)
@@ -158,7 +235,14 @@ def run(samples, budget, seed, output, gap=0.3):
     executor.add_node(node)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()
+    processes = {}
+    logs = {name: open(os.path.join(folder, name + '.log'), 'w') for name in commands}
     try:
+        print('the transport floor (relays that do no work) ...', flush=True)
+        floor_goal, floor_parameters = floor(probe, samples, goal_view, gap)
+        processes = {name: subprocess.Popen(command, stdout=logs[name],
+                                            stderr=subprocess.STDOUT)
+                     for name, command in commands.items()}
         time.sleep(3.0)  # discovery
         start = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
         E = start
@@ -214,6 +298,12 @@ def run(samples, budget, seed, output, gap=0.3):
         'features_to_parameters_ms': {'median': float(np.median(learner_share)),
                                       'p90': float(np.percentile(learner_share, 90))}
         if learner_share else None,
+        'floor_ms': {
+            'features_to_goal': {'median': float(np.median(floor_goal)),
+                                 'p90': float(np.percentile(floor_goal, 90))},
+            'features_to_parameters': {'median': float(np.median(floor_parameters)),
+                                       'p90': float(np.percentile(floor_parameters, 90))}}
+        if floor_goal and floor_parameters else None,
         'goal_ms': GOAL_MS,
         'goal_met': bool(np.median(lat) <= GOAL_MS),
         'exit_codes': codes,
@@ -221,7 +311,7 @@ def run(samples, budget, seed, output, gap=0.3):
     }
     report['time'] = time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())
     write_report(report, output, ('time', 'samples', 'budget', 'gap_s', 'features_to_goal_ms',
-                                  'features_to_parameters_ms', 'goal_met'))
+                                  'features_to_parameters_ms', 'floor_ms', 'goal_met'))
     return report
 
 
@@ -368,10 +458,14 @@ def main():
     parser.add_argument('--stages', action='store_true',
                         help="time each node's work on the path in this process, without DDS "
                         '(CPU and wall time per stage)')
+    parser.add_argument('--relay', choices=('learner', 'servo'), help=argparse.SUPPRESS)
     parser.add_argument('--results', default=None,
                         help='folder of bench_latency.json and its history (default results/, '
                              'a temporary folder with --quick)')
     args = parser.parse_args()
+    if args.relay:
+        relay(args.relay)
+        return
     if args.quick:
         args.samples = min(args.samples, 10)
     folder = args.results or (tempfile.mkdtemp(prefix='bench_latency_') if args.quick
@@ -395,6 +489,11 @@ def main():
               % ('features -> parameters (learner)', learn['median'], learn['p90']))
     print('%-40s %.2f / %.2f / %.2f ms (median / p90 / max)'
           % ('features -> goal (end to end)', goal['median'], goal['p90'], goal['max']))
+    if report['floor_ms']:
+        for name, figures in report['floor_ms'].items():
+            print('%-40s %.2f / %.2f ms (median / p90)'
+                  % ('transport floor: %s' % name.replace('_', ' '), figures['median'],
+                     figures['p90']))
     print('%-40s %.0f ms: %s' % ('goal', GOAL_MS, 'met' if report['goal_met'] else 'NOT met'))
     print('exit codes: %s' % report['exit_codes'])
     print('wrote %s' % output)
