@@ -107,7 +107,10 @@ class Probe:
         self.event = threading.Event()
         self.parameters_at = None
         self.goal = None
-        node.create_subscription(PointCloud2, 'visuomotor/parameters', self._on_parameters, 10)
+        # Only the arrival time counts: taken raw, not converted (the conversion of 86
+        # fields would compete for the cores with the servo it measures).
+        node.create_subscription(PointCloud2, 'visuomotor/parameters', self._on_parameters, 10,
+                                 raw=True)
         node.create_subscription(PoseStamped, 'goal_pose', self._on_goal, 10)
 
     def _on_parameters(self, message):
