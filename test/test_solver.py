@@ -304,3 +304,95 @@ def test_bad_options_raise():
     bad[0, 0, 24] = -1.0                              # theta_c . phi(I) = -1: 1 + w1 = 0
     with pytest.raises(ValueError, match='denominator'):
         solve_transform(bad, current, goal)
+
+
+# -- the compiled refinement against a numpy reference -----------------------------------------
+
+def reference_refinement(thetas, current, goal, weights, loss, scale, restart_px=0.5,
+                         max_iterations=50, tolerance=1e-12):
+    """Return the best motion (4, 4) as solve_transform's refinement did in numpy.
+
+    Each run is ``kernels.solver_refine``, its rotation projected by the SVD
+    (``geometry.project_to_so3``); Cauchy runs from the start and from the
+    Huber solution; the identity is tried when the linear start is missing,
+    puts a point behind a camera, or ends above ``restart_px``; lower cost wins.
+    """
+    from visuomotor_ros.core import kernels
+    row_weights = np.sqrt(np.repeat(weights, 4))
+
+    def refine(H, name):
+        H, cost = kernels.solver_refine(thetas, current, goal, row_weights, H,
+                                        solver.LOSSES.index(name), scale, max_iterations,
+                                        tolerance)
+        H = H.copy()
+        H[:3, :3] = geometry.project_to_so3(H[:3, :3])
+        return H, cost
+
+    def solve_from(H):
+        if loss != 'cauchy':
+            return refine(H, loss)
+        return min(refine(H, loss), refine(refine(H, 'huber')[0], loss), key=lambda x: x[1])
+
+    def rms(H):
+        return np.sqrt(np.mean(solver._residual(thetas, current, goal, H)[0] ** 2))
+
+    start = solver.linear_solution(thetas, current, goal, weights)
+    front = solver._residual(thetas, current, goal, np.eye(4))[2]
+    best = None
+    if start is not None and np.all(solver._residual(thetas, current, goal, start)[2]
+                                    * front > 0.0):
+        best = solve_from(start)
+    if best is None or rms(best[0]) > restart_px:
+        other = solve_from(np.eye(4))
+        if best is None or other[1] < best[1]:
+            best = other
+    return best[0]
+
+
+def test_compiled_refinement_equals_the_numpy_reference():
+    # Noisy goals with a target 30 px off in every third problem, 3 to 8 targets, every loss
+    # and restart: measured worst 1.0e-8 (m, or rotation entries) here, the size of the
+    # reference's own sensitivity (it moves by up to 1.7e-8 when the goals change by 1e-16
+    # relative: Cauchy's flat minima); the bound is ten times that.
+    rng = np.random.default_rng(50)
+    worst, compared = 0.0, 0
+    for k in range(60):
+        thetas, current, goal, _ = scenario(rng, int(rng.integers(3, 9)))
+        thetas = thetas * (1.0 + rng.normal(scale=0.01, size=thetas.shape))
+        goal = goal + rng.normal(scale=0.3, size=goal.shape)
+        if k % 3 == 0:
+            goal[0] += 30.0
+        for loss in solver.LOSSES:
+            for restart_px in (0.5, 0.0, np.inf):
+                try:
+                    H_hat, residual = solve_transform(thetas, current, goal, loss=loss,
+                                                      scale=2.0, restart_px=restart_px)
+                except ValueError:
+                    continue
+                H_ref = reference_refinement(thetas, current, goal, np.ones(len(goal)), loss,
+                                             2.0, restart_px)
+                assert_proper(H_hat)
+                assert residual == pytest.approx(
+                    np.sqrt(np.mean(residuals(thetas, current, goal, H_hat) ** 2)), rel=1e-9)
+                worst = max(worst, np.abs(H_hat - H_ref).max())
+                compared += 1
+    print('compiled vs numpy refinement: %d problems compared (of %d), worst %.2g'
+          % (compared, 60 * 9, worst))
+    assert compared >= 0.5 * 60 * 9
+    assert worst < 1e-7
+
+
+def test_compiled_projection_is_the_nearest_rotation():
+    # kernels._rigid (Newton's polar iteration) against the SVD's nearest rotation, on
+    # rotations drifted as products of steps drift (1e-12) and further (1e-3).
+    from visuomotor_ros.core import kernels
+    rng = np.random.default_rng(51)
+    for drift in (1e-12, 1e-6, 1e-3):
+        for _ in range(50):
+            H = geometry.random_transform(rng, np.pi, 0.5)
+            H[:3, :3] += rng.normal(scale=drift, size=(3, 3))
+            projected = kernels._rigid(np.ascontiguousarray(H))
+            assert_proper(projected)
+            np.testing.assert_allclose(projected[:3, :3], geometry.project_to_so3(H[:3, :3]),
+                                       rtol=0.0, atol=1e-14)
+            np.testing.assert_array_equal(projected[:3, 3], H[:3, 3])

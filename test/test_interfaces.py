@@ -1,0 +1,117 @@
+"""The PointCloud2 tables of visuomotor_ros.interfaces: their bytes and their parsing.
+
+The reference for both is the per-field reading of the bytes with ``struct``
+(little-endian UINT32 id, FLOAT64 values), independent of the numpy layouts
+the module uses.
+"""
+
+import struct
+
+import numpy as np
+import pytest
+from sensor_msgs.msg import PointCloud2, PointField
+
+from visuomotor_ros import interfaces
+from visuomotor_ros.conversions import InvalidMessage
+
+LAYOUTS = (interfaces.STEREO_FEATURES, interfaces.PREDICTED_FEATURES,
+           interfaces.SERVO_PREDICTION, interfaces.PARAMETERS)
+
+
+def read_fields(message, fields):
+    """Return ids and values of ``fields`` read one by one with ``struct`` (the reference)."""
+    by_name = {f.name: f for f in message.fields}
+    data = bytes(message.data)
+    ids, values = [], []
+    for k in range(message.width):
+        base = k * message.point_step
+        ids.append(struct.unpack_from('<I', data, base + by_name[fields[0]].offset)[0])
+        values.append([struct.unpack_from('<d', data, base + by_name[name].offset)[0]
+                       for name in fields[1:]])
+    return np.array(ids, dtype=np.int64), np.array(values).reshape(len(ids), len(fields) - 1)
+
+
+@pytest.mark.parametrize('fields', LAYOUTS, ids=lambda f: '%d fields' % len(f))
+def test_tables_hold_their_values_field_by_field(fields):
+    rng = np.random.default_rng(60)
+    for n in (0, 1, 4, 17):
+        ids = rng.permutation(1000)[:n]
+        values = rng.normal(scale=100.0, size=(n, len(fields) - 1))
+        values[rng.random(values.shape) < 0.05] = np.nan
+        message = interfaces.table_message(fields, ids, values, frame_id='f')
+        assert [f.name for f in message.fields] == list(fields)
+        assert message.point_step == 4 + 8 * (len(fields) - 1)
+        assert message.row_step == n * message.point_step == len(message.data)
+        assert message.is_dense == bool(np.all(np.isfinite(values)))
+        ref_ids, ref_values = read_fields(message, fields)
+        np.testing.assert_array_equal(ref_ids, ids)
+        np.testing.assert_array_equal(ref_values, values)
+        got_ids, got_values = interfaces.table_from_message(message, fields)
+        assert got_ids.dtype == np.int64 and got_values.dtype == np.float64
+        np.testing.assert_array_equal(got_ids, ids)
+        np.testing.assert_array_equal(got_values, values)
+
+
+def scattered_table(rng, fields, n):
+    """Return a table whose fields lie at random offsets (any order, padding, extra fields)."""
+    names = list(fields) + ['extra_%d' % k for k in range(int(rng.integers(0, 3)))]
+    rng.shuffle(names)
+    offsets, position = {}, 0
+    for name in names:
+        position += int(rng.integers(0, 5))      # padding, unaligned offsets
+        offsets[name] = position
+        position += 4 if name == fields[0] else 8
+    step = position + int(rng.integers(0, 6))
+    ids = rng.permutation(10 ** 6)[:n].astype(np.int64)
+    values = rng.normal(scale=300.0, size=(n, len(fields) - 1))
+    data = bytearray(rng.integers(0, 256, size=n * step, dtype=np.uint8).tobytes())
+    for k in range(n):
+        struct.pack_into('<I', data, k * step + offsets[fields[0]], int(ids[k]))
+        for j, name in enumerate(fields[1:]):
+            struct.pack_into('<d', data, k * step + offsets[name], values[k, j])
+    message = PointCloud2(height=1, width=n, point_step=step, row_step=n * step,
+                          data=bytes(data), is_bigendian=False)
+    message.fields = [PointField(name=name, offset=offsets[name], count=1,
+                                 datatype=PointField.UINT32 if name == fields[0]
+                                 else PointField.FLOAT64)
+                      for name in names]
+    return message, ids, values
+
+
+@pytest.mark.parametrize('fields', LAYOUTS, ids=lambda f: '%d fields' % len(f))
+def test_fields_are_read_at_their_offsets_in_any_layout(fields):
+    # Other publishers may order, pad and extend a table as they like: every value is read
+    # at its field's offset (100 seeded layouts, each of 0 to 6 points).
+    rng = np.random.default_rng(61)
+    for _ in range(100):
+        message, ids, values = scattered_table(rng, fields, int(rng.integers(0, 7)))
+        got_ids, got_values = interfaces.table_from_message(message, fields)
+        np.testing.assert_array_equal(got_ids, ids)
+        np.testing.assert_array_equal(got_values, values)
+        np.testing.assert_array_equal(read_fields(message, fields)[1], values)
+
+
+def test_a_field_beyond_the_point_is_a_layout_error():
+    rng = np.random.default_rng(62)
+    message, _, _ = scattered_table(rng, interfaces.STEREO_FEATURES, 3)
+    field = next(f for f in message.fields if f.name == 'ry')
+    field.offset = message.point_step - 7
+    with pytest.raises(InvalidMessage, match='wrong type, count or offset'):
+        interfaces.table_from_message(message, interfaces.STEREO_FEATURES)
+
+
+def test_parameters_round_trip_per_target():
+    rng = np.random.default_rng(63)
+    n = 5
+    rows = rng.normal(size=(n, len(interfaces.PARAMETERS) - 1))
+    rows[:, :4] = rng.uniform(0.0, 400.0, size=(n, 4))
+    rows[:, 4] = rng.uniform(0.0, 1.0, size=n)
+    ids = rng.permutation(50)[:n]
+    table = interfaces.parameters_from_message(
+        interfaces.table_message(interfaces.PARAMETERS, ids, rows), 640, 480)
+    assert sorted(table) == sorted(int(i) for i in ids)
+    for i, row in zip(ids, rows):
+        state, confidence, theta = table[int(i)]
+        assert isinstance(confidence, float) and confidence == row[4]
+        np.testing.assert_array_equal(state, row[:4])
+        np.testing.assert_array_equal(theta, np.stack([row[9:45], row[45:81]]))
