@@ -573,14 +573,12 @@ def solver_refine(thetas, current, goal, row_weights, H, loss, scale, max_iterat
     """Levenberg-Marquardt (IRLS if robust) on SE(3) from ``H``; return ``(H, cost)``.
 
     Each iteration weighs the targets by the loss (IRLS), solves the damped
-    normal equations for a twist, and accepts the step if it lowers the cost
-    with every point still in front (damping / 10), else retries with damping
-    x 10. It stops when a step is below ``tolerance`` in both parts, when no
-    step lowers the cost, or after ``max_iterations``. The rotation of the
-    returned H is not re-projected on SO(3) here (:func:`_rigid` does).
-
-    The normal equations are an inlined helper; the damped step and the
-    in-front check stay in this body:
+    normal equations for a twist, accepts the step if it lowers the cost with
+    every point still in front (damping / 10), else retries (damping x 10);
+    it stops when a step is below ``tolerance`` in both parts, when no step
+    lowers the cost, or after ``max_iterations``. H's rotation is not
+    re-projected here (:func:`_rigid` does). The normal equations are an
+    inlined helper; the damped step and the in-front check stay in this body:
     as ``inline='always'`` helpers too they made it 2.3-2.5 % slower (CPU time,
     paired runs of 60 refinements; the normal equations' helper alone: within
     noise).

@@ -200,10 +200,8 @@ def solve_transform(thetas, current, goal, weights=None, loss='linear', scale=1.
     thetas, current, goal, weights = (np.ascontiguousarray(a) for a in check_solver_inputs(
         thetas, current, goal, weights))
     check_solver_options(thetas, loss, scale)
-    row_weights = np.sqrt(np.repeat(weights, 4))
-    check_image_rank(thetas, current, goal, row_weights)
+    row_weights = check_image_rank(thetas, current, goal, weights)
     start = linear_solution(thetas, current, goal, weights)
-    # The refinements from the linear start and the identity, and the choice, compiled.
     return kernels.solver_solve(thetas, current, goal, row_weights,
                                 np.eye(4) if start is None else np.ascontiguousarray(start),
                                 start is not None, LOSSES.index(loss), float(scale),
@@ -225,13 +223,16 @@ def check_solver_options(thetas, loss, scale):
                          'in the current state (point in the camera plane)')
 
 
-def check_image_rank(thetas, current, goal, row_weights):
-    """Raise ``ValueError`` unless the weighted image errors fix all 6 DOF at the identity.
+def check_image_rank(thetas, current, goal, weights):
+    """Return the row weights (4 n,) if the weighted image errors fix all 6 DOF at the identity.
 
-    ``thetas`` (n, 2, 36), ``current`` and ``goal`` (n, 4) contiguous;
-    ``row_weights`` (4 n,), the square roots of the targets' weights per row.
+    ``thetas`` (n, 2, 36), ``current`` and ``goal`` (n, 4) contiguous,
+    ``weights`` (n,); the row weights are the square roots of the targets'
+    weights, per coordinate. Raises ``ValueError`` (:func:`check_rank`) if not.
     """
+    row_weights = np.sqrt(np.repeat(weights, 4))
     identity = np.eye(4)
     _, predicted, denominator = _residual(thetas, current, goal, identity)
     check_rank(_jacobian(thetas, predicted, denominator, identity) * row_weights[:, None],
                'the image errors')
+    return row_weights
