@@ -64,6 +64,63 @@ def test_point_jacobian_alone_equals_the_full_one(observable_model):
     assert np.array_equal(uv, uv_point) and np.array_equal(JP, JP_point)
 
 
+def _triangulate_reference(cams, states, iterations=5):
+    """Numpy triangulation (SVD DLT, batched Gauss-Newton): the compiled one's reference."""
+    n = len(states)
+    _, R, t, d = cams
+    x = camera.undistort(camera.normalised(cams, states), d)
+    E = np.concatenate([R, t[:, :, None]], axis=2)
+    A = np.empty((n, 4, 4))
+    A[:, 0::2] = x[..., 0:1].transpose(1, 0, 2) * E[None, :, 2] - E[None, :, 0]
+    A[:, 1::2] = x[..., 1:2].transpose(1, 0, 2) * E[None, :, 2] - E[None, :, 1]
+    h = np.linalg.svd(A / np.linalg.norm(A, axis=2, keepdims=True))[2][:, -1]
+    P = h[:, :3] / h[:, 3:4]
+    for _ in range(iterations):
+        uv, J = camera.stereo(cams, P, jacobian='point')
+        Jt = J.transpose(0, 2, 1)
+        P = P + np.linalg.solve(Jt @ J, -(Jt @ (uv - states)[..., None]))[..., 0]
+    depth = (P @ np.swapaxes(R, 1, 2) + t[:, None, :])[..., 2]
+    return P, np.all(depth > 0.0, axis=0)
+
+
+def test_compiled_triangulation_equals_the_numpy_reference():
+    """Random rigs in the model's distortion family, noisy states, some points behind."""
+    rng = np.random.default_rng(11)
+    compared = behind = 0
+    for trial in range(60):
+        k = np.array([[500.0, 490.0, 0.5, 320.0, 240.0], [510.0, 505.0, -0.3, 330.0, 235.0]])
+        k = k + rng.normal(0.0, 5.0, k.shape)
+        w = rng.normal(0.0, 0.1, (2, 3))
+        R = np.array([np.linalg.qr(np.eye(3) + np.cross(np.eye(3), v))[0] for v in w])
+        R *= np.sign(np.linalg.det(R))[:, None, None]
+        t = np.array([[0.06, 0.0, 0.02], [-0.06, 0.0, 0.02]]) + rng.normal(0.0, 0.01, (2, 3))
+        d = FAMILY[:, :4] * rng.uniform(0.0, 1.5)
+        cams = (k, R, t, d)
+        P_true = rng.uniform([-0.2, -0.2, 0.3], [0.2, 0.2, 1.2], (8, 3))
+        P_true[0, 2] = -0.6 if trial % 6 == 0 else P_true[0, 2]
+        states = camera.stereo(cams, P_true) + rng.normal(0.0, 0.3, (8, 4))
+        P, ok = camera.triangulate(cams, states)
+        P_ref, ok_ref = _triangulate_reference(cams, states)
+        assert np.array_equal(ok, ok_ref)
+        behind += int(np.sum(~ok))
+        scale = np.linalg.norm(P_ref[ok], axis=1)[:, None]
+        assert np.all(np.abs(P[ok] - P_ref[ok]) <= 1e-10 * scale)
+        compared += int(ok.sum())
+    print('points compared %d of %d, behind a camera %d' % (compared, 60 * 8, behind))
+    assert compared >= 0.9 * 60 * 8 and behind >= 10
+
+
+def test_triangulation_refuses_what_it_cannot_place():
+    cams = (np.array([[500.0, 500.0, 0.0, 320.0, 240.0]] * 2), np.array([np.eye(3)] * 2),
+            np.array([[0.05, 0.0, 0.0], [-0.05, 0.0, 0.0]]), np.zeros((2, 4)))
+    states = np.array([[320.0, 240.0, 320.0, 240.0],      # parallel rays: at infinity
+                       [np.nan, 240.0, 300.0, 240.0],
+                       [345.0, 240.0, 295.0, 240.0]])     # 1 m ahead
+    P, ok = camera.triangulate(cams, states)
+    assert ok.tolist() == [False, False, True] and np.all(np.isfinite(P))
+    assert np.allclose(P[2], [0.0, 0.0, 1.0])
+
+
 def test_last_triangulation_is_triangulate_and_hands_out_copies(observable_model):
     model, states = observable_model
     memo = camera.LastTriangulation()

@@ -13,6 +13,7 @@ freedom left (M's scale and sign are fixed by ``K[2, 2] = 1`` and ``det R = +1``
 """
 
 import numpy as np
+from numba import njit
 
 from visuomotor_ros.core import visuomotor
 
@@ -262,54 +263,175 @@ def normalised(cams, states):
     return np.stack([x, y], axis=-1)
 
 
-def _linear_points(cams, states):
-    """Return the linear two-view DLT points (n, 3) of stereo states (n, 4) and a mask (n,)."""
-    n = len(states)
-    _, R, t, d = cams
-    x = undistort(normalised(cams, states), d)  # (2, n, 2)
-    E = np.concatenate([R, t[:, :, None]], axis=2)  # (2, 3, 4)
-    A = np.empty((n, 4, 4))
-    A[:, 0::2] = x[..., 0:1].transpose(1, 0, 2) * E[None, :, 2] - E[None, :, 0]
-    A[:, 1::2] = x[..., 1:2].transpose(1, 0, 2) * E[None, :, 2] - E[None, :, 1]
-    A /= np.linalg.norm(A, axis=2, keepdims=True)
-    h = np.linalg.svd(A)[2][:, -1]
-    with np.errstate(divide='ignore', invalid='ignore'):
-        P = h[:, :3] / h[:, 3:4]
-    ok = np.all(np.isfinite(P), axis=1)
-    P[~ok] = 0.0
+@njit(inline='always')
+def _distort_one(x, y, d):
+    """Return plumb_bob's ``(xd, yd)`` of one point and its Jacobian entries (a, b, c).
+
+    ``[[a, b], [b, c]]`` is :func:`distort`'s ``J_x`` (symmetric).
+    """
+    k1, k2, p1, p2 = d[0], d[1], d[2], d[3]
+    xx, yy, xy = x * x, y * y, x * y
+    r2 = xx + yy
+    radial = 1.0 + r2 * (k1 + r2 * k2)
+    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
+    yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
+    slope = 2.0 * (k1 + 2.0 * k2 * r2)
+    a = radial + xx * slope + 2.0 * p1 * y + 6.0 * p2 * x
+    b = xy * slope + 2.0 * p1 * x + 2.0 * p2 * y
+    c = radial + yy * slope + 6.0 * p1 * y + 2.0 * p2 * x
+    return xd, yd, a, b, c
+
+
+@njit(inline='always')
+def _undistort_one(k, d, u, v):
+    """Return the undistorted normalised point of pixel (u, v) (Newton, to ~1e-15)."""
+    yd = (v - k[4]) / k[1]
+    xd = (u - k[3] - k[2] * yd) / k[0]
+    x, y = xd, yd
+    for _ in range(20):
+        fx, fy, a, b, c = _distort_one(x, y, d)
+        det = a * c - b * b
+        ex, ey = xd - fx, yd - fy
+        sx, sy = (c * ex - b * ey) / det, (a * ey - b * ex) / det
+        x += sx
+        y += sy
+        if not (abs(sx) >= 1e-15 or abs(sy) >= 1e-15):
+            break
+    return x, y
+
+
+@njit(inline='always')
+def _linear_point(k, R, t, d, state, P):
+    """Write the two-view DLT point of one stereo state into P (3,); return whether finite.
+
+    Inhomogeneous: least squares of the four normalised image equations
+    ``(x E_2 - E_0) [P; 1] = 0`` (rows scaled to unit norm) for P.
+    """
+    N = np.zeros((3, 3))
+    g = np.zeros(3)
+    row = np.empty(4)
+    for c in range(2):
+        x, y = _undistort_one(k[c], d[c], state[2 * c], state[2 * c + 1])
+        for axis in range(2):
+            w = x if axis == 0 else y
+            for j in range(3):
+                row[j] = w * R[c, 2, j] - R[c, axis, j]
+            row[3] = w * t[c, 2] - t[c, axis]
+            norm = np.sqrt(row[0] ** 2 + row[1] ** 2 + row[2] ** 2 + row[3] ** 2)
+            for i in range(3):
+                g[i] -= row[i] * row[3] / norm ** 2
+                for j in range(3):
+                    N[i, j] += row[i] * row[j] / norm ** 2
+    return _solve3(N, g, P)
+
+
+@njit(inline='always')
+def _solve3(N, g, out):
+    """Write the solution of ``N x = g`` (3, 3) into out by Cramer's rule; False if singular."""
+    c0 = N[1, 1] * N[2, 2] - N[1, 2] * N[2, 1]
+    c1 = N[1, 2] * N[2, 0] - N[1, 0] * N[2, 2]
+    c2 = N[1, 0] * N[2, 1] - N[1, 1] * N[2, 0]
+    det = N[0, 0] * c0 + N[0, 1] * c1 + N[0, 2] * c2
+    if not (det != 0.0 and np.isfinite(det)):
+        return False
+    inv = np.empty((3, 3))
+    inv[0, 0], inv[1, 0], inv[2, 0] = c0, c1, c2
+    inv[0, 1] = N[0, 2] * N[2, 1] - N[0, 1] * N[2, 2]
+    inv[1, 1] = N[0, 0] * N[2, 2] - N[0, 2] * N[2, 0]
+    inv[2, 1] = N[0, 1] * N[2, 0] - N[0, 0] * N[2, 1]
+    inv[0, 2] = N[0, 1] * N[1, 2] - N[0, 2] * N[1, 1]
+    inv[1, 2] = N[0, 2] * N[1, 0] - N[0, 0] * N[1, 2]
+    inv[2, 2] = N[0, 0] * N[1, 1] - N[0, 1] * N[1, 0]
+    for i in range(3):
+        out[i] = (inv[i, 0] * g[0] + inv[i, 1] * g[1] + inv[i, 2] * g[2]) / det
+    return bool(np.isfinite(out[0]) and np.isfinite(out[1]) and np.isfinite(out[2]))
+
+
+@njit(inline='always')
+def _refine_point(k, R, t, d, state, P, iterations):
+    """Gauss-Newton on one point's reprojection error in the distorted images; P in place.
+
+    Returns False when a step is not finite or the point leaves the front of a camera.
+    """
+    J = np.empty((4, 3))
+    e = np.empty(4)
+    N = np.empty((3, 3))
+    g = np.empty(3)
+    step = np.empty(3)
+    for _ in range(iterations):
+        for c in range(2):
+            pc = np.empty(3)
+            for i in range(3):
+                pc[i] = R[c, i, 0] * P[0] + R[c, i, 1] * P[1] + R[c, i, 2] * P[2] + t[c, i]
+            z = pc[2]
+            x, y = pc[0] / z, pc[1] / z
+            xd, yd, a, b, cc = _distort_one(x, y, d[c])
+            fx, fy, s = k[c, 0], k[c, 1], k[c, 2]
+            e[2 * c] = fx * xd + s * yd + k[c, 3] - state[2 * c]
+            e[2 * c + 1] = fy * yd + k[c, 4] - state[2 * c + 1]
+            # d uv / d Pc = K2 J_x [[1/z, 0, -x/z], [0, 1/z, -y/z]], then times R
+            m00, m01 = fx * a + s * b, fx * b + s * cc
+            m10, m11 = fy * b, fy * cc
+            q0 = (m00, m01, -(m00 * x + m01 * y))
+            q1 = (m10, m11, -(m10 * x + m11 * y))
+            for j in range(3):
+                J[2 * c, j] = (q0[0] * R[c, 0, j] + q0[1] * R[c, 1, j] + q0[2] * R[c, 2, j]) / z
+                J[2 * c + 1, j] = (q1[0] * R[c, 0, j] + q1[1] * R[c, 1, j]
+                                   + q1[2] * R[c, 2, j]) / z
+        for i in range(3):
+            g[i] = 0.0
+            for r in range(4):
+                g[i] -= J[r, i] * e[r]
+            for j in range(3):
+                acc = 0.0
+                for r in range(4):
+                    acc += J[r, i] * J[r, j]
+                N[i, j] = acc
+        ridge = 1e-12 * (N[0, 0] + N[1, 1] + N[2, 2]) + 1e-300
+        for i in range(3):
+            N[i, i] += ridge
+        if not _solve3(N, g, step):
+            return False
+        P[0] += step[0]
+        P[1] += step[1]
+        P[2] += step[2]
+        if max(abs(step[0]), abs(step[1]), abs(step[2])) < 1e-13:
+            break
+    return True
+
+
+@njit('Tuple((float64[:, ::1], boolean[::1]))(float64[:, ::1], float64[:, :, ::1], '
+      'float64[:, ::1], float64[:, ::1], float64[:, ::1], int64)', cache=True)
+def _triangulate(k, R, t, d, states, iterations):
+    """Compiled :func:`triangulate` of contiguous cameras and states (n, 4)."""
+    n = states.shape[0]
+    P = np.zeros((n, 3))
+    ok = np.zeros(n, dtype=np.bool_)
+    for i in range(n):
+        good = _linear_point(k, R, t, d, states[i], P[i])
+        if good:
+            good = _refine_point(k, R, t, d, states[i], P[i], iterations)
+        if not (np.isfinite(P[i, 0]) and np.isfinite(P[i, 1]) and np.isfinite(P[i, 2])):
+            P[i, :] = 0.0
+            good = False
+        for c in range(2):
+            z = R[c, 2, 0] * P[i, 0] + R[c, 2, 1] * P[i, 1] + R[c, 2, 2] * P[i, 2] + t[c, 2]
+            good = good and z > 0.0
+        ok[i] = good
     return P, ok
 
 
 def triangulate(cams, states, iterations=5):
     """Return hand-frame points (n, 3) of stereo states (n, 4) and a validity mask (n,).
 
-    Undistort, linear two-view DLT in normalised coordinates, then Gauss-Newton
-    on the reprojection error in the distorted images (the ML point); invalid
-    where a point does not converge to finite values in front of both cameras.
+    Per state (compiled): undistort both views (Newton), the linear two-view
+    point in normalised coordinates, then Gauss-Newton on the reprojection
+    error in the distorted images (the ML point); invalid where a point does
+    not reach finite values in front of both cameras.
     """
-    P, ok = _linear_points(cams, states)
-    for _ in range(iterations):
-        with np.errstate(divide='ignore', invalid='ignore', over='ignore'):
-            uv, J = stereo(cams, P, jacobian='point')
-        e = uv - states
-        ok &= np.all(np.isfinite(J), axis=(1, 2)) & np.all(np.isfinite(e), axis=1)
-        J[~ok], e[~ok] = np.eye(4, 3), 0.0
-        Jt = J.transpose(0, 2, 1)
-        JtJ = Jt @ J
-        JtJ += (1e-12 * np.trace(JtJ, axis1=1, axis2=2) + 1e-300)[:, None, None] * np.eye(3)
-        try:
-            step = np.linalg.solve(JtJ, -(Jt @ e[..., None]))[..., 0]
-        except np.linalg.LinAlgError:
-            break
-        step[~ok] = 0.0
-        P = P + step
-        if np.abs(step).max(initial=0.0) < 1e-13:
-            break
-    finite = np.all(np.isfinite(P), axis=1)
-    P[~finite] = 0.0
-    depth = (P @ np.swapaxes(cams[1], 1, 2) + cams[2][:, None, :])[..., 2]  # (2, n)
-    ok &= finite & np.all(depth > 0.0, axis=0)
-    return P, ok
+    k, R, t, d = (np.ascontiguousarray(a, dtype=np.float64) for a in cams)
+    states = np.ascontiguousarray(np.asarray(states, dtype=np.float64).reshape(-1, 4))
+    return _triangulate(k, R, t, d, states, int(iterations))
 
 
 class LastTriangulation:
