@@ -83,6 +83,91 @@ def memory_of(pid):
     return values['VmRSS'], values['VmHWM']
 
 
+def cpu_seconds_from_stat(text, ticks_per_second):
+    """Return user + system CPU seconds from the text of a ``/proc/<pid>/stat`` file.
+
+    The command name (field 2) is in parentheses and may hold spaces or
+    parentheses itself, so the fields are counted from the last ``)``: utime
+    and stime are fields 14 and 15 (clock ticks).
+    """
+    fields = text[text.rindex(')') + 1:].split()
+    return (int(fields[11]) + int(fields[12])) / float(ticks_per_second)
+
+
+def cpu_seconds_of(pid):
+    """Return the CPU seconds (user + system, all threads) process ``pid`` used, or None."""
+    try:
+        with open('/proc/%d/stat' % pid) as stream:
+            return cpu_seconds_from_stat(stream.read(), os.sysconf('SC_CLK_TCK'))
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def machine_cpu_seconds(text=None):
+    """Return the busy CPU seconds of the whole machine (all cores) from ``/proc/stat``.
+
+    Busy is everything but idle and iowait on the first (``cpu``) line:
+    user, nice, system, irq, softirq, steal.
+    """
+    if text is None:
+        with open('/proc/stat') as stream:
+            text = stream.readline()
+    ticks = [int(v) for v in text.split()[1:9]]
+    return (sum(ticks) - ticks[3] - ticks[4]) / float(os.sysconf('SC_CLK_TCK'))
+
+
+def cpu_use(samples, cpus, period_s, part=None):
+    """Return who used the CPU between two samples: per node, the graph, the rest of the machine.
+
+    Parameters
+    ----------
+    samples : list of dict
+        Each with ``wall`` (s), ``frames``, ``cpu`` (``{node: CPU seconds}``),
+        ``monitor_cpu`` (this script's CPU seconds) and ``machine_cpu`` (busy
+        CPU seconds of the whole machine).
+    cpus : int
+        Cores of the machine: a share of 1.0 is all of them busy.
+    period_s : float
+        Simulated seconds per frame (1 / camera_rate): the CPU a frame has is
+        ``cpus * period_s`` at real time.
+    part : tuple of float, optional
+        ``(first, last)`` fraction of the frames run, e.g. ``(0.5, 1.0)`` for
+        the second half; default the whole run.
+
+    Returns
+    -------
+    dict or None
+        ``frames``, ``wall_s``, ``cpu_ms_per_frame_available`` (``1000 * cpus *
+        period_s``), ``nodes`` (``{node: {cpu_s, ms_per_frame, share_of_cores}}``),
+        and the same figures for ``graph`` (the nodes' sum), ``monitor`` (this
+        script), ``others`` (the rest of the machine's busy time: other users)
+        and ``machine``. None with fewer than two usable samples.
+    """
+    total = samples[-1]['frames'] if samples else 0
+    first, last = part or (0.0, 1.0)
+    window = [s for s in samples if first * total <= s['frames'] <= last * total]
+    if len(window) < 2:
+        return None
+    a, b = window[0], window[-1]
+    frames, wall = b['frames'] - a['frames'], b['wall'] - a['wall']
+    if frames <= 0 or wall <= 0.0:
+        return None
+
+    def figures(seconds):
+        return {'cpu_s': round(seconds, 3), 'ms_per_frame': round(1e3 * seconds / frames, 3),
+                'share_of_cores': round(seconds / (wall * cpus), 4)}
+    nodes = {name: figures(b['cpu'][name] - a['cpu'][name])
+             for name in b['cpu'] if name in a['cpu']}
+    graph = sum(b['cpu'][name] - a['cpu'][name] for name in nodes)
+    monitor = b['monitor_cpu'] - a['monitor_cpu']
+    machine = b['machine_cpu'] - a['machine_cpu']
+    return {'frames': frames, 'wall_s': round(wall, 3), 'cpus': cpus,
+            'cpu_ms_per_frame_available': round(1e3 * cpus * period_s, 3),
+            'nodes': nodes, 'graph': figures(graph), 'monitor': figures(monitor),
+            'others': figures(max(0.0, machine - graph - monitor)),
+            'machine': figures(machine)}
+
+
 def numeric(values):
     """Return the entries of a diagnostics dict that parse as numbers, as floats."""
     out = {}
@@ -248,7 +333,10 @@ def real_time(samples, learner, wall):
     ``learned_share`` is the learner's ``frames_learned`` over the tracker's
     ``pairs_processed`` (stereo pairs it published features for), both at the
     last sample; ``bridge_frames_per_wall_s`` the simulated frames over the
-    wall time (the bridge's real rate).
+    whole wall time (start-up included), ``bridge_frames_per_wall_s_sampled``
+    over the sampled span (from the first sample, the graph up, to the last).
+    ``features_not_accounted`` are the pairs neither learned nor counted by the
+    learner (dropped waiting, unpaired, rejected): lost before its callback.
     """
     tracker = {}
     for sample in samples:
@@ -258,9 +346,19 @@ def real_time(samples, learner, wall):
     pairs = tracker.get('pairs_processed')
     learned = learner.get('frames_learned')
     frames = samples[-1]['frames'] if samples else 0
+    sampled = None
+    if len(samples) >= 2 and samples[-1]['wall'] > samples[0]['wall']:
+        sampled = (frames - samples[0]['frames']) / (samples[-1]['wall'] - samples[0]['wall'])
+    counted = [learner.get(k) for k in ('frames_learned', 'frames_dropped', 'features_unpaired',
+                                        'features_rejected')]
     return {'tracker_pairs_processed': pairs, 'frames_learned': learned,
             'learned_share': (learned / pairs) if pairs and learned is not None else None,
-            'bridge_frames_per_wall_s': frames / wall if wall > 0 else None}
+            'frames_dropped_waiting': learner.get('frames_dropped'),
+            'features_not_accounted': (pairs - sum(counted)) if pairs is not None and None
+            not in counted else None,
+            'tracker_frames_dropped': tracker.get('frames_dropped'),
+            'bridge_frames_per_wall_s': frames / wall if wall > 0 else None,
+            'bridge_frames_per_wall_s_sampled': sampled}
 
 
 def summarise(args, settings, samples, evictions, problems, codes, completed, wall, log_dir):
@@ -348,6 +446,9 @@ def summarise(args, settings, samples, evictions, problems, codes, completed, wa
         'settings': settings,
         'memory': memory,
         'rates': rates,
+        'cpu': {key: cpu_use(samples, settings['cpus'], 1.0 / args.camera_rate, part)
+                for key, part in (('whole', None), ('first_half', (0.0, 0.5)),
+                                  ('second_half', (0.5, 1.0)))},
         'learner_final': {k: last.get(k) for k in LEARNER_COUNTERS + ('tiles_evicted',)
                           if k in last},
         'tiles': {'capacity': args.capacity, 'max_held': float(np.nanmax(tiles, initial=0)),
@@ -429,12 +530,17 @@ def _sample_until_done(args, graph, monitor, evictions, samples, started):
             now = time.monotonic() - started
             frames = int(round(monitor.clock_ns / period_ns))
             evictions.poll()
-            rss, hwm = {}, {}
+            rss, hwm, cpu = {}, {}, {}
             for name, process in graph.processes.items():
-                memory = memory_of(process.pid)
+                memory, seconds = memory_of(process.pid), cpu_seconds_of(process.pid)
                 if memory is not None:
                     rss[name], hwm[name] = memory
-            samples.append({'wall': now, 'frames': frames, 'rss': rss, 'hwm': hwm,
+                if seconds is not None:
+                    cpu[name] = seconds
+            times = os.times()
+            samples.append({'wall': now, 'frames': frames, 'rss': rss, 'hwm': hwm, 'cpu': cpu,
+                            'monitor_cpu': times.user + times.system,
+                            'machine_cpu': machine_cpu_seconds(),
                             'learner': numeric(monitor.learner), 'servo': dict(monitor.servo),
                             'features': monitor.features, 'evicted': evictions.evicted,
                             'other': {k: numeric(v) for k, v in monitor.other.items()}})
@@ -583,6 +689,13 @@ def main(argv=None):
              summary['real_time']['tracker_pairs_processed'],
              'n/a' if share is None else '%.1f %%' % (100 * share),
              summary['real_time']['bridge_frames_per_wall_s'] or float('nan')))
+    cpu = summary['cpu']['whole']
+    if cpu:
+        print('  CPU per frame (ms, of %.1f on %d cores) / share of the cores: %s; others %.1f / '
+              '%.0f %%' % (cpu['cpu_ms_per_frame_available'], cpu['cpus'], ', '.join(
+                  '%s %.1f / %.0f %%' % (name, v['ms_per_frame'], 100 * v['share_of_cores'])
+                  for name, v in cpu['nodes'].items()), cpu['others']['ms_per_frame'],
+                  100 * cpu['others']['share_of_cores']))
     print('written %s/%s.json and %s.png' % (args.results, args.name, args.name))
     return status
 

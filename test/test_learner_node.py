@@ -107,6 +107,47 @@ def test_pairs_by_stamp_and_publishes_parameters_and_predictions():
         h.close()
 
 
+def test_poses_queued_while_the_learner_was_busy_pair_the_next_features_at_once():
+    """The executor hands over one pose per wait; the features callback takes the rest.
+
+    30 joint states reach the learner while it does not spin (as while it
+    learns a slow frame), then the features of the newest one: they are
+    learned in their own callback, without waiting for 29 more executor waits.
+    """
+    h = Harness()
+    listener = rclpy.create_node('listener', context=h.context)
+    listening = SingleThreadedExecutor(context=h.context)
+    listening.add_node(listener)
+    heard = []
+    listener.create_subscription(type(joint_state_from_positions(['a'], [0.0])), 'joint_states',
+                                 heard.append, 50)
+    try:
+        recorded = list(frames(30))
+        for stamp_ns, q, _ in recorded:
+            h.joints_pub.publish(joint_state_from_positions(
+                WAM_DH.names, q, stamp=stamp_from_nanoseconds(stamp_ns)))
+        deadline = time.monotonic() + 10.0
+        while len(heard) < 30 and time.monotonic() < deadline:
+            listening.spin_once(timeout_sec=0.02)  # delivered (to the listener at least)
+        assert len(heard) == 30
+        stamp_ns, _, features = recorded[-1]
+        h.features_pub.publish(features_message(features, stamp_from_nanoseconds(stamp_ns)))
+        pending = []
+        deadline = time.monotonic() + 10.0
+        while h.node.counts['frames'] == 0 and time.monotonic() < deadline:
+            h.executor.spin_once(timeout_sec=0.02)
+            pending.append(len(h.node.waiting))
+        assert h.node.counts['frames'] == 1
+        assert max(pending) == 0, 'the features never waited for their pose: %s' % pending
+        assert h.node.poses.drained >= 1
+        assert {kv.key: kv.value for kv in h.node.diagnostics().values}['poses_drained'] == str(
+            h.node.poses.drained)
+    finally:
+        listening.shutdown()
+        listener.destroy_node()
+        h.close()
+
+
 def test_refuses_bad_input_and_counts_it():
     h = Harness()
     try:

@@ -52,7 +52,8 @@ from visuomotor_ros.interfaces import (features_from_message, PARAMETERS, PREDIC
 from visuomotor_ros.markers import publish_learner_markers
 from visuomotor_ros.nodes.common import (param, PARAMETERS_REFUSED, RateLimitedLogger, run,
                                          SpecParameters, TimeGuard, updated)
-from visuomotor_ros.nodes.poses import KinematicsParams, POSE_REJECTIONS, PoseBuffer
+from visuomotor_ros.nodes.poses import (KinematicsParams, next_paired, POSE_REJECTIONS,
+                                        PoseBuffer)
 
 #: Kinds of refused features, each a counter ``features_<kind>`` in the diagnostics
 #: (``features_rejected`` is their sum); ``learner_refused``: by the core learner.
@@ -345,13 +346,18 @@ class LearnerNode(SpecParameters, Node):
 
     # -- learning ----------------------------------------------------------------------------
     def _try_waiting(self):
-        """Learn from the waiting features, oldest first, while their hand poses are known."""
-        while self.waiting:
-            stamp, features, header = self.waiting[0]
-            pose, status = self.poses.lookup(stamp)
-            if status == 'wait':
-                return  # the later features wait for later poses still
-            self.waiting.popleft()
+        """Learn from the waiting features, oldest first, while their hand poses are known.
+
+        A frame whose pose is not stored yet first takes every pose already
+        received (:func:`poses.next_paired`, :meth:`PoseBuffer.drain`): the
+        executor alone hands over one per wait, so the poses of a learner busy
+        for longer than a frame would lag its features by more and more frames.
+        """
+        while True:
+            paired = next_paired(self.waiting, self.poses)
+            if paired is None:
+                return  # nothing waits, or the oldest features wait for their pose still
+            (stamp, features, header), pose, status = paired
             if status == 'missing':
                 self.log.warn('features_unpaired', 'features at %d ns dropped: no hand pose '
                               'within %g s' % (stamp, self.params.pair_tolerance))
@@ -492,6 +498,7 @@ class LearnerNode(SpecParameters, Node):
             'pose_buffer_length': len(self.poses.poses),
             'pose_buffer_capacity': self.params.pose_buffer,
             'poses_evicted': self.poses.evicted,
+            'poses_drained': self.poses.drained,
             'tiles_held': held,
             'tiles_capacity': self.learner.config.capacity,
             'tiles_evicted': self.learner.store.evictions,

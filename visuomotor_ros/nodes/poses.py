@@ -6,6 +6,12 @@ given as parameters (:class:`KinematicsParams`, the same names in every
 node), or a ``geometry_msgs/PoseStamped`` of the hand in ``base_frame``.
 :func:`hand_pose_from_message` converts one message; :class:`PoseBuffer`
 subscribes, keeps the recent poses by stamp and finds the one of a stamp.
+
+An rclpy executor takes one message per subscription and wait: a node busy
+for longer than a frame (the learner learning) would then take one pose per
+frame while poses keep coming, so its poses lag the features by a growing
+number of frames. :meth:`PoseBuffer.drain` (:func:`take_pending`) takes every
+pose the subscription holds before a stamp is looked up.
 """
 
 from dataclasses import dataclass
@@ -102,11 +108,66 @@ def hand_pose_from_message(message, dh, params):
     return transform_from_pose_stamped(message, params.base_frame)
 
 
+def take_pending(subscription, limit):
+    """Return the messages ``subscription`` has received that no callback took yet, oldest first.
+
+    The take rclpy's executors (and ``rclpy.wait_for_message``) make, here
+    until the subscription's queue is empty or ``limit`` messages are taken.
+
+    Parameters
+    ----------
+    subscription : rclpy.subscription.Subscription
+        Its ``handle`` (a context manager with ``take_message(msg_type, raw)``,
+        which returns ``(message, info)`` or None), ``msg_type`` and ``raw``.
+    limit : int
+        Most messages taken in one call (a flood cannot hold the caller).
+    """
+    messages = []
+    with subscription.handle:
+        while len(messages) < limit:
+            taken = subscription.handle.take_message(subscription.msg_type, subscription.raw)
+            if taken is None:
+                break
+            messages.append(taken[0])
+    return messages
+
+
+def next_paired(waiting, buffer):
+    """Pop the oldest waiting frame once its hand pose is decided; None while it must wait.
+
+    Parameters
+    ----------
+    waiting : collections.deque
+        Frames ``(stamp_ns, ...)`` in stamp order, oldest first.
+    buffer : PoseBuffer
+        Its ``lookup(stamp)`` (pose, 'ok' / 'wait' / 'missing') and ``drain()``.
+        A frame whose pose is not stored yet first drains the buffer (takes
+        every pose already received) and looks again.
+
+    Returns
+    -------
+    tuple or None
+        ``(frame, pose, status)`` with status 'ok' (pose (4, 4)) or 'missing'
+        (no pose within the tolerance: the frame is unpaired); None when no
+        frame waits or the oldest one still waits for its pose.
+    """
+    for drained in (False, True):
+        if not waiting:
+            return None
+        pose, status = buffer.lookup(waiting[0][0])
+        if status != 'wait':
+            return waiting.popleft(), pose, status
+        if not drained:
+            buffer.drain()
+    return None
+
+
 class PoseBuffer:
     """Hand poses by stamp (ns), from joint states (FK) or pose messages, for pairing.
 
     At most ``params.pose_buffer`` poses are kept (the oldest evicted, counted
-    in ``evicted``).
+    in ``evicted``). :meth:`drain` stores the poses received but not yet taken
+    by the executor (counted in ``drained``).
 
     Parameters
     ----------
@@ -129,13 +190,13 @@ class PoseBuffer:
         self.guard, self.detailed = guard, detailed
         self.dh = dh_table_from_params(params)
         self.poses = {}
-        self.evicted = 0
+        self.evicted = self.drained = 0
         if params.pose_source == 'joint_states':
-            node.create_subscription(JointState, params.joint_states_topic, self._on_joints,
-                                     QoSProfile(depth=50))
+            self.subscription = node.create_subscription(
+                JointState, params.joint_states_topic, self._on_joints, QoSProfile(depth=50))
         else:
-            node.create_subscription(PoseStamped, params.pose_topic, self._on_pose,
-                                     QoSProfile(depth=50))
+            self.subscription = node.create_subscription(
+                PoseStamped, params.pose_topic, self._on_pose, QoSProfile(depth=50))
 
     def _refuse(self, kind, text):
         self.log.warn('poses_' + kind if self.detailed else 'poses_rejected', text)
@@ -146,16 +207,30 @@ class PoseBuffer:
     def _on_pose(self, message):
         self._take(message, 'hand pose')
 
-    def _take(self, message, what):
+    def _take(self, message, what, notify=True):
         """Store the hand pose of ``message`` (refused and counted if invalid)."""
         try:
             pose = hand_pose_from_message(message, self.dh, self.params)
         except InvalidMessage as error:
             self._refuse(error.kind, '%s rejected: %s' % (what, error))
             return
-        self._store(nanoseconds_from_stamp(message.header.stamp), pose)
+        self._store(nanoseconds_from_stamp(message.header.stamp), pose, notify)
 
-    def _store(self, stamp, pose):
+    def drain(self):
+        """Store every pose the subscription received but no callback took yet; return how many.
+
+        Call it before :meth:`lookup` in a callback that runs long or often:
+        without it the executor hands over one pose per wait. ``on_pose`` is
+        not called for these (the caller is about to look up).
+        """
+        what = 'joint states' if self.params.pose_source == 'joint_states' else 'hand pose'
+        messages = take_pending(self.subscription, self.params.pose_buffer)
+        for message in messages:
+            self._take(message, what, notify=False)
+        self.drained += len(messages)
+        return len(messages)
+
+    def _store(self, stamp, pose, notify=True):
         if self.guard is not None:
             if self.guard.check(stamp, 'poses') == 'future':
                 self._refuse('future_stamp', 'hand pose at %d ns rejected: stamp ahead of the '
@@ -167,7 +242,7 @@ class PoseBuffer:
         while len(self.poses) > self.params.pose_buffer:
             del self.poses[min(self.poses)]
             self.evicted += 1
-        if self.on_pose is not None:
+        if notify and self.on_pose is not None:
             self.on_pose(stamp)
 
     def forget_after(self, stamp):

@@ -1,0 +1,154 @@
+"""Hand poses paired by stamp, without rclpy: draining a subscription, the pairing decision.
+
+An rclpy executor hands a node one message per subscription and wait, so a
+node busy for longer than a frame falls behind on its pose topic while the
+features keep coming (measured with the learner: the pose lag grew by about
+one frame per 1.5 frames learned). :func:`take_pending` takes what the
+subscription holds; :func:`next_paired` drains before a frame is left waiting.
+A fake node and subscription stand in for rclpy; the messages are real.
+"""
+
+from collections import deque
+
+import numpy as np
+import pytest
+
+from visuomotor_ros.conversions import joint_state_from_positions, stamp_from_nanoseconds
+from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
+from visuomotor_ros.nodes.common import RateLimitedLogger
+from visuomotor_ros.nodes.poses import (KinematicsParams, next_paired, PoseBuffer,
+                                        take_pending)
+
+MS = 1_000_000
+
+
+class FakeHandle:
+    """A subscription handle: a queue of received messages, taken one by one."""
+
+    def __init__(self):
+        self.queue = deque()
+        self.entered = 0
+        self.takes = 0
+
+    def __enter__(self):
+        self.entered += 1
+        return self
+
+    def __exit__(self, *exc_info):
+        return False
+
+    def take_message(self, msg_type, raw):
+        self.takes += 1
+        assert raw is False
+        if not self.queue:
+            return None
+        message = self.queue.popleft()
+        assert isinstance(message, msg_type)
+        return message, {'source_timestamp': 0}
+
+
+class FakeSubscription:
+    """What :func:`take_pending` needs of an rclpy subscription."""
+
+    def __init__(self, msg_type, callback):
+        self.handle, self.msg_type, self.raw, self.callback = FakeHandle(), msg_type, False, \
+            callback
+
+
+class FakeNode:
+    """Records the subscription a :class:`PoseBuffer` creates."""
+
+    def create_subscription(self, msg_type, topic, callback, qos):
+        self.subscription = FakeSubscription(msg_type, callback)
+        return self.subscription
+
+
+class FakeLogNode:
+    """What :class:`RateLimitedLogger` needs: a logger."""
+
+    class Logger:
+        def warning(self, text):
+            pass
+
+    def get_logger(self):
+        return self.Logger()
+
+
+def joint_states(stamp_ns, q=WAM_READY):
+    return joint_state_from_positions(WAM_DH.names, q, stamp=stamp_from_nanoseconds(stamp_ns))
+
+
+def pose_buffer(**overrides):
+    node, notified = FakeNode(), []
+    params = KinematicsParams(**overrides)
+    buffer = PoseBuffer(node, params, RateLimitedLogger(FakeLogNode()), notified.append)
+    return buffer, node.subscription, notified
+
+
+def test_take_pending_takes_in_order_until_empty_or_the_limit():
+    subscription = FakeSubscription(str, None)
+    subscription.handle.queue.extend(['a', 'b', 'c', 'd'])
+    assert take_pending(subscription, 3) == ['a', 'b', 'c']
+    assert list(subscription.handle.queue) == ['d'], 'beyond the limit: left for later'
+    assert take_pending(subscription, 3) == ['d']
+    assert subscription.handle.takes == 3 + 2, 'stops at the first empty take'
+    assert take_pending(subscription, 3) == []
+    assert subscription.handle.entered == 3
+
+
+def test_drain_stores_every_received_pose_without_notifying_and_counts_refusals():
+    buffer, subscription, notified = pose_buffer()
+    q = np.array(WAM_READY) + 0.05
+    subscription.handle.queue.extend([joint_states(k * 33 * MS, q) for k in range(1, 6)])
+    subscription.handle.queue.append(joint_state_from_positions(
+        ['x'], [0.0], stamp=stamp_from_nanoseconds(200 * MS)))  # wrong names: refused
+    assert buffer.drain() == 6
+    assert sorted(buffer.poses) == [k * 33 * MS for k in range(1, 6)]
+    np.testing.assert_allclose(buffer.poses[99 * MS], forward_kinematics(q, WAM_DH))
+    assert buffer.drained == 6 and notified == []
+    assert buffer.log.counts == {'poses_rejected': 1}
+    assert buffer.drain() == 0
+
+
+def test_drain_takes_at_most_the_buffer_of_poses():
+    buffer, subscription, _ = pose_buffer(pose_buffer=4)
+    subscription.handle.queue.extend([joint_states(k * MS) for k in range(1, 11)])
+    assert buffer.drain() == 4 and len(subscription.handle.queue) == 6
+
+
+def test_a_pose_received_but_not_taken_pairs_its_frame_at_once():
+    buffer, subscription, _ = pose_buffer()
+    for stamp in (33 * MS, 66 * MS):
+        buffer._on_joints(joint_states(stamp))
+    # The executor has not handed over these yet: frames 100 and 133 ms would have to wait.
+    subscription.handle.queue.extend([joint_states(100 * MS), joint_states(133 * MS)])
+    waiting = deque([(100 * MS, 'f100'), (133 * MS, 'f133')])
+    assert buffer.lookup(100 * MS)[1] == 'wait'
+    frame, pose, status = next_paired(waiting, buffer)
+    assert frame == (100 * MS, 'f100') and status == 'ok' and pose.shape == (4, 4)
+    assert buffer.drained == 2 and not subscription.handle.queue
+    frame, pose, status = next_paired(waiting, buffer)
+    assert frame == (133 * MS, 'f133') and status == 'ok'
+    takes = subscription.handle.takes
+    assert next_paired(waiting, buffer) is None
+    assert subscription.handle.takes == takes, 'nothing waits: no drain'
+
+
+def test_a_frame_whose_pose_has_not_come_keeps_waiting_after_one_drain():
+    buffer, subscription, _ = pose_buffer()
+    buffer._on_joints(joint_states(33 * MS))
+    waiting = deque([(66 * MS, 'f66')])
+    assert next_paired(waiting, buffer) is None
+    assert list(waiting) == [(66 * MS, 'f66')]
+    assert subscription.handle.takes == 1, 'one drain, then the frame waits'
+
+
+@pytest.mark.parametrize('stamp, status', [(33 * MS + 4 * MS, 'ok'), (50 * MS, 'missing')])
+def test_a_frame_between_poses_is_paired_within_the_tolerance_or_unpaired(stamp, status):
+    buffer, subscription, _ = pose_buffer()
+    for pose_stamp in (33 * MS, 66 * MS):
+        buffer._on_joints(joint_states(pose_stamp))
+    waiting = deque([(stamp, 'f')])
+    frame, pose, got = next_paired(waiting, buffer)
+    assert got == status and (pose is None) == (status == 'missing') and not waiting
+    assert subscription.handle.takes == 0, 'decided without a drain'
