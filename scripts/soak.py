@@ -327,6 +327,14 @@ def overrides(args, checkpoint):
     return params
 
 
+def tracker_value(sample, key):
+    """Return the tracker's diagnostics value ``key`` in a sample (None if not there yet)."""
+    for name, values in sample['other'].items():
+        if 'tracker' in name and key in values:
+            return values[key]
+    return None
+
+
 def real_time(samples, learner, wall):
     """Return what the learner kept up with: frames learned against the tracker's pairs.
 
@@ -396,6 +404,9 @@ def summarise(args, settings, samples, evictions, problems, codes, completed, wa
             'learner_frames_per_s': round(float((learned[i] - learned[i - 1]) / dt[i - 1]), 2),
             'rss_mb': {n: round(v, 1) for n, v in samples[i]['rss'].items()},
             'tiles_held': samples[i]['learner'].get('tiles_held'),
+            'learner_frames_dropped': samples[i]['learner'].get('frames_dropped'),
+            'tracker_frames_dropped': tracker_value(samples[i], 'frames_dropped'),
+            'cpu_s': {n: round(v, 2) for n, v in samples[i].get('cpu', {}).items()},
         })
 
     def stats(key, part=None):

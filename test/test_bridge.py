@@ -31,8 +31,10 @@ from visuomotor_ros.conversions import (array_from_image, distortion_from_camera
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.interfaces import format_stamp, status_message
-from visuomotor_ros.nodes.bridge import BridgeNode, BridgeParams, world_from_params
+from visuomotor_ros.nodes.bridge import (BridgeNode, BridgeParams, PROFILE_VARIABLES,
+                                         transport_environment, world_from_params)
 from visuomotor_ros.nodes.common import descriptor, param_spec
+from visuomotor_ros.paths import share_file
 from visuomotor_ros.simulation import SIDES
 from visuomotor_ros.tracking import ColourDetector
 
@@ -206,6 +208,45 @@ def test_streams_stereo_images_on_sim_time_with_true_centroids(ros_env, tmp_path
                 checked += 1
         assert checked == 6
         world.close()
+
+
+def test_transport_environment_names_the_profile_unless_the_deployment_did():
+    names = {name: '/share/config/fastdds.xml' for name in PROFILE_VARIABLES}
+    assert transport_environment({}, '/share/config/fastdds.xml') == names
+    assert transport_environment({'FASTRTPS_DEFAULT_PROFILES_FILE': ''}, '/p.xml') == {
+        name: '/p.xml' for name in PROFILE_VARIABLES}, 'an empty variable names no profile'
+    for name in PROFILE_VARIABLES:
+        assert transport_environment({name: '/own.xml'}, '/p.xml') == {}
+    assert transport_environment({}, None) == {}
+
+
+FASTDDS = 'rmw_fastrtps_cpp'
+
+
+def shared_memory_segments(pid):
+    """Return the sizes (bytes) of the Fast DDS shared-memory files process ``pid`` maps."""
+    sizes = set()
+    with open('/proc/%d/maps' % pid) as stream:
+        for line in stream:
+            path = line.split()[-1]
+            if path.startswith('/dev/shm/fastrtps_') and os.path.exists(path):
+                sizes.add(os.path.getsize(path))
+    return sizes
+
+
+@pytest.mark.skipif(os.environ.get('RMW_IMPLEMENTATION', FASTDDS) != FASTDDS,
+                    reason='the profile is one of Fast DDS')
+def test_the_bridge_process_sends_through_the_segment_of_its_profile(ros_env, tmp_path, graph):
+    """A stereo frame (1.8 MB at 640x480) fits the bridge's segment, not Fast DDS's default."""
+    env = {k: v for k, v in ros_env.items() if k not in PROFILE_VARIABLES}
+    text = open(share_file('config', 'fastdds.xml')).read()
+    segment = int(text.split('<segment_size>')[1].split('<')[0])
+    assert segment >= 4 * 2 * 640 * 480 * 3, 'several stereo frames in flight'
+    with running_bridge(env, tmp_path, camera_rate=10.0, real_time_factor=0.5) as process:
+        assert graph.spin_until(lambda: len(graph.stereo_stamps()) >= 2)
+        sizes = shared_memory_segments(process.pid)
+        print('shared-memory files the bridge maps (bytes): %s' % sorted(sizes))
+        assert max(sizes) >= segment
 
 
 def test_executes_goals_and_refuses_bad_ones(ros_env, tmp_path):
