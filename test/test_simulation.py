@@ -225,6 +225,52 @@ def test_raycast_table_and_object_window_match_tinyrenderer(q):
             assert np.mean(difference > 30) < 1e-3
 
 
+def numpy_table_cast(renderer, side, E):
+    """Return the table cast in numpy, grey and hit: the reference the kernel must equal."""
+    R, o = E[:3, :3], E[:3, 3]
+    x, y = renderer._views[side].rays
+    x0, y0, sx, sy = renderer._scene.table_box
+    texture = renderer._shaded_texture
+    size = texture.shape[0]
+    height = renderer._scene.table_height - o[2]
+    column_row = ((size / sx) * ((o[0] - x0) * R[2] + height * R[0]),
+                  (size / sy) * ((sy - o[1] + y0) * R[2] - height * R[1]))
+
+    def linear(c):
+        c = c.astype(np.float32)
+        return (c[0] * x)[None, :] + (c[1] * y + c[2])[:, None]
+    dz = linear(R[2])
+    with np.errstate(divide='ignore', invalid='ignore'):
+        column, row = (linear(c) / dz for c in column_row)
+        hit = ((dz * np.float32(height) > 0.0) & (column >= 0.0) & (column < size)
+               & (row >= 0.0) & (row < size))
+        index = np.clip(row.astype(np.int32), 0, size - 1) * size
+        index += np.clip(column.astype(np.int32), 0, size - 1)
+    return np.take(texture.ravel(), index), hit
+
+
+@pytest.mark.parametrize('lens', ['pinhole', 'distorted'])
+def test_the_compiled_table_cast_equals_the_numpy_reference_pixel_for_pixel(lens):
+    rng = np.random.default_rng(11)
+    camera = CameraSpec(width=640, height=480, focal_length=500.0)
+    compared = misses = 0
+    with WamWorld(WorldConfig(camera=camera)) as w:
+        if lens == 'distorted':
+            w.set_lens('left', 500.0, (-0.2, 0.05, 0.001, -0.001, 0.0), 1.0)
+        for k in range(12):
+            # Poses about the ready pose, and some tilted towards the horizon (misses).
+            E = w.base_from_camera('left') @ random_transform(rng, 0.15 * k, 0.05)
+            grey, hit, missed = w.renderer._cast_table('left', E)
+            reference, reference_hit = numpy_table_cast(w.renderer, 'left', E)
+            np.testing.assert_array_equal(hit, reference_hit)
+            np.testing.assert_array_equal(grey[hit], reference[hit])
+            assert missed == np.count_nonzero(~hit)
+            compared += np.count_nonzero(hit)
+            misses += missed
+    print('%d table pixels equal, %d misses' % (compared, misses))
+    assert compared > 12 * 0.5 * hit.size and misses > 0
+
+
 def test_render_is_reused_only_while_nothing_moves():
     camera = CameraSpec(width=160, height=120, focal_length=125.0)
     with WamWorld(WorldConfig(camera=camera)) as w:

@@ -173,6 +173,8 @@ def find_blob(weight, settings, origin=(0, 0), image_size=None):
     u0, v0 = origin
     image_width, image_height = image_size if image_size is not None else (width, height)
     mask = (weight >= 0.5).astype(np.uint8)
+    if not mask.any():
+        return None  # not of this colour (most windows, for all but one colour)
     count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     margin = settings.border_margin
     best = None

@@ -1,8 +1,9 @@
 """The cameras' images: TinyRenderer's window, the ray-cast table, compositing, the lens.
 
 TinyRenderer (pybullet, DIRECT) costs per viewport pixel, so by default the
-table top, which covers most of each image, is ray-cast in numpy (a
-homography, nearest texel, TinyRenderer's Lambert shade) and TinyRenderer
+table top, which covers most of each image, is ray-cast by a compiled kernel
+(:func:`_cast_table_kernel`: a homography, nearest texel, TinyRenderer's
+Lambert shade, in one pass over the pixels) and TinyRenderer
 draws only the window of the image that the other bodies can cover,
 composited through its depth buffer. Through a lens that is no pinhole the
 pinhole render of a wider view (bodies supersampled) is remapped with
@@ -12,6 +13,7 @@ pinhole render of a wider view (bodies supersampled) is remapped with
 from dataclasses import dataclass
 
 import cv2
+from numba import njit
 import numpy as np
 import pybullet
 
@@ -54,6 +56,40 @@ def opengl_projection(K, width, height, near, far):
 def opengl_view(base_from_camera):
     """Return the OpenGL view matrix (4, 4) of an optical frame ``^B E_C``."""
     return _GL_FROM_OPTICAL @ invert_transform(base_from_camera)
+
+
+@njit('int64(float32[::1], float32[::1], float32[:, ::1], float32, uint8[:, ::1], '
+      'uint8[:, ::1], boolean[:, ::1])', cache=True)
+def _cast_table_kernel(x, y, coefficients, height, texture, grey, hit):
+    """Ray-cast the table's texture into ``grey`` (H, W) and ``hit`` (H, W); return the misses.
+
+    Pixel (row i, column j) has the ray ``(x[j], y[i], 1)`` (normalised, float32).
+    ``coefficients`` (3, 3) float32 are the rows ``d_z``, ``column d_z`` and
+    ``row d_z`` of the homography as linear functions of the ray; the texel
+    is ``(floor(row), floor(column))`` of the square ``texture`` (size, size)
+    where the ray meets the table (``d_z height > 0``) inside it; a miss
+    leaves ``grey`` at 0. Float32 arithmetic, in the order the numpy
+    expression ``(c0 x)[None, :] + (c1 y + c2)[:, None]`` takes; compiled at
+    import (``cache=True``).
+    """
+    size = texture.shape[0]
+    misses = 0
+    for i in range(grey.shape[0]):
+        rows = (coefficients[0, 1] * y[i] + coefficients[0, 2],
+                coefficients[1, 1] * y[i] + coefficients[1, 2],
+                coefficients[2, 1] * y[i] + coefficients[2, 2])
+        for j in range(grey.shape[1]):
+            dz = coefficients[0, 0] * x[j] + rows[0]
+            column = (coefficients[1, 0] * x[j] + rows[1]) / dz
+            row = (coefficients[2, 0] * x[j] + rows[2]) / dz
+            inside = (dz * height > 0.0 and 0.0 <= column < size and 0.0 <= row < size)
+            hit[i, j] = inside
+            if inside:
+                grey[i, j] = texture[np.int32(row), np.int32(column)]
+            else:
+                grey[i, j] = 0
+                misses += 1
+    return misses
 
 
 def _block_mean(image, scale):
@@ -209,10 +245,9 @@ class Renderer:
         if self._table_renderer == 'tinyrenderer':
             drawn = self._tiny_render(side, E, (0, 0, width, height), scale)[0]
             return np.ascontiguousarray(_block_mean(drawn, scale))
-        grey, hit = self._cast_table(side, E)
-        rgb = np.empty((height, width, 3), dtype=np.uint8)
-        rgb[...] = grey[..., None]
-        if not hit.all():
+        grey, hit, misses = self._cast_table(side, E)
+        rgb = cv2.cvtColor(grey, cv2.COLOR_GRAY2RGB)
+        if misses:
             rgb[~hit] = BACKGROUND
         window = self._object_window(side, E)
         if window is not None:
@@ -269,11 +304,12 @@ class Renderer:
         return _window_of(_visible_points(points, near), view.K, view.size)
 
     def _cast_table(self, side, E):
-        """Ray-cast the table top: its shaded grey (H, W) uint8 and where rays hit it (H, W).
+        """Ray-cast the table top: its shaded grey (H, W) uint8, where rays hit it (H, W), misses.
 
         The plane maps to the image by a homography: a pixel's texel column and
         row are ratios of two functions linear in its ray ``(x, y, 1)``. Nearest
-        texel, as TinyRenderer samples; float32 for speed.
+        texel, as TinyRenderer samples; float32, one compiled pass
+        (:func:`_cast_table_kernel`).
         """
         R, o = E[:3, :3], E[:3, 3]
         x, y = self._views[side].rays
@@ -283,21 +319,14 @@ class Renderer:
         # Along the ray d = R (x, y, 1): table point X = o + (height / d_z) d, so
         # column * d_z = size / sx ((o_x - x0) d_z + height d_x), likewise the row
         # (counted from the texture's top, v = 1).
-        column_row = ((size / sx) * ((o[0] - x0) * R[2] + height * R[0]),
-                      (size / sy) * ((sy - o[1] + y0) * R[2] - height * R[1]))
-
-        def linear(c):
-            c = c.astype(np.float32)
-            return (c[0] * x)[None, :] + (c[1] * y + c[2])[:, None]
-
-        dz = linear(R[2])
-        with np.errstate(divide='ignore', invalid='ignore'):
-            column, row = (linear(c) / dz for c in column_row)
-        hit = ((dz * np.float32(height) > 0.0) & (column >= 0.0) & (column < size)
-               & (row >= 0.0) & (row < size))
-        index = np.clip(row.astype(np.int32), 0, size - 1) * size
-        index += np.clip(column.astype(np.int32), 0, size - 1)
-        return np.take(self._shaded_texture.ravel(), index), hit
+        coefficients = np.array([R[2], (size / sx) * ((o[0] - x0) * R[2] + height * R[0]),
+                                 (size / sy) * ((sy - o[1] + y0) * R[2] - height * R[1])],
+                                dtype=np.float32)
+        grey = np.empty((len(y), len(x)), dtype=np.uint8)
+        hit = np.empty((len(y), len(x)), dtype=bool)
+        misses = _cast_table_kernel(x, y, coefficients, np.float32(height),
+                                    self._shaded_texture, grey, hit)
+        return grey, hit, misses
 
 
 def _in_frustum(points, K, size, near):
