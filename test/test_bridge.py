@@ -31,8 +31,9 @@ from visuomotor_ros.conversions import (array_from_image, distortion_from_camera
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.interfaces import format_stamp, status_message
-from visuomotor_ros.nodes.bridge import (BridgeNode, BridgeParams, PROFILE_VARIABLES,
-                                         transport_environment, world_from_params)
+from visuomotor_ros.nodes.bridge import (BridgeNode, BridgeParams, frames_due,
+                                         PROFILE_VARIABLES, transport_environment,
+                                         world_from_params)
 from visuomotor_ros.nodes.common import descriptor, param_spec
 from visuomotor_ros.paths import share_file
 from visuomotor_ros.simulation import SIDES
@@ -208,6 +209,59 @@ def test_streams_stereo_images_on_sim_time_with_true_centroids(ros_env, tmp_path
                 checked += 1
         assert checked == 6
         world.close()
+
+
+MS = 1_000_000
+PERIOD = 33 * MS
+
+
+@pytest.mark.parametrize('next_call, schedule, limit, expected', [
+    (PERIOD, None, 2, (1, (PERIOD, 1))),                  # the first tick anchors
+    (2 * PERIOD, (PERIOD, 1), 2, (1, (PERIOD, 2))),       # on time (any jitter below a period)
+    (3 * PERIOD, (PERIOD, 1), 2, (2, (PERIOD, 3))),       # one grid point skipped: 2 frames
+    (4 * PERIOD, (PERIOD, 1), 2, (3, (PERIOD, 4))),       # two skipped: the most caught up
+    (5 * PERIOD, (PERIOD, 1), 2, (1, (5 * PERIOD, 1))),   # more: a new schedule, sim time lags
+    (3 * PERIOD, (PERIOD, 1), 0, (1, (3 * PERIOD, 1))),   # never catching up
+    (3 * PERIOD + 3000, (PERIOD - 2000, 1), 2, (2, (PERIOD - 2000, 3))),  # read a little off
+])
+def test_frames_due(next_call, schedule, limit, expected):
+    assert frames_due(next_call, PERIOD, schedule, limit) == expected
+    assert frames_due(next_call, 0, schedule, limit) == (1, (next_call, 1)), 'no pacing'
+
+
+def rcl_ticks(delays, period):
+    """Return (wall time, next call) of a steady rcl timer's calls delayed by ``delays`` (ns).
+
+    rcl schedules the next call a period after the last scheduled one, skipping
+    the periods a late call missed.
+    """
+    ticks, scheduled = [], period
+    for delay in delays:
+        now = scheduled + delay
+        scheduled += period * (1 + max(0, (now - scheduled) // period))
+        ticks.append((now, scheduled))
+    return ticks
+
+
+@pytest.mark.parametrize('limit, worst', [(0, 1.9), (1, 1.9), (2, 2.9)])
+def test_late_ticks_within_the_catch_up_keep_simulated_time_on_the_wall_clock(limit, worst):
+    rng = np.random.default_rng(5)
+    # Most ticks a little late, one in ten by up to ``worst`` periods (a busy host).
+    scale = np.where(rng.uniform(size=3000) < 0.1, worst, 0.6)
+    delays = (rng.uniform(0.0, 1.0, 3000) * scale * PERIOD).astype(np.int64)
+    published, schedule, owed = 0, None, []
+    for now, next_call in rcl_ticks(delays, PERIOD):
+        count, schedule = frames_due(next_call, PERIOD, schedule, limit)
+        published += count
+        owed.append((now - PERIOD) // PERIOD + 1 - published)  # due by now, not published
+    late = np.mean(delays > PERIOD)
+    print('limit %d: %.1f %% of the ticks more than a period late, frames owed at the end %d, '
+          'at most %d' % (limit, 100 * late, owed[-1], max(owed)))
+    assert late > 0.02
+    if limit:
+        assert max(owed) == 0, 'every frame owed was published at the late tick'
+    else:
+        assert owed[-1] > 0.5 * late * len(delays), 'without catching up, sim time falls behind'
 
 
 def test_transport_environment_names_the_profile_unless_the_deployment_did():

@@ -3,8 +3,11 @@
 Drives simulated time: every tick advances the world by exactly one camera
 period, then publishes ``/clock``, the joint states, the hand pose and both
 cameras' images and CameraInfo, all with that one stamp. A steady wall timer
-paces the ticks to ``real_time_factor``; on a slow host simulated time slows
-down instead of frames being dropped (0 = as fast as possible). Goals
+paces the ticks to ``real_time_factor`` (0 = as fast as possible): a tick
+the host delayed by up to ``max_catch_up_frames`` periods publishes the
+frames the timer skipped back to back (:func:`frames_due`), so that
+simulated time keeps to the wall clock; on a host slower than that simulated
+time slows down instead of frames being dropped. Goals
 (``geometry_msgs/PoseStamped`` of the hand in the base frame) are executed by
 IK and a joint-space motion; the motion's status goes out as a
 ``diagnostic_msgs/DiagnosticStatus`` (layout in
@@ -113,6 +116,11 @@ class BridgeParams:
     real_time_factor: float = param(1.0, 'simulated seconds per wall-clock second the bridge '
                                     'aims for; 0 = as fast as possible', 0.0, 20.0,
                                     read_only=False)
+    max_catch_up_frames: int = param(2, 'a tick delayed by the host by up to this many camera '
+                                     'periods publishes the frames it owes at once (simulated '
+                                     'time keeps to real_time_factor); a later one lets '
+                                     'simulated time fall behind; 0: never catch up', 0, 10,
+                                     read_only=False)
     width: int = param(640, 'image width (pixels)', 16, 4096)
     height: int = param(480, 'image height (pixels)', 16, 4096)
     left_focal_length: float = param(500.0, 'left camera focal length fx = fy (pixels)',
@@ -185,6 +193,44 @@ class BridgeParams:
         'workspace_min < workspace_max on every axis': workspace_refusal,
         'each lens (its focal length, distortion and warp_px, at width x height) one-to-one '
         'over the image': lens_refusal}
+
+
+def frames_due(next_call_ns, period_ns, schedule, max_catch_up):
+    """Return how many frames a tick publishes, and the schedule after it.
+
+    The tick timer calls at the points of a grid one period apart and skips
+    the points a late call missed; ``next_call_ns`` (its next call) tells how
+    many points have passed since the first tick, hence the frames due.
+
+    Parameters
+    ----------
+    next_call_ns : int
+        Steady wall time of the timer's next call (ns), read in the tick.
+    period_ns : int
+        Wall-clock period of a frame (``1 / (camera_rate real_time_factor)``);
+        0: as fast as possible, one frame per tick.
+    schedule : tuple or None
+        ``(anchor_ns, published)``: ``next_call_ns`` of the first tick and the
+        frames published since; None on the first tick or after the pace changed.
+    max_catch_up : int
+        Frames owed beyond this tick's own that are published at once; a tick
+        owing more publishes one frame and starts a new schedule (simulated
+        time falls behind).
+
+    Returns
+    -------
+    frames : int
+        At least 1.
+    schedule : tuple
+    """
+    if schedule is None or period_ns <= 0:
+        return 1, (next_call_ns, 1)
+    anchor_ns, published = schedule
+    owed = int(round((next_call_ns - anchor_ns) / period_ns)) + 1 - published
+    if owed > 1 + max_catch_up:
+        return 1, (next_call_ns, 1)
+    frames = max(1, owed)
+    return frames, (anchor_ns, published + frames)
 
 
 def world_config_from_params(params):
@@ -274,6 +320,7 @@ class BridgeNode(SpecParameters, Node):
         self._last_status = None
         self._last_goal_ns = -1
         self._ticks = 0
+        self._schedule = None  # of the ticks (frames_due)
         p = self.params
         reliable = QoSProfile(depth=10)
         self.clock_pub = self.create_publisher(ClockMessage, '/clock', reliable)
@@ -293,8 +340,9 @@ class BridgeNode(SpecParameters, Node):
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.create_subscription(PoseStamped, p.goal_topic, self._on_goal, reliable)
         # A steady clock: the bridge makes simulated time, it must not wait for it.
-        self.timer = self.create_timer(self._wall_period(p.real_time_factor), self._on_tick,
-                                       clock=Clock(clock_type=ClockType.STEADY_TIME))
+        self.steady = Clock(clock_type=ClockType.STEADY_TIME)
+        self.timer = self.create_timer(self._wall_period(p.real_time_factor), self._on_timer,
+                                       clock=self.steady)
         self._publish_status(status_message('idle', ''))
         self.get_logger().info(
             'simulating the WAM at %g Hz, %dx%d, real-time factor %g'
@@ -305,6 +353,14 @@ class BridgeNode(SpecParameters, Node):
         return 0.0 if real_time_factor == 0.0 else self.period / real_time_factor
 
     # -- callbacks ---------------------------------------------------------------------------
+    def _on_timer(self):
+        """Publish the frames due at this tick (one, or those a late tick owes)."""
+        next_call = self.steady.now().nanoseconds + self.timer.time_until_next_call()
+        count, self._schedule = frames_due(next_call, self.timer.timer_period_ns,
+                                           self._schedule, self.params.max_catch_up_frames)
+        for _ in range(count):
+            self._on_tick()
+
     def _on_tick(self):
         """Advance one camera period, then publish everything with the new stamp."""
         self.world.step(self.period)
@@ -350,7 +406,10 @@ class BridgeNode(SpecParameters, Node):
         self.params = replace(self.params, **changes)
         p = self.params
         apply_live_params(self.world, p)
-        self.timer.timer_period_ns = int(self._wall_period(p.real_time_factor) * 1e9)
+        period_ns = int(self._wall_period(p.real_time_factor) * 1e9)
+        if period_ns != self.timer.timer_period_ns:
+            self.timer.timer_period_ns = period_ns
+            self._schedule = None  # a new pace: the schedule starts again
         self.get_logger().info('parameters changed: %s' % changes)
 
     # -- publishing --------------------------------------------------------------------------
