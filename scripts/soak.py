@@ -8,8 +8,12 @@ that the least-recently-used eviction works all along), puts the servo in
 explore mode and lets the graph run until the bridge has produced
 ``--frames`` stereo frames (default 100 000). Every ``--sample-period`` wall
 seconds it records each node's resident memory (``VmRSS``/``VmHWM`` of
-``/proc/<pid>/status``), the learner's diagnostics (rank-1 updates, frames,
-tiles held, ...), the frame rates and the servo's exploration counters. Tile
+``/proc/<pid>/status``) and CPU time (utime + stime of ``/proc/<pid>/stat``;
+also this script's and the whole machine's busy time, ``/proc/stat``: ``cpu``
+in the JSON gives per node the CPU ms per stereo frame and the share of the
+cores, and what the rest of the machine used), the learner's diagnostics
+(rank-1 updates, frames, tiles held, ...), the frame rates and the servo's
+exploration counters. Tile
 evictions are measured from the learner's periodic checkpoints (keys held in
 one checkpoint and gone in the next were evicted; a lower bound) and from a
 ``tiles_evicted`` diagnostic when the learner publishes one. At the end every

@@ -281,6 +281,21 @@ def test_clock_jumping_back_clears_the_buffers_and_old_images_are_refused():
         h.close()
 
 
+class LostInfo:
+    """What rclpy's message-lost event callback receives."""
+
+    def __init__(self, total_count, total_count_change):
+        self.total_count, self.total_count_change = total_count, total_count_change
+
+
+def test_images_the_middleware_lost_are_counted_per_camera(tracker):
+    before = dict(tracker.node.lost)
+    tracker.node._on_lost('left', LostInfo(before['left'] + 2, 2))
+    tracker.node._on_lost('right', LostInfo(before['right'] + 1, 1))
+    assert tracker.values()['images_lost'] == str(sum(before.values()) + 3)
+    assert tracker.node.log.counts['images_lost'] >= 2
+
+
 def test_diagnostics_are_published_with_every_counter(tracker):
     assert tracker.spin(lambda: tracker.diagnostics)
     status = tracker.diagnostics[-1].status[0]
@@ -289,5 +304,5 @@ def test_diagnostics_are_published_with_every_counter(tracker):
                 'frames_dropped', 'images_rejected', 'images_encoding', 'images_step',
                 'images_data_size', 'images_empty', 'images_size_mismatch', 'images_unpaired',
                 'images_buffer_full', 'images_out_of_order', 'images_future_stamp',
-                'time_jumps', 'parameters_refused', 'init_rejected'):
+                'time_jumps', 'parameters_refused', 'init_rejected', 'images_lost'):
         assert key in keys, key

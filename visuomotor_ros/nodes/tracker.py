@@ -17,6 +17,7 @@ from typing import ClassVar
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 import numpy as np
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import Image, PointCloud2
@@ -155,6 +156,7 @@ class TrackerNode(SpecParameters, Node):
         self._pending_init = {i: v for i, v in enumerate(values)} if len(values) else None
         self.encodings = ('rgb8', 'bgr8', 'mono8') if p.method == 'ssd' else ('rgb8', 'bgr8')
         self.buffers = {side: {} for side in SIDES}
+        self.lost = {side: 0 for side in SIDES}  # reported by the middleware, per camera
         self.pairs = 0
         self.last_pair = None  # stamp (ns) of the newest processed pair
         self.time = TimeGuard(self, p.time_jump_threshold, self._on_time_jump)
@@ -165,9 +167,10 @@ class TrackerNode(SpecParameters, Node):
         self.create_timer(p.diagnostics_period, self._publish_diagnostics)
         topics = {'left': p.left_image_topic, 'right': p.right_image_topic}
         for side in SIDES:
-            self.create_subscription(Image, topics[side],
-                                     lambda message, side=side: self._on_image(side, message),
-                                     image_qos(p))
+            self.create_subscription(
+                Image, topics[side], lambda message, side=side: self._on_image(side, message),
+                image_qos(p), event_callbacks=SubscriptionEventCallbacks(
+                    message_lost=lambda info, side=side: self._on_lost(side, info)))
         if p.method == 'ssd':
             self.create_subscription(PointCloud2, p.init_topic, self._on_init,
                                      QoSProfile(depth=10))
@@ -201,6 +204,12 @@ class TrackerNode(SpecParameters, Node):
         pair = {side: (image, message.header.frame_id), other: partner}
         self._drop_older(stamp)
         self._process(stamp, pair['left'], pair['right'][0])
+
+    def _on_lost(self, side, info):
+        """Count the images the middleware reports lost in transport (never delivered)."""
+        self.lost[side] = info.total_count
+        self.log.warn('images_lost', '%d %s images lost in transport (%d in all on this topic)'
+                      % (info.total_count_change, side, info.total_count))
 
     def _on_init(self, message):
         """Take the points of a STEREO_FEATURES message as the next targets to track."""
@@ -302,6 +311,7 @@ class TrackerNode(SpecParameters, Node):
                                          for k in IMAGE_REJECTIONS)}
         for kind in IMAGE_REJECTIONS + IMAGE_DROPS:
             values['images_' + kind] = counts.get('images_' + kind, 0)
+        values['images_lost'] = sum(self.lost.values())
         values['init_rejected'] = self.log.total('init_')
         values['time_jumps'] = self.time.jumps
         values[PARAMETERS_REFUSED] = counts.get(PARAMETERS_REFUSED, 0)
