@@ -86,9 +86,7 @@ class TrackerParams:
     features_topic: str = param('features', 'output: STEREO_FEATURES PointCloud2')
     init_topic: str = param('features/init', 'ssd: STEREO_FEATURES PointCloud2 of the points '
                             'to track from the next image pair on (replaces all targets)')
-    qos_depth: int = param(10, 'history depth of the image subscriptions (frames the tracker '
-                           'may fall behind, e.g. after the bridge caught up on late ticks, '
-                           'before images are dropped)', 1, 100)
+    qos_depth: int = param(5, 'history depth of the image subscriptions', 1, 100)
     qos_reliability: str = param('best_effort', 'reliability of the image subscriptions '
                                  '(best_effort = sensor-data QoS)',
                                  choices=('best_effort', 'reliable'))
