@@ -148,6 +148,36 @@ def test_poses_queued_while_the_learner_was_busy_pair_the_next_features_at_once(
         h.close()
 
 
+class RecordingLogger:
+    """Stands in for a node's logger: records (level, line)."""
+
+    def __init__(self):
+        self.lines = []
+
+    def warning(self, line):
+        self.lines.append(('warning', line))
+
+    def info(self, line):
+        self.lines.append(('info', line))
+
+
+def test_features_sent_before_the_first_pose_arrived_are_dropped_without_a_warning():
+    h = Harness()
+    h.node.log.logger = logger = RecordingLogger()
+    try:
+        (first, _, features), (second, q, _) = frames(2)
+        h.joints_pub.publish(joint_state_from_positions(
+            WAM_DH.names, q, stamp=stamp_from_nanoseconds(second)))
+        assert h.spin(lambda: h.node.poses.poses)
+        h.features_pub.publish(features_message(features, stamp_from_nanoseconds(first)))
+        assert h.spin(lambda: h.node.log.counts.get('features_unpaired'))
+        assert logger.lines == [('info', logger.lines[0][1])]
+        assert 'before the first pose received' in logger.lines[0][1]
+        assert h.node.counts['frames'] == 0
+    finally:
+        h.close()
+
+
 def test_refuses_bad_input_and_counts_it():
     h = Harness()
     try:

@@ -152,3 +152,14 @@ def test_a_frame_between_poses_is_paired_within_the_tolerance_or_unpaired(stamp,
     frame, pose, got = next_paired(waiting, buffer)
     assert got == status and (pose is None) == (status == 'missing') and not waiting
     assert subscription.handle.takes == 0, 'decided without a drain'
+
+
+def test_a_stamp_before_the_first_pose_received_is_told_apart_from_a_pose_evicted():
+    buffer, _, _ = pose_buffer(pose_buffer=2)
+    assert not buffer.before_first(10 * MS), 'no pose yet: the frame waits, not unpaired'
+    buffer._on_joints(joint_states(33 * MS))
+    assert buffer.before_first(10 * MS) and not buffer.before_first(40 * MS)
+    for stamp in (66 * MS, 99 * MS):
+        buffer._on_joints(joint_states(stamp))
+    assert buffer.evicted == 1
+    assert not buffer.before_first(40 * MS), 'its pose was received and evicted'

@@ -359,8 +359,12 @@ class LearnerNode(SpecParameters, Node):
                 return  # nothing waits, or the oldest features wait for their pose still
             (stamp, features, header), pose, status = paired
             if status == 'missing':
-                self.log.warn('features_unpaired', 'features at %d ns dropped: no hand pose '
-                              'within %g s' % (stamp, self.params.pair_tolerance))
+                # Older than the first pose received: start-up (normal), counted all the same.
+                start_up = self.poses.before_first(stamp)
+                (self.log.info if start_up else self.log.warn)(
+                    'features_unpaired', 'features at %d ns dropped: no hand pose within %g s%s'
+                    % (stamp, self.params.pair_tolerance,
+                       ' (before the first pose received)' if start_up else ''))
                 continue
             self.process(stamp, features, pose, header)
 

@@ -245,6 +245,14 @@ class PoseBuffer:
         if notify and self.on_pose is not None:
             self.on_pose(stamp)
 
+    def before_first(self, stamp):
+        """Return whether ``stamp`` (ns) is older than every pose received (none evicted yet).
+
+        The pose of such a stamp never arrived: at start-up the pose
+        subscription may match only after the first frames were sent.
+        """
+        return self.evicted == 0 and bool(self.poses) and stamp < min(self.poses)
+
     def forget_after(self, stamp):
         """Drop the poses stamped after ``stamp`` (ns), of a timeline the clock went back from."""
         for later in [s for s in self.poses if s > stamp]:
