@@ -31,8 +31,11 @@ from visuomotor_ros.conversions import (array_from_image, distortion_from_camera
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.interfaces import format_stamp, status_message
-from visuomotor_ros.nodes.bridge import BridgeNode, BridgeParams, world_from_params
+from visuomotor_ros.nodes.bridge import (BridgeNode, BridgeParams, frames_due,
+                                         PROFILE_VARIABLES, transport_environment,
+                                         world_from_params)
 from visuomotor_ros.nodes.common import descriptor, param_spec
+from visuomotor_ros.paths import share_file
 from visuomotor_ros.simulation import SIDES
 from visuomotor_ros.tracking import ColourDetector
 
@@ -206,6 +209,98 @@ def test_streams_stereo_images_on_sim_time_with_true_centroids(ros_env, tmp_path
                 checked += 1
         assert checked == 6
         world.close()
+
+
+MS = 1_000_000
+PERIOD = 33 * MS
+
+
+@pytest.mark.parametrize('next_call, schedule, limit, expected', [
+    (PERIOD, None, 2, (1, (PERIOD, 1))),                  # the first tick anchors
+    (2 * PERIOD, (PERIOD, 1), 2, (1, (PERIOD, 2))),       # on time (any jitter below a period)
+    (3 * PERIOD, (PERIOD, 1), 2, (2, (PERIOD, 3))),       # one grid point skipped: 2 frames
+    (4 * PERIOD, (PERIOD, 1), 2, (3, (PERIOD, 4))),       # two skipped: the most caught up
+    (5 * PERIOD, (PERIOD, 1), 2, (1, (5 * PERIOD, 1))),   # more: a new schedule, sim time lags
+    (3 * PERIOD, (PERIOD, 1), 0, (1, (3 * PERIOD, 1))),   # never catching up
+    (3 * PERIOD + 3000, (PERIOD - 2000, 1), 2, (2, (PERIOD - 2000, 3))),  # read a little off
+])
+def test_frames_due(next_call, schedule, limit, expected):
+    assert frames_due(next_call, PERIOD, schedule, limit) == expected
+    assert frames_due(next_call, 0, schedule, limit) == (1, (next_call, 1)), 'no pacing'
+
+
+def rcl_ticks(delays, period):
+    """Return (wall time, next call) of a steady rcl timer's calls delayed by ``delays`` (ns).
+
+    rcl schedules the next call a period after the last scheduled one, skipping
+    the periods a late call missed.
+    """
+    ticks, scheduled = [], period
+    for delay in delays:
+        now = scheduled + delay
+        scheduled += period * (1 + max(0, (now - scheduled) // period))
+        ticks.append((now, scheduled))
+    return ticks
+
+
+@pytest.mark.parametrize('limit, worst', [(0, 1.9), (1, 1.9), (2, 2.9)])
+def test_late_ticks_within_the_catch_up_keep_simulated_time_on_the_wall_clock(limit, worst):
+    rng = np.random.default_rng(5)
+    # Most ticks a little late, one in ten by up to ``worst`` periods (a busy host).
+    scale = np.where(rng.uniform(size=3000) < 0.1, worst, 0.6)
+    delays = (rng.uniform(0.0, 1.0, 3000) * scale * PERIOD).astype(np.int64)
+    published, schedule, owed = 0, None, []
+    for now, next_call in rcl_ticks(delays, PERIOD):
+        count, schedule = frames_due(next_call, PERIOD, schedule, limit)
+        published += count
+        owed.append((now - PERIOD) // PERIOD + 1 - published)  # due by now, not published
+    late = np.mean(delays > PERIOD)
+    print('limit %d: %.1f %% of the ticks more than a period late, frames owed at the end %d, '
+          'at most %d' % (limit, 100 * late, owed[-1], max(owed)))
+    assert late > 0.02
+    if limit:
+        assert max(owed) == 0, 'every frame owed was published at the late tick'
+    else:
+        assert owed[-1] > 0.5 * late * len(delays), 'without catching up, sim time falls behind'
+
+
+def test_transport_environment_names_the_profile_unless_the_deployment_did():
+    names = {name: '/share/config/fastdds.xml' for name in PROFILE_VARIABLES}
+    assert transport_environment({}, '/share/config/fastdds.xml') == names
+    assert transport_environment({'FASTRTPS_DEFAULT_PROFILES_FILE': ''}, '/p.xml') == {
+        name: '/p.xml' for name in PROFILE_VARIABLES}, 'an empty variable names no profile'
+    for name in PROFILE_VARIABLES:
+        assert transport_environment({name: '/own.xml'}, '/p.xml') == {}
+    assert transport_environment({}, None) == {}
+
+
+FASTDDS = 'rmw_fastrtps_cpp'
+
+
+def shared_memory_segments(pid):
+    """Return the sizes (bytes) of the Fast DDS shared-memory files process ``pid`` maps."""
+    sizes = set()
+    with open('/proc/%d/maps' % pid) as stream:
+        for line in stream:
+            path = line.split()[-1]
+            if path.startswith('/dev/shm/fastrtps_') and os.path.exists(path):
+                sizes.add(os.path.getsize(path))
+    return sizes
+
+
+@pytest.mark.skipif(os.environ.get('RMW_IMPLEMENTATION', FASTDDS) != FASTDDS,
+                    reason='the profile is one of Fast DDS')
+def test_the_bridge_process_sends_through_the_segment_of_its_profile(ros_env, tmp_path, graph):
+    """A stereo frame (1.8 MB at 640x480) fits the bridge's segment, not Fast DDS's default."""
+    env = {k: v for k, v in ros_env.items() if k not in PROFILE_VARIABLES}
+    text = open(share_file('config', 'fastdds.xml')).read()
+    segment = int(text.split('<segment_size>')[1].split('<')[0])
+    assert segment >= 4 * 2 * 640 * 480 * 3, 'several stereo frames in flight'
+    with running_bridge(env, tmp_path, camera_rate=10.0, real_time_factor=0.5) as process:
+        assert graph.spin_until(lambda: len(graph.stereo_stamps()) >= 2)
+        sizes = shared_memory_segments(process.pid)
+        print('shared-memory files the bridge maps (bytes): %s' % sorted(sizes))
+        assert max(sizes) >= segment
 
 
 def test_executes_goals_and_refuses_bad_ones(ros_env, tmp_path):

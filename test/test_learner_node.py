@@ -107,6 +107,77 @@ def test_pairs_by_stamp_and_publishes_parameters_and_predictions():
         h.close()
 
 
+def test_poses_queued_while_the_learner_was_busy_pair_the_next_features_at_once():
+    """The executor hands over one pose per wait; the features callback takes the rest.
+
+    30 joint states reach the learner while it does not spin (as while it
+    learns a slow frame), then the features of the newest one: they are
+    learned in their own callback, without waiting for 29 more executor waits.
+    """
+    h = Harness()
+    listener = rclpy.create_node('listener', context=h.context)
+    listening = SingleThreadedExecutor(context=h.context)
+    listening.add_node(listener)
+    heard = []
+    listener.create_subscription(type(joint_state_from_positions(['a'], [0.0])), 'joint_states',
+                                 heard.append, 50)
+    try:
+        recorded = list(frames(30))
+        for stamp_ns, q, _ in recorded:
+            h.joints_pub.publish(joint_state_from_positions(
+                WAM_DH.names, q, stamp=stamp_from_nanoseconds(stamp_ns)))
+        deadline = time.monotonic() + 10.0
+        while len(heard) < 30 and time.monotonic() < deadline:
+            listening.spin_once(timeout_sec=0.02)  # delivered (to the listener at least)
+        assert len(heard) == 30
+        stamp_ns, _, features = recorded[-1]
+        h.features_pub.publish(features_message(features, stamp_from_nanoseconds(stamp_ns)))
+        pending = []
+        deadline = time.monotonic() + 10.0
+        while h.node.counts['frames'] == 0 and time.monotonic() < deadline:
+            h.executor.spin_once(timeout_sec=0.02)
+            pending.append(len(h.node.waiting))
+        assert h.node.counts['frames'] == 1
+        assert max(pending) == 0, 'the features never waited for their pose: %s' % pending
+        assert h.node.poses.drained >= 1
+        assert {kv.key: kv.value for kv in h.node.diagnostics().values}['poses_drained'] == str(
+            h.node.poses.drained)
+    finally:
+        listening.shutdown()
+        listener.destroy_node()
+        h.close()
+
+
+class RecordingLogger:
+    """Stands in for a node's logger: records (level, line)."""
+
+    def __init__(self):
+        self.lines = []
+
+    def warning(self, line):
+        self.lines.append(('warning', line))
+
+    def info(self, line):
+        self.lines.append(('info', line))
+
+
+def test_features_sent_before_the_first_pose_arrived_are_dropped_without_a_warning():
+    h = Harness()
+    h.node.log.logger = logger = RecordingLogger()
+    try:
+        (first, _, features), (second, q, _) = frames(2)
+        h.joints_pub.publish(joint_state_from_positions(
+            WAM_DH.names, q, stamp=stamp_from_nanoseconds(second)))
+        assert h.spin(lambda: h.node.poses.poses)
+        h.features_pub.publish(features_message(features, stamp_from_nanoseconds(first)))
+        assert h.spin(lambda: h.node.log.counts.get('features_unpaired'))
+        assert logger.lines == [('info', logger.lines[0][1])]
+        assert 'before the first pose received' in logger.lines[0][1]
+        assert h.node.counts['frames'] == 0
+    finally:
+        h.close()
+
+
 def test_refuses_bad_input_and_counts_it():
     h = Harness()
     try:
