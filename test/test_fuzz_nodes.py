@@ -18,7 +18,7 @@ import time
 from conftest import node_of
 from fuzzing import check_all, mostly, Reach
 from geometry_msgs.msg import PoseStamped
-from hypothesis import given, HealthCheck, settings, strategies as st
+from hypothesis import example, given, HealthCheck, settings, strategies as st
 import numpy as np
 import pytest
 import rclpy
@@ -282,8 +282,37 @@ def check_learner(node, frames, before):
     assert int(values['frames_learned']) == node.counts['frames']
 
 
+def refused_table(kind):
+    """Return a STEREO_FEATURES table that the learner refuses as ``features_<kind>``.
+
+    The fuzz below draws each of these too, but some rarely (a repeated id: a
+    few in a thousand tables); these examples make every kind the last test
+    asserts run whatever the generator's sequence.
+    """
+    state = [100.0, 120.0, 90.0, 120.0]
+    if kind == 'empty':
+        return features_message({})
+    if kind == 'non_finite':
+        return features_message({1: [np.nan, 120.0, 90.0, 120.0]})
+    if kind == 'outside_image':
+        return features_message({1: [100.0, 5000.0, 90.0, 120.0]})
+    message = features_message({1: state, 2: state})
+    if kind == 'layout':
+        message.point_step += 1
+    else:  # duplicate_ids: the first row's id in the second row
+        data = bytearray(message.data)
+        data[message.point_step:message.point_step + 4] = data[:4]
+        message.data = bytes(data)
+    return message
+
+
 @fuzz('features')
 @given(message=tables(), which=st.integers(0, 1))
+@example(message=refused_table('duplicate_ids'), which=0)
+@example(message=refused_table('layout'), which=1)
+@example(message=refused_table('non_finite'), which=0)
+@example(message=refused_table('outside_image'), which=1)
+@example(message=refused_table('empty'), which=0)
 def test_learner_features(learners, message, which):
     seen['features'] += 1
     reach['features'].generated()
