@@ -227,17 +227,19 @@ def bootstrap_parameters(phi, p1, p2, mode, rcond, iterations):
     if np.any(ok):
         # Only the well-conditioned tiles are refined: most checks fail, and the
         # Gauss-Newton steps are the expensive part.
-        psi, sg, ns, solved = refine_prediction_error(psi[ok], phi[ok], p1[ok], p2[ok],
-                                                      iterations)
-        _, _, ratio = visuomotor.ratio_prediction_jacobian(psi[:, None, :], phi[ok], p1[ok])
+        psi, sg, ns, solved, depth = refine_prediction_error(psi[ok], phi[ok], p1[ok], p2[ok],
+                                                             iterations)
         params[ok], sigma[ok], noise[ok] = psi, sg, ns
         ok = ok.copy()
-        ok[ok] = solved & (ratio.min(axis=1) > 0.1)
+        ok[ok] = solved & (depth > 0.1)
     return params, sigma, noise, ok
 
 
 def refine_prediction_error(psi, phi, p1, p2, iterations):
-    """Refine depth-ratio parameters by Gauss-Newton on the prediction error (vectorised).
+    """Refine depth-ratio parameters by Gauss-Newton on the prediction error (compiled).
+
+    ``kernels.refine_ratio`` makes the steps tile by tile; ``Sigma`` is the
+    batch solution's of the prediction rows at the result.
 
     Parameters
     ----------
@@ -248,7 +250,8 @@ def refine_prediction_error(psi, phi, p1, p2, iterations):
     p1, p2 : array, shape (b, m, 2)
         Image points before and after.
     iterations : int
-        Gauss-Newton steps; a step that does not lower a tile's error is refused.
+        Gauss-Newton steps; a tile stops at its first step that does not
+        lower its error (the step is refused).
 
     Returns
     -------
@@ -259,32 +262,13 @@ def refine_prediction_error(psi, phi, p1, p2, iterations):
         Mean squared prediction error at ``psi``.
     ok : array of bool, shape (b,)
         False where J is rank deficient.
+    depth : array, shape (b,)
+        The smallest depth ratio (after/before the motion) of the tile's
+        samples at ``psi``.
     """
-    b, m = phi.shape[:2]
-
-    def evaluate(t):
-        predicted, J, _ = visuomotor.ratio_prediction_jacobian(t[:, None, :], phi, p1)
-        r = (p2 - predicted).reshape(b, 2 * m)
-        return r, J.reshape(b, 2 * m, visuomotor.N_PARAMETERS)
-
-    residual, J = evaluate(psi)
-    cost = np.einsum('bm,bm->b', residual, residual)
-    for _ in range(iterations):
-        JT = np.swapaxes(J, 1, 2)
-        normal = np.matmul(JT, J)
-        normal += 1e-12 * np.trace(normal, axis1=1, axis2=2)[:, None, None] * np.eye(
-            visuomotor.N_PARAMETERS)
-        step = np.linalg.solve(normal, np.matmul(JT, residual[..., None]))[..., 0]
-        solvable = np.all(np.isfinite(step), axis=1)
-        candidate = psi + np.nan_to_num(step)
-        r, Jc = evaluate(candidate)
-        new_cost = np.einsum('bm,bm->b', r, r)
-        better = solvable & np.isfinite(new_cost) & (new_cost < cost)
-        if not np.any(better):
-            break
-        psi = np.where(better[:, None], candidate, psi)
-        residual = np.where(better[:, None], r, residual)
-        J = np.where(better[:, None, None], Jc, J)
-        cost = np.where(better, new_cost, cost)
+    m = phi.shape[1]
+    samples = np.concatenate([phi, p1, p2], axis=-1)
+    psi, J, residual, cost, depth = kernels.refine_ratio(
+        np.ascontiguousarray(psi, dtype=np.float64), samples, int(iterations))
     _, sigma, ok = rls.batch_solution(J, residual, 1e-10)
-    return psi, sigma, cost / (2 * m), ok
+    return psi, sigma, cost / (2 * m), ok, depth

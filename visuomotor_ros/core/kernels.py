@@ -231,6 +231,41 @@ def bank_update(theta, sigma, slots, rows, innovations, lam, directional, max_tr
     return live, square, bad
 
 
+@njit(inline='always')
+def _ratio_prediction(psi, sample):
+    """Return ``D, x2, y2`` of one sample (phi, p1, p2) in the depth-ratio form.
+
+    ``visuomotor.ratio_prediction_jacobian``: ``x2 = (x1 + psi_x . d) / D``,
+    ``D = 1 + psi_c . d``, ``d = phi - phi(I)``.
+    """
+    D = 1.0
+    ux = 0.0
+    uy = 0.0
+    for m in range(12):
+        d = sample[m] - _PHI_I[m]
+        D += psi[24 + m] * d
+        ux += psi[m] * d
+        uy += psi[12 + m] * d
+    return D, (sample[12] + ux) / D, (sample[13] + uy) / D
+
+
+@njit(inline='always')
+def _ratio_rows(sample, D, x2, y2, A, e, i):
+    """Write a sample's prediction rows into ``A[i:i+2]`` (zeros kept) and ``p2 - predicted``.
+
+    ``visuomotor.ratio_prediction_jacobian``'s rows: those of
+    ``ratio_regressor`` at the predicted point, over D.
+    """
+    for m in range(12):
+        d = (sample[m] - _PHI_I[m]) / D
+        A[i, m] = d
+        A[i + 1, 12 + m] = d
+        A[i, 24 + m] = -x2 * d
+        A[i + 1, 24 + m] = -y2 * d
+    e[i] = sample[14] - x2
+    e[i + 1] = sample[15] - y2
+
+
 @njit(cache=True)
 def _sample_rows(params, sample, extended, A, e, i):
     """Write the two rows of one sample (phi 12, p1 2, p2 2) at ``params`` into A[i:i+2], e."""
@@ -240,27 +275,9 @@ def _sample_rows(params, sample, extended, A, e, i):
     e[i] = 0.0
     e[i + 1] = 0.0
     if extended:
-        # ratio_prediction_jacobian: rows of ratio_regressor at the predicted point, over D.
-        D = 1.0
-        ux = 0.0
-        uy = 0.0
-        for m in range(12):
-            d = sample[m] - _PHI_I[m]
-            D += params[24 + m] * d
-            ux += params[m] * d
-            uy += params[12 + m] * d
-        if not D > 0.0:
-            return
-        x2 = (sample[12] + ux) / D
-        y2 = (sample[13] + uy) / D
-        for m in range(12):
-            d = (sample[m] - _PHI_I[m]) / D
-            A[i, m] = d
-            A[i + 1, 12 + m] = d
-            A[i, 24 + m] = -x2 * d
-            A[i + 1, 24 + m] = -y2 * d
-        e[i] = sample[14] - x2
-        e[i + 1] = sample[15] - y2
+        D, x2, y2 = _ratio_prediction(params, sample)
+        if D > 0.0:
+            _ratio_rows(sample, D, x2, y2, A, e, i)
     else:
         # Eq. 12's rows (visuomotor._regressor) and their innovation b - A theta.
         ex = sample[14] - sample[12]
@@ -494,29 +511,30 @@ def _cost(rw, loss, scale):
 
 
 @njit(cache=True)
-def _solve6(A, b, x):
-    """Solve ``A x = b`` (6 x 6) by Gaussian elimination with pivoting; False if singular."""
+def _solve(A, b, x):
+    """Solve ``A x = b`` (n x n) by Gaussian elimination with pivoting; False if singular."""
+    n = A.shape[0]
     M = A.copy()
     y = b.copy()
-    for k in range(6):
+    for k in range(n):
         p = k
-        for i in range(k + 1, 6):
+        for i in range(k + 1, n):
             if abs(M[i, k]) > abs(M[p, k]):
                 p = i
         if not abs(M[p, k]) > 0.0:
             return False
         if p != k:
-            for j in range(6):
+            for j in range(n):
                 M[k, j], M[p, j] = M[p, j], M[k, j]
             y[k], y[p] = y[p], y[k]
-        for i in range(k + 1, 6):
+        for i in range(k + 1, n):
             f = M[i, k] / M[k, k]
-            for j in range(k, 6):
+            for j in range(k, n):
                 M[i, j] -= f * M[k, j]
             y[i] -= f * y[k]
-    for k in range(5, -1, -1):
+    for k in range(n - 1, -1, -1):
         s = y[k]
-        for j in range(k + 1, 6):
+        for j in range(k + 1, n):
             s -= M[k, j] * x[j]
         x[k] = s / M[k, k]
     return True
@@ -602,7 +620,7 @@ def solver_refine(thetas, current, goal, row_weights, H, loss, scale, max_iterat
                 for q in range(6):
                     trial[p, q] = normal[p, q]
                 trial[p, p] += damping * normal[p, p]
-            if not _solve6(trial, gradient, step):
+            if not _solve(trial, gradient, step):
                 return H, cost
             small = True
             for p in range(6):
@@ -774,3 +792,190 @@ def collect_samples(rows, data, count, checked, starts, sample_index, samples, u
             checked[q] = count[q]
             ready[n] = True
     return ready
+
+
+@njit('Tuple((float64[:, ::1], float64[:, :, ::1], float64[:, ::1]))(float64[:, :, ::1], '
+      'float64[:, ::1])', cache=True, fastmath=_FASTMATH)
+def scaled_normal_equations(A, b):
+    """Return the column norms (B, p), ``As^T As`` (B, p, p) and ``As^T b`` (B, p) of ``As``.
+
+    ``As`` is ``A`` (B, m, p) with its columns scaled to unit norm (a zero
+    column keeps norm 1), as ``rls.batch_solution`` solves Eq. 13 with
+    Eq. 15. The cross products are summed on the upper triangle, skipping
+    zeros of ``A``, then scaled and mirrored.
+    """
+    B, m, p = A.shape
+    norms = np.empty((B, p))
+    normal = np.zeros((B, p, p))
+    rhs = np.zeros((B, p))
+    for t in range(B):
+        N = normal[t]
+        i = 0
+        while i + 4 <= m:                           # 4 rows per pass
+            for r in range(p):
+                a0, a1, a2, a3 = A[t, i, r], A[t, i + 1, r], A[t, i + 2, r], A[t, i + 3, r]
+                if a0 != 0.0 or a1 != 0.0 or a2 != 0.0 or a3 != 0.0:
+                    rhs[t, r] += (a0 * b[t, i] + a1 * b[t, i + 1]) + (
+                        a2 * b[t, i + 2] + a3 * b[t, i + 3])
+                    for c in range(p):
+                        N[r, c] += (a0 * A[t, i, c] + a1 * A[t, i + 1, c]) + (
+                            a2 * A[t, i + 2, c] + a3 * A[t, i + 3, c])
+            i += 4
+        for i in range(i, m):
+            for r in range(p):
+                a = A[t, i, r]
+                if a != 0.0:
+                    rhs[t, r] += a * b[t, i]
+                    for c in range(p):
+                        N[r, c] += a * A[t, i, c]
+        for r in range(p):
+            norms[t, r] = np.sqrt(N[r, r]) if N[r, r] > 0.0 else 1.0
+        for r in range(p):
+            rhs[t, r] /= norms[t, r]
+            for c in range(r, p):
+                N[r, c] /= norms[t, r] * norms[t, c]
+                N[c, r] = N[r, c]
+    return norms, normal, rhs
+
+
+@njit(inline='always')
+def _ratio_evaluate(psi, samples, J, r, point):
+    """Write the prediction rows J (2 m, 36), residuals r and points (m, 2); return min D."""
+    low = np.inf
+    for j in range(samples.shape[0]):
+        D, x2, y2 = _ratio_prediction(psi, samples[j])
+        _ratio_rows(samples[j], D, x2, y2, J, r, 2 * j)
+        point[j, 0] = x2
+        point[j, 1] = y2
+        low = min(low, D)
+    return low
+
+
+@njit(inline='always', fastmath=_FASTMATH)
+def _ratio_normal(J, r, point, m, G, v, normal, gradient):
+    """Write ``J^T J`` (36, 36) and ``J^T r`` (36,) of m samples' prediction rows ``J[:2 m]``.
+
+    A sample's rows are ``(u, 0, -x2 u)`` and ``(0, u, -y2 u)`` (``u = d / D``),
+    so ``J^T J`` has the blocks ``S = sum u u^T`` (xx, yy), ``-sum x2 u u^T``
+    (xc), ``-sum y2 u u^T`` (yc) and ``sum (x2^2 + y2^2) u u^T`` (cc), summed
+    as the rows of ``G`` (12, 48) ``+= u_a (u, x2 u, y2 u, (x2^2 + y2^2) u)``.
+    """
+    for a in range(12):
+        for c in range(48):
+            G[a, c] = 0.0
+    for a in range(36):
+        gradient[a] = 0.0
+    for j in range(m):
+        x = 2 * j
+        y = x + 1
+        x2, y2 = point[j, 0], point[j, 1]
+        q = x2 * x2 + y2 * y2
+        for a in range(12):
+            u = J[x, a]
+            v[a] = u
+            v[12 + a] = x2 * u
+            v[24 + a] = y2 * u
+            v[36 + a] = q * u
+            gradient[a] += u * r[x]
+            gradient[12 + a] += u * r[y]
+            gradient[24 + a] -= (x2 * r[x] + y2 * r[y]) * u
+        for a in range(12):
+            u = v[a]
+            for c in range(48):
+                G[a, c] += u * v[c]
+    for a in range(12):
+        for c in range(12):
+            normal[a, c] = G[a, c]
+            normal[12 + a, 12 + c] = G[a, c]
+            normal[a, 12 + c] = 0.0
+            normal[12 + a, c] = 0.0
+            normal[a, 24 + c] = -G[a, 12 + c]
+            normal[24 + c, a] = -G[a, 12 + c]
+            normal[12 + a, 24 + c] = -G[a, 24 + c]
+            normal[24 + c, 12 + a] = -G[a, 24 + c]
+            normal[24 + a, 24 + c] = G[a, 36 + c]
+
+
+@njit('Tuple((float64[:, ::1], float64[:, :, ::1], float64[:, ::1], float64[::1], '
+      'float64[::1]))(float64[:, ::1], float64[:, :, ::1], int64)', cache=True)
+def refine_ratio(psi, samples, iterations):
+    """Gauss-Newton on the depth-ratio prediction error of each tile (Sec. IV's bootstrap).
+
+    ``bootstrap.refine_prediction_error`` documents the method: up to
+    ``iterations`` steps ``(J^T J + 1e-12 trace(J^T J) I)^-1 J^T r``, a step
+    kept only if it lowers the tile's squared error (a tile stops at its
+    first refused step).
+
+    Parameters
+    ----------
+    psi : array, shape (b, 36)
+        Starting parameters.
+    samples : array, shape (b, m, 16)
+        ``phi, p1, p2`` of each tile's samples.
+    iterations : int
+
+    Returns
+    -------
+    psi : array, shape (b, 36)
+    J : array, shape (b, 2 m, 36)
+        The prediction rows at ``psi``.
+    residual : array, shape (b, 2 m)
+    cost : array, shape (b,)
+        Squared prediction error at ``psi``.
+    depth : array, shape (b,)
+        The smallest depth ratio D of the tile's samples at ``psi``.
+    """
+    b, m = samples.shape[:2]
+    p = psi.shape[1]
+    out = psi.copy()
+    J = np.empty((b, 2 * m, p))
+    residual = np.empty((b, 2 * m))
+    cost = np.empty(b)
+    depth = np.empty(b)
+    Jc = np.empty((2 * m, p))
+    rc = np.empty(2 * m)
+    normal = np.empty((p, p))
+    gradient = np.empty(p)
+    step = np.empty(p)
+    candidate = np.empty(p)
+    G = np.empty((12, 48))
+    v = np.empty(48)
+    point = np.empty((m, 2))
+    point_c = np.empty((m, 2))
+    for t in range(b):
+        J[t] = 0.0
+        Jc[:] = 0.0
+        low = _ratio_evaluate(out[t], samples[t], J[t], residual[t], point)
+        c = 0.0
+        for i in range(2 * m):
+            c += residual[t, i] ** 2
+        for _ in range(iterations):
+            _ratio_normal(J[t], residual[t], point, m, G, v, normal, gradient)
+            trace = 0.0
+            for a in range(p):
+                trace += normal[a, a]
+            for a in range(p):
+                normal[a, a] += 1e-12 * trace
+            if not _solve(normal, gradient, step):
+                break
+            finite = True
+            for a in range(p):
+                candidate[a] = out[t, a] + step[a]
+                finite = finite and np.isfinite(step[a])
+            if not finite:
+                break
+            low_c = _ratio_evaluate(candidate, samples[t], Jc, rc, point_c)
+            new = 0.0
+            for i in range(2 * m):
+                new += rc[i] ** 2
+            if not (np.isfinite(new) and new < c):
+                break
+            out[t] = candidate
+            J[t] = Jc
+            residual[t] = rc
+            point[:] = point_c
+            c = new
+            low = low_c
+        cost[t] = c
+        depth[t] = low
+    return out, J, residual, cost, depth

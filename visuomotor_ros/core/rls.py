@@ -331,20 +331,19 @@ def batch_solution(A, b, rcond):
     """
     A = np.asarray(A, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    norms = np.linalg.norm(A, axis=-2)
-    enough = (A.shape[-2] >= A.shape[-1]) & np.all(norms > 0.0, axis=-1)
-    norms = np.where(norms > 0.0, norms, 1.0)
-    As = A / norms[..., None, :]
-    AsT = np.swapaxes(As, -1, -2)
-    normal = np.matmul(AsT, As)
+    lead, (m, p) = A.shape[:-2], A.shape[-2:]
+    norms, normal, rhs = kernels.scaled_normal_equations(
+        np.ascontiguousarray(A.reshape((-1, m, p))), np.ascontiguousarray(b.reshape((-1, m))))
+    # A zero column keeps norm 1 and leaves a zero on the diagonal.
+    enough = (m >= p) & np.all(np.diagonal(normal, axis1=1, axis2=2) > 0.0, axis=1)
     w = np.linalg.eigvalsh(normal)
-    ok = enough & (w[..., 0] > (rcond ** 2) * w[..., -1])
+    ok = enough & (w[:, 0] > (rcond ** 2) * w[:, -1])
     # Only the well-conditioned problems are solved (most bootstrap checks fail).
-    theta = np.full(A.shape[:-2] + A.shape[-1:], np.nan)
+    theta = np.full((len(ok), p), np.nan)
     sigma = np.full(normal.shape, np.nan)
     if np.any(ok):
         inverse = np.linalg.inv(normal[ok])
         scale = norms[ok]
-        theta[ok] = np.matmul(inverse, np.matmul(AsT[ok], b[ok][..., None]))[..., 0] / scale
+        theta[ok] = np.matmul(inverse, rhs[ok][..., None])[..., 0] / scale
         sigma[ok] = inverse / (scale[..., :, None] * scale[..., None, :])
-    return theta, sigma, ok
+    return theta.reshape(lead + (p,)), sigma.reshape(lead + (p, p)), ok.reshape(lead)
