@@ -57,7 +57,19 @@ def _sigma_products(sigma, A, k, H):
     p = sigma.shape[0]
     H[:k] = 0.0
     c = 0
-    while c + 4 <= p:                               # 4 columns of A per pass
+    while c + 8 <= p:                               # 8 columns of A per pass
+        for i in range(k):
+            a0, a1, a2, a3 = A[i, c], A[i, c + 1], A[i, c + 2], A[i, c + 3]
+            a4, a5, a6, a7 = A[i, c + 4], A[i, c + 5], A[i, c + 6], A[i, c + 7]
+            if (a0 != 0.0 or a1 != 0.0 or a2 != 0.0 or a3 != 0.0 or a4 != 0.0 or a5 != 0.0
+                    or a6 != 0.0 or a7 != 0.0):
+                for r in range(p):
+                    H[i, r] += ((a0 * sigma[c, r] + a1 * sigma[c + 1, r]) + (
+                        a2 * sigma[c + 2, r] + a3 * sigma[c + 3, r])) + (
+                        (a4 * sigma[c + 4, r] + a5 * sigma[c + 5, r]) + (
+                            a6 * sigma[c + 6, r] + a7 * sigma[c + 7, r]))
+        c += 8
+    while c + 4 <= p:
         for i in range(k):
             a0, a1, a2, a3 = A[i, c], A[i, c + 1], A[i, c + 2], A[i, c + 3]
             if a0 != 0.0 or a1 != 0.0 or a2 != 0.0 or a3 != 0.0:
@@ -127,10 +139,44 @@ def _row_gains(A, e, k, lam, directional, H, C, dtheta):
 
 @njit(inline='always', fastmath=_FASTMATH)
 def _downdate(theta, sigma, k, H, C, dtheta, scale):
-    """Apply Eq. 16 as one rank-k downdate of Sigma's upper triangle, mirror it, add dtheta."""
+    """Apply Eq. 16 as one rank-k downdate of Sigma, copy its upper triangle down, add dtheta.
+
+    Whole rows of Sigma are downdated, by up to 16 of the k rank-1 terms per
+    pass (contiguous rows: vectorised; a triangle's ragged rows were slower).
+    """
     p = theta.shape[0]
-    for r in range(p):                              # 4 rows per pass
+    for r in range(p):
         i = 0
+        while i + 16 <= k:                          # 16 rows per pass
+            f0, f1 = C[i] * H[i, r], C[i + 1] * H[i + 1, r]
+            f2, f3 = C[i + 2] * H[i + 2, r], C[i + 3] * H[i + 3, r]
+            f4, f5 = C[i + 4] * H[i + 4, r], C[i + 5] * H[i + 5, r]
+            f6, f7 = C[i + 6] * H[i + 6, r], C[i + 7] * H[i + 7, r]
+            g0, g1 = C[i + 8] * H[i + 8, r], C[i + 9] * H[i + 9, r]
+            g2, g3 = C[i + 10] * H[i + 10, r], C[i + 11] * H[i + 11, r]
+            g4, g5 = C[i + 12] * H[i + 12, r], C[i + 13] * H[i + 13, r]
+            g6, g7 = C[i + 14] * H[i + 14, r], C[i + 15] * H[i + 15, r]
+            for c in range(p):
+                sigma[r, c] -= (((f0 * H[i, c] + f1 * H[i + 1, c]) + (
+                    f2 * H[i + 2, c] + f3 * H[i + 3, c])) + (
+                    (f4 * H[i + 4, c] + f5 * H[i + 5, c]) + (
+                        f6 * H[i + 6, c] + f7 * H[i + 7, c]))) + (
+                    ((g0 * H[i + 8, c] + g1 * H[i + 9, c]) + (
+                        g2 * H[i + 10, c] + g3 * H[i + 11, c])) + (
+                        (g4 * H[i + 12, c] + g5 * H[i + 13, c]) + (
+                            g6 * H[i + 14, c] + g7 * H[i + 15, c])))
+            i += 16
+        while i + 8 <= k:                           # 8 rows per pass
+            f0, f1 = C[i] * H[i, r], C[i + 1] * H[i + 1, r]
+            f2, f3 = C[i + 2] * H[i + 2, r], C[i + 3] * H[i + 3, r]
+            f4, f5 = C[i + 4] * H[i + 4, r], C[i + 5] * H[i + 5, r]
+            f6, f7 = C[i + 6] * H[i + 6, r], C[i + 7] * H[i + 7, r]
+            for c in range(p):
+                sigma[r, c] -= ((f0 * H[i, c] + f1 * H[i + 1, c]) + (
+                    f2 * H[i + 2, c] + f3 * H[i + 3, c])) + (
+                    (f4 * H[i + 4, c] + f5 * H[i + 5, c]) + (
+                        f6 * H[i + 6, c] + f7 * H[i + 7, c]))
+            i += 8
         while i + 4 <= k:
             f0, f1 = C[i] * H[i, r], C[i + 1] * H[i + 1, r]
             f2, f3 = C[i + 2] * H[i + 2, r], C[i + 3] * H[i + 3, r]
@@ -147,8 +193,8 @@ def _downdate(theta, sigma, k, H, C, dtheta, scale):
                 sigma[r, c] *= scale
         theta[r] += dtheta[r]
     for r in range(p):                              # exactly symmetric: the upper triangle
-        for c in range(r + 1, p):
-            sigma[c, r] = sigma[r, c]
+        for c in range(r):
+            sigma[r, c] = sigma[c, r]
 
 
 @njit(cache=True, fastmath=_FASTMATH)
