@@ -557,30 +557,29 @@ def _cost(rw, loss, scale):
 
 
 @njit(cache=True)
-def _solve(A, b, x):
-    """Solve ``A x = b`` (n x n) by Gaussian elimination with pivoting; False if singular."""
-    n = A.shape[0]
+def _solve6(A, b, x):
+    """Solve ``A x = b`` (6 x 6) by Gaussian elimination with pivoting; False if singular."""
     M = A.copy()
     y = b.copy()
-    for k in range(n):
+    for k in range(6):
         p = k
-        for i in range(k + 1, n):
+        for i in range(k + 1, 6):
             if abs(M[i, k]) > abs(M[p, k]):
                 p = i
         if not abs(M[p, k]) > 0.0:
             return False
         if p != k:
-            for j in range(n):
+            for j in range(6):
                 M[k, j], M[p, j] = M[p, j], M[k, j]
             y[k], y[p] = y[p], y[k]
-        for i in range(k + 1, n):
+        for i in range(k + 1, 6):
             f = M[i, k] / M[k, k]
-            for j in range(k, n):
+            for j in range(k, 6):
                 M[i, j] -= f * M[k, j]
             y[i] -= f * y[k]
-    for k in range(n - 1, -1, -1):
+    for k in range(5, -1, -1):
         s = y[k]
-        for j in range(k + 1, n):
+        for j in range(k + 1, 6):
             s -= M[k, j] * x[j]
         x[k] = s / M[k, k]
     return True
@@ -666,7 +665,7 @@ def solver_refine(thetas, current, goal, row_weights, H, loss, scale, max_iterat
                 for q in range(6):
                     trial[p, q] = normal[p, q]
                 trial[p, p] += damping * normal[p, p]
-            if not _solve(trial, gradient, step):
+            if not _solve6(trial, gradient, step):
                 return H, cost
             small = True
             for p in range(6):
@@ -885,6 +884,135 @@ def scaled_normal_equations(A, b):
 
 
 @njit(inline='always')
+def _cholesky(M, shift, L):
+    """Write the lower Cholesky factor of ``M - shift I`` in L; False unless it is definite."""
+    n = M.shape[0]
+    for j in range(n):
+        s = M[j, j] - shift
+        for q in range(j):
+            s -= L[j, q] * L[j, q]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            t = M[i, j]
+            for q in range(j):
+                t -= L[i, q] * L[j, q]
+            L[i, j] = t / d
+    return True
+
+
+@njit(inline='always')
+def _largest_eigenvalue_bounds(N, v, w):
+    """Return ``(lower, upper)`` bounds of the largest eigenvalue of a symmetric PSD N.
+
+    Lower: the largest diagonal entry and the Rayleigh quotients of the ones
+    vector and of one power step from it; upper: the trace and the largest
+    absolute row sum (Gershgorin).
+    """
+    n = N.shape[0]
+    lower = 0.0
+    trace = 0.0
+    rows = 0.0
+    for r in range(n):
+        lower = max(lower, N[r, r])
+        trace += N[r, r]
+        total = 0.0
+        s = 0.0
+        for c in range(n):
+            total += abs(N[r, c])
+            s += N[r, c]
+        rows = max(rows, total)
+        v[r] = s                                    # N 1
+    ones = 0.0
+    for r in range(n):
+        ones += v[r]
+    lower = max(lower, ones / n)
+    vv = 0.0
+    vNv = 0.0
+    for r in range(n):
+        s = 0.0
+        for c in range(n):
+            s += N[r, c] * v[c]
+        w[r] = s
+        vv += v[r] * v[r]
+        vNv += v[r] * s
+    if vv > 0.0:
+        lower = max(lower, vNv / vv)
+    return lower, min(trace, rows)
+
+
+@njit('Tuple((float64[:, ::1], float64[:, :, ::1], int64[::1]))(float64[:, ::1], '
+      'float64[:, :, ::1], float64[:, ::1], float64)', cache=True)
+def solve_scaled(norms, normal, rhs, rcond):
+    """Solve the scaled normal equations of :func:`scaled_normal_equations` where conditioned.
+
+    A problem is well conditioned when ``w_min > rcond^2 w_max`` (the
+    extreme eigenvalues of its scaled normal matrix N). Decided by Cholesky
+    factorisations: ``N - rcond^2 u I`` positive definite, with u an upper
+    bound of ``w_max``, proves it; ``N - rcond^2 l I`` not positive
+    definite, with l a lower bound, refutes it; in between the caller
+    decides on the eigenvalues.
+
+    Returns
+    -------
+    theta : array, shape (B, p)
+        ``N^-1 rhs / norms`` (solutions of the unscaled problems).
+    sigma : array, shape (B, p, p)
+        ``N^-1 / (norms norms^T)``, i.e. ``(A^T A)^-1``.
+    state : array of int64, shape (B,)
+        1: well conditioned; 0: not (theta and sigma are not written);
+        -1: undecided (solved if N is positive definite, else 0).
+    """
+    B, p = rhs.shape
+    theta = np.empty((B, p))
+    sigma = np.empty((B, p, p))
+    state = np.zeros(B, dtype=np.int64)
+    L = np.zeros((p, p))
+    Linv = np.zeros((p, p))
+    v = np.empty(p)
+    w = np.empty(p)
+    for t in range(B):
+        N = normal[t]
+        lower, upper = _largest_eigenvalue_bounds(N, v, w)
+        if _cholesky(N, rcond * rcond * upper, L):
+            state[t] = 1
+        elif _cholesky(N, rcond * rcond * lower, L):
+            state[t] = -1
+        else:
+            continue
+        if not _cholesky(N, 0.0, L):
+            state[t] = 0
+            continue
+        for c in range(p):                          # L^-1, column by column
+            for r in range(p):
+                Linv[r, c] = 0.0
+            Linv[c, c] = 1.0 / L[c, c]
+            for r in range(c + 1, p):
+                s = 0.0
+                for q in range(c, r):
+                    s -= L[r, q] * Linv[q, c]
+                Linv[r, c] = s / L[r, r]
+        for r in range(p):                          # N^-1 = L^-T L^-1, scaled back
+            for c in range(r, p):
+                s = 0.0
+                for q in range(c, p):
+                    s += Linv[q, r] * Linv[q, c]
+                sigma[t, r, c] = s
+        for r in range(p):
+            x = 0.0
+            for c in range(p):
+                x += sigma[t, min(r, c), max(r, c)] * rhs[t, c]
+            theta[t, r] = x / norms[t, r]
+        for r in range(p):
+            for c in range(r, p):
+                sigma[t, r, c] /= norms[t, r] * norms[t, c]
+                sigma[t, c, r] = sigma[t, r, c]
+    return theta, sigma, state
+
+
+@njit(inline='always')
 def _ratio_evaluate(psi, samples, J, r, point):
     """Write the prediction rows J (2 m, 36), residuals r and points (m, 2); return min D."""
     low = np.inf
@@ -948,9 +1076,9 @@ def refine_ratio(psi, samples, iterations):
     """Gauss-Newton on the depth-ratio prediction error of each tile (Sec. IV's bootstrap).
 
     ``bootstrap.refine_prediction_error`` documents the method: up to
-    ``iterations`` steps ``(J^T J + 1e-12 trace(J^T J) I)^-1 J^T r``, a step
-    kept only if it lowers the tile's squared error (a tile stops at its
-    first refused step).
+    ``iterations`` steps ``(J^T J + 1e-12 trace(J^T J) I)^-1 J^T r`` (by
+    Cholesky), a step kept only if it lowers the tile's squared error (a
+    tile stops at its first refused step).
 
     Parameters
     ----------
@@ -986,6 +1114,7 @@ def refine_ratio(psi, samples, iterations):
     candidate = np.empty(p)
     G = np.empty((12, 48))
     v = np.empty(48)
+    L = np.zeros((p, p))
     point = np.empty((m, 2))
     point_c = np.empty((m, 2))
     for t in range(b):
@@ -1002,8 +1131,18 @@ def refine_ratio(psi, samples, iterations):
                 trace += normal[a, a]
             for a in range(p):
                 normal[a, a] += 1e-12 * trace
-            if not _solve(normal, gradient, step):
+            if not _cholesky(normal, 0.0, L):      # J^T J + ridge: SPD unless degenerate
                 break
+            for a in range(p):                      # L L^T step = gradient
+                x = gradient[a]
+                for q in range(a):
+                    x -= L[a, q] * step[q]
+                step[a] = x / L[a, a]
+            for a in range(p - 1, -1, -1):
+                x = step[a]
+                for q in range(a + 1, p):
+                    x -= L[q, a] * step[q]
+                step[a] = x / L[a, a]
             finite = True
             for a in range(p):
                 candidate[a] = out[t, a] + step[a]

@@ -336,14 +336,13 @@ def batch_solution(A, b, rcond):
         np.ascontiguousarray(A.reshape((-1, m, p))), np.ascontiguousarray(b.reshape((-1, m))))
     # A zero column keeps norm 1 and leaves a zero on the diagonal.
     enough = (m >= p) & np.all(np.diagonal(normal, axis1=1, axis2=2) > 0.0, axis=1)
-    w = np.linalg.eigvalsh(normal)
-    ok = enough & (w[:, 0] > (rcond ** 2) * w[:, -1])
+    theta, sigma, state = kernels.solve_scaled(norms, normal, rhs, float(rcond))
+    ok = enough & (state == 1)
+    undecided = enough & (state == -1)
+    if np.any(undecided):
+        w = np.linalg.eigvalsh(normal[undecided])
+        ok[undecided] = w[:, 0] > (rcond ** 2) * w[:, -1]
     # Only the well-conditioned problems are solved (most bootstrap checks fail).
-    theta = np.full((len(ok), p), np.nan)
-    sigma = np.full(normal.shape, np.nan)
-    if np.any(ok):
-        inverse = np.linalg.inv(normal[ok])
-        scale = norms[ok]
-        theta[ok] = np.matmul(inverse, rhs[ok][..., None])[..., 0] / scale
-        sigma[ok] = inverse / (scale[..., :, None] * scale[..., None, :])
+    theta[~ok] = np.nan
+    sigma[~ok] = np.nan
     return theta.reshape(lead + (p,)), sigma.reshape(lead + (p, p)), ok.reshape(lead)
