@@ -2,7 +2,8 @@
 
 The references live here only: the kernels are the code. Equality is to
 1e-10 relative on the learner's states, Sigma, theta and predictions, for
-both cameras, both modes and both kinds of forgetting.
+both cameras, both modes and both kinds of forgetting; the bootstrap's batch
+solutions and Gauss-Newton steps are held to their numpy forms too.
 """
 
 import copy
@@ -11,7 +12,7 @@ import numpy as np
 import pytest
 
 from visuomotor_ros import synthetic
-from visuomotor_ros.core import geometry, kernels, tiles, visuomotor
+from visuomotor_ros.core import geometry, kernels, rls, tiles, visuomotor
 from visuomotor_ros.core.learner import VisuomotorLearner
 from visuomotor_ros.core.tile_learner import TileLearner
 
@@ -184,3 +185,104 @@ def test_tile_keys_and_average_equal_their_references():
     assert np.isnan(mean[0]).all()
     assert np.allclose(mean[1:], reference[1:], rtol=1e-12, atol=0)
     assert kernels.tile_keys.signatures and kernels.tile_average.signatures
+
+
+def reference_batch_solution(A, b, rcond):
+    """Eq. 13 with Eq. 15 as numpy solves it: eigenvalues decide, the inverse by LU."""
+    norms = np.linalg.norm(A, axis=-2)
+    As = A / np.where(norms > 0.0, norms, 1.0)[:, None, :]
+    normal = np.swapaxes(As, 1, 2) @ As
+    w = np.linalg.eigvalsh(normal)
+    ok = np.all(norms > 0.0, axis=1) & (w[:, 0] > rcond ** 2 * w[:, -1])
+    inverse = np.linalg.inv(normal[ok])
+    theta = (inverse @ (np.swapaxes(As[ok], 1, 2) @ b[ok][..., None]))[..., 0] / norms[ok]
+    return theta, inverse / (norms[ok][:, :, None] * norms[ok][:, None, :]), ok, \
+        w[:, 0] / (rcond ** 2 * w[:, -1])
+
+
+def test_batch_solution_decides_and_solves_as_the_eigenvalue_reference():
+    rng = np.random.default_rng(12)
+    rcond = 2e-3
+    # Rows of a shrinking direction: reciprocal conditions on both sides of rcond.
+    A = rng.normal(size=(400, 96, 36)) * rng.uniform(0.1, 10.0, size=(400, 1, 36))
+    A[..., 5] = A[..., 4] + np.geomspace(3e-4, 1.0, 400)[:, None] * rng.normal(size=(400, 96))
+    A[::50, :, 7] = 0.0                                    # a zero column never bootstraps
+    b = rng.normal(size=(400, 96))
+    theta, sigma, ok = rls.batch_solution(A, b, rcond)
+    expected_theta, expected_sigma, expected_ok, margin = reference_batch_solution(A, b, rcond)
+    # Decisions: equal wherever the eigenvalues are not within rounding of the threshold.
+    clear = np.abs(margin - 1.0) > 1e-9
+    assert clear.sum() >= 390 and np.array_equal(ok[clear], expected_ok[clear])
+    assert 100 <= ok.sum() <= 300, 'the problems straddle the threshold'
+    states = kernels.solve_scaled(*kernels.scaled_normal_equations(A, b), rcond)[2]
+    assert set(states.tolist()) == {-1, 0, 1}, 'every way of deciding is exercised'
+    assert np.isnan(theta[~ok]).all() and np.isnan(sigma[~ok]).all()
+    both = ok[expected_ok]
+    error = max(np.abs(theta[ok] - expected_theta[both]).max() / np.abs(expected_theta).max(),
+                np.abs(sigma[ok] - expected_sigma[both]).max() / np.abs(expected_sigma).max())
+    print('batch solutions: %d of 400 conditioned, worst relative difference %.1e'
+          % (ok.sum(), error))
+    assert error <= 1e-10       # measured 1.4e-11 (condition numbers up to 1 / rcond^2)
+
+
+def reference_refine(psi, phi, p1, p2, iterations):
+    """Gauss-Newton on the prediction error as numpy did it, all tiles at once."""
+    b, m = phi.shape[:2]
+
+    def evaluate(t):
+        predicted, J, D = visuomotor.ratio_prediction_jacobian(t[:, None, :], phi, p1)
+        return (p2 - predicted).reshape(b, 2 * m), J.reshape(b, 2 * m, 36), D.min(axis=1)
+
+    residual, J, depth = evaluate(psi)
+    cost = np.einsum('bm,bm->b', residual, residual)
+    for _ in range(iterations):
+        normal = np.swapaxes(J, 1, 2) @ J
+        normal += 1e-12 * np.trace(normal, axis1=1, axis2=2)[:, None, None] * np.eye(36)
+        step = np.linalg.solve(normal, np.swapaxes(J, 1, 2) @ residual[..., None])[..., 0]
+        r, Jc, Dc = evaluate(psi + step)
+        better = np.einsum('bm,bm->b', r, r) < cost
+        if not better.any():
+            break
+        psi = np.where(better[:, None], psi + step, psi)
+        residual = np.where(better[:, None], r, residual)
+        J = np.where(better[:, None, None], Jc, J)
+        depth = np.where(better, Dc, depth)
+        cost = np.where(better, np.einsum('bm,bm->b', r, r), cost)
+    return psi, J, residual, cost, depth
+
+
+def test_refine_ratio_equals_the_numpy_gauss_newton():
+    rng = np.random.default_rng(13)
+    rig = synthetic.SyntheticRig()
+    E = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E, rig, n=8)
+    tiles_, m = 8, 64
+    phi = np.empty((tiles_, m, 12))
+    p1 = np.empty((tiles_, m, 2))
+    p2 = np.empty((tiles_, m, 2))
+    for j in range(m):
+        H = geometry.random_transform(rng, 0.1, 0.03)
+        phi[:, j] = visuomotor.motion_features(H)
+        before, _ = rig.project(E, targets)
+        after, _ = rig.project(E @ H, targets)
+        p1[:, j], p2[:, j] = before[:, :2] / 500.0, after[:, :2] / 500.0
+    p2 += rng.normal(scale=1e-3, size=p2.shape)
+    psi0, _, ok = rls.batch_solution(visuomotor.ratio_regressor(phi, p1, p2).reshape(
+        tiles_, 2 * m, 36), (p2 - p1).reshape(tiles_, 2 * m), 1e-8)    # the bootstrap's start
+    assert ok.all()
+    samples = np.concatenate([phi, p1, p2], axis=-1)
+    costs = [reference_refine(psi0, phi, p1, p2, n)[3] for n in range(4)]
+    assert np.all(np.diff(costs, axis=0) < 0.0), 'every tile takes its first 3 steps'
+    # Along the path the compiled steps equal numpy's ...
+    worst = 0.0
+    for a, b in zip(kernels.refine_ratio(psi0, samples, 3),
+                    reference_refine(psi0, phi, p1, p2, 3)):
+        worst = max(worst, np.abs(a - b).max() / np.abs(b).max())
+    # ... (the issue's 1e-10; measured 3e-13) and at the minimum, where whether a step of
+    # rounding size lowers the error is itself rounding (psi may then differ by 1e-7 along
+    # the flattest direction), so does the error reached (measured 3e-14).
+    cost = kernels.refine_ratio(psi0, samples, 5)[3]
+    expected = reference_refine(psi0, phi, p1, p2, 5)[3]
+    print('Gauss-Newton: worst relative difference %.1e after 3 steps, %.1e in the error after '
+          '5' % (worst, np.abs(cost - expected).max() / expected.max()))
+    assert worst <= 1e-10 and np.abs(cost - expected).max() <= 1e-12 * expected.max()
