@@ -298,8 +298,9 @@ def test_bootstrap_buffers_give_and_take_named_entries():
     assert (entry.count, entry.checked) == (25, 16) and entry.samples.shape == (32, 16)
     np.testing.assert_array_equal(entry.samples[:20], samples)
     assert buffers.received(np.array([2])).tolist() == [25]
-    [(group, held)] = buffers.checked_samples(np.array([2]))
+    [(group, inverse, held)] = buffers.checked_samples(np.array([2]))
     assert group.tolist() == [2] and held.shape == (1, 16, 16), 'held samples, a multiple of 16'
+    assert inverse.tolist() == [0]
     assert [slot for slot, _ in buffers.items()] == [2]
     buffers.remove([2, 3])
     assert len(buffers) == 0

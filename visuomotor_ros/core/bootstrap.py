@@ -128,15 +128,23 @@ class BootstrapBuffers:
         return self.count[self.index[slots]]
 
     def checked_samples(self, slots):
-        """Return ``[(group, samples (g, n, 16))]``: ``slots`` by the samples they hold.
+        """Return ``[(group, inverse, samples (u, n, 16))]``: ``slots`` by the samples they hold.
 
         A tile is checked on the samples it holds, rounded down to a multiple
         of ``CHECK_EVERY``; ``n`` is that number for every tile of ``group``.
+        Tiles of one state collect the same samples: ``samples`` are the
+        distinct sets (``kernels.identical_buffers``), ``group[t]`` holds
+        ``samples[inverse[t]]``.
         """
         held = np.minimum(self.received(slots), self.data.shape[1])
         sizes = held - held % CHECK_EVERY
-        return [(slots[sizes == n], self.data[self.index[slots[sizes == n]], :n])
-                for n in np.unique(sizes).tolist()]
+        groups = []
+        for n in np.unique(sizes).tolist():
+            group = slots[sizes == n]
+            rows = self.index[group]
+            first, inverse = kernels.identical_buffers(self.data.view(np.int64), rows, n)
+            groups.append((group, inverse, self.data[rows[first], :n]))
+        return groups
 
     def remove(self, slots):
         """Drop the buffers of ``slots`` (those that have none are ignored)."""

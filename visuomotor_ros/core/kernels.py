@@ -1164,3 +1164,49 @@ def refine_ratio(psi, samples, iterations):
         cost[t] = c
         depth[t] = low
     return out, J, residual, cost, depth
+
+
+@njit('Tuple((int64[::1], int64[::1]))(int64[:, :, ::1], int64[::1], int64)', cache=True)
+def identical_buffers(bits, rows, n):
+    """Group buffers by their first n samples, bit for bit: return ``(first, inverse)``.
+
+    Tiles of one state collect the same samples, so their bootstrap checks
+    are one problem. ``bits`` is the buffers' data (buffers, size, 16) viewed
+    as int64; ``rows`` (b,) the buffers. ``rows[first]`` (u,) are distinct
+    sample sets, in order of first appearance; buffer ``rows[t]`` holds the
+    set ``inverse[t]``. A fingerprint of the bits sorts out most pairs;
+    equal fingerprints are compared in full.
+    """
+    b = rows.shape[0]
+    marks = np.empty(b, dtype=np.int64)
+    for t in range(b):
+        h = np.int64(-3750763034362895579)          # FNV-1a over the 64-bit words
+        for j in range(n):
+            for r in range(bits.shape[2]):
+                h = (h ^ bits[rows[t], j, r]) * np.int64(1099511628211)
+        marks[t] = h
+    first = np.empty(b, dtype=np.int64)
+    inverse = np.empty(b, dtype=np.int64)
+    u = 0
+    for t in range(b):
+        inverse[t] = -1
+        for g in range(u):
+            q = first[g]
+            if marks[q] != marks[t]:
+                continue
+            same = True
+            for j in range(n):
+                for r in range(bits.shape[2]):
+                    if bits[rows[q], j, r] != bits[rows[t], j, r]:
+                        same = False
+                        break
+                if not same:
+                    break
+            if same:
+                inverse[t] = g
+                break
+        if inverse[t] < 0:
+            first[u] = t
+            inverse[t] = u
+            u += 1
+    return first[:u].copy(), inverse

@@ -275,20 +275,19 @@ class TileLearner(TileModel):
         """
         cfg = self.config
         buffers = self.buffers[c]
-        for group, samples in buffers.checked_samples(ready):
-            # Tiles of one state first collect the same samples: solve each set once.
-            digest = [hash(b.tobytes()) for b in samples]
-            _, first, inverse = np.unique(digest, return_index=True, return_inverse=True)
-            theta, sigma, noise, ok = (value[inverse] for value in bootstrap_parameters(
-                samples[first, :, :12], samples[first, :, 12:14], samples[first, :, 14:16],
-                cfg.mode, cfg.bootstrap_rcond, cfg.refine_iterations))
-            if not np.any(ok):
+        for group, inverse, samples in buffers.checked_samples(ready):
+            # Tiles of one state first collect the same samples: each set is solved once.
+            theta, sigma, noise, ok = bootstrap_parameters(
+                samples[:, :, :12], samples[:, :, 12:14], samples[:, :, 14:16], cfg.mode,
+                cfg.bootstrap_rcond, cfg.refine_iterations)
+            passed = ok[inverse]
+            if not np.any(passed):
                 continue
-            slots = group[ok]
-            self.banks[c].start(slots, theta[ok], sigma[ok], noise=noise[ok],
+            slots, sets = group[passed], inverse[passed]
+            self.banks[c].start(slots, theta[sets], sigma[sets], noise=noise[sets],
                                 rows=2 * buffers.received(slots))
             buffers.remove(slots)
-            self.stats.bootstrapped_tiles += int(ok.sum())
+            self.stats.bootstrapped_tiles += len(slots)
 
     def _defer_updates(self, c, slots, samples, created):
         """Add samples (k, 16) of camera ``c``'s tiles ``slots`` to its pending updates.
