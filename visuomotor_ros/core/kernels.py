@@ -86,6 +86,40 @@ def _sigma_products(sigma, A, k, H):
 
 
 @njit(inline='always', fastmath=_FASTMATH)
+def _block_product(sigma, base, r, u):
+    """Return ``sum_m u[m] sigma[base + m, r]`` over one 12-row block of Sigma."""
+    return ((u[0] * sigma[base, r] + u[1] * sigma[base + 1, r])
+            + (u[2] * sigma[base + 2, r] + u[3] * sigma[base + 3, r])
+            + (u[4] * sigma[base + 4, r] + u[5] * sigma[base + 5, r])
+            + (u[6] * sigma[base + 6, r] + u[7] * sigma[base + 7, r])
+            + (u[8] * sigma[base + 8, r] + u[9] * sigma[base + 9, r])
+            + (u[10] * sigma[base + 10, r] + u[11] * sigma[base + 11, r]))
+
+
+@njit(inline='always', fastmath=_FASTMATH)
+def _pair_products(sigma, A, k, points, H):
+    """Write ``H[i] = Sigma a_i`` for the extended mode's sample rows, a pass per sample.
+
+    A sample's rows are ``(u, 0, -x2 u)`` and ``(0, u, -y2 u)``
+    (``kernels._ratio_rows``: ``u = A[2 s, :12]``, ``points[s] = (x2, y2)``),
+    so ``H[2 s] = S_x u - x2 S_c u`` and ``H[2 s + 1] = S_y u - y2 S_c u``
+    with ``S_x, S_y, S_c`` the row blocks of Sigma (its column blocks).
+    """
+    p = sigma.shape[0]
+    for j in range(k // 2):
+        x = 2 * j
+        x2, y2 = points[j, 0], points[j, 1]
+        u = (A[x, 0], A[x, 1], A[x, 2], A[x, 3], A[x, 4], A[x, 5], A[x, 6], A[x, 7],
+             A[x, 8], A[x, 9], A[x, 10], A[x, 11])     # held in registers across r
+        for r in range(p):
+            sx = _block_product(sigma, 0, r, u)
+            sy = _block_product(sigma, 12, r, u)
+            sc = _block_product(sigma, 24, r, u)
+            H[x, r] = sx - x2 * sc
+            H[x + 1, r] = sy - y2 * sc
+
+
+@njit(inline='always', fastmath=_FASTMATH)
 def _row_gains(A, e, k, lam, directional, H, C, dtheta):
     """Turn ``H[:k]`` into the rows' gain directions and ``C[:k]`` into their downdate weights.
 
@@ -198,7 +232,7 @@ def _downdate(theta, sigma, k, H, C, dtheta, scale):
 
 
 @njit(cache=True, fastmath=_FASTMATH)
-def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
+def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta, points=None):
     """Apply the rows ``A[:k]`` (innovations ``e[:k]`` at the incoming theta) to one slot.
 
     ``theta`` (p,) and ``sigma`` (p, p) are updated in place; ``H`` (>= k, p),
@@ -207,7 +241,10 @@ def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
     squared innovations. The three steps are inlined (``inline='always'``):
     compiled as one function, as fast as the single body was.
     """
-    _sigma_products(sigma, A, k, H)
+    if points is None:
+        _sigma_products(sigma, A, k, H)
+    else:
+        _pair_products(sigma, A, k, points, H)
     scale, live, square = _row_gains(A, e, k, lam, directional, H, C, dtheta)
     _downdate(theta, sigma, k, H, C, dtheta, scale)
     return live, square
@@ -314,7 +351,11 @@ def _ratio_rows(sample, D, x2, y2, A, e, i):
 
 @njit(cache=True)
 def _sample_rows(params, sample, extended, A, e, i):
-    """Write the two rows of one sample (phi 12, p1 2, p2 2) at ``params`` into A[i:i+2], e."""
+    """Write the two rows of one sample (phi 12, p1 2, p2 2) at ``params`` into A[i:i+2], e.
+
+    Returns the predicted point ``(x2, y2)`` of the extended mode's rows (0
+    for zero rows and in the paper mode).
+    """
     for r in range(_P):
         A[i, r] = 0.0
         A[i + 1, r] = 0.0
@@ -324,6 +365,7 @@ def _sample_rows(params, sample, extended, A, e, i):
         D, x2, y2 = _ratio_prediction(params, sample)
         if D > 0.0:
             _ratio_rows(sample, D, x2, y2, A, e, i)
+            return x2, y2
     else:
         # Eq. 12's rows (visuomotor._regressor) and their innovation b - A theta.
         ex = sample[14] - sample[12]
@@ -340,6 +382,7 @@ def _sample_rows(params, sample, extended, A, e, i):
             ey -= d * params[12 + m] + cy * params[24 + m]
         e[i] = ex
         e[i + 1] = ey
+    return 0.0, 0.0
 
 
 @njit(_LEARN, cache=True)
@@ -380,15 +423,21 @@ def learn_samples(theta, sigma, slots, starts, samples, extended, max_block, lam
     H = np.empty((k, _P))
     C = np.empty(k)
     dtheta = np.empty(_P)
+    points = np.zeros((max_block, 2))
     for n in range(b):
         s = slots[n]
         forget = _slot_forgetting(sigma[s], lam, directional, max_trace)
         for first in range(starts[n], starts[n + 1], max_block):
             last = min(first + max_block, starts[n + 1])
             for j in range(first, last):
-                _sample_rows(theta[s], samples[j], extended, A, e, 2 * (j - first))
-            count, sq = _rows_update(theta[s], sigma[s], A, e, 2 * (last - first), forget,
-                                     directional, H, C, dtheta)
+                points[j - first] = _sample_rows(theta[s], samples[j], extended, A, e,
+                                                 2 * (j - first))
+            if extended:
+                count, sq = _rows_update(theta[s], sigma[s], A, e, 2 * (last - first), forget,
+                                         directional, H, C, dtheta, points)
+            else:
+                count, sq = _rows_update(theta[s], sigma[s], A, e, 2 * (last - first), forget,
+                                         directional, H, C, dtheta)
             live[n] += count
             square[n] += sq
         bad[n] = not _positive_diagonal(sigma[s])
