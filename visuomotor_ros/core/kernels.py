@@ -953,6 +953,53 @@ def _cholesky(M, shift, L):
 
 
 @njit(inline='always')
+def _cholesky_inverse(L, Linv, out):
+    """Write the upper triangle of ``(L L^T)^-1 = L^-T L^-1`` into ``out`` (L^-1 into Linv)."""
+    p = L.shape[0]
+    for c in range(p):                              # L^-1, column by column
+        for r in range(p):
+            Linv[r, c] = 0.0
+        Linv[c, c] = 1.0 / L[c, c]
+        for r in range(c + 1, p):
+            s = 0.0
+            for q in range(c, r):
+                s -= L[r, q] * Linv[q, c]
+            Linv[r, c] = s / L[r, r]
+    for r in range(p):
+        for c in range(r, p):
+            s = 0.0
+            for q in range(c, p):
+                s += Linv[q, r] * Linv[q, c]
+            out[r, c] = s
+
+
+@njit(inline='always')
+def _damped_step(normal, gradient, L, step):
+    """Solve ``(N + 1e-12 trace(N) I) step = gradient`` by Cholesky; False if it fails."""
+    p = normal.shape[0]
+    trace = 0.0
+    for a in range(p):
+        trace += normal[a, a]
+    for a in range(p):
+        normal[a, a] += 1e-12 * trace
+    if not _cholesky(normal, 0.0, L):               # J^T J + ridge: SPD unless degenerate
+        return False
+    for a in range(p):                              # L L^T step = gradient
+        x = gradient[a]
+        for q in range(a):
+            x -= L[a, q] * step[q]
+        step[a] = x / L[a, a]
+    finite = True
+    for a in range(p - 1, -1, -1):
+        x = step[a]
+        for q in range(a + 1, p):
+            x -= L[q, a] * step[q]
+        step[a] = x / L[a, a]
+        finite = finite and np.isfinite(step[a])
+    return finite
+
+
+@njit(inline='always')
 def _largest_eigenvalue_bounds(N, v, w):
     """Return ``(lower, upper)`` bounds of the largest eigenvalue of a symmetric PSD N.
 
@@ -1034,21 +1081,7 @@ def solve_scaled(norms, normal, rhs, rcond):
         if not _cholesky(N, 0.0, L):
             state[t] = 0
             continue
-        for c in range(p):                          # L^-1, column by column
-            for r in range(p):
-                Linv[r, c] = 0.0
-            Linv[c, c] = 1.0 / L[c, c]
-            for r in range(c + 1, p):
-                s = 0.0
-                for q in range(c, r):
-                    s -= L[r, q] * Linv[q, c]
-                Linv[r, c] = s / L[r, r]
-        for r in range(p):                          # N^-1 = L^-T L^-1, scaled back
-            for c in range(r, p):
-                s = 0.0
-                for q in range(c, p):
-                    s += Linv[q, r] * Linv[q, c]
-                sigma[t, r, c] = s
+        _cholesky_inverse(L, Linv, sigma[t])
         for r in range(p):
             x = 0.0
             for c in range(p):
@@ -1119,6 +1152,33 @@ def _ratio_normal(J, r, point, m, G, v, normal, gradient):
             normal[24 + a, 24 + c] = G[a, 36 + c]
 
 
+@njit(cache=True)
+def _refine_tile(psi, samples, iterations, J, residual, work):
+    """:func:`refine_ratio` for one tile: ``psi``, J, residual in place; return (cost, depth)."""
+    Jc, rc, point, point_c, normal, gradient, step, G, v, L = work
+    m = samples.shape[0]
+    low = _ratio_evaluate(psi, samples, J, residual, point)
+    cost = np.sum(residual ** 2)
+    candidate = np.empty_like(psi)
+    for _ in range(iterations):
+        _ratio_normal(J, residual, point, m, G, v, normal, gradient)
+        if not _damped_step(normal, gradient, L, step):
+            break
+        for a in range(psi.shape[0]):
+            candidate[a] = psi[a] + step[a]
+        low_c = _ratio_evaluate(candidate, samples, Jc, rc, point_c)
+        new = np.sum(rc ** 2)
+        if not (np.isfinite(new) and new < cost):
+            break
+        psi[:] = candidate
+        J[:] = Jc
+        residual[:] = rc
+        point[:] = point_c
+        cost = new
+        low = low_c
+    return cost, low
+
+
 @njit('Tuple((float64[:, ::1], float64[:, :, ::1], float64[:, ::1], float64[::1], '
       'float64[::1]))(float64[:, ::1], float64[:, :, ::1], int64)', cache=True)
 def refine_ratio(psi, samples, iterations):
@@ -1151,67 +1211,16 @@ def refine_ratio(psi, samples, iterations):
     b, m = samples.shape[:2]
     p = psi.shape[1]
     out = psi.copy()
-    J = np.empty((b, 2 * m, p))
+    J = np.zeros((b, 2 * m, p))
     residual = np.empty((b, 2 * m))
     cost = np.empty(b)
     depth = np.empty(b)
-    Jc = np.empty((2 * m, p))
-    rc = np.empty(2 * m)
-    normal = np.empty((p, p))
-    gradient = np.empty(p)
-    step = np.empty(p)
-    candidate = np.empty(p)
-    G = np.empty((12, 48))
-    v = np.empty(48)
-    L = np.zeros((p, p))
-    point = np.empty((m, 2))
-    point_c = np.empty((m, 2))
+    work = (np.zeros((2 * m, p)), np.empty(2 * m), np.empty((m, 2)), np.empty((m, 2)),
+            np.empty((p, p)), np.empty(p), np.empty(p), np.empty((12, 48)), np.empty(48),
+            np.zeros((p, p)))
     for t in range(b):
-        J[t] = 0.0
-        Jc[:] = 0.0
-        low = _ratio_evaluate(out[t], samples[t], J[t], residual[t], point)
-        c = 0.0
-        for i in range(2 * m):
-            c += residual[t, i] ** 2
-        for _ in range(iterations):
-            _ratio_normal(J[t], residual[t], point, m, G, v, normal, gradient)
-            trace = 0.0
-            for a in range(p):
-                trace += normal[a, a]
-            for a in range(p):
-                normal[a, a] += 1e-12 * trace
-            if not _cholesky(normal, 0.0, L):      # J^T J + ridge: SPD unless degenerate
-                break
-            for a in range(p):                      # L L^T step = gradient
-                x = gradient[a]
-                for q in range(a):
-                    x -= L[a, q] * step[q]
-                step[a] = x / L[a, a]
-            for a in range(p - 1, -1, -1):
-                x = step[a]
-                for q in range(a + 1, p):
-                    x -= L[q, a] * step[q]
-                step[a] = x / L[a, a]
-            finite = True
-            for a in range(p):
-                candidate[a] = out[t, a] + step[a]
-                finite = finite and np.isfinite(step[a])
-            if not finite:
-                break
-            low_c = _ratio_evaluate(candidate, samples[t], Jc, rc, point_c)
-            new = 0.0
-            for i in range(2 * m):
-                new += rc[i] ** 2
-            if not (np.isfinite(new) and new < c):
-                break
-            out[t] = candidate
-            J[t] = Jc
-            residual[t] = rc
-            point[:] = point_c
-            c = new
-            low = low_c
-        cost[t] = c
-        depth[t] = low
+        cost[t], depth[t] = _refine_tile(out[t], samples[t], iterations, J[t], residual[t],
+                                         work)
     return out, J, residual, cost, depth
 
 
