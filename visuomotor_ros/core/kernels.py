@@ -57,7 +57,19 @@ def _sigma_products(sigma, A, k, H):
     p = sigma.shape[0]
     H[:k] = 0.0
     c = 0
-    while c + 4 <= p:                               # 4 columns of A per pass
+    while c + 8 <= p:                               # 8 columns of A per pass
+        for i in range(k):
+            a0, a1, a2, a3 = A[i, c], A[i, c + 1], A[i, c + 2], A[i, c + 3]
+            a4, a5, a6, a7 = A[i, c + 4], A[i, c + 5], A[i, c + 6], A[i, c + 7]
+            if (a0 != 0.0 or a1 != 0.0 or a2 != 0.0 or a3 != 0.0 or a4 != 0.0 or a5 != 0.0
+                    or a6 != 0.0 or a7 != 0.0):
+                for r in range(p):
+                    H[i, r] += ((a0 * sigma[c, r] + a1 * sigma[c + 1, r]) + (
+                        a2 * sigma[c + 2, r] + a3 * sigma[c + 3, r])) + (
+                        (a4 * sigma[c + 4, r] + a5 * sigma[c + 5, r]) + (
+                            a6 * sigma[c + 6, r] + a7 * sigma[c + 7, r]))
+        c += 8
+    while c + 4 <= p:
         for i in range(k):
             a0, a1, a2, a3 = A[i, c], A[i, c + 1], A[i, c + 2], A[i, c + 3]
             if a0 != 0.0 or a1 != 0.0 or a2 != 0.0 or a3 != 0.0:
@@ -71,6 +83,40 @@ def _sigma_products(sigma, A, k, H):
             if a != 0.0:
                 for r in range(p):
                     H[i, r] += a * sigma[c, r]
+
+
+@njit(inline='always', fastmath=_FASTMATH)
+def _block_product(sigma, base, r, u):
+    """Return ``sum_m u[m] sigma[base + m, r]`` over one 12-row block of Sigma."""
+    return ((u[0] * sigma[base, r] + u[1] * sigma[base + 1, r])
+            + (u[2] * sigma[base + 2, r] + u[3] * sigma[base + 3, r])
+            + (u[4] * sigma[base + 4, r] + u[5] * sigma[base + 5, r])
+            + (u[6] * sigma[base + 6, r] + u[7] * sigma[base + 7, r])
+            + (u[8] * sigma[base + 8, r] + u[9] * sigma[base + 9, r])
+            + (u[10] * sigma[base + 10, r] + u[11] * sigma[base + 11, r]))
+
+
+@njit(inline='always', fastmath=_FASTMATH)
+def _pair_products(sigma, A, k, points, H):
+    """Write ``H[i] = Sigma a_i`` for the extended mode's sample rows, a pass per sample.
+
+    A sample's rows are ``(u, 0, -x2 u)`` and ``(0, u, -y2 u)``
+    (``kernels._ratio_rows``: ``u = A[2 s, :12]``, ``points[s] = (x2, y2)``),
+    so ``H[2 s] = S_x u - x2 S_c u`` and ``H[2 s + 1] = S_y u - y2 S_c u``
+    with ``S_x, S_y, S_c`` the row blocks of Sigma (its column blocks).
+    """
+    p = sigma.shape[0]
+    for j in range(k // 2):
+        x = 2 * j
+        x2, y2 = points[j, 0], points[j, 1]
+        u = (A[x, 0], A[x, 1], A[x, 2], A[x, 3], A[x, 4], A[x, 5], A[x, 6], A[x, 7],
+             A[x, 8], A[x, 9], A[x, 10], A[x, 11])     # held in registers across r
+        for r in range(p):
+            sx = _block_product(sigma, 0, r, u)
+            sy = _block_product(sigma, 12, r, u)
+            sc = _block_product(sigma, 24, r, u)
+            H[x, r] = sx - x2 * sc
+            H[x + 1, r] = sy - y2 * sc
 
 
 @njit(inline='always', fastmath=_FASTMATH)
@@ -127,10 +173,44 @@ def _row_gains(A, e, k, lam, directional, H, C, dtheta):
 
 @njit(inline='always', fastmath=_FASTMATH)
 def _downdate(theta, sigma, k, H, C, dtheta, scale):
-    """Apply Eq. 16 as one rank-k downdate of Sigma's upper triangle, mirror it, add dtheta."""
+    """Apply Eq. 16 as one rank-k downdate of Sigma, copy its upper triangle down, add dtheta.
+
+    Whole rows of Sigma are downdated, by up to 16 of the k rank-1 terms per
+    pass (contiguous rows: vectorised; a triangle's ragged rows were slower).
+    """
     p = theta.shape[0]
-    for r in range(p):                              # 4 rows per pass
+    for r in range(p):
         i = 0
+        while i + 16 <= k:                          # 16 rows per pass
+            f0, f1 = C[i] * H[i, r], C[i + 1] * H[i + 1, r]
+            f2, f3 = C[i + 2] * H[i + 2, r], C[i + 3] * H[i + 3, r]
+            f4, f5 = C[i + 4] * H[i + 4, r], C[i + 5] * H[i + 5, r]
+            f6, f7 = C[i + 6] * H[i + 6, r], C[i + 7] * H[i + 7, r]
+            g0, g1 = C[i + 8] * H[i + 8, r], C[i + 9] * H[i + 9, r]
+            g2, g3 = C[i + 10] * H[i + 10, r], C[i + 11] * H[i + 11, r]
+            g4, g5 = C[i + 12] * H[i + 12, r], C[i + 13] * H[i + 13, r]
+            g6, g7 = C[i + 14] * H[i + 14, r], C[i + 15] * H[i + 15, r]
+            for c in range(p):
+                sigma[r, c] -= (((f0 * H[i, c] + f1 * H[i + 1, c]) + (
+                    f2 * H[i + 2, c] + f3 * H[i + 3, c])) + (
+                    (f4 * H[i + 4, c] + f5 * H[i + 5, c]) + (
+                        f6 * H[i + 6, c] + f7 * H[i + 7, c]))) + (
+                    ((g0 * H[i + 8, c] + g1 * H[i + 9, c]) + (
+                        g2 * H[i + 10, c] + g3 * H[i + 11, c])) + (
+                        (g4 * H[i + 12, c] + g5 * H[i + 13, c]) + (
+                            g6 * H[i + 14, c] + g7 * H[i + 15, c])))
+            i += 16
+        while i + 8 <= k:                           # 8 rows per pass
+            f0, f1 = C[i] * H[i, r], C[i + 1] * H[i + 1, r]
+            f2, f3 = C[i + 2] * H[i + 2, r], C[i + 3] * H[i + 3, r]
+            f4, f5 = C[i + 4] * H[i + 4, r], C[i + 5] * H[i + 5, r]
+            f6, f7 = C[i + 6] * H[i + 6, r], C[i + 7] * H[i + 7, r]
+            for c in range(p):
+                sigma[r, c] -= ((f0 * H[i, c] + f1 * H[i + 1, c]) + (
+                    f2 * H[i + 2, c] + f3 * H[i + 3, c])) + (
+                    (f4 * H[i + 4, c] + f5 * H[i + 5, c]) + (
+                        f6 * H[i + 6, c] + f7 * H[i + 7, c]))
+            i += 8
         while i + 4 <= k:
             f0, f1 = C[i] * H[i, r], C[i + 1] * H[i + 1, r]
             f2, f3 = C[i + 2] * H[i + 2, r], C[i + 3] * H[i + 3, r]
@@ -147,12 +227,12 @@ def _downdate(theta, sigma, k, H, C, dtheta, scale):
                 sigma[r, c] *= scale
         theta[r] += dtheta[r]
     for r in range(p):                              # exactly symmetric: the upper triangle
-        for c in range(r + 1, p):
-            sigma[c, r] = sigma[r, c]
+        for c in range(r):
+            sigma[r, c] = sigma[c, r]
 
 
 @njit(cache=True, fastmath=_FASTMATH)
-def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
+def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta, points=None):
     """Apply the rows ``A[:k]`` (innovations ``e[:k]`` at the incoming theta) to one slot.
 
     ``theta`` (p,) and ``sigma`` (p, p) are updated in place; ``H`` (>= k, p),
@@ -161,7 +241,10 @@ def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta):
     squared innovations. The three steps are inlined (``inline='always'``):
     compiled as one function, as fast as the single body was.
     """
-    _sigma_products(sigma, A, k, H)
+    if points is None:
+        _sigma_products(sigma, A, k, H)
+    else:
+        _pair_products(sigma, A, k, points, H)
     scale, live, square = _row_gains(A, e, k, lam, directional, H, C, dtheta)
     _downdate(theta, sigma, k, H, C, dtheta, scale)
     return live, square
@@ -231,36 +314,58 @@ def bank_update(theta, sigma, slots, rows, innovations, lam, directional, max_tr
     return live, square, bad
 
 
+@njit(inline='always')
+def _ratio_prediction(psi, sample):
+    """Return ``D, x2, y2`` of one sample (phi, p1, p2) in the depth-ratio form.
+
+    ``visuomotor.ratio_prediction_jacobian``: ``x2 = (x1 + psi_x . d) / D``,
+    ``D = 1 + psi_c . d``, ``d = phi - phi(I)``.
+    """
+    D = 1.0
+    ux = 0.0
+    uy = 0.0
+    for m in range(12):
+        d = sample[m] - _PHI_I[m]
+        D += psi[24 + m] * d
+        ux += psi[m] * d
+        uy += psi[12 + m] * d
+    return D, (sample[12] + ux) / D, (sample[13] + uy) / D
+
+
+@njit(inline='always')
+def _ratio_rows(sample, D, x2, y2, A, e, i):
+    """Write a sample's prediction rows into ``A[i:i+2]`` (zeros kept) and ``p2 - predicted``.
+
+    ``visuomotor.ratio_prediction_jacobian``'s rows: those of
+    ``ratio_regressor`` at the predicted point, over D.
+    """
+    for m in range(12):
+        d = (sample[m] - _PHI_I[m]) / D
+        A[i, m] = d
+        A[i + 1, 12 + m] = d
+        A[i, 24 + m] = -x2 * d
+        A[i + 1, 24 + m] = -y2 * d
+    e[i] = sample[14] - x2
+    e[i + 1] = sample[15] - y2
+
+
 @njit(cache=True)
 def _sample_rows(params, sample, extended, A, e, i):
-    """Write the two rows of one sample (phi 12, p1 2, p2 2) at ``params`` into A[i:i+2], e."""
+    """Write the two rows of one sample (phi 12, p1 2, p2 2) at ``params`` into A[i:i+2], e.
+
+    Returns the predicted point ``(x2, y2)`` of the extended mode's rows (0
+    for zero rows and in the paper mode).
+    """
     for r in range(_P):
         A[i, r] = 0.0
         A[i + 1, r] = 0.0
     e[i] = 0.0
     e[i + 1] = 0.0
     if extended:
-        # ratio_prediction_jacobian: rows of ratio_regressor at the predicted point, over D.
-        D = 1.0
-        ux = 0.0
-        uy = 0.0
-        for m in range(12):
-            d = sample[m] - _PHI_I[m]
-            D += params[24 + m] * d
-            ux += params[m] * d
-            uy += params[12 + m] * d
-        if not D > 0.0:
-            return
-        x2 = (sample[12] + ux) / D
-        y2 = (sample[13] + uy) / D
-        for m in range(12):
-            d = (sample[m] - _PHI_I[m]) / D
-            A[i, m] = d
-            A[i + 1, 12 + m] = d
-            A[i, 24 + m] = -x2 * d
-            A[i + 1, 24 + m] = -y2 * d
-        e[i] = sample[14] - x2
-        e[i + 1] = sample[15] - y2
+        D, x2, y2 = _ratio_prediction(params, sample)
+        if D > 0.0:
+            _ratio_rows(sample, D, x2, y2, A, e, i)
+            return x2, y2
     else:
         # Eq. 12's rows (visuomotor._regressor) and their innovation b - A theta.
         ex = sample[14] - sample[12]
@@ -277,6 +382,7 @@ def _sample_rows(params, sample, extended, A, e, i):
             ey -= d * params[12 + m] + cy * params[24 + m]
         e[i] = ex
         e[i + 1] = ey
+    return 0.0, 0.0
 
 
 @njit(_LEARN, cache=True)
@@ -317,15 +423,21 @@ def learn_samples(theta, sigma, slots, starts, samples, extended, max_block, lam
     H = np.empty((k, _P))
     C = np.empty(k)
     dtheta = np.empty(_P)
+    points = np.zeros((max_block, 2))
     for n in range(b):
         s = slots[n]
         forget = _slot_forgetting(sigma[s], lam, directional, max_trace)
         for first in range(starts[n], starts[n + 1], max_block):
             last = min(first + max_block, starts[n + 1])
             for j in range(first, last):
-                _sample_rows(theta[s], samples[j], extended, A, e, 2 * (j - first))
-            count, sq = _rows_update(theta[s], sigma[s], A, e, 2 * (last - first), forget,
-                                     directional, H, C, dtheta)
+                points[j - first] = _sample_rows(theta[s], samples[j], extended, A, e,
+                                                 2 * (j - first))
+            if extended:
+                count, sq = _rows_update(theta[s], sigma[s], A, e, 2 * (last - first), forget,
+                                         directional, H, C, dtheta, points)
+            else:
+                count, sq = _rows_update(theta[s], sigma[s], A, e, 2 * (last - first), forget,
+                                         directional, H, C, dtheta)
             live[n] += count
             square[n] += sq
         bad[n] = not _positive_diagonal(sigma[s])
@@ -774,3 +886,385 @@ def collect_samples(rows, data, count, checked, starts, sample_index, samples, u
             checked[q] = count[q]
             ready[n] = True
     return ready
+
+
+@njit('Tuple((float64[:, ::1], float64[:, :, ::1], float64[:, ::1]))(float64[:, :, ::1], '
+      'float64[:, ::1])', cache=True, fastmath=_FASTMATH)
+def scaled_normal_equations(A, b):
+    """Return the column norms (B, p), ``As^T As`` (B, p, p) and ``As^T b`` (B, p) of ``As``.
+
+    ``As`` is ``A`` (B, m, p) with its columns scaled to unit norm (a zero
+    column keeps norm 1), as ``rls.batch_solution`` solves Eq. 13 with
+    Eq. 15. The cross products are summed on the upper triangle, skipping
+    zeros of ``A``, then scaled and mirrored.
+    """
+    B, m, p = A.shape
+    norms = np.empty((B, p))
+    normal = np.zeros((B, p, p))
+    rhs = np.zeros((B, p))
+    for t in range(B):
+        N = normal[t]
+        i = 0
+        while i + 4 <= m:                           # 4 rows per pass
+            for r in range(p):
+                a0, a1, a2, a3 = A[t, i, r], A[t, i + 1, r], A[t, i + 2, r], A[t, i + 3, r]
+                if a0 != 0.0 or a1 != 0.0 or a2 != 0.0 or a3 != 0.0:
+                    rhs[t, r] += (a0 * b[t, i] + a1 * b[t, i + 1]) + (
+                        a2 * b[t, i + 2] + a3 * b[t, i + 3])
+                    for c in range(p):
+                        N[r, c] += (a0 * A[t, i, c] + a1 * A[t, i + 1, c]) + (
+                            a2 * A[t, i + 2, c] + a3 * A[t, i + 3, c])
+            i += 4
+        for i in range(i, m):
+            for r in range(p):
+                a = A[t, i, r]
+                if a != 0.0:
+                    rhs[t, r] += a * b[t, i]
+                    for c in range(p):
+                        N[r, c] += a * A[t, i, c]
+        for r in range(p):
+            norms[t, r] = np.sqrt(N[r, r]) if N[r, r] > 0.0 else 1.0
+        for r in range(p):
+            rhs[t, r] /= norms[t, r]
+            for c in range(r, p):
+                N[r, c] /= norms[t, r] * norms[t, c]
+                N[c, r] = N[r, c]
+    return norms, normal, rhs
+
+
+@njit(inline='always')
+def _cholesky(M, shift, L):
+    """Write the lower Cholesky factor of ``M - shift I`` in L; False unless it is definite."""
+    n = M.shape[0]
+    for j in range(n):
+        s = M[j, j] - shift
+        for q in range(j):
+            s -= L[j, q] * L[j, q]
+        if not s > 0.0:
+            return False
+        d = np.sqrt(s)
+        L[j, j] = d
+        for i in range(j + 1, n):
+            t = M[i, j]
+            for q in range(j):
+                t -= L[i, q] * L[j, q]
+            L[i, j] = t / d
+    return True
+
+
+@njit(inline='always')
+def _cholesky_inverse(L, Linv, out):
+    """Write the upper triangle of ``(L L^T)^-1 = L^-T L^-1`` into ``out`` (L^-1 into Linv)."""
+    p = L.shape[0]
+    for c in range(p):                              # L^-1, column by column
+        for r in range(p):
+            Linv[r, c] = 0.0
+        Linv[c, c] = 1.0 / L[c, c]
+        for r in range(c + 1, p):
+            s = 0.0
+            for q in range(c, r):
+                s -= L[r, q] * Linv[q, c]
+            Linv[r, c] = s / L[r, r]
+    for r in range(p):
+        for c in range(r, p):
+            s = 0.0
+            for q in range(c, p):
+                s += Linv[q, r] * Linv[q, c]
+            out[r, c] = s
+
+
+@njit(inline='always')
+def _damped_step(normal, gradient, L, step):
+    """Solve ``(N + 1e-12 trace(N) I) step = gradient`` by Cholesky; False if it fails."""
+    p = normal.shape[0]
+    trace = 0.0
+    for a in range(p):
+        trace += normal[a, a]
+    for a in range(p):
+        normal[a, a] += 1e-12 * trace
+    if not _cholesky(normal, 0.0, L):               # J^T J + ridge: SPD unless degenerate
+        return False
+    for a in range(p):                              # L L^T step = gradient
+        x = gradient[a]
+        for q in range(a):
+            x -= L[a, q] * step[q]
+        step[a] = x / L[a, a]
+    finite = True
+    for a in range(p - 1, -1, -1):
+        x = step[a]
+        for q in range(a + 1, p):
+            x -= L[q, a] * step[q]
+        step[a] = x / L[a, a]
+        finite = finite and np.isfinite(step[a])
+    return finite
+
+
+@njit(inline='always')
+def _largest_eigenvalue_bounds(N, v, w):
+    """Return ``(lower, upper)`` bounds of the largest eigenvalue of a symmetric PSD N.
+
+    Lower: the largest diagonal entry and the Rayleigh quotients of the ones
+    vector and of one power step from it; upper: the trace and the largest
+    absolute row sum (Gershgorin).
+    """
+    n = N.shape[0]
+    lower = 0.0
+    trace = 0.0
+    rows = 0.0
+    for r in range(n):
+        lower = max(lower, N[r, r])
+        trace += N[r, r]
+        total = 0.0
+        s = 0.0
+        for c in range(n):
+            total += abs(N[r, c])
+            s += N[r, c]
+        rows = max(rows, total)
+        v[r] = s                                    # N 1
+    ones = 0.0
+    for r in range(n):
+        ones += v[r]
+    lower = max(lower, ones / n)
+    vv = 0.0
+    vNv = 0.0
+    for r in range(n):
+        s = 0.0
+        for c in range(n):
+            s += N[r, c] * v[c]
+        w[r] = s
+        vv += v[r] * v[r]
+        vNv += v[r] * s
+    if vv > 0.0:
+        lower = max(lower, vNv / vv)
+    return lower, min(trace, rows)
+
+
+@njit('Tuple((float64[:, ::1], float64[:, :, ::1], int64[::1]))(float64[:, ::1], '
+      'float64[:, :, ::1], float64[:, ::1], float64)', cache=True)
+def solve_scaled(norms, normal, rhs, rcond):
+    """Solve the scaled normal equations of :func:`scaled_normal_equations` where conditioned.
+
+    A problem is well conditioned when ``w_min > rcond^2 w_max`` (the
+    extreme eigenvalues of its scaled normal matrix N). Decided by Cholesky
+    factorisations: ``N - rcond^2 u I`` positive definite, with u an upper
+    bound of ``w_max``, proves it; ``N - rcond^2 l I`` not positive
+    definite, with l a lower bound, refutes it; in between the caller
+    decides on the eigenvalues.
+
+    Returns
+    -------
+    theta : array, shape (B, p)
+        ``N^-1 rhs / norms`` (solutions of the unscaled problems).
+    sigma : array, shape (B, p, p)
+        ``N^-1 / (norms norms^T)``, i.e. ``(A^T A)^-1``.
+    state : array of int64, shape (B,)
+        1: well conditioned; 0: not (theta and sigma are not written);
+        -1: undecided (solved if N is positive definite, else 0).
+    """
+    B, p = rhs.shape
+    theta = np.empty((B, p))
+    sigma = np.empty((B, p, p))
+    state = np.zeros(B, dtype=np.int64)
+    L = np.zeros((p, p))
+    Linv = np.zeros((p, p))
+    v = np.empty(p)
+    w = np.empty(p)
+    for t in range(B):
+        N = normal[t]
+        lower, upper = _largest_eigenvalue_bounds(N, v, w)
+        if _cholesky(N, rcond * rcond * upper, L):
+            state[t] = 1
+        elif _cholesky(N, rcond * rcond * lower, L):
+            state[t] = -1
+        else:
+            continue
+        if not _cholesky(N, 0.0, L):
+            state[t] = 0
+            continue
+        _cholesky_inverse(L, Linv, sigma[t])
+        for r in range(p):
+            x = 0.0
+            for c in range(p):
+                x += sigma[t, min(r, c), max(r, c)] * rhs[t, c]
+            theta[t, r] = x / norms[t, r]
+        for r in range(p):
+            for c in range(r, p):
+                sigma[t, r, c] /= norms[t, r] * norms[t, c]
+                sigma[t, c, r] = sigma[t, r, c]
+    return theta, sigma, state
+
+
+@njit(inline='always')
+def _ratio_evaluate(psi, samples, J, r, point):
+    """Write the prediction rows J (2 m, 36), residuals r and points (m, 2); return min D."""
+    low = np.inf
+    for j in range(samples.shape[0]):
+        D, x2, y2 = _ratio_prediction(psi, samples[j])
+        _ratio_rows(samples[j], D, x2, y2, J, r, 2 * j)
+        point[j, 0] = x2
+        point[j, 1] = y2
+        low = min(low, D)
+    return low
+
+
+@njit(inline='always', fastmath=_FASTMATH)
+def _ratio_normal(J, r, point, m, G, v, normal, gradient):
+    """Write ``J^T J`` (36, 36) and ``J^T r`` (36,) of m samples' prediction rows ``J[:2 m]``.
+
+    A sample's rows are ``(u, 0, -x2 u)`` and ``(0, u, -y2 u)`` (``u = d / D``),
+    so ``J^T J`` has the blocks ``S = sum u u^T`` (xx, yy), ``-sum x2 u u^T``
+    (xc), ``-sum y2 u u^T`` (yc) and ``sum (x2^2 + y2^2) u u^T`` (cc), summed
+    as the rows of ``G`` (12, 48) ``+= u_a (u, x2 u, y2 u, (x2^2 + y2^2) u)``.
+    """
+    for a in range(12):
+        for c in range(48):
+            G[a, c] = 0.0
+    for a in range(36):
+        gradient[a] = 0.0
+    for j in range(m):
+        x = 2 * j
+        y = x + 1
+        x2, y2 = point[j, 0], point[j, 1]
+        q = x2 * x2 + y2 * y2
+        for a in range(12):
+            u = J[x, a]
+            v[a] = u
+            v[12 + a] = x2 * u
+            v[24 + a] = y2 * u
+            v[36 + a] = q * u
+            gradient[a] += u * r[x]
+            gradient[12 + a] += u * r[y]
+            gradient[24 + a] -= (x2 * r[x] + y2 * r[y]) * u
+        for a in range(12):
+            u = v[a]
+            for c in range(48):
+                G[a, c] += u * v[c]
+    for a in range(12):
+        for c in range(12):
+            normal[a, c] = G[a, c]
+            normal[12 + a, 12 + c] = G[a, c]
+            normal[a, 12 + c] = 0.0
+            normal[12 + a, c] = 0.0
+            normal[a, 24 + c] = -G[a, 12 + c]
+            normal[24 + c, a] = -G[a, 12 + c]
+            normal[12 + a, 24 + c] = -G[a, 24 + c]
+            normal[24 + c, 12 + a] = -G[a, 24 + c]
+            normal[24 + a, 24 + c] = G[a, 36 + c]
+
+
+@njit(cache=True)
+def _refine_tile(psi, samples, iterations, J, residual, work):
+    """:func:`refine_ratio` for one tile: ``psi``, J, residual in place; return (cost, depth)."""
+    Jc, rc, point, point_c, normal, gradient, step, G, v, L = work
+    m = samples.shape[0]
+    low = _ratio_evaluate(psi, samples, J, residual, point)
+    cost = np.sum(residual ** 2)
+    candidate = np.empty_like(psi)
+    for _ in range(iterations):
+        _ratio_normal(J, residual, point, m, G, v, normal, gradient)
+        if not _damped_step(normal, gradient, L, step):
+            break
+        for a in range(psi.shape[0]):
+            candidate[a] = psi[a] + step[a]
+        low_c = _ratio_evaluate(candidate, samples, Jc, rc, point_c)
+        new = np.sum(rc ** 2)
+        if not (np.isfinite(new) and new < cost):
+            break
+        psi[:] = candidate
+        J[:] = Jc
+        residual[:] = rc
+        point[:] = point_c
+        cost = new
+        low = low_c
+    return cost, low
+
+
+@njit('Tuple((float64[:, ::1], float64[:, :, ::1], float64[:, ::1], float64[::1], '
+      'float64[::1]))(float64[:, ::1], float64[:, :, ::1], int64)', cache=True)
+def refine_ratio(psi, samples, iterations):
+    """Gauss-Newton on the depth-ratio prediction error of each tile (Sec. IV's bootstrap).
+
+    ``bootstrap.refine_prediction_error`` documents the method: up to
+    ``iterations`` steps ``(J^T J + 1e-12 trace(J^T J) I)^-1 J^T r`` (by
+    Cholesky), a step kept only if it lowers the tile's squared error (a
+    tile stops at its first refused step).
+
+    Parameters
+    ----------
+    psi : array, shape (b, 36)
+        Starting parameters.
+    samples : array, shape (b, m, 16)
+        ``phi, p1, p2`` of each tile's samples.
+    iterations : int
+
+    Returns
+    -------
+    psi : array, shape (b, 36)
+    J : array, shape (b, 2 m, 36)
+        The prediction rows at ``psi``.
+    residual : array, shape (b, 2 m)
+    cost : array, shape (b,)
+        Squared prediction error at ``psi``.
+    depth : array, shape (b,)
+        The smallest depth ratio D of the tile's samples at ``psi``.
+    """
+    b, m = samples.shape[:2]
+    p = psi.shape[1]
+    out = psi.copy()
+    J = np.zeros((b, 2 * m, p))
+    residual = np.empty((b, 2 * m))
+    cost = np.empty(b)
+    depth = np.empty(b)
+    work = (np.zeros((2 * m, p)), np.empty(2 * m), np.empty((m, 2)), np.empty((m, 2)),
+            np.empty((p, p)), np.empty(p), np.empty(p), np.empty((12, 48)), np.empty(48),
+            np.zeros((p, p)))
+    for t in range(b):
+        cost[t], depth[t] = _refine_tile(out[t], samples[t], iterations, J[t], residual[t],
+                                         work)
+    return out, J, residual, cost, depth
+
+
+@njit('Tuple((int64[::1], int64[::1]))(int64[:, :, ::1], int64[::1], int64)', cache=True)
+def identical_buffers(bits, rows, n):
+    """Group buffers by their first n samples, bit for bit: return ``(first, inverse)``.
+
+    Tiles of one state collect the same samples, so their bootstrap checks
+    are one problem. ``bits`` is the buffers' data (buffers, size, 16) viewed
+    as int64; ``rows`` (b,) the buffers. ``rows[first]`` (u,) are distinct
+    sample sets, in order of first appearance; buffer ``rows[t]`` holds the
+    set ``inverse[t]``. A fingerprint of the bits sorts out most pairs;
+    equal fingerprints are compared in full.
+    """
+    b = rows.shape[0]
+    marks = np.empty(b, dtype=np.int64)
+    for t in range(b):
+        h = np.int64(-3750763034362895579)          # FNV-1a over the 64-bit words
+        for j in range(n):
+            for r in range(bits.shape[2]):
+                h = (h ^ bits[rows[t], j, r]) * np.int64(1099511628211)
+        marks[t] = h
+    first = np.empty(b, dtype=np.int64)
+    inverse = np.empty(b, dtype=np.int64)
+    u = 0
+    for t in range(b):
+        inverse[t] = -1
+        for g in range(u):
+            q = first[g]
+            if marks[q] != marks[t]:
+                continue
+            same = True
+            for j in range(n):
+                for r in range(bits.shape[2]):
+                    if bits[rows[q], j, r] != bits[rows[t], j, r]:
+                        same = False
+                        break
+                if not same:
+                    break
+            if same:
+                inverse[t] = g
+                break
+        if inverse[t] < 0:
+            first[u] = t
+            inverse[t] = u
+            u += 1
+    return first[:u].copy(), inverse
