@@ -53,8 +53,11 @@ def test_a_format_2_file_of_earlier_code_loads_answers_as_then_and_saves_back_un
         else:
             # The rig model's numerics are core.rig's: the file's state, not its
             # arithmetic, is what this test holds to the last bit (the re-save below).
-            np.testing.assert_allclose(confidence.parameters, theta, rtol=1e-12, atol=0.0)
-            np.testing.assert_allclose(confidence.sigma_px, sigma, rtol=1e-12, atol=0.0)
+            # The answers of then triangulated with 5 Gauss-Newton steps, which left
+            # these points 1.2e-11 m short of the ML point (the parameters 4.5e-11
+            # relative off); now the steps go on to convergence (10 at most).
+            np.testing.assert_allclose(confidence.parameters, theta, rtol=1e-10, atol=0.0)
+            np.testing.assert_allclose(confidence.sigma_px, sigma, rtol=1e-10, atol=0.0)
     if learner.rig is None:
         assert np.isfinite(expected['parameters']).any() and np.isnan(expected['parameters']).any()
     else:

@@ -64,7 +64,7 @@ def test_point_jacobian_alone_equals_the_full_one(observable_model):
     assert np.array_equal(uv, uv_point) and np.array_equal(JP, JP_point)
 
 
-def _triangulate_reference(cams, states, iterations=5):
+def _triangulate_reference(cams, states, iterations=10):
     """Numpy triangulation (SVD DLT, batched Gauss-Newton): the compiled one's reference."""
     n = len(states)
     _, R, t, d = cams

@@ -421,7 +421,7 @@ def _triangulate(k, R, t, d, states, iterations):
     return P, ok
 
 
-def triangulate(cams, states, iterations=5):
+def triangulate(cams, states, iterations=10):
     """Return hand-frame points (n, 3) of stereo states (n, 4) and a validity mask (n,).
 
     Per state (compiled): undistort both views (Newton), the linear two-view
