@@ -1,17 +1,18 @@
-"""What the rig model does not hold, in image space: a tile-coded residual field per camera.
+"""What the rig model does not hold, in image space: a smooth residual field per camera.
 
 The rig model (``core.rig``) images a target's point through two projective
 cameras with plumb_bob lens distortion. Whatever else bends the images (a
 lens effect outside that family, a tracker's position-dependent bias) shows
 as a residual ``r = x_observed - x_model`` that depends on where in the
-image the point is. :class:`ImageResidual` learns ``delta(x)`` per camera
-by tile coding the image plane (Eq. 17 in 2-D: N offset tilings of square
-tiles): every tile estimates the mean residual of the observations that
-fall in it by recursive least squares with the identity as regressor (Eqs.
-14-16 with ``A = I``: ``Sigma_k^-1 = lambda Sigma_{k-1}^-1 + 1``), starting
-from the rig model's own prediction (residual 0) with a prior weight of
-``prior_weight`` observations, and ``delta(x)`` is Eq. 18 over the tiles of
-``x``, weighted by their precision.
+image the point is. :class:`ImageResidual` learns ``delta(x)`` per camera as
+a cubic B-spline over the image (knots every ``width`` px), fitted by
+regularised least squares (Eq. 14's normal equations with the spline basis
+as regressor, a bending penalty and a ridge towards the rig model's own
+image, residual 0), and shrunk by its significance. A smooth field
+interpolates between the image points targets have swept and has a smooth
+gradient: the prediction of a motion depends on the field's difference
+between two image points. (The earlier tile-coded mean per tile,
+:class:`TileResidual`, answers for checkpoints saved by earlier code.)
 
 The hybrid learner then models an observed point as ``x = x_m + delta(x_m)``
 with ``x_m`` the rig model's point, so a state is first corrected
@@ -30,8 +31,259 @@ from visuomotor_ros.core import tiles
 from visuomotor_ros.core.geometry import check_finite
 
 
+def spline_weights(t):
+    """Return the cubic uniform B-spline weights (n, 4) and their derivatives at ``t`` (n,).
+
+    ``t`` in [0, 1) is the position inside a knot interval; the four weights
+    belong to the control points ``i - 1 .. i + 2`` of interval ``i``.
+    """
+    t2, t3 = t * t, t * t * t
+    w = np.column_stack([(1.0 - t) ** 3, 3.0 * t3 - 6.0 * t2 + 4.0,
+                         -3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0, t3]) / 6.0
+    d = np.column_stack([-(1.0 - t) ** 2, 3.0 * t2 - 4.0 * t, -3.0 * t2 + 2.0 * t + 1.0,
+                         t2]) / 2.0
+    return w, d
+
+
 class ImageResidual:
-    """The residual field ``delta(x)`` (px) of two cameras, tile coded (Eqs. 14-18 in 2-D).
+    """The residual field ``delta(x)`` (px) of two cameras, cubic B-splines (Eqs. 14-16 in 2-D).
+
+    Per camera, ``delta(x) = B(x) c``: a cubic B-spline over the image with
+    knots every ``width`` px, whose control values ``c`` (per coordinate)
+    are the regularised least-squares fit of the residuals (Eq. 14's
+    normal equations with the spline basis as regressor): the data term
+    ``sum |r - B c|^2``, a bending penalty ``smoothing * |D c|^2`` (second
+    differences: where no target was, the field continues the shape of its
+    neighbours instead of dropping to 0) and a ridge ``prior_weight * |c|^2``
+    (the rig model's own image, residual 0, weighs ``prior_weight``
+    observations per control value). The field is smooth with a smooth
+    gradient, which a motion's prediction needs: it depends on the field's
+    difference between two image points.
+
+    Then shrunk by its significance (see :meth:`offset`).
+
+    Parameters
+    ----------
+    image_size : tuple of 2 int
+        Image width and height (px); points outside are clamped to the border.
+    width : float
+        Knot spacing (px).
+    smoothing : float
+        Weight of the bending penalty (in squared px of second difference).
+    prior_weight : float
+        Ridge weight of each control value's prior 0.
+    forgetting : float
+        Exponential forgetting per observation of the statistics, in (0, 1].
+    """
+
+    def __init__(self, image_size, width=64.0, smoothing=1.0, prior_weight=1e-3,
+                 forgetting=1.0, legacy=(32.0, 16, 2.0)):
+        if len(image_size) != 2 or min(image_size) <= 0:
+            raise ValueError('image_size must be (width, height) > 0, got %r' % (image_size,))
+        if not width > 0.0 or not smoothing >= 0.0 or not prior_weight > 0.0 \
+                or not 0.0 < forgetting <= 1.0:
+            raise ValueError('residual field needs width > 0, smoothing >= 0, prior_weight > 0 '
+                             'and forgetting in (0, 1], got %r, %r, %r, %r'
+                             % (width, smoothing, prior_weight, forgetting))
+        self.image_size = (int(image_size[0]), int(image_size[1]))
+        self.width, self.smoothing = float(width), float(smoothing)
+        self.prior_weight, self.forgetting = float(prior_weight), float(forgetting)
+        self.grid = (int(np.ceil(self.image_size[1] / self.width)) + 3,
+                     int(np.ceil(self.image_size[0] / self.width)) + 3)
+        self.size = self.grid[0] * self.grid[1]
+        self.penalty = self.smoothing * _bending(self.grid) \
+            + self.prior_weight * np.eye(self.size)
+        self.legacy = legacy
+        self.reset()
+
+    def reset(self):
+        """Forget every residual."""
+        self.normal = np.zeros((2, self.size, self.size))
+        self.moment = np.zeros((2, self.size, 2))
+        self.square = np.zeros(2)      # sum |r|^2
+        self.count = np.zeros(2)       # observations (forgotten ones decayed)
+        self.observations = 0
+        self._solved = None
+        self._tiles = None     # a format-2 checkpoint's tile field (TileResidual)
+
+    @property
+    def weight(self):
+        """Return the data weight of every control value, shape (2, size)."""
+        return np.einsum('cii->ci', self.normal)
+
+    def _basis(self, points, derivative=False):
+        """Return the columns (n, 16) and weights (n, 16) of points (n, 2); ``d/du, d/dv``."""
+        h = self.width
+        u = np.clip(points[:, 0], 0.0, self.image_size[0] - 1.0) / h
+        v = np.clip(points[:, 1], 0.0, self.image_size[1] - 1.0) / h
+        iu, iv = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
+        wu, du = spline_weights(u - iu)
+        wv, dv = spline_weights(v - iv)
+        four = np.arange(4)
+        cols = ((iv[:, None, None] + four[None, :, None]) * self.grid[1]
+                + iu[:, None, None] + four[None, None, :]).reshape(len(points), 16)
+        w = (wv[:, :, None] * wu[:, None, :]).reshape(len(points), 16)
+        if not derivative:
+            return cols, w
+        wx = (wv[:, :, None] * du[:, None, :]).reshape(len(points), 16) / h
+        wy = (dv[:, :, None] * wu[:, None, :]).reshape(len(points), 16) / h
+        return cols, w, wx, wy
+
+    def _design(self, points):
+        cols, w = self._basis(points)
+        B = np.zeros((len(points), self.size))
+        np.put_along_axis(B, cols, w, axis=1)
+        return B
+
+    def update(self, points, residuals):
+        """Learn residuals (n, 4) observed at the model's stereo points ``points`` (n, 4)."""
+        if self._tiles is not None:
+            return self._tiles.update(points, residuals)
+        points = check_finite('points', points, (None, 4))
+        residuals = check_finite('residuals', residuals, (len(points), 4))
+        if not len(points):
+            return
+        decay = self.forgetting ** len(points)
+        for c in range(2):
+            B = self._design(points[:, 2 * c:2 * c + 2])
+            r = residuals[:, 2 * c:2 * c + 2]
+            self.normal[c] = decay * self.normal[c] + B.T @ B
+            self.moment[c] = decay * self.moment[c] + B.T @ r
+            self.square[c] = decay * self.square[c] + float((r ** 2).sum())
+            self.count[c] = decay * self.count[c] + len(points)
+        self.observations += len(points)
+        self._solved = None
+
+    def _solve(self):
+        """Return per camera the control values (size, 2), the inverse normal matrix, ``s^2``."""
+        if self._solved is None:
+            out = []
+            for c in range(2):
+                A = self.normal[c] + self.penalty
+                inverse = np.linalg.inv(A)
+                coef = inverse @ self.moment[c]
+                # The fit's residual variance per coordinate: sum |r - B c|^2 over
+                # the effective degrees of freedom (the hat matrix's trace).
+                rss = self.square[c] - 2.0 * np.sum(coef * self.moment[c]) \
+                    + np.einsum('ik,ij,jk->', coef, self.normal[c], coef)
+                dof = self.count[c] - float(np.sum(inverse * self.normal[c]))
+                s2 = max(rss, 0.0) / (2.0 * dof) if dof > 1.0 else np.inf
+                out.append((coef, inverse, s2))
+            self._solved = out
+        return self._solved
+
+    def offset(self, points):
+        """Return ``delta`` (n, 4) at stereo points (n, 4), shrunk by its significance.
+
+        With ``v`` the variance of the estimate at the point (the fit's
+        residual variance times ``b(x)^T N^-1 b(x)``), ``delta`` is scaled by
+        ``max(0, 1 - 2 v / |delta|^2)``, so a field of pure noise (a rig model
+        that holds everything) stays near 0 while a residual well above its
+        noise passes almost unchanged.
+        """
+        if self._tiles is not None:
+            return self._tiles.offset(points)
+        points = check_finite('points', points, (None, 4))
+        out = np.zeros_like(points)
+        if not self.observations:
+            return out
+        for c, (coef, inverse, s2) in enumerate(self._solve()):
+            if not np.isfinite(s2):
+                continue
+            cols, w = self._basis(points[:, 2 * c:2 * c + 2])
+            delta = np.einsum('nk,nkj->nj', w, coef[cols])
+            sub = inverse[cols[:, :, None], cols[:, None, :]]
+            variance = s2 * np.einsum('nk,nkl,nl->n', w, sub, w)
+            size = (delta ** 2).sum(axis=1)
+            with np.errstate(invalid='ignore', divide='ignore'):
+                keep = np.where(size > 0.0, np.maximum(0.0, 1.0 - 2.0 * variance / size), 0.0)
+            out[:, 2 * c:2 * c + 2] = delta * keep[:, None]
+        return out
+
+    def jacobian(self, points):
+        """Return ``d delta / d x`` (n, 2, 2, 2) per camera at stereo points (n, 4).
+
+        Central differences of :meth:`offset` over a tenth of a knot interval
+        (the spline is smooth; the shrinkage factor changes slowly).
+        """
+        if self._tiles is not None:
+            return self._tiles.jacobian(points)
+        points = check_finite('points', points, (None, 4))
+        h = 0.1 * self.width
+        J = np.zeros((len(points), 2, 2, 2))
+        for c in range(2):
+            for k in range(2):
+                step = np.zeros(4)
+                step[2 * c + k] = h
+                difference = self.offset(points + step) - self.offset(points - step)
+                J[:, c, :, k] = difference[:, 2 * c:2 * c + 2] / (2.0 * h)
+        return J
+
+    def correct(self, observed, iterations=3):
+        """Return the model points ``x_m`` (n, 4) with ``x_m + delta(x_m) = observed``."""
+        observed = check_finite('observed', observed, (None, 4))
+        model = observed.copy()
+        for _ in range(iterations):
+            model = observed - self.offset(model)
+        return model
+
+    def downweight(self, factor):
+        """Multiply the field's statistics by ``factor`` in [0, 1] (after a change)."""
+        if self._tiles is not None:
+            return self._tiles.downweight(factor)
+        factor = float(factor)
+        self.normal *= factor
+        self.moment *= factor
+        self.square *= factor
+        self.count *= factor
+        self._solved = None
+
+    def state(self):
+        """Return the field as arrays (for checkpoints)."""
+        if self._tiles is not None:
+            return self._tiles.state()
+        return {'normal': self.normal.copy(), 'moment': self.moment.copy(),
+                'square': self.square.copy(), 'count': self.count.copy(),
+                'observations': np.array(self.observations)}
+
+    def restore(self, arrays):
+        """Load :meth:`state` arrays back; ``ValueError`` on wrong shapes or values.
+
+        The arrays of a format-2 checkpoint (the earlier tile field's
+        ``weight``, ``mean``, ``square``) load into a :class:`TileResidual`
+        built with ``legacy`` (its width, tilings, prior weight), which then
+        answers for this field until :meth:`reset`.
+        """
+        if 'weight' in arrays and 'normal' not in arrays:
+            width, tilings, weight = self.legacy
+            field = TileResidual(self.image_size, width, tilings, weight, self.forgetting)
+            field.restore(arrays)
+            self.reset()
+            self._tiles = field
+            self.observations = field.observations
+            return
+        loaded = {k: np.asarray(arrays[k], dtype=np.float64)
+                  for k in ('normal', 'moment', 'square', 'count')}
+        for name, value in loaded.items():
+            if value.shape != getattr(self, name).shape:
+                raise ValueError('residual field array %s of shape %s, expected %s'
+                                 % (name, value.shape, getattr(self, name).shape))
+            if not np.all(np.isfinite(value)):
+                raise ValueError('residual field arrays hold NaN/Inf')
+        if np.any(loaded['square'] < 0.0) or np.any(loaded['count'] < 0.0) \
+                or np.any(np.einsum('cii->ci', loaded['normal']) < 0.0):
+            raise ValueError('residual field arrays hold negative weights')
+        for name, value in loaded.items():
+            setattr(self, name, value.copy())
+        self.observations = int(arrays['observations'])
+        self._solved = None
+
+
+class TileResidual:
+    """The earlier residual field, tile coded (Eqs. 14-18 in 2-D): format-2 checkpoints.
+
+    Kept so that a learner file saved by earlier code loads and answers as
+    then (:meth:`ImageResidual.restore` hands such a file's arrays to it).
 
     Parameters
     ----------
@@ -186,6 +438,31 @@ class ImageResidual:
             raise ValueError('residual field arrays hold NaN/Inf or negative weights')
         self.weight, self.mean, self.square = weight.copy(), mean.copy(), square.copy()
         self.observations = int(arrays['observations'])
+
+
+def _bending(grid):
+    """Return the bending penalty ``D^T D`` (size, size) of a control grid (rows, columns).
+
+    Second differences along each axis and the mixed difference (the thin
+    plate's discrete energy): 0 for an affine field.
+    """
+    rows, cols = grid
+    index = np.arange(rows * cols).reshape(rows, cols)
+    stencils = []
+    for a, b, c in ((index[:, :-2], index[:, 1:-1], index[:, 2:]),
+                    (index[:-2], index[1:-1], index[2:])):
+        stencils.append(((a.ravel(), 1.0), (b.ravel(), -2.0), (c.ravel(), 1.0)))
+    s = np.sqrt(2.0)
+    stencils.append(((index[:-1, :-1].ravel(), s), (index[:-1, 1:].ravel(), -s),
+                     (index[1:, :-1].ravel(), -s), (index[1:, 1:].ravel(), s)))
+    blocks = []
+    for stencil in stencils:
+        D = np.zeros((len(stencil[0][0]), rows * cols))
+        for columns, value in stencil:
+            D[np.arange(len(columns)), columns] = value
+        blocks.append(D)
+    D = np.vstack(blocks)
+    return D.T @ D
 
 
 def parameters_through_field(theta, model, offset, jacobian):

@@ -14,6 +14,13 @@ from visuomotor_ros.core.residual import ImageResidual, parameters_through_field
 from visuomotor_ros.core.rig import RigModel
 
 
+#: The image residual field: knot spacing (px), bending penalty, ridge, frames sampled
+#: (a uniform sample of the frames since the last change), and how often (frames) it is
+#: fitted afresh to their residuals to the current rig model. 64 px knots hold a smooth
+#: warp of 256 px period to ~2 % (cubic B-spline, four knots a period).
+FIELD_SPACING, FIELD_SMOOTHING, FIELD_RIDGE, FIELD_FRAMES, FIELD_REFIT = 64.0, 1.0, 1e-3, 300, 10
+
+
 class RigLearner:
     """The rig model (modes ``hybrid`` and ``rig``) and, in ``hybrid``, its residual field.
 
@@ -33,9 +40,13 @@ class RigLearner:
         self.rig = RigModel(config.rig)
         self.field = None
         if config.mode == 'hybrid':
-            self.field = ImageResidual(config.image_size, config.residual_width,
-                                       config.residual_tilings, config.residual_weight,
-                                       config.residual_forgetting)
+            self.field = ImageResidual(
+                config.image_size, FIELD_SPACING, FIELD_SMOOTHING, FIELD_RIDGE,
+                config.residual_forgetting,
+                (config.residual_width, config.residual_tilings, config.residual_weight))
+        self.frames = []      # the field's frames (ids, states, pose), a uniform sample
+        self.seen = 0         # frames offered to that sample since the last change
+        self._rng = np.random.default_rng(config.seed)
 
     @property
     def coverage(self):
@@ -70,9 +81,39 @@ class RigLearner:
             # quickly should the cameras themselves have changed.
             if self.field is not None:
                 self.field.downweight(0.1)
+                self.frames, self.seen = [], 0
         elif self.field is not None and self.rig.observable and len(ids):
-            self._learn_residual_field(ids, states, pose, gate_px)
+            self._keep_frame(ids, states, pose)
+            if self.seen % FIELD_REFIT == 1:
+                self._refit_field(gate_px)
         return bool(step.alarm)
+
+    def _keep_frame(self, ids, states, pose):
+        """Keep the frame in the field's sample of frames (reservoir sampling, bounded)."""
+        self.seen += 1
+        frame = (np.array(ids), np.array(states, dtype=np.float64), np.array(pose))
+        if len(self.frames) < FIELD_FRAMES:
+            self.frames.append(frame)
+            return
+        index = int(self._rng.integers(self.seen))
+        if index < FIELD_FRAMES:
+            self.frames[index] = frame
+
+    def _refit_field(self, gate_px):
+        """Fit the field afresh to the sampled frames' residuals to the current rig model.
+
+        A field that kept the residuals to the rig model's earlier estimates
+        would hold what the rig model has learned since (stale residuals).
+        """
+        points, residuals = [], []
+        for ids, states, pose in self.frames:
+            model = self.rig.reproject(ids, pose)
+            residual = states - model
+            keep = np.all(np.isfinite(model), axis=1) & (np.abs(residual).max(axis=1) <= gate_px)
+            points.append(model[keep])
+            residuals.append(residual[keep])
+        self.field.reset()
+        self.field.update(np.vstack(points), np.vstack(residuals))
 
     def in_model_image(self, states):
         """Return observed states (n, 4) in the rig model's image: corrected by the field.
@@ -83,14 +124,6 @@ class RigLearner:
         if self.field is None or not self.field.observations or not len(states):
             return states
         return self.field.correct(states)
-
-    def _learn_residual_field(self, ids, states, pose, gate_px):
-        """Feed the image residual field this frame's residuals to the rig model's points."""
-        model = self.rig.reproject(ids, pose)
-        residual = states - model
-        keep = np.all(np.isfinite(model), axis=1) & (np.abs(residual).max(axis=1) <= gate_px)
-        if keep.any():
-            self.field.update(model[keep], residual[keep])
 
     @staticmethod
     def rows(method, shape, states, *args):
