@@ -76,7 +76,7 @@ class ImageResidual:
         Exponential forgetting per observation of the statistics, in (0, 1].
     """
 
-    def __init__(self, image_size, width=64.0, smoothing=1.0, prior_weight=1e-3,
+    def __init__(self, image_size, width=64.0, smoothing=0.01, prior_weight=1e-3,
                  forgetting=1.0, legacy=(32.0, 16, 2.0)):
         if len(image_size) != 2 or min(image_size) <= 0:
             raise ValueError('image_size must be (width, height) > 0, got %r' % (image_size,))
@@ -191,9 +191,11 @@ class ImageResidual:
             if not np.isfinite(s2):
                 continue
             cols, w = self._basis(points[:, 2 * c:2 * c + 2])
-            delta = np.einsum('nk,nkj->nj', w, coef[cols])
+            # Elementwise sums (not einsum's BLAS paths): a state's field does not
+            # depend on the other states of the call.
+            delta = (w[:, :, None] * coef[cols]).sum(axis=1)
             sub = inverse[cols[:, :, None], cols[:, None, :]]
-            variance = s2 * np.einsum('nk,nkl,nl->n', w, sub, w)
+            variance = s2 * (w[:, :, None] * sub * w[:, None, :]).sum(axis=2).sum(axis=1)
             size = (delta ** 2).sum(axis=1)
             with np.errstate(invalid='ignore', divide='ignore'):
                 keep = np.where(size > 0.0, np.maximum(0.0, 1.0 - 2.0 * variance / size), 0.0)

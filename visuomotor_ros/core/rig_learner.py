@@ -18,7 +18,7 @@ from visuomotor_ros.core.rig import RigModel
 #: (a uniform sample of the frames since the last change), and how often (frames) it is
 #: fitted afresh to their residuals to the current rig model. 64 px knots hold a smooth
 #: warp of 256 px period to ~2 % (cubic B-spline, four knots a period).
-FIELD_SPACING, FIELD_SMOOTHING, FIELD_RIDGE, FIELD_FRAMES, FIELD_REFIT = 64.0, 1.0, 1e-3, 300, 10
+FIELD_SPACING, FIELD_SMOOTHING, FIELD_RIDGE, FIELD_FRAMES, FIELD_REFIT = 64.0, 0.01, 1e-3, 300, 10
 
 
 class RigLearner:
