@@ -48,6 +48,51 @@ def test_the_field_learns_a_smooth_warp_and_its_differences():
     assert np.abs(field.jacobian(tests)[:, 0, 0, 0] - expected).mean() < 0.003
 
 
+def offset_reference(field, points):
+    """Numpy :meth:`ImageResidual.offset` (the compiled kernel's reference), (n, 4)."""
+    out = np.zeros_like(points)
+    for c, (coef, inverse, s2) in enumerate(field._solve()):
+        h = field.width
+        u = np.clip(points[:, 2 * c], 0.0, field.image_size[0] - 1.0) / h
+        v = np.clip(points[:, 2 * c + 1], 0.0, field.image_size[1] - 1.0) / h
+        iu, iv = np.floor(u).astype(int), np.floor(v).astype(int)
+
+        def weights(t):
+            return np.column_stack([(1 - t) ** 3, 3 * t ** 3 - 6 * t ** 2 + 4,
+                                    -3 * t ** 3 + 3 * t ** 2 + 3 * t + 1, t ** 3]) / 6.0
+        w = (weights(v - iv)[:, :, None] * weights(u - iu)[:, None, :]).reshape(-1, 16)
+        four = np.arange(4)
+        cols = ((iv[:, None, None] + four[:, None]) * field.grid[1]
+                + iu[:, None, None] + four[None, :]).reshape(-1, 16)
+        B = np.zeros((len(points), field.size))
+        np.put_along_axis(B, cols, w, axis=1)
+        delta = B @ coef
+        variance = s2 * np.einsum('ni,ij,nj->n', B, inverse, B)
+        size = (delta ** 2).sum(axis=1)
+        keep = np.maximum(0.0, 1.0 - 2.0 * variance / np.where(size > 0, size, 1.0))
+        out[:, 2 * c:2 * c + 2] = delta * np.where(size > 0.0, keep, 0.0)[:, None]
+    return out
+
+
+def test_the_compiled_field_equals_the_numpy_reference():
+    """Inside, on the border, outside (clamped) the images; a warp and pure noise."""
+    rng = np.random.default_rng(8)
+    reached = 0
+    for trial in range(6):
+        field = ImageResidual(SIZE, width=(64.0, 48.0, 100.0)[trial % 3])
+        points = sample(rng, 600)
+        residual = rng.normal(0.0, 0.1, points.shape) + (warp(points) if trial < 4 else 0.0)
+        field.update(points, residual)
+        tests = np.vstack([sample(rng, 300, (-50.0, -50.0), (700.0, 530.0)),
+                           [[0.0, 0.0, 639.0, 479.0], [639.0, 479.0, 0.0, 0.0]]])
+        compiled, reference = field.offset(tests), offset_reference(field, tests)
+        scale = np.abs(reference).max()
+        assert np.all(np.abs(compiled - reference) <= 1e-12 * max(scale, 1e-300))
+        reached += int(np.count_nonzero(reference))
+    print('offsets compared: %d non-zero of %d' % (reached, 6 * 302 * 4))
+    assert reached >= 0.5 * 4 * 302 * 4   # the 4 warped fields are not shrunk to 0
+
+
 def test_a_field_of_pure_noise_stays_near_zero():
     rng = np.random.default_rng(5)
     field = ImageResidual(SIZE)

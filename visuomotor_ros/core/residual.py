@@ -26,23 +26,83 @@ experiments, ``docs/experiments.md``).
 """
 
 import numpy as np
+from numba import njit
 
 from visuomotor_ros.core import tiles
 from visuomotor_ros.core.geometry import check_finite
 
 
-def spline_weights(t):
-    """Return the cubic uniform B-spline weights (n, 4) and their derivatives at ``t`` (n,).
+@njit(inline='always')
+def _cubic_weights(t, w):
+    """Write the cubic uniform B-spline weights at ``t`` in [0, 1) into w (4,)."""
+    s = 1.0 - t
+    w[0] = s * s * s / 6.0
+    w[1] = (3.0 * t * t * t - 6.0 * t * t + 4.0) / 6.0
+    w[2] = (-3.0 * t * t * t + 3.0 * t * t + 3.0 * t + 1.0) / 6.0
+    w[3] = t * t * t / 6.0
 
-    ``t`` in [0, 1) is the position inside a knot interval; the four weights
-    belong to the control points ``i - 1 .. i + 2`` of interval ``i``.
+
+@njit(inline='always')
+def _basis_one(u, v, columns, width, u_max, v_max, wu, wv, cols, w):
+    """Write the 16 control columns and B-spline weights of image point (u, v) (px).
+
+    The point is clamped to ``[0, u_max] x [0, v_max]``; ``columns`` is the
+    control grid's row length, ``width`` the knot spacing; ``wu``, ``wv`` (4,)
+    are work space.
     """
-    t2, t3 = t * t, t * t * t
-    w = np.column_stack([(1.0 - t) ** 3, 3.0 * t3 - 6.0 * t2 + 4.0,
-                         -3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0, t3]) / 6.0
-    d = np.column_stack([-(1.0 - t) ** 2, 3.0 * t2 - 4.0 * t, -3.0 * t2 + 2.0 * t + 1.0,
-                         t2]) / 2.0
-    return w, d
+    u = min(max(u, 0.0), u_max) / width
+    v = min(max(v, 0.0), v_max) / width
+    iu, iv = int(np.floor(u)), int(np.floor(v))
+    _cubic_weights(u - iu, wu)
+    _cubic_weights(v - iv, wv)
+    for a in range(4):
+        for b in range(4):
+            cols[4 * a + b] = (iv + a) * columns + iu + b
+            w[4 * a + b] = wv[a] * wu[b]
+
+
+@njit('Tuple((int64[:, ::1], float64[:, ::1]))(float64[:, ::1], int64, float64, float64, '
+      'float64)', cache=True)
+def _field_basis(points, columns, width, u_max, v_max):
+    """Return the control columns (n, 16) and B-spline weights (n, 16) of points (n, 2)."""
+    n = points.shape[0]
+    cols = np.empty((n, 16), dtype=np.int64)
+    w = np.empty((n, 16))
+    wu, wv = np.empty(4), np.empty(4)
+    for i in range(n):
+        _basis_one(points[i, 0], points[i, 1], columns, width, u_max, v_max, wu, wv,
+                   cols[i], w[i])
+    return cols, w
+
+
+@njit('float64[:, ::1](float64[:, ::1], float64[:, ::1], float64[:, ::1], float64, int64, '
+      'float64, float64, float64)', cache=True)
+def _field_offset(points, coef, inverse, s2, columns, width, u_max, v_max):
+    """Compiled :meth:`ImageResidual.offset` of one camera: points (n, 2) -> delta (n, 2).
+
+    ``coef`` (size, 2) and ``inverse`` (size, size) are the fit, ``s2`` its
+    residual variance; the rest as :func:`_field_basis`. Each point's value
+    depends on it alone (no sums across points).
+    """
+    n = points.shape[0]
+    out = np.zeros((n, 2))
+    wu, wv, w = np.empty(4), np.empty(4), np.empty(16)
+    cols = np.empty(16, dtype=np.int64)
+    for i in range(n):
+        _basis_one(points[i, 0], points[i, 1], columns, width, u_max, v_max, wu, wv, cols, w)
+        d0 = d1 = variance = 0.0
+        for j in range(16):
+            d0 += w[j] * coef[cols[j], 0]
+            d1 += w[j] * coef[cols[j], 1]
+            row = 0.0
+            for k in range(16):
+                row += inverse[cols[j], cols[k]] * w[k]
+            variance += w[j] * row
+        variance *= s2
+        size = d0 * d0 + d1 * d1
+        keep = max(0.0, 1.0 - 2.0 * variance / size) if size > 0.0 else 0.0
+        out[i, 0], out[i, 1] = d0 * keep, d1 * keep
+    return out
 
 
 class ImageResidual:
@@ -111,23 +171,13 @@ class ImageResidual:
         """Return the data weight of every control value, shape (2, size)."""
         return np.einsum('cii->ci', self.normal)
 
-    def _basis(self, points, derivative=False):
-        """Return the columns (n, 16) and weights (n, 16) of points (n, 2); ``d/du, d/dv``."""
-        h = self.width
-        u = np.clip(points[:, 0], 0.0, self.image_size[0] - 1.0) / h
-        v = np.clip(points[:, 1], 0.0, self.image_size[1] - 1.0) / h
-        iu, iv = np.floor(u).astype(np.int64), np.floor(v).astype(np.int64)
-        wu, du = spline_weights(u - iu)
-        wv, dv = spline_weights(v - iv)
-        four = np.arange(4)
-        cols = ((iv[:, None, None] + four[None, :, None]) * self.grid[1]
-                + iu[:, None, None] + four[None, None, :]).reshape(len(points), 16)
-        w = (wv[:, :, None] * wu[:, None, :]).reshape(len(points), 16)
-        if not derivative:
-            return cols, w
-        wx = (wv[:, :, None] * du[:, None, :]).reshape(len(points), 16) / h
-        wy = (dv[:, :, None] * wu[:, None, :]).reshape(len(points), 16) / h
-        return cols, w, wx, wy
+    def _clamp(self):
+        """Return the arguments of the compiled basis after the points: grid, width, bounds."""
+        return self.grid[1], self.width, self.image_size[0] - 1.0, self.image_size[1] - 1.0
+
+    def _basis(self, points):
+        """Return the control columns (n, 16) and B-spline weights (n, 16) of points (n, 2)."""
+        return _field_basis(np.ascontiguousarray(points, dtype=np.float64), *self._clamp())
 
     def _design(self, points):
         cols, w = self._basis(points)
@@ -188,18 +238,10 @@ class ImageResidual:
         if not self.observations:
             return out
         for c, (coef, inverse, s2) in enumerate(self._solve()):
-            if not np.isfinite(s2):
-                continue
-            cols, w = self._basis(points[:, 2 * c:2 * c + 2])
-            # Elementwise sums (not einsum's BLAS paths): a state's field does not
-            # depend on the other states of the call.
-            delta = (w[:, :, None] * coef[cols]).sum(axis=1)
-            sub = inverse[cols[:, :, None], cols[:, None, :]]
-            variance = s2 * (w[:, :, None] * sub * w[:, None, :]).sum(axis=2).sum(axis=1)
-            size = (delta ** 2).sum(axis=1)
-            with np.errstate(invalid='ignore', divide='ignore'):
-                keep = np.where(size > 0.0, np.maximum(0.0, 1.0 - 2.0 * variance / size), 0.0)
-            out[:, 2 * c:2 * c + 2] = delta * keep[:, None]
+            if np.isfinite(s2):
+                out[:, 2 * c:2 * c + 2] = _field_offset(
+                    np.ascontiguousarray(points[:, 2 * c:2 * c + 2]), coef, inverse, s2,
+                    *self._clamp())
         return out
 
     def jacobian(self, points):
@@ -212,12 +254,15 @@ class ImageResidual:
             return self._tiles.jacobian(points)
         points = check_finite('points', points, (None, 4))
         h = 0.1 * self.width
-        J = np.zeros((len(points), 2, 2, 2))
+        n = len(points)
+        steps = h * np.vstack([np.eye(4), -np.eye(4)])   # +h, then -h, along each coordinate
+        # One call for the 8 shifted copies (the field of a point does not depend on
+        # the call's other points): offsets (8, n, 4).
+        shifted = self.offset((points[None] + steps[:, None]).reshape(8 * n, 4)).reshape(8, n, 4)
+        J = np.zeros((n, 2, 2, 2))
         for c in range(2):
             for k in range(2):
-                step = np.zeros(4)
-                step[2 * c + k] = h
-                difference = self.offset(points + step) - self.offset(points - step)
+                difference = shifted[2 * c + k] - shifted[4 + 2 * c + k]
                 J[:, c, :, k] = difference[:, 2 * c:2 * c + 2] / (2.0 * h)
         return J
 

@@ -105,15 +105,14 @@ class RigLearner:
         A field that kept the residuals to the rig model's earlier estimates
         would hold what the rig model has learned since (stale residuals).
         """
-        points, residuals = [], []
-        for ids, states, pose in self.frames:
-            model = self.rig.reproject(ids, pose)
-            residual = states - model
-            keep = np.all(np.isfinite(model), axis=1) & (np.abs(residual).max(axis=1) <= gate_px)
-            points.append(model[keep])
-            residuals.append(residual[keep])
+        ids = np.concatenate([f[0] for f in self.frames])
+        states = np.vstack([f[1] for f in self.frames])
+        poses = np.concatenate([np.repeat(f[2][None], len(f[0]), axis=0) for f in self.frames])
+        model = self.rig.reproject(ids, poses)  # every sampled frame's targets in one call
+        residual = states - model
+        keep = np.all(np.isfinite(model), axis=1) & (np.abs(residual).max(axis=1) <= gate_px)
         self.field.reset()
-        self.field.update(np.vstack(points), np.vstack(residuals))
+        self.field.update(model[keep], residual[keep])
 
     def in_model_image(self, states):
         """Return observed states (n, 4) in the rig model's image: corrected by the field.

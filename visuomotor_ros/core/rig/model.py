@@ -12,7 +12,8 @@ import math
 import numpy as np
 
 from visuomotor_ros.core import visuomotor
-from visuomotor_ros.core.geometry import check_finite, check_transform, invert_transform
+from visuomotor_ros.core.geometry import (check_finite, check_transform, check_transforms,
+                                          invert_transform)
 from visuomotor_ros.core.rig import camera, change, solver, start, state
 from visuomotor_ros.core.rig.change import Monitor
 from visuomotor_ros.core.rig.config import RigConfig, RigStatus, RigStep
@@ -272,18 +273,25 @@ class RigModel:
     def reproject(self, ids, pose):
         """Return the model's stereo points (n, 4) of targets ``ids`` at hand pose ``pose``.
 
-        Each target's point is the model's own estimate (in the base frame);
-        NaN rows for targets the model has no point for. The difference to the
-        observed points is what the model does not hold (its residual).
+        ``pose`` is one hand pose (4, 4) for every target, or one per target
+        (n, 4, 4) (targets of many frames in one call). Each target's point is
+        the model's own estimate (in the base frame); NaN rows for targets the
+        model has no point for. The difference to the observed points is what
+        the model does not hold (its residual).
         """
         self._require()
-        pose = check_transform(pose, 'pose')
+        poses = check_transforms(pose, 'pose')
+        poses = poses[None].repeat(len(ids), axis=0) if poses.ndim == 2 else poses
+        if poses.shape != (len(ids), 4, 4):
+            raise ValueError('pose must be (4, 4) or one per target, got %s' % (poses.shape,))
         out = np.full((len(ids), 4), np.nan)
         known = [n for n, i in enumerate(ids)
                  if self._window.targets.get(int(i), [None])[0] is not None]
         if known:
             X = self._window.points([ids[n] for n in known])
-            out[known] = camera.stereo(self._cams, (X - pose[:3, 3]) @ pose[:3, :3])
+            E = poses[known]
+            P = np.matmul((X - E[:, :3, 3])[:, None, :], E[:, :3, :3])[:, 0]  # R^T (X - t)
+            out[known] = camera.stereo(self._cams, P)
         return out
 
     def sigma_px(self, states):
