@@ -39,8 +39,6 @@
     rig_window: 40          # rig model: keyframes in its sliding window
     rig_loss: cauchy
     rig_distortion: true
-    residual_width: 32.0    # image residual field: tile width (px), tilings
-    residual_tilings: 16
     # Tile coding of the tile modes (Eqs. 17-18), the paper's: 32 px per coordinate
     # Lx, Ly, Rx, Ry, 32 tilings.
     tile_widths: [32.0, 32.0, 32.0, 32.0]

@@ -100,18 +100,19 @@ class LearnerConfig:
         Settings of the rig model (modes ``hybrid`` and ``rig``); its image
         size is the learner's.
     residual_width, residual_tilings : float, int
-        Tile width (px) and tilings of the hybrid's image residual field
-        (``core.residual``: what the rig model does not hold, per camera over
-        the image, tile coded in 2-D).
+        Tile width (px) and tilings of the earlier, tile-coded image residual
+        field (:class:`core.residual.TileResidual`), which answers only for
+        learner files saved with it. The hybrid's B-spline field takes its
+        settings from ``core.rig_learner``'s ``FIELD_*`` constants.
     residual_weight : float
-        Prior weight (in observations) of an image tile's residual 0 (the rig
-        model's own image).
+        Prior weight (in observations) of such a tile's residual 0.
     residual_gate_px : float
         Observations whose residual exceeds this (px, any coordinate) are not
         learned by the image field (a mis-tracked target, a change).
     residual_forgetting : float
-        Exponential forgetting per observation of an image tile, in (0, 1]:
-        the rig model keeps improving, and residuals to its early estimates go stale.
+        Exponential forgetting per observation of the residual field's
+        statistics, in (0, 1]. The hybrid refits its field afresh to a sample
+        of recent frames (``core.rig_learner``), so there it has no effect.
     image_size : tuple of 2 int
         Image width and height (px), for the normalisation only.
     normalise : bool

@@ -98,12 +98,16 @@ class LearnerParams(KinematicsParams):
     rig_change_threshold: float = param(RigConfig.change_threshold, 'rig model: a grasp or '
                                         'camera change is raised when the innovations exceed '
                                         'this many times the residual level', 1.5, 1000.0)
-    residual_width: float = param(LearnerConfig.residual_width, 'hybrid: tile width of the '
-                                  'image residual field (px)', 4.0, 1024.0)
+    residual_width: float = param(LearnerConfig.residual_width, 'hybrid: tile width (px) of '
+                                  'the earlier tile-coded residual field, for its checkpoints '
+                                  'only (the B-spline field: core.rig_learner.FIELD_*)',
+                                  4.0, 1024.0)
     residual_tilings: int = param(LearnerConfig.residual_tilings, 'hybrid: tilings of the '
-                                  'image residual field', 1, 64)
-    residual_weight: float = param(LearnerConfig.residual_weight, 'hybrid: prior weight '
-                                   '(observations) of a residual tile', 1e-3, 1e6)
+                                  'earlier tile-coded residual field (its checkpoints only)',
+                                  1, 64)
+    residual_weight: float = param(LearnerConfig.residual_weight, 'hybrid: prior weight of a '
+                                   'tile of the earlier residual field (its checkpoints only)',
+                                   1e-3, 1e6)
     residual_gate_px: float = param(LearnerConfig.residual_gate_px, 'hybrid: residuals above '
                                     'this (px) are not learned', 0.01, 100.0)
     image_width: int = param(640, 'image width (px), for normalisation and checks', 16, 8192)
