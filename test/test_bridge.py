@@ -31,9 +31,9 @@ from visuomotor_ros.conversions import (array_from_image, distortion_from_camera
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.interfaces import format_stamp, status_message
-from visuomotor_ros.nodes.bridge import (BridgeNode, BridgeParams, frames_due,
-                                         PROFILE_VARIABLES, transport_environment,
-                                         world_from_params)
+from visuomotor_ros.launch_params import (node_environment, PROFILE_VARIABLES,
+                                          transport_environment)
+from visuomotor_ros.nodes.bridge import BridgeNode, BridgeParams, frames_due, world_from_params
 from visuomotor_ros.nodes.common import descriptor, param_spec
 from visuomotor_ros.paths import share_file
 from visuomotor_ros.simulation import SIDES
@@ -272,6 +272,11 @@ def test_transport_environment_names_the_profile_unless_the_deployment_did():
     for name in PROFILE_VARIABLES:
         assert transport_environment({name: '/own.xml'}, '/p.xml') == {}
     assert transport_environment({}, None) == {}
+    share = os.path.dirname(os.path.dirname(share_file('config', 'fastdds.xml')))
+    assert node_environment('bridge', {}, share) == {
+        name: os.path.join(share, 'config', 'fastdds.xml') for name in PROFILE_VARIABLES}
+    assert node_environment('tracker', {}, share) == {}, 'only the bridge sends images'
+    assert node_environment('bridge', {}, '/nowhere') == {}, 'no profile installed: none'
 
 
 FASTDDS = 'rmw_fastrtps_cpp'
@@ -293,6 +298,7 @@ def shared_memory_segments(pid):
 def test_the_bridge_process_sends_through_the_segment_of_its_profile(ros_env, tmp_path, graph):
     """A stereo frame (1.8 MB at 640x480) fits the bridge's segment, not Fast DDS's default."""
     env = {k: v for k, v in ros_env.items() if k not in PROFILE_VARIABLES}
+    env.update(node_environment('bridge', env))   # what the launch files and Graph add
     text = open(share_file('config', 'fastdds.xml')).read()
     segment = int(text.split('<segment_size>')[1].split('<')[0])
     assert segment >= 4 * 2 * 640 * 480 * 3, 'several stereo frames in flight'

@@ -50,6 +50,7 @@ from visuomotor_ros.core.geometry import (invert_transform, rotation_angle,
                                           rotation_from_rotvec, transform_from)
 from visuomotor_ros.interfaces import features_from_message, PREDICTED_FEATURES, \
     table_from_message
+from visuomotor_ros.launch_params import node_environment
 from visuomotor_ros.paths import share_file
 
 NODES = ('bridge', 'tracker', 'learner', 'servo')
@@ -117,7 +118,8 @@ class Graph:
             with open(path, 'w') as stream:
                 stream.write(overrides_yaml(name, overrides))
             command += ['--params-file', path]
-        self.processes[name] = subprocess.Popen(command, env=self.env, stdout=log,
+        env = dict(self.env, **node_environment(name, self.env))  # as the launch files do
+        self.processes[name] = subprocess.Popen(command, env=env, stdout=log,
                                                 stderr=subprocess.STDOUT)
         self.logs[name] = log
         return self.processes[name]

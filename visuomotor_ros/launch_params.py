@@ -315,6 +315,48 @@ def _write_temporary(node, text):
         return stream.name
 
 
+#: The variables naming Fast DDS's default XML profile file (Fast DDS 2, then 3).
+PROFILE_VARIABLES = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
+
+#: Node -> its Fast DDS profile below the share directory: the bridge sends 1.8 MB
+#: stereo frames, more than the default 512 KB shared-memory segment holds.
+PROFILES = {'bridge': ('config', 'fastdds.xml')}
+
+
+def transport_environment(environ, profile):
+    """Return the environment variables to set so that Fast DDS loads ``profile``.
+
+    Empty if ``environ`` names a profile already (the deployment's choice wins)
+    or ``profile`` is None; other middlewares than Fast DDS ignore them.
+
+    Parameters
+    ----------
+    environ : mapping
+        The environment the node would start with.
+    profile : str or None
+        Path of the XML profile (``config/fastdds.xml``).
+    """
+    if profile is None or any(environ.get(name) for name in PROFILE_VARIABLES):
+        return {}
+    return {name: profile for name in PROFILE_VARIABLES}
+
+
+def node_environment(node, environ, share=None):
+    """Return the variables to add to ``environ`` when node ``node`` starts (its profile).
+
+    The nodes never touch their environment: the launch files
+    (``additional_env``) and the repo's graph (``graph_demo.Graph``) add these.
+    ``share`` is the package's share directory (default: the installed one).
+    """
+    if node not in PROFILES:
+        return {}
+    if share is None:
+        from visuomotor_ros.paths import share_directory
+        share = share_directory()
+    path = os.path.join(share, *PROFILES[node])
+    return transport_environment(environ, path if os.path.exists(path) else None)
+
+
 def launch_description(launch_file):
     """Return the ``LaunchDescription`` of ``launch_file`` (needs ``launch`` and ``launch_ros``).
 
@@ -329,13 +371,14 @@ def launch_description(launch_file):
     from launch_ros.actions import Node
 
     _, arguments = LAUNCH_FILES[launch_file]
-    default_params = os.path.join(get_package_share_directory('visuomotor_ros'), 'config',
-                                  'visuomotor.yaml')
+    share = get_package_share_directory('visuomotor_ros')
+    default_params = os.path.join(share, 'config', 'visuomotor.yaml')
 
     def launch_nodes(context):
         values = {a.name: LaunchConfiguration(a.name).perform(context) for a in arguments}
         return [Node(package='visuomotor_ros', executable=name, name=name, output='screen',
-                     parameters=parameters, remappings=remappings)
+                     parameters=parameters, remappings=remappings,
+                     additional_env=node_environment(name, os.environ, share) or None)
                 for name, parameters, remappings in node_launch(launch_file, values)]
 
     return LaunchDescription([

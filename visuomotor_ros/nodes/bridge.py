@@ -31,16 +31,17 @@ lens that is invalid or not one-to-one over the image, the post-set callback
 applies the change to the world at once.
 
 Transport: each stereo frame is 1.8 MB at 640x480, more than Fast DDS's
-default shared-memory segment (512 KB) holds; :func:`main` has the
-participant load ``config/fastdds.xml`` (a 16 MB segment) unless the
-deployment names a profile of its own (:func:`transport_environment`).
+default shared-memory segment (512 KB) holds; the launch files and the
+repo's graph start the bridge with ``config/fastdds.xml`` (a 16 MB segment)
+named in its environment unless the deployment names a profile of its own
+(:func:`visuomotor_ros.launch_params.node_environment`). The node itself
+never touches the environment.
 
 Every parameter, topic and frame is documented in the README section
 "Simulation and the bridge node".
 """
 
 from dataclasses import dataclass, replace
-import os
 from typing import ClassVar
 
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -60,7 +61,6 @@ from visuomotor_ros.core.kinematics import WAM_READY
 from visuomotor_ros.interfaces import format_stamp, status_message
 from visuomotor_ros.nodes.common import (live_names, param, PARAMETERS_REFUSED, RateLimitedLogger,
                                          refusal_from, run, SpecParameters, workspace_refusal)
-from visuomotor_ros.paths import share_file
 from visuomotor_ros.servoing import in_box, WORKSPACE_MAX, WORKSPACE_MIN
 from visuomotor_ros.simulation import (CameraSpec, DISTORTION_LIMITS, Grasp, intrinsics_matrix,
                                        Lens, MAX_WARP_PX, NO_DISTORTION, RigSpec, SIDES,
@@ -473,39 +473,8 @@ class BridgeNode(SpecParameters, Node):
         return super().destroy_node()
 
 
-#: The variables naming Fast DDS's default XML profile file (Fast DDS 2, then 3).
-PROFILE_VARIABLES = ('FASTRTPS_DEFAULT_PROFILES_FILE', 'FASTDDS_DEFAULT_PROFILES_FILE')
-
-
-def transport_environment(environ, profile):
-    """Return the environment variables to set so that Fast DDS loads ``profile``.
-
-    None if ``environ`` names a profile already (the deployment's choice wins)
-    or ``profile`` is None; other middlewares than Fast DDS ignore them.
-
-    Parameters
-    ----------
-    environ : mapping
-        The process environment.
-    profile : str or None
-        Path of the XML profile (``config/fastdds.xml``).
-    """
-    if profile is None or any(environ.get(name) for name in PROFILE_VARIABLES):
-        return {}
-    return {name: profile for name in PROFILE_VARIABLES}
-
-
 def main(args=None):
-    """Run the bridge until SIGINT (the jazzy idiom); exit code 2 if a parameter is refused.
-
-    Before rclpy starts (and creates the DDS participant), the bridge's
-    transport profile is named in the environment (:func:`transport_environment`).
-    """
-    try:
-        profile = share_file('config', 'fastdds.xml')
-    except FileNotFoundError:
-        profile = None
-    os.environ.update(transport_environment(os.environ, profile))
+    """Run the bridge until SIGINT (the jazzy idiom); exit code 2 if a parameter is refused."""
     run(BridgeNode, args)
 
 
