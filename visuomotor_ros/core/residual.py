@@ -252,27 +252,12 @@ class ImageResidual:
         """
         if self._tiles is not None:
             return self._tiles.jacobian(points)
-        points = check_finite('points', points, (None, 4))
-        h = 0.1 * self.width
-        n = len(points)
-        steps = h * np.vstack([np.eye(4), -np.eye(4)])   # +h, then -h, along each coordinate
-        # One call for the 8 shifted copies (the field of a point does not depend on
-        # the call's other points): offsets (8, n, 4).
-        shifted = self.offset((points[None] + steps[:, None]).reshape(8 * n, 4)).reshape(8, n, 4)
-        J = np.zeros((n, 2, 2, 2))
-        for c in range(2):
-            for k in range(2):
-                difference = shifted[2 * c + k] - shifted[4 + 2 * c + k]
-                J[:, c, :, k] = difference[:, 2 * c:2 * c + 2] / (2.0 * h)
-        return J
+        return central_differences(self.offset, check_finite('points', points, (None, 4)),
+                                   0.1 * self.width)
 
     def correct(self, observed, iterations=3):
         """Return the model points ``x_m`` (n, 4) with ``x_m + delta(x_m) = observed``."""
-        observed = check_finite('observed', observed, (None, 4))
-        model = observed.copy()
-        for _ in range(iterations):
-            model = observed - self.offset(model)
-        return model
+        return fixed_point(self.offset, observed, iterations)
 
     def downweight(self, factor):
         """Multiply the field's statistics by ``factor`` in [0, 1] (after a change)."""
@@ -441,24 +426,12 @@ class TileResidual:
         Central differences over one tile width (the field is piecewise
         constant within a tiling's tile).
         """
-        points = check_finite('points', points, (None, 4))
-        h = self.width
-        J = np.zeros((len(points), 2, 2, 2))
-        for c in range(2):
-            for k in range(2):
-                step = np.zeros(4)
-                step[2 * c + k] = h
-                difference = self.offset(points + step) - self.offset(points - step)
-                J[:, c, :, k] = difference[:, 2 * c:2 * c + 2] / (2.0 * h)
-        return J
+        return central_differences(self.offset, check_finite('points', points, (None, 4)),
+                                   self.width)
 
     def correct(self, observed, iterations=3):
         """Return the model points ``x_m`` (n, 4) with ``x_m + delta(x_m) = observed``."""
-        observed = check_finite('observed', observed, (None, 4))
-        model = observed.copy()
-        for _ in range(iterations):
-            model = observed - self.offset(model)
-        return model
+        return fixed_point(self.offset, observed, iterations)
 
     def downweight(self, factor):
         """Multiply every tile's weight by ``factor`` in [0, 1] (after a change)."""
@@ -485,6 +458,33 @@ class TileResidual:
             raise ValueError('residual field arrays hold NaN/Inf or negative weights')
         self.weight, self.mean, self.square = weight.copy(), mean.copy(), square.copy()
         self.observations = int(arrays['observations'])
+
+
+def central_differences(offset, points, h):
+    """Return ``d delta / d x`` (n, 2, 2, 2) per camera of a field ``offset`` at points (n, 4).
+
+    Central differences over ``h`` px along each coordinate. One call of
+    ``offset`` for the 8 shifted copies: a field's value at a point must not
+    depend on the call's other points (both fields here hold to that).
+    """
+    n = len(points)
+    steps = h * np.vstack([np.eye(4), -np.eye(4)])   # +h, then -h, along each coordinate
+    shifted = offset((points[None] + steps[:, None]).reshape(8 * n, 4)).reshape(8, n, 4)
+    J = np.zeros((n, 2, 2, 2))
+    for c in range(2):
+        for k in range(2):
+            difference = shifted[2 * c + k] - shifted[4 + 2 * c + k]
+            J[:, c, :, k] = difference[:, 2 * c:2 * c + 2] / (2.0 * h)
+    return J
+
+
+def fixed_point(offset, observed, iterations):
+    """Return the model points ``x_m`` (n, 4) with ``x_m + offset(x_m) = observed`` (iterated)."""
+    observed = check_finite('observed', observed, (None, 4))
+    model = observed.copy()
+    for _ in range(iterations):
+        model = observed - offset(model)
+    return model
 
 
 def _bending(grid):

@@ -360,11 +360,9 @@ def _refine_point(k, R, t, d, state, P, iterations):
     step = np.empty(3)
     for _ in range(iterations):
         for c in range(2):
-            pc = np.empty(3)
-            for i in range(3):
-                pc[i] = R[c, i, 0] * P[0] + R[c, i, 1] * P[1] + R[c, i, 2] * P[2] + t[c, i]
-            z = pc[2]
-            x, y = pc[0] / z, pc[1] / z
+            z = R[c, 2, 0] * P[0] + R[c, 2, 1] * P[1] + R[c, 2, 2] * P[2] + t[c, 2]
+            x = (R[c, 0, 0] * P[0] + R[c, 0, 1] * P[1] + R[c, 0, 2] * P[2] + t[c, 0]) / z
+            y = (R[c, 1, 0] * P[0] + R[c, 1, 1] * P[1] + R[c, 1, 2] * P[2] + t[c, 1]) / z
             xd, yd, a, b, cc = _distort_one(x, y, d[c])
             fx, fy, s = k[c, 0], k[c, 1], k[c, 2]
             e[2 * c] = fx * xd + s * yd + k[c, 3] - state[2 * c]
