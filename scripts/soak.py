@@ -331,10 +331,10 @@ def overrides(args, checkpoint):
     return params
 
 
-def tracker_value(sample, key):
-    """Return the tracker's diagnostics value ``key`` in a sample (None if not there yet)."""
+def node_value(sample, node, key):
+    """Return diagnostics value ``key`` of the node named ``node`` in a sample (None: not yet)."""
     for name, values in sample['other'].items():
-        if 'tracker' in name and key in values:
+        if node in name and key in values:
             return values[key]
     return None
 
@@ -349,6 +349,8 @@ def real_time(samples, learner, wall):
     over the sampled span (from the first sample, the graph up, to the last).
     ``features_not_accounted`` are the pairs neither learned nor counted by the
     learner (dropped waiting, unpaired, rejected): lost before its callback.
+    ``bridge_frames_behind`` the frames simulated time fell behind the wall
+    clock by (ticks the host delayed beyond the bridge's catch-up).
     """
     tracker = {}
     for sample in samples:
@@ -370,7 +372,9 @@ def real_time(samples, learner, wall):
             not in counted else None,
             'tracker_frames_dropped': tracker.get('frames_dropped'),
             'bridge_frames_per_wall_s': frames / wall if wall > 0 else None,
-            'bridge_frames_per_wall_s_sampled': sampled}
+            'bridge_frames_per_wall_s_sampled': sampled,
+            'bridge_frames_behind': node_value(samples[-1], 'bridge', 'frames_behind')
+            if samples else None}
 
 
 def summarise(args, settings, samples, evictions, problems, codes, completed, wall, log_dir):
@@ -409,7 +413,7 @@ def summarise(args, settings, samples, evictions, problems, codes, completed, wa
             'rss_mb': {n: round(v, 1) for n, v in samples[i]['rss'].items()},
             'tiles_held': samples[i]['learner'].get('tiles_held'),
             'learner_frames_dropped': samples[i]['learner'].get('frames_dropped'),
-            'tracker_frames_dropped': tracker_value(samples[i], 'frames_dropped'),
+            'tracker_frames_dropped': node_value(samples[i], 'tracker', 'frames_dropped'),
             'cpu_s': {n: round(v, 2) for n, v in samples[i].get('cpu', {}).items()},
         })
 

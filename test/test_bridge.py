@@ -216,17 +216,18 @@ PERIOD = 33 * MS
 
 
 @pytest.mark.parametrize('next_call, schedule, limit, expected', [
-    (PERIOD, None, 2, (1, (PERIOD, 1))),                  # the first tick anchors
-    (2 * PERIOD, (PERIOD, 1), 2, (1, (PERIOD, 2))),       # on time (any jitter below a period)
-    (3 * PERIOD, (PERIOD, 1), 2, (2, (PERIOD, 3))),       # one grid point skipped: 2 frames
-    (4 * PERIOD, (PERIOD, 1), 2, (3, (PERIOD, 4))),       # two skipped: the most caught up
-    (5 * PERIOD, (PERIOD, 1), 2, (1, (5 * PERIOD, 1))),   # more: a new schedule, sim time lags
-    (3 * PERIOD, (PERIOD, 1), 0, (1, (3 * PERIOD, 1))),   # never catching up
-    (3 * PERIOD + 3000, (PERIOD - 2000, 1), 2, (2, (PERIOD - 2000, 3))),  # read a little off
+    (PERIOD, None, 2, (1, (PERIOD, 1), 0)),                  # the first tick anchors
+    (2 * PERIOD, (PERIOD, 1), 2, (1, (PERIOD, 2), 0)),       # on time (jitter below a period)
+    (3 * PERIOD, (PERIOD, 1), 2, (2, (PERIOD, 3), 0)),       # one grid point skipped: 2 frames
+    (4 * PERIOD, (PERIOD, 1), 2, (3, (PERIOD, 4), 0)),       # two skipped: the most caught up
+    (5 * PERIOD, (PERIOD, 1), 2, (3, (PERIOD, 5), 1)),       # more: the most, one frame lost
+    (9 * PERIOD, (PERIOD, 4), 2, (3, (PERIOD, 9), 2)),       # the grid stays after a loss
+    (3 * PERIOD, (PERIOD, 1), 0, (1, (PERIOD, 3), 1)),       # never catching up: lost
+    (3 * PERIOD + 3000, (PERIOD - 2000, 1), 2, (2, (PERIOD - 2000, 3), 0)),  # read a little off
 ])
 def test_frames_due(next_call, schedule, limit, expected):
     assert frames_due(next_call, PERIOD, schedule, limit) == expected
-    assert frames_due(next_call, 0, schedule, limit) == (1, (next_call, 1)), 'no pacing'
+    assert frames_due(next_call, 0, schedule, limit) == (1, (next_call, 1), 0), 'no pacing'
 
 
 def rcl_ticks(delays, period):
@@ -243,25 +244,31 @@ def rcl_ticks(delays, period):
     return ticks
 
 
-@pytest.mark.parametrize('limit, worst', [(0, 1.9), (1, 1.9), (2, 2.9)])
+@pytest.mark.parametrize('limit, worst', [(0, 1.9), (1, 1.9), (2, 2.9), (2, 5.9)])
 def test_late_ticks_within_the_catch_up_keep_simulated_time_on_the_wall_clock(limit, worst):
     rng = np.random.default_rng(5)
     # Most ticks a little late, one in ten by up to ``worst`` periods (a busy host).
     scale = np.where(rng.uniform(size=3000) < 0.1, worst, 0.6)
     delays = (rng.uniform(0.0, 1.0, 3000) * scale * PERIOD).astype(np.int64)
-    published, schedule, owed = 0, None, []
+    published, lost, schedule, owed = 0, 0, None, []
     for now, next_call in rcl_ticks(delays, PERIOD):
-        count, schedule = frames_due(next_call, PERIOD, schedule, limit)
+        count, schedule, behind = frames_due(next_call, PERIOD, schedule, limit)
+        assert 1 <= count <= 1 + limit
         published += count
+        lost += behind
         owed.append((now - PERIOD) // PERIOD + 1 - published)  # due by now, not published
     late = np.mean(delays > PERIOD)
-    print('limit %d: %.1f %% of the ticks more than a period late, frames owed at the end %d, '
-          'at most %d' % (limit, 100 * late, owed[-1], max(owed)))
+    beyond = np.mean(delays > (1 + limit) * PERIOD)
+    print('limit %d, worst %.1f: %.1f %% of the ticks more than a period late, %.1f %% beyond '
+          'the catch-up; frames owed at the end %d, at most %d, counted lost %d'
+          % (limit, worst, 100 * late, 100 * beyond, owed[-1], max(owed), lost))
     assert late > 0.02
-    if limit:
+    assert owed[-1] == lost, 'every frame not published is counted as lost, no other'
+    if worst < 1 + limit:
         assert max(owed) == 0, 'every frame owed was published at the late tick'
     else:
-        assert owed[-1] > 0.5 * late * len(delays), 'without catching up, sim time falls behind'
+        assert beyond > 0.01 and 0 < lost <= sum(
+            max(0, int(d // PERIOD) - limit) for d in delays), 'only frames beyond the catch-up'
 
 
 def test_transport_environment_names_the_profile_unless_the_deployment_did():

@@ -6,8 +6,9 @@ cameras' images and CameraInfo, all with that one stamp. A steady wall timer
 paces the ticks to ``real_time_factor`` (0 = as fast as possible): a tick
 the host delayed by up to ``max_catch_up_frames`` periods publishes the
 frames the timer skipped back to back (:func:`frames_due`), so that
-simulated time keeps to the wall clock; on a host slower than that simulated
-time slows down instead of frames being dropped. Goals
+simulated time keeps to the wall clock; a tick delayed by more publishes as
+many and lets simulated time fall behind by the rest (``frames_behind`` in its
+diagnostics) instead of dropping frames. Goals
 (``geometry_msgs/PoseStamped`` of the hand in the base frame) are executed by
 IK and a joint-space motion; the motion's status goes out as a
 ``diagnostic_msgs/DiagnosticStatus`` (layout in
@@ -68,9 +69,11 @@ from visuomotor_ros.simulation import (CameraSpec, DISTORTION_LIMITS, Grasp, int
 
 #: Counted events (kinds of the rate-limited log), published on /diagnostics under these
 #: keys: every goal received, then each reason to refuse one, then refused parameter changes.
+#: Frames simulated time fell behind the wall clock by: owed by ticks later than the catch-up.
+FRAMES_BEHIND = 'frames_behind'
 COUNTERS = ('goals_received', 'goals_invalid', 'goals_wrong_frame', 'goals_stale',
             'goals_future_stamp', 'goals_out_of_order', 'goals_outside_workspace',
-            'goals_unreachable', PARAMETERS_REFUSED)
+            'goals_unreachable', PARAMETERS_REFUSED, FRAMES_BEHIND)
 
 
 def grasp_from_params(params):
@@ -116,10 +119,10 @@ class BridgeParams:
     real_time_factor: float = param(1.0, 'simulated seconds per wall-clock second the bridge '
                                     'aims for; 0 = as fast as possible', 0.0, 20.0,
                                     read_only=False)
-    max_catch_up_frames: int = param(2, 'a tick delayed by the host by up to this many camera '
-                                     'periods publishes the frames it owes at once (simulated '
-                                     'time keeps to real_time_factor); a later one lets '
-                                     'simulated time fall behind; 0: never catch up', 0, 10,
+    max_catch_up_frames: int = param(2, 'a tick delayed by the host publishes up to this many '
+                                     'of the frames it owes at once (simulated time keeps to '
+                                     'real_time_factor); the rest are lost and simulated time '
+                                     'falls behind (frames_behind); 0: never catch up', 0, 10,
                                      read_only=False)
     width: int = param(640, 'image width (pixels)', 16, 4096)
     height: int = param(480, 'image height (pixels)', 16, 4096)
@@ -196,11 +199,14 @@ class BridgeParams:
 
 
 def frames_due(next_call_ns, period_ns, schedule, max_catch_up):
-    """Return how many frames a tick publishes, and the schedule after it.
+    """Return how many frames a tick publishes, the schedule after it, and the frames lost.
 
     The tick timer calls at the points of a grid one period apart and skips
     the points a late call missed; ``next_call_ns`` (its next call) tells how
-    many points have passed since the first tick, hence the frames due.
+    many points have passed since the first tick, hence the frames due. A
+    tick publishes its own frame and up to ``max_catch_up`` of those it owes;
+    the rest are lost: simulated time falls behind the wall clock by them for
+    good (the grid stays, so the next late tick owes only its own).
 
     Parameters
     ----------
@@ -210,27 +216,27 @@ def frames_due(next_call_ns, period_ns, schedule, max_catch_up):
         Wall-clock period of a frame (``1 / (camera_rate real_time_factor)``);
         0: as fast as possible, one frame per tick.
     schedule : tuple or None
-        ``(anchor_ns, published)``: ``next_call_ns`` of the first tick and the
-        frames published since; None on the first tick or after the pace changed.
+        ``(anchor_ns, accounted)``: ``next_call_ns`` of the first tick and the
+        grid points since that were published or lost; None on the first tick
+        or after the pace changed.
     max_catch_up : int
-        Frames owed beyond this tick's own that are published at once; a tick
-        owing more publishes one frame and starts a new schedule (simulated
-        time falls behind).
+        Frames owed beyond this tick's own that are published at once.
 
     Returns
     -------
     frames : int
-        At least 1.
+        At least 1, at most ``1 + max_catch_up``.
     schedule : tuple
+    lost : int
+        Frames owed beyond those (0 when paced by nothing).
     """
     if schedule is None or period_ns <= 0:
-        return 1, (next_call_ns, 1)
-    anchor_ns, published = schedule
-    owed = int(round((next_call_ns - anchor_ns) / period_ns)) + 1 - published
-    if owed > 1 + max_catch_up:
-        return 1, (next_call_ns, 1)
-    frames = max(1, owed)
-    return frames, (anchor_ns, published + frames)
+        return 1, (next_call_ns, 1), 0
+    anchor_ns, accounted = schedule
+    owed = int(round((next_call_ns - anchor_ns) / period_ns)) + 1 - accounted
+    frames = min(max(1, owed), 1 + max_catch_up)
+    lost = max(0, owed - frames)
+    return frames, (anchor_ns, accounted + frames + lost), lost
 
 
 def world_config_from_params(params):
@@ -356,8 +362,10 @@ class BridgeNode(SpecParameters, Node):
     def _on_timer(self):
         """Publish the frames due at this tick (one, or those a late tick owes)."""
         next_call = self.steady.now().nanoseconds + self.timer.time_until_next_call()
-        count, self._schedule = frames_due(next_call, self.timer.timer_period_ns,
-                                           self._schedule, self.params.max_catch_up_frames)
+        count, self._schedule, lost = frames_due(next_call, self.timer.timer_period_ns,
+                                                 self._schedule, self.params.max_catch_up_frames)
+        if lost:
+            self.log.counts[FRAMES_BEHIND] = self.log.counts.get(FRAMES_BEHIND, 0) + lost
         for _ in range(count):
             self._on_tick()
 
@@ -422,7 +430,7 @@ class BridgeNode(SpecParameters, Node):
         values = dict(self.counters(), sim_time='%.3f' % self.world.time,
                       motion=self.world.status.state)
         refused = sum(v for k, v in values.items() if k not in (
-            'goals_received', 'sim_time', 'motion'))
+            'goals_received', FRAMES_BEHIND, 'sim_time', 'motion'))
         return DiagnosticStatus(
             level=DiagnosticStatus.OK if not refused else DiagnosticStatus.WARN,
             name='%s: wam_sim bridge' % self.get_fully_qualified_name(),
