@@ -78,6 +78,12 @@ def train_checkpoint(path, budget, seed, frames=300):
     return rig, targets, home
 
 
+def launched_environment(node):
+    """Return the environment node ``node`` starts with from the launch files (BLAS threads)."""
+    from visuomotor_ros.launch_params import node_environment
+    return dict(os.environ, **node_environment(node, os.environ))
+
+
 def executable(name):
     """Return the path of a console script of the package (colcon or pip layout)."""
     for folder in (os.path.join(sys.prefix, 'lib', 'visuomotor_ros'),
@@ -181,7 +187,8 @@ def floor(probe, samples, features, gap):
     """Return the features -> goal and features -> parameters times (ms) through relays."""
     from visuomotor_ros.conversions import stamp_from_nanoseconds
     from visuomotor_ros.interfaces import features_message
-    processes = [subprocess.Popen([sys.executable, os.path.abspath(__file__), '--relay', kind])
+    processes = [subprocess.Popen([sys.executable, os.path.abspath(__file__), '--relay', kind],
+                                  env=launched_environment(kind))
                  for kind in ('learner', 'servo')]
     goal, parameters = [], []
     try:
@@ -244,7 +251,8 @@ def run(samples, budget, seed, output, gap=0.3):
         print('the transport floor (relays that do no work) ...', flush=True)
         floor_goal, floor_parameters = floor(probe, samples, goal_view, gap)
         processes = {name: subprocess.Popen(command, stdout=logs[name],
-                                            stderr=subprocess.STDOUT)
+                                            stderr=subprocess.STDOUT,
+                                            env=launched_environment(name))
                      for name, command in commands.items()}
         time.sleep(3.0)  # discovery
         start = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)

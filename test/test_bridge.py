@@ -280,10 +280,11 @@ def test_transport_environment_names_the_profile_unless_the_deployment_did():
         assert transport_environment({name: '/own.xml'}, '/p.xml') == {}
     assert transport_environment({}, None) == {}
     share = os.path.dirname(os.path.dirname(share_file('config', 'fastdds.xml')))
-    assert node_environment('bridge', {}, share) == {
-        name: os.path.join(share, 'config', 'fastdds.xml') for name in PROFILE_VARIABLES}
-    assert node_environment('tracker', {}, share) == {}, 'only the bridge sends images'
-    assert node_environment('bridge', {}, '/nowhere') == {}, 'no profile installed: none'
+    blas = {'OPENBLAS_NUM_THREADS': '1'}   # every node's (test_environment.py)
+    assert node_environment('bridge', {}, share) == dict(blas, **{
+        name: os.path.join(share, 'config', 'fastdds.xml') for name in PROFILE_VARIABLES})
+    assert node_environment('tracker', {}, share) == blas, 'only the bridge sends images'
+    assert node_environment('bridge', {}, '/nowhere') == blas, 'no profile installed: none'
 
 
 FASTDDS = 'rmw_fastrtps_cpp'

@@ -16,6 +16,7 @@ import pytest
 
 from conftest import read_log
 from visuomotor_ros import graph_demo
+from visuomotor_ros.launch_params import BLAS_THREAD_VARIABLES, blas_environment, node_environment
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 VARIABLES = ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')
@@ -91,3 +92,28 @@ def test_the_scripts_set_loopback_and_their_domain_only_when_unset(script):
 def test_the_makefile_exports_loopback_only_when_unset():
     text = open(os.path.join(ROOT, 'Makefile')).read()
     assert 'export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST' in text
+
+
+#: Prints how many threads this process runs once numpy (and its OpenBLAS) is loaded.
+THREADS = 'import os, numpy; print(len(os.listdir("/proc/self/task")))'
+
+
+def test_every_node_runs_its_blas_on_one_thread_unless_the_deployment_chose():
+    for node in ('bridge', 'tracker', 'learner', 'servo', 'visualizer'):
+        assert node_environment(node, {})['OPENBLAS_NUM_THREADS'] == '1', node
+    for name in BLAS_THREAD_VARIABLES:
+        assert blas_environment({name: '4'}) == {}, 'the deployment chose: %s' % name
+        assert blas_environment({name: ''}) == {'OPENBLAS_NUM_THREADS': '1'}, 'empty: none'
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason='OpenBLAS starts no worker on one core')
+def test_a_process_started_as_the_launch_files_do_starts_no_blas_workers():
+    plain = {k: v for k, v in os.environ.items() if k not in BLAS_THREAD_VARIABLES}
+    counts = {}
+    for name, env in (('default', plain), ('as launched', dict(plain, **node_environment(
+            'learner', plain)))):
+        output = subprocess.run([sys.executable, '-c', THREADS], env=env, check=True,
+                                capture_output=True, text=True).stdout
+        counts[name] = int(output.split()[-1])
+    print('threads once numpy is loaded: %s' % counts)
+    assert counts['as launched'] < counts['default'], 'OpenBLAS started its workers anyway'

@@ -341,20 +341,42 @@ def transport_environment(environ, profile):
     return {name: profile for name in PROFILE_VARIABLES}
 
 
-def node_environment(node, environ, share=None):
-    """Return the variables to add to ``environ`` when node ``node`` starts (its profile).
+#: The variables OpenBLAS (numpy's BLAS) takes its thread count from, in its order.
+BLAS_THREAD_VARIABLES = ('OPENBLAS_NUM_THREADS', 'GOTO_NUM_THREADS', 'OMP_NUM_THREADS')
 
-    The nodes never touch their environment: the launch files
-    (``additional_env``) and the repo's graph (``graph_demo.Graph``) add these.
+
+def blas_environment(environ):
+    """Return the variables that run a node's BLAS on one thread, unless ``environ`` chose.
+
+    A node is one executor thread; OpenBLAS would start a worker per core, and
+    its workers spin while they wait for work. On a robot's computer shared by
+    the graph's nodes those spinning workers take the cores the other nodes
+    need (``scripts/bench_latency.py`` measures the difference); a node runs its
+    BLAS on its own thread instead. A deployment that sets any of
+    :data:`BLAS_THREAD_VARIABLES` keeps its choice.
+    """
+    if any(environ.get(name) for name in BLAS_THREAD_VARIABLES):
+        return {}
+    return {'OPENBLAS_NUM_THREADS': '1'}
+
+
+def node_environment(node, environ, share=None):
+    """Return the variables to add to ``environ`` when node ``node`` starts.
+
+    Every node's BLAS threads (:func:`blas_environment`) and the node's
+    transport profile (:data:`PROFILES`). The nodes never touch their
+    environment: the launch files (``additional_env``), the repo's graph
+    (``graph_demo.Graph``) and the scripts that start nodes add these.
     ``share`` is the package's share directory (default: the installed one).
     """
+    env = blas_environment(environ)
     if node not in PROFILES:
-        return {}
+        return env
     if share is None:
         from visuomotor_ros.paths import share_directory
         share = share_directory()
     path = os.path.join(share, *PROFILES[node])
-    return transport_environment(environ, path if os.path.exists(path) else None)
+    return dict(env, **transport_environment(environ, path if os.path.exists(path) else None))
 
 
 def launch_description(launch_file):
