@@ -163,6 +163,13 @@ headline:
                template: '{0} ({1} / {2})'}
         goal: {path: goals.outliers_success_rate, format: 'Cauchy ≥ {:.0%}'}
         'met?': {path: goals_met.wrong_id_cauchy}
+    - label: 'rank-1 update, RLS kernel on blocks (µs)'
+      source: results/bench_core.json
+      cells:
+        paper: {path: paper_us_per_update, format: '{:.0f}'}
+        ours: {path: kernel_block_us_per_update, format: '{:.2f}'}
+        goal: {text: '≤ 0.3'}
+        'met?': {path: kernel_block_us_per_update, at_most: 0.3}
     - label: 'rank-1 update, learner hot path (µs)'
       source: results/bench_core.json
       cells:
@@ -177,12 +184,13 @@ headline:
         ours: {path: updates_per_30hz_frame_sustained, format: '{:,.0f}', thousands: true}
         goal: {path: goal_updates_per_frame, format: '≥ {:,.0f}', thousands: true}
         'met?': {path: updates_per_30hz_frame_sustained, at_least: goal_updates_per_frame}
-    - label: 'features → servo goal over DDS, median (ms)'
+    - label: 'features → servo goal over DDS, median / p90 (ms)'
       source: results/bench_latency.json
       cells:
         paper: {text: '—'}
-        ours: {path: features_to_goal_ms.median, format: '{:.1f}'}
-        goal: {path: goal_ms, format: '≤ {:.0f}'}
+        ours: {paths: [features_to_goal_ms.median, features_to_goal_ms.p90], format: '{:.1f}',
+               template: '{0} / {1}'}
+        goal: {text: '≤ 5 / ≤ 10'}
         'met?': {path: goal_met}
     - label: 'the graph at 30 Hz, 640 × 480, real time: stereo pairs learned (10 min)'
       source: results/realtime.json

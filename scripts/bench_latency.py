@@ -55,7 +55,8 @@ import numpy as np
 os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 os.environ.setdefault('ROS_DOMAIN_ID', '31')  # outside the tests' 50-99
 
-GOAL_MS = 5.0
+GOAL_MS = 5.0      # median, features -> goal (issue: <= 5 ms median, <= 10 ms p90)
+GOAL_P90_MS = 10.0
 FRAME = 'left_camera_optical'  # the servo's default features_frame
 
 
@@ -316,7 +317,8 @@ def run(samples, budget, seed, output, gap=0.3):
                                        'p90': float(np.percentile(floor_parameters, 90))}}
         if floor_goal and floor_parameters else None,
         'goal_ms': GOAL_MS,
-        'goal_met': bool(np.median(lat) <= GOAL_MS),
+        'goal_p90_ms': GOAL_P90_MS,
+        'goal_met': bool(np.median(lat) <= GOAL_MS and np.percentile(lat, 90) <= GOAL_P90_MS),
         'exit_codes': codes,
         'logs': folder,
     }
@@ -505,7 +507,8 @@ def main():
             print('%-40s %.2f / %.2f ms (median / p90)'
                   % ('transport floor: %s' % name.replace('_', ' '), figures['median'],
                      figures['p90']))
-    print('%-40s %.0f ms: %s' % ('goal', GOAL_MS, 'met' if report['goal_met'] else 'NOT met'))
+    verdict = 'met' if report['goal_met'] else 'NOT met'
+    print('%-40s %.0f ms median, %.0f ms p90: %s' % ('goal', GOAL_MS, GOAL_P90_MS, verdict))
     print('exit codes: %s' % report['exit_codes'])
     print('wrote %s' % output)
 
