@@ -14,7 +14,8 @@ features -> learner (learn + parameters) -> servo (solve) -> goal.
 Figures (wall time, this process's clock at publish and at receipt):
 
 - features -> parameters (the learner's share),
-- features -> goal (end to end), median / p90 / max, against the goal of 5 ms,
+- features -> goal (end to end), median / p90 / max, against the goals of 5 ms
+  (median) and 10 ms (p90),
 - the transport floor (``floor_ms``): both figures through two stand-in
   processes that answer at once with prebuilt messages of the same sizes
   (``rclpy.spin``, the same topics), measured first in the same run: what
