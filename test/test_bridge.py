@@ -280,7 +280,7 @@ def test_transport_environment_names_the_profile_unless_the_deployment_did():
         assert transport_environment({name: '/own.xml'}, '/p.xml') == {}
     assert transport_environment({}, None) == {}
     share = os.path.dirname(os.path.dirname(share_file('config', 'fastdds.xml')))
-    blas = {'OPENBLAS_NUM_THREADS': '1'}   # every node's (test_environment.py)
+    blas = {'OPENBLAS_NUM_THREADS': '1', 'OPENCV_FOR_THREADS_NUM': '1'}   # test_environment.py
     assert node_environment('bridge', {}, share) == dict(blas, **{
         name: os.path.join(share, 'config', 'fastdds.xml') for name in PROFILE_VARIABLES})
     assert node_environment('tracker', {}, share) == blas, 'only the bridge sends images'

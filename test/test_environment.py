@@ -16,7 +16,8 @@ import pytest
 
 from conftest import read_log
 from visuomotor_ros import graph_demo
-from visuomotor_ros.launch_params import BLAS_THREAD_VARIABLES, blas_environment, node_environment
+from visuomotor_ros.launch_params import (BLAS_THREAD_VARIABLES, node_environment,
+                                          OPENCV_THREAD_VARIABLE, thread_environment)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 VARIABLES = ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')
@@ -94,26 +95,38 @@ def test_the_makefile_exports_loopback_only_when_unset():
     assert 'export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST' in text
 
 
-#: Prints how many threads this process runs once numpy (and its OpenBLAS) is loaded.
-THREADS = 'import os, numpy; print(len(os.listdir("/proc/self/task")))'
+#: Prints how many threads this process runs once numpy (OpenBLAS) and OpenCV have worked.
+THREADS = '''
+import os, cv2, numpy as np
+image = np.zeros((480, 640), np.uint8)
+cv2.GaussianBlur(image, (5, 5), 0)
+cv2.matchTemplate(image, image[:32, :32], cv2.TM_SQDIFF)
+np.linalg.solve(np.eye(300) + 0.1, np.ones(300))
+print(len(os.listdir('/proc/self/task')))
+'''
+ONE = {'OPENBLAS_NUM_THREADS': '1', OPENCV_THREAD_VARIABLE: '1'}
 
 
-def test_every_node_runs_its_blas_on_one_thread_unless_the_deployment_chose():
+def test_every_node_runs_its_numerics_on_one_thread_unless_the_deployment_chose():
     for node in ('bridge', 'tracker', 'learner', 'servo', 'visualizer'):
-        assert node_environment(node, {})['OPENBLAS_NUM_THREADS'] == '1', node
+        env = node_environment(node, {})
+        assert {k: env[k] for k in ONE} == ONE, node
     for name in BLAS_THREAD_VARIABLES:
-        assert blas_environment({name: '4'}) == {}, 'the deployment chose: %s' % name
-        assert blas_environment({name: ''}) == {'OPENBLAS_NUM_THREADS': '1'}, 'empty: none'
+        assert thread_environment({name: '4'}) == {OPENCV_THREAD_VARIABLE: '1'}, name
+        assert thread_environment({name: ''}) == ONE, 'empty: not chosen'
+    assert thread_environment({OPENCV_THREAD_VARIABLE: '2'}) == {'OPENBLAS_NUM_THREADS': '1'}
 
 
-@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason='OpenBLAS starts no worker on one core')
-def test_a_process_started_as_the_launch_files_do_starts_no_blas_workers():
-    plain = {k: v for k, v in os.environ.items() if k not in BLAS_THREAD_VARIABLES}
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason='no worker threads on one core')
+def test_a_process_started_as_the_launch_files_do_runs_on_one_thread():
+    plain = {k: v for k, v in os.environ.items()
+             if k not in BLAS_THREAD_VARIABLES + (OPENCV_THREAD_VARIABLE,)}
     counts = {}
     for name, env in (('default', plain), ('as launched', dict(plain, **node_environment(
-            'learner', plain)))):
+            'tracker', plain)))):
         output = subprocess.run([sys.executable, '-c', THREADS], env=env, check=True,
                                 capture_output=True, text=True).stdout
         counts[name] = int(output.split()[-1])
-    print('threads once numpy is loaded: %s' % counts)
-    assert counts['as launched'] < counts['default'], 'OpenBLAS started its workers anyway'
+    print('threads once numpy and OpenCV have worked: %s' % counts)
+    assert counts['as launched'] == 1, 'a worker thread started anyway'
+    assert counts['default'] > 1, 'the libraries start no workers here: the test cannot fail'

@@ -343,33 +343,39 @@ def transport_environment(environ, profile):
 
 #: The variables OpenBLAS (numpy's BLAS) takes its thread count from, in its order.
 BLAS_THREAD_VARIABLES = ('OPENBLAS_NUM_THREADS', 'GOTO_NUM_THREADS', 'OMP_NUM_THREADS')
+#: The variable OpenCV's ``parallel_for`` takes its thread count from (the tracker's kernels).
+OPENCV_THREAD_VARIABLE = 'OPENCV_FOR_THREADS_NUM'
 
 
-def blas_environment(environ):
-    """Return the variables that run a node's BLAS on one thread, unless ``environ`` chose.
+def thread_environment(environ):
+    """Return the variables that run a node's BLAS and OpenCV on its own thread.
 
-    A node is one executor thread; OpenBLAS would start a worker per core, and
-    its workers spin while they wait for work. On a robot's computer shared by
-    the graph's nodes those spinning workers take the cores the other nodes
-    need (``scripts/bench_latency.py`` measures the difference); a node runs its
-    BLAS on its own thread instead. A deployment that sets any of
-    :data:`BLAS_THREAD_VARIABLES` keeps its choice.
+    A node is one executor thread; OpenBLAS and OpenCV would each start a
+    worker per core, and their workers spin while they wait for work. On a
+    robot's computer shared by the graph's nodes those spinning workers take
+    the cores the other nodes need (``scripts/bench_latency.py`` and the soak
+    measure the graph with them); a node runs its numerics on its own thread
+    instead. A deployment that sets any of :data:`BLAS_THREAD_VARIABLES`
+    (or :data:`OPENCV_THREAD_VARIABLE`) keeps its choice for that library.
     """
-    if any(environ.get(name) for name in BLAS_THREAD_VARIABLES):
-        return {}
-    return {'OPENBLAS_NUM_THREADS': '1'}
+    env = {}
+    if not any(environ.get(name) for name in BLAS_THREAD_VARIABLES):
+        env['OPENBLAS_NUM_THREADS'] = '1'
+    if not environ.get(OPENCV_THREAD_VARIABLE):
+        env[OPENCV_THREAD_VARIABLE] = '1'
+    return env
 
 
 def node_environment(node, environ, share=None):
     """Return the variables to add to ``environ`` when node ``node`` starts.
 
-    Every node's BLAS threads (:func:`blas_environment`) and the node's
+    Every node's numerics threads (:func:`thread_environment`) and the node's
     transport profile (:data:`PROFILES`). The nodes never touch their
     environment: the launch files (``additional_env``), the repo's graph
     (``graph_demo.Graph``) and the scripts that start nodes add these.
     ``share`` is the package's share directory (default: the installed one).
     """
-    env = blas_environment(environ)
+    env = thread_environment(environ)
     if node not in PROFILES:
         return env
     if share is None:
