@@ -163,3 +163,15 @@ def test_a_stamp_before_the_first_pose_received_is_told_apart_from_a_pose_evicte
         buffer._on_joints(joint_states(stamp))
     assert buffer.evicted == 1
     assert not buffer.before_first(40 * MS), 'its pose was received and evicted'
+
+
+def test_lookup_received_drains_only_when_the_pose_is_not_stored_yet():
+    buffer, subscription, _ = pose_buffer()
+    buffer._on_joints(joint_states(33 * MS))
+    subscription.handle.queue.extend([joint_states(66 * MS), joint_states(100 * MS)])
+    assert buffer.lookup_received(33 * MS)[1] == 'ok'
+    assert subscription.handle.takes == 0, 'stored already: no drain'
+    assert buffer.lookup(100 * MS)[1] == 'wait'
+    pose, status = buffer.lookup_received(100 * MS)
+    assert status == 'ok' and pose.shape == (4, 4) and buffer.drained == 2
+    assert buffer.lookup_received(200 * MS) == (None, 'wait'), 'not received: still waits'

@@ -140,9 +140,9 @@ def next_paired(waiting, buffer):
     waiting : collections.deque
         Frames ``(stamp_ns, ...)`` in stamp order, oldest first.
     buffer : PoseBuffer
-        Its ``lookup(stamp)`` (pose, 'ok' / 'wait' / 'missing') and ``drain()``.
-        A frame whose pose is not stored yet first drains the buffer (takes
-        every pose already received) and looks again.
+        Its :meth:`PoseBuffer.lookup_received`: a frame whose pose is not
+        stored yet first drains the buffer (takes every pose already
+        received) and looks again.
 
     Returns
     -------
@@ -151,15 +151,12 @@ def next_paired(waiting, buffer):
         (no pose within the tolerance: the frame is unpaired); None when no
         frame waits or the oldest one still waits for its pose.
     """
-    for drained in (False, True):
-        if not waiting:
-            return None
-        pose, status = buffer.lookup(waiting[0][0])
-        if status != 'wait':
-            return waiting.popleft(), pose, status
-        if not drained:
-            buffer.drain()
-    return None
+    if not waiting:
+        return None
+    pose, status = buffer.lookup_received(waiting[0][0])
+    if status == 'wait':
+        return None
+    return waiting.popleft(), pose, status
 
 
 class PoseBuffer:
@@ -264,6 +261,18 @@ class PoseBuffer:
             return None
         stamp = max(self.poses)
         return stamp, self.poses[stamp]
+
+    def lookup_received(self, stamp):
+        """:meth:`lookup`; on 'wait' first :meth:`drain` the poses received, then look again.
+
+        What a callback that needs the pose of ``stamp`` now calls: the pose
+        may be in the subscription already, behind others the executor has not
+        handed over (one per wait).
+        """
+        pose, status = self.lookup(stamp)
+        if status == 'wait' and self.drain():
+            pose, status = self.lookup(stamp)
+        return pose, status
 
     def lookup(self, stamp):
         """Return the pose nearest ``stamp`` within the tolerance, and a status.

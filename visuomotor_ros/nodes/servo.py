@@ -249,7 +249,8 @@ class ServoNode(SpecParameters, Node):
         if isinstance(event, (Tick, ParametersIn)):
             stamp = event.stamp if isinstance(event, ParametersIn) else (
                 self.state.parameters[0] if self.state.parameters else None)
-            hand_pose = HandPose(*self.poses.lookup(stamp)) if stamp is not None else hand_pose
+            if stamp is not None:
+                hand_pose = HandPose(*self.poses.lookup_received(stamp))
             newest = self.poses.newest()
             newest = newest and newest[1]
         self.state, out = step(self.state, Inputs(event, now, self.params, hand_pose, newest))
@@ -346,7 +347,7 @@ class ServoNode(SpecParameters, Node):
         values = dict(values)
         values.update({'pose_buffer_length': len(self.poses.poses),
                        'pose_buffer_capacity': self.params.pose_buffer,
-                       'poses_evicted': self.poses.evicted})
+                       'poses_evicted': self.poses.evicted, 'poses_drained': self.poses.drained})
         values.update(self.counters())
         level = DiagnosticStatus.WARN if warn else DiagnosticStatus.OK
         name = '%s: visual servo' % self.get_fully_qualified_name()
