@@ -81,7 +81,7 @@ def train_checkpoint(path, budget, seed, frames=300):
 
 
 def launched_environment(node):
-    """Return the environment node ``node`` starts with from the launch files (BLAS threads)."""
+    """Return the environment node ``node`` starts with from the launch files (its threads)."""
     from visuomotor_ros.launch_params import node_environment
     return dict(os.environ, **node_environment(node, os.environ))
 

@@ -67,10 +67,11 @@ from visuomotor_ros.simulation import (CameraSpec, DISTORTION_LIMITS, Grasp, int
                                        Lens, MAX_WARP_PX, NO_DISTORTION, RigSpec, SIDES,
                                        WamWorld, WARP_PHASES, WorldConfig)
 
-#: Counted events (kinds of the rate-limited log), published on /diagnostics under these
-#: keys: every goal received, then each reason to refuse one, then refused parameter changes.
 #: Frames simulated time fell behind the wall clock by: owed by ticks later than the catch-up.
 FRAMES_BEHIND = 'frames_behind'
+#: Counted events (kinds of the rate-limited log), published on /diagnostics under these
+#: keys: every goal received, then each reason to refuse one, refused parameter changes,
+#: and the frames simulated time fell behind by (not a refusal).
 COUNTERS = ('goals_received', 'goals_invalid', 'goals_wrong_frame', 'goals_stale',
             'goals_future_stamp', 'goals_out_of_order', 'goals_outside_workspace',
             'goals_unreachable', PARAMETERS_REFUSED, FRAMES_BEHIND)
