@@ -14,7 +14,7 @@ import pytest
 from visuomotor_ros import synthetic
 from visuomotor_ros.core import geometry, kernels, rls, tiles, visuomotor
 from visuomotor_ros.core.learner import VisuomotorLearner
-from visuomotor_ros.core.tile_learner import TileLearner
+from visuomotor_ros.core.tile_learner import PendingSamples, TileLearner
 
 
 def reference_rank1(bank, slot, rows, innovations):
@@ -286,3 +286,40 @@ def test_refine_ratio_equals_the_numpy_gauss_newton():
     print('Gauss-Newton: worst relative difference %.1e after 3 steps, %.1e in the error after '
           '5' % (worst, np.abs(cost - expected).max() / expected.max()))
     assert worst <= 1e-10 and np.abs(cost - expected).max() <= 1e-12 * expected.max()
+
+
+def reference_due(slots, ticks, tick, max_block, max_delay, limit):
+    """Return the deferral's due mask as numpy computes it (``PendingSamples.due``)."""
+    if tick is None:
+        due = np.ones(len(slots), dtype=bool)
+    else:
+        unique, inverse, counts = np.unique(slots, return_inverse=True, return_counts=True)
+        oldest = np.full(len(unique), np.iinfo(np.int64).max)
+        np.minimum.at(oldest, inverse, ticks)
+        due = ((counts >= max_block) | (oldest <= tick - max_delay))[inverse]
+    if limit is not None:
+        due = np.flatnonzero(due)
+        due = np.isin(np.arange(len(slots)),
+                      due[np.argsort(ticks[due], kind='stable')[:max(limit // 2, 0)]])
+    return due
+
+
+def test_pending_due_equals_the_numpy_reference():
+    rng = np.random.default_rng(21)
+    some = 0
+    for trial in range(300):
+        k = int(rng.integers(0, 400))
+        slots = rng.integers(0, int(rng.integers(1, 200)), size=k)
+        ticks = rng.integers(0, 12, size=k)
+        if trial % 2:
+            ticks = np.sort(ticks)               # as the learner appends them
+        tick = None if trial % 7 == 0 else 12
+        limit = None if trial % 3 == 0 else int(rng.integers(-4, 2 * k + 4))
+        max_block, max_delay = int(rng.integers(1, 9)), int(rng.integers(0, 6))
+        pending = PendingSamples(slots, np.zeros((k, 16)), ticks)
+        due = pending.due(tick, max_block, max_delay, limit)
+        expected = reference_due(slots, ticks, tick, max_block, max_delay, limit)
+        assert np.array_equal(due, expected)
+        some += 0 < due.sum() < k
+    print('pending_due: %d of 300 masks neither empty nor full' % some)
+    assert some >= 200, some                        # measured 225

@@ -444,6 +444,36 @@ def learn_samples(theta, sigma, slots, starts, samples, extended, max_block, lam
     return live, square, bad
 
 
+@njit('boolean[::1](int64[::1], int64[::1], int64, int64, int64, int64)', cache=True)
+def pending_due(slots, ticks, tick, max_block, max_delay, limit):
+    """Return the mask (k,) of deferred samples due (``tile_learner.PendingSamples.due``).
+
+    A sample is due when its tile has ``max_block`` samples pending or its
+    oldest pending one arrived at ``tick - max_delay`` or before; with
+    ``limit >= 0`` only the first ``limit // 2`` due samples in the stable
+    order of their ticks stay due. ``slots`` (k,) are non-negative.
+    """
+    k = slots.shape[0]
+    size = 0
+    for n in range(k):
+        size = max(size, slots[n] + 1)
+    count = np.zeros(size, dtype=np.int64)
+    oldest = np.full(size, np.iinfo(np.int64).max)
+    for n in range(k):
+        count[slots[n]] += 1
+        oldest[slots[n]] = min(oldest[slots[n]], ticks[n])
+    due = np.empty(k, dtype=np.bool_)
+    for n in range(k):
+        due[n] = count[slots[n]] >= max_block or oldest[slots[n]] <= tick - max_delay
+    if limit >= 0:
+        index = np.flatnonzero(due)
+        order = np.argsort(ticks[index], kind='mergesort')
+        due[:] = False
+        for n in range(min(limit // 2, index.shape[0])):
+            due[index[order[n]]] = True
+    return due
+
+
 @njit('int64[:, ::1](float64[:, ::1], float64[:, ::1], float64[::1], int64, int64)', cache=True)
 def tile_keys(states, offsets, widths, bits, bias):
     """Return the key (Eq. 17) of every tile of every state, shape (m, N).

@@ -88,20 +88,11 @@ class PendingSamples:
         ``tick=None`` makes every sample due. At most ``limit`` rows (2 per
         sample) are due, the oldest samples first.
         """
-        if tick is None:
-            due = np.ones(len(self.slots), dtype=bool)
-        else:
-            unique, inverse, counts = np.unique(self.slots, return_inverse=True,
-                                                return_counts=True)
-            oldest = np.full(len(unique), np.iinfo(np.int64).max)
-            np.minimum.at(oldest, inverse, self.ticks)
-            ready = (counts >= max_block) | (oldest <= tick - max_delay)
-            due = ready[inverse]
-        if limit is not None:
-            due = np.flatnonzero(due)
-            due = np.isin(np.arange(len(self.slots)),
-                          due[np.argsort(self.ticks[due], kind='stable')[:max(limit // 2, 0)]])
-        return due
+        everything = tick is None
+        return kernels.pending_due(
+            np.ascontiguousarray(self.slots, dtype=np.int64),
+            np.ascontiguousarray(self.ticks, dtype=np.int64), 0 if everything else tick,
+            0 if everything else max_block, max_delay, -1 if limit is None else max(limit, 0))
 
     def select(self, mask):
         """Return the samples of ``mask`` (k,)."""
