@@ -323,3 +323,15 @@ def test_pending_due_equals_the_numpy_reference():
         some += 0 < due.sum() < k
     print('pending_due: %d of 300 masks neither empty nor full' % some)
     assert some >= 200, some                        # measured 225
+
+
+def test_group_slots_equals_a_stable_argsort():
+    rng = np.random.default_rng(22)
+    for trial in range(50):
+        slots = rng.integers(0, int(rng.integers(1, 300)), size=int(rng.integers(0, 500)))
+        order, unique, starts = kernels.group_slots(slots)
+        expected = np.argsort(slots, kind='stable')
+        assert np.array_equal(order, expected)
+        first, index = np.unique(slots[expected], return_index=True)
+        assert np.array_equal(unique, first)
+        assert np.array_equal(starts, np.append(index, len(slots)))

@@ -444,6 +444,41 @@ def learn_samples(theta, sigma, slots, starts, samples, extended, max_block, lam
     return live, square, bad
 
 
+@njit('Tuple((int64[::1], int64[::1], int64[::1]))(int64[::1])', cache=True)
+def group_slots(slots):
+    """Group samples by tile: ``(order, unique, starts)`` of ``slots`` (m,), non-negative.
+
+    ``order`` (m,) is the stable sort of ``slots`` (``np.argsort(kind='stable')``,
+    here a counting sort); ``unique`` (u,) the distinct slots in increasing
+    order; tile ``unique[n]`` owns ``order[starts[n]:starts[n + 1]]`` (``starts`` (u + 1,)).
+    """
+    m = slots.shape[0]
+    size = 0
+    for n in range(m):
+        size = max(size, slots[n] + 1)
+    first = np.zeros(size + 1, dtype=np.int64)
+    for n in range(m):
+        first[slots[n] + 1] += 1
+    u = 0
+    for v in range(size):
+        u += first[v + 1] > 0
+        first[v + 1] += first[v]
+    unique = np.empty(u, dtype=np.int64)
+    starts = np.empty(u + 1, dtype=np.int64)
+    u = 0
+    for v in range(size):
+        if first[v + 1] > first[v]:
+            unique[u] = v
+            starts[u] = first[v]
+            u += 1
+    starts[u] = m
+    order = np.empty(m, dtype=np.int64)
+    for n in range(m):
+        order[first[slots[n]]] = n
+        first[slots[n]] += 1
+    return order, unique, starts
+
+
 @njit('boolean[::1](int64[::1], int64[::1], int64, int64, int64, int64)', cache=True)
 def pending_due(slots, ticks, tick, max_block, max_delay, limit):
     """Return the mask (k,) of deferred samples due (``tile_learner.PendingSamples.due``).

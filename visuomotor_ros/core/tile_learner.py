@@ -249,7 +249,7 @@ class TileLearner(TileModel):
         """
         if not len(slots):
             return
-        order = np.argsort(slots, kind='stable')
+        order = kernels.group_slots(np.ascontiguousarray(slots, dtype=np.int64))[0]
         slots, sample_index = slots[order], sample_index[order]
         self.stats.bootstrap_samples += len(slots)
         ready = self.buffers[c].collect(slots, sample_index, data, self.rng.random(len(slots)),
@@ -322,12 +322,10 @@ class TileLearner(TileModel):
         if not len(slots):
             return 0
         bank = self.banks[c]
-        order = np.argsort(slots, kind='stable')
-        unique, starts = np.unique(slots[order], return_index=True)
+        order, unique, starts = kernels.group_slots(np.ascontiguousarray(slots, dtype=np.int64))
         self._updated_tiles += len(unique)
         live, square, bad = kernels.learn_samples(
-            bank.theta, bank.sigma, unique, np.append(starts, len(slots)).astype(np.int64),
-            np.ascontiguousarray(data[order]), self.config.mode == 'extended',
+            bank.theta, bank.sigma, unique, starts, data[order], self.config.mode == 'extended',
             self.config.max_block, *bank.forgetting_arguments())
         return bank.record(unique, live, square, bad)
 
