@@ -269,6 +269,27 @@ def _positive_diagonal(sigma):
     return True
 
 
+@njit('int64(int64[::1], boolean[::1])', cache=True)
+def slot_fault(slots, active):
+    """Return what is wrong with the ``slots`` (b,) of an update of a bank of ``active`` slots.
+
+    0: nothing; 1: a slot out of range; 2: a slot repeated; 3: a slot not
+    bootstrapped (checked in this order, each over all slots).
+    """
+    b = slots.shape[0]
+    for n in range(b):
+        if slots[n] < 0 or slots[n] >= active.shape[0]:
+            return 1
+    ordered = np.sort(slots)
+    for n in range(1, b):
+        if ordered[n] == ordered[n - 1]:
+            return 2
+    for n in range(b):
+        if not active[slots[n]]:
+            return 3
+    return 0
+
+
 @njit(_BANK, cache=True)
 def bank_update(theta, sigma, slots, rows, innovations, lam, directional, max_trace):
     """Blocks of rank-1 updates (Eqs. 14, 16) of distinct ``slots`` of a bank, in place.

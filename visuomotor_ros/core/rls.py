@@ -207,12 +207,13 @@ class RLSBank:
         if slots.ndim != 1 or (len(slots) and slots.dtype.kind not in 'iu'):
             raise ValueError('slots must be a 1-D array of integers, got %s %s'
                              % (slots.dtype, slots.shape))
-        slots = slots.astype(np.int64)
-        if len(slots) and (slots.min() < 0 or slots.max() >= self.capacity):
+        slots = np.ascontiguousarray(slots, dtype=np.int64)
+        fault = kernels.slot_fault(slots, self.active)
+        if fault == 1:
             raise ValueError('slots out of range [0, %d)' % self.capacity)
-        if len(np.unique(slots)) != len(slots):
+        if fault == 2:
             raise ValueError('slots of one update must be distinct')
-        if not np.all(self.active[slots]):
+        if fault == 3:
             raise ValueError('slots must be bootstrapped before their rank-1 updates')
         return slots
 
