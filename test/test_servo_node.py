@@ -405,6 +405,38 @@ def test_waits_of_normal_operation_are_info_and_counted_not_warnings(scene):
         h.close()
 
 
+def test_start_up_parameters_before_the_first_pose_wait_and_queued_poses_pair_at_once(scene):
+    h = Harness(scene, mode='servo', control_period=1.0)
+    try:
+        h.node.tick_timer.cancel()
+        h.set_time(T0 + 100_000_000)
+        h.goal_view()
+        # Start-up: the first joint states the servo gets are newer than the parameters.
+        _, features, early = h.frame(Q_AWAY, stamp_ns=T0)
+        joints, _, _ = h.frame(Q_AWAY, stamp_ns=T0 + 100_000_000)
+        h.node.poses._on_joints(joints)
+        h.node._on_features(features)
+        h.node._on_parameters(early)
+        assert h.values()['hold'] == 'pose_wait', 'a pose that never comes at start-up'
+        assert not warnings_logged(h), h.node.log.logged
+        # A pose the executor has not handed over yet: taken before the table would wait.
+        h.set_time(T0 + 150_000_000)
+        joints, features, parameters = h.frame(Q_AWAY)
+        deadline = time.monotonic() + 10.0
+        while h.pubs['joints'].get_subscription_count() < 1 and time.monotonic() < deadline:
+            time.sleep(0.01)   # matched (the executor is not spun: nothing is taken)
+        h.pubs['joints'].publish(joints)
+        time.sleep(0.3)   # delivered into the subscription, not taken
+        drained = h.node.poses.drained
+        h.node._on_features(features)
+        h.node._on_parameters(parameters)
+        assert h.values()['state'] == 'moving', 'a step was sent at once: %s' % h.values()
+        assert h.node.poses.drained == drained + 1 and h.count('poses_drained') == drained + 1
+        assert h.spin(lambda: h.goals) and h.goal_stamps() == [h.time_ns]
+    finally:
+        h.close()
+
+
 def test_the_status_goes_out_on_diagnostics_at_its_period(scene):
     h = Harness(scene, mode='idle', control_period=0.05, diagnostics_period=0.5)
     arrays = []

@@ -250,7 +250,12 @@ class ServoNode(SpecParameters, Node):
             stamp = event.stamp if isinstance(event, ParametersIn) else (
                 self.state.parameters[0] if self.state.parameters else None)
             if stamp is not None:
-                hand_pose = HandPose(*self.poses.lookup_received(stamp))
+                pose, status = self.poses.lookup_received(stamp)
+                if status == 'missing' and self.poses.before_first(stamp):
+                    # Start-up: the pose of a stamp older than the first one received never
+                    # comes, and newer parameters follow; a wait (info), as in the learner.
+                    status = 'wait'
+                hand_pose = HandPose(pose, status)
             newest = self.poses.newest()
             newest = newest and newest[1]
         self.state, out = step(self.state, Inputs(event, now, self.params, hand_pose, newest))
