@@ -199,6 +199,14 @@ headline:
         ours: {path: real_time.learned_share, scale: 100.0, format: '{:.1f} %'}
         goal: {text: '≥ 95 %'}
         'met?': {path: real_time.learned_share, at_least: 0.95}
+    - label: 'the same run: bridge frames per wall second, graph up (frames simulated time fell behind)'
+      source: results/realtime.json
+      cells:
+        paper: {text: '30 Hz'}
+        ours: {paths: [real_time.bridge_frames_per_wall_s_sampled, real_time.bridge_frames_behind],
+               formats: ['{:.2f}', '{:.0f}'], template: '{0} ({1} behind)'}
+        goal: {text: '≥ 30 (0 behind)'}
+        'met?': {path: real_time.bridge_frames_behind, at_most: 0}
 
 convergence:
   source: results/convergence.json
@@ -712,8 +720,19 @@ realtime:
        thousands: true}
     - {label: 'wall / simulated seconds', paths: [wall_seconds, simulated_seconds],
        format: '{:.0f}'}
-    - {label: 'bridge stereo frames per wall second', path: real_time.bridge_frames_per_wall_s,
+    - {label: 'bridge stereo frames per wall second (whole run, start-up included)',
+       path: real_time.bridge_frames_per_wall_s, format: '{:.1f}'}
+    - {label: 'the same over the sampled span, the graph up (goal ≥ 30)',
+       path: real_time.bridge_frames_per_wall_s_sampled, format: '{:.2f}'}
+    - {label: 'frames simulated time fell behind the wall clock',
+       path: real_time.bridge_frames_behind, format: '{:,.0f}', thousands: true}
+    - {label: 'CPU ms per stereo frame bridge / tracker / learner / servo (of 66.7)',
+       paths: [cpu.whole.nodes.bridge.ms_per_frame, cpu.whole.nodes.tracker.ms_per_frame,
+               cpu.whole.nodes.learner.ms_per_frame, cpu.whole.nodes.servo.ms_per_frame],
        format: '{:.1f}'}
+    - {label: 'WARN / ERROR lines bridge / tracker / learner / servo',
+       paths: [log_problems.bridge, log_problems.tracker, log_problems.learner,
+               log_problems.servo], format: '{}'}
     - {label: "tracker's stereo pairs / frames the learner learned",
        paths: [real_time.tracker_pairs_processed, real_time.frames_learned],
        format: '{:,.0f}', thousands: true}
