@@ -696,7 +696,7 @@ demo:
        paths: [servo_converged, servo_iterations, servo_tolerance_px], format: '{}'}
     - {label: 'final pose error (mm, °)', path: final_pose_error_mm_deg, format: '{:.2f}'}
     - {label: 'live grasp change: change alarms, re-exploration (s of simulated time)',
-       paths: [grasp_change_alarms, reexplore_seconds_sim], format: '{}'}
+       paths: [grasp_change_alarms, reexplore_seconds_sim], formats: ['{}', '{:.2f}']}
     - {label: 'after the grasp change: image error per iteration (px)',
        path: after_grasp_change.servo_image_errors_px, format: '{:.3g}', join: ' → '}
     - {label: 'after the grasp change: converged / iterations',
