@@ -34,7 +34,7 @@ from visuomotor_ros.conversions import (camera_info_from_intrinsics, image_from_
                                         joint_state_from_positions, pose_stamped_from_transform,
                                         stamp_from_nanoseconds)
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_READY
-from visuomotor_ros.launch_params import node_environment
+from visuomotor_ros.launch_params import launched_environment
 from visuomotor_ros.simulation import CameraSpec, SIDES, WamWorld, WorldConfig
 
 RESOLUTIONS = ((640, 480, 500.0), (320, 240, 250.0))
@@ -108,7 +108,7 @@ def bench_process(width, height, focal_length, seconds):
          '-p', 'left_focal_length:=%r' % focal_length,
          '-p', 'right_focal_length:=%r' % focal_length,
          '-p', 'velocity_limit:=%r' % VELOCITY_LIMIT],
-        env=dict(os.environ, **node_environment('bridge', os.environ)),  # as launched
+        env=launched_environment('bridge', os.environ),
         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     if len(cores) > 1:
         os.sched_setaffinity(process.pid, {cores[0]})

@@ -80,12 +80,6 @@ def train_checkpoint(path, budget, seed, frames=300):
     return rig, targets, home
 
 
-def launched_environment(node):
-    """Return the environment node ``node`` starts with from the launch files (its threads)."""
-    from visuomotor_ros.launch_params import node_environment
-    return dict(os.environ, **node_environment(node, os.environ))
-
-
 def executable(name):
     """Return the path of a console script of the package (colcon or pip layout)."""
     for folder in (os.path.join(sys.prefix, 'lib', 'visuomotor_ros'),
@@ -189,8 +183,9 @@ def floor(probe, samples, features, gap):
     """Return the features -> goal and features -> parameters times (ms) through relays."""
     from visuomotor_ros.conversions import stamp_from_nanoseconds
     from visuomotor_ros.interfaces import features_message
+    from visuomotor_ros.launch_params import launched_environment
     processes = [subprocess.Popen([sys.executable, os.path.abspath(__file__), '--relay', kind],
-                                  env=launched_environment(kind))
+                                  env=launched_environment(kind, os.environ))
                  for kind in ('learner', 'servo')]
     goal, parameters = [], []
     try:
@@ -224,6 +219,7 @@ def run(samples, budget, seed, output, gap=0.3):
                                             stamp_from_nanoseconds, transform_from_pose_stamped)
     from visuomotor_ros.core import geometry
     from visuomotor_ros.interfaces import features_message, format_stamp, status_message
+    from visuomotor_ros.launch_params import launched_environment
 
     folder = tempfile.mkdtemp(prefix='bench_latency_')
     checkpoint = os.path.join(folder, 'learner.npz')
@@ -254,7 +250,7 @@ def run(samples, budget, seed, output, gap=0.3):
         floor_goal, floor_parameters = floor(probe, samples, goal_view, gap)
         processes = {name: subprocess.Popen(command, stdout=logs[name],
                                             stderr=subprocess.STDOUT,
-                                            env=launched_environment(name))
+                                            env=launched_environment(name, os.environ))
                      for name, command in commands.items()}
         time.sleep(3.0)  # discovery
         start = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)

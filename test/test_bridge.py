@@ -31,8 +31,8 @@ from visuomotor_ros.conversions import (array_from_image, distortion_from_camera
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.interfaces import format_stamp, status_message
-from visuomotor_ros.launch_params import (node_environment, PROFILE_VARIABLES,
-                                          transport_environment)
+from visuomotor_ros.launch_params import (launched_environment, node_environment,
+                                          PROFILE_VARIABLES, transport_environment)
 from visuomotor_ros.nodes.bridge import BridgeNode, BridgeParams, frames_due, world_from_params
 from visuomotor_ros.nodes.common import descriptor, param_spec
 from visuomotor_ros.paths import share_file
@@ -305,8 +305,8 @@ def shared_memory_segments(pid):
                     reason='the profile is one of Fast DDS')
 def test_the_bridge_process_sends_through_the_segment_of_its_profile(ros_env, tmp_path, graph):
     """A stereo frame (1.8 MB at 640x480) fits the bridge's segment, not Fast DDS's default."""
-    env = {k: v for k, v in ros_env.items() if k not in PROFILE_VARIABLES}
-    env.update(node_environment('bridge', env))   # what the launch files and Graph add
+    env = launched_environment('bridge', {k: v for k, v in ros_env.items()
+                                          if k not in PROFILE_VARIABLES})  # as launched
     text = open(share_file('config', 'fastdds.xml')).read()
     segment = int(text.split('<segment_size>')[1].split('<')[0])
     assert segment >= 4 * 2 * 640 * 480 * 3, 'several stereo frames in flight'

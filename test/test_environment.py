@@ -16,8 +16,9 @@ import pytest
 
 from conftest import read_log
 from visuomotor_ros import graph_demo
-from visuomotor_ros.launch_params import (BLAS_THREAD_VARIABLES, node_environment,
-                                          OPENCV_THREAD_VARIABLE, thread_environment)
+from visuomotor_ros.launch_params import (BLAS_THREAD_VARIABLES, launched_environment,
+                                          node_environment, OPENCV_THREAD_VARIABLE,
+                                          thread_environment)
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 VARIABLES = ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')
@@ -122,8 +123,8 @@ def test_a_process_started_as_the_launch_files_do_runs_on_one_thread():
     plain = {k: v for k, v in os.environ.items()
              if k not in BLAS_THREAD_VARIABLES + (OPENCV_THREAD_VARIABLE,)}
     counts = {}
-    for name, env in (('default', plain), ('as launched', dict(plain, **node_environment(
-            'tracker', plain)))):
+    for name, env in (('default', plain),
+                      ('as launched', launched_environment('tracker', plain))):
         output = subprocess.run([sys.executable, '-c', THREADS], env=env, check=True,
                                 capture_output=True, text=True).stdout
         counts[name] = int(output.split()[-1])

@@ -50,7 +50,7 @@ from visuomotor_ros.core.geometry import (invert_transform, rotation_angle,
                                           rotation_from_rotvec, transform_from)
 from visuomotor_ros.interfaces import features_from_message, PREDICTED_FEATURES, \
     table_from_message
-from visuomotor_ros.launch_params import node_environment
+from visuomotor_ros.launch_params import launched_environment
 from visuomotor_ros.paths import share_file
 
 NODES = ('bridge', 'tracker', 'learner', 'servo')
@@ -118,7 +118,7 @@ class Graph:
             with open(path, 'w') as stream:
                 stream.write(overrides_yaml(name, overrides))
             command += ['--params-file', path]
-        env = dict(self.env, **node_environment(name, self.env))  # as the launch files do
+        env = launched_environment(name, self.env)  # as the launch files start it
         self.processes[name] = subprocess.Popen(command, env=env, stdout=log,
                                                 stderr=subprocess.STDOUT)
         self.logs[name] = log

@@ -385,6 +385,16 @@ def node_environment(node, environ, share=None):
     return dict(env, **transport_environment(environ, path if os.path.exists(path) else None))
 
 
+def launched_environment(node, environ, share=None):
+    """Return the whole environment node ``node`` starts with: ``environ`` and its additions.
+
+    What the launch files give a node (:func:`node_environment` added to the
+    launching shell's ``environ``), for the repo's graph and scripts that
+    start node processes themselves.
+    """
+    return dict(environ, **node_environment(node, environ, share))
+
+
 def launch_description(launch_file):
     """Return the ``LaunchDescription`` of ``launch_file`` (needs ``launch`` and ``launch_ros``).
 
