@@ -82,6 +82,60 @@ def test_store_state_round_trip():
         tiles.TileStore(6).restore(**store.state())
 
 
+class _DictStore:
+    """The store's rules written the plain way (a dict, one key at a time), for comparison."""
+
+    def __init__(self, capacity):
+        self.slot_of, self.last_used = {}, np.zeros(capacity, dtype=np.int64)
+        self.keys = np.full(capacity, -1, dtype=np.int64)
+        self.free = list(range(capacity - 1, -1, -1))
+        self.evicting = 0                         # requests that evicted
+
+    def acquire(self, keys, tick):
+        unique = sorted(set(keys.tolist()))
+        missing = [k for k in unique if k not in self.slot_of]
+        created = []
+        if len(missing) > len(self.free):
+            self.evicting += 1
+            age = self.last_used.astype(float)
+            age[self.keys < 0] = np.inf
+            age[[self.slot_of[k] for k in unique if k in self.slot_of]] = np.inf
+            for slot in np.argpartition(age, len(missing) - len(self.free) - 1)[
+                    :len(missing) - len(self.free)].tolist():
+                del self.slot_of[int(self.keys[slot])]
+                self.keys[slot] = -1
+                self.free.append(slot)
+        for key in missing:
+            self.slot_of[key] = self.free.pop()
+            self.keys[self.slot_of[key]] = key
+            created.append(self.slot_of[key])
+        slots = np.array([self.slot_of[k] for k in keys.tolist()], dtype=np.int64)
+        self.last_used[slots] = tick
+        return slots, np.array(created, dtype=np.int64)
+
+
+def test_store_matches_the_plain_rules_over_random_requests_with_evictions():
+    rng = np.random.default_rng(3)
+    store, plain = tiles.TileStore(40), _DictStore(40)
+    for tick in range(400):
+        keys = rng.integers(0, 120, size=rng.integers(1, 60)) * 7919 + 3
+        if len(np.unique(keys)) > 40:
+            continue
+        slots, created = store.acquire(keys, tick)
+        expected, expected_created = plain.acquire(keys, tick)
+        assert np.array_equal(slots, expected) and np.array_equal(created, expected_created)
+        probe = rng.integers(0, 120, size=30) * 7919 + 3
+        assert np.array_equal(store.find(probe),
+                              [plain.slot_of.get(k, -1) for k in probe.tolist()])
+        if tick % 97 == 0:                        # a checkpoint round trip on the way
+            copy = tiles.TileStore(40)
+            copy.restore(**store.state())
+            store = copy
+    assert len(store) == len(plain.slot_of)
+    print('requests that evicted: %d of 400' % plain.evicting)
+    assert plain.evicting > 200
+
+
 def test_tile_average_is_eq_18_over_active_tiles():
     values = np.arange(12.0).reshape(4, 3)
     mean, count = tiles.tile_average(values, np.array([True, False, True, False]))

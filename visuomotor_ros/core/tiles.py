@@ -95,6 +95,10 @@ class TileCoder:
 class TileStore:
     """The sparse set of visited tiles: key -> slot, with LRU eviction at ``capacity``.
 
+    The held keys are kept sorted (with their slots beside them), so a
+    lookup of a frame's keys is one ``np.searchsorted``; free slots are a
+    stack, handed out lowest first and re-used last-freed first.
+
     Parameters
     ----------
     capacity : int
@@ -106,22 +110,25 @@ class TileStore:
             raise ValueError('tile store capacity must be a positive integer, got %r'
                              % (capacity,))
         self.capacity = int(capacity)
-        self._slot_of = {}
+        self._held = np.zeros(0, dtype=np.int64)       # held keys, sorted
+        self._held_slots = np.zeros(0, dtype=np.int64)  # the slot of each
         self.keys = np.full(self.capacity, -1, dtype=np.int64)
         self.last_used = np.zeros(self.capacity, dtype=np.int64)
-        self._free = list(range(self.capacity - 1, -1, -1))
+        self._free = np.arange(self.capacity - 1, -1, -1, dtype=np.int64)  # popped from the end
         self.evictions = 0
 
     def __len__(self):
         """Return the number of tiles held."""
-        return len(self._slot_of)
+        return len(self._held)
 
     def find(self, keys):
         """Return the slots of ``keys`` (any shape), -1 where the tile is not held."""
         keys = np.asarray(keys, dtype=np.int64)
-        get = self._slot_of.get
-        return np.fromiter((get(k, -1) for k in keys.ravel().tolist()), dtype=np.int64,
-                           count=keys.size).reshape(keys.shape)
+        flat = keys.ravel()
+        if not len(self._held):
+            return np.full(keys.shape, -1, dtype=np.int64)
+        at = np.minimum(np.searchsorted(self._held, flat), len(self._held) - 1)
+        return np.where(self._held[at] == flat, self._held_slots[at], -1).reshape(keys.shape)
 
     def acquire(self, keys, tick):
         """Return the slots of ``keys``, creating missing tiles; mark them used at ``tick``.
@@ -133,7 +140,7 @@ class TileStore:
             Slots that are new (their estimators must be cleared by the caller).
         """
         keys = np.asarray(keys, dtype=np.int64)
-        unique = np.unique(keys)
+        unique, inverse = np.unique(keys, return_inverse=True)    # sorts (no hashing)
         if len(unique) > self.capacity:
             raise ValueError('one request needs %d tiles but the store holds at most %d'
                              % (len(unique), self.capacity))
@@ -144,14 +151,15 @@ class TileStore:
             shortfall = len(missing) - len(self._free)
             if shortfall > 0:
                 self._evict(shortfall, protected=slots[slots >= 0])
-            for i, key in enumerate(missing.tolist()):
-                slot = self._free.pop()
-                self._slot_of[key] = slot
-                self.keys[slot] = key
-                created[i] = slot
+            created = self._free[::-1][:len(missing)].copy()
+            self._free = self._free[:len(self._free) - len(missing)]
+            self.keys[created] = missing
+            at = np.searchsorted(self._held, missing)
+            self._held = np.insert(self._held, at, missing)
+            self._held_slots = np.insert(self._held_slots, at, created)
             slots[slots < 0] = created
         self.last_used[slots] = tick
-        return slots[np.searchsorted(unique, keys)], created
+        return slots[inverse.reshape(keys.shape)], created
 
     def _evict(self, count, protected):
         """Free the ``count`` least recently used slots that are not ``protected``."""
@@ -159,10 +167,11 @@ class TileStore:
         age[self.keys < 0] = np.inf
         age[protected] = np.inf
         victims = np.argpartition(age, count - 1)[:count]
-        for slot in victims.tolist():
-            del self._slot_of[int(self.keys[slot])]
-            self.keys[slot] = -1
-            self._free.append(slot)
+        gone = np.zeros(len(self._held), dtype=bool)
+        gone[np.searchsorted(self._held, self.keys[victims])] = True
+        self._held, self._held_slots = self._held[~gone], self._held_slots[~gone]
+        self.keys[victims] = -1
+        self._free = np.concatenate([self._free, victims.astype(np.int64)])
         self.evictions += count
 
     def clear(self):
@@ -179,13 +188,15 @@ class TileStore:
         if keys.shape != (self.capacity,):
             raise ValueError('tile store of capacity %d cannot restore %s keys'
                              % (self.capacity, keys.shape))
+        held = np.flatnonzero(keys >= 0)
+        order = np.argsort(keys[held], kind='stable')
+        sorted_keys = keys[held][order]
+        if np.any(sorted_keys[1:] == sorted_keys[:-1]):
+            raise ValueError('tile store state holds duplicate keys')
         self.keys = keys.copy()
         self.last_used = np.asarray(last_used, dtype=np.int64).copy()
-        held = np.flatnonzero(keys >= 0)
-        self._slot_of = {int(keys[s]): int(s) for s in held}
-        if len(self._slot_of) != len(held):
-            raise ValueError('tile store state holds duplicate keys')
-        self._free = [int(s) for s in np.flatnonzero(keys < 0)[::-1]]
+        self._held, self._held_slots = sorted_keys, held[order].astype(np.int64)
+        self._free = np.flatnonzero(keys < 0)[::-1].astype(np.int64)
 
 
 def tile_average(values, active, weights=None):
