@@ -76,10 +76,10 @@ class PendingSamples:
 
     def added(self, slots, samples, tick, dropped):
         """Return these samples without those of slots ``dropped``, plus new ones at ``tick``."""
-        keep = ~np.isin(self.slots, dropped)
-        return PendingSamples(np.concatenate([self.slots[keep], slots]),
-                              np.concatenate([self.samples[keep], samples]),
-                              np.concatenate([self.ticks[keep],
+        kept = self if not len(dropped) else self.select(~np.isin(self.slots, dropped))
+        return PendingSamples(np.concatenate([kept.slots, slots]),
+                              np.concatenate([kept.samples, samples]),
+                              np.concatenate([kept.ticks,
                                               np.full(len(slots), tick, dtype=np.int64)]))
 
     def due(self, tick, max_block, max_delay, limit=None):
@@ -95,8 +95,10 @@ class PendingSamples:
             0 if everything else max_block, max_delay, -1 if limit is None else max(limit, 0))
 
     def select(self, mask):
-        """Return the samples of ``mask`` (k,)."""
-        return PendingSamples(self.slots[mask], self.samples[mask], self.ticks[mask])
+        """Return the samples of ``mask`` (k,) (``take``: a boolean index of rows is slower)."""
+        rows = np.flatnonzero(mask)
+        return PendingSamples(self.slots.take(rows), self.samples.take(rows, axis=0),
+                              self.ticks.take(rows))
 
 
 @dataclass
@@ -235,7 +237,8 @@ class TileLearner(TileModel):
                 self._collect_bootstrap_samples(c, job_slot[mine & ~active],
                                                 job_sample[mine & ~active], samples.data)
                 self._defer_updates(c, job_slot[mine & active],
-                                    samples.data[job_sample[mine & active]], created)
+                                    samples.data.take(job_sample[mine & active], axis=0),
+                                    created)
             count += self._apply_due_updates(c, limit=self.config.budget - count)
         return count
 
@@ -309,7 +312,8 @@ class TileLearner(TileModel):
         if not due.any():
             return 0
         self.pending[c] = pending.select(~due)
-        return self._rank1_update(c, pending.slots[due], pending.samples[due])
+        due = pending.select(due)
+        return self._rank1_update(c, due.slots, due.samples)
 
     def _rank1_update(self, c, slots, data):
         """Rank-1 updates of camera ``c``'s bootstrapped tiles from their samples (m, 16).
@@ -325,7 +329,8 @@ class TileLearner(TileModel):
         order, unique, starts = kernels.group_slots(np.ascontiguousarray(slots, dtype=np.int64))
         self._updated_tiles += len(unique)
         live, square, bad = kernels.learn_samples(
-            bank.theta, bank.sigma, unique, starts, data[order], self.config.mode == 'extended',
+            bank.theta, bank.sigma, unique, starts, data.take(order, axis=0),
+            self.config.mode == 'extended',
             self.config.max_block, *bank.forgetting_arguments())
         return bank.record(unique, live, square, bad)
 
