@@ -306,3 +306,85 @@ def test_bootstrap_buffers_give_and_take_named_entries():
     assert len(buffers) == 0
     with pytest.raises(KeyError):
         buffers[2]
+
+
+def _pair_one_by_one(queue, frame, config):
+    """Pair ``frame`` partner by partner (np.intersect1d): the rules, for comparison."""
+    from visuomotor_ros.core import pairing, visuomotor
+    partners = [old for old in queue.frames
+                if not (config.pairing == 'novel' and old.serial in frame.paired)]
+    if not partners:
+        return [], 0
+    H = np.matmul(geometry.invert_transform(np.stack([old.pose for old in partners])),
+                  frame.pose)
+    score = pairing.excitation(H, config.excitation_length)
+    phi = np.stack([visuomotor.motion_features(H),
+                    visuomotor.motion_features(geometry.invert_transform(H))], axis=1)
+    budget, cost, skipped, pairs = config.budget, 4 * config.tilings, 0, []
+    for p in np.argsort(-score, kind='stable').tolist():
+        old = partners[p]
+        if score[p] < config.min_excitation:
+            skipped += len(old.ids)
+            continue
+        if budget < cost:
+            break
+        common, i_new, i_old = np.intersect1d(frame.ids, old.ids, return_indices=True)
+        if not len(common):
+            continue
+        if config.pairing == 'novel':
+            frame.paired.add(old.serial)
+            old.paired.add(frame.serial)
+        new, was = frame.states[i_new], old.states[i_old]
+        change = np.hypot(new[:, 0::2] - was[:, 0::2], new[:, 1::2] - was[:, 1::2])
+        for c in range(2):
+            moved = np.flatnonzero(change[:, c] >= config.min_pixel_change)
+            skipped += len(common) - len(moved)
+            moved = moved[:max(budget // cost, 0)]
+            budget -= cost * len(moved)
+            if len(moved):
+                cam = slice(2 * c, 2 * c + 2)
+                pairs.append((c, np.stack([new[moved], was[moved]], axis=1), phi[p],
+                              np.stack([new[moved, cam], was[moved, cam]], axis=1),
+                              np.stack([was[moved, cam], new[moved, cam]], axis=1)))
+    return pairs, skipped
+
+
+def test_pairing_equals_the_partner_by_partner_rules_on_random_queues():
+    from visuomotor_ros.core.pairing import QueuedFrame, VisitedQueue
+    rng = np.random.default_rng(11)
+    reached = {'budget': 0, 'below_excitation': 0, 'unmoved': 0, 'no_common': 0}
+    for trial in range(300):
+        config = LearnerConfig(budget=int(rng.choice([256, 2000, 100000])), tilings=8,
+                               pairing=str(rng.choice(['novel', 'all'])),
+                               min_excitation=float(rng.choice([0.0, 0.05])),
+                               min_pixel_change=float(rng.choice([0.5, 6.0])))
+        frames = []
+        for k in range(int(rng.integers(1, 12))):
+            ids = np.flatnonzero(rng.random(8) < 0.5)
+            states = 320.0 + rng.normal(scale=8.0, size=(len(ids), 4))
+            pose = geometry.random_transform(rng, 0.2, 0.05)
+            frames.append(QueuedFrame(pose, ids, states, serial=k,
+                                      paired=set(rng.choice(k + 1, size=2).tolist())))
+        queue, twin = VisitedQueue(), VisitedQueue()
+        queue.frames = frames[:-1]
+        twin.frames = copy.deepcopy(frames[:-1])
+        frame, frame_twin = frames[-1], copy.deepcopy(frames[-1])
+        if not len(frame.ids):
+            continue
+        pairs, skipped = queue.pair(frame, config)
+        expected, expected_skipped = _pair_one_by_one(twin, frame_twin, config)
+        assert skipped == expected_skipped and len(pairs) == len(expected)
+        for got, want in zip(pairs, expected):
+            assert got.camera == want[0]
+            for a, b in zip((got.starts, got.phi, got.before, got.after), want[1:]):
+                assert np.array_equal(a, b)
+        assert frame.paired == frame_twin.paired
+        assert [f.paired for f in queue.frames] == [f.paired for f in twin.frames]
+        used = sum(4 * config.tilings * len(p.starts) for p in pairs)
+        reached['budget'] += used + 4 * config.tilings > config.budget
+        reached['below_excitation'] += skipped > 0 and config.min_excitation > 0
+        reached['unmoved'] += skipped > 0 and config.min_pixel_change > 1
+        reached['no_common'] += any(not len(np.intersect1d(frame.ids, f.ids))
+                                    for f in queue.frames)
+    print('pairing cases reached: %s of 300 queues' % reached)
+    assert min(reached.values()) >= 30

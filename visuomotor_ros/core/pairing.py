@@ -262,6 +262,21 @@ class VisitedQueue:
         score = excitation(H_forward, config.excitation_length)
         phi = np.stack([visuomotor.motion_features(H_forward),
                         visuomotor.motion_features(invert_transform(H_forward))], axis=1)
+        # Every partner's targets at once: those the frame sees too, and where they moved.
+        sizes = np.array([len(old.ids) for old in partners])
+        bounds = np.concatenate([[0], np.cumsum(sizes)])
+        ids = np.concatenate([old.ids for old in partners])
+        s_old = np.concatenate([old.states for old in partners]).reshape(-1, 4)
+        at = np.minimum(np.searchsorted(frame.ids, ids), len(frame.ids) - 1)
+        seen = frame.ids[at] == ids                  # ids are sorted and unique in a frame
+        s_new = frame.states[at]
+        change = np.hypot(s_new[:, 0::2] - s_old[:, 0::2], s_new[:, 1::2] - s_old[:, 1::2])
+        seen_before = np.concatenate([[0], np.cumsum(seen)])
+        common = seen_before[bounds[1:]] - seen_before[bounds[:-1]]    # per partner
+        starts = np.stack([s_new, s_old], axis=1)
+        moved = [np.flatnonzero(seen & (change[:, c] >= config.min_pixel_change))
+                 for c in range(2)]
+        ends = [np.searchsorted(rows, bounds) for rows in moved]
         for p in np.argsort(-score, kind='stable').tolist():
             old = partners[p]
             if score[p] < config.min_excitation:
@@ -269,30 +284,25 @@ class VisitedQueue:
                 continue
             if budget < cost:
                 break
-            common, i_new, i_old = np.intersect1d(frame.ids, old.ids, return_indices=True)
-            if not len(common):
+            if not common[p]:
                 continue
             if novel:
                 frame.paired.add(old.serial)
                 old.paired.add(frame.serial)
-            s_new, s_old = frame.states[i_new], old.states[i_old]
-            change = np.hypot(s_new[:, 0::2] - s_old[:, 0::2], s_new[:, 1::2] - s_old[:, 1::2])
             for c in range(2):
-                moved = np.flatnonzero(change[:, c] >= config.min_pixel_change)
-                skipped += len(common) - len(moved)
-                moved = moved[:max(budget // cost, 0)]
-                budget -= cost * len(moved)
-                if len(moved):
-                    pairs.append(_paired_targets(c, s_new[moved], s_old[moved], phi[p]))
+                rows = moved[c][ends[c][p]:ends[c][p + 1]]
+                skipped += int(common[p]) - len(rows)
+                rows = rows[:max(budget // cost, 0)]
+                budget -= cost * len(rows)
+                if len(rows):
+                    pairs.append(_paired_targets(c, starts[rows], phi[p]))
         return pairs, skipped
 
 
-def _paired_targets(camera, new, old, phi):
-    """Return the :class:`PairedTargets` of states ``new`` and ``old`` (k, 4), ``phi`` (2, 12)."""
-    cam = slice(2 * camera, 2 * camera + 2)
-    return PairedTargets(camera, np.stack([new, old], axis=1), phi,
-                         np.stack([new[:, cam], old[:, cam]], axis=1),
-                         np.stack([old[:, cam], new[:, cam]], axis=1))
+def _paired_targets(camera, starts, phi):
+    """Return the :class:`PairedTargets` of stereo states ``starts`` (k, 2, 4): new, queued."""
+    cam = starts[:, :, 2 * camera:2 * camera + 2]
+    return PairedTargets(camera, starts, phi, cam, cam[:, ::-1])
 
 
 def build_samples(pairs, normalisation):
