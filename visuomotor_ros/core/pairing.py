@@ -319,18 +319,16 @@ def build_samples(pairs, normalisation):
     normalisation : ImageNormalisation
         Applied to ``p1`` and ``p2``.
     """
-    m = 2 * sum(len(pair.starts) for pair in pairs)
-    cams = np.empty(m, dtype=np.int64)
-    states = np.empty((m, 4))
+    if not pairs:
+        return Samples(np.zeros(0, dtype=np.int64), np.zeros((0, 4)), np.zeros((0, SAMPLE_WIDTH)))
+    targets = np.array([len(pair.starts) for pair in pairs])
+    m = 2 * int(targets.sum())
     data = np.empty((m, SAMPLE_WIDTH))
-    row = 0
-    for pair in pairs:
-        n = 2 * len(pair.starts)
-        cams[row:row + n] = pair.camera
-        states[row:row + n] = pair.starts.reshape(n, 4)
-        data[row:row + n, :12] = np.tile(pair.phi, (n // 2, 1))
-        data[row:row + n, 12:14] = pair.before.reshape(n, 2)
-        data[row:row + n, 14:16] = pair.after.reshape(n, 2)
-        row += n
+    of_pair = np.repeat(np.arange(len(pairs)), targets)   # each target's pair
+    data[:, :12] = np.stack([pair.phi for pair in pairs])[of_pair].reshape(m, 12)
+    data[:, 12:14] = np.concatenate([pair.before for pair in pairs]).reshape(m, 2)
+    data[:, 14:16] = np.concatenate([pair.after for pair in pairs]).reshape(m, 2)
+    cams = np.repeat(np.array([pair.camera for pair in pairs], dtype=np.int64), 2 * targets)
+    states = np.concatenate([pair.starts for pair in pairs]).reshape(m, 4)
     data[:, 12:16] = normalisation.points(data[:, 12:16])
     return Samples(cams, states, data)
