@@ -335,3 +335,41 @@ def test_group_slots_equals_a_stable_argsort():
         first, index = np.unique(slots[expected], return_index=True)
         assert np.array_equal(unique, first)
         assert np.array_equal(starts, np.append(index, len(slots)))
+
+
+def test_the_depth_ratio_normal_equations_equal_the_dense_ones_of_the_formed_rows():
+    rng = np.random.default_rng(21)
+    B, m = 60, 40
+    U = rng.normal(size=(B, m, 12)) * rng.uniform(0.01, 1.0, size=(B, 1, 12))
+    U[::7, :, 3] = 0.0                          # a zero column: x, y and c blocks of it
+    points = rng.normal(size=(B, m, 2))
+    b = rng.normal(size=(B, 2 * m))
+    A = np.zeros((B, m, 2, 36))
+    A[:, :, 0, :12] = U
+    A[:, :, 1, 12:24] = U
+    A[:, :, 0, 24:] = -points[:, :, 0, None] * U
+    A[:, :, 1, 24:] = -points[:, :, 1, None] * U
+    A = A.reshape(B, 2 * m, 36)
+    for got, want in zip(kernels.scaled_ratio_normal_equations(U, points, b),
+                         kernels.scaled_normal_equations(A, b)):
+        assert np.abs(got - want).max() <= 1e-13 * np.abs(want).max()
+    theta, sigma, ok = rls.ratio_batch_solution(U, points, b, 1e-3)
+    expected_theta, expected_sigma, expected_ok = rls.batch_solution(A, b, 1e-3)
+    assert np.array_equal(ok, expected_ok) and 0 < ok.sum() < B    # the zero columns fail
+    error = [np.abs(x[ok] - y[ok]).max() / np.abs(y[ok]).max()
+             for x, y in ((theta, expected_theta), (sigma, expected_sigma))]
+    print('depth-ratio batch solutions: %d of %d conditioned, worst relative difference '
+          '%.1e (theta), %.1e (Sigma)' % (ok.sum(), B, *error))
+    assert max(error) <= 1e-10
+
+
+def test_refine_ratio_returns_the_points_it_predicts():
+    rng = np.random.default_rng(22)
+    samples = np.concatenate([np.tile(visuomotor.PHI_IDENTITY, (3, 20, 1))
+                              + rng.normal(scale=0.05, size=(3, 20, 12)),
+                              rng.normal(scale=0.3, size=(3, 20, 4))], axis=-1)
+    psi, J, residual, cost, depth, points = kernels.refine_ratio(
+        rng.normal(scale=0.1, size=(3, 36)), samples, 2)
+    assert np.allclose(points.reshape(3, 40), samples[:, :, 14:].reshape(3, 40) - residual,
+                       rtol=0, atol=1e-14)
+    assert np.array_equal(J[:, 0::2, 24:], -points[:, :, :1] * J[:, 0::2, :12])

@@ -222,8 +222,8 @@ def bootstrap_parameters(phi, p1, p2, mode, rcond, iterations):
     """
     b, m = phi.shape[:2]
     y = (p2 - p1).reshape(b, 2 * m)
-    A = visuomotor.ratio_regressor(phi, p1, p2).reshape(b, 2 * m, visuomotor.N_PARAMETERS)
-    psi, _, ok = rls.batch_solution(A, y, rcond)
+    # visuomotor.ratio_regressor's rows, summed without being formed.
+    psi, _, ok = rls.ratio_batch_solution(phi - visuomotor.PHI_IDENTITY, p2, y, rcond)
     if mode == 'paper':
         A = visuomotor._regressor(phi, p1, p2).reshape(b, 2 * m, visuomotor.N_PARAMETERS)
         theta, sigma, solved = rls.batch_solution(A, y, 1e-12)
@@ -276,7 +276,7 @@ def refine_prediction_error(psi, phi, p1, p2, iterations):
     """
     m = phi.shape[1]
     samples = np.concatenate([phi, p1, p2], axis=-1)
-    psi, J, residual, cost, depth = kernels.refine_ratio(
+    psi, J, residual, cost, depth, points = kernels.refine_ratio(
         np.ascontiguousarray(psi, dtype=np.float64), samples, int(iterations))
-    _, sigma, ok = rls.batch_solution(J, residual, 1e-10)
+    _, sigma, ok = rls.ratio_batch_solution(J[:, 0::2, :12], points, residual, 1e-10)
     return psi, sigma, cost / (2 * m), ok, depth

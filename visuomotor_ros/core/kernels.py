@@ -974,6 +974,23 @@ def collect_samples(rows, data, count, checked, starts, sample_index, samples, u
     return ready
 
 
+@njit(inline='always')
+def _scale_columns(N, rhs, norms):
+    """Scale normal equations ``N`` (p, p), ``rhs`` (p,) to unit columns; write ``norms`` (p,).
+
+    A zero column keeps norm 1. Only N's upper triangle is read; N comes out
+    exactly symmetric.
+    """
+    p = N.shape[0]
+    for r in range(p):
+        norms[r] = np.sqrt(N[r, r]) if N[r, r] > 0.0 else 1.0
+    for r in range(p):
+        rhs[r] /= norms[r]
+        for c in range(r, p):
+            N[r, c] /= norms[r] * norms[c]
+            N[c, r] = N[r, c]
+
+
 @njit('Tuple((float64[:, ::1], float64[:, :, ::1], float64[:, ::1]))(float64[:, :, ::1], '
       'float64[:, ::1])', cache=True, fastmath=_FASTMATH)
 def scaled_normal_equations(A, b):
@@ -1008,13 +1025,7 @@ def scaled_normal_equations(A, b):
                     rhs[t, r] += a * b[t, i]
                     for c in range(p):
                         N[r, c] += a * A[t, i, c]
-        for r in range(p):
-            norms[t, r] = np.sqrt(N[r, r]) if N[r, r] > 0.0 else 1.0
-        for r in range(p):
-            rhs[t, r] /= norms[t, r]
-            for c in range(r, p):
-                N[r, c] /= norms[t, r] * norms[t, c]
-                N[c, r] = N[r, c]
+        _scale_columns(N, rhs[t], norms[t])
     return norms, normal, rhs
 
 
@@ -1194,10 +1205,12 @@ def _ratio_evaluate(psi, samples, J, r, point):
 
 
 @njit(inline='always', fastmath=_FASTMATH)
-def _ratio_normal(J, r, point, m, G, v, normal, gradient):
-    """Write ``J^T J`` (36, 36) and ``J^T r`` (36,) of m samples' prediction rows ``J[:2 m]``.
+def _ratio_normal(U, r, point, m, G, v, normal, gradient):
+    """Write ``J^T J`` (36, 36) and ``J^T r`` (36,) of m samples' rows of the depth-ratio form.
 
-    A sample's rows are ``(u, 0, -x2 u)`` and ``(0, u, -y2 u)`` (``u = d / D``),
+    Sample j's rows ``J[2 j], J[2 j + 1]`` are ``(u, 0, -x2 u)`` and
+    ``(0, u, -y2 u)`` with ``u = U[j, :12]`` (``d / D`` for the prediction
+    rows, ``d`` for ``visuomotor.ratio_regressor``'s) and ``point[j] = (x2, y2)``,
     so ``J^T J`` has the blocks ``S = sum u u^T`` (xx, yy), ``-sum x2 u u^T``
     (xc), ``-sum y2 u u^T`` (yc) and ``sum (x2^2 + y2^2) u u^T`` (cc), summed
     as the rows of ``G`` (12, 48) ``+= u_a (u, x2 u, y2 u, (x2^2 + y2^2) u)``.
@@ -1213,7 +1226,7 @@ def _ratio_normal(J, r, point, m, G, v, normal, gradient):
         x2, y2 = point[j, 0], point[j, 1]
         q = x2 * x2 + y2 * y2
         for a in range(12):
-            u = J[x, a]
+            u = U[j, a]
             v[a] = u
             v[12 + a] = x2 * u
             v[24 + a] = y2 * u
@@ -1239,15 +1252,15 @@ def _ratio_normal(J, r, point, m, G, v, normal, gradient):
 
 
 @njit(cache=True)
-def _refine_tile(psi, samples, iterations, J, residual, work):
-    """:func:`refine_ratio` for one tile: ``psi``, J, residual in place; return (cost, depth)."""
-    Jc, rc, point, point_c, normal, gradient, step, G, v, L = work
+def _refine_tile(psi, samples, iterations, J, residual, point, work):
+    """:func:`refine_ratio` for one tile: ``psi``, J, residual, points in place; (cost, depth)."""
+    Jc, rc, point_c, normal, gradient, step, G, v, L = work
     m = samples.shape[0]
     low = _ratio_evaluate(psi, samples, J, residual, point)
     cost = np.sum(residual ** 2)
     candidate = np.empty_like(psi)
     for _ in range(iterations):
-        _ratio_normal(J, residual, point, m, G, v, normal, gradient)
+        _ratio_normal(J[0::2], residual, point, m, G, v, normal, gradient)
         if not _damped_step(normal, gradient, L, step):
             break
         for a in range(psi.shape[0]):
@@ -1266,7 +1279,7 @@ def _refine_tile(psi, samples, iterations, J, residual, work):
 
 
 @njit('Tuple((float64[:, ::1], float64[:, :, ::1], float64[:, ::1], float64[::1], '
-      'float64[::1]))(float64[:, ::1], float64[:, :, ::1], int64)', cache=True)
+      'float64[::1], float64[:, :, ::1]))(float64[:, ::1], float64[:, :, ::1], int64)', cache=True)
 def refine_ratio(psi, samples, iterations):
     """Gauss-Newton on the depth-ratio prediction error of each tile (Sec. IV's bootstrap).
 
@@ -1293,6 +1306,8 @@ def refine_ratio(psi, samples, iterations):
         Squared prediction error at ``psi``.
     depth : array, shape (b,)
         The smallest depth ratio D of the tile's samples at ``psi``.
+    points : array, shape (b, m, 2)
+        The predicted points ``(x2, y2)`` of the samples at ``psi``.
     """
     b, m = samples.shape[:2]
     p = psi.shape[1]
@@ -1301,13 +1316,40 @@ def refine_ratio(psi, samples, iterations):
     residual = np.empty((b, 2 * m))
     cost = np.empty(b)
     depth = np.empty(b)
-    work = (np.zeros((2 * m, p)), np.empty(2 * m), np.empty((m, 2)), np.empty((m, 2)),
+    points = np.empty((b, m, 2))
+    work = (np.zeros((2 * m, p)), np.empty(2 * m), np.empty((m, 2)),
             np.empty((p, p)), np.empty(p), np.empty(p), np.empty((12, 48)), np.empty(48),
             np.zeros((p, p)))
     for t in range(b):
         cost[t], depth[t] = _refine_tile(out[t], samples[t], iterations, J[t], residual[t],
-                                         work)
-    return out, J, residual, cost, depth
+                                         points[t], work)
+    return out, J, residual, cost, depth, points
+
+
+@njit('Tuple((float64[:, ::1], float64[:, :, ::1], float64[:, ::1]))(float64[:, :, ::1], '
+      'float64[:, :, ::1], float64[:, ::1])', cache=True, fastmath=_FASTMATH)
+def scaled_ratio_normal_equations(U, points, b):
+    """:func:`scaled_normal_equations` of rows in the depth-ratio form, without forming them.
+
+    Problem t's rows are ``A[2 j] = (u, 0, -x2 u)``, ``A[2 j + 1] = (0, u, -y2 u)``
+    with ``u = U[t, j]`` (12,) and ``(x2, y2) = points[t, j]``, and its
+    right-hand side ``b[t]`` (2 m,): the sums run on the 12 x 48 blocks of
+    :func:`_ratio_normal` (a ninth of the dense products). Returns the column
+    norms (B, 36), the scaled ``As^T As`` (B, 36, 36) and ``As^T b`` (B, 36),
+    a zero column keeping norm 1.
+    """
+    B, m = U.shape[:2]
+    p = 36
+    norms = np.empty((B, p))
+    normal = np.empty((B, p, p))
+    rhs = np.empty((B, p))
+    G = np.empty((12, 48))
+    v = np.empty(48)
+    for t in range(B):
+        N = normal[t]
+        _ratio_normal(U[t], b[t], points[t], m, G, v, N, rhs[t])
+        _scale_columns(N, rhs[t], norms[t])
+    return norms, normal, rhs
 
 
 @njit('Tuple((int64[::1], int64[::1]))(int64[:, :, ::1], int64[::1], int64)', cache=True)

@@ -262,21 +262,7 @@ class VisitedQueue:
         score = excitation(H_forward, config.excitation_length)
         phi = np.stack([visuomotor.motion_features(H_forward),
                         visuomotor.motion_features(invert_transform(H_forward))], axis=1)
-        # Every partner's targets at once: those the frame sees too, and where they moved.
-        sizes = np.array([len(old.ids) for old in partners])
-        bounds = np.concatenate([[0], np.cumsum(sizes)])
-        ids = np.concatenate([old.ids for old in partners])
-        s_old = np.concatenate([old.states for old in partners]).reshape(-1, 4)
-        at = np.minimum(np.searchsorted(frame.ids, ids), len(frame.ids) - 1)
-        seen = frame.ids[at] == ids                  # ids are sorted and unique in a frame
-        s_new = frame.states[at]
-        change = np.hypot(s_new[:, 0::2] - s_old[:, 0::2], s_new[:, 1::2] - s_old[:, 1::2])
-        seen_before = np.concatenate([[0], np.cumsum(seen)])
-        common = seen_before[bounds[1:]] - seen_before[bounds[:-1]]    # per partner
-        starts = np.stack([s_new, s_old], axis=1)
-        moved = [np.flatnonzero(seen & (change[:, c] >= config.min_pixel_change))
-                 for c in range(2)]
-        ends = [np.searchsorted(rows, bounds) for rows in moved]
+        common, starts, moved, ends = _partner_targets(frame, partners, config)
         for p in np.argsort(-score, kind='stable').tolist():
             old = partners[p]
             if score[p] < config.min_excitation:
@@ -297,6 +283,30 @@ class VisitedQueue:
                 if len(rows):
                     pairs.append(_paired_targets(c, starts[rows], phi[p]))
         return pairs, skipped
+
+
+def _partner_targets(frame, partners, config):
+    """Return every partner's targets that the frame sees too, and where they moved.
+
+    The queued frames' targets are stacked (ids sorted and unique in a
+    frame). Returns ``common`` (partners,): how many targets each shares with
+    ``frame``; ``starts`` (rows, 2, 4): the new and queued stereo states of
+    each stacked target; per camera the stacked rows that moved by at least
+    ``min_pixel_change`` (``moved``) and where each partner's begin in them
+    (``ends`` (partners + 1,)).
+    """
+    sizes = np.array([len(old.ids) for old in partners])
+    bounds = np.concatenate([[0], np.cumsum(sizes)])
+    ids = np.concatenate([old.ids for old in partners])
+    s_old = np.concatenate([old.states for old in partners]).reshape(-1, 4)
+    at = np.minimum(np.searchsorted(frame.ids, ids), len(frame.ids) - 1)
+    seen = frame.ids[at] == ids
+    s_new = frame.states[at]
+    change = np.hypot(s_new[:, 0::2] - s_old[:, 0::2], s_new[:, 1::2] - s_old[:, 1::2])
+    seen_before = np.concatenate([[0], np.cumsum(seen)])
+    moved = [np.flatnonzero(seen & (change[:, c] >= config.min_pixel_change)) for c in range(2)]
+    return (seen_before[bounds[1:]] - seen_before[bounds[:-1]], np.stack([s_new, s_old], axis=1),
+            moved, [np.searchsorted(rows, bounds) for rows in moved])
 
 
 def _paired_targets(camera, starts, phi):

@@ -333,8 +333,47 @@ def batch_solution(A, b, rcond):
     A = np.asarray(A, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
     lead, (m, p) = A.shape[:-2], A.shape[-2:]
-    norms, normal, rhs = kernels.scaled_normal_equations(
-        np.ascontiguousarray(A.reshape((-1, m, p))), np.ascontiguousarray(b.reshape((-1, m))))
+    return _solve_scaled(kernels.scaled_normal_equations(
+        np.ascontiguousarray(A.reshape((-1, m, p))), np.ascontiguousarray(b.reshape((-1, m)))),
+        m, rcond, lead)
+
+
+def ratio_batch_solution(U, points, b, rcond):
+    """:func:`batch_solution` of rows in the depth-ratio form, without forming the rows.
+
+    Sample j of a problem gives the rows ``(u, 0, -x2 u)`` and ``(0, u, -y2 u)``
+    (``visuomotor.ratio_regressor``'s with ``u = phi - phi(I)`` and the
+    after-point; the prediction rows with ``u = (phi - phi(I)) / D`` and the
+    predicted point), whose normal equations are summed on 12 x 48 blocks
+    (``kernels.scaled_ratio_normal_equations``).
+
+    Parameters
+    ----------
+    U : array, shape (..., m, 12)
+    points : array, shape (..., m, 2)
+        ``(x2, y2)`` of each sample.
+    b : array, shape (..., 2 m)
+        Right-hand sides, the sample's x row then its y row.
+    rcond : float
+
+    Returns
+    -------
+    theta, sigma, ok
+        As :func:`batch_solution` (p = 36).
+    """
+    U = np.asarray(U, dtype=np.float64)
+    lead, m = U.shape[:-2], U.shape[-2]
+    return _solve_scaled(kernels.scaled_ratio_normal_equations(
+        np.ascontiguousarray(U.reshape((-1, m, 12))),
+        np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape((-1, m, 2))),
+        np.ascontiguousarray(np.asarray(b, dtype=np.float64).reshape((-1, 2 * m)))),
+        2 * m, rcond, lead)
+
+
+def _solve_scaled(equations, m, rcond, lead):
+    """Solve scaled normal equations ``(norms, normal, rhs)`` of m rows each (batch_solution)."""
+    norms, normal, rhs = equations
+    p = rhs.shape[1]
     # A zero column keeps norm 1 and leaves a zero on the diagonal.
     enough = (m >= p) & np.all(np.diagonal(normal, axis1=1, axis2=2) > 0.0, axis=1)
     theta, sigma, state = kernels.solve_scaled(norms, normal, rhs, float(rcond))
