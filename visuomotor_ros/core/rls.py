@@ -243,35 +243,26 @@ class RLSBank:
         if np.any(bad):
             self.sigma[slots[bad]] = _repair(self.sigma[slots[bad]])
             self.repairs += int(bad.sum())
-        mean_square = square / np.maximum(live, 1)
-        started = self.updates[slots] == 0
-        self.noise[slots] = np.where(started & (self.noise[slots] == 0.0), mean_square,
-                                     0.98 * self.noise[slots] + 0.02 * mean_square)
-        self.updates[slots] += live
-        if self.change_threshold > 0.0:
-            self._detect(slots, np.where(live > 0, mean_square, self.fast[slots]), live)
+        alarm = kernels.record_rows(self.noise, self.updates, self.fast, self.quiet, slots,
+                                    np.ascontiguousarray(live, dtype=np.int64),
+                                    np.ascontiguousarray(square, dtype=np.float64), FAST,
+                                    self.change_threshold, self.change_cooldown)
+        if alarm.any():
+            self._alarm(slots[alarm])
         return int(live.sum())
 
-    def _detect(self, slots, mean_square, rows):
-        """Change detection: alarm on slots whose fast innovation average left the slow one."""
-        fast = np.where(self.fast[slots] > 0.0,
-                        (1.0 - FAST) * self.fast[slots] + FAST * mean_square, mean_square)
-        self.fast[slots] = fast
-        self.quiet[slots] += rows
-        alarm = ((self.quiet[slots] >= self.change_cooldown)
-                 & (fast > self.change_threshold * self.noise[slots]))
-        hit = slots[alarm]
-        if len(hit):
-            if self.change_reset == 'excited':
-                w, V = np.linalg.eigh(self.sigma[hit])
-                w = np.maximum(w, self.change_gain * w[:, :1])
-                self.sigma[hit] = np.matmul(V * w[:, None, :], np.swapaxes(V, 1, 2))
-            else:
-                self.sigma[hit] *= self.change_gain
-            self.last_alarms = hit
-            self.noise[hit] = fast[alarm]
-            self.quiet[hit] = 0
-            self.alarms += len(hit)
+    def _alarm(self, hit):
+        """Change detection's alarm on the slots ``hit``: reset Sigma, restart the slow average."""
+        if self.change_reset == 'excited':
+            w, V = np.linalg.eigh(self.sigma[hit])
+            w = np.maximum(w, self.change_gain * w[:, :1])
+            self.sigma[hit] = np.matmul(V * w[:, None, :], np.swapaxes(V, 1, 2))
+        else:
+            self.sigma[hit] *= self.change_gain
+        self.last_alarms = hit
+        self.noise[hit] = self.fast[hit]
+        self.quiet[hit] = 0
+        self.alarms += len(hit)
 
     def reset_covariance(self, slots, variance):
         """Covariance reset: ``Sigma = variance I`` for ``slots``, keeping their parameters."""
