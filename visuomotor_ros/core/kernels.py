@@ -290,39 +290,6 @@ def slot_fault(slots, active):
     return 0
 
 
-@njit('boolean[::1](float64[::1], int64[::1], float64[::1], int64[::1], int64[::1], '
-      'int64[::1], float64[::1], float64, float64, int64)', cache=True)
-def record_rows(noise, updates, fast, quiet, slots, live, square, fast_weight, threshold,
-                cooldown):
-    """Do the bank's book-keeping after an update (``rls.RLSBank.record``); return the alarms.
-
-    Per slot of ``slots`` (b,, distinct): the mean squared innovation of
-    its ``live`` rows enters the slow average ``noise`` (weight 0.02; the
-    first one starts it), ``updates`` counts the rows; with ``threshold > 0``
-    the fast average (weight ``fast_weight``, the slow one when no row was
-    live) and the rows since the last alarm (``quiet``) decide the alarm
-    (``quiet >= cooldown`` and ``fast > threshold * noise``), returned as a
-    mask (b,). The arrays are the bank's (capacity,).
-    """
-    b = slots.shape[0]
-    alarm = np.zeros(b, dtype=np.bool_)
-    for n in range(b):
-        s = slots[n]
-        mean_square = square[n] / max(live[n], 1)
-        if updates[s] == 0 and noise[s] == 0.0:
-            noise[s] = mean_square
-        else:
-            noise[s] = 0.98 * noise[s] + 0.02 * mean_square
-        updates[s] += live[n]
-        if threshold > 0.0:
-            value = mean_square if live[n] > 0 else fast[s]
-            fast[s] = (1.0 - fast_weight) * fast[s] + fast_weight * value if fast[s] > 0.0 \
-                else value
-            quiet[s] += live[n]
-            alarm[n] = quiet[s] >= cooldown and fast[s] > threshold * noise[s]
-    return alarm
-
-
 @njit(_BANK, cache=True)
 def bank_update(theta, sigma, slots, rows, innovations, lam, directional, max_trace):
     """Blocks of rank-1 updates (Eqs. 14, 16) of distinct ``slots`` of a bank, in place.
@@ -1429,3 +1396,36 @@ def identical_buffers(bits, rows, n):
             inverse[t] = u
             u += 1
     return first[:u].copy(), inverse
+
+
+@njit('boolean[::1](float64[::1], int64[::1], float64[::1], int64[::1], int64[::1], '
+      'int64[::1], float64[::1], float64, float64, int64)', cache=True)
+def record_rows(noise, updates, fast, quiet, slots, live, square, fast_weight, threshold,
+                cooldown):
+    """Do the bank's book-keeping after an update (``rls.RLSBank.record``); return the alarms.
+
+    Per slot of ``slots`` (b,, distinct): the mean squared innovation of
+    its ``live`` rows enters the slow average ``noise`` (weight 0.02; the
+    first one starts it), ``updates`` counts the rows; with ``threshold > 0``
+    the fast average (weight ``fast_weight``, the slow one when no row was
+    live) and the rows since the last alarm (``quiet``) decide the alarm
+    (``quiet >= cooldown`` and ``fast > threshold * noise``), returned as a
+    mask (b,). The arrays are the bank's (capacity,).
+    """
+    b = slots.shape[0]
+    alarm = np.zeros(b, dtype=np.bool_)
+    for n in range(b):
+        s = slots[n]
+        mean_square = square[n] / max(live[n], 1)
+        if updates[s] == 0 and noise[s] == 0.0:
+            noise[s] = mean_square
+        else:
+            noise[s] = 0.98 * noise[s] + 0.02 * mean_square
+        updates[s] += live[n]
+        if threshold > 0.0:
+            value = mean_square if live[n] > 0 else fast[s]
+            fast[s] = (1.0 - fast_weight) * fast[s] + fast_weight * value if fast[s] > 0.0 \
+                else value
+            quiet[s] += live[n]
+            alarm[n] = quiet[s] >= cooldown and fast[s] > threshold * noise[s]
+    return alarm
