@@ -523,6 +523,15 @@ def pending_due(slots, ticks, tick, max_block, max_delay, limit):
         due[n] = count[slots[n]] >= max_block or oldest[slots[n]] <= tick - max_delay
     if limit >= 0:
         index = np.flatnonzero(due)
+        ordered = True                  # the deferral appends: ticks come in order
+        for n in range(1, k):
+            if ticks[n] < ticks[n - 1]:
+                ordered = False
+                break
+        if ordered:
+            for n in range(limit // 2, index.shape[0]):
+                due[index[n]] = False
+            return due
         order = np.argsort(ticks[index], kind='mergesort')
         due[:] = False
         for n in range(min(limit // 2, index.shape[0])):
