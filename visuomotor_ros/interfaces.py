@@ -34,9 +34,13 @@ Each layout's parsing sits beside it (``*_from_message``), with the checks of
 the values parameters give in the same units (a pose, a workspace corner).
 """
 
+import struct
+
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
 import numpy as np
+from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import PointCloud2, PointField
+from std_msgs.msg import Header
 
 from visuomotor_ros.conversions import finite_values, InvalidMessage
 
@@ -58,8 +62,8 @@ def _layout(fields):
     return np.dtype([('id', '<u4'), ('values', '<f8', (len(fields) - 1,))])
 
 
-def table_message(fields, ids, values, stamp=None, frame_id=''):
-    """Return a PointCloud2 table: one point per id, ``values`` (n, len(fields) - 1) in order.
+def _table_rows(fields, ids, values):
+    """Return the packed rows (n,) of a table (:func:`_layout`) and whether all values are finite.
 
     Raises ``ValueError`` for wrong shapes, negative or duplicate ids.
     """
@@ -67,26 +71,179 @@ def table_message(fields, ids, values, stamp=None, frame_id=''):
     values = np.asarray(values, dtype=np.float64).reshape(len(ids), len(fields) - 1)
     if np.any(ids < 0) or len(np.unique(ids)) != len(ids):
         raise ValueError('target ids must be distinct and non-negative')
-    dtype = _layout(fields)
-    table = np.empty(len(ids), dtype=dtype)
+    table = np.empty(len(ids), dtype=_layout(fields))
     table['id'] = ids
     table['values'] = values
+    return table, bool(np.all(np.isfinite(values)))
+
+
+def _point_fields(fields):
+    """Return the PointFields of a table layout: ``id`` UINT32 at 0, FLOAT64 values from 4."""
+    return [PointField(name=fields[0], offset=0, datatype=PointField.UINT32, count=1)] + [
+        PointField(name=name, offset=4 + 8 * j, datatype=PointField.FLOAT64, count=1)
+        for j, name in enumerate(fields[1:])]
+
+
+def table_message(fields, ids, values, stamp=None, frame_id=''):
+    """Return a PointCloud2 table: one point per id, ``values`` (n, len(fields) - 1) in order.
+
+    Raises ``ValueError`` for wrong shapes, negative or duplicate ids.
+    """
+    table, dense = _table_rows(fields, ids, values)
     message = PointCloud2()
     if stamp is not None:
         message.header.stamp = stamp
     message.header.frame_id = frame_id
     message.height = 1
-    message.width = len(ids)
-    message.fields = [PointField(name=fields[0], offset=0, datatype=PointField.UINT32,
-                                 count=1)] + [
-        PointField(name=name, offset=4 + 8 * j, datatype=PointField.FLOAT64, count=1)
-        for j, name in enumerate(fields[1:])]
+    message.width = len(table)
+    message.fields = _point_fields(fields)
     message.is_bigendian = False
-    message.point_step = dtype.itemsize
-    message.row_step = dtype.itemsize * len(ids)
+    message.point_step = table.dtype.itemsize
+    message.row_step = table.dtype.itemsize * len(table)
     message.data = table.tobytes()
-    message.is_dense = bool(np.all(np.isfinite(values)))
+    message.is_dense = dense
     return message
+
+
+# -- a table's serialized form (CDR), written and read without a Python object per field -------
+#
+# The bytes rclpy's ``serialize_message`` gives a PointCloud2 (little-endian CDR, each value
+# aligned to its size from the start of the payload, after the 4-byte encapsulation header):
+# stamp (int32, uint32), frame_id (uint32 length with the NUL, chars, NUL), padding to 4,
+# height, width, the fields (uint32 count; per field its name as a string, padding, uint32
+# offset, uint8 datatype, padding, uint32 count), is_bigendian, padding, point_step,
+# row_step, data (uint32 length, bytes), is_dense. Every field block starts aligned to 4, so
+# a layout's field block is the same bytes in every message: built once per layout.
+_CDR_LE = b'\x00\x01\x00\x00'
+_PACKED = {}     # fields (tuple) -> PackedLayout
+
+
+class PackedLayout:
+    """A table layout's serialized field block, its PointFields and its value offsets.
+
+    Attributes
+    ----------
+    fields : tuple of str
+    block : bytes
+        The serialized ``fields`` sequence of every table of this layout (padding zero).
+    mask : array of uint8
+        0 at the block's padding bytes, 255 elsewhere (a writer may leave any bytes
+        in the padding: rclpy does).
+    point_fields : list of PointField
+        The same fields as messages (shared by the tables read through it: do not modify).
+    point_step : int
+    offsets : array of int, shape (len(fields),)
+        Byte offset of each field in a point.
+    """
+
+    def __init__(self, fields):
+        self.fields = tuple(fields)
+        self.point_fields = _point_fields(self.fields)
+        parts, masks = [struct.pack('<I', len(self.point_fields))], [b'\xff' * 4]
+        for field in self.point_fields:
+            name = field.name.encode() + b'\x00'
+            pad = -len(name) % 4
+            parts.append(struct.pack('<I', len(name)) + name + b'\x00' * pad)
+            parts.append(struct.pack('<IB3xI', field.offset, field.datatype, field.count))
+            masks.append(b'\xff' * (4 + len(name)) + b'\x00' * pad + b'\xff' * 5
+                         + b'\x00' * 3 + b'\xff' * 4)
+        self.block = b''.join(parts)
+        self.mask = np.frombuffer(b''.join(masks), dtype=np.uint8)
+        self._block = np.frombuffer(self.block, dtype=np.uint8)
+        self.point_step = _layout(self.fields).itemsize
+        self.offsets = np.array([f.offset for f in self.point_fields], dtype=np.int64)
+
+    def matches(self, view, at):
+        """Return whether the bytes of ``view`` (memoryview) from ``at`` hold this field block."""
+        if len(view) < at + len(self.block):
+            return False
+        got = np.frombuffer(view, dtype=np.uint8, count=len(self.block), offset=at)
+        return bool(np.array_equal(got & self.mask, self._block))
+
+
+def packed_layout(fields):
+    """Return the :class:`PackedLayout` of a table layout (built once per layout)."""
+    fields = tuple(fields)
+    if fields not in _PACKED:
+        _PACKED[fields] = PackedLayout(fields)
+    return _PACKED[fields]
+
+
+def table_bytes(fields, ids, values, stamp=None, frame_id=''):
+    """Return the serialized :func:`table_message` (the bytes rclpy's publish would send).
+
+    For ``Publisher.publish(bytes)``: the same bytes as
+    ``rclpy.serialization.serialize_message(table_message(...))``, without
+    building a PointField object per field (the PARAMETERS table has 86).
+    Raises ``ValueError`` as :func:`table_message`.
+    """
+    table, dense = _table_rows(fields, ids, values)
+    layout = packed_layout(fields)
+    frame = frame_id.encode() + b'\x00'
+    sec, nanosec = (stamp.sec, stamp.nanosec) if stamp is not None else (0, 0)
+    data = table.tobytes()
+    return b''.join((
+        _CDR_LE, struct.pack('<iII', sec, nanosec, len(frame)), frame,
+        b'\x00' * (-len(frame) % 4), struct.pack('<II', 1, len(table)), layout.block,
+        struct.pack('<?3xIII', False, layout.point_step, layout.point_step * len(table),
+                    len(data)), data, struct.pack('<?', dense)))
+
+
+class PackedTable:
+    """A PointCloud2 table read from its serialized bytes, in a layout of :func:`packed_layout`.
+
+    Has what :func:`table_from_message` and the nodes read of a PointCloud2
+    (``header``, ``height``, ``width``, ``fields``, ``is_bigendian``,
+    ``point_step``, ``row_step``, ``data``, ``is_dense``) and its ``layout``.
+    """
+
+    __slots__ = ('header', 'height', 'width', 'fields', 'is_bigendian', 'point_step',
+                 'row_step', 'data', 'is_dense', 'layout')
+
+
+def unpack_table(data, fields):
+    """Return the table of serialized PointCloud2 ``data`` (bytes), for ``fields``' layout.
+
+    A table whose field block is :func:`packed_layout`'s of ``fields`` (what
+    :func:`table_bytes` and :func:`table_message` write) is read as a
+    :class:`PackedTable`, its values left in the bytes; any other is
+    deserialized by rclpy into a PointCloud2, which :func:`table_from_message`
+    then checks as always; a PointCloud2 given (not bytes) is returned as it
+    is. Raises :class:`~visuomotor_ros.conversions.InvalidMessage` 'layout'
+    for bytes that are not a PointCloud2.
+    """
+    if isinstance(data, PointCloud2):
+        return data
+    layout = packed_layout(fields)
+    view = memoryview(data)
+    try:
+        if bytes(view[:4]) != _CDR_LE:
+            raise ValueError('not little-endian CDR')
+        sec, nanosec, size = struct.unpack_from('<iII', view, 4)
+        frame = bytes(view[16:16 + size])
+        at = 16 + size + (-(16 + size) % 4)     # height, after the padding
+        end = at + 8 + len(layout.block)
+        if size < 1 or frame[-1:] != b'\x00' or not layout.matches(view, at + 8):
+            raise ValueError('another layout')
+        height, width = struct.unpack_from('<II', view, at)
+        is_bigendian, point_step, row_step, length = struct.unpack_from('<?3xIII', view, end)
+        start = end + 16
+        if len(view) != start + length + 1:
+            raise ValueError('sizes do not add up')
+        header = Header(frame_id=frame[:-1].decode())
+        header.stamp.sec, header.stamp.nanosec = sec, nanosec
+    except (ValueError, struct.error, UnicodeDecodeError):
+        try:
+            return deserialize_message(bytes(view), PointCloud2)
+        except Exception as error:  # rclpy raises what its C layer reports
+            raise InvalidMessage('layout', 'not a serialized PointCloud2: %s' % error)
+    table = PackedTable()
+    table.header, table.height, table.width = header, height, width
+    table.fields, table.layout = layout.point_fields, layout
+    table.is_bigendian, table.point_step, table.row_step = is_bigendian, point_step, row_step
+    table.data = view[start:start + length]
+    table.is_dense = bool(view[start + length])
+    return table
 
 
 def table_from_message(message, fields):
@@ -98,10 +255,12 @@ def table_from_message(message, fields):
     fields may lie anywhere in a point (any offsets, other fields between):
     every value column is gathered from its offset in one indexing of the bytes.
     """
-    by_name = {f.name: f for f in message.fields}
-    if len(by_name) != len(message.fields):
+    layout = getattr(message, 'layout', None)  # a PackedTable: its fields are known
+    known = layout is not None and layout.fields == tuple(fields)
+    by_name = {} if known else {f.name: f for f in message.fields}
+    if not known and len(by_name) != len(message.fields):
         raise InvalidMessage('layout', 'table names a field twice')
-    missing = [name for name in fields if name not in by_name]
+    missing = [] if known else [name for name in fields if name not in by_name]
     if missing:
         raise InvalidMessage('layout', 'table lacks fields: %s' % ', '.join(missing))
     n = message.width
@@ -111,15 +270,20 @@ def table_from_message(message, fields):
     if len(message.data) != n * step or (n and step <= 0):
         raise InvalidMessage('layout', 'table data is %d bytes, expected width %d x point_step '
                              '%d' % (len(message.data), n, step))
-    offsets = np.empty(len(fields), dtype=np.int64)
-    types = (PointField.UINT32, PointField.FLOAT64)
-    for k, name in enumerate(fields):
-        field = by_name[name]
-        size = 4 if k == 0 else 8
-        if field.datatype != types[k > 0] or field.count != 1 or field.offset + size > step:
-            raise InvalidMessage('layout', 'table field %s has the wrong type, count or offset'
-                                 % name)
-        offsets[k] = field.offset
+    if known and step >= layout.point_step:
+        offsets = layout.offsets
+    else:
+        offsets = np.empty(len(fields), dtype=np.int64)
+        types = (PointField.UINT32, PointField.FLOAT64)
+        by_name = by_name or {f.name: f for f in message.fields}
+        for k, name in enumerate(fields):
+            field = by_name[name]
+            size = 4 if k == 0 else 8
+            if field.datatype != types[k > 0] or field.count != 1 \
+                    or field.offset + size > step:
+                raise InvalidMessage('layout', 'table field %s has the wrong type, count or '
+                                     'offset' % name)
+            offsets[k] = field.offset
     if not n:
         return np.zeros(0, dtype=np.int64), np.zeros((0, len(fields) - 1))
     data = np.frombuffer(message.data, dtype=np.uint8).reshape(n, step)

@@ -164,6 +164,7 @@ class ImageResidual:
         self.count = np.zeros(2)       # observations (forgotten ones decayed)
         self.observations = 0
         self._solved = None
+        self._corrected = None  # the last correct(): (states, the fit it used, answer)
         self._tiles = None     # a format-2 checkpoint's tile field (TileResidual)
 
     @property
@@ -256,8 +257,20 @@ class ImageResidual:
                                    0.1 * self.width)
 
     def correct(self, observed, iterations=3):
-        """Return the model points ``x_m`` (n, 4) with ``x_m + delta(x_m) = observed``."""
-        return fixed_point(self.offset, observed, iterations)
+        """Return the model points ``x_m`` (n, 4) with ``x_m + delta(x_m) = observed``.
+
+        The last answer is remembered: the same states (by value) under the same
+        fit (a frame's states rated, checked for mis-tracking, then learned) are
+        corrected once; a copy is handed out.
+        """
+        observed = check_finite('observed', observed, (None, 4))
+        key = (observed.shape, observed.tobytes(), iterations)
+        last = self._corrected
+        if last is not None and last[0] == key and last[1] is self._solved is not None:
+            return last[2].copy()
+        model = fixed_point(self.offset, observed, iterations)
+        self._corrected = (key, self._solved, model.copy())
+        return model
 
     def downweight(self, factor):
         """Multiply the field's statistics by ``factor`` in [0, 1] (after a change)."""
@@ -513,7 +526,7 @@ def _bending(grid):
 
 
 def parameters_through_field(theta, model, offset, jacobian):
-    """Carry a state's parameters (2, 36) through the residual field's local affine map.
+    """Carry states' parameters (..., 2, 36) through the residual field's local affine map.
 
     Near the model point ``x0`` the observed image is ``x = x0 + d + G (x_m - x0)``
     (``d`` the field's offset, ``G`` its Jacobian): an affine map of the
@@ -524,18 +537,24 @@ def parameters_through_field(theta, model, offset, jacobian):
 
     Parameters
     ----------
-    theta : array, shape (2, 36)
-        Pixel-unit parameters of the model state (NaN passes through).
-    model, offset : array, shape (4,)
-        The model state ``x0`` and ``delta(x0)``.
-    jacobian : array, shape (2, 2, 2)
+    theta : array, shape (..., 2, 36)
+        Pixel-unit parameters of the model states (NaN passes through).
+    model, offset : array, shape (..., 4)
+        The model states ``x0`` and ``delta(x0)``.
+    jacobian : array, shape (..., 2, 2, 2)
         ``G`` per camera.
+
+    The leading axes (one state, or n at once) are the same for every argument.
     """
     out = np.array(theta, dtype=np.float64)
     for c in range(2):
-        G = np.eye(2) + jacobian[c]
-        b = offset[2 * c:2 * c + 2] - jacobian[c] @ model[2 * c:2 * c + 2]
-        x, y, z = theta[c, :12], theta[c, 12:24], theta[c, 24:]
-        out[c, :12] = G[0, 0] * x + G[0, 1] * y + b[0] * z
-        out[c, 12:24] = G[1, 0] * x + G[1, 1] * y + b[1] * z
+        J = jacobian[..., c, :, :]
+        x0, y0 = model[..., 2 * c], model[..., 2 * c + 1]
+        b0 = offset[..., 2 * c] - (J[..., 0, 0] * x0 + J[..., 0, 1] * y0)
+        b1 = offset[..., 2 * c + 1] - (J[..., 1, 0] * x0 + J[..., 1, 1] * y0)
+        x, y, z = theta[..., c, :12], theta[..., c, 12:24], theta[..., c, 24:]
+        out[..., c, :12] = ((1.0 + J[..., 0, 0, None]) * x + J[..., 0, 1, None] * y
+                            + b0[..., None] * z)
+        out[..., c, 12:24] = (J[..., 1, 0, None] * x + (1.0 + J[..., 1, 1, None]) * y
+                              + b1[..., None] * z)
     return out

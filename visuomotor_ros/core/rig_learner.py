@@ -156,9 +156,8 @@ class RigLearner:
             return self.rows(self.rig.parameters, (2, 36), states)
         model = self.field.correct(states)
         theta = self.rows(self.rig.parameters, (2, 36), model)
-        offset, jacobian = self.field.offset(model), self.field.jacobian(model)
-        return np.stack([parameters_through_field(theta[n], model[n], offset[n], jacobian[n])
-                         for n in range(len(states))])
+        return parameters_through_field(theta, model, self.field.offset(model),
+                                        self.field.jacobian(model))
 
     def sigma_px(self, states):
         """Return the rig model's predicted pixel deviation (n, 2) of states (n, 4); NaN: none."""

@@ -48,7 +48,8 @@ from visuomotor_ros.core.geometry import invert_transform
 from visuomotor_ros.core.learner import LearnerConfig, MODES, VisuomotorLearner
 from visuomotor_ros.core.rig import RigConfig
 from visuomotor_ros.interfaces import (features_from_message, PARAMETERS, PREDICTED_FEATURES,
-                                       table_message)
+                                       STEREO_FEATURES, table_bytes, table_message,
+                                       unpack_table)
 from visuomotor_ros.markers import publish_learner_markers
 from visuomotor_ros.nodes.common import (param, PARAMETERS_REFUSED, RateLimitedLogger, run,
                                          SpecParameters, TimeGuard, updated)
@@ -271,9 +272,10 @@ class LearnerNode(SpecParameters, Node):
         self.markers_pub = self.create_publisher(MarkerArray, 'visuomotor/markers', 10)
         self.poses = PoseBuffer(self, p, self.log, self._on_pose, self.time, detailed=True)
         # While a frame is learned from, at most waiting_frames features messages wait
-        # (here, and for their hand pose).
+        # (here, and for their hand pose). Taken serialized: unpack_table reads the table
+        # without a Python object per field.
         self.create_subscription(PointCloud2, p.features_topic, self._on_features,
-                                 QoSProfile(depth=p.waiting_frames))
+                                 QoSProfile(depth=p.waiting_frames), raw=True)
         self.create_service(Trigger, '~/save', self._on_save)
         self.create_service(Trigger, '~/reset', self._on_reset)
         self.create_timer(p.diagnostics_period, self._publish_diagnostics)
@@ -285,7 +287,12 @@ class LearnerNode(SpecParameters, Node):
 
     # -- callbacks ---------------------------------------------------------------------------
     def _on_features(self, message):
-        """Check the features, then learn from them once their hand pose is known."""
+        """Check the features (a PointCloud2 or its bytes), then learn once their pose is known."""
+        try:
+            message = unpack_table(message, STEREO_FEATURES)
+        except InvalidMessage as error:
+            self._refuse(error.kind, 0, error)
+            return
         stamp = nanoseconds_from_stamp(message.header.stamp)
         try:
             features = features_from_message(message, self.params.image_width,
@@ -385,8 +392,9 @@ class LearnerNode(SpecParameters, Node):
             self.previous = None
         ros_stamp = stamp_from_nanoseconds(stamp)
         ids, rows, mistracked = parameter_rows(self.learner, features, pose)
-        self.parameters_pub.publish(table_message(PARAMETERS, ids, rows, ros_stamp,
-                                                  header.frame_id))
+        # Serialized here (table_bytes): rclpy would convert a PointField object per field.
+        self.parameters_pub.publish(table_bytes(PARAMETERS, ids, rows, ros_stamp,
+                                                header.frame_id))
         if mistracked:
             self.log.warn('targets_mistracked', 'targets %s at %d ns are far from where the rig '
                           'model images them (a jump or a wrong id): rated with confidence 0'

@@ -56,9 +56,10 @@ from std_srvs.srv import Trigger
 from visuomotor_ros.conversions import (nanoseconds_from_stamp, pose_stamped_from_transform,
                                         stamp_from_nanoseconds)
 from visuomotor_ros.core.solver import LOSSES
-from visuomotor_ros.interfaces import (corner_refusal, features_from_message,
+from visuomotor_ros.interfaces import (corner_refusal, features_from_message, PARAMETERS,
                                        parameters_from_message, pose_values_refusal,
-                                       predicted_after, SERVO_PREDICTION, table_message)
+                                       predicted_after, SERVO_PREDICTION, STEREO_FEATURES,
+                                       table_message, unpack_table)
 from visuomotor_ros.nodes.common import (param, PARAMETERS_REFUSED, RateLimitedLogger, run,
                                          SpecParameters, updated, workspace_refusal)
 from visuomotor_ros.nodes.poses import KinematicsParams, PoseBuffer
@@ -222,10 +223,12 @@ class ServoNode(SpecParameters, Node):
         self.predicted_pub = self.create_publisher(PointCloud2, 'servo/predicted', 10)
         self.diagnostics_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
         self.poses = PoseBuffer(self, p, self.log)
+        # Features and parameters are taken serialized: unpack_table reads a table without a
+        # Python object per field (the parameters have 82).
         self.create_subscription(PointCloud2, p.features_topic, self._on_features,
-                                 QoSProfile(depth=5))
+                                 QoSProfile(depth=5), raw=True)
         self.create_subscription(PointCloud2, p.parameters_topic, self._on_parameters,
-                                 QoSProfile(depth=5))
+                                 QoSProfile(depth=5), raw=True)
         self.create_subscription(PointCloud2, p.goal_features_topic, self._on_goal_features,
                                  QoSProfile(depth=5))
         self.create_subscription(
@@ -295,6 +298,7 @@ class ServoNode(SpecParameters, Node):
     def _on_features(self, message):
         p = self.params
         try:
+            message = unpack_table(message, STEREO_FEATURES)   # a PointCloud2 or its bytes
             features = features_from_message(message, p.image_width, p.image_height)
         except ValueError as error:
             self.log.warn('rejected features', 'features rejected: %s' % error)
@@ -306,6 +310,7 @@ class ServoNode(SpecParameters, Node):
     def _on_parameters(self, message):
         p = self.params
         try:
+            message = unpack_table(message, PARAMETERS)        # a PointCloud2 or its bytes
             table = parameters_from_message(message, p.image_width, p.image_height)
         except ValueError as error:
             self.log.warn('rejected parameters', 'parameters rejected: %s' % error)

@@ -14,8 +14,9 @@ information form. Its rooms:
 - :mod:`.config`: :class:`RigConfig` (every setting, validated),
   :class:`RigStep` and :class:`RigStatus` (what it reports);
 - :mod:`.camera`: the lens model (OpenCV's plumb_bob, as
-  ``cv2.projectPoints``), projection with its Jacobians, triangulation and
-  Eq. 11's parameters through the local affine linearisation of the lens;
+  ``cv2.projectPoints``), projection with its Jacobians and triangulation
+  (both compiled), and Eq. 11's parameters through the local affine
+  linearisation of the lens;
 - :mod:`.window`: the bounded window of frames (the most recent ones plus
   keyframes kept for their diversity of hand poses) and the bounded table of
   targets (least recently seen evicted first);

@@ -92,8 +92,126 @@ def intrinsic_matrix(k):
     return K
 
 
+def rq(A):
+    """Return ``K, R`` with ``A = K R`` (3, 3), K upper triangular with a positive diagonal."""
+    flip = np.eye(3)[::-1]
+    Q, U = np.linalg.qr((flip @ A).T)
+    K = flip @ U.T @ flip
+    R = flip @ Q.T
+    signs = np.diag(np.sign(np.diag(K)))
+    return K @ signs, signs @ R
+
+
+def camera_from_matrix(M):
+    """Return ``k`` (5,), ``R`` (3, 3), ``t`` (3,) of a projective camera ``M`` (3, 4).
+
+    ``M`` is scaled so that ``M[:, :3] = K R`` with ``det R = +1`` and
+    ``K[2, 2] = 1`` (its sign fixed by ``det M[:, :3] > 0``).
+    """
+    M = np.asarray(M, dtype=np.float64)
+    if np.linalg.det(M[:, :3]) < 0.0:
+        M = -M
+    K, R = rq(M[:, :3])
+    t = np.linalg.solve(K, M[:, 3])
+    K = K / K[2, 2]
+    return np.array([K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]]), R, t
+
+
+@njit(inline='always')
+def _distort_one(x, y, d):
+    """Return plumb_bob's ``(xd, yd)`` of one point and its Jacobian entries (a, b, c).
+
+    ``[[a, b], [b, c]]`` is :func:`distort`'s ``J_x`` (symmetric).
+    """
+    k1, k2, p1, p2 = d[0], d[1], d[2], d[3]
+    xx, yy, xy = x * x, y * y, x * y
+    r2 = xx + yy
+    radial = 1.0 + r2 * (k1 + r2 * k2)
+    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
+    yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
+    slope = 2.0 * (k1 + 2.0 * k2 * r2)
+    a = radial + xx * slope + 2.0 * p1 * y + 6.0 * p2 * x
+    b = xy * slope + 2.0 * p1 * x + 2.0 * p2 * y
+    c = radial + yy * slope + 6.0 * p1 * y + 2.0 * p2 * x
+    return xd, yd, a, b, c
+
+
+@njit(inline='always')
+def _project_one(k, R, t, d, c, P, slot, uv, Jc, JP, mode):
+    """Project one hand-frame point P (3,) through camera c; write its rows; return its depth.
+
+    ``uv`` gets the pixels in its entries ``2 slot, 2 slot + 1``; with ``mode``
+    1 also ``JP`` those rows of ``d uv / d P`` (3 columns), with ``mode`` 2 also
+    ``Jc`` the block of those rows and columns ``15 slot ..`` of ``d uv / d``
+    (fx, fy, skew, cx, cy, dw, dt, k1, k2, p1, p2), where the pose moves as
+    ``R <- exp([dw]x) R, t <- t + dt``.
+    """
+    a0 = R[c, 0, 0] * P[0] + R[c, 0, 1] * P[1] + R[c, 0, 2] * P[2]     # R P
+    a1 = R[c, 1, 0] * P[0] + R[c, 1, 1] * P[1] + R[c, 1, 2] * P[2]
+    a2 = R[c, 2, 0] * P[0] + R[c, 2, 1] * P[1] + R[c, 2, 2] * P[2]
+    z = a2 + t[c, 2]
+    u, v = (a0 + t[c, 0]) / z, (a1 + t[c, 1]) / z                       # x_n
+    xd, yd, jxx, jxy, jyy = _distort_one(u, v, d[c])                   # J_x symmetric
+    fx, fy, s = k[c, 0], k[c, 1], k[c, 2]
+    uv[2 * slot] = fx * xd + s * yd + k[c, 3]
+    uv[2 * slot + 1] = fy * yd + k[c, 4]
+    if mode == 0:
+        return z
+    m00, m01 = fx * jxx + s * jxy, fx * jxy + s * jyy                    # K2 J_x
+    m10, m11 = fy * jxy, fy * jyy
+    iz = 1.0 / z
+    q0 = (m00 * iz, m01 * iz, m00 * (-u * iz) + m01 * (-v * iz))          # d uv / d P_C
+    q1 = (m10 * iz, m11 * iz, m10 * (-u * iz) + m11 * (-v * iz))
+    r0 = 2 * slot
+    for j in range(3):
+        JP[r0, j] = q0[0] * R[c, 0, j] + q0[1] * R[c, 1, j] + q0[2] * R[c, 2, j]
+        JP[r0 + 1, j] = q1[0] * R[c, 0, j] + q1[1] * R[c, 1, j] + q1[2] * R[c, 2, j]
+    if mode == 1:
+        return z
+    o = N_CAMERA * slot
+    for row in range(2):
+        # d P_C / d dw = -[R P]x: d uv / d dw = cross(R P, the row of d uv / d P_C)
+        r, q = r0 + row, q0 if row == 0 else q1
+        Jc[r, o + 5] = a1 * q[2] - a2 * q[1]
+        Jc[r, o + 6] = a2 * q[0] - a0 * q[2]
+        Jc[r, o + 7] = a0 * q[1] - a1 * q[0]
+        Jc[r, o + 8], Jc[r, o + 9], Jc[r, o + 10] = q[0], q[1], q[2]
+    Jc[r0, o + 0], Jc[r0, o + 2], Jc[r0, o + 3] = xd, yd, 1.0
+    Jc[r0 + 1, o + 1], Jc[r0 + 1, o + 4] = yd, 1.0
+    # K2 times d x_d / d (k1, k2, p1, p2)
+    uu, vv, w = u * u, v * v, u * v
+    r2 = uu + vv
+    dx = (u * r2, u * r2 * r2, 2.0 * w, r2 + 2.0 * uu)
+    dy = (v * r2, v * r2 * r2, r2 + 2.0 * vv, 2.0 * w)
+    for j in range(4):
+        Jc[r0, o + 11 + j] = fx * dx[j] + s * dy[j]
+        Jc[r0 + 1, o + 11 + j] = fy * dy[j]
+    return z
+
+
+@njit('Tuple((float64[:, :, ::1], float64[:, ::1], float64[:, :, :, ::1], '
+      'float64[:, :, :, ::1]))(float64[:, ::1], float64[:, :, ::1], float64[:, ::1], '
+      'float64[:, ::1], float64[:, :, ::1], int64)', cache=True, error_model='numpy')
+def _project(k, R, t, d, P, mode):
+    """Compiled :func:`project` of m cameras (m, ...) and their points P (m, n, 3)."""
+    m, n = P.shape[0], P.shape[1]
+    uv, z = np.empty((m, n, 2)), np.empty((m, n))
+    J = np.zeros((m, n if mode == 2 else 0, 2, N_CAMERA))
+    JP = np.zeros((m, n if mode >= 1 else 0, 2, 3))
+    jc, jp = np.zeros((2, N_CAMERA)), np.zeros((2, 3))     # rows not asked for
+    for c in range(m):
+        for i in range(n):
+            z[c, i] = _project_one(k, R, t, d, c, P[c, i], 0, uv[c, i],
+                                   J[c, i] if mode == 2 else jc,
+                                   JP[c, i] if mode >= 1 else jp, mode)
+    return uv, z, J, JP
+
+
 def project(k, R, t, d, P, jacobian=False):
     """Project hand-frame points through cameras (K, ^C E_S, distortion), as cv2.projectPoints.
+
+    Compiled, per camera and point: ``P_C = R P + t``, ``x_n = P_C[:2] /
+    P_C[2]``, ``u = K [distort(x_n); 1]``.
 
     Parameters
     ----------
@@ -120,120 +238,59 @@ def project(k, R, t, d, P, jacobian=False):
     J_point : array, shape (..., n, 2, 3)
         With respect to P (only with ``jacobian``; after ``depth`` with ``'point'``).
     """
-    RP = P @ np.swapaxes(R, -1, -2)
-    Pc = RP + t[..., None, :]
-    z = Pc[..., 2]
-    xn = Pc[..., :2] / z[..., None]
+    k = np.asarray(k, dtype=np.float64)
+    lead = k.shape[:-1]
+    P = np.asarray(P, dtype=np.float64)
+    n = P.shape[-2]
+    P = np.array(np.broadcast_to(P, lead + (n, 3)), order='C').reshape(-1, n, 3)
+    cams = [np.ascontiguousarray(a, dtype=np.float64).reshape((-1,) + shape)
+            for a, shape in ((k, (5,)), (R, (3, 3)), (t, (3,)), (d, (4,)))]
+    mode = 1 if jacobian == 'point' else 2 if jacobian else 0
+    uv, z, J, JP = _project(*cams, P, mode)
+    uv, z = uv.reshape(lead + (n, 2)), z.reshape(lead + (n,))
     if not jacobian:
-        return _pixels(k, distort(xn, d, jacobian=False)), z
+        return uv, z
+    JP = JP.reshape(lead + (n, 2, 3))
     if jacobian == 'point':
-        xd, J_x = distort(xn, d, jacobian='x')
-        return _pixels(k, xd), z, _point_jacobian(k, xn, z, J_x) @ R[..., None, :, :]
-    xd, J_x, J_d = distort(xn, d)
-    J_Pc = _point_jacobian(k, xn, z, J_x)
-    J = _camera_jacobian(k, RP, xd, J_Pc, J_d)
-    return _pixels(k, xd), z, J, J_Pc @ R[..., None, :, :]
-
-
-def _pixels(k, xd):
-    """Return the pixels (..., n, 2) ``K [xd; 1]`` of distorted normalised points (..., n, 2)."""
-    fx, fy, s, cx, cy = (k[..., i, None] for i in range(5))
-    uv = np.empty_like(xd)
-    uv[..., 0] = fx * xd[..., 0] + s * xd[..., 1] + cx
-    uv[..., 1] = fy * xd[..., 1] + cy
-    return uv
-
-
-def _point_jacobian(k, xn, z, J_x):
-    """Return ``d uv / d P_C`` (..., n, 2, 3) of :func:`project`.
-
-    ``xn`` are the undistorted normalised points, ``z`` the depths, ``J_x``
-    :func:`distort`'s Jacobian.
-    """
-    K2 = _focal_block(k)
-    inverse_z = 1.0 / z
-    J_proj = np.zeros(z.shape + (2, 3))  # d xn / d Pc
-    J_proj[..., 0, 0] = inverse_z
-    J_proj[..., 1, 1] = inverse_z
-    J_proj[..., :, 2] = -xn * inverse_z[..., None]
-    return (K2 @ J_x) @ J_proj
-
-
-def _focal_block(k):
-    """Return K's upper-left 2x2 block (..., 1, 2, 2) of ``k`` (..., 5)."""
-    K2 = np.zeros(k.shape[:-1] + (2, 2))
-    K2[..., 0, 0], K2[..., 0, 1], K2[..., 1, 1] = k[..., 0], k[..., 2], k[..., 1]
-    return K2[..., None, :, :]
-
-
-def _camera_jacobian(k, RP, xd, J_Pc, J_d):
-    """Return :func:`project`'s ``J_camera`` (..., n, 2, 15).
-
-    ``RP`` is ``R P`` (..., n, 3), ``xd`` the distorted normalised points,
-    ``J_Pc`` from :func:`_point_jacobian`, ``J_d`` :func:`distort`'s Jacobian.
-    """
-    J = np.zeros(J_Pc.shape[:-2] + (2, N_CAMERA))
-    J[..., 0, 0] = xd[..., 0]
-    J[..., 1, 1] = xd[..., 1]
-    J[..., 0, 2] = xd[..., 1]
-    J[..., 0, 3] = 1.0
-    J[..., 1, 4] = 1.0
-    # d Pc / d dw = -[R P]x, so d uv / d dw = J_Pc @ -[RP]x = cross(RP, rows of J_Pc).
-    a0, a1, a2 = (RP[..., None, i] for i in range(3))
-    J[..., :, 5] = a1 * J_Pc[..., 2] - a2 * J_Pc[..., 1]
-    J[..., :, 6] = a2 * J_Pc[..., 0] - a0 * J_Pc[..., 2]
-    J[..., :, 7] = a0 * J_Pc[..., 1] - a1 * J_Pc[..., 0]
-    J[..., :, T_SLICE] = J_Pc
-    J[..., :, D_SLICE] = _focal_block(k) @ J_d
-    return J
-
-
-def rq(A):
-    """Return ``K, R`` with ``A = K R`` (3, 3), K upper triangular with a positive diagonal."""
-    flip = np.eye(3)[::-1]
-    Q, U = np.linalg.qr((flip @ A).T)
-    K = flip @ U.T @ flip
-    R = flip @ Q.T
-    signs = np.diag(np.sign(np.diag(K)))
-    return K @ signs, signs @ R
-
-
-def camera_from_matrix(M):
-    """Return ``k`` (5,), ``R`` (3, 3), ``t`` (3,) of a projective camera ``M`` (3, 4).
-
-    ``M`` is scaled so that ``M[:, :3] = K R`` with ``det R = +1`` and
-    ``K[2, 2] = 1`` (its sign fixed by ``det M[:, :3] > 0``).
-    """
-    M = np.asarray(M, dtype=np.float64)
-    if np.linalg.det(M[:, :3]) < 0.0:
-        M = -M
-    K, R = rq(M[:, :3])
-    t = np.linalg.solve(K, M[:, 3])
-    K = K / K[2, 2]
-    return np.array([K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2]]), R, t
+        return uv, z, JP
+    return uv, z, J.reshape(lead + (n, 2, N_CAMERA)), JP
 
 
 # ------------------------------------------------------------------ the stereo pair
+@njit('Tuple((float64[:, ::1], float64[:, :, ::1], float64[:, :, ::1]))(float64[:, ::1], '
+      'float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[:, ::1], int64)',
+      cache=True, error_model='numpy')
+def _stereo(k, R, t, d, P, mode):
+    """Compiled :func:`stereo` of contiguous cameras and points (n, 3); ``mode`` 0, 1 or 2."""
+    n = P.shape[0]
+    uv = np.empty((n, 4))
+    JP = np.zeros((n if mode >= 1 else 0, 4, 3))
+    Jc = np.zeros((n if mode == 2 else 0, 4, 2 * N_CAMERA))
+    jp, jc = np.zeros((4, 3)), np.zeros((4, 2 * N_CAMERA))     # rows not asked for
+    for i in range(n):
+        for c in range(2):
+            _project_one(k, R, t, d, c, P[i], c, uv[i], Jc[i] if mode == 2 else jc,
+                         JP[i] if mode >= 1 else jp, mode)
+    return uv, Jc, JP
+
+
 def stereo(cams, P, jacobian=False):
     """Return the stereo points (n, 4) of hand-frame points P (n, 3) under both cameras.
 
-    With ``jacobian`` also the derivatives (n, 4, 30) with respect to both
-    cameras' parameters (block diagonal) and (n, 4, 3) with respect to P; with
-    ``jacobian='point'`` only the latter.
+    :func:`project` through both cameras, compiled in one pass. With
+    ``jacobian`` also the derivatives (n, 4, 30) with respect to both cameras'
+    parameters (block diagonal, each camera's as :func:`project`'s) and
+    (n, 4, 3) with respect to P; with ``jacobian='point'`` only the latter.
     """
-    k, R, t, d = cams
-    out = project(k, R, t, d, P, jacobian)
-    n = len(P)
-    uv = out[0].transpose(1, 0, 2).reshape(n, 4)
+    k, R, t, d = (np.ascontiguousarray(a, dtype=np.float64) for a in cams)
+    P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3)
+    mode = 1 if jacobian == 'point' else 2 if jacobian else 0
+    uv, Jc, JP = _stereo(k, R, t, d, P, mode)
     if not jacobian:
         return uv
     if jacobian == 'point':
-        return uv, out[2].transpose(1, 0, 2, 3).reshape(n, 4, 3)
-    J, JP = out[2], out[3]
-    Jc = np.zeros((n, 4, 2 * N_CAMERA))
-    Jc[:, :2, :N_CAMERA] = J[0]
-    Jc[:, 2:, N_CAMERA:] = J[1]
-    return uv, Jc, JP.transpose(1, 0, 2, 3).reshape(n, 4, 3)
+        return uv, JP
+    return uv, Jc, JP
 
 
 def valid(cams):
@@ -261,25 +318,6 @@ def normalised(cams, states):
     y = (uv[..., 1] - k[..., 4]) / k[..., 1]
     x = (uv[..., 0] - k[..., 3] - k[..., 2] * y) / k[..., 0]
     return np.stack([x, y], axis=-1)
-
-
-@njit(inline='always')
-def _distort_one(x, y, d):
-    """Return plumb_bob's ``(xd, yd)`` of one point and its Jacobian entries (a, b, c).
-
-    ``[[a, b], [b, c]]`` is :func:`distort`'s ``J_x`` (symmetric).
-    """
-    k1, k2, p1, p2 = d[0], d[1], d[2], d[3]
-    xx, yy, xy = x * x, y * y, x * y
-    r2 = xx + yy
-    radial = 1.0 + r2 * (k1 + r2 * k2)
-    xd = x * radial + 2.0 * p1 * xy + p2 * (r2 + 2.0 * xx)
-    yd = y * radial + p1 * (r2 + 2.0 * yy) + 2.0 * p2 * xy
-    slope = 2.0 * (k1 + 2.0 * k2 * r2)
-    a = radial + xx * slope + 2.0 * p1 * y + 6.0 * p2 * x
-    b = xy * slope + 2.0 * p1 * x + 2.0 * p2 * y
-    c = radial + yy * slope + 6.0 * p1 * y + 2.0 * p2 * x
-    return xd, yd, a, b, c
 
 
 @njit(inline='always')
@@ -452,21 +490,49 @@ class LastTriangulation:
         return self._value[0].copy(), self._value[1].copy()
 
 
-def local_affine(cams, c, P):
-    """Return the affine maps (n, 3, 3), undistorted to distorted pixels, linearised at P."""
-    k, R, t, d = (a[c] for a in cams)
-    Pc = P @ R.T + t
-    xn = Pc[:, :2] / Pc[:, 2:3]
-    xd, J_x = distort(xn, d, jacobian='x')
-    K2 = np.array([[k[0], k[2]], [0.0, k[1]]])
-    Jh = K2 @ J_x @ np.linalg.inv(K2)
-    undistorted = xn @ K2.T + k[3:5]
-    distorted = xd @ K2.T + k[3:5]
-    A = np.zeros((len(P), 3, 3))
-    A[:, :2, :2] = Jh
-    A[:, :2, 2] = distorted - np.einsum('nij,nj->ni', Jh, undistorted)
-    A[:, 2, 2] = 1.0
+@njit('float64[:, :, :, ::1](float64[:, ::1], float64[:, :, ::1], float64[:, ::1], '
+      'float64[:, ::1], float64[:, ::1])', cache=True, error_model='numpy')
+def _local_affines(k, R, t, d, P):
+    """Compiled :func:`local_affines` of contiguous cameras at points P (n, 3): (2, n, 3, 3)."""
+    n = P.shape[0]
+    A = np.zeros((2, n, 3, 3))
+    for c in range(2):
+        fx, fy, s, cx, cy = k[c, 0], k[c, 1], k[c, 2], k[c, 3], k[c, 4]
+        i00, i01, i11 = 1.0 / fx, -s / (fx * fy), 1.0 / fy             # K2^-1
+        for i in range(n):
+            z = R[c, 2, 0] * P[i, 0] + R[c, 2, 1] * P[i, 1] + R[c, 2, 2] * P[i, 2] + t[c, 2]
+            u = (R[c, 0, 0] * P[i, 0] + R[c, 0, 1] * P[i, 1] + R[c, 0, 2] * P[i, 2]
+                 + t[c, 0]) / z
+            v = (R[c, 1, 0] * P[i, 0] + R[c, 1, 1] * P[i, 1] + R[c, 1, 2] * P[i, 2]
+                 + t[c, 1]) / z
+            xd, yd, jxx, jxy, jyy = _distort_one(u, v, d[c])
+            m00, m01 = fx * jxx + s * jxy, fx * jxy + s * jyy                # K2 J_x
+            m10, m11 = fy * jxy, fy * jyy
+            h00, h01 = m00 * i00, m00 * i01 + m01 * i11                      # K2 J_x K2^-1
+            h10, h11 = m10 * i00, m10 * i01 + m11 * i11
+            pu, pv = fx * u + s * v + cx, fy * v + cy                        # undistorted px
+            qu, qv = fx * xd + s * yd + cx, fy * yd + cy                     # distorted px
+            A[c, i, 0, 0], A[c, i, 0, 1], A[c, i, 0, 2] = h00, h01, qu - (h00 * pu + h01 * pv)
+            A[c, i, 1, 0], A[c, i, 1, 1], A[c, i, 1, 2] = h10, h11, qv - (h10 * pu + h11 * pv)
+            A[c, i, 2, 2] = 1.0
     return A
+
+
+def local_affines(cams, P):
+    """Return both cameras' affine maps (2, n, 3, 3), undistorted to distorted pixels, at P.
+
+    Per camera (compiled): the lens linearised at P's image, ``J = K2 J_x
+    K2^-1`` (``K2`` the upper-left 2x2 block of K, ``J_x`` the Jacobian of
+    :func:`distort` at the normalised point), and the offset that maps P's
+    undistorted pixel onto its distorted one.
+    """
+    k, R, t, d = (np.ascontiguousarray(a, dtype=np.float64) for a in cams)
+    return _local_affines(k, R, t, d, np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3))
+
+
+def local_affine(cams, c, P):
+    """Return camera c's affine maps (n, 3, 3) of :func:`local_affines`."""
+    return local_affines(cams, P)[c]
 
 
 def parameters(cams, P):
@@ -480,7 +546,8 @@ def parameters(cams, P):
     ``c4 = 0``.
     """
     M = pinhole(cams)
+    A = local_affines(cams, P)
     theta = np.empty((len(P), 2, visuomotor.N_PARAMETERS))
     for c in range(2):
-        theta[:, c] = visuomotor.parameters_from_camera(local_affine(cams, c, P) @ M[c], P)
+        theta[:, c] = visuomotor.parameters_from_camera(A[c] @ M[c], P)
     return theta

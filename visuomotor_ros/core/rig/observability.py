@@ -9,10 +9,11 @@ predictions of newly arriving frames (:mod:`.change`).
 import math
 
 import numpy as np
+from numba import njit
 
 from visuomotor_ros.core import visuomotor
 from visuomotor_ros.core.geometry import rotation_angle
-from visuomotor_ros.core.rig.camera import stereo
+from visuomotor_ros.core.rig.camera import _project_one, _solve3, N_CAMERA
 
 
 def reference_transforms():
@@ -90,32 +91,85 @@ class Excitation:
                 % (self.spread(frames), config.min_rotation))
 
 
+@njit('float64[:, ::1](float64[:, ::1], float64[:, :, ::1], float64[:, ::1], '
+      'float64[:, ::1], float64[:, ::1], float64[:, :, ::1], float64[:, ::1], boolean[::1])',
+      cache=True, error_model='numpy')
+def _sigma_of(k, R, t, d, covariance, references, P, ok):
+    """Compiled :func:`sigma_of` of contiguous cameras, points (n, 3) and motions (m, 4, 4)."""
+    n, m, p = P.shape[0], references.shape[0], 2 * N_CAMERA
+    sigma = np.full((n, 2), np.inf)
+    uv, Jt, JP = np.empty(4), np.zeros((4, p)), np.zeros((4, 3))
+    Jq, JQ = np.zeros((4, p)), np.zeros((4, 3))
+    N, g, x = np.empty((3, 3)), np.empty(3), np.empty(3)
+    dP = np.empty((3, p))           # d P / d cameras: the point moving with the cameras
+    B, total, row = np.empty((4, 3)), np.empty(p), np.empty(p)
+    Q = np.empty(3)
+    for i in range(n):
+        if not ok[i]:
+            continue
+        for c in range(2):
+            _project_one(k, R, t, d, c, P[i], c, uv, Jt, JP, 2)
+        for a in range(3):
+            for b in range(3):
+                acc = 0.0
+                for r in range(4):
+                    acc += JP[r, a] * JP[r, b]
+                N[a, b] = acc + (1e-12 if a == b else 0.0)
+        good = True
+        for j in range(p):                          # dP = -(JP^T JP + 1e-12 I)^-1 JP^T Jt
+            for a in range(3):
+                acc = 0.0
+                for r in range(4):
+                    acc += JP[r, a] * Jt[r, j]
+                g[a] = -acc
+            good = good and _solve3(N, g, x)
+            dP[0, j], dP[1, j], dP[2, j] = x[0], x[1], x[2]
+        if not good:
+            continue
+        variance = np.zeros(2)
+        for h in range(m):
+            H = references[h]
+            for a in range(3):
+                Q[a] = H[a, 0] * P[i, 0] + H[a, 1] * P[i, 1] + H[a, 2] * P[i, 2] + H[a, 3]
+            for c in range(2):
+                _project_one(k, R, t, d, c, Q, c, uv, Jq, JQ, 2)
+            for r in range(4):
+                for a in range(3):
+                    B[r, a] = JQ[r, 0] * H[0, a] + JQ[r, 1] * H[1, a] + JQ[r, 2] * H[2, a]
+            for r in range(4):
+                for j in range(p):
+                    total[j] = Jq[r, j] + B[r, 0] * dP[0, j] + B[r, 1] * dP[1, j] \
+                        + B[r, 2] * dP[2, j]
+                for j in range(p):
+                    acc = 0.0
+                    for a in range(p):
+                        acc += total[a] * covariance[a, j]
+                    row[j] = acc
+                acc = 0.0
+                for j in range(p):
+                    acc += row[j] * total[j]
+                variance[r // 2] += max(acc, 0.0)
+        sigma[i, 0] = np.sqrt(variance[0] / (2 * m))
+        sigma[i, 1] = np.sqrt(variance[1] / (2 * m))
+    return sigma
+
+
 def sigma_of(cams, covariance, references, P, ok=None):
     """Return the predicted pixel std (n, 2) of hand points P (n, 3) at the reference motions.
 
     The camera covariance (30, 30) propagated to the predictions of the
     reference motions ``references`` (m, 4, 4) of each point (RMS over them),
     the point moving with the cameras as triangulation would move it; inf
-    where ``ok`` (n,) is false.
+    where ``ok`` (n,) is false. Compiled, per point: ``dP = -(J_P^T J_P +
+    1e-12 I)^-1 J_P^T J_cam`` at P, then at each motion's point ``Q = H P``
+    the prediction's Jacobian ``J_cam(Q) + J_P(Q) R_H dP`` and its variance
+    under the covariance.
     """
-    ok = np.ones(len(P), dtype=bool) if ok is None else ok
-    n = len(P)
-    if not n:
-        return np.zeros((0, 2))
-    _, Jt, JP = stereo(cams, P, jacobian=True)
-    JPt = JP.transpose(0, 2, 1)
-    dP = -np.linalg.solve(JPt @ JP + 1e-12 * np.eye(3), JPt @ Jt)  # (n, 3, 30)
-    H = references
-    m = len(H)
-    Q = (P @ np.swapaxes(H[:, :3, :3], 1, 2) + H[:, None, :3, 3]).reshape(-1, 3)
-    _, Jq, JQ = stereo(cams, Q, jacobian=True)
-    HR = np.repeat(H[:, None, :3, :3], n, axis=1).reshape(-1, 3, 3)
-    total = Jq + (JQ @ HR) @ np.tile(dP, (m, 1, 1))
-    variance = np.sum((total @ covariance) * total, axis=2)
-    variance = np.maximum(variance, 0.0).reshape(m, n, 2, 2)
-    sigma = np.sqrt(variance.mean(axis=(0, 3)))
-    sigma[~ok] = np.inf
-    return sigma
+    P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3)
+    ok = np.ones(len(P), dtype=bool) if ok is None else np.ascontiguousarray(ok, dtype=bool)
+    k, R, t, d = (np.ascontiguousarray(a, dtype=np.float64) for a in cams)
+    return _sigma_of(k, R, t, d, np.ascontiguousarray(covariance, dtype=np.float64),
+                     np.ascontiguousarray(references, dtype=np.float64), P, ok)
 
 
 def verdict(config, relax, monitor, fit, unexcited, sigma):
