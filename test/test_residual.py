@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from visuomotor_ros.core.residual import ImageResidual, TileResidual
+from visuomotor_ros.core.residual import fixed_point, ImageResidual, TileResidual
 
 SIZE = (640, 480)
 
@@ -118,6 +118,28 @@ def test_nothing_learned_is_no_offset_and_a_downweighted_field_keeps_its_shape()
     assert np.all(np.abs(field.offset(points)) <= np.abs(before) + 1e-12)
     model = field.correct(points)
     assert np.allclose(model + field.offset(model), points, atol=1e-6)
+
+
+def test_compiled_correct_is_the_fixed_point_of_offset_and_remembers_only_its_fit():
+    """Bit for bit the iteration ``x_m = observed - offset(x_m)``; a copy; refit: recomputed."""
+    rng = np.random.default_rng(9)
+    field = ImageResidual(SIZE)
+    points = sample(rng, 200)
+    field.update(points, warp(points))
+    observed = sample(rng, 30)
+    for iterations in (0, 1, 3, 5):
+        want = fixed_point(field.offset, observed, iterations)
+        got = field.correct(observed, iterations)
+        assert np.array_equal(got, want)
+    first = field.correct(observed)
+    before = first.copy()
+    first[:] = 0.0                                    # the caller's copy
+    assert np.array_equal(field.correct(observed), before)
+    field.update(points[:20], 2.0 * warp(points[:20]))
+    assert np.array_equal(field.correct(observed), fixed_point(field.offset, observed, 3))
+    moved = np.abs(field.correct(observed) - before).max()
+    print('\nthe refit moved the corrected points by up to %.3g px' % moved)
+    assert moved > 1e-3
 
 
 def test_state_round_trips_and_a_format_2_tile_field_loads_as_then():

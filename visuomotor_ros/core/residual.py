@@ -75,33 +75,77 @@ def _field_basis(points, columns, width, u_max, v_max):
     return cols, w
 
 
-@njit('float64[:, ::1](float64[:, ::1], float64[:, ::1], float64[:, ::1], float64, int64, '
-      'float64, float64, float64)', cache=True)
-def _field_offset(points, coef, inverse, s2, columns, width, u_max, v_max):
-    """Compiled :meth:`ImageResidual.offset` of one camera: points (n, 2) -> delta (n, 2).
+@njit(inline='always')
+def _offset_one(u, v, coef, inverse, s2, columns, width, u_max, v_max, wu, wv, cols, w):
+    """Return one camera's shrunk field value ``delta`` (2 floats) at image point (u, v).
 
-    ``coef`` (size, 2) and ``inverse`` (size, size) are the fit, ``s2`` its
-    residual variance; the rest as :func:`_field_basis`. Each point's value
-    depends on it alone (no sums across points).
+    ``coef`` (size, 2) and ``inverse`` (size, size) are the camera's fit, ``s2``
+    its residual variance; the rest as :func:`_basis_one` (``cols``, ``w`` (16,)
+    are work space too).
+    """
+    _basis_one(u, v, columns, width, u_max, v_max, wu, wv, cols, w)
+    d0 = d1 = variance = 0.0
+    for j in range(16):
+        d0 += w[j] * coef[cols[j], 0]
+        d1 += w[j] * coef[cols[j], 1]
+        row = 0.0
+        for k in range(16):
+            row += inverse[cols[j], cols[k]] * w[k]
+        variance += w[j] * row
+    variance *= s2
+    size = d0 * d0 + d1 * d1
+    keep = max(0.0, 1.0 - 2.0 * variance / size) if size > 0.0 else 0.0
+    return d0 * keep, d1 * keep
+
+
+_FIELD = ('float64[:, ::1](float64[:, ::1], float64[:, :, ::1], float64[:, :, ::1], '
+          'float64[::1], int64, float64, float64, float64')
+
+
+@njit(_FIELD + ')', cache=True)
+def _field_offsets(points, coef, inverse, s2, columns, width, u_max, v_max):
+    """Compiled :meth:`ImageResidual.offset` of both cameras: points (n, 4) -> delta (n, 4).
+
+    ``coef`` (2, size, 2), ``inverse`` (2, size, size) and ``s2`` (2,) are the
+    cameras' fits (a camera whose ``s2`` is not finite gives 0); the rest as
+    :func:`_field_basis`. Each point's value depends on it alone (no sums
+    across points).
     """
     n = points.shape[0]
-    out = np.zeros((n, 2))
+    out = np.zeros((n, 4))
     wu, wv, w = np.empty(4), np.empty(4), np.empty(16)
     cols = np.empty(16, dtype=np.int64)
-    for i in range(n):
-        _basis_one(points[i, 0], points[i, 1], columns, width, u_max, v_max, wu, wv, cols, w)
-        d0 = d1 = variance = 0.0
-        for j in range(16):
-            d0 += w[j] * coef[cols[j], 0]
-            d1 += w[j] * coef[cols[j], 1]
-            row = 0.0
-            for k in range(16):
-                row += inverse[cols[j], cols[k]] * w[k]
-            variance += w[j] * row
-        variance *= s2
-        size = d0 * d0 + d1 * d1
-        keep = max(0.0, 1.0 - 2.0 * variance / size) if size > 0.0 else 0.0
-        out[i, 0], out[i, 1] = d0 * keep, d1 * keep
+    for c in range(2):
+        if not np.isfinite(s2[c]):
+            continue
+        for i in range(n):
+            out[i, 2 * c], out[i, 2 * c + 1] = _offset_one(
+                points[i, 2 * c], points[i, 2 * c + 1], coef[c], inverse[c], s2[c], columns,
+                width, u_max, v_max, wu, wv, cols, w)
+    return out
+
+
+@njit(_FIELD + ', int64)', cache=True)
+def _field_correct(observed, coef, inverse, s2, columns, width, u_max, v_max, iterations):
+    """Compiled :meth:`ImageResidual.correct`: ``x_m = observed - delta(x_m)``, iterated.
+
+    Per camera and point, ``iterations`` times from ``x_m = observed`` (the
+    same arithmetic as :func:`fixed_point` over :func:`_field_offsets`).
+    """
+    n = observed.shape[0]
+    out = observed.copy()
+    wu, wv, w = np.empty(4), np.empty(4), np.empty(16)
+    cols = np.empty(16, dtype=np.int64)
+    for c in range(2):
+        for i in range(n):
+            x, y = observed[i, 2 * c], observed[i, 2 * c + 1]
+            for _ in range(iterations):
+                d0, d1 = 0.0, 0.0
+                if np.isfinite(s2[c]):
+                    d0, d1 = _offset_one(x, y, coef[c], inverse[c], s2[c], columns, width,
+                                         u_max, v_max, wu, wv, cols, w)
+                x, y = observed[i, 2 * c] - d0, observed[i, 2 * c + 1] - d1
+            out[i, 2 * c], out[i, 2 * c + 1] = x, y
     return out
 
 
@@ -206,7 +250,10 @@ class ImageResidual:
         self._solved = None
 
     def _solve(self):
-        """Return per camera the control values (size, 2), the inverse normal matrix, ``s^2``."""
+        """Return per camera the control values (size, 2), the inverse normal matrix, ``s^2``.
+
+        Both cameras' are also kept stacked for the compiled kernels (``_stacked``).
+        """
         if self._solved is None:
             out = []
             for c in range(2):
@@ -221,7 +268,22 @@ class ImageResidual:
                 s2 = max(rss, 0.0) / (2.0 * dof) if dof > 1.0 else np.inf
                 out.append((coef, inverse, s2))
             self._solved = out
+            self._stacked = tuple(np.ascontiguousarray(np.stack(parts)) for parts in zip(*out))
         return self._solved
+
+    def prepare(self):
+        """Solve the fit now, after learning, so that the next query does not pay for it.
+
+        The learner refits the field after publishing a frame's parameters; the
+        next frame's parameters (on the way to the servo) then find it solved.
+        """
+        if self._tiles is None and self.observations:
+            self._solve()
+
+    def _kernel(self, kernel, points, *extra):
+        """Return a compiled field kernel's answer (n, 4) at checked points (n, 4)."""
+        self._solve()
+        return kernel(np.ascontiguousarray(points), *self._stacked, *self._clamp(), *extra)
 
     def offset(self, points):
         """Return ``delta`` (n, 4) at stereo points (n, 4), shrunk by its significance.
@@ -235,15 +297,9 @@ class ImageResidual:
         if self._tiles is not None:
             return self._tiles.offset(points)
         points = check_finite('points', points, (None, 4))
-        out = np.zeros_like(points)
         if not self.observations:
-            return out
-        for c, (coef, inverse, s2) in enumerate(self._solve()):
-            if np.isfinite(s2):
-                out[:, 2 * c:2 * c + 2] = _field_offset(
-                    np.ascontiguousarray(points[:, 2 * c:2 * c + 2]), coef, inverse, s2,
-                    *self._clamp())
-        return out
+            return np.zeros_like(points)
+        return self._kernel(_field_offsets, points)
 
     def jacobian(self, points):
         """Return ``d delta / d x`` (n, 2, 2, 2) per camera at stereo points (n, 4).
@@ -263,12 +319,16 @@ class ImageResidual:
         fit (a frame's states rated, checked for mis-tracking, then learned) are
         corrected once; a copy is handed out.
         """
+        if self._tiles is not None:
+            return self._tiles.correct(observed, iterations)
         observed = check_finite('observed', observed, (None, 4))
+        if not self.observations:
+            return observed.copy()
         key = (observed.shape, observed.tobytes(), iterations)
         last = self._corrected
         if last is not None and last[0] == key and last[1] is self._solved is not None:
             return last[2].copy()
-        model = fixed_point(self.offset, observed, iterations)
+        model = self._kernel(_field_correct, observed, int(iterations))
         self._corrected = (key, self._solved, model.copy())
         return model
 

@@ -113,6 +113,7 @@ class RigLearner:
         keep = np.all(np.isfinite(model), axis=1) & (np.abs(residual).max(axis=1) <= gate_px)
         self.field.reset()
         self.field.update(model[keep], residual[keep])
+        self.field.prepare()
 
     def in_model_image(self, states):
         """Return observed states (n, 4) in the rig model's image: corrected by the field.
