@@ -115,3 +115,62 @@ def test_parameters_round_trip_per_target():
         assert isinstance(confidence, float) and confidence == row[4]
         np.testing.assert_array_equal(state, row[:4])
         np.testing.assert_array_equal(theta, np.stack([row[9:45], row[45:81]]))
+
+
+@pytest.mark.parametrize('fields', [interfaces.STEREO_FEATURES, interfaces.PREDICTED_FEATURES,
+                                    interfaces.PARAMETERS])
+def test_serialized_tables_are_rclpys_and_read_back_without_field_objects(fields):
+    """table_bytes deserializes to table_message; unpack_table reads rclpy's bytes and its own."""
+    from builtin_interfaces.msg import Time
+    from rclpy.serialization import deserialize_message, serialize_message
+    rng = np.random.default_rng(21)
+    packed = 0
+    for n in (0, 1, 4, 9):
+        for frame in ('', 'a', 'ab', 'abc', 'left_camera_optical'):
+            ids = rng.choice(1000, n, replace=False)
+            values = rng.normal(0.0, 100.0, (n, len(fields) - 1))
+            values[:n // 2, -1] = np.nan
+            stamp = Time(sec=int(rng.integers(2 ** 31)), nanosec=int(rng.integers(10 ** 9)))
+            message = interfaces.table_message(fields, ids, values, stamp, frame)
+            data = interfaces.table_bytes(fields, ids, values, stamp, frame)
+            assert deserialize_message(data, PointCloud2) == message
+            want = interfaces.table_from_message(message, fields)
+            # rclpy's own bytes (its padding bytes are not zero), and a DDS sample padded to 4
+            for raw in (data, serialize_message(message), data + b'\x00' * (-len(data) % 4)):
+                table = interfaces.unpack_table(raw, fields)
+                assert isinstance(table, interfaces.PackedTable)
+                assert table.header == message.header and table.width == n
+                assert table.is_dense == message.is_dense
+                got = interfaces.table_from_message(table, fields)
+                assert np.array_equal(got[0], want[0])
+                assert np.array_equal(got[1], want[1], equal_nan=True)
+                packed += 1
+    print('tables read packed: %d' % packed)
+    assert packed == 4 * 5 * 3
+
+
+def test_other_layouts_and_bad_bytes_take_rclpys_way_or_are_refused():
+    from builtin_interfaces.msg import Time
+    from rclpy.serialization import serialize_message
+    features = interfaces.features_message({3: (1.0, 2.0, 3.0, 4.0)}, Time(sec=1), 'left')
+    data = serialize_message(features)
+    # another layout: rclpy deserializes it and table_from_message judges it as always
+    other = interfaces.unpack_table(data, interfaces.PARAMETERS)
+    assert isinstance(other, PointCloud2) and other == features
+    with pytest.raises(InvalidMessage, match='lacks fields') as error:
+        interfaces.table_from_message(other, interfaces.PARAMETERS)
+    assert error.value.kind == 'layout'
+    assert interfaces.unpack_table(features, interfaces.STEREO_FEATURES) is features
+    for bad in (b'', b'\x00\x01\x00\x00', data[:-9], b'\xff' * 40):
+        with pytest.raises(InvalidMessage) as error:
+            interfaces.unpack_table(bad, interfaces.STEREO_FEATURES)
+        assert error.value.kind == 'layout'
+    # a packed table whose data does not match its width is refused as a message would be
+    bad_width = bytearray(interfaces.table_bytes(interfaces.STEREO_FEATURES, [1, 2],
+                                                 np.ones((2, 4)), Time(), 'left'))
+    at = 4 + 12 + len(b'left\x00') + 3 + 4        # the width, after the frame's padding
+    struct.pack_into('<I', bad_width, at, 3)
+    table = interfaces.unpack_table(bytes(bad_width), interfaces.STEREO_FEATURES)
+    assert isinstance(table, interfaces.PackedTable) and table.width == 3
+    with pytest.raises(InvalidMessage, match='expected width 3'):
+        interfaces.table_from_message(table, interfaces.STEREO_FEATURES)

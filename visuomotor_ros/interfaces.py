@@ -112,8 +112,9 @@ def table_message(fields, ids, values, stamp=None, frame_id=''):
 # stamp (int32, uint32), frame_id (uint32 length with the NUL, chars, NUL), padding to 4,
 # height, width, the fields (uint32 count; per field its name as a string, padding, uint32
 # offset, uint8 datatype, padding, uint32 count), is_bigendian, padding, point_step,
-# row_step, data (uint32 length, bytes), is_dense. Every field block starts aligned to 4, so
-# a layout's field block is the same bytes in every message: built once per layout.
+# row_step, data (uint32 length, bytes), is_dense; a sample taken from DDS may carry up to
+# 3 more bytes (padded to 4). Every field block starts aligned to 4, so a layout's field
+# block is the same bytes in every message: built once per layout.
 _CDR_LE = b'\x00\x01\x00\x00'
 _PACKED = {}     # fields (tuple) -> PackedLayout
 
@@ -228,7 +229,7 @@ def unpack_table(data, fields):
         height, width = struct.unpack_from('<II', view, at)
         is_bigendian, point_step, row_step, length = struct.unpack_from('<?3xIII', view, end)
         start = end + 16
-        if len(view) != start + length + 1:
+        if not 0 <= len(view) - (start + length + 1) < 4:   # DDS may pad the sample to 4
             raise ValueError('sizes do not add up')
         header = Header(frame_id=frame[:-1].decode())
         header.stamp.sec, header.stamp.nanosec = sec, nanosec
