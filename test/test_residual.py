@@ -3,7 +3,8 @@
 import numpy as np
 import pytest
 
-from visuomotor_ros.core.residual import fixed_point, ImageResidual, TileResidual
+from visuomotor_ros.core.residual import (central_differences, fixed_point, ImageResidual,
+                                          TileResidual)
 
 SIZE = (640, 480)
 
@@ -131,6 +132,9 @@ def test_compiled_correct_is_the_fixed_point_of_offset_and_remembers_only_its_fi
         want = fixed_point(field.offset, observed, iterations)
         got = field.correct(observed, iterations)
         assert np.array_equal(got, want)
+    # the compiled Jacobian: central differences of offset, bit for bit
+    assert np.array_equal(field.jacobian(observed),
+                          central_differences(field.offset, observed, 0.1 * field.width))
     first = field.correct(observed)
     before = first.copy()
     first[:] = 0.0                                    # the caller's copy

@@ -132,6 +132,8 @@ class PackedLayout:
         in the padding: rclpy does).
     point_fields : list of PointField
         The same fields as messages (shared by the tables read through it: do not modify).
+    dtype : numpy.dtype
+        The packed points (:func:`_layout`).
     point_step : int
     offsets : array of int, shape (len(fields),)
         Byte offset of each field in a point.
@@ -151,7 +153,8 @@ class PackedLayout:
         self.block = b''.join(parts)
         self.mask = np.frombuffer(b''.join(masks), dtype=np.uint8)
         self._block = np.frombuffer(self.block, dtype=np.uint8)
-        self.point_step = _layout(self.fields).itemsize
+        self.dtype = _layout(self.fields)
+        self.point_step = self.dtype.itemsize
         self.offsets = np.array([f.offset for f in self.point_fields], dtype=np.int64)
 
     def matches(self, view, at):
@@ -287,6 +290,9 @@ def table_from_message(message, fields):
             offsets[k] = field.offset
     if not n:
         return np.zeros(0, dtype=np.int64), np.zeros((0, len(fields) - 1))
+    if known and step == layout.point_step:   # packed: one view of the bytes
+        rows = np.frombuffer(message.data, dtype=layout.dtype, count=n)
+        return rows['id'].astype(np.int64), rows['values'].astype(np.float64)
     data = np.frombuffer(message.data, dtype=np.uint8).reshape(n, step)
     ids = np.ascontiguousarray(data[:, offsets[0] + np.arange(4)]).view('<u4')[:, 0]
     raw = data[:, offsets[1:, None] + np.arange(8)]                # (n, k, 8) bytes

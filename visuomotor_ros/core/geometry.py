@@ -8,6 +8,8 @@ w)``, as in ``geometry_msgs/Quaternion``.
 import numpy as np
 
 RIGID_TOLERANCE = 1e-6
+_BOTTOM, _EYE3 = np.array([0.0, 0.0, 0.0, 1.0]), np.eye(3)   # read only
+_BOTTOM.flags.writeable = _EYE3.flags.writeable = False
 
 
 def check_finite(name, value, shape=None):
@@ -44,10 +46,10 @@ def check_transform(E, name='H', tolerance=RIGID_TOLERANCE):
     non-orthonormal or reflecting rotation).
     """
     E = check_finite(name, E, (4, 4))
-    if np.abs(E[3] - (0.0, 0.0, 0.0, 1.0)).max() > tolerance:
+    if np.abs(E[3] - _BOTTOM).max() > tolerance:
         raise ValueError('%s is not a rigid transform: bottom row must be [0, 0, 0, 1]' % name)
     R = E[:3, :3]
-    if np.abs(R.T @ R - np.eye(3)).max() > tolerance or np.linalg.det(R) < 0.0:
+    if np.abs(R.T @ R - _EYE3).max() > tolerance or np.linalg.det(R) < 0.0:
         raise ValueError('%s is not a rigid transform: its rotation block is not a proper '
                          'rotation (orthonormal, det +1)' % name)
     return E

@@ -125,6 +125,34 @@ def _field_offsets(points, coef, inverse, s2, columns, width, u_max, v_max):
     return out
 
 
+@njit('float64[:, :, :, ::1]' + _FIELD[len('float64[:, ::1]'):] + ', float64)', cache=True)
+def _field_jacobian(points, coef, inverse, s2, columns, width, u_max, v_max, h):
+    """Compiled :meth:`ImageResidual.jacobian`: ``d delta / d x`` (n, 2, 2, 2) at points (n, 4).
+
+    Central differences over ``h`` px, the arithmetic of :func:`central_differences`
+    over :func:`_field_offsets` (a camera's value depends on its own point only).
+    """
+    n = points.shape[0]
+    J = np.zeros((n, 2, 2, 2))
+    wu, wv, w = np.empty(4), np.empty(4), np.empty(16)
+    cols = np.empty(16, dtype=np.int64)
+    for c in range(2):
+        if not np.isfinite(s2[c]):
+            continue
+        for i in range(n):
+            u, v = points[i, 2 * c], points[i, 2 * c + 1]
+            for k in range(2):
+                a0, a1 = _offset_one(u + (h if k == 0 else 0.0), v + (h if k == 1 else 0.0),
+                                     coef[c], inverse[c], s2[c], columns, width, u_max, v_max,
+                                     wu, wv, cols, w)
+                b0, b1 = _offset_one(u + (-h if k == 0 else 0.0), v + (-h if k == 1 else 0.0),
+                                     coef[c], inverse[c], s2[c], columns, width, u_max, v_max,
+                                     wu, wv, cols, w)
+                J[i, c, 0, k] = (a0 - b0) / (2.0 * h)
+                J[i, c, 1, k] = (a1 - b1) / (2.0 * h)
+    return J
+
+
 @njit(_FIELD + ', int64)', cache=True)
 def _field_correct(observed, coef, inverse, s2, columns, width, u_max, v_max, iterations):
     """Compiled :meth:`ImageResidual.correct`: ``x_m = observed - delta(x_m)``, iterated.
@@ -305,12 +333,14 @@ class ImageResidual:
         """Return ``d delta / d x`` (n, 2, 2, 2) per camera at stereo points (n, 4).
 
         Central differences of :meth:`offset` over a tenth of a knot interval
-        (the spline is smooth; the shrinkage factor changes slowly).
+        (the spline is smooth; the shrinkage factor changes slowly), compiled.
         """
         if self._tiles is not None:
             return self._tiles.jacobian(points)
-        return central_differences(self.offset, check_finite('points', points, (None, 4)),
-                                   0.1 * self.width)
+        points = check_finite('points', points, (None, 4))
+        if not self.observations:
+            return np.zeros((len(points), 2, 2, 2))
+        return self._kernel(_field_jacobian, points, 0.1 * self.width)
 
     def correct(self, observed, iterations=3):
         """Return the model points ``x_m`` (n, 4) with ``x_m + delta(x_m) = observed``.
