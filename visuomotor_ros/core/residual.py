@@ -98,6 +98,12 @@ def _offset_one(u, v, coef, inverse, s2, columns, width, u_max, v_max, wu, wv, c
     return d0 * keep, d1 * keep
 
 
+@njit(inline='always')
+def _work():
+    """Return the work space of :func:`_offset_one`: ``wu``, ``wv`` (4,), ``cols``, ``w`` (16,)."""
+    return np.empty(4), np.empty(4), np.empty(16, dtype=np.int64), np.empty(16)
+
+
 _FIELD = ('float64[:, ::1](float64[:, ::1], float64[:, :, ::1], float64[:, :, ::1], '
           'float64[::1], int64, float64, float64, float64')
 
@@ -113,8 +119,7 @@ def _field_offsets(points, coef, inverse, s2, columns, width, u_max, v_max):
     """
     n = points.shape[0]
     out = np.zeros((n, 4))
-    wu, wv, w = np.empty(4), np.empty(4), np.empty(16)
-    cols = np.empty(16, dtype=np.int64)
+    wu, wv, cols, w = _work()
     for c in range(2):
         if not np.isfinite(s2[c]):
             continue
@@ -134,8 +139,7 @@ def _field_jacobian(points, coef, inverse, s2, columns, width, u_max, v_max, h):
     """
     n = points.shape[0]
     J = np.zeros((n, 2, 2, 2))
-    wu, wv, w = np.empty(4), np.empty(4), np.empty(16)
-    cols = np.empty(16, dtype=np.int64)
+    wu, wv, cols, w = _work()
     for c in range(2):
         if not np.isfinite(s2[c]):
             continue
@@ -162,8 +166,7 @@ def _field_correct(observed, coef, inverse, s2, columns, width, u_max, v_max, it
     """
     n = observed.shape[0]
     out = observed.copy()
-    wu, wv, w = np.empty(4), np.empty(4), np.empty(16)
-    cols = np.empty(16, dtype=np.int64)
+    wu, wv, cols, w = _work()
     for c in range(2):
         for i in range(n):
             x, y = observed[i, 2 * c], observed[i, 2 * c + 1]
