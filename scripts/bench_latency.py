@@ -22,13 +22,13 @@ Figures (wall time, this process's clock at publish and at receipt):
   DDS and rclpy's executors take without any work of the nodes.
 
 ``--stages`` measures instead, in this process and without DDS, what each
-node does on the path (the same functions in the same order: rclpy's
-conversion of the features message, the learner's parsing,
+node does on the path (the same functions in the same order: the learner's
+reading of the serialized features message (``unpack_table``) and its parsing,
 :func:`~visuomotor_ros.nodes.learner.parameter_rows` and its parts, the
-PARAMETERS message and its serialisation; the servo's deserialisation and
-parsing, its machine's decision with ``servo_step`` and ``solve_transform`` in
-it, the goal message and its serialisation; rclpy's (de)serialisation stands
-for what publish and take do), in CPU time of this thread
+serialized PARAMETERS message (``table_bytes``); the servo's reading and
+parsing of it, its machine's decision with ``servo_step`` and
+``solve_transform`` in it, the goal message and its serialisation (rclpy's,
+for what publish does)), in CPU time of this thread
 (``time.thread_time``, what a shared machine inflates least) and wall time,
 median / p90 per stage; the learning of each frame follows its parameters, as
 in the node, but is not on the path.
@@ -360,25 +360,24 @@ class StageClock:
 
 #: The stages on the path features -> goal, in order (``--stages``); the others are parts of
 #: them (``of ...``) or off the path.
-PATH = ('learner: take features (rclpy deserialisation)', 'learner: features_from_message',
-        'learner: parameter_rows', 'learner: table_message (PARAMETERS)',
-        'learner: publish PARAMETERS (rclpy serialisation)',
-        'servo: take PARAMETERS (rclpy deserialisation)', 'servo: parameters_from_message',
+PATH = ('learner: take features (unpack_table)', 'learner: features_from_message',
+        'learner: parameter_rows', 'learner: table_bytes (PARAMETERS, serialized)',
+        'servo: take PARAMETERS (unpack_table)', 'servo: parameters_from_message',
         'servo: step (ParametersIn)', 'servo: goal PoseStamped',
         'servo: publish goal (rclpy serialisation)')
 
 
 def stages(samples, budget, seed, output, gap=0.3):
     """Time each node's work on the path in-process (no DDS); return the report."""
-    from rclpy.serialization import deserialize_message, serialize_message
-    from sensor_msgs.msg import PointCloud2
+    from rclpy.serialization import serialize_message
     from visuomotor_ros.conversions import pose_stamped_from_transform, stamp_from_nanoseconds
     from visuomotor_ros.core import geometry
     from visuomotor_ros.core.consistency import mistracked_targets
     from visuomotor_ros.core.learner import VisuomotorLearner
     from visuomotor_ros.core.solver import solve_transform
     from visuomotor_ros.interfaces import (features_from_message, features_message, PARAMETERS,
-                                           parameters_from_message, table_message)
+                                           parameters_from_message, STEREO_FEATURES,
+                                           table_bytes, unpack_table)
     from visuomotor_ros.nodes.learner import learner_config, LearnerParams, parameter_rows
     from visuomotor_ros.nodes.servo import ServoParams
     from visuomotor_ros.servo_machine import (Clock, FeaturesIn, HandPose, initial_state,
@@ -404,26 +403,25 @@ def stages(samples, budget, seed, output, gap=0.3):
         features = rig.observe(E, targets, rng)
         message = features_message(features, stamp_from_nanoseconds(now), FRAME)
         sample = StageClock()
-        # The learner node: rclpy takes the message; _on_features -> process, up to
-        # publishing the parameters (rclpy converts and serialises them as publish does).
-        message = sample.time(PATH[0], deserialize_message, serialize_message(message),
-                              PointCloud2)
+        # The learner node: takes the message serialized; _on_features -> process, up to
+        # publishing the parameters (serialized by table_bytes, as the node does).
+        message = sample.time(PATH[0], unpack_table, serialize_message(message),
+                              STEREO_FEATURES)
         parsed = sample.time(PATH[1], features_from_message, message, 640, 480)
         ids, rows, _ = sample.time(PATH[2], parameter_rows, learner, parsed, E)
         states = np.array([parsed[i] for i in ids])
         sample.time('  of it: rig_confidences', learner.rig_confidences, states)
         sample.time('  of it: mistracked_targets', mistracked_targets, learner, ids, states, E)
-        table = sample.time(PATH[3], table_message, PARAMETERS, ids, rows,
-                            message.header.stamp, FRAME)
-        data = sample.time(PATH[4], serialize_message, table)
-        # The servo node: rclpy takes the parameters; _on_parameters -> the machine's
+        data = sample.time(PATH[3], table_bytes, PARAMETERS, ids, rows, message.header.stamp,
+                           FRAME)
+        # The servo node: takes the parameters serialized; _on_parameters -> the machine's
         # decision -> the goal message, published.
-        table = sample.time(PATH[5], deserialize_message, data, PointCloud2)
-        parameters = sample.time(PATH[6], parameters_from_message, table, 640, 480)
+        table = sample.time(PATH[4], unpack_table, data, PARAMETERS)
+        parameters = sample.time(PATH[5], parameters_from_message, table, 640, 480)
         state = initial_state()
         for event in (Clock(), SetGoal(goal_view), FeaturesIn(now, FRAME, parsed)):
             state, _ = step(state, Inputs(event, now, params, HandPose(), None))
-        state, out = sample.time(PATH[7], step, state, Inputs(
+        state, out = sample.time(PATH[6], step, state, Inputs(
             ParametersIn(now, FRAME, parameters), now, params, HandPose(E, 'ok'), now))
         sample.time('  of it: servo_step', servo_step, E, parameters, goal_view,
                     params.tolerance, params.confidence_threshold, params.max_translation,
@@ -440,9 +438,9 @@ def stages(samples, budget, seed, output, gap=0.3):
         if out.command is None:  # converged or held: no goal, a new start pose
             E = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
             continue
-        goal = sample.time(PATH[8], pose_stamped_from_transform, out.command.pose,
+        goal = sample.time(PATH[7], pose_stamped_from_transform, out.command.pose,
                            stamp_from_nanoseconds(out.command.stamp_ns), 'base_link')
-        sample.time(PATH[9], serialize_message, goal)
+        sample.time(PATH[8], serialize_message, goal)
         clock.add(sample)
         error = np.mean([np.abs(features[i] - goal_view[i]).mean() for i in goal_view])
         E = out.command.pose if error >= 0.3 else home @ geometry.random_transform(

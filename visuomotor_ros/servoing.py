@@ -172,8 +172,12 @@ def target_errors(current, goal):
     current, goal : mapping
         ``{target_id: (Lx, Ly, Rx, Ry)}``.
     """
-    return {i: float(np.abs(np.asarray(current[i], float) - np.asarray(goal[i], float)).mean())
-            for i in sorted(set(current) & set(goal))}
+    ids = sorted(set(current) & set(goal))
+    if not ids:
+        return {}
+    errors = np.abs(np.array([np.asarray(current[i], float) for i in ids])
+                    - np.array([np.asarray(goal[i], float) for i in ids])).mean(axis=1)
+    return dict(zip(ids, errors.tolist()))
 
 
 @dataclass(frozen=True)
