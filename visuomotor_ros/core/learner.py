@@ -448,8 +448,21 @@ class VisuomotorLearner:
         """Return the :class:`Confidence` of each of states (n, 4) at once (rig modes).
 
         The same values as :meth:`confidence` state by state, with one call of
-        the rig model for all states (the learner node rates every target of a
-        frame).
+        the rig model for all states (:meth:`rig_rating`).
+        """
+        theta, sigma_px, value, coverage = self.rig_rating(states)
+        return [Confidence(np.zeros(2, dtype=np.int64), coverage.copy(), sigma_px[n],
+                           np.zeros(2), float(value[n]), theta[n])
+                for n in range(len(theta))]
+
+    def rig_rating(self, states):
+        """Return the parameters and confidence of states (n, 4) as arrays (rig modes).
+
+        What :meth:`rig_confidences` holds, for all states at once (the learner
+        node rates every target of a frame): ``theta`` (n, 2, 36), ``sigma_px``
+        (n, 2) (inf for a state without parameters), ``value`` (n,) (``min over
+        cameras of coverage / (1 + sigma_px^2)``) and the rig model's
+        ``coverage`` (2,); the tiles and updates of a rig mode are 0.
         """
         if self.rig_learner is None:
             raise ValueError('rig_confidences needs a rig mode (hybrid or rig)')
@@ -457,13 +470,10 @@ class VisuomotorLearner:
         theta = self.rig_learner.parameters(states)
         sigma = self.rig_learner.sigma_px(states)
         coverage = self.rig_learner.coverage
-        out = []
-        for n in range(len(states)):
-            sigma_px = sigma[n] if np.all(np.isfinite(theta[n])) else np.full(2, np.inf)
-            value = float(np.min(coverage / (1.0 + sigma_px ** 2)))
-            out.append(Confidence(np.zeros(2, dtype=np.int64), coverage.copy(), sigma_px,
-                                  np.zeros(2), value, theta[n]))
-        return out
+        finite = np.isfinite(theta).reshape(len(states), -1).all(axis=1)
+        sigma_px = np.where(finite[:, None], sigma, np.inf)
+        value = np.min(coverage / (1.0 + sigma_px ** 2), axis=1)
+        return theta, sigma_px, value, coverage
 
     def tile_parameters(self, state, tiling=0):
         """Return one tile's pixel-unit parameters (2, 36) and rank-1 updates (2,).

@@ -188,19 +188,25 @@ def parameter_rows(learner, features, pose=None):
     """
     ids = sorted(features)
     states = np.array([features[i] for i in ids], dtype=float).reshape(len(ids), 4)
-    if learner.rig is not None:
-        confidences = learner.rig_confidences(states)   # one rig-model call for all
+    if learner.rig is not None and len(ids):
+        # one rig-model call for all, as arrays: (theta, sigma_px, value), no tiles
+        theta, sigma_px, value, _ = learner.rig_rating(states)
+        tiles = np.zeros((len(ids), 2))
     else:
         confidences = [learner.confidence(s) for s in states]  # with the parameters
+        theta = np.reshape([c.parameters for c in confidences], (len(ids), 2, 36))
+        sigma_px = np.reshape([c.sigma_px for c in confidences], (len(ids), 2))
+        value = np.array([c.value for c in confidences])
+        tiles = np.reshape([c.tiles for c in confidences], (len(ids), 2))
     wrong = (np.zeros(len(ids), dtype=bool) if pose is None
              else mistracked_targets(learner, ids, states, pose))
     rows = np.empty((len(ids), len(PARAMETERS) - 1))
     if len(ids):
         rows[:, :4] = states
-        rows[:, 4] = np.where(wrong, 0.0, [c.value for c in confidences])
-        rows[:, 5:7] = [c.tiles for c in confidences]
-        rows[:, 7:9] = [c.sigma_px for c in confidences]
-        rows[:, 9:] = np.reshape([c.parameters for c in confidences], (len(ids), -1))
+        rows[:, 4] = np.where(wrong, 0.0, value)
+        rows[:, 5:7] = tiles
+        rows[:, 7:9] = sigma_px
+        rows[:, 9:] = theta.reshape(len(ids), -1)
     return ids, rows, [i for i, w in zip(ids, wrong) if w]
 
 
