@@ -258,6 +258,8 @@ def test_save_and_load_keep_the_rig_model(tmp_path):
     loaded = VisuomotorLearner(mode='hybrid')
     loaded.load(path)
     assert loaded.rig.observable == learner.rig.observable
+    # The residual field comes back solved: the first frame's parameters do not pay for it.
+    assert loaded.field.observations > 0 and loaded.field._solved is not None
     H = geometry.transform_from(geometry.rotation_from_rotvec([0.05, -0.1, 0.02]),
                                 [0.02, 0.01, -0.03])
     for state in home_state:

@@ -258,6 +258,8 @@ def restored(fresh, arrays, path):
                      if name.startswith(prefix)})
         except (KeyError, ValueError, TypeError) as error:
             raise ValueError('learner file %s holds a bad %s: %s' % (path, what, error)) from None
+    if fresh.field is not None:
+        fresh.field.prepare()       # solved now, not in the first frame's parameters
     try:
         restore_tiles(fresh.tile_learner, arrays)
     except (KeyError, ValueError, IndexError, TypeError, AttributeError) as error:
