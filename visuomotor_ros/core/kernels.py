@@ -9,13 +9,17 @@ only the first import on a machine pays the compilation), never inside a
 frame.
 
 The RLS kernels apply Eqs. 14 and 16 as a sequence of rank-1 updates, one
-per row, but blocked: for a slot's block of k rows the products
-``h_i = Sigma a_i`` are formed once (reading Sigma's rows, since Sigma is
-symmetric), each later row is corrected by the earlier rank-1 terms in the
-k-dimensional span, and Sigma is downdated once by the rank-k sum, on its
-upper triangle only, then mirrored. In exact arithmetic the result is the
-sequence of k rank-1 updates (with forgetting too): the innovation of row i
-is corrected by the parameter change of rows 1 to i-1.
+per row, but blocked: for a slot's block of up to 16 rows the products
+``H = A Sigma`` (Sigma's rows, since Sigma is symmetric) and ``G = A H^T``
+(k x k) are formed once; the sequence of rank-1 updates then runs on k x k
+numbers only (an elimination on G gives each row's ``a^T Sigma_{i-1} a``, its
+innovation moved by the earlier rows and the triangular T with corrected
+``h~ = T H``); ``h~ = T H`` is one triangular product and Sigma is downdated
+once by the rank-k sum, on whole rows, kept exactly symmetric by the form of
+the sum (``_downdate``). The sums are held in eight-lane vectors (explicit
+SIMD below). In exact arithmetic the result is the sequence of k rank-1
+updates (with forgetting too): the innovation of row i is corrected by the
+parameter change of rows 1 to i-1.
 
 Forgetting per rank-1 row with factor lambda, two kinds:
 
@@ -34,8 +38,11 @@ Forgetting per rank-1 row with factor lambda, two kinds:
 With lambda = 1 both are the paper's rank-1 update.
 """
 
+from llvmlite import ir
 import numpy as np
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic, models, register_model
 
 #: phi(I) of ``visuomotor.PHI_IDENTITY``, as the kernels use it.
 _PHI_I = np.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0])
@@ -51,54 +58,219 @@ _LEARN = ('Tuple((int64[::1], float64[::1], boolean[::1]))(float64[:, ::1], floa
 _FASTMATH = {'reassoc', 'contract', 'nsz'}
 
 
-@njit(inline='always', fastmath=_FASTMATH)
-def _sigma_products(sigma, A, k, H):
-    """Write ``H[i] = Sigma a_i`` for the rows ``A[:k]``, as sums of Sigma's rows (symmetric)."""
+# ------------------------------------------------ explicit SIMD: eight float64 lanes per register
+# LLVM does not vectorise the RLS products well on its own (it cannot prove that the arrays
+# do not overlap, and it fully unrolls loops of a known length into scalar code), so the
+# RLS kernels hold their sums in vectors. A *panel* is five vectors: 40 columns of a row,
+# the whole row of a 36 x 36 Sigma, kept in registers across a loop. Lanes past the end of
+# a row are masked: never read, never written.
+_LANES = 8
+_PANEL = 5 * _LANES
+_F8 = ir.VectorType(ir.DoubleType(), _LANES)
+_I32 = ir.IntType(32)
+
+
+class _Vector(types.Type):
+    """Eight float64 lanes in one register (an LLVM ``<8 x double>``)."""
+
+    def __init__(self):
+        super().__init__(name='Vector8')
+
+
+_VECTOR = _Vector()
+
+
+@register_model(_Vector)
+class _VectorModel(models.PrimitiveModel):
+    def __init__(self, dmm, fe_type):
+        super().__init__(dmm, fe_type, _F8)
+
+
+def _first_lanes(builder, count):
+    """Return the mask ``lane < count`` (``count`` an intp; <= 0: none, >= 8: all)."""
+    lanes = ir.VectorType(count.type, _LANES)
+    one = builder.insert_element(ir.Constant(lanes, ir.Undefined), count, _I32(0))
+    every = builder.shuffle_vector(one, ir.Constant(lanes, ir.Undefined),
+                                   ir.Constant(ir.VectorType(_I32, _LANES), [0] * _LANES))
+    return builder.icmp_signed('<', ir.Constant(lanes, list(range(_LANES))), every)
+
+
+def _element_pointer(context, builder, aryty, ary, row, col):
+    array = context.make_array(aryty)(context, builder, ary)
+    return cgutils.get_item_pointer(context, builder, aryty, array, [row, col],
+                                    wraparound=False)
+
+
+@intrinsic
+def _load(typingctx, a, row, col, count):
+    """Return ``a[row, col:col + 8]`` of a 2-D float64 array, lanes ``>= count`` 0 (unread)."""
+    def codegen(context, builder, sig, args):
+        ptr = _element_pointer(context, builder, sig.args[0], args[0], args[1], args[2])
+        mask = _first_lanes(builder, args[3])
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(_F8, [ptr.type, _I32, mask.type, _F8]),
+            'llvm.masked.load.v8f64.p0')
+        return builder.call(fn, [ptr, _I32(8), mask, ir.Constant(_F8, None)])
+    return _VECTOR(a, types.intp, types.intp, types.intp), codegen
+
+
+@intrinsic
+def _store(typingctx, a, row, col, count, v):
+    """Write the lanes ``< count`` of v to ``a[row, col:col + count]``."""
+    def codegen(context, builder, sig, args):
+        ptr = _element_pointer(context, builder, sig.args[0], args[0], args[1], args[2])
+        mask = _first_lanes(builder, args[3])
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ir.VoidType(), [_F8, ptr.type, _I32, mask.type]),
+            'llvm.masked.store.v8f64.p0')
+        builder.call(fn, [args[4], ptr, _I32(8), mask])
+        return context.get_dummy_value()
+    return types.void(a, types.intp, types.intp, types.intp, _VECTOR), codegen
+
+
+@intrinsic
+def _splat(typingctx, x):
+    """Return x (a float) in every lane."""
+    def codegen(context, builder, sig, args):
+        x = context.cast(builder, args[0], sig.args[0], types.float64)
+        one = builder.insert_element(ir.Constant(_F8, ir.Undefined), x, _I32(0))
+        return builder.shuffle_vector(one, ir.Constant(_F8, ir.Undefined),
+                                      ir.Constant(ir.VectorType(_I32, _LANES), [0] * _LANES))
+    return _VECTOR(x), codegen
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """Return ``a * b + c`` lane by lane, rounded once."""
+    def codegen(context, builder, sig, args):
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(_F8, [_F8, _F8, _F8]), 'llvm.fma.v8f64')
+        return builder.call(fn, args)
+    return _VECTOR(_VECTOR, _VECTOR, _VECTOR), codegen
+
+
+@intrinsic
+def _mul(typingctx, a, b):
+    """Return ``a * b`` lane by lane."""
+    def codegen(context, builder, sig, args):
+        return builder.fmul(args[0], args[1])
+    return _VECTOR(_VECTOR, _VECTOR), codegen
+
+
+@intrinsic
+def _add(typingctx, a, b):
+    """Return ``a + b`` lane by lane."""
+    def codegen(context, builder, sig, args):
+        return builder.fadd(args[0], args[1])
+    return _VECTOR(_VECTOR, _VECTOR), codegen
+
+
+@intrinsic
+def _prefetch(typingctx, a, index):
+    """Ask the caches for the line holding ``a.flat[index]`` (C-contiguous a); never faults."""
+    def codegen(context, builder, sig, args):
+        ptr = builder.gep(context.make_array(sig.args[0])(context, builder, args[0]).data,
+                          [args[1]])
+        fn = cgutils.get_or_insert_function(
+            builder.module, ir.FunctionType(ir.VoidType(), [ptr.type, _I32, _I32, _I32]),
+            'llvm.prefetch.p0')
+        builder.call(fn, [ptr, _I32(0), _I32(3), _I32(1)])
+        return context.get_dummy_value()
+    return types.void(a, types.intp), codegen
+
+
+@njit(inline='always')
+def _zero_panel():
+    z = _splat(0.0)
+    return z, z, z, z, z
+
+
+@njit(inline='always')
+def _load_panel(M, r, c, p):
+    """Return ``M[r, c:c + 40]`` (columns ``>= p`` read as 0) as five vectors."""
+    return (_load(M, r, c, p - c), _load(M, r, c + 8, p - c - 8),
+            _load(M, r, c + 16, p - c - 16), _load(M, r, c + 24, p - c - 24),
+            _load(M, r, c + 32, p - c - 32))
+
+
+@njit(inline='always')
+def _store_panel(M, r, c, p, x):
+    """Write the five vectors x to ``M[r, c:min(c + 40, p)]``."""
+    _store(M, r, c, p - c, x[0])
+    _store(M, r, c + 8, p - c - 8, x[1])
+    _store(M, r, c + 16, p - c - 16, x[2])
+    _store(M, r, c + 24, p - c - 24, x[3])
+    _store(M, r, c + 32, p - c - 32, x[4])
+
+
+@njit(inline='always')
+def _fma_panel(a, s, x):
+    """Return ``a s + x`` for a vector a and panels s, x."""
+    return (_fma(a, s[0], x[0]), _fma(a, s[1], x[1]), _fma(a, s[2], x[2]),
+            _fma(a, s[3], x[3]), _fma(a, s[4], x[4]))
+
+
+@njit(inline='always')
+def _mul_panel(a, x):
+    return _mul(a, x[0]), _mul(a, x[1]), _mul(a, x[2]), _mul(a, x[3]), _mul(a, x[4])
+
+
+@njit(inline='always')
+def _add_panel(x, y):
+    return (_add(x[0], y[0]), _add(x[1], y[1]), _add(x[2], y[2]), _add(x[3], y[3]),
+            _add(x[4], y[4]))
+
+
+# ------------------------------------------------------------------------------- the RLS bank
+#: Rows per sub-block of the RLS kernels: longer blocks are applied as several in turn.
+_BLOCK = 16
+
+
+@njit(inline='always')
+def _prefetch_line(bank, ahead, line, lines):
+    """Prefetch line ``line`` of the Sigma that starts at ``bank.flat[ahead]`` (none if -1)."""
+    if ahead >= 0 and line < lines:
+        _prefetch(bank, ahead + _LANES * line)
+
+
+@njit(inline='always')
+def _sigma_products(sigma, A, k, H, AT, bank, ahead, lines):
+    """Write ``H[i] = Sigma a_i`` for the rows ``A[:k]`` and ``AT = A^T`` (p, k).
+
+    Sums of Sigma's rows (it is symmetric); four rows a pass share each row
+    of Sigma, their sums held in registers. Each step prefetches one line of
+    the next slot's Sigma (``_prefetch_line``).
+    """
     p = sigma.shape[0]
-    H[:k] = 0.0
-    c = 0
-    while c + 8 <= p:                               # 8 columns of A per pass
-        for i in range(k):
-            a0, a1, a2, a3 = A[i, c], A[i, c + 1], A[i, c + 2], A[i, c + 3]
-            a4, a5, a6, a7 = A[i, c + 4], A[i, c + 5], A[i, c + 6], A[i, c + 7]
-            if (a0 != 0.0 or a1 != 0.0 or a2 != 0.0 or a3 != 0.0 or a4 != 0.0 or a5 != 0.0
-                    or a6 != 0.0 or a7 != 0.0):
-                for r in range(p):
-                    H[i, r] += ((a0 * sigma[c, r] + a1 * sigma[c + 1, r]) + (
-                        a2 * sigma[c + 2, r] + a3 * sigma[c + 3, r])) + (
-                        (a4 * sigma[c + 4, r] + a5 * sigma[c + 5, r]) + (
-                            a6 * sigma[c + 6, r] + a7 * sigma[c + 7, r]))
-        c += 8
-    while c + 4 <= p:
-        for i in range(k):
-            a0, a1, a2, a3 = A[i, c], A[i, c + 1], A[i, c + 2], A[i, c + 3]
-            if a0 != 0.0 or a1 != 0.0 or a2 != 0.0 or a3 != 0.0:
-                for r in range(p):
-                    H[i, r] += (a0 * sigma[c, r] + a1 * sigma[c + 1, r]) + (
-                        a2 * sigma[c + 2, r] + a3 * sigma[c + 3, r])
-        c += 4
-    for c in range(c, p):
-        for i in range(k):
-            a = A[i, c]
-            if a != 0.0:
-                for r in range(p):
-                    H[i, r] += a * sigma[c, r]
+    for c0 in range(0, p, _PANEL):
+        i = 0
+        while i + 4 <= k:
+            x, y, z, w = _zero_panel(), _zero_panel(), _zero_panel(), _zero_panel()
+            for c in range(p):
+                _prefetch_line(bank, ahead, (i // 4) * p + c if c0 == 0 else lines, lines)
+                s = _load_panel(sigma, c, c0, p)
+                a0, a1, a2, a3 = A[i, c], A[i + 1, c], A[i + 2, c], A[i + 3, c]
+                AT[c, i], AT[c, i + 1], AT[c, i + 2], AT[c, i + 3] = a0, a1, a2, a3
+                x = _fma_panel(_splat(a0), s, x)
+                y = _fma_panel(_splat(a1), s, y)
+                z = _fma_panel(_splat(a2), s, z)
+                w = _fma_panel(_splat(a3), s, w)
+            _store_panel(H, i, c0, p, x)
+            _store_panel(H, i + 1, c0, p, y)
+            _store_panel(H, i + 2, c0, p, z)
+            _store_panel(H, i + 3, c0, p, w)
+            i += 4
+        for i in range(i, k):
+            x = _zero_panel()
+            for c in range(p):
+                AT[c, i] = A[i, c]
+                x = _fma_panel(_splat(A[i, c]), _load_panel(sigma, c, c0, p), x)
+            _store_panel(H, i, c0, p, x)
 
 
-@njit(inline='always', fastmath=_FASTMATH)
-def _block_product(sigma, base, r, u):
-    """Return ``sum_m u[m] sigma[base + m, r]`` over one 12-row block of Sigma."""
-    return ((u[0] * sigma[base, r] + u[1] * sigma[base + 1, r])
-            + (u[2] * sigma[base + 2, r] + u[3] * sigma[base + 3, r])
-            + (u[4] * sigma[base + 4, r] + u[5] * sigma[base + 5, r])
-            + (u[6] * sigma[base + 6, r] + u[7] * sigma[base + 7, r])
-            + (u[8] * sigma[base + 8, r] + u[9] * sigma[base + 9, r])
-            + (u[10] * sigma[base + 10, r] + u[11] * sigma[base + 11, r]))
-
-
-@njit(inline='always', fastmath=_FASTMATH)
-def _pair_products(sigma, A, k, points, H):
-    """Write ``H[i] = Sigma a_i`` for the extended mode's sample rows, a pass per sample.
+@njit(inline='always')
+def _pair_products(sigma, A, k, points, H, AT):
+    """Write ``H[i] = Sigma a_i`` and ``AT = A^T`` for the extended mode's rows, a pass a sample.
 
     A sample's rows are ``(u, 0, -x2 u)`` and ``(0, u, -y2 u)``
     (``kernels._ratio_rows``: ``u = A[2 s, :12]``, ``points[s] = (x2, y2)``),
@@ -108,146 +280,232 @@ def _pair_products(sigma, A, k, points, H):
     p = sigma.shape[0]
     for j in range(k // 2):
         x = 2 * j
-        x2, y2 = points[j, 0], points[j, 1]
-        u = (A[x, 0], A[x, 1], A[x, 2], A[x, 3], A[x, 4], A[x, 5], A[x, 6], A[x, 7],
-             A[x, 8], A[x, 9], A[x, 10], A[x, 11])     # held in registers across r
-        for r in range(p):
-            sx = _block_product(sigma, 0, r, u)
-            sy = _block_product(sigma, 12, r, u)
-            sc = _block_product(sigma, 24, r, u)
-            H[x, r] = sx - x2 * sc
-            H[x + 1, r] = sy - y2 * sc
-
-
-@njit(inline='always', fastmath=_FASTMATH)
-def _row_gains(A, e, k, lam, directional, H, C, dtheta):
-    """Turn ``H[:k]`` into the rows' gain directions and ``C[:k]`` into their downdate weights.
-
-    Row i's ``h_i`` is corrected by the rank-1 terms of the rows before it,
-    its innovation by their parameter change (summed in ``dtheta``, Eq. 14);
-    a zero row gets ``C = 0``. Returns the final exponential scale of Sigma,
-    the rows applied and the sum of their squared innovations.
-    """
-    p = A.shape[1]
-    for r in range(p):
-        dtheta[r] = 0.0
-    scale = 1.0       # exponential: Sigma_i = scale * (Sigma_0 - sum_j C_j h_j h_j^T)
-    live = 0
-    square = 0.0
-    for i in range(k):
-        nonzero = False
         for c in range(p):
-            if A[i, c] != 0.0:
-                nonzero = True
-                break
-        if not nonzero:
-            C[i] = 0.0
+            AT[c, x] = A[x, c]
+            AT[c, x + 1] = A[x + 1, c]
+        sx, sy, sc = _zero_panel(), _zero_panel(), _zero_panel()
+        for m in range(12):
+            u = _splat(A[x, m])
+            sx = _fma_panel(u, _load_panel(sigma, m, 0, p), sx)
+            sy = _fma_panel(u, _load_panel(sigma, 12 + m, 0, p), sy)
+            sc = _fma_panel(u, _load_panel(sigma, 24 + m, 0, p), sc)
+        _store_panel(H, x, 0, p, _fma_panel(_splat(-points[j, 0]), sc, sx))
+        _store_panel(H, x + 1, 0, p, _fma_panel(_splat(-points[j, 1]), sc, sy))
+
+
+@njit(inline='always')
+def _gram(H, AT, k, G):
+    """Write ``G[m, :k] = A h_m`` (``a_j^T Sigma a_m``, k x k), two rows a pass."""
+    p = AT.shape[0]
+    for m in range(0, k, 2):
+        two = m + 1 < k
+        x0, x1, x2, x3 = _splat(0.0), _splat(0.0), _splat(0.0), _splat(0.0)
+        y0, y1, y2, y3 = x0, x1, x2, x3
+        for c in range(0, p - 1, 2):                # two columns a step: shorter chains
+            t0, t1 = _load(AT, c, 0, k), _load(AT, c, 8, k - 8)
+            u0, u1 = _load(AT, c + 1, 0, k), _load(AT, c + 1, 8, k - 8)
+            h, g = _splat(H[m, c]), _splat(H[m, c + 1])
+            x0, x1, x2, x3 = _fma(h, t0, x0), _fma(h, t1, x1), _fma(g, u0, x2), _fma(g, u1, x3)
+            if two:
+                h, g = _splat(H[m + 1, c]), _splat(H[m + 1, c + 1])
+                y0, y1 = _fma(h, t0, y0), _fma(h, t1, y1)
+                y2, y3 = _fma(g, u0, y2), _fma(g, u1, y3)
+        if p % 2:
+            t0, t1 = _load(AT, p - 1, 0, k), _load(AT, p - 1, 8, k - 8)
+            h = _splat(H[m, p - 1])
+            x0, x1 = _fma(h, t0, x0), _fma(h, t1, x1)
+            if two:
+                h = _splat(H[m + 1, p - 1])
+                y0, y1 = _fma(h, t0, y0), _fma(h, t1, y1)
+        _store(G, m, 0, k, _add(x0, x2))
+        _store(G, m, 8, k - 8, _add(x1, x3))
+        if two:
+            _store(G, m + 1, 0, k, _add(y0, y2))
+            _store(G, m + 1, 8, k - 8, _add(y1, y3))
+
+
+@njit(inline='always')
+def _row_gains(e, k, lam, directional, live, G, T, C, F, moved):
+    """Turn ``G`` into the rows' gains: ``T`` (``h~ = T H``), ``C`` (downdate), ``F`` (Eq. 14).
+
+    The sequence of rank-1 updates on k x k numbers (an elimination on G):
+    row j's corrected ``h~_j = Sigma_{j-1} a_j / scale`` is ``(T H)_j``, and
+    the eliminated ``G[j, i]`` is ``h~_j . a_i``, so ``a_j^T Sigma_{j-1} a_j``,
+    the innovation moved by rows 1 to j-1 (``moved``) and the rows' rank-1
+    terms follow without touching p-vectors. A zero row (``live`` False) gets
+    ``C = F = 0``. Returns the final exponential scale of Sigma
+    (``Sigma_k = scale (Sigma_0 - sum_j C_j h~_j h~_j^T)``).
+    """
+    for i in range(k):
+        _store(T, i, 0, k, _splat(0.0))
+        _store(T, i, 8, k - 8, _splat(0.0))
+        T[i, i] = 1.0
+        moved[0, i] = 0.0
+    scale = 1.0
+    for j in range(k):
+        if not live[j]:
+            C[j] = 0.0
+            F[j] = 0.0
             continue
-        for j in range(i):
-            if C[j] != 0.0:
-                dot = 0.0
-                for r in range(p):
-                    dot += H[j, r] * A[i, r]
-                f = C[j] * dot
-                for r in range(p):
-                    H[i, r] -= f * H[j, r]
-        eps = 0.0
-        moved = 0.0
-        for r in range(p):
-            eps += A[i, r] * H[i, r]
-            moved += A[i, r] * dtheta[r]
-        eps *= scale                                # a^T Sigma_{i-1} a
+        eps = scale * G[j, j]                       # a^T Sigma_{j-1} a
         s = lam + eps
-        f = scale * (e[i] - moved) / s              # Eq. 14 with the innovation at theta_{i-1}
-        for r in range(p):
-            dtheta[r] += f * H[i, r]
+        F[j] = scale * (e[j] - moved[0, j]) / s     # Eq. 14 with the innovation at theta_{j-1}
         if directional:
-            C[i] = (1.0 - (1.0 - lam) / eps) / s if eps > 0.0 else 1.0 / s
+            C[j] = (1.0 - (1.0 - lam) / eps) / s if eps > 0.0 else 1.0 / s
         else:
-            C[i] = scale / s
+            C[j] = scale / s
             scale /= lam
-        live += 1
-        square += e[i] * e[i]
-    return scale, live, square
+        q0, q1 = _load(G, j, 0, k), _load(G, j, 8, k - 8)
+        t0, t1 = _load(T, j, 0, k), _load(T, j, 8, k - 8)
+        f = _splat(F[j])
+        _store(moved, 0, 0, k, _fma(f, q0, _load(moved, 0, 0, k)))
+        _store(moved, 0, 8, k - 8, _fma(f, q1, _load(moved, 0, 8, k - 8)))
+        for i in range(j + 1, k):
+            w = -C[j] * G[j, i]
+            if w != 0.0:
+                v = _splat(w)
+                _store(G, i, 0, k, _fma(v, q0, _load(G, i, 0, k)))
+                _store(G, i, 8, k - 8, _fma(v, q1, _load(G, i, 8, k - 8)))
+                _store(T, i, 0, k, _fma(v, t0, _load(T, i, 0, k)))
+                _store(T, i, 8, k - 8, _fma(v, t1, _load(T, i, 8, k - 8)))
+    return scale
 
 
-@njit(inline='always', fastmath=_FASTMATH)
-def _downdate(theta, sigma, k, H, C, dtheta, scale):
-    """Apply Eq. 16 as one rank-k downdate of Sigma, copy its upper triangle down, add dtheta.
+@njit(inline='always')
+def _corrected(H, T, C, F, k, U, V, dtheta):
+    """Write ``U[i] = sqrt|C_i| h~_i``, ``V[i] = -sign(C_i) U[i]`` and ``dtheta = sum F_i h~_i``.
 
-    Whole rows of Sigma are downdated, by up to 16 of the k rank-1 terms per
-    pass (contiguous rows: vectorised; a triangle's ragged rows were slower).
+    ``h~ = T H`` (T unit lower triangular), a panel at a time.
     """
-    p = theta.shape[0]
-    for r in range(p):
-        i = 0
-        while i + 16 <= k:                          # 16 rows per pass
-            f0, f1 = C[i] * H[i, r], C[i + 1] * H[i + 1, r]
-            f2, f3 = C[i + 2] * H[i + 2, r], C[i + 3] * H[i + 3, r]
-            f4, f5 = C[i + 4] * H[i + 4, r], C[i + 5] * H[i + 5, r]
-            f6, f7 = C[i + 6] * H[i + 6, r], C[i + 7] * H[i + 7, r]
-            g0, g1 = C[i + 8] * H[i + 8, r], C[i + 9] * H[i + 9, r]
-            g2, g3 = C[i + 10] * H[i + 10, r], C[i + 11] * H[i + 11, r]
-            g4, g5 = C[i + 12] * H[i + 12, r], C[i + 13] * H[i + 13, r]
-            g6, g7 = C[i + 14] * H[i + 14, r], C[i + 15] * H[i + 15, r]
-            for c in range(p):
-                sigma[r, c] -= (((f0 * H[i, c] + f1 * H[i + 1, c]) + (
-                    f2 * H[i + 2, c] + f3 * H[i + 3, c])) + (
-                    (f4 * H[i + 4, c] + f5 * H[i + 5, c]) + (
-                        f6 * H[i + 6, c] + f7 * H[i + 7, c]))) + (
-                    ((g0 * H[i + 8, c] + g1 * H[i + 9, c]) + (
-                        g2 * H[i + 10, c] + g3 * H[i + 11, c])) + (
-                        (g4 * H[i + 12, c] + g5 * H[i + 13, c]) + (
-                            g6 * H[i + 14, c] + g7 * H[i + 15, c])))
-            i += 16
-        while i + 8 <= k:                           # 8 rows per pass
-            f0, f1 = C[i] * H[i, r], C[i + 1] * H[i + 1, r]
-            f2, f3 = C[i + 2] * H[i + 2, r], C[i + 3] * H[i + 3, r]
-            f4, f5 = C[i + 4] * H[i + 4, r], C[i + 5] * H[i + 5, r]
-            f6, f7 = C[i + 6] * H[i + 6, r], C[i + 7] * H[i + 7, r]
-            for c in range(p):
-                sigma[r, c] -= ((f0 * H[i, c] + f1 * H[i + 1, c]) + (
-                    f2 * H[i + 2, c] + f3 * H[i + 3, c])) + (
-                    (f4 * H[i + 4, c] + f5 * H[i + 5, c]) + (
-                        f6 * H[i + 6, c] + f7 * H[i + 7, c]))
-            i += 8
-        while i + 4 <= k:
-            f0, f1 = C[i] * H[i, r], C[i + 1] * H[i + 1, r]
-            f2, f3 = C[i + 2] * H[i + 2, r], C[i + 3] * H[i + 3, r]
-            for c in range(p):
-                sigma[r, c] -= (f0 * H[i, c] + f1 * H[i + 1, c]) + (
-                    f2 * H[i + 2, c] + f3 * H[i + 3, c])
-            i += 4
-        for j in range(i, k):
-            f = C[j] * H[j, r]
-            for c in range(p):
-                sigma[r, c] -= f * H[j, c]
-        if scale != 1.0:
-            for c in range(p):
-                sigma[r, c] *= scale
-        theta[r] += dtheta[r]
-    for r in range(p):                              # exactly symmetric: the upper triangle
-        for c in range(r):
-            sigma[r, c] = sigma[c, r]
+    p = H.shape[1]
+    for c0 in range(0, p, _PANEL):
+        d = _zero_panel()
+        for i in range(k):
+            if C[i] == 0.0:
+                continue
+            x = _load_panel(H, i, c0, p)
+            for m in range(i):
+                t = T[i, m]
+                if t != 0.0:
+                    x = _fma_panel(_splat(t), _load_panel(H, m, c0, p), x)
+            d = _fma_panel(_splat(F[i]), x, d)
+            w = np.sqrt(abs(C[i]))
+            _store_panel(U, i, c0, p, _mul_panel(_splat(w), x))
+            _store_panel(V, i, c0, p, _mul_panel(_splat(-w if C[i] > 0.0 else w), x))
+        _store_panel(dtheta, 0, c0, p, d)
 
 
-@njit(cache=True, fastmath=_FASTMATH)
-def _rows_update(theta, sigma, A, e, k, lam, directional, H, C, dtheta, points=None):
-    """Apply the rows ``A[:k]`` (innovations ``e[:k]`` at the incoming theta) to one slot.
+@njit(inline='always')
+def _downdate(theta, sigma, k, U, V, C, scale, dtheta, bank, ahead, first, lines):
+    """Apply Eq. 16 as one rank-k downdate of whole rows of Sigma, times scale; add dtheta.
 
-    ``theta`` (p,) and ``sigma`` (p, p) are updated in place; ``H`` (>= k, p),
-    ``C`` (>= k,) and ``dtheta`` (p,) are work space. Zero rows are skipped
-    (no update, no forgetting). Returns the rows applied and the sum of their
-    squared innovations. The three steps are inlined (``inline='always'``):
-    compiled as one function, as fast as the single body was.
+    ``Sigma -= sum_i V[i, r] U[i]`` row by row, four rows a pass. Entry
+    (r, c) and entry (c, r) are the same fused multiply-adds of the same
+    products (``V[i, r] U[i, c] = -+U[i, r] U[i, c]``) in the same order, so
+    Sigma stays exactly symmetric without a mirror pass. Prefetches lines
+    ``first`` on of the next slot's Sigma, one a step, then the rest.
     """
-    if points is None:
-        _sigma_products(sigma, A, k, H)
-    else:
-        _pair_products(sigma, A, k, points, H)
-    scale, live, square = _row_gains(A, e, k, lam, directional, H, C, dtheta)
-    _downdate(theta, sigma, k, H, C, dtheta, scale)
-    return live, square
+    p = sigma.shape[0]
+    line = first
+    r = 0
+    while r + 4 <= p:
+        for c0 in range(0, p, _PANEL):
+            x, y = _load_panel(sigma, r, c0, p), _load_panel(sigma, r + 1, c0, p)
+            z, w = _load_panel(sigma, r + 2, c0, p), _load_panel(sigma, r + 3, c0, p)
+            for i in range(k):
+                _prefetch_line(bank, ahead, line, lines)
+                line += 1
+                if C[i] != 0.0:
+                    u = _load_panel(U, i, c0, p)
+                    x = _fma_panel(_splat(V[i, r]), u, x)
+                    y = _fma_panel(_splat(V[i, r + 1]), u, y)
+                    z = _fma_panel(_splat(V[i, r + 2]), u, z)
+                    w = _fma_panel(_splat(V[i, r + 3]), u, w)
+            if scale != 1.0:
+                f = _splat(scale)
+                x, y, z, w = _mul_panel(f, x), _mul_panel(f, y), _mul_panel(f, z), _mul_panel(f, w)
+            _store_panel(sigma, r, c0, p, x)
+            _store_panel(sigma, r + 1, c0, p, y)
+            _store_panel(sigma, r + 2, c0, p, z)
+            _store_panel(sigma, r + 3, c0, p, w)
+        r += 4
+    for r in range(r, p):
+        for c0 in range(0, p, _PANEL):
+            x = _load_panel(sigma, r, c0, p)
+            for i in range(k):
+                if C[i] != 0.0:
+                    x = _fma_panel(_splat(V[i, r]), _load_panel(U, i, c0, p), x)
+            if scale != 1.0:
+                x = _mul_panel(_splat(scale), x)
+            _store_panel(sigma, r, c0, p, x)
+    for line in range(line, lines):
+        _prefetch_line(bank, ahead, line, lines)
+    for c0 in range(0, p, _PANEL):
+        _store_panel(theta, 0, c0, p, _add_panel(_load_panel(theta, 0, c0, p),
+                                                 _load_panel(dtheta, 0, c0, p)))
+
+
+@njit(inline='always')
+def _rls_work(p):
+    """Return the work arrays of :func:`_rows_update` for p parameters."""
+    return (np.zeros((_BLOCK, p)), np.zeros((p, _BLOCK)), np.zeros((_BLOCK, _BLOCK)),
+            np.zeros((_BLOCK, _BLOCK)), np.zeros((_BLOCK, p)), np.zeros((_BLOCK, p)),
+            np.zeros(_BLOCK), np.zeros(_BLOCK), np.zeros((1, _BLOCK)),
+            np.zeros(_BLOCK, dtype=np.bool_), np.zeros(_BLOCK), np.zeros((1, p)),
+            np.zeros(p))
+
+
+@njit(inline='always')
+def _rows_update(theta, sigma, s, A, e, k, lam, directional, work, ahead, points=None):
+    """Apply the rows ``A[:k]`` (innovations ``e[:k]`` at the incoming theta) to slot s.
+
+    ``theta`` (capacity, p) and ``sigma`` (capacity, p, p) are the bank, slot
+    s updated in place; ``work`` is :func:`_rls_work`; ``ahead`` the flat
+    index of the next slot's Sigma to prefetch (-1: none). Rows go in
+    sub-blocks of up to 16: products ``H = A Sigma`` and ``G = A H^T``, the
+    gains on k x k numbers, ``h~ = T H``, one downdate. A later sub-block's
+    innovations are moved by the earlier ones' parameter change. Zero rows
+    are skipped (no update, no forgetting). Returns the rows applied and the
+    sum of their squared innovations.
+    """
+    H, AT, G, T, U, V, C, F, moved, live, shifted, dtheta, total = work
+    p = A.shape[1]
+    S = sigma[s]
+    lines = (p * p + _LANES - 1) // _LANES + 1
+    count = 0
+    square = 0.0
+    total[:] = 0.0
+    for i0 in range(0, k, _BLOCK):
+        kb = min(_BLOCK, k - i0)
+        for i in range(kb):
+            live[i] = False
+            for c in range(p):
+                if A[i0 + i, c] != 0.0:
+                    live[i] = True
+                    break
+            shifted[i] = e[i0 + i]
+            if live[i]:
+                count += 1
+                square += e[i0 + i] * e[i0 + i]
+                if i0 > 0:
+                    for c in range(p):
+                        shifted[i] -= A[i0 + i, c] * total[c]
+        last = i0 + _BLOCK >= k
+        if points is None:
+            _sigma_products(S, A[i0:i0 + kb], kb, H, AT, sigma, ahead if last else -1, lines)
+            first = (kb // 4) * p
+        else:
+            _pair_products(S, A[i0:i0 + kb], kb, points[i0 // 2:], H, AT)
+            first = 0
+        _gram(H, AT, kb, G)
+        scale = _row_gains(shifted, kb, lam, directional, live, G, T, C, F, moved)
+        _corrected(H, T, C, F, kb, U, V, dtheta)
+        _downdate(theta[s:s + 1], S, kb, U, V, C, scale, dtheta, sigma, ahead if last else -1,
+                  first, lines)
+        if not last:
+            for c in range(p):
+                total[c] += dtheta[0, c]
+    return count, square
 
 
 @njit(cache=True)
@@ -323,14 +581,13 @@ def bank_update(theta, sigma, slots, rows, innovations, lam, directional, max_tr
     live = np.zeros(b, dtype=np.int64)
     square = np.zeros(b)
     bad = np.zeros(b, dtype=np.bool_)
-    H = np.empty((k, p))
-    C = np.empty(k)
-    dtheta = np.empty(p)
+    work = _rls_work(p)
     for n in range(b):
         s = slots[n]
         forget = _slot_forgetting(sigma[s], lam, directional, max_trace)
-        live[n], square[n] = _rows_update(theta[s], sigma[s], rows[n], innovations[n], k,
-                                          forget, directional, H, C, dtheta)
+        ahead = slots[n + 1] * p * p if n + 1 < b else -1
+        live[n], square[n] = _rows_update(theta, sigma, s, rows[n], innovations[n], k, forget,
+                                          directional, work, ahead)
         bad[n] = not _positive_diagonal(sigma[s])
     return live, square, bad
 
@@ -441,9 +698,7 @@ def learn_samples(theta, sigma, slots, starts, samples, extended, max_block, lam
     k = 2 * max_block
     A = np.empty((k, _P))
     e = np.empty(k)
-    H = np.empty((k, _P))
-    C = np.empty(k)
-    dtheta = np.empty(_P)
+    work = _rls_work(_P)
     points = np.zeros((max_block, 2))
     for n in range(b):
         s = slots[n]
@@ -453,12 +708,13 @@ def learn_samples(theta, sigma, slots, starts, samples, extended, max_block, lam
             for j in range(first, last):
                 points[j - first] = _sample_rows(theta[s], samples[j], extended, A, e,
                                                  2 * (j - first))
+            ahead = slots[n + 1] * _P * _P if n + 1 < b and last == starts[n + 1] else -1
             if extended:
-                count, sq = _rows_update(theta[s], sigma[s], A, e, 2 * (last - first), forget,
-                                         directional, H, C, dtheta, points)
+                count, sq = _rows_update(theta, sigma, s, A, e, 2 * (last - first), forget,
+                                         directional, work, ahead, points)
             else:
-                count, sq = _rows_update(theta[s], sigma[s], A, e, 2 * (last - first), forget,
-                                         directional, H, C, dtheta)
+                count, sq = _rows_update(theta, sigma, s, A, e, 2 * (last - first), forget,
+                                         directional, work, ahead)
             live[n] += count
             square[n] += sq
         bad[n] = not _positive_diagonal(sigma[s])
