@@ -227,6 +227,29 @@ _BLOCK = 16
 
 
 @njit(inline='always')
+def _aligned_zeros(rows, cols):
+    """Return a C-contiguous (rows, cols) array of zeros whose rows start on 64-byte lines."""
+    buf = np.zeros(rows * cols + _LANES)
+    first = (-buf.ctypes.data % 64) // 8
+    return buf[first:first + rows * cols].reshape((rows, cols))
+
+
+@njit(inline='always')
+def _rls_work(p):
+    """Return the work arrays of :func:`_rows_update` for p parameters.
+
+    Rows of p-vectors are padded to whole vectors and aligned (a vector
+    never straddles two cache lines).
+    """
+    q = (p + _LANES - 1) // _LANES * _LANES
+    return (_aligned_zeros(_BLOCK, q), _aligned_zeros(p, _BLOCK),
+            _aligned_zeros(_BLOCK, _BLOCK), _aligned_zeros(_BLOCK, _BLOCK),
+            _aligned_zeros(_BLOCK, q), _aligned_zeros(_BLOCK, q), np.zeros(_BLOCK),
+            np.zeros(_BLOCK), _aligned_zeros(1, _BLOCK), np.zeros(_BLOCK, dtype=np.bool_),
+            np.zeros(_BLOCK), _aligned_zeros(1, q), np.zeros(p))
+
+
+@njit(inline='always')
 def _prefetch_line(bank, ahead, line, lines):
     """Prefetch line ``line`` of the Sigma that starts at ``bank.flat[ahead]`` (none if -1)."""
     if ahead >= 0 and line < lines:
@@ -234,14 +257,13 @@ def _prefetch_line(bank, ahead, line, lines):
 
 
 @njit(inline='always')
-def _sigma_products(sigma, A, k, H, AT, bank, ahead, lines):
+def _sigma_products(sigma, A, k, p, H, AT, bank, ahead, lines):
     """Write ``H[i] = Sigma a_i`` for the rows ``A[:k]`` and ``AT = A^T`` (p, k).
 
     Sums of Sigma's rows (it is symmetric); four rows a pass share each row
     of Sigma, their sums held in registers. Each step prefetches one line of
     the next slot's Sigma (``_prefetch_line``).
     """
-    p = sigma.shape[0]
     for c0 in range(0, p, _PANEL):
         i = 0
         while i + 4 <= k:
@@ -269,7 +291,7 @@ def _sigma_products(sigma, A, k, H, AT, bank, ahead, lines):
 
 
 @njit(inline='always')
-def _pair_products(sigma, A, k, points, H, AT):
+def _pair_products(sigma, A, k, p, points, H, AT):
     """Write ``H[i] = Sigma a_i`` and ``AT = A^T`` for the extended mode's rows, a pass a sample.
 
     A sample's rows are ``(u, 0, -x2 u)`` and ``(0, u, -y2 u)``
@@ -277,7 +299,6 @@ def _pair_products(sigma, A, k, points, H, AT):
     so ``H[2 s] = S_x u - x2 S_c u`` and ``H[2 s + 1] = S_y u - y2 S_c u``
     with ``S_x, S_y, S_c`` the row blocks of Sigma (its column blocks).
     """
-    p = sigma.shape[0]
     for j in range(k // 2):
         x = 2 * j
         for c in range(p):
@@ -294,9 +315,8 @@ def _pair_products(sigma, A, k, points, H, AT):
 
 
 @njit(inline='always')
-def _gram(H, AT, k, G):
+def _gram(H, AT, k, p, G):
     """Write ``G[m, :k] = A h_m`` (``a_j^T Sigma a_m``, k x k), two rows a pass."""
-    p = AT.shape[0]
     for m in range(0, k, 2):
         two = m + 1 < k
         x0, x1, x2, x3 = _splat(0.0), _splat(0.0), _splat(0.0), _splat(0.0)
@@ -335,6 +355,9 @@ def _row_gains(e, k, lam, directional, live, G, T, C, F, moved):
     terms follow without touching p-vectors. A zero row (``live`` False) gets
     ``C = F = 0``. Returns the final exponential scale of Sigma
     (``Sigma_k = scale (Sigma_0 - sum_j C_j h~_j h~_j^T)``).
+
+    Row j of T is zero past lane j, and only lanes from i on of G's row i
+    are read later, so a step updates three of the four vectors.
     """
     for i in range(k):
         _store(T, i, 0, k, _splat(0.0))
@@ -348,23 +371,28 @@ def _row_gains(e, k, lam, directional, live, G, T, C, F, moved):
             F[j] = 0.0
             continue
         eps = scale * G[j, j]                       # a^T Sigma_{j-1} a
-        s = lam + eps
-        F[j] = scale * (e[j] - moved[0, j]) / s     # Eq. 14 with the innovation at theta_{j-1}
+        inverse = 1.0 / (lam + eps)
+        F[j] = scale * (e[j] - moved[0, j]) * inverse   # Eq. 14, innovation at theta_{j-1}
         if directional:
-            C[j] = (1.0 - (1.0 - lam) / eps) / s if eps > 0.0 else 1.0 / s
+            C[j] = (1.0 - (1.0 - lam) / eps) * inverse if eps > 0.0 else inverse
         else:
-            C[j] = scale / s
+            C[j] = scale * inverse
             scale /= lam
         q0, q1 = _load(G, j, 0, k), _load(G, j, 8, k - 8)
         t0, t1 = _load(T, j, 0, k), _load(T, j, 8, k - 8)
         f = _splat(F[j])
         _store(moved, 0, 0, k, _fma(f, q0, _load(moved, 0, 0, k)))
         _store(moved, 0, 8, k - 8, _fma(f, q1, _load(moved, 0, 8, k - 8)))
-        for i in range(j + 1, k):
-            w = -C[j] * G[j, i]
-            if w != 0.0:
-                v = _splat(w)
+        c = -C[j]
+        if j < _LANES:
+            for i in range(j + 1, k):
+                v = _splat(c * G[j, i])
                 _store(G, i, 0, k, _fma(v, q0, _load(G, i, 0, k)))
+                _store(G, i, 8, k - 8, _fma(v, q1, _load(G, i, 8, k - 8)))
+                _store(T, i, 0, k, _fma(v, t0, _load(T, i, 0, k)))
+        else:
+            for i in range(j + 1, k):
+                v = _splat(c * G[j, i])
                 _store(G, i, 8, k - 8, _fma(v, q1, _load(G, i, 8, k - 8)))
                 _store(T, i, 0, k, _fma(v, t0, _load(T, i, 0, k)))
                 _store(T, i, 8, k - 8, _fma(v, t1, _load(T, i, 8, k - 8)))
@@ -372,22 +400,36 @@ def _row_gains(e, k, lam, directional, live, G, T, C, F, moved):
 
 
 @njit(inline='always')
-def _corrected(H, T, C, F, k, U, V, dtheta):
-    """Write ``U[i] = sqrt|C_i| h~_i``, ``V[i] = -sign(C_i) U[i]`` and ``dtheta = sum F_i h~_i``.
+def _corrected(H, T, C, F, k, p, U, V, dtheta):
+    """Write ``h~ = T H`` (T unit lower triangular) as ``U, V`` and ``dtheta = sum F_i h~_i``.
 
-    ``h~ = T H`` (T unit lower triangular), a panel at a time.
+    ``U[i] = sqrt|C_i| h~_i`` and ``V[i] = -sign(C_i) U[i]`` (the downdate's
+    two factors); two rows a pass share the loads of H. A zero row has
+    ``h~_i = 0`` and ``F_i = C_i = 0``. (The stores stay in line: a panel
+    passed to a helper with a branch is spilled to memory.)
     """
-    p = H.shape[1]
     for c0 in range(0, p, _PANEL):
         d = _zero_panel()
-        for i in range(k):
-            if C[i] == 0.0:
-                continue
+        i = 0
+        while i + 2 <= k:
+            x, y = _load_panel(H, i, c0, p), _load_panel(H, i + 1, c0, p)
+            for m in range(i):
+                h = _load_panel(H, m, c0, p)
+                x = _fma_panel(_splat(T[i, m]), h, x)
+                y = _fma_panel(_splat(T[i + 1, m]), h, y)
+            y = _fma_panel(_splat(T[i + 1, i]), _load_panel(H, i, c0, p), y)
+            d = _fma_panel(_splat(F[i + 1]), y, _fma_panel(_splat(F[i]), x, d))
+            w = np.sqrt(abs(C[i]))
+            _store_panel(U, i, c0, p, _mul_panel(_splat(w), x))
+            _store_panel(V, i, c0, p, _mul_panel(_splat(-w if C[i] > 0.0 else w), x))
+            w = np.sqrt(abs(C[i + 1]))
+            _store_panel(U, i + 1, c0, p, _mul_panel(_splat(w), y))
+            _store_panel(V, i + 1, c0, p, _mul_panel(_splat(-w if C[i + 1] > 0.0 else w), y))
+            i += 2
+        if i < k:
             x = _load_panel(H, i, c0, p)
             for m in range(i):
-                t = T[i, m]
-                if t != 0.0:
-                    x = _fma_panel(_splat(t), _load_panel(H, m, c0, p), x)
+                x = _fma_panel(_splat(T[i, m]), _load_panel(H, m, c0, p), x)
             d = _fma_panel(_splat(F[i]), x, d)
             w = np.sqrt(abs(C[i]))
             _store_panel(U, i, c0, p, _mul_panel(_splat(w), x))
@@ -396,7 +438,7 @@ def _corrected(H, T, C, F, k, U, V, dtheta):
 
 
 @njit(inline='always')
-def _downdate(theta, sigma, k, U, V, C, scale, dtheta, bank, ahead, first, lines):
+def _downdate(theta, sigma, k, p, U, V, C, scale, dtheta, bank, ahead, first, lines):
     """Apply Eq. 16 as one rank-k downdate of whole rows of Sigma, times scale; add dtheta.
 
     ``Sigma -= sum_i V[i, r] U[i]`` row by row, four rows a pass. Entry
@@ -405,7 +447,6 @@ def _downdate(theta, sigma, k, U, V, C, scale, dtheta, bank, ahead, first, lines
     Sigma stays exactly symmetric without a mirror pass. Prefetches lines
     ``first`` on of the next slot's Sigma, one a step, then the rest.
     """
-    p = sigma.shape[0]
     line = first
     r = 0
     while r + 4 <= p:
@@ -446,31 +487,24 @@ def _downdate(theta, sigma, k, U, V, C, scale, dtheta, bank, ahead, first, lines
 
 
 @njit(inline='always')
-def _rls_work(p):
-    """Return the work arrays of :func:`_rows_update` for p parameters."""
-    return (np.zeros((_BLOCK, p)), np.zeros((p, _BLOCK)), np.zeros((_BLOCK, _BLOCK)),
-            np.zeros((_BLOCK, _BLOCK)), np.zeros((_BLOCK, p)), np.zeros((_BLOCK, p)),
-            np.zeros(_BLOCK), np.zeros(_BLOCK), np.zeros((1, _BLOCK)),
-            np.zeros(_BLOCK, dtype=np.bool_), np.zeros(_BLOCK), np.zeros((1, p)),
-            np.zeros(p))
-
-
-@njit(inline='always')
-def _rows_update(theta, sigma, s, A, e, k, lam, directional, work, ahead, points=None):
+def _rows_update(theta, sigma, s, A, e, k, p, lam, directional, work, ahead, points=None):
     """Apply the rows ``A[:k]`` (innovations ``e[:k]`` at the incoming theta) to slot s.
 
     ``theta`` (capacity, p) and ``sigma`` (capacity, p, p) are the bank, slot
     s updated in place; ``work`` is :func:`_rls_work`; ``ahead`` the flat
-    index of the next slot's Sigma to prefetch (-1: none). Rows go in
-    sub-blocks of up to 16: products ``H = A Sigma`` and ``G = A H^T``, the
-    gains on k x k numbers, ``h~ = T H``, one downdate. A later sub-block's
-    innovations are moved by the earlier ones' parameter change. Zero rows
-    are skipped (no update, no forgetting). Returns the rows applied and the
-    sum of their squared innovations.
+    index of the next slot's Sigma to prefetch (-1: none). p is passed on
+    (the bank's 36 as a constant lets the compiler drop the lane masks).
+    Rows go in sub-blocks of up to 16: products ``H = A Sigma`` and
+    ``G = A H^T``, the gains on k x k numbers, ``h~ = T H``, one downdate. A
+    later sub-block's innovations are moved by the earlier ones' parameter
+    change. Zero rows are skipped (no update, no forgetting). Returns the
+    rows applied and the sum of their squared innovations.
     """
     H, AT, G, T, U, V, C, F, moved, live, shifted, dtheta, total = work
-    p = A.shape[1]
     S = sigma[s]
+    if ahead >= 0:                                  # the next slot's theta
+        for c in range(0, p + _LANES, _LANES):
+            _prefetch(theta, ahead // p + min(c, p - 1))
     lines = (p * p + _LANES - 1) // _LANES + 1
     count = 0
     square = 0.0
@@ -492,16 +526,16 @@ def _rows_update(theta, sigma, s, A, e, k, lam, directional, work, ahead, points
                         shifted[i] -= A[i0 + i, c] * total[c]
         last = i0 + _BLOCK >= k
         if points is None:
-            _sigma_products(S, A[i0:i0 + kb], kb, H, AT, sigma, ahead if last else -1, lines)
+            _sigma_products(S, A[i0:i0 + kb], kb, p, H, AT, sigma, ahead if last else -1, lines)
             first = (kb // 4) * p
         else:
-            _pair_products(S, A[i0:i0 + kb], kb, points[i0 // 2:], H, AT)
+            _pair_products(S, A[i0:i0 + kb], kb, p, points[i0 // 2:], H, AT)
             first = 0
-        _gram(H, AT, kb, G)
+        _gram(H, AT, kb, p, G)
         scale = _row_gains(shifted, kb, lam, directional, live, G, T, C, F, moved)
-        _corrected(H, T, C, F, kb, U, V, dtheta)
-        _downdate(theta[s:s + 1], S, kb, U, V, C, scale, dtheta, sigma, ahead if last else -1,
-                  first, lines)
+        _corrected(H, T, C, F, kb, p, U, V, dtheta)
+        _downdate(theta[s:s + 1], S, kb, p, U, V, C, scale, dtheta, sigma,
+                  ahead if last else -1, first, lines)
         if not last:
             for c in range(p):
                 total[c] += dtheta[0, c]
@@ -586,8 +620,12 @@ def bank_update(theta, sigma, slots, rows, innovations, lam, directional, max_tr
         s = slots[n]
         forget = _slot_forgetting(sigma[s], lam, directional, max_trace)
         ahead = slots[n + 1] * p * p if n + 1 < b else -1
-        live[n], square[n] = _rows_update(theta, sigma, s, rows[n], innovations[n], k, forget,
-                                          directional, work, ahead)
+        if p == _P:                                 # the learner's banks: p a constant
+            live[n], square[n] = _rows_update(theta, sigma, s, rows[n], innovations[n], k, _P,
+                                              forget, directional, work, ahead)
+        else:
+            live[n], square[n] = _rows_update(theta, sigma, s, rows[n], innovations[n], k, p,
+                                              forget, directional, work, ahead)
         bad[n] = not _positive_diagonal(sigma[s])
     return live, square, bad
 
@@ -710,10 +748,10 @@ def learn_samples(theta, sigma, slots, starts, samples, extended, max_block, lam
                                                  2 * (j - first))
             ahead = slots[n + 1] * _P * _P if n + 1 < b and last == starts[n + 1] else -1
             if extended:
-                count, sq = _rows_update(theta, sigma, s, A, e, 2 * (last - first), forget,
+                count, sq = _rows_update(theta, sigma, s, A, e, 2 * (last - first), _P, forget,
                                          directional, work, ahead, points)
             else:
-                count, sq = _rows_update(theta, sigma, s, A, e, 2 * (last - first), forget,
+                count, sq = _rows_update(theta, sigma, s, A, e, 2 * (last - first), _P, forget,
                                          directional, work, ahead)
             live[n] += count
             square[n] += sq
