@@ -163,6 +163,41 @@ def test_bank_update_with_forgetting_equals_the_reference_over_many_blocks():
             assert np.abs(a - b).max() <= 1e-10 * np.abs(b).max()
 
 
+@pytest.mark.parametrize('dim, k', [(36, 1), (36, 16), (36, 37), (3, 7), (45, 19)])
+def test_bank_update_on_near_collinear_rows_equals_the_reference(dim, k):
+    """The blocked kernel against row-by-row updates where the rows of a tile nearly coincide.
+
+    Rows of one tile are near-identical in practice; the kernel's elimination
+    on k x k numbers cancels there. Also one row, sub-blocks past 16 rows, an
+    odd block, a dimension past one 40-column panel, and zero rows between.
+    """
+    rng = np.random.default_rng(11)
+    worst = 0.0
+    for mode in rls.FORGETTING_MODES:
+        for lam in (1.0, 0.95):
+            bank = rls.RLSBank(4, dim=dim, forgetting=lam, forgetting_mode=mode,
+                               max_trace=np.inf)
+            X = rng.normal(size=(3 * dim, dim))
+            sigma0 = np.linalg.inv(X.T @ X)
+            bank.start(np.arange(4), rng.normal(size=(4, dim)),
+                       np.stack([0.5 * (sigma0 + sigma0.T)] * 4))
+            twin = copy.deepcopy(bank)
+            for spread in (1e-3, 1e-6, 1e-9):
+                rows = rng.normal(size=(4, 1, dim)) + spread * rng.normal(size=(4, k, dim))
+                rows[:, 2::5] = 0.0                 # padding between the rows
+                e = np.where(rows.any(axis=2), rng.normal(size=(4, k)), 0.0)
+                bank.update(np.arange(4), rows, e)
+                for s in range(4):
+                    reference_rank1(twin, s, rows[s], e[s])
+            assert np.array_equal(bank.sigma, np.swapaxes(bank.sigma, 1, 2))
+            for name in ('theta', 'sigma'):
+                a, b = getattr(bank, name), getattr(twin, name)
+                worst = max(worst, np.abs(a - b).max() / np.abs(b).max())
+    print('near-collinear rows, p %d, blocks of %d: worst relative difference %.1e'
+          % (dim, k, worst))
+    assert worst <= 1e-10
+
+
 def test_tile_keys_and_average_equal_their_references():
     rng = np.random.default_rng(9)
     coder = tiles.TileCoder((20.0, 30.0, 40.0, 50.0), tilings=7)
