@@ -594,6 +594,8 @@ bench_core:
                memory_after_100k_updates.resident_growth_bytes],
        scale: 1.0e-6, format: '{:.0f}'}
     - {label: 'BLAS threads', path: threads, format: '{:d}'}
+    - {label: 'kernels: compilation with an empty cache / import from the cache (s)',
+       paths: [compile.cold_import_s, compile.cached_import_s], format: '{:.1f}'}
 
 budget_sweep:
   source: results/bench_core.json
