@@ -149,6 +149,22 @@ def test_serialized_tables_are_rclpys_and_read_back_without_field_objects(fields
     assert packed == 4 * 5 * 3
 
 
+def test_serialized_tables_wrap_stamps_out_of_range_as_rclpy_does():
+    """A stamp whose seconds leave int32 (5e9 s: after 2038) is written as rclpy writes it."""
+    from builtin_interfaces.msg import Time
+    from rclpy.serialization import deserialize_message, serialize_message
+    for sec, nanosec in ((5_000_000_000, 577467721), (-3, 7), (2 ** 31 - 1, 999_999_999)):
+        stamp = Time()
+        stamp.sec, stamp.nanosec = sec, nanosec
+        values = np.ones((2, len(interfaces.PARAMETERS) - 1))
+        message = interfaces.table_message(interfaces.PARAMETERS, [1, 2], values, stamp, 'f')
+        data = interfaces.table_bytes(interfaces.PARAMETERS, [1, 2], values, stamp, 'f')
+        assert deserialize_message(data, PointCloud2) == deserialize_message(
+            serialize_message(message), PointCloud2)
+        assert interfaces.unpack_table(data, interfaces.PARAMETERS).header == \
+            deserialize_message(serialize_message(message), PointCloud2).header
+
+
 def test_other_layouts_and_bad_bytes_take_rclpys_way_or_are_refused():
     from builtin_interfaces.msg import Time
     from rclpy.serialization import serialize_message

@@ -186,8 +186,9 @@ def table_bytes(fields, ids, values, stamp=None, frame_id=''):
     frame = frame_id.encode() + b'\x00'
     sec, nanosec = (stamp.sec, stamp.nanosec) if stamp is not None else (0, 0)
     data = table.tobytes()
+    # int32 sec and uint32 nanosec wrap as rclpy's conversion wraps them (a stamp past 2038).
     return b''.join((
-        _CDR_LE, struct.pack('<iII', sec, nanosec, len(frame)), frame,
+        _CDR_LE, struct.pack('<III', sec & 0xFFFFFFFF, nanosec & 0xFFFFFFFF, len(frame)), frame,
         b'\x00' * (-len(frame) % 4), struct.pack('<II', 1, len(table)), layout.block,
         struct.pack('<?3xIII', False, layout.point_step, layout.point_step * len(table),
                     len(data)), data, struct.pack('<?', dense)))
