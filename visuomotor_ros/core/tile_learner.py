@@ -312,8 +312,8 @@ class TileLearner(TileModel):
         if not due.any():
             return 0
         self.pending[c] = pending.select(~due)
-        due = pending.select(due)
-        return self._rank1_update(c, due.slots, due.samples)
+        block = pending.select(due)
+        return self._rank1_update(c, block.slots, block.samples)
 
     def _rank1_update(self, c, slots, data):
         """Rank-1 updates of camera ``c``'s bootstrapped tiles from their samples (m, 16).
