@@ -172,6 +172,28 @@ def test_capacity_bounds_memory_by_evicting_old_tiles():
     assert learner.confidence(home_state[0]).tiles.min() > 0, 'hot tiles survive eviction'
 
 
+def test_a_frame_needing_more_tiles_than_the_store_learns_what_fits():
+    """A store smaller than one frame's samples need: the frame is learned in part, not refused."""
+    rng = np.random.default_rng(16)
+    rig = synthetic.SyntheticRig(noise=0.25)
+    E_home = synthetic.home_pose()
+    targets = synthetic.scene_targets(rng, E_home, rig, n=4)
+    learner = VisuomotorLearner(mode='extended', capacity=256, queue_length=8, tilings=8)
+    over, updates = [], 0
+    for E in synthetic.explore_poses(rng, E_home, 120):
+        before = learner.tile_learner.samples_over_capacity
+        updates += learner.observe(rig.observe(E, targets, rng), E)   # never raises
+        over.append(learner.tile_learner.samples_over_capacity - before)
+        assert len(learner.store) <= 256
+    print('frames over the store: %d of %d (%d samples left out); %d rank-1 updates, '
+          '%d evictions' % (np.count_nonzero(over), len(over), sum(over), updates,
+                            learner.store.evictions))
+    # measured: 30 frames over, 370 samples left out, 7 692 updates (a refused frame: none)
+    assert np.count_nonzero(over) >= 20, 'the store must be too small for many frames'
+    assert updates > 5000 and learner.store.evictions > 0
+    assert learner.stats.frames == 120
+
+
 def test_bootstrap_buffers_never_outgrow_the_store():
     """The pooled bootstrap buffers grow to one per slot at most, within the stated bound."""
     rng = np.random.default_rng(15)

@@ -2,16 +2,17 @@
 
 Runs ``scripts/soak.py`` (the command that makes ``results/soak.json``) as a
 process: bridge, tracker, learner and servo as their console scripts, the
-bridge at twice real time (320x240; as fast as it can, it runs the 2 000 frames
-in a second or two, too short to sample memory), the learner's tile store capped at 256
-tiles so that its least-recently-used eviction works during the run. The
-checks read the soak's JSON: tiles never above the cap, tiles evicted, no
-ERROR line in any node's log, every node exiting 0 after SIGINT, and each
-node's resident memory growing over the second half by less than a stated
-margin above the largest growth measured (bridge, tracker, servo) or above
-what the learner's tiles may hold (``LEARNER_BOUND_MB``, from the learner's
-own ``memory_bound_bytes``). Nothing
-here asserts a rate or a duration.
+bridge at twice real time (320x240; as fast as it can, it runs the 2 000
+frames in a second or two, too short to sample memory), the learner's tile
+store capped at 256 tiles so that its least-recently-used eviction works
+during the run (most frames need more tiles than that: they are learned in
+part). The checks read the soak's JSON: tiles never above the cap, tiles
+evicted, no features refused by the learner, no ERROR line in any node's log,
+every node exiting 0 after SIGINT, and each node's resident memory growing
+over the second half by less than a stated margin above the largest growth
+measured (bridge, tracker, servo) or above what the learner's tiles may hold
+(``LEARNER_BOUND_MB``, from the learner's own ``memory_bound_bytes``).
+Nothing here asserts a rate or a duration.
 """
 
 import json
@@ -65,6 +66,8 @@ def test_short_soak_keeps_memory_bounded_and_evicts_tiles(tmp_path, ros_env):
         evicted = tiles['evicted_from_checkpoints_lower_bound']
     assert evicted > 0, tiles
     assert soak['learner_final']['frames_learned'] > 0
+    # No frame refused: one that needs more tiles than the store holds is learned in part.
+    assert soak['learner_final']['features_rejected'] == 0, soak['learner_final']
     growth = {name: memory['second_half_growth_mb'] for name, memory in soak['memory'].items()}
     allowed = {name: (LEARNER_BOUND_MB if name == 'learner' else MEASURED_MB) + MARGIN_MB
                for name in growth}

@@ -21,13 +21,14 @@ method named after it:
    extended mode's prediction-error rows), in the compiled kernel.
 """
 
-from dataclasses import dataclass, replace
+from dataclasses import astuple, dataclass, replace
 
 import numpy as np
 
 from visuomotor_ros.core import kernels
 from visuomotor_ros.core.bootstrap import bootstrap_parameters, SAMPLE_WIDTH
-from visuomotor_ros.core.pairing import build_samples, QueuedFrame, QueueUndo, VisitedQueue
+from visuomotor_ros.core.pairing import (build_samples, QueuedFrame, QueueUndo, Samples,
+                                         VisitedQueue)
 from visuomotor_ros.core.tile_model import TILE_MODES, TileModel
 
 
@@ -139,6 +140,9 @@ class TileLearner(TileModel):
         self.pending = [PendingSamples.empty(), PendingSamples.empty()]
         self.visited = VisitedQueue()
         self.stats = LearnerStats()
+        #: Samples left out because their frame needed more tiles than the store holds (a
+        #: count of this process, like the store's evictions; not saved).
+        self.samples_over_capacity = 0
         self.tick = 0
         self._updated_tiles = 0
 
@@ -216,13 +220,23 @@ class TileLearner(TileModel):
         """Send each sample to its N tiles (Eq. 17): bootstrap buffers or deferred updates.
 
         New tiles are acquired in the store (a tile evicted and re-used starts
-        empty). Then per camera the due deferred samples are applied; returns
-        the rank-1 updates applied, at most ``budget`` (:meth:`_apply_due_updates`).
+        empty); samples past what the store can hold at once are left out and
+        counted (``samples_over_capacity``). Then per camera the due deferred
+        samples are applied; returns the rank-1 updates applied, at most
+        ``budget`` (:meth:`_apply_due_updates`).
         """
         N = self.config.tilings
         created = np.zeros(0, dtype=np.int64)
         if len(samples.cams):
-            slots, created = self.store.acquire(self.coder.keys(samples.states), self.tick)
+            keys = self.coder.keys(samples.states)
+            fit = self.store.rows_that_fit(keys)
+            if fit < len(keys):
+                # More tiles than the store holds: the first samples (the most excited
+                # pairs, pairing's order) are learned, the others counted and left out.
+                self.samples_over_capacity += len(keys) - fit
+                samples = Samples(*(a[:fit] for a in astuple(samples)))
+                keys = keys[:fit]
+            slots, created = self.store.acquire(keys, self.tick)
             for c in range(2):
                 self.banks[c].clear(created)
                 self.buffers[c].remove(created)

@@ -130,6 +130,21 @@ class TileStore:
         at = np.minimum(np.searchsorted(self._held, flat), len(self._held) - 1)
         return np.where(self._held[at] == flat, self._held_slots[at], -1).reshape(keys.shape)
 
+    def rows_that_fit(self, keys):
+        """Return how many leading rows of ``keys`` (m, N) need at most ``capacity`` tiles.
+
+        The rows after that would make :meth:`acquire` refuse the request:
+        the row where the ``capacity + 1``-th distinct key first appears, and
+        every row after it, are left out (``m`` when all fit).
+        """
+        keys = np.asarray(keys, dtype=np.int64)
+        if keys.size <= self.capacity:
+            return len(keys)
+        unique, first = np.unique(keys.ravel(), return_index=True)
+        if len(unique) <= self.capacity:
+            return len(keys)
+        return int(np.sort(first)[self.capacity] // (keys.size // len(keys)))
+
     def acquire(self, keys, tick):
         """Return the slots of ``keys``, creating missing tiles; mark them used at ``tick``.
 

@@ -416,11 +416,17 @@ class LearnerNode(SpecParameters, Node):
                 self.errors.extend(np.abs(rows[moved, :4] - rows[moved, 4:]))
             self.predicted_pub.publish(table_message(PREDICTED_FEATURES, ids, rows, ros_stamp,
                                                      header.frame_id))
+        over = self.learner.tile_learner.samples_over_capacity
         try:
             self.learner.observe(features, pose)
         except ValueError as error:
             self._refuse('learner_refused', stamp, 'refused by the learner: %s' % error)
             return
+        over = self.learner.tile_learner.samples_over_capacity - over
+        if over:
+            self.log.warn('tiles_over_capacity', 'features at %d ns: %d samples left out, the '
+                          'frame needs more tiles than capacity (%d) holds'
+                          % (stamp, over, self.learner.config.capacity))
         self.counts['frames'] += 1
         self.previous = (stamp, features, pose)
         self._publish_rig_markers(ros_stamp, features, pose)
@@ -524,6 +530,7 @@ class LearnerNode(SpecParameters, Node):
             'tiles_held': held,
             'tiles_capacity': self.learner.config.capacity,
             'tiles_evicted': self.learner.store.evictions,
+            'samples_over_capacity': self.learner.tile_learner.samples_over_capacity,
             'tiles_bootstrapped_left': int(boot[0]),
             'tiles_bootstrapped_right': int(boot[1]),
             'queue_length': len(self.learner.queue),
