@@ -9,7 +9,11 @@ pose and the stereo features of a start pose, waits for the servo's goal,
 reports that motion 'reached', moves its synthetic hand to the goal and,
 ``--gap`` s later (the learner has finished learning the last frame by then),
 publishes the next features — so each sample is one full pass
-features -> learner (learn + parameters) -> servo (solve) -> goal.
+features -> learner (learn + parameters) -> servo (solve) -> goal. As in
+the graph, the hand pose of a frame comes before its features
+(``POSE_LEAD_S``: the bridge publishes it with the images, the tracker its
+features after the image work), and the features go out as the tracker
+sends them, serialized (``features_message(serialized=True)``).
 
 Figures (wall time, this process's clock at publish and at receipt):
 
@@ -17,9 +21,10 @@ Figures (wall time, this process's clock at publish and at receipt):
 - features -> goal (end to end), median / p90 / max, against the goals of 5 ms
   (median) and 10 ms (p90),
 - the transport floor (``floor_ms``): both figures through two stand-in
-  processes that answer at once with prebuilt messages of the same sizes
-  (``rclpy.spin``, the same topics), measured first in the same run: what
-  DDS and rclpy's executors take without any work of the nodes.
+  processes that answer at once with prebuilt serialized messages of the
+  same sizes (``rclpy.spin``, the same topics, taken raw as the nodes take
+  them), measured first in the same run: what DDS and rclpy's executors
+  take without any work of the nodes.
 
 ``--stages`` measures instead, in this process and without DDS, what each
 node does on the path (the same functions in the same order: the learner's
@@ -59,6 +64,9 @@ os.environ.setdefault('ROS_DOMAIN_ID', '31')  # outside the tests' 50-99
 GOAL_MS = 5.0      # median, features -> goal (issue: <= 5 ms median, <= 10 ms p90)
 GOAL_P90_MS = 10.0
 FRAME = 'left_camera_optical'  # the servo's default features_frame
+#: The hand pose is published this long before its features (s): in the graph it comes with
+#: the images and the features after the tracker's work, so it is not on the path.
+POSE_LEAD_S = 0.02
 
 
 def train_checkpoint(path, budget, seed, frames=300):
@@ -113,14 +121,17 @@ class Probe:
         # fields would compete for the cores with the servo it measures).
         node.create_subscription(PointCloud2, 'visuomotor/parameters', self._on_parameters, 10,
                                  raw=True)
-        node.create_subscription(PoseStamped, 'goal_pose', self._on_goal, 10)
+        node.create_subscription(PoseStamped, 'goal_pose', self._on_goal, 10, raw=True)
 
     def _on_parameters(self, message):
         if self.parameters_at is None:
             self.parameters_at = time.perf_counter()
 
-    def _on_goal(self, message):
-        self.goal = (time.perf_counter(), message)
+    def _on_goal(self, data):
+        from geometry_msgs.msg import PoseStamped
+        from rclpy.serialization import deserialize_message
+        received = time.perf_counter()  # on arrival; read after
+        self.goal = (received, deserialize_message(data, PoseStamped))
         self.event.set()
 
 
@@ -133,43 +144,37 @@ def write_report(report, output, keys):
         stream.write(json.dumps({key: report[key] for key in keys}) + '\n')
 
 
-def relay(kind):
+def relay(kind, targets):
     """Run a stand-in node doing no work: 'learner' answers features, 'servo' parameters.
 
-    The transport floor of the path (``--floor`` in the report): the same
-    topics, messages of the same sizes and the same executor (``rclpy.spin``)
-    as the real nodes, each message answered at once with a prebuilt one.
+    The transport floor of the path (``floor_ms`` in the report): the same
+    topics, messages of the same sizes (``targets`` rows of PARAMETERS) and
+    the same executor (``rclpy.spin``) as the real nodes, each message taken
+    serialized and answered at once with prebuilt bytes.
     """
     import rclpy
     from geometry_msgs.msg import PoseStamped
     from rclpy.executors import ExternalShutdownException
     from rclpy.qos import QoSProfile
+    from rclpy.serialization import serialize_message
     from sensor_msgs.msg import PointCloud2
-    from visuomotor_ros.interfaces import PARAMETERS, table_message
+    from visuomotor_ros.interfaces import PARAMETERS, table_bytes
 
     rclpy.init()
     node = rclpy.create_node('bench_latency_relay_' + kind)
     if kind == 'learner':
         publisher = node.create_publisher(PointCloud2, 'visuomotor/parameters', 10)
-        tables = {}
-
-        def answer(message):
-            n = message.width
-            if n not in tables:
-                tables[n] = table_message(PARAMETERS, range(n), np.zeros((n, len(PARAMETERS) - 1)))
-            tables[n].header = message.header
-            publisher.publish(tables[n])
-        node.create_subscription(PointCloud2, 'features', answer, QoSProfile(depth=3))
+        answer_bytes = table_bytes(PARAMETERS, range(targets),
+                                   np.zeros((targets, len(PARAMETERS) - 1)), frame_id=FRAME)
+        topic, depth = 'features', 3
     else:
         publisher = node.create_publisher(PoseStamped, 'goal_pose', 10)
         goal = PoseStamped()
         goal.pose.orientation.w = 1.0
-
-        def answer(message):
-            goal.header = message.header
-            publisher.publish(goal)
-        node.create_subscription(PointCloud2, 'visuomotor/parameters', answer,
-                                 QoSProfile(depth=5))
+        answer_bytes = serialize_message(goal)
+        topic, depth = 'visuomotor/parameters', 5
+    node.create_subscription(PointCloud2, topic, lambda data: publisher.publish(answer_bytes),
+                             QoSProfile(depth=depth), raw=True)
     try:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
@@ -184,7 +189,8 @@ def floor(probe, samples, features, gap):
     from visuomotor_ros.conversions import stamp_from_nanoseconds
     from visuomotor_ros.interfaces import features_message
     from visuomotor_ros.launch_params import launched_environment
-    processes = [subprocess.Popen([sys.executable, os.path.abspath(__file__), '--relay', kind],
+    processes = [subprocess.Popen([sys.executable, os.path.abspath(__file__), '--relay', kind,
+                                   '--relay-targets', str(len(features))],
                                   env=launched_environment(kind, os.environ))
                  for kind in ('learner', 'servo')]
     goal, parameters = [], []
@@ -193,7 +199,8 @@ def floor(probe, samples, features, gap):
         for _ in range(samples * 2):
             if len(goal) >= samples:
                 break
-            message = features_message(features, stamp_from_nanoseconds(time.time_ns()), FRAME)
+            message = features_message(features, stamp_from_nanoseconds(time.time_ns()), FRAME,
+                                       serialized=True)
             probe.event.clear()
             probe.parameters_at, probe.goal = None, None
             sent = time.perf_counter()
@@ -264,10 +271,12 @@ def run(samples, budget, seed, output, gap=0.3):
             stamp = stamp_from_nanoseconds(now)
             probe.pose_pub.publish(pose_stamped_from_transform(E, stamp, 'base_link'))
             features = rig.observe(E, targets, rng)
+            data = features_message(features, stamp, FRAME, serialized=True)
+            time.sleep(POSE_LEAD_S)
             probe.event.clear()
             probe.parameters_at, probe.goal = None, None
             sent = time.perf_counter()
-            probe.features_pub.publish(features_message(features, stamp, FRAME))
+            probe.features_pub.publish(data)
             if not probe.event.wait(2.0):
                 # converged (no goal) or not ready: restart from a new start pose
                 E = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
@@ -467,12 +476,13 @@ def main():
                         help="time each node's work on the path in this process, without DDS "
                         '(CPU and wall time per stage)')
     parser.add_argument('--relay', choices=('learner', 'servo'), help=argparse.SUPPRESS)
+    parser.add_argument('--relay-targets', type=int, default=4, help=argparse.SUPPRESS)
     parser.add_argument('--results', default=None,
                         help='folder of bench_latency.json and its history (default results/, '
                              'a temporary folder with --quick)')
     args = parser.parse_args()
     if args.relay:
-        relay(args.relay)
+        relay(args.relay, args.relay_targets)
         return
     if args.quick:
         args.samples = min(args.samples, 10)

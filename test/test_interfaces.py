@@ -149,6 +149,24 @@ def test_serialized_tables_are_rclpys_and_read_back_without_field_objects(fields
     assert packed == 4 * 5 * 3
 
 
+def test_serialized_features_are_the_message_rclpy_would_send():
+    """features_message(serialized=True), what the tracker publishes, is rclpy's message."""
+    from builtin_interfaces.msg import Time
+    from rclpy.serialization import deserialize_message
+    rng = np.random.default_rng(22)
+    for n in (0, 1, 7):
+        features = {int(i): rng.uniform(0.0, 640.0, 4) for i in rng.choice(500, n, False)}
+        stamp = Time(sec=int(rng.integers(2 ** 31)), nanosec=int(rng.integers(10 ** 9)))
+        data = interfaces.features_message(features, stamp, 'left_camera_optical',
+                                           serialized=True)
+        message = interfaces.features_message(features, stamp, 'left_camera_optical')
+        assert isinstance(data, bytes) and deserialize_message(data, PointCloud2) == message
+        read = interfaces.features_from_message(interfaces.unpack_table(
+            data, interfaces.STEREO_FEATURES))
+        assert sorted(read) == sorted(features)
+        assert all(np.array_equal(read[i], features[i]) for i in features)
+
+
 def test_serialized_tables_wrap_stamps_out_of_range_as_rclpy_does():
     """A stamp whose seconds leave int32 (5e9 s: after 2038) is written as rclpy writes it."""
     from builtin_interfaces.msg import Time

@@ -301,11 +301,16 @@ def table_from_message(message, fields):
     return ids.astype(np.int64), values
 
 
-def features_message(features, stamp=None, frame_id=''):
-    """Return the STEREO_FEATURES table of ``{target_id: (Lx, Ly, Rx, Ry)}``."""
+def features_message(features, stamp=None, frame_id='', serialized=False):
+    """Return the STEREO_FEATURES table of ``{target_id: (Lx, Ly, Rx, Ry)}``.
+
+    ``serialized``: its bytes for ``Publisher.publish`` (:func:`table_bytes`)
+    instead of the message.
+    """
     ids = sorted(features)
     values = np.array([features[i] for i in ids], dtype=np.float64).reshape(len(ids), 4)
-    return table_message(STEREO_FEATURES, ids, values, stamp, frame_id)
+    build = table_bytes if serialized else table_message
+    return build(STEREO_FEATURES, ids, values, stamp, frame_id)
 
 
 def features_from_message(message, width=None, height=None):

@@ -282,8 +282,9 @@ class TrackerNode(SpecParameters, Node):
             if features is None:
                 return
         self.pairs += 1
+        # Serialized here: rclpy would convert a PointField object per field.
         self.features_pub.publish(features_message(features, stamp_from_nanoseconds(stamp),
-                                                   frame_id))
+                                                   frame_id, serialized=True))
 
     def _track_ssd(self, left, right):
         """Initialise on pending points if any, then track; None before any initialisation."""
