@@ -180,14 +180,14 @@ def state_of(learner):
 
 @pytest.mark.parametrize('mode', ['hybrid', 'extended'])
 def test_a_refused_frame_leaves_the_learner_unchanged(mode):
-    """Bad values, and (tiles) a frame whose tiles overflow the store: nothing changes."""
+    """Bad values change nothing; a frame whose tiles overflow the store is learned in part."""
     rng = np.random.default_rng(40)
     rig = synthetic.SyntheticRig()
     E_home = synthetic.home_pose()
     targets = synthetic.scene_targets(rng, E_home, rig, n=4)
     learner = VisuomotorLearner(LearnerConfig(mode=mode, pairing='novel', tilings=32,
                                               capacity=128))
-    refused = 0
+    refusals, over = 0, 0
     for k, E in enumerate(synthetic.explore_poses(rng, E_home, 60)):
         features = rig.observe(E, targets)
         if k % 7 == 3:
@@ -199,16 +199,15 @@ def test_a_refused_frame_leaves_the_learner_unchanged(mode):
             with pytest.raises(ValueError):
                 learner.observe(features, np.eye(4) * 2.0)
             assert state_of(learner) == before
-        before = state_of(learner)
-        try:
-            learner.observe(features, E)
-        except ValueError as error:
-            assert 'tiles' in str(error)
-            assert state_of(learner) == before
-            refused += 1
-    print('\n%s: %d frames refused for overflowing the store, each left the learner as it was'
-          % (mode, refused))
-    assert refused > 0 or mode == 'hybrid'   # the hybrid holds no 4-D tiles
+            refusals += 2
+        left_out = learner.tile_learner.samples_over_capacity
+        learner.observe(features, E)   # never refused for the store's size
+        over += learner.tile_learner.samples_over_capacity > left_out
+        assert len(learner.store) <= 128
+    print('\n%s: %d bad frames refused, each left the learner as it was; %d frames overflowed '
+          'the store and were learned in part' % (mode, refusals, over))
+    assert refusals == 18
+    assert over > 0 or mode == 'hybrid'   # the hybrid holds no 4-D tiles
 
 
 def test_confidence_rates_the_precision_weighted_parameters_it_returns():
