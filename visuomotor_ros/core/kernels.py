@@ -1226,6 +1226,198 @@ def solver_solve(thetas, current, goal, row_weights, start, has_start, loss, sca
     return best, _rms(thetas, current, goal, best)
 
 
+@njit(cache=True)
+def _jacobi_svd(A):
+    """Return ``(W, V)`` with ``A V = W`` (m, k), W's columns orthogonal: one-sided Jacobi.
+
+    Hestenes' method: Givens rotations of column pairs of ``A`` (m, k), m >= k,
+    accumulated in ``V`` (k, k, orthogonal, det +1), until every pair is
+    orthogonal to rounding. The singular values are the norms of W's columns
+    (unsorted), the left singular vectors those columns over their norms; the
+    singular values are accurate to rounding relative to the largest, as
+    LAPACK's.
+    """
+    m, k = A.shape
+    W = A.copy()
+    V = np.eye(k)
+    for _ in range(60):
+        rotated = False
+        for p in range(k - 1):
+            for q in range(p + 1, k):
+                alpha = 0.0
+                beta = 0.0
+                gamma = 0.0
+                for i in range(m):
+                    alpha += W[i, p] * W[i, p]
+                    beta += W[i, q] * W[i, q]
+                    gamma += W[i, p] * W[i, q]
+                if not abs(gamma) > 1e-15 * np.sqrt(alpha * beta):
+                    continue
+                rotated = True
+                zeta = (beta - alpha) / (2.0 * gamma)
+                t = 1.0 / (abs(zeta) + np.sqrt(1.0 + zeta * zeta))
+                if zeta < 0.0:
+                    t = -t
+                c = 1.0 / np.sqrt(1.0 + t * t)
+                s = c * t
+                for i in range(m):
+                    wp, wq = W[i, p], W[i, q]
+                    W[i, p] = c * wp - s * wq
+                    W[i, q] = s * wp + c * wq
+                for i in range(k):
+                    vp, vq = V[i, p], V[i, q]
+                    V[i, p] = c * vp - s * vq
+                    V[i, q] = s * vp + c * vq
+        if not rotated:
+            break
+    return W, V
+
+
+@njit(cache=True)
+def _column_norms(W):
+    """Return the Euclidean norm of each column of ``W`` (m, k), shape (k,)."""
+    m, k = W.shape
+    out = np.empty(k)
+    for j in range(k):
+        total = 0.0
+        for i in range(m):
+            total += W[i, j] * W[i, j]
+        out[j] = np.sqrt(total)
+    return out
+
+
+@njit('int64(float64[:, ::1], float64)', cache=True)
+def solver_rank(J, tolerance):
+    """Return the rank of ``J`` (m, k) with its columns scaled to unit norm.
+
+    A zero column does not count; with none, the singular values above
+    ``tolerance`` times the largest (:func:`_jacobi_svd`).
+    """
+    m, k = J.shape
+    scale = _column_norms(J)
+    nonzero = 0
+    for j in range(k):
+        if scale[j] != 0.0:
+            nonzero += 1
+    if nonzero < k:
+        return nonzero
+    scaled = np.empty((m, k))
+    for i in range(m):
+        for j in range(k):
+            scaled[i, j] = J[i, j] / scale[j]
+    s = _column_norms(_jacobi_svd(scaled)[0])
+    rank = 0
+    for j in range(k):
+        if s[j] > tolerance * s.max():
+            rank += 1
+    return rank
+
+
+@njit('int64(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], float64[::1], float64)',
+      cache=True)
+def solver_image_rank(thetas, current, goal, row_weights, tolerance):
+    """Return the :func:`solver_rank` of the row-weighted image Jacobian (4 n, 6) at identity."""
+    identity = np.eye(4)
+    _, predicted, denominator = solver_residual(thetas, current, goal, identity)
+    J = solver_jacobian(thetas, predicted, denominator, identity)
+    for i in range(J.shape[0]):
+        for q in range(6):
+            J[i, q] *= row_weights[i]
+    return solver_rank(J, tolerance)
+
+
+@njit(cache=True)
+def _nearest_rotation(M):
+    """Return the rotation nearest to ``M`` (3, 3) in the Frobenius norm (det +1).
+
+    ``U diag(1, 1, det(U V^T)) V^T`` of the SVD ``M = U S V^T``; with V of det
+    +1 (:func:`_jacobi_svd`), that is U with the column of the smallest
+    singular value replaced by the cross product of the other two, times V^T.
+    """
+    W, V = _jacobi_svd(M)
+    s = _column_norms(W)
+    low = 0
+    for j in range(1, 3):
+        if s[j] < s[low]:
+            low = j
+    U = np.empty((3, 3))
+    for j in range(3):
+        if j != low:
+            for i in range(3):
+                U[i, j] = W[i, j] / s[j]
+    a, b = (low + 1) % 3, (low + 2) % 3
+    U[0, low] = U[1, a] * U[2, b] - U[2, a] * U[1, b]
+    U[1, low] = U[2, a] * U[0, b] - U[0, a] * U[2, b]
+    U[2, low] = U[0, a] * U[1, b] - U[1, a] * U[0, b]
+    R = np.zeros((3, 3))
+    for i in range(3):
+        for j in range(3):
+            for m in range(3):
+                R[i, j] += U[i, m] * V[j, m]
+    return R
+
+
+@njit('Tuple((float64[:, ::1], boolean))(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], '
+      'float64[::1], float64)', cache=True)
+def solver_start(thetas, current, goal, row_weights, tolerance):
+    """Return the rigid motion nearest to Eq. 12's linear least-squares solution, and whether.
+
+    The rows ``theta_k - x2 theta_c`` and right-hand sides ``x2 - x1 +
+    theta_k . phi(I) - x1 theta_c . phi(I)`` (``solver.linear_system``) times
+    ``row_weights`` (4 n,), columns scaled to unit norm, solved by
+    :func:`_jacobi_svd`; the rotation block of ``phi(H)`` is projected on
+    SO(3) (:func:`_nearest_rotation`). False (and the identity) when a column
+    is zero or the smallest singular value is at most ``tolerance`` times the
+    largest (fewer than 4 non-coplanar targets).
+    """
+    n = thetas.shape[0]
+    A = np.empty((4 * n, 12))
+    b = np.empty(4 * n)
+    for i in range(n):
+        for c in range(2):
+            w1 = 0.0
+            for m in range(12):
+                w1 += thetas[i, c, 24 + m] * _PHI_I[m]
+            for k in range(2):
+                row = 4 * i + 2 * c + k
+                x1, x2 = current[i, 2 * c + k], goal[i, 2 * c + k]
+                u = 0.0
+                for m in range(12):
+                    A[row, m] = (thetas[i, c, 12 * k + m]
+                                 - x2 * thetas[i, c, 24 + m]) * row_weights[row]
+                    u += thetas[i, c, 12 * k + m] * _PHI_I[m]
+                b[row] = (x2 - x1 + u - x1 * w1) * row_weights[row]
+    scale = _column_norms(A)
+    for j in range(12):
+        if scale[j] == 0.0:
+            return np.eye(4), False
+    for i in range(4 * n):
+        for j in range(12):
+            A[i, j] /= scale[j]
+    W, V = _jacobi_svd(A)
+    s = _column_norms(W)
+    if s.min() <= tolerance * s.max():
+        return np.eye(4), False
+    phi = np.zeros(12)
+    for j in range(12):
+        projection = 0.0
+        for i in range(4 * n):
+            projection += W[i, j] * b[i]
+        projection /= s[j] * s[j]
+        for m in range(12):
+            phi[m] += V[m, j] * projection
+    H = np.eye(4)
+    M = np.empty((3, 3))
+    for j in range(4):
+        for i in range(3):
+            if j < 3:
+                M[i, j] = phi[3 * j + i] / scale[3 * j + i]
+            else:
+                H[i, 3] = phi[3 * j + i] / scale[3 * j + i]
+    H[:3, :3] = _nearest_rotation(M)
+    return H, True
+
+
 # --------------------------------------------------------- the bootstrap buffers (Sec. IV)
 @njit('boolean[::1](int64[::1], float64[:, :, ::1], int64[::1], int64[::1], int64[::1], '
       'int64[::1], float64[:, ::1], float64[::1], int64, int64)', cache=True)

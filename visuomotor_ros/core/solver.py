@@ -26,7 +26,7 @@ identity and the better result kept.
 import numpy as np
 
 from visuomotor_ros.core import kernels
-from visuomotor_ros.core.geometry import check_finite, project_to_so3, transform_from
+from visuomotor_ros.core.geometry import check_finite
 from visuomotor_ros.core.visuomotor import PHI_IDENTITY
 
 LOSSES = ('linear', 'huber', 'cauchy')
@@ -91,22 +91,17 @@ def linear_solution(thetas, current, goal, weights):
     """Return the rigid motion nearest to the linear least-squares solution, or None.
 
     Solves the column-scaled, weighted system of :func:`linear_system` for
-    ``phi(H)``, then projects the rotation block on SO(3). Returns ``None``
-    when the system is rank deficient (fewer than 4 non-coplanar targets).
+    ``phi(H)``, then projects the rotation block on SO(3)
+    (``kernels.solver_start``: one compiled pass, Jacobi SVDs of the system
+    and of the block). Returns ``None`` when the system is rank deficient
+    (fewer than 4 non-coplanar targets). ``thetas`` (n, 2, 36), ``current``,
+    ``goal`` (n, 4), ``weights`` (n,).
     """
-    A, b = linear_system(thetas, current, goal)
-    row_weights = np.sqrt(np.repeat(weights, 4))
-    A = A * row_weights[:, None]
-    b = b * row_weights
-    scale = np.linalg.norm(A, axis=0)
-    if np.any(scale == 0.0):
-        return None
-    U, s, Vt = np.linalg.svd(A / scale, full_matrices=False)
-    if s[-1] <= RANK_TOLERANCE * s[0]:
-        return None
-    phi = (Vt.T @ ((U.T @ b) / s)) / scale
-    H34 = phi.reshape(4, 3).T
-    return transform_from(project_to_so3(H34[:, :3]), H34[:, 3])
+    row_weights = np.sqrt(np.repeat(np.asarray(weights, dtype=np.float64), 4))
+    H, ok = kernels.solver_start(*(np.ascontiguousarray(a, dtype=np.float64)
+                                   for a in (thetas, current, goal)), row_weights,
+                                 RANK_TOLERANCE)
+    return H if ok else None
 
 
 def _features_jacobian(H):
@@ -134,12 +129,12 @@ def _jacobian(thetas, predicted, denominator, H):
 
 def check_rank(J, what):
     """Raise ``ValueError`` if the column-scaled ``J`` (m, 6) does not fix all 6 DOF."""
-    scale = np.linalg.norm(J, axis=0)
-    if np.any(scale == 0.0):
-        rank = int(np.count_nonzero(scale))
-    else:
-        s = np.linalg.svd(J / scale, compute_uv=False)
-        rank = int(np.count_nonzero(s > RANK_TOLERANCE * s[0]))
+    _raise_rank(kernels.solver_rank(np.ascontiguousarray(J, dtype=np.float64), RANK_TOLERANCE),
+                what)
+
+
+def _raise_rank(rank, what):
+    """Raise the degenerate configuration's ``ValueError`` if ``rank`` (of 6) is below 6."""
     if rank < 6:
         raise ValueError('degenerate configuration: %s constrain only %d of the 6 degrees of '
                          'freedom of the motion (targets identical or collinear, zero or '
@@ -231,8 +226,6 @@ def check_image_rank(thetas, current, goal, weights):
     weights, per coordinate. Raises ``ValueError`` (:func:`check_rank`) if not.
     """
     row_weights = np.sqrt(np.repeat(weights, 4))
-    identity = np.eye(4)
-    _, predicted, denominator = _residual(thetas, current, goal, identity)
-    check_rank(_jacobian(thetas, predicted, denominator, identity) * row_weights[:, None],
-               'the image errors')
+    _raise_rank(kernels.solver_image_rank(thetas, current, goal, row_weights, RANK_TOLERANCE),
+                'the image errors')
     return row_weights
