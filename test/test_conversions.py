@@ -249,3 +249,36 @@ def test_every_refusal_names_its_kind():
     joints.position = [0.0]
     assert _kind(lambda: positions_from_joint_state(joints, names)) == 'joint_count'
     assert issubclass(InvalidMessage, ValueError)
+
+
+def test_pose_stamped_bytes_are_rclpy_s_serialization():
+    """Bit for bit rclpy's bytes but the padding, for many poses, stamps and frame ids.
+
+    rclpy leaves whatever was in its buffer in the padding before the position
+    (``pose_stamped_bytes`` writes zeros there): those bytes are compared as
+    zero-or-anything, all others exactly; the bytes read back are the message.
+    """
+    from rclpy.serialization import deserialize_message, serialize_message
+    from visuomotor_ros.conversions import pose_stamped_bytes
+    rng = np.random.default_rng(77)
+    frames = ['', 'b', 'base_link', 'left_camera_optical', 'wörld', 'x' * 13]
+    paddings = set()
+    for k in range(400):
+        E = random_transform(rng, np.pi if k % 2 else 0.3, 2.0)
+        if k % 7 == 0:
+            E[:3, :3] = np.diag([1.0, -1.0, -1.0]) if k % 14 else np.eye(3)  # trace <= 0, 3
+        stamp = None if k % 50 == 0 else stamp_from_nanoseconds(
+            int(rng.integers(0, 2 ** 31 - 1)) * 1_000_000_000 + int(rng.integers(0, 10 ** 9)))
+        frame = frames[k % len(frames)] + 'y' * (k // len(frames) % 8)
+        message = pose_stamped_from_transform(E, stamp, frame)
+        data, want = pose_stamped_bytes(E, stamp, frame), serialize_message(message)
+        assert len(data) == len(want)
+        start = 16 + len(frame.encode()) + 1                 # after the frame id's NUL
+        pad = -(start - 4) % 8
+        assert data[:start] == want[:start] and data[start + pad:] == want[start + pad:]
+        assert data[start:start + pad] == bytes(pad)
+        paddings.add(pad)
+        assert deserialize_message(data, PoseStamped) == message
+    assert paddings == set(range(8))
+    with pytest.raises(ValueError, match='pose is not a rigid transform'):
+        pose_stamped_bytes(np.diag([1.0, 1.0, -1.0, 1.0]))

@@ -8,7 +8,8 @@ and validates what it reads, raising ``ValueError`` with an actionable message.
 * ``sensor_msgs/CameraInfo``: :func:`camera_info_from_intrinsics`,
   :func:`intrinsics_from_camera_info`, :func:`distortion_from_camera_info`
 * ``geometry_msgs/Pose(Stamped)``: :func:`pose_from_transform`, :func:`transform_from_pose`,
-  :func:`pose_stamped_from_transform`, :func:`transform_from_pose_stamped`
+  :func:`pose_stamped_from_transform`, :func:`transform_from_pose_stamped`,
+  :func:`pose_stamped_bytes` (serialized, for ``Publisher.publish(bytes)``)
 * ``sensor_msgs/JointState``: :func:`joint_state_from_positions`,
   :func:`positions_from_joint_state`
 * ``visualization_msgs/Marker``: :func:`marker_from_points`, :func:`marker_from_text`
@@ -16,6 +17,8 @@ and validates what it reads, raising ``ValueError`` with an actionable message.
 Refusals of incoming messages raise :class:`InvalidMessage` (a ``ValueError``)
 whose ``kind`` names the problem, so that a node can count each kind.
 """
+
+import struct
 
 from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Point, Pose, PoseStamped
@@ -32,6 +35,8 @@ from visuomotor_ros.core.geometry import (check_finite, check_transform,
 ENCODINGS = {'rgb8': 3, 'bgr8': 3, 'mono8': 1}
 #: How far a quaternion's norm may be from 1 before a pose is refused.
 QUATERNION_TOLERANCE = 1e-3
+#: The encapsulation header of little-endian CDR, first of a serialized message.
+_CDR_LE = b'\x00\x01\x00\x00'
 
 
 class InvalidMessage(ValueError):
@@ -260,6 +265,27 @@ def pose_stamped_from_transform(E, stamp=None, frame_id=''):
     message.header.frame_id = frame_id
     message.pose = pose_from_transform(E)
     return message
+
+
+def pose_stamped_bytes(E, stamp=None, frame_id=''):
+    """Return the serialized :func:`pose_stamped_from_transform` (the bytes publish would send).
+
+    For ``Publisher.publish(bytes)``: the same bytes as
+    ``rclpy.serialization.serialize_message(pose_stamped_from_transform(E, stamp,
+    frame_id))`` (little-endian CDR: the stamp, the frame id's length and its
+    NUL-ended bytes, padding to 8, the position and the quaternion as float64),
+    without building the message. ``E`` (4, 4); ``stamp`` a
+    ``builtin_interfaces/Time`` or None. Raises ``ValueError`` as
+    :func:`pose_from_transform`.
+    """
+    E = check_transform(E, 'pose')
+    q = quaternion_from_rotation(E[:3, :3])
+    frame = frame_id.encode() + b'\x00'
+    sec, nanosec = (stamp.sec, stamp.nanosec) if stamp is not None else (0, 0)
+    # int32 sec and uint32 nanosec wrap as rclpy's conversion wraps them (as table_bytes).
+    return b''.join((_CDR_LE, struct.pack('<III', sec & 0xFFFFFFFF, nanosec & 0xFFFFFFFF,
+                                          len(frame)), frame, b'\x00' * (-(12 + len(frame)) % 8),
+                     struct.pack('<7d', E[0, 3], E[1, 3], E[2, 3], q[0], q[1], q[2], q[3])))
 
 
 def transform_from_pose_stamped(message, frame_id=None, tolerance=QUATERNION_TOLERANCE):

@@ -53,7 +53,7 @@ from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import PointCloud2
 from std_srvs.srv import Trigger
 
-from visuomotor_ros.conversions import (nanoseconds_from_stamp, pose_stamped_from_transform,
+from visuomotor_ros.conversions import (nanoseconds_from_stamp, pose_stamped_bytes,
                                         stamp_from_nanoseconds)
 from visuomotor_ros.core.solver import LOSSES
 from visuomotor_ros.interfaces import (corner_refusal, features_from_message, PARAMETERS,
@@ -271,8 +271,8 @@ class ServoNode(SpecParameters, Node):
                 self.log.warn(line.kind, line.text)
             else:
                 self.log.info(line.kind, line.text)
-        if out.command is not None:
-            self.goal_pub.publish(pose_stamped_from_transform(
+        if out.command is not None:  # serialized here: publish takes the bytes as they are
+            self.goal_pub.publish(pose_stamped_bytes(
                 out.command.pose, stamp_from_nanoseconds(out.command.stamp_ns),
                 self.params.base_frame))
         if out.prediction is not None:
