@@ -31,9 +31,9 @@ node does on the path (the same functions in the same order: the learner's
 reading of the serialized features message (``unpack_table``) and its parsing,
 :func:`~visuomotor_ros.nodes.learner.parameter_rows` and its parts, the
 serialized PARAMETERS message (``table_bytes``); the servo's reading and
-parsing of it, its machine's decision with ``servo_step`` and
-``solve_transform`` in it, the goal message and its serialisation (rclpy's,
-for what publish does)), in CPU time of this thread
+parsing of it, its machine's clock step (the node's ``_now``) and decision
+with ``servo_step`` and ``solve_transform`` in it, the goal message's bytes
+(``pose_stamped_bytes``: the node publishes them serialized)), in CPU time of this thread
 (``time.thread_time``, what a shared machine inflates least) and wall time,
 median / p90 per stage; the learning of each frame follows its parameters, as
 in the node, but is not on the path.
@@ -372,14 +372,14 @@ class StageClock:
 PATH = ('learner: take features (unpack_table)', 'learner: features_from_message',
         'learner: parameter_rows', 'learner: table_bytes (PARAMETERS, serialized)',
         'servo: take PARAMETERS (unpack_table)', 'servo: parameters_from_message',
-        'servo: step (ParametersIn)', 'servo: goal PoseStamped',
-        'servo: publish goal (rclpy serialisation)')
+        'servo: step (Clock, in _now)', 'servo: step (ParametersIn)',
+        'servo: goal serialized (pose_stamped_bytes)')
 
 
 def stages(samples, budget, seed, output, gap=0.3):
     """Time each node's work on the path in-process (no DDS); return the report."""
     from rclpy.serialization import serialize_message
-    from visuomotor_ros.conversions import pose_stamped_from_transform, stamp_from_nanoseconds
+    from visuomotor_ros.conversions import pose_stamped_bytes, stamp_from_nanoseconds
     from visuomotor_ros.core import geometry
     from visuomotor_ros.core.consistency import mistracked_targets
     from visuomotor_ros.core.learner import VisuomotorLearner
@@ -430,7 +430,9 @@ def stages(samples, budget, seed, output, gap=0.3):
         state = initial_state()
         for event in (Clock(), SetGoal(goal_view), FeaturesIn(now, FRAME, parsed)):
             state, _ = step(state, Inputs(event, now, params, HandPose(), None))
-        state, out = sample.time(PATH[6], step, state, Inputs(
+        # The node's _now() steps the machine with the clock before each event.
+        state, _ = sample.time(PATH[6], step, state, Inputs(Clock(), now, params))
+        state, out = sample.time(PATH[7], step, state, Inputs(
             ParametersIn(now, FRAME, parameters), now, params, HandPose(E, 'ok'), now))
         sample.time('  of it: servo_step', servo_step, E, parameters, goal_view,
                     params.tolerance, params.confidence_threshold, params.max_translation,
@@ -447,9 +449,9 @@ def stages(samples, budget, seed, output, gap=0.3):
         if out.command is None:  # converged or held: no goal, a new start pose
             E = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
             continue
-        goal = sample.time(PATH[7], pose_stamped_from_transform, out.command.pose,
-                           stamp_from_nanoseconds(out.command.stamp_ns), 'base_link')
-        sample.time(PATH[8], serialize_message, goal)
+        # The node publishes the goal's bytes (publish then serializes nothing).
+        sample.time(PATH[8], pose_stamped_bytes, out.command.pose,
+                    stamp_from_nanoseconds(out.command.stamp_ns), 'base_link')
         clock.add(sample)
         error = np.mean([np.abs(features[i] - goal_view[i]).mean() for i in goal_view])
         E = out.command.pose if error >= 0.3 else home @ geometry.random_transform(

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
-from visuomotor_ros.servoing import (convergence, converged_detail, format_outliers, moved_away,
-                                     OUTLIER_FACTOR, servo_step, target_errors)
+from visuomotor_ros.servoing import (convergence, converged_detail, format_outliers, median,
+                                     moved_away, OUTLIER_FACTOR, servo_step, target_errors)
 from test_servo_node import make_scene, table
 
 GOAL = {i: np.array([100.0 + 40 * i, 200.0, 90.0 + 40 * i, 200.0]) for i in range(5)}
@@ -159,3 +159,14 @@ def test_away_from_the_goal_the_step_goes_on_and_reports_the_outlier(scene):
     assert step.hold == '' and step.goal_pose is not None
     D = invert_transform(home) @ step.goal_pose
     assert np.linalg.norm(D[:3, 3]) < 1e-3, 'Cauchy lands near the true goal'
+
+
+def test_median_is_numpy_s_bit_for_bit():
+    rng = np.random.default_rng(31)
+    for k in range(500):
+        values = list(rng.exponential(rng.uniform(0.01, 50.0), size=1 + k % 13))
+        if k % 5 == 0:
+            values[0] = values[-1]                        # ties
+        assert median(values) == float(np.median(values))
+        assert type(median(values)) is float
+    assert np.isnan(median([1.0, float('nan'), 2.0]))

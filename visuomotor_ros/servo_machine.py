@@ -27,7 +27,7 @@ fresh parameters arrive.
 """
 
 import copy
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields
 import enum
 from typing import NamedTuple
 
@@ -323,6 +323,31 @@ class _Draft:
         return Output(logs=tuple(self.logs), **self.values)
 
 
+def _replace(obj, **changes):
+    """Return ``dataclasses.replace(obj, **changes)`` for the machine's frozen dataclasses.
+
+    The same object (every field copied, ``changes`` set; none of these classes
+    has a ``__post_init__``), without calling ``__init__`` with every field: a
+    decision replaces the state several times, and ``dataclasses.replace`` of
+    :class:`ServoState` costs a few microseconds each. An unknown field raises
+    ``TypeError`` as ``replace`` does.
+    """
+    names = _FIELDS.get(type(obj))
+    if names is None:
+        names = _FIELDS[type(obj)] = frozenset(f.name for f in fields(obj))
+    if not names.issuperset(changes):
+        unknown = ', '.join(sorted(set(changes) - names))
+        raise TypeError('%s has no field %s' % (type(obj).__name__, unknown))
+    new = object.__new__(type(obj))
+    new.__dict__.update(obj.__dict__)
+    new.__dict__.update(changes)
+    return new
+
+
+#: The field names of each dataclass :func:`_replace` has seen.
+_FIELDS = {}
+
+
 def initial_state():
     """Return the state of a servo that has just started (idle until its first decision)."""
     return ServoState()
@@ -360,9 +385,9 @@ def _on_clock(s, i, out):
                 % ((s.clock_ns - i.now) / 1e9), 'time jumps')
         out.values['forget_poses_after'] = i.now
         phase = s.phase if s.phase in (Phase.IDLE, Phase.CONVERGED) else Phase.HOLDING
-        s = replace(s, phase=phase, features=None, parameters=None, motion=None,
-                    motion_done=None, last_goal_ns=-1, latest={}, failures=0)
-    return replace(s, clock_ns=i.now)
+        s = _replace(s, phase=phase, features=None, parameters=None, motion=None,
+                     motion_done=None, last_goal_ns=-1, latest={}, failures=0)
+    return _replace(s, clock_ns=i.now)
 
 
 def _on_tick(s, i, out):
@@ -373,7 +398,7 @@ def _on_tick(s, i, out):
         if now - s.motion.sent_ns > p.motion_timeout * 1e9:
             out.log('warn', '%s goal %s not done after %g s; going on'
                     % (s.motion.kind, s.motion.key, p.motion_timeout), 'motion timeouts')
-            s = _motion_ended(replace(s, failures=s.failures + 1, report=replace(
+            s = _motion_ended(_replace(s, failures=s.failures + 1, report=_replace(
                 s.report, outcome='timeout', outcome_reason='')), now, p)
         else:
             s = _hold(s, p, out, 'moving')
@@ -385,7 +410,7 @@ def _on_tick(s, i, out):
     last = s.last_diagnostics_ns
     if last is None or now < last or now - last >= p.diagnostics_period * 1e9:
         out.values['diagnostics'] = True
-        s = replace(s, last_diagnostics_ns=now)
+        s = _replace(s, last_diagnostics_ns=now)
     return s
 
 
@@ -406,7 +431,7 @@ def _admit(s, i, kind, stamp, frame, out):
         out.log('warn', '%s stamped %.3f s before the previous ones refused'
                 % (kind, (s.latest[kind] - stamp) / 1e9), 'out of order')
     else:
-        return replace(s, latest={**s.latest, kind: stamp}), stamp
+        return _replace(s, latest={**s.latest, kind: stamp}), stamp
     return s, None
 
 
@@ -417,7 +442,7 @@ def _on_features(s, i, out):
         return s
     if not e.features:
         out.log('warn', 'features without any target', 'empty features')
-    return replace(s, features=(stamp, e.features))
+    return _replace(s, features=(stamp, e.features))
 
 
 def _on_parameters(s, i, out):
@@ -425,7 +450,7 @@ def _on_parameters(s, i, out):
     s, stamp = _admit(s, i, 'parameters', e.stamp, e.frame, out)
     if stamp is None:
         return s
-    s = replace(s, parameters=(stamp, e.table))
+    s = _replace(s, parameters=(stamp, e.table))
     # Event-driven: decide at once (the tick stays for timeouts, holds and status).
     if i.params.mode == 'servo' and s.motion is None:
         s = _servo(s, i, out)
@@ -442,14 +467,14 @@ def _on_goal(s, i, out):
         out.log('warn', 'goal features rejected: no target in the goal view',
                 'rejected goal features')
         return s
-    return _on_set_goal(s, replace(i, event=SetGoal(e.features)), out)
+    return _on_set_goal(s, _replace(i, event=SetGoal(e.features)), out)
 
 
 def _on_set_goal(s, i, out):
     goal = {int(k): np.asarray(v, dtype=float).copy() for k, v in i.event.features.items()}
     out.log('info', 'goal view: %d targets' % len(goal))
     phase = Phase.HOLDING if s.phase is Phase.CONVERGED else s.phase
-    return replace(s, goal=goal, iteration=0, converged=None, phase=phase)
+    return _replace(s, goal=goal, iteration=0, converged=None, phase=phase)
 
 
 def _on_capture(s, i, out):
@@ -457,7 +482,7 @@ def _on_capture(s, i, out):
         out.values['response'] = (False, 'no features with targets newer than %g s to capture'
                                   % i.params.feature_timeout)
         return s
-    s = _on_set_goal(s, replace(i, event=SetGoal(s.features[1])), out)
+    s = _on_set_goal(s, _replace(i, event=SetGoal(s.features[1])), out)
     out.values['response'] = (True, 'goal captured: %d targets at %d ns'
                               % (len(s.goal), s.features[0]))
     return s
@@ -474,8 +499,8 @@ def _on_motion_report(s, i, out):
                 'failed motions')
     elif e.state == 'reached':
         failures = 0
-    report = replace(s.report, outcome=e.state, outcome_reason=e.reason)
-    return _motion_ended(replace(s, failures=failures, report=report), i.now, i.params)
+    report = _replace(s.report, outcome=e.state, outcome_reason=e.reason)
+    return _motion_ended(_replace(s, failures=failures, report=report), i.now, i.params)
 
 
 def _on_parameters_set(s, i, out):
@@ -487,7 +512,7 @@ def _on_parameters_set(s, i, out):
     out.log('info', 'mode %s -> %s' % (i.event.old_mode, mode))
     phase = Phase.IDLE if mode == 'idle' else (
         Phase.SETTLING if s.phase is Phase.SETTLING else Phase.HOLDING)
-    return replace(s, explorer=None, iteration=0, failures=0, converged=None, phase=phase)
+    return _replace(s, explorer=None, iteration=0, failures=0, converged=None, phase=phase)
 
 
 _HANDLERS = {Clock: _on_clock, Tick: _on_tick, FeaturesIn: _on_features,
@@ -509,7 +534,7 @@ def _hold(s, p, out, reason, detail=''):
     phase = HOLD_PHASES.get(reason, Phase.HOLDING)
     if s.converged is not None:  # features may go missing while converged: still converged
         phase = Phase.CONVERGED
-    return replace(s, phase=phase, report=replace(s.report, hold=reason, detail=detail))
+    return _replace(s, phase=phase, report=_replace(s.report, hold=reason, detail=detail))
 
 
 def _fresh(stamp, i):
@@ -518,7 +543,7 @@ def _fresh(stamp, i):
 
 def _motion_ended(s, now, p):
     phase = Phase.IDLE if p.mode == 'idle' else Phase.SETTLING
-    return replace(s, motion=None, motion_done=now, phase=phase)
+    return _replace(s, motion=None, motion_done=now, phase=phase)
 
 
 def _backoff(s, p, now):
@@ -540,8 +565,8 @@ def send(s, pose, kind, now):
     is the robot's key of the goal); ``kind`` is 'servo' or 'exploration'.
     """
     stamp_ns = max(now, s.last_goal_ns + 1)
-    return (replace(s, phase=Phase.MOVING, last_goal_ns=stamp_ns, sent_goal=pose,
-                    motion=Motion(goal_key(stamp_ns), now, kind)),
+    return (_replace(s, phase=Phase.MOVING, last_goal_ns=stamp_ns, sent_goal=pose,
+                     motion=Motion(goal_key(stamp_ns), now, kind)),
             Command(pose, stamp_ns, kind))
 
 
@@ -563,9 +588,9 @@ def _explore(s, i, out):
         home = _home(p, i.newest_pose)
         if home is None:
             return _hold(s, p, out, 'no_pose')
-        s = replace(s, explorer=Explorer(home, p.explore_max_rotation,
-                                         p.explore_max_translation, p.explore_seed,
-                                         p.explore_home_every), explore_view=None)
+        s = _replace(s, explorer=Explorer(home, p.explore_max_rotation,
+                                          p.explore_max_translation, p.explore_seed,
+                                          p.explore_home_every), explore_view=None)
     elif s.motion_done is not None:
         if now - s.motion_done < p.explore_dwell * 1e9:
             return _hold(s, p, out, 'settling')
@@ -575,15 +600,15 @@ def _explore(s, i, out):
         if s.features is None or not _fresh(s.features[0], i):
             return _hold(s, p, out, 'stale_features' if s.features else 'no_features')
         seen = frozenset(s.features[1])
-        s = replace(s, explorer=copy.deepcopy(s.explorer))
+        s = _replace(s, explorer=copy.deepcopy(s.explorer))
         if s.report.outcome in ('unreachable', 'rejected'):
             pass  # the arm did not move: nothing to learn about the motion's size
         elif s.explorer.last_was_home:
-            s = replace(s, explore_view=seen)
+            s = _replace(s, explore_view=seen)
         elif s.explore_view is not None:
             s.explorer.report(s.explore_view <= seen)
     else:
-        s = replace(s, explorer=copy.deepcopy(s.explorer))
+        s = _replace(s, explorer=copy.deepcopy(s.explorer))
     for _ in range(EXPLORE_DRAWS):
         goal = s.explorer.next_goal()
         if in_box(goal[:3, 3], p.workspace_min, p.workspace_max):
@@ -629,9 +654,9 @@ def _servo_step(s, p, out, now, pose):
     result = servo_step(pose, table, s.goal, p.tolerance, p.confidence_threshold,
                         p.max_translation, p.max_rotation, p.min_targets, p.loss,
                         p.robust_scale, p.outlier_threshold)
-    s = replace(s, report=replace(s.report, error=result.error, residual=result.residual,
-                                  scale=result.scale, targets=result.targets,
-                                  outliers=result.outliers, inliers=len(result.inliers)))
+    s = _replace(s, report=_replace(s.report, error=result.error, residual=result.residual,
+                                    scale=result.scale, targets=result.targets,
+                                    outliers=result.outliers, inliers=len(result.inliers)))
     if result.hold == 'converged':
         return _enter_converged(s, p, out, {k: table[k][0] for k in result.inliers},
                                 result.detail)
@@ -645,7 +670,7 @@ def _servo_step(s, p, out, now, pose):
             return _hold(s, p, out, 'workspace', 'the step leads out of the workspace box '
                          '%s..%s' % (list(p.workspace_min), list(p.workspace_max)))
         out.log('warn', 'servo goal clamped into the workspace box', 'workspace clamped')
-    s = _send(replace(s, iteration=s.iteration + 1), out, goal, 'servo', now)
+    s = _send(_replace(s, iteration=s.iteration + 1), out, goal, 'servo', now)
     out.values['prediction'] = Prediction(stamp, table, np.linalg.solve(pose, goal))
     return _hold(s, p, out, 'moving')
 
@@ -664,14 +689,14 @@ def _check_converged(s, p, out, after):
             return _hold(s, p, out, 'converged', detail), True
         out.log('info', 'the features moved away from the converged view by more than %g px: '
                 'servoing again' % p.tolerance)
-        return replace(s, converged=None, phase=Phase.HOLDING), False
+        return _replace(s, converged=None, phase=Phase.HOLDING), False
     if stamp <= after:
         return s, False
     verdict = convergence(features, s.goal, p.tolerance, p.outlier_threshold, p.min_targets)
     if not verdict.converged:
         return s, False
-    s = replace(s, report=replace(s.report, error=verdict.error, outliers=verdict.outliers,
-                                  inliers=len(verdict.inliers), targets=0))
+    s = _replace(s, report=_replace(s.report, error=verdict.error, outliers=verdict.outliers,
+                                    inliers=len(verdict.inliers), targets=0))
     return _enter_converged(s, p, out, {k: features[k] for k in verdict.inliers},
                             converged_detail(verdict, p.tolerance)), True
 
@@ -680,7 +705,7 @@ def _enter_converged(s, p, out, reference, detail):
     view = ConvergedView({k: np.asarray(v, float).copy() for k, v in reference.items()},
                          tuple(reference))
     out.log('info', 'converged after %d steps: %s' % (s.iteration, detail))
-    return _hold(replace(s, converged=view), p, out, 'converged', detail)
+    return _hold(_replace(s, converged=view), p, out, 'converged', detail)
 
 
 # -- status -----------------------------------------------------------------------------------

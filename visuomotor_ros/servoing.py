@@ -202,6 +202,20 @@ class Convergence:
     outliers: dict
 
 
+def median(values):
+    """Return the median of a non-empty list of floats, bit for bit as ``np.median``.
+
+    The middle value in order, or the mean ``(a + b) / 2`` of the two middle
+    ones (NaN if any value is NaN), without numpy's overhead for the few
+    targets of a frame.
+    """
+    if any(v != v for v in values):
+        return float('nan')
+    ordered = sorted(values)
+    k = len(ordered) // 2
+    return float(ordered[k] if len(ordered) % 2 else (ordered[k - 1] + ordered[k]) / 2.0)
+
+
 def convergence(current, goal, tolerance, outlier_threshold, min_targets=3):
     """Decide whether the servo is at its goal, ignoring targets that disagree with the majority.
 
@@ -233,8 +247,7 @@ def convergence(current, goal, tolerance, outlier_threshold, min_targets=3):
     errors = target_errors(current, goal)
     if not errors:
         return Convergence(False, float('nan'), (), {})
-    bound = max(outlier_threshold, tolerance, OUTLIER_FACTOR * float(np.median(
-        list(errors.values()))))
+    bound = max(outlier_threshold, tolerance, OUTLIER_FACTOR * median(list(errors.values())))
     inliers = tuple(i for i, e in errors.items() if e <= bound)
     outliers = {i: e for i, e in errors.items() if e > bound}
     error = float(np.mean([errors[i] for i in inliers])) if inliers else float('nan')
