@@ -662,8 +662,10 @@ def _servo_step(s, p, out, now, pose):
                                 result.detail)
     if result.hold:
         return _hold(s, p, out, result.hold, result.detail)
+    # servo_step checked the pose and made the goal from it: no checks again.
     goal, clamped = clamp_to_workspace(pose, result.goal_pose, p.workspace_min,
-                                       p.workspace_max, p.max_translation, p.max_rotation)
+                                       p.workspace_max, p.max_translation, p.max_rotation,
+                                       False)
     if clamped:
         D = np.linalg.solve(pose, goal)
         if np.linalg.norm(D[:3, 3]) < 1e-4 and rotation_angle(D[:3, :3]) < 1e-4:

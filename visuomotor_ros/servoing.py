@@ -42,7 +42,7 @@ WORKSPACE_MIN = (0.25, -0.6, 0.15)
 WORKSPACE_MAX = (1.0, 0.6, 1.0)
 
 
-def limit_motion(D, max_translation, max_rotation):
+def limit_motion(D, max_translation, max_rotation, check=True):
     """Return the motion ``D`` (4, 4) scaled down to the step limits, and the scale used.
 
     The rotation vector and the translation are scaled by one factor
@@ -57,8 +57,10 @@ def limit_motion(D, max_translation, max_rotation):
         Metres, > 0.
     max_rotation : float
         Radians, > 0.
+    check : bool
+        Check that ``D`` is a rigid transform (False: the caller made it one).
     """
-    D = check_transform(D, 'motion')
+    D = check_transform(D, 'motion') if check else D
     if max_translation <= 0.0 or max_rotation <= 0.0:
         raise ValueError('step limits must be positive, got %r m, %r rad'
                          % (max_translation, max_rotation))
@@ -94,7 +96,7 @@ def in_box(position, low, high):
     return bool(np.all(position >= np.asarray(low)) and np.all(position <= np.asarray(high)))
 
 
-def clamp_to_workspace(pose, goal, low, high, max_translation, max_rotation):
+def clamp_to_workspace(pose, goal, low, high, max_translation, max_rotation, check=True):
     """Return the goal with its position clamped into the workspace box, and whether it was.
 
     The goal's position (the hand frame's origin in the base frame) is projected
@@ -111,13 +113,17 @@ def clamp_to_workspace(pose, goal, low, high, max_translation, max_rotation):
         Box corners (m, base frame).
     max_translation, max_rotation : float
         Step limits (m, rad), as for :func:`limit_motion`.
+    check : bool
+        Check that ``pose`` and ``goal`` are rigid transforms (False: the caller
+        checked them or made them).
 
     Returns
     -------
     goal : array, shape (4, 4)
     clamped : bool
     """
-    pose, goal = check_transform(pose, 'pose'), check_transform(goal, 'goal')
+    if check:
+        pose, goal = check_transform(pose, 'pose'), check_transform(goal, 'goal')
     position = np.clip(goal[:3, 3], low, high)
     if np.array_equal(position, goal[:3, 3]):
         return goal, False
@@ -374,7 +380,8 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
         H, residual = solve_transform(thetas, states, goals, loss=loss, scale=scale)
     except ValueError as exc:
         return ServoStep('degenerate', str(exc), error, **seen)
-    D, step_scale = limit_motion(invert_transform(H), max_translation, max_rotation)
+    # H is rigid (solve_transform's rotation is projected): D needs no check.
+    D, step_scale = limit_motion(invert_transform(H), max_translation, max_rotation, False)
     return ServoStep('', '', error, check_transform(pose, 'pose') @ D, residual, step_scale,
                      len(used), **seen)
 
