@@ -170,3 +170,36 @@ def test_median_is_numpy_s_bit_for_bit():
         assert median(values) == float(np.median(values))
         assert type(median(values)) is float
     assert np.isnan(median([1.0, float('nan'), 2.0]))
+
+
+def reference_convergence(current, goal, tolerance, outlier_threshold, min_targets=3):
+    """Return the stop rule as it was written with numpy's median and mean of lists."""
+    errors = target_errors(current, goal)
+    if not errors:
+        return (False, float('nan'), (), {})
+    bound = max(outlier_threshold, tolerance, OUTLIER_FACTOR * float(np.median(
+        list(errors.values()))))
+    inliers = tuple(i for i, e in errors.items() if e <= bound)
+    outliers = {i: e for i, e in errors.items() if e > bound}
+    error = float(np.mean([errors[i] for i in inliers])) if inliers else float('nan')
+    enough = len(inliers) >= min_targets and 2 * len(inliers) > len(errors)
+    return (bool(enough and error < tolerance), error, inliers, outliers)
+
+
+def test_convergence_equals_the_numpy_reference_bit_for_bit():
+    rng = np.random.default_rng(32)
+    kinds = set()
+    for k in range(400):
+        n = 1 + k % 40
+        goal = {i: rng.uniform(0.0, 640.0, 4) for i in range(n)}
+        scale = rng.choice([0.01, 0.3, 3.0, 30.0])
+        current = {i: g + rng.normal(0.0, scale, 4) for i, g in goal.items() if rng.random() < 0.9}
+        for i in list(current)[:k % 3]:
+            current[i] = current[i] + 40.0                      # outliers
+        verdict = convergence(current, goal, 0.5, 5.0, 3)
+        want = reference_convergence(current, goal, 0.5, 5.0, 3)
+        got = (verdict.converged, verdict.error, verdict.inliers, verdict.outliers)
+        assert got[0] == want[0] and got[2:] == want[2:]
+        assert got[1] == want[1] or (np.isnan(got[1]) and np.isnan(want[1]))
+        kinds.add((verdict.converged, bool(verdict.outliers)))
+    assert kinds == {(False, False), (False, True), (True, False), (True, True)}

@@ -178,12 +178,17 @@ def target_errors(current, goal):
     current, goal : mapping
         ``{target_id: (Lx, Ly, Rx, Ry)}``.
     """
+    ids, errors = _target_errors(current, goal)
+    return dict(zip(ids, errors.tolist()))
+
+
+def _target_errors(current, goal):
+    """Return the sorted common ids and their errors (n,) of :func:`target_errors`."""
     ids = sorted(set(current) & set(goal))
     if not ids:
-        return {}
-    errors = np.abs(np.array([np.asarray(current[i], float) for i in ids])
-                    - np.array([np.asarray(goal[i], float) for i in ids])).mean(axis=1)
-    return dict(zip(ids, errors.tolist()))
+        return ids, np.empty(0)
+    return ids, np.abs(np.array([np.asarray(current[i], float) for i in ids])
+                       - np.array([np.asarray(goal[i], float) for i in ids])).mean(axis=1)
 
 
 @dataclass(frozen=True)
@@ -250,14 +255,17 @@ def convergence(current, goal, tolerance, outlier_threshold, min_targets=3):
     -------
     Convergence
     """
-    errors = target_errors(current, goal)
-    if not errors:
+    ids, errors = _target_errors(current, goal)
+    if not ids:
         return Convergence(False, float('nan'), (), {})
-    bound = max(outlier_threshold, tolerance, OUTLIER_FACTOR * median(list(errors.values())))
-    inliers = tuple(i for i, e in errors.items() if e <= bound)
-    outliers = {i: e for i, e in errors.items() if e > bound}
-    error = float(np.mean([errors[i] for i in inliers])) if inliers else float('nan')
-    enough = len(inliers) >= min_targets and 2 * len(inliers) > len(errors)
+    values = errors.tolist()
+    bound = max(outlier_threshold, tolerance, OUTLIER_FACTOR * median(values))
+    inside = errors <= bound
+    inliers = tuple(i for i, e in zip(ids, values) if e <= bound)
+    outliers = {i: e for i, e in zip(ids, values) if e > bound}
+    # The inliers' errors in their order: the mean numpy takes of their list, bit for bit.
+    error = float(errors[inside].mean()) if inliers else float('nan')
+    enough = len(inliers) >= min_targets and 2 * len(inliers) > len(ids)
     return Convergence(bool(enough and error < tolerance), error, inliers, outliers)
 
 
