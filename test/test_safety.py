@@ -243,3 +243,23 @@ def test_an_untrained_learner_gives_zero_confidence_and_the_servo_holds(scene):
     goal_states, _ = rig.project(home, targets)
     step = servo_step(home, parameters, dict(enumerate(goal_states)), 0.1, 1e-6, 0.05, 0.15)
     assert step.hold == 'low_confidence' and step.goal_pose is None
+
+
+def test_clamp_to_workspace_inside_test_agrees_with_the_clip():
+    # The goal inside the box is returned as np.clip would leave it; outside, clipped.
+    rng = np.random.default_rng(41)
+    pose = forward_kinematics(WAM_READY)
+    low, high = (0.25, -0.6, 0.15), (1.0, 0.6, 1.0)
+    seen = set()
+    for k in range(300):
+        goal = pose.copy()
+        goal[:3, 3] = rng.uniform(-0.2, 1.2, 3)
+        if k % 10 == 0:
+            goal[:3, 3] = [low[0], high[1], 0.5]             # on the faces: inside
+        got, clamped = clamp_to_workspace(pose, goal, low, high, 0.05, 0.15)
+        outside = not np.array_equal(np.clip(goal[:3, 3], low, high), goal[:3, 3])
+        assert clamped == outside
+        if not outside:
+            assert got is goal or np.array_equal(got, goal)
+        seen.add(outside)
+    assert seen == {False, True}

@@ -124,6 +124,9 @@ def clamp_to_workspace(pose, goal, low, high, max_translation, max_rotation, che
     """
     if check:
         pose, goal = check_transform(pose, 'pose'), check_transform(goal, 'goal')
+    if len(low) == len(high) == 3 and all(
+            a <= v <= b for a, v, b in zip(low, goal[:3, 3].tolist(), high)):
+        return goal, False      # inside the box: np.clip below would return it as it is
     position = np.clip(goal[:3, 3], low, high)
     if np.array_equal(position, goal[:3, 3]):
         return goal, False
