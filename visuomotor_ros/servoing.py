@@ -378,7 +378,7 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
     if verdict.converged:
         return ServoStep('converged', converged_detail(verdict, tolerance), error, **seen)
     used = [i for i in ids if parameters[i][1] >= confidence_threshold
-            and np.all(np.isfinite(parameters[i][2]))]
+            and np.isfinite(parameters[i][2]).all()]
     if len(used) < min_targets:
         worst = min(parameters[i][1] for i in ids)
         return ServoStep('low_confidence', '%d of %d targets reach confidence %.3g (lowest '

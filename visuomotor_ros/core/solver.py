@@ -52,7 +52,7 @@ def check_solver_inputs(thetas, current, goal, weights=None):
         raise ValueError('solve_transform needs at least 3 targets (4 equations each for 6 '
                          'unknowns), got %d' % n)
     if weights is None:
-        weights = np.ones(n)
+        return thetas, current, goal, np.ones(n)    # finite and non-negative
     weights = check_finite('weights', weights, (n,))
     if np.any(weights < 0.0):
         raise ValueError('weights must be non-negative')
