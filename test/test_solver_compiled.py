@@ -1,6 +1,6 @@
-"""The solver's compiled linear start and rank checks equal the numpy code they replaced.
+"""The solver's compiled system, linear start and rank checks equal the numpy code replaced.
 
-``kernels.solver_start``, ``kernels.solver_rank`` and
+``kernels.solver_system``, ``kernels.solver_start``, ``kernels.solver_rank`` and
 ``kernels.solver_image_rank`` (Jacobi SVDs, no LAPACK) against the numpy
 reference below (LAPACK's SVDs, the solver's code before it was compiled):
 the same starts to 1e-10, the same ranks, the same refusals; and
@@ -10,16 +10,29 @@ the same starts to 1e-10, the same ranks, the same refusals; and
 import numpy as np
 import pytest
 
-from visuomotor_ros.core import geometry, kernels, solver
+from visuomotor_ros.core import geometry, kernels, solver, visuomotor
 from visuomotor_ros.synthetic import home_pose, scene_targets, SyntheticRig
 
 RIG = SyntheticRig()
 E_HOME = home_pose()
 
 
+def reference_system(thetas, current, goal):
+    """Return Eq. 12's ``A`` (4 n, 12) and ``b`` (4 n,) in numpy (the code replaced)."""
+    n = len(thetas)
+    x1 = current.reshape(n, 2, 2)
+    x2 = goal.reshape(n, 2, 2)
+    blocks = np.stack([thetas[..., 0:12], thetas[..., 12:24]], axis=2)   # (n, 2, 2, 12)
+    theta_c = thetas[..., None, 24:36]                                   # (n, 2, 1, 12)
+    A = blocks - x2[..., None] * theta_c
+    b = (x2 - x1 + blocks @ visuomotor.PHI_IDENTITY
+         - x1 * (theta_c @ visuomotor.PHI_IDENTITY))
+    return A.reshape(4 * n, 12), b.reshape(4 * n)
+
+
 def reference_start(thetas, current, goal, weights):
     """Return the numpy (LAPACK) linear start of the solver, or None (the code replaced)."""
-    A, b = solver.linear_system(thetas, current, goal)
+    A, b = reference_system(thetas, current, goal)
     row_weights = np.sqrt(np.repeat(weights, 4))
     A = A * row_weights[:, None]
     b = b * row_weights
@@ -91,6 +104,17 @@ def test_compiled_start_equals_the_numpy_start(kind):
         assert compared == 0
     else:
         assert compared >= 30
+
+
+def test_compiled_system_equals_the_numpy_system():
+    rng = np.random.default_rng(899)
+    for kind in KINDS:
+        for _ in range(20):
+            thetas, current, goal, _ = case(rng, kind)
+            A, b = solver.linear_system(thetas, current, goal)
+            want_A, want_b = reference_system(thetas, current, goal)
+            np.testing.assert_array_equal(A, want_A)       # one product and one difference
+            np.testing.assert_allclose(b, want_b, rtol=0.0, atol=1e-10 * np.abs(want_b).max())
 
 
 @pytest.mark.parametrize('kind', KINDS)

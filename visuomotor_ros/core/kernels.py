@@ -1357,18 +1357,14 @@ def _nearest_rotation(M):
     return R
 
 
-@njit('Tuple((float64[:, ::1], boolean))(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], '
-      'float64[::1], float64)', cache=True)
-def solver_start(thetas, current, goal, row_weights, tolerance):
-    """Return the rigid motion nearest to Eq. 12's linear least-squares solution, and whether.
+@njit('Tuple((float64[:, ::1], float64[::1]))(float64[:, :, ::1], float64[:, ::1], '
+      'float64[:, ::1])', cache=True)
+def solver_system(thetas, current, goal):
+    """Return Eq. 12 rearranged as ``A @ phi(H) = b`` (``solver.linear_system``).
 
-    The rows ``theta_k - x2 theta_c`` and right-hand sides ``x2 - x1 +
-    theta_k . phi(I) - x1 theta_c . phi(I)`` (``solver.linear_system``) times
-    ``row_weights`` (4 n,), columns scaled to unit norm, solved by
-    :func:`_jacobi_svd`; the rotation block of ``phi(H)`` is projected on
-    SO(3) (:func:`_nearest_rotation`). False (and the identity) when a column
-    is zero or the smallest singular value is at most ``tolerance`` times the
-    largest (fewer than 4 non-coplanar targets).
+    Rows ``theta_k - x2 theta_c`` (4 n, 12) and right-hand sides ``x2 - x1 +
+    theta_k . phi(I) - x1 theta_c . phi(I)`` (4 n,), row ``4 i + 2 c + k`` of
+    ``current[i, 2 c + k]``, for ``thetas`` (n, 2, 36), ``current``, ``goal`` (n, 4).
     """
     n = thetas.shape[0]
     A = np.empty((4 * n, 12))
@@ -1383,10 +1379,30 @@ def solver_start(thetas, current, goal, row_weights, tolerance):
                 x1, x2 = current[i, 2 * c + k], goal[i, 2 * c + k]
                 u = 0.0
                 for m in range(12):
-                    A[row, m] = (thetas[i, c, 12 * k + m]
-                                 - x2 * thetas[i, c, 24 + m]) * row_weights[row]
+                    A[row, m] = thetas[i, c, 12 * k + m] - x2 * thetas[i, c, 24 + m]
                     u += thetas[i, c, 12 * k + m] * _PHI_I[m]
-                b[row] = (x2 - x1 + u - x1 * w1) * row_weights[row]
+                b[row] = x2 - x1 + u - x1 * w1
+    return A, b
+
+
+@njit('Tuple((float64[:, ::1], boolean))(float64[:, :, ::1], float64[:, ::1], float64[:, ::1], '
+      'float64[::1], float64)', cache=True)
+def solver_start(thetas, current, goal, row_weights, tolerance):
+    """Return the rigid motion nearest to Eq. 12's linear least-squares solution, and whether.
+
+    The system of :func:`solver_system` with its rows times ``row_weights``
+    (4 n,), columns scaled to unit norm, solved by
+    :func:`_jacobi_svd`; the rotation block of ``phi(H)`` is projected on
+    SO(3) (:func:`_nearest_rotation`). False (and the identity) when a column
+    is zero or the smallest singular value is at most ``tolerance`` times the
+    largest (fewer than 4 non-coplanar targets).
+    """
+    n = thetas.shape[0]
+    A, b = solver_system(thetas, current, goal)
+    for i in range(4 * n):
+        for j in range(12):
+            A[i, j] *= row_weights[i]
+        b[i] *= row_weights[i]
     scale = _column_norms(A)
     for j in range(12):
         if scale[j] == 0.0:

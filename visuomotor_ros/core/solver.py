@@ -30,7 +30,7 @@ from visuomotor_ros.core.geometry import check_finite
 from visuomotor_ros.core.visuomotor import PHI_IDENTITY
 
 LOSSES = ('linear', 'huber', 'cauchy')
-_X, _Y, _C = slice(0, 12), slice(12, 24), slice(24, 36)
+_C = slice(24, 36)   # theta_c, the third block of a camera's 36 parameters
 #: Relative singular value under which a (column-scaled) system is rank deficient.
 RANK_TOLERANCE = 1e-9
 
@@ -76,15 +76,11 @@ def linear_system(thetas, current, goal):
         coordinate, so that row ``4 i + 2 c + k`` belongs to ``current[i, 2 c + k]``.
     b : array, shape (4 n,)
         ``x2 - x1 + theta_k . phi(I) - x1 theta_c . phi(I)``.
+
+    Compiled (``kernels.solver_system``, which the linear start builds on).
     """
-    n = len(thetas)
-    x1 = current.reshape(n, 2, 2)
-    x2 = goal.reshape(n, 2, 2)
-    blocks = np.stack([thetas[..., _X], thetas[..., _Y]], axis=2)      # (n, 2, 2, 12)
-    theta_c = thetas[..., None, _C]                                    # (n, 2, 1, 12)
-    A = blocks - x2[..., None] * theta_c
-    b = (x2 - x1 + blocks @ PHI_IDENTITY - x1 * (theta_c @ PHI_IDENTITY))
-    return A.reshape(4 * n, 12), b.reshape(4 * n)
+    return kernels.solver_system(*(np.ascontiguousarray(a, dtype=np.float64)
+                                   for a in (thetas, current, goal)))
 
 
 def linear_solution(thetas, current, goal, weights):
