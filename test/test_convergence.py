@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from visuomotor_ros.core.geometry import invert_transform, random_transform, rotation_angle
-from visuomotor_ros.servoing import (convergence, converged_detail, format_outliers, moved_away,
-                                     OUTLIER_FACTOR, servo_step, target_errors)
+from visuomotor_ros.servoing import (convergence, converged_detail, format_outliers, median,
+                                     moved_away, OUTLIER_FACTOR, servo_step, target_errors)
 from test_servo_node import make_scene, table
 
 GOAL = {i: np.array([100.0 + 40 * i, 200.0, 90.0 + 40 * i, 200.0]) for i in range(5)}
@@ -159,3 +159,47 @@ def test_away_from_the_goal_the_step_goes_on_and_reports_the_outlier(scene):
     assert step.hold == '' and step.goal_pose is not None
     D = invert_transform(home) @ step.goal_pose
     assert np.linalg.norm(D[:3, 3]) < 1e-3, 'Cauchy lands near the true goal'
+
+
+def test_median_is_numpy_s_bit_for_bit():
+    rng = np.random.default_rng(31)
+    for k in range(500):
+        values = list(rng.exponential(rng.uniform(0.01, 50.0), size=1 + k % 13))
+        if k % 5 == 0:
+            values[0] = values[-1]                        # ties
+        assert median(values) == float(np.median(values))
+        assert type(median(values)) is float
+    assert np.isnan(median([1.0, float('nan'), 2.0]))
+
+
+def reference_convergence(current, goal, tolerance, outlier_threshold, min_targets=3):
+    """Return the stop rule as it was written with numpy's median and mean of lists."""
+    errors = target_errors(current, goal)
+    if not errors:
+        return (False, float('nan'), (), {})
+    bound = max(outlier_threshold, tolerance, OUTLIER_FACTOR * float(np.median(
+        list(errors.values()))))
+    inliers = tuple(i for i, e in errors.items() if e <= bound)
+    outliers = {i: e for i, e in errors.items() if e > bound}
+    error = float(np.mean([errors[i] for i in inliers])) if inliers else float('nan')
+    enough = len(inliers) >= min_targets and 2 * len(inliers) > len(errors)
+    return (bool(enough and error < tolerance), error, inliers, outliers)
+
+
+def test_convergence_equals_the_numpy_reference_bit_for_bit():
+    rng = np.random.default_rng(32)
+    kinds = set()
+    for k in range(400):
+        n = 1 + k % 40
+        goal = {i: rng.uniform(0.0, 640.0, 4) for i in range(n)}
+        scale = rng.choice([0.01, 0.3, 3.0, 30.0])
+        current = {i: g + rng.normal(0.0, scale, 4) for i, g in goal.items() if rng.random() < 0.9}
+        for i in list(current)[:k % 3]:
+            current[i] = current[i] + 40.0                      # outliers
+        verdict = convergence(current, goal, 0.5, 5.0, 3)
+        want = reference_convergence(current, goal, 0.5, 5.0, 3)
+        got = (verdict.converged, verdict.error, verdict.inliers, verdict.outliers)
+        assert got[0] == want[0] and got[2:] == want[2:]
+        assert got[1] == want[1] or (np.isnan(got[1]) and np.isnan(want[1]))
+        kinds.add((verdict.converged, bool(verdict.outliers)))
+    assert kinds == {(False, False), (False, True), (True, False), (True, True)}

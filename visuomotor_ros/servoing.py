@@ -42,7 +42,7 @@ WORKSPACE_MIN = (0.25, -0.6, 0.15)
 WORKSPACE_MAX = (1.0, 0.6, 1.0)
 
 
-def limit_motion(D, max_translation, max_rotation):
+def limit_motion(D, max_translation, max_rotation, check=True):
     """Return the motion ``D`` (4, 4) scaled down to the step limits, and the scale used.
 
     The rotation vector and the translation are scaled by one factor
@@ -57,8 +57,10 @@ def limit_motion(D, max_translation, max_rotation):
         Metres, > 0.
     max_rotation : float
         Radians, > 0.
+    check : bool
+        Check that ``D`` is a rigid transform (False: the caller made it one).
     """
-    D = check_transform(D, 'motion')
+    D = check_transform(D, 'motion') if check else D
     if max_translation <= 0.0 or max_rotation <= 0.0:
         raise ValueError('step limits must be positive, got %r m, %r rad'
                          % (max_translation, max_rotation))
@@ -94,7 +96,7 @@ def in_box(position, low, high):
     return bool(np.all(position >= np.asarray(low)) and np.all(position <= np.asarray(high)))
 
 
-def clamp_to_workspace(pose, goal, low, high, max_translation, max_rotation):
+def clamp_to_workspace(pose, goal, low, high, max_translation, max_rotation, check=True):
     """Return the goal with its position clamped into the workspace box, and whether it was.
 
     The goal's position (the hand frame's origin in the base frame) is projected
@@ -111,13 +113,20 @@ def clamp_to_workspace(pose, goal, low, high, max_translation, max_rotation):
         Box corners (m, base frame).
     max_translation, max_rotation : float
         Step limits (m, rad), as for :func:`limit_motion`.
+    check : bool
+        Check that ``pose`` and ``goal`` are rigid transforms (False: the caller
+        checked them or made them).
 
     Returns
     -------
     goal : array, shape (4, 4)
     clamped : bool
     """
-    pose, goal = check_transform(pose, 'pose'), check_transform(goal, 'goal')
+    if check:
+        pose, goal = check_transform(pose, 'pose'), check_transform(goal, 'goal')
+    if len(low) == len(high) == 3 and all(
+            a <= v <= b for a, v, b in zip(low, goal[:3, 3].tolist(), high)):
+        return goal, False      # inside the box: np.clip below would return it as it is
     position = np.clip(goal[:3, 3], low, high)
     if np.array_equal(position, goal[:3, 3]):
         return goal, False
@@ -172,12 +181,17 @@ def target_errors(current, goal):
     current, goal : mapping
         ``{target_id: (Lx, Ly, Rx, Ry)}``.
     """
+    ids, errors = _target_errors(current, goal)
+    return dict(zip(ids, errors.tolist()))
+
+
+def _target_errors(current, goal):
+    """Return the sorted common ids and their errors (n,) of :func:`target_errors`."""
     ids = sorted(set(current) & set(goal))
     if not ids:
-        return {}
-    errors = np.abs(np.array([np.asarray(current[i], float) for i in ids])
-                    - np.array([np.asarray(goal[i], float) for i in ids])).mean(axis=1)
-    return dict(zip(ids, errors.tolist()))
+        return ids, np.empty(0)
+    return ids, np.abs(np.array([np.asarray(current[i], float) for i in ids])
+                       - np.array([np.asarray(goal[i], float) for i in ids])).mean(axis=1)
 
 
 @dataclass(frozen=True)
@@ -200,6 +214,20 @@ class Convergence:
     error: float
     inliers: tuple
     outliers: dict
+
+
+def median(values):
+    """Return the median of a non-empty list of floats, bit for bit as ``np.median``.
+
+    The middle value in order, or the mean ``(a + b) / 2`` of the two middle
+    ones (NaN if any value is NaN), without numpy's overhead for the few
+    targets of a frame.
+    """
+    if any(v != v for v in values):
+        return float('nan')
+    ordered = sorted(values)
+    k = len(ordered) // 2
+    return float(ordered[k] if len(ordered) % 2 else (ordered[k - 1] + ordered[k]) / 2.0)
 
 
 def convergence(current, goal, tolerance, outlier_threshold, min_targets=3):
@@ -230,15 +258,17 @@ def convergence(current, goal, tolerance, outlier_threshold, min_targets=3):
     -------
     Convergence
     """
-    errors = target_errors(current, goal)
-    if not errors:
+    ids, errors = _target_errors(current, goal)
+    if not ids:
         return Convergence(False, float('nan'), (), {})
-    bound = max(outlier_threshold, tolerance, OUTLIER_FACTOR * float(np.median(
-        list(errors.values()))))
-    inliers = tuple(i for i, e in errors.items() if e <= bound)
-    outliers = {i: e for i, e in errors.items() if e > bound}
-    error = float(np.mean([errors[i] for i in inliers])) if inliers else float('nan')
-    enough = len(inliers) >= min_targets and 2 * len(inliers) > len(errors)
+    values = errors.tolist()
+    bound = max(outlier_threshold, tolerance, OUTLIER_FACTOR * median(values))
+    inside = errors <= bound
+    inliers = tuple(i for i, e in zip(ids, values) if e <= bound)
+    outliers = {i: e for i, e in zip(ids, values) if e > bound}
+    # The inliers' errors in their order: the mean numpy takes of their list, bit for bit.
+    error = float(errors[inside].mean()) if inliers else float('nan')
+    enough = len(inliers) >= min_targets and 2 * len(inliers) > len(ids)
     return Convergence(bool(enough and error < tolerance), error, inliers, outliers)
 
 
@@ -348,7 +378,7 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
     if verdict.converged:
         return ServoStep('converged', converged_detail(verdict, tolerance), error, **seen)
     used = [i for i in ids if parameters[i][1] >= confidence_threshold
-            and np.all(np.isfinite(parameters[i][2]))]
+            and np.isfinite(parameters[i][2]).all()]
     if len(used) < min_targets:
         worst = min(parameters[i][1] for i in ids)
         return ServoStep('low_confidence', '%d of %d targets reach confidence %.3g (lowest '
@@ -361,7 +391,8 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
         H, residual = solve_transform(thetas, states, goals, loss=loss, scale=scale)
     except ValueError as exc:
         return ServoStep('degenerate', str(exc), error, **seen)
-    D, step_scale = limit_motion(invert_transform(H), max_translation, max_rotation)
+    # H is rigid (solve_transform's rotation is projected): D needs no check.
+    D, step_scale = limit_motion(invert_transform(H), max_translation, max_rotation, False)
     return ServoStep('', '', error, check_transform(pose, 'pose') @ D, residual, step_scale,
                      len(used), **seen)
 
