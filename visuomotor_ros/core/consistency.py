@@ -28,7 +28,7 @@ from visuomotor_ros.core.geometry import check_finite, check_transform
 OUTLIER_FACTOR = 3.0
 
 
-def tracking_residuals(learner, ids, states, pose):
+def tracking_residuals(learner, ids, states, pose, seen=None):
     """Return each target's largest absolute residual to the rig model's image (n,) (px).
 
     Parameters
@@ -41,6 +41,9 @@ def tracking_residuals(learner, ids, states, pose):
         Observed stereo points ``(Lx, Ly, Rx, Ry)`` (px).
     pose : array, shape (4, 4)
         The hand pose ``^B E_S`` at the time of the states.
+    seen : array, shape (n, 4), optional
+        The states in the rig model's image (:meth:`RigLearner.in_model_image`),
+        if the caller has them already (:meth:`RigLearner.rate`).
 
     Returns
     -------
@@ -53,8 +56,8 @@ def tracking_residuals(learner, ids, states, pose):
     rig_learner = learner.rig_learner
     if rig_learner is None or not rig_learner.rig.observable or not len(ids):
         return out
-    model = rig_learner.rig.reproject(list(ids), pose)
-    seen = rig_learner.in_model_image(states)
+    model = rig_learner.rig.reproject(ids, pose)
+    seen = rig_learner.in_model_image(states) if seen is None else seen
     known = np.all(np.isfinite(model), axis=1)
     out[known] = np.abs(seen[known] - model[known]).max(axis=1)
     return out
@@ -84,7 +87,7 @@ def mistracked(residuals, gate_px):
     return flagged
 
 
-def mistracked_targets(learner, ids, states, pose):
+def mistracked_targets(learner, ids, states, pose, seen=None):
     """Return which of the targets ``ids`` the learner's rig model says are mis-tracked (n,).
 
     :func:`mistracked` of :func:`tracking_residuals` with the learner's
@@ -92,7 +95,7 @@ def mistracked_targets(learner, ids, states, pose):
     field does not learn a residual). All False for tile modes and before the
     rig model is observable. The learner node and the servo benchmark rate a
     mis-tracked target's parameters with confidence 0, so the servo leaves it
-    out of its solve.
+    out of its solve. ``seen``: as :func:`tracking_residuals`'.
     """
-    residuals = tracking_residuals(learner, ids, states, pose)
+    residuals = tracking_residuals(learner, ids, states, pose, seen)
     return mistracked(residuals, learner.config.residual_gate_px)

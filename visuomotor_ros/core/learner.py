@@ -467,8 +467,7 @@ class VisuomotorLearner:
         if self.rig_learner is None:
             raise ValueError('rig_confidences needs a rig mode (hybrid or rig)')
         states = check_finite('states', states, (None, 4))
-        theta = self.rig_learner.parameters(states)
-        sigma = self.rig_learner.sigma_px(states)
+        theta, sigma, _ = self.rig_learner.rate(states)
         coverage = self.rig_learner.coverage
         finite = np.isfinite(theta).reshape(len(states), -1).all(axis=1)
         sigma_px = np.where(finite[:, None], sigma, np.inf)

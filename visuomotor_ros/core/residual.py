@@ -637,17 +637,27 @@ def parameters_through_field(theta, model, offset, jacobian):
     jacobian : array, shape (..., 2, 2, 2)
         ``G`` per camera.
 
-    The leading axes (one state, or n at once) are the same for every argument.
+    The leading axes (one state, or n at once) are the same for every argument. Compiled.
     """
-    out = np.array(theta, dtype=np.float64)
-    for c in range(2):
-        J = jacobian[..., c, :, :]
-        x0, y0 = model[..., 2 * c], model[..., 2 * c + 1]
-        b0 = offset[..., 2 * c] - (J[..., 0, 0] * x0 + J[..., 0, 1] * y0)
-        b1 = offset[..., 2 * c + 1] - (J[..., 1, 0] * x0 + J[..., 1, 1] * y0)
-        x, y, z = theta[..., c, :12], theta[..., c, 12:24], theta[..., c, 24:]
-        out[..., c, :12] = ((1.0 + J[..., 0, 0, None]) * x + J[..., 0, 1, None] * y
-                            + b0[..., None] * z)
-        out[..., c, 12:24] = (J[..., 1, 0, None] * x + (1.0 + J[..., 1, 1, None]) * y
-                              + b1[..., None] * z)
+    theta = np.asarray(theta, dtype=np.float64)
+    flat = [np.ascontiguousarray(a, dtype=np.float64).reshape((-1,) + shape) for a, shape in
+            ((theta, (2, 36)), (model, (4,)), (offset, (4,)), (jacobian, (2, 2, 2)))]
+    return _through_field(*flat).reshape(theta.shape)
+
+
+@njit('float64[:, :, ::1](float64[:, :, ::1], float64[:, ::1], float64[:, ::1], '
+      'float64[:, :, :, ::1])', cache=True, error_model='numpy')
+def _through_field(theta, model, offset, jacobian):
+    """Compiled :func:`parameters_through_field` of n states: (n, 2, 36) -> (n, 2, 36)."""
+    out = theta.copy()
+    for i in range(theta.shape[0]):
+        for c in range(2):
+            J = jacobian[i, c]
+            x0, y0 = model[i, 2 * c], model[i, 2 * c + 1]
+            b0 = offset[i, 2 * c] - (J[0, 0] * x0 + J[0, 1] * y0)
+            b1 = offset[i, 2 * c + 1] - (J[1, 0] * x0 + J[1, 1] * y0)
+            for j in range(12):
+                x, y, z = theta[i, c, j], theta[i, c, 12 + j], theta[i, c, 24 + j]
+                out[i, c, j] = (1.0 + J[0, 0]) * x + J[0, 1] * y + b0 * z
+                out[i, c, 12 + j] = J[1, 0] * x + (1.0 + J[1, 1]) * y + b1 * z
     return out

@@ -145,24 +145,37 @@ class RigLearner:
                 continue
         return out
 
-    def parameters(self, states):
+    def parameters(self, states, model=None):
         """Return the pixel-unit theta of states (n, 4), shape (n, 2, 36); NaN where none.
 
         Eq. 11 of the rig model's cameras at the triangulated point. With the
         image residual field, each state is first corrected to the rig model's
-        image (``x_m + delta(x_m) = state``) and the parameters are carried
-        through the field's local affine map.
+        image (``x_m + delta(x_m) = state``; ``model``, if the caller has it
+        already) and the parameters are carried through the field's local
+        affine map.
         """
         if self.field is None:
-            return self.rows(self.rig.parameters, (2, 36), states)
-        model = self.field.correct(states)
-        theta = self.rows(self.rig.parameters, (2, 36), model)
+            return self.rows(self.rig.parameters, (2, 36), states, True)
+        model = self.field.correct(states) if model is None else model
+        theta = self.rig.parameters(model, missing=True)
         return parameters_through_field(theta, model, self.field.offset(model),
                                         self.field.jacobian(model))
 
     def sigma_px(self, states):
         """Return the rig model's predicted pixel deviation (n, 2) of states (n, 4); NaN: none."""
         return self.rows(self.rig.sigma_px, (2,), states)
+
+    def rate(self, states):
+        """Return theta (n, 2, 36), sigma_px (n, 2) and the model states (n, 4) of states (n, 4).
+
+        :meth:`parameters` and :meth:`sigma_px` of finite states (n, 4) with one
+        correction to the rig model's image (:meth:`in_model_image`, returned
+        for :meth:`tracking_residuals`): what the learner rates every target of
+        a frame with.
+        """
+        model = self.in_model_image(states)
+        theta = self.parameters(states, None if model is states else model)
+        return theta, self.rig.sigma_px(states), model
 
     def predict(self, state, H):
         """Return the stereo point (4,) of ``state`` (4,) after hand motion ``H`` (4, 4).

@@ -15,8 +15,6 @@ freedom left (M's scale and sign are fixed by ``K[2, 2] = 1`` and ``det R = +1``
 import numpy as np
 from numba import njit
 
-from visuomotor_ros.core import visuomotor
-
 N_CAMERA = 15  # fx, fy, skew, cx, cy, rotation (3), translation (3), k1, k2, p1, p2
 K_SLICE, W_SLICE, T_SLICE, D_SLICE = slice(0, 5), slice(5, 8), slice(8, 11), slice(11, 15)
 
@@ -535,19 +533,69 @@ def local_affine(cams, c, P):
     return local_affines(cams, P)[c]
 
 
-def parameters(cams, P):
+@njit('Tuple((float64[:, :, ::1], boolean[::1]))(float64[:, ::1], float64[:, :, ::1], '
+      'float64[:, ::1], float64[:, ::1], float64[:, ::1])', cache=True, error_model='numpy')
+def _parameters(k, R, t, d, P):
+    """Compiled :func:`parameters` at points P (n, 3): theta (n, 2, 36), whether each has one.
+
+    A point whose ``A_c M_c`` is not finite or has ``c4`` numerically zero
+    (``|c4| <= 1e-9 max |A_c M_c|``, as ``parameters_from_camera`` refuses it) in
+    either camera gets NaN and False.
+    """
+    n = P.shape[0]
+    A = _local_affines(k, R, t, d, P)
+    M = np.empty((2, 3, 4))                                           # K [R | t]
+    for c in range(2):
+        for j in range(4):
+            r0 = R[c, 0, j] if j < 3 else t[c, 0]
+            r1 = R[c, 1, j] if j < 3 else t[c, 1]
+            r2 = R[c, 2, j] if j < 3 else t[c, 2]
+            M[c, 0, j] = k[c, 0] * r0 + k[c, 2] * r1 + k[c, 3] * r2
+            M[c, 1, j] = k[c, 1] * r1 + k[c, 4] * r2
+            M[c, 2, j] = r2
+    theta = np.full((n, 2, 36), np.nan)
+    good = np.ones(n, dtype=np.bool_)
+    AM = np.empty((3, 4))
+    for i in range(n):
+        for c in range(2):
+            top, finite = 0.0, True
+            for r in range(3):
+                for j in range(4):
+                    AM[r, j] = (A[c, i, r, 0] * M[c, 0, j] + A[c, i, r, 1] * M[c, 1, j]
+                                + A[c, i, r, 2] * M[c, 2, j])
+                    finite = finite and np.isfinite(AM[r, j])
+                    top = max(top, abs(AM[r, j]))
+            c4 = AM[2, 3]
+            if not (finite and abs(c4) > 1e-9 * top):
+                good[i] = False
+                break
+            for r in range(3):                       # Eq. 11: [X a, Y a, Z a, a, ...] / c4
+                for j in range(3):
+                    row = AM[r, j] / c4
+                    for b in range(3):
+                        theta[i, c, 12 * r + 3 * b + j] = P[i, b] * row
+                    theta[i, c, 12 * r + 9 + j] = row
+        if not good[i]:
+            theta[i] = np.nan
+    return theta, good
+
+
+def parameters(cams, P, missing=False):
     """Return Eq. 11's pixel-unit theta (n, 2, 36) of hand-frame points P (n, 3).
 
     ``theta_c = parameters_from_camera(A_c M_c, P)``: ``M_c`` the pinhole part,
     ``A_c`` (3x3, affine) the linearisation of the distortion and K at P's
     undistorted image (:func:`local_affine`), so that ``A_c M_c`` images P
     exactly and moves with the distorted image to first order (``A_c = I``
-    without distortion). All points at once; ``ValueError`` if any has
-    ``c4 = 0``.
+    without distortion). All points at once, compiled; a point with ``c4 = 0``
+    (or a non-finite ``A_c M_c``) raises ``ValueError``, or with ``missing``
+    gets NaN (a state without parameters).
     """
-    M = pinhole(cams)
-    A = local_affines(cams, P)
-    theta = np.empty((len(P), 2, visuomotor.N_PARAMETERS))
-    for c in range(2):
-        theta[:, c] = visuomotor.parameters_from_camera(A[c] @ M[c], P)
+    k, R, t, d = (np.ascontiguousarray(a, dtype=np.float64) for a in cams)
+    theta, good = _parameters(k, R, t, d, np.ascontiguousarray(P, dtype=np.float64)
+                              .reshape(-1, 3))
+    if not missing and not good.all():
+        raise ValueError('points %s: c4 = M[2, 3] is numerically zero (the hand frame origin '
+                         "lies in the camera's principal plane, so Eq. 11 cannot be "
+                         'normalised) or A M is not finite' % np.flatnonzero(~good))
     return theta

@@ -241,16 +241,28 @@ class RigModel:
             raise ValueError('states %s triangulate behind a camera' % np.flatnonzero(~ok))
         return P[0] if single else P
 
-    def parameters(self, states):
+    def parameters(self, states, missing=False):
         """Return Eq. 11's pixel-unit theta (n, 2, 36) of any stereo states (n, 4).
 
         ``theta_c = parameters_from_camera(A_c M_c, P)`` at the triangulated
         point P, ``A_c`` the local affine linearisation of the lens
-        (:func:`.camera.parameters`; ``A_c = I`` without distortion).
+        (:func:`.camera.parameters`; ``A_c = I`` without distortion). Raises
+        ``ValueError`` before the start, when a state triangulates behind a
+        camera or has ``c4 = 0``; with ``missing`` such states (all before the
+        start) get NaN rows instead.
         """
-        self._require()
+        if not missing:
+            self._require()
+            states, single = self._check_states(states)
+            theta = camera.parameters(self._cams, self.triangulate(states).reshape(-1, 3))
+            return theta[0] if single else theta
         states, single = self._check_states(states)
-        theta = camera.parameters(self._cams, self.triangulate(states).reshape(-1, 3))
+        if not self.initialised:
+            theta = np.full((len(states), 2, visuomotor.N_PARAMETERS), np.nan)
+        else:
+            P, ok = self._triangulate(self._cams, states)
+            theta = camera.parameters(self._cams, P, missing=True)
+            theta[~ok] = np.nan
         return theta[0] if single else theta
 
     def predict(self, states, H):
