@@ -28,7 +28,7 @@ from visuomotor_ros.core.geometry import check_finite, check_transform
 OUTLIER_FACTOR = 3.0
 
 
-def tracking_residuals(learner, ids, states, pose, seen=None):
+def tracking_residuals(learner, ids, states, pose):
     """Return each target's largest absolute residual to the rig model's image (n,) (px).
 
     Parameters
@@ -41,9 +41,6 @@ def tracking_residuals(learner, ids, states, pose, seen=None):
         Observed stereo points ``(Lx, Ly, Rx, Ry)`` (px).
     pose : array, shape (4, 4)
         The hand pose ``^B E_S`` at the time of the states.
-    seen : array, shape (n, 4), optional
-        The states in the rig model's image (:meth:`RigLearner.in_model_image`),
-        if the caller has them already (:meth:`RigLearner.rate`).
 
     Returns
     -------
@@ -56,11 +53,7 @@ def tracking_residuals(learner, ids, states, pose, seen=None):
     rig_learner = learner.rig_learner
     if rig_learner is None or not rig_learner.rig.observable or not len(ids):
         return out
-    model = rig_learner.rig.reproject(ids, pose)
-    seen = rig_learner.in_model_image(states) if seen is None else seen
-    known = np.all(np.isfinite(model), axis=1)
-    out[known] = np.abs(seen[known] - model[known]).max(axis=1)
-    return out
+    return rig_learner.rate(states, ids, pose, rating=False)[2]
 
 
 def mistracked(residuals, gate_px):
@@ -76,18 +69,19 @@ def mistracked(residuals, gate_px):
     residuals = np.asarray(residuals, dtype=float).reshape(-1)
     if not gate_px > 0.0:
         raise ValueError('gate_px must be positive, got %r' % (gate_px,))
-    known = np.isfinite(residuals)
+    judged = np.sort(residuals[np.isfinite(residuals)])   # NaN: not judged
     flagged = np.zeros(len(residuals), dtype=bool)
-    if not known.any():
+    if not len(judged):
         return flagged
-    bound = max(float(gate_px), OUTLIER_FACTOR * float(np.median(residuals[known])))
-    flagged[known] = residuals[known] > bound
-    if 2 * int(flagged.sum()) >= int(known.sum()):
+    half = len(judged) // 2
+    median = judged[half] if len(judged) % 2 else (judged[half - 1] + judged[half]) / 2.0
+    flagged = residuals > max(float(gate_px), OUTLIER_FACTOR * float(median))
+    if 2 * int(flagged.sum()) >= len(judged):
         flagged[:] = False
     return flagged
 
 
-def mistracked_targets(learner, ids, states, pose, seen=None):
+def mistracked_targets(learner, ids, states, pose):
     """Return which of the targets ``ids`` the learner's rig model says are mis-tracked (n,).
 
     :func:`mistracked` of :func:`tracking_residuals` with the learner's
@@ -95,7 +89,7 @@ def mistracked_targets(learner, ids, states, pose, seen=None):
     field does not learn a residual). All False for tile modes and before the
     rig model is observable. The learner node and the servo benchmark rate a
     mis-tracked target's parameters with confidence 0, so the servo leaves it
-    out of its solve. ``seen``: as :func:`tracking_residuals`'.
+    out of its solve.
     """
-    residuals = tracking_residuals(learner, ids, states, pose, seen)
+    residuals = tracking_residuals(learner, ids, states, pose)
     return mistracked(residuals, learner.config.residual_gate_px)

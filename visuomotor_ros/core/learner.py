@@ -450,29 +450,36 @@ class VisuomotorLearner:
         The same values as :meth:`confidence` state by state, with one call of
         the rig model for all states (:meth:`rig_rating`).
         """
-        theta, sigma_px, value, coverage = self.rig_rating(states)
+        theta, sigma_px, value, coverage, _ = self.rig_rating(states)
         return [Confidence(np.zeros(2, dtype=np.int64), coverage.copy(), sigma_px[n],
                            np.zeros(2), float(value[n]), theta[n])
                 for n in range(len(theta))]
 
-    def rig_rating(self, states):
+    def rig_rating(self, states, ids=None, pose=None):
         """Return the parameters and confidence of states (n, 4) as arrays (rig modes).
 
         What :meth:`rig_confidences` holds, for all states at once (the learner
         node rates every target of a frame): ``theta`` (n, 2, 36), ``sigma_px``
         (n, 2) (inf for a state without parameters), ``value`` (n,) (``min over
         cameras of coverage / (1 + sigma_px^2)``) and the rig model's
-        ``coverage`` (2,); the tiles and updates of a rig mode are 0.
+        ``coverage`` (2,); the tiles and updates of a rig mode are 0. Last,
+        with the targets' ``ids`` (n,) and the hand ``pose`` (4, 4) of the
+        states, each target's residual to the rig model's image
+        (:func:`core.consistency.tracking_residuals`, NaN where it has none;
+        all NaN without a pose): one compiled pass for all of it
+        (:meth:`RigLearner.rate`).
         """
         if self.rig_learner is None:
             raise ValueError('rig_confidences needs a rig mode (hybrid or rig)')
-        states = check_finite('states', states, (None, 4))
-        theta, sigma, _ = self.rig_learner.rate(states)
+        states = check_finite('states', states, (None if pose is None else len(ids), 4))
+        if pose is not None:
+            pose = check_transform(pose, 'pose')
+        theta, sigma, residuals = self.rig_learner.rate(states, ids, pose)
         coverage = self.rig_learner.coverage
         finite = np.isfinite(theta).reshape(len(states), -1).all(axis=1)
         sigma_px = np.where(finite[:, None], sigma, np.inf)
-        value = np.min(coverage / (1.0 + sigma_px ** 2), axis=1)
-        return theta, sigma_px, value, coverage
+        value = (coverage / (1.0 + sigma_px ** 2)).min(axis=1)
+        return theta, sigma_px, value, coverage, residuals
 
     def tile_parameters(self, state, tiling=0):
         """Return one tile's pixel-unit parameters (2, 36) and rank-1 updates (2,).

@@ -311,10 +311,21 @@ class ImageResidual:
         if self._tiles is None and self.observations:
             self._solve()
 
+    def kernel_fit(self):
+        """Return the fit as the compiled kernels take it, or None if it has learned nothing.
+
+        ``(coef (2, size, 2), inverse (2, size, size), s2 (2,), columns, width,
+        u_max, v_max)``, solved now if need be; None too for a format-2
+        checkpoint's tile field (:meth:`restore`).
+        """
+        if self._tiles is not None or not self.observations:
+            return None
+        self._solve()
+        return self._stacked + self._clamp()
+
     def _kernel(self, kernel, points, *extra):
         """Return a compiled field kernel's answer (n, 4) at checked points (n, 4)."""
-        self._solve()
-        return kernel(np.ascontiguousarray(points), *self._stacked, *self._clamp(), *extra)
+        return kernel(np.ascontiguousarray(points), *self.kernel_fit(), *extra)
 
     def offset(self, points):
         """Return ``delta`` (n, 4) at stereo points (n, 4), shrunk by its significance.

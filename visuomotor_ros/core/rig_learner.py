@@ -12,6 +12,7 @@ import numpy as np
 
 from visuomotor_ros.core.residual import ImageResidual, parameters_through_field
 from visuomotor_ros.core.rig import RigModel
+from visuomotor_ros.core.rig.rating import rate as rating_rate
 
 
 #: The image residual field: knot spacing (px), bending penalty, ridge, frames sampled
@@ -165,17 +166,16 @@ class RigLearner:
         """Return the rig model's predicted pixel deviation (n, 2) of states (n, 4); NaN: none."""
         return self.rows(self.rig.sigma_px, (2,), states)
 
-    def rate(self, states):
-        """Return theta (n, 2, 36), sigma_px (n, 2) and the model states (n, 4) of states (n, 4).
+    def rate(self, states, ids=None, pose=None, rating=True):
+        """Return theta (n, 2, 36), sigma_px (n, 2) and tracking residuals (n,) of states (n, 4).
 
-        :meth:`parameters` and :meth:`sigma_px` of finite states (n, 4) with one
-        correction to the rig model's image (:meth:`in_model_image`, returned
-        for :meth:`tracking_residuals`): what the learner rates every target of
-        a frame with.
+        :meth:`parameters` and :meth:`sigma_px` of finite states (n, 4) and,
+        with the targets' ``ids`` and the checked hand ``pose``, each target's
+        residual to the rig model's image (``core.consistency``), all in one
+        compiled pass (:func:`.rig.rating.rate`; ``rating=False``: the residuals
+        alone): what the learner rates every target of a frame with.
         """
-        model = self.in_model_image(states)
-        theta = self.parameters(states, None if model is states else model)
-        return theta, self.rig.sigma_px(states), model
+        return rating_rate(self.rig, states, self.field, ids, pose, rating)
 
     def predict(self, state, H):
         """Return the stereo point (4,) of ``state`` (4,) after hand motion ``H`` (4, 4).

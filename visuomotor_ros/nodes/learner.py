@@ -43,7 +43,7 @@ from visualization_msgs.msg import MarkerArray
 
 from visuomotor_ros.conversions import (InvalidMessage, nanoseconds_from_stamp,
                                         stamp_from_nanoseconds)
-from visuomotor_ros.core.consistency import mistracked_targets
+from visuomotor_ros.core.consistency import mistracked, mistracked_targets
 from visuomotor_ros.core.geometry import invert_transform
 from visuomotor_ros.core.learner import LearnerConfig, MODES, VisuomotorLearner
 from visuomotor_ros.core.rig import RigConfig
@@ -182,24 +182,28 @@ def parameter_rows(learner, features, pose=None):
     """Return ids, PARAMETERS rows (n, 81) for the states ``features`` and the mis-tracked ids.
 
     With the hand ``pose`` (4, 4) of the features, a target the rig model
-    images far from where it is tracked (:func:`core.consistency.mistracked_targets`:
-    a jump, a wrong id) is rated with confidence 0, so that the servo leaves it
-    out of its solve; its ids are the third value.
+    images far from where it is tracked (:func:`core.consistency.mistracked`
+    of its tracking residual: a jump, a wrong id) is rated with confidence 0,
+    so that the servo leaves it out of its solve; its ids are the third
+    value. Rig modes rate every target, and check it, in one compiled pass
+    (:meth:`VisuomotorLearner.rig_rating`).
     """
     ids = sorted(features)
     states = np.array([features[i] for i in ids], dtype=float).reshape(len(ids), 4)
     if learner.rig is not None and len(ids):
-        # one rig-model call for all, as arrays: (theta, sigma_px, value), no tiles
-        theta, sigma_px, value, _ = learner.rig_rating(states)
+        # one rig-model call for all, as arrays: (theta, sigma_px, value, _, residuals)
+        theta, sigma_px, value, _, residuals = learner.rig_rating(states, ids, pose)
         tiles = np.zeros((len(ids), 2))
+        wrong = (np.zeros(len(ids), dtype=bool) if pose is None
+                 else mistracked(residuals, learner.config.residual_gate_px))
     else:
         confidences = [learner.confidence(s) for s in states]  # with the parameters
         theta = np.reshape([c.parameters for c in confidences], (len(ids), 2, 36))
         sigma_px = np.reshape([c.sigma_px for c in confidences], (len(ids), 2))
         value = np.array([c.value for c in confidences])
         tiles = np.reshape([c.tiles for c in confidences], (len(ids), 2))
-    wrong = (np.zeros(len(ids), dtype=bool) if pose is None
-             else mistracked_targets(learner, ids, states, pose))
+        wrong = (np.zeros(len(ids), dtype=bool) if pose is None
+                 else mistracked_targets(learner, ids, states, pose))
     rows = np.empty((len(ids), len(PARAMETERS) - 1))
     if len(ids):
         rows[:, :4] = states

@@ -468,7 +468,30 @@ def triangulate(cams, states, iterations=10):
     return _triangulate(k, R, t, d, states, int(iterations))
 
 
-class LastTriangulation:
+class LastAnswer:
+    """A function of the cameras (and arrays) remembering its last answer, by value.
+
+    ``function(cams, *arrays)`` is called again only when the cameras or the
+    arrays differ (by value) from the last call's; its answer (an array or a
+    tuple of arrays) is handed out as copies.
+    """
+
+    def __init__(self, function):
+        self._function = function
+        self._key, self._value = None, None
+
+    def __call__(self, cams, *arrays):
+        """Return ``function(cams, *arrays)``, computed afresh only for new values."""
+        key = (tuple(a.shape for a in arrays), b''.join(a.tobytes() for a in arrays),
+               b''.join(a.tobytes() for a in cams))
+        if key != self._key:
+            self._key, self._value = key, self._function(cams, *arrays)
+        if isinstance(self._value, tuple):
+            return tuple(v.copy() for v in self._value)
+        return self._value.copy()
+
+
+class LastTriangulation(LastAnswer):
     """:func:`triangulate` remembering its last answer (one frame's states, asked twice).
 
     A caller asking for the parameters and then the predicted pixel std of the
@@ -478,14 +501,7 @@ class LastTriangulation:
     """
 
     def __init__(self):
-        self._key, self._value = None, None
-
-    def __call__(self, cams, states):
-        """Return :func:`triangulate`'s ``(P (n, 3), ok (n,))`` of states (n, 4)."""
-        key = (states.shape, states.tobytes(), b''.join(a.tobytes() for a in cams))
-        if key != self._key:
-            self._key, self._value = key, triangulate(cams, states)
-        return self._value[0].copy(), self._value[1].copy()
+        super().__init__(triangulate)
 
 
 @njit('float64[:, :, :, ::1](float64[:, ::1], float64[:, :, ::1], float64[:, ::1], '
@@ -533,45 +549,33 @@ def local_affine(cams, c, P):
     return local_affines(cams, P)[c]
 
 
-@njit('Tuple((float64[:, :, ::1], boolean[::1]))(float64[:, ::1], float64[:, :, ::1], '
-      'float64[:, ::1], float64[:, ::1], float64[:, ::1])', cache=True, error_model='numpy')
-def _parameters(k, R, t, d, P):
-    """Compiled :func:`parameters` at points P (n, 3): theta (n, 2, 36), whether each has one.
+@njit('Tuple((float64[:, :, ::1], boolean[::1]))(float64[:, :, :, ::1], float64[:, ::1])',
+      cache=True, error_model='numpy')
+def _parameters(AM, P):
+    """Compiled Eq. 11 of :func:`parameters`: theta (n, 2, 36) of ``A_c M_c`` (2, n, 3, 4) at P.
 
-    A point whose ``A_c M_c`` is not finite or has ``c4`` numerically zero
-    (``|c4| <= 1e-9 max |A_c M_c|``, as ``parameters_from_camera`` refuses it) in
-    either camera gets NaN and False.
+    ``parameters_from_camera``'s arithmetic per point and camera; a point
+    whose ``A_c M_c`` is not finite or has ``c4`` numerically zero (``|c4| <=
+    1e-9 max |A_c M_c|``, which ``parameters_from_camera`` refuses) in either
+    camera gets NaN and False.
     """
     n = P.shape[0]
-    A = _local_affines(k, R, t, d, P)
-    M = np.empty((2, 3, 4))                                           # K [R | t]
-    for c in range(2):
-        for j in range(4):
-            r0 = R[c, 0, j] if j < 3 else t[c, 0]
-            r1 = R[c, 1, j] if j < 3 else t[c, 1]
-            r2 = R[c, 2, j] if j < 3 else t[c, 2]
-            M[c, 0, j] = k[c, 0] * r0 + k[c, 2] * r1 + k[c, 3] * r2
-            M[c, 1, j] = k[c, 1] * r1 + k[c, 4] * r2
-            M[c, 2, j] = r2
     theta = np.full((n, 2, 36), np.nan)
     good = np.ones(n, dtype=np.bool_)
-    AM = np.empty((3, 4))
     for i in range(n):
         for c in range(2):
             top, finite = 0.0, True
             for r in range(3):
                 for j in range(4):
-                    AM[r, j] = (A[c, i, r, 0] * M[c, 0, j] + A[c, i, r, 1] * M[c, 1, j]
-                                + A[c, i, r, 2] * M[c, 2, j])
-                    finite = finite and np.isfinite(AM[r, j])
-                    top = max(top, abs(AM[r, j]))
-            c4 = AM[2, 3]
+                    finite = finite and np.isfinite(AM[c, i, r, j])
+                    top = max(top, abs(AM[c, i, r, j]))
+            c4 = AM[c, i, 2, 3]
             if not (finite and abs(c4) > 1e-9 * top):
                 good[i] = False
                 break
             for r in range(3):                       # Eq. 11: [X a, Y a, Z a, a, ...] / c4
                 for j in range(3):
-                    row = AM[r, j] / c4
+                    row = AM[c, i, r, j] / c4
                     for b in range(3):
                         theta[i, c, 12 * r + 3 * b + j] = P[i, b] * row
                     theta[i, c, 12 * r + 9 + j] = row
@@ -580,20 +584,22 @@ def _parameters(k, R, t, d, P):
     return theta, good
 
 
-def parameters(cams, P, missing=False):
+def parameters(cams, P, missing=False, M=None):
     """Return Eq. 11's pixel-unit theta (n, 2, 36) of hand-frame points P (n, 3).
 
     ``theta_c = parameters_from_camera(A_c M_c, P)``: ``M_c`` the pinhole part,
     ``A_c`` (3x3, affine) the linearisation of the distortion and K at P's
     undistorted image (:func:`local_affine`), so that ``A_c M_c`` images P
     exactly and moves with the distorted image to first order (``A_c = I``
-    without distortion). All points at once, compiled; a point with ``c4 = 0``
+    without distortion). All points at once (Eq. 11 compiled); a point with ``c4 = 0``
     (or a non-finite ``A_c M_c``) raises ``ValueError``, or with ``missing``
-    gets NaN (a state without parameters).
+    gets NaN (a state without parameters). ``M``: :func:`pinhole` of the
+    cameras, if the caller holds it.
     """
-    k, R, t, d = (np.ascontiguousarray(a, dtype=np.float64) for a in cams)
-    theta, good = _parameters(k, R, t, d, np.ascontiguousarray(P, dtype=np.float64)
-                              .reshape(-1, 3))
+    P = np.ascontiguousarray(P, dtype=np.float64).reshape(-1, 3)
+    M = pinhole(cams) if M is None else M
+    # A_c M_c by numpy's matmul, one 3x3 by 3x4 product per point (as state by state)
+    theta, good = _parameters(local_affines(cams, P) @ M[:, None], P)
     if not missing and not good.all():
         raise ValueError('points %s: c4 = M[2, 3] is numerically zero (the hand frame origin '
                          "lies in the camera's principal plane, so Eq. 11 cannot be "

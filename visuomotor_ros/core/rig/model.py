@@ -60,6 +60,7 @@ class RigModel:
         self._excitation = Excitation()
         self._prior = InformationPrior(self._cams)
         self._triangulate = camera.LastTriangulation()
+        self._pinhole = camera.LastAnswer(camera.pinhole)
 
     # ------------------------------------------------------------------ observe
     def observe(self, features, pose):
@@ -261,7 +262,7 @@ class RigModel:
             theta = np.full((len(states), 2, visuomotor.N_PARAMETERS), np.nan)
         else:
             P, ok = self._triangulate(self._cams, states)
-            theta = camera.parameters(self._cams, P, missing=True)
+            theta = camera.parameters(self._cams, P, missing=True, M=self._pinhole(self._cams))
             theta[~ok] = np.nan
         return theta[0] if single else theta
 

@@ -1,0 +1,185 @@
+"""One frame's states rated by the rig model in one compiled pass (the learner's way out).
+
+The learner node answers every features message with the parameters of each
+target's state (Eq. 11 through the rig model's cameras, in ``hybrid``
+carried through the image residual field), the rig model's predicted pixel
+deviation of each, and each target's residual to where the model images its
+point at the frame's hand pose (the mis-tracking check of
+``core.consistency``). :func:`rate` does all three for n states in one call
+of :func:`_rate`, which runs the package's compiled kernels in turn (the
+field's correction, offset and Jacobian, triangulation, the pixel deviation
+and the projection) on arrays it holds, then Eq. 11
+(:func:`.camera.parameters`) and the carry through the field: a frame pays a
+handful of Python calls instead of some fifty small ones. It is compiled
+when this module is imported (``cache=True``), never inside a frame, and
+computes nothing of its own beyond the reprojection's ``R^T (X - t)`` and
+the residuals' largest coordinate.
+"""
+
+import numpy as np
+from numba import njit
+
+from visuomotor_ros.core.residual import (_field_correct, _field_jacobian, _field_offsets,
+                                          _through_field)
+from visuomotor_ros.core.rig import camera
+from visuomotor_ros.core.rig.camera import _stereo, _triangulate
+from visuomotor_ros.core.rig.observability import _sigma_of
+
+#: What :func:`_rate` computes (bits of its ``what``): the parameters, the pixel deviation,
+#: the tracking residuals.
+THETA, SIGMA, RESIDUALS = 1, 2, 4
+#: The field as :func:`_rate` takes it: none (mode ``rig``), given as arrays, or its fit.
+NO_FIELD, FIELD_GIVEN, FIELD_FIT = 0, 1, 2
+#: Triangulation's Gauss-Newton iterations and the field's correction iterations, as the
+#: rig model (``camera.triangulate``) and the field (``ImageResidual.correct``) use them.
+TRIANGULATION_ITERATIONS, CORRECTION_ITERATIONS = 10, 3
+
+_NO_FIT = (np.zeros((2, 1, 2)), np.zeros((2, 1, 1)), np.zeros(2), 1, 1.0, 1.0, 1.0)
+_NO_COVARIANCE = np.zeros((30, 30))
+
+
+@njit('Tuple((float64[:, ::1], boolean[::1], float64[:, ::1], float64[:, ::1], '
+      'float64[:, :, :, ::1], float64[:, ::1], float64[::1]))('
+      'float64[:, ::1], float64[:, :, ::1], float64[:, ::1], float64[:, ::1], '
+      'float64[:, ::1], float64[:, :, ::1], '
+      'float64[:, :, ::1], float64[:, :, ::1], float64[::1], int64, float64, float64, float64, '
+      'int64, float64[:, ::1], float64[:, ::1], float64[:, :, :, ::1], '
+      'float64[:, ::1], float64[:, ::1], boolean[::1], float64[:, ::1], int64)',
+      cache=True, error_model='numpy')
+def _rate(k, R, t, d, covariance, references, coef, inverse, s2, columns, width, u_max, v_max,
+          field, model, offset, G, states, X, known, pose, what):
+    """Compiled part of :func:`rate`: the points and field of theta, sigma, residuals.
+
+    ``k, R, t, d``: the cameras; ``covariance`` (30, 30) and ``references``
+    (m, 4, 4): the pixel deviation's (:func:`.observability.sigma_of`);
+    ``coef .. v_max``: the field's fit (``field == FIELD_FIT``); ``model``,
+    ``offset``, ``G``: the states in the model's image, the field's offset and
+    Jacobian there (``field == FIELD_GIVEN``; ``model`` is the states with
+    ``NO_FIELD``); ``X`` (n, 3), ``known`` (n,): the targets' base-frame
+    points; ``pose``: the hand pose; ``what``: bits of :data:`THETA`,
+    :data:`SIGMA`, :data:`RESIDUALS`.
+
+    Returns the triangulated model states P (n, 3) and whether valid (n,)
+    (for Eq. 11, which :func:`rate` takes from ``camera.parameters``), the
+    model states, offset and Jacobian (for the carry through the field),
+    sigma (n, 2) (inf where not asked for) and the residuals (n,) (NaN).
+    """
+    n = states.shape[0]
+    P, ok = np.zeros((n, 3)), np.zeros(n, dtype=np.bool_)
+    sigma = np.full((n, 2), np.inf)
+    residuals = np.full(n, np.nan)
+    if field == FIELD_FIT:
+        model = _field_correct(states, coef, inverse, s2, columns, width, u_max, v_max,
+                               CORRECTION_ITERATIONS)
+    if what & THETA:
+        P, ok = _triangulate(k, R, t, d, model, TRIANGULATION_ITERATIONS)
+        if field == FIELD_FIT:
+            offset = _field_offsets(model, coef, inverse, s2, columns, width, u_max, v_max)
+            G = _field_jacobian(model, coef, inverse, s2, columns, width, u_max, v_max,
+                                0.1 * width)
+    if what & SIGMA:
+        Ps, oks = _triangulate(k, R, t, d, states, TRIANGULATION_ITERATIONS)
+        sigma = _sigma_of(k, R, t, d, covariance, references, Ps, oks)
+    if what & RESIDUALS:
+        count = 0
+        for i in range(n):
+            count += known[i]
+        Q = np.empty((count, 3))
+        slot = 0
+        for i in range(n):
+            if known[i]:
+                for j in range(3):                         # R^T (X - t)
+                    Q[slot, j] = ((X[i, 0] - pose[0, 3]) * pose[0, j]
+                                  + (X[i, 1] - pose[1, 3]) * pose[1, j]
+                                  + (X[i, 2] - pose[2, 3]) * pose[2, j])
+                slot += 1
+        uv = _stereo(k, R, t, d, Q, 0)[0]
+        slot = 0
+        for i in range(n):
+            if known[i]:
+                finite = True
+                largest = 0.0
+                for j in range(4):
+                    finite = finite and np.isfinite(uv[slot, j])
+                    largest = max(largest, abs(model[i, j] - uv[slot, j]))
+                if finite:
+                    residuals[i] = largest
+                slot += 1
+    return P, ok, model, offset, G, sigma, residuals
+
+
+def rate(model, states, field=None, ids=None, pose=None, rating=True):
+    """Return the rig model's rating of stereo states (n, 4): theta, sigma_px, residuals.
+
+    Parameters
+    ----------
+    model : RigModel
+    states : array, shape (n, 4)
+        Finite stereo states (px), checked by the caller.
+    field : residual.ImageResidual, optional
+        The image residual field (mode ``hybrid``): the states are corrected
+        to the model's image (``x_m + delta(x_m) = state``) and the parameters
+        carried through the field's local affine map
+        (:func:`.residual.parameters_through_field`).
+    ids : array of int, shape (n,), optional
+        With ``pose``: the targets' ids, for their residuals.
+    pose : array, shape (4, 4), optional
+        The checked hand pose ``^B E_S`` of the states.
+    rating : bool
+        False: the residuals alone (theta NaN, sigma inf).
+
+    Returns
+    -------
+    theta : array, shape (n, 2, 36)
+        :meth:`RigModel.parameters` (``missing=True``) of the corrected states
+        (through the field): NaN where a state has none.
+    sigma : array, shape (n, 2)
+        :meth:`RigModel.sigma_px` of the states.
+    residuals : array, shape (n,)
+        Each target's largest absolute residual (px) of its corrected state to
+        the model's image of its point at ``pose``
+        (:func:`core.consistency.tracking_residuals`); NaN for a target without
+        a point, and for all without ``pose`` or before the model is observable.
+    """
+    states = np.ascontiguousarray(states, dtype=np.float64)
+    n = len(states)
+    what = 0
+    if rating and model.initialised:
+        what |= THETA
+        if model._fit.covariance is not None:
+            what |= SIGMA
+    X, known = np.zeros((n, 3)), np.zeros(n, dtype=bool)
+    if pose is not None and model.initialised and model.observable:
+        what |= RESIDUALS
+        targets = model._window.targets
+        for slot, i in enumerate(ids):
+            point = targets.get(int(i), (None,))[0]
+            if point is not None:
+                X[slot], known[slot] = point, True
+        pose = np.ascontiguousarray(pose, dtype=np.float64)
+    else:
+        pose = np.eye(4)
+    fit, mode = _NO_FIT, NO_FIELD
+    seen, offset, G = states, np.zeros((n, 4)), np.zeros((n, 2, 2, 2))
+    if field is not None:
+        fit = field.kernel_fit()
+        mode = FIELD_FIT if fit is not None else FIELD_GIVEN
+        if fit is None:
+            fit = _NO_FIT
+            seen = np.ascontiguousarray(field.correct(states))
+            if what & THETA:
+                offset = np.ascontiguousarray(field.offset(seen))
+                G = np.ascontiguousarray(field.jacobian(seen))
+    cams = model._cams
+    k, R, t, d = (np.ascontiguousarray(a, dtype=np.float64) for a in cams)
+    covariance = model._fit.covariance if what & SIGMA else _NO_COVARIANCE
+    P, ok, seen, offset, G, sigma, residuals = _rate(
+        k, R, t, d, np.ascontiguousarray(covariance, dtype=np.float64), model._references,
+        *fit, mode, seen, offset, G, states, X, known, pose, what)
+    theta = np.full((n, 2, 36), np.nan)
+    if what & THETA:
+        theta = camera.parameters(cams, P, missing=True, M=model._pinhole(cams))
+        theta[~ok] = np.nan
+        if mode != NO_FIELD:
+            theta = _through_field(theta, seen, offset, G)
+    return theta, sigma, residuals
