@@ -381,7 +381,7 @@ def stages(samples, budget, seed, output, gap=0.3):
     from rclpy.serialization import serialize_message
     from visuomotor_ros.conversions import pose_stamped_from_transform, stamp_from_nanoseconds
     from visuomotor_ros.core import geometry
-    from visuomotor_ros.core.consistency import mistracked_targets
+    from visuomotor_ros.core.consistency import mistracked, mistracked_targets
     from visuomotor_ros.core.learner import VisuomotorLearner
     from visuomotor_ros.core.solver import solve_transform
     from visuomotor_ros.interfaces import (features_from_message, features_message, PARAMETERS,
@@ -419,6 +419,13 @@ def stages(samples, budget, seed, output, gap=0.3):
         parsed = sample.time(PATH[1], features_from_message, message, 640, 480)
         ids, rows, _ = sample.time(PATH[2], parameter_rows, learner, parsed, E)
         states = np.array([parsed[i] for i in ids])
+        # What parameter_rows does in a rig mode: one rig_rating (the compiled pass, the
+        # tracking residuals with it), then the mis-tracking rule on the residuals.
+        rating = sample.time('  of it: rig_rating (with the tracking residuals)',
+                             learner.rig_rating, states, ids, E)
+        sample.time('  of it: mistracked (the rule)', mistracked, rating[4],
+                    learner.config.residual_gate_px)
+        # The learner's other ways to the same numbers (not on the node's path).
         sample.time('  of it: rig_confidences', learner.rig_confidences, states)
         sample.time('  of it: mistracked_targets', mistracked_targets, learner, ids, states, E)
         data = sample.time(PATH[3], table_bytes, PARAMETERS, ids, rows, message.header.stamp,

@@ -7,13 +7,14 @@ deviation of each, and each target's residual to where the model images its
 point at the frame's hand pose (the mis-tracking check of
 ``core.consistency``). :func:`rate` does all three for n states in one call
 of :func:`_rate`, which runs the package's compiled kernels in turn (the
-field's correction, offset and Jacobian, triangulation, the pixel deviation
-and the projection) on arrays it holds, then Eq. 11
-(:func:`.camera.parameters`) and the carry through the field: a frame pays a
-handful of Python calls instead of some fifty small ones. It is compiled
-when this module is imported (``cache=True``), never inside a frame, and
-computes nothing of its own beyond the reprojection's ``R^T (X - t)`` and
-the residuals' largest coordinate.
+field's correction, offset and Jacobian, triangulation, the lens maps, the
+pixel deviation and the projection) on arrays it holds, then numpy's product
+``A_c M_c`` (the one :func:`.camera.parameters` forms, so that theta is the
+same bit for bit) and :func:`_theta` (Eq. 11 and the carry through the
+field): a frame pays a handful of Python calls instead of some fifty small
+ones. Both are compiled when this module is imported (``cache=True``), never
+inside a frame, and compute nothing of their own beyond the reprojection's
+``R^T (X - t)`` and the residuals' largest coordinate.
 """
 
 import numpy as np
@@ -21,8 +22,7 @@ from numba import njit
 
 from visuomotor_ros.core.residual import (_field_correct, _field_jacobian, _field_offsets,
                                           _through_field)
-from visuomotor_ros.core.rig import camera
-from visuomotor_ros.core.rig.camera import _stereo, _triangulate
+from visuomotor_ros.core.rig.camera import _local_affines, _parameters, _stereo, _triangulate
 from visuomotor_ros.core.rig.observability import _sigma_of
 
 #: What :func:`_rate` computes (bits of its ``what``): the parameters, the pixel deviation,
@@ -38,8 +38,8 @@ _NO_FIT = (np.zeros((2, 1, 2)), np.zeros((2, 1, 1)), np.zeros(2), 1, 1.0, 1.0, 1
 _NO_COVARIANCE = np.zeros((30, 30))
 
 
-@njit('Tuple((float64[:, ::1], boolean[::1], float64[:, ::1], float64[:, ::1], '
-      'float64[:, :, :, ::1], float64[:, ::1], float64[::1]))('
+@njit('Tuple((float64[:, :, :, ::1], float64[:, ::1], boolean[::1], float64[:, ::1], '
+      'float64[:, ::1], float64[:, :, :, ::1], float64[:, ::1], float64[::1]))('
       'float64[:, ::1], float64[:, :, ::1], float64[:, ::1], float64[:, ::1], '
       'float64[:, ::1], float64[:, :, ::1], '
       'float64[:, :, ::1], float64[:, :, ::1], float64[::1], int64, float64, float64, float64, '
@@ -59,13 +59,14 @@ def _rate(k, R, t, d, covariance, references, coef, inverse, s2, columns, width,
     points; ``pose``: the hand pose; ``what``: bits of :data:`THETA`,
     :data:`SIGMA`, :data:`RESIDUALS`.
 
-    Returns the triangulated model states P (n, 3) and whether valid (n,)
-    (for Eq. 11, which :func:`rate` takes from ``camera.parameters``), the
+    Returns the lens maps ``A_c`` (2, n, 3, 3) at the triangulated model
+    states P (n, 3) and whether valid (n,) (for Eq. 11, :func:`_theta`), the
     model states, offset and Jacobian (for the carry through the field),
     sigma (n, 2) (inf where not asked for) and the residuals (n,) (NaN).
     """
     n = states.shape[0]
     P, ok = np.zeros((n, 3)), np.zeros(n, dtype=np.bool_)
+    A = np.zeros((2, n, 3, 3))
     sigma = np.full((n, 2), np.inf)
     residuals = np.full(n, np.nan)
     if field == FIELD_FIT:
@@ -73,6 +74,7 @@ def _rate(k, R, t, d, covariance, references, coef, inverse, s2, columns, width,
                                CORRECTION_ITERATIONS)
     if what & THETA:
         P, ok = _triangulate(k, R, t, d, model, TRIANGULATION_ITERATIONS)
+        A = _local_affines(k, R, t, d, P)
         if field == FIELD_FIT:
             offset = _field_offsets(model, coef, inverse, s2, columns, width, u_max, v_max)
             G = _field_jacobian(model, coef, inverse, s2, columns, width, u_max, v_max,
@@ -105,7 +107,25 @@ def _rate(k, R, t, d, covariance, references, coef, inverse, s2, columns, width,
                 if finite:
                     residuals[i] = largest
                 slot += 1
-    return P, ok, model, offset, G, sigma, residuals
+    return A, P, ok, model, offset, G, sigma, residuals
+
+
+@njit('float64[:, :, ::1](float64[:, :, :, ::1], float64[:, ::1], boolean[::1], int64, '
+      'float64[:, ::1], float64[:, ::1], float64[:, :, :, ::1])', cache=True, error_model='numpy')
+def _theta(AM, P, ok, field, model, offset, G):
+    """Compiled end of :func:`rate`: Eq. 11 of ``A_c M_c`` (2, n, 3, 4) at P, through the field.
+
+    :func:`.camera.parameters`' Eq. 11 (``camera._parameters``), NaN where a
+    state does not triangulate (``ok``), then (``field`` not ``NO_FIELD``) the
+    carry through the field (:func:`.residual.parameters_through_field`).
+    """
+    theta = _parameters(AM, P)[0]
+    for i in range(P.shape[0]):
+        if not ok[i]:
+            theta[i] = np.nan
+    if field != NO_FIELD:
+        theta = _through_field(theta, model, offset, G)
+    return theta
 
 
 def rate(model, states, field=None, ids=None, pose=None, rating=True):
@@ -173,13 +193,11 @@ def rate(model, states, field=None, ids=None, pose=None, rating=True):
     cams = model._cams
     k, R, t, d = (np.ascontiguousarray(a, dtype=np.float64) for a in cams)
     covariance = model._fit.covariance if what & SIGMA else _NO_COVARIANCE
-    P, ok, seen, offset, G, sigma, residuals = _rate(
+    A, P, ok, seen, offset, G, sigma, residuals = _rate(
         k, R, t, d, np.ascontiguousarray(covariance, dtype=np.float64), model._references,
         *fit, mode, seen, offset, G, states, X, known, pose, what)
-    theta = np.full((n, 2, 36), np.nan)
-    if what & THETA:
-        theta = camera.parameters(cams, P, missing=True, M=model._pinhole(cams))
-        theta[~ok] = np.nan
-        if mode != NO_FIELD:
-            theta = _through_field(theta, seen, offset, G)
+    if not what & THETA:
+        return np.full((n, 2, 36), np.nan), sigma, residuals
+    # A_c M_c as camera.parameters forms it: numpy's matmul, one 3x3 by 3x4 product a point
+    theta = _theta(A @ model._pinhole(cams)[:, None], P, ok, mode, seen, offset, G)
     return theta, sigma, residuals
