@@ -53,7 +53,7 @@ def tracking_residuals(learner, ids, states, pose):
     rig_learner = learner.rig_learner
     if rig_learner is None or not rig_learner.rig.observable or not len(ids):
         return out
-    return rig_learner.rate(states, ids, pose, rating=False)[2]
+    return rig_learner.rate(states, ids, pose, rating=False)[3]
 
 
 def mistracked(residuals, gate_px):

@@ -474,12 +474,8 @@ class VisuomotorLearner:
         states = check_finite('states', states, (None if pose is None else len(ids), 4))
         if pose is not None:
             pose = check_transform(pose, 'pose')
-        theta, sigma, residuals = self.rig_learner.rate(states, ids, pose)
-        coverage = self.rig_learner.coverage
-        finite = np.isfinite(theta).reshape(len(states), -1).all(axis=1)
-        sigma_px = np.where(finite[:, None], sigma, np.inf)
-        value = (coverage / (1.0 + sigma_px ** 2)).min(axis=1)
-        return theta, sigma_px, value, coverage, residuals
+        theta, sigma_px, value, residuals = self.rig_learner.rate(states, ids, pose)
+        return theta, sigma_px, value, self.rig_learner.coverage, residuals
 
     def tile_parameters(self, state, tiling=0):
         """Return one tile's pixel-unit parameters (2, 36) and rank-1 updates (2,).

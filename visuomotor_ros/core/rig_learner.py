@@ -52,7 +52,10 @@ class RigLearner:
     @property
     def coverage(self):
         """Return the confidence's coverage, shape (2,): 1 once the rig is observable, else 0."""
-        return np.full(2, 1.0 if self.rig.observable else 0.0)
+        return np.full(2, self._coverage())
+
+    def _coverage(self):
+        return 1.0 if self.rig.observable else 0.0
 
     def observe(self, ids, states, pose, gate_px):
         """Feed the rig model one frame, then the residual field its residuals (``hybrid``).
@@ -167,15 +170,17 @@ class RigLearner:
         return self.rows(self.rig.sigma_px, (2,), states)
 
     def rate(self, states, ids=None, pose=None, rating=True):
-        """Return theta (n, 2, 36), sigma_px (n, 2) and tracking residuals (n,) of states (n, 4).
+        """Return theta, sigma_px, the confidence's value and tracking residuals of states.
 
-        :meth:`parameters` and :meth:`sigma_px` of finite states (n, 4) and,
-        with the targets' ``ids`` and the checked hand ``pose``, each target's
-        residual to the rig model's image (``core.consistency``), all in one
-        compiled pass (:func:`.rig.rating.rate`; ``rating=False``: the residuals
-        alone): what the learner rates every target of a frame with.
+        For finite states (n, 4): :meth:`parameters` (n, 2, 36), :meth:`sigma_px`
+        (n, 2) (inf where theta is not finite), ``min_c coverage / (1 +
+        sigma_px^2)`` (n,) and, with the targets' ``ids`` and the checked hand
+        ``pose``, each target's residual to the rig model's image (n,)
+        (``core.consistency``), all in one compiled pass
+        (:func:`.rig.rating.rate`; ``rating=False``: the residuals alone):
+        what the learner rates every target of a frame with.
         """
-        return rating_rate(self.rig, states, self.field, ids, pose, rating)
+        return rating_rate(self.rig, states, self.field, ids, pose, rating, self._coverage())
 
     def predict(self, state, H):
         """Return the stereo point (4,) of ``state`` (4,) after hand motion ``H`` (4, 4).

@@ -36,6 +36,8 @@ TRIANGULATION_ITERATIONS, CORRECTION_ITERATIONS = 10, 3
 
 _NO_FIT = (np.zeros((2, 1, 2)), np.zeros((2, 1, 1)), np.zeros(2), 1, 1.0, 1.0, 1.0)
 _NO_COVARIANCE = np.zeros((30, 30))
+_NO_POINTS, _NO_KNOWN, _NO_POSE = np.zeros((0, 3)), np.zeros(0, dtype=bool), np.eye(4)
+_NO_OFFSET, _NO_JACOBIAN = np.zeros((0, 4)), np.zeros((0, 2, 2, 2))
 
 
 @njit('Tuple((float64[:, :, :, ::1], float64[:, ::1], boolean[::1], float64[:, ::1], '
@@ -110,26 +112,47 @@ def _rate(k, R, t, d, covariance, references, coef, inverse, s2, columns, width,
     return A, P, ok, model, offset, G, sigma, residuals
 
 
-@njit('float64[:, :, ::1](float64[:, :, :, ::1], float64[:, ::1], boolean[::1], int64, '
-      'float64[:, ::1], float64[:, ::1], float64[:, :, :, ::1])', cache=True, error_model='numpy')
-def _theta(AM, P, ok, field, model, offset, G):
-    """Compiled end of :func:`rate`: Eq. 11 of ``A_c M_c`` (2, n, 3, 4) at P, through the field.
+@njit(inline='always')
+def _confidence(theta, sigma, coverage):
+    """Return sigma_px (n, 2) (inf where theta (n, 2, 36) is not finite) and the value (n,)."""
+    n = theta.shape[0]
+    sigma_px = np.full((n, 2), np.inf)
+    value = np.empty(n)
+    for i in range(n):
+        if np.all(np.isfinite(theta[i])):
+            sigma_px[i, 0], sigma_px[i, 1] = sigma[i, 0], sigma[i, 1]
+        v0 = coverage / (1.0 + sigma_px[i, 0] * sigma_px[i, 0])
+        v1 = coverage / (1.0 + sigma_px[i, 1] * sigma_px[i, 1])
+        value[i] = v0 if (v0 <= v1 or v0 != v0) else v1       # np.min: NaN propagates
+    return sigma_px, value
 
-    :func:`.camera.parameters`' Eq. 11 (``camera._parameters``), NaN where a
-    state does not triangulate (``ok``), then (``field`` not ``NO_FIELD``) the
-    carry through the field (:func:`.residual.parameters_through_field`).
+
+@njit('Tuple((float64[:, :, ::1], float64[:, ::1], float64[::1]))(float64[:, :, :, ::1], '
+      'float64[:, ::1], boolean[::1], int64, float64[:, ::1], float64[:, ::1], '
+      'float64[:, :, :, ::1], float64[:, ::1], float64)', cache=True, error_model='numpy')
+def _theta(AM, P, ok, field, model, offset, G, sigma, coverage):
+    """Compiled end of :func:`rate`: theta (n, 2, 36), sigma_px (n, 2), value (n,).
+
+    :func:`.camera.parameters`' Eq. 11 (``camera._parameters``) of ``A_c
+    M_c`` (2, n, 3, 4) at P, NaN where a state does not triangulate (``ok``),
+    then (``field`` not ``NO_FIELD``) the carry through the field
+    (:func:`.residual.parameters_through_field`); ``sigma_px`` is ``sigma``
+    (n, 2), inf where theta is not finite, and ``value = min_c coverage / (1
+    + sigma_px^2)``, the confidence's.
     """
     theta = _parameters(AM, P)[0]
-    for i in range(P.shape[0]):
+    n = P.shape[0]
+    for i in range(n):
         if not ok[i]:
             theta[i] = np.nan
     if field != NO_FIELD:
         theta = _through_field(theta, model, offset, G)
-    return theta
+    sigma_px, value = _confidence(theta, sigma, coverage)
+    return theta, sigma_px, value
 
 
-def rate(model, states, field=None, ids=None, pose=None, rating=True):
-    """Return the rig model's rating of stereo states (n, 4): theta, sigma_px, residuals.
+def rate(model, states, field=None, ids=None, pose=None, rating=True, coverage=1.0):
+    """Return the rig model's rating of stereo states (n, 4): theta, sigma_px, value, residuals.
 
     Parameters
     ----------
@@ -146,15 +169,19 @@ def rate(model, states, field=None, ids=None, pose=None, rating=True):
     pose : array, shape (4, 4), optional
         The checked hand pose ``^B E_S`` of the states.
     rating : bool
-        False: the residuals alone (theta NaN, sigma inf).
+        False: the residuals alone (theta NaN, sigma_px inf, value 0).
+    coverage : float
+        The confidence's coverage of both cameras (``RigLearner.coverage``).
 
     Returns
     -------
     theta : array, shape (n, 2, 36)
         :meth:`RigModel.parameters` (``missing=True``) of the corrected states
         (through the field): NaN where a state has none.
-    sigma : array, shape (n, 2)
-        :meth:`RigModel.sigma_px` of the states.
+    sigma_px : array, shape (n, 2)
+        :meth:`RigModel.sigma_px` of the states; inf where theta is not finite.
+    value : array, shape (n,)
+        The confidence, ``min_c coverage / (1 + sigma_px^2)``.
     residuals : array, shape (n,)
         Each target's largest absolute residual (px) of its corrected state to
         the model's image of its point at ``pose``
@@ -168,9 +195,10 @@ def rate(model, states, field=None, ids=None, pose=None, rating=True):
         what |= THETA
         if model._fit.covariance is not None:
             what |= SIGMA
-    X, known = np.zeros((n, 3)), np.zeros(n, dtype=bool)
+    X, known, offset, G = _NO_POINTS, _NO_KNOWN, _NO_OFFSET, _NO_JACOBIAN
     if pose is not None and model.initialised and model.observable:
         what |= RESIDUALS
+        X, known = np.zeros((n, 3)), np.zeros(n, dtype=bool)
         targets = model._window.targets
         for slot, i in enumerate(ids):
             point = targets.get(int(i), (None,))[0]
@@ -178,9 +206,8 @@ def rate(model, states, field=None, ids=None, pose=None, rating=True):
                 X[slot], known[slot] = point, True
         pose = np.ascontiguousarray(pose, dtype=np.float64)
     else:
-        pose = np.eye(4)
-    fit, mode = _NO_FIT, NO_FIELD
-    seen, offset, G = states, np.zeros((n, 4)), np.zeros((n, 2, 2, 2))
+        pose = _NO_POSE
+    fit, mode, seen = _NO_FIT, NO_FIELD, states
     if field is not None:
         fit = field.kernel_fit()
         mode = FIELD_FIT if fit is not None else FIELD_GIVEN
@@ -197,7 +224,8 @@ def rate(model, states, field=None, ids=None, pose=None, rating=True):
         k, R, t, d, np.ascontiguousarray(covariance, dtype=np.float64), model._references,
         *fit, mode, seen, offset, G, states, X, known, pose, what)
     if not what & THETA:
-        return np.full((n, 2, 36), np.nan), sigma, residuals
+        return np.full((n, 2, 36), np.nan), sigma, np.zeros(n), residuals   # sigma: inf
     # A_c M_c as camera.parameters forms it: numpy's matmul, one 3x3 by 3x4 product a point
-    theta = _theta(A @ model._pinhole(cams)[:, None], P, ok, mode, seen, offset, G)
-    return theta, sigma, residuals
+    theta, sigma_px, value = _theta(A @ model._pinhole(cams)[:, None], P, ok, mode, seen,
+                                    offset, G, sigma, float(coverage))
+    return theta, sigma_px, value, residuals
