@@ -15,7 +15,7 @@ import pytest
 
 from visuomotor_ros import synthetic
 from visuomotor_ros.core import geometry, visuomotor
-from visuomotor_ros.core.consistency import OUTLIER_FACTOR, tracking_residuals
+from visuomotor_ros.core.consistency import mistracked, OUTLIER_FACTOR, tracking_residuals
 from visuomotor_ros.core.learner import VisuomotorLearner
 from visuomotor_ros.core.residual import parameters_through_field, TileResidual
 from visuomotor_ros.core.rig import camera
@@ -214,3 +214,22 @@ def test_eq11_refuses_a_point_in_the_principal_plane_or_gives_it_nan():
         for c in range(2):
             want = visuomotor.parameters_from_camera(A[c, n] @ M[c], P[n])
             assert np.array_equal(theta[n, c], want)
+
+
+def test_compiled_mistracking_rule_is_the_numpy_one():
+    rng = np.random.default_rng(76)
+    flagged = 0
+    for k in range(2000):
+        n = int(rng.integers(0, 9))
+        residuals = np.abs(rng.standard_cauchy(n)) * 4.0
+        residuals[rng.random(n) < 0.2] = np.nan              # targets without a point
+        if k % 5 == 0 and n > 1:
+            residuals[1] = residuals[0]                        # ties
+        gate = float(rng.choice([0.5, 3.0, 10.0]))
+        got = mistracked(residuals, gate)
+        assert np.array_equal(got, reference_mistracked(residuals, gate))
+        flagged += bool(got.any())
+    print('\n%d of 2000 residual sets had a mis-tracked target' % flagged)
+    assert flagged >= 200
+    with pytest.raises(ValueError, match='gate_px'):
+        mistracked(np.ones(3), 0.0)

@@ -21,6 +21,7 @@ the tracking.
 """
 
 import numpy as np
+from numba import njit
 
 from visuomotor_ros.core.geometry import check_finite, check_transform
 
@@ -66,17 +67,27 @@ def mistracked(residuals, gate_px):
     gate_px : float
         Px, > 0: a residual within it is never a mis-track.
     """
-    residuals = np.asarray(residuals, dtype=float).reshape(-1)
+    residuals = np.ascontiguousarray(residuals, dtype=np.float64).reshape(-1)
     if not gate_px > 0.0:
         raise ValueError('gate_px must be positive, got %r' % (gate_px,))
+    return _mistracked(residuals, float(gate_px))
+
+
+@njit('boolean[::1](float64[::1], float64)', cache=True)
+def _mistracked(residuals, gate_px):
+    """Compiled :func:`mistracked` (the median as ``np.median`` takes it)."""
     judged = np.sort(residuals[np.isfinite(residuals)])   # NaN: not judged
-    flagged = np.zeros(len(residuals), dtype=bool)
+    flagged = np.zeros(len(residuals), dtype=np.bool_)
     if not len(judged):
         return flagged
     half = len(judged) // 2
     median = judged[half] if len(judged) % 2 else (judged[half - 1] + judged[half]) / 2.0
-    flagged = residuals > max(float(gate_px), OUTLIER_FACTOR * float(median))
-    if 2 * int(flagged.sum()) >= len(judged):
+    bound = max(gate_px, OUTLIER_FACTOR * median)
+    count = 0
+    for i in range(len(residuals)):
+        flagged[i] = residuals[i] > bound
+        count += flagged[i]
+    if 2 * count >= len(judged):
         flagged[:] = False
     return flagged
 
