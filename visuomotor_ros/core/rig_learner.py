@@ -55,6 +55,7 @@ class RigLearner:
         return np.full(2, self._coverage())
 
     def _coverage(self):
+        """Return the coverage of both cameras as one float."""
         return 1.0 if self.rig.observable else 0.0
 
     def observe(self, ids, states, pose, gate_px):
@@ -149,18 +150,17 @@ class RigLearner:
                 continue
         return out
 
-    def parameters(self, states, model=None):
+    def parameters(self, states):
         """Return the pixel-unit theta of states (n, 4), shape (n, 2, 36); NaN where none.
 
         Eq. 11 of the rig model's cameras at the triangulated point. With the
         image residual field, each state is first corrected to the rig model's
-        image (``x_m + delta(x_m) = state``; ``model``, if the caller has it
-        already) and the parameters are carried through the field's local
-        affine map.
+        image (``x_m + delta(x_m) = state``) and the parameters are carried
+        through the field's local affine map.
         """
         if self.field is None:
             return self.rows(self.rig.parameters, (2, 36), states, True)
-        model = self.field.correct(states) if model is None else model
+        model = self.field.correct(states)
         theta = self.rig.parameters(model, missing=True)
         return parameters_through_field(theta, model, self.field.offset(model),
                                         self.field.jacobian(model))

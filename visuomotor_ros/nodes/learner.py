@@ -204,13 +204,9 @@ def parameter_rows(learner, features, pose=None):
         tiles = np.reshape([c.tiles for c in confidences], (len(ids), 2))
         wrong = (np.zeros(len(ids), dtype=bool) if pose is None
                  else mistracked_targets(learner, ids, states, pose))
-    rows = np.empty((len(ids), len(PARAMETERS) - 1))
-    if len(ids):
-        rows[:, :4] = states
-        rows[:, 4] = np.where(wrong, 0.0, value)
-        rows[:, 5:7] = tiles
-        rows[:, 7:9] = sigma_px
-        rows[:, 9:] = theta.reshape(len(ids), -1)
+    # PARAMETERS' columns: state, confidence, tiles, sigma_px, theta (one copy)
+    rows = np.concatenate([states, np.where(wrong, 0.0, value)[:, None], tiles, sigma_px,
+                           theta.reshape(len(ids), 2 * 36)], axis=1)
     return ids, rows, [i for i, w in zip(ids, wrong) if w]
 
 
