@@ -21,6 +21,7 @@ the tracking.
 """
 
 import numpy as np
+from numba import njit
 
 from visuomotor_ros.core.geometry import check_finite, check_transform
 
@@ -53,11 +54,7 @@ def tracking_residuals(learner, ids, states, pose):
     rig_learner = learner.rig_learner
     if rig_learner is None or not rig_learner.rig.observable or not len(ids):
         return out
-    model = rig_learner.rig.reproject(list(ids), pose)
-    seen = rig_learner.in_model_image(states)
-    known = np.all(np.isfinite(model), axis=1)
-    out[known] = np.abs(seen[known] - model[known]).max(axis=1)
-    return out
+    return rig_learner.rate(states, ids, pose, rating=False)[3]
 
 
 def mistracked(residuals, gate_px):
@@ -70,16 +67,27 @@ def mistracked(residuals, gate_px):
     gate_px : float
         Px, > 0: a residual within it is never a mis-track.
     """
-    residuals = np.asarray(residuals, dtype=float).reshape(-1)
+    residuals = np.ascontiguousarray(residuals, dtype=np.float64).reshape(-1)
     if not gate_px > 0.0:
         raise ValueError('gate_px must be positive, got %r' % (gate_px,))
-    known = np.isfinite(residuals)
-    flagged = np.zeros(len(residuals), dtype=bool)
-    if not known.any():
+    return _mistracked(residuals, float(gate_px))
+
+
+@njit('boolean[::1](float64[::1], float64)', cache=True)
+def _mistracked(residuals, gate_px):
+    """Compiled :func:`mistracked` (the median as ``np.median`` takes it)."""
+    judged = np.sort(residuals[np.isfinite(residuals)])   # NaN: not judged
+    flagged = np.zeros(len(residuals), dtype=np.bool_)
+    if not len(judged):
         return flagged
-    bound = max(float(gate_px), OUTLIER_FACTOR * float(np.median(residuals[known])))
-    flagged[known] = residuals[known] > bound
-    if 2 * int(flagged.sum()) >= int(known.sum()):
+    half = len(judged) // 2
+    median = judged[half] if len(judged) % 2 else (judged[half - 1] + judged[half]) / 2.0
+    bound = max(gate_px, OUTLIER_FACTOR * median)
+    count = 0
+    for i in range(len(residuals)):
+        flagged[i] = residuals[i] > bound
+        count += flagged[i]
+    if 2 * count >= len(judged):
         flagged[:] = False
     return flagged
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from visuomotor_ros.core.residual import ImageResidual, parameters_through_field
 from visuomotor_ros.core.rig import RigModel
+from visuomotor_ros.core.rig.rating import rate as rating_rate
 
 
 #: The image residual field: knot spacing (px), bending penalty, ridge, frames sampled
@@ -51,7 +52,11 @@ class RigLearner:
     @property
     def coverage(self):
         """Return the confidence's coverage, shape (2,): 1 once the rig is observable, else 0."""
-        return np.full(2, 1.0 if self.rig.observable else 0.0)
+        return np.full(2, self._coverage())
+
+    def _coverage(self):
+        """Return the coverage of both cameras as one float."""
+        return 1.0 if self.rig.observable else 0.0
 
     def observe(self, ids, states, pose, gate_px):
         """Feed the rig model one frame, then the residual field its residuals (``hybrid``).
@@ -154,15 +159,28 @@ class RigLearner:
         through the field's local affine map.
         """
         if self.field is None:
-            return self.rows(self.rig.parameters, (2, 36), states)
+            return self.rows(self.rig.parameters, (2, 36), states, True)
         model = self.field.correct(states)
-        theta = self.rows(self.rig.parameters, (2, 36), model)
+        theta = self.rig.parameters(model, missing=True)
         return parameters_through_field(theta, model, self.field.offset(model),
                                         self.field.jacobian(model))
 
     def sigma_px(self, states):
         """Return the rig model's predicted pixel deviation (n, 2) of states (n, 4); NaN: none."""
         return self.rows(self.rig.sigma_px, (2,), states)
+
+    def rate(self, states, ids=None, pose=None, rating=True):
+        """Return theta, sigma_px, the confidence's value and tracking residuals of states.
+
+        For finite states (n, 4): :meth:`parameters` (n, 2, 36), :meth:`sigma_px`
+        (n, 2) (inf where theta is not finite), ``min_c coverage / (1 +
+        sigma_px^2)`` (n,) and, with the targets' ``ids`` and the checked hand
+        ``pose``, each target's residual to the rig model's image (n,)
+        (``core.consistency``), all in one compiled pass
+        (:func:`.rig.rating.rate`; ``rating=False``: the residuals alone):
+        what the learner rates every target of a frame with.
+        """
+        return rating_rate(self.rig, states, self.field, ids, pose, rating, self._coverage())
 
     def predict(self, state, H):
         """Return the stereo point (4,) of ``state`` (4,) after hand motion ``H`` (4, 4).
