@@ -95,6 +95,63 @@ def report(name, errors):
 
 # -- colour detection ------------------------------------------------------------------------
 
+def _reference_detect(detector, image):
+    """Return the detector's blobs by its rules written per colour with numpy masks."""
+    s = detector.settings
+    hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV)
+    lowest = max(0.0, s.min_saturation - 0.5 * s.saturation_ramp)
+    candidate = ((hsv[..., 1] >= np.floor(lowest)) & (hsv[..., 2] >= np.floor(s.min_value)))
+    count, _, stats, _ = cv2.connectedComponentsWithStats(candidate.astype(np.uint8),
+                                                          connectivity=8)
+    height, width = image.shape[:2]
+    found = {}
+    for x, y, w, h, area in stats[1:count]:
+        if area < s.min_area:
+            continue
+        u0, v0 = max(0, x - 2), max(0, y - 2)
+        u1, v1 = min(width, x + w + 2), min(height, y + h + 2)
+        window = cv2.cvtColor(image[v0:v1, u0:u1].astype(np.float32) * np.float32(1.0 / 255.0),
+                              cv2.COLOR_RGB2HSV)
+        window[..., 1:] *= np.float32(255.0)
+        for target_id, hue in enumerate(s.hues):
+            difference = np.abs((window[..., 0] - np.float32(hue) + 180.0) % 360.0 - 180.0)
+            weight = np.clip((window[..., 1] - np.float32(s.min_saturation))
+                             / np.float32(s.saturation_ramp) + np.float32(0.5), 0.0, 1.0)
+            weight[(difference > s.hue_tolerance) | (window[..., 2] < s.min_value)] = 0.0
+            blob = find_blob(weight, s, (u0, v0), (width, height))
+            if blob is not None and (target_id not in found or blob.area > found[target_id].area):
+                found[target_id] = blob
+    return found
+
+
+def test_detection_equals_the_per_colour_reference_bit_for_bit(sequence):
+    """All colours' weights at once and the candidates by cv2.inRange: the same blobs exactly."""
+    rng = np.random.default_rng(23)
+    images = [image for frame in sequence[::4] for image in frame[:2]]
+    for _ in range(20):  # noise, saturated specks and blocks of random colours
+        image = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8) // 4
+        for _ in range(6):
+            u, v = rng.integers(0, 150), rng.integers(0, 110)
+            image[v:v + rng.integers(2, 30), u:u + rng.integers(2, 30)] = rng.integers(0, 256, 3)
+        images.append(image)
+    settings = [DetectorSettings(), DetectorSettings(min_saturation=0.0, min_value=0.0,
+                                                     saturation_ramp=200.0, min_area=1),
+                DetectorSettings(min_saturation=255.0, min_value=255.0), DetectorSettings(hues=())]
+    blobs = 0
+    for setting in settings:
+        detector = ColourDetector(setting)
+        for image in images:
+            got, want = detector.detect(image), _reference_detect(detector, image)
+            assert sorted(got) == sorted(want)
+            for i in want:
+                assert np.array_equal(got[i].centre, want[i].centre)
+                assert got[i].area == want[i].area
+            blobs += len(want)
+    print('blobs compared: %d over %d images and %d settings'
+          % (blobs, len(images), len(settings)))
+    assert blobs >= 200
+
+
 def test_scene_hues_are_the_scenes_colours():
     with WamWorld() as world:
         hues = hues_from_colours(world.target_colours())

@@ -134,20 +134,24 @@ class Blob:
     area: int
 
 
-def colour_weights(hsv, hue, settings):
-    """Return the membership weight (H, W) float32 in [0, 1] of each pixel in a colour.
+def colour_weights(hsv, hues, settings):
+    """Return the membership weights (k, H, W) float32 in [0, 1] of each pixel in k colours.
 
     Parameters
     ----------
     hsv : array of float32, shape (H, W, 3)
         Hue in degrees, saturation and value in 0-255.
-    hue : float
-        The colour's hue (degrees).
+    hues : sequence of float, length k
+        The colours' hues (degrees).
+
+    The saturation ramp and the value threshold are the same for every colour
+    and are computed once; only the hue differs per colour.
     """
-    difference = np.abs((hsv[..., 0] - np.float32(hue) + 180.0) % 360.0 - 180.0)
+    hues = np.asarray(hues, dtype=np.float32).reshape(-1, 1, 1)
+    difference = np.abs((hsv[..., 0] - hues + 180.0) % 360.0 - 180.0)
     ramp = (hsv[..., 1] - np.float32(settings.min_saturation)) / np.float32(
         settings.saturation_ramp) + np.float32(0.5)
-    weight = np.clip(ramp, 0.0, 1.0)
+    weight = np.repeat(np.clip(ramp, 0.0, 1.0)[None], len(hues), axis=0)
     weight[(difference > settings.hue_tolerance) | (hsv[..., 2] < settings.min_value)] = 0.0
     return weight
 
@@ -223,9 +227,10 @@ class ColourDetector:
         s = self.settings
         hsv = cv2.cvtColor(image, cv2.COLOR_RGB2HSV)
         lowest = max(0.0, s.min_saturation - 0.5 * s.saturation_ramp)
-        candidate = ((hsv[..., 1] >= np.floor(lowest)) & (hsv[..., 2] >= np.floor(s.min_value)))
-        count, _, stats, _ = cv2.connectedComponentsWithStats(candidate.astype(np.uint8),
-                                                              connectivity=8)
+        # S >= floor(lowest) and V >= floor(min_value) (whole numbers in 0-255, inclusive).
+        candidate = cv2.inRange(hsv, (0, int(np.floor(lowest)), int(np.floor(s.min_value))),
+                                (255, 255, 255))
+        count, _, stats, _ = cv2.connectedComponentsWithStats(candidate, connectivity=8)
         height, width = image.shape[:2]
         windows = []
         for x, y, w, h, area in stats[1:count]:
@@ -247,9 +252,9 @@ class ColourDetector:
             window = image[v0:v1, u0:u1].astype(np.float32) * np.float32(1.0 / 255.0)
             hsv = cv2.cvtColor(window, cv2.COLOR_RGB2HSV)
             hsv[..., 1:] *= np.float32(255.0)
-            for target_id, hue in enumerate(self.settings.hues):
-                blob = find_blob(colour_weights(hsv, hue, self.settings), self.settings,
-                                 (u0, v0), size)
+            weights = colour_weights(hsv, self.settings.hues, self.settings)
+            for target_id, weight in enumerate(weights):
+                blob = find_blob(weight, self.settings, (u0, v0), size)
                 if blob is not None and (target_id not in found
                                          or blob.area > found[target_id].area):
                     found[target_id] = blob
