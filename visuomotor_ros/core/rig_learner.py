@@ -11,7 +11,7 @@ hold). :class:`RigLearner` holds both and answers for states (n, 4).
 import numpy as np
 
 from visuomotor_ros.core.residual import ImageResidual, parameters_through_field
-from visuomotor_ros.core.rig import RigModel
+from visuomotor_ros.core.rig import parameters_or_nan, RigModel
 from visuomotor_ros.core.rig.rating import rate as rating_rate
 
 
@@ -159,9 +159,9 @@ class RigLearner:
         through the field's local affine map.
         """
         if self.field is None:
-            return self.rows(self.rig.parameters, (2, 36), states, True)
+            return parameters_or_nan(self.rig, states).reshape(len(states), 2, 36)
         model = self.field.correct(states)
-        theta = self.rig.parameters(model, missing=True)
+        theta = parameters_or_nan(self.rig, model)
         return parameters_through_field(theta, model, self.field.offset(model),
                                         self.field.jacobian(model))
 

@@ -225,6 +225,16 @@ def rejection_values(counts, time_jumps):
             PARAMETERS_REFUSED: counts.get(PARAMETERS_REFUSED, 0)}
 
 
+def tile_diagnostics(learner):
+    """Return the diagnostics values of the learner's tile store and queue (``tiles_*``)."""
+    held, boot = learner.tile_counts()
+    return {'tiles_held': held, 'tiles_capacity': learner.config.capacity,
+            'tiles_evicted': learner.store.evictions,
+            'samples_over_capacity': learner.tile_learner.samples_over_capacity,
+            'tiles_bootstrapped_left': int(boot[0]), 'tiles_bootstrapped_right': int(boot[1]),
+            'queue_length': len(learner.queue), 'queue_capacity': learner.config.queue_length}
+
+
 def rig_diagnostics(learner):
     """Return the rig model's diagnostics values (``rig_*`` keys; none without a rig model)."""
     if learner.rig is None:
@@ -514,7 +524,6 @@ class LearnerNode(SpecParameters, Node):
         if self._last_diag is not None and now > self._last_diag[0]:
             rate = (stats.rank1_updates - self._last_diag[1]) / ((now - self._last_diag[0]) / 1e9)
         self._last_diag = (now, stats.rank1_updates)
-        held, boot = self.learner.tile_counts()
         errors = np.array(self.errors).reshape(-1, 4)
         mean = errors.mean(axis=0) if len(errors) else np.full(4, np.nan)
         values = {
@@ -527,14 +536,7 @@ class LearnerNode(SpecParameters, Node):
             'pose_buffer_capacity': self.params.pose_buffer,
             'poses_evicted': self.poses.evicted,
             'poses_drained': self.poses.drained,
-            'tiles_held': held,
-            'tiles_capacity': self.learner.config.capacity,
-            'tiles_evicted': self.learner.store.evictions,
-            'samples_over_capacity': self.learner.tile_learner.samples_over_capacity,
-            'tiles_bootstrapped_left': int(boot[0]),
-            'tiles_bootstrapped_right': int(boot[1]),
-            'queue_length': len(self.learner.queue),
-            'queue_capacity': self.learner.config.queue_length,
+            **tile_diagnostics(self.learner),
             'prediction_error_px': '%.4f' % float(np.mean(mean)),
             'prediction_error_lx_ly_rx_ry_px': ' '.join('%.4f' % v for v in mean),
             'prediction_samples': len(errors),

@@ -39,10 +39,10 @@ information form. Its rooms:
 from visuomotor_ros.core.rig.camera import (camera_from_matrix, distort, intrinsic_matrix,
                                             N_CAMERA, project, undistort)
 from visuomotor_ros.core.rig.config import LOSSES, PHASES, RigConfig, RigStatus, RigStep
-from visuomotor_ros.core.rig.model import RigModel
+from visuomotor_ros.core.rig.model import parameters_or_nan, RigModel
 from visuomotor_ros.core.rig.observability import reference_transforms
 from visuomotor_ros.core.rig.state import FORMAT_VERSION
 
 __all__ = ['camera_from_matrix', 'distort', 'FORMAT_VERSION', 'intrinsic_matrix', 'LOSSES',
-           'N_CAMERA', 'PHASES', 'project', 'reference_transforms', 'RigConfig', 'RigModel',
-           'RigStatus', 'RigStep', 'undistort']
+           'N_CAMERA', 'parameters_or_nan', 'PHASES', 'project', 'reference_transforms',
+           'RigConfig', 'RigModel', 'RigStatus', 'RigStep', 'undistort']

@@ -242,28 +242,17 @@ class RigModel:
             raise ValueError('states %s triangulate behind a camera' % np.flatnonzero(~ok))
         return P[0] if single else P
 
-    def parameters(self, states, missing=False):
+    def parameters(self, states):
         """Return Eq. 11's pixel-unit theta (n, 2, 36) of any stereo states (n, 4).
 
         ``theta_c = parameters_from_camera(A_c M_c, P)`` at the triangulated
         point P, ``A_c`` the local affine linearisation of the lens
         (:func:`.camera.parameters`; ``A_c = I`` without distortion). Raises
-        ``ValueError`` before the start, when a state triangulates behind a
-        camera or has ``c4 = 0``; with ``missing`` such states (all before the
-        start) get NaN rows instead.
+        ``ValueError`` where :func:`parameters_or_nan` gives NaN rows.
         """
-        if not missing:
-            self._require()
-            states, single = self._check_states(states)
-            theta = camera.parameters(self._cams, self.triangulate(states).reshape(-1, 3))
-            return theta[0] if single else theta
+        self._require()
         states, single = self._check_states(states)
-        if not self.initialised:
-            theta = np.full((len(states), 2, visuomotor.N_PARAMETERS), np.nan)
-        else:
-            P, ok = self._triangulate(self._cams, states)
-            theta = camera.parameters(self._cams, P, missing=True, M=self._pinhole(self._cams))
-            theta[~ok] = np.nan
+        theta = camera.parameters(self._cams, self.triangulate(states).reshape(-1, 3))
         return theta[0] if single else theta
 
     def predict(self, states, H):
@@ -335,3 +324,19 @@ class RigModel:
         The model is unchanged when they are refused.
         """
         state.set_state(self, arrays)
+
+
+def parameters_or_nan(model, states):
+    """Return :meth:`RigModel.parameters` of states (n, 4), NaN rows for states without.
+
+    A state has none before the model's start, when it triangulates behind a
+    camera or has ``c4 = 0``.
+    """
+    states, single = model._check_states(states)
+    if not model.initialised:
+        theta = np.full((len(states), 2, visuomotor.N_PARAMETERS), np.nan)
+    else:
+        P, ok = model._triangulate(model._cams, states)
+        theta = camera.parameters(model._cams, P, missing=True, M=model._pinhole(model._cams))
+        theta[~ok] = np.nan
+    return theta[0] if single else theta

@@ -40,6 +40,42 @@ _NO_POINTS, _NO_KNOWN, _NO_POSE = np.zeros((0, 3)), np.zeros(0, dtype=bool), np.
 _NO_OFFSET, _NO_JACOBIAN = np.zeros((0, 4)), np.zeros((0, 2, 2, 2))
 
 
+@njit(cache=True, error_model='numpy')
+def _residuals(k, R, t, d, model, X, known, pose):
+    """Return each known target's largest residual (n,) of ``model`` to its point's image.
+
+    The points ``X`` (n, 3) are in the base frame, ``pose`` the hand pose;
+    NaN where ``known`` is False or the image is not finite.
+    """
+    n = model.shape[0]
+    residuals = np.full(n, np.nan)
+    count = 0
+    for i in range(n):
+        count += known[i]
+    Q = np.empty((count, 3))
+    slot = 0
+    for i in range(n):
+        if known[i]:
+            for j in range(3):                         # R^T (X - t)
+                Q[slot, j] = ((X[i, 0] - pose[0, 3]) * pose[0, j]
+                              + (X[i, 1] - pose[1, 3]) * pose[1, j]
+                              + (X[i, 2] - pose[2, 3]) * pose[2, j])
+            slot += 1
+    uv = _stereo(k, R, t, d, Q, 0)[0]
+    slot = 0
+    for i in range(n):
+        if known[i]:
+            finite = True
+            largest = 0.0
+            for j in range(4):
+                finite = finite and np.isfinite(uv[slot, j])
+                largest = max(largest, abs(model[i, j] - uv[slot, j]))
+            if finite:
+                residuals[i] = largest
+            slot += 1
+    return residuals
+
+
 @njit('Tuple((float64[:, :, :, ::1], float64[:, ::1], boolean[::1], float64[:, ::1], '
       'float64[:, ::1], float64[:, :, :, ::1], float64[:, ::1], float64[::1]))('
       'float64[:, ::1], float64[:, :, ::1], float64[:, ::1], float64[:, ::1], '
@@ -85,30 +121,7 @@ def _rate(k, R, t, d, covariance, references, coef, inverse, s2, columns, width,
         Ps, oks = _triangulate(k, R, t, d, states, TRIANGULATION_ITERATIONS)
         sigma = _sigma_of(k, R, t, d, covariance, references, Ps, oks)
     if what & RESIDUALS:
-        count = 0
-        for i in range(n):
-            count += known[i]
-        Q = np.empty((count, 3))
-        slot = 0
-        for i in range(n):
-            if known[i]:
-                for j in range(3):                         # R^T (X - t)
-                    Q[slot, j] = ((X[i, 0] - pose[0, 3]) * pose[0, j]
-                                  + (X[i, 1] - pose[1, 3]) * pose[1, j]
-                                  + (X[i, 2] - pose[2, 3]) * pose[2, j])
-                slot += 1
-        uv = _stereo(k, R, t, d, Q, 0)[0]
-        slot = 0
-        for i in range(n):
-            if known[i]:
-                finite = True
-                largest = 0.0
-                for j in range(4):
-                    finite = finite and np.isfinite(uv[slot, j])
-                    largest = max(largest, abs(model[i, j] - uv[slot, j]))
-                if finite:
-                    residuals[i] = largest
-                slot += 1
+        residuals = _residuals(k, R, t, d, model, X, known, pose)
     return A, P, ok, model, offset, G, sigma, residuals
 
 
@@ -176,7 +189,7 @@ def rate(model, states, field=None, ids=None, pose=None, rating=True, coverage=1
     Returns
     -------
     theta : array, shape (n, 2, 36)
-        :meth:`RigModel.parameters` (``missing=True``) of the corrected states
+        :func:`.model.parameters_or_nan` of the corrected states
         (through the field): NaN where a state has none.
     sigma_px : array, shape (n, 2)
         :meth:`RigModel.sigma_px` of the states; inf where theta is not finite.
@@ -195,28 +208,10 @@ def rate(model, states, field=None, ids=None, pose=None, rating=True, coverage=1
         what |= THETA
         if model._fit.covariance is not None:
             what |= SIGMA
-    X, known, offset, G = _NO_POINTS, _NO_KNOWN, _NO_OFFSET, _NO_JACOBIAN
-    if pose is not None and model.initialised and model.observable:
+    X, known, pose = _points_of(model, ids, pose, n)
+    if len(known):
         what |= RESIDUALS
-        X, known = np.zeros((n, 3)), np.zeros(n, dtype=bool)
-        targets = model._window.targets
-        for slot, i in enumerate(ids):
-            point = targets.get(int(i), (None,))[0]
-            if point is not None:
-                X[slot], known[slot] = point, True
-        pose = np.ascontiguousarray(pose, dtype=np.float64)
-    else:
-        pose = _NO_POSE
-    fit, mode, seen = _NO_FIT, NO_FIELD, states
-    if field is not None:
-        fit = field.kernel_fit()
-        mode = FIELD_FIT if fit is not None else FIELD_GIVEN
-        if fit is None:
-            fit = _NO_FIT
-            seen = np.ascontiguousarray(field.correct(states))
-            if what & THETA:
-                offset = np.ascontiguousarray(field.offset(seen))
-                G = np.ascontiguousarray(field.jacobian(seen))
+    fit, mode, seen, offset, G = _field_inputs(field, states, what & THETA)
     cams = model._cams
     k, R, t, d = (np.ascontiguousarray(a, dtype=np.float64) for a in cams)
     covariance = model._fit.covariance if what & SIGMA else _NO_COVARIANCE
@@ -229,3 +224,39 @@ def rate(model, states, field=None, ids=None, pose=None, rating=True, coverage=1
     theta, sigma_px, value = _theta(A @ model._pinhole(cams)[:, None], P, ok, mode, seen,
                                     offset, G, sigma, float(coverage))
     return theta, sigma_px, value, residuals
+
+
+def _points_of(model, ids, pose, n):
+    """Return the targets' points (n, 3), which are known (n,) and the pose, for the residuals.
+
+    Without ``pose``, or before the model is observable: no points (shapes (0,
+    3), (0,)) and no pose.
+    """
+    if pose is None or not (model.initialised and model.observable):
+        return _NO_POINTS, _NO_KNOWN, _NO_POSE
+    X, known = np.zeros((n, 3)), np.zeros(n, dtype=bool)
+    targets = model._window.targets
+    for slot, i in enumerate(ids):
+        point = targets.get(int(i), (None,))[0]
+        if point is not None:
+            X[slot], known[slot] = point, True
+    return X, known, np.ascontiguousarray(pose, dtype=np.float64)
+
+
+def _field_inputs(field, states, theta):
+    """Return the field's part of :func:`_rate`: fit, its mode, states, offset and Jacobian.
+
+    A fitted field (``kernel_fit``) is evaluated inside the kernel; any other
+    corrects the states here, and (``theta``) gives its offset and Jacobian
+    there; no field: the states as they are.
+    """
+    if field is None:
+        return _NO_FIT, NO_FIELD, states, _NO_OFFSET, _NO_JACOBIAN
+    fit = field.kernel_fit()
+    if fit is not None:
+        return fit, FIELD_FIT, states, _NO_OFFSET, _NO_JACOBIAN
+    seen = np.ascontiguousarray(field.correct(states))
+    if not theta:
+        return _NO_FIT, FIELD_GIVEN, seen, _NO_OFFSET, _NO_JACOBIAN
+    return (_NO_FIT, FIELD_GIVEN, seen, np.ascontiguousarray(field.offset(seen)),
+            np.ascontiguousarray(field.jacobian(seen)))
