@@ -35,8 +35,9 @@ from visuomotor_ros.core.geometry import (check_finite, check_transform,
 ENCODINGS = {'rgb8': 3, 'bgr8': 3, 'mono8': 1}
 #: How far a quaternion's norm may be from 1 before a pose is refused.
 QUATERNION_TOLERANCE = 1e-3
-#: The encapsulation header of little-endian CDR, first of a serialized message.
-_CDR_LE = b'\x00\x01\x00\x00'
+#: The encapsulation header of little-endian CDR, first of a serialized message (the
+#: nodes' own serialized messages: interfaces.table_bytes, pose_stamped_bytes).
+CDR_LE = b'\x00\x01\x00\x00'
 
 
 class InvalidMessage(ValueError):
@@ -283,8 +284,8 @@ def pose_stamped_bytes(E, stamp=None, frame_id=''):
     frame = frame_id.encode() + b'\x00'
     sec, nanosec = (stamp.sec, stamp.nanosec) if stamp is not None else (0, 0)
     # int32 sec and uint32 nanosec wrap as rclpy's conversion wraps them (as table_bytes).
-    return b''.join((_CDR_LE, struct.pack('<III', sec & 0xFFFFFFFF, nanosec & 0xFFFFFFFF,
-                                          len(frame)), frame, b'\x00' * (-(12 + len(frame)) % 8),
+    return b''.join((CDR_LE, struct.pack('<III', sec & 0xFFFFFFFF, nanosec & 0xFFFFFFFF,
+                                         len(frame)), frame, b'\x00' * (-(12 + len(frame)) % 8),
                      struct.pack('<7d', E[0, 3], E[1, 3], E[2, 3], q[0], q[1], q[2], q[3])))
 
 

@@ -42,7 +42,7 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
-from visuomotor_ros.conversions import finite_values, InvalidMessage
+from visuomotor_ros.conversions import CDR_LE, finite_values, InvalidMessage
 
 STEREO_FEATURES = ('id', 'lx', 'ly', 'rx', 'ry')
 PREDICTED_FEATURES = STEREO_FEATURES + ('mlx', 'mly', 'mrx', 'mry')
@@ -115,7 +115,6 @@ def table_message(fields, ids, values, stamp=None, frame_id=''):
 # row_step, data (uint32 length, bytes), is_dense; a sample taken from DDS may carry up to
 # 3 more bytes (padded to 4). Every field block starts aligned to 4, so a layout's field
 # block is the same bytes in every message: built once per layout.
-_CDR_LE = b'\x00\x01\x00\x00'
 _PACKED = {}     # fields (tuple) -> PackedLayout
 
 
@@ -188,7 +187,7 @@ def table_bytes(fields, ids, values, stamp=None, frame_id=''):
     data = table.tobytes()
     # int32 sec and uint32 nanosec wrap as rclpy's conversion wraps them (a stamp past 2038).
     return b''.join((
-        _CDR_LE, struct.pack('<III', sec & 0xFFFFFFFF, nanosec & 0xFFFFFFFF, len(frame)), frame,
+        CDR_LE, struct.pack('<III', sec & 0xFFFFFFFF, nanosec & 0xFFFFFFFF, len(frame)), frame,
         b'\x00' * (-len(frame) % 4), struct.pack('<II', 1, len(table)), layout.block,
         struct.pack('<?3xIII', False, layout.point_step, layout.point_step * len(table),
                     len(data)), data, struct.pack('<?', dense)))
@@ -222,7 +221,7 @@ def unpack_table(data, fields):
     layout = packed_layout(fields)
     view = memoryview(data)
     try:
-        if bytes(view[:4]) != _CDR_LE:
+        if bytes(view[:4]) != CDR_LE:
             raise ValueError('not little-endian CDR')
         sec, nanosec, size = struct.unpack_from('<iII', view, 4)
         frame = bytes(view[16:16 + size])
