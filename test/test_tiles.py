@@ -72,17 +72,17 @@ def test_store_never_evicts_what_the_request_uses():
         store.acquire(np.array([5, 6, 7, 8]), tick=3)
 
 
-def test_rows_that_fit_is_the_longest_prefix_the_store_can_hold():
+def test_acquire_leading_takes_the_longest_prefix_the_store_can_hold():
     rng = np.random.default_rng(4)
     store = tiles.TileStore(40)
     cut = 0
-    for _ in range(300):
+    for tick in range(300):
         keys = rng.integers(0, int(rng.integers(5, 200)), size=(int(rng.integers(0, 30)), 4))
-        fit = store.rows_that_fit(keys)
+        fit, slots, _ = store.acquire_leading(keys, tick)   # never refused
         assert len(np.unique(keys[:fit])) <= 40
         assert fit == len(keys) or len(np.unique(keys[:fit + 1])) > 40
+        assert slots.shape == (fit, 4) and np.array_equal(store.find(keys[:fit]), slots)
         cut += fit < len(keys)
-        store.acquire(keys[:fit], tick=1)  # never refused
     print('requests cut short: %d of 300' % cut)
     assert cut >= 50
 

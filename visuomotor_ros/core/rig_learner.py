@@ -159,7 +159,7 @@ class RigLearner:
         through the field's local affine map.
         """
         if self.field is None:
-            return parameters_or_nan(self.rig, states).reshape(len(states), 2, 36)
+            return parameters_or_nan(self.rig, states)
         model = self.field.correct(states)
         theta = parameters_or_nan(self.rig, model)
         return parameters_through_field(theta, model, self.field.offset(model),

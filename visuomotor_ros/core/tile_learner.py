@@ -228,15 +228,13 @@ class TileLearner(TileModel):
         N = self.config.tilings
         created = np.zeros(0, dtype=np.int64)
         if len(samples.cams):
-            keys = self.coder.keys(samples.states)
-            fit = self.store.rows_that_fit(keys)
-            if fit < len(keys):
+            fit, slots, created = self.store.acquire_leading(self.coder.keys(samples.states),
+                                                             self.tick)
+            if fit < len(samples.cams):
                 # More tiles than the store holds: the first samples (the most excited
                 # pairs, pairing's order) are learned, the others counted and left out.
-                self.samples_over_capacity += len(keys) - fit
+                self.samples_over_capacity += len(samples.cams) - fit
                 samples = Samples(*(a[:fit] for a in astuple(samples)))
-                keys = keys[:fit]
-            slots, created = self.store.acquire(keys, self.tick)
             for c in range(2):
                 self.banks[c].clear(created)
                 self.buffers[c].remove(created)

@@ -130,21 +130,6 @@ class TileStore:
         at = np.minimum(np.searchsorted(self._held, flat), len(self._held) - 1)
         return np.where(self._held[at] == flat, self._held_slots[at], -1).reshape(keys.shape)
 
-    def rows_that_fit(self, keys):
-        """Return how many leading rows of ``keys`` (m, N) need at most ``capacity`` tiles.
-
-        The rows after that would make :meth:`acquire` refuse the request:
-        the row where the ``capacity + 1``-th distinct key first appears, and
-        every row after it, are left out (``m`` when all fit).
-        """
-        keys = np.asarray(keys, dtype=np.int64)
-        if keys.size <= self.capacity:
-            return len(keys)
-        unique, first = np.unique(keys.ravel(), return_index=True)
-        if len(unique) <= self.capacity:
-            return len(keys)
-        return int(np.sort(first)[self.capacity] // (keys.size // len(keys)))
-
     def acquire(self, keys, tick):
         """Return the slots of ``keys``, creating missing tiles; mark them used at ``tick``.
 
@@ -159,6 +144,34 @@ class TileStore:
         if len(unique) > self.capacity:
             raise ValueError('one request needs %d tiles but the store holds at most %d'
                              % (len(unique), self.capacity))
+        return self._take(unique, inverse, keys.shape, tick)
+
+    def acquire_leading(self, keys, tick):
+        """Acquire the longest leading run of rows of ``keys`` (m, N) the store can hold.
+
+        :meth:`acquire` of ``keys[:rows]``: the row where the ``capacity + 1``-th
+        distinct key first appears, and every row after it, are left out
+        (``rows = m`` when all fit, the usual case, at the cost of one
+        ``np.unique`` as in :meth:`acquire`).
+
+        Returns
+        -------
+        rows : int
+        slots : array of int64, shape (rows, N)
+        created : array of int64
+        """
+        keys = np.asarray(keys, dtype=np.int64)
+        unique, inverse = np.unique(keys, return_inverse=True)
+        rows = len(keys)
+        if len(unique) > self.capacity:
+            first = np.unique(keys.ravel(), return_index=True)[1]
+            rows = int(np.sort(first)[self.capacity] // keys.shape[1])
+            keys = keys[:rows]
+            unique, inverse = np.unique(keys, return_inverse=True)
+        return (rows, *self._take(unique, inverse, keys.shape, tick))
+
+    def _take(self, unique, inverse, shape, tick):
+        """Return the slots (``shape``) of keys ``unique[inverse]`` and the slots created."""
         slots = self.find(unique)
         missing = unique[slots < 0]
         created = np.empty(len(missing), dtype=np.int64)
@@ -174,7 +187,7 @@ class TileStore:
             self._held_slots = np.insert(self._held_slots, at, created)
             slots[slots < 0] = created
         self.last_used[slots] = tick
-        return slots[inverse.reshape(keys.shape)], created
+        return slots[inverse.reshape(shape)], created
 
     def _evict(self, count, protected):
         """Free the ``count`` least recently used slots that are not ``protected``."""
