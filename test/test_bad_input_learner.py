@@ -67,9 +67,11 @@ class Harness(test_learner_node.Harness):
     def good_frame(self):
         """Feed a good frame (pose, then features); assert it was learned from."""
         stamp, q, features = self.frame()
+        self.node.learning.wait()
         frames = self.node.counts['frames']
         self.feed_pose(stamp, q)
         self.node._on_features(features_message(features, stamp_from_nanoseconds(stamp)))
+        self.node.learning.wait()  # learned on the learning thread
         assert self.node.counts['frames'] == frames + 1, 'a good frame is learned from'
         return stamp
 
@@ -325,6 +327,7 @@ def test_stamps_jumping_back_clear_buffers_and_queue_and_keep_the_model(learner)
     assert_same_model(state, learner.node.learner)
     assert 'time jumped back (stamps)' in learner.node.log.lines['time_jumps']
     learner.node._on_features(features_message(features, stamp_from_nanoseconds(stamp)))
+    learner.node.learning.wait()
     work = learned(learner.node.learner)
     for _ in range(6):
         learner.good_frame()

@@ -273,6 +273,7 @@ def fingerprint(learner):
 
 
 def check_learner(node, frames, before):
+    node.learning.wait()  # the frame handed to the learning thread, learned
     assert len(node.waiting) <= node.params.waiting_frames
     assert len(node.poses.poses) <= node.params.pose_buffer
     assert len(node.learner.queue) <= node.learner.config.queue_length

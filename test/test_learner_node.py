@@ -93,6 +93,7 @@ def test_pairs_by_stamp_and_publishes_parameters_and_predictions():
                 h.out['parameters'][-1].header.stamp == stamp)
         ids, values = table_from_message(h.out['parameters'][-1], PARAMETERS)
         assert ids.tolist() == [0, 1, 2, 3]
+        h.node.learning.wait()  # the parameters come first, the learning after
         assert h.node.learner.stats.frames == 120
         ids, rows = table_from_message(h.out['predicted'][-1], PREDICTED_FEATURES)
         assert len(ids) == 4, 'predicted next to measured once tiles exist'

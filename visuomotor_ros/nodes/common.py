@@ -40,8 +40,10 @@ Other helpers take a ``node`` argument rather than subclassing ``Node``.
 
 import array
 from dataclasses import dataclass, field, fields, replace
+import os
 import signal
 import sys
+import threading
 import time
 
 from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
@@ -325,6 +327,104 @@ class SpecParameters:
         if not result.successful:
             self.log.warn(PARAMETERS_REFUSED, 'parameter change %s refused: %s' % (
                 ', '.join(q.name for q in parameters), result.reason))
+
+
+class Worker:
+    """Runs a node's deferred work, one job at a time, on its own thread at a lower priority.
+
+    The executor thread hands a job over (:meth:`submit`) and is free to
+    take the next message; before it touches what the job touches it calls
+    :meth:`wait`, which returns once the job is done. The thread's niceness
+    is its creator's plus ``niceness`` (Linux keeps one per thread; raising
+    it needs no privilege), so while it works the other processes' woken
+    threads take the CPU first. An exception a job raises is raised again
+    by the next :meth:`wait` or :meth:`submit`, in the caller's thread.
+
+    Parameters
+    ----------
+    name : str
+        The thread's name.
+    niceness : int
+        Added to the creator's niceness (capped at 19); 0: the same priority.
+    """
+
+    def __init__(self, name, niceness):
+        self._condition = threading.Condition()
+        self._job = None       # (function, args) from submit until it has run
+        self._error = None
+        self._closing = False
+        self.niceness = None   # the thread's niceness once it runs (None: not known)
+        self._requested = niceness
+        self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, function, *args):
+        """Run ``function(*args)`` on the thread once the job before it is done."""
+        with self._condition:
+            self._wait_locked()
+            if self._closing:
+                raise RuntimeError('the worker is closed')
+            self._job = (function, args)
+            self._condition.notify_all()
+
+    def wait(self):
+        """Return once no job is pending; raise what the last job raised."""
+        with self._condition:
+            self._wait_locked()
+
+    def close(self):
+        """Wait for the pending job, stop the thread; return what a job raised last (or None)."""
+        with self._condition:
+            while self._job is not None:
+                self._condition.wait()
+            self._closing = True
+            error, self._error = self._error, None
+            self._condition.notify_all()
+        self._thread.join()
+        return error
+
+    def _wait_locked(self):
+        while self._job is not None:
+            self._condition.wait()
+        if self._error is not None:
+            error, self._error = self._error, None
+            raise error
+
+    def _loop(self):
+        self.niceness = lower_priority(self._requested)
+        while True:
+            with self._condition:
+                while self._job is None and not self._closing:
+                    self._condition.wait()
+                if self._job is None:
+                    return
+                function, args = self._job
+            try:
+                function(*args)
+            except BaseException as error:  # raised again in the caller's thread
+                self._error = error
+            with self._condition:
+                self._job = None
+                self._condition.notify_all()
+
+
+def lower_priority(niceness):
+    """Add ``niceness`` to the calling thread's niceness (at most 19); return the new one.
+
+    Returns None where threads have no niceness of their own (not Linux) or
+    the change is refused; the thread then keeps its priority.
+    """
+    if not sys.platform.startswith('linux'):
+        return None  # elsewhere PRIO_PROCESS names the whole process
+    thread = threading.get_native_id()
+    try:
+        if niceness <= 0:
+            return os.getpriority(os.PRIO_PROCESS, thread)
+        target = min(19, os.getpriority(os.PRIO_PROCESS, thread) + niceness)
+        os.setpriority(os.PRIO_PROCESS, thread, target)
+        return os.getpriority(os.PRIO_PROCESS, thread)
+    except OSError:
+        return None
 
 
 class RateLimitedLogger:

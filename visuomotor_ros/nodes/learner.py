@@ -52,7 +52,7 @@ from visuomotor_ros.interfaces import (features_from_message, PARAMETERS, PREDIC
                                        unpack_table)
 from visuomotor_ros.markers import publish_learner_markers
 from visuomotor_ros.nodes.common import (param, PARAMETERS_REFUSED, RateLimitedLogger, run,
-                                         SpecParameters, TimeGuard, updated)
+                                         SpecParameters, TimeGuard, updated, Worker)
 from visuomotor_ros.nodes.poses import (KinematicsParams, next_paired, POSE_REJECTIONS,
                                         PoseBuffer)
 
@@ -129,6 +129,10 @@ class LearnerParams(KinematicsParams):
     waiting_frames: int = param(3, 'features messages kept waiting for their hand pose (in '
                                 'stamp order; beyond it the oldest is dropped, counted as '
                                 'frames_dropped)', 1, 100)
+    learning_niceness: int = param(10, 'the learning of a frame, once its parameters are '
+                                   'published, runs on a thread this much nicer than the '
+                                   "node's (Linux): the other nodes' work takes the CPU "
+                                   'first; 0: the same priority', 0, 19)
     time_jump_threshold: float = param(1.0, 'a stamp this many seconds before the newest one, '
                                        'or the node clock going back this far, is a time jump '
                                        '(simulation restarted): buffers and the queue are '
@@ -264,6 +268,40 @@ def learner_readiness(learner):
     return False, 'no bootstrapped tile yet'
 
 
+def load_checkpoint(learner, path, logger):
+    """Load the learner file ``path`` if it exists; return True if it was refused.
+
+    A refused file is kept as ``<path>.refused`` and the learner starts
+    fresh. Temporary files left by a write that was killed are removed first.
+    """
+    if not path:
+        return False
+    for leftover in glob.glob(os.path.join(os.path.dirname(os.path.abspath(path)),
+                                           '.%s.*.tmp' % glob.escape(os.path.basename(path)))):
+        try:
+            os.unlink(leftover)
+        except OSError as error:
+            logger.warning('cannot remove %s: %s' % (leftover, error))
+            continue
+        logger.warning('removed %s, left by a checkpoint write that was interrupted' % leftover)
+    if not os.path.exists(path):
+        return False
+    try:
+        learner.load(path)
+    except (ValueError, OSError) as error:
+        aside = path + '.refused'
+        try:
+            os.replace(path, aside)
+        except OSError:
+            aside = None
+        logger.error('checkpoint not loaded, starting fresh: %s%s' % (
+            error, ' (kept as %s)' % aside if aside else ''))
+        return True
+    held, boot = learner.tile_counts()
+    logger.info('checkpoint %s loaded: %d tiles, %s bootstrapped' % (path, held, boot.tolist()))
+    return False
+
+
 class LearnerNode(SpecParameters, Node):
     """Pairs stereo features with hand poses, learns, publishes parameters and predictions."""
 
@@ -280,6 +318,9 @@ class LearnerNode(SpecParameters, Node):
         self._last_diag = None
         self._saved_updates = None
         self._load_checkpoint()
+        # Learning follows the parameters on its own thread; every callback that touches
+        # the learner, self.previous or self.errors first waits for it (self.learning.wait).
+        self.learning = Worker('learning', p.learning_niceness)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.time = TimeGuard(self, p.time_jump_threshold, self._on_time_jump)
         self.parameters_pub = self.create_publisher(PointCloud2, p.parameters_topic, 10)
@@ -327,6 +368,7 @@ class LearnerNode(SpecParameters, Node):
             self._refuse('future_stamp', stamp, 'stamp ahead of the clock (sent before a time '
                          'jump?)')
             return
+        self.learning.wait()
         newest = max([stamp - 1] + [f[0] for f in [self.previous, *self.waiting] if f])
         if stamp <= newest:
             self._refuse('out_of_order', stamp, 'not newer than the last frame (%d ns)' % newest)
@@ -342,6 +384,7 @@ class LearnerNode(SpecParameters, Node):
 
     def _on_time_jump(self, reason):
         """Time went back (simulation restarted): forget poses, the waiting frame, the queue."""
+        self.learning.wait()
         self.poses.poses.clear()
         self.waiting.clear()
         self.previous = None
@@ -354,10 +397,12 @@ class LearnerNode(SpecParameters, Node):
             self._try_waiting()
 
     def _on_save(self, request, response):
+        self.learning.wait()
         response.success, response.message = self.save_checkpoint()
         return response
 
     def _on_reset(self, request, response):
+        self.learning.wait()
         self.learner.reset()
         self.errors.clear()
         self.previous = None
@@ -396,13 +441,15 @@ class LearnerNode(SpecParameters, Node):
             self.process(stamp, features, pose, header)
 
     def process(self, stamp, features, pose, header):
-        """Publish this frame's parameters, predict it from the previous one, then learn from it.
+        """Publish this frame's parameters, then learn from it on the learning thread.
 
         The parameters come from the model as it stands before this frame is
         learned, so the servo gets them without waiting for the learning (tens
         of milliseconds): the latency from features to a servo goal is one
-        tile lookup, not one learning step.
+        tile lookup, not one learning step. The learning (:meth:`learn`) runs
+        at the learning thread's lower priority; the next frame waits for it.
         """
+        self.learning.wait()
         if self.previous is not None and stamp <= self.previous[0]:
             self.learner.clear_queue()  # time went back: the queue's poses are void
             self.previous = None
@@ -415,6 +462,10 @@ class LearnerNode(SpecParameters, Node):
             self.log.warn('targets_mistracked', 'targets %s at %d ns are far from where the rig '
                           'model images them (a jump or a wrong id): rated with confidence 0'
                           % (mistracked, stamp))
+        self.learning.submit(self.learn, stamp, features, pose, ros_stamp, header.frame_id)
+
+    def learn(self, stamp, features, pose, ros_stamp, frame_id):
+        """Predict this frame from the previous one (features/predicted), then learn from it."""
         if self.previous is not None:
             motion = invert_transform(pose) @ self.previous[2]
             ids, rows = predicted_rows(self.learner, self.previous[1], features, motion)
@@ -425,7 +476,7 @@ class LearnerNode(SpecParameters, Node):
                     self.params.min_pixel_change, 0.5)
                 self.errors.extend(np.abs(rows[moved, :4] - rows[moved, 4:]))
             self.predicted_pub.publish(table_message(PREDICTED_FEATURES, ids, rows, ros_stamp,
-                                                     header.frame_id))
+                                                     frame_id))
         over = self.learner.tile_learner.samples_over_capacity
         try:
             self.learner.observe(features, pose)
@@ -448,39 +499,8 @@ class LearnerNode(SpecParameters, Node):
 
     # -- checkpoints -------------------------------------------------------------------------
     def _load_checkpoint(self):
-        """Load ``checkpoint_path`` if it exists; a refused file is kept as ``<path>.refused``.
-
-        Temporary files left by a write that was killed are removed first.
-        """
-        path = self.params.checkpoint_path
-        if not path:
-            return
-        for leftover in glob.glob(os.path.join(os.path.dirname(os.path.abspath(path)),
-                                               '.%s.*.tmp' % glob.escape(os.path.basename(path)))):
-            try:
-                os.unlink(leftover)
-            except OSError as error:
-                self.get_logger().warning('cannot remove %s: %s' % (leftover, error))
-                continue
-            self.get_logger().warning('removed %s, left by a checkpoint write that was '
-                                      'interrupted' % leftover)
-        if not os.path.exists(path):
-            return
-        try:
-            self.learner.load(path)
-        except (ValueError, OSError) as error:
+        if load_checkpoint(self.learner, self.params.checkpoint_path, self.get_logger()):
             self.counts['checkpoints_refused'] += 1
-            aside = path + '.refused'
-            try:
-                os.replace(path, aside)
-            except OSError:
-                aside = None
-            self.get_logger().error('checkpoint not loaded, starting fresh: %s%s' % (
-                error, ' (kept as %s)' % aside if aside else ''))
-            return
-        held, boot = self.learner.tile_counts()
-        self.get_logger().info('checkpoint %s loaded: %d tiles, %s bootstrapped'
-                               % (path, held, boot.tolist()))
 
     def save_checkpoint(self):
         """Save the learner to ``checkpoint_path``; return (success, message)."""
@@ -505,11 +525,15 @@ class LearnerNode(SpecParameters, Node):
                                                       self._periodic_checkpoint)
 
     def _periodic_checkpoint(self):
+        self.learning.wait()
         if self.learner.stats.rank1_updates != self._saved_updates:
             self.save_checkpoint()
 
     def destroy_node(self):
-        """Checkpoint (if a path is set and anything was learned), then destroy the node."""
+        """Finish the frame being learned, checkpoint (if anything was learned), destroy."""
+        error = self.learning.close()
+        if error is not None:
+            self.get_logger().error('the last frame was not learned: %r' % error)
         if self.params.checkpoint_path and self.learner.stats.frames:
             self.save_checkpoint()
         self.time.destroy()
@@ -517,7 +541,8 @@ class LearnerNode(SpecParameters, Node):
 
     # -- diagnostics -------------------------------------------------------------------------
     def diagnostics(self):
-        """Return the learner's ``DiagnosticStatus``."""
+        """Return the learner's ``DiagnosticStatus`` (once the frame being learned is learned)."""
+        self.learning.wait()
         stats = self.learner.stats
         now = self.get_clock().now().nanoseconds
         rate = 0.0
