@@ -291,6 +291,8 @@ def test_features_waiting_for_their_pose_are_bounded(learner):
     assert int(after['frames_dropped']) == int(before['frames_dropped']) + 5 - limit
     for stamp, q, _ in frames[-2:]:  # their poses come late, in order: each is learned from
         learner.feed_pose(stamp, q)
+    # The newest waits for the learning of the one before; the executor takes it up then.
+    assert learner.spin(lambda: not learner.node.waiting and not learner.node.learning.busy)
     assert learner.values()['pending_features'] == '0'
     # The third newest got no pose within the pairing tolerance: dropped as unpaired.
     assert int(learner.values()['frames_learned']) == int(after['frames_learned']) + 2

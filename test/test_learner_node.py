@@ -5,6 +5,7 @@ WAM joint states, driven through an executor; waits have timeouts.
 """
 
 import subprocess
+import threading
 import time
 
 from conftest import node_executable, refusal_at_start
@@ -176,6 +177,38 @@ def test_features_sent_before_the_first_pose_arrived_are_dropped_without_a_warni
         assert 'before the first pose received' in logger.lines[0][1]
         assert h.node.counts['frames'] == 0
     finally:
+        h.close()
+
+
+def test_features_that_come_while_a_frame_is_learned_wait_and_are_taken_up_after_it():
+    h = Harness()
+    release = threading.Event()
+    try:
+        sent = list(frames(3))
+        for stamp_ns, q, features in sent[:1]:  # a first frame, learned
+            stamp = stamp_from_nanoseconds(stamp_ns)
+            h.joints_pub.publish(joint_state_from_positions(WAM_DH.names, q, stamp=stamp))
+            h.features_pub.publish(features_message(features, stamp))
+            assert h.spin(lambda: len(h.out['parameters']) == 1)
+        h.node.learning.wait()
+        h.node.learning.submit(release.wait, 20.0)  # a learning that lasts
+        for stamp_ns, q, features in sent[1:]:
+            stamp = stamp_from_nanoseconds(stamp_ns)
+            h.joints_pub.publish(joint_state_from_positions(WAM_DH.names, q, stamp=stamp))
+            h.features_pub.publish(features_message(features, stamp))
+        # The executor is not held up: it takes both frames and their poses, and waits.
+        assert h.spin(lambda: len(h.node.waiting) == 2 and len(h.node.poses.poses) == 3)
+        assert len(h.out['parameters']) == 1 and h.node.counts['frames'] == 1
+        release.set()  # learned: the guard condition hands the waiting frames over, in order
+        assert h.spin(lambda: len(h.out['parameters']) == 3)
+        h.node.learning.wait()
+        assert [m.header.stamp.nanosec for m in h.out['parameters']] == [
+            stamp_from_nanoseconds(s).nanosec for s, _, _ in sent]
+        values = {kv.key: kv.value for kv in h.node.diagnostics().values}
+        assert values['frames_learned'] == '3' and values['frames_dropped'] == '0'
+        assert values['pending_features'] == '0'
+    finally:
+        release.set()
         h.close()
 
 

@@ -51,6 +51,42 @@ def test_wait_returns_only_once_the_job_has_run():
     worker.close()
 
 
+def test_busy_until_the_job_has_run_then_done_is_called_on_the_worker_thread():
+    release, calls = threading.Event(), []
+    worker = Worker('test', 0, done=lambda: calls.append((worker.busy, threading.get_ident())))
+    assert not worker.busy
+    worker.submit(release.wait, 5.0)
+    assert worker.busy, 'busy from submit on'
+    release.set()
+    worker.wait()
+    assert not worker.busy
+    deadline = time.monotonic() + 5.0
+    while not calls and time.monotonic() < deadline:
+        time.sleep(0.001)
+    assert calls and calls[0][0] is False, 'done is called once the worker is no longer busy'
+    assert calls[0][1] != threading.get_ident()
+    worker.close()
+
+
+def test_an_exception_of_done_is_raised_by_the_next_wait_and_the_thread_lives_on():
+    def done():
+        raise RuntimeError('guard condition gone')
+
+    worker = Worker('test', 0, done=done)
+    worker.submit(lambda: None)
+    deadline = time.monotonic() + 5.0
+    while worker._error is None and time.monotonic() < deadline:
+        time.sleep(0.001)
+    with pytest.raises(RuntimeError, match='guard condition gone'):
+        worker.wait()
+    seen = []
+    worker.submit(seen.append, 1)
+    while not seen and time.monotonic() < deadline:
+        time.sleep(0.001)
+    assert seen == [1], 'the thread still runs jobs'
+    worker.close()
+
+
 def test_a_jobs_exception_is_raised_by_the_next_wait_and_the_worker_goes_on():
     worker = Worker('test', 0)
 

@@ -346,15 +346,20 @@ class Worker:
         The thread's name.
     niceness : int
         Added to the creator's niceness (capped at 19); 0: the same priority.
+    done : callable, optional
+        Called on the worker thread after each job, once :attr:`busy` is
+        False (e.g. a guard condition's ``trigger``: the executor then takes
+        up what waited for the job).
     """
 
-    def __init__(self, name, niceness):
+    def __init__(self, name, niceness, done=None):
         self._condition = threading.Condition()
         self._job = None       # (function, args) from submit until it has run
         self._error = None
         self._closing = False
         self.niceness = None   # the thread's niceness once it runs (None: not known)
         self._requested = niceness
+        self._done = done
         self._thread = threading.Thread(target=self._loop, name=name, daemon=True)
         self._thread.start()
 
@@ -366,6 +371,11 @@ class Worker:
                 raise RuntimeError('the worker is closed')
             self._job = (function, args)
             self._condition.notify_all()
+
+    @property
+    def busy(self):
+        """True from a job's :meth:`submit` until it has run."""
+        return self._job is not None
 
     def wait(self):
         """Return once no job is pending; raise what the last job raised."""
@@ -406,6 +416,11 @@ class Worker:
             with self._condition:
                 self._job = None
                 self._condition.notify_all()
+            if self._done is not None:
+                try:
+                    self._done()
+                except BaseException as error:  # the thread lives on for the next job
+                    self._error = error
 
 
 def lower_priority(niceness):

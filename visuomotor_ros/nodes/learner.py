@@ -126,8 +126,9 @@ class LearnerParams(KinematicsParams):
                               'min_pixel_change) over which the live prediction error is '
                               'averaged', 1, 100000)
     max_targets: int = param(64, 'features messages with more targets are refused', 1, 10000)
-    waiting_frames: int = param(3, 'features messages kept waiting for their hand pose (in '
-                                'stamp order; beyond it the oldest is dropped, counted as '
+    waiting_frames: int = param(3, 'features messages kept waiting for their hand pose or '
+                                'for the learning of the frame before (in stamp order; '
+                                'beyond it the oldest is dropped, counted as '
                                 'frames_dropped)', 1, 100)
     learning_niceness: int = param(10, 'the learning of a frame, once its parameters are '
                                    'published, runs on a thread this much nicer than the '
@@ -320,7 +321,11 @@ class LearnerNode(SpecParameters, Node):
         self._load_checkpoint()
         # Learning follows the parameters on its own thread; every callback that touches
         # the learner, self.previous or self.errors first waits for it (self.learning.wait).
-        self.learning = Worker('learning', p.learning_niceness)
+        # Features that come meanwhile wait in self.waiting; once the frame is learned the
+        # guard condition has the executor take them up (_try_waiting).
+        self.newest_taken = None  # stamp (ns) of the newest frame handed to the learning
+        self.learned = self.create_guard_condition(self._try_waiting)
+        self.learning = Worker('learning', p.learning_niceness, self.learned.trigger)
         self.add_post_set_parameters_callback(self._apply_parameters)
         self.time = TimeGuard(self, p.time_jump_threshold, self._on_time_jump)
         self.parameters_pub = self.create_publisher(PointCloud2, p.parameters_topic, 10)
@@ -368,8 +373,8 @@ class LearnerNode(SpecParameters, Node):
             self._refuse('future_stamp', stamp, 'stamp ahead of the clock (sent before a time '
                          'jump?)')
             return
-        self.learning.wait()
-        newest = max([stamp - 1] + [f[0] for f in [self.previous, *self.waiting] if f])
+        taken = [] if self.newest_taken is None else [self.newest_taken]
+        newest = max([stamp - 1] + taken + [f[0] for f in self.waiting])
         if stamp <= newest:
             self._refuse('out_of_order', stamp, 'not newer than the last frame (%d ns)' % newest)
             return
@@ -387,7 +392,7 @@ class LearnerNode(SpecParameters, Node):
         self.learning.wait()
         self.poses.poses.clear()
         self.waiting.clear()
-        self.previous = None
+        self.previous = self.newest_taken = None
         self.learner.clear_queue()
         self.log.warn('time_jumps', 'time jumped back (%s): pose buffer, waiting features and '
                       'the queue of visited states cleared, the model kept' % reason)
@@ -405,7 +410,7 @@ class LearnerNode(SpecParameters, Node):
         self.learning.wait()
         self.learner.reset()
         self.errors.clear()
-        self.previous = None
+        self.previous = self.newest_taken = None
         self.waiting.clear()
         response.success, response.message = True, 'learner reset'
         self.get_logger().info('learner reset: every tile and the queue forgotten')
@@ -420,12 +425,14 @@ class LearnerNode(SpecParameters, Node):
     def _try_waiting(self):
         """Learn from the waiting features, oldest first, while their hand poses are known.
 
+        Nothing is taken while a frame is being learned: the learning thread's
+        guard condition (``self.learned``) calls this again once it is learned.
         A frame whose pose is not stored yet first takes every pose already
         received (:func:`poses.next_paired`, :meth:`PoseBuffer.drain`): the
         executor alone hands over one per wait, so the poses of a learner busy
         for longer than a frame would lag its features by more and more frames.
         """
-        while True:
+        while not self.learning.busy:
             paired = next_paired(self.waiting, self.poses)
             if paired is None:
                 return  # nothing waits, or the oldest features wait for their pose still
@@ -453,6 +460,7 @@ class LearnerNode(SpecParameters, Node):
         if self.previous is not None and stamp <= self.previous[0]:
             self.learner.clear_queue()  # time went back: the queue's poses are void
             self.previous = None
+        self.newest_taken = stamp
         ros_stamp = stamp_from_nanoseconds(stamp)
         ids, rows, mistracked = parameter_rows(self.learner, features, pose)
         # Serialized here (table_bytes): rclpy would convert a PointField object per field.
