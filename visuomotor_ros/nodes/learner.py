@@ -541,7 +541,10 @@ class LearnerNode(SpecParameters, Node):
         """Finish the frame being learned, checkpoint (if anything was learned), destroy."""
         error = self.learning.close()
         if error is not None:
-            self.get_logger().error('the last frame was not learned: %r' % error)
+            # A publish interrupted by the shutdown (SIGINT) is not reported, as in run().
+            report = self.get_logger().error if self.context.ok() else self.get_logger().info
+            report('the learning of the last frame ended in an error%s: %r' % (
+                '' if self.context.ok() else ' (the node was shutting down)', error))
         if self.params.checkpoint_path and self.learner.stats.frames:
             self.save_checkpoint()
         self.time.destroy()
