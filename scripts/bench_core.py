@@ -6,7 +6,7 @@ Prints a table and writes ``results/bench_core.json``. Figures:
 - kernel: ``RLSBank.update`` on blocks shaped as the learner makes them
   (128 tiles x 16 rows, and plain rank-1 calls of 256 tiles x 1 row), on a
   bank of the learner's default size: the median of KERNEL_TRIALS timings
-  of 200 calls each (all in ``kernel_trials``);
+  of KERNEL_CALLS calls each (all in ``kernel_trials``);
 - hot path: ``VisuomotorLearner.observe`` in steady state on the synthetic rig
   (32 tilings x 2 cameras, 36 parameters, 4 targets), all its work (pairing,
   tile lookup, bootstrap of new tiles, rank-1 updates) divided by the rank-1
@@ -68,8 +68,9 @@ from visuomotor_ros.core.learner import VisuomotorLearner  # noqa: E402
 PAPER_US = 10.0
 FRAME_S = 1.0 / 30.0
 PAPER_BUDGET = 3000
-#: Timings of the RLS kernel, each of 200 calls; the report takes their median.
+#: Timings of the RLS kernel, each of KERNEL_CALLS calls; the report takes their median.
 KERNEL_TRIALS = 5
+KERNEL_CALLS = 200
 BUDGET_GOAL = 30000
 BUDGETS = (3000, 6000, 12000, 18000, 24000, 30000, 36000, 48000)
 #: observe()'s stages of the tiles: (name, dotted attribute path of the object, method)
@@ -85,8 +86,9 @@ def bench_kernel(capacity, tiles, rows, repeats, rng, trials=KERNEL_TRIALS):
     """Return microseconds per rank-1 row of RLSBank.update for blocks (tiles, rows).
 
     ``trials`` timings of ``repeats`` calls each, every call on ``tiles``
-    random slots of the bank: returns the median trial and all of them (a
-    single short timing on this shared machine moves by 10-30 % between runs).
+    random slots of the bank: returns the median trial, all of them (a
+    single short timing on this shared machine moves by 10-30 % between runs)
+    and the rank-1 updates a trial made.
     """
     bank = rls.RLSBank(capacity)
     slots = np.arange(capacity)
@@ -101,7 +103,7 @@ def bench_kernel(capacity, tiles, rows, repeats, rng, trials=KERNEL_TRIALS):
         for picked in chosen:
             count += bank.update(picked, A, e)
         times.append((time.perf_counter() - start) / count * 1e6)
-    return float(np.median(times)), times
+    return float(np.median(times)), times, count
 
 
 def synthetic_stream(count, seed):
@@ -359,8 +361,8 @@ def main():
     print('kernels: compilation (empty numba cache) and cached import ...', flush=True)
     compiled = compile_seconds()
     print('kernel: RLSBank.update on a 16384-tile bank ...', flush=True)
-    block, block_trials = bench_kernel(16384, 128, 16, 200, rng)
-    single, single_trials = bench_kernel(16384, 256, 1, 200, rng)
+    block, block_trials, block_updates = bench_kernel(16384, 128, 16, KERNEL_CALLS, rng)
+    single, single_trials, _ = bench_kernel(16384, 256, 1, KERNEL_CALLS, rng)
     print('solve_transform, 6 targets ...', flush=True)
     solve = solve_ms()
     print('hot path: VisuomotorLearner.observe, steady state ...', flush=True)
@@ -374,7 +376,7 @@ def main():
         'kernel_block_us_per_update': block,
         'kernel_rank1_us_per_update': single,
         'kernel_trials': {'blocks': block_trials, 'single_rows': single_trials,
-                          'updates_per_trial_blocks': 200 * 128 * 16},
+                          'updates_per_trial_blocks': block_updates},
         'kernel_learner_us_per_update': hot['stages']['updates']['us_per_update'],
         'compile': compiled,
         'solve_ms_6_targets': solve,
