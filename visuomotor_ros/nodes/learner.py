@@ -542,9 +542,12 @@ class LearnerNode(SpecParameters, Node):
         error = self.learning.close()
         if error is not None:
             # A publish interrupted by the shutdown (SIGINT) is not reported, as in run().
-            report = self.get_logger().error if self.context.ok() else self.get_logger().info
-            report('the learning of the last frame ended in an error%s: %r' % (
-                '' if self.context.ok() else ' (the node was shutting down)', error))
+            if self.context.ok():
+                self.get_logger().error('the learning of the last frame ended in an error: %r'
+                                        % error)
+            else:
+                self.get_logger().info('the learning of the last frame ended in an error (the '
+                                       'node was shutting down): %r' % error)
         if self.params.checkpoint_path and self.learner.stats.frames:
             self.save_checkpoint()
         self.time.destroy()
