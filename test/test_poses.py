@@ -16,8 +16,8 @@ import pytest
 from visuomotor_ros.conversions import joint_state_from_positions, stamp_from_nanoseconds
 from visuomotor_ros.core.kinematics import forward_kinematics, WAM_DH, WAM_READY
 from visuomotor_ros.nodes.common import RateLimitedLogger
-from visuomotor_ros.nodes.poses import (KinematicsParams, next_paired, PoseBuffer,
-                                        take_pending)
+from visuomotor_ros.nodes.poses import (KinematicsParams, nearest_pose, next_paired,
+                                        PoseBuffer, take_pending)
 
 MS = 1_000_000
 
@@ -175,3 +175,33 @@ def test_lookup_received_drains_only_when_the_pose_is_not_stored_yet():
     pose, status = buffer.lookup_received(100 * MS)
     assert status == 'ok' and pose.shape == (4, 4) and buffer.drained == 2
     assert buffer.lookup_received(200 * MS) == (None, 'wait'), 'not received: still waits'
+
+
+def test_nearest_pose_takes_the_exact_stamp_else_the_nearest_within_the_tolerance():
+    # Seeded random stamps and queries; the scan over all poses (numpy's argmin, the first of
+    # equally near) is the reference. Most queries are exact stamps (as in the graph).
+    rng = np.random.default_rng(5)
+    reached = {'exact': 0, 'nearest': 0, 'none': 0}
+    for _ in range(300):
+        stamps = [int(s) for s in rng.choice(10 ** 6, size=int(rng.integers(1, 20)),
+                                             replace=False)]
+        poses = {s: np.eye(4) * (k + 1) for k, s in enumerate(stamps)}
+        exact = bool(rng.random() < 0.5)
+        stamp = int(rng.choice(stamps)) if exact else int(rng.integers(-1000, 10 ** 6 + 1000))
+        tolerance = int(rng.integers(0, 200_000))
+        gaps = np.abs(np.array(stamps) - stamp)
+        k = int(np.argmin(gaps))
+        expected = None if gaps[k] > tolerance else (stamps[k], poses[stamps[k]])
+        found = nearest_pose(poses, stamp, tolerance)
+        if expected is None:
+            assert found is None
+            reached['none'] += 1
+        else:
+            assert found[0] == expected[0] and found[1] is expected[1]
+            reached['exact' if gaps[k] == 0 else 'nearest'] += 1
+    print('nearest_pose cases reached: %s of 300' % reached)
+    assert min(reached.values()) >= 30
+    # Of two equally near, the first received; an empty buffer has none.
+    assert nearest_pose({10: 'a', 30: 'b'}, 20, 10) == (10, 'a')
+    assert nearest_pose({30: 'b', 10: 'a'}, 20, 10) == (30, 'b')
+    assert nearest_pose({}, 20, 10) is None

@@ -44,7 +44,7 @@ from visuomotor_ros.core.learner import VisuomotorLearner
 from visuomotor_ros.experiments.harness import Progress
 from visuomotor_ros.interfaces import features_from_message, PARAMETERS, table_from_message
 from visuomotor_ros.nodes.learner import learner_config, LearnerParams
-from visuomotor_ros.nodes.poses import dh_table_from_params, hand_pose_from_message
+from visuomotor_ros.nodes.poses import dh_table_from_params, hand_pose_from_message, nearest_pose
 from visuomotor_ros.recording import read_messages
 
 FRAME_SOURCES = ('auto', 'learned', 'features')
@@ -87,7 +87,7 @@ class PoseTrack:
 
     def __init__(self, params):
         self.params, self.dh = params, dh_table_from_params(params)
-        self.stamps, self.poses = [], []
+        self.poses = {}  # stamp (ns) -> pose (4, 4), the first of a stamp kept
         self.refused = 0
 
     def add(self, message):
@@ -97,18 +97,12 @@ class PoseTrack:
         except InvalidMessage:
             self.refused += 1
             return
-        self.stamps.append(nanoseconds_from_stamp(message.header.stamp))
-        self.poses.append(pose)
+        self.poses.setdefault(nanoseconds_from_stamp(message.header.stamp), pose)
 
     def lookup(self, stamp):
         """Return the pose (4, 4) nearest ``stamp`` (ns) within ``pair_tolerance``, or None."""
-        if not self.stamps:
-            return None
-        stamps = np.asarray(self.stamps)
-        k = int(np.argmin(np.abs(stamps - stamp)))
-        if abs(stamps[k] - stamp) > int(self.params.pair_tolerance * 1e9):
-            return None
-        return self.poses[k]
+        found = nearest_pose(self.poses, stamp, int(self.params.pair_tolerance * 1e9))
+        return None if found is None else found[1]
 
 
 def frames_from_bag(path, params, source='auto', parameters_topic=None, features_topic=None,

@@ -159,6 +159,25 @@ def next_paired(waiting, buffer):
     return waiting.popleft(), pose, status
 
 
+def nearest_pose(poses, stamp, tolerance):
+    """Return ``(stamp, pose)`` of the pose nearest ``stamp`` (ns) within ``tolerance`` (ns).
+
+    ``poses`` is ``{stamp ns: pose}`` in the order received; of two equally
+    near, the first received. None when none is that near. A pose of exactly
+    ``stamp`` (the bridge stamps a frame's pose and images alike) is found
+    without a scan.
+    """
+    pose = poses.get(stamp)
+    if pose is not None:
+        return stamp, pose
+    if not poses:
+        return None
+    nearest = min(poses, key=lambda s: abs(s - stamp))
+    if abs(nearest - stamp) > tolerance:
+        return None
+    return nearest, poses[nearest]
+
+
 class PoseBuffer:
     """Hand poses by stamp (ns), from joint states (FK) or pose messages, for pairing.
 
@@ -281,11 +300,9 @@ class PoseBuffer:
         or 'missing' (poses around ``stamp`` exist, none close enough).
         """
         tolerance = int(self.params.pair_tolerance * 1e9)
-        if not self.poses:
-            return None, 'wait'
-        nearest = min(self.poses, key=lambda s: abs(s - stamp))
-        if abs(nearest - stamp) <= tolerance:
-            return self.poses[nearest], 'ok'
-        if max(self.poses) < stamp + tolerance:
+        found = nearest_pose(self.poses, stamp, tolerance)
+        if found is not None:
+            return found[1], 'ok'
+        if not self.poses or max(self.poses) < stamp + tolerance:
             return None, 'wait'
         return None, 'missing'
