@@ -55,6 +55,7 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.parameter import Parameter
 
+from visuomotor_ros.nodes.executor import DirectExecutor
 from visuomotor_ros.servoing import check_box
 
 #: Element types of array parameters, for declaring an empty default.
@@ -573,6 +574,9 @@ class TimeGuard:
 def run(node_factory, args=None):
     """Run the node ``node_factory()`` until SIGINT: the jazzy ``main()`` idiom.
 
+    The node spins in a :class:`~visuomotor_ros.nodes.executor.DirectExecutor`
+    (rclpy's single-threaded executor, its plain callbacks called directly).
+
     A node refusing its parameters at start-up (``ParameterException`` or
     ``ValueError`` from its constructor) prints why and exits with code 2.
     SIGINT and an external shutdown end the spin quietly (exit code 0); an
@@ -606,8 +610,10 @@ def run(node_factory, args=None):
         sys.stderr.write('%s: refused to start: %s\n' % (name, error))
         rclpy.try_shutdown()
         sys.exit(2)
+    executor = DirectExecutor(context=node.context)
+    executor.add_node(node)
     try:
-        rclpy.spin(node)
+        executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except Exception:
@@ -615,4 +621,5 @@ def run(node_factory, args=None):
             raise
     finally:
         node.destroy_node()
+        executor.shutdown()
         rclpy.try_shutdown()
