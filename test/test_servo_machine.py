@@ -149,9 +149,9 @@ TABLE = {
                   (Phase.IDLE, None, 'idle/idle', ())),
     'idle tick in servo mode, no goal': (
         initial_state, Tick(), {}, (Phase.HOLDING, None, 'holding/no_goal', ('no_goal',))),
-    'idle tick in explore mode, no hand pose': (
-        initial_state, Tick(), dict(params=EXPLORE), (Phase.HOLDING, None, 'holding/no_pose',
-                                                      ('no_pose',))),
+    'idle tick in explore mode, no hand pose yet (a wait)': (
+        initial_state, Tick(), dict(params=EXPLORE), (Phase.HOLDING, None, 'holding/pose_wait',
+                                                      ())),
     'idle tick in explore mode: home goal out': (
         initial_state, Tick(), dict(params=EXPLORE, newest=HOME),
         (Phase.MOVING, 'exploration', 'moving/moving', ())),

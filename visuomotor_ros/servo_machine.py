@@ -586,8 +586,9 @@ def _explore(s, i, out):
     p, now = i.params, i.now
     if s.explorer is None:
         home = _home(p, i.newest_pose)
-        if home is None:
-            return _hold(s, p, out, 'no_pose')
+        if home is None:  # no hand pose yet (start-up, a clock jump back): a wait
+            return _hold(s, p, out, 'pose_wait', 'no hand pose received yet: the exploration '
+                         'starts from the newest one')
         s = _replace(s, explorer=Explorer(home, p.explore_max_rotation,
                                           p.explore_max_translation, p.explore_seed,
                                           p.explore_home_every), explore_view=None)
