@@ -326,7 +326,7 @@ def features_from_message(message, width=None, height=None):
     finite_values('features', values)
     if width is not None and height is not None and len(values):
         check_in_image(values, width, height, 'feature')
-    return {int(i): v for i, v in zip(ids, values)}
+    return dict(zip(ids.tolist(), values))
 
 
 def check_in_image(states, width, height, what):
@@ -335,9 +335,9 @@ def check_in_image(states, width, height, what):
     Raises :class:`~visuomotor_ros.conversions.InvalidMessage` 'outside_image'
     (a ``ValueError``) naming ``what`` (e.g. 'feature').
     """
-    x, y = states[:, 0::2], states[:, 1::2]
-    if np.any(x < -0.5) or np.any(x > width - 0.5) or np.any(y < -0.5) \
-            or np.any(y > height - 0.5):
+    # -0.5 <= x <= width - 0.5 (y: height) as one comparison: |x - (width - 1) / 2| <= width / 2
+    half = np.array([width, height, width, height], dtype=np.float64) / 2.0
+    if np.any(np.abs(states - (half - 0.5)) > half):
         raise InvalidMessage('outside_image', '%s coordinates outside the %dx%d images'
                              % (what, width, height))
 

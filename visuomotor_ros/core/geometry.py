@@ -83,7 +83,7 @@ def invert_transform(E):
     inverse = np.zeros_like(E)
     Rt = np.swapaxes(E[..., :3, :3], -1, -2)
     inverse[..., :3, :3] = Rt
-    inverse[..., :3, 3] = -np.einsum('...ij,...j->...i', Rt, E[..., :3, 3])
+    inverse[..., :3, 3:] = -(Rt @ E[..., :3, 3:])   # matmul: no einsum parse per call
     inverse[..., 3, 3] = 1.0
     return inverse
 

@@ -83,7 +83,7 @@ def linear_system(thetas, current, goal):
                                    for a in (thetas, current, goal)))
 
 
-def linear_solution(thetas, current, goal, weights):
+def linear_solution(thetas, current, goal, weights, row_weights=None):
     """Return the rigid motion nearest to the linear least-squares solution, or None.
 
     Solves the column-scaled, weighted system of :func:`linear_system` for
@@ -91,9 +91,11 @@ def linear_solution(thetas, current, goal, weights):
     (``kernels.solver_start``: one compiled pass, Jacobi SVDs of the system
     and of the block). Returns ``None`` when the system is rank deficient
     (fewer than 4 non-coplanar targets). ``thetas`` (n, 2, 36), ``current``,
-    ``goal`` (n, 4), ``weights`` (n,).
+    ``goal`` (n, 4), ``weights`` (n,); ``row_weights`` (4 n,), if given, their square roots
+    per coordinate (:func:`check_image_rank` returns them).
     """
-    row_weights = np.sqrt(np.repeat(np.asarray(weights, dtype=np.float64), 4))
+    if row_weights is None:
+        row_weights = np.sqrt(np.repeat(np.asarray(weights, dtype=np.float64), 4))
     H, ok = kernels.solver_start(*(np.ascontiguousarray(a, dtype=np.float64)
                                    for a in (thetas, current, goal)), row_weights,
                                  RANK_TOLERANCE)
@@ -192,7 +194,7 @@ def solve_transform(thetas, current, goal, weights=None, loss='linear', scale=1.
         thetas, current, goal, weights))
     check_solver_options(thetas, loss, scale)
     row_weights = check_image_rank(thetas, current, goal, weights)
-    start = linear_solution(thetas, current, goal, weights)
+    start = linear_solution(thetas, current, goal, weights, row_weights)
     return kernels.solver_solve(thetas, current, goal, row_weights,
                                 np.eye(4) if start is None else np.ascontiguousarray(start),
                                 start is not None, LOSSES.index(loss), float(scale),
