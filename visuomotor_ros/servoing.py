@@ -8,6 +8,7 @@ hand frame (``E_goal = E_S @ D``). The servo's control step follows Sec. VI:
 """
 
 from dataclasses import dataclass, field
+import math
 
 import numpy as np
 
@@ -67,7 +68,7 @@ def limit_motion(D, max_translation, max_rotation, check=True):
     rotvec = rotvec_from_rotation(D[:3, :3])
     t = D[:3, 3]
     scale = 1.0
-    distance, angle = np.linalg.norm(t), np.linalg.norm(rotvec)
+    distance, angle = math.sqrt(t @ t), math.sqrt(rotvec @ rotvec)   # np.linalg.norm's bits
     if distance > max_translation:
         scale = min(scale, max_translation / distance)
     if angle > max_rotation:
@@ -190,8 +191,8 @@ def _target_errors(current, goal):
     ids = sorted(set(current) & set(goal))
     if not ids:
         return ids, np.empty(0)
-    return ids, np.abs(np.array([np.asarray(current[i], float) for i in ids])
-                       - np.array([np.asarray(goal[i], float) for i in ids])).mean(axis=1)
+    return ids, np.abs(np.array([current[i] for i in ids], dtype=float)
+                       - np.array([goal[i] for i in ids], dtype=float)).mean(axis=1)
 
 
 @dataclass(frozen=True)
@@ -377,16 +378,20 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
                          % (len(ids), min_targets), error, **seen)
     if verdict.converged:
         return ServoStep('converged', converged_detail(verdict, tolerance), error, **seen)
-    used = [i for i in ids if parameters[i][1] >= confidence_threshold
-            and np.isfinite(parameters[i][2]).all()]
+    # One array of the common targets' parameters, one finiteness test for all of them.
+    every = np.array([parameters[i][2] for i in ids], dtype=float).reshape(len(ids), 2, 36)
+    finite = np.isfinite(every).all(axis=(1, 2)).tolist()
+    kept = [k for k, i in enumerate(ids) if parameters[i][1] >= confidence_threshold
+            and finite[k]]
+    used = [ids[k] for k in kept]
     if len(used) < min_targets:
         worst = min(parameters[i][1] for i in ids)
         return ServoStep('low_confidence', '%d of %d targets reach confidence %.3g (lowest '
                          '%.3g)' % (len(used), len(ids), confidence_threshold, worst), error,
                          **seen)
-    thetas = np.stack([parameters[i][2] for i in used])
-    states = np.stack([current[i] for i in used])
-    goals = np.stack([np.asarray(goal[i], float) for i in used])
+    thetas = every[kept]
+    states = np.array([current[i] for i in used], dtype=float)
+    goals = np.array([goal[i] for i in used], dtype=float)
     try:
         H, residual = solve_transform(thetas, states, goals, loss=loss, scale=scale)
     except ValueError as exc:

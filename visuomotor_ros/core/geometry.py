@@ -5,6 +5,8 @@ coordinates in frame B to coordinates in frame A. Quaternions are ``(x, y, z,
 w)``, as in ``geometry_msgs/Quaternion``.
 """
 
+import math
+
 import numpy as np
 
 RIGID_TOLERANCE = 1e-6
@@ -26,7 +28,7 @@ def check_finite(name, value, shape=None):
                 want is not None and have != want for have, want in zip(array.shape, shape)):
             wanted = str(tuple('n' if s is None else s for s in shape)).replace("'", '')
             raise ValueError('%s must have shape %s, got %s' % (name, wanted, array.shape))
-    if not np.all(np.isfinite(array)):
+    if not np.isfinite(array).all():
         raise ValueError('%s contains NaN or Inf' % name)
     return array
 
@@ -49,10 +51,16 @@ def check_transform(E, name='H', tolerance=RIGID_TOLERANCE):
     if np.abs(E[3] - _BOTTOM).max() > tolerance:
         raise ValueError('%s is not a rigid transform: bottom row must be [0, 0, 0, 1]' % name)
     R = E[:3, :3]
-    if np.abs(R.T @ R - _EYE3).max() > tolerance or np.linalg.det(R) < 0.0:
+    if np.abs(R.T @ R - _EYE3).max() > tolerance or _det3(R) < 0.0:
         raise ValueError('%s is not a rigid transform: its rotation block is not a proper '
                          'rotation (orthonormal, det +1)' % name)
     return E
+
+
+def _det3(R):
+    """Return the determinant of a 3 x 3 ``R``, from its rows (no LU: only its sign is read)."""
+    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
 def check_transforms(E, name='H', tolerance=RIGID_TOLERANCE):
@@ -114,7 +122,7 @@ def rotvec_from_rotation(R):
     R = np.asarray(R, dtype=np.float64)
     axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
     cos_angle = (np.trace(R) - 1.0) / 2.0
-    angle = np.arctan2(np.linalg.norm(axis) / 2.0, cos_angle)
+    angle = np.arctan2(math.sqrt(axis @ axis) / 2.0, cos_angle)   # np.linalg.norm's bits
     if angle < 1e-6:
         return 0.5 * axis
     if cos_angle < -0.5:
