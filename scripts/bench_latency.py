@@ -22,9 +22,9 @@ Figures (wall time, this process's clock at publish and at receipt):
   (median) and 10 ms (p90),
 - the transport floor (``floor_ms``): both figures through two stand-in
   processes that answer at once with prebuilt serialized messages of the
-  same sizes (``rclpy.spin``, the same topics, taken raw as the nodes take
-  them), measured first in the same run: what DDS and rclpy's executors
-  take without any work of the nodes.
+  same sizes (the nodes' ``DirectExecutor``, the same topics, taken raw as
+  the nodes take them), measured first in the same run: what DDS and the
+  nodes' executor take without any work of the nodes.
 
 ``--stages`` measures instead, in this process and without DDS, what each
 node does on the path (the same functions in the same order: the learner's
@@ -149,8 +149,8 @@ def relay(kind, targets):
 
     The transport floor of the path (``floor_ms`` in the report): the same
     topics, messages of the same sizes (``targets`` rows of PARAMETERS) and
-    the same executor (``rclpy.spin``) as the real nodes, each message taken
-    serialized and answered at once with prebuilt bytes.
+    the same executor as the real nodes (their ``DirectExecutor``), each
+    message taken serialized and answered at once with prebuilt bytes.
     """
     import rclpy
     from geometry_msgs.msg import PoseStamped
@@ -159,6 +159,7 @@ def relay(kind, targets):
     from rclpy.serialization import serialize_message
     from sensor_msgs.msg import PointCloud2
     from visuomotor_ros.interfaces import PARAMETERS, table_bytes
+    from visuomotor_ros.nodes.executor import DirectExecutor
 
     rclpy.init()
     node = rclpy.create_node('bench_latency_relay_' + kind)
@@ -175,18 +176,22 @@ def relay(kind, targets):
         topic, depth = 'visuomotor/parameters', 5
     node.create_subscription(PointCloud2, topic, lambda data: publisher.publish(answer_bytes),
                              QoSProfile(depth=depth), raw=True)
+    executor = DirectExecutor()   # the nodes' executor
+    executor.add_node(node)
     try:
-        rclpy.spin(node)
+        executor.spin()
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
         node.destroy_node()
+        executor.shutdown()
         rclpy.try_shutdown()
 
 
 def floor(probe, samples, features, gap):
     """Return the features -> goal and features -> parameters times (ms) through relays."""
     from visuomotor_ros.conversions import stamp_from_nanoseconds
+    from visuomotor_ros.graph_demo import stop_process
     from visuomotor_ros.interfaces import features_message
     from visuomotor_ros.launch_params import launched_environment
     processes = [subprocess.Popen([sys.executable, os.path.abspath(__file__), '--relay', kind,
@@ -212,9 +217,7 @@ def floor(probe, samples, features, gap):
             time.sleep(gap)
     finally:
         for process in processes:
-            process.send_signal(signal.SIGINT)
-        for process in processes:
-            process.wait(timeout=20)
+            stop_process(process, 20.0)   # killed if stuck in its shutdown
     return goal, parameters
 
 
@@ -225,6 +228,7 @@ def run(samples, budget, seed, output, gap=0.3):
     from visuomotor_ros.conversions import (pose_stamped_from_transform,
                                             stamp_from_nanoseconds, transform_from_pose_stamped)
     from visuomotor_ros.core import geometry
+    from visuomotor_ros.graph_demo import stop_process
     from visuomotor_ros.interfaces import features_message, format_stamp, status_message
     from visuomotor_ros.launch_params import launched_environment
 
@@ -302,8 +306,8 @@ def run(samples, budget, seed, output, gap=0.3):
         node.destroy_node()
         rclpy.try_shutdown()
         for process in processes.values():
-            process.send_signal(signal.SIGINT)
-        codes = {name: process.wait(timeout=20) for name, process in processes.items()}
+            process.send_signal(signal.SIGINT)   # all at once, then each waited for
+        codes = {name: stop_process(process, 20.0) for name, process in processes.items()}
         for stream in logs.values():
             stream.close()
     if not latencies:

@@ -134,15 +134,7 @@ class Graph:
 
     def stop(self, name, timeout=30.0):
         """SIGINT node ``name``; return its exit code (None if it had to be killed)."""
-        process = self.processes[name]
-        if process.poll() is None:
-            process.send_signal(signal.SIGINT)
-        try:
-            code = process.wait(timeout=timeout)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()
-            code = None
+        code = stop_process(self.processes[name], timeout)
         self.logs[name].close()
         return code
 
@@ -155,6 +147,22 @@ class Graph:
             if not self.logs[name].closed:
                 codes[name] = self.stop(name)
         return codes
+
+
+def stop_process(process, timeout=30.0):
+    """SIGINT ``process`` (a ``subprocess.Popen``) if it runs; return its exit code.
+
+    A process still running ``timeout`` s later is killed, and None returned
+    (a node stuck in its shutdown must not outlive the run that started it).
+    """
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+    try:
+        return process.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        process.kill()
+        process.wait()
+        return None
 
 
 def log_problems(text):
