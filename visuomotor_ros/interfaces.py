@@ -69,7 +69,8 @@ def _table_rows(fields, ids, values):
     """
     ids = np.asarray(ids, dtype=np.int64).reshape(-1)
     values = np.asarray(values, dtype=np.float64).reshape(len(ids), len(fields) - 1)
-    if np.any(ids < 0) or len(np.unique(ids)) != len(ids):
+    listed = ids.tolist()
+    if listed and min(listed) < 0 or len(set(listed)) != len(listed):
         raise ValueError('target ids must be distinct and non-negative')
     table = np.empty(len(ids), dtype=_layout(fields))
     table['id'] = ids
@@ -151,7 +152,9 @@ class PackedLayout:
                          + b'\x00' * 3 + b'\xff' * 4)
         self.block = b''.join(parts)
         self.mask = np.frombuffer(b''.join(masks), dtype=np.uint8)
-        self._block = np.frombuffer(self.block, dtype=np.uint8)
+        # The block and its mask as integers: one AND and one comparison check a message's.
+        self._block = int.from_bytes(self.block, 'little')
+        self._mask = int.from_bytes(self.mask.tobytes(), 'little')
         self.dtype = _layout(self.fields)
         self.point_step = self.dtype.itemsize
         self.offsets = np.array([f.offset for f in self.point_fields], dtype=np.int64)
@@ -160,8 +163,8 @@ class PackedLayout:
         """Return whether the bytes of ``view`` (memoryview) from ``at`` hold this field block."""
         if len(view) < at + len(self.block):
             return False
-        got = np.frombuffer(view, dtype=np.uint8, count=len(self.block), offset=at)
-        return bool(np.array_equal(got & self.mask, self._block))
+        got = int.from_bytes(view[at:at + len(self.block)], 'little')
+        return got & self._mask == self._block
 
 
 def packed_layout(fields):
@@ -321,12 +324,13 @@ def features_from_message(message, width=None, height=None):
     for coordinates outside the images.
     """
     ids, values = table_from_message(message, STEREO_FEATURES)
-    if len(np.unique(ids)) != len(ids):
+    listed = ids.tolist()
+    if len(set(listed)) != len(listed):
         raise InvalidMessage('duplicate_ids', 'features hold duplicate target ids')
     finite_values('features', values)
     if width is not None and height is not None and len(values):
         check_in_image(values, width, height, 'feature')
-    return dict(zip(ids.tolist(), values))
+    return dict(zip(listed, values))
 
 
 def check_in_image(states, width, height, what):
@@ -351,7 +355,8 @@ def parameters_from_message(message, width=None, height=None):
     without an estimate and is allowed: such a target is not used).
     """
     ids, values = table_from_message(message, PARAMETERS)
-    if len(np.unique(ids)) != len(ids):
+    listed = ids.tolist()
+    if len(set(listed)) != len(listed):
         raise ValueError('parameters hold duplicate target ids')
     states, confidence = values[:, :4], values[:, 4]
     if not np.all(np.isfinite(states)):
@@ -365,7 +370,7 @@ def parameters_from_message(message, width=None, height=None):
         raise ValueError('parameters contain Inf')
     thetas = values[:, 9:].reshape(len(ids), 2, 36)
     return {i: (state, c, theta) for i, state, c, theta in zip(
-        ids.tolist(), states.copy(), confidence.tolist(), thetas)}
+        listed, states.copy(), confidence.tolist(), thetas)}
 
 
 def predicted_after(parameters, goal, motion):

@@ -209,10 +209,14 @@ def parameter_rows(learner, features, pose=None):
         tiles = np.reshape([c.tiles for c in confidences], (len(ids), 2))
         wrong = (np.zeros(len(ids), dtype=bool) if pose is None
                  else mistracked_targets(learner, ids, states, pose))
-    # PARAMETERS' columns: state, confidence, tiles, sigma_px, theta (one copy)
-    rows = np.concatenate([states, np.where(wrong, 0.0, value)[:, None], tiles, sigma_px,
-                           theta.reshape(len(ids), 2 * 36)], axis=1)
-    return ids, rows, [i for i, w in zip(ids, wrong) if w]
+    # PARAMETERS' columns: state, confidence (0 if mis-tracked), tiles, sigma_px, theta
+    rows = np.empty((len(ids), 81))
+    rows[:, :4], rows[:, 4], rows[:, 5:7], rows[:, 7:9] = states, value, tiles, sigma_px
+    rows[:, 9:] = theta.reshape(len(ids), 2 * 36)
+    flagged = [i for i, w in zip(ids, wrong.tolist()) if w]
+    if flagged:
+        rows[wrong, 4] = 0.0
+    return ids, rows, flagged
 
 
 def rejection_values(counts, time_jumps):
