@@ -36,11 +36,16 @@ with ``servo_step`` and ``solve_transform`` in it, the goal message's bytes
 (``pose_stamped_bytes``: the node publishes them serialized)), in CPU time of this thread
 (``time.thread_time``, what a shared machine inflates least) and wall time,
 median / p90 per stage; the learning of each frame follows its parameters, as
-in the node, but is not on the path.
+in the node, but is not on the path. Run back to back, the stages are warm;
+``--idle S`` sleeps S seconds before each frame, as a node waits for its next
+message: a core left idle loses its caches (and a virtual machine's core may
+be given to another), and what the path costs then, cold, is what it costs in
+the graph.
 
 Usage: ``python scripts/bench_latency.py [--samples N] [--budget B] [--quick]
-[--stages] [--results DIR]``; writes ``bench_latency.json`` (``--stages``:
-``bench_latency_stages.json``) and appends one line per run to
+[--stages [--idle S]] [--results DIR]``; writes ``bench_latency.json``
+(``--stages``: ``bench_latency_stages.json``, with ``--idle``
+``bench_latency_stages_idle.json``) and appends one line per run to
 ``bench_latency_history.jsonl`` in ``--results`` (default ``results/``; ``--quick``,
 a smoke run of 10 samples, writes to a temporary folder unless ``--results`` is given).
 """
@@ -380,8 +385,12 @@ PATH = ('learner: take features (unpack_table)', 'learner: features_from_message
         'servo: goal serialized (pose_stamped_bytes)')
 
 
-def stages(samples, budget, seed, output, gap=0.3):
-    """Time each node's work on the path in-process (no DDS); return the report."""
+def stages(samples, budget, seed, output, gap=0.3, idle=0.0):
+    """Time each node's work on the path in-process (no DDS); return the report.
+
+    ``idle`` (s): the thread sleeps that long before each frame, as a node waits
+    for its next message (a core that idles loses its caches: the cold figures).
+    """
     from rclpy.serialization import serialize_message
     from visuomotor_ros.conversions import pose_stamped_bytes, stamp_from_nanoseconds
     from visuomotor_ros.core import geometry
@@ -413,6 +422,8 @@ def stages(samples, budget, seed, output, gap=0.3):
     now = time.time_ns()
     while len(clock.cpu.get(PATH[-1], ())) < samples:
         now += int(gap * 1e9)
+        if idle:
+            time.sleep(idle)
         features = rig.observe(E, targets, rng)
         message = features_message(features, stamp_from_nanoseconds(now), FRAME)
         sample = StageClock()
@@ -467,10 +478,11 @@ def stages(samples, budget, seed, output, gap=0.3):
         error = np.mean([np.abs(features[i] - goal_view[i]).mean() for i in goal_view])
         E = out.command.pose if error >= 0.3 else home @ geometry.random_transform(
             rng, np.radians(8.0), 0.04)
-    report = {'samples': samples, 'budget': budget, 'seed': seed, 'path_stages': list(PATH),
+    report = {'samples': samples, 'budget': budget, 'seed': seed, 'idle_s': idle,
+              'path_stages': list(PATH),
               'stages': clock.report(PATH),
               'time': time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}
-    write_report(report, output, ('time', 'samples', 'budget', 'stages'))
+    write_report(report, output, ('time', 'samples', 'budget', 'idle_s', 'stages'))
     return report
 
 
@@ -488,6 +500,10 @@ def main():
     parser.add_argument('--stages', action='store_true',
                         help="time each node's work on the path in this process, without DDS "
                         '(CPU and wall time per stage)')
+    parser.add_argument('--idle', type=float, default=0.0,
+                        help='with --stages: seconds the thread sleeps before each frame, as a '
+                        'node idles between messages (the cold figures; written to '
+                        'bench_latency_stages_idle.json)')
     parser.add_argument('--relay', choices=('learner', 'servo'), help=argparse.SUPPRESS)
     parser.add_argument('--relay-targets', type=int, default=4, help=argparse.SUPPRESS)
     parser.add_argument('--results', default=None,
@@ -503,7 +519,9 @@ def main():
                               else 'results')
     if args.stages:
         output = os.path.join(folder, 'bench_latency_stages.json')
-        report = stages(args.samples, args.budget, args.seed, output, args.gap)
+        if args.idle:
+            output = os.path.join(folder, 'bench_latency_stages_idle.json')
+        report = stages(args.samples, args.budget, args.seed, output, args.gap, args.idle)
         print('\n%-52s %-16s %s' % ('stage (ms, median / p90)', 'CPU (thread_time)', 'wall'))
         for name, figures in report['stages'].items():
             print('%-52s %-16s %s' % (name, *('%.3f / %.3f' % (figures[clock]['median'],
