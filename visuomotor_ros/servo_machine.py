@@ -33,8 +33,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from visuomotor_ros.core.geometry import (rotation_angle, rotation_from_quaternion,
-                                          transform_from)
+from visuomotor_ros.core.geometry import (invert_transform, rotation_angle,
+                                          rotation_from_quaternion, transform_from)
 from visuomotor_ros.servoing import (backoff_delay, clamp_to_workspace, convergence,
                                      converged_detail, Explorer, format_outliers, HOLD_REASONS,
                                      in_box, moved_away, servo_step)
@@ -674,7 +674,8 @@ def _servo_step(s, p, out, now, pose):
                          '%s..%s' % (list(p.workspace_min), list(p.workspace_max)))
         out.log('warn', 'servo goal clamped into the workspace box', 'workspace clamped')
     s = _send(_replace(s, iteration=s.iteration + 1), out, goal, 'servo', now)
-    out.values['prediction'] = Prediction(stamp, table, np.linalg.solve(pose, goal))
+    # Both rigid (pose checked, goal made from it): the inverse is the transpose's.
+    out.values['prediction'] = Prediction(stamp, table, invert_transform(pose) @ goal)
     return _hold(s, p, out, 'moving')
 
 

@@ -191,7 +191,7 @@ def quaternion_from_rotation(R):
         q[j] = (R[j, i] + R[i, j]) / s
         q[k] = (R[k, i] + R[i, k]) / s
         q[3] = (R[k, j] - R[j, k]) / s
-    q /= np.linalg.norm(q)
+    q /= math.sqrt(q @ q)   # np.linalg.norm's bits
     return -q if q[3] < 0.0 else q
 
 
