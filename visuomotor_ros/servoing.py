@@ -380,20 +380,17 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
         return ServoStep('converged', converged_detail(verdict, tolerance), error, **seen)
     # One array of the common targets' parameters, one finiteness test for all of them.
     every = np.array([parameters[i][2] for i in ids], dtype=float).reshape(len(ids), 2, 36)
-    finite = np.isfinite(every).all(axis=(1, 2)).tolist()
-    kept = [k for k, i in enumerate(ids) if parameters[i][1] >= confidence_threshold
-            and finite[k]]
+    kept = [k for k, (i, ok) in enumerate(zip(ids, np.isfinite(every).all(axis=(1, 2))))
+            if ok and parameters[i][1] >= confidence_threshold]
     used = [ids[k] for k in kept]
     if len(used) < min_targets:
         worst = min(parameters[i][1] for i in ids)
         return ServoStep('low_confidence', '%d of %d targets reach confidence %.3g (lowest '
                          '%.3g)' % (len(used), len(ids), confidence_threshold, worst), error,
                          **seen)
-    thetas = every[kept]
-    states = np.array([current[i] for i in used], dtype=float)
-    goals = np.array([goal[i] for i in used], dtype=float)
+    states, goals = (np.array([at[i] for i in used], dtype=float) for at in (current, goal))
     try:
-        H, residual = solve_transform(thetas, states, goals, loss=loss, scale=scale)
+        H, residual = solve_transform(every[kept], states, goals, loss=loss, scale=scale)
     except ValueError as exc:
         return ServoStep('degenerate', str(exc), error, **seen)
     # H is rigid (solve_transform's rotation is projected): D needs no check.
