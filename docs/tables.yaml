@@ -629,6 +629,27 @@ bench_latency:
     - {label: 'features → goal (end to end)', key: features_to_goal_ms}
     - {label: 'of which features → parameters (learner)', key: features_to_parameters_ms}
 
+bench_latency_stages:
+  source: results/bench_latency_stages.json
+  command: .venv/bin/python scripts/bench_latency.py --stages; .venv/bin/python scripts/bench_latency.py --stages --idle 0.02
+  row_header: stage on the path (CPU ms, median)
+  columns:
+    - {header: 'warm (frames back to back)', path: ['stages', '{key}', cpu_ms, median],
+       format: '{:.3f}'}
+    - {header: 'cold (0.02 s idle before each frame)', source: results/bench_latency_stages_idle.json,
+       path: ['stages', '{key}', cpu_ms, median], format: '{:.3f}'}
+  rows:
+    - {label: 'learner: take features (unpack_table)', key: 'learner: take features (unpack_table)'}
+    - {label: 'learner: features_from_message', key: 'learner: features_from_message'}
+    - {label: 'learner: parameter_rows', key: 'learner: parameter_rows'}
+    - {label: 'learner: table_bytes (PARAMETERS, serialized)', key: 'learner: table_bytes (PARAMETERS, serialized)'}
+    - {label: 'servo: take PARAMETERS (unpack_table)', key: 'servo: take PARAMETERS (unpack_table)'}
+    - {label: 'servo: parameters_from_message', key: 'servo: parameters_from_message'}
+    - {label: 'servo: step (Clock, in _now)', key: 'servo: step (Clock, in _now)'}
+    - {label: 'servo: step (ParametersIn)', key: 'servo: step (ParametersIn)'}
+    - {label: 'servo: goal serialized (pose_stamped_bytes)', key: 'servo: goal serialized (pose_stamped_bytes)'}
+    - {label: 'path (sum of its stages)', key: 'path (sum of its stages)'}
+
 soak_run:
   source: results/soak.json
   command: make soak
