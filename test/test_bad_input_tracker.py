@@ -306,3 +306,31 @@ def test_diagnostics_are_published_with_every_counter(tracker):
                 'images_buffer_full', 'images_out_of_order', 'images_future_stamp',
                 'time_jumps', 'parameters_refused', 'init_rejected', 'images_lost'):
         assert key in keys, key
+
+
+def test_an_unpaired_image_before_the_first_pair_is_logged_at_info_later_as_a_warning():
+    # Start-up: one camera's subscription may match after the other's first images, so the
+    # first frame's partner never comes (the soak's tracker saw it). Counted alike.
+    h = Harness()
+    lines = []
+
+    class Recorder:
+        def info(self, text):
+            lines.append(('info', text))
+
+        def warning(self, text):
+            lines.append(('warn', text))
+
+    try:
+        h.node.log.logger = Recorder()
+        for late in (False, True):  # first before any pair, then after one
+            h.now += 10.0
+            _, right = pair(h.next_stamp())
+            h.node._on_image('right', right)   # its left image never comes
+            h.good_pair()
+            assert lines[-1][0] == ('warn' if late else 'info'), lines
+            assert 'right image at' in lines[-1][1] and 'no left image' in lines[-1][1]
+            assert ('before the first pair' in lines[-1][1]) == (not late)
+        assert h.node.log.counts['images_unpaired'] == 2
+    finally:
+        h.close()

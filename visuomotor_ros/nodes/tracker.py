@@ -259,13 +259,20 @@ class TrackerNode(SpecParameters, Node):
                           'their partner already' % (side, oldest, self.params.pair_buffer))
 
     def _drop_older(self, stamp):
-        """Drop buffered images older than ``stamp``: their partner will not come."""
+        """Drop buffered images older than ``stamp``: their partner will not come.
+
+        Before the first pair (start-up: one camera's subscription may match
+        after the other's first images) a drop is logged at info, later a
+        warning; both are counted as ``images_unpaired``.
+        """
+        log = self.log.info if self.last_pair is None else self.log.warn
         for side in SIDES:
             other = 'right' if side == 'left' else 'left'
             for old in [s for s in self.buffers[side] if s < stamp]:
                 del self.buffers[side][old]
-                self.log.warn('images_unpaired', '%s image at %d ns dropped: no %s image with '
-                              'the same stamp' % (side, old, other))
+                log('images_unpaired', '%s image at %d ns dropped: no %s image with the same '
+                    'stamp%s' % (side, old, other, '' if self.last_pair is not None
+                                 else ' (before the first pair)'))
 
     def _process(self, stamp, left, right_image):
         """Track the targets in a stamped pair and publish the stereo features."""
