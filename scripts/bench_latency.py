@@ -54,7 +54,6 @@ import argparse
 import dataclasses
 import json
 import os
-import signal
 import subprocess
 import sys
 import tempfile
@@ -310,8 +309,6 @@ def run(samples, budget, seed, output, gap=0.3):
         executor.shutdown()
         node.destroy_node()
         rclpy.try_shutdown()
-        for process in processes.values():
-            process.send_signal(signal.SIGINT)   # all at once, then each waited for
         codes = {name: stop_process(process, 20.0) for name, process in processes.items()}
         for stream in logs.values():
             stream.close()
