@@ -265,14 +265,14 @@ class TrackerNode(SpecParameters, Node):
         after the other's first images) a drop is logged at info, later a
         warning; both are counted as ``images_unpaired``.
         """
-        log = self.log.info if self.last_pair is None else self.log.warn
+        start_up = self.last_pair is None
+        log = self.log.info if start_up else self.log.warn
         for side in SIDES:
             other = 'right' if side == 'left' else 'left'
             for old in [s for s in self.buffers[side] if s < stamp]:
                 del self.buffers[side][old]
                 log('images_unpaired', '%s image at %d ns dropped: no %s image with the same '
-                    'stamp%s' % (side, old, other, '' if self.last_pair is not None
-                                 else ' (before the first pair)'))
+                    'stamp%s' % (side, old, other, ' (before the first pair)' if start_up else ''))
 
     def _process(self, stamp, left, right_image):
         """Track the targets in a stamped pair and publish the stereo features."""
