@@ -33,26 +33,8 @@ def graph():
     executor.add_node(node)
     peer_executor = SingleThreadedExecutor(context=context)
     peer_executor.add_node(peer)
-    errors = []
-
-    def spin():
-        try:
-            executor.spin()
-        except ExternalShutdownException:
-            pass
-        except Exception as error:  # the test that expects it looks at errors
-            errors.append(error)
-
-    def spin_peer():
-        try:
-            peer_executor.spin()
-        except ExternalShutdownException:
-            pass  # the test that shuts the context down
-
-    threads = [threading.Thread(target=spin, daemon=True),
-               threading.Thread(target=spin_peer, daemon=True)]
-    for thread in threads:
-        thread.start()
+    errors = []  # what ended the node's spin (the test that expects one looks at it)
+    threads = [spin_in_thread(executor, errors), spin_in_thread(peer_executor, [])]
     yield context, node, executor, peer, errors, threads[0]
     executor.shutdown()
     peer_executor.shutdown()
@@ -61,6 +43,24 @@ def graph():
     rclpy.try_shutdown(context=context)
     for thread in threads:
         thread.join(TIMEOUT)
+
+
+def spin_in_thread(executor, ended):
+    """Spin ``executor`` on a thread; return it. ``ended`` gets what ended the spin, if raised.
+
+    'external' for ``ExternalShutdownException`` (the context shut down), else the exception.
+    """
+    def spin():
+        try:
+            executor.spin()
+        except ExternalShutdownException:
+            ended.append('external')
+        except Exception as error:
+            ended.append(error)
+
+    thread = threading.Thread(target=spin, daemon=True)
+    thread.start()
+    return thread
 
 
 def wait_for(condition, what):
@@ -182,15 +182,7 @@ def test_shutdown_of_the_executor_or_of_the_context_ends_spin(graph):
     other = rclpy.create_node('direct_executor_second', context=context)
     second.add_node(other)
     ended = []
-
-    def spin():
-        try:
-            second.spin()
-        except ExternalShutdownException:
-            ended.append('external')
-
-    spinner = threading.Thread(target=spin, daemon=True)
-    spinner.start()
+    spinner = spin_in_thread(second, ended)
     time.sleep(0.2)
     rclpy.try_shutdown(context=context)
     spinner.join(TIMEOUT)
