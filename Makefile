@@ -36,6 +36,8 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(PY) scripts/bench_core.py
 	$(PY) scripts/bench_latency.py
+	$(PY) scripts/bench_latency.py --stages
+	$(PY) scripts/bench_latency.py --stages --idle 0.03
 	$(PY) -m visuomotor_ros.docs
 
 # Every experiment of docs/experiments.md (Sec. VIII and beyond), into results/, each with

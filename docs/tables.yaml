@@ -631,12 +631,12 @@ bench_latency:
 
 bench_latency_stages:
   source: results/bench_latency_stages.json
-  command: .venv/bin/python scripts/bench_latency.py --stages; .venv/bin/python scripts/bench_latency.py --stages --idle 0.02
+  command: make bench
   row_header: stage on the path (CPU ms, median)
   columns:
     - {header: 'warm (frames back to back)', path: ['stages', '{key}', cpu_ms, median],
        format: '{:.3f}'}
-    - {header: 'cold (0.02 s idle before each frame)', source: results/bench_latency_stages_idle.json,
+    - {header: 'cold (0.03 s idle before each frame)', source: results/bench_latency_stages_idle.json,
        path: ['stages', '{key}', cpu_ms, median], format: '{:.3f}'}
   rows:
     - {label: 'learner: take features (unpack_table)', key: 'learner: take features (unpack_table)'}

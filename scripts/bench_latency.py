@@ -15,7 +15,9 @@ the graph, the hand pose of a frame comes before its features
 features after the image work), and the features go out as the tracker
 sends them, serialized (``features_message(serialized=True)``).
 
-Figures (wall time, this process's clock at publish and at receipt):
+Figures (wall time, this process's clock at publish and at receipt; the
+probe node of this process spins the nodes' ``DirectExecutor``, so that no
+executor work of its own is in them):
 
 - features -> parameters (the learner's share),
 - features -> goal (end to end), median / p90 / max, against the goals of 5 ms
@@ -37,10 +39,10 @@ with ``servo_step`` and ``solve_transform`` in it, the goal message's bytes
 (``time.thread_time``, what a shared machine inflates least) and wall time,
 median / p90 per stage; the learning of each frame follows its parameters, as
 in the node, but is not on the path. Run back to back, the stages are warm;
-``--idle S`` sleeps S seconds before each frame, as a node waits for its next
-message: a core left idle loses its caches (and a virtual machine's core may
-be given to another), and what the path costs then, cold, is what it costs in
-the graph.
+``--idle S`` sleeps S seconds before each frame (once its message is made), as
+a node waits for its next message: a core left idle loses its caches (and a
+virtual machine's core may be given to another), and what the path costs
+then, cold, is what it costs in the graph.
 
 Usage: ``python scripts/bench_latency.py [--samples N] [--budget B] [--quick]
 [--stages [--idle S]] [--results DIR]``; writes ``bench_latency.json``
@@ -228,13 +230,13 @@ def floor(probe, samples, features, gap):
 def run(samples, budget, seed, output, gap=0.3):
     """Measure ``samples`` features -> goal passes; return the report."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
     from visuomotor_ros.conversions import (pose_stamped_from_transform,
                                             stamp_from_nanoseconds, transform_from_pose_stamped)
     from visuomotor_ros.core import geometry
     from visuomotor_ros.graph_demo import stop_process
     from visuomotor_ros.interfaces import features_message, format_stamp, status_message
     from visuomotor_ros.launch_params import launched_environment
+    from visuomotor_ros.nodes.executor import DirectExecutor
 
     folder = tempfile.mkdtemp(prefix='bench_latency_')
     checkpoint = os.path.join(folder, 'learner.npz')
@@ -254,7 +256,9 @@ def run(samples, budget, seed, output, gap=0.3):
     rclpy.init()
     node = rclpy.create_node('bench_latency_probe')
     probe = Probe(node)
-    executor = SingleThreadedExecutor()
+    # The nodes' executor: rclpy's would add its own work on every message taken here, to
+    # each figure (and compete for the cores with the nodes measured).
+    executor = DirectExecutor()
     executor.add_node(node)
     spinner = threading.Thread(target=executor.spin, daemon=True)
     spinner.start()
@@ -419,15 +423,14 @@ def stages(samples, budget, seed, output, gap=0.3, idle=0.0):
     now = time.time_ns()
     while len(clock.cpu.get(PATH[-1], ())) < samples:
         now += int(gap * 1e9)
-        if idle:
-            time.sleep(idle)
         features = rig.observe(E, targets, rng)
-        message = features_message(features, stamp_from_nanoseconds(now), FRAME)
+        data = serialize_message(features_message(features, stamp_from_nanoseconds(now), FRAME))
+        if idle:
+            time.sleep(idle)   # after making the frame, which would warm the path's code
         sample = StageClock()
         # The learner node: takes the message serialized; _on_features -> process, up to
         # publishing the parameters (serialized by table_bytes, as the node does).
-        message = sample.time(PATH[0], unpack_table, serialize_message(message),
-                              STEREO_FEATURES)
+        message = sample.time(PATH[0], unpack_table, data, STEREO_FEATURES)
         parsed = sample.time(PATH[1], features_from_message, message, 640, 480)
         ids, rows, _ = sample.time(PATH[2], parameter_rows, learner, parsed, E)
         states = np.array([parsed[i] for i in ids])
