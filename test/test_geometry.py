@@ -178,3 +178,73 @@ def test_check_transform_rejections():
         check_transforms(np.zeros((2, 3, 4)))
     with pytest.raises(ValueError, match='not a proper rotation'):
         check_rotation(np.diag([1.0, 1.0, -1.0]))
+
+
+def numpy_rigid_fault(E, tolerance):
+    """Return the numpy reference of the compiled rigid test: 0 rigid, 1 bottom row, 2 rotation."""
+    if np.abs(E[3] - [0.0, 0.0, 0.0, 1.0]).max() > tolerance:
+        return 1
+    R = E[:3, :3]
+    if np.abs(R.T @ R - np.eye(3)).max() > tolerance or np.linalg.det(R) < 0.0:
+        return 2
+    return 0
+
+
+def layouts(array):
+    """Yield ``array`` C-ordered, read only, Fortran-ordered, strided (writable, read only)."""
+    yield array
+    frozen = array.copy()
+    frozen.flags.writeable = False
+    yield frozen
+    yield np.asfortranarray(array)
+    wide = np.zeros(array.shape[:-1] + (2 * array.shape[-1],))
+    wide[..., ::2] = array
+    yield wide[..., ::2]
+    frozen_view = wide[..., ::2]
+    frozen_view.flags.writeable = False   # read only and not contiguous: numpy's way
+    yield frozen_view
+
+
+def test_compiled_checks_match_numpy():
+    """all_finite and check_transform's compiled test decide as numpy does, in every layout.
+
+    Perturbations of random rigid transforms at scales around the tolerance
+    (so that both verdicts occur), a NaN or Inf at a random place; every
+    layout the path meets (contiguous, read only, transposed, strided).
+    """
+    rng = np.random.default_rng(21)
+    verdicts = {0: 0, 1: 0, 2: 0}
+    finite_checked = not_finite = 0
+    for trial in range(400):
+        E = geometry.random_transform(rng, 3.0, 1.0)
+        scale = 10.0 ** rng.uniform(-8, -4)
+        where = rng.integers(0, 3)   # rotation, bottom row or both
+        if where in (0, 2):
+            E[:3, :3] += scale * rng.normal(size=(3, 3))
+        if where in (1, 2):
+            E[3] += scale * rng.normal(size=4)
+        if trial % 7 == 0:
+            E[:3, :3] = E[:3, :3] @ np.diag([1.0, 1.0, -1.0])   # a reflection
+        expected = numpy_rigid_fault(E, geometry.RIGID_TOLERANCE)
+        verdicts[expected] += 1
+        for version in layouts(E):
+            assert geometry._rigid_fault(np.ascontiguousarray(version),
+                                         geometry.RIGID_TOLERANCE) == expected
+            if expected:
+                with pytest.raises(ValueError, match={1: 'bottom row', 2: 'proper rotation'}[
+                        expected]):
+                    check_transform(version)
+            else:
+                assert np.array_equal(check_transform(version), E)
+        shape = [(5,), (3, 4), (2, 2, 36), (2, 1, 2, 3)][trial % 4]
+        values = rng.normal(size=shape)
+        if trial % 2:
+            values.flat[rng.integers(values.size)] = [np.nan, np.inf, -np.inf][trial % 3]
+        for version in layouts(values):
+            finite = geometry.all_finite(version)
+            assert finite == bool(np.isfinite(values).all())
+            finite_checked += 1
+            not_finite += not finite
+    print('rigid verdicts (0 rigid, 1 bottom row, 2 rotation): %s; finiteness: %d arrays, '
+          '%d not finite' % (verdicts, finite_checked, not_finite))
+    assert min(verdicts.values()) >= 40 and 0 < not_finite < finite_checked

@@ -208,3 +208,36 @@ def test_other_layouts_and_bad_bytes_take_rclpys_way_or_are_refused():
     assert isinstance(table, interfaces.PackedTable) and table.width == 3
     with pytest.raises(InvalidMessage, match='expected width 3'):
         interfaces.table_from_message(table, interfaces.STEREO_FEATURES)
+
+
+def test_check_in_image_decides_as_the_bounds_say():
+    """The compiled image test against -0.5 <= x <= width - 0.5 (y: height), at the edges.
+
+    Coordinates drawn on and around the four bounds (exactly on them, a few
+    ulps either side, far out), in the layouts the nodes pass (a table's
+    values, the state columns of a PARAMETERS table, read only).
+    """
+    rng = np.random.default_rng(5)
+    width, height = 640, 480
+    bounds = np.array([[-0.5, width - 0.5], [-0.5, height - 0.5]] * 2)   # per column
+    outcomes = {True: 0, False: 0}
+    for trial in range(600):
+        n = int(rng.integers(1, 6))
+        states = rng.uniform(0.0, 1.0, (n, 4)) * bounds[:, 1]
+        row, column = rng.integers(n), rng.integers(4)
+        edge = bounds[column, rng.integers(2)]
+        states[row, column] = edge + rng.choice([0.0, 1e-13, -1e-13, 0.5, -0.5, 1e3, -1e3])
+        expected = bool(np.any((states < bounds[:, 0]) | (states > bounds[:, 1])))
+        outcomes[expected] += 1
+        table = np.zeros((n, 9))
+        table[:, :4] = states
+        frozen = states.copy()
+        frozen.flags.writeable = False
+        for version in (states, table[:, :4], frozen):
+            if expected:
+                with pytest.raises(InvalidMessage, match='outside the 640x480 images'):
+                    interfaces.check_in_image(version, width, height, 'feature')
+            else:
+                interfaces.check_in_image(version, width, height, 'feature')
+    print('states outside / inside: %d / %d' % (outcomes[True], outcomes[False]))
+    assert min(outcomes.values()) >= 150

@@ -37,12 +37,14 @@ the values parameters give in the same units (a pose, a workspace corner).
 import struct
 
 from diagnostic_msgs.msg import DiagnosticStatus, KeyValue
+from numba import njit, types
 import numpy as np
 from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
 from visuomotor_ros.conversions import CDR_LE, finite_values, InvalidMessage
+from visuomotor_ros.core.geometry import all_finite, float_array_types
 
 STEREO_FEATURES = ('id', 'lx', 'ly', 'rx', 'ry')
 PREDICTED_FEATURES = STEREO_FEATURES + ('mlx', 'mly', 'mrx', 'mry')
@@ -339,11 +341,30 @@ def check_in_image(states, width, height, what):
     Raises :class:`~visuomotor_ros.conversions.InvalidMessage` 'outside_image'
     (a ``ValueError``) naming ``what`` (e.g. 'feature').
     """
-    # -0.5 <= x <= width - 0.5 (y: height) as one comparison: |x - (width - 1) / 2| <= width / 2
-    half = np.array([width, height, width, height], dtype=np.float64) / 2.0
-    if np.any(np.abs(states - (half - 0.5)) > half):
+    states = np.asarray(states, dtype=np.float64)
+    try:
+        outside = _outside_image(states, width / 2.0, height / 2.0)
+    except TypeError:   # a read-only array that is not contiguous
+        outside = _outside_image(np.ascontiguousarray(states), width / 2.0, height / 2.0)
+    if outside:
         raise InvalidMessage('outside_image', '%s coordinates outside the %dx%d images'
                              % (what, width, height))
+
+
+@njit([types.boolean(a, types.float64, types.float64) for a in float_array_types((2,))],
+      cache=True)
+def _outside_image(states, half_width, half_height):
+    """Compiled: whether a stereo state (n, 4) lies outside the images.
+
+    -0.5 <= x <= width - 0.5 (y: height) as one comparison per coordinate,
+    ``|x - (half - 0.5)| > half``; NaN is never outside.
+    """
+    for row in range(states.shape[0]):
+        for column in range(states.shape[1]):
+            half = half_width if column % 2 == 0 else half_height
+            if abs(states[row, column] - (half - 0.5)) > half:
+                return True
+    return False
 
 
 def parameters_from_message(message, width=None, height=None):
@@ -359,7 +380,7 @@ def parameters_from_message(message, width=None, height=None):
     if len(set(listed)) != len(listed):
         raise ValueError('parameters hold duplicate target ids')
     states, confidence = values[:, :4], values[:, 4]
-    if not np.all(np.isfinite(states)):
+    if not all_finite(states):
         raise ValueError('parameter states contain NaN or Inf')
     if width is not None and len(states):
         check_in_image(states, width, height, 'parameter state')

@@ -7,11 +7,44 @@ w)``, as in ``geometry_msgs/Quaternion``.
 
 import math
 
+from numba import njit, types
 import numpy as np
 
 RIGID_TOLERANCE = 1e-6
-_BOTTOM, _EYE3 = np.array([0.0, 0.0, 0.0, 1.0]), np.eye(3)   # read only
-_BOTTOM.flags.writeable = _EYE3.flags.writeable = False
+
+
+def float_array_types(ndims):
+    """Return float64 array types of ``ndims`` dimensions: contiguous (writable or not) or any.
+
+    Not a read-only array of any layout too: numba could not choose between it
+    and the writable one for a writable array of another layout (a transpose).
+    """
+    return [types.Array(types.float64, n, layout, readonly=readonly)
+            for n in ndims for layout, readonly in (('C', False), ('C', True), ('A', False))]
+
+
+@njit([types.boolean(a) for a in float_array_types((1, 2, 3))], cache=True)
+def _finite(values):
+    """Compiled: whether every value is finite."""
+    for value in values.flat:
+        if not np.isfinite(value):
+            return False
+    return True
+
+
+def all_finite(values):
+    """Return whether every value of the float64 array ``values`` is finite.
+
+    ``np.isfinite(values).all()``, compiled for 1 to 3 dimensions: a check on
+    the path of a message runs cold (its node idled before it), where each
+    numpy call costs tens of microseconds and one compiled call a few.
+    """
+    if 1 <= values.ndim <= 3:
+        try:
+            return _finite(values)
+        except TypeError:
+            pass   # a read-only array that is not contiguous: numpy's way
+    return bool(np.isfinite(values).all())
 
 
 def check_finite(name, value, shape=None):
@@ -28,7 +61,7 @@ def check_finite(name, value, shape=None):
                 want is not None and have != want for have, want in zip(array.shape, shape)):
             wanted = str(tuple('n' if s is None else s for s in shape)).replace("'", '')
             raise ValueError('%s must have shape %s, got %s' % (name, wanted, array.shape))
-    if not np.isfinite(array).all():
+    if not all_finite(array):
         raise ValueError('%s contains NaN or Inf' % name)
     return array
 
@@ -48,19 +81,38 @@ def check_transform(E, name='H', tolerance=RIGID_TOLERANCE):
     non-orthonormal or reflecting rotation).
     """
     E = check_finite(name, E, (4, 4))
-    if np.abs(E[3] - _BOTTOM).max() > tolerance:
+    try:
+        fault = _rigid_fault(E, float(tolerance))
+    except TypeError:   # a read-only array that is not contiguous
+        fault = _rigid_fault(np.ascontiguousarray(E), float(tolerance))
+    if fault == 1:
         raise ValueError('%s is not a rigid transform: bottom row must be [0, 0, 0, 1]' % name)
-    R = E[:3, :3]
-    if np.abs(R.T @ R - _EYE3).max() > tolerance or _det3(R) < 0.0:
+    if fault == 2:
         raise ValueError('%s is not a rigid transform: its rotation block is not a proper '
                          'rotation (orthonormal, det +1)' % name)
     return E
 
 
-def _det3(R):
-    """Return the determinant of a 3 x 3 ``R``, from its rows (no LU: only its sign is read)."""
-    (a, b, c), (d, e, f), (g, h, i) = R.tolist()
-    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
+@njit([types.int64(a, types.float64) for a in float_array_types((2,))], cache=True)
+def _rigid_fault(E, tolerance):
+    """Compiled test of a finite (4, 4) ``E``: 0 rigid, 1 bottom row, 2 rotation block.
+
+    The bottom row is within ``tolerance`` of [0, 0, 0, 1]; ``R^T R`` within
+    it of the identity, entry by entry; and ``det R`` (by the rule of Sarrus:
+    only its sign is read) is not negative.
+    """
+    for j in range(4):
+        if abs(E[3, j] - (1.0 if j == 3 else 0.0)) > tolerance:
+            return 1
+    for i in range(3):
+        for j in range(3):
+            gram = E[0, i] * E[0, j] + E[1, i] * E[1, j] + E[2, i] * E[2, j]
+            if abs(gram - (1.0 if i == j else 0.0)) > tolerance:
+                return 2
+    det = (E[0, 0] * (E[1, 1] * E[2, 2] - E[1, 2] * E[2, 1])
+           - E[0, 1] * (E[1, 0] * E[2, 2] - E[1, 2] * E[2, 0])
+           + E[0, 2] * (E[1, 0] * E[2, 1] - E[1, 1] * E[2, 0]))
+    return 2 if det < 0.0 else 0
 
 
 def check_transforms(E, name='H', tolerance=RIGID_TOLERANCE):
