@@ -181,3 +181,25 @@ def test_rank_deficient_systems_are_refused_with_the_same_errors():
         solver.solve_transform(np.zeros_like(thetas), current, goal)
     with pytest.raises(ValueError, match='the Jacobian constrain only 3'):
         solver.check_rank(np.c_[np.eye(3), np.zeros((3, 3))], 'the Jacobian')
+
+
+def test_camera_plane_check_matches_numpy():
+    """The compiled Eq. 12 denominator test refuses exactly what the numpy one refused.
+
+    One camera of one target is tuned so that ``1 + theta_c . phi(I)`` lands
+    on zero, within or just beyond 1e-12 of it, or far; the rest are random.
+    """
+    rng = np.random.default_rng(64)
+    refused = 0
+    offsets = [0.0, 5e-13, -5e-13, 5e-12, -5e-12, 0.3]
+    for trial in range(300):
+        thetas = rng.normal(size=(int(rng.integers(3, 7)), 2, 36))
+        i, camera = rng.integers(len(thetas)), rng.integers(2)
+        dot = thetas[i, camera, 24:36] @ visuomotor.PHI_IDENTITY
+        thetas[i, camera, 24] -= 1.0 + dot - offsets[trial % len(offsets)]   # phi(I)[0] = 1
+        expected = bool(np.any(np.abs(1.0 + thetas[..., 24:36] @ visuomotor.PHI_IDENTITY)
+                               < 1e-12))
+        refused += expected
+        assert solver._in_camera_plane(thetas, visuomotor.PHI_IDENTITY) == expected
+    print('%d of 300 parameter sets in the camera plane' % refused)
+    assert 100 <= refused <= 200

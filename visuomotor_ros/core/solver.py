@@ -23,6 +23,9 @@ does not reach a small residual, the refinement is also started from the
 identity and the better result kept.
 """
 
+import math
+
+from numba import njit
 import numpy as np
 
 from visuomotor_ros.core import kernels
@@ -209,11 +212,31 @@ def check_solver_options(thetas, loss, scale):
     """
     if loss not in LOSSES:
         raise ValueError('loss must be one of %s, got %r' % (', '.join(LOSSES), loss))
-    if not np.isfinite(scale) or scale <= 0.0:
+    try:
+        positive = math.isfinite(scale) and scale > 0.0
+    except TypeError:
+        positive = False
+    if not positive:
         raise ValueError('scale must be a positive number of pixels, got %r' % (scale,))
-    if np.any(np.abs(1.0 + thetas[..., _C] @ PHI_IDENTITY) < 1e-12):
+    if _in_camera_plane(np.ascontiguousarray(thetas, dtype=np.float64), PHI_IDENTITY):
         raise ValueError('degenerate parameters: Eq. 12 denominator 1 + c.P / c4 is zero '
                          'in the current state (point in the camera plane)')
+
+
+@njit('boolean(float64[:, :, ::1], float64[::1])', cache=True)
+def _in_camera_plane(thetas, phi):
+    """Compiled: whether a target's Eq. 12 denominator ``1 + theta_c . phi`` is (near) zero.
+
+    ``thetas`` (n, 2, 36), ``phi`` (12,) (``phi(I)`` for the current state).
+    """
+    for i in range(thetas.shape[0]):
+        for camera in range(2):
+            dot = 0.0
+            for k in range(12):
+                dot += thetas[i, camera, _C.start + k] * phi[k]
+            if abs(1.0 + dot) < 1e-12:
+                return True
+    return False
 
 
 def check_image_rank(thetas, current, goal, weights):
