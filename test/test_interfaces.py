@@ -5,6 +5,7 @@ The reference for both is the per-field reading of the bytes with ``struct``
 the module uses.
 """
 
+import re
 import struct
 
 import numpy as np
@@ -241,3 +242,55 @@ def test_check_in_image_decides_as_the_bounds_say():
                 interfaces.check_in_image(version, width, height, 'feature')
     print('states outside / inside: %d / %d' % (outcomes[True], outcomes[False]))
     assert min(outcomes.values()) >= 150
+
+
+def reference_parameters_refusal(values, width, height):
+    """Return the refusal (message start) numpy's checks gave a PARAMETERS table, or None."""
+    states, confidence = values[:, :4], values[:, 4]
+    if not np.isfinite(states).all():
+        return 'parameter states contain NaN or Inf'
+    if np.any((states < -0.5) | (states > np.array([width, height] * 2) - 0.5)):
+        return 'parameter state coordinates outside'
+    if not np.all((confidence >= 0.0) & (confidence <= 1.0)):
+        return 'confidence must be a number in [0, 1]'
+    if np.any(np.isinf(values[:, 9:])):
+        return 'parameters contain Inf'
+    return None
+
+
+def test_parameters_refusals_come_in_numpys_order():
+    """The compiled PARAMETERS checks refuse what numpy's did, with the same first fault.
+
+    Tables of 1 to 5 rows with up to three faults of four kinds (a NaN/Inf
+    state, a state outside the images, a confidence outside [0, 1] or NaN, an
+    infinite parameter) at random rows; NaN parameters stay allowed.
+    """
+    rng = np.random.default_rng(65)
+    seen = {}
+    for trial in range(500):
+        n = int(rng.integers(1, 6))
+        values = rng.normal(size=(n, len(interfaces.PARAMETERS) - 1))
+        values[:, :4] = rng.uniform(0.0, 400.0, size=(n, 4))
+        values[:, 4] = rng.uniform(0.0, 1.0, size=n)
+        values[rng.integers(n), 9 + rng.integers(72)] = np.nan   # allowed
+        for _ in range(int(rng.integers(0, 4))):
+            row = rng.integers(n)
+            kind = rng.integers(4)
+            if kind == 0:
+                values[row, rng.integers(4)] = [np.nan, np.inf, -np.inf][rng.integers(3)]
+            elif kind == 1:
+                values[row, rng.integers(4)] = 900.0
+            elif kind == 2:
+                values[row, 4] = [np.nan, -0.1, 1.5][rng.integers(3)]
+            else:
+                values[row, 9 + rng.integers(72)] = [np.inf, -np.inf][rng.integers(2)]
+        want = reference_parameters_refusal(values, 640, 480)
+        seen[want] = seen.get(want, 0) + 1
+        message = interfaces.table_message(interfaces.PARAMETERS, range(n), values)
+        if want is None:
+            assert len(interfaces.parameters_from_message(message, 640, 480)) == n
+        else:
+            with pytest.raises(ValueError, match=re.escape(want)):
+                interfaces.parameters_from_message(message, 640, 480)
+    print('refusals by kind: %s' % seen)
+    assert len(seen) == 5 and min(seen.values()) >= 30

@@ -469,6 +469,37 @@ def test_converged_is_held_while_the_goal_holds_and_waits_are_not_warnings():
     assert status_values(replace(s, report=replace(s.report, hold='degenerate')), 'servo')[1]
 
 
+def test_the_verdict_on_features_is_decided_when_they_come_and_only_for_them():
+    """Features in servo mode carry the stop rule's verdict; parameters decide with it.
+
+    It is the verdict ``convergence`` gives; a new goal or another tolerance
+    after the features is decided afresh (at the goal: converged under the
+    goal, not under a goal moved away; not under a tolerance below the error).
+    """
+    from visuomotor_ros.servoing import convergence
+    s, _ = run(initial_state(), Clock(), SetGoal(GOAL))
+    features = features_at(HOME)
+    features[0] = features[0] + 0.02   # 0.02 px off the goal: converged at the default rule
+    s, _ = run(s, FeaturesIn(T0, FRAME, features))
+    held_features, held_goal, rule, verdict = s.verdict
+    assert held_features is s.features[1] and held_goal is s.goal
+    assert rule == (SERVO.tolerance, SERVO.outlier_threshold, SERVO.min_targets)
+    assert verdict == convergence(features, GOAL, *rule) and verdict.converged
+    # The learner's parameters of these features: their states.
+    table = {i: (features[i],) + entry[1:] for i, entry in table_at(HOME).items()}
+    after, _ = run(s, ParametersIn(T0, FRAME, table), pose=HOME)
+    assert after.phase is Phase.CONVERGED
+    moved_goal = {i: v + 5.0 for i, v in GOAL.items()}
+    after, out = run(s, SetGoal(moved_goal), ParametersIn(T0, FRAME, table), pose=HOME)
+    assert after.phase is Phase.MOVING and out.command is not None
+    strict = replace(SERVO, tolerance=0.001)
+    after, out = run(s, ParametersIn(T0, FRAME, table), params=strict, pose=HOME)
+    assert after.phase is Phase.MOVING and out.command is not None
+    explore, _ = run(initial_state(), Clock(), SetGoal(GOAL), params=EXPLORE)
+    explore, _ = run(explore, FeaturesIn(T0, FRAME, features), params=EXPLORE)
+    assert explore.verdict is None, 'decided in servo mode only'
+
+
 def test_goal_key_is_the_bridges_goal_stamp():
     from visuomotor_ros.conversions import stamp_from_nanoseconds
     from visuomotor_ros.interfaces import format_stamp

@@ -44,7 +44,7 @@ from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
 from visuomotor_ros.conversions import CDR_LE, finite_values, InvalidMessage
-from visuomotor_ros.core.geometry import all_finite, float_array_types
+from visuomotor_ros.core.geometry import float_array_types
 
 STEREO_FEATURES = ('id', 'lx', 'ly', 'rx', 'ry')
 PREDICTED_FEATURES = STEREO_FEATURES + ('mlx', 'mly', 'mrx', 'mry')
@@ -380,18 +380,43 @@ def parameters_from_message(message, width=None, height=None):
     if len(set(listed)) != len(listed):
         raise ValueError('parameters hold duplicate target ids')
     states, confidence = values[:, :4], values[:, 4]
-    if not all_finite(states):
+    fault = _parameters_fault(np.ascontiguousarray(values))
+    if fault == 1:
         raise ValueError('parameter states contain NaN or Inf')
     if width is not None and len(states):
         check_in_image(states, width, height, 'parameter state')
-    if not np.all((confidence >= 0.0) & (confidence <= 1.0)):
+    if fault == 2:
         raise ValueError('confidence must be a number in [0, 1], got %s'
                          % confidence[~((confidence >= 0.0) & (confidence <= 1.0))][:3])
-    if np.any(np.isinf(values[:, 9:])):
+    if fault == 3:
         raise ValueError('parameters contain Inf')
     thetas = values[:, 9:].reshape(len(ids), 2, 36)
     return {i: (state, c, theta) for i, state, c, theta in zip(
         listed, states.copy(), confidence.tolist(), thetas)}
+
+
+@njit([types.int64(a) for a in float_array_types((2,))[:2]], cache=True)
+def _parameters_fault(values):
+    """Compiled checks of PARAMETERS values (n, 81), the first fault found in this order.
+
+    0 none; 1 a state (columns 0-3) NaN or Inf; 2 a confidence (column 4)
+    not in [0, 1] (NaN included); 3 an infinite parameter (columns 9-80;
+    NaN allowed).
+    """
+    fault = 0
+    for row in range(values.shape[0]):
+        for column in range(4):
+            if not np.isfinite(values[row, column]):
+                return 1
+        if fault == 0 or fault > 2:
+            if not (0.0 <= values[row, 4] <= 1.0):
+                fault = 2
+        if fault == 0:
+            for column in range(9, values.shape[1]):
+                if np.isinf(values[row, column]):
+                    fault = 3
+                    break
+    return fault
 
 
 def predicted_after(parameters, goal, motion):

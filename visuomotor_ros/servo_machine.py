@@ -132,6 +132,10 @@ class ServoState:
     explore_view: frozenset = None
     converged: ConvergedView = None
     last_diagnostics_ns: int = None
+    #: ``(features, goal, rule, Convergence)``: the stop rule's verdict on those features
+    #: (the objects held in ``features`` and ``goal``), decided when they came, off the path
+    #: from parameters to a goal (:func:`_verdict`).
+    verdict: tuple = None
 
 
 # -- inputs -----------------------------------------------------------------------------------
@@ -442,7 +446,11 @@ def _on_features(s, i, out):
         return s
     if not e.features:
         out.log('warn', 'features without any target', 'empty features')
-    return _replace(s, features=(stamp, e.features))
+    s = _replace(s, features=(stamp, e.features))
+    if i.params.mode == 'servo' and s.goal is not None:
+        # Decided now, while the learner works on the same features: not again on parameters.
+        s = _replace(s, verdict=(e.features, s.goal, _rule(i.params), _verdict(s, i.params)))
+    return s
 
 
 def _on_parameters(s, i, out):
@@ -696,13 +704,31 @@ def _check_converged(s, p, out, after):
         return _replace(s, converged=None, phase=Phase.HOLDING), False
     if stamp <= after:
         return s, False
-    verdict = convergence(features, s.goal, p.tolerance, p.outlier_threshold, p.min_targets)
+    verdict = _verdict(s, p)
     if not verdict.converged:
         return s, False
     s = _replace(s, report=_replace(s.report, error=verdict.error, outliers=verdict.outliers,
                                     inliers=len(verdict.inliers), targets=0))
     return _enter_converged(s, p, out, {k: features[k] for k in verdict.inliers},
                             converged_detail(verdict, p.tolerance)), True
+
+
+def _rule(p):
+    """Return the stop rule's settings in ``p``: tolerance, outlier threshold, min targets."""
+    return p.tolerance, p.outlier_threshold, p.min_targets
+
+
+def _verdict(s, p):
+    """Return :func:`convergence` of the newest features and the goal under ``p``'s rule.
+
+    The verdict decided when the features came (``s.verdict``) if it was for
+    these features and goal (the same objects) and the same rule.
+    """
+    features, rule = s.features[1], _rule(p)
+    held = s.verdict
+    if held is not None and held[0] is features and held[1] is s.goal and held[2] == rule:
+        return held[3]
+    return convergence(features, s.goal, *rule)
 
 
 def _enter_converged(s, p, out, reference, detail):
