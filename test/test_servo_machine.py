@@ -474,7 +474,8 @@ def test_the_verdict_on_features_is_decided_when_they_come_and_only_for_them():
 
     It is the verdict ``convergence`` gives; a new goal or another tolerance
     after the features is decided afresh (at the goal: converged under the
-    goal, not under a goal moved away; not under a tolerance below the error).
+    goal, not under a goal moved away; not under a tolerance below the error);
+    parameters of the features' stamp take it, those of another stamp their own.
     """
     from visuomotor_ros.servoing import convergence
     s, _ = run(initial_state(), Clock(), SetGoal(GOAL))
@@ -495,6 +496,12 @@ def test_the_verdict_on_features_is_decided_when_they_come_and_only_for_them():
     strict = replace(SERVO, tolerance=0.001)
     after, out = run(s, ParametersIn(T0, FRAME, table), params=strict, pose=HOME)
     assert after.phase is Phase.MOVING and out.command is not None
+    # Parameters of the features' frame are judged by the features' verdict: not converged
+    # at 0.004 px under 0.001, although their (here exact) states would be.
+    after, out = run(s, ParametersIn(T0, FRAME, table_at(HOME)), params=strict, pose=HOME)
+    assert after.phase is Phase.MOVING and out.command is not None
+    after, out = run(s, ParametersIn(T0 + 1, FRAME, table_at(HOME)), params=strict, pose=HOME)
+    assert after.phase is Phase.CONVERGED, 'another frame: its own states decide'
     explore, _ = run(initial_state(), Clock(), SetGoal(GOAL), params=EXPLORE)
     explore, _ = run(explore, FeaturesIn(T0, FRAME, features), params=EXPLORE)
     assert explore.verdict is None, 'decided in servo mode only'

@@ -660,9 +660,12 @@ def _servo(s, i, out):
 def _servo_step(s, p, out, now, pose):
     """Solve for the step (Sec. VI) from the hand ``pose`` (4, 4); send it, or hold."""
     stamp, table = s.parameters
+    # Parameters of the newest features' frame carry those features' states (the learner
+    # copies them): the stop rule's verdict on the features is theirs.
+    verdict = _verdict(s, p) if s.features and s.features[0] == stamp else None
     result = servo_step(pose, table, s.goal, p.tolerance, p.confidence_threshold,
                         p.max_translation, p.max_rotation, p.min_targets, p.loss,
-                        p.robust_scale, p.outlier_threshold)
+                        p.robust_scale, p.outlier_threshold, verdict)
     s = _replace(s, report=_replace(s.report, error=result.error, residual=result.residual,
                                     scale=result.scale, targets=result.targets,
                                     outliers=result.outliers, inliers=len(result.inliers)))

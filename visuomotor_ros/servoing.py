@@ -338,7 +338,8 @@ class ServoStep:
 
 
 def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_translation,
-               max_rotation, min_targets=3, loss='cauchy', scale=1.0, outlier_threshold=5.0):
+               max_rotation, min_targets=3, loss='cauchy', scale=1.0, outlier_threshold=5.0,
+               verdict=None):
     """Decide one servo step from the learner's parameters of the current states (Sec. VI).
 
     Parameters
@@ -364,6 +365,10 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
         Passed to :func:`solve_transform`.
     outlier_threshold : float
         Passed to :func:`convergence` (px).
+    verdict : Convergence, optional
+        :func:`convergence` of the parameters' states under this rule, if the
+        caller decided it already (the servo, on the features the parameters
+        were computed from: their states are those features').
 
     Returns
     -------
@@ -371,7 +376,8 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
     """
     current = {i: entry[0] for i, entry in parameters.items()}
     ids = sorted(set(current) & set(goal))
-    verdict = convergence(current, goal, tolerance, outlier_threshold, min_targets)
+    if verdict is None:
+        verdict = convergence(current, goal, tolerance, outlier_threshold, min_targets)
     error, seen = verdict.error, dict(outliers=verdict.outliers, inliers=verdict.inliers)
     if len(ids) < min_targets:
         return ServoStep('too_few_targets', '%d common targets, %d needed'
