@@ -8,7 +8,7 @@ known. ``H = ^{S2}E_{S1}`` means a hand pose ``E`` becomes ``E @ inv(H)``.
 import numpy as np
 import pytest
 
-from visuomotor_ros.core import geometry, solver, visuomotor
+from visuomotor_ros.core import geometry, kernels, solver, visuomotor
 from visuomotor_ros.core.solver import linear_system, solve_transform
 from visuomotor_ros.synthetic import home_pose, scene_targets, SyntheticRig
 
@@ -108,24 +108,24 @@ def test_coplanar_targets_use_the_identity_start():
     assert max(errors(H_hat, H)) < 1e-6
 
 
-def test_restarts_from_the_identity_when_the_linear_start_is_poor(monkeypatch):
+def test_restarts_from_the_identity_when_the_linear_start_is_poor():
     rng = np.random.default_rng(22)
     thetas, current, goal, H = scenario(rng, 5)
-    calls = []
+    arrays = [np.ascontiguousarray(a, dtype=np.float64) for a in (thetas, current, goal)]
+    poor_start = geometry.transform_from(geometry.rotation_from_rotvec([0.0, 0.0, 1.2]),
+                                         [0.0, 0.0, 0.02])
 
-    def poor_start(*args):
-        calls.append(args)
-        return geometry.transform_from(geometry.rotation_from_rotvec([0.0, 0.0, 1.2]),
-                                       [0.0, 0.0, 0.02])
+    def refine(restart_px):
+        # The refinement solve_transform runs (kernels.solver_solve), from the poor start.
+        return kernels.solver_solve(*arrays, np.ones(4 * len(thetas)), poor_start, True,
+                                    solver.LOSSES.index('linear'), 1.0, 3, 1e-12, restart_px)
 
-    monkeypatch.setattr(solver, 'linear_solution', poor_start)
     # From the poor start alone the refinement stays far off (restart disabled) ...
-    H_stuck, residual_stuck = solve_transform(thetas, current, goal, max_iterations=3,
-                                              restart_px=np.inf)
+    H_stuck, residual_stuck = refine(np.inf)
     assert residual_stuck > 1.0
     # ... with the restart the identity start wins.
-    H_hat, residual = solve_transform(thetas, current, goal, max_iterations=3)
-    assert calls and residual < residual_stuck
+    H_hat, residual = refine(0.5)
+    assert residual < residual_stuck
     H_hat, residual = solve_transform(thetas, current, goal)
     assert max(errors(H_hat, H)) < 1e-6 and residual < 1e-6
 

@@ -1434,6 +1434,34 @@ def solver_start(thetas, current, goal, row_weights, tolerance):
     return H, True
 
 
+@njit('Tuple((float64[:, ::1], float64, int64))(float64[:, :, ::1], float64[:, ::1], '
+      'float64[:, ::1], float64[::1], int64, float64, int64, float64, float64, float64)',
+      cache=True)
+def solver_transform(thetas, current, goal, weights, loss, scale, max_iterations, tolerance,
+                     restart_px, rank_tolerance):
+    """Return ``solve_transform``'s motion (4, 4), its RMS and the image errors' rank.
+
+    One compiled pass for checked inputs: the row weights ``sqrt(weights)``
+    per coordinate, the rank of the weighted image errors at the identity
+    (:func:`solver_image_rank`; below 6 the motion is the identity and the RMS
+    NaN, for the caller to refuse), the linear start (:func:`solver_start`)
+    and the refinement from it and the identity (:func:`solver_solve`).
+    """
+    n = thetas.shape[0]
+    row_weights = np.empty(4 * n)
+    for i in range(n):
+        root = np.sqrt(weights[i])
+        for k in range(4):
+            row_weights[4 * i + k] = root
+    rank = solver_image_rank(thetas, current, goal, row_weights, rank_tolerance)
+    if rank < 6:
+        return np.eye(4), np.nan, rank
+    start, found = solver_start(thetas, current, goal, row_weights, rank_tolerance)
+    H, rms = solver_solve(thetas, current, goal, row_weights, start, found, loss, scale,
+                          max_iterations, tolerance, restart_px)
+    return H, rms, rank
+
+
 # --------------------------------------------------------- the bootstrap buffers (Sec. IV)
 @njit('boolean[::1](int64[::1], float64[:, :, ::1], int64[::1], int64[::1], int64[::1], '
       'int64[::1], float64[:, ::1], float64[::1], int64, int64)', cache=True)

@@ -86,19 +86,17 @@ def linear_system(thetas, current, goal):
                                    for a in (thetas, current, goal)))
 
 
-def linear_solution(thetas, current, goal, weights, row_weights=None):
+def linear_solution(thetas, current, goal, weights):
     """Return the rigid motion nearest to the linear least-squares solution, or None.
 
     Solves the column-scaled, weighted system of :func:`linear_system` for
     ``phi(H)``, then projects the rotation block on SO(3)
     (``kernels.solver_start``: one compiled pass, Jacobi SVDs of the system
-    and of the block). Returns ``None`` when the system is rank deficient
-    (fewer than 4 non-coplanar targets). ``thetas`` (n, 2, 36), ``current``,
-    ``goal`` (n, 4), ``weights`` (n,); ``row_weights`` (4 n,), if given, their square roots
-    per coordinate (:func:`check_image_rank` returns them).
+    and of the block), the start :func:`solve_transform` refines. Returns
+    ``None`` when the system is rank deficient (fewer than 4 non-coplanar
+    targets). ``thetas`` (n, 2, 36), ``current``, ``goal`` (n, 4), ``weights`` (n,).
     """
-    if row_weights is None:
-        row_weights = np.sqrt(np.repeat(np.asarray(weights, dtype=np.float64), 4))
+    row_weights = np.sqrt(np.repeat(np.asarray(weights, dtype=np.float64), 4))
     H, ok = kernels.solver_start(*(np.ascontiguousarray(a, dtype=np.float64)
                                    for a in (thetas, current, goal)), row_weights,
                                  RANK_TOLERANCE)
@@ -196,12 +194,12 @@ def solve_transform(thetas, current, goal, weights=None, loss='linear', scale=1.
     thetas, current, goal, weights = (np.ascontiguousarray(a) for a in check_solver_inputs(
         thetas, current, goal, weights))
     check_solver_options(thetas, loss, scale)
-    row_weights = check_image_rank(thetas, current, goal, weights)
-    start = linear_solution(thetas, current, goal, weights, row_weights)
-    return kernels.solver_solve(thetas, current, goal, row_weights,
-                                np.eye(4) if start is None else np.ascontiguousarray(start),
-                                start is not None, LOSSES.index(loss), float(scale),
-                                int(max_iterations), float(tolerance), float(restart_px))
+    # The rank of the image errors, the linear start and the refinement: one compiled pass.
+    H, residual, rank = kernels.solver_transform(
+        thetas, current, goal, weights, LOSSES.index(loss), float(scale), int(max_iterations),
+        float(tolerance), float(restart_px), RANK_TOLERANCE)
+    _raise_rank(rank, 'the image errors')
+    return H, residual
 
 
 def check_solver_options(thetas, loss, scale):
@@ -237,16 +235,3 @@ def _in_camera_plane(thetas, phi):
             if abs(1.0 + dot) < 1e-12:
                 return True
     return False
-
-
-def check_image_rank(thetas, current, goal, weights):
-    """Return the row weights (4 n,) if the weighted image errors fix all 6 DOF at the identity.
-
-    ``thetas`` (n, 2, 36), ``current`` and ``goal`` (n, 4) contiguous,
-    ``weights`` (n,); the row weights are the square roots of the targets'
-    weights, per coordinate. Raises ``ValueError`` (:func:`check_rank`) if not.
-    """
-    row_weights = np.sqrt(np.repeat(weights, 4))
-    _raise_rank(kernels.solver_image_rank(thetas, current, goal, row_weights, RANK_TOLERANCE),
-                'the image errors')
-    return row_weights
