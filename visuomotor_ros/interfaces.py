@@ -44,7 +44,7 @@ from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
 from visuomotor_ros.conversions import CDR_LE, finite_values, InvalidMessage
-from visuomotor_ros.core.geometry import float_array_types
+from visuomotor_ros.core.geometry import all_finite, float_array_types
 
 STEREO_FEATURES = ('id', 'lx', 'ly', 'rx', 'ry')
 PREDICTED_FEATURES = STEREO_FEATURES + ('mlx', 'mly', 'mrx', 'mry')
@@ -77,7 +77,7 @@ def _table_rows(fields, ids, values):
     table = np.empty(len(ids), dtype=_layout(fields))
     table['id'] = ids
     table['values'] = values
-    return table, bool(np.all(np.isfinite(values)))
+    return table, all_finite(values)
 
 
 def _point_fields(fields):
