@@ -357,18 +357,13 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
         that no loss, not even least squares, steps away from a reached goal).
     confidence_threshold : float
         Targets whose confidence is below it are not used.
-    max_translation, max_rotation : float
-        Step limits (m, rad).
-    min_targets : int
-        Targets needed (>= 3).
-    loss, scale
-        Passed to :func:`solve_transform`.
-    outlier_threshold : float
-        Passed to :func:`convergence` (px).
+    max_translation, max_rotation, min_targets : float, float, int
+        Step limits (m, rad); targets needed (>= 3).
+    loss, scale, outlier_threshold
+        Passed to :func:`solve_transform` (loss, scale) and :func:`convergence` (px).
     verdict : Convergence, optional
-        :func:`convergence` of the parameters' states under this rule, if the
-        caller decided it already (the servo, on the features the parameters
-        were computed from: their states are those features').
+        :func:`convergence` of the states under this rule, if the caller has
+        it (the servo's, of the features whose states the parameters carry).
 
     Returns
     -------
@@ -376,8 +371,7 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
     """
     current = {i: entry[0] for i, entry in parameters.items()}
     ids = sorted(set(current) & set(goal))
-    if verdict is None:
-        verdict = convergence(current, goal, tolerance, outlier_threshold, min_targets)
+    verdict = verdict or convergence(current, goal, tolerance, outlier_threshold, min_targets)
     error, seen = verdict.error, dict(outliers=verdict.outliers, inliers=verdict.inliers)
     if len(ids) < min_targets:
         return ServoStep('too_few_targets', '%d common targets, %d needed'
@@ -390,10 +384,9 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
             if ok and parameters[i][1] >= confidence_threshold]
     used = [ids[k] for k in kept]
     if len(used) < min_targets:
-        worst = min(parameters[i][1] for i in ids)
         return ServoStep('low_confidence', '%d of %d targets reach confidence %.3g (lowest '
-                         '%.3g)' % (len(used), len(ids), confidence_threshold, worst), error,
-                         **seen)
+                         '%.3g)' % (len(used), len(ids), confidence_threshold,
+                                    min(parameters[i][1] for i in ids)), error, **seen)
     states, goals = (np.array([at[i] for i in used], dtype=float) for at in (current, goal))
     try:
         H, residual = solve_transform(every[kept], states, goals, loss=loss, scale=scale)
