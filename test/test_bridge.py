@@ -271,6 +271,45 @@ def test_late_ticks_within_the_catch_up_keep_simulated_time_on_the_wall_clock(li
             max(0, int(d // PERIOD) - limit) for d in delays), 'only frames beyond the catch-up'
 
 
+def test_a_stalled_host_loses_frames_counts_them_and_says_so_in_one_line():
+    # The real timer at 30 Hz; the executor is then held for STALL s, as a busy host would.
+    context = rclpy.Context()
+    rclpy.init(context=context)
+    node = BridgeNode(context=context, parameter_overrides=[
+        Parameter('width', value=64), Parameter('height', value=48),
+        Parameter('left_focal_length', value=50.0), Parameter('right_focal_length', value=50.0)])
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    stall, period = 0.5, node.timer.timer_period_ns / 1e9
+
+    def spin_for(seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.01)
+
+    try:
+        spin_for(0.3)
+        before, ticks = node.counters()['frames_behind'], node._ticks
+        assert ticks >= 3 and not node.log.logged.get('late_ticks'), node.log.lines
+        time.sleep(stall)
+        spin_for(0.2)
+        lost = node.counters()['frames_behind'] - before
+        owed = int(stall / period) - node.params.max_catch_up_frames
+        print('stalled %.1f s: %d frames lost (%d owed beyond the catch-up), line: %s'
+              % (stall, lost, owed, node.log.lines.get('late_ticks')))
+        assert owed - 2 <= lost <= owed + 1, 'the frames beyond the catch-up, within a period'
+        assert node.log.logged['late_ticks'] == 1, 'one tick lost them: one line'
+        line = node.log.lines['late_ticks']
+        assert 'late: 3 frames published at once (max_catch_up_frames 2), %d lost' % lost in line
+        assert line.endswith('now %d frames behind the wall clock'
+                             % node.counters()['frames_behind'])
+        assert node.world.time_ns == pytest.approx(node._ticks * period * 1e9, abs=1e3)
+    finally:
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.shutdown(context=context)
+
+
 def test_transport_environment_names_the_profile_unless_the_deployment_did():
     names = {name: '/share/config/fastdds.xml' for name in PROFILE_VARIABLES}
     assert transport_environment({}, '/share/config/fastdds.xml') == names

@@ -69,6 +69,8 @@ from visuomotor_ros.simulation import (CameraSpec, DISTORTION_LIMITS, Grasp, int
 
 #: Frames simulated time fell behind the wall clock by: owed by ticks later than the catch-up.
 FRAMES_BEHIND = 'frames_behind'
+#: Kind of the rate-limited line a tick logs when frames are lost (each such tick counted).
+LATE_TICKS = 'late_ticks'
 #: Counted events (kinds of the rate-limited log), published on /diagnostics under these
 #: keys: every goal received, then each reason to refuse one, refused parameter changes,
 #: and the frames simulated time fell behind by (not a refusal).
@@ -240,6 +242,18 @@ def frames_due(next_call_ns, period_ns, schedule, max_catch_up):
     return frames, (anchor_ns, accounted + frames + lost), lost
 
 
+def late_tick_text(frames, lost, period_ns, behind, max_catch_up):
+    """Return the line a tick logs when it lost ``lost`` frames (``frames`` published).
+
+    The tick came ``frames + lost - 1`` periods late: the host held the
+    bridge for about that long; ``behind`` is the total ``frames_behind``.
+    """
+    late = frames + lost - 1
+    return ('tick %d periods (about %.0f ms) late: %d frames published at once '
+            '(max_catch_up_frames %d), %d lost; simulated time is now %d frames behind the '
+            'wall clock' % (late, late * period_ns / 1e6, frames, max_catch_up, lost, behind))
+
+
 def world_config_from_params(params):
     """Return the :class:`WorldConfig` the bridge builds from ``params`` (also for tests)."""
     camera = CameraSpec(width=params.width, height=params.height,
@@ -367,6 +381,9 @@ class BridgeNode(SpecParameters, Node):
                                                  self._schedule, self.params.max_catch_up_frames)
         if lost:
             self.log.counts[FRAMES_BEHIND] = self.log.counts.get(FRAMES_BEHIND, 0) + lost
+            self.log.warn(LATE_TICKS, late_tick_text(
+                count, lost, self.timer.timer_period_ns, self.log.counts[FRAMES_BEHIND],
+                self.params.max_catch_up_frames))
         for _ in range(count):
             self._on_tick()
 
