@@ -128,11 +128,8 @@ def clamp_to_workspace(pose, goal, low, high, max_translation, max_rotation, che
     if len(low) == len(high) == 3 and all(
             a <= v <= b for a, v, b in zip(low, goal[:3, 3].tolist(), high)):
         return goal, False      # inside the box: np.clip below would return it as it is
-    position = np.clip(goal[:3, 3], low, high)
-    if np.array_equal(position, goal[:3, 3]):
-        return goal, False
     clamped = goal.copy()
-    clamped[:3, 3] = position
+    clamped[:3, 3] = np.clip(goal[:3, 3], low, high)
     D, _ = limit_motion(invert_transform(pose) @ clamped, max_translation, max_rotation)
     return pose @ D, True
 

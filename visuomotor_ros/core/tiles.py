@@ -151,8 +151,8 @@ class TileStore:
 
         :meth:`acquire` of ``keys[:rows]``: the row where the ``capacity + 1``-th
         distinct key first appears, and every row after it, are left out
-        (``rows = m`` when all fit, the usual case, at the cost of one
-        ``np.unique`` as in :meth:`acquire`).
+        (``rows = m`` when all fit, the usual case). One ``np.unique``, as in
+        :meth:`acquire`, also when some rows are left out.
 
         Returns
         -------
@@ -161,14 +161,15 @@ class TileStore:
         created : array of int64
         """
         keys = np.asarray(keys, dtype=np.int64)
-        unique, inverse = np.unique(keys, return_inverse=True)
-        rows = len(keys)
+        unique, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+        rows, inverse = len(keys), inverse.reshape(-1)
         if len(unique) > self.capacity:
-            first = np.unique(keys.ravel(), return_index=True)[1]
-            rows = int(np.sort(first)[self.capacity] // keys.shape[1])
-            keys = keys[:rows]
-            unique, inverse = np.unique(keys, return_inverse=True)
-        return (rows, *self._take(unique, inverse, keys.shape, tick))
+            # Cut before the row of the (capacity + 1)-th key in order of first appearance;
+            # the keys first seen before the cut are renumbered among themselves.
+            rows = int(np.partition(first, self.capacity)[self.capacity] // keys.shape[1])
+            kept = first < rows * keys.shape[1]
+            unique, inverse = unique[kept], (np.cumsum(kept) - 1)[inverse[:rows * keys.shape[1]]]
+        return (rows, *self._take(unique, inverse, (rows,) + keys.shape[1:], tick))
 
     def _take(self, unique, inverse, shape, tick):
         """Return the slots (``shape``) of keys ``unique[inverse]`` and the slots created."""
