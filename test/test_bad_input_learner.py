@@ -289,6 +289,11 @@ def test_features_waiting_for_their_pose_are_bounded(learner):
         assert learner.values()['pending_features'] == str(min(n + 1, limit))
     after = learner.values()
     assert int(after['frames_dropped']) == int(before['frames_dropped']) + 5 - limit
+    # Said at info (load shed, not bad input), the oldest first, with the total.
+    line = learner.node.log.lines['frames_dropped']
+    assert line.startswith('features at %d ns dropped: more than waiting_frames (3)'
+                           % frames[0][0]), line
+    assert '(%d dropped in all)' % (int(after['frames_dropped']) - 1) in line, line
     for stamp, q, _ in frames[-2:]:  # their poses come late, in order: each is learned from
         learner.feed_pose(stamp, q)
     # The newest waits for the learning of the one before; the executor takes it up then.

@@ -384,8 +384,13 @@ class LearnerNode(SpecParameters, Node):
             return
         self.waiting.append((stamp, features, message.header))
         while len(self.waiting) > self.params.waiting_frames:
-            self.waiting.popleft()
+            dropped = self.waiting.popleft()[0]
             self.counts['dropped'] += 1
+            # Load shed, not bad input: info, at most a line a second, so a run tells when.
+            self.log.info('frames_dropped', 'features at %d ns dropped: more than '
+                          'waiting_frames (%d) waited for their pose or for the learning '
+                          '(%d dropped in all)' % (dropped, self.params.waiting_frames,
+                                                   self.counts['dropped']))
         self._try_waiting()
 
     def _refuse(self, kind, stamp, why):
