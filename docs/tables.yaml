@@ -753,6 +753,8 @@ realtime:
        paths: [cpu.whole.nodes.bridge.ms_per_frame, cpu.whole.nodes.tracker.ms_per_frame,
                cpu.whole.nodes.learner.ms_per_frame, cpu.whole.nodes.servo.ms_per_frame],
        format: '{:.1f}'}
+    - {label: 'CPU s the host took from the cores (steal): in all / worst sample period',
+       paths: [cpu.whole.steal.cpu_s, real_time.steal_worst_sample_s], format: '{:.1f}'}
     - {label: 'WARN / ERROR lines bridge / tracker / learner / servo',
        paths: [log_problems.bridge, log_problems.tracker, log_problems.learner,
                log_problems.servo], format: '{}'}

@@ -11,7 +11,9 @@ seconds it records each node's resident memory (``VmRSS``/``VmHWM`` of
 ``/proc/<pid>/status``) and CPU time (utime + stime of ``/proc/<pid>/stat``;
 also this script's and the whole machine's busy time, ``/proc/stat``: ``cpu``
 in the JSON gives per node the CPU ms per stereo frame and the share of the
-cores, and what the rest of the machine used), the learner's diagnostics
+cores, what the rest of the machine used, and ``steal``, the time the
+hypervisor ran something else while this machine's cores wanted to run: a
+virtual machine's host stalling it, per sample in the timeline), the learner's diagnostics
 (rank-1 updates, frames, tiles held, ...), the frame rates and the servo's
 exploration counters. Tile
 evictions are measured from the learner's periodic checkpoints (keys held in
@@ -108,16 +110,19 @@ def cpu_seconds_of(pid):
 
 
 def machine_cpu_seconds(text=None):
-    """Return the busy CPU seconds of the whole machine (all cores) from ``/proc/stat``.
+    """Return the busy and the stolen CPU seconds of the whole machine from ``/proc/stat``.
 
     Busy is everything but idle and iowait on the first (``cpu``) line:
-    user, nice, system, irq, softirq, steal.
+    user, nice, system, irq, softirq and steal; steal (the 8th value) is the
+    time a virtual machine's cores waited for its host, which ran something
+    else.
     """
     if text is None:
         with open('/proc/stat') as stream:
             text = stream.readline()
     ticks = [int(v) for v in text.split()[1:9]]
-    return (sum(ticks) - ticks[3] - ticks[4]) / float(os.sysconf('SC_CLK_TCK'))
+    tick = float(os.sysconf('SC_CLK_TCK'))
+    return (sum(ticks) - ticks[3] - ticks[4]) / tick, ticks[7] / tick
 
 
 def cpu_use(samples, cpus, period_s, part=None):
@@ -127,8 +132,9 @@ def cpu_use(samples, cpus, period_s, part=None):
     ----------
     samples : list of dict
         Each with ``wall`` (s), ``frames``, ``cpu`` (``{node: CPU seconds}``),
-        ``monitor_cpu`` (this script's CPU seconds) and ``machine_cpu`` (busy
-        CPU seconds of the whole machine).
+        ``monitor_cpu`` (this script's CPU seconds), ``machine_cpu`` (busy
+        CPU seconds of the whole machine) and ``machine_steal`` (of them, those
+        its host took).
     cpus : int
         Cores of the machine: a share of 1.0 is all of them busy.
     period_s : float
@@ -144,8 +150,9 @@ def cpu_use(samples, cpus, period_s, part=None):
         ``frames``, ``wall_s``, ``cpu_ms_per_frame_available`` (``1000 * cpus *
         period_s``), ``nodes`` (``{node: {cpu_s, ms_per_frame, share_of_cores}}``),
         and the same figures for ``graph`` (the nodes' sum), ``monitor`` (this
-        script), ``others`` (the rest of the machine's busy time: other users)
-        and ``machine``. None with fewer than two usable samples.
+        script), ``steal`` (the host's), ``others`` (the rest of the machine's
+        busy time: other users) and ``machine``. None with fewer than two
+        usable samples.
     """
     total = samples[-1]['frames'] if samples else 0
     first, last = part or (0.0, 1.0)
@@ -165,10 +172,12 @@ def cpu_use(samples, cpus, period_s, part=None):
     graph = sum(b['cpu'][name] - a['cpu'][name] for name in nodes)
     monitor = b['monitor_cpu'] - a['monitor_cpu']
     machine = b['machine_cpu'] - a['machine_cpu']
+    steal = b['machine_steal'] - a['machine_steal']
     return {'frames': frames, 'wall_s': round(wall, 3), 'cpus': cpus,
             'cpu_ms_per_frame_available': round(1e3 * cpus * period_s, 3),
             'nodes': nodes, 'graph': figures(graph), 'monitor': figures(monitor),
-            'others': figures(max(0.0, machine - graph - monitor)),
+            'steal': figures(steal),
+            'others': figures(max(0.0, machine - steal - graph - monitor)),
             'machine': figures(machine)}
 
 
@@ -350,7 +359,9 @@ def real_time(samples, learner, wall):
     ``features_not_accounted`` are the pairs neither learned nor counted by the
     learner (dropped waiting, unpaired, rejected): lost before its callback.
     ``bridge_frames_behind`` the frames simulated time fell behind the wall
-    clock by (ticks the host delayed beyond the bridge's catch-up).
+    clock by (ticks the host delayed beyond the bridge's catch-up);
+    ``steal_worst_sample_s`` the most CPU seconds the host took in one sample
+    period (``cpu.whole.steal``: in all).
     """
     tracker = {}
     for sample in samples:
@@ -363,6 +374,7 @@ def real_time(samples, learner, wall):
     sampled = None
     if len(samples) >= 2 and samples[-1]['wall'] > samples[0]['wall']:
         sampled = (frames - samples[0]['frames']) / (samples[-1]['wall'] - samples[0]['wall'])
+    steal = [b['machine_steal'] - a['machine_steal'] for a, b in zip(samples, samples[1:])]
     counted = [learner.get(k) for k in ('frames_learned', 'frames_dropped', 'features_unpaired',
                                         'features_rejected')]
     return {'tracker_pairs_processed': pairs, 'frames_learned': learned,
@@ -374,7 +386,8 @@ def real_time(samples, learner, wall):
             'bridge_frames_per_wall_s': frames / wall if wall > 0 else None,
             'bridge_frames_per_wall_s_sampled': sampled,
             'bridge_frames_behind': node_value(samples[-1], 'bridge', 'frames_behind')
-            if samples else None}
+            if samples else None,
+            'steal_worst_sample_s': round(max(steal), 2) if steal else None}
 
 
 def summarise(args, settings, samples, evictions, problems, codes, completed, wall, log_dir):
@@ -415,6 +428,7 @@ def summarise(args, settings, samples, evictions, problems, codes, completed, wa
             'learner_frames_dropped': samples[i]['learner'].get('frames_dropped'),
             'tracker_frames_dropped': node_value(samples[i], 'tracker', 'frames_dropped'),
             'cpu_s': {n: round(v, 2) for n, v in samples[i].get('cpu', {}).items()},
+            'steal_s': round(samples[i]['machine_steal'] - samples[i - 1]['machine_steal'], 2),
         })
 
     def stats(key, part=None):
@@ -556,10 +570,10 @@ def _sample_until_done(args, graph, monitor, evictions, samples, started):
                     rss[name], hwm[name] = memory
                 if seconds is not None:
                     cpu[name] = seconds
-            times = os.times()
+            times, (busy, steal) = os.times(), machine_cpu_seconds()
             samples.append({'wall': now, 'frames': frames, 'rss': rss, 'hwm': hwm, 'cpu': cpu,
                             'monitor_cpu': times.user + times.system,
-                            'machine_cpu': machine_cpu_seconds(),
+                            'machine_cpu': busy, 'machine_steal': steal,
                             'learner': numeric(monitor.learner), 'servo': dict(monitor.servo),
                             'features': monitor.features, 'evicted': evictions.evicted,
                             'other': {k: numeric(v) for k, v in monitor.other.items()}})
@@ -715,6 +729,8 @@ def main(argv=None):
                   '%s %.1f / %.0f %%' % (name, v['ms_per_frame'], 100 * v['share_of_cores'])
                   for name, v in cpu['nodes'].items()), cpu['others']['ms_per_frame'],
                   100 * cpu['others']['share_of_cores']))
+        print('  CPU the host took (steal): %.1f s in all, at most %.2f s in one sample period'
+              % (cpu['steal']['cpu_s'], summary['real_time']['steal_worst_sample_s']))
     print('written %s/%s.json and %s.png' % (args.results, args.name, args.name))
     return status
 

@@ -15,6 +15,7 @@ measured (bridge, tracker, servo) or above what the learner's tiles may hold
 Nothing here asserts a rate or a duration.
 """
 
+import importlib.util
 import json
 import os
 import subprocess
@@ -77,4 +78,24 @@ def test_short_soak_keeps_memory_bounded_and_evicts_tiles(tmp_path, ros_env):
     for name, memory in soak['memory'].items():
         assert memory['second_half_growth_mb'] is not None, name
         assert memory['second_half_growth_mb'] < allowed[name], (name, memory)
+    # The machine's busy time split: the nodes, this script, the host's steal and the rest.
+    cpu = soak['cpu']['whole']
+    parts = cpu['graph']['cpu_s'] + cpu['monitor']['cpu_s'] + cpu['steal']['cpu_s']
+    assert cpu['steal']['cpu_s'] >= 0.0 and all(t['steal_s'] >= 0.0 for t in soak['timeline'])
+    assert 0.0 <= soak['real_time']['steal_worst_sample_s'] <= cpu['steal']['cpu_s'] + 0.01
+    assert abs(parts + cpu['others']['cpu_s'] - cpu['machine']['cpu_s']) < 0.01 or (
+        cpu['others']['cpu_s'] == 0.0 and parts >= cpu['machine']['cpu_s'] - 0.01), cpu
     assert run.returncode == 0, run.stdout[-3000:]
+
+
+def test_machine_times_read_busy_and_steal_from_the_cpu_line():
+    spec = importlib.util.spec_from_file_location('soak_script', SCRIPT)
+    soak = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(soak)
+    tick = os.sysconf('SC_CLK_TCK')
+    # user nice system idle iowait irq softirq steal (guest values after them are in user)
+    line = 'cpu  %d 20 30 4000 500 6 7 80 3 0\n' % (100 * tick)
+    busy, steal = soak.machine_cpu_seconds(line)
+    assert busy == (100 * tick + 20 + 30 + 6 + 7 + 80) / tick and steal == 80 / tick
+    busy, steal = soak.machine_cpu_seconds()   # this machine's, now
+    assert 0.0 <= steal <= busy
