@@ -272,7 +272,7 @@ def test_late_ticks_within_the_catch_up_keep_simulated_time_on_the_wall_clock(li
 
 
 def test_a_stalled_host_loses_frames_counts_them_and_says_so_in_one_line():
-    # The real timer at 30 Hz; the executor is then held for STALL s, as a busy host would.
+    # The real timer at 30 Hz; the executor is then held for `stall` s, as a busy host would.
     context = rclpy.Context()
     rclpy.init(context=context)
     node = BridgeNode(context=context, parameter_overrides=[
