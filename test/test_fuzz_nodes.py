@@ -44,11 +44,12 @@ def refusals(node):
     """Return the number of inputs the node refused so far (not those left without a partner).
 
     An image or a feature table dropped because its partner (the other
-    camera's image, the hand pose) never came is counted when a later input
-    arrives: it says nothing about the input at hand.
+    camera's image, the hand pose) never came, or because later ones came
+    while it waited, is counted when a later input arrives: it says nothing
+    about the input at hand.
     """
-    return sum(n for kind, n in node.log.counts.items()
-               if not kind.endswith('_unpaired') and kind != 'images_buffer_full')
+    return sum(n for kind, n in node.log.counts.items() if not kind.endswith('_unpaired')
+               and kind not in ('images_buffer_full', 'frames_dropped'))
 
 
 def fuzz(name):

@@ -219,6 +219,12 @@ def parameter_rows(learner, features, pose=None):
     return ids, rows, flagged
 
 
+#: The line of a frame dropped from the waiting features: load shed, not bad input, so at
+#: info (at most one a second), that a run tells when its drops came.
+DROPPED = ('features at %d ns dropped: more than waiting_frames (%d) waited for their pose or '
+           'for the learning (%d dropped in all)')
+
+
 def rejection_values(counts, time_jumps):
     """Return the diagnostics counters of refused input, from the log's ``counts`` by kind.
 
@@ -386,11 +392,8 @@ class LearnerNode(SpecParameters, Node):
         while len(self.waiting) > self.params.waiting_frames:
             dropped = self.waiting.popleft()[0]
             self.counts['dropped'] += 1
-            # Load shed, not bad input: info, at most a line a second, so a run tells when.
-            self.log.info('frames_dropped', 'features at %d ns dropped: more than '
-                          'waiting_frames (%d) waited for their pose or for the learning '
-                          '(%d dropped in all)' % (dropped, self.params.waiting_frames,
-                                                   self.counts['dropped']))
+            self.log.info('frames_dropped', DROPPED % (dropped, self.params.waiting_frames,
+                                                       self.counts['dropped']))
         self._try_waiting()
 
     def _refuse(self, kind, stamp, why):
