@@ -44,7 +44,7 @@ from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
 from visuomotor_ros.conversions import CDR_LE, finite_values, InvalidMessage
-from visuomotor_ros.core.geometry import all_finite, float_array_types
+from visuomotor_ros.core.geometry import all_finite, compiled_check, float_array_types
 
 STEREO_FEATURES = ('id', 'lx', 'ly', 'rx', 'ry')
 PREDICTED_FEATURES = STEREO_FEATURES + ('mlx', 'mly', 'mrx', 'mry')
@@ -341,12 +341,8 @@ def check_in_image(states, width, height, what):
     Raises :class:`~visuomotor_ros.conversions.InvalidMessage` 'outside_image'
     (a ``ValueError``) naming ``what`` (e.g. 'feature').
     """
-    states = np.asarray(states, dtype=np.float64)
-    try:
-        outside = _outside_image(states, width / 2.0, height / 2.0)
-    except TypeError:   # a read-only array that is not contiguous
-        outside = _outside_image(np.ascontiguousarray(states), width / 2.0, height / 2.0)
-    if outside:
+    if compiled_check(_outside_image, np.asarray(states, dtype=np.float64), width / 2.0,
+                      height / 2.0):
         raise InvalidMessage('outside_image', '%s coordinates outside the %dx%d images'
                              % (what, width, height))
 

@@ -32,6 +32,18 @@ def _finite(values):
     return True
 
 
+def compiled_check(kernel, array, *args):
+    """Return ``kernel(array, *args)`` for a kernel typed by :func:`float_array_types`.
+
+    A read-only array that is not contiguous has no signature there: the
+    kernel then gets a contiguous copy of it.
+    """
+    try:
+        return kernel(array, *args)
+    except TypeError:
+        return kernel(np.ascontiguousarray(array), *args)
+
+
 def all_finite(values):
     """Return whether every value of the float64 array ``values`` is finite.
 
@@ -40,10 +52,7 @@ def all_finite(values):
     numpy call costs tens of microseconds and one compiled call a few.
     """
     if 1 <= values.ndim <= 3:
-        try:
-            return _finite(values)
-        except TypeError:
-            pass   # a read-only array that is not contiguous: numpy's way
+        return compiled_check(_finite, values)
     return bool(np.isfinite(values).all())
 
 
@@ -81,10 +90,7 @@ def check_transform(E, name='H', tolerance=RIGID_TOLERANCE):
     non-orthonormal or reflecting rotation).
     """
     E = check_finite(name, E, (4, 4))
-    try:
-        fault = _rigid_fault(E, float(tolerance))
-    except TypeError:   # a read-only array that is not contiguous
-        fault = _rigid_fault(np.ascontiguousarray(E), float(tolerance))
+    fault = compiled_check(_rigid_fault, E, float(tolerance))
     if fault == 1:
         raise ValueError('%s is not a rigid transform: bottom row must be [0, 0, 0, 1]' % name)
     if fault == 2:
