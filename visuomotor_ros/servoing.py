@@ -368,7 +368,8 @@ def servo_step(pose, parameters, goal, tolerance, confidence_threshold, max_tran
     """
     current = {i: entry[0] for i, entry in parameters.items()}
     ids = sorted(set(current) & set(goal))
-    verdict = verdict or convergence(current, goal, tolerance, outlier_threshold, min_targets)
+    if verdict is None:
+        verdict = convergence(current, goal, tolerance, outlier_threshold, min_targets)
     error, seen = verdict.error, dict(outliers=verdict.outliers, inliers=verdict.inliers)
     if len(ids) < min_targets:
         return ServoStep('too_few_targets', '%d common targets, %d needed'
