@@ -359,9 +359,7 @@ def real_time(samples, learner, wall):
     ``features_not_accounted`` are the pairs neither learned nor counted by the
     learner (dropped waiting, unpaired, rejected): lost before its callback.
     ``bridge_frames_behind`` the frames simulated time fell behind the wall
-    clock by (ticks the host delayed beyond the bridge's catch-up);
-    ``steal_worst_sample_s`` the most CPU seconds the host took in one sample
-    period (``cpu.whole.steal``: in all).
+    clock by (ticks the host delayed beyond the bridge's catch-up).
     """
     tracker = {}
     for sample in samples:
@@ -374,7 +372,6 @@ def real_time(samples, learner, wall):
     sampled = None
     if len(samples) >= 2 and samples[-1]['wall'] > samples[0]['wall']:
         sampled = (frames - samples[0]['frames']) / (samples[-1]['wall'] - samples[0]['wall'])
-    steal = [b['machine_steal'] - a['machine_steal'] for a, b in zip(samples, samples[1:])]
     counted = [learner.get(k) for k in ('frames_learned', 'frames_dropped', 'features_unpaired',
                                         'features_rejected')]
     return {'tracker_pairs_processed': pairs, 'frames_learned': learned,
@@ -386,8 +383,7 @@ def real_time(samples, learner, wall):
             'bridge_frames_per_wall_s': frames / wall if wall > 0 else None,
             'bridge_frames_per_wall_s_sampled': sampled,
             'bridge_frames_behind': node_value(samples[-1], 'bridge', 'frames_behind')
-            if samples else None,
-            'steal_worst_sample_s': round(max(steal), 2) if steal else None}
+            if samples else None}
 
 
 def summarise(args, settings, samples, evictions, problems, codes, completed, wall, log_dir):
@@ -472,7 +468,9 @@ def summarise(args, settings, samples, evictions, problems, codes, completed, wa
     if np.nanmax(tiles, initial=0) > args.capacity:
         warnings.append('tiles held exceeded the capacity')
     return {
-        'real_time': real_time(samples, last, wall),
+        # With the most CPU seconds the host took in one sample period (cpu.whole.steal: all).
+        'real_time': dict(real_time(samples, last, wall), steal_worst_sample_s=max(
+            (t['steal_s'] for t in timeline), default=None)),
         'command': ' '.join(['scripts/soak.py'] + sys.argv[1:]),
         'frames_requested': args.frames, 'frames_run': run_frames, 'completed': completed,
         'wall_seconds': wall, 'simulated_seconds': run_frames / args.camera_rate,
