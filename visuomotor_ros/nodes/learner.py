@@ -325,7 +325,7 @@ class LearnerNode(SpecParameters, Node):
         self.errors = deque(maxlen=p.error_window)
         self.waiting = deque()  # (stamp, features, header), oldest first
         self.previous = None
-        self.counts = {'frames': 0, 'dropped': 0, 'checkpoints': 0, 'checkpoints_refused': 0}
+        self.counts = {'frames': 0, 'checkpoints': 0, 'checkpoints_refused': 0}
         self._last_diag = None
         self._saved_updates = None
         self._load_checkpoint()
@@ -390,10 +390,10 @@ class LearnerNode(SpecParameters, Node):
             return
         self.waiting.append((stamp, features, message.header))
         while len(self.waiting) > self.params.waiting_frames:
-            dropped = self.waiting.popleft()[0]
-            self.counts['dropped'] += 1
+            dropped, total = self.waiting.popleft()[0], self.log.counts.get('frames_dropped', 0)
+            # The log counts the drops (frames_dropped): this one with the line.
             self.log.info('frames_dropped', DROPPED % (dropped, self.params.waiting_frames,
-                                                       self.counts['dropped']))
+                                                       total + 1))
         self._try_waiting()
 
     def _refuse(self, kind, stamp, why):
@@ -581,7 +581,7 @@ class LearnerNode(SpecParameters, Node):
             'updates_per_second': '%.1f' % rate,
             'rank1_updates': stats.rank1_updates,
             'frames_learned': self.counts['frames'],
-            'frames_dropped': self.counts['dropped'],
+            'frames_dropped': self.log.counts.get('frames_dropped', 0),
             'pending_features': len(self.waiting),
             'pose_buffer_length': len(self.poses.poses),
             'pose_buffer_capacity': self.params.pose_buffer,
