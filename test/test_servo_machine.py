@@ -510,8 +510,11 @@ def test_the_verdict_on_features_is_decided_when_they_come_and_only_for_them():
 def test_goal_key_is_the_bridges_goal_stamp():
     from visuomotor_ros.conversions import stamp_from_nanoseconds
     from visuomotor_ros.interfaces import format_stamp
-    for ns in (0, 1, 999_999_999, 12_000_000_034, T0 + 7):
-        assert goal_key(ns) == format_stamp(stamp_from_nanoseconds(ns))
+    expected = {0: '0.000000000', 1: '0.000000001', 999_999_999: '0.999999999',
+                12_000_000_034: '12.000000034', 1_000_000_000: '1.000000000'}
+    for ns, key in expected.items():
+        assert goal_key(ns) == key
+        assert format_stamp(stamp_from_nanoseconds(ns)) == key  # the key of a message's stamp
 
 
 def test_the_machine_needs_no_rclpy():

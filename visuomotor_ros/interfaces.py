@@ -43,8 +43,10 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import PointCloud2, PointField
 from std_msgs.msg import Header
 
-from visuomotor_ros.conversions import CDR_LE, finite_values, InvalidMessage
+from visuomotor_ros.conversions import (CDR_LE, finite_values, InvalidMessage,
+                                        nanoseconds_from_stamp)
 from visuomotor_ros.core.geometry import all_finite, compiled_check, float_array_types
+from visuomotor_ros.servo_machine import goal_key
 
 STEREO_FEATURES = ('id', 'lx', 'ly', 'rx', 'ry')
 PREDICTED_FEATURES = STEREO_FEATURES + ('mlx', 'mly', 'mrx', 'mry')
@@ -473,9 +475,10 @@ def format_stamp(stamp):
     """Return a stamp as ``'sec.nanosec'`` with 9 decimals: the motion status' ``goal_stamp``.
 
     The bridge names each goal by its header's stamp so; the servo matches
-    the status of its goal by it.
+    the status of its goal by it (``servo_machine.goal_key``, the one
+    formatting, here given a message's stamp).
     """
-    return '%d.%09d' % (stamp.sec, stamp.nanosec)
+    return goal_key(nanoseconds_from_stamp(stamp))
 
 
 def status_message(state, goal_stamp, reason='', position_error=float('nan'),

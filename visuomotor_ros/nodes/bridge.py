@@ -62,6 +62,7 @@ from visuomotor_ros.core.kinematics import WAM_READY
 from visuomotor_ros.interfaces import format_stamp, status_message
 from visuomotor_ros.nodes.common import (live_names, param, PARAMETERS_REFUSED, RateLimitedLogger,
                                          refusal_from, run, SpecParameters, workspace_refusal)
+from visuomotor_ros.servo_machine import goal_key
 from visuomotor_ros.servoing import in_box, WORKSPACE_MAX, WORKSPACE_MIN
 from visuomotor_ros.simulation import (CameraSpec, DISTORTION_LIMITS, Grasp, intrinsics_matrix,
                                        Lens, MAX_WARP_PX, NO_DISTORTION, RigSpec, SIDES,
@@ -319,7 +320,7 @@ def goal_refusal(message, params, now, last_goal_ns):
                       % ((stamp - now) / 1e9, p.max_goal_age))
     if stamp <= last_goal_ns:
         return goal, ('goals_out_of_order', 'out of order: not newer than the last accepted '
-                      'goal %s' % format_stamp(stamp_from_nanoseconds(last_goal_ns)))
+                      'goal %s' % goal_key(last_goal_ns))
     if invalid is not None:
         return goal, invalid
     if not in_box(goal[:3, 3], p.workspace_min, p.workspace_max):
