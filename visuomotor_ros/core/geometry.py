@@ -23,13 +23,24 @@ def float_array_types(ndims):
             for n in ndims for layout, readonly in (('C', False), ('C', True), ('A', False))]
 
 
+#: The exponent bits of a float64: all set in NaN and +-Inf, and only there.
+_EXPONENT = np.uint64(0x7FF0000000000000)
+
+
 @njit([types.boolean(a) for a in float_array_types((1, 2, 3))], cache=True)
 def _finite(values):
-    """Compiled: whether every value is finite."""
-    for value in values.flat:
-        if not np.isfinite(value):
-            return False
-    return True
+    """Compiled: whether every value is finite.
+
+    The largest exponent field of the values' bits is below all ones: a
+    reduction without a branch, which the compiler vectorises (a test per
+    value with an early exit it does not). A layout that is not contiguous
+    is first copied (``ravel``).
+    """
+    bits = values.ravel().view(np.uint64)
+    largest = np.uint64(0)
+    for b in bits:
+        largest = max(largest, b & _EXPONENT)
+    return largest != _EXPONENT
 
 
 def compiled_check(kernel, array, *args):
