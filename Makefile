@@ -38,6 +38,7 @@ bench: $(STAMP)
 	$(PY) scripts/bench_latency.py
 	$(PY) scripts/bench_latency.py --stages
 	$(PY) scripts/bench_latency.py --stages --idle 0.03
+	$(PY) scripts/bench_latency.py --hops
 	$(PY) -m visuomotor_ros.docs
 
 # Every experiment of docs/experiments.md (Sec. VIII and beyond), into results/, each with

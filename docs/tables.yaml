@@ -650,6 +650,23 @@ bench_latency_stages:
     - {label: 'servo: goal serialized (pose_stamped_bytes)', key: 'servo: goal serialized (pose_stamped_bytes)'}
     - {label: 'path (sum of its stages)', key: 'path (sum of its stages)'}
 
+bench_latency_hops:
+  source: results/bench_latency_hops.json
+  command: .venv/bin/python scripts/bench_latency.py --hops
+  row_header: segment of a pass, nodes traced (ms)
+  columns:
+    - {header: median, path: ['hops_ms', '{key}', median], format: '{:.2f}'}
+    - {header: p90, path: ['hops_ms', '{key}', p90], format: '{:.2f}'}
+  rows:
+    - {label: 'probe: publish, delivery to the learner', key: 'probe: publish, delivery to the learner'}
+    - {label: 'learner: features taken to PARAMETERS sent', key: 'learner: features taken to PARAMETERS sent'}
+    - {label: 'learner: PARAMETERS publish call', key: 'learner: PARAMETERS publish call'}
+    - {label: 'delivery to the servo', key: 'delivery to the servo'}
+    - {label: 'servo: PARAMETERS taken and parsed', key: 'servo: PARAMETERS taken and parsed'}
+    - {label: 'servo: decision to goal sent', key: 'servo: decision to goal sent'}
+    - {label: 'servo: goal publish call', key: 'servo: goal publish call'}
+    - {label: 'delivery to the probe', key: 'delivery to the probe'}
+
 soak_run:
   source: results/soak.json
   command: make soak

@@ -44,12 +44,18 @@ a node waits for its next message: a core left idle loses its caches (and a
 virtual machine's core may be given to another), and what the path costs
 then, cold, is what it costs in the graph.
 
+``--hops`` runs the end-to-end passes with the nodes under
+:func:`traced_node` (the real nodes, their callback on the path and the
+publish of their answer timed) and splits each pass into ``HOPS``: the
+deliveries, the publish calls and each node's work.
+
 Usage: ``python scripts/bench_latency.py [--samples N] [--budget B] [--quick]
-[--stages [--idle S]] [--results DIR]``; writes ``bench_latency.json``
+[--stages [--idle S] | --hops] [--results DIR]``; writes ``bench_latency.json``
 (``--stages``: ``bench_latency_stages.json``, with ``--idle``
-``bench_latency_stages_idle.json``) and appends one line per run to
-``bench_latency_history.jsonl`` in ``--results`` (default ``results/``; ``--quick``,
-a smoke run of 10 samples, writes to a temporary folder unless ``--results`` is given).
+``bench_latency_stages_idle.json``; ``--hops``: ``bench_latency_hops.json``) in
+``--results`` (default ``results/``; ``--quick``, a smoke run of 10 samples,
+writes to a temporary folder unless ``--results`` is given) and appends one
+line per run to the ``_history.jsonl`` beside it.
 """
 
 import argparse
@@ -150,6 +156,82 @@ def write_report(report, output, keys):
         stream.write(json.dumps({key: report[key] for key in keys}) + '\n')
 
 
+#: ``--hops``: per node, its callback on the path and the topic of the answer it publishes.
+TRACED = {'learner': ('_on_features', 'visuomotor/parameters'),
+          'servo': ('_on_parameters', 'goal_pose')}
+#: ``--hops``: the segments of one pass, in order; they add up to the pass' features -> goal.
+HOPS = ('probe: publish, delivery to the learner', 'learner: features taken to PARAMETERS sent',
+        'learner: PARAMETERS publish call', 'delivery to the servo',
+        'servo: PARAMETERS taken and parsed', 'servo: decision to goal sent',
+        'servo: goal publish call', 'delivery to the probe')
+
+
+def traced_node(name, trace, ros_args):
+    """Run node ``name`` (its console script's ``main``) with its path timed; write ``trace``.
+
+    The node is the real one, unchanged, in a process of its own: only its
+    callback on the path (``TRACED``), its machine steps on parameters
+    (servo) and the publish of its answer are wrapped, each recording
+    ``time.perf_counter()`` (the monotonic clock every process shares) at
+    start and end. Written as JSON when the node exits (SIGINT).
+    """
+    import atexit
+    import importlib
+    from rclpy.publisher import Publisher
+    module = importlib.import_module('visuomotor_ros.nodes.' + name)
+    node_class = module.LearnerNode if name == 'learner' else module.ServoNode
+    callback, topic = TRACED[name]
+    events = []
+
+    def timed(kind, function, keep=lambda *args: True):
+        def wrapper(*args):
+            start = time.perf_counter()
+            try:
+                return function(*args)
+            finally:
+                if keep(*args):
+                    events.append((kind, start, time.perf_counter()))
+        return wrapper
+
+    setattr(node_class, callback, timed('callback', getattr(node_class, callback)))
+    Publisher.publish = timed('publish', Publisher.publish,
+                              lambda publisher, _: publisher.topic_name.endswith('/' + topic))
+    if name == 'servo':
+        node_class._step = timed('step', node_class._step,
+                                 lambda _, event, now: isinstance(event, module.ParametersIn))
+
+    def write():
+        with open(trace, 'w') as stream:
+            json.dump(events, stream)
+    atexit.register(write)
+    module.main(['--ros-args', *ros_args])
+
+
+def hop_segments(passes, learner, servo):
+    """Return each pass' segments (ms, rows in the order of ``HOPS``) from the nodes' traces.
+
+    ``passes``: (sent, received) of each features -> goal pass of the probe;
+    ``learner``, ``servo``: their ``traced_node`` events. An event belongs to
+    the first pass it follows; a pass without all of its events is left out.
+    """
+    def first(events, kind, after, before):
+        return next((e for e in sorted(events, key=lambda e: e[1])
+                     if e[0] == kind and after < e[1] < before), None)
+    rows = []
+    for sent, received in passes:
+        taken = first(learner, 'callback', sent, received)
+        answer = taken and first(learner, 'publish', taken[1], received)
+        parameters = answer and first(servo, 'callback', answer[2], received)
+        decision = parameters and first(servo, 'step', parameters[1], received)
+        goal = decision and first(servo, 'publish', decision[1], received)
+        if goal is None:
+            continue
+        marks = (sent, taken[1], answer[1], answer[2], parameters[1], decision[1], goal[1],
+                 goal[2], received)
+        rows.append([(b - a) * 1e3 for a, b in zip(marks, marks[1:])])
+    return np.array(rows).reshape(-1, len(HOPS))
+
+
 def relay(kind, targets):
     """Run a stand-in node doing no work: 'learner' answers features, 'servo' parameters.
 
@@ -227,8 +309,12 @@ def floor(probe, samples, features, gap):
     return goal, parameters
 
 
-def run(samples, budget, seed, output, gap=0.3):
-    """Measure ``samples`` features -> goal passes; return the report."""
+def run(samples, budget, seed, output, gap=0.3, hops=False):
+    """Measure ``samples`` features -> goal passes; return the report.
+
+    ``hops``: the nodes run under :func:`traced_node`, and the report adds
+    each pass' segments (``hops_ms``, ``HOPS``).
+    """
     import rclpy
     from visuomotor_ros.conversions import (pose_stamped_from_transform,
                                             stamp_from_nanoseconds, transform_from_pose_stamped)
@@ -244,15 +330,19 @@ def run(samples, budget, seed, output, gap=0.3):
     rig, targets, home = train_checkpoint(checkpoint, budget, seed)
     rng = np.random.default_rng(seed + 1)
     common = ['-p', 'pose_source:=pose', '-p', 'use_sim_time:=false']
-    commands = {
-        'learner': [executable('learner'), '--ros-args', *common,
-                    '-p', 'checkpoint_path:=%s' % checkpoint, '-p', 'checkpoint_period:=0.0',
-                    '-p', 'budget:=%d' % budget],
-        'servo': [executable('servo'), '--ros-args', *common, '-p', 'mode:=servo',
-                  '-p', 'tolerance:=0.05', '-p', 'confidence_threshold:=0.0'],
+    arguments = {
+        'learner': [*common, '-p', 'checkpoint_path:=%s' % checkpoint,
+                    '-p', 'checkpoint_period:=0.0', '-p', 'budget:=%d' % budget],
+        'servo': [*common, '-p', 'mode:=servo', '-p', 'tolerance:=0.05',
+                  '-p', 'confidence_threshold:=0.0'],
     }
+    traces = {name: os.path.join(folder, name + '_trace.json') for name in arguments}
+    commands = {name: ([sys.executable, os.path.abspath(__file__), '--traced', name,
+                        traces[name], *values] if hops
+                       else [executable(name), '--ros-args', *values])
+                for name, values in arguments.items()}
     goal_view = dataclasses.replace(rig, noise=0.0).observe(home, targets)
-    latencies, learner_share, errors = [], [], []
+    latencies, learner_share, errors, passes = [], [], [], []
     rclpy.init()
     node = rclpy.create_node('bench_latency_probe')
     probe = Probe(node)
@@ -295,6 +385,7 @@ def run(samples, budget, seed, output, gap=0.3):
                 continue
             received, message = probe.goal
             latencies.append((received - sent) * 1e3)
+            passes.append((sent, received))
             if probe.parameters_at is not None:
                 learner_share.append((probe.parameters_at - sent) * 1e3)
             errors.append(float(np.mean([np.abs(features[i] - goal_view[i]).mean()
@@ -338,9 +429,18 @@ def run(samples, budget, seed, output, gap=0.3):
         'exit_codes': codes,
         'logs': folder,
     }
+    keys = ['time', 'samples', 'budget', 'gap_s', 'features_to_goal_ms',
+            'features_to_parameters_ms', 'floor_ms', 'goal_met']
+    if hops:
+        with open(traces['learner']) as learner, open(traces['servo']) as servo:
+            segments = hop_segments(passes, json.load(learner), json.load(servo))
+        report['hops_passes'] = len(segments)
+        report['hops_ms'] = {name: {'median': float(np.median(column)),
+                                    'p90': float(np.percentile(column, 90))}
+                             for name, column in zip(HOPS, segments.T)} if len(segments) else None
+        keys += ['hops_passes', 'hops_ms']
     report['time'] = time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())
-    write_report(report, output, ('time', 'samples', 'budget', 'gap_s', 'features_to_goal_ms',
-                                  'features_to_parameters_ms', 'floor_ms', 'goal_met'))
+    write_report(report, output, keys)
     return report
 
 
@@ -504,11 +604,17 @@ def main():
                         help='with --stages: seconds the thread sleeps before each frame, as a '
                         'node idles between messages (the cold figures; written to '
                         'bench_latency_stages_idle.json)')
+    parser.add_argument('--hops', action='store_true',
+                        help='run the nodes with their path timed (traced_node) and add each '
+                        "segment's share (hops_ms); written to bench_latency_hops.json")
     parser.add_argument('--relay', choices=('learner', 'servo'), help=argparse.SUPPRESS)
     parser.add_argument('--relay-targets', type=int, default=4, help=argparse.SUPPRESS)
     parser.add_argument('--results', default=None,
                         help='folder of bench_latency.json and its history (default results/, '
                              'a temporary folder with --quick)')
+    if sys.argv[1:2] == ['--traced']:   # --traced NAME TRACE ROS_ARGS...: a node under --hops
+        traced_node(sys.argv[2], sys.argv[3], sys.argv[4:])
+        return
     args = parser.parse_args()
     if args.relay:
         relay(args.relay, args.relay_targets)
@@ -529,8 +635,9 @@ def main():
                                               for clock in ('cpu_ms', 'wall_ms'))))
         print('wrote %s' % output)
         return
-    output = os.path.join(folder, 'bench_latency.json')
-    report = run(args.samples, args.budget, args.seed, output, args.gap)
+    output = os.path.join(folder, 'bench_latency_hops.json' if args.hops
+                          else 'bench_latency.json')
+    report = run(args.samples, args.budget, args.seed, output, args.gap, args.hops)
     goal, learn = report['features_to_goal_ms'], report['features_to_parameters_ms']
     print('\n%-40s %s' % ('figure', 'measured'))
     if learn:
@@ -543,6 +650,9 @@ def main():
             print('%-40s %.2f / %.2f ms (median / p90)'
                   % ('transport floor: %s' % name.replace('_', ' '), figures['median'],
                      figures['p90']))
+    for name, figures in (report.get('hops_ms') or {}).items():
+        print('%-40s %.2f / %.2f ms (median / p90)' % ('  ' + name, figures['median'],
+                                                       figures['p90']))
     verdict = 'met' if report['goal_met'] else 'NOT met'
     print('%-40s %.0f ms median, %.0f ms p90: %s' % ('goal', GOAL_MS, GOAL_P90_MS, verdict))
     print('exit codes: %s' % report['exit_codes'])
