@@ -660,12 +660,12 @@ bench_latency_hops:
   rows:
     - {label: 'probe: publish, delivery to the learner', key: 'probe: publish, delivery to the learner'}
     - {label: 'learner: features taken to PARAMETERS sent', key: 'learner: features taken to PARAMETERS sent'}
-    - {label: 'learner: PARAMETERS publish call', key: 'learner: PARAMETERS publish call'}
-    - {label: 'delivery to the servo', key: 'delivery to the servo'}
+    - {label: 'PARAMETERS: publish, delivery to the servo', key: 'PARAMETERS: publish, delivery to the servo'}
     - {label: 'servo: PARAMETERS taken and parsed', key: 'servo: PARAMETERS taken and parsed'}
     - {label: 'servo: decision to goal sent', key: 'servo: decision to goal sent'}
-    - {label: 'servo: goal publish call', key: 'servo: goal publish call'}
-    - {label: 'delivery to the probe', key: 'delivery to the probe'}
+    - {label: 'goal: publish, delivery to the probe', key: 'goal: publish, delivery to the probe'}
+    - {label: 'of it: learner: PARAMETERS publish call', key: 'of it: learner: PARAMETERS publish call'}
+    - {label: 'of it: servo: goal publish call', key: 'of it: servo: goal publish call'}
 
 soak_run:
   source: results/soak.json

@@ -47,7 +47,7 @@ then, cold, is what it costs in the graph.
 ``--hops`` runs the end-to-end passes with the nodes under
 :func:`traced_node` (the real nodes, their callback on the path and the
 publish of their answer timed) and splits each pass into ``HOPS``: the
-deliveries, the publish calls and each node's work.
+deliveries (each with its publish call, ``CALLS``) and each node's work.
 
 Usage: ``python scripts/bench_latency.py [--samples N] [--budget B] [--quick]
 [--stages [--idle S] | --hops] [--results DIR]``; writes ``bench_latency.json``
@@ -160,10 +160,12 @@ def write_report(report, output, keys):
 TRACED = {'learner': ('_on_features', 'visuomotor/parameters'),
           'servo': ('_on_parameters', 'goal_pose')}
 #: ``--hops``: the segments of one pass, in order; they add up to the pass' features -> goal.
+#: A delivery starts with the publish call: the reader may start before the call returns.
 HOPS = ('probe: publish, delivery to the learner', 'learner: features taken to PARAMETERS sent',
-        'learner: PARAMETERS publish call', 'delivery to the servo',
-        'servo: PARAMETERS taken and parsed', 'servo: decision to goal sent',
-        'servo: goal publish call', 'delivery to the probe')
+        'PARAMETERS: publish, delivery to the servo', 'servo: PARAMETERS taken and parsed',
+        'servo: decision to goal sent', 'goal: publish, delivery to the probe')
+#: ``--hops``: the nodes' publish calls, each within its delivery (not added to the segments).
+CALLS = ('of it: learner: PARAMETERS publish call', 'of it: servo: goal publish call')
 
 
 def traced_node(name, trace, ros_args):
@@ -208,11 +210,13 @@ def traced_node(name, trace, ros_args):
 
 
 def hop_segments(passes, learner, servo):
-    """Return each pass' segments (ms, rows in the order of ``HOPS``) from the nodes' traces.
+    """Return each pass' segments (ms; rows of ``HOPS`` then ``CALLS``) from the nodes' traces.
 
     ``passes``: (sent, received) of each features -> goal pass of the probe;
-    ``learner``, ``servo``: their ``traced_node`` events. An event belongs to
-    the first pass it follows; a pass without all of its events is left out.
+    ``learner``, ``servo``: their ``traced_node`` events. Each event of a pass
+    is the first of its kind after the one before it (a reader's callback
+    after the start of the publish it answers: it may start before that call
+    returns); a pass without all of its events is left out.
     """
     def first(events, kind, after, before):
         return next((e for e in sorted(events, key=lambda e: e[1])
@@ -221,15 +225,15 @@ def hop_segments(passes, learner, servo):
     for sent, received in passes:
         taken = first(learner, 'callback', sent, received)
         answer = taken and first(learner, 'publish', taken[1], received)
-        parameters = answer and first(servo, 'callback', answer[2], received)
+        parameters = answer and first(servo, 'callback', answer[1], received)
         decision = parameters and first(servo, 'step', parameters[1], received)
         goal = decision and first(servo, 'publish', decision[1], received)
         if goal is None:
             continue
-        marks = (sent, taken[1], answer[1], answer[2], parameters[1], decision[1], goal[1],
-                 goal[2], received)
-        rows.append([(b - a) * 1e3 for a, b in zip(marks, marks[1:])])
-    return np.array(rows).reshape(-1, len(HOPS))
+        marks = (sent, taken[1], answer[1], parameters[1], decision[1], goal[1], received)
+        rows.append([(b - a) * 1e3 for a, b in zip(marks, marks[1:])]
+                    + [(answer[2] - answer[1]) * 1e3, (goal[2] - goal[1]) * 1e3])
+    return np.array(rows).reshape(-1, len(HOPS) + len(CALLS))
 
 
 def relay(kind, targets):
@@ -435,9 +439,10 @@ def run(samples, budget, seed, output, gap=0.3, hops=False):
         with open(traces['learner']) as learner, open(traces['servo']) as servo:
             segments = hop_segments(passes, json.load(learner), json.load(servo))
         report['hops_passes'] = len(segments)
-        report['hops_ms'] = {name: {'median': float(np.median(column)),
-                                    'p90': float(np.percentile(column, 90))}
-                             for name, column in zip(HOPS, segments.T)} if len(segments) else None
+        report['hops_ms'] = ({name: {'median': float(np.median(column)),
+                                     'p90': float(np.percentile(column, 90))}
+                              for name, column in zip(HOPS + CALLS, segments.T)}
+                             if len(segments) else None)
         keys += ['hops_passes', 'hops_ms']
     report['time'] = time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())
     write_report(report, output, keys)
