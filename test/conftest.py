@@ -1,6 +1,7 @@
 """Shared test set-up: DDS on loopback with a test-only domain, and node executables."""
 
 import contextlib
+import importlib.util
 import os
 import shutil
 import signal
@@ -38,6 +39,14 @@ def ros_env():
     env = dict(os.environ)
     env['PYTHONUNBUFFERED'] = '1'
     return env
+
+
+def load_script(path, name):
+    """Return the Python file ``path`` (a script of the repository) imported as module ``name``."""
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
 
 
 def read_log(log):

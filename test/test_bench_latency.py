@@ -1,18 +1,12 @@
 """scripts/bench_latency.py --hops: a pass split into its segments from the nodes' traces."""
 
-import importlib.util
 import os
 
 import numpy as np
 
+from conftest import load_script
+
 SCRIPT = os.path.join(os.path.dirname(__file__), '..', 'scripts', 'bench_latency.py')
-
-
-def load_script():
-    spec = importlib.util.spec_from_file_location('bench_latency_script', SCRIPT)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def synthetic_traces(rng, passes, gap=0.3):
@@ -45,7 +39,7 @@ def synthetic_traces(rng, passes, gap=0.3):
 
 
 def test_hop_segments_split_every_pass_into_its_six_segments_and_two_calls():
-    bench = load_script()
+    bench = load_script(SCRIPT, 'bench_latency_script')
     rng = np.random.default_rng(5)
     passes, learner, servo, truth = synthetic_traces(rng, 40)
     segments = bench.hop_segments(passes, learner, servo)
@@ -59,7 +53,7 @@ def test_hop_segments_split_every_pass_into_its_six_segments_and_two_calls():
 
 
 def test_a_pass_missing_an_event_is_left_out_not_mixed_with_the_next():
-    bench = load_script()
+    bench = load_script(SCRIPT, 'bench_latency_script')
     rng = np.random.default_rng(6)
     passes, learner, servo, truth = synthetic_traces(rng, 10)
     goals = [k for k, event in enumerate(servo) if event[0] == 'publish']

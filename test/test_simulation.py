@@ -1,7 +1,6 @@
 """In-process tests of the pybullet world: URDF vs DH, projection, motion, runtime changes."""
 
 from dataclasses import replace
-import importlib.util
 import os
 
 import numpy as np
@@ -9,6 +8,7 @@ import pybullet
 from pybullet_utils import bullet_client
 import pytest
 
+from conftest import load_script
 from visuomotor_ros.core.geometry import (invert_transform, random_transform, rotation_angle,
                                           transform_from)
 from visuomotor_ros.core.kinematics import forward_kinematics, link_transforms, WAM_DH, WAM_READY
@@ -76,10 +76,8 @@ def run_motion(world, dt=1.0 / 30.0, max_steps=2000):
 # -- the URDF ----------------------------------------------------------------------------------
 
 def test_committed_urdf_is_the_generators_output():
-    spec = importlib.util.spec_from_file_location(
-        'generate_wam_urdf', os.path.join(ROOT, 'sim', 'generate_wam_urdf.py'))
-    generator = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(generator)
+    generator = load_script(os.path.join(ROOT, 'sim', 'generate_wam_urdf.py'),
+                            'generate_wam_urdf')
     with open(share_file('sim', 'wam.urdf')) as stream:
         assert stream.read() == generator.urdf()
 

@@ -15,13 +15,12 @@ measured (bridge, tracker, servo) or above what the learner's tiles may hold
 Nothing here asserts a rate or a duration.
 """
 
-import importlib.util
 import json
 import os
 import subprocess
 import sys
 
-from conftest import node_executable
+from conftest import load_script, node_executable
 
 from visuomotor_ros.core.learner import VisuomotorLearner
 
@@ -89,9 +88,7 @@ def test_short_soak_keeps_memory_bounded_and_evicts_tiles(tmp_path, ros_env):
 
 
 def test_machine_times_read_busy_and_steal_from_the_cpu_line():
-    spec = importlib.util.spec_from_file_location('soak_script', SCRIPT)
-    soak = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(soak)
+    soak = load_script(SCRIPT, 'soak_script')
     tick = os.sysconf('SC_CLK_TCK')
     # user nice system idle iowait irq softirq steal (guest values after them are in user)
     line = 'cpu  %d 20 30 4000 500 6 7 80 3 0\n' % (100 * tick)
