@@ -219,8 +219,8 @@ def hop_segments(passes, learner, servo):
     returns); a pass without all of its events is left out.
     """
     def first(events, kind, after, before):
-        return next((e for e in sorted(events, key=lambda e: e[1])
-                     if e[0] == kind and after < e[1] < before), None)
+        return next((e for e in events if e[0] == kind and after < e[1] < before), None)
+    learner, servo = (sorted(events, key=lambda e: e[1]) for events in (learner, servo))
     rows = []
     for sent, received in passes:
         taken = first(learner, 'callback', sent, received)
