@@ -5,9 +5,11 @@ by call: Eq. 11 state by state through ``visuomotor.parameters_from_camera``
 (numpy), the carry through the residual field in numpy, the rig model's
 pixel deviation, the reprojection of every target (``RigModel.reproject``)
 and the mis-tracking rule with ``np.median``. The published rows must be the
-same bit for bit over many frames, bad ones included (jumps, swapped ids,
-unknown targets, states behind the cameras, an unobservable rig, a field
-that has learned nothing, a format-2 tile field).
+same over many frames, bad ones included (jumps, swapped ids, unknown
+targets, states behind the cameras, an unobservable rig, a field that has
+learned nothing, a format-2 tile field): NaN and inf where they were, every
+other value to 1e-12 relative (the compiled pass forms ``A_c M_c`` itself, in
+its own rounding: the issue asks for 1e-10).
 """
 
 import numpy as np
@@ -128,7 +130,8 @@ def compare(learner, features, pose, tally):
     ids, rows, mistracked = parameter_rows(learner, features, pose)
     want_ids, want_rows, want_mistracked, residuals = reference_rows(learner, features, pose)
     assert ids == want_ids and mistracked == want_mistracked
-    np.testing.assert_array_equal(rows, want_rows)      # NaN and inf where they were, bit for bit
+    # NaN and inf where they were (equal_nan; an inf equals only itself), the rest to 1e-12
+    np.testing.assert_allclose(rows, want_rows, rtol=1e-12, atol=0.0)
     if pose is not None and ids:
         got = tracking_residuals(learner, ids, rows[:, :4], pose)
         np.testing.assert_allclose(got, residuals, rtol=1e-12, atol=1e-12)

@@ -32,14 +32,18 @@ def _finite(values):
     """Compiled: whether every value is finite.
 
     The largest exponent field of the values' bits is below all ones: a
-    reduction without a branch, which the compiler vectorises (a test per
-    value with an early exit it does not). A layout that is not contiguous
-    is first copied (``ravel``).
+    reduction without an early exit, which the compiler vectorises (a test
+    per value with an early exit it does not), over an indexed loop (an
+    iterator over the array is not unrolled as far: twice the time on a
+    block of learner rows). A layout that is not contiguous is first copied
+    (``ravel``).
     """
     bits = values.ravel().view(np.uint64)
     largest = np.uint64(0)
-    for b in bits:
-        largest = max(largest, b & _EXPONENT)
+    for i in range(bits.shape[0]):
+        exponent = bits[i] & _EXPONENT
+        if exponent > largest:
+            largest = exponent
     return largest != _EXPONENT
 
 

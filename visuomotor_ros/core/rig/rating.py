@@ -140,20 +140,50 @@ def _confidence(theta, sigma, coverage):
     return sigma_px, value
 
 
+@njit(inline='always')
+def _lens_cameras(A, k, R, t):
+    """Return ``A_c M_c`` (2, n, 3, 4): the lens maps A (2, n, 3, 3) times ``K_c [R_c | t_c]``.
+
+    :func:`.camera.pinhole`'s ``M_c`` of the cameras ``k`` (2, 5), ``R`` (2,
+    3, 3), ``t`` (2, 3), formed here: its numpy form (a cached ``einsum``,
+    then ``matmul``) cost a cold learner more than all of :func:`_rate`.
+    """
+    n = A.shape[1]
+    AM = np.empty((2, n, 3, 4))
+    M = np.empty((3, 4))
+    for c in range(2):
+        K = ((k[c, 0], k[c, 2], k[c, 3]), (0.0, k[c, 1], k[c, 4]), (0.0, 0.0, 1.0))
+        for r in range(3):
+            for j in range(4):
+                M[r, j] = 0.0
+                for m in range(3):
+                    M[r, j] += K[r][m] * (R[c, m, j] if j < 3 else t[c, m])
+        for i in range(n):
+            for r in range(3):
+                for j in range(4):
+                    total = 0.0
+                    for m in range(3):
+                        total += A[c, i, r, m] * M[m, j]
+                    AM[c, i, r, j] = total
+    return AM
+
+
 @njit('Tuple((float64[:, :, ::1], float64[:, ::1], float64[::1]))(float64[:, :, :, ::1], '
-      'float64[:, ::1], boolean[::1], int64, float64[:, ::1], float64[:, ::1], '
-      'float64[:, :, :, ::1], float64[:, ::1], float64)', cache=True, error_model='numpy')
-def _theta(AM, P, ok, field, model, offset, G, sigma, coverage):
+      'float64[:, ::1], float64[:, :, ::1], float64[:, ::1], float64[:, ::1], boolean[::1], '
+      'int64, float64[:, ::1], float64[:, ::1], float64[:, :, :, ::1], float64[:, ::1], '
+      'float64)', cache=True, error_model='numpy')
+def _theta(A, k, R, t, P, ok, field, model, offset, G, sigma, coverage):
     """Compiled end of :func:`rate`: theta (n, 2, 36), sigma_px (n, 2), value (n,).
 
     :func:`.camera.parameters`' Eq. 11 (``camera._parameters``) of ``A_c
-    M_c`` (2, n, 3, 4) at P, NaN where a state does not triangulate (``ok``),
+    M_c`` (:func:`_lens_cameras` of the lens maps A and the cameras ``k, R,
+    t``) at P, NaN where a state does not triangulate (``ok``),
     then (``field`` not ``NO_FIELD``) the carry through the field
     (:func:`.residual.parameters_through_field`); ``sigma_px`` is ``sigma``
     (n, 2), inf where theta is not finite, and ``value = min_c coverage / (1
     + sigma_px^2)``, the confidence's.
     """
-    theta = _parameters(AM, P)[0]
+    theta = _parameters(_lens_cameras(A, k, R, t), P)[0]
     n = P.shape[0]
     for i in range(n):
         if not ok[i]:
@@ -220,9 +250,8 @@ def rate(model, states, field=None, ids=None, pose=None, rating=True, coverage=1
         *fit, mode, seen, offset, G, states, X, known, pose, what)
     if not what & THETA:
         return np.full((n, 2, 36), np.nan), sigma, np.zeros(n), residuals   # sigma: inf
-    # A_c M_c as camera.parameters forms it: numpy's matmul, one 3x3 by 3x4 product a point
-    theta, sigma_px, value = _theta(A @ model._pinhole(cams)[:, None], P, ok, mode, seen,
-                                    offset, G, sigma, float(coverage))
+    theta, sigma_px, value = _theta(A, k, R, t, P, ok, mode, seen, offset, G, sigma,
+                                    float(coverage))
     return theta, sigma_px, value, residuals
 
 
