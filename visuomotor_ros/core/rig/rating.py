@@ -8,13 +8,14 @@ point at the frame's hand pose (the mis-tracking check of
 ``core.consistency``). :func:`rate` does all three for n states in one call
 of :func:`_rate`, which runs the package's compiled kernels in turn (the
 field's correction, offset and Jacobian, triangulation, the lens maps, the
-pixel deviation and the projection) on arrays it holds, then numpy's product
-``A_c M_c`` (the one :func:`.camera.parameters` forms, so that theta is the
-same bit for bit) and :func:`_theta` (Eq. 11 and the carry through the
-field): a frame pays a handful of Python calls instead of some fifty small
-ones. Both are compiled when this module is imported (``cache=True``), never
-inside a frame, and compute nothing of their own beyond the reprojection's
-``R^T (X - t)`` and the residuals' largest coordinate.
+pixel deviation and the projection) on arrays it holds, then :func:`_theta`
+(the product ``A_c M_c``, Eq. 11 and the carry through the field): a frame
+pays a handful of Python calls instead of some fifty small ones. Both are
+compiled when this module is imported (``cache=True``), never inside a
+frame, and compute nothing of their own beyond the reprojection's ``R^T (X
+- t)``, the residuals' largest coordinate and ``A_c M_c``
+(:func:`_lens_cameras`; :func:`.camera.parameters` forms it with numpy's
+matmul, so theta is the same to rounding, not bit for bit).
 """
 
 import numpy as np
