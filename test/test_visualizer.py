@@ -316,15 +316,17 @@ def test_the_learner_node_publishes_its_rig_estimate_once_watched():
 def test_the_servo_publishes_its_prediction_only_when_watched():
     from visuomotor_ros.interfaces import table_from_message
     from visuomotor_ros.nodes.servo import ServoNode
+    from visuomotor_ros.servo_machine import Prediction
     context, node = node_of(ServoNode, mode='idle')
     try:
         node.goal = {1: np.array([10.0, 20.0, 30.0, 40.0])}
         table = {1: (np.array([12.0, 22.0, 32.0, 42.0]), 1.0, np.full((2, 36), np.nan))}
         node.predicted_pub = _Publisher(0)
-        node._publish_predicted(5, table, np.eye(4))
+        step = Prediction(5, table, np.eye(4), np.eye(4))
+        node._publish_predicted(step)
         assert node.predicted_pub.published == []
         node.predicted_pub = _Publisher(1)
-        node._publish_predicted(5, table, np.eye(4))
+        node._publish_predicted(step)
         (message,) = node.predicted_pub.published
         ids, rows = table_from_message(message, SERVO_PREDICTION)
         assert ids.tolist() == [1] and np.all(np.isnan(rows[0, :4]))

@@ -250,11 +250,24 @@ class Command(NamedTuple):
 
 
 class Prediction(NamedTuple):
-    """The motion (4, 4, hand frame) of a servo step from the parameters at ``stamp`` (ns)."""
+    """A servo step from the hand ``pose`` to the ``goal`` (4, 4 each).
+
+    From the parameters at ``stamp`` (ns), their ``table``.
+    """
 
     stamp: int
     table: dict
-    motion: np.ndarray
+    pose: np.ndarray
+    goal: np.ndarray
+
+    @property
+    def motion(self):
+        """Return the step as a transform in the hand frame (4, 4), made when asked.
+
+        After the goal is published, and only if anyone listens for the prediction.
+        """
+        # Both rigid (pose checked, goal made from it): the inverse is the transpose's.
+        return invert_transform(self.pose) @ self.goal
 
 
 class Log(NamedTuple):
@@ -685,8 +698,7 @@ def _servo_step(s, p, out, now, pose):
                          '%s..%s' % (list(p.workspace_min), list(p.workspace_max)))
         out.log('warn', 'servo goal clamped into the workspace box', 'workspace clamped')
     s = _send(_replace(s, iteration=s.iteration + 1), out, goal, 'servo', now)
-    # Both rigid (pose checked, goal made from it): the inverse is the transpose's.
-    out.values['prediction'] = Prediction(stamp, table, invert_transform(pose) @ goal)
+    out.values['prediction'] = Prediction(stamp, table, pose, goal)
     return _hold(s, p, out, 'moving')
 
 

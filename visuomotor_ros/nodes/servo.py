@@ -276,17 +276,17 @@ class ServoNode(SpecParameters, Node):
                 out.command.pose, stamp_from_nanoseconds(out.command.stamp_ns),
                 self.params.base_frame))
         if out.prediction is not None:
-            self._publish_predicted(*out.prediction)
+            self._publish_predicted(out.prediction)
         if out.status is not None:
             self._publish_status(out.status, out.diagnostics, now)
         return out
 
-    def _publish_predicted(self, stamp, table, motion):
-        """Publish the goal and the features predicted after ``motion``, if anyone listens."""
+    def _publish_predicted(self, prediction):
+        """Publish the goal and the features predicted after the step, if anyone listens."""
         if self.predicted_pub.get_subscription_count():
-            ids, rows = predicted_after(table, self.goal, motion)
+            ids, rows = predicted_after(prediction.table, self.goal, prediction.motion)
             self.predicted_pub.publish(table_message(SERVO_PREDICTION, ids, rows,
-                                                     stamp_from_nanoseconds(stamp),
+                                                     stamp_from_nanoseconds(prediction.stamp),
                                                      self.params.features_frame))
 
     # -- inputs ------------------------------------------------------------------------------
