@@ -167,7 +167,7 @@ headline:
       source: results/bench_core.json
       cells:
         paper: {path: paper_us_per_update, format: '{:.0f}'}
-        ours: {path: kernel_block_us_per_update, format: '{:.2f}'}
+        ours: {path: kernel_block_us_per_update, format: '{:.3f}'}
         goal: {text: '≤ 0.3'}
         'met?': {path: kernel_block_us_per_update, at_most: 0.3}
     - label: 'rank-1 update, learner hot path (µs)'
@@ -571,7 +571,7 @@ bench_core:
     - {header: measured, text: ''}
   rows:
     - {label: 'rank-1 update, RLS kernel, blocks of rows (µs)',
-       path: kernel_block_us_per_update, format: '{:.2f}'}
+       path: kernel_block_us_per_update, format: '{:.3f}'}
     - {label: 'rank-1 update, RLS kernel, single-row calls (µs)',
        path: kernel_rank1_us_per_update, format: '{:.2f}'}
     - {label: 'rank-1 update, whole `observe()` hot path (µs)',
