@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from visuomotor_ros.core import rls
+from visuomotor_ros.core import kernels, rls
 
 
 def problem(rng, rows, dim=36, noise=0.0):
@@ -172,11 +172,45 @@ def test_update_refuses_bad_input_and_leaves_the_bank_unchanged():
            (np.array([-1]), rows, e, 'range'),
            (np.array([2]), rows, e, 'bootstrapped'),
            (np.array([0.5]), rows, e, 'integers')]
+    # Two faults at once: the one checked first is told (slots, then rows, then innovations).
+    bad += [(np.array([3]), np.ones((1, 2, 5)), e, 'range'),
+            (np.array([2]), np.full((1, 2, 4), np.nan), e, 'bootstrapped'),
+            (np.array([0]), np.full((1, 2, 4), np.nan), np.array([[np.nan, 0.0]]), 'rows'),
+            (np.array([0]), rows, np.array([[np.nan, 0.0]]), 'innovations')]
+    books = [getattr(bank, name).copy() for name in ('noise', 'updates', 'fast', 'quiet')]
     for slots, A, innovation, match in bad:
         with pytest.raises(ValueError, match=match):
             bank.update(slots, A, innovation)
     assert np.array_equal(bank.theta[:2], np.zeros((2, 4)))
     assert np.array_equal(bank.sigma[:2], np.stack([np.eye(4)] * 2))
+    for before, name in zip(books, ('noise', 'updates', 'fast', 'quiet')):
+        assert np.array_equal(getattr(bank, name), before), name
+
+
+def test_update_books_the_rows_and_alarms_as_the_kernel_and_record_do():
+    """update()'s one compiled call: the same bank as kernels.bank_update then record()."""
+    rng = np.random.default_rng(12)
+    banks = [rls.RLSBank(40, dim=6, change_threshold=3.0, change_cooldown=8) for _ in range(2)]
+    for bank in banks:
+        bank.start(np.arange(40), np.zeros((40, 6)), np.stack([np.eye(6)] * 40))
+    alarms = 0
+    for k in range(60):
+        slots = rng.choice(40, 12, replace=False)
+        A = rng.normal(size=(12, 3, 6))
+        A[rng.random((12, 3)) < 0.2] = 0.0                          # padding rows
+        noise = 0.01 if k < 30 else 1.0                             # a change half-way
+        e = rng.normal(0.0, noise, (12, 3)) * np.any(A != 0.0, axis=2)
+        applied = banks[0].update(slots, A, e)
+        ordered = np.ascontiguousarray(slots, dtype=np.int64)
+        live, square, bad = kernels.bank_update(banks[1].theta, banks[1].sigma, ordered, A, e,
+                                                *banks[1].forgetting_arguments())
+        assert applied == banks[1].record(ordered, live, square, bad)
+        assert np.array_equal(banks[0].last_alarms, banks[1].last_alarms)
+        alarms += len(banks[0].last_alarms)
+    print('\n%d alarms over 60 updates' % alarms)
+    assert alarms > 0 and banks[0].alarms == banks[1].alarms == alarms
+    for name in ('theta', 'sigma', 'noise', 'updates', 'fast', 'quiet'):
+        assert np.array_equal(getattr(banks[0], name), getattr(banks[1], name)), name
 
 
 def test_covariance_reset_keeps_parameters_and_only_touches_active_slots():

@@ -71,10 +71,11 @@ def all_finite(values):
     return bool(np.isfinite(values).all())
 
 
-def check_finite(name, value, shape=None):
-    """Return ``value`` as a float64 array, checking that it is finite and of ``shape``.
+def check_shape(name, value, shape=None):
+    """Return ``value`` as a float64 array, checking that it is of ``shape`` (not its values).
 
-    ``shape`` may hold ``None`` for a free dimension. Raises ``ValueError``.
+    ``shape`` may hold ``None`` for a free dimension. Raises ``ValueError``
+    (:func:`check_finite`'s, before it tests the values).
     """
     try:
         array = np.asarray(value, dtype=np.float64)
@@ -85,6 +86,15 @@ def check_finite(name, value, shape=None):
                 want is not None and have != want for have, want in zip(array.shape, shape)):
             wanted = str(tuple('n' if s is None else s for s in shape)).replace("'", '')
             raise ValueError('%s must have shape %s, got %s' % (name, wanted, array.shape))
+    return array
+
+
+def check_finite(name, value, shape=None):
+    """Return ``value`` as a float64 array, checking that it is finite and of ``shape``.
+
+    ``shape`` may hold ``None`` for a free dimension. Raises ``ValueError``.
+    """
+    array = check_shape(name, value, shape)
     if not all_finite(array):
         raise ValueError('%s contains NaN or Inf' % name)
     return array

@@ -58,10 +58,11 @@ of information). The slots that alarmed in the last :meth:`update` call are
 in ``last_alarms`` (the learner may re-bootstrap them).
 """
 
+from numba import njit
 import numpy as np
 
 from visuomotor_ros.core import kernels
-from visuomotor_ros.core.geometry import check_finite
+from visuomotor_ros.core.geometry import _finite, check_shape
 
 #: Weight of one update call in the fast innovation average of the change detection.
 FAST = 0.3
@@ -190,32 +191,50 @@ class RLSBank:
             On wrong shapes, NaN/Inf, or slots that are out of range, repeated
             or not bootstrapped; the bank is then unchanged.
         """
-        slots = self.check_slots(slots)
-        rows = check_finite('rows', rows, (len(slots), None, self.dim))
-        innovations = check_finite('innovations', innovations, rows.shape[:2])
+        slots = self._slot_array(slots)
+        try:
+            rows = check_shape('rows', rows, (len(slots), None, self.dim))
+            innovations = check_shape('innovations', innovations, rows.shape[:2])
+        except ValueError:
+            self.check_slots(slots)   # a fault of the slots is told first, as it is checked first
+            raise
         if not len(slots):
             self.last_alarms = np.zeros(0, dtype=np.int64)
             return 0
-        live, square, bad = kernels.bank_update(
-            self.theta, self.sigma, slots, np.ascontiguousarray(rows),
-            np.ascontiguousarray(innovations), *self.forgetting_arguments())
-        return self.record(slots, live, square, bad)
+        # The slots' and the values' checks, the update and the book-keeping: one compiled call.
+        fault, applied, repairs, bad, alarms, alarm = _checked_update(
+            self.theta, self.sigma, self.active, slots, np.ascontiguousarray(rows),
+            np.ascontiguousarray(innovations), *self.forgetting_arguments(), self.noise,
+            self.updates, self.fast, self.quiet, FAST, self.change_threshold,
+            self.change_cooldown)
+        if fault:
+            raise ValueError(self._fault_text(fault))
+        self._after_record(slots, repairs, bad, alarms, alarm)
+        return applied
 
     def check_slots(self, slots):
         """Return ``slots`` as int64 (b,) after checking they are distinct and bootstrapped."""
+        slots = self._slot_array(slots)
+        fault = kernels.slot_fault(slots, self.active)
+        if fault:
+            raise ValueError(self._fault_text(fault))
+        return slots
+
+    @staticmethod
+    def _slot_array(slots):
+        """Return ``slots`` as a contiguous int64 (b,) array, refusing other shapes and types."""
         slots = np.asarray(slots)
         if slots.ndim != 1 or (len(slots) and slots.dtype.kind not in 'iu'):
             raise ValueError('slots must be a 1-D array of integers, got %s %s'
                              % (slots.dtype, slots.shape))
-        slots = np.ascontiguousarray(slots, dtype=np.int64)
-        fault = kernels.slot_fault(slots, self.active)
-        if fault == 1:
-            raise ValueError('slots out of range [0, %d)' % self.capacity)
-        if fault == 2:
-            raise ValueError('slots of one update must be distinct')
-        if fault == 3:
-            raise ValueError('slots must be bootstrapped before their rank-1 updates')
-        return slots
+        return np.ascontiguousarray(slots, dtype=np.int64)
+
+    def _fault_text(self, fault):
+        """Return the refusal of an update's fault (:func:`kernels.slot_fault`'s, then 4, 5)."""
+        return ('slots out of range [0, %d)' % self.capacity,
+                'slots of one update must be distinct',
+                'slots must be bootstrapped before their rank-1 updates',
+                'rows contains NaN or Inf', 'innovations contains NaN or Inf')[fault - 1]
 
     def forgetting_arguments(self):
         """Return the kernels' forgetting arguments ``(lambda, directional, max_trace)``."""
@@ -239,17 +258,22 @@ class RLSBank:
         int
             The rows applied.
         """
-        self.last_alarms = np.zeros(0, dtype=np.int64)
-        if np.any(bad):
-            self.sigma[slots[bad]] = _repair(self.sigma[slots[bad]])
-            self.repairs += int(bad.sum())
         alarm = kernels.record_rows(self.noise, self.updates, self.fast, self.quiet, slots,
                                     np.ascontiguousarray(live, dtype=np.int64),
                                     np.ascontiguousarray(square, dtype=np.float64), FAST,
                                     self.change_threshold, self.change_cooldown)
-        if alarm.any():
-            self._alarm(slots[alarm])
+        self._after_record(slots, int(np.count_nonzero(bad)), bad,
+                           int(np.count_nonzero(alarm)), alarm)
         return int(live.sum())
+
+    def _after_record(self, slots, repairs, bad, alarms, alarm):
+        """Repair the ``bad`` slots' Sigma; raise change detection's ``alarm`` (masks (b,))."""
+        self.last_alarms = np.zeros(0, dtype=np.int64)
+        if repairs:
+            self.sigma[slots[bad]] = _repair(self.sigma[slots[bad]])
+            self.repairs += repairs
+        if alarms:
+            self._alarm(slots[alarm])
 
     def _alarm(self, hit):
         """Change detection's alarm on the slots ``hit``: reset Sigma, restart the slow average."""
@@ -290,6 +314,36 @@ class RLSBank:
         self.fast[slots] = noise
         self.quiet[slots] = 0
         self.bootstrap_rows[slots] = 0
+
+
+@njit('Tuple((int64, int64, int64, boolean[::1], int64, boolean[::1]))(float64[:, ::1], '
+      'float64[:, :, ::1], boolean[::1], int64[::1], float64[:, :, ::1], float64[:, ::1], '
+      'float64, boolean, float64, float64[::1], int64[::1], float64[::1], int64[::1], float64, '
+      'float64, int64)', cache=True)
+def _checked_update(theta, sigma, active, slots, rows, innovations, lam, directional,
+                    max_trace, noise, updates, fast, quiet, fast_weight, threshold, cooldown):
+    """:meth:`RLSBank.update` past its shapes: checks, update and book-keeping in one call.
+
+    Returns ``(fault, rows applied, repairs, bad, alarms, alarm)``: ``fault``
+    is :func:`kernels.slot_fault`'s (1-3), 4 for rows or 5 for innovations
+    with NaN/Inf (then nothing is written, the rest is empty); ``bad``
+    (b,) the slots whose Sigma lost its positive diagonal (``repairs`` of
+    them) and ``alarm`` (b,) those :func:`kernels.record_rows` alarmed on
+    (``alarms``).
+    """
+    none = np.zeros(0, dtype=np.bool_)
+    fault = kernels.slot_fault(slots, active)
+    if fault == 0 and not _finite(rows):
+        fault = 4
+    if fault == 0 and not _finite(innovations):
+        fault = 5
+    if fault:
+        return fault, 0, 0, none, 0, none
+    live, square, bad = kernels.bank_update(theta, sigma, slots, rows, innovations, lam,
+                                            directional, max_trace)
+    alarm = kernels.record_rows(noise, updates, fast, quiet, slots, live, square, fast_weight,
+                                threshold, cooldown)
+    return 0, live.sum(), bad.sum(), bad, alarm.sum(), alarm
 
 
 def _repair(sigma):
