@@ -196,7 +196,7 @@ headline:
       source: results/realtime.json
       cells:
         paper: {text: 'every frame'}
-        ours: {path: real_time.learned_share, scale: 100.0, format: '{:.1f} %'}
+        ours: {path: real_time.learned_share, scale: 100.0, format: '{:.2f} %'}
         goal: {text: '≥ 95 %'}
         'met?': {path: real_time.learned_share, at_least: 0.95}
     - label: 'the same run: bridge frames per wall second, graph up (frames simulated time fell behind)'
@@ -779,7 +779,7 @@ realtime:
        paths: [real_time.tracker_pairs_processed, real_time.frames_learned],
        format: '{:,.0f}', thousands: true}
     - {label: 'share of the pairs learned (goal ≥ 95 %)', path: real_time.learned_share,
-       scale: 100.0, format: '{:.1f} %'}
+       scale: 100.0, format: '{:.2f} %'}
     - {label: 'exit codes bridge / tracker / learner / servo',
        paths: [exit_codes.bridge, exit_codes.tracker, exit_codes.learner, exit_codes.servo],
        format: '{}'}
