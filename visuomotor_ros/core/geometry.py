@@ -34,9 +34,8 @@ def _finite(values):
     The largest exponent field of the values' bits is below all ones: a
     reduction without an early exit, which the compiler vectorises (a test
     per value with an early exit it does not), over an indexed loop (an
-    iterator over the array is not unrolled as far: twice the time on a
-    block of learner rows). A layout that is not contiguous is first copied
-    (``ravel``).
+    iterator over the array compiles to a slower loop). A layout that is not
+    contiguous is first copied (``ravel``).
     """
     bits = values.ravel().view(np.uint64)
     largest = np.uint64(0)
