@@ -167,14 +167,19 @@ def _add(typingctx, a, b):
 
 @intrinsic
 def _prefetch(typingctx, a, index):
-    """Ask the caches for the line holding ``a.flat[index]`` (C-contiguous a); never faults."""
+    """Ask for the line holding ``a.flat[index]`` (C-contiguous a) in L2; never faults.
+
+    Locality hint 2 (``prefetcht1``): the line comes to the second-level
+    cache, not the first (in a timing of this kernel's blocks, hint 3, into
+    L1, was the slower of the two).
+    """
     def codegen(context, builder, sig, args):
         ptr = builder.gep(context.make_array(sig.args[0])(context, builder, args[0]).data,
                           [args[1]])
         fn = cgutils.get_or_insert_function(
             builder.module, ir.FunctionType(ir.VoidType(), [ptr.type, _I32, _I32, _I32]),
             'llvm.prefetch.p0')
-        builder.call(fn, [ptr, _I32(0), _I32(3), _I32(1)])
+        builder.call(fn, [ptr, _I32(0), _I32(2), _I32(1)])
         return context.get_dummy_value()
     return types.void(a, types.intp), codegen
 
