@@ -189,3 +189,27 @@ def test_shutdown_of_the_executor_or_of_the_context_ends_spin(graph):
     assert ended == ['external']
     other.destroy_node()
     assert errors == []
+
+
+def test_a_callback_destroying_a_subscription_with_event_handlers_does_not_end_spin(graph):
+    """The gathered entities are reused between waits: one destroyed by a callback is left out.
+
+    A subscription brings its QoS event handlers (waitables); destroyed on the
+    executor's thread, in a callback, its handlers refuse to be added to the
+    next wait set (``InvalidHandle``), so the executor gathers again first.
+    """
+    _, node, _, _, errors, thread = graph
+    subscriptions = [node.create_subscription(String, 'gone_%d' % i, lambda m: None, 10)
+                     for i in range(3)]
+    assert all(node.waitables), 'the subscriptions brought their event handlers'
+    ticks = []
+
+    def tick():
+        ticks.append(len(ticks))
+        if subscriptions:
+            node.destroy_subscription(subscriptions.pop())
+
+    node.create_timer(0.01, tick)
+    wait_for(lambda: len(ticks) >= 10 or not thread.is_alive(), 'ten timer ticks')
+    assert errors == [] and thread.is_alive()
+    assert subscriptions == [] and len(ticks) >= 10

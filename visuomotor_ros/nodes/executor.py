@@ -40,7 +40,8 @@ class DirectExecutor(SingleThreadedExecutor):
     and the wait set are gathered again only when something changed: the
     executor's guard condition fired (rclpy triggers it when a node or an
     entity is added or destroyed, when a task is created, after each of its
-    own handlers), or a task or one of rclpy's handlers ran. Meanwhile their
+    own handlers), a task or one of rclpy's handlers ran, or one entity can no
+    longer be waited on (a callback destroyed it). Meanwhile their
     handles stay in use (rclpy defers destroying them), released by this
     thread once it gathers again or stops.
     """
@@ -96,20 +97,14 @@ class DirectExecutor(SingleThreadedExecutor):
         ran = self._run_tasks(nodes)
         if ran or self._held is None:
             self._gather(nodes)
+        try:
+            self._fill()
+        except InvalidHandle:
+            # An entity gathered was destroyed since (by a callback, on this thread: its
+            # destruction is deferred while held, but it can no longer be waited on).
+            self._gather(nodes)
+            self._fill()
         _, waited, waitables, own, wait_set = self._held
-        wait_set.clear_entities()
-        for sub in waited['subscriptions']:
-            wait_set.add_subscription(sub.handle)
-        for gc in waited['guards'] + own:
-            wait_set.add_guard_condition(gc.handle)
-        for tmr in waited['timers']:
-            wait_set.add_timer(tmr.handle)
-        for client in waited['clients']:
-            wait_set.add_client(client.handle)
-        for srv in waited['services']:
-            wait_set.add_service(srv.handle)
-        for waitable, _ in waitables:
-            waitable.add_to_wait_set(wait_set)
         wait_set.wait(timeout_ns)
         if self._is_shutdown:
             self._release()
@@ -130,6 +125,23 @@ class DirectExecutor(SingleThreadedExecutor):
         if stale:
             self._release()  # gathered again before the next wait
         return ran
+
+    def _fill(self):
+        """Put the gathered entities in the wait set (``InvalidHandle``: one was destroyed)."""
+        _, waited, waitables, own, wait_set = self._held
+        wait_set.clear_entities()
+        for sub in waited['subscriptions']:
+            wait_set.add_subscription(sub.handle)
+        for gc in waited['guards'] + own:
+            wait_set.add_guard_condition(gc.handle)
+        for tmr in waited['timers']:
+            wait_set.add_timer(tmr.handle)
+        for client in waited['clients']:
+            wait_set.add_client(client.handle)
+        for srv in waited['services']:
+            wait_set.add_service(srv.handle)
+        for waitable, _ in waitables:
+            waitable.add_to_wait_set(wait_set)
 
     def _call_ready(self, node, waited, ready):
         """Call ``node``'s ready callbacks (of the entities waited on).
