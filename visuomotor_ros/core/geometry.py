@@ -28,8 +28,8 @@ _EXPONENT = np.uint64(0x7FF0000000000000)
 
 
 @njit([types.boolean(a) for a in float_array_types((1, 2, 3))], cache=True)
-def _finite(values):
-    """Compiled: whether every value is finite.
+def finite_compiled(values):
+    """Compiled: whether every value is finite (compiled callers; Python calls :func:`all_finite`).
 
     The largest exponent field of the values' bits is below all ones: a
     reduction without an early exit, which the compiler vectorises (a test
@@ -66,7 +66,7 @@ def all_finite(values):
     numpy call costs tens of microseconds and one compiled call a few.
     """
     if 1 <= values.ndim <= 3:
-        return compiled_check(_finite, values)
+        return compiled_check(finite_compiled, values)
     return bool(np.isfinite(values).all())
 
 

@@ -62,7 +62,7 @@ from numba import njit
 import numpy as np
 
 from visuomotor_ros.core import kernels
-from visuomotor_ros.core.geometry import _finite, check_shape
+from visuomotor_ros.core.geometry import check_shape, finite_compiled
 
 #: Weight of one update call in the fast innovation average of the change detection.
 FAST = 0.3
@@ -333,9 +333,9 @@ def _checked_update(theta, sigma, active, slots, rows, innovations, lam, directi
     """
     none = np.zeros(0, dtype=np.bool_)
     fault = kernels.slot_fault(slots, active)
-    if fault == 0 and not _finite(rows):
+    if fault == 0 and not finite_compiled(rows):
         fault = 4
-    if fault == 0 and not _finite(innovations):
+    if fault == 0 and not finite_compiled(innovations):
         fault = 5
     if fault:
         return fault, 0, 0, none, 0, none
