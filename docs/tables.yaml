@@ -627,7 +627,9 @@ bench_latency:
     - {header: p90, path: '{key}.p90', format: '{:.1f}'}
   rows:
     - {label: 'features → goal (end to end)', key: features_to_goal_ms}
-    - {label: 'of which features → parameters (learner)', key: features_to_parameters_ms}
+    - {label: 'features → parameters (learner), second set: the probe on the parameters too',
+       key: features_to_parameters_ms}
+    - {label: 'features → goal in that second set', key: features_to_goal_watched_ms}
 
 bench_latency_stages:
   source: results/bench_latency_stages.json

@@ -17,16 +17,23 @@ sends them, serialized (``features_message(serialized=True)``).
 
 Figures (wall time, this process's clock at publish and at receipt; the
 probe node of this process spins the nodes' ``DirectExecutor``, so that no
-executor work of its own is in them):
+executor work of its own is in them), in two sets of ``--samples`` passes:
 
-- features -> parameters (the learner's share),
 - features -> goal (end to end), median / p90 / max, against the goals of 5 ms
-  (median) and 10 ms (p90),
-- the transport floor (``floor_ms``): both figures through two stand-in
-  processes that answer at once with prebuilt serialized messages of the
-  same sizes (the nodes' ``DirectExecutor``, the same topics, taken raw as
-  the nodes take them), measured first in the same run: what DDS and the
-  nodes' executor take without any work of the nodes.
+  (median) and 10 ms (p90): the first set, the probe not subscribed to the
+  PARAMETERS topic, so that the learner's answer has the servo as its only
+  reader, as on the graph's path (the two sets alternate in ``BLOCKS``
+  blocks, after ``WARMUP`` passes that are not kept: :func:`alternate`);
+- features -> parameters (the learner's share): the second set, the probe
+  subscribed to PARAMETERS too (``Probe.watch_parameters``). That second
+  reader is one more delivery in the learner's publish and one more process
+  woken beside the servo on the two cores, so this set's features -> goal is
+  reported apart (``features_to_goal_watched_ms``);
+- the transport floor (``floor_ms``): the same figures of both sets through
+  two stand-in processes that answer at once with prebuilt serialized
+  messages of the same sizes (the nodes' ``DirectExecutor``, the same topics,
+  taken raw as the nodes take them), measured first in the same run: what DDS
+  and the nodes' executor take without any work of the nodes.
 
 ``--stages`` measures instead, in this process and without DDS, what each
 node does on the path (the same functions in the same order: the learner's
@@ -79,6 +86,12 @@ FRAME = 'left_camera_optical'  # the servo's default features_frame
 #: The hand pose is published this long before its features (s): in the graph it comes with
 #: the images and the features after the tracker's work, so it is not on the path.
 POSE_LEAD_S = 0.02
+#: Seconds the probe waits after subscribing to PARAMETERS or dropping it (for the match).
+WATCH_S = 2.0
+#: The passes off and on PARAMETERS alternate in this many blocks each (a slow drift of the
+#: shared machine falls on both sets), after WARMUP passes that are not kept.
+BLOCKS = 5
+WARMUP = 5
 
 
 def train_checkpoint(path, budget, seed, frames=300):
@@ -129,11 +142,26 @@ class Probe:
         self.event = threading.Event()
         self.parameters_at = None
         self.goal = None
-        # Only the arrival time counts: taken raw, not converted (the conversion of 86
-        # fields would compete for the cores with the servo it measures).
-        node.create_subscription(PointCloud2, 'visuomotor/parameters', self._on_parameters, 10,
-                                 raw=True)
+        self.parameters_sub = None
         node.create_subscription(PoseStamped, 'goal_pose', self._on_goal, 10, raw=True)
+
+    def watch_parameters(self, on):
+        """Subscribe to PARAMETERS (``on``: the learner's share is timed) or drop the subscription.
+
+        Only the arrival time counts: taken raw, not converted (the conversion of
+        86 fields would compete for the cores with the servo it measures). Waits
+        ``WATCH_S`` after either, for the learner's publisher to match the
+        subscription or to drop it.
+        """
+        from sensor_msgs.msg import PointCloud2
+        if on and self.parameters_sub is None:
+            self.parameters_sub = self.node.create_subscription(
+                PointCloud2, 'visuomotor/parameters', self._on_parameters, 10, raw=True)
+            time.sleep(WATCH_S)
+        elif not on and self.parameters_sub is not None:
+            self.node.destroy_subscription(self.parameters_sub)
+            self.parameters_sub = None
+            time.sleep(WATCH_S)
 
     def _on_parameters(self, message):
         if self.parameters_at is None:
@@ -145,6 +173,31 @@ class Probe:
         received = time.perf_counter()  # on arrival; read after
         self.goal = (received, deserialize_message(data, PoseStamped))
         self.event.set()
+
+
+def alternate(probe, samples, one_pass):
+    """Return ``samples`` records of passes off PARAMETERS and ``samples`` on, alternating.
+
+    ``one_pass()`` makes one pass and returns its record, or None when no goal
+    came. After ``WARMUP`` passes that are not kept, the two sets are made in
+    ``BLOCKS`` blocks each, off then on, each block trying at most four times
+    its size; the probe is off PARAMETERS on return.
+    """
+    size = -(-samples // BLOCKS)
+    for _ in range(WARMUP):
+        one_pass()
+    sets = {False: [], True: []}
+    for block in range(BLOCKS):
+        for watched in (False, True):
+            probe.watch_parameters(watched)
+            kept, want, tries = sets[watched], min(samples, (block + 1) * size), 0
+            while len(kept) < want and tries < 4 * size:
+                tries += 1
+                record = one_pass()
+                if record is not None:
+                    kept.append(record)
+    probe.watch_parameters(False)
+    return sets[False], sets[True]
 
 
 def write_report(report, output, keys):
@@ -281,7 +334,11 @@ def relay(kind, targets):
 
 
 def floor(probe, samples, features, gap):
-    """Return the features -> goal and features -> parameters times (ms) through relays."""
+    """Return features -> goal, then features -> parameters and -> goal watched (ms), via relays.
+
+    The first list is of the passes with the probe off PARAMETERS, the other two
+    of those with it on (:func:`alternate`).
+    """
     from visuomotor_ros.conversions import stamp_from_nanoseconds
     from visuomotor_ros.graph_demo import stop_process
     from visuomotor_ros.interfaces import features_message
@@ -290,27 +347,29 @@ def floor(probe, samples, features, gap):
                                    '--relay-targets', str(len(features))],
                                   env=launched_environment(kind, os.environ))
                  for kind in ('learner', 'servo')]
-    goal, parameters = [], []
+
+    def one_pass():
+        message = features_message(features, stamp_from_nanoseconds(time.time_ns()), FRAME,
+                                   serialized=True)
+        probe.event.clear()
+        probe.parameters_at, probe.goal = None, None
+        sent = time.perf_counter()
+        probe.features_pub.publish(message)
+        got = probe.event.wait(2.0)
+        record = got and ((probe.goal[0] - sent) * 1e3, None if probe.parameters_at is None
+                          else (probe.parameters_at - sent) * 1e3)
+        time.sleep(gap)
+        return record or None
+
     try:
         time.sleep(3.0)  # discovery
-        for _ in range(samples * 2):
-            if len(goal) >= samples:
-                break
-            message = features_message(features, stamp_from_nanoseconds(time.time_ns()), FRAME,
-                                       serialized=True)
-            probe.event.clear()
-            probe.parameters_at, probe.goal = None, None
-            sent = time.perf_counter()
-            probe.features_pub.publish(message)
-            if probe.event.wait(2.0):
-                goal.append((probe.goal[0] - sent) * 1e3)
-                if probe.parameters_at is not None:
-                    parameters.append((probe.parameters_at - sent) * 1e3)
-            time.sleep(gap)
+        off, on = alternate(probe, samples, one_pass)
     finally:
+        probe.watch_parameters(False)
         for process in processes:
             stop_process(process, 20.0)   # killed if stuck in its shutdown
-    return goal, parameters
+    return ([goal for goal, _ in off], [share for _, share in on if share is not None],
+            [goal for goal, _ in on])
 
 
 def run(samples, budget, seed, output, gap=0.3, hops=False):
@@ -346,7 +405,6 @@ def run(samples, budget, seed, output, gap=0.3, hops=False):
                        else [executable(name), '--ros-args', *values])
                 for name, values in arguments.items()}
     goal_view = dataclasses.replace(rig, noise=0.0).observe(home, targets)
-    latencies, learner_share, errors, passes = [], [], [], []
     rclpy.init()
     node = rclpy.create_node('bench_latency_probe')
     probe = Probe(node)
@@ -358,52 +416,48 @@ def run(samples, budget, seed, output, gap=0.3, hops=False):
     spinner.start()
     processes = {}
     logs = {name: open(os.path.join(folder, name + '.log'), 'w') for name in commands}
+    E = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
+
+    def one_pass():
+        """Make a pass; return (features -> goal, -> parameters or None (ms), (sent, received))."""
+        nonlocal E
+        probe.goal_features_pub.publish(features_message(goal_view, frame_id=FRAME))
+        stamp = stamp_from_nanoseconds(time.time_ns())
+        probe.pose_pub.publish(pose_stamped_from_transform(E, stamp, 'base_link'))
+        features = rig.observe(E, targets, rng)
+        data = features_message(features, stamp, FRAME, serialized=True)
+        time.sleep(POSE_LEAD_S)
+        probe.event.clear()
+        probe.parameters_at, probe.goal = None, None
+        sent = time.perf_counter()
+        probe.features_pub.publish(data)
+        if not probe.event.wait(2.0):
+            # converged (no goal) or not ready: restart from a new start pose
+            E = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
+            return None
+        received, message = probe.goal
+        share = None if probe.parameters_at is None else (probe.parameters_at - sent) * 1e3
+        error = float(np.mean([np.abs(features[i] - goal_view[i]).mean()
+                               for i in goal_view if i in features]))
+        E = transform_from_pose_stamped(message)
+        probe.status_pub.publish(status_message('reached', format_stamp(message.header.stamp)))
+        time.sleep(gap)
+        if error < 0.3:
+            E = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
+        return (received - sent) * 1e3, share, (sent, received)
+
+    off = on = ()
     try:
         print('the transport floor (relays that do no work) ...', flush=True)
-        floor_goal, floor_parameters = floor(probe, samples, goal_view, gap)
+        floor_goal, floor_parameters, floor_watched = floor(probe, samples, goal_view, gap)
         processes = {name: subprocess.Popen(command, stdout=logs[name],
                                             stderr=subprocess.STDOUT,
                                             env=launched_environment(name, os.environ))
                      for name, command in commands.items()}
         time.sleep(3.0)  # discovery
-        start = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
-        E = start
-        sample = 0
-        tries = 0
-        while sample < samples and tries < samples * 4:
-            tries += 1
-            probe.goal_features_pub.publish(features_message(goal_view, frame_id=FRAME))
-            now = time.time_ns()
-            stamp = stamp_from_nanoseconds(now)
-            probe.pose_pub.publish(pose_stamped_from_transform(E, stamp, 'base_link'))
-            features = rig.observe(E, targets, rng)
-            data = features_message(features, stamp, FRAME, serialized=True)
-            time.sleep(POSE_LEAD_S)
-            probe.event.clear()
-            probe.parameters_at, probe.goal = None, None
-            sent = time.perf_counter()
-            probe.features_pub.publish(data)
-            if not probe.event.wait(2.0):
-                # converged (no goal) or not ready: restart from a new start pose
-                E = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
-                continue
-            received, message = probe.goal
-            latencies.append((received - sent) * 1e3)
-            passes.append((sent, received))
-            if probe.parameters_at is not None:
-                learner_share.append((probe.parameters_at - sent) * 1e3)
-            errors.append(float(np.mean([np.abs(features[i] - goal_view[i]).mean()
-                                         for i in goal_view if i in features])))
-            sample += 1
-            E = transform_from_pose_stamped(message)
-            probe.status_pub.publish(status_message('reached', format_stamp(
-                message.header.stamp)))
-            time.sleep(gap)
-            if errors[-1] < 0.3:
-                E = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
-            if sample % 10 == 0:
-                print('  %d/%d samples, median %.2f ms'
-                      % (sample, samples, np.median(latencies)), flush=True)
+        print('the nodes: %d passes off PARAMETERS, %d on, alternating ...'
+              % (samples, samples), flush=True)
+        off, on = alternate(probe, samples, one_pass)
     finally:
         executor.shutdown()
         node.destroy_node()
@@ -411,22 +465,30 @@ def run(samples, budget, seed, output, gap=0.3, hops=False):
         codes = {name: stop_process(process, 20.0) for name, process in processes.items()}
         for stream in logs.values():
             stream.close()
+    latencies = [goal for goal, _, _ in off]
+    passes = [times for _, _, times in off]
+    watched = [goal for goal, _, _ in on]
+    learner_share = [share for _, share, _ in on if share is not None]
     if not latencies:
         raise RuntimeError('no goal received; logs in %s' % folder)
     lat = np.array(latencies)
+
+    def figures(values, largest=False):
+        if not len(values):
+            return None
+        out = {'median': float(np.median(values)), 'p90': float(np.percentile(values, 90))}
+        return dict(out, max=float(np.max(values))) if largest else out
+
     report = {
-        'samples': len(lat), 'budget': budget, 'seed': seed, 'gap_s': gap,
-        'features_to_goal_ms': {'median': float(np.median(lat)),
-                                'p90': float(np.percentile(lat, 90)), 'max': float(lat.max())},
-        'features_to_parameters_ms': {'median': float(np.median(learner_share)),
-                                      'p90': float(np.percentile(learner_share, 90))}
-        if learner_share else None,
-        'floor_ms': {
-            'features_to_goal': {'median': float(np.median(floor_goal)),
-                                 'p90': float(np.percentile(floor_goal, 90))},
-            'features_to_parameters': {'median': float(np.median(floor_parameters)),
-                                       'p90': float(np.percentile(floor_parameters, 90))}}
-        if floor_goal and floor_parameters else None,
+        'samples': len(lat), 'samples_watched': len(watched), 'budget': budget, 'seed': seed,
+        'gap_s': gap,
+        'features_to_goal_ms': figures(lat, largest=True),
+        'features_to_parameters_ms': figures(learner_share),
+        'features_to_goal_watched_ms': figures(watched, largest=True),
+        'floor_ms': {'features_to_goal': figures(floor_goal),
+                     'features_to_parameters': figures(floor_parameters),
+                     'features_to_goal_watched': figures(floor_watched)}
+        if floor_goal and floor_parameters and floor_watched else None,
         'goal_ms': GOAL_MS,
         'goal_p90_ms': GOAL_P90_MS,
         'goal_met': bool(np.median(lat) <= GOAL_MS and np.percentile(lat, 90) <= GOAL_P90_MS),
@@ -434,7 +496,7 @@ def run(samples, budget, seed, output, gap=0.3, hops=False):
         'logs': folder,
     }
     keys = ['time', 'samples', 'budget', 'gap_s', 'features_to_goal_ms',
-            'features_to_parameters_ms', 'floor_ms', 'goal_met']
+            'features_to_parameters_ms', 'features_to_goal_watched_ms', 'floor_ms', 'goal_met']
     if hops:
         with open(traces['learner']) as learner, open(traces['servo']) as servo:
             segments = hop_segments(passes, json.load(learner), json.load(servo))
@@ -650,6 +712,11 @@ def main():
               % ('features -> parameters (learner)', learn['median'], learn['p90']))
     print('%-40s %.2f / %.2f / %.2f ms (median / p90 / max)'
           % ('features -> goal (end to end)', goal['median'], goal['p90'], goal['max']))
+    watched = report['features_to_goal_watched_ms']
+    if watched:
+        print('%-40s %.2f / %.2f / %.2f ms (median / p90 / max)'
+              % ('  the same, probe on PARAMETERS too', watched['median'], watched['p90'],
+                 watched['max']))
     if report['floor_ms']:
         for name, figures in report['floor_ms'].items():
             print('%-40s %.2f / %.2f ms (median / p90)'

@@ -1,4 +1,4 @@
-"""scripts/bench_latency.py --hops: a pass split into its segments from the nodes' traces."""
+"""scripts/bench_latency.py: the passes' two alternating sets; --hops' segments from traces."""
 
 import os
 
@@ -63,3 +63,51 @@ def test_a_pass_missing_an_event_is_left_out_not_mixed_with_the_next():
     assert len(segments) == 9
     np.testing.assert_allclose(segments, truth[kept], rtol=1e-6, atol=1e-9)
     assert len(bench.hop_segments(passes, [], servo)) == 0
+
+
+class SwitchedProbe:
+    """What :func:`alternate` uses of the probe: ``watch_parameters``, each call recorded."""
+
+    def __init__(self):
+        self.watched = False
+        self.calls = []
+
+    def watch_parameters(self, on):
+        self.watched = on
+        self.calls.append(on)
+
+
+def test_alternate_makes_both_sets_in_alternating_blocks_after_a_warmup_it_drops():
+    bench = load_script(SCRIPT, 'bench_latency_script')
+    probe, states, rng = SwitchedProbe(), [], np.random.default_rng(7)
+
+    def one_pass():                     # a pass records the probe's state; a fifth get no goal
+        states.append(probe.watched)
+        return None if rng.random() < 0.2 else (len(states) - 1, probe.watched)
+
+    off, on = bench.alternate(probe, 23, one_pass)
+    warmup = bench.WARMUP
+    print('%d passes for 2 x 23 kept, %d dropped as warm-up' % (len(states), warmup))
+    assert len(off) == len(on) == 23
+    assert [w for _, w in off] == [False] * 23 and [w for _, w in on] == [True] * 23
+    assert states[:warmup] == [False] * warmup
+    assert min(k for k, _ in off + on) >= warmup           # no warm-up pass is kept
+    assert sum(a != b for a, b in zip(states[warmup:], states[warmup + 1:])) \
+        == 2 * bench.BLOCKS - 1                            # off, on, off, on, ...
+    blocks = [list(g) for g in np.split(np.array(states[warmup:]), np.flatnonzero(
+        np.diff(np.array(states[warmup:], dtype=int))) + 1)]
+    assert len(blocks) == 2 * bench.BLOCKS
+    assert not probe.watched and probe.calls[-1] is False   # off PARAMETERS on return
+
+
+def test_alternate_gives_up_on_a_block_after_four_times_its_size():
+    bench = load_script(SCRIPT, 'bench_latency_script')
+    probe, count = SwitchedProbe(), []
+
+    def no_goal():
+        count.append(1)
+
+    off, on = bench.alternate(probe, 10, no_goal)
+    size = -(-10 // bench.BLOCKS)
+    assert off == [] and on == []
+    assert len(count) == bench.WARMUP + bench.BLOCKS * 2 * 4 * size

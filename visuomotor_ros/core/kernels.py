@@ -502,7 +502,9 @@ def _rows_update(theta, sigma, s, A, e, k, p, lam, directional, work, ahead, poi
     Rows go in sub-blocks of up to 16: products ``H = A Sigma`` and
     ``G = A H^T``, the gains on k x k numbers, ``h~ = T H``, one downdate. A
     later sub-block's innovations are moved by the earlier ones' parameter
-    change. Zero rows are skipped (no update, no forgetting). Returns the
+    change. Zero rows are skipped (no update, no forgetting). A whole
+    sub-block of 16 rows has its k x k steps compiled for k = 16 (their
+    vectors unmasked; the same operations, so the same bits). Returns the
     rows applied and the sum of their squared innovations.
     """
     H, AT, G, T, U, V, C, F, moved, live, shifted, dtheta, total = work
@@ -536,8 +538,12 @@ def _rows_update(theta, sigma, s, A, e, k, p, lam, directional, work, ahead, poi
         else:
             _pair_products(S, A[i0:i0 + kb], kb, p, points[i0 // 2:], H, AT)
             first = 0
-        _gram(H, AT, kb, p, G)
-        scale = _row_gains(shifted, kb, lam, directional, live, G, T, C, F, moved)
+        if kb == _BLOCK:    # a whole sub-block: k a constant, the k-lane masks drop out
+            _gram(H, AT, _BLOCK, p, G)
+            scale = _row_gains(shifted, _BLOCK, lam, directional, live, G, T, C, F, moved)
+        else:
+            _gram(H, AT, kb, p, G)
+            scale = _row_gains(shifted, kb, lam, directional, live, G, T, C, F, moved)
         _corrected(H, T, C, F, kb, p, U, V, dtheta)
         _downdate(theta[s:s + 1], S, kb, p, U, V, C, scale, dtheta, sigma,
                   ahead if last else -1, first, lines)
