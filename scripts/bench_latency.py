@@ -53,8 +53,9 @@ then, cold, is what it costs in the graph.
 
 ``--hops`` runs the end-to-end passes with the nodes under
 :func:`traced_node` (the real nodes, their callback on the path and the
-publish of their answer timed) and splits each pass into ``HOPS``: the
-deliveries (each with its publish call, ``CALLS``) and each node's work.
+publish of their answer timed) and splits each pass of the first set (the
+probe off PARAMETERS) into ``HOPS``: the deliveries (each with its publish
+call, ``CALLS``) and each node's work.
 
 Usage: ``python scripts/bench_latency.py [--samples N] [--budget B] [--quick]
 [--stages [--idle S] | --hops] [--results DIR]``; writes ``bench_latency.json``
@@ -376,7 +377,7 @@ def run(samples, budget, seed, output, gap=0.3, hops=False):
     """Measure ``samples`` features -> goal passes; return the report.
 
     ``hops``: the nodes run under :func:`traced_node`, and the report adds
-    each pass' segments (``hops_ms``, ``HOPS``).
+    the segments (``hops_ms``, ``HOPS``) of each pass off PARAMETERS.
     """
     import rclpy
     from visuomotor_ros.conversions import (pose_stamped_from_transform,
@@ -446,7 +447,6 @@ def run(samples, budget, seed, output, gap=0.3, hops=False):
             E = home @ geometry.random_transform(rng, np.radians(8.0), 0.04)
         return (received - sent) * 1e3, share, (sent, received)
 
-    off = on = ()
     try:
         print('the transport floor (relays that do no work) ...', flush=True)
         floor_goal, floor_parameters, floor_watched = floor(probe, samples, goal_view, gap)

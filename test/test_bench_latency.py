@@ -81,7 +81,7 @@ def test_alternate_makes_both_sets_in_alternating_blocks_after_a_warmup_it_drops
     bench = load_script(SCRIPT, 'bench_latency_script')
     probe, states, rng = SwitchedProbe(), [], np.random.default_rng(7)
 
-    def one_pass():                     # a pass records the probe's state; a fifth get no goal
+    def one_pass():                     # records the probe's state; a fifth of the passes fail
         states.append(probe.watched)
         return None if rng.random() < 0.2 else (len(states) - 1, probe.watched)
 
