@@ -201,6 +201,14 @@ def alternate(probe, samples, one_pass):
     return sets[False], sets[True]
 
 
+def figures(values, largest=False):
+    """Return ``{median, p90}`` of ``values`` (with ``max`` if ``largest``); None if empty."""
+    if not len(values):
+        return None
+    out = {'median': float(np.median(values)), 'p90': float(np.percentile(values, 90))}
+    return dict(out, max=float(np.max(values))) if largest else out
+
+
 def write_report(report, output, keys):
     """Write ``report`` to ``output`` (.json); add its ``keys`` to ``<output>_history.jsonl``."""
     os.makedirs(os.path.dirname(output) or '.', exist_ok=True)
@@ -472,13 +480,6 @@ def run(samples, budget, seed, output, gap=0.3, hops=False):
     if not latencies:
         raise RuntimeError('no goal received; logs in %s' % folder)
     lat = np.array(latencies)
-
-    def figures(values, largest=False):
-        if not len(values):
-            return None
-        out = {'median': float(np.median(values)), 'p90': float(np.percentile(values, 90))}
-        return dict(out, max=float(np.max(values))) if largest else out
-
     report = {
         'samples': len(lat), 'samples_watched': len(watched), 'budget': budget, 'seed': seed,
         'gap_s': gap,
@@ -501,8 +502,7 @@ def run(samples, budget, seed, output, gap=0.3, hops=False):
         with open(traces['learner']) as learner, open(traces['servo']) as servo:
             segments = hop_segments(passes, json.load(learner), json.load(servo))
         report['hops_passes'] = len(segments)
-        report['hops_ms'] = ({name: {'median': float(np.median(column)),
-                                     'p90': float(np.percentile(column, 90))}
+        report['hops_ms'] = ({name: figures(column)
                               for name, column in zip(HOPS + CALLS, segments.T)}
                              if len(segments) else None)
         keys += ['hops_passes', 'hops_ms']
@@ -533,9 +533,6 @@ class StageClock:
 
     def report(self, path):
         """Return ``{stage: {cpu_ms, wall_ms: {median, p90}}}`` and the ``path`` stages' sum."""
-        def figures(values):
-            values = np.array(values)
-            return {'median': float(np.median(values)), 'p90': float(np.percentile(values, 90))}
         out = {name: {'cpu_ms': figures(self.cpu[name]), 'wall_ms': figures(self.wall[name])}
                for name in self.cpu}
         out['path (sum of its stages)'] = {
